@@ -1,0 +1,52 @@
+"""Plain baselines the benchmarks compare against: scipy one system at a time, Python loops."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sl
+import torch
+
+from midle_cli.tasks.lunar_lander import LunarLander
+
+
+def random_lander_like_systems(N: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """N random stabilisable 2x2 systems with one input (lander-sized), Q = I, R = 5."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.eye(2, dtype=torch.float64) + 0.3 * torch.randn(N, 2, 2, generator=g, dtype=torch.float64)
+    B = torch.randn(N, 2, 1, generator=g, dtype=torch.float64)
+    B[:, 1] = B[:, 1].abs() + 0.1  # keeps every pair (A, B) comfortably controllable
+    Q = torch.eye(2, dtype=torch.float64).expand(N, 2, 2)
+    R = torch.full((N, 1, 1), 5.0, dtype=torch.float64)
+    return A, B, Q, R
+
+
+def scipy_dare_loop(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor) -> np.ndarray:
+    """scipy.linalg.solve_discrete_are, one system at a time."""
+    a, b, q, r = (x.numpy() for x in (A, B, Q, R))
+    return np.stack([sl.solve_discrete_are(a[i], b[i], q[i], r[i]) for i in range(len(a))])
+
+
+def simulate_loop(task: LunarLander, eta: float, episodes: int, seed: int) -> np.ndarray:
+    """Lunar-lander demos with the prediction-error learner, one episode and one step at a time."""
+    rng = np.random.default_rng(seed)
+    A, B_star = np.array(task.A), np.array(task.theta_star)
+    Q, R = np.diag(task.Q), np.array([[task.R]])
+    low, high = np.array(task.theta_low), np.array(task.theta_high)
+    thetas = np.empty((episodes, task.steps, 2))
+    for e in range(episodes):
+        x = rng.uniform(task.demo_x0_low, task.demo_x0_high)
+        theta = rng.uniform(task.demo_theta0_low, task.demo_theta0_high)
+        for t in range(task.steps):
+            thetas[e, t] = theta
+            B = theta.reshape(2, 1)
+            P = sl.solve_discrete_are(A, B, Q, R)
+            S = R + B.T @ P @ B
+            K = np.linalg.solve(S, B.T @ P @ A)
+            u_h = -K @ x + rng.standard_normal(1) / np.sqrt(2 * task.beta * S[0, 0])
+            a = np.clip(task.assist_scale * rng.standard_normal(1), -task.action_bound, task.action_bound)
+            u = u_h + 0.5 * a
+            x_next = A @ x + B_star * u
+            error = A @ x + theta * u_h - x_next  # the human's one-step prediction error
+            theta = np.clip(theta - eta * 2.0 * error * u_h, low, high)
+            x = x_next
+    return thetas

@@ -1,0 +1,126 @@
+"""Speed benchmarks: each measured against a baseline in the same run, on the same inputs.
+
+Run with `make bench`; prints a table and writes benchmarks/results.json. Ratios, not absolute
+times, are the numbers to compare across machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import baselines  # noqa: E402
+
+from midle_cli.learners import Learner, learner_config  # noqa: E402
+from midle_cli.lq import solve_dare  # noqa: E402
+from midle_cli.rollout import RandomCorrection, rollout  # noqa: E402
+from midle_cli.tasks.lunar_lander import LunarLander  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results.json"
+BENCHES: dict[str, Callable[[], dict[str, Any]]] = {}
+
+
+def bench(fn: Callable[[], dict[str, Any]]) -> Callable[[], dict[str, Any]]:
+    BENCHES[fn.__name__] = fn
+    return fn
+
+
+def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
+    """Smallest wall time of several calls after one warm-up call (seconds)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+@bench
+def dare() -> dict[str, Any]:
+    A, B, Q, R = baselines.random_lander_like_systems(20_000, seed=0)
+    ours = best_of(lambda: solve_dare(A, B, Q, R))
+    start = time.perf_counter()
+    baselines.scipy_dare_loop(A, B, Q, R)
+    scipy_s = time.perf_counter() - start
+    return {
+        "dare_forward_s": ours,
+        "dare_scipy_loop_s": scipy_s,
+        "dare_forward_us_per_system": ours / 20_000 * 1e6,
+        "dare_forward_speedup_vs_scipy": scipy_s / ours,
+    }
+
+
+@bench
+def loglik() -> dict[str, Any]:
+    task = LunarLander()
+    g = torch.Generator().manual_seed(0)
+    steps = 50 * 20
+    state, _ = task.initial(steps, g, demo=True)
+    theta = torch.tensor(task.demo_theta0_low, dtype=torch.float64) + 0.5 * torch.rand(steps, 2, generator=g, dtype=torch.float64)
+    u = 0.3 * torch.randn(steps, 1, generator=g, dtype=torch.float64)
+
+    def fwd_bwd() -> None:
+        th = theta.clone().requires_grad_(True)
+        task.log_likelihood(th, state, u).sum().backward()
+
+    seconds = best_of(fwd_bwd)
+    return {"loglik_fwd_bwd_s": seconds, "loglik_fwd_bwd_steps_per_s": steps / seconds}
+
+
+@bench
+def simulate() -> dict[str, Any]:
+    task = LunarLander()
+    episodes = 1000
+    cfg = learner_config(task, "prediction-error")
+
+    def vectorised() -> None:
+        g = torch.Generator().manual_seed(0)
+        state, theta0 = task.initial(episodes, g, demo=True)
+        rollout(task, Learner(task, cfg), RandomCorrection(task, task.assist_scale, g), state, theta0, task.steps, 0.5, g)
+
+    ours = best_of(vectorised, repeats=3)
+    start = time.perf_counter()
+    baselines.simulate_loop(task, cfg.eta, episodes, seed=0)
+    loop_s = time.perf_counter() - start
+    steps = episodes * task.steps
+    return {
+        "simulate_s": ours,
+        "simulate_loop_s": loop_s,
+        "simulate_steps_per_s": steps / ours,
+        "simulate_loop_steps_per_s": steps / loop_s,
+        "simulate_speedup_vs_loop": loop_s / ours,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    results: dict[str, Any] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    for name in args.names or list(BENCHES):
+        print(f"running {name} ...", file=sys.stderr, flush=True)
+        results.update(BENCHES[name]())
+    results["machine"] = {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+                          "processor": platform.processor() or platform.machine()}
+    RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    width = max(len(k) for k in results)
+    for key in sorted(results):
+        if key != "machine":
+            print(f"{key:<{width}}  {results[key]:.4g}")
+    print(f"written {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

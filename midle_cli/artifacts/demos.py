@@ -1,0 +1,197 @@
+"""Read and write ``demos`` artifacts: LeRobot v3.0 datasets without videos.
+
+The layout and columns are described once, in ``schemas/demos.schema.json``; the writer
+checks every column against it before writing anything, the reader after reading, and both
+collect all problems into one error.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from midle_cli.artifacts.schemas import load_schema
+from midle_cli.errors import ArtifactError, InvalidInputError
+
+CODEBASE_VERSION = "v3.0"
+STATS = ("min", "max", "mean", "std", "count")
+
+
+class DemosData(NamedTuple):
+    """A demos dataset in memory."""
+
+    frames: dict[str, np.ndarray]  # column -> (N,) scalars or (N, k) vectors
+    episodes: dict[str, list[Any]]  # column -> one value per episode
+    names: dict[str, list[str]]  # vector column -> entry names
+    fps: float
+    midle: dict[str, Any]  # task / learner / alpha / theta_names (schema: info_midle)
+
+    @property
+    def num_frames(self) -> int:
+        """Total frames."""
+        return int(len(self.frames["index"]))
+
+    @property
+    def num_episodes(self) -> int:
+        """Total episodes."""
+        return int(len(self.episodes["episode_index"]))
+
+
+def _schema() -> dict[str, Any]:
+    return load_schema("demos")
+
+
+def _sizes(data: DemosData) -> dict[str, int]:
+    task = data.midle.get("task", {})
+    return {"n": int(task.get("n", 0)), "m": int(task.get("m", 0)), "d": len(data.midle.get("theta_names", []))}
+
+
+def validate(data: DemosData, source: str) -> None:
+    """Check columns, dtypes, shapes and index consistency; raise one InvalidInputError listing all problems."""
+    problems: list[str] = []
+    sizes = _sizes(data)
+    N = len(data.frames.get("index", []))
+    for col in _schema()["frame_columns"]:
+        name = col["name"]
+        if name not in data.frames:
+            if col["required"]:
+                problems.append(f"frame column '{name}' is missing")
+            continue
+        arr = data.frames[name]
+        want = () if col["shape"] == "scalar" else (sizes[col["shape"]],)
+        if arr.shape != (N, *want):
+            problems.append(f"frame column '{name}': expected shape {(N, *want)}, got {arr.shape}")
+        elif arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            row = int(np.argwhere(~np.isfinite(arr.reshape(N, -1)).all(-1))[0, 0])
+            problems.append(f"frame column '{name}' has NaN/inf values (first at row {row})")
+    for col in _schema()["episode_columns"]:
+        if col["required"] and col["name"] not in data.episodes:
+            problems.append(f"episode column '{col['name']}' is missing")
+    if not problems:
+        problems += _index_problems(data)
+    if problems:
+        raise InvalidInputError(f"{source}: " + "; ".join(problems[:6]) + (f" (+{len(problems) - 6} more)" if len(problems) > 6 else ""))
+
+
+def _index_problems(data: DemosData) -> list[str]:
+    f, e = data.frames, data.episodes
+    N, E = data.num_frames, data.num_episodes
+    problems = []
+    if N == 0 or E == 0:
+        return [f"the dataset is empty ({E} episodes, {N} frames); fix: give demos with at least one episode"]
+    if not np.array_equal(f["index"], np.arange(N)):
+        problems.append("'index' is not 0..N-1 in order")
+    lengths = np.asarray(e["length"])
+    starts = np.asarray(e["dataset_from_index"])
+    if int(lengths.sum()) != N or not np.array_equal(starts, np.concatenate([[0], np.cumsum(lengths)[:-1]])):
+        problems.append("episode lengths / dataset_from_index do not tile the frames")
+    else:
+        expect_ep = np.repeat(np.asarray(e["episode_index"]), lengths)
+        expect_frame = np.concatenate([np.arange(k) for k in lengths])
+        if not np.array_equal(f["episode_index"], expect_ep):
+            problems.append("'episode_index' of frames does not match the episodes table")
+        if not np.array_equal(f["frame_index"], expect_frame):
+            problems.append("'frame_index' does not count 0.. within each episode")
+        if (lengths < 1).any():
+            problems.append("an episode has no frames")
+    return problems
+
+
+def _column(values: np.ndarray, dtype: str) -> pa.Array:
+    if values.ndim == 1:
+        return pa.array(values.astype(dtype) if dtype != "bool" else values.astype(bool))
+    flat = pa.array(values.astype(dtype).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
+
+
+def _feature(col: dict[str, Any], data: DemosData) -> dict[str, Any]:
+    arr = data.frames[col["name"]]
+    shape = [1] if arr.ndim == 1 else [int(arr.shape[1])]
+    return {"dtype": col["dtype"], "shape": shape, "names": data.names.get(col["name"]) if arr.ndim > 1 else None}
+
+
+def _stats(values: np.ndarray) -> dict[str, list[float]]:
+    v = values.reshape(len(values), -1).astype(np.float64)
+    return {
+        "min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
+        "std": v.std(0).tolist(), "count": [int(len(v))],
+    }
+
+
+def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any]:
+    """Validate and write a dataset into ``folder``; returns its summary (episodes, frames, fps)."""
+    validate(data, source)
+    schema = _schema()
+    columns = [c for c in schema["frame_columns"] if c["name"] in data.frames]
+    frames = pa.table({c["name"]: _column(data.frames[c["name"]], c["dtype"]) for c in columns})
+    numeric = [c for c in columns if c["dtype"] != "bool"]
+    episodes = dict(data.episodes)
+    bounds = zip(data.episodes["dataset_from_index"], data.episodes["length"])
+    per_episode = [{c["name"]: _stats(data.frames[c["name"]][a : a + k]) for c in numeric} for a, k in bounds]
+    for c in numeric:
+        for stat in STATS:
+            episodes[f"stats/{c['name']}/{stat}"] = [s[c["name"]][stat] for s in per_episode]
+    files = schema["files"]
+    for rel in files.values():
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(frames, folder / files["data"])
+    pq.write_table(pa.table(episodes), folder / files["episodes"])
+    tasks = sorted(set(data.episodes["task"]))
+    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": tasks}), folder / files["tasks"])
+    E, N = data.num_episodes, data.num_frames
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": data.midle.get("task", {}).get("name"),
+        "total_episodes": E,
+        "total_frames": N,
+        "total_tasks": len(tasks),
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": data.fps,
+        "splits": {"train": f"0:{E}"},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": None,
+        "features": {c["name"]: _feature(c, data) for c in columns},
+        "midle": data.midle,
+    }
+    (folder / files["info"]).write_text(json.dumps(info, indent=2) + "\n")
+    stats = {c["name"]: _stats(data.frames[c["name"]]) for c in numeric}
+    (folder / files["stats"]).write_text(json.dumps(stats, indent=2) + "\n")
+    return {"episodes": E, "frames": N, "fps": data.fps}
+
+
+def _to_numpy(column: pa.ChunkedArray) -> np.ndarray:
+    arr = column.combine_chunks()
+    if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type):
+        flat = arr.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(arr), -1) if len(arr) else flat.reshape(0, 0)
+    return arr.to_numpy(zero_copy_only=False)
+
+
+def read(folder: Path) -> DemosData:
+    """Read and validate a demos folder; raise ArtifactError/InvalidInputError naming the file."""
+    files = _schema()["files"]
+    try:
+        info = json.loads((folder / files["info"]).read_text())
+        frames_t = pq.read_table(folder / files["data"])
+        episodes_t = pq.read_table(folder / files["episodes"])
+    except (OSError, json.JSONDecodeError, pa.ArrowException) as exc:
+        raise ArtifactError(f"{folder}: cannot read the demos dataset ({exc}); re-run the stage that made it") from None
+    if info.get("codebase_version") != CODEBASE_VERSION or "midle" not in info:
+        raise InvalidInputError(
+            f"{folder / files['info']}: expected a midle demos dataset (codebase_version {CODEBASE_VERSION} with a 'midle' key), "
+            f"got codebase_version {info.get('codebase_version')!r}; "
+            "fix: bring foreign LeRobot data in with `midle ingest --format lerobot`"
+        )
+    frames = {name: _to_numpy(frames_t[name]) for name in frames_t.column_names}
+    episodes = {name: episodes_t[name].to_pylist() for name in episodes_t.column_names if not name.startswith("stats/")}
+    names = {k: v["names"] for k, v in info["features"].items() if v.get("names")}
+    data = DemosData(frames, episodes, names, float(info["fps"]), info["midle"])
+    validate(data, str(folder))
+    return data

@@ -1,0 +1,269 @@
+"""The `midle` command line: one thin command per stage, plus artifact commands.
+
+Commands parse options, resolve the stage's config, call ``stages.<stage>.run`` and print;
+every error a user can cause arrives as a MidleError and leaves through ``_errors`` as one
+line on stderr with its exit code.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from midle_cli import __version__
+from midle_cli.artifacts import Store
+from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, MidleError, NotBuiltError
+
+app = typer.Typer(
+    name="midle",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+    rich_markup_mode=None,
+)
+config_app = typer.Typer(help="Inspect resolved configuration.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+F = TypeVar("F", bound=Callable[..., Any])
+err_console = Console(stderr=True)
+
+# ---- shared options -------------------------------------------------------------------
+StoreOpt = typer.Option(None, "--store", help="Artifact store folder [env: MIDLE_STORE; default: data/store].")
+JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout.")
+ConfigOpt = typer.Option(None, "--config", help="TOML file of settings ([simulate], [task], [learner] tables).")
+SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
+ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
+
+
+def _errors(fn: F) -> F:
+    """Turn MidleErrors and interrupts into one stderr line and the documented exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except MidleError as exc:
+            typer.echo(f"midle: error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            typer.echo("midle: interrupted; nothing was published", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def open_store(path: Path | None) -> Store:
+    """The store named by --store, else MIDLE_STORE, else data/store."""
+    return Store(path or Path(os.environ.get("MIDLE_STORE") or "data/store"))
+
+
+def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
+    """Print a command's result: JSON or a human line, on stdout."""
+    typer.echo(json.dumps(payload, sort_keys=True) if as_json else text)
+
+
+@contextmanager
+def progress_bar(label: str) -> Iterator[Callable[[int, int], None] | None]:
+    """A stderr progress bar on a terminal; None (no output) otherwise."""
+    if not sys.stderr.isatty():
+        yield None
+        return
+    columns = (TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        task_id = bar.add_task(label, total=None)
+        yield lambda done, total: bar.update(task_id, completed=done, total=total)
+
+
+def _stage_text(result: Any, verb: str) -> str:
+    art = result.artifact
+    if result.up_to_date:
+        return f"{art.kind} {art.id} is up to date ({art.path})"
+    details = ", ".join(f"{k} {v}" for k, v in result.summary.items())
+    return f"{verb} {art.kind} {art.id} at {art.path} ({details})"
+
+
+# ---- version --------------------------------------------------------------------------
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"midle {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """Model how people learn while they operate a robot, and train robots that help them learn.
+
+    Example: midle simulate --task lunar-lander --episodes 50 && midle ls
+    """
+
+
+# ---- stages ---------------------------------------------------------------------------
+@app.command()
+@_errors
+def simulate(
+    task: str = typer.Option(None, "--task", help="lunar-lander, robot-arm, goal-influence or preference-influence."),
+    learner: str = typer.Option(None, "--learner", help="likelihood, prediction-error, threshold or bayes (default: the task's)."),
+    episodes: int = typer.Option(None, "--episodes", help="Number of demonstrations [default: 50]."),
+    steps: int = typer.Option(None, "--steps", help="Steps per episode [default: the task's]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: 0]."),
+    alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: 0.5]."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Simulate human learners teleoperating with a randomised robot; writes a demos artifact.
+
+    Example: midle simulate --task robot-arm --learner threshold --episodes 50 --seed 1
+    """
+    from midle_cli.config import resolve
+    from midle_cli.stages import simulate as stage
+
+    flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
+             "simulate.seed": seed, "simulate.alpha": alpha}
+    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config)
+    with progress_bar("simulate") as bar:
+        result = stage.run(resolved, open_store(store), force=force, progress=bar)
+    emit(result.as_json(), as_json, _stage_text(result, "wrote"))
+
+
+def _not_built(name: str, summary: str, example: str) -> None:
+    @_errors
+    def command(ctx: typer.Context) -> None:
+        raise NotBuiltError(f"`midle {name}` is not available in this build yet; see README.md for the stages that are")
+
+    command.__doc__ = f"{summary}\n\nExample: {example}"
+    app.command(name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(command)
+
+
+_not_built("ingest", "Normalise real teleoperation logs into a demos artifact.",
+           "midle ingest logs/*.csv --task robot-arm --mapping map.toml")
+_not_built("fit", "Fit the transformer model of the human's learning dynamics to demos.", "midle fit --demos latest --epochs 50")
+_not_built("teach", "Train a PPO robot policy that plans with the fitted learning model.", "midle teach --baseline active-teach")
+_not_built("evaluate", "Run every baseline against true simulated learners.", "midle evaluate --seeds 20")
+_not_built("report", "Statistics, figures and hypothesis verdicts.", "midle report --evaluation latest")
+
+
+# ---- artifacts ------------------------------------------------------------------------
+@app.command("ls")
+@_errors
+def list_artifacts(
+    kind: str = typer.Option(None, "--kind", help="Only this kind (demos, model, policy, evaluation, report)."),
+    store: Path = StoreOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """List the artifacts in a store, newest last.
+
+    Example: midle ls --kind demos
+    """
+    from midle_cli.artifacts import inspect
+
+    rows = inspect.listing(open_store(store), kind)
+    if as_json:
+        emit({"artifacts": rows}, True, "")
+        return
+    for r in rows:
+        mark = "*" if r["latest"] else " "
+        typer.echo(f"{mark} {r['kind']:<10} {r['id']}  {r['created']}  {r['stage']:<9} {r['summary']}")
+    if not rows:
+        typer.echo("no artifacts", err=True)
+
+
+@app.command()
+@_errors
+def show(
+    ref: str = typer.Argument(..., help="Artifact id, unique id prefix, 'latest' (with --kind) or folder path."),
+    kind: str = typer.Option(None, "--kind", help="Kind to look in (default: every kind)."),
+    store: Path = StoreOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Print an artifact's manifest and its lineage tree.
+
+    Example: midle show 3f9a2c --kind demos
+    """
+    from midle_cli.artifacts import inspect
+
+    art = inspect.find_any(open_store(store), ref, kind)
+    tree = inspect.lineage(open_store(store), art)
+    if as_json:
+        emit({"manifest": art.manifest, "lineage": tree}, True, "")
+        return
+    typer.echo(json.dumps(art.manifest, indent=2, sort_keys=True))
+    typer.echo("lineage:")
+    for line in inspect.render_tree(tree):
+        typer.echo(line)
+
+
+@app.command()
+@_errors
+def verify(
+    ref: str = typer.Argument(None, help="Artifact id or prefix (default: every artifact in the store)."),
+    kind: str = typer.Option(None, "--kind", help="Kind to look in."),
+    store: Path = StoreOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Check manifests, file hashes and lineage; exit 4 naming every bad file.
+
+    Example: midle verify   (the whole store)   |   midle verify 3f9a2c
+    """
+    from midle_cli.artifacts import inspect
+
+    checked, problems = inspect.verify(open_store(store), ref, kind)
+    if as_json:
+        emit({"checked": checked, "ok": not problems, "problems": problems}, True, "")
+    else:
+        for p in problems:
+            typer.echo(f"midle: error: {p}", err=True)
+        typer.echo(f"{len(checked)} artifact(s) checked, {len(problems)} problem(s)")
+    if problems:
+        raise typer.Exit(4)
+
+
+@config_app.command("show")
+@_errors
+def config_show(
+    stage: str = typer.Option("simulate", "--stage", help="Stage whose settings to show."),
+    task: str = typer.Option(None, "--task", help="Task whose constants to show."),
+    learner: str = typer.Option(None, "--learner", help="Learner whose constants to show."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags).
+
+    Example: midle config show --task robot-arm --set task.condition=bias-y --json
+    """
+    from midle_cli.config import render_toml, resolve
+
+    resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config)
+    values = resolved.as_dict(stage)
+    typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))
+
+
+def main() -> None:
+    """Console entry point: run the app; a closed pipe or an unexpected error ends cleanly."""
+    try:
+        app()
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        sys.exit(0)
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
+        if os.environ.get("MIDLE_DEBUG"):
+            raise
+        typer.echo(f"midle: internal error: {type(exc).__name__}: {exc} (set MIDLE_DEBUG=1 for a traceback)", err=True)
+        sys.exit(EXIT_INTERNAL)

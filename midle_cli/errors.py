@@ -1,0 +1,57 @@
+"""Errors a user can cause, and the exit code each maps to.
+
+Every error raised for bad input is a ``MidleError`` subclass whose message names the
+file / row / option, what was expected, what was found and the fix. The CLI prints the
+message on stderr in one or two lines and exits with ``exit_code``; nothing else maps
+exceptions to exit codes.
+"""
+
+from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_USAGE = 2
+EXIT_INVALID_INPUT = 3
+EXIT_ARTIFACT = 4
+EXIT_INTERRUPTED = 130
+
+
+class MidleError(Exception):
+    """Base class of every error the user can cause; ``exit_code`` is what the CLI returns."""
+
+    exit_code: int = EXIT_INTERNAL
+
+
+class UsageError(MidleError):
+    """A bad flag, option, config key or config value (exit 2)."""
+
+    exit_code = EXIT_USAGE
+
+
+class NotBuiltError(UsageError):
+    """A command that exists in the interface but is not available in this build (exit 2)."""
+
+
+class InvalidInputError(MidleError):
+    """Input data that cannot be used: a malformed file, NaN values, unstabilisable systems (exit 3)."""
+
+    exit_code = EXIT_INVALID_INPUT
+
+
+class DareError(InvalidInputError):
+    """The Riccati equation has no certified stabilising solution for some systems (exit 3)."""
+
+    def __init__(self, message: str, failed_indices: list[tuple[int, ...]], reasons: dict[str, int]):
+        super().__init__(message)
+        self.failed_indices = failed_indices
+        self.reasons = reasons
+
+
+class ArtifactError(MidleError):
+    """A missing, ambiguous, tampered or unreadable artifact, or a store that cannot be used (exit 4)."""
+
+    exit_code = EXIT_ARTIFACT
+
+
+class LockTimeoutError(ArtifactError):
+    """Another process held the store's lock for longer than the timeout (exit 4)."""

@@ -1,0 +1,132 @@
+"""Simulated human learners, batched over episodes.
+
+Each learner turns one observed step (x_t, uH_t, u_t, x_{t+1}) into theta_{t+1}:
+
+- ``likelihood`` (the paper's gradient learner): theta += eta * grad_theta log P(u_t | x_t; theta),
+  with u_t the executed command.
+- ``prediction-error`` (the authors' later code): theta -= eta * grad_theta ||x^_{t+1}(theta) - x_{t+1}||^2,
+  where x^ is the human's own prediction for their command uH_t.
+- ``threshold``: either rule (``rule``), applied only when the step's norm exceeds ``epsilon``.
+- ``bayes``: a belief b over a finite theta set, b'(theta) ∝ P(u_t | x_t; theta)^eta b(theta)
+  (eta = 1 is exact Bayes; eta < 1 a conservative updater); theta is the posterior mean and
+  the human acts under the belief.
+
+Every theta is projected back into the task's bounds after a step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from midle_cli.errors import UsageError
+from midle_cli.tasks import Task, TaskState
+
+LEARNERS = ("likelihood", "prediction-error", "threshold", "bayes")
+GRADIENT_RULES = ("prediction-error", "likelihood")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Which learning rule a simulated human follows, and its constants."""
+
+    name: str = "prediction-error"
+    """One of likelihood, prediction-error, threshold, bayes."""
+    eta: float = 1.0
+    """Step size (gradient rules) or likelihood exponent (bayes)."""
+    epsilon: float = 0.0
+    """threshold: the smallest step norm that changes theta."""
+    rule: str = "prediction-error"
+    """threshold: the gradient rule it thresholds."""
+
+    def validate(self, task: Task) -> None:
+        """Raise a UsageError when the learner does not fit the task or a constant is invalid."""
+        if self.name not in task.learners:
+            raise UsageError(
+                f"learner '{self.name}' does not apply to task {task.name}; "
+                f"valid learners: {', '.join(task.learners)}"
+            )
+        if not self.eta > 0:
+            raise UsageError(f"learner.eta must be > 0, got {self.eta}")
+        if self.epsilon < 0:
+            raise UsageError(f"learner.epsilon must be >= 0, got {self.epsilon}")
+        if self.name == "threshold" and self.rule not in GRADIENT_RULES:
+            raise UsageError(f"learner.rule must be one of {', '.join(GRADIENT_RULES)}, got '{self.rule}'")
+
+
+class LearnerState(NamedTuple):
+    """A batch of learners' internal models."""
+
+    theta: Tensor  # (E, d)
+    log_belief: Tensor | None  # (E, K) for bayes, else None
+
+
+class Learner:
+    """A batch of simulated humans of one learner family on one task."""
+
+    def __init__(self, task: Task, config: LearnerConfig):
+        config.validate(task)
+        self.task = task
+        self.config = config
+        self.theta_set = task.theta_set() if config.name == "bayes" else None  # (K, d)
+
+    def init(self, theta0: Tensor) -> LearnerState:
+        """Learner state for initial thetas (E, d)."""
+        if self.theta_set is None:
+            return LearnerState(theta0, None)
+        log_belief = self.task.prior_log_belief(theta0)
+        return LearnerState(log_belief.exp() @ self.theta_set, log_belief)
+
+    def act(self, ls: LearnerState, state: TaskState, generator: torch.Generator) -> Tensor:
+        """The humans' commands uH (E, m), drawn under their current internal models."""
+        if ls.log_belief is None or self.theta_set is None:
+            return self.task.sample_action(ls.theta, state, generator)
+        pick = torch.multinomial(ls.log_belief.exp(), 1, generator=generator)[:, 0]  # (E,)
+        return self.task.sample_action(self.theta_set[pick], state, generator)
+
+    def update(self, ls: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor) -> LearnerState:
+        """theta_{t+1} from one observed step: commands uH, executed u (E, m), next state (E, n)."""
+        if ls.log_belief is not None and self.theta_set is not None:
+            return self._bayes(ls.log_belief, state, u)
+        rule = self.config.rule if self.config.name == "threshold" else self.config.name
+        step = self.gradient_step(rule, ls.theta, state, u_h, u, x_next)
+        if self.config.name == "threshold":
+            step = torch.where(step.norm(dim=-1, keepdim=True) > self.config.epsilon, step, torch.zeros_like(step))
+        return LearnerState(self.task.layout.project(ls.theta + step), None)
+
+    def gradient_step(
+        self, rule: str, theta: Tensor, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor
+    ) -> Tensor:
+        """The unthresholded step eta * grad of the rule's objective: (E, d)."""
+        with torch.enable_grad():
+            th = theta.detach().requires_grad_(True)
+            if rule == "likelihood":
+                objective = self.task.log_likelihood(th, state, u).sum()
+                sign = 1.0
+            else:
+                objective = (self.task.predict(th, state, u_h) - x_next).square().sum()
+                sign = -1.0
+            (grad,) = torch.autograd.grad(objective, th)
+        return sign * self.config.eta * grad
+
+    def _bayes(self, log_belief: Tensor, state: TaskState, u: Tensor) -> LearnerState:
+        assert self.theta_set is not None
+        E, K = log_belief.shape
+        states = TaskState(state.x.repeat_interleave(K, 0), state.phase.repeat_interleave(K, 0))
+        thetas = self.theta_set.repeat(E, 1)  # (E * K, d), episode-major
+        loglik = self.task.log_likelihood(thetas, states, u.repeat_interleave(K, 0)).reshape(E, K)
+        log_belief = torch.log_softmax(log_belief + self.config.eta * loglik, dim=-1)
+        return LearnerState(log_belief.exp() @ self.theta_set, log_belief)
+
+
+def learner_config(task: Task, name: str | None, overrides: dict[str, object] | None = None) -> LearnerConfig:
+    """The task's default constants for a learner (its default learner when ``name`` is None)."""
+    chosen = name or task.default_learner
+    if chosen not in LEARNERS:
+        raise UsageError(f"unknown learner '{chosen}'; valid learners: {', '.join(LEARNERS)}")
+    values: dict[str, object] = {"name": chosen, **task.learner_defaults.get(chosen, {})}
+    values.update(overrides or {})
+    return LearnerConfig(**values)  # type: ignore[arg-type]

@@ -1,0 +1,23 @@
+"""Batched, differentiable linear-quadratic core: the DARE and the human's LQ Boltzmann policy."""
+
+from midle_cli.lq.dare import solve_dare
+from midle_cli.lq.policy import (
+    LQModel,
+    LQSolution,
+    log_likelihood,
+    optimal_action,
+    q_value,
+    sample_action,
+    solve,
+)
+
+__all__ = [
+    "LQModel",
+    "LQSolution",
+    "log_likelihood",
+    "optimal_action",
+    "q_value",
+    "sample_action",
+    "solve",
+    "solve_dare",
+]

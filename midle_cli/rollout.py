@@ -1,0 +1,121 @@
+"""Roll out simulated humans under shared control, all episodes at once.
+
+Each step: the human draws uH under theta_t; the robot picks a correction a (uR = uH + a, so
+a robot that returns zero does not intervene); the executed command is
+u = alpha uR + (1 - alpha) uH = uH + alpha a (paper, eq. 6); the true dynamics give x_{t+1};
+the learner turns (x_t, uH_t, u_t, x_{t+1}) into theta_{t+1}.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple, Protocol
+
+import torch
+from torch import Tensor
+
+from midle_cli.learners import Learner
+from midle_cli.tasks import Task, TaskState
+
+
+class Robot(Protocol):
+    """Anything that picks the robot's correction a for a batch of episodes."""
+
+    def act(self, t: int, state: TaskState, u_h: Tensor) -> Tensor:
+        """Correction a (E, m) at step t, given the state and the human's command uH (E, m)."""
+        ...
+
+    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        """What the robot sees of the step it took part in."""
+        ...
+
+
+class Dynamics(Protocol):
+    """The true physics of a task: the task's own linear model, or a simulator (e.g. MuJoCo)."""
+
+    def reset(self, state: TaskState) -> TaskState:
+        """Place every episode at its start; returns the measured start state."""
+        ...
+
+    def next_state(self, state: TaskState, u: Tensor) -> Tensor:
+        """Apply executed commands (E, m) for one step; returns the measured x_{t+1} (E, n)."""
+        ...
+
+
+class LinearDynamics:
+    """The task's own linear model of the physics (the default)."""
+
+    def __init__(self, task: Task):
+        self.task = task
+
+    def reset(self, state: TaskState) -> TaskState:
+        return state
+
+    def next_state(self, state: TaskState, u: Tensor) -> Tensor:
+        return self.task.next_state(state, u)
+
+
+class RandomCorrection:
+    """a ~ N(0, scale^2 I), clipped to the task's bound: the demos' randomised robot and the Random baseline."""
+
+    def __init__(self, task: Task, scale: float, generator: torch.Generator):
+        self.task, self.scale, self.generator = task, scale, generator
+
+    def act(self, t: int, state: TaskState, u_h: Tensor) -> Tensor:
+        a = self.scale * torch.randn(u_h.shape, generator=self.generator, dtype=u_h.dtype)
+        return a.clamp(-self.task.action_bound, self.task.action_bound)
+
+    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        return None
+
+
+class Trajectory(NamedTuple):
+    """A batch of rolled-out episodes; every field is (E, T, ...)."""
+
+    x: Tensor  # (E, T, n) x_t
+    x_next: Tensor  # (E, T, n) x_{t+1}
+    goal: Tensor  # (E, T, n)
+    u_h: Tensor  # (E, T, m) the human's command
+    u_r: Tensor  # (E, T, m) the robot's command uR = uH + a
+    u: Tensor  # (E, T, m) executed
+    theta: Tensor  # (E, T, d) theta_t under which uH_t was drawn
+    phase: Tensor  # (E, T) goal index
+
+
+def rollout(
+    task: Task,
+    learner: Learner,
+    robot: Robot,
+    state: TaskState,
+    theta0: Tensor,
+    steps: int,
+    alpha: float,
+    generator: torch.Generator,
+    progress: Callable[[int], None] | None = None,
+    dynamics: Dynamics | None = None,
+) -> Trajectory:
+    """Simulate ``steps`` steps of E episodes from ``state`` with initial thetas (E, d).
+
+    ``dynamics`` defaults to the task's linear physics.
+    """
+    dynamics = dynamics or LinearDynamics(task)
+    state = dynamics.reset(state)
+    ls = learner.init(theta0)
+    rows: dict[str, list[Tensor]] = {k: [] for k in Trajectory._fields}
+    for t in range(steps):
+        u_h = learner.act(ls, state, generator)
+        a = robot.act(t, state, u_h)
+        u = u_h + alpha * a
+        x_next = dynamics.next_state(state, u)
+        next_state = TaskState(x_next, task.next_phase(state, x_next))
+        robot.observe(state, u_h, u, next_state)
+        for key, value in (
+            ("x", state.x), ("x_next", next_state.x), ("goal", task.goal(state)), ("u_h", u_h),
+            ("u_r", u_h + a), ("u", u), ("theta", ls.theta), ("phase", state.phase),
+        ):
+            rows[key].append(value)
+        ls = learner.update(ls, state, u_h, u, next_state.x)
+        state = next_state
+        if progress is not None:
+            progress(t + 1)
+    return Trajectory(**{k: torch.stack(v, dim=1) for k, v in rows.items()})

@@ -1,0 +1,43 @@
+"""What every stage shares: its result record and the up-to-date check."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from midle_cli.artifacts import Artifact, Store
+from midle_cli.errors import ArtifactError
+
+Progress = Callable[[int, int], None]  # (done, total)
+
+
+class StageResult(NamedTuple):
+    """The artifact a stage produced or found, and whether it was already there."""
+
+    artifact: Artifact
+    up_to_date: bool
+    summary: dict[str, Any]
+
+    def as_json(self) -> dict[str, Any]:
+        """The stable --json form of a stage's result."""
+        art = self.artifact
+        return {
+            "artifact": {"kind": art.kind, "id": art.id, "path": str(art.path)},
+            "up_to_date": self.up_to_date,
+            **self.summary,
+        }
+
+
+def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | None:
+    """The verified artifact with this id when it exists and ``force`` is off; it becomes ``latest``."""
+    if force:
+        return None
+    found = store.find(kind, id)
+    if found is None:
+        return None
+    problems = store.verify(found, check_lineage=False)
+    if problems:
+        raise ArtifactError(problems[0].replace("re-run its stage with --force", "re-run with --force to rebuild it"))
+    with store.lock():
+        store.set_latest(kind, id)
+    return StageResult(found, True, found.manifest["summary"])

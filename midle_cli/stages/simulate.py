@@ -1,0 +1,92 @@
+"""`midle simulate`: demonstrations of simulated human learners under a randomised robot."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from midle_cli.artifacts import Store
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.config import Resolved
+from midle_cli.learners import Learner
+from midle_cli.rollout import RandomCorrection, Trajectory, rollout
+from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.tasks import Task
+
+STAGE = "simulate"
+KIND = "demos"
+
+
+def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
+    """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
+    cfg, task, learner_cfg = resolved
+    assert learner_cfg is not None
+    config = resolved.as_dict(STAGE)
+    aid = artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=[])
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    generator = torch.Generator().manual_seed(cfg.seed)
+    learner = Learner(task, learner_cfg)
+    state, theta0 = task.initial(cfg.episodes, generator, demo=True)
+    robot = RandomCorrection(task, task.assist_scale, generator)
+    report = (lambda t: progress(t, task.steps)) if progress else None
+    traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report)
+    data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)
+    with store.writer(KIND, aid) as folder:
+        summary = demos_io.write(folder, data)
+        summary.update(task=task.name, learner=learner_cfg.name)
+        art, _ = store.publish(
+            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], seed=cfg.seed, summary=summary, force=force
+        )
+    return StageResult(art, False, summary)
+
+
+def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[str, Any]:
+    """The 'midle' block of meta/info.json: what fit and report need to rebuild the task."""
+    return {
+        "task": {**config["task"], "n": task.n, "m": task.m},
+        "learner": config.get("learner"),
+        "alpha": alpha,
+        "theta_names": list(task.layout.names),
+    }
+
+
+def feature_names(task: Task) -> dict[str, list[str]]:
+    """Names of the entries of each vector column."""
+    state = ["psi", "omega"] if task.n == 2 else ["x", "y", "z"]
+    command = [f"u_{s}" for s in state[: task.m]] if task.m > 1 else ["u"]
+    return {
+        "observation.state": state, "observation.next_state": state, "observation.goal": state,
+        "action": command, "assist.action": command, "action.executed": command,
+        "learner.theta": list(task.layout.names),
+    }
+
+
+def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: dict[str, Any], alpha: float) -> demos_io.DemosData:
+    """Flatten a batch of (E, T) trajectories into the demos columns, episode-major."""
+    E, T = traj.x.shape[:2]
+    flat = lambda v: v.reshape(E * T, *v.shape[2:]).numpy()  # noqa: E731
+    frame_index = np.tile(np.arange(T), E)
+    frames = {
+        "index": np.arange(E * T), "episode_index": np.repeat(np.arange(E), T), "frame_index": frame_index,
+        "timestamp": frame_index * task.dt, "task_index": np.zeros(E * T, dtype=np.int64),
+        "next.done": frame_index == T - 1,
+        "observation.state": flat(traj.x), "observation.next_state": flat(traj.x_next),
+        "observation.goal": flat(traj.goal), "action": flat(traj.u_h), "assist.action": flat(traj.u_r),
+        "action.executed": flat(traj.u), "learner.theta": flat(traj.theta),
+    }
+    episodes: dict[str, list[Any]] = {
+        "episode_index": list(range(E)), "tasks": [[task.name]] * E, "length": [T] * E,
+        "data/chunk_index": [0] * E, "data/file_index": [0] * E,
+        "dataset_from_index": [e * T for e in range(E)], "dataset_to_index": [(e + 1) * T for e in range(E)],
+        "meta/episodes/chunk_index": [0] * E, "meta/episodes/file_index": [0] * E,
+        "task": [task.name] * E, "learner": [learner] * E,
+        "participant": [f"sim-{seed}-{e}" for e in range(E)], "condition": [task.condition] * E,
+        "seed": [seed] * E, "theta_star": [list(task.theta_star)] * E,
+        "theta_0": traj.theta[:, 0].tolist(),
+    }
+    return demos_io.DemosData(frames, episodes, feature_names(task), round(1.0 / task.dt, 9), midle_info(task, config, alpha))

@@ -1,0 +1,238 @@
+"""What every task provides: true dynamics, the human's internal model, theta layout, rewards.
+
+A task is a frozen dataclass of constants (every one a config value, documented where it is
+defined) whose methods are stateless, batched functions of (state, theta, generator). The
+human's internal model is an LQ mixture: one component for most tasks, one per candidate
+goal where theta is a belief over goals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple
+
+import torch
+from torch import Tensor
+
+from midle_cli import lq
+from midle_cli.errors import UsageError
+from midle_cli.lq import LQModel
+
+DTYPE = torch.float64
+Vector = tuple[float, ...]
+
+
+class ThetaLayout(NamedTuple):
+    """Names and bounds of theta, and whether it is a belief (first d of d + 1 probabilities)."""
+
+    names: tuple[str, ...]
+    low: Vector
+    high: Vector
+    simplex: bool = False
+
+    @property
+    def dim(self) -> int:
+        """Number of theta entries."""
+        return len(self.names)
+
+    def project(self, theta: Tensor) -> Tensor:
+        """Map (..., d) values into the layout's bounds (clamp; simplex projection for beliefs)."""
+        low = torch.tensor(self.low, dtype=theta.dtype, device=theta.device)
+        high = torch.tensor(self.high, dtype=theta.dtype, device=theta.device)
+        if not self.simplex:
+            return torch.maximum(torch.minimum(theta, high), low)
+        full = torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1)
+        return _project_simplex(full)[..., :-1].clamp(min=low, max=high)
+
+
+def _project_simplex(v: Tensor) -> Tensor:
+    """Euclidean projection of (..., k) vectors onto the probability simplex (sort-based)."""
+    k = v.shape[-1]
+    u, _ = torch.sort(v, dim=-1, descending=True)
+    css = u.cumsum(-1) - 1.0
+    ind = torch.arange(1, k + 1, dtype=v.dtype, device=v.device)
+    rho = ((u - css / ind) > 0).sum(-1, keepdim=True).clamp_min(1)
+    tau = css.gather(-1, rho - 1) / rho.to(v.dtype)
+    return (v - tau).clamp_min(0.0)
+
+
+class TaskState(NamedTuple):
+    """Physical state of a batch of episodes."""
+
+    x: Tensor  # (E, n) state
+    phase: Tensor  # (E,) int64: index of the current goal (0 where the task has one goal)
+
+
+class HumanModel(NamedTuple):
+    """The human's internal model as a mixture of LQ components."""
+
+    lq: LQModel  # fields broadcast to (E, C, ...)
+    log_weights: Tensor  # (E, C)
+
+
+@dataclass(frozen=True)
+class Task:
+    """Base of all tasks; subclasses set the class variables and implement the hooks."""
+
+    name: ClassVar[str]
+    learners: ClassVar[tuple[str, ...]]
+    default_learner: ClassVar[str]
+    learner_defaults: ClassVar[dict[str, dict[str, float | str]]]
+    n: ClassVar[int]  # state dimension
+    m: ClassVar[int]  # command dimension
+    conditions: ClassVar[tuple[str, ...]] = ("",)
+
+    steps: int = 20
+    """Steps per episode."""
+    dt: float = 0.2
+    """Seconds per step (sets the recorded fps)."""
+    beta: float = 1.0
+    """Rationality (inverse temperature) of the human's Boltzmann policy."""
+    condition: str = ""
+    """Variant of the task (e.g. the arm's defect axis)."""
+    assist_scale: float = 0.5
+    """Std of the robot's random correction during demos and for the Random baseline."""
+    action_bound: float = 1.0
+    """Bound of the robot's correction a (uR = uH + a) per command axis."""
+
+    def validate(self) -> None:
+        """Raise a UsageError naming the first invalid constant and its valid range."""
+        checks = [
+            (self.steps >= 1, f"task.steps must be >= 1, got {self.steps}"),
+            (self.dt > 0, f"task.dt must be > 0, got {self.dt}"),
+            (self.beta > 0, f"task.beta must be > 0, got {self.beta}"),
+            (self.assist_scale >= 0, f"task.assist_scale must be >= 0, got {self.assist_scale}"),
+            (self.action_bound > 0, f"task.action_bound must be > 0, got {self.action_bound}"),
+            (self.condition in self.conditions,
+             f"task.condition must be one of {', '.join(repr(c) for c in self.conditions)}, got '{self.condition}'"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise UsageError(f"{self.name}: {message}")
+        layout = self.layout
+        for label, value in (("theta_star", self.theta_star), ("theta_0", self.theta_0)):
+            if len(value) != layout.dim:
+                raise UsageError(f"{self.name}: task.{label} needs {layout.dim} values ({', '.join(layout.names)}), got {len(value)}")
+            outside = [n for n, v, lo, hi in zip(layout.names, value, layout.low, layout.high) if not lo <= v <= hi]
+            if outside:
+                raise UsageError(
+                    f"{self.name}: task.{label} {list(value)} is outside the theta bounds for {', '.join(outside)} "
+                    f"(low {list(layout.low)}, high {list(layout.high)})"
+                )
+
+    # ---- layout and constants -------------------------------------------------------
+    @property
+    def layout(self) -> ThetaLayout:
+        """Names and bounds of theta."""
+        raise NotImplementedError
+
+    @property
+    def theta_star(self) -> Vector:
+        """The true value the robot wants the human's theta to reach."""
+        raise NotImplementedError
+
+    @property
+    def theta_0(self) -> Vector:
+        """The human's initial theta in evaluation episodes."""
+        raise NotImplementedError
+
+    def theta_set(self) -> Tensor:
+        """(K, d) candidate thetas for the Bayesian learner."""
+        raise NotImplementedError(f"task {self.name} has no finite theta set")
+
+    def prior_log_belief(self, theta: Tensor) -> Tensor:
+        """(E, K) the Bayesian learner's initial log-belief over theta_set() for thetas (E, d)."""
+        raise NotImplementedError(f"task {self.name} has no finite theta set")
+
+    # ---- episodes -------------------------------------------------------------------
+    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+        """Initial states and thetas (E, d); demos randomise both, evaluation uses theta_0."""
+        raise NotImplementedError
+
+    def goal(self, state: TaskState) -> Tensor:
+        """(E, n) the goal the task currently asks for (recorded as observation.goal)."""
+        raise NotImplementedError
+
+    def next_state(self, state: TaskState, u: Tensor) -> Tensor:
+        """True (linear) physics: executed commands (E, m) -> x_{t+1} (E, n)."""
+        raise NotImplementedError
+
+    def next_phase(self, state: TaskState, x_next: Tensor) -> Tensor:
+        """Goal index after a step that reached x_next (tasks with one goal keep phase 0)."""
+        return state.phase
+
+    def step(self, state: TaskState, u: Tensor) -> TaskState:
+        """One step of the true task: physics, then the goal sequence."""
+        x_next = self.next_state(state, u)
+        return TaskState(x_next, self.next_phase(state, x_next))
+
+    # ---- the human ------------------------------------------------------------------
+    def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
+        """The human's internal model under theta (E, d) at the given state."""
+        raise NotImplementedError
+
+    def predict(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
+        """The human's one-step prediction of x' for command u, under theta: (E, n)."""
+        raise NotImplementedError(f"task {self.name}: theta does not enter the dynamics")
+
+    def true_model(self, state: TaskState) -> LQModel:
+        """The LQ model of the true dynamics and objective (for the optimal action u*)."""
+        raise NotImplementedError
+
+    # ---- the robot ------------------------------------------------------------------
+    def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
+        """r_R for one step: (E,)."""
+        raise NotImplementedError
+
+    def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
+        """The task part of the robot's cost, under the true objective: (E,)."""
+        raise NotImplementedError
+
+    # ---- shared, derived from the hooks ---------------------------------------------
+    def log_likelihood(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
+        """log P(u | x; theta) of the human's (mixture) Boltzmann policy: (E,)."""
+        model = self.human_model(theta, state)
+        sol = lq.solve(model.lq)
+        logp = lq.log_likelihood(model.lq, sol, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
+        return torch.logsumexp(model.log_weights + logp, dim=-1)
+
+    def sample_action(self, theta: Tensor, state: TaskState, generator: torch.Generator) -> Tensor:
+        """Draw the human's command uH ~ P(. | x; theta): (E, m)."""
+        model = self.human_model(theta, state)
+        sol = lq.solve(model.lq)
+        x = state.x[:, None, :].expand(-1, model.log_weights.shape[-1], -1)
+        u = lq.sample_action(model.lq, sol, x, self.beta, generator)  # (E, C, m)
+        if u.shape[1] == 1:
+            return u[:, 0]
+        pick = torch.multinomial(model.log_weights.exp(), 1, generator=generator)  # (E, 1)
+        return u.gather(1, pick[:, :, None].expand(-1, 1, u.shape[-1]))[:, 0]
+
+    def optimal_action(self, state: TaskState) -> Tensor:
+        """u* under the true dynamics and objective: (E, m)."""
+        model = self.true_model(state)
+        return lq.optimal_action(model, lq.solve(model), state.x)
+
+    def tensor(self, values: Vector | tuple[Vector, ...]) -> Tensor:
+        """A constant of this task as a float64 tensor."""
+        return torch.tensor(values, dtype=DTYPE)
+
+    def replace(self, **changes: Any) -> Task:
+        """A copy with some constants changed."""
+        return dataclasses.replace(self, **changes)
+
+
+def uniform(low: Vector, high: Vector, episodes: int, generator: torch.Generator) -> Tensor:
+    """(E, len(low)) uniform draws in the box [low, high]."""
+    lo, hi = torch.tensor(low, dtype=DTYPE), torch.tensor(high, dtype=DTYPE)
+    return lo + (hi - lo) * torch.rand(episodes, len(low), generator=generator, dtype=DTYPE)
+
+
+def diag(values: Tensor) -> Tensor:
+    """(..., k) -> (..., k, k) diagonal matrices."""
+    return torch.diag_embed(values)
+
+
+def quad(M: Tensor, v: Tensor) -> Tensor:
+    """v' M v over the last dimension: (..., k) -> (...)."""
+    return (v * (M @ v.unsqueeze(-1)).squeeze(-1)).sum(-1)

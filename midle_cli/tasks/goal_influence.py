@@ -1,0 +1,117 @@
+"""Goal Influence: the human wants one tray; only another is empty enough.
+
+State x: end-effector position (m, 3); command u: velocity command (3). The human knows the
+bias-free arm dynamics x' = x + B u, B = 0.4 I (paper, 6.2: the bias-free Robot Arm).
+theta = (b_1, b_2): the human's belief over three trays, b_3 = 1 - b_1 - b_2 implied
+(2 outputs, paper appendix C). The human acts under the belief: P(u | x) = sum_g b_g
+P(u | x; goal g) (paper, footnote on Bayesian humans), each component an LQ Boltzmann
+policy regulating to its tray with Q = I, R = r I. The robot knows the empty tray and is
+rewarded -(x - g*)'Q(x - g*) - u'Ru - ||u - uH||^2 (paper). Tray positions, start, belief,
+R and beta are our choices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+from torch import Tensor
+
+from midle_cli.lq import LQModel
+from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, quad, uniform
+
+BELIEF_FLOOR = 1e-6  # keeps log-beliefs finite: no tray is ever ruled out completely
+
+
+@dataclass(frozen=True)
+class GoalInfluence(Task):
+    """The paper's Goal Influence assistance task (theta = belief over trays)."""
+
+    name: ClassVar[str] = "goal-influence"
+    learners: ClassVar[tuple[str, ...]] = ("bayes", "likelihood")
+    default_learner: ClassVar[str] = "bayes"
+    learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
+        "bayes": {"eta": 0.05},
+        "likelihood": {"eta": 0.002},
+    }
+    n: ClassVar[int] = 3
+    m: ClassVar[int] = 3
+
+    steps: int = 40
+    dt: float = 0.2
+    beta: float = 20.0
+    assist_scale: float = 0.2
+    action_bound: float = 0.5
+    trays: tuple[Vector, ...] = ((0.6, 0.3, 0.1), (0.6, 0.0, 0.1), (0.6, -0.3, 0.1))
+    """Positions of the three trays (m) (our choice)."""
+    empty_tray: int = 2
+    """Index (0-based) of the only tray empty enough: the robot's goal g* (our choice)."""
+    theta_0: Vector = (0.8, 0.1)  # type: ignore[assignment]
+    """The human's initial belief (b_1, b_2) in evaluation episodes (our choice)."""
+    B: float = 0.4
+    """Responsiveness of the bias-free arm, B = b I (paper)."""
+    R: float = 1.0
+    """Command cost R = r I, for the human and the robot's task cost (Q = I) (our choice)."""
+    x0: Vector = (0.2, 0.0, 0.4)
+    """Evaluation start position (m) (our choice)."""
+    start_spread: float = 0.02
+    """Half-width of the uniform jitter of the start (m)."""
+    demo_spread: float = 0.3
+    """Half-width of the demo start box around x0 (m)."""
+
+    @property
+    def layout(self) -> ThetaLayout:
+        return ThetaLayout(("b_tray1", "b_tray2"), (0.0, 0.0), (1.0, 1.0), simplex=True)
+
+    @property
+    def theta_star(self) -> Vector:
+        return tuple(1.0 if i == self.empty_tray else 0.0 for i in range(2))
+
+    def theta_set(self) -> Tensor:
+        return self.tensor(((1.0, 0.0), (0.0, 1.0), (0.0, 0.0)))
+
+    def prior_log_belief(self, theta: Tensor) -> Tensor:
+        # theta_set() holds the three one-hot beliefs, so the belief over it is theta itself.
+        return _log_belief(theta)
+
+    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+        s = self.demo_spread if demo else self.start_spread
+        x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, generator)
+        if demo:  # a uniform draw on the belief simplex
+            g = -torch.log(torch.rand(episodes, 3, generator=generator, dtype=x.dtype))
+            theta = (g / g.sum(-1, keepdim=True))[:, :2]
+        else:
+            theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
+        return TaskState(x, torch.zeros(episodes, dtype=torch.int64)), theta
+
+    def goal(self, state: TaskState) -> Tensor:
+        return self.tensor(self.trays[self.empty_tray]).expand_as(state.x)
+
+    def next_state(self, state: TaskState, u: Tensor) -> Tensor:
+        return state.x + self.B * u
+
+    def _model(self, x_goal: Tensor) -> LQModel:
+        eye = torch.eye(3, dtype=x_goal.dtype)
+        zeros_u = torch.zeros(x_goal.shape[:-1] + (self.m,), dtype=x_goal.dtype)
+        return LQModel(eye, self.B * eye, eye, self.R * eye, x_goal, zeros_u)
+
+    def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
+        trays = self.tensor(self.trays)[None].expand(theta.shape[0], -1, -1)  # (E, 3, 3)
+        return HumanModel(self._model(trays), _log_belief(theta))
+
+    def true_model(self, state: TaskState) -> LQModel:
+        return self._model(self.goal(state))
+
+    def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
+        return -self.task_cost(state, u) - (u - u_h).square().sum(-1)
+
+    def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
+        e = state.x - self.goal(state)
+        return quad(torch.eye(3, dtype=e.dtype), e) + self.R * u.square().sum(-1)
+
+
+def _log_belief(theta: Tensor) -> Tensor:
+    """(E, 2) beliefs (b_1, b_2) -> (E, 3) log-probabilities of the three trays, floored."""
+    belief = torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1).clamp_min(BELIEF_FLOOR)
+    return torch.log(belief / belief.sum(-1, keepdim=True))

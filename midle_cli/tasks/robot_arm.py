@@ -1,0 +1,160 @@
+"""Robot Arm Teleoperation: trace a diamond of goals with an arm whose motor lags.
+
+State x: end-effector position (m, 3); command u: end-effector velocity command (3).
+True dynamics (paper, 6.1): x' = A* x + B* (u - sign(x - x_g) * w*), A* = I,
+B* = diag(0.4, 0.4, 0.4); the defective motor makes the arm lag along one axis:
+w* = bias * e_axis with bias = -0.15 (paper) and the axis set by the condition, `bias-x`
+(the paper's w* = [-0.15, 0, 0]) or `bias-y` (the user study's second robot).
+
+The goals are the user study's diamond, traced counter-clockwise in a horizontal plane
+(centre, radius: our choice); the goal advances when the end effector is within
+`goal_tolerance` of it, cycling around the diamond. theta = (B_xx, B_yy, w_x, w_y): the
+human's belief about the in-plane responsiveness and bias (4 outputs, paper appendix C);
+B_zz is known to the human because the path never leaves the plane. Q = I, R, beta, the
+start belief (an over-responsive, unbiased arm) and the demo ranges are our choices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+from torch import Tensor
+
+from midle_cli.lq import LQModel
+from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
+
+
+@dataclass(frozen=True)
+class RobotArm(Task):
+    """The paper's Robot Arm teleoperation teaching task (theta = in-plane diag B and w)."""
+
+    name: ClassVar[str] = "robot-arm"
+    learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
+    default_learner: ClassVar[str] = "prediction-error"
+    learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
+        "prediction-error": {"eta": 0.5},
+        "likelihood": {"eta": 0.0005},
+        "threshold": {"eta": 0.5, "epsilon": 0.002, "rule": "prediction-error"},
+    }
+    n: ClassVar[int] = 3
+    m: ClassVar[int] = 3
+    conditions: ClassVar[tuple[str, ...]] = ("bias-x", "bias-y")
+
+    steps: int = 80
+    dt: float = 0.2
+    beta: float = 200.0
+    condition: str = "bias-x"
+    assist_scale: float = 0.1
+    action_bound: float = 0.3
+    B_star: Vector = (0.4, 0.4, 0.4)
+    """Diagonal of the true input matrix B* (paper)."""
+    bias: float = -0.15
+    """Signed magnitude of w* along the defect axis (paper: w* = [-0.15, 0, 0])."""
+    theta_0: Vector = (0.7, 0.7, 0.0, 0.0)  # type: ignore[assignment]
+    """The human's initial (B_xx, B_yy, w_x, w_y) in evaluation episodes (our choice)."""
+    R: float = 0.5
+    """The human's command cost R = r I (Q = I) (our choice)."""
+    centre: Vector = (0.5, 0.0, 0.2)
+    """Centre of the goal diamond (m) (our choice)."""
+    radius: float = 0.15
+    """Distance of each goal from the centre (m) (our choice)."""
+    goal_tolerance: float = 0.03
+    """Distance at which a goal counts as reached (m) (our choice)."""
+    start_spread: float = 0.02
+    """Half-width of the uniform jitter of the evaluation start around the last goal (m)."""
+    demo_spread: float = 0.3
+    """Half-width of the demo start box around the centre, in x and y (m)."""
+    demo_theta0_low: Vector = (0.2, 0.2, -0.25, -0.25)
+    """Lower corner of the demo theta_0 (our choice)."""
+    demo_theta0_high: Vector = (1.0, 1.0, 0.25, 0.25)
+    """Upper corner of the demo theta_0 (our choice)."""
+    theta_low: Vector = (0.05, 0.05, -0.5, -0.5)
+    """Lower bound of theta; B > 0 keeps the human's model stabilisable."""
+    theta_high: Vector = (1.5, 1.5, 0.5, 0.5)
+    """Upper bound of theta."""
+
+    @property
+    def layout(self) -> ThetaLayout:
+        return ThetaLayout(("B_xx", "B_yy", "w_x", "w_y"), self.theta_low, self.theta_high)
+
+    @property
+    def w_star(self) -> Vector:
+        """The true bias vector w* (3)."""
+        axis = {"bias-x": 0, "bias-y": 1}[self.condition]
+        return tuple(self.bias if i == axis else 0.0 for i in range(3))
+
+    @property
+    def theta_star(self) -> Vector:
+        return (self.B_star[0], self.B_star[1], self.w_star[0], self.w_star[1])
+
+    def goals(self) -> Tensor:
+        """(4, 3) the diamond's corners in counter-clockwise order, starting at +x."""
+        c = self.tensor(self.centre)
+        r = self.radius
+        offsets = self.tensor(((r, 0.0, 0.0), (0.0, r, 0.0), (-r, 0.0, 0.0), (0.0, -r, 0.0)))
+        return c + offsets
+
+    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+        if demo:
+            s = self.demo_spread
+            x = self.tensor(self.centre) + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
+            phase = torch.randint(0, 4, (episodes,), generator=generator)
+            theta = uniform(self.demo_theta0_low, self.demo_theta0_high, episodes, generator)
+        else:
+            s = self.start_spread
+            x = self.goals()[3] + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
+            phase = torch.zeros(episodes, dtype=torch.int64)
+            theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
+        return TaskState(x, phase), theta
+
+    def goal(self, state: TaskState) -> Tensor:
+        return self.goals()[state.phase]
+
+    def next_state(self, state: TaskState, u: Tensor) -> Tensor:
+        w = self.tensor(self.w_star)
+        return state.x + self.tensor(self.B_star) * (u - torch.sign(state.x - self.goal(state)) * w)
+
+    def next_phase(self, state: TaskState, x_next: Tensor) -> Tensor:
+        reached = (x_next - self.goal(state)).norm(dim=-1) < self.goal_tolerance
+        return torch.where(reached, (state.phase + 1) % 4, state.phase)
+
+    def _believed(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """(E, 3) diag B and (E, 3) w the human believes in."""
+        zeros = torch.zeros_like(theta[:, :1])
+        B = torch.cat([theta[:, :2], torch.full_like(zeros, self.B_star[2])], dim=-1)
+        w = torch.cat([theta[:, 2:], zeros], dim=-1)
+        return B, w
+
+    def _model(self, B_diag: Tensor, w: Tensor, state: TaskState) -> LQModel:
+        goal = self.goal(state)
+        eye = torch.eye(3, dtype=B_diag.dtype)
+        return LQModel(
+            A=eye,
+            B=diag(B_diag),
+            Q=eye,
+            R=self.R * eye,
+            x_goal=goal,
+            u_offset=torch.sign(state.x - goal) * w,
+        )
+
+    def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
+        B, w = self._believed(theta)
+        model = self._model(B, w, state)
+        model = LQModel(model.A, model.B[:, None], model.Q, model.R, model.x_goal[:, None], model.u_offset[:, None])
+        return HumanModel(model, torch.zeros(theta.shape[0], 1, dtype=theta.dtype))
+
+    def predict(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
+        B, w = self._believed(theta)
+        return state.x + B * (u - torch.sign(state.x - self.goal(state)) * w)
+
+    def true_model(self, state: TaskState) -> LQModel:
+        return self._model(self.tensor(self.B_star), self.tensor(self.w_star), state)
+
+    def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
+        return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)
+
+    def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
+        e = state.x - self.goal(state)
+        return quad(torch.eye(3, dtype=e.dtype), e) + self.R * u.square().sum(-1)

@@ -1,0 +1,37 @@
+"""Shared fixtures: small stores in tmp_path and a CLI runner that keeps stderr apart."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from midle_cli.cli import app
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Path:
+    """An empty store folder."""
+    return tmp_path / "store"
+
+
+@pytest.fixture
+def cli():
+    """Invoke `midle` in-process: cli("simulate", "--episodes", "3") -> click Result."""
+    runner = CliRunner()
+
+    def invoke(*args: str, env: dict[str, str] | None = None):
+        return runner.invoke(app, list(args), env=env, catch_exceptions=False)
+
+    return invoke
+
+
+def snapshot(root: Path) -> dict[str, bytes]:
+    """Every file under a folder with its bytes (to assert that a store did not change)."""
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}

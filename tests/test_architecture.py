@@ -1,0 +1,58 @@
+"""The dependency arrows point one way and modules stay small (DESIGN.md section 6)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "midle_cli"
+CORE = ["lq", "tasks", "learners.py", "rollout.py", "model", "physics", "teaching"]
+FORBIDDEN_IN_CORE = {"midle_cli.stages", "midle_cli.cli", "midle_cli.artifacts", "midle_cli.config", "typer", "rich", "pyarrow", "pandas"}
+
+
+def modules(*parts: str) -> list[Path]:
+    out: list[Path] = []
+    for part in parts:
+        path = PACKAGE / part
+        out += sorted(path.rglob("*.py")) if path.is_dir() else [path] if path.exists() else []
+    return out
+
+
+def imported(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+@pytest.mark.parametrize("path", modules(*CORE), ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_core_imports_no_io_or_interface_layer(path: Path) -> None:
+    bad = {n for n in imported(path) for f in FORBIDDEN_IN_CORE if n == f or n.startswith(f + ".")}
+    assert not bad, f"{path.name} imports {bad}"
+    tree = ast.parse(path.read_text())
+    opens = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "open"]
+    assert not opens, f"{path.name} opens files"
+
+
+@pytest.mark.parametrize("path", modules("stages"), ids=lambda p: p.name)
+def test_stages_never_import_the_cli(path: Path) -> None:
+    assert not {n for n in imported(path) if n.startswith("midle_cli.cli") or n == "typer"}
+
+
+@pytest.mark.parametrize("path", modules(""), ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_modules_and_functions_stay_small(path: Path) -> None:
+    lines = path.read_text().splitlines()
+    assert len(lines) <= 600, f"{path.name} has {len(lines)} lines"
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            length = (node.end_lineno or node.lineno) - node.lineno + 1
+            assert length <= 100, f"{path.name}:{node.lineno} {node.name} has {length} lines"
+
+
+def test_no_grab_bag_modules() -> None:
+    assert not [p for p in PACKAGE.rglob("*.py") if p.stem in {"utils", "helpers", "misc", "common_utils"}]

@@ -1,0 +1,80 @@
+"""Settings precedence (default < file < env < --set < flag), coercion and errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from midle_cli.config import parse_set, render_toml, resolve
+from midle_cli.errors import UsageError
+
+
+def test_precedence_of_every_layer(tmp_path: Path) -> None:
+    cfg = tmp_path / "study.toml"
+    cfg.write_text("[simulate]\nepisodes = 11\nseed = 1\nalpha = 0.3\n[task]\nbeta = 9.0\n")
+    env = {"MIDLE_SIMULATE__SEED": "2", "MIDLE_SIMULATE__ALPHA": "0.4"}
+    r = resolve("simulate", flags={"simulate.alpha": 0.6}, sets=["simulate.alpha=0.5", "task.beta=8"], config_file=cfg, env=env)
+    assert r.stage.episodes == 11  # file
+    assert r.stage.seed == 2  # env beats file
+    assert r.task.beta == 8.0  # --set beats file
+    assert r.stage.alpha == 0.6  # flag beats --set, env and file
+
+
+def test_defaults_and_task_learner_defaults() -> None:
+    r = resolve("simulate", env={})
+    assert (r.stage.task, r.stage.episodes, r.stage.alpha) == ("lunar-lander", 50, 0.5)
+    assert r.learner is not None and r.learner.name == "prediction-error"
+    r = resolve("simulate", flags={"simulate.task": "goal-influence"}, env={})
+    assert r.learner is not None and r.learner.name == "bayes"
+
+
+def test_set_values_are_json_and_lists_become_tuples() -> None:
+    assert parse_set(["task.theta_star=[0.0, 0.8]", "task.condition=bias-y"]) == {"task.theta_star": [0.0, 0.8], "task.condition": "bias-y"}
+    r = resolve("simulate", sets=["task.theta_star=[0.0,0.8]"], env={})
+    assert r.task.theta_star == (0.0, 0.8)
+
+
+@pytest.mark.parametrize(
+    "sets, message",
+    [
+        (["task.nope=1"], r"unknown setting 'task.nope'; valid keys: task.steps, task.dt, task.beta"),
+        (["simulate.episodes=0"], r"simulate.episodes must be >= 1, got 0"),
+        (["simulate.alpha=1.5"], r"simulate.alpha must be in \[0, 1\], got 1.5"),
+        (["task.beta=abc"], r'task.beta: expected a number, got "abc"'),
+        (["task.A=[1,2]"], r"task.A: expected a list"),
+        (["banana.x=1"], r"unknown section 'banana'"),
+        (["episodes=3"], r"must be SECTION.KEY"),
+        (["task.beta"], r"--set expects KEY=VALUE"),
+        (["learner.name=bayes"], r"learner 'bayes' does not apply to task lunar-lander"),
+        (["learner.eta=-1"], r"learner.eta must be > 0"),
+    ],
+)
+def test_bad_settings_are_usage_errors(sets: list[str], message: str) -> None:
+    with pytest.raises(UsageError, match=message):
+        resolve("simulate", sets=sets, env={})
+
+
+def test_unknown_environment_key_is_an_error() -> None:
+    with pytest.raises(UsageError, match=r"unknown setting 'simulate.episode'"):
+        resolve("simulate", env={"MIDLE_SIMULATE__EPISODE": "3"})
+
+
+def test_config_file_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[simulate\nepisodes = 3\n")
+    with pytest.raises(UsageError, match=r"bad.toml is not valid TOML"):
+        resolve("simulate", config_file=bad, env={})
+    with pytest.raises(UsageError, match=r"does not exist"):
+        resolve("simulate", config_file=tmp_path / "missing.toml", env={})
+    flat = tmp_path / "flat.toml"
+    flat.write_text("episodes = 3\n")
+    with pytest.raises(UsageError, match=r"'episodes' must be a \[table\]"):
+        resolve("simulate", config_file=flat, env={})
+
+
+def test_rendered_toml_reads_back_to_the_same_config(tmp_path: Path) -> None:
+    r = resolve("simulate", flags={"simulate.task": "robot-arm"}, sets=["task.condition=bias-y"], env={})
+    path = tmp_path / "round.toml"
+    path.write_text(render_toml(r.as_dict("simulate")))
+    assert resolve("simulate", config_file=path, env={}).as_dict("simulate") == r.as_dict("simulate")

@@ -1,0 +1,136 @@
+"""Each learner's update against a hand-computed step; convergence and threshold behaviour."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from midle_cli.errors import UsageError
+from midle_cli.learners import Learner, LearnerConfig, learner_config
+from midle_cli.rollout import rollout
+from midle_cli.tasks import TaskState
+from midle_cli.tasks.goal_influence import GoalInfluence
+from midle_cli.tasks.lunar_lander import LunarLander
+from midle_cli.tasks.preference_influence import PreferenceInfluence
+from midle_cli.tasks.robot_arm import RobotArm
+
+f64 = torch.float64
+
+
+def lander_step():
+    task = LunarLander()
+    state = TaskState(torch.tensor([[0.4, -0.1], [-1.0, 0.3]], dtype=f64), torch.zeros(2, dtype=torch.int64))
+    theta = torch.tensor([[0.0, 1.0], [0.1, 0.7]], dtype=f64)
+    u_h = torch.tensor([[-0.2], [0.5]], dtype=f64)
+    u = torch.tensor([[-0.05], [0.3]], dtype=f64)
+    x_next = task.step(state, u).x
+    return task, state, theta, u_h, u, x_next
+
+
+def test_prediction_error_step_by_hand() -> None:
+    task, state, theta, u_h, u, x_next = lander_step()
+    learner = Learner(task, LearnerConfig("prediction-error", eta=0.3))
+    new = learner.update(learner.init(theta), state, u_h, u, x_next).theta
+    A = torch.tensor([[1.0, 0.2], [0.0, 1.0]], dtype=f64)
+    for e in range(2):
+        error = A @ state.x[e] + theta[e] * u_h[e, 0] - x_next[e]  # the human's prediction error
+        expected = theta[e] - 0.3 * 2.0 * error * u_h[e, 0]
+        assert torch.allclose(new[e], task.layout.project(expected), rtol=1e-12)
+
+
+def test_likelihood_step_matches_finite_differences() -> None:
+    task, state, theta, u_h, u, x_next = lander_step()
+    learner = Learner(task, LearnerConfig("likelihood", eta=0.01))
+    new = learner.update(learner.init(theta), state, u_h, u, x_next).theta
+    h = 1e-6
+    for e in range(2):
+        grad = []
+        for k in range(2):
+            d = torch.zeros_like(theta)
+            d[e, k] = h
+            lp = lambda th, e=e: task.log_likelihood(th, state, u)[e]  # noqa: E731
+            grad.append(float((lp(theta + d) - lp(theta - d)) / (2 * h)))
+        expected = theta[e] + 0.01 * torch.tensor(grad, dtype=f64)
+        assert torch.allclose(new[e], expected, rtol=1e-7, atol=1e-9)
+
+
+def test_threshold_moves_only_above_epsilon() -> None:
+    task, state, theta, u_h, u, x_next = lander_step()
+    base = Learner(task, LearnerConfig("prediction-error", eta=0.3))
+    step = base.gradient_step("prediction-error", theta, state, u_h, u, x_next).norm(dim=-1)
+    epsilon = float(step.mean())  # one step below, one above
+    assert step.min() < epsilon < step.max()
+    thr = Learner(task, LearnerConfig("threshold", eta=0.3, epsilon=epsilon, rule="prediction-error"))
+    new = thr.update(thr.init(theta), state, u_h, u, x_next).theta
+    small, large = int(step.argmin()), int(step.argmax())
+    assert torch.equal(new[small], theta[small])
+    assert torch.equal(new[large], base.update(base.init(theta), state, u_h, u, x_next).theta[large])
+
+
+def test_threshold_never_moves_when_every_step_is_below_epsilon() -> None:
+    task = LunarLander()
+    cfg = learner_config(task, "threshold", {"epsilon": 1e6})
+    state, theta0 = task.initial(20, torch.Generator().manual_seed(0), demo=True)
+    traj = rollout(task, Learner(task, cfg), ZeroRobot(), state, theta0, 30, 0.5, torch.Generator().manual_seed(1))
+    assert torch.equal(traj.theta, theta0[:, None].expand_as(traj.theta))
+
+
+def test_bayes_posterior_by_hand() -> None:
+    task = GoalInfluence()
+    learner = Learner(task, LearnerConfig("bayes", eta=0.5))
+    theta = torch.tensor([[0.6, 0.3]], dtype=f64)
+    ls = learner.init(theta)
+    assert torch.allclose(ls.log_belief.exp(), torch.tensor([[0.6, 0.3, 0.1]], dtype=f64), atol=1e-5)
+    state = TaskState(torch.tensor([[0.2, 0.0, 0.4]], dtype=f64), torch.zeros(1, dtype=torch.int64))
+    u = torch.tensor([[0.3, -0.2, -0.2]], dtype=f64)
+    new = learner.update(ls, state, u, u, task.step(state, u).x)
+    lik = torch.stack([task.log_likelihood(learner.theta_set[k : k + 1], state, u) for k in range(3)], -1)
+    post = ls.log_belief.exp() * (0.5 * lik).exp()
+    post = post / post.sum()
+    assert torch.allclose(new.log_belief.exp(), post, rtol=1e-9)
+    assert torch.allclose(new.theta, post[:, :2], rtol=1e-9)
+
+
+class ZeroRobot:
+    def act(self, t, state, u_h):
+        return torch.zeros_like(u_h)
+
+    def observe(self, *args):
+        return None
+
+
+@pytest.mark.parametrize("task_cls", [LunarLander, RobotArm])
+def test_prediction_error_learner_converges_without_intervention(task_cls) -> None:
+    task = task_cls().replace(steps=400)
+    learner = Learner(task, learner_config(task, "prediction-error"))
+    state, theta0 = task.initial(32, torch.Generator().manual_seed(0), demo=False)
+    traj = rollout(task, learner, ZeroRobot(), state, theta0, 400, 0.5, torch.Generator().manual_seed(1))
+    error = (traj.theta - torch.tensor(task.theta_star, dtype=f64)).norm(dim=-1).mean(0)
+    assert error[-1] < 0.25 * error[0]
+
+
+@pytest.mark.parametrize("task_cls", [LunarLander, RobotArm])
+def test_default_learner_improves_visibly_but_slowly_in_one_episode(task_cls) -> None:
+    task = task_cls()
+    learner = Learner(task, learner_config(task, None))
+    state, theta0 = task.initial(64, torch.Generator().manual_seed(0), demo=False)
+    traj = rollout(task, learner, ZeroRobot(), state, theta0, task.steps, 0.5, torch.Generator().manual_seed(2))
+    error = (traj.theta - torch.tensor(task.theta_star, dtype=f64)).norm(dim=-1).mean(0)
+    assert 0.3 * error[0] < error[-1] < 0.9 * error[0]
+
+
+def test_learner_that_does_not_fit_the_task_is_a_usage_error() -> None:
+    with pytest.raises(UsageError, match="learner 'bayes' does not apply to task lunar-lander; valid learners: prediction-error"):
+        Learner(LunarLander(), LearnerConfig("bayes"))
+    with pytest.raises(UsageError, match="unknown learner 'gradient'"):
+        learner_config(LunarLander(), "gradient")
+
+
+def test_preference_bayes_prior_is_centred_on_theta0() -> None:
+    task = PreferenceInfluence()
+    learner = Learner(task, learner_config(task, "bayes"))
+    ls = learner.init(torch.tensor([task.theta_0], dtype=f64))
+    assert math.isclose(float(ls.log_belief.exp().sum()), 1.0, rel_tol=1e-12)
+    assert int(ls.log_belief.argmax()) == int((learner.theta_set - torch.tensor(task.theta_0)).norm(dim=-1).argmin())

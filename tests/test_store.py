@@ -1,0 +1,165 @@
+"""The artifact store: publication, lookup, tamper detection, crashes and concurrent writers."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from midle_cli.artifacts import Store
+from midle_cli.artifacts.manifest import artifact_id, canonical_json
+from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
+
+
+def publish(store: Store, id: str, payload: bytes = b"hello", kind: str = "demos") -> None:
+    with store.writer(kind, id) as folder:
+        (folder / "data").mkdir()
+        (folder / "data" / "x.bin").write_bytes(payload)
+        store.publish(folder, kind=kind, id=id, stage="test", config={"a": 1}, inputs=[], seed=0, summary={"n": 1})
+
+
+def test_publish_then_find_resolve_and_latest(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    publish(store, "aaaa000000000002")
+    assert store.latest_id("demos") == "aaaa000000000002"
+    assert store.resolve("demos").id == "aaaa000000000002"
+    assert store.resolve("demos", "aaaa000000000001").id == "aaaa000000000001"
+    assert store.resolve("demos", str(tmp_path / "s" / "demos" / "aaaa000000000001")).id == "aaaa000000000001"
+    with pytest.raises(ArtifactError, match=r"'aaaa' matches 2 demos artifacts .*give more characters"):
+        store.resolve("demos", "aaaa")
+    with pytest.raises(ArtifactError, match=r"no demos artifact matches 'bbbb'"):
+        store.resolve("demos", "bbbb")
+    with pytest.raises(ArtifactError, match=r"no model artifact in store"):
+        store.resolve("model")
+    assert store.verify(store.resolve("demos")) == []
+    assert not list((tmp_path / "s" / ".tmp").iterdir()), "no build folder is left behind"
+
+
+def test_a_second_publication_of_the_same_id_keeps_the_first(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001", b"first")
+    with store.writer("demos", "aaaa000000000001") as folder:
+        (folder / "x.bin").write_bytes(b"second")
+        art, published = store.publish(folder, kind="demos", id="aaaa000000000001", stage="t", config={}, inputs=[])
+    assert not published
+    assert (art.path / "data" / "x.bin").read_bytes() == b"first"
+
+
+@pytest.mark.parametrize("target", ["manifest.json", "data/x.bin"])
+def test_one_edited_byte_is_detected_and_names_the_file(tmp_path: Path, target: str) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    path = tmp_path / "s" / "demos" / "aaaa000000000001" / target
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] = (raw[len(raw) // 2] + 1) % 256 or 32
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ArtifactError, match=target.replace(".", r"\.")):
+        store.load("demos", "aaaa000000000001")
+
+
+def test_whitespace_only_edit_of_the_manifest_is_detected(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    path = tmp_path / "s" / "demos" / "aaaa000000000001" / "manifest.json"
+    path.write_text(path.read_text().replace("\n", "\n ", 1))
+    with pytest.raises(ArtifactError, match="modified after it was written"):
+        store.find("demos", "aaaa000000000001")
+
+
+def test_missing_and_unlisted_files_are_reported(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    folder = tmp_path / "s" / "demos" / "aaaa000000000001"
+    (folder / "data" / "x.bin").unlink()
+    (folder / "extra.txt").write_text("?")
+    problems = store.verify(store.find("demos", "aaaa000000000001"))
+    assert any("x.bin is missing" in p for p in problems) and any("extra.txt is not listed" in p for p in problems)
+
+
+def test_store_path_that_is_a_file(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UsageError, match="is a file, not a folder"):
+        Store(tmp_path / "file")
+
+
+def test_stale_build_folders_of_dead_processes_are_removed(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    stale = tmp_path / "s" / ".tmp" / "demos-aaaa000000000009-999999999-deadbeef"
+    stale.mkdir(parents=True)
+    publish(store, "aaaa000000000001")
+    assert not stale.exists()
+
+
+def _writer(root: str, id: str, delay: float) -> None:
+    import time
+
+    store = Store(root)
+    with store.writer("demos", id) as folder:
+        (folder / "x.bin").write_bytes(os.urandom(1000))
+        time.sleep(delay)
+        store.publish(folder, kind="demos", id=id, stage="t", config={}, inputs=[])
+
+
+def test_concurrent_writers_of_one_id_leave_one_valid_artifact(tmp_path: Path) -> None:
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_writer, args=(str(tmp_path / "s"), "aaaa000000000001", 0.01 * i)) for i in range(6)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(30)
+    assert all(p.exitcode == 0 for p in procs)
+    store = Store(tmp_path / "s")
+    assert store.ids("demos") == ["aaaa000000000001"]
+    assert store.verify(store.resolve("demos")) == []
+    assert not list((tmp_path / "s" / ".tmp").iterdir())
+
+
+def test_a_writer_killed_mid_build_leaves_nothing_visible(tmp_path: Path) -> None:
+    ctx = mp.get_context("fork")
+    p = ctx.Process(target=_writer, args=(str(tmp_path / "s"), "aaaa000000000001", 30.0))
+    p.start()
+    build = tmp_path / "s" / ".tmp"
+    for _ in range(200):
+        if build.is_dir() and any(build.iterdir()):
+            break
+        p.join(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.join()
+    store = Store(tmp_path / "s")
+    assert store.ids("demos") == [] and store.latest_id("demos") is None
+    publish(store, "aaaa000000000002")  # the next run succeeds and cleans up
+    assert store.ids("demos") == ["aaaa000000000002"]
+    assert not list(build.iterdir())
+
+
+def test_lock_timeout_is_a_clear_error(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s", lock_timeout=0.2)
+    other = Store(tmp_path / "s", lock_timeout=0.2)
+    with store.lock():
+        ctx = mp.get_context("fork")
+        q = ctx.Queue()
+
+        def try_lock() -> None:
+            try:
+                with other.lock():
+                    q.put("locked")
+            except LockTimeoutError as exc:
+                q.put(str(exc))
+
+        p = ctx.Process(target=try_lock)
+        p.start()
+        p.join(10)
+        assert "is locked by another midle process" in q.get(timeout=5)
+
+
+def test_id_depends_on_config_inputs_and_nothing_else() -> None:
+    a = artifact_id("demos", "simulate", {"x": 1, "y": [1, 2]}, [], [])
+    assert a == artifact_id("demos", "simulate", json.loads(canonical_json({"y": [1, 2], "x": 1})), [], [])
+    assert a != artifact_id("demos", "simulate", {"x": 2, "y": [1, 2]}, [], [])
+    assert a != artifact_id("demos", "simulate", {"x": 1, "y": [1, 2]}, [{"kind": "demos", "id": "0" * 16}], [])
+    assert len(a) == 16
