@@ -107,10 +107,10 @@ def rollout(
         a = robot.act(t, state, u_h)
         u = u_h + alpha * a
         x_next = dynamics.next_state(state, u)
-        next_state = TaskState(x_next, task.next_phase(state, x_next))
+        next_state = task.advance(state, x_next)
         robot.observe(state, u_h, u, next_state)
         for key, value in (
-            ("x", state.x), ("x_next", next_state.x), ("goal", task.goal(state)), ("u_h", u_h),
+            ("x", state.x), ("x_next", next_state.x), ("goal", state.goal), ("u_h", u_h),
             ("u_r", u_h + a), ("u", u), ("theta", ls.theta), ("phase", state.phase),
         ):
             rows[key].append(value)

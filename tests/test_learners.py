@@ -21,7 +21,8 @@ f64 = torch.float64
 
 def lander_step():
     task = LunarLander()
-    state = TaskState(torch.tensor([[0.4, -0.1], [-1.0, 0.3]], dtype=f64), torch.zeros(2, dtype=torch.int64))
+    x = torch.tensor([[0.4, -0.1], [-1.0, 0.3]], dtype=f64)
+    state = TaskState(x, torch.zeros(2, dtype=torch.int64), torch.zeros_like(x))
     theta = torch.tensor([[0.0, 1.0], [0.1, 0.7]], dtype=f64)
     u_h = torch.tensor([[-0.2], [0.5]], dtype=f64)
     u = torch.tensor([[-0.05], [0.3]], dtype=f64)
@@ -83,7 +84,8 @@ def test_bayes_posterior_by_hand() -> None:
     theta = torch.tensor([[0.6, 0.3]], dtype=f64)
     ls = learner.init(theta)
     assert torch.allclose(ls.log_belief.exp(), torch.tensor([[0.6, 0.3, 0.1]], dtype=f64), atol=1e-5)
-    state = TaskState(torch.tensor([[0.2, 0.0, 0.4]], dtype=f64), torch.zeros(1, dtype=torch.int64))
+    x = torch.tensor([[0.2, 0.0, 0.4]], dtype=f64)
+    state = TaskState(x, torch.zeros(1, dtype=torch.int64), torch.tensor([task.trays[task.empty_tray]], dtype=f64))
     u = torch.tensor([[0.3, -0.2, -0.2]], dtype=f64)
     new = learner.update(ls, state, u, u, task.step(state, u).x)
     lik = torch.stack([task.log_likelihood(learner.theta_set[k : k + 1], state, u) for k in range(3)], -1)

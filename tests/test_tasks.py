@@ -33,7 +33,7 @@ def test_robot_arm_bias_opposes_motion_towards_the_goal() -> None:
     task = RobotArm()  # bias-x: w* = (-0.15, 0, 0)
     goal = task.goals()[0]
     x = torch.stack([goal + torch.tensor([0.1, 0.0, 0.0], dtype=f64), goal - torch.tensor([0.1, 0.0, 0.0], dtype=f64)])
-    state = TaskState(x, torch.zeros(2, dtype=torch.int64))
+    state = TaskState(x, torch.zeros(2, dtype=torch.int64), goal.expand(2, -1))
     moved = task.step(state, torch.zeros(2, 3, dtype=f64)).x - x
     # With no command the arm drifts away from the goal by B* w* along x: x' = x + B*(0 - sign(e) w*).
     assert torch.allclose(moved[:, 0], torch.tensor([0.4 * 0.15, -0.4 * 0.15], dtype=f64))
@@ -52,14 +52,15 @@ def test_robot_arm_goals_trace_a_counter_clockwise_diamond() -> None:
     angles = torch.atan2(g[:, 1], g[:, 0])
     assert torch.allclose(torch.diff(angles) % (2 * torch.pi), torch.full((3,), torch.pi / 2, dtype=f64))
     task = RobotArm()
-    state = TaskState(task.goals()[[0]] + 0.01, torch.zeros(1, dtype=torch.int64))
+    state = TaskState(task.goals()[[0]] + 0.01, torch.zeros(1, dtype=torch.int64), task.goals()[[0]])
     assert int(task.step(state, task.optimal_action(state)).phase) == 1, "a reached goal hands over to the next"
     assert int(task.step(state, torch.zeros(1, 3, dtype=f64)).phase) == 0, "uncompensated, the bias pushes it away"
 
 
 def test_optimal_action_of_the_true_arm_cancels_the_bias() -> None:
     task = RobotArm()
-    state = TaskState(task.goals()[[0]] + torch.tensor([[0.1, 0.05, 0.0]], dtype=f64), torch.zeros(1, dtype=torch.int64))
+    offset = torch.tensor([[0.1, 0.05, 0.0]], dtype=f64)
+    state = TaskState(task.goals()[[0]] + offset, torch.zeros(1, dtype=torch.int64), task.goals()[[0]])
     u = task.optimal_action(state)
     # u* = sign(e) w* - K* e, and the executed step then follows the bias-free LQR: x' - g = (I - B* K*) e.
     e_next = task.step(state, u).x - task.goals()[0]

@@ -58,10 +58,11 @@ def _project_simplex(v: Tensor) -> Tensor:
 
 
 class TaskState(NamedTuple):
-    """Physical state of a batch of episodes."""
+    """Physical state of a batch of episodes and the goal the task asks for."""
 
     x: Tensor  # (E, n) state
     phase: Tensor  # (E,) int64: index of the current goal (0 where the task has one goal)
+    goal: Tensor  # (E, n) the current goal x_g (recorded as observation.goal)
 
 
 class HumanModel(NamedTuple):
@@ -150,22 +151,17 @@ class Task:
         """Initial states and thetas (E, d); demos randomise both, evaluation uses theta_0."""
         raise NotImplementedError
 
-    def goal(self, state: TaskState) -> Tensor:
-        """(E, n) the goal the task currently asks for (recorded as observation.goal)."""
-        raise NotImplementedError
-
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         """True (linear) physics: executed commands (E, m) -> x_{t+1} (E, n)."""
         raise NotImplementedError
 
-    def next_phase(self, state: TaskState, x_next: Tensor) -> Tensor:
-        """Goal index after a step that reached x_next (tasks with one goal keep phase 0)."""
-        return state.phase
+    def advance(self, state: TaskState, x_next: Tensor) -> TaskState:
+        """The state after a step that reached x_next: tasks with a goal sequence move on here."""
+        return TaskState(x_next, state.phase, state.goal)
 
     def step(self, state: TaskState, u: Tensor) -> TaskState:
         """One step of the true task: physics, then the goal sequence."""
-        x_next = self.next_state(state, u)
-        return TaskState(x_next, self.next_phase(state, x_next))
+        return self.advance(state, self.next_state(state, u))
 
     # ---- the human ------------------------------------------------------------------
     def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:

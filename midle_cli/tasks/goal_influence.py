@@ -83,10 +83,8 @@ class GoalInfluence(Task):
             theta = (g / g.sum(-1, keepdim=True))[:, :2]
         else:
             theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
-        return TaskState(x, torch.zeros(episodes, dtype=torch.int64)), theta
-
-    def goal(self, state: TaskState) -> Tensor:
-        return self.tensor(self.trays[self.empty_tray]).expand_as(state.x)
+        goal = self.tensor(self.trays[self.empty_tray]).expand_as(x).clone()
+        return TaskState(x, torch.zeros(episodes, dtype=torch.int64), goal), theta
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         return state.x + self.B * u
@@ -101,13 +99,13 @@ class GoalInfluence(Task):
         return HumanModel(self._model(trays), _log_belief(theta))
 
     def true_model(self, state: TaskState) -> LQModel:
-        return self._model(self.goal(state))
+        return self._model(state.goal)
 
     def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
         return -self.task_cost(state, u) - (u - u_h).square().sum(-1)
 
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
-        e = state.x - self.goal(state)
+        e = state.x - state.goal
         return quad(torch.eye(3, dtype=e.dtype), e) + self.R * u.square().sum(-1)
 
 

@@ -81,10 +81,7 @@ class LunarLander(Task):
         else:
             x = uniform(self.x0_low, self.x0_high, episodes, generator)
             theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
-        return TaskState(x, torch.zeros(episodes, dtype=torch.int64)), theta
-
-    def goal(self, state: TaskState) -> Tensor:
-        return torch.zeros_like(state.x)
+        return TaskState(x, torch.zeros(episodes, dtype=torch.int64), torch.zeros_like(x)), theta
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         return state.x @ self.tensor(self.A).T + u * self.tensor(self.theta_star)

@@ -85,17 +85,15 @@ class PreferenceInfluence(Task):
             theta = uniform(self.bayes_grid[:1] * 3, self.bayes_grid[-1:] * 3, episodes, generator)
         else:
             theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
-        return TaskState(x, torch.zeros(episodes, dtype=torch.int64)), theta
-
-    def goal(self, state: TaskState) -> Tensor:
-        return self.tensor(self.cup).expand_as(state.x)
+        goal = self.tensor(self.cup).expand_as(x).clone()
+        return TaskState(x, torch.zeros(episodes, dtype=torch.int64), goal), theta
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         return state.x + self.B * u
 
     def _model(self, Q: Tensor, state: TaskState) -> LQModel:
         eye = torch.eye(3, dtype=Q.dtype)
-        goal = self.goal(state)
+        goal = state.goal
         return LQModel(eye, self.B * eye, Q, self.R * eye, goal, torch.zeros_like(goal))
 
     def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
@@ -110,5 +108,5 @@ class PreferenceInfluence(Task):
         return -self.task_cost(state, u) - (u - u_h).square().sum(-1)
 
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
-        e = state.x - self.goal(state)
+        e = state.x - state.goal
         return quad(diag(self.tensor(self.theta_star)), e) + self.R * u.square().sum(-1)

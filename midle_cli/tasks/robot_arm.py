@@ -107,18 +107,16 @@ class RobotArm(Task):
             x = self.goals()[3] + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
             phase = torch.zeros(episodes, dtype=torch.int64)
             theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
-        return TaskState(x, phase), theta
-
-    def goal(self, state: TaskState) -> Tensor:
-        return self.goals()[state.phase]
+        return TaskState(x, phase, self.goals()[phase]), theta
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         w = self.tensor(self.w_star)
-        return state.x + self.tensor(self.B_star) * (u - torch.sign(state.x - self.goal(state)) * w)
+        return state.x + self.tensor(self.B_star) * (u - torch.sign(state.x - state.goal) * w)
 
-    def next_phase(self, state: TaskState, x_next: Tensor) -> Tensor:
-        reached = (x_next - self.goal(state)).norm(dim=-1) < self.goal_tolerance
-        return torch.where(reached, (state.phase + 1) % 4, state.phase)
+    def advance(self, state: TaskState, x_next: Tensor) -> TaskState:
+        reached = (x_next - state.goal).norm(dim=-1) < self.goal_tolerance
+        phase = torch.where(reached, (state.phase + 1) % 4, state.phase)
+        return TaskState(x_next, phase, self.goals()[phase])
 
     def _believed(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         """(E, 3) diag B and (E, 3) w the human believes in."""
@@ -128,7 +126,7 @@ class RobotArm(Task):
         return B, w
 
     def _model(self, B_diag: Tensor, w: Tensor, state: TaskState) -> LQModel:
-        goal = self.goal(state)
+        goal = state.goal
         eye = torch.eye(3, dtype=B_diag.dtype)
         return LQModel(
             A=eye,
@@ -147,7 +145,7 @@ class RobotArm(Task):
 
     def predict(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
         B, w = self._believed(theta)
-        return state.x + B * (u - torch.sign(state.x - self.goal(state)) * w)
+        return state.x + B * (u - torch.sign(state.x - state.goal) * w)
 
     def true_model(self, state: TaskState) -> LQModel:
         return self._model(self.tensor(self.B_star), self.tensor(self.w_star), state)
@@ -156,5 +154,5 @@ class RobotArm(Task):
         return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)
 
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
-        e = state.x - self.goal(state)
+        e = state.x - state.goal
         return quad(torch.eye(3, dtype=e.dtype), e) + self.R * u.square().sum(-1)
