@@ -29,16 +29,16 @@ def scipy_dare_loop(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.
 def simulate_loop(task: LunarLander, eta: float, episodes: int, seed: int) -> np.ndarray:
     """Lunar-lander demos with the prediction-error learner, one episode and one step at a time."""
     rng = np.random.default_rng(seed)
-    A, B_star = np.array(task.A), np.array(task.theta_star)
+    A, B_star = np.array(task.A), np.array(task.B_star)
     Q, R = np.diag(task.Q), np.array([[task.R]])
-    low, high = np.array(task.theta_low), np.array(task.theta_high)
-    thetas = np.empty((episodes, task.steps, 2))
+    low, high = task.layout.low[0], task.layout.high[0]
+    thetas = np.empty((episodes, task.steps))
     for e in range(episodes):
         x = rng.uniform(task.demo_x0_low, task.demo_x0_high)
-        theta = rng.uniform(task.demo_theta0_low, task.demo_theta0_high)
+        b_omega = task.theta_0[0]  # the human learns B_omega; B_psi = 0 is known
         for t in range(task.steps):
-            thetas[e, t] = theta
-            B = theta.reshape(2, 1)
+            thetas[e, t] = b_omega
+            B = np.array([[task.B_0[0]], [b_omega]])
             P = sl.solve_discrete_are(A, B, Q, R)
             S = R + B.T @ P @ B
             K = np.linalg.solve(S, B.T @ P @ A)
@@ -46,7 +46,7 @@ def simulate_loop(task: LunarLander, eta: float, episodes: int, seed: int) -> np
             a = np.clip(task.assist_scale * rng.standard_normal(1), -task.action_bound, task.action_bound)
             u = u_h + 0.5 * a
             x_next = A @ x + B_star * u
-            error = A @ x + theta * u_h - x_next  # the human's one-step prediction error
-            theta = np.clip(theta - eta * 2.0 * error * u_h, low, high)
+            error = A @ x + B[:, 0] * u_h - x_next  # the human's one-step prediction error
+            b_omega = float(np.clip(b_omega - eta * 2.0 * error[1] * u_h[0], low, high))
             x = x_next
     return thetas

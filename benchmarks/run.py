@@ -67,7 +67,7 @@ def loglik() -> dict[str, Any]:
     g = torch.Generator().manual_seed(0)
     steps = 50 * 20
     state, _ = task.initial(steps, g, demo=True)
-    theta = torch.tensor(task.demo_theta0_low, dtype=torch.float64) + 0.5 * torch.rand(steps, 2, generator=g, dtype=torch.float64)
+    theta = 0.25 + torch.rand(steps, 1, generator=g, dtype=torch.float64)
     u = 0.3 * torch.randn(steps, 1, generator=g, dtype=torch.float64)
 
     def fwd_bwd() -> None:

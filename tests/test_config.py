@@ -30,9 +30,9 @@ def test_defaults_and_task_learner_defaults() -> None:
 
 
 def test_set_values_are_json_and_lists_become_tuples() -> None:
-    assert parse_set(["task.theta_star=[0.0, 0.8]", "task.condition=bias-y"]) == {"task.theta_star": [0.0, 0.8], "task.condition": "bias-y"}
-    r = resolve("simulate", sets=["task.theta_star=[0.0,0.8]"], env={})
-    assert r.task.theta_star == (0.0, 0.8)
+    assert parse_set(["task.B_star=[0.0, 0.8]", "task.condition=bias-y"]) == {"task.B_star": [0.0, 0.8], "task.condition": "bias-y"}
+    r = resolve("simulate", sets=["task.B_star=[0.0,0.8]"], env={})
+    assert r.task.B_star == (0.0, 0.8) and r.task.theta_star == (0.8,)
 
 
 @pytest.mark.parametrize(

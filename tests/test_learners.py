@@ -23,7 +23,7 @@ def lander_step():
     task = LunarLander()
     x = torch.tensor([[0.4, -0.1], [-1.0, 0.3]], dtype=f64)
     state = TaskState(x, torch.zeros(2, dtype=torch.int64), torch.zeros_like(x))
-    theta = torch.tensor([[0.0, 1.0], [0.1, 0.7]], dtype=f64)
+    theta = torch.tensor([[1.0], [0.7]], dtype=f64)
     u_h = torch.tensor([[-0.2], [0.5]], dtype=f64)
     u = torch.tensor([[-0.05], [0.3]], dtype=f64)
     x_next = task.step(state, u).x
@@ -36,8 +36,9 @@ def test_prediction_error_step_by_hand() -> None:
     new = learner.update(learner.init(theta), state, u_h, u, x_next).theta
     A = torch.tensor([[1.0, 0.2], [0.0, 1.0]], dtype=f64)
     for e in range(2):
-        error = A @ state.x[e] + theta[e] * u_h[e, 0] - x_next[e]  # the human's prediction error
-        expected = theta[e] - 0.3 * 2.0 * error * u_h[e, 0]
+        B = torch.tensor([0.0, float(theta[e, 0])], dtype=f64)
+        error = A @ state.x[e] + B * u_h[e, 0] - x_next[e]  # the human's prediction error
+        expected = theta[e] - 0.3 * 2.0 * error[1] * u_h[e, 0]
         assert torch.allclose(new[e], task.layout.project(expected), rtol=1e-12)
 
 
@@ -48,7 +49,7 @@ def test_likelihood_step_matches_finite_differences() -> None:
     h = 1e-6
     for e in range(2):
         grad = []
-        for k in range(2):
+        for k in range(1):
             d = torch.zeros_like(theta)
             d[e, k] = h
             lp = lambda th, e=e: task.log_likelihood(th, state, u)[e]  # noqa: E731

@@ -57,7 +57,7 @@ def test_artifact_reads_back_with_plain_pyarrow(cli, store: Path) -> None:
     assert np.array_equal(x_next[:-1][same_episode], x[1:][same_episode])
     episodes = pq.read_table(folder / "meta/episodes/chunk-000/file-000.parquet").to_pandas()
     assert list(episodes["length"]) == [8] * 6 and list(episodes["dataset_from_index"]) == list(range(0, 48, 8))
-    assert set(episodes["learner"]) == {"prediction-error"} and list(episodes["theta_star"].iloc[0]) == [0.0, 0.5]
+    assert set(episodes["learner"]) == {"prediction-error"} and list(episodes["theta_star"].iloc[0]) == [0.5]
     theta = np.stack(df["learner.theta"].to_numpy())
     assert np.allclose(np.stack(episodes["theta_0"].to_numpy()), theta[df["frame_index"] == 0], atol=1e-6)
     assert demos_io.read(folder).num_frames == 48
@@ -92,7 +92,7 @@ BAD = [
     (["--episodes", "-3"], 2, "simulate.episodes must be >= 1, got -3"),
     (["--steps", "0"], 2, "task.steps must be >= 1, got 0"),
     (["--alpha", "1.5"], 2, "simulate.alpha must be in [0, 1], got 1.5"),
-    (["--set", "task.theta_0=[0.0,0.0]"], 2, "outside the theta bounds for B_omega"),
+    (["--set", "task.B_0=[0.0,0.0]"], 2, "outside the theta bounds for B_omega"),
 ]
 
 

@@ -92,5 +92,5 @@ def test_unknown_task_lists_the_valid_ones() -> None:
 
 
 def test_theta_outside_bounds_is_rejected() -> None:
-    with pytest.raises(UsageError, match=r"task.theta_0 \[0.0, 2.0\] is outside the theta bounds for B_omega"):
-        TASKS["lunar-lander"](theta_0=(0.0, 2.0)).validate()
+    with pytest.raises(UsageError, match=r"task.theta_0 \[2.0\] is outside the theta bounds for B_omega"):
+        TASKS["lunar-lander"](B_0=(0.0, 2.0)).validate()

@@ -96,6 +96,8 @@ class Task:
     """Std of the robot's random correction during demos and for the Random baseline."""
     action_bound: float = 1.0
     """Bound of the robot's correction a (uR = uH + a) per command axis."""
+    demo_theta0_spread: float = 0.0
+    """Half-width of a uniform jitter of theta_0 across demos (0: one shared prior, as in the paper)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid constant and its valid range."""
@@ -105,6 +107,7 @@ class Task:
             (self.beta > 0, f"task.beta must be > 0, got {self.beta}"),
             (self.assist_scale >= 0, f"task.assist_scale must be >= 0, got {self.assist_scale}"),
             (self.action_bound > 0, f"task.action_bound must be > 0, got {self.action_bound}"),
+            (self.demo_theta0_spread >= 0, f"task.demo_theta0_spread must be >= 0, got {self.demo_theta0_spread}"),
             (self.condition in self.conditions,
              f"task.condition must be one of {', '.join(repr(c) for c in self.conditions)}, got '{self.condition}'"),
         ]
@@ -148,8 +151,16 @@ class Task:
 
     # ---- episodes -------------------------------------------------------------------
     def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
-        """Initial states and thetas (E, d); demos randomise both, evaluation uses theta_0."""
+        """Initial states and thetas (E, d); demos randomise the start state, evaluation uses a fixed one."""
         raise NotImplementedError
+
+    def initial_theta(self, episodes: int, generator: torch.Generator, demo: bool) -> Tensor:
+        """(E, d) theta_0 for every episode, jittered by demo_theta0_spread in demos."""
+        theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
+        if demo and self.demo_theta0_spread > 0:
+            s = self.demo_theta0_spread
+            theta = self.layout.project(theta + uniform((-s,) * theta.shape[1], (s,) * theta.shape[1], episodes, generator))
+        return theta
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         """True (linear) physics: executed commands (E, m) -> x_{t+1} (E, n)."""

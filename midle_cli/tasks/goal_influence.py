@@ -78,11 +78,7 @@ class GoalInfluence(Task):
     def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         s = self.demo_spread if demo else self.start_spread
         x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, generator)
-        if demo:  # a uniform draw on the belief simplex
-            g = -torch.log(torch.rand(episodes, 3, generator=generator, dtype=x.dtype))
-            theta = (g / g.sum(-1, keepdim=True))[:, :2]
-        else:
-            theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
+        theta = self.initial_theta(episodes, generator, demo)
         goal = self.tensor(self.trays[self.empty_tray]).expand_as(x).clone()
         return TaskState(x, torch.zeros(episodes, dtype=torch.int64), goal), theta
 

@@ -1,12 +1,19 @@
-"""Lunar Lander: keep the lander upright; the human learns the control matrix B.
+"""Lunar Lander: keep the lander upright; the human learns how strongly the engine acts.
 
 State x = (psi, omega): tilt (rad) and tilt rate (rad per step); command u: engine force.
 True dynamics x' = A* x + B* u with A* = [[1, 0.2], [0, 1]], B* = [0, 0.5] (paper, 6.1).
-theta = B as the human believes it (2 outputs, paper appendix C); the human is rewarded for
-x = 0 with Q = I, R = 5 (the authors' later code). Episode of 20 steps of 0.2 s, start
-psi ~ U(0.3, 0.5), omega = 0, theta_0 = (0, 1.0): the human believes the engine is twice as
-strong as it is (authors' later code). Demos draw x_0 ~ U([-2, 2]^2) (authors' later code)
-and theta_0 ~ U([-0.2, 0.2] x [0.2, 1.2]) (our choice, covering the evaluation theta_0).
+The human is rewarded for x = 0 with Q = I, R = 5 (the authors' later code). Episode of 20
+steps of 0.2 s, start psi ~ U(0.3, 0.5), omega = 0, and the human's initial belief
+B_0 = (0, 1.0): the engine looks twice as strong as it is (authors' later code). Demos start
+from x_0 ~ U([-2, 2]^2) (authors' later code) with randomised robot corrections (paper).
+
+theta: by default the believed B_omega alone (`learned = "B_omega"`, as in the authors'
+later code); `learned = "B"` makes theta the whole believed B (2 outputs, paper appendix C).
+The human's commands identify B only along one direction: every B on a ridge from about
+(-0.25, 0.77) to (0.25, 0.05) gives nearly the same gain K, so with both entries free the
+fitted theta wanders along the ridge while the likelihood stays high. Learning B_omega with
+B_psi = 0 known removes the ridge.
+
 beta, the learners' step sizes and the robot's bounds are our choices, made so that an
 unassisted learner improves visibly but slowly within one episode.
 """
@@ -19,13 +26,18 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
+
+B_NAMES = ("B_psi", "B_omega")
+B_LOW = (-0.5, 0.05)  # B_omega > 0 keeps the human's model stabilisable
+B_HIGH = (0.5, 1.5)
 
 
 @dataclass(frozen=True)
 class LunarLander(Task):
-    """The paper's Lunar Lander teaching task (theta = B)."""
+    """The paper's Lunar Lander teaching task (theta = the believed B, or its B_omega entry)."""
 
     name: ClassVar[str] = "lunar-lander"
     learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
@@ -43,12 +55,14 @@ class LunarLander(Task):
     beta: float = 50.0
     assist_scale: float = 0.5
     action_bound: float = 1.0
+    learned: str = "B_omega"
+    """Which entries of B the human learns: "B_omega" (default) or "B" (both)."""
     A: tuple[Vector, ...] = ((1.0, 0.2), (0.0, 1.0))
     """True (and believed) state matrix A* (paper)."""
-    theta_star: Vector = (0.0, 0.5)  # type: ignore[assignment]
+    B_star: Vector = (0.0, 0.5)
     """True control matrix B* = (B_psi, B_omega) (paper)."""
-    theta_0: Vector = (0.0, 1.0)  # type: ignore[assignment]
-    """The human's initial belief about B in evaluation episodes (authors' later code)."""
+    B_0: Vector = (0.0, 1.0)
+    """The human's initial belief about B (authors' later code)."""
     Q: Vector = (1.0, 1.0)
     """Diagonal of the human's state cost (authors' later code)."""
     R: float = 5.0
@@ -61,52 +75,64 @@ class LunarLander(Task):
     """Lower corner of the demo start state (authors' later code)."""
     demo_x0_high: Vector = (2.0, 2.0)
     """Upper corner of the demo start state (authors' later code)."""
-    demo_theta0_low: Vector = (-0.2, 0.2)
-    """Lower corner of the demo theta_0 (our choice)."""
-    demo_theta0_high: Vector = (0.2, 1.2)
-    """Upper corner of the demo theta_0 (our choice)."""
-    theta_low: Vector = (-0.5, 0.05)
-    """Lower bound of theta; B_omega > 0 keeps the human's model stabilisable."""
-    theta_high: Vector = (0.5, 1.5)
-    """Upper bound of theta."""
+
+    def validate(self) -> None:
+        if self.learned not in ("B_omega", "B"):
+            raise UsageError(f"lunar-lander: task.learned must be 'B_omega' or 'B', got '{self.learned}'")
+        super().validate()
+
+    @property
+    def _entries(self) -> list[int]:
+        return [1] if self.learned == "B_omega" else [0, 1]
 
     @property
     def layout(self) -> ThetaLayout:
-        return ThetaLayout(("B_psi", "B_omega"), self.theta_low, self.theta_high)
+        idx = self._entries
+        return ThetaLayout(tuple(B_NAMES[i] for i in idx), tuple(B_LOW[i] for i in idx), tuple(B_HIGH[i] for i in idx))
+
+    @property
+    def theta_star(self) -> Vector:
+        return tuple(self.B_star[i] for i in self._entries)
+
+    @property
+    def theta_0(self) -> Vector:
+        return tuple(self.B_0[i] for i in self._entries)
+
+    def believed_B(self, theta: Tensor) -> Tensor:
+        """(..., d) theta -> (..., 2) the whole B the human believes in."""
+        if self.learned == "B":
+            return theta
+        return torch.cat([torch.full_like(theta, self.B_0[0]), theta], dim=-1)
 
     def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
-        if demo:
-            x = uniform(self.demo_x0_low, self.demo_x0_high, episodes, generator)
-            theta = uniform(self.demo_theta0_low, self.demo_theta0_high, episodes, generator)
-        else:
-            x = uniform(self.x0_low, self.x0_high, episodes, generator)
-            theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
-        return TaskState(x, torch.zeros(episodes, dtype=torch.int64), torch.zeros_like(x)), theta
+        low, high = (self.demo_x0_low, self.demo_x0_high) if demo else (self.x0_low, self.x0_high)
+        x = uniform(low, high, episodes, generator)
+        state = TaskState(x, torch.zeros(episodes, dtype=torch.int64), torch.zeros_like(x))
+        return state, self.initial_theta(episodes, generator, demo)
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
-        return state.x @ self.tensor(self.A).T + u * self.tensor(self.theta_star)
+        return state.x @ self.tensor(self.A).T + u * self.tensor(self.B_star)
 
     def _model(self, B: Tensor, batch: tuple[int, ...]) -> LQModel:
-        zeros_x = torch.zeros(*batch, self.n, dtype=B.dtype)
         return LQModel(
             A=self.tensor(self.A),
             B=B.unsqueeze(-1),  # (..., 2, 1)
             Q=diag(self.tensor(self.Q)),
             R=self.tensor(((self.R,),)),
-            x_goal=zeros_x,
+            x_goal=torch.zeros(*batch, self.n, dtype=B.dtype),
             u_offset=torch.zeros(*batch, self.m, dtype=B.dtype),
         )
 
     def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
         E = theta.shape[0]
-        model = self._model(theta[:, None, :], (E, 1))
+        model = self._model(self.believed_B(theta)[:, None, :], (E, 1))
         return HumanModel(model, torch.zeros(E, 1, dtype=theta.dtype))
 
     def predict(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
-        return state.x @ self.tensor(self.A).T + u * theta
+        return state.x @ self.tensor(self.A).T + u * self.believed_B(theta)
 
     def true_model(self, state: TaskState) -> LQModel:
-        return self._model(self.tensor(self.theta_star), (state.x.shape[0],))
+        return self._model(self.tensor(self.B_star), (state.x.shape[0],))
 
     def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
         return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)

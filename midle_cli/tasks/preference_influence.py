@@ -81,10 +81,7 @@ class PreferenceInfluence(Task):
     def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         s = self.demo_spread if demo else self.start_spread
         x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, generator)
-        if demo:
-            theta = uniform(self.bayes_grid[:1] * 3, self.bayes_grid[-1:] * 3, episodes, generator)
-        else:
-            theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
+        theta = self.initial_theta(episodes, generator, demo)
         goal = self.tensor(self.cup).expand_as(x).clone()
         return TaskState(x, torch.zeros(episodes, dtype=torch.int64), goal), theta
 

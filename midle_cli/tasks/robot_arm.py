@@ -66,10 +66,6 @@ class RobotArm(Task):
     """Half-width of the uniform jitter of the evaluation start around the last goal (m)."""
     demo_spread: float = 0.3
     """Half-width of the demo start box around the centre, in x and y (m)."""
-    demo_theta0_low: Vector = (0.2, 0.2, -0.25, -0.25)
-    """Lower corner of the demo theta_0 (our choice)."""
-    demo_theta0_high: Vector = (1.0, 1.0, 0.25, 0.25)
-    """Upper corner of the demo theta_0 (our choice)."""
     theta_low: Vector = (0.05, 0.05, -0.5, -0.5)
     """Lower bound of theta; B > 0 keeps the human's model stabilisable."""
     theta_high: Vector = (1.5, 1.5, 0.5, 0.5)
@@ -101,13 +97,11 @@ class RobotArm(Task):
             s = self.demo_spread
             x = self.tensor(self.centre) + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
             phase = torch.randint(0, 4, (episodes,), generator=generator)
-            theta = uniform(self.demo_theta0_low, self.demo_theta0_high, episodes, generator)
         else:
             s = self.start_spread
             x = self.goals()[3] + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
             phase = torch.zeros(episodes, dtype=torch.int64)
-            theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
-        return TaskState(x, phase, self.goals()[phase]), theta
+        return TaskState(x, phase, self.goals()[phase]), self.initial_theta(episodes, generator, demo)
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         w = self.tensor(self.w_star)
