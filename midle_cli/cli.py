@@ -150,8 +150,42 @@ def _not_built(name: str, summary: str, example: str) -> None:
     app.command(name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(command)
 
 
-_not_built("ingest", "Normalise real teleoperation logs into a demos artifact.",
-           "midle ingest logs/*.csv --task robot-arm --mapping map.toml")
+@app.command()
+@_errors
+def ingest(
+    paths: list[Path] = typer.Argument(None, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
+    task: str = typer.Option(None, "--task", help="Task the logs demonstrate (sets n, m and the theta layout)."),
+    format_: str = typer.Option(None, "--format", help="auto, csv, jsonl, lerobot, hdf5, rosbag or mcap [default: auto]."),
+    mapping: Path = typer.Option(None, "--mapping", help="Mapping file (TOML) naming the source's fields and units."),
+    fps: float = typer.Option(None, "--fps", help="Grid rate in frames/s [default: 1/task.dt if set, else the source's]."),
+    participant: str = typer.Option(None, "--participant", help="Participant of episodes whose source names none."),
+    condition: str = typer.Option(None, "--condition", help="Study condition of episodes whose source names none."),
+    assets: Path = typer.Option(None, "--assets", help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
+    print_template: bool = typer.Option(False, "--print-mapping-template", help="Print a starting mapping file for --format."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Normalise real teleoperation logs into a demos artifact on a fixed grid, keeping the raw stream.
+
+    Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5
+    """
+    from midle_cli.config import resolve
+    from midle_cli.stages import ingest as stage
+
+    if print_template:
+        typer.echo(stage.mapping_template(format_ or "auto"), nl=False)
+        return
+    flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
+             "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
+    resolved = resolve("ingest", flags=flags, sets=set_, config_file=config, uses_learner=False)
+    with progress_bar("ingest") as bar:
+        result = stage.run(resolved, open_store(store), paths=list(paths or []), force=force, progress=bar)
+    emit(result.as_json(), as_json, stage.summary_text(result))
+
+
 _not_built("fit", "Fit the transformer model of the human's learning dynamics to demos.", "midle fit --demos latest --epochs 50")
 _not_built("teach", "Train a PPO robot policy that plans with the fitted learning model.", "midle teach --baseline active-teach")
 _not_built("evaluate", "Run every baseline against true simulated learners.", "midle evaluate --seeds 20")

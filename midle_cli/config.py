@@ -49,7 +49,58 @@ class SimulateConfig:
             raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha 0.5")
 
 
-STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig}
+INGEST_FORMATS = ("auto", "csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Settings of `midle ingest` (the mapping file's content is recorded beside them)."""
+
+    task: str = DEFAULT_TASK
+    """Task the logs demonstrate (sets the state size n, command size m and the theta layout)."""
+    format: str = "auto"
+    """Input format: auto (from the paths), csv, jsonl, lerobot, hdf5, rosbag or mcap."""
+    mapping: str | None = None
+    """Mapping file (TOML) naming the source's fields; None: the format's defaults."""
+    fps: float | None = None
+    """Rate of the output grid (frames/s); None: 1/task.dt when task.dt is set, else the source's rate."""
+    participant: str = ""
+    """Participant id of episodes whose source names none."""
+    condition: str = ""
+    """Study condition of episodes whose source names none."""
+    alpha: float = 0.5
+    """Shared-control weight used to derive u = alpha uR + (1 - alpha) uH, or uR, when the source lacks it."""
+    max_gap: float | None = None
+    """Longest gap (s) between valid samples inside an episode; None: 5 grid steps."""
+    on_gap: str = "split"
+    """A longer gap splits the episode in two (split) or drops the whole episode (reject)."""
+    time_order: str = "drop"
+    """Rows whose time goes backwards are dropped (drop) or the rows are sorted by time (sort)."""
+    out_of_range: str = "drop"
+    """Values outside the mapping's [limits] are dropped and filled from neighbours (drop) or clipped (clip)."""
+    min_frames: int = 2
+    """Shortest episode kept, in frames; shorter pieces are quarantined."""
+    assets: str | None = None
+    """Folder of the mesh files named in an HDF5 demo's model_file; None: replay without mesh geometry."""
+
+    def validate(self) -> None:
+        """Raise a UsageError naming the first invalid value and its valid choices."""
+        choices = {"format": INGEST_FORMATS, "on_gap": ("split", "reject"), "time_order": ("drop", "sort"),
+                   "out_of_range": ("drop", "clip")}
+        for key, valid in choices.items():
+            if getattr(self, key) not in valid:
+                raise UsageError(f"ingest.{key} must be one of {', '.join(valid)}, got '{getattr(self, key)}'")
+        positive = {"fps": self.fps, "max_gap": self.max_gap}
+        for key, value in positive.items():
+            if value is not None and not value > 0:
+                raise UsageError(f"ingest.{key} must be > 0, got {value}; fix: --set ingest.{key}=<positive number>")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha=0.5")
+        if self.min_frames < 1:
+            raise UsageError(f"ingest.min_frames must be >= 1, got {self.min_frames}")
+
+
+STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestConfig}
 
 
 class Resolved(NamedTuple):

@@ -1,0 +1,78 @@
+"""Readers of teleoperation logs, one module per format, and the format of a set of paths.
+
+Formats: ``csv`` and ``jsonl`` (``tabular``), ``lerobot`` (datasets v2.0, v2.1, v3.0), ``hdf5``
+(robomimic and raw robosuite recordings, with kinematic replay in ``replay``), ``rosbag``
+(ROS 1 bags, ROS 2 bags with sqlite3 or mcap storage) and ``mcap`` (ROS 2, ROS 1 and JSON
+messages). The ROS and MCAP readers need optional extras; a missing one is a one-line error
+naming the ``pip install`` that adds it.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.ingest.mapping import Mapping
+from midle_cli.ingest.source import ReadContext, ReadResult
+
+FORMATS = ("csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
+SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".hdf5": "hdf5", ".h5": "hdf5",
+            ".hdf": "hdf5", ".bag": "rosbag", ".db3": "rosbag", ".mcap": "mcap"}
+MODULES = {"csv": "tabular", "jsonl": "tabular", "lerobot": "lerobot", "hdf5": "hdf5", "rosbag": "rosbag", "mcap": "mcapfile"}
+EXTRAS = {"hdf5": ("h5py", "hdf5"), "rosbag": ("rosbags", "ros"), "mcap": ("mcap", "mcap")}
+
+
+def format_of(path: Path) -> str | None:
+    """The format a single path looks like, or None."""
+    if path.is_dir():
+        if (path / "meta" / "info.json").is_file():
+            return "lerobot"
+        if (path / "metadata.yaml").is_file():
+            return "rosbag"
+        return None
+    return SUFFIXES.get(path.suffix.lower())
+
+
+def detect(paths: list[Path]) -> str:
+    """The one format of all paths (usage error when they differ or none is recognised)."""
+    found = {p: format_of(p) for p in paths}
+    unknown = [str(p) for p, f in found.items() if f is None]
+    if unknown:
+        raise UsageError(f"cannot tell the format of {unknown[0]} from its name; fix: give --format ({', '.join(FORMATS)})")
+    kinds = sorted(set(f for f in found.values() if f))
+    if len(kinds) > 1:
+        raise UsageError(f"the paths mix formats ({', '.join(kinds)}); fix: ingest one format per run")
+    return kinds[0]
+
+
+def input_files(paths: list[Path]) -> list[Path]:
+    """Every file whose bytes a run reads (folders expand to their files), in a stable order."""
+    out: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            out += sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+        elif path.is_file():
+            out.append(path)
+        else:
+            raise UsageError(f"input {path} does not exist; fix: give existing log files or folders")
+    return out
+
+
+def require(module: str, extra: str, what: str) -> None:
+    """Import an optional dependency or raise a one-line error naming the pip install."""
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        raise UsageError(f"reading {what} needs the optional package '{module}'; fix: pip install 'midle-cli[{extra}]'") from None
+
+
+def read(fmt: str, paths: list[Path], mapping: Mapping, ctx: ReadContext) -> ReadResult:
+    """Read paths of one format into source episodes and raw tables."""
+    if fmt in EXTRAS:
+        require(*EXTRAS[fmt], {"hdf5": "HDF5 files", "rosbag": "ROS bags", "mcap": "MCAP files"}[fmt])
+    module = importlib.import_module(f"midle_cli.ingest.{MODULES[fmt]}")
+    result: ReadResult = module.read(paths, fmt, mapping, ctx)
+    if not result.episodes:
+        raise InvalidInputError(f"{', '.join(str(p) for p in paths)}: no episode found; fix: check the paths and the mapping")
+    return result

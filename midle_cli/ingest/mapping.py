@@ -1,0 +1,223 @@
+"""The mapping file: which source fields give time, state, commands and goal, and in what units.
+
+A TOML file with the tables ``[source]`` (time, time unit, episode, participant, condition and
+format options), ``[signals]`` (a source reference or a list of them per demos feature, or a
+list of numbers for a constant), and per-signal ``[units]``, ``[scale]``, ``[offset]``,
+``[order]``, ``[limits]`` and ``[resample]``. The README describes every key with an example
+per format; ``midle ingest --print-mapping-template --format F`` prints a starting file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from midle_cli.errors import UsageError
+
+SIGNALS = ("state", "command", "assist", "executed", "goal")
+FEATURES = {"state": "observation.state", "command": "action", "assist": "assist.action", "executed": "action.executed",
+            "goal": "observation.goal"}
+TIME_UNITS = ("s", "ms", "us", "ns", "epoch_s", "epoch_ms", "epoch_us", "epoch_ns", "epoch", "iso8601")
+RESAMPLE = ("linear", "previous")
+SOURCE_KEYS = ("format", "time", "time_unit", "rate", "episode", "participant", "condition", "delimiter", "layout", "clock")
+PER_SIGNAL = ("units", "scale", "offset", "order", "limits", "resample")
+UNIT_NAMES = ("m", "cm", "mm", "um", "in", "ft", "rad", "deg", "m/s", "cm/s", "mm/s", "rad/s", "deg/s", "1")
+
+
+@dataclass(frozen=True)
+class SignalSpec:
+    """How one demos feature is read: references or a constant, then order, unit, scale, offset."""
+
+    refs: tuple[str, ...] = ()
+    """Source references, in output order (a vector reference expands to all its entries)."""
+    constant: tuple[float, ...] | None = None
+    """A constant value instead of references (e.g. a fixed goal)."""
+    order: tuple[int, ...] | None = None
+    """Which expanded source entry feeds each output entry (axis order)."""
+    unit: str | None = None
+    """Source unit, converted to SI (mm -> m, deg -> rad)."""
+    scale: tuple[float, ...] = (1.0,)
+    """Factor per entry (or one for all) after the unit; a negative factor flips an axis."""
+    offset: tuple[float, ...] = (0.0,)
+    """Added per entry after scaling (frame origin)."""
+    limits: tuple[tuple[float, float], ...] | None = None
+    """Valid [low, high] per entry (or one pair for all); values outside are out of range."""
+    resample: str = "previous"
+    """linear (continuous signals) or previous (commands, flags, goals)."""
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """A parsed mapping file."""
+
+    where: str = "default mapping"
+    """The file (for messages)."""
+    format: str | None = None
+    time: str | None = None
+    time_unit: str = "s"
+    rate: float | None = None
+    episode: str | None = None
+    participant: str | None = None
+    condition: str | None = None
+    options: dict[str, str] = field(default_factory=dict)
+    """Format options from [source]: delimiter (csv), layout (hdf5), clock (rosbag, mcap)."""
+    signals: dict[str, SignalSpec] = field(default_factory=dict)
+
+    def spec(self, name: str) -> SignalSpec:
+        """The signal's spec (an empty one when the mapping does not name it)."""
+        return self.signals.get(name) or SignalSpec(resample="linear" if name == "state" else "previous")
+
+    def refs(self, name: str, default: tuple[str, ...] = ()) -> tuple[str, ...]:
+        """The signal's references, or ``default`` when the mapping gives neither references nor a constant."""
+        spec = self.signals.get(name)
+        if spec is None:
+            return default
+        return spec.refs
+
+    def with_defaults(self, **defaults: str | tuple[str, ...] | None) -> Mapping:
+        """A copy where unset [source] keys / signals take a reader's defaults (e.g. LeRobot's names)."""
+        changes: dict[str, Any] = {}
+        signals = dict(self.signals)
+        for key, value in defaults.items():
+            if value is None:
+                continue
+            if key in SIGNALS:
+                spec = signals.get(key) or self.spec(key)
+                if not spec.refs and spec.constant is None:
+                    signals[key] = dataclasses.replace(spec, refs=(value,) if isinstance(value, str) else tuple(value))
+            elif getattr(self, key) is None:
+                changes[key] = value
+        return dataclasses.replace(self, signals=signals, **changes)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON-able content (recorded in the manifest; the file's path is not part of it)."""
+        out = dataclasses.asdict(self)
+        out.pop("where")
+        return out
+
+
+def load(path: Path | None) -> Mapping:
+    """Read and check a mapping file; None gives the empty mapping (readers' defaults)."""
+    if path is None:
+        return Mapping()
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"mapping file {path} does not exist; fix: midle ingest --print-mapping-template --format F > {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"mapping file {path} cannot be read ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"mapping file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    return parse(data, str(path))
+
+
+def parse(data: dict[str, Any], where: str) -> Mapping:
+    """A Mapping from parsed TOML; every problem is collected and raised once (exit 2)."""
+    problems: list[str] = []
+    tables = ("source", "signals", *PER_SIGNAL)
+    for key in data:
+        if key not in tables:
+            problems.append(f"unknown table [{key}] (valid: {', '.join(tables)})")
+    source = _table(data, "source", problems)
+    for key in source:
+        if key not in SOURCE_KEYS:
+            problems.append(f"unknown key [source] {key} (valid: {', '.join(SOURCE_KEYS)})")
+    scalars = {k: source.get(k) for k in SOURCE_KEYS if k in source}
+    for key, value in scalars.items():
+        if key == "rate":
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+                problems.append(f"[source] rate must be a positive number (rows per second), got {value!r}")
+        elif not isinstance(value, str) or not value:
+            problems.append(f"[source] {key} must be a non-empty string, got {value!r}")
+    unit = scalars.get("time_unit", "s")
+    if unit not in TIME_UNITS:
+        problems.append(f"[source] time_unit must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
+    signals = _signals(data, problems)
+    if problems:
+        raise UsageError(f"mapping file {where}: " + "; ".join(problems))
+    options = {k: str(v) for k, v in scalars.items() if k in ("delimiter", "layout", "clock")}
+    return Mapping(
+        where=where, format=scalars.get("format"), time=scalars.get("time"), time_unit="epoch_s" if unit == "epoch" else str(unit),
+        rate=float(scalars["rate"] or 0) if "rate" in scalars else None, episode=scalars.get("episode"),
+        participant=scalars.get("participant"), condition=scalars.get("condition"), options=options, signals=signals,
+    )
+
+
+def _table(data: dict[str, Any], name: str, problems: list[str]) -> dict[str, Any]:
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        problems.append(f"'{name}' must be a [{name}] table, got a value")
+        return {}
+    return table
+
+
+def _signals(data: dict[str, Any], problems: list[str]) -> dict[str, SignalSpec]:
+    per = {t: _table(data, t, problems) for t in PER_SIGNAL}
+    sig = _table(data, "signals", problems)
+    for table_name, table in [("signals", sig), *per.items()]:
+        for key in table:
+            if key not in SIGNALS:
+                problems.append(f"unknown signal [{table_name}] {key} (valid: {', '.join(SIGNALS)})")
+    out = {}
+    for name in SIGNALS:
+        if name not in sig and not any(name in t for t in per.values()):
+            continue
+        refs, constant = _refs(name, sig.get(name), problems)
+        kwargs: dict[str, Any] = {"refs": refs, "constant": constant}
+        kwargs["resample"] = per["resample"].get(name, "linear" if name == "state" else "previous")
+        if kwargs["resample"] not in RESAMPLE:
+            problems.append(f"[resample] {name} must be linear or previous, got {kwargs['resample']!r}")
+        unit = per["units"].get(name)
+        if unit is not None and unit not in UNIT_NAMES:
+            problems.append(f"[units] {name} must be one of {', '.join(UNIT_NAMES)}, got {unit!r}")
+        kwargs["unit"] = unit
+        for key in ("scale", "offset"):
+            if name in per[key]:
+                kwargs[key] = _numbers(f"[{key}] {name}", per[key][name], problems)
+        if name in per["order"]:
+            order = per["order"][name]
+            if not isinstance(order, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in order):
+                problems.append(f"[order] {name} must be a list of entry indices, got {order!r}")
+            else:
+                kwargs["order"] = tuple(order)
+        if name in per["limits"]:
+            kwargs["limits"] = _limits(name, per["limits"][name], problems)
+        out[name] = SignalSpec(**kwargs)
+    return out
+
+
+def _refs(name: str, value: Any, problems: list[str]) -> tuple[tuple[str, ...], tuple[float, ...] | None]:
+    if value is None:
+        return (), None
+    if isinstance(value, str) and value:
+        return (value,), None
+    if isinstance(value, list) and value and all(isinstance(v, str) and v for v in value):
+        return tuple(value), None
+    if isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        return (), tuple(float(v) for v in value)
+    problems.append(f"[signals] {name} must be a reference, a list of references or a list of numbers, got {value!r}")
+    return (), None
+
+
+def _numbers(label: str, value: Any, problems: list[str]) -> tuple[float, ...]:
+    items = value if isinstance(value, list) else [value]
+    if not items or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
+        problems.append(f"{label} must be a number or a list of numbers, got {value!r}")
+        return (1.0,) if label.startswith("[scale]") else (0.0,)
+    return tuple(float(v) for v in items)
+
+
+def _limits(name: str, value: Any, problems: list[str]) -> tuple[tuple[float, float], ...] | None:
+    pairs = [value] if isinstance(value, list) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value) else value
+    ok = isinstance(pairs, list) and pairs and all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p) and p[0] <= p[1]
+        for p in pairs
+    )
+    if not ok:
+        problems.append(f"[limits] {name} must be [low, high] or a list of [low, high] pairs with low <= high, got {value!r}")
+        return None
+    return tuple((float(p[0]), float(p[1])) for p in pairs)

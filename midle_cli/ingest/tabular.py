@@ -1,0 +1,267 @@
+"""CSV and JSON Lines logs: one file per episode, or an episode column.
+
+CSV cells are read as text (the raw/ copy keeps every cell as written) and parsed as numbers
+only for the mapped columns. JSON Lines records are objects; a reference is a key, a dotted
+path into nested objects (``pose.position.x``), an entry of a list (``pos[0]``) or a whole list.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from midle_cli.errors import InvalidInputError
+from midle_cli.ingest import timebase
+from midle_cli.ingest.mapping import SIGNALS, Mapping
+from midle_cli.ingest.source import (
+    MISSING,
+    NON_NUMERIC,
+    Clock,
+    RawTable,
+    ReadContext,
+    ReadResult,
+    Signal,
+    SourceEpisode,
+    constants,
+    parse_numbers,
+    parse_ref,
+    select,
+    shape_signal,
+)
+
+TIME_DEFAULTS = ("timestamp", "time", "t")
+
+
+class Table:
+    """Rows of one file as a lookup of references to cell lists."""
+
+    def __init__(self, path: Path, columns: dict[str, list[Any]], records: list[Any] | None, bad: np.ndarray):
+        self.path, self.columns, self.records, self.bad = path, columns, records, bad
+        self.length = len(bad)
+
+    def has(self, ref: str) -> bool:
+        """Whether the reference names something in this file."""
+        if self.records is None:
+            return ref in self.columns
+        return any(_lookup(r, ref)[0] for r in self.records if isinstance(r, dict))
+
+    def cells(self, ref: str, rows: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """(N, k) numbers and statuses of one reference over some rows, and the entries' labels."""
+        if self.records is None:
+            values, status = parse_numbers([self.columns[ref][i] for i in rows])
+            return values[:, None], status[:, None], [ref]
+        return _json_cells(self.records, rows, ref, where)
+
+    def found(self) -> str:
+        """The column or key names found, for messages."""
+        if self.records is None:
+            return ", ".join(self.columns) or "(none)"
+        keys: dict[str, None] = {}
+        for r in self.records[:200]:
+            if isinstance(r, dict):
+                keys.update(dict.fromkeys(_paths(r)))
+        return ", ".join(list(keys)[:40]) or "(none)"
+
+
+def _paths(obj: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for k, v in obj.items():
+        out.append(prefix + k)
+        if isinstance(v, dict):
+            out += _paths(v, prefix + k + ".")
+    return out
+
+
+def _lookup(record: Any, ref: str) -> tuple[bool, Any]:
+    if not isinstance(record, dict):
+        return False, None
+    if ref in record:
+        return True, record[ref]
+    node: Any = record
+    for part in ref.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def _json_cells(records: list[Any], rows: np.ndarray, ref: str, where: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    parsed = parse_ref(ref)
+    base = ref if any(_lookup(r, ref)[0] for r in records) else parsed.base
+    width = next((len(v) for v in (_lookup(r, base)[1] for r in records) if isinstance(v, list)), 0)
+    raw = [_lookup(records[i], base)[1] for i in rows]
+    if width == 0:
+        values, status = parse_numbers([v if not isinstance(v, (dict, list)) else "x" for v in raw])
+        return values[:, None], status[:, None], [ref]
+    idx = select(parsed if base != ref else parse_ref(base), width, None, where)
+    values = np.full((len(raw), len(idx)), np.nan)
+    status = np.full((len(raw), len(idx)), MISSING, dtype=np.int8)
+    for i, v in enumerate(raw):
+        if isinstance(v, list) and len(v) == width:
+            row_values, row_status = parse_numbers([v[j] for j in idx])
+            values[i], status[i] = row_values, row_status
+        elif v is not None:
+            status[i] = NON_NUMERIC
+    return values, status, [f"{base}[{j}]" for j in idx]
+
+
+def _read_text(path: Path) -> str:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(f"{path}: not UTF-8 text (bad byte at offset {exc.start}); fix: save the log as UTF-8") from None
+    if not text.strip():
+        raise InvalidInputError(f"{path}: the file is empty; fix: give a log with a header and rows")
+    return text
+
+
+def read_csv(path: Path, delimiter: str | None) -> tuple[Table, pa.Table]:
+    """A CSV file as a Table and its raw text cells."""
+    text = _read_text(path)
+    first = text.splitlines()[0]
+    delim = delimiter or max([",", ";", "\t", "|"], key=first.count)
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline=""), delimiter=delim))
+    except csv.Error as exc:
+        raise InvalidInputError(f"{path}: not a readable CSV file ({exc}); fix: check the quoting and the delimiter") from None
+    header, body = rows[0], [r for r in rows[1:] if r]
+    dupes = sorted({h for h in header if header.count(h) > 1})
+    if dupes:
+        raise InvalidInputError(f"{path}: column '{dupes[0]}' appears more than once in the header; fix: rename one of them")
+    if not body:
+        raise InvalidInputError(f"{path}: has a header ({', '.join(header[:20])}) but no rows")
+    width = len(header)
+    bad = np.array(["" if len(r) == width else "wrong_field_count" for r in body], dtype=object)
+    columns = {h: [r[j] if j < len(r) else None for r in body] for j, h in enumerate(header)}
+    arrays = {h: pa.array(v, type=pa.string()) for h, v in columns.items()}
+    if (bad != "").any():
+        extra = "_extra_fields"
+        while extra in arrays:
+            extra += "_"
+        arrays[extra] = pa.array([json.dumps(r[width:]) if len(r) > width else None for r in body], type=pa.string())
+    return Table(path, columns, None, bad), pa.table(arrays)
+
+
+def read_jsonl(path: Path) -> tuple[Table, pa.Table]:
+    """A JSON Lines file as a Table and its raw lines."""
+    lines = _read_text(path).splitlines()
+    records: list[Any] = []
+    bad = []
+    for line in lines:
+        if not line.strip():
+            records.append(None)
+            bad.append("blank_line")
+            continue
+        try:
+            record = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):
+            record = None
+        records.append(record)
+        bad.append("" if isinstance(record, dict) else "invalid_json")
+    if all(b for b in bad):
+        raise InvalidInputError(f"{path}: no line is a JSON object; fix: give one JSON object per line")
+    return Table(path, {}, records, np.array(bad, dtype=object)), pa.table({"line": pa.array(lines, type=pa.string())})
+
+
+def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
+    """Read CSV (fmt 'csv') or JSON Lines (fmt 'jsonl') files into source episodes."""
+    episodes: list[SourceEpisode] = []
+    raw: list[RawTable] = []
+    for k, path in enumerate(paths):
+        table, raw_table = read_csv(path, mapping.options.get("delimiter")) if fmt == "csv" else read_jsonl(path)
+        raw_name = f"{k:03d}-{path.stem}"
+        raw.append(RawTable(raw_name, raw_table))
+        episodes += _episodes(table, mapping, ctx, f"raw/{raw_name}.parquet")
+    return ReadResult(episodes, raw, mapping.rate, [])
+
+
+def _check_refs(table: Table, mapping: Mapping, time_ref: str | None) -> None:
+    wanted = [("time", time_ref)] if time_ref else []
+    wanted += [(k, getattr(mapping, k)) for k in ("episode", "participant", "condition") if getattr(mapping, k)]
+    wanted += [(name, ref) for name in SIGNALS for ref in mapping.refs(name)]
+    nested = table.records is not None
+    missing = [f"{ref!r} ({what})" for what, ref in wanted
+               if ref and not table.has(ref) and not (nested and table.has(parse_ref(ref).base))]
+    if missing:
+        kind = "columns" if table.records is None else "keys"
+        raise InvalidInputError(
+            f"{table.path}: the mapping ({mapping.where}) names {', '.join(missing)}, not in the file; {kind} found: {table.found()}; "
+            f"fix: correct [signals]/[source] in the mapping"
+        )
+    if not mapping.refs("state") or not mapping.refs("command"):
+        need = [s for s in ("state", "command") if not mapping.refs(s)]
+        raise InvalidInputError(
+            f"{table.path}: no mapping for {' and '.join(need)}; {'columns' if table.records is None else 'keys'} found: {table.found()}; "
+            "fix: midle ingest --print-mapping-template --format csv > map.toml, edit it, pass --mapping map.toml"
+        )
+
+
+def _time_ref(table: Table, mapping: Mapping) -> str | None:
+    if mapping.time or mapping.rate:
+        return mapping.time
+    found = next((c for c in TIME_DEFAULTS if table.has(c)), None)
+    if found is None:
+        raise InvalidInputError(
+            f"{table.path}: no time column ({', '.join(TIME_DEFAULTS)} are not there; found: {table.found()}); "
+            "fix: name it in [source] time, or give [source] rate in rows per second"
+        )
+    return found
+
+
+def _episodes(table: Table, mapping: Mapping, ctx: ReadContext, raw_file: str) -> list[SourceEpisode]:
+    time_ref = _time_ref(table, mapping)
+    _check_refs(table, mapping, time_ref)
+    all_rows = np.arange(table.length)
+    if mapping.episode:
+        keys = np.asarray([str(c) for c in _texts(table, mapping.episode, all_rows)], dtype=object)
+        good = np.flatnonzero(table.bad == "")
+        if len(good):  # a row the reader rejects stays with the episode of the row before it
+            keys = keys[good[np.clip(np.searchsorted(good, all_rows, side="right") - 1, 0, None)]]
+        groups = [(str(k), np.flatnonzero(keys == k)) for k in dict.fromkeys(keys.tolist())]
+    else:
+        groups = [(table.path.stem, all_rows)]
+    fixed = constants(mapping, ctx.n, ctx.m)
+    out = []
+    for key, rows in groups:
+        where = f"{table.path} episode {key}"
+        if time_ref:
+            t, _ = timebase.relative_seconds(_texts(table, time_ref, rows), mapping.time_unit)
+        else:
+            t = np.arange(len(rows)) / float(mapping.rate or 1.0)
+        clock = Clock("", t, raw_file, rows, time_ref or "row", table.bad[rows])
+        signals = {}
+        for name in SIGNALS:
+            refs = mapping.refs(name)
+            if not refs:
+                continue
+            parts = [table.cells(r, rows, where) for r in refs]
+            values, status = np.concatenate([p[0] for p in parts], 1), np.concatenate([p[1] for p in parts], 1)
+            labels = [label for p in parts for label in p[2]]
+            values, status, labels = shape_signal(name, values, status, mapping.spec(name), ctx.dims()[name], labels, mapping.where)
+            signals[name] = Signal(0, values, status, labels)
+        who = _first(table, mapping.participant, rows) or ctx.participant
+        cond = _first(table, mapping.condition, rows) or ctx.condition
+        out.append(SourceEpisode(str(table.path), key, [clock], signals, fixed, who, cond, {}))
+    return out
+
+
+def _texts(table: Table, ref: str, rows: np.ndarray) -> list[Any]:
+    if table.records is None:
+        return [table.columns[ref][i] for i in rows]
+    return [_lookup(table.records[i], ref)[1] for i in rows]
+
+
+def _first(table: Table, ref: str | None, rows: np.ndarray) -> str:
+    if not ref:
+        return ""
+    return next((str(v) for v in _texts(table, ref, rows) if v not in (None, "")), "")

@@ -1,0 +1,172 @@
+"""`midle ingest`: real teleoperation logs -> a demos artifact on a fixed grid, losing nothing.
+
+The artifact's id is a hash of the resolved settings, the mapping's content and the sha256 of
+every input file, so ingesting the same files again finds it up to date. Beside the demos
+files it holds ``raw/`` (the untouched source streams) and ``meta/quarantine.parquet`` (every
+dropped or altered row and why).
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from midle_cli import ingest
+from midle_cli.artifacts import Store
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import artifact_id, sha256_file
+from midle_cli.config import Resolved
+from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.ingest import mapping as mapping_io
+from midle_cli.ingest import templates
+from midle_cli.ingest.assemble import assemble
+from midle_cli.ingest.clean import Rules
+from midle_cli.ingest.resample import normalise
+from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
+from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.simulate import feature_names, midle_info
+from midle_cli.tasks import Task
+
+STAGE = "ingest"
+KIND = "demos"
+QUARANTINE = "meta/quarantine.parquet"
+
+
+def mapping_template(fmt: str) -> str:
+    """A starting mapping file for a format (``--print-mapping-template``)."""
+    return templates.template(fmt)
+
+
+def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
+    """Read, clean and resample the logs at ``paths`` and publish a demos artifact (or find it up to date)."""
+    cfg, task, _ = resolved
+    if not paths:
+        raise UsageError("no input: give the logs to ingest, e.g. midle ingest logs/*.csv --task robot-arm --mapping map.toml")
+    mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
+    fmt = _format(cfg.format, mapping.format, paths)
+    files = ingest.input_files(paths)
+    raw_inputs = [{"path": str(p.resolve()), "sha256": sha256_file(p), "size": p.stat().st_size} for p in files]
+    config = resolved.as_dict(STAGE)
+    config[STAGE].update(format=fmt, mapping=mapping.as_dict())
+    aid = artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs)
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    result = ingest.read(fmt, paths, mapping, ReadContext(task.n, task.m, cfg.participant, cfg.condition, cfg.assets))
+    fps = _fps(cfg.fps, task, result)
+    task = task.replace(dt=1.0 / fps)
+    rules = _rules(cfg, mapping, task, fps)
+    outcomes = []
+    for i, ep in enumerate(result.episodes):
+        outcomes.append((ep, normalise(ep, rules)))
+        if progress:
+            progress(i + 1, len(result.episodes))
+    asm = assemble(outcomes, task, rules, cfg.alpha)
+    if asm.data.num_episodes == 0:
+        raise InvalidInputError(
+            f"{paths[0]}{' ...' if len(paths) > 1 else ''}: no episode is left after cleaning ({asm.summary['rows_in']} rows; "
+            f"quarantine {asm.summary['quarantine']}); fix: check the time column and units, or relax max_gap / min_frames"
+        )
+    labels = {name: sig.names for ep in result.episodes[:1] for name, sig in ep.signals.items()}
+    info = midle_info(task, {**config, "task": {**config["task"], "dt": task.dt}}, cfg.alpha)
+    info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": asm.summary["derived"]}
+    names = {k: v for k, v in feature_names(task).items() if k != "learner.theta"}
+    data = asm.data._replace(names=names, midle=info)
+    with store.writer(KIND, aid) as folder:
+        summary = demos_io.write(folder, data, source=str(paths[0]))
+        _write_extra(folder, asm, result)
+        summary.update(task=task.name, format=fmt, **asm.summary, warnings=result.warnings + _warnings(asm.summary))
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
+                               seed=None, summary=summary, force=force)
+    return StageResult(art, False, summary)
+
+
+def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
+    if flag != "auto":
+        return flag
+    if from_mapping:
+        if from_mapping not in ingest.FORMATS:
+            raise UsageError(f"[source] format must be one of {', '.join(ingest.FORMATS)}, got '{from_mapping}'")
+        return from_mapping
+    return ingest.detect(paths)
+
+
+def _fps(flag: float | None, task: Task, result: ReadResult) -> float:
+    """The grid rate: --fps, else 1/task.dt when task.dt was set, else the source's declared or measured rate (3 digits)."""
+    default_dt = type(task)().dt
+    if flag is not None:
+        if task.dt != default_dt and abs(task.dt * flag - 1.0) > 1e-9:
+            raise UsageError(f"--fps {flag} disagrees with task.dt = {task.dt} (1/dt = {1 / task.dt:.6g}); fix: give only one of them")
+        return float(flag)
+    if task.dt != default_dt:
+        return 1.0 / task.dt
+    if result.rate:
+        return float(result.rate)
+    rates = [r for r in (_median_rate(ep.clocks[0].time) for ep in result.episodes) if np.isfinite(r)]
+    if not rates:  # no two distinct times: the cleaning rules will say why
+        return 1.0 / task.dt
+    return float(f"{np.median(rates):.3g}")
+
+
+def _median_rate(t: np.ndarray) -> float:
+    dt = np.diff(np.sort(t[np.isfinite(t)]))
+    dt = dt[dt > 0]
+    return float(1.0 / np.median(dt)) if len(dt) else float("nan")
+
+
+def _rules(cfg: Any, mapping: mapping_io.Mapping, task: Task, fps: float) -> Rules:
+    need = {"state": task.n, "goal": task.n, "command": task.m, "assist": task.m, "executed": task.m}
+    limits = {name: limits_of(mapping.spec(name), dim, name, mapping.where) for name, dim in need.items()}
+    resample = {name: mapping.spec(name).resample for name in need}
+    max_gap = cfg.max_gap if cfg.max_gap is not None else 5.0 / fps
+    return Rules(fps, max_gap, cfg.on_gap, cfg.time_order, cfg.out_of_range, cfg.min_frames, limits, resample)
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+def _write_extra(folder: Path, asm: Any, result: ReadResult) -> None:
+    pq.write_table(asm.quarantine.table(), folder / QUARANTINE)
+    raw_dir = folder / "raw"
+    raw_dir.mkdir(exist_ok=True)
+    for raw in result.raw:
+        target = raw_dir / f"{_safe(raw.name)}.parquet"
+        if isinstance(raw.table, Path):
+            shutil.copyfile(raw.table, target)
+        else:
+            pq.write_table(raw.table, target)
+
+
+def _warnings(summary: dict[str, Any]) -> list[str]:
+    out = []
+    rate = summary.get("rate_before_hz")
+    if rate is not None and not 0.05 <= rate <= 10_000:
+        out.append(f"the source runs at {rate:.4g} samples per second: is [source] time_unit right?")
+    if "observation.goal" in summary["derived"]:
+        out.append("no goal in the mapping: observation.goal is zero; fix: map [signals] goal to columns or a constant")
+    return out
+
+
+def summary_text(result: StageResult) -> str:
+    """The lines `midle ingest` prints without --json."""
+    art, s = result.artifact, result.summary
+    if result.up_to_date:
+        return f"{art.kind} {art.id} is up to date ({art.path})"
+    rate = f"{s['rate_before_hz']:.4g} Hz" if s.get("rate_before_hz") else "unknown rate"
+    lines = [
+        f"wrote {art.kind} {art.id} at {art.path}",
+        f"  {s['episodes']} episodes from {s['source_episodes']} source episodes, {s['frames']} frames, {s['duration_s']:.6g} s "
+        f"({s['format']}, task {s['task']})",
+        f"  rows: {s['rows_in']} read, {s['rows_used']} used, {s['rows_dropped']} dropped; rate {rate} -> {s['rate_after_hz']:.6g} Hz",
+        "  quarantine: " + (", ".join(f"{k} {v}" for k, v in sorted(s["quarantine"].items())) or "nothing"),
+    ]
+    if s["derived"]:
+        lines.append("  derived: " + ", ".join(s["derived"]))
+    lines += [f"  warning: {w}" for w in s["warnings"]]
+    return "\n".join(lines)
