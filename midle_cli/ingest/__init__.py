@@ -20,7 +20,7 @@ FORMATS = ("csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
 SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".hdf5": "hdf5", ".h5": "hdf5",
             ".hdf": "hdf5", ".bag": "rosbag", ".db3": "rosbag", ".mcap": "mcap"}
 MODULES = {"csv": "tabular", "jsonl": "tabular", "lerobot": "lerobot", "hdf5": "hdf5", "rosbag": "rosbag", "mcap": "mcapfile"}
-EXTRAS = {"hdf5": ("h5py", "hdf5"), "rosbag": ("rosbags", "ros"), "mcap": ("mcap", "mcap")}
+EXTRAS = {"hdf5": (("h5py",), "hdf5"), "rosbag": (("rosbags",), "ros"), "mcap": (("mcap", "mcap_ros2", "mcap_ros1"), "mcap")}
 
 
 def format_of(path: Path) -> str | None:
@@ -59,12 +59,13 @@ def input_files(paths: list[Path]) -> list[Path]:
     return out
 
 
-def require(module: str, extra: str, what: str) -> None:
-    """Import an optional dependency or raise a one-line error naming the pip install."""
-    try:
-        importlib.import_module(module)
-    except ImportError:
-        raise UsageError(f"reading {what} needs the optional package '{module}'; fix: pip install 'midle-cli[{extra}]'") from None
+def require(modules: tuple[str, ...], extra: str, what: str) -> None:
+    """Import optional dependencies or raise a one-line error naming the pip install."""
+    for module in modules:
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            raise UsageError(f"reading {what} needs the optional package '{module}'; fix: pip install 'midle-cli[{extra}]'") from None
 
 
 def read(fmt: str, paths: list[Path], mapping: Mapping, ctx: ReadContext) -> ReadResult:

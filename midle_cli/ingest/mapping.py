@@ -22,7 +22,7 @@ SIGNALS = ("state", "command", "assist", "executed", "goal")
 FEATURES = {"state": "observation.state", "command": "action", "assist": "assist.action", "executed": "action.executed",
             "goal": "observation.goal"}
 TIME_UNITS = ("s", "ms", "us", "ns", "epoch_s", "epoch_ms", "epoch_us", "epoch_ns", "epoch", "iso8601")
-RESAMPLE = ("linear", "previous")
+RESAMPLE = ("linear", "previous", "mean", "sum")
 SOURCE_KEYS = ("format", "time", "time_unit", "rate", "episode", "participant", "condition", "delimiter", "layout", "clock")
 PER_SIGNAL = ("units", "scale", "offset", "order", "limits", "resample")
 UNIT_NAMES = ("m", "cm", "mm", "um", "in", "ft", "rad", "deg", "m/s", "cm/s", "mm/s", "rad/s", "deg/s", "1")
@@ -47,7 +47,7 @@ class SignalSpec:
     limits: tuple[tuple[float, float], ...] | None = None
     """Valid [low, high] per entry (or one pair for all); values outside are out of range."""
     resample: str = "previous"
-    """linear (continuous signals) or previous (commands, flags, goals)."""
+    """linear (continuous signals), previous (commands, flags, goals), mean or sum over each frame's interval."""
 
 
 @dataclass(frozen=True)
@@ -170,7 +170,7 @@ def _signals(data: dict[str, Any], problems: list[str]) -> dict[str, SignalSpec]
         kwargs: dict[str, Any] = {"refs": refs, "constant": constant}
         kwargs["resample"] = per["resample"].get(name, "linear" if name == "state" else "previous")
         if kwargs["resample"] not in RESAMPLE:
-            problems.append(f"[resample] {name} must be linear or previous, got {kwargs['resample']!r}")
+            problems.append(f"[resample] {name} must be one of {', '.join(RESAMPLE)}, got {kwargs['resample']!r}")
         unit = per["units"].get(name)
         if unit is not None and unit not in UNIT_NAMES:
             problems.append(f"[units] {name} must be one of {', '.join(UNIT_NAMES)}, got {unit!r}")

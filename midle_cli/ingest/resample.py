@@ -7,8 +7,11 @@ dropped (``gap_rejected``). A segment of duration D gives the grid ``a + k / fps
 ``k = 0..floor(D * fps)``, so ``floor(D * fps)`` frames (a frame holds x_t and x_{t+1});
 segments under ``min_frames`` are dropped (``too_short``). Rows outside every segment are
 dropped as ``in_gap`` (inside a gap) or ``outside_span`` (before every signal has started or
-after one has ended). Continuous signals are interpolated linearly; commands, flags and goals
-take the previous sample's value (zero-order hold), as a controller would have seen them.
+after one has ended). Continuous signals are interpolated linearly (``linear``); commands, flags
+and goals take the previous sample's value (``previous``, zero-order hold), as a controller
+would have seen them; ``mean`` averages the samples of each frame's interval [t_k, t_k+1) (a
+fast velocity command read at a lower rate) and ``sum`` adds them (incremental commands, such
+as a keyboard's or SpaceMouse's position deltas, whose presses must not fall between frames).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import numpy as np
 from midle_cli.ingest.clean import Entries, Rules, clean_time, valid_values
 from midle_cli.ingest.source import SourceEpisode
 
-EPS = 1e-6  # tolerance (in grid steps) for float round-off in grid times
+EPS = 1e-3  # tolerance (in grid steps) for round-off in recorded times (float32 timestamps)
 
 
 class Segment(NamedTuple):
@@ -149,12 +152,27 @@ def _segment(ep: SourceEpisode, valid: dict[str, tuple[np.ndarray, np.ndarray]],
     values = {}
     for name, (idx, vals) in valid.items():
         t = ep.clocks[ep.signals[name].clock].time[idx]
-        if rules.resample.get(name, "previous") == "linear":
+        method = rules.resample.get(name, "previous")
+        if method == "linear":
             values[name] = np.stack([np.interp(grid, t, vals[:, j]) for j in range(vals.shape[1])], axis=1)
-        else:
-            pos = np.clip(np.searchsorted(t, grid + tol, side="right") - 1, 0, len(t) - 1)
-            values[name] = vals[pos]
+            continue
+        pos = np.clip(np.searchsorted(t, grid + tol, side="right") - 1, 0, len(t) - 1)
+        values[name] = vals[pos]
+        if method in ("sum", "mean"):
+            values[name] = _window(t, vals, grid - tol, values[name], method)
     return Segment(grid, values, rows)
+
+
+def _window(t: np.ndarray, vals: np.ndarray, edges: np.ndarray, held: np.ndarray, method: str) -> np.ndarray:
+    """Sum or mean of the samples in [t_k, t_k+1) of each grid point (a frame without samples: 0, or the held value)."""
+    lo = np.searchsorted(t, edges, side="left")
+    hi = np.append(lo[1:], np.searchsorted(t, edges[-1] + (edges[-1] - edges[-2] if len(edges) > 1 else 0.0), side="left"))
+    csum = np.concatenate([np.zeros((1, vals.shape[1])), np.cumsum(vals, axis=0)])
+    total = csum[hi] - csum[lo]
+    count = (hi - lo)[:, None]
+    if method == "sum":
+        return total
+    return np.where(count > 0, total / np.maximum(count, 1), held)
 
 
 def _rate(ep: SourceEpisode, keeps: dict[int, np.ndarray]) -> float:

@@ -20,7 +20,7 @@ _COMMON = """
 [limits]                 # valid range: one [low, high] for all entries, or one pair per entry
 # command = [-1.0, 1.0]  # values outside are dropped and filled (ingest.out_of_range = drop) or clipped (clip)
 
-[resample]               # linear (default for state) or previous (default for the others)
+[resample]               # linear (default for state), previous (default for the others), mean or sum per frame
 # goal = "previous"
 """
 

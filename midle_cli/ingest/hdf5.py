@@ -1,0 +1,226 @@
+"""HDF5 recordings: the robomimic layout and raw robosuite ``demo.hdf5`` files.
+
+robomimic: ``data/demo_N/{actions, states, rewards, dones, obs/*, next_obs/*}`` with the
+attribute ``data.env_args`` (JSON; ``env_kwargs.control_freq``) and ``model_file`` per demo.
+Raw robosuite: ``data/demo_N/{states, actions}`` (older files: ``joint_velocities``,
+``right_dpos``, ...) with ``data.env`` / ``data.env_info`` and ``model_file`` (the MJCF text or a
+file in ``models/`` beside the recording). References name datasets relative to a demo group
+(``obs/robot0_eef_pos``, ``actions[0:3]``, ``states[0]``); ``site:NAME`` replays ``states``
+through ``model_file`` with MuJoCo and gives that site's world position. Defaults: time from
+``control_freq`` (else ``states[0]``, the simulator's clock), state ``obs/robot0_eef_pos``,
+command ``actions[0:m]``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from midle_cli.errors import InvalidInputError
+from midle_cli.ingest import replay, timebase
+from midle_cli.ingest.mapping import SIGNALS, Mapping
+from midle_cli.ingest.source import (
+    Clock,
+    RawTable,
+    ReadContext,
+    ReadResult,
+    Signal,
+    SourceEpisode,
+    constants,
+    parse_ref,
+    select,
+    shape_signal,
+)
+
+SITE = "site:"
+
+
+def _natural(name: str) -> tuple[Any, ...]:
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name))
+
+
+def _env(attrs: Any) -> dict[str, Any]:
+    for key in ("env_args", "env_info"):
+        if key in attrs:
+            try:
+                value = json.loads(attrs[key])
+            except (TypeError, ValueError):
+                continue
+            if isinstance(value, dict):
+                return {**value, **(value.get("env_kwargs") or {})}
+    return {}
+
+
+def _datasets(group: Any, prefix: str = "") -> dict[str, Any]:
+    import h5py
+
+    out = {}
+    for key in group:
+        item = group[key]
+        if isinstance(item, h5py.Dataset):
+            out[prefix + key] = item
+        elif isinstance(item, h5py.Group):
+            out.update(_datasets(item, prefix + key + "/"))
+    return out
+
+
+def _load(ds: Any, where: str) -> np.ndarray:
+    try:
+        return np.asarray(ds[()])
+    except (OSError, ValueError, KeyError) as exc:
+        raise InvalidInputError(f"{where}: dataset {ds.name} cannot be read ({exc}); the file is truncated or damaged") from None
+
+
+def _column(values: np.ndarray, length: int) -> pa.Array:
+    flat = values.reshape(len(values), -1)
+    mask = np.arange(length) >= len(values)
+    padded = np.zeros((length, flat.shape[1]), dtype=flat.dtype)
+    padded[: len(values)] = flat
+    if values.ndim == 1:
+        return pa.array(padded[:, 0], mask=mask)
+    if flat.shape[1] == 0:  # an empty per-step field (robosuite 0.1 left_dpos of a one-armed robot)
+        return pa.array([None if masked else [] for masked in mask], type=pa.list_(pa.from_numpy_dtype(flat.dtype)))
+    return pa.FixedSizeListArray.from_arrays(pa.array(padded.reshape(-1)), flat.shape[1], mask=pa.array(mask))
+
+
+def _raw_tables(f: Any, demos: list[str], where: str) -> tuple[pa.Table, pa.Table, dict[str, int]]:
+    """Every dataset of every demo (one row per step) and every attribute, as read; and each demo's first row."""
+    tables, offsets, row = [], {}, 0
+    for demo in demos:
+        data = {k: _load(ds, f"{where} {demo}") for k, ds in _datasets(f["data"][demo]).items() if ds.shape}
+        length = max((len(v) for v in data.values()), default=0)
+        cols = {"demo": pa.array([demo] * length, pa.string()), "step": pa.array(np.arange(length))}
+        cols.update({k: _column(v, length) for k, v in data.items()})
+        tables.append(pa.table(cols))
+        offsets[demo] = row
+        row += length
+    attrs: dict[str, list[str]] = {"group": [], "key": [], "value": []}
+
+    def visit(name: str, obj: Any) -> None:
+        for key, value in obj.attrs.items():
+            attrs["group"].append(name)
+            attrs["key"].append(key)
+            attrs["value"].append(value if isinstance(value, str) else json.dumps(np.asarray(value).tolist()))
+
+    visit("/", f)
+    f.visititems(visit)
+    return pa.concat_tables(tables, promote_options="default"), pa.table(attrs), offsets
+
+
+def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
+    """Read HDF5 recordings into source episodes (one per demo group)."""
+    import h5py
+
+    episodes: list[SourceEpisode] = []
+    raw: list[RawTable] = []
+    rates = []
+    for k, path in enumerate(paths):
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise InvalidInputError(f"{path}: not a readable HDF5 file ({problem}); the file is truncated or damaged") from None
+        with f:
+            group = f.get("data")
+            demos = sorted((d for d in group if isinstance(group[d], h5py.Group)), key=_natural) if isinstance(group, h5py.Group) else []
+            if not demos:
+                raise InvalidInputError(f"{path}: no data/demo_N groups; fix: give a robomimic or robosuite recording (data/demo_1/...)")
+            env = _env(group.attrs)
+            rate = mapping.rate or (float(env["control_freq"]) if env.get("control_freq") else None)
+            first = _datasets(group[demos[0]])
+            m = mapping.with_defaults(
+                time=None if rate else ("states[0]" if "states" in first else None),
+                state="obs/robot0_eef_pos" if "obs/robot0_eef_pos" in first else None,
+                command=f"actions[0:{ctx.m}]" if "actions" in first else None,
+            )
+            data_t, attrs_t, offsets = _raw_tables(f, demos, str(path))
+            name = f"{k:03d}-{path.stem}"
+            raw += [RawTable(name, data_t), RawTable(name + "-attrs", attrs_t)]
+            for demo in demos:
+                episodes.append(_episode(path, group[demo], demo, m, rate, ctx, f"raw/{name}.parquet", offsets[demo]))
+            rates.append(rate)
+    rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
+    return ReadResult(episodes, raw, rate, [])
+
+
+def _values(path: Path, g: Any, demo: str, ref: str, ctx: ReadContext, where: str) -> tuple[np.ndarray, list[str]]:
+    if ref.startswith(SITE):
+        return _replay(path, g, demo, ref[len(SITE):], ctx, where), [f"{ref}.{a}" for a in "xyz"]
+    datasets = _datasets(g)
+    parsed = parse_ref(ref)
+    base = ref if ref in datasets else parsed.base
+    if base not in datasets:
+        hint = "" if "obs/robot0_eef_pos" in datasets or "states" not in datasets else \
+            "; the end-effector position is not stored: map state = 'site:NAME' to replay states"
+        raise InvalidInputError(f"{where}: the mapping names '{ref}', not a dataset of {demo}; datasets: {', '.join(datasets)}{hint}")
+    values = _load(datasets[base], where).astype(np.float64)
+    values = values.reshape(len(values), -1)
+    idx = select(parsed if base != ref else parse_ref(base), values.shape[1], None, where)
+    return values[:, idx], [f"{base}[{i}]" for i in idx]
+
+
+def _model_xml(path: Path, g: Any, demo: str, where: str) -> str:
+    """The demo's MJCF text: the model_file attribute itself, or the file it names in models/ beside the recording."""
+    xml = g.attrs["model_file"]
+    xml = xml.decode() if isinstance(xml, bytes) else str(xml)
+    if xml.lstrip().startswith("<"):
+        return xml
+    candidates = [path.parent / "models" / xml, path.parent / xml]
+    found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        looked = " or ".join(str(c) for c in candidates)
+        raise InvalidInputError(f"{where}: model_file '{xml}' of {demo} is not at {looked}; fix: put it there")
+    return found.read_text(encoding="utf-8")
+
+
+def _replay(path: Path, g: Any, demo: str, site: str, ctx: ReadContext, where: str) -> np.ndarray:
+    if "states" not in g or "model_file" not in g.attrs:
+        raise InvalidInputError(f"{where}: replaying site '{site}' needs the demo's states and its model_file attribute; "
+                                f"{demo} lacks them")
+    model = replay.model(_model_xml(path, g, demo, where), Path(ctx.assets) if ctx.assets else None, f"{where} {demo}")
+    return replay.site_positions(model, _load(g["states"], where).astype(np.float64), site, f"{where} {demo}")
+
+
+def _site_hint(path: Path, g: Any, demo: str, ctx: ReadContext, where: str) -> str:
+    if "states" not in g or "model_file" not in g.attrs:
+        return ""
+    try:
+        model = replay.model(_model_xml(path, g, demo, where), Path(ctx.assets) if ctx.assets else None, where)
+    except InvalidInputError:
+        return "; the end-effector position is not stored: map state = 'site:NAME' to replay states"
+    sites = ", ".join(n for n in replay.site_names(model) if n)[:300]
+    return f"; the end-effector position is not stored: map state = 'site:NAME' to replay states (sites: {sites})"
+
+
+def _episode(path: Path, g: Any, demo: str, m: Mapping, rate: float | None, ctx: ReadContext, raw_file: str, offset: int) -> SourceEpisode:
+    where = f"{path} (mapping {m.where})"
+    signals, length = {}, None
+    for name in SIGNALS:
+        refs = m.refs(name)
+        if not refs:
+            continue
+        parts = [_values(path, g, demo, r, ctx, where) for r in refs]
+        n = min(len(p[0]) for p in parts)
+        values = np.concatenate([p[0][:n] for p in parts], 1)
+        labels = [label for p in parts for label in p[1]]
+        values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name), ctx.dims()[name],
+                                              labels, m.where)
+        signals[name] = Signal(0, values, status, labels)
+        length = n if length is None else min(length, n)
+    for need in ("state", "command"):
+        if need not in signals:
+            hint = _site_hint(path, g, demo, ctx, where) if need == "state" else ""
+            raise InvalidInputError(f"{where}: no {need} for {demo}; fix: map [signals] {need} (datasets: {', '.join(_datasets(g))}){hint}")
+    if m.time:
+        t, _ = timebase.relative_seconds(_values(path, g, demo, m.time, ctx, where)[0][:, 0], m.time_unit)
+    else:
+        t = np.arange(length or 0) / float(rate or 1.0)
+    n = min(len(t), length or 0)
+    signals = {k: s._replace(values=s.values[:n], status=s.status[:n]) for k, s in signals.items()}
+    clock = Clock("", t[:n], raw_file, offset + np.arange(n), m.time or "step")
+    return SourceEpisode(str(path), demo, [clock], signals, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {})

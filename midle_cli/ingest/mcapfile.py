@@ -1,0 +1,94 @@
+"""MCAP files with ROS 2 (``ros2msg`` / CDR), ROS 1 (``ros1msg``) or JSON messages.
+
+Read with ``mcap`` and its ROS support packages (the ``mcap`` extra). One file is one episode.
+The raw copy keeps every message's bytes with its topic, encoding, log and publish times, and
+each schema's text.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from midle_cli.errors import InvalidInputError, MidleError
+from midle_cli.ingest import messages
+from midle_cli.ingest.mapping import SIGNALS, Mapping
+from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode
+
+
+def _decoders() -> list[Any]:
+    from mcap_ros1.decoder import DecoderFactory as Ros1Factory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    return [Ros2Factory(), Ros1Factory()]
+
+
+def _decode(factories: list[Any], cache: dict[int, Any], schema: Any, channel: Any, data: bytes) -> Any:
+    if channel.message_encoding == "json":
+        return json.loads(data)
+    if channel.id not in cache:
+        cache[channel.id] = next((d for f in factories if (d := f.decoder_for(channel.message_encoding, schema))), None)
+    decoder = cache[channel.id]
+    if decoder is None:
+        raise InvalidInputError(f"channel {channel.topic} uses encoding '{channel.message_encoding}', which is not supported "
+                                "(ros2msg, ros1msg, json)")
+    return decoder(data)
+
+
+def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[SourceEpisode, RawTable]:
+    from mcap.reader import make_reader
+
+    factories = _decoders()
+    cache: dict[int, Any] = {}
+    raw: dict[str, list[Any]] = {"topic": [], "encoding": [], "log_time_ns": [], "publish_time_ns": [], "data": []}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        channels = list(summary.channels.values()) if summary else []
+        topics = sorted({c.topic for c in channels})
+        where = f"{path} (mapping {mapping.where})"
+        wanted = {messages.split_ref(r, topics, where)[0] for name in SIGNALS for r in mapping.refs(name)}
+        logs = {t: messages.TopicLog([], [], [], []) for t in wanted}
+        schemas = {}
+        for row, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=False)):
+            raw["topic"].append(channel.topic)
+            raw["encoding"].append(channel.message_encoding)
+            raw["log_time_ns"].append(int(message.log_time))
+            raw["publish_time_ns"].append(int(message.publish_time))
+            raw["data"].append(bytes(message.data))
+            if schema is not None:
+                schemas[channel.topic] = f"{schema.name}\n{schema.data.decode(errors='replace')}"
+            if channel.topic in logs:
+                log = logs[channel.topic]
+                log.log_ns.append(int(message.log_time))
+                log.publish_ns.append(int(message.publish_time))
+                log.rows.append(row)
+                log.messages.append(_decode(factories, cache, schema, channel, message.data))
+    name = f"{k:03d}-{path.stem}"
+    table = pa.table({"topic": pa.array(raw["topic"], pa.string()), "encoding": pa.array(raw["encoding"], pa.string()),
+                      "log_time_ns": pa.array(raw["log_time_ns"], pa.int64()),
+                      "publish_time_ns": pa.array(raw["publish_time_ns"], pa.int64()), "data": pa.array(raw["data"], pa.binary())})
+    table = table.replace_schema_metadata({f"schema:{t}": s for t, s in schemas.items()})
+    empty = [t for t, log in logs.items() if not log.messages]
+    if empty:
+        raise InvalidInputError(f"{path}: topic {empty[0]} has no messages; fix: map a topic the file recorded")
+    return messages.episode(str(path), path.stem, logs, mapping, ctx, f"raw/{name}.parquet"), RawTable(name, table)
+
+
+def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
+    """Read MCAP files, one episode each."""
+    episodes, raw = [], []
+    for k, path in enumerate(paths):
+        try:
+            ep, table = _read_file(path, k, mapping, ctx)
+        except MidleError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the mcap readers signal a damaged file with many exception types
+            problem = f"{type(exc).__name__}: {exc}"
+            raise InvalidInputError(f"{path}: not a readable MCAP file ({problem}); the file is truncated or damaged") from None
+        episodes.append(ep)
+        raw.append(table)
+    return ReadResult(episodes, raw, None, [])

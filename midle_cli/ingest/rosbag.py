@@ -1,0 +1,71 @@
+"""ROS 1 bags (``.bag``) and ROS 2 bags (folders with ``metadata.yaml``, sqlite3 or mcap storage).
+
+Read with ``rosbags`` (the ``ros`` extra). One bag is one episode. The raw copy keeps every
+message of every topic as the serialized bytes the bag holds, with its topic, type and receive
+time, and each connection's message definition, so the bag can be decoded again.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from midle_cli.errors import InvalidInputError, MidleError
+from midle_cli.ingest import messages
+from midle_cli.ingest.mapping import SIGNALS, Mapping
+from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode
+
+
+def _topics(mapping: Mapping, topics: list[str], where: str) -> set[str]:
+    return {messages.split_ref(r, topics, where)[0] for name in SIGNALS for r in mapping.refs(name)}
+
+
+def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[SourceEpisode, RawTable]:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as reader:
+        connections = list(reader.connections)
+        topics = sorted({c.topic for c in connections})
+        wanted = _topics(mapping, topics, f"{path} (mapping {mapping.where})")
+        logs = {t: messages.TopicLog([], [], [], []) for t in wanted}
+        raw: dict[str, list[Any]] = {"topic": [], "msgtype": [], "log_time_ns": [], "data": []}
+        for row, (conn, timestamp, data) in enumerate(reader.messages(connections=connections)):
+            raw["topic"].append(conn.topic)
+            raw["msgtype"].append(conn.msgtype)
+            raw["log_time_ns"].append(int(timestamp))
+            raw["data"].append(bytes(data))
+            if conn.topic in logs:
+                log = logs[conn.topic]
+                log.log_ns.append(int(timestamp))
+                log.publish_ns.append(int(timestamp))
+                log.rows.append(row)
+                log.messages.append(reader.deserialize(data, conn.msgtype))
+        defs = {c.topic: f"{c.msgtype}\n{getattr(c, 'msgdef', '') or ''}" for c in connections}
+    name = f"{k:03d}-{path.stem if path.is_file() else path.name}"
+    table = pa.table({"topic": pa.array(raw["topic"], pa.string()), "msgtype": pa.array(raw["msgtype"], pa.string()),
+                      "log_time_ns": pa.array(raw["log_time_ns"], pa.int64()), "data": pa.array(raw["data"], pa.binary())})
+    table = table.replace_schema_metadata({f"msgdef:{t}": d for t, d in defs.items()})
+    empty = [t for t, log in logs.items() if not log.messages]
+    if empty:
+        raise InvalidInputError(f"{path}: topic {empty[0]} has no messages; fix: map a topic the bag recorded")
+    ep = messages.episode(str(path), path.stem if path.is_file() else path.name, logs, mapping, ctx, f"raw/{name}.parquet")
+    return ep, RawTable(name, table)
+
+
+def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
+    """Read ROS 1 / ROS 2 bags, one episode each."""
+    episodes, raw = [], []
+    for k, path in enumerate(paths):
+        try:
+            ep, table = _read_bag(path, k, mapping, ctx)
+        except MidleError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - rosbags signals a damaged bag with many exception types
+            problem = f"{type(exc).__name__}: {exc}"
+            raise InvalidInputError(f"{path}: not a readable ROS bag ({problem}); the bag is truncated or damaged") from None
+        episodes.append(ep)
+        raw.append(table)
+    return ReadResult(episodes, raw, None, [])

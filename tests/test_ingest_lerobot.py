@@ -1,0 +1,154 @@
+"""`midle ingest --format lerobot`: v2.0, v2.1 and v3.0 datasets, names in every shape, bad datasets."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.ingest.lerobot import flat_names
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "data/examples/lerobot/arm_v21"
+G1 = Path(os.environ.get("MIDLE_TEST_G1", ROOT.parent / "shared/data/lerobot_v21_unitree_g1"))
+G1_MAPPING = """
+[signals]
+state = ["observation.state[kRightShoulderPitch]", "observation.state[kRightShoulderRoll]", "observation.state[kRightElbow]"]
+command = ["action[kRightShoulderPitch]", "action[kRightShoulderRoll]", "action[kRightElbow]"]
+"""
+
+
+def ingest(cli, store: Path, *args: str, task: str = "robot-arm") -> dict:
+    result = cli("ingest", *args, "--task", task, "--store", str(store), "--json")
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+@pytest.mark.parametrize(
+    ("names", "flat", "problem"),
+    [
+        (["a", "b"], ["a", "b"], None),
+        ([["a", "b"]], ["a", "b"], None),
+        ({"motors": ["a", "b"]}, ["a", "b"], None),
+        ({"arm": ["a"], "gripper": ["b"]}, ["a", "b"], None),
+        (None, None, None),
+        (["a"], ["a"], "features.f.names has 1 entries but shape is [2]"),
+    ],
+)
+def test_names_in_every_shape_flatten_and_mismatches_are_reported(names, flat, problem) -> None:
+    assert flat_names("f", {"shape": [2], "names": names}) == (flat, problem)
+
+
+def test_example_v21_dataset_with_default_keys(cli, store) -> None:
+    out = ingest(cli, store, str(EXAMPLE), "--mapping", str(ROOT / "data/examples/lerobot/mapping.toml"))
+    assert (out["episodes"], out["frames"], out["fps"], out["rows_in"]) == (2, 238, 20.0, 240)
+    data = demos_io.read(Path(out["artifact"]["path"]))
+    source = pq.read_table(EXAMPLE / "data/chunk-000/episode_000000.parquet").to_pandas()
+    x = np.stack(source["observation.state"].to_numpy())
+    assert np.allclose(data.frames["observation.state"][:119], x[:119]) and np.allclose(data.frames["observation.next_state"][:119], x[1:])
+    assert np.allclose(data.frames["observation.goal"][:119], np.stack(source["observation.goal"].to_numpy())[:119])
+    assert data.episodes["condition"] == ["Trace the diamond."] * 2 and data.episodes["source_task"] == ["Trace the diamond."] * 2
+    raw = sorted(p.name for p in (Path(out["artifact"]["path"]) / "raw").iterdir())
+    assert raw == ["000-data_chunk-000_episode_000000.parquet", "000-data_chunk-000_episode_000001.parquet", "000-files.parquet"]
+    copied = Path(out["artifact"]["path"]) / "raw" / raw[0]
+    assert copied.read_bytes() == (EXAMPLE / "data/chunk-000/episode_000000.parquet").read_bytes()
+
+
+def test_v30_dataset_written_by_simulate_ingests_back_to_the_same_frames(cli, store, tmp_path) -> None:
+    sim = cli("simulate", "--task", "robot-arm", "--episodes", "3", "--steps", "6", "--store", str(store), "--json")
+    folder = Path(json.loads(sim.stdout)["artifact"]["path"])
+    mapping = tmp_path / "map.toml"
+    mapping.write_text('[signals]\nassist = "assist.action"\nexecuted = "action.executed"\ngoal = "observation.goal"\n')
+    out = ingest(cli, tmp_path / "other", str(folder), "--mapping", str(mapping), "--format", "lerobot")
+    assert out["episodes"] == 3 and out["frames"] == 15 and out["fps"] == 5.0  # 6 recorded states per episode -> 5 frames
+    a, b = demos_io.read(folder), demos_io.read(Path(out["artifact"]["path"]))
+    keep = a.frames["frame_index"] < 5
+    for column in ("observation.state", "action", "assist.action", "action.executed", "observation.goal"):
+        assert np.allclose(a.frames[column][keep], b.frames[column], atol=1e-6), column
+
+
+def test_v20_dataset_with_flat_names_and_a_by_name_selection(cli, store, tmp_path) -> None:
+    root = tmp_path / "v20"
+    shutil.copytree(EXAMPLE, root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["codebase_version"] = "v2.0"
+    info["features"]["observation.state"]["names"] = ["x", "y", "z"]
+    (root / "meta/info.json").write_text(json.dumps(info))
+    (root / "meta/episodes_stats.jsonl").rename(root / "meta/stats.json")
+    mapping = tmp_path / "map.toml"
+    mapping.write_text('[signals]\nstate = ["observation.state[y]", "observation.state[x]", "observation.state[z]"]\n')
+    out = ingest(cli, store, str(root), "--mapping", str(mapping))
+    data = demos_io.read(Path(out["artifact"]["path"]))
+    source = np.stack(pq.read_table(root / "data/chunk-000/episode_000000.parquet").to_pandas()["observation.state"].to_numpy())
+    assert np.allclose(data.frames["observation.state"][0], source[0][[1, 0, 2]])
+
+
+def test_names_that_do_not_fit_the_shape_warn_and_block_selection_by_name(cli, store, tmp_path) -> None:
+    root = tmp_path / "bad_names"
+    shutil.copytree(EXAMPLE, root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.state"]["names"] = ["x", "y"]
+    (root / "meta/info.json").write_text(json.dumps(info))
+    out = ingest(cli, store, str(root))
+    assert any("features.observation.state.names has 2 entries but shape is [3]" in w for w in out["warnings"])
+    mapping = tmp_path / "map.toml"
+    mapping.write_text('[signals]\nstate = ["observation.state[x]", "observation.state[y]", "observation.state[1]"]\n')
+    result = cli("ingest", str(root), "--mapping", str(mapping), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3 and "selects by name, but features.observation.state.names has 2 entries" in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda info: info.update(codebase_version="v1.6"), r"codebase_version 'v1.6' is not supported \(known: v2.0, v2.1, v3.0\)"),
+        (lambda info: info.pop("codebase_version"), r"codebase_version None is not supported"),
+    ],
+)
+def test_unknown_codebase_version_is_exit_3(cli, store, tmp_path, edit, message) -> None:
+    root = tmp_path / "ds"
+    shutil.copytree(EXAMPLE, root)
+    info = json.loads((root / "meta/info.json").read_text())
+    edit(info)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    result = cli("ingest", str(root), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3
+    import re
+
+    assert re.search(message, result.stderr) and "meta/info.json" in result.stderr
+    assert not (store / "demos").exists()
+
+
+def test_mapping_key_absent_from_the_dataset_and_truncated_parquet(cli, store, tmp_path) -> None:
+    mapping = tmp_path / "map.toml"
+    mapping.write_text('[signals]\nstate = "observation.ee_pos"\n')
+    result = cli("ingest", str(EXAMPLE), "--mapping", str(mapping), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3 and "names 'observation.ee_pos', not a column of the data; columns: observation.state" in result.stderr
+    root = tmp_path / "cut"
+    shutil.copytree(EXAMPLE, root)
+    data = root / "data/chunk-000/episode_000001.parquet"
+    data.write_bytes(data.read_bytes()[:900])
+    result = cli("ingest", str(root), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3 and "episode_000001.parquet: not a readable Parquet file" in result.stderr
+    assert not (store / "demos").exists()
+
+
+@pytest.mark.skipif(not (G1 / "meta/info.json").is_file(), reason="the G1 LeRobot v2.1 dataset is not in ../shared/data")
+def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
+    mapping = tmp_path / "g1.toml"
+    mapping.write_text(G1_MAPPING)
+    out = ingest(cli, store, str(G1), "--mapping", str(mapping))
+    assert (out["episodes"], out["rows_in"], out["fps"], out["quarantine"]) == (100, 35965, 30.0, {})
+    assert out["frames"] == 35965 - 100  # N recorded states give N - 1 transitions per episode
+    info = json.loads((Path(out["artifact"]["path"]) / "meta/info.json").read_text())
+    assert info["midle"]["ingest"]["source_fields"]["state"] == ["kRightShoulderPitch", "kRightShoulderRoll", "kRightElbow"]
+    data = demos_io.read(Path(out["artifact"]["path"]))
+    first = pq.read_table(G1 / "data/chunk-000/episode_000000.parquet").to_pandas()
+    state = np.stack(first["observation.state"].to_numpy())
+    assert data.episodes["length"][0] == len(first) - 1
+    assert np.allclose(data.frames["observation.state"][: len(first) - 1], state[:-1][:, [7, 8, 10]], atol=1e-6)
