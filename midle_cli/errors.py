@@ -47,6 +47,14 @@ class DareError(InvalidInputError):
         self.reasons = reasons
 
 
+class SimulationError(InvalidInputError):
+    """A physics simulation that became unstable (NaN/Inf accelerations) for the given inputs (exit 3)."""
+
+
+class RenderBackendError(UsageError):
+    """Offscreen rendering was asked for on a machine without a usable GL backend (exit 2)."""
+
+
 class ArtifactError(MidleError):
     """A missing, ambiguous, tampered or unreadable artifact, or a store that cannot be used (exit 4)."""
 
