@@ -21,9 +21,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from midle_cli.errors import InvalidInputError
 from midle_cli.ingest.clean import Entries, Rules, clean_time, valid_values
 from midle_cli.ingest.source import SourceEpisode
 
+MAX_FRAMES = 20_000_000  # one episode's frames; more means a wrong unit or --fps
 EPS = 1e-3  # tolerance (in grid steps) for round-off in recorded times (float32 timestamps)
 
 
@@ -147,6 +149,11 @@ def _why(t: float, spans: list[tuple[float, float]], short: list[tuple[float, fl
 def _segment(ep: SourceEpisode, valid: dict[str, tuple[np.ndarray, np.ndarray]], span: tuple[float, float], rules: Rules,
              rows: int) -> Segment:
     K = _frames(span, rules.fps)
+    if K > MAX_FRAMES:
+        raise InvalidInputError(
+            f"{ep.source}: episode {ep.key}: {span[1] - span[0]:.6g} s at {rules.fps:.6g} frames/s would be {K} frames "
+            f"(limit {MAX_FRAMES}); fix: a lower --fps, or check [source] time_unit"
+        )
     grid = span[0] + np.arange(K + 1) / rules.fps
     tol = EPS / rules.fps
     values = {}

@@ -116,7 +116,8 @@ def _fps(flag: float | None, task: Task, result: ReadResult) -> float:
 def _median_rate(t: np.ndarray) -> float:
     dt = np.diff(np.sort(t[np.isfinite(t)]))
     dt = dt[dt > 0]
-    return float(1.0 / np.median(dt)) if len(dt) else float("nan")
+    with np.errstate(over="ignore", divide="ignore"):
+        return float(1.0 / np.median(dt)) if len(dt) else float("nan")
 
 
 def _rules(cfg: Any, mapping: mapping_io.Mapping, task: Task, fps: float) -> Rules:
