@@ -82,7 +82,11 @@ def progress_bar(label: str) -> Iterator[Callable[[int, int], None] | None]:
     columns = (TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
     with Progress(*columns, console=err_console, transient=True) as bar:
         task_id = bar.add_task(label, total=None)
-        yield lambda done, total: bar.update(task_id, completed=done, total=total)
+
+        def update(done: int, total: int, info: str = "") -> None:
+            bar.update(task_id, completed=done, total=total, description=f"{label} {info}")
+
+        yield update
 
 
 def _stage_text(result: Any, verb: str) -> str:
@@ -120,6 +124,7 @@ def simulate(
     steps: int = typer.Option(None, "--steps", help="Steps per episode [default: the task's]."),
     seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: 0]."),
     alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: 0.5]."),
+    physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: linear]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -134,11 +139,49 @@ def simulate(
     from midle_cli.stages import simulate as stage
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
-             "simulate.seed": seed, "simulate.alpha": alpha}
+             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics}
     resolved = resolve("simulate", flags=flags, sets=set_, config_file=config)
     with progress_bar("simulate") as bar:
         result = stage.run(resolved, open_store(store), force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "wrote"))
+
+
+@app.command()
+@_errors
+def fit(
+    demos: str = typer.Option(None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]."),
+    task: str = typer.Option(None, "--task", help="Expected task of the demos (an error if they are another)."),
+    epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: 50]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: 0]."),
+    device: str = typer.Option(None, "--device", help="cpu or cuda [default: cpu]."),
+    init_from: str = typer.Option(None, "--init-from", help="Fine-tune this model artifact (e.g. 'latest') instead of starting afresh."),
+    episodes_where: list[str] = typer.Option(None, "--episodes-where", help="Keep episodes with COLUMN=VALUE (repeatable)."),
+    score_only: bool = typer.Option(False, "--score-only", help="Score --demos under --model and flag out-of-distribution episodes."),
+    model: str = typer.Option(None, "--model", help="With --score-only: the model artifact [default: latest]."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Fit f_phi, the transformer model of how the human learns, to demos; writes a model artifact.
+
+    Example: midle fit --demos latest --epochs 50   |   midle fit --score-only --model latest --demos 3f9a
+    """
+    from midle_cli.config import resolve
+    from midle_cli.stages import fit as stage
+
+    st = open_store(store)
+    if score_only:
+        out = stage.score_only(st, model, demos)
+        text = f"{out['flagged']} of {len(out['episodes'])} episodes below the {out['quantile']} quantile ({out['threshold']:.3f})"
+        emit(out, as_json, text)
+        return
+    flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
+    resolved = resolve("fit", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.demos_task(st, demos))
+    with progress_bar("fit") as bar:
+        result = stage.run(resolved, st, demos=demos, init_from=init_from, force=force, progress=bar)
+    emit(result.as_json(), as_json, _stage_text(result, "fitted"))
 
 
 def _not_built(name: str, summary: str, example: str) -> None:
@@ -186,10 +229,36 @@ def ingest(
     emit(result.as_json(), as_json, stage.summary_text(result))
 
 
-_not_built("fit", "Fit the transformer model of the human's learning dynamics to demos.", "midle fit --demos latest --epochs 50")
 _not_built("teach", "Train a PPO robot policy that plans with the fitted learning model.", "midle teach --baseline active-teach")
 _not_built("evaluate", "Run every baseline against true simulated learners.", "midle evaluate --seeds 20")
 _not_built("report", "Statistics, figures and hypothesis verdicts.", "midle report --evaluation latest")
+
+
+@app.command()
+@_errors
+def render(
+    ref: str = typer.Argument(..., help="demos or evaluation artifact: id, unique prefix or folder."),
+    episode: int = typer.Option(0, "--episode", help="Episode to draw [default: 0]."),
+    out: Path = typer.Option(None, "--out", help="FILE.png (a strip of frames) or FILE.gif (one frame per step)."),
+    baseline: str = typer.Option(None, "--baseline", help="Evaluation only: the baseline whose episode to draw."),
+    seed: int = typer.Option(None, "--seed", help="Evaluation only: the evaluation seed."),
+    frames: int = typer.Option(6, "--frames", help="Pictures in a PNG strip [default: 6]."),
+    width: int = typer.Option(320, "--width", help="Pixels per picture, across [default: 320]."),
+    height: int = typer.Option(240, "--height", help="Pixels per picture, down [default: 240]."),
+    kind: str = typer.Option(None, "--kind", help="Kind to look in (demos or evaluation)."),
+    store: Path = StoreOpt,
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --out file."),
+    as_json: bool = JsonOpt,
+) -> None:
+    """Draw a robot-arm episode offscreen with the MuJoCo arm (needs MUJOCO_GL=egl or osmesa).
+
+    Example: midle render 3f9a2c --episode 2 --out arm.gif
+    """
+    from midle_cli.stages import render as stage
+
+    request = stage.RenderRequest(ref, episode, out, kind, baseline, seed, frames, width, height, force)
+    result = stage.run(request, open_store(store))
+    emit(result, as_json, f"wrote {result['out']} ({result['images']} image(s), episode {episode} of {result['artifact']['id']})")
 
 
 # ---- artifacts ------------------------------------------------------------------------

@@ -23,6 +23,7 @@ import tomllib
 
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
+from midle_cli.physics import check_physics
 from midle_cli.tasks import DEFAULT_TASK, Task, task_class
 
 ENV_PREFIX = "MIDLE_"
@@ -40,6 +41,8 @@ class SimulateConfig:
     """Seed of every random draw."""
     alpha: float = 0.5
     """Shared-control weight of the robot, u = alpha uR + (1 - alpha) uH (paper: 0.5)."""
+    physics: str = "linear"
+    """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -47,6 +50,7 @@ class SimulateConfig:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha 0.5")
+        check_physics(self.task, self.physics)
 
 
 INGEST_FORMATS = ("auto", "csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
@@ -100,7 +104,64 @@ class IngestConfig:
             raise UsageError(f"ingest.min_frames must be >= 1, got {self.min_frames}")
 
 
-STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestConfig}
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of `midle fit` (the task and its constants come from the demos)."""
+
+    task: str | None = None
+    """Expected task of the demos; None accepts the demos' own."""
+    epochs: int = 50
+    """Training epochs (the paper trains 50)."""
+    seed: int = 0
+    """Seed of the initial weights, the train/validation split and the shuffling."""
+    lr: float = 3e-3
+    """Adam step size."""
+    batch_size: int = 16
+    """Episodes per mini-batch."""
+    patience: int = 15
+    """Early stopping: epochs without a better validation log-likelihood."""
+    val_fraction: float = 0.2
+    """Share of episodes held out for validation (at least one)."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    d_model: int = 64
+    """Transformer width."""
+    n_heads: int = 4
+    """Attention heads."""
+    n_layers: int = 2
+    """Transformer blocks."""
+    d_ff: int = 128
+    """Feed-forward width per block."""
+    encoder_hidden: int = 64
+    """Width of the per-step MLP encoder."""
+    episodes_where: tuple[str, ...] = ()
+    """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
+    ood_quantile: float = 0.05
+    """Episodes scoring below this quantile of the validation episodes' log-likelihood are flagged."""
+
+    def validate(self) -> None:
+        """Raise a UsageError naming the first invalid value and its valid range."""
+        positive = {"epochs": self.epochs, "batch_size": self.batch_size, "patience": self.patience, "d_model": self.d_model,
+                    "n_heads": self.n_heads, "n_layers": self.n_layers, "d_ff": self.d_ff, "encoder_hidden": self.encoder_hidden}
+        for key, value in positive.items():
+            if value < 1:
+                raise UsageError(f"fit.{key} must be >= 1, got {value}")
+        if self.d_model % self.n_heads:
+            raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
+        if not self.lr > 0:
+            raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr=0.003")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise UsageError(f"fit.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not 0.0 < self.ood_quantile < 1.0:
+            raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
+        if self.device not in ("cpu", "cuda"):
+            raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
+        for item in self.episodes_where:
+            if "=" not in item:
+                raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
+
+
+STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestConfig, "fit": FitConfig}
 
 
 class Resolved(NamedTuple):
@@ -260,6 +321,7 @@ def resolve(
     config_file: Path | None = None,
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
+    task_base: Mapping[str, Any] | None = None,
 ) -> Resolved:
     """Resolve a stage's configuration from all layers (defaults < file < env < --set < flags).
 
@@ -270,6 +332,8 @@ def resolve(
         config_file: an optional TOML file.
         env: the environment (defaults to os.environ).
         uses_learner: whether the stage has a learner section.
+        task_base: the task (``name`` and constants) to start from instead of the stage's
+            ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
     """
     env = os.environ if env is None else env
     if config_file is None and env.get("MIDLE_CONFIG"):
@@ -282,7 +346,11 @@ def resolve(
             merged.setdefault(section, {}).update(values)
     stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
     stage_cfg.validate()
-    task = build_task(getattr(stage_cfg, "task", DEFAULT_TASK), merged.get("task", {}))
+    if task_base is not None:
+        base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
+        task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})
+    else:
+        task = build_task(getattr(stage_cfg, "task", DEFAULT_TASK), merged.get("task", {}))
     learner = None
     if uses_learner:
         learner_values = dict(merged.get("learner", {}))

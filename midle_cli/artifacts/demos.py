@@ -174,21 +174,31 @@ def _to_numpy(column: pa.ChunkedArray) -> np.ndarray:
     return arr.to_numpy(zero_copy_only=False)
 
 
-def read(folder: Path) -> DemosData:
-    """Read and validate a demos folder; raise ArtifactError/InvalidInputError naming the file."""
-    files = _schema()["files"]
+def read_info(folder: Path) -> dict[str, Any]:
+    """meta/info.json of a midle demos dataset (checked for its codebase version and 'midle' block)."""
+    path = folder / _schema()["files"]["info"]
     try:
-        info = json.loads((folder / files["info"]).read_text())
-        frames_t = pq.read_table(folder / files["data"])
-        episodes_t = pq.read_table(folder / files["episodes"])
-    except (OSError, json.JSONDecodeError, pa.ArrowException) as exc:
-        raise ArtifactError(f"{folder}: cannot read the demos dataset ({exc}); re-run the stage that made it") from None
+        info: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: cannot read the demos metadata ({exc}); re-run the stage that made it") from None
     if info.get("codebase_version") != CODEBASE_VERSION or "midle" not in info:
         raise InvalidInputError(
-            f"{folder / files['info']}: expected a midle demos dataset (codebase_version {CODEBASE_VERSION} with a 'midle' key), "
+            f"{path}: expected a midle demos dataset (codebase_version {CODEBASE_VERSION} with a 'midle' key), "
             f"got codebase_version {info.get('codebase_version')!r}; "
             "fix: bring foreign LeRobot data in with `midle ingest --format lerobot`"
         )
+    return info
+
+
+def read(folder: Path) -> DemosData:
+    """Read and validate a demos folder; raise ArtifactError/InvalidInputError naming the file."""
+    files = _schema()["files"]
+    info = read_info(folder)
+    try:
+        frames_t = pq.read_table(folder / files["data"])
+        episodes_t = pq.read_table(folder / files["episodes"])
+    except (OSError, pa.ArrowException) as exc:
+        raise ArtifactError(f"{folder}: cannot read the demos dataset ({exc}); re-run the stage that made it") from None
     frames = {name: _to_numpy(frames_t[name]) for name in frames_t.column_names}
     episodes = {name: episodes_t[name].to_pylist() for name in episodes_t.column_names if not name.startswith("stats/")}
     names = {k: v["names"] for k, v in info["features"].items() if v.get("names")}

@@ -8,7 +8,7 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Artifact, Store
 from midle_cli.errors import ArtifactError
 
-Progress = Callable[[int, int], None]  # (done, total)
+Progress = Callable[..., None]  # (done, total[, description])
 
 
 class StageResult(NamedTuple):

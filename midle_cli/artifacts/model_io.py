@@ -1,0 +1,50 @@
+"""Read and write ``model`` artifacts (schemas/model.schema.json)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from midle_cli.errors import ArtifactError
+from midle_cli.model import EpochRecord, LearningDynamicsModel, ModelConfig
+
+WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
+
+
+def write(
+    folder: Path, model: LearningDynamicsModel, meta: dict[str, Any], curve: list[EpochRecord], validation: dict[str, list[Any]]
+) -> None:
+    """Write the weights, model.json (with the model config), the curve and the validation scores."""
+    torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, folder / WEIGHTS)
+    (folder / META).write_text(json.dumps({"model_config": asdict(model.cfg), **meta}, indent=2, sort_keys=True) + "\n")
+    pq.write_table(pa.table({name: [getattr(r, name) for r in curve] for name in EpochRecord._fields}), folder / CURVE)
+    pq.write_table(pa.table(validation), folder / VALIDATION)
+
+
+def read(folder: Path) -> tuple[LearningDynamicsModel, dict[str, Any]]:
+    """The model (in eval mode, on the CPU) and the content of model.json."""
+    try:
+        meta = json.loads((folder / META).read_text())
+        cfg = meta["model_config"]
+        model = LearningDynamicsModel(ModelConfig(**{**cfg, "theta_low": tuple(cfg["theta_low"]), "theta_high": tuple(cfg["theta_high"])}))
+        model.load_state_dict(torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True))
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{folder}: cannot load the model ({type(exc).__name__}: {exc}); re-run `midle fit` with --force") from None
+    model.eval()
+    return model, meta
+
+
+def read_curve(folder: Path) -> dict[str, list[Any]]:
+    """The training curve as columns."""
+    return pq.read_table(folder / CURVE).to_pydict()
+
+
+def read_validation(folder: Path) -> dict[str, list[Any]]:
+    """The validation episodes' scores as columns."""
+    return pq.read_table(folder / VALIDATION).to_pydict()

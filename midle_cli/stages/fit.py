@@ -1,0 +1,188 @@
+"""`midle fit`: infer f_phi, the dynamics of human learning, from demos (and score new demos)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import torch
+
+from midle_cli.artifacts import Artifact, Store, model_io
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.config import FitConfig, Resolved, build_task
+from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, evaluate, pad_episodes, set_feature_scale, train
+from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.tasks import Task
+
+STAGE = "fit"
+KIND = "model"
+
+
+def demos_task(store: Store, ref: str | None) -> dict[str, Any]:
+    """The task block (name and constants) recorded in a demos artifact."""
+    art = store.resolve("demos", ref)
+    return dict(demos_io.read_info(art.path)["midle"]["task"])
+
+
+def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: str) -> list[int]:
+    """Positions of the episodes whose columns match every COLUMN=VALUE filter."""
+    keep = list(range(data.num_episodes))
+    for item in where:
+        column, _, value = item.partition("=")
+        if column not in data.episodes:
+            columns = ", ".join(sorted(data.episodes))
+            raise UsageError(f"--episodes-where {item}: {source} has no episode column '{column}'; columns: {columns}")
+        keep = [i for i in keep if str(data.episodes[column][i]) == value]
+    if not keep:
+        raise InvalidInputError(f"{source}: no episode matches {' and '.join(where)}; fix: check the values with `midle show`")
+    return keep
+
+
+def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, source: str) -> Sequences:
+    """Padded sequences of the chosen episodes, checked against the task's sizes."""
+    names = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
+    width = {"x": task.n, "u_h": task.m, "x_next": task.n, "goal": task.n}
+    for key, column in names.items():
+        got = data.frames[column].shape[1]
+        if got != width[key]:
+            raise InvalidInputError(f"{source}: column '{column}' has {got} entries, task {task.name} needs {width[key]}")
+    starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
+    rows = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in episodes])
+    columns = {key: data.frames[column][rows] for key, column in names.items()}
+    if "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == task.layout.dim:
+        columns["theta"] = data.frames["learner.theta"][rows]
+    return pad_episodes(columns, [int(lengths[e]) for e in episodes])
+
+
+def _split(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed)).tolist()
+    n_val = max(1, round(fraction * n))
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
+def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
+    layout = task.layout
+    torch.manual_seed(cfg.seed)  # nn.Module initialisation draws from the global generator
+    return LearningDynamicsModel(ModelConfig(
+        task.n, task.m, layout.low, layout.high, layout.simplex,
+        d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden,
+    ))
+
+
+def _parent_model(store: Store, ref: str, task: Task) -> tuple[Artifact, LearningDynamicsModel]:
+    try:
+        parent = store.load(KIND, ref)
+    except ArtifactError:
+        for kind in ("demos", "policy", "evaluation", "report"):
+            if any(i.startswith(ref) for i in store.ids(kind)):
+                hint = "fix: give a model artifact (`midle ls --kind model`)"
+                raise ArtifactError(f"--init-from {ref} is a {kind} artifact; {hint}") from None
+        raise
+    model, meta = model_io.read(parent.path)
+    if meta["task"]["name"] != task.name or tuple(meta["theta_names"]) != task.layout.names:
+        raise InvalidInputError(
+            f"--init-from {parent.id}: the model was fitted to {meta['task']['name']} with theta {meta['theta_names']}, "
+            f"these demos are {task.name} with theta {list(task.layout.names)}; fix: start from a model of the same task"
+        )
+    return parent, model
+
+
+def _device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here; fix: --device cpu")
+    return torch.device(name)
+
+
+def run(
+    resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
+    force: bool = False, progress: Progress | None = None,
+) -> StageResult:
+    """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
+    cfg, task, _ = resolved
+    demos_art = store.load("demos", demos)
+    data = demos_io.read(demos_art.path)
+    source = f"demos {demos_art.id}"
+    if cfg.task is not None and cfg.task != task.name:
+        raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
+    episodes = select_episodes(data, cfg.episodes_where, source)
+    if len(episodes) < 2:
+        raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
+    parent, model = _parent_model(store, init_from, task) if init_from else (None, _new_model(task, cfg))
+    inputs = [{"kind": "demos", "id": demos_art.id, "role": "demos"}]
+    if parent is not None:
+        inputs.append({"kind": KIND, "id": parent.id, "role": "init"})
+    config = resolved.as_dict(STAGE)
+    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    seq = to_sequences(data, episodes, task, source)
+    train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
+    train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
+    if parent is None:
+        set_feature_scale(model, train_seq)
+    tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed)
+    device = _device(cfg.device)
+    report = (lambda r: progress(r.epoch, cfg.epochs, _describe(r))) if progress else None
+    with torch.device(device):
+        model.to(device)
+        _, curve, best = train(model, task, _to(train_seq, device), _to(val_seq, device), tcfg, report)
+        _, _, per_episode = evaluate(model, task, _to(val_seq, device))
+    model.cpu()
+    scores = per_episode.cpu().tolist()
+    meta = {
+        "task": data.midle["task"] | dataclasses.asdict(task) | {"name": task.name},
+        "theta_names": list(task.layout.names), "train": dataclasses.asdict(tcfg), "best_epoch": best,
+        "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
+                     "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
+        "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
+    }
+    participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
+    validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores}
+    summary = _summary(curve, best, task)
+    with store.writer(KIND, aid) as folder:
+        model_io.write(folder, model, meta, curve, validation)
+        art, _ = store.publish(
+            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
+        )
+    return StageResult(art, False, summary)
+
+
+def _to(seq: Sequences, device: torch.device) -> Sequences:
+    return Sequences._make(None if v is None else v.to(device) for v in seq)
+
+
+def _describe(r: Any) -> str:
+    err = "" if r.theta_error != r.theta_error else f" theta err {r.theta_error:.3f}"
+    return f"epoch {r.epoch} train {r.train_loglik:.3f} val {r.val_loglik:.3f}{err}"
+
+
+def _summary(curve: list[Any], best: int, task: Task) -> dict[str, Any]:
+    c0, cb = curve[0], curve[best]
+    out: dict[str, Any] = {"task": task.name, "epochs": len(curve) - 1, "best_epoch": best,
+                           "val_loglik_epoch0": round(c0.val_loglik, 6), "val_loglik_best": round(cb.val_loglik, 6)}
+    if cb.theta_error == cb.theta_error:  # ground truth known
+        out.update(theta_error_epoch0=round(c0.theta_error, 6), theta_error_best=round(cb.theta_error, 6),
+                   theta_error_reference_best=round(cb.theta_error_reference, 6))
+    return out
+
+
+def score_only(store: Store, model_ref: str | None, demos_ref: str | None) -> dict[str, Any]:
+    """Score demos under a fitted model and flag episodes below its out-of-distribution threshold."""
+    model_art = store.load(KIND, model_ref)
+    model, meta = model_io.read(model_art.path)
+    demos_art = store.load("demos", demos_ref)
+    data = demos_io.read(demos_art.path)
+    task = build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+    if data.midle["task"]["name"] != task.name:
+        raise InvalidInputError(f"demos {demos_art.id} are {data.midle['task']['name']}, model {model_art.id} was fitted to {task.name}")
+    seq = to_sequences(data, list(range(data.num_episodes)), task, f"demos {demos_art.id}")
+    _, _, per_episode = evaluate(model, task, seq)
+    threshold = float(meta["ood"]["threshold"])
+    rows = [{"episode_index": int(data.episodes["episode_index"][i]), "participant": str(data.episodes["participant"][i]),
+             "loglik_per_step": float(v), "out_of_distribution": bool(v < threshold)} for i, v in enumerate(per_episode.tolist())]
+    return {"model": model_art.id, "demos": demos_art.id, "quantile": meta["ood"]["quantile"], "threshold": threshold,
+            "flagged": sum(r["out_of_distribution"] for r in rows), "episodes": rows}

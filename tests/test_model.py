@@ -1,0 +1,79 @@
+"""f_phi: shapes, causality, bounds, the incremental form, and training on a reduced problem."""
+
+from __future__ import annotations
+
+import torch
+
+from midle_cli.model import LearningDynamicsModel, ModelConfig, pad_episodes, score
+from midle_cli.tasks import TASKS
+from midle_cli.tasks.goal_influence import GoalInfluence
+
+f64 = torch.float64
+
+
+def model_for(task, **sizes) -> LearningDynamicsModel:
+    layout = task.layout
+    torch.manual_seed(0)
+    return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, **sizes))
+
+
+def random_steps(B: int, T: int, features: int, seed: int = 0) -> torch.Tensor:
+    return torch.randn(B, T, features, generator=torch.Generator().manual_seed(seed))
+
+
+def test_shapes_and_bounds_for_every_task() -> None:
+    for cls in TASKS.values():
+        task = cls()
+        model = model_for(task)
+        theta = model(5.0 * random_steps(3, 7, model.cfg.step_features))
+        assert theta.shape == (3, 8, task.layout.dim) and theta.dtype == f64
+        low, high = torch.tensor(task.layout.low, dtype=f64), torch.tensor(task.layout.high, dtype=f64)
+        assert (theta >= low).all() and (theta <= high).all()
+
+
+def test_beliefs_stay_on_the_simplex() -> None:
+    model = model_for(GoalInfluence())
+    theta = model(10.0 * random_steps(4, 6, model.cfg.step_features))
+    assert (theta >= 0).all() and (theta.sum(-1) <= 1 + 1e-9).all()
+
+
+def test_a_future_step_never_changes_an_earlier_theta() -> None:
+    model = model_for(TASKS["robot-arm"]())
+    steps = random_steps(2, 10, model.cfg.step_features)
+    base = model(steps)
+    changed = steps.clone()
+    changed[:, 6] += 3.0  # step 6 may only influence theta_7 and later
+    after = model(changed)
+    assert torch.equal(after[:, :7], base[:, :7])
+    assert not torch.allclose(after[:, 7], base[:, 7])
+
+
+def test_theta0_does_not_depend_on_any_step() -> None:
+    model = model_for(TASKS["lunar-lander"]())
+    a, b = model(random_steps(1, 5, 5, seed=1)), model(random_steps(1, 5, 5, seed=2))
+    assert torch.equal(a[:, 0], b[:, 0])
+
+
+def test_incremental_tracking_equals_the_whole_sequence() -> None:
+    model = model_for(TASKS["robot-arm"]()).eval()
+    steps = random_steps(3, 12, model.cfg.step_features)
+    whole = model(steps)
+    theta, cache = model.begin(3)
+    online = [theta]
+    for t in range(12):
+        theta, cache = model.advance(cache, steps[:, t])
+        online.append(theta)
+    assert torch.allclose(torch.stack(online, 1), whole, atol=1e-5)
+
+
+def test_padding_at_the_end_leaves_real_steps_unchanged() -> None:
+    task = TASKS["lunar-lander"]()
+    model = model_for(task)
+    g = torch.Generator().manual_seed(0)
+    cols = {k: torch.randn(9, w, generator=g, dtype=f64).numpy() for k, w in (("x", 2), ("u_h", 1), ("x_next", 2), ("goal", 2))}
+    seq = pad_episodes(cols, [4, 5])
+    assert seq.mask.tolist() == [[True] * 4 + [False], [True] * 5]
+    s = score(model, task, seq)
+    alone = pad_episodes({k: v[:4] for k, v in cols.items()}, [4])
+    assert torch.allclose(score(model, task, alone).loglik[0], s.loglik[0, :4])
+    assert (s.loglik[0, 4] == 0).all()
