@@ -94,6 +94,10 @@ def test_usage_errors_for_paths_and_settings(cli, store, tmp_path) -> None:
     result = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--task", "robot-arm", "--fps", "5",
                  "--set", "task.dt=0.1", "--store", str(store))
     assert result.exit_code == 2 and "--fps 5.0 disagrees with task.dt = 0.1" in result.stderr
+    (tmp_path / "f.toml").write_text('[source]\nformat = "csv"\n')
+    result = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(tmp_path / "f.toml"), "--format", "jsonl", "--task", "robot-arm",
+                 "--store", str(store))
+    assert result.exit_code == 2 and "--format jsonl disagrees with the mapping's [source] format = 'csv'" in result.stderr
     dupes = tmp_path / "dupes.csv"
     dupes.write_text("t,x,x\n0,1,2\n")
     result = cli("ingest", str(dupes), "--mapping", str(CSV / "mapping.toml"), "--task", "robot-arm", "--store", str(store))

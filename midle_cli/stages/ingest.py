@@ -88,6 +88,8 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
 
 def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
     if flag != "auto":
+        if from_mapping and from_mapping != flag:
+            raise UsageError(f"--format {flag} disagrees with the mapping's [source] format = '{from_mapping}'; fix: give only one")
         return flag
     if from_mapping:
         if from_mapping not in ingest.FORMATS:
