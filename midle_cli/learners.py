@@ -22,6 +22,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.tasks import Task, TaskState
 
@@ -80,12 +81,13 @@ class Learner:
         log_belief = self.task.prior_log_belief(theta0)
         return LearnerState(log_belief.exp() @ self.theta_set, log_belief)
 
-    def act(self, ls: LearnerState, state: TaskState, generator: torch.Generator) -> Tensor:
+    def act(self, ls: LearnerState, state: TaskState, draws: Draws | torch.Generator) -> Tensor:
         """The humans' commands uH (E, m), drawn under their current internal models."""
         if ls.log_belief is None or self.theta_set is None:
-            return self.task.sample_action(ls.theta, state, generator)
-        pick = torch.multinomial(ls.log_belief.exp(), 1, generator=generator)[:, 0]  # (E,)
-        return self.task.sample_action(self.theta_set[pick], state, generator)
+            return self.task.sample_action(ls.theta, state, draws)
+        draws = Draws.of(draws)
+        pick = draws.categorical(ls.log_belief.exp())  # (E,) the theta each human acts on
+        return self.task.sample_action(self.theta_set[pick], state, draws)
 
     def update(self, ls: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor) -> LearnerState:
         """theta_{t+1} from one observed step: commands uH, executed u (E, m), next state (E, n)."""

@@ -14,6 +14,7 @@ from typing import NamedTuple, Protocol
 import torch
 from torch import Tensor
 
+from midle_cli.draws import Draws
 from midle_cli.learners import Learner
 from midle_cli.tasks import Task, TaskState
 
@@ -58,11 +59,11 @@ class LinearDynamics:
 class RandomCorrection:
     """a ~ N(0, scale^2 I), clipped to the task's bound: the demos' randomised robot and the Random baseline."""
 
-    def __init__(self, task: Task, scale: float, generator: torch.Generator):
-        self.task, self.scale, self.generator = task, scale, generator
+    def __init__(self, task: Task, scale: float, draws: Draws | torch.Generator):
+        self.task, self.scale, self.draws = task, scale, Draws.of(draws)
 
     def act(self, t: int, state: TaskState, u_h: Tensor) -> Tensor:
-        a = self.scale * torch.randn(u_h.shape, generator=self.generator, dtype=u_h.dtype)
+        a = self.scale * self.draws.normal(*u_h.shape)
         return a.clamp(-self.task.action_bound, self.task.action_bound)
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
@@ -90,7 +91,7 @@ def rollout(
     theta0: Tensor,
     steps: int,
     alpha: float,
-    generator: torch.Generator,
+    draws: Draws | torch.Generator,
     progress: Callable[[int], None] | None = None,
     dynamics: Dynamics | None = None,
 ) -> Trajectory:
@@ -103,7 +104,7 @@ def rollout(
     ls = learner.init(theta0)
     rows: dict[str, list[Tensor]] = {k: [] for k in Trajectory._fields}
     for t in range(steps):
-        u_h = learner.act(ls, state, generator)
+        u_h = learner.act(ls, state, draws)
         a = robot.act(t, state, u_h)
         u = u_h + alpha * a
         x_next = dynamics.next_state(state, u)

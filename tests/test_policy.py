@@ -77,7 +77,7 @@ def test_samples_have_the_policy_mean_and_covariance() -> None:
     m, beta = model(batch=1, seed=4), 2.0
     sol = lq.solve(m)
     x = torch.tensor([[0.4, 0.1]], dtype=f64).expand(200_000, -1)
-    u = lq.sample_action(m, sol, x, beta, torch.Generator().manual_seed(0))
+    u = lq.sample_action(m, sol, x, beta, torch.randn(200_000, 1, generator=torch.Generator().manual_seed(0), dtype=f64))
     mean = lq.optimal_action(m, sol, x[:1])
     var = 1.0 / (2 * beta * sol.S[0, 0, 0])
     assert abs(float(u.mean()) - float(mean)) < 4 * math.sqrt(var / 200_000)

@@ -87,13 +87,10 @@ def log_likelihood(model: LQModel, sol: LQSolution, x: Tensor, u: Tensor, beta: 
     return 0.5 * logdet - 0.5 * m * math.log(2.0 * math.pi) - 0.5 * mahalanobis
 
 
-def sample_action(
-    model: LQModel, sol: LQSolution, x: Tensor, beta: float, generator: torch.Generator
-) -> Tensor:
-    """Draw u ~ N(u*, H^{-1}) with H = 2 beta (R + B'PB): (..., m)."""
+def sample_action(model: LQModel, sol: LQSolution, x: Tensor, beta: float, z: Tensor) -> Tensor:
+    """u ~ N(u*, H^{-1}) with H = 2 beta (R + B'PB), from standard normal noise z: (..., m)."""
     mean = optimal_action(model, sol, x)
     L = torch.linalg.cholesky(2.0 * beta * sol.S)  # H = L L'
-    z = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
     # u = u* + L'^{-1} z has covariance (L L')^{-1} = H^{-1}.
     step = torch.linalg.solve_triangular(L.transpose(-1, -2).expand(*mean.shape[:-1], -1, -1), z.unsqueeze(-1), upper=True)
     return mean + step.squeeze(-1)

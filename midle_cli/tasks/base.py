@@ -1,7 +1,7 @@
 """What every task provides: true dynamics, the human's internal model, theta layout, rewards.
 
 A task is a frozen dataclass of constants (every one a config value, documented where it is
-defined) whose methods are stateless, batched functions of (state, theta, generator). The
+defined) whose methods are stateless, batched functions of (state, theta, draws). The
 human's internal model is an LQ mixture: one component for most tasks, one per candidate
 goal where theta is a belief over goals.
 """
@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from midle_cli import lq
+from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 
@@ -150,16 +151,16 @@ class Task:
         raise NotImplementedError(f"task {self.name} has no finite theta set")
 
     # ---- episodes -------------------------------------------------------------------
-    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+    def initial(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         """Initial states and thetas (E, d); demos randomise the start state, evaluation uses a fixed one."""
         raise NotImplementedError
 
-    def initial_theta(self, episodes: int, generator: torch.Generator, demo: bool) -> Tensor:
+    def initial_theta(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> Tensor:
         """(E, d) theta_0 for every episode, jittered by demo_theta0_spread in demos."""
         theta = self.tensor(self.theta_0).expand(episodes, -1).clone()
         if demo and self.demo_theta0_spread > 0:
             s = self.demo_theta0_spread
-            theta = self.layout.project(theta + uniform((-s,) * theta.shape[1], (s,) * theta.shape[1], episodes, generator))
+            theta = self.layout.project(theta + uniform((-s,) * theta.shape[1], (s,) * theta.shape[1], episodes, draws))
         return theta
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
@@ -204,16 +205,18 @@ class Task:
         logp = lq.log_likelihood(model.lq, sol, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
         return torch.logsumexp(model.log_weights + logp, dim=-1)
 
-    def sample_action(self, theta: Tensor, state: TaskState, generator: torch.Generator) -> Tensor:
+    def sample_action(self, theta: Tensor, state: TaskState, draws: Draws | torch.Generator) -> Tensor:
         """Draw the human's command uH ~ P(. | x; theta): (E, m)."""
+        draws = Draws.of(draws)
         model = self.human_model(theta, state)
         sol = lq.solve(model.lq)
-        x = state.x[:, None, :].expand(-1, model.log_weights.shape[-1], -1)
-        u = lq.sample_action(model.lq, sol, x, self.beta, generator)  # (E, C, m)
-        if u.shape[1] == 1:
+        E, C = model.log_weights.shape
+        x = state.x[:, None, :].expand(-1, C, -1)
+        u = lq.sample_action(model.lq, sol, x, self.beta, draws.normal(E, C, self.m))  # (E, C, m)
+        if C == 1:
             return u[:, 0]
-        pick = torch.multinomial(model.log_weights.exp(), 1, generator=generator)  # (E, 1)
-        return u.gather(1, pick[:, :, None].expand(-1, 1, u.shape[-1]))[:, 0]
+        pick = draws.categorical(model.log_weights.exp())  # (E,) the component acted on
+        return u[torch.arange(E), pick]
 
     def optimal_action(self, state: TaskState) -> Tensor:
         """u* under the true dynamics and objective: (E, m)."""
@@ -229,10 +232,10 @@ class Task:
         return dataclasses.replace(self, **changes)
 
 
-def uniform(low: Vector, high: Vector, episodes: int, generator: torch.Generator) -> Tensor:
+def uniform(low: Vector, high: Vector, episodes: int, draws: Draws | torch.Generator) -> Tensor:
     """(E, len(low)) uniform draws in the box [low, high]."""
     lo, hi = torch.tensor(low, dtype=DTYPE), torch.tensor(high, dtype=DTYPE)
-    return lo + (hi - lo) * torch.rand(episodes, len(low), generator=generator, dtype=DTYPE)
+    return lo + (hi - lo) * Draws.of(draws).uniform(episodes, len(low))
 
 
 def diag(values: Tensor) -> Tensor:

@@ -18,6 +18,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from midle_cli.draws import Draws
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, quad, uniform
 
@@ -75,10 +76,10 @@ class GoalInfluence(Task):
         # theta_set() holds the three one-hot beliefs, so the belief over it is theta itself.
         return _log_belief(theta)
 
-    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+    def initial(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         s = self.demo_spread if demo else self.start_spread
-        x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, generator)
-        theta = self.initial_theta(episodes, generator, demo)
+        x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, draws)
+        theta = self.initial_theta(episodes, draws, demo)
         goal = self.tensor(self.trays[self.empty_tray]).expand_as(x).clone()
         return TaskState(x, torch.zeros(episodes, dtype=torch.int64), goal), theta
 

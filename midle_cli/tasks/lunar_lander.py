@@ -26,6 +26,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
@@ -104,11 +105,11 @@ class LunarLander(Task):
             return theta
         return torch.cat([torch.full_like(theta, self.B_0[0]), theta], dim=-1)
 
-    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+    def initial(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         low, high = (self.demo_x0_low, self.demo_x0_high) if demo else (self.x0_low, self.x0_high)
-        x = uniform(low, high, episodes, generator)
+        x = uniform(low, high, episodes, draws)
         state = TaskState(x, torch.zeros(episodes, dtype=torch.int64), torch.zeros_like(x))
-        return state, self.initial_theta(episodes, generator, demo)
+        return state, self.initial_theta(episodes, draws, demo)
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         return state.x @ self.tensor(self.A).T + u * self.tensor(self.B_star)

@@ -19,6 +19,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from midle_cli.draws import Draws
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
@@ -78,10 +79,10 @@ class PreferenceInfluence(Task):
         sq_dist = (theta[:, None, :] - self.theta_set()[None]).square().sum(-1)  # (E, K)
         return torch.log_softmax(-0.5 * sq_dist / self.bayes_prior_width**2, dim=-1)
 
-    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+    def initial(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         s = self.demo_spread if demo else self.start_spread
-        x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, generator)
-        theta = self.initial_theta(episodes, generator, demo)
+        x = self.tensor(self.x0) + uniform((-s, -s, -s / 2), (s, s, s / 2), episodes, draws)
+        theta = self.initial_theta(episodes, draws, demo)
         goal = self.tensor(self.cup).expand_as(x).clone()
         return TaskState(x, torch.zeros(episodes, dtype=torch.int64), goal), theta
 

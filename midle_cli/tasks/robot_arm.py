@@ -22,6 +22,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
+from midle_cli.draws import Draws
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
@@ -92,16 +93,16 @@ class RobotArm(Task):
         offsets = self.tensor(((r, 0.0, 0.0), (0.0, r, 0.0), (-r, 0.0, 0.0), (0.0, -r, 0.0)))
         return c + offsets
 
-    def initial(self, episodes: int, generator: torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
+    def initial(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         if demo:
             s = self.demo_spread
-            x = self.tensor(self.centre) + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
-            phase = torch.randint(0, 4, (episodes,), generator=generator)
+            x = self.tensor(self.centre) + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, draws)
+            phase = (4 * Draws.of(draws).uniform(episodes, 1)[:, 0]).long().clamp(max=3)
         else:
             s = self.start_spread
-            x = self.goals()[3] + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, generator)
+            x = self.goals()[3] + uniform((-s, -s, 0.0), (s, s, 0.0), episodes, draws)
             phase = torch.zeros(episodes, dtype=torch.int64)
-        return TaskState(x, phase, self.goals()[phase]), self.initial_theta(episodes, generator, demo)
+        return TaskState(x, phase, self.goals()[phase]), self.initial_theta(episodes, draws, demo)
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         w = self.tensor(self.w_star)

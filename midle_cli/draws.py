@@ -1,0 +1,67 @@
+"""Where a batch of episodes takes its random numbers.
+
+``Draws.shared(seed)`` draws whole batches from one stream (fast: simulate, evaluate).
+``Draws.per_row(seeds)`` gives every row (episode, environment) a stream of its own, so an
+episode's numbers do not depend on how many others run beside it: the batched teaching
+environment then matches the same environments stepped one at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+DTYPE = torch.float64
+
+
+class Draws:
+    """Random draws for a batch; every call returns a tensor whose first dimension is the batch."""
+
+    def __init__(self, generators: Sequence[torch.Generator], shared: bool):
+        self.generators = list(generators)
+        self.is_shared = shared
+
+    @classmethod
+    def shared(cls, seed: int) -> Draws:
+        """One stream for the whole batch."""
+        return cls([torch.Generator().manual_seed(seed)], shared=True)
+
+    @classmethod
+    def per_row(cls, seeds: Sequence[int]) -> Draws:
+        """One stream per row, seeded from ``seeds``."""
+        return cls([torch.Generator().manual_seed(int(s)) for s in seeds], shared=False)
+
+    @classmethod
+    def of(cls, source: Draws | torch.Generator) -> Draws:
+        """Wrap a bare generator as a shared stream."""
+        return source if isinstance(source, Draws) else cls([source], shared=True)
+
+    def row(self, i: int) -> Draws:
+        """The draws of row i alone (per-row streams only)."""
+        return Draws([self.generators[i]], shared=False)
+
+    def _rows(self, rows: int) -> list[torch.Generator]:
+        if len(self.generators) != rows:
+            raise ValueError(f"per-row draws hold {len(self.generators)} streams, asked for {rows} rows")
+        return self.generators
+
+    def normal(self, rows: int, *shape: int) -> Tensor:
+        """Standard normal draws, (rows, *shape), float64."""
+        if self.is_shared:
+            return torch.randn(rows, *shape, generator=self.generators[0], dtype=DTYPE)
+        return torch.stack([torch.randn(*shape, generator=g, dtype=DTYPE) for g in self._rows(rows)])
+
+    def uniform(self, rows: int, *shape: int) -> Tensor:
+        """U(0, 1) draws, (rows, *shape), float64."""
+        if self.is_shared:
+            return torch.rand(rows, *shape, generator=self.generators[0], dtype=DTYPE)
+        return torch.stack([torch.rand(*shape, generator=g, dtype=DTYPE) for g in self._rows(rows)])
+
+    def categorical(self, probs: Tensor) -> Tensor:
+        """One index per row drawn from (rows, K) probabilities: (rows,) int64."""
+        if self.is_shared:
+            return torch.multinomial(probs, 1, generator=self.generators[0])[:, 0]
+        gens = self._rows(probs.shape[0])
+        return torch.cat([torch.multinomial(probs[i : i + 1], 1, generator=g)[:, 0] for i, g in enumerate(gens)])
