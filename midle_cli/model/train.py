@@ -87,6 +87,17 @@ def theta_errors(scores: Scores, seq: Sequences) -> tuple[float, float]:
     return float(err), float(ref)
 
 
+def episode_theta_errors(scores: Scores, seq: Sequences) -> tuple[Tensor, Tensor]:
+    """Per episode (B,): mean |theta^_t - theta_t| and the same for theta^_0 held; NaN without truth."""
+    if seq.theta is None:
+        nan = torch.full((seq.episodes,), float("nan"), dtype=torch.float64)
+        return nan, nan
+    steps = seq.mask.sum(1) * seq.theta.shape[-1]
+    err = ((scores.theta - seq.theta).abs() * seq.mask[..., None]).sum((1, 2)) / steps
+    ref = ((scores.theta[:, :1] - seq.theta).abs() * seq.mask[..., None]).sum((1, 2)) / steps
+    return err, ref
+
+
 def evaluate(model: LearningDynamicsModel, task: Task, seq: Sequences) -> tuple[float, tuple[float, float], Tensor]:
     """(mean log-likelihood per step, theta errors, per-episode mean log-likelihood (B,))."""
     model.eval()

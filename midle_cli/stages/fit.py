@@ -13,7 +13,18 @@ from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import FitConfig, Resolved, build_task
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
-from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, evaluate, pad_episodes, set_feature_scale, train
+from midle_cli.model import (
+    LearningDynamicsModel,
+    ModelConfig,
+    Sequences,
+    TrainConfig,
+    episode_theta_errors,
+    evaluate,
+    pad_episodes,
+    score,
+    set_feature_scale,
+    train,
+)
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.tasks import Task
 
@@ -132,6 +143,8 @@ def run(
         _, curve, best = train(model, task, _to(train_seq, device), _to(val_seq, device), tcfg, report)
         _, _, per_episode = evaluate(model, task, _to(val_seq, device))
     model.cpu()
+    with torch.no_grad():
+        err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
     scores = per_episode.cpu().tolist()
     meta = {
         "task": data.midle["task"] | dataclasses.asdict(task) | {"name": task.name},
@@ -141,7 +154,8 @@ def run(
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
     }
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
-    validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores}
+    validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
+                  "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
     summary = _summary(curve, best, task)
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)

@@ -1,0 +1,66 @@
+"""Read and write ``evaluation`` artifacts (schemas/evaluation.schema.json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from midle_cli.artifacts.schemas import load_schema
+from midle_cli.errors import ArtifactError, InvalidInputError
+
+
+class EvaluationData(NamedTuple):
+    """An evaluation in memory: long step table, per-episode summaries, and info.json."""
+
+    steps: pa.Table
+    episodes: pa.Table
+    info: dict[str, Any]
+
+
+def _files() -> dict[str, str]:
+    files: dict[str, str] = load_schema("evaluation")["files"]
+    return files
+
+
+def _column(values: Any, dtype: str) -> pa.Array:
+    if dtype == "list<float64>":
+        arr = np.asarray(values, dtype=np.float64)
+        return pa.ListArray.from_arrays(pa.array(np.arange(0, arr.size + 1, arr.shape[1]), pa.int32()), pa.array(arr.reshape(-1)))
+    return pa.array(values, type={"string": pa.string(), "int64": pa.int64(), "float64": pa.float64()}[dtype])
+
+
+def _table(columns: dict[str, Any], spec: list[dict[str, str]], what: str) -> pa.Table:
+    missing = [c["name"] for c in spec if c["name"] not in columns]
+    if missing:
+        raise ValueError(f"{what} lacks columns {missing}")
+    return pa.table({c["name"]: _column(columns[c["name"]], c["dtype"]) for c in spec})
+
+
+def write(folder: Path, steps: dict[str, Any], episodes: dict[str, Any], info: dict[str, Any]) -> None:
+    """Write steps.parquet, episodes.parquet and info.json (every schema column required)."""
+    schema = load_schema("evaluation")
+    files = _files()
+    pq.write_table(_table(steps, schema["step_columns"], "steps"), folder / files["steps"])
+    pq.write_table(_table(episodes, schema["episode_columns"], "episodes"), folder / files["episodes"])
+    (folder / files["info"]).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+
+
+def read(folder: Path) -> EvaluationData:
+    """Read an evaluation folder; raise InvalidInputError listing every missing column."""
+    files, schema = _files(), load_schema("evaluation")
+    try:
+        steps = pq.read_table(folder / files["steps"])
+        episodes = pq.read_table(folder / files["episodes"])
+        info = json.loads((folder / files["info"]).read_text())
+    except (OSError, json.JSONDecodeError, pa.ArrowException) as exc:
+        raise ArtifactError(f"{folder}: cannot read the evaluation ({exc}); re-run `midle evaluate` with --force") from None
+    problems = [f"{files['steps']} lacks '{c['name']}'" for c in schema["step_columns"] if c["name"] not in steps.column_names]
+    problems += [f"{files['episodes']} lacks '{c['name']}'" for c in schema["episode_columns"] if c["name"] not in episodes.column_names]
+    if problems:
+        raise InvalidInputError(f"{folder}: " + "; ".join(problems))
+    return EvaluationData(steps, episodes, info)
