@@ -13,6 +13,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[$(EXTRAS)]'
+	@# offscreen rendering (midle render) needs libEGL or libOSMesa; install them only where that needs no prompt
+	-@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libosmesa6 >/dev/null 2>&1 \
+		|| echo "make setup: could not install libegl1/libosmesa6 (midle render needs one of them)"; \
+	fi
 	touch $(STAMP)
 
 run: setup

@@ -103,6 +103,43 @@ def simulate() -> dict[str, Any]:
     }
 
 
+@bench
+def mujoco_control() -> dict[str, Any]:
+    """The arm's batched control loop (50 episodes) against the same loop one episode at a time, and raw physics."""
+    from midle_cli.physics.control import MujocoArm
+    from midle_cli.tasks.base import TaskState
+    from midle_cli.tasks.robot_arm import RobotArm
+
+    task, steps = RobotArm(), 20
+    g = torch.Generator().manual_seed(0)
+    u = 0.2 * torch.randn(steps, 50, 3, generator=g, dtype=torch.float64)
+
+    def loop(episodes: int) -> float:
+        arm = MujocoArm(task, episodes)
+        x0 = task.goals()[:1].expand(episodes, -1).clone()
+        state = arm.reset(TaskState(x0, torch.zeros(episodes, dtype=torch.int64), x0.clone()))
+        start = time.perf_counter()
+        for t in range(steps):
+            state = state._replace(x=arm.next_state(state, u[t, :episodes]))
+        return time.perf_counter() - start
+
+    batched = min(loop(50) for _ in range(2))
+    single = min(loop(1) for _ in range(2)) * 50
+    arm = MujocoArm(task, 1)
+    physics_steps = 20_000
+    start = time.perf_counter()
+    arm.mjstep(physics_steps)
+    raw = physics_steps / (time.perf_counter() - start)
+    control_steps = 50 * steps
+    return {
+        "mujoco_control_steps_per_s": control_steps / batched,
+        "mujoco_control_one_episode_at_a_time_steps_per_s": control_steps / single,
+        "mujoco_control_speedup_vs_one_at_a_time": single / batched,
+        "mujoco_physics_steps_per_s": raw,
+        "mujoco_physics_steps_per_control_step": task.dt / arm.spec.timestep,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")

@@ -12,8 +12,9 @@ How the paper's B* and w* map onto the arm:
   turns v into joint-velocity servo commands; measured: B = 0.38-0.39 on the healthy axes.
 - **w*** is the weak motor. `bias-x` weakens the elbow (in the home pose it alone moves the end
   effector along x), `bias-y` the base yaw (y). The weak motor delivers its servo torque minus a
-  constant tau_d in the direction it is commanded to turn (a worn gear stage or a weak phase), a
-  joint torque that MuJoCo integrates with the arm's inertia, damping and limits. tau_d is sized so
+  constant tau_d in the direction it is commanded to turn (a worn gear stage or a weak phase; the
+  loss ramps in as tanh(qdot_cmd / 0.03 rad/s)), a joint torque that MuJoCo integrates with the
+  arm's inertia, damping and limits. tau_d is sized so
   that the servo settles (B* |w*| / dt) = 0.3 m/s slower at the end effector along the axis
   (`ArmSpec.defect_speed`). Per step the arm then moves x' ~ x + B* (u - sign(u_axis) |w*| e_axis).
   A person commands toward the goal, so -sign(u_axis) = sign(x - x_g) on the axis, and this is the
@@ -22,8 +23,8 @@ How the paper's B* and w* map onto the arm:
 - A dragging joint (MuJoCo friction loss, `ArmSpec(defect="friction")`) is the other physical
   reading; friction can only stop a joint, so commands below the loss leave the arm standing where
   the paper's model moves it back, and a least-squares fit of the linear model then finds B_axis
-  about 0.26 (35% below B*) and |w_axis| about 0.085. The torque loss fits B within 15% and w
-  within 10% (tests/test_physics_fit.py), so it is the default.
+  about 0.26 (35% below B*) and |w_axis| about 0.085. The torque loss fits B within 20% and w
+  within 16% over seeds 0-3 with 20 demos (tests/test_physics_fit.py), so it is the default.
 """
 
 from __future__ import annotations

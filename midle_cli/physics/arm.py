@@ -58,6 +58,8 @@ class ArmSpec:
     or 'friction' (a dragging joint, MuJoCo friction loss of the same size)."""
     defect_speed: float = 0.3
     """End-effector speed (m/s) the weak motor loses along its axis: B*|w*|/dt = 0.4 * 0.15 / 0.2."""
+    defect_onset: float = 0.03
+    """Commanded speed of the weak joint (rad/s) at which its torque loss reaches tanh(1) = 76% of the full loss."""
     dls_damping: float = 0.02
     """Damping lambda of the least-squares inverse (m)."""
     posture_gain: float = 2.0

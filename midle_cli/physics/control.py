@@ -20,7 +20,8 @@ from midle_cli.physics.engine import mujoco
 from midle_cli.tasks.base import TaskState
 from midle_cli.tasks.robot_arm import RobotArm
 
-BAD = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL)
+BAD = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+       mujoco.mjtWarning.mjWARN_BADCTRL)
 
 
 def build_model(task: RobotArm, spec: ArmSpec) -> mujoco.MjModel:
@@ -125,7 +126,7 @@ class MujocoArm:
         for _ in range(self.updates):
             J, q = self.kin.state(self.datas, refresh=False)
             qdot = self.kin.inverse(J, v, q) * self.servo_gain  # (E, 7)
-            loss = -self.defect_torque * np.sign(qdot[:, self.weak])  # (E,) the weak motor's missing torque
+            loss = -self.defect_torque * np.tanh(qdot[:, self.weak] / self.spec.defect_onset)  # (E,) the weak motor's missing torque
             for e, data in enumerate(self.datas):
                 data.ctrl[: len(JOINTS)] = qdot[e]
                 data.ctrl[len(JOINTS)] = loss[e]
@@ -135,6 +136,11 @@ class MujocoArm:
         self.t += 1
         return torch.as_tensor(self.kin.site_positions(self.datas), dtype=u.dtype)
 
+    def mjstep(self, nstep: int) -> None:
+        """Advance every episode ``nstep`` raw physics steps with the controls as they are (a speed reference)."""
+        for data in self.datas:
+            mujoco.mj_step(self.model, data, nstep=nstep)
+
     def _check(self, episode: int, data: mujoco.MjData) -> None:
         """Raise a SimulationError when MuJoCo flagged NaN/Inf values in this episode's last step."""
         bad = [w.name for w in BAD if data.warning[w].number > 0]
@@ -142,6 +148,6 @@ class MujocoArm:
             raise SimulationError(
                 f"MuJoCo arm became unstable in episode {episode} at step {self.t} "
                 f"(t = {self.t * self.task.dt:.1f} s; MuJoCo warnings: {', '.join(bad) or 'non-finite joint positions'}); "
-                "expected finite accelerations; fix: lower the commands (task.B_star, task.action_bound) "
-                "or the physics timestep"
+                "expected finite commands and accelerations; fix: check the commands for NaN/Inf, and keep the arm's "
+                "ArmSpec timestep and gains at their stable defaults (2 ms, implicitfast)"
             )

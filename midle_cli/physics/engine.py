@@ -20,4 +20,8 @@ finally:
     else:
         os.environ["MUJOCO_GL"] = _saved
 
+# The controller reads MuJoCo's warnings from MjData.warning and raises SimulationError; without a
+# handler MuJoCo would also print each one and append it to MUJOCO_LOG.TXT in the working directory.
+mujoco.set_mju_user_warning(lambda message: None)
+
 __all__ = ["mujoco"]

@@ -11,6 +11,7 @@ RenderBackendError says which library is missing. Nothing here writes files.
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any
 
 import numpy as np
@@ -44,8 +45,10 @@ def _context(width: int, height: int) -> Any:
             from mujoco.osmesa import GLContext
         else:
             from mujoco.glfw import GLContext
-        ctx = GLContext(width, height)
-        ctx.make_current()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # glfw reports a missing display as warnings, then fails below
+            ctx = GLContext(width, height)
+            ctx.make_current()
     except Exception as exc:  # noqa: BLE001 - any failure of the GL stack means "no backend"
         raise _no_backend(name, exc) from None
     return ctx

@@ -12,6 +12,7 @@ from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import Resolved
 from midle_cli.learners import Learner
+from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Trajectory, rollout
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.tasks import Task
@@ -34,7 +35,8 @@ def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Prog
     state, theta0 = task.initial(cfg.episodes, generator, demo=True)
     robot = RandomCorrection(task, task.assist_scale, generator)
     report = (lambda t: progress(t, task.steps)) if progress else None
-    traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report)
+    dynamics = make_dynamics(task, cfg.physics, cfg.episodes)
+    traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report, dynamics=dynamics)
     data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data)
@@ -51,6 +53,7 @@ def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[
         "task": {**config["task"], "n": task.n, "m": task.m},
         "learner": config.get("learner"),
         "alpha": alpha,
+        "physics": config["simulate"].get("physics", "linear") if "simulate" in config else None,
         "theta_names": list(task.layout.names),
     }
 

@@ -1,0 +1,54 @@
+"""The core acceptance check: the paper's linear model, fitted to MuJoCo demos, recovers B* and w*."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from midle_cli.learners import Learner, learner_config
+from midle_cli.physics import make_dynamics
+from midle_cli.rollout import RandomCorrection, Trajectory, rollout
+from midle_cli.tasks.robot_arm import RobotArm
+
+
+def fit_linear_model(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis least squares of x' - x = B u - B w sign(x - x_g): diagonal B (3,) and w (3,)."""
+    x, x_next, goal, u = (v.reshape(-1, 3).numpy() for v in (traj.x, traj.x_next, traj.goal, traj.u))
+    B, w = np.empty(3), np.empty(3)
+    for i in range(3):
+        A = np.stack([u[:, i], np.sign(x[:, i] - goal[:, i])], axis=1)
+        (b, c), *_ = np.linalg.lstsq(A, x_next[:, i] - x[:, i], rcond=None)
+        B[i], w[i] = b, -c / b
+    return B, w
+
+
+def mujoco_demos(condition: str, episodes: int = 20, seed: int = 0) -> Trajectory:
+    task = RobotArm(condition=condition)
+    g = torch.Generator().manual_seed(seed)
+    state, theta0 = task.initial(episodes, g, demo=True)
+    learner = Learner(task, learner_config(task, task.default_learner))
+    robot = RandomCorrection(task, task.assist_scale, g)
+    return rollout(task, learner, robot, state, theta0, task.steps, 0.5, g, dynamics=make_dynamics(task, "mujoco", episodes))
+
+
+@pytest.mark.parametrize("condition, axis", [("bias-x", 0), ("bias-y", 1)])
+def test_linear_fit_recovers_b_star_and_the_defect_bias(condition: str, axis: int) -> None:
+    task = RobotArm(condition=condition)
+    B, w = fit_linear_model(mujoco_demos(condition))
+    assert np.all(np.abs(B - np.asarray(task.B_star)) < 0.25 * np.asarray(task.B_star)), B
+    w_star = np.asarray(task.w_star)
+    assert int(np.argmax(np.abs(w))) == axis and np.sign(w[axis]) == np.sign(w_star[axis]) == -1, w
+    assert abs(w[axis] - w_star[axis]) < 0.35 * abs(w_star[axis]), w
+    assert np.all(np.abs(np.delete(w, axis)) < 0.05), w
+
+
+def test_fit_on_linear_demos_is_exact() -> None:
+    """The same fit on the task's own linear physics returns B* and w* exactly (the check checks itself)."""
+    task = RobotArm()
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(5, g, demo=True)
+    learner = Learner(task, learner_config(task, task.default_learner))
+    traj = rollout(task, learner, RandomCorrection(task, task.assist_scale, g), state, theta0, 20, 0.5, g)
+    B, w = fit_linear_model(traj)
+    assert np.allclose(B, task.B_star) and np.allclose(w, task.w_star, atol=1e-9)
