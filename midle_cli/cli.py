@@ -184,6 +184,36 @@ def fit(
     emit(result.as_json(), as_json, _stage_text(result, "fitted"))
 
 
+@app.command()
+@_errors
+def teach(
+    model: str = typer.Option(None, "--model", help="model artifact f_phi: id, prefix, folder or 'latest' [default: latest]."),
+    task: str = typer.Option(None, "--task", help="Expected task of the model (an error if it is another)."),
+    baseline: str = typer.Option(None, "--baseline", help="active-teach, learning-assist, oracle or static-assist."),
+    timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
+    n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of environments and PPO [default: 0]."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Train a PPO robot policy in the MDP whose state holds the human's internal model; writes a policy artifact.
+
+    Example: midle teach --model latest --baseline active-teach --timesteps 150000
+    """
+    from midle_cli.config import resolve
+    from midle_cli.stages import teach as stage
+
+    st = open_store(store)
+    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
+    resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model))
+    with progress_bar("teach") as bar:
+        result = stage.run(resolved, st, model=model, force=force, progress=bar)
+    emit(result.as_json(), as_json, _stage_text(result, "trained"))
+
+
 def _not_built(name: str, summary: str, example: str) -> None:
     @_errors
     def command(ctx: typer.Context) -> None:
@@ -229,7 +259,6 @@ def ingest(
     emit(result.as_json(), as_json, stage.summary_text(result))
 
 
-_not_built("teach", "Train a PPO robot policy that plans with the fitted learning model.", "midle teach --baseline active-teach")
 _not_built("evaluate", "Run every baseline against true simulated learners.", "midle evaluate --seeds 20")
 _not_built("report", "Statistics, figures and hypothesis verdicts.", "midle report --evaluation latest")
 

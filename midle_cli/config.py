@@ -161,7 +161,93 @@ class FitConfig:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
 
 
-STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestConfig, "fit": FitConfig}
+TEACHING_TASKS = ("lunar-lander", "robot-arm")
+TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
+
+
+def task_family(task: str) -> str:
+    """'teaching' for the tasks where the robot teaches dynamics, else 'assistance'."""
+    return "teaching" if task in TEACHING_TASKS else "assistance"
+
+
+@dataclass(frozen=True)
+class TeachConfig:
+    """Settings of `midle teach` (the task comes from the model artifact)."""
+
+    baseline: str = "active-teach"
+    """active-teach / learning-assist (plan with f_phi), oracle (the true learner), static-assist (theta fixed)."""
+    task: str | None = None
+    """Expected task of the model; None accepts the model's own."""
+    timesteps: int = 150_000
+    """PPO environment steps (the authors' later code trains 150k)."""
+    n_envs: int = 64
+    """Environments stepped together."""
+    seed: int = 0
+    """Seed of the environments and of PPO."""
+    alpha: float = 0.5
+    """Shared-control weight of the robot (paper: 0.5)."""
+    n_steps: int = 32
+    """PPO rollout length per environment between updates."""
+    batch_size: int = 512
+    """PPO mini-batch size."""
+    n_epochs: int = 10
+    """PPO epochs per update."""
+    learning_rate: float = 3e-4
+    """PPO Adam step size."""
+    gamma: float = 0.99
+    """Discount factor."""
+    ent_coef: float = 0.0
+    """Entropy bonus."""
+    net_arch: tuple[int, ...] = (64, 64)
+    """Hidden layers of the policy and value networks."""
+
+    def validate(self) -> None:
+        """Raise a UsageError naming the first invalid value and its valid range."""
+        known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
+        if self.baseline not in known:
+            raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")
+        for key in ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
+            if getattr(self, key) < 1:
+                raise UsageError(f"teach.{key} must be >= 1, got {getattr(self, key)}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
+        if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
+            raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
+
+
+REPORT_FORMATS = ("md", "html", "json")
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Settings of `midle report` (the tests' significance levels are fixed in the code and recorded in stats.json)."""
+
+    formats: tuple[str, ...] = REPORT_FORMATS
+    """Documents to write: md (report.md), html (report.html); stats.json is always written (json alone: no figures)."""
+    episodes: int = 3
+    """Demos episodes drawn in the true-vs-predicted theta figure."""
+    trajectories: int = 5
+    """Episodes per panel in the arm trajectory figures."""
+    strip: bool = True
+    """Embed a rendered frame strip of an arm episode (needs MUJOCO_GL=egl or osmesa; skipped with a note otherwise)."""
+    dpi: int = 110
+    """Resolution of the PNG figures."""
+
+    def validate(self) -> None:
+        """Raise a UsageError naming the first invalid value and its valid range."""
+        unknown = [f for f in self.formats if f not in REPORT_FORMATS]
+        if unknown or not self.formats:
+            raise UsageError(f"report.formats must be a non-empty list of {', '.join(REPORT_FORMATS)}, got {list(self.formats)}; "
+                             "fix: --format md,html,json")
+        for key in ("episodes", "trajectories"):
+            if getattr(self, key) < 1:
+                raise UsageError(f"report.{key} must be >= 1, got {getattr(self, key)}")
+        if not 30 <= self.dpi <= 600:
+            raise UsageError(f"report.dpi must be in 30..600, got {self.dpi}")
+
+
+STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestConfig, "fit": FitConfig, "teach": TeachConfig,
+                                  "report": ReportConfig}
 
 
 class Resolved(NamedTuple):

@@ -22,12 +22,19 @@ from midle_cli.tasks import Task, TaskState
 class Robot(Protocol):
     """Anything that picks the robot's correction a for a batch of episodes."""
 
-    def act(self, t: int, state: TaskState, u_h: Tensor) -> Tensor:
-        """Correction a (E, m) at step t, given the state and the human's command uH (E, m)."""
+    def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
+        """Correction a (E, m) at step t from the state and the human's command uH (E, m).
+
+        ``theta`` (E, d) is the human's true internal model; only an oracle may look at it.
+        """
         ...
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
         """What the robot sees of the step it took part in."""
+        ...
+
+    def belief(self) -> Tensor | None:
+        """The robot's current estimate of theta (E, d), or None when it holds none."""
         ...
 
 
@@ -62,11 +69,14 @@ class RandomCorrection:
     def __init__(self, task: Task, scale: float, draws: Draws | torch.Generator):
         self.task, self.scale, self.draws = task, scale, Draws.of(draws)
 
-    def act(self, t: int, state: TaskState, u_h: Tensor) -> Tensor:
+    def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
         a = self.scale * self.draws.normal(*u_h.shape)
         return a.clamp(-self.task.action_bound, self.task.action_bound)
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        return None
+
+    def belief(self) -> Tensor | None:
         return None
 
 
@@ -80,6 +90,8 @@ class Trajectory(NamedTuple):
     u_r: Tensor  # (E, T, m) the robot's command uR = uH + a
     u: Tensor  # (E, T, m) executed
     theta: Tensor  # (E, T, d) theta_t under which uH_t was drawn
+    theta_next: Tensor  # (E, T, d) theta_{t+1}, after the learner saw step t
+    theta_hat: Tensor  # (E, T, d) the robot's belief about theta_t when it acted (NaN: none)
     phase: Tensor  # (E, T) goal index
 
 
@@ -105,17 +117,20 @@ def rollout(
     rows: dict[str, list[Tensor]] = {k: [] for k in Trajectory._fields}
     for t in range(steps):
         u_h = learner.act(ls, state, draws)
-        a = robot.act(t, state, u_h)
+        a = robot.act(t, state, u_h, ls.theta)
+        belief = robot.belief()  # what the robot believed about theta_t when it acted
         u = u_h + alpha * a
         x_next = dynamics.next_state(state, u)
         next_state = task.advance(state, x_next)
         robot.observe(state, u_h, u, next_state)
+        theta = ls.theta
+        ls = learner.update(ls, state, u_h, u, next_state.x)
+        hat = torch.full_like(theta, float("nan")) if belief is None else belief
         for key, value in (
-            ("x", state.x), ("x_next", next_state.x), ("goal", state.goal), ("u_h", u_h),
-            ("u_r", u_h + a), ("u", u), ("theta", ls.theta), ("phase", state.phase),
+            ("x", state.x), ("x_next", next_state.x), ("goal", state.goal), ("u_h", u_h), ("u_r", u_h + a), ("u", u),
+            ("theta", theta), ("theta_next", ls.theta), ("theta_hat", hat), ("phase", state.phase),
         ):
             rows[key].append(value)
-        ls = learner.update(ls, state, u_h, u, next_state.x)
         state = next_state
         if progress is not None:
             progress(t + 1)

@@ -10,7 +10,7 @@ import pytest
 from midle_cli import __version__
 
 COMMANDS = ["simulate", "ingest", "fit", "teach", "evaluate", "report", "ls", "show", "verify", "config show"]
-NOT_BUILT = ["teach", "evaluate", "report"]
+NOT_BUILT = ["evaluate", "report"]
 
 
 def test_version(cli) -> None:

@@ -97,19 +97,24 @@ def test_bayes_posterior_by_hand() -> None:
 
 
 class ZeroRobot:
-    def act(self, t, state, u_h):
+    def act(self, t, state, u_h, theta):
         return torch.zeros_like(u_h)
 
     def observe(self, *args):
         return None
 
+    def belief(self):
+        return None
+
 
 @pytest.mark.parametrize("task_cls", [LunarLander, RobotArm])
 def test_prediction_error_learner_converges_without_intervention(task_cls) -> None:
-    task = task_cls().replace(steps=400)
+    # Once the lander is upright only the human's own command noise excites learning: it takes thousands of steps.
+    steps = 3000 if task_cls is LunarLander else 800
+    task = task_cls().replace(steps=steps)
     learner = Learner(task, learner_config(task, "prediction-error"))
     state, theta0 = task.initial(32, torch.Generator().manual_seed(0), demo=False)
-    traj = rollout(task, learner, ZeroRobot(), state, theta0, 400, 0.5, torch.Generator().manual_seed(1))
+    traj = rollout(task, learner, ZeroRobot(), state, theta0, steps, 0.5, torch.Generator().manual_seed(1))
     error = (traj.theta - torch.tensor(task.theta_star, dtype=f64)).norm(dim=-1).mean(0)
     assert error[-1] < 0.25 * error[0]
 

@@ -40,6 +40,15 @@ def read(folder: Path) -> tuple[LearningDynamicsModel, dict[str, Any]]:
     return model, meta
 
 
+def read_meta(folder: Path) -> dict[str, Any]:
+    """The content of model.json."""
+    try:
+        meta: dict[str, Any] = json.loads((folder / META).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{folder / META}: cannot read the model description ({exc}); re-run `midle fit` with --force") from None
+    return meta
+
+
 def read_curve(folder: Path) -> dict[str, list[Any]]:
     """The training curve as columns."""
     return pq.read_table(folder / CURVE).to_pydict()

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, NamedTuple
+
+import torch
 
 from midle_cli.artifacts import Artifact, Store
 from midle_cli.errors import ArtifactError
@@ -41,3 +44,14 @@ def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | Non
     with store.lock():
         store.set_latest(kind, id)
     return StageResult(found, True, found.manifest["summary"])
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run with n intra-op threads: small batched tensors are fastest, and unaffected by busy cores, on one."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -2,10 +2,19 @@
 
 State x = (psi, omega): tilt (rad) and tilt rate (rad per step); command u: engine force.
 True dynamics x' = A* x + B* u with A* = [[1, 0.2], [0, 1]], B* = [0, 0.5] (paper, 6.1).
-The human is rewarded for x = 0 with Q = I, R = 5 (the authors' later code). Episode of 20
-steps of 0.2 s, start psi ~ U(0.3, 0.5), omega = 0, and the human's initial belief
+The human is rewarded for x = 0 with Q = I (the authors' later code) and R = 0.5. Episode of
+20 steps of 0.2 s, start psi ~ U(0.3, 0.5), omega = 0, and the human's initial belief
 B_0 = (0, 1.0): the engine looks twice as strong as it is (authors' later code). Demos start
-from x_0 ~ U([-2, 2]^2) (authors' later code) with randomised robot corrections (paper).
+from x_0 ~ U([-1, 1]^2) with randomised robot corrections (paper); every demo shares the
+human's prior theta_0 (paper; `demo_theta0_spread` jitters it).
+
+Identifiability sets R, beta and the demo range. An LQ human reveals B only through the
+gain K = (R + B'PB)^{-1} B'PA, which barely moves with B when commands are expensive: with
+the authors' R = 5, halving B changes the optimal command by 0.6 action-noise standard
+deviations at beta = 50, too little for a fit from 50 demos to track theta. R = 0.5 and
+beta = 200 (noise about 1/6 of a typical command) make the commands informative. The
+prediction-error step grows with uH^2, so demos start within [-1, 1]^2 (the authors'
+[-2, 2]^2 made eta = 2 jump between the theta bounds) and eta = 0.4 keeps steps stable.
 
 theta: by default the believed B_omega alone (`learned = "B_omega"`, as in the authors'
 later code); `learned = "B"` makes theta the whole believed B (2 outputs, paper appendix C).
@@ -44,16 +53,16 @@ class LunarLander(Task):
     learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
     default_learner: ClassVar[str] = "prediction-error"
     learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
-        "prediction-error": {"eta": 2.0},
-        "likelihood": {"eta": 0.002},
-        "threshold": {"eta": 2.0, "epsilon": 0.002, "rule": "prediction-error"},
+        "prediction-error": {"eta": 0.4},
+        "likelihood": {"eta": 0.0002},
+        "threshold": {"eta": 0.4, "epsilon": 0.005, "rule": "prediction-error"},
     }
     n: ClassVar[int] = 2
     m: ClassVar[int] = 1
 
     steps: int = 20
     dt: float = 0.2
-    beta: float = 50.0
+    beta: float = 200.0
     assist_scale: float = 0.5
     action_bound: float = 1.0
     learned: str = "B_omega"
@@ -66,16 +75,16 @@ class LunarLander(Task):
     """The human's initial belief about B (authors' later code)."""
     Q: Vector = (1.0, 1.0)
     """Diagonal of the human's state cost (authors' later code)."""
-    R: float = 5.0
-    """The human's command cost (authors' later code)."""
+    R: float = 0.5
+    """The human's command cost (our choice; see the module docstring)."""
     x0_low: Vector = (0.3, 0.0)
     """Lower corner of the evaluation start state."""
     x0_high: Vector = (0.5, 0.0)
     """Upper corner of the evaluation start state."""
-    demo_x0_low: Vector = (-2.0, -2.0)
-    """Lower corner of the demo start state (authors' later code)."""
-    demo_x0_high: Vector = (2.0, 2.0)
-    """Upper corner of the demo start state (authors' later code)."""
+    demo_x0_low: Vector = (-1.0, -1.0)
+    """Lower corner of the demo start state (our choice; see the module docstring)."""
+    demo_x0_high: Vector = (1.0, 1.0)
+    """Upper corner of the demo start state (our choice)."""
 
     def validate(self) -> None:
         if self.learned not in ("B_omega", "B"):

@@ -11,7 +11,12 @@ The goals are the user study's diamond, traced counter-clockwise in a horizontal
 `goal_tolerance` of it, cycling around the diamond. theta = (B_xx, B_yy, w_x, w_y): the
 human's belief about the in-plane responsiveness and bias (4 outputs, paper appendix C);
 B_zz is known to the human because the path never leaves the plane. Q = I, R, beta, the
-start belief (an over-responsive, unbiased arm) and the demo ranges are our choices.
+start belief (an over-responsive, unbiased arm) and the demo ranges are our choices. Every
+demo shares the human's prior theta_0 (paper; `demo_theta0_spread` jitters it).
+
+The human reveals B only through the LQ gain K(B), flat in B when commands are expensive:
+with R = 0.5 a fit of f_phi from 50 demos kept B about 0.13 too low while tracking w well.
+R = 0.2 makes K (about 1/B) informative, and eta = 0.2 keeps the learner's steps stable.
 """
 
 from __future__ import annotations
@@ -35,9 +40,9 @@ class RobotArm(Task):
     learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
     default_learner: ClassVar[str] = "prediction-error"
     learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
-        "prediction-error": {"eta": 0.5},
-        "likelihood": {"eta": 0.0005},
-        "threshold": {"eta": 0.5, "epsilon": 0.002, "rule": "prediction-error"},
+        "prediction-error": {"eta": 0.2},
+        "likelihood": {"eta": 0.0002},
+        "threshold": {"eta": 0.2, "epsilon": 0.005, "rule": "prediction-error"},
     }
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
@@ -55,8 +60,8 @@ class RobotArm(Task):
     """Signed magnitude of w* along the defect axis (paper: w* = [-0.15, 0, 0])."""
     theta_0: Vector = (0.7, 0.7, 0.0, 0.0)  # type: ignore[assignment]
     """The human's initial (B_xx, B_yy, w_x, w_y) in evaluation episodes (our choice)."""
-    R: float = 0.5
-    """The human's command cost R = r I (Q = I) (our choice)."""
+    R: float = 0.2
+    """The human's command cost R = r I (Q = I) (our choice: a cheap command makes the gain reveal B)."""
     centre: Vector = (0.5, 0.0, 0.2)
     """Centre of the goal diamond (m) (our choice)."""
     radius: float = 0.15

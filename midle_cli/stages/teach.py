@@ -1,0 +1,132 @@
+"""`midle teach`: train a PPO robot policy that plans with the human's learning dynamics."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecMonitor
+
+from midle_cli.artifacts import Artifact, Store, model_io
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
+from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.learners import LearnerConfig
+from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.tasks import Task
+from midle_cli.teaching import TeachingVecEnv
+
+STAGE = "teach"
+KIND = "policy"
+POLICY, INFO = "policy.zip", "policy.json"
+MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
+
+
+def model_task(store: Store, ref: str | None) -> dict[str, Any]:
+    """The task block recorded in a model artifact (to resolve the stage's settings)."""
+    art = store.resolve("model", ref)
+    return dict(model_io.read_meta(art.path)["task"])
+
+
+def true_learner(store: Store, model_art: Artifact) -> LearnerConfig | None:
+    """The learner of the demos the model was fitted to (None for ingested real data)."""
+    demos_ids = [i["id"] for i in model_art.manifest["inputs"] if i["kind"] == "demos"]
+    if not demos_ids or store.find("demos", demos_ids[0]) is None:
+        return None
+    block = demos_io.read_info(store.kind_dir("demos") / demos_ids[0])["midle"].get("learner")
+    return LearnerConfig(**block) if block else None
+
+
+def check_baseline(baseline: str, task: Task) -> None:
+    """A usage error when the baseline belongs to the other task family."""
+    valid = TRAINED_BASELINES[task_family(task.name)]
+    if baseline not in valid:
+        raise UsageError(f"baseline {baseline} does not apply to task {task.name}; trained baselines: {', '.join(valid)}")
+
+
+class _ProgressCallback(BaseCallback):
+    def __init__(self, progress: Progress, total: int):
+        super().__init__()
+        self.report, self.total = progress, total
+
+    def _on_step(self) -> bool:
+        self.report(min(self.num_timesteps, self.total), self.total)
+        return True
+
+
+def run(
+    resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
+) -> StageResult:
+    """Train the configured baseline's policy with PPO and publish a policy artifact."""
+    cfg, task, _ = resolved
+    if cfg.task is not None and cfg.task != task.name:
+        raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
+    check_baseline(cfg.baseline, task)
+    model_art = store.load("model", model)
+    mode = MODE[cfg.baseline]
+    learner = true_learner(store, model_art)
+    if mode == "true" and learner is None:
+        raise InvalidInputError(f"oracle needs the true learner, but model {model_art.id} was fitted to demos without one (real data)")
+    config = resolved.as_dict(STAGE)
+    inputs = [{"kind": "model", "id": model_art.id, "role": "model"}]
+    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    f_phi, _ = model_io.read(model_art.path)
+    with torch_threads(1):
+        ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
+    returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
+    info = {
+        "baseline": cfg.baseline, "mode": mode, "task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m},
+        "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha,
+        "observation": observation_names(task), "training": {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)},
+    }
+    summary = {"task": task.name, "baseline": cfg.baseline, "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
+    with store.writer(KIND, aid) as folder:
+        ppo.save(folder / POLICY)
+        (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+        art, _ = store.publish(
+            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
+        )
+    return StageResult(art, False, summary)
+
+
+def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
+    torch.manual_seed(cfg.seed)
+    env = VecMonitor(TeachingVecEnv(task, mode, cfg.alpha, cfg.n_envs, cfg.seed, model=f_phi, learner=learner))
+    ppo = PPO(
+        "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
+        gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
+    )
+    callback = _ProgressCallback(progress, cfg.timesteps) if progress else None
+    ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
+    return ppo
+
+
+def _mean(values: list[float]) -> float | None:
+    return round(float(np.mean(values)), 6) if values else None
+
+
+def observation_names(task: Task) -> list[str]:
+    """Names of the policy's observation entries."""
+    state = [f"e{i}" for i in range(task.n)]
+    return state + [f"theta:{n}" for n in task.layout.names] + [f"u_h{i}" for i in range(task.m)] + ["progress"]
+
+
+def load_policy(path: Path) -> tuple[PPO, dict[str, Any]]:
+    """A published policy and its policy.json; a file that fails to load is an ArtifactError."""
+    try:
+        info = json.loads((path / INFO).read_text())
+        ppo = PPO.load(path / POLICY, device="cpu")
+    except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds for a broken zip
+        reason = f"{type(exc).__name__}: {exc}"
+        raise ArtifactError(f"{path / POLICY}: cannot load the policy ({reason}); re-run `midle teach` with --force") from None
+    return ppo, info
