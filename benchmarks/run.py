@@ -140,6 +140,81 @@ def mujoco_control() -> dict[str, Any]:
     }
 
 
+def _lander_demos(episodes: int = 50) -> tuple[LunarLander, Any]:
+    from midle_cli.model import Sequences
+
+    task = LunarLander()
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(episodes, g, demo=True)
+    traj = rollout(task, Learner(task, learner_config(task, None)), RandomCorrection(task, task.assist_scale, g), state, theta0,
+                   task.steps, 0.5, g)
+    mask = torch.ones(episodes, task.steps, dtype=torch.bool)
+    return task, Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, mask, traj.theta)
+
+
+def _lander_model(task: LunarLander) -> Any:
+    from midle_cli.model import LearningDynamicsModel, ModelConfig
+
+    layout = task.layout
+    torch.manual_seed(0)
+    return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
+
+
+@bench
+def fit() -> dict[str, Any]:
+    """One epoch of the default fit on 50 x 20-step lunar-lander demos (40 train, 10 validation)."""
+    from midle_cli.model import TrainConfig, set_feature_scale, train
+
+    task, seq = _lander_demos()
+    train_seq, val_seq = seq.select(torch.arange(40)), seq.select(torch.arange(40, 50))
+    model = _lander_model(task)
+    set_feature_scale(model, train_seq)
+    torch.set_num_threads(1)
+    seconds = best_of(lambda: train(model, task, train_seq, val_seq, TrainConfig(epochs=1)), repeats=3)
+    torch.set_num_threads(2)
+    # one epoch = a pass of training steps (likelihood + gradient) plus the epoch's evaluations
+    return {"fit_epoch_s": seconds, "fit_steps_per_s": 40 * task.steps / seconds}
+
+
+@bench
+def teach_env() -> dict[str, Any]:
+    """The batched teaching env with f_phi in the loop (64 envs) against the same env one environment at a time."""
+    import numpy as np
+
+    from midle_cli.teaching import TeachingEnv, TeachingVecEnv
+
+    task = LunarLander()
+    model = _lander_model(task)
+    torch.set_num_threads(1)
+    vec = TeachingVecEnv(task, "model", 0.5, 64, seed=0, model=model)
+    vec.reset()
+    zeros = np.zeros((64, 1), np.float32)
+    batched = best_of(lambda: [vec.step(zeros) for _ in range(40)], repeats=3) / (40 * 64)
+    env = TeachingEnv(task, "model", 0.5, seed=0, model=model)
+    env.reset()
+    one = np.zeros(1, np.float32)
+    single = best_of(lambda: [env.step(one) if not env.step(one)[2] else env.reset() for _ in range(20)], repeats=3) / 40
+    torch.set_num_threads(2)
+    return {"teach_env_steps_per_s": 1 / batched, "teach_env_single_steps_per_s": 1 / single, "teach_env_speedup_vs_single": single / batched}
+
+
+@bench
+def ppo() -> dict[str, Any]:
+    """Environment steps per second of PPO training in the batched env (the default teach settings)."""
+    from midle_cli.config import TeachConfig
+    from midle_cli.stages.teach import _train
+
+    task = LunarLander()
+    model = _lander_model(task)
+    cfg = TeachConfig(timesteps=20_480)
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    _train(cfg, task, "model", model, None, None)
+    seconds = time.perf_counter() - start
+    torch.set_num_threads(2)
+    return {"ppo_steps_per_s": cfg.timesteps / seconds}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")

@@ -214,6 +214,42 @@ def teach(
     emit(result.as_json(), as_json, _stage_text(result, "trained"))
 
 
+@app.command()
+@_errors
+def evaluate(
+    policy: list[str] = typer.Option(None, "--policy", help="Policy artifacts to evaluate (repeatable) [default: the newest per baseline]."),
+    task: str = typer.Option(None, "--task", help="Task whose policies to evaluate [default: the newest policy's]."),
+    learner: str = typer.Option(None, "--learner", help="Evaluate against another learner family (robustness)."),
+    seeds: int = typer.Option(None, "--seeds", help="Seeds per baseline [default: 20]."),
+    seed: int = typer.Option(None, "--seed", help="First seed [default: 0]."),
+    episodes: int = typer.Option(None, "--episodes", help="Episodes per seed [default: 10]."),
+    physics: str = typer.Option(None, "--physics", help="linear or mujoco (robot-arm) [default: linear]."),
+    backend: str = typer.Option(None, "--backend", help="local (process pool) or dask [default: local]."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address, tcp://host:port."),
+    workers: int = typer.Option(None, "--workers", help="Processes or Dask workers [default: 2]."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Run every baseline against the true simulated learner over many seeds; writes an evaluation artifact.
+
+    Example: midle evaluate --seeds 20 --episodes 10 --backend dask
+    """
+    from midle_cli.config import resolve
+    from midle_cli.stages import evaluate as stage
+
+    st = open_store(store)
+    flags = {"evaluate.task": task, "evaluate.learner": learner, "evaluate.seeds": seeds, "evaluate.seed": seed, "evaluate.episodes": episodes,
+             "evaluate.physics": physics, "evaluate.backend": backend, "evaluate.scheduler": scheduler, "evaluate.workers": workers}
+    base = stage.policies_task(st, policy, task)
+    resolved = resolve("evaluate", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=base)
+    with progress_bar("evaluate") as bar:
+        result = stage.run(resolved, st, policies=policy, force=force, progress=bar)
+    emit(result.as_json(), as_json, _stage_text(result, "evaluated"))
+
+
 def _not_built(name: str, summary: str, example: str) -> None:
     @_errors
     def command(ctx: typer.Context) -> None:
@@ -259,7 +295,6 @@ def ingest(
     emit(result.as_json(), as_json, stage.summary_text(result))
 
 
-_not_built("evaluate", "Run every baseline against true simulated learners.", "midle evaluate --seeds 20")
 _not_built("report", "Statistics, figures and hypothesis verdicts.", "midle report --evaluation latest")
 
 

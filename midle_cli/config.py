@@ -226,7 +226,7 @@ class ReportConfig:
     """Documents to write: md (report.md), html (report.html); stats.json is always written (json alone: no figures)."""
     episodes: int = 3
     """Demos episodes drawn in the true-vs-predicted theta figure."""
-    trajectories: int = 5
+    trajectories: int = 3
     """Episodes per panel in the arm trajectory figures."""
     strip: bool = True
     """Embed a rendered frame strip of an arm episode (needs MUJOCO_GL=egl or osmesa; skipped with a note otherwise)."""
@@ -246,8 +246,50 @@ class ReportConfig:
             raise UsageError(f"report.dpi must be in 30..600, got {self.dpi}")
 
 
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Settings of `midle evaluate` (the task and the true learner come from the policies)."""
+
+    task: str | None = None
+    """Task whose policies to evaluate; None: the newest policy's task."""
+    learner: str | None = None
+    """Run against another learner family (with the task's defaults) to test robustness; None: the demos' learner."""
+    seeds: int = 20
+    """Evaluation seeds per baseline."""
+    seed: int = 0
+    """First seed; seed s runs with seed + s."""
+    episodes: int = 10
+    """Episodes per seed."""
+    alpha: float = 0.5
+    """Shared-control weight of the robot (paper: 0.5)."""
+    physics: str = "linear"
+    """True physics: linear or mujoco (robot-arm only)."""
+    random_scale: float | None = None
+    """Std of the Random baseline's perturbation of uH; None: the task's assist_scale."""
+    backend: str = "local"
+    """Where jobs run: local (process pool) or dask; results are identical."""
+    scheduler: str | None = None
+    """Dask scheduler address (tcp://host:port); None: a LocalCluster on 127.0.0.1."""
+    workers: int = 2
+    """Processes (local) or Dask workers to start."""
+
+    def validate(self) -> None:
+        """Raise a UsageError naming the first invalid value and its valid range."""
+        for key in ("seeds", "episodes", "workers"):
+            if getattr(self, key) < 1:
+                raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise UsageError(f"evaluate.alpha must be in [0, 1], got {self.alpha}")
+        if self.backend not in ("local", "dask"):
+            raise UsageError(f"evaluate.backend must be local or dask, got '{self.backend}'")
+        if self.random_scale is not None and self.random_scale < 0:
+            raise UsageError(f"evaluate.random_scale must be >= 0, got {self.random_scale}")
+        if self.task is not None:
+            check_physics(self.task, self.physics)
+
+
 STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestConfig, "fit": FitConfig, "teach": TeachConfig,
-                                  "report": ReportConfig}
+                                  "evaluate": EvaluateConfig, "report": ReportConfig}
 
 
 class Resolved(NamedTuple):

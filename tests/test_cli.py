@@ -10,7 +10,6 @@ import pytest
 from midle_cli import __version__
 
 COMMANDS = ["simulate", "ingest", "fit", "teach", "evaluate", "report", "ls", "show", "verify", "config show"]
-NOT_BUILT = ["evaluate", "report"]
 
 
 def test_version(cli) -> None:
@@ -29,12 +28,6 @@ def test_root_help_lists_every_command_with_an_example(cli) -> None:
 def test_every_command_has_help_with_an_example(cli, command: str) -> None:
     result = cli(*command.split(), "--help")
     assert result.exit_code == 0 and "Example:" in result.stdout
-
-
-@pytest.mark.parametrize("command", NOT_BUILT)
-def test_stages_not_in_this_build_say_so_and_exit_2(cli, command: str) -> None:
-    result = cli(command, "--whatever", "x")
-    assert result.exit_code == 2 and f"`midle {command}` is not available in this build" in result.stderr
 
 
 def test_unknown_command_and_option_are_usage_errors(cli) -> None:

@@ -24,9 +24,9 @@ from midle_cli.teaching.mdp import TeachingMDP, observation_size
 
 
 def spaces(task: Task) -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    """Observation and action spaces of the teaching MDP (float32)."""
+    """Observation and action spaces of the teaching MDP (float32; actions normalised to [-1, 1])."""
     obs = gym.spaces.Box(-np.inf, np.inf, (observation_size(task),), np.float32)
-    act = gym.spaces.Box(-task.action_bound, task.action_bound, (task.m,), np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (task.m,), np.float32)  # corrections in units of task.action_bound
     return obs, act
 
 

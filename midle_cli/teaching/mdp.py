@@ -1,7 +1,8 @@
 """The robot's planning problem: an MDP whose state holds the human's internal model (paper, section 5).
 
 State s = (x, theta) plus the human's current command uH and the time left; action a, the
-robot's correction (uR = uH + a, executed u = uH + alpha a). One step:
+robot's correction (uR = uH + a, executed u = uH + alpha a), given to the policy as a / bound
+in [-1, 1]. One step:
 
     x'     = f(x, u)                           (the task's linear physics)
     theta' = f_phi(history)    mode "model"    (Active Teach / Learning Assist, Dyna-style)
@@ -95,10 +96,10 @@ class TeachingMDP:
             return self.learner.act(self.ls, state, self.draws)
         return self.task.sample_action(self.theta, state, self.draws)
 
-    def step(self, a: Tensor) -> StepResult:
-        """Apply corrections a (N, m); returns the next observations, rewards and episode ends."""
+    def step(self, action: Tensor) -> StepResult:
+        """Apply normalised corrections (N, m) in [-1, 1] (times task.action_bound); returns the next step."""
         task = self.task
-        a = a.to(torch.float64).clamp(-task.action_bound, task.action_bound)
+        a = task.action_bound * action.to(torch.float64).clamp(-1.0, 1.0)
         u_h, state = self.u_h, self.state
         u = u_h + self.alpha * a
         next_state = task.advance(state, task.next_state(state, u))

@@ -77,7 +77,7 @@ class PolicyRobot:
         self._belief = self.tracker.current(theta)
         obs = observation(self.task, state, self._belief, u_h, t).numpy().astype(np.float32)
         a = torch.as_tensor(self.policy(obs), dtype=torch.float64).reshape(u_h.shape)
-        return a.clamp(-self.task.action_bound, self.task.action_bound)
+        return self.task.action_bound * a.clamp(-1.0, 1.0)  # policies act in units of the bound
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
         self.tracker.observe(state, u_h, next_state)

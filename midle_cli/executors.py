@@ -1,0 +1,80 @@
+"""Run independent jobs (seeds x baselines) locally or on a Dask cluster, results in job order.
+
+Every job is a pure function of its spec (it seeds its own random streams and runs torch on
+one thread), so the results are the same whichever backend ran them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, TypeVar
+
+import torch
+
+from midle_cli.errors import UsageError
+
+BACKENDS = ("local", "dask")
+T = TypeVar("T")
+S = TypeVar("S")
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def run_jobs(fn: Callable[[S], T], jobs: Sequence[S], *, backend: str = "local", workers: int = 2, scheduler: str | None = None,
+             on_done: Callable[[int], None] | None = None) -> list[T]:
+    """Apply ``fn`` to every job; ``on_done(count)`` is called as jobs finish."""
+    if backend not in BACKENDS:
+        raise UsageError(f"backend must be one of {', '.join(BACKENDS)}, got '{backend}'")
+    if backend == "dask":
+        return _dask(fn, jobs, workers, scheduler, on_done)
+    if scheduler is not None:
+        raise UsageError("--scheduler needs --backend dask")
+    if workers <= 1 or len(jobs) <= 1:
+        results = []
+        for i, job in enumerate(jobs):
+            results.append(fn(job))
+            if on_done:
+                on_done(i + 1)
+        return results
+    context = multiprocessing.get_context("spawn")  # torch's thread pools do not survive fork
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context, initializer=_one_thread) as pool:
+        futures = [pool.submit(fn, job) for job in jobs]
+        out = []
+        for i, future in enumerate(futures):
+            out.append(future.result())
+            if on_done:
+                on_done(i + 1)
+        return out
+
+
+def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise UsageError("--backend dask needs the dask extra: pip install 'midle-cli[dask]'") from None
+    cluster: Any = None
+    try:
+        if scheduler is not None:
+            client = Client(scheduler, timeout="10s")
+        else:
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)
+            client = Client(cluster)
+    except (OSError, TimeoutError) as exc:
+        raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); fix: start it, or leave out --scheduler") from None
+    try:
+        client.run(_one_thread)
+        futures = client.map(fn, list(jobs), pure=False)
+        results = []
+        for i, future in enumerate(futures):
+            results.append(future.result())
+            if on_done:
+                on_done(i + 1)
+        return results
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

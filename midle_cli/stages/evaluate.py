@@ -1,0 +1,197 @@
+"""`midle evaluate`: every baseline against the true simulated learner, over many seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
+from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.config import Resolved, build_task, task_family
+from midle_cli.draws import Draws
+from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.executors import run_jobs
+from midle_cli.learners import Learner, LearnerConfig, learner_config
+from midle_cli.physics import make_dynamics
+from midle_cli.rollout import RandomCorrection, Robot, rollout
+from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.teach import INFO, load_policy
+from midle_cli.tasks import Task
+from midle_cli.teaching.metrics import episode_summary, step_metrics
+from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
+
+STAGE = "evaluate"
+KIND = "evaluation"
+UNTRAINED = {"teaching": ("passive-learn", "random"), "assistance": ("random",)}
+ORDER = ("active-teach", "learning-assist", "oracle", "static-assist", "passive-learn", "random")
+EXECUTION = ("backend", "scheduler", "workers")  # how jobs run never changes the result, nor the id
+
+
+def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -> list[Artifact]:
+    """The given policies, or the newest policy of each trained baseline (for --task or the newest task)."""
+    if refs:
+        return [store.load("policy", ref) for ref in refs]
+    found = [store.find("policy", i) for i in store.ids("policy")]
+    arts = sorted((a for a in found if a is not None), key=lambda a: (a.manifest["created"], a.id))
+    if task_name is None and arts:
+        task_name = arts[-1].manifest["summary"]["task"]
+    newest: dict[str, Artifact] = {}
+    for art in arts:
+        if art.manifest["summary"]["task"] == task_name:
+            newest[art.manifest["summary"]["baseline"]] = art
+    if not newest:
+        raise ArtifactError(f"no policy artifact{' for ' + task_name if task_name else ''} in store {store.root}; fix: run `midle teach` first")
+    return [store.load("policy", a.id) for a in newest.values()]
+
+
+def _policy_info(art: Artifact) -> dict[str, Any]:
+    try:
+        info: dict[str, Any] = json.loads((art.path / INFO).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{art.path / INFO}: cannot read the policy description ({exc}); re-run `midle teach` with --force") from None
+    return info
+
+
+def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> dict[str, Any]:
+    """The task block of the (first) policy to evaluate, to resolve the stage's settings."""
+    return dict(_policy_info(find_policies(store, refs, task_name)[0])["task"])
+
+
+def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
+    family = task_family(task.name)
+    baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
+    task_values = {**dataclasses.asdict(task), "name": task.name}
+    return [
+        {"baseline": b, "seed": cfg.seed + s, "episodes": cfg.episodes, "task": task_values, "learner": dataclasses.asdict(learner),
+         "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
+         "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
+        for b in baselines for s in range(cfg.seeds)
+    ]
+
+
+def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
+    baseline, E = spec["baseline"], spec["episodes"]
+    if baseline == "passive-learn":
+        return PassiveRobot()
+    if baseline == "random":
+        scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
+        return RandomCorrection(task, scale, Draws.shared(spec["seed"] + 1_000_003))
+    ppo, _ = load_policy(Path(spec["policy"]))
+    policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
+    if baseline in ("active-teach", "learning-assist"):
+        model, _ = model_io.read(Path(spec["model"]))
+        return PolicyRobot(task, policy, ModelTracker(model, E))
+    if baseline == "oracle":
+        return PolicyRobot(task, policy, TruthTracker())
+    return PolicyRobot(task, policy, PriorTracker(theta0))
+
+
+def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
+    """One baseline, one seed, all its episodes: per-step columns as arrays (E * T rows)."""
+    torch.set_num_threads(1)
+    task = build_task(spec["task"]["name"], {k: v for k, v in spec["task"].items() if k != "name"})
+    draws = Draws.shared(spec["seed"])
+    E = spec["episodes"]
+    state, theta0 = task.initial(E, draws, demo=False)
+    robot = _robot(spec, task, theta0)
+    learner = Learner(task, LearnerConfig(**spec["learner"]))
+    dynamics = make_dynamics(task, spec["physics"], E)
+    traj = rollout(task, learner, robot, state, theta0, task.steps, spec["alpha"], draws, dynamics=dynamics)
+    m = step_metrics(task, traj)
+    T = task.steps
+    rows = {name: getattr(m, name).reshape(-1).numpy() for name in m._fields}
+    for name, value in (("theta", traj.theta), ("theta_hat", traj.theta_hat), ("x", traj.x), ("goal", traj.goal), ("u_h", traj.u_h), ("u", traj.u)):
+        rows[name] = value.reshape(E * T, -1).numpy()
+    rows["episode"], rows["t"] = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    summary = episode_summary(m)
+    for name in summary._fields:
+        rows[f"episode:{name}"] = getattr(summary, name).numpy()
+    return rows
+
+
+def run(
+    resolved: Resolved, store: Store, *, policies: list[str] | None = None, force: bool = False, progress: Progress | None = None,
+) -> StageResult:
+    """Evaluate every baseline and publish an evaluation artifact (or find it up to date)."""
+    cfg, task, _ = resolved
+    arts = find_policies(store, policies, cfg.task)
+    by_baseline, models, learner = _check_policies(store, arts, task, cfg)
+    config = resolved.as_dict(STAGE)
+    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
+    inputs = [{"kind": "policy", "id": a.id, "role": b} for b, a in sorted(by_baseline.items())]
+    aid = artifact_id(KIND, STAGE, identity, inputs, [])
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    jobs = _jobs(cfg, task, learner, by_baseline, models)
+    done = (lambda n: progress(n, len(jobs))) if progress else None
+    results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
+    steps, episodes = _tables(jobs, results)
+    info = {"task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m}, "learner": dataclasses.asdict(learner),
+            "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
+            "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
+    summary = _summary(task, info["baselines"], episodes, cfg)
+    with store.writer(KIND, aid) as folder:
+        evaluation_io.write(folder, steps, episodes, info)
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force)
+    return StageResult(art, False, summary)
+
+
+def _check_policies(store: Store, arts: list[Artifact], task: Task, cfg: Any) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
+    by_baseline: dict[str, Artifact] = {}
+    models: dict[str, Path] = {}
+    learners = []
+    for art in arts:
+        info = _policy_info(art)
+        if info["task"]["name"] != task.name:
+            raise InvalidInputError(f"policy {art.id} was trained for task {info['task']['name']}, the evaluation is {task.name}; "
+                                    "fix: give policies of one task")
+        if info["baseline"] in by_baseline:
+            raise UsageError(f"two policies for baseline {info['baseline']} ({by_baseline[info['baseline']].id}, {art.id}); give one")
+        by_baseline[info["baseline"]] = art
+        if info["mode"] == "model":
+            models[info["baseline"]] = store.load("model", info["model"]).path
+        if info["learner"]:
+            learners.append(info["learner"])
+    if cfg.learner is not None:
+        learner = learner_config(task, cfg.learner)
+    elif learners:
+        learner = LearnerConfig(**learners[0])
+    else:
+        raise InvalidInputError("the policies' models were fitted to real data, so there is no true learner; fix: give --learner")
+    learner.validate(task)
+    return by_baseline, models, learner
+
+
+def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    steps: dict[str, list[Any]] = {}
+    episodes: dict[str, list[Any]] = {}
+    for job, rows in zip(jobs, results):
+        n, e = len(rows["t"]), len(rows["episode:theta_error_auc"])
+        steps.setdefault("baseline", []).extend([job["baseline"]] * n)
+        steps.setdefault("seed", []).extend([job["seed"]] * n)
+        for key, array in rows.items():
+            if key.startswith("episode:"):
+                name = key.split(":", 1)[1]
+                episodes.setdefault("return" if name == "ret" else name, []).extend(array.tolist())
+            else:
+                steps.setdefault(key, []).extend(array.tolist())
+        episodes.setdefault("baseline", []).extend([job["baseline"]] * e)
+        episodes.setdefault("seed", []).extend([job["seed"]] * e)
+        episodes.setdefault("episode", []).extend(range(e))
+    return steps, episodes
+
+
+def _summary(task: Task, baselines: list[str], episodes: dict[str, Any], cfg: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {"task": task.name, "seeds": cfg.seeds, "episodes": cfg.episodes, "physics": cfg.physics}
+    names = np.asarray(episodes["baseline"])
+    for b in baselines:
+        sel = names == b
+        out[b] = {k: round(float(np.mean(np.asarray(episodes[k])[sel])), 6)
+                  for k in ("theta_error_auc", "effort_first_quarter", "effort_last_quarter", "task_cost_total")}
+    return out

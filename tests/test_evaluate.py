@@ -1,0 +1,126 @@
+"""`midle teach` and `midle evaluate` through the CLI on a small study, and their bad input."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import snapshot
+from typer.testing import CliRunner
+
+from midle_cli.artifacts import Store
+from midle_cli.artifacts.schemas import load_schema
+from midle_cli.cli import app
+
+SMALL_TEACH = ("--timesteps", "512", "--n-envs", "8", "--set", "teach.n_steps=32", "--set", "teach.batch_size=64")
+SMALL_EVAL = ("--seeds", "2", "--episodes", "3", "--workers", "1")
+
+
+def midle(*args: str) -> dict:
+    result = CliRunner().invoke(app, [*args, "--json"], catch_exceptions=False)
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory) -> Path:
+    """A lunar-lander store with demos, a model and the two trained teaching policies."""
+    store = tmp_path_factory.mktemp("study") / "store"
+    s = ("--store", str(store))
+    midle("simulate", "--episodes", "10", "--steps", "8", *s)
+    midle("fit", "--epochs", "2", *s)
+    for baseline in ("active-teach", "oracle"):
+        midle("teach", "--baseline", baseline, *SMALL_TEACH, *s)
+    return store
+
+
+def evaluation_files(out: dict) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    folder = Path(out["artifact"]["path"])
+    return pd.read_parquet(folder / "steps.parquet"), pd.read_parquet(folder / "episodes.parquet"), json.loads((folder / "info.json").read_text())
+
+
+def test_teach_writes_a_policy_and_is_up_to_date_the_second_time(study: Path) -> None:
+    again = midle("teach", "--baseline", "oracle", *SMALL_TEACH, "--store", str(study))
+    assert again["up_to_date"] and again["baseline"] == "oracle"
+    policy = Path(again["artifact"]["path"])
+    info = json.loads((policy / "policy.json").read_text())
+    assert info["mode"] == "true" and info["learner"]["name"] == "prediction-error" and (policy / "policy.zip").stat().st_size > 0
+
+
+def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_path: Path) -> None:
+    out = midle("evaluate", *SMALL_EVAL, "--store", str(study))
+    steps, episodes, info = evaluation_files(out)
+    schema = load_schema("evaluation")
+    assert [c["name"] for c in schema["step_columns"]] == list(steps.columns)
+    assert [c["name"] for c in schema["episode_columns"]] == list(episodes.columns)
+    assert info["baselines"] == ["active-teach", "oracle", "passive-learn", "random"]
+    assert len(steps) == 4 * 2 * 3 * 8 and len(episodes) == 4 * 2 * 3
+    # the per-episode summaries are recomputed from the long table
+    auc = steps.groupby(["baseline", "seed", "episode"])["theta_error"].sum()
+    merged = episodes.set_index(["baseline", "seed", "episode"])["theta_error_auc"]
+    assert np.allclose(auc.loc[merged.index].to_numpy(), merged.to_numpy(), rtol=0, atol=1e-12)
+    passive = steps[steps.baseline == "passive-learn"]
+    assert (passive.effort == 0).all() and passive.theta_hat.map(lambda v: np.isnan(v).all()).all()
+    oracle = steps[steps.baseline == "oracle"]
+    assert np.allclose(np.stack(oracle.theta), np.stack(oracle.theta_hat))
+    # every baseline faces the same starting states on the same seed
+    first = steps[steps.t == 0].groupby(["baseline"])["x"].apply(lambda s: np.stack(s.to_numpy()))
+    assert all(np.array_equal(first.iloc[0], v) for v in first)
+
+
+def test_results_are_the_same_bytes_whichever_backend_ran_them(study: Path, tmp_path: Path) -> None:
+    outs = {}
+    for name, extra in {"inline": ("--workers", "1"), "pool": ("--workers", "2")}.items():
+        store = tmp_path / name
+        shutil.copytree(study, store)
+        outs[name] = midle("evaluate", "--seeds", "2", "--episodes", "3", *extra, "--store", str(store))
+    if importlib.util.find_spec("distributed") is not None:  # the dask extra is optional
+        store = tmp_path / "dask"
+        shutil.copytree(study, store)
+        outs["dask"] = midle("evaluate", "--seeds", "2", "--episodes", "3", "--backend", "dask", "--workers", "2", "--store", str(store))
+    digest = {k: hashlib.sha256((Path(o["artifact"]["path"]) / "steps.parquet").read_bytes()).hexdigest() for k, o in outs.items()}
+    assert len(set(digest.values())) == 1, digest
+    assert len({o["artifact"]["id"] for o in outs.values()}) == 1
+
+
+def test_learner_override_runs_against_another_family(study: Path) -> None:
+    out = midle("evaluate", *SMALL_EVAL, "--learner", "threshold", "--store", str(study))
+    assert evaluation_files(out)[2]["learner"]["name"] == "threshold"
+
+
+BAD = [
+    (["evaluate", "--seeds", "0"], 2, "evaluate.seeds must be >= 1, got 0"),
+    (["evaluate", "--episodes", "0"], 2, "evaluate.episodes must be >= 1"),
+    (["evaluate", "--task", "robot-arm"], 4, "no policy artifact for robot-arm"),
+    (["evaluate", "--learner", "bayes"], 2, "learner 'bayes' does not apply to task lunar-lander"),
+    (["evaluate", "--physics", "mujoco"], 2, "mujoco"),
+    (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9"], 2, "dask"),
+    (["teach", "--baseline", "learning-assist"], 2, "baseline learning-assist does not apply to task lunar-lander"),
+    (["teach", "--baseline", "nope"], 2, "teach.baseline must be one of"),
+    (["teach", "--task", "robot-arm"], 3, "model was fitted to task lunar-lander, not robot-arm"),
+    (["teach", "--timesteps", "0"], 2, "teach.timesteps must be >= 1"),
+]
+
+
+@pytest.mark.parametrize("args, code, message", BAD, ids=[" ".join(a[0]) for a in BAD])
+def test_bad_input_is_one_line_with_exit_code_and_nothing_published(study: Path, args: list[str], code: int, message: str) -> None:
+    before = snapshot(study)
+    result = CliRunner().invoke(app, [*args, "--store", str(study)], catch_exceptions=False)
+    assert result.exit_code == code, result.stderr
+    assert message.lower() in result.stderr.lower() and "Traceback" not in result.stderr
+    assert snapshot(study) == before
+
+
+def test_a_policy_that_fails_to_load_is_exit_4(study: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(study, store)
+    policy = Store(store).resolve("policy", Store(store).ids("policy")[0]).path / "policy.zip"
+    policy.write_bytes(b"not a zip")
+    result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--store", str(store)], catch_exceptions=False)
+    assert result.exit_code == 4 and "policy.zip" in result.stderr

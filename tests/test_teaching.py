@@ -1,0 +1,128 @@
+"""The teaching MDP: SB3's checker, the batched env against single envs, modes and robots."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.env_checker import check_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from midle_cli.draws import Draws
+from midle_cli.learners import Learner, learner_config
+from midle_cli.model import LearningDynamicsModel, ModelConfig
+from midle_cli.rollout import rollout
+from midle_cli.tasks import TASKS
+from midle_cli.teaching import TeachingEnv, TeachingMDP, TeachingVecEnv
+from midle_cli.teaching.metrics import episode_summary, step_metrics
+from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
+
+
+def untrained_model(task) -> LearningDynamicsModel:
+    layout = task.layout
+    torch.manual_seed(0)
+    return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, d_model=16, d_ff=32, encoder_hidden=16))
+
+
+def mdp_args(task, mode):
+    return {"model": untrained_model(task) if mode == "model" else None,
+            "learner": learner_config(task, None) if mode == "true" else None}
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("mode", ["model", "true", "static"])
+def test_single_environment_passes_sb3_check_env(name: str, mode: str) -> None:
+    task = TASKS[name]().replace(steps=6)
+    check_env(TeachingEnv(task, mode, 0.5, seed=0, **mdp_args(task, mode)), warn=True)
+
+
+@pytest.mark.parametrize("name, mode", [("lunar-lander", "model"), ("robot-arm", "true"), ("goal-influence", "static")])
+def test_batched_env_matches_a_dummy_vec_env_of_single_envs(name: str, mode: str) -> None:
+    task = TASKS[name]().replace(steps=7)
+    args = mdp_args(task, mode)
+    N = 5
+    batched = TeachingVecEnv(task, mode, 0.5, N, seed=11, **args)
+    single = DummyVecEnv([lambda i=i: TeachingEnv(task, mode, 0.5, seed=11 + i, **args) for i in range(N)])
+    assert np.allclose(batched.reset(), single.reset(), atol=1e-6)
+    rng = np.random.default_rng(0)
+    for _ in range(16):  # two episode ends with auto-reset
+        a = rng.uniform(-1.0, 1.0, (N, task.m)).astype(np.float32)
+        (o1, r1, d1, i1), (o2, r2, d2, i2) = batched.step(a), single.step(a)
+        assert np.allclose(o1, o2, atol=1e-5) and np.allclose(r1, r2, atol=1e-5) and (d1 == d2).all()
+        if d1.any():
+            for k in range(N):
+                assert np.allclose(i1[k]["terminal_observation"], i2[k]["terminal_observation"], atol=1e-5)
+                assert i1[k]["TimeLimit.truncated"] is False and i2[k]["TimeLimit.truncated"] is False
+
+
+def test_static_mode_never_changes_theta_and_true_mode_follows_the_learner() -> None:
+    task = TASKS["lunar-lander"]().replace(steps=5)
+    static = TeachingMDP(task, "static", 0.5, Draws.per_row(range(3)))
+    static.reset()
+    for _ in range(4):
+        static.step(torch.ones(3, 1))
+    assert torch.equal(static.theta, torch.tensor(task.theta_0, dtype=torch.float64).expand(3, -1))
+    true = TeachingMDP(task, "true", 0.5, Draws.per_row(range(3)), learner=learner_config(task, None))
+    true.reset()
+    before = true.theta.clone()
+    true.step(torch.ones(3, 1))
+    assert not torch.equal(true.theta, before)
+
+
+def test_reward_is_the_papers_teaching_reward() -> None:
+    task = TASKS["lunar-lander"]().replace(steps=5)
+    mdp = TeachingMDP(task, "static", 0.5, Draws.per_row([0]))
+    mdp.reset()
+    u_h = mdp.u_h.clone()
+    result = mdp.step(torch.tensor([[0.6]], dtype=torch.float64))
+    # r = -||theta - theta*||^2 - ||u - uH||^2 with u - uH = alpha * bound * 0.6
+    expected = -(task.theta_0[0] - task.theta_star[0]) ** 2 - (0.5 * task.action_bound * 0.6) ** 2
+    assert float(result.reward[0]) == pytest.approx(expected, abs=1e-12)
+    assert u_h.shape == (1, 1)
+
+
+def test_corrections_beyond_the_bound_are_clipped() -> None:
+    task = TASKS["lunar-lander"]().replace(steps=5)
+    a, b = (TeachingMDP(task, "static", 0.5, Draws.per_row([0])) for _ in range(2))
+    a.reset()
+    b.reset()
+    assert torch.equal(a.step(torch.tensor([[50.0]])).reward, b.step(torch.tensor([[1.0]])).reward)
+
+
+def test_robots_believe_what_they_may_know() -> None:
+    task = TASKS["robot-arm"]().replace(steps=6)
+    E = 4
+    state, theta0 = task.initial(E, Draws.shared(0), demo=False)
+    learner = Learner(task, learner_config(task, None))
+    zero = lambda obs: np.zeros((obs.shape[0], task.m), np.float32)  # noqa: E731
+    model = untrained_model(task)
+    robots = {"model": PolicyRobot(task, zero, ModelTracker(model, E)), "truth": PolicyRobot(task, zero, TruthTracker()),
+              "prior": PolicyRobot(task, zero, PriorTracker(theta0)), "passive": PassiveRobot()}
+    trajs = {k: rollout(task, learner, r, state, theta0, 6, 0.5, Draws.shared(1)) for k, r in robots.items()}
+    assert torch.equal(trajs["truth"].theta_hat, trajs["truth"].theta)
+    assert torch.equal(trajs["prior"].theta_hat, theta0[:, None].expand(-1, 6, -1))
+    assert torch.isnan(trajs["passive"].theta_hat).all()
+    with torch.no_grad():
+        steps = model.features(trajs["model"].x, trajs["model"].u_h, trajs["model"].x_next, trajs["model"].goal)
+        whole = model(steps)[:, :-1]
+    assert torch.allclose(trajs["model"].theta_hat, whole, atol=1e-5), "online tracking equals the whole-sequence model"
+    # with zero corrections every robot leaves the human alone: identical trajectories
+    assert torch.equal(trajs["model"].u, trajs["passive"].u)
+
+
+def test_step_metrics_against_a_plain_loop() -> None:
+    task = TASKS["lunar-lander"]().replace(steps=5)
+    state, theta0 = task.initial(3, Draws.shared(0), demo=False)
+    traj = rollout(task, Learner(task, learner_config(task, None)), PassiveRobot(), state, theta0, 5, 0.5, Draws.shared(2))
+    m = step_metrics(task, traj)
+    s = episode_summary(m)
+    from midle_cli.tasks import TaskState
+
+    for e in range(3):
+        for t in range(5):
+            st = TaskState(traj.x[e : e + 1, t], traj.phase[e : e + 1, t], traj.goal[e : e + 1, t])
+            u_star = task.optimal_action(st)[0]
+            assert float(m.action_optimality[e, t]) == pytest.approx(float((traj.u_h[e, t] - u_star).norm()), abs=1e-12)
+            assert float(m.theta_error[e, t]) == pytest.approx(abs(float(traj.theta[e, t, 0]) - task.theta_star[0]), abs=1e-12)
+        assert float(s.theta_error_auc[e]) == pytest.approx(float(m.theta_error[e].sum()), abs=1e-12)
+    assert (m.effort == 0).all()
