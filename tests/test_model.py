@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from midle_cli.model import LearningDynamicsModel, ModelConfig, pad_episodes, score
+from midle_cli.learners import Learner, learner_config
+from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, pad_episodes, score, set_feature_scale, train
+from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.tasks import TASKS
 from midle_cli.tasks.goal_influence import GoalInfluence
 
@@ -77,3 +79,18 @@ def test_padding_at_the_end_leaves_real_steps_unchanged() -> None:
     alone = pad_episodes({k: v[:4] for k, v in cols.items()}, [4])
     assert torch.allclose(score(model, task, alone).loglik[0], s.loglik[0, :4])
     assert (s.loglik[0, 4] == 0).all()
+
+
+def test_training_raises_likelihood_and_tracks_theta_on_a_reduced_problem() -> None:
+    task = TASKS["robot-arm"]().replace(steps=30)
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(40, g, demo=True)
+    traj = rollout(task, Learner(task, learner_config(task, None)), RandomCorrection(task, task.assist_scale, g), state, theta0, 30, 0.5, g)
+    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(40, 30, dtype=torch.bool), traj.theta)
+    train_seq, val_seq = seq.select(torch.arange(32)), seq.select(torch.arange(32, 40))
+    model = model_for(task, d_model=32, d_ff=64, encoder_hidden=32)
+    set_feature_scale(model, train_seq)
+    _, curve, best = train(model, task, train_seq, val_seq, TrainConfig(epochs=25, patience=25))
+    assert curve[best].val_loglik > curve[0].val_loglik + 1.0
+    assert curve[best].theta_error <= 0.5 * curve[0].theta_error
+    assert curve[best].theta_error <= 0.7 * curve[best].theta_error_reference

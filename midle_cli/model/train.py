@@ -63,6 +63,10 @@ def score(model: LearningDynamicsModel, task: Task, seq: Sequences) -> Scores:
     """log P(uH_t | x_t; theta_t) for every step, theta_t predicted from the steps before t."""
     steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
     theta = model(steps)[:, :-1]  # (B, T, d): theta_0 .. theta_{T-1}
+    if not bool(torch.isfinite(theta).all()):
+        raise InvalidInputError(
+            "training diverged: f_phi predicts non-finite theta; fix: lower --set fit.lr (e.g. 1e-3) or check the demos for outliers"
+        )
     m = seq.mask
     state = TaskState(seq.x[m], torch.zeros(int(m.sum()), dtype=torch.int64), seq.goal[m])
     flat = task.log_likelihood(theta[m], state, seq.u_h[m])

@@ -1,0 +1,130 @@
+"""`midle fit` through the CLI: the model artifact, lineage, scoring and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import snapshot
+from typer.testing import CliRunner
+
+from midle_cli.artifacts import Store, model_io
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.cli import app
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(app, list(args), catch_exceptions=False)
+
+
+def midle(*args: str) -> dict:
+    result = invoke(*args, "--json")
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory) -> Path:
+    store = tmp_path_factory.mktemp("fit") / "store"
+    midle("simulate", "--episodes", "12", "--steps", "8", "--store", str(store))
+    midle("fit", "--epochs", "3", "--store", str(store))
+    return store
+
+
+def test_model_artifact_files_curve_and_reload(fitted: Path) -> None:
+    art = Store(fitted).resolve("model")
+    curve = pq.read_table(art.path / "curve.parquet").to_pandas()
+    assert list(curve.columns) == ["epoch", "train_loglik", "val_loglik", "theta_error", "theta_error_reference"]
+    assert list(curve.epoch) == [0, 1, 2, 3] and curve.notna().all().all()
+    model, meta = model_io.read(art.path)
+    assert meta["task"]["name"] == "lunar-lander" and meta["theta_names"] == ["B_omega"]
+    val = model_io.read_validation(art.path)
+    assert len(val["episode_index"]) == len(meta["episodes"]["validation"]) >= 1
+    assert not set(meta["episodes"]["train"]) & set(meta["episodes"]["validation"])
+    assert art.manifest["summary"]["best_epoch"] == int(curve.val_loglik.idxmax())
+    again = midle("fit", "--epochs", "3", "--store", str(fitted))
+    assert again["up_to_date"]
+
+
+def test_same_seed_same_weights(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    first = Store(fitted).resolve("model")
+    out = midle("fit", "--epochs", "3", "--store", str(store), "--force")
+    assert out["artifact"]["id"] == first.id
+    assert (Path(out["artifact"]["path"]) / "weights.pt").read_bytes() == (first.path / "weights.pt").read_bytes()
+
+
+def test_init_from_records_the_parent_and_episode_selection_filters(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    parent = Store(store).resolve("model").id
+    out = midle("fit", "--epochs", "1", "--init-from", "latest", "--episodes-where", "learner=prediction-error",
+                "--episodes-where", "seed=0", "--set", "fit.val_fraction=0.5", "--store", str(store))
+    child = Store(store).resolve("model", out["artifact"]["id"])
+    assert {"kind": "model", "id": parent, "role": "init"} in child.manifest["inputs"]
+    assert child.manifest["config"]["fit"]["episodes_where"] == ["learner=prediction-error", "seed=0"]
+    bad = invoke("fit", "--episodes-where", "participant=nobody", "--store", str(store))
+    assert bad.exit_code == 3 and "no episode matches participant=nobody" in bad.stderr
+
+
+def test_score_only_flags_episodes_from_another_distribution(tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    s = ("--store", str(store))
+    midle("simulate", "--episodes", "40", "--steps", "8", *s)
+    model = midle("fit", "--epochs", "3", "--set", "fit.val_fraction=0.5", *s)["artifact"]["id"]
+    same = midle("simulate", "--episodes", "20", "--steps", "8", "--seed", "7", *s)["artifact"]["id"]
+    other = midle("simulate", "--episodes", "6", "--steps", "8", "--set", "task.beta=5", "--set", "task.B_0=[0.0,0.3]", *s)["artifact"]["id"]
+    in_dist = midle("fit", "--score-only", "--model", model, "--demos", same, *s)
+    out_dist = midle("fit", "--score-only", "--model", model, "--demos", other, *s)
+    assert out_dist["flagged"] == 6, "a much noisier human with another prior scores below the validation quantile"
+    assert in_dist["flagged"] <= 4 and in_dist["quantile"] == 0.05
+    assert np.isclose(in_dist["threshold"], out_dist["threshold"])
+
+
+BAD = [
+    (["--task", "robot-arm"], 3, "were recorded for task lunar-lander, not robot-arm"),
+    (["--epochs", "0"], 2, "fit.epochs must be >= 1, got 0"),
+    (["--device", "tpu"], 2, "fit.device must be cpu or cuda"),
+    (["--init-from", "ffffffff"], 4, "no model artifact matches 'ffffffff'"),
+    (["--demos", "ffffffff"], 4, "no demos artifact matches 'ffffffff'"),
+    (["--set", "fit.lr=1e6"], 3, "training diverged"),
+]
+
+
+@pytest.mark.parametrize("args, code, message", BAD)
+def test_bad_input_is_one_line_with_exit_code_and_no_model_published(fitted: Path, tmp_path: Path, args, code, message) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    before = snapshot(store)
+    result = invoke("fit", "--epochs", "2", *args, "--store", str(store))
+    assert result.exit_code == code, result.stderr
+    assert message in result.stderr and "Traceback" not in result.stderr
+    assert snapshot(store) == before
+
+
+def test_init_from_an_artifact_of_another_kind(fitted: Path) -> None:
+    demos = Store(fitted).resolve("demos").id
+    result = invoke("fit", "--init-from", demos[:8], "--store", str(fitted))
+    assert result.exit_code == 4 and "is a demos artifact; fix: give a model artifact" in result.stderr
+
+
+def test_demos_without_the_needed_columns_or_with_nan(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    art = Store(store).resolve("demos")
+    data = demos_io.read(art.path)
+    frames = dict(data.frames)
+    frames["action"] = frames["action"].copy()
+    frames["action"][5, 0] = np.nan
+    with Store(store).writer("demos", "0" * 16) as folder:
+        with pytest.raises(Exception, match="frame column 'action' has NaN/inf values"):
+            demos_io.write(folder, data._replace(frames=frames))
+    with Store(store).writer("demos", "1" * 16) as folder:
+        del frames["action"]
+        with pytest.raises(Exception, match="frame column 'action' is missing"):
+            demos_io.write(folder, data._replace(frames=frames))
