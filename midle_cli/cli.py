@@ -295,7 +295,35 @@ def ingest(
     emit(result.as_json(), as_json, stage.summary_text(result))
 
 
-_not_built("report", "Statistics, figures and hypothesis verdicts.", "midle report --evaluation latest")
+@app.command()
+@_errors
+def report(
+    evaluation: str = typer.Option(None, "--evaluation", help="evaluation artifact: id, unique prefix, folder or 'latest'."),
+    model: str = typer.Option(None, "--model", help="model artifact (fit curve, H1, theta predictions): id, prefix, folder or 'latest'."),
+    demos: str = typer.Option(None, "--demos", help="demos artifact (true vs predicted theta, user-study analysis)."),
+    format_: str = typer.Option(None, "--format", help="Documents, comma-separated: md, html, json [default: md,html,json]."),
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = typer.Option(False, "--json", help="Print the stats object (stats.json) on stdout."),
+) -> None:
+    """Statistics, figures and verdicts of the paper's hypotheses; writes a report artifact (no input named: the latest of each kind).
+
+    Example: midle report --evaluation latest --model latest   |   midle report --demos 3f9a --format md
+    """
+    from midle_cli.config import resolve
+    from midle_cli.reporting.render import terminal_table
+    from midle_cli.stages import report as stage
+
+    formats = [f.strip() for f in format_.split(",") if f.strip()] if format_ is not None else None
+    resolved = resolve("report", flags={"report.formats": formats}, sets=set_, config_file=config, uses_learner=False)
+    result = stage.run(resolved.stage, open_store(store), evaluation=evaluation, model=model, demos=demos, force=force)
+    stats = stage.read_stats(result.artifact)
+    if not as_json:
+        Console(width=max(140, Console().width)).print(terminal_table(stats))
+    state = "is up to date" if result.up_to_date else "written"
+    emit(stats, as_json, f"report {result.artifact.id} {state}: {stage.main_file(result.artifact)}")
 
 
 @app.command()

@@ -1,0 +1,145 @@
+"""The report's content as a list of blocks (headings, paragraphs, tables, figures), read from stats.json.
+
+report.md and report.html are two renderings of the same blocks (``render``), so both say the same
+thing; every number in them is taken from the stats object, never recomputed.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from midle_cli.reporting.figures import FigureFile
+
+
+class Block(NamedTuple):
+    """One piece of the document: kind is heading, text, list, table or figure."""
+
+    kind: str
+    text: str = ""
+    rows: tuple[tuple[str, ...], ...] = ()  # table: header first; list: one item per row
+    figure: FigureFile | None = None
+    level: int = 2
+
+
+def fmt(value: Any, digits: int = 4) -> str:
+    """A number for a table: 4 significant digits, '—' for none."""
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def effect_text(effect: dict[str, Any] | None) -> str:
+    """'estimate [low, high]' of an effect."""
+    if not effect or effect.get("estimate") is None:
+        return "—"
+    return f"{fmt(effect['estimate'])} [{fmt(effect['ci_low'])}, {fmt(effect['ci_high'])}]"
+
+
+def hypothesis_rows(stats: dict[str, Any]) -> tuple[tuple[str, ...], ...]:
+    """The hypothesis table: header, then one row per hypothesis."""
+    rows: list[tuple[str, ...]] = [("", "verdict", "test", "effect [95% CI]", "statistic", "df", "p", "n")]
+    for h in stats["hypotheses"]:
+        test = h["tests"][0]["name"] if h["tests"] else "—"
+        rows.append((h["id"], h["verdict"], test, effect_text(h["effect"]), fmt(h["statistic"]), fmt(h["df"]), fmt(h["p_value"], 3),
+                     fmt(h["n"])))
+    return tuple(rows)
+
+
+def _hypotheses(stats: dict[str, Any]) -> list[Block]:
+    c = stats["criteria"]
+    blocks = [Block("heading", "Hypotheses"), Block("table", rows=hypothesis_rows(stats)),
+              Block("text", f"Criteria fixed in advance: every one-sided test at alpha = {c['alpha']}, intervals at "
+                            f"{c['confidence']:.0%}, Active Teach / Oracle theta-error AUC ratio <= {c['oracle_ratio_max']}, "
+                            f"effort ratio last / first quarter < {c['effort_ratio_max']}. The first test of each hypothesis is "
+                            "shown; every test and criterion is in stats.json.")]
+    items = []
+    for h in stats["hypotheses"]:
+        extra = "".join(f" {t['name']}: p = {fmt(t['p_value'], 3)}, effect {effect_text(t['effect'])}." for t in h["tests"][1:])
+        items.append((f"**{h['id']}** ({h['verdict']}) {h['claim']} Tested as: {h['operationalisation'] or '—'}. "
+                      f"Verdict: {h['reason']}.{extra}",))
+    blocks.append(Block("list", rows=tuple(items)))
+    return blocks
+
+
+def _evaluation(ev: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
+    blocks = [Block("heading", f"Simulated study: evaluation {ev['id']}"),
+              Block("text", f"Task {ev['task']} ({ev['family']}), learner {ev['learner'] or 'unknown'}, {ev['physics'] or 'linear'} "
+                            f"physics, {ev['steps']} steps per episode; baselines present: {', '.join(ev['baselines'])}.")]
+    if ev["missing_baselines"]:
+        blocks.append(Block("text", f"Missing baselines: {', '.join(ev['missing_baselines'])} (the hypotheses that need them are "
+                                    "not testable)."))
+    header = ("baseline", "seeds", "episodes", "θ-error AUC", "final θ error", "effort 1st quarter", "effort last quarter",
+              "task cost", "return")
+    rows = [header]
+    for row in ev["summary"]:
+        m = row["metrics"]
+        rows.append((row["baseline"], fmt(row["seeds"]), fmt(row["episodes"]),
+                     *(f"{fmt(m[k]['mean'])} ± {fmt(m[k]['std'])}" for k in ("theta_error_auc", "final_theta_error",
+                       "effort_first_quarter", "effort_last_quarter", "task_cost_total", "return"))))
+    blocks += [Block("table", rows=tuple(rows)),
+               Block("text", "Mean ± standard deviation across seeds of each seed's mean over its episodes.")]
+    return blocks + [Block("figure", figure=f) for f in figures]
+
+
+def _fit(fit: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
+    text = (f"Task {fit['task']}, {fit['epochs']} epochs, best epoch {fit['best_epoch']}: validation log-likelihood per step "
+            f"{fmt(fit['val_loglik_epoch0'])} at epoch 0, {fmt(fit['val_loglik_best'])} at the best epoch; theta error "
+            f"{fmt(fit['theta_error_epoch0'])} → {fmt(fit['theta_error_best'])} (reference predictor "
+            f"{fmt(fit['theta_error_reference_best'])}), over {fit['validation_episodes']} validation episodes.")
+    return [Block("heading", f"Fit: model {fit['id']}"), Block("text", text)] + [Block("figure", figure=f) for f in figures]
+
+
+def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
+    blocks = [Block("heading", "User study (real-data analysis)")]
+    if study["status"] != "analysed":
+        return blocks + [Block("text", f"Skipped: {study['reason']}.")]
+    blocks.append(Block("text", f"Demos {study['demos']}: {study['episodes']} episodes ({study['excluded_episodes']} without a "
+                                f"strategy left out), strategies {', '.join(study['strategies'])}, dynamics "
+                                f"{', '.join(study['dynamics'])}; measure {study['measure']}; unit: {study['unit']} "
+                                f"({study['units']} units)."))
+    rows = [("strategy", "stage", "mean", "95% CI", "n")]
+    rows += [(c["strategy"], c["stage"], fmt(c["mean"]), f"[{fmt(c['ci_low'])}, {fmt(c['ci_high'])}]", fmt(c["n"]))
+             for c in study["cells"]]
+    blocks.append(Block("table", rows=tuple(rows)))
+    fit = study["anova"]
+    if fit is None:
+        blocks.append(Block("text", f"No ANOVA: {study['reason']}."))
+    else:
+        terms = [("term", "F", "df", "p")] + [(t["term"], fmt(t["F"]), f"{fmt(t['df_num'])}, {fmt(t['df_denom'])}", fmt(t["p_value"], 3))
+                                              for t in fit["terms"]]
+        blocks += [Block("text", f"{fit['model']}: {fit['formula']}, {fit['n_obs']} observations, {fit['n_groups']} dynamics "
+                                 f"level(s); random-intercept variance {fmt(fit['random_effect_variance'])}."),
+                   Block("table", rows=tuple(terms))]
+        if fit["warnings"]:
+            blocks.append(Block("text", "Model warnings: " + "; ".join(fit["warnings"]) + "."))
+    return blocks + [Block("figure", figure=f) for f in figures]
+
+
+def blocks(stats: dict[str, Any]) -> list[Block]:
+    """The whole document: title, inputs, hypotheses, then one section per input, then notes."""
+    figures: dict[str, list[FigureFile]] = {}
+    for f in stats["figures"]:
+        figures.setdefault(f["section"], []).append(FigureFile(f["file"], f["title"], f["caption"]))
+    inputs = ", ".join(f"{kind} {ref}" for kind, ref in stats["inputs"].items() if ref) or "none"
+    out = [Block("heading", f"midle report {stats['id']}", level=1), Block("text", f"Inputs: {inputs}. midle {stats['version']}.")]
+    out += _hypotheses(stats)
+    if stats["evaluation"]:
+        out += _evaluation(stats["evaluation"], figures.get("evaluation", []))
+    if stats["fit"]:
+        out += _fit(stats["fit"], figures.get("fit", []))
+    if stats["demos"]:
+        d = stats["demos"]
+        out += [Block("heading", f"Demos {d['id']}"),
+                Block("text", f"Task {d['task']}, {d['episodes']} episodes, {d['frames']} frames, true theta recorded: "
+                              f"{fmt(d['ground_truth'])}.")] + [Block("figure", figure=f) for f in figures.get("demos", [])]
+    if stats["user_study"]:
+        out += _study(stats["user_study"], figures.get("user_study", []))
+    if stats["notes"]:
+        out += [Block("heading", "Notes"), Block("list", rows=tuple((n,) for n in stats["notes"]))]
+    return out

@@ -1,0 +1,216 @@
+"""The user study (paper, section 7): human action optimality distance per condition, and its ANOVA.
+
+Condition convention. An episode's ``condition`` holds tokens joined by '/', '+', ',' or ';'
+(e.g. ``active-teaching/bias-x``). Exactly one token is the robot strategy: ``no-teaching``
+(aliases ``passive-learn``, ``passive``) or ``active-teaching`` (aliases ``active-teach``,
+``teaching``). The other tokens, joined by '/', are the robot's physical dynamics (``bias-x``);
+without them the dynamics is the task's recorded condition. Where a dynamics token is a condition
+of the task (robot-arm: bias-x, bias-y), u* is computed under that condition's true physics.
+
+Measure: d_t = ||uH_t - u*_t||^2 (squared command units), u* = task.optimal_action(x_t) under the
+true dynamics and objective. Stage: frames in the first half of their episode (frame_index <
+length / 2) are ``first``, the others ``second``. Unit of the ANOVA: the mean d over the frames of
+one participant, condition and stage (a participant's demos in a condition are averaged, so they
+are not counted as independent; episodes without a participant are units of their own).
+
+Model: a linear mixed model (statsmodels MixedLM, REML) of the unit means with strategy, stage and
+their interaction as fixed effects (sum-to-zero coding) and a random intercept per dynamics
+condition; each term's Wald F(1, n - 4). With one dynamics level the random effect cannot be
+estimated and the same fixed effects are fitted by ordinary least squares (noted in stats.json).
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from midle_cli.artifacts.demos import DemosData
+from midle_cli.config import build_task
+from midle_cli.reporting.statistics import ALPHA, Check, Effect, Hypothesis, TestResult, mean_ci, number
+from midle_cli.tasks import Task, TaskState, task_class
+
+NO, ACTIVE = "no-teaching", "active-teaching"
+STRATEGY_ALIASES = {"no-teaching": NO, "passive-learn": NO, "passive": NO,
+                    "active-teaching": ACTIVE, "active-teach": ACTIVE, "teaching": ACTIVE}
+STAGES = ("first", "second")
+TERMS = {"strategy": "C(strategy, Sum, levels=['active-teaching', 'no-teaching'])",
+         "stage": "C(stage, Sum, levels=['first', 'second'])"}
+FORMULA = f"distance ~ {TERMS['strategy']} * {TERMS['stage']}"
+
+
+def parse_condition(condition: str) -> tuple[str | None, str]:
+    """(strategy or None, dynamics) from a condition string such as 'active-teaching/bias-x'."""
+    tokens = [t.strip() for t in re.split(r"[/+,;]", condition or "") if t.strip()]
+    strategies = [STRATEGY_ALIASES[t.lower()] for t in tokens if t.lower() in STRATEGY_ALIASES]
+    rest = [t for t in tokens if t.lower() not in STRATEGY_ALIASES]
+    return (strategies[0] if len(strategies) == 1 else None), "/".join(rest)
+
+
+@dataclass(frozen=True)
+class StudyFrames:
+    """One row per frame of the analysed episodes, and what was left out."""
+
+    frames: pd.DataFrame  # episode, participant, strategy, dynamics, frame, time, stage, distance
+    excluded: int  # episodes whose condition names no (single) strategy
+    conditions: list[str]  # every condition string found
+
+
+def _task_for(values: dict[str, Any], dynamics: str) -> Task:
+    base = {k: v for k, v in values.items() if k not in ("name", "n", "m")}
+    name = str(values["name"])
+    if dynamics in task_class(name).conditions:
+        base["condition"] = dynamics
+    return build_task(name, base)
+
+
+def study_frames(data: DemosData) -> StudyFrames:
+    """Per-frame action optimality distances of the episodes whose condition names a strategy."""
+    e = data.episodes
+    parsed = [parse_condition(str(c)) for c in e["condition"]]
+    recorded = str(data.midle.get("task", {}).get("condition", ""))
+    parts = []
+    for i, (strategy, dynamics) in enumerate(parsed):
+        if strategy is None:
+            continue
+        start, length = int(e["dataset_from_index"][i]), int(e["length"][i])
+        rows = slice(start, start + length)
+        frame = data.frames["frame_index"][rows].astype(np.int64)
+        parts.append(pd.DataFrame({
+            "episode": int(e["episode_index"][i]), "participant": str(e["participant"][i]) or f"episode-{e['episode_index'][i]}",
+            "strategy": strategy, "dynamics": dynamics or recorded or "default", "frame": frame, "time": frame / data.fps,
+            "stage": np.where(frame < length / 2, "first", "second"), "row": np.arange(start, start + length),
+        }))
+    frames = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+    if len(frames):
+        frames["distance"] = np.nan
+        for dynamics, group in frames.groupby("dynamics"):
+            task = _task_for(dict(data.midle["task"]), str(dynamics))
+            frames.loc[group.index, "distance"] = _distance(task, data, group["row"].to_numpy())
+    conditions = sorted({str(c) for c in e["condition"]})
+    return StudyFrames(frames, sum(s is None for s, _ in parsed), conditions)
+
+
+def _distance(task: Task, data: DemosData, rows: np.ndarray) -> np.ndarray:
+    """||uH - u*||^2 for the given frame rows, u* optimal under the task's true model."""
+    x = torch.as_tensor(data.frames["observation.state"][rows], dtype=torch.float64)
+    goal = torch.as_tensor(data.frames["observation.goal"][rows], dtype=torch.float64)
+    u_h = torch.as_tensor(data.frames["action"][rows], dtype=torch.float64)
+    u_star = task.optimal_action(TaskState(x, torch.zeros(len(rows), dtype=torch.int64), goal))
+    return (u_h - u_star).square().sum(-1).numpy()
+
+
+def units(frames: pd.DataFrame) -> pd.DataFrame:
+    """The ANOVA's observations: mean distance per participant, strategy, dynamics and stage."""
+    keys = ["participant", "strategy", "dynamics", "stage"]
+    return frames.groupby(keys, as_index=False)["distance"].mean()
+
+
+def cells(unit_means: pd.DataFrame) -> list[dict[str, Any]]:
+    """Mean with 95% t-interval of the unit means per strategy and stage."""
+    out = []
+    for (strategy, stage), group in unit_means.groupby(["strategy", "stage"]):
+        mean, low, high = mean_ci(group["distance"].to_numpy())
+        out.append({"strategy": strategy, "stage": stage, "mean": mean, "ci_low": low, "ci_high": high, "n": len(group)})
+    return out
+
+
+def anova(unit_means: pd.DataFrame) -> dict[str, Any]:
+    """Fit the mixed model (or OLS with one dynamics level); Wald F and p of each term, and the strategy effect."""
+    import statsmodels.formula.api as smf
+
+    groups = sorted(unit_means["dynamics"].unique())
+    mixed = len(groups) >= 2
+    scale = float(unit_means["distance"].std()) or 1.0  # fitted in units of its std: F and p do not change, the optimiser is better off
+    scaled = unit_means.assign(distance=unit_means["distance"] / scale)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if mixed:
+            result = smf.mixedlm(FORMULA, scaled, groups=scaled["dynamics"]).fit(reml=True)
+        else:
+            result = smf.ols(FORMULA, scaled).fit()
+        terms = [_term(result, label, index) for label, index in _term_index(result.model.exog_names)]
+    names = list(result.model.exog_names)
+    k = names.index(f"{TERMS['strategy']}[S.{ACTIVE}]")
+    low, high = np.asarray(result.conf_int(alpha=0.05))[k]
+    beta = float(np.asarray(result.params)[k])
+    return {
+        "model": "MixedLM (REML), random intercept per dynamics" if mixed else "OLS (one dynamics level: no random effect)",
+        "formula": FORMULA, "groups": "dynamics" if mixed else None, "n_obs": int(result.nobs), "n_groups": len(groups),
+        "random_effect_variance": number(result.cov_re.iloc[0, 0] * scale**2) if mixed else None,
+        "terms": terms, "warnings": sorted({str(w.message).splitlines()[0] for w in caught}),
+        "strategy_effect": {"estimate": 2 * beta * scale, "ci_low": 2 * float(low) * scale, "ci_high": 2 * float(high) * scale},
+    }
+
+
+def _term_index(names: list[str]) -> list[tuple[str, int]]:
+    labels = {f"{TERMS['strategy']}[S.{ACTIVE}]": "strategy", f"{TERMS['stage']}[S.first]": "stage",
+              f"{TERMS['strategy']}[S.{ACTIVE}]:{TERMS['stage']}[S.first]": "strategy:stage"}
+    return [(labels[n], i) for i, n in enumerate(names) if n in labels]
+
+
+def _term(result: Any, label: str, index: int) -> dict[str, Any]:
+    r = np.zeros((1, len(result.params)))
+    r[0, index] = 1.0
+    wald = result.wald_test(r, use_f=True, scalar=True)
+    return {"term": label, "F": number(wald.statistic), "df_num": float(wald.df_num), "df_denom": float(wald.df_denom),
+            "p_value": number(wald.pvalue)}
+
+
+def h6(study: dict[str, Any] | None, source: str) -> Hypothesis:
+    """H6: the strategy term of the ANOVA is significant and active teaching lowers the distance."""
+    h = Hypothesis("H6", "Participants taught actively become optimal teleoperators faster than those learning on their own "
+                   "(user study).", source,
+                   "user-study demos: mixed-model Wald F of the strategy term (p < 0.01) and a negative effect "
+                   "active-teaching - no-teaching on the mean action optimality distance ||uH - u*||^2")
+    if study is None or study.get("status") != "analysed" or study.get("anova") is None:
+        reason = (study or {}).get("reason") or "no demos with user-study conditions were given"
+        return h.decide(reason)
+    fit = study["anova"]
+    term = next(t for t in fit["terms"] if t["term"] == "strategy")
+    n = {c["strategy"]: 0 for c in study["cells"]}
+    for c in study["cells"]:
+        n[c["strategy"]] += c["n"]
+    effect = Effect("active-teaching - no-teaching of the mean distance (2 x the sum-coded strategy coefficient)",
+                    number(fit["strategy_effect"]["estimate"]), number(fit["strategy_effect"]["ci_low"]),
+                    number(fit["strategy_effect"]["ci_high"]))
+    test = TestResult("strategy", f"{fit['model']}: Wald F test of the strategy term (statsmodels wald_test, use_f=True)",
+                      "two-sided", ACTIVE, NO, n.get(ACTIVE, 0), n.get(NO, 0), fit["n_obs"], statistic=term["F"],
+                      df=term["df_denom"], p_value=term["p_value"], effect=effect)
+    h.tests = [test]
+    h.checks = [Check("p(strategy term)", term["p_value"], "<", ALPHA), Check("effect active-teaching - no-teaching", effect.estimate, "<", 0.0)]
+    return h.decide()
+
+
+def analyse(data: DemosData, source: str) -> tuple[dict[str, Any], StudyFrames | None]:
+    """The user-study section of stats.json (status analysed or skipped with the reason) and its frames."""
+    if "action" not in data.frames or "observation.goal" not in data.frames:
+        return {"status": "skipped", "reason": f"{source} lacks the action or observation.goal columns"}, None
+    found = study_frames(data)
+    shown = ", ".join(repr(c) for c in found.conditions[:6])
+    if found.frames.empty:
+        reason = (f"{source} has no episode whose condition names a robot strategy (no-teaching / active-teaching); "
+                  f"conditions found: {shown}; the user-study analysis is skipped")
+        return {"status": "skipped", "reason": reason}, None
+    means = units(found.frames)
+    out: dict[str, Any] = {
+        "status": "analysed", "reason": None, "demos": source, "unit": "mean distance per participant, condition and stage",
+        "measure": "||uH - u*||^2", "strategies": sorted(found.frames["strategy"].unique()),
+        "dynamics": sorted(found.frames["dynamics"].unique()), "episodes": int(found.frames["episode"].nunique()),
+        "units": len(means), "excluded_episodes": found.excluded, "cells": cells(means), "anova": None,
+    }
+    if set(out["strategies"]) != {NO, ACTIVE}:
+        out["reason"] = f"only {', '.join(out['strategies'])} present: the ANOVA needs both no-teaching and active-teaching"
+    elif set(means["stage"]) != set(STAGES) or len(means) <= 4:
+        out["reason"] = f"{len(means)} unit(s) over stages {sorted(set(means['stage']))}: too few to fit strategy x stage"
+    else:
+        try:
+            out["anova"] = anova(means)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            out["reason"] = f"the mixed model could not be fitted ({type(exc).__name__}: {exc})"
+    return out, found

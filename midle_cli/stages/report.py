@@ -1,0 +1,168 @@
+"""`midle report`: statistics, figures and hypothesis verdicts from an evaluation, a model and demos.
+
+Any of the three inputs may be absent; with none named, the latest artifact of each kind that
+exists is used. The report's id derives from the input ids and the config, so re-running on the
+same inputs is up to date. stats.json is checked against schemas/report.schema.json before
+anything is published.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import pandas as pd
+
+from midle_cli import __version__
+from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.schemas import load_schema
+from midle_cli.config import ReportConfig
+from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.reporting import hypotheses, realdata, render, sections
+from midle_cli.reporting.figures import fit_figure
+from midle_cli.reporting.statistics import criteria
+from midle_cli.reporting.tables import EvaluationTables, FitTables
+from midle_cli.stages.common import StageResult, existing
+
+STAGE = "report"
+KIND = "report"
+INPUT_KINDS = ("evaluation", "model", "demos")
+STATS, MARKDOWN, HTML = "stats.json", "report.md", "report.html"
+
+
+def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
+    """The inputs named, or with none named the latest of each kind; a usage error when there is nothing."""
+    named = {k: v for k, v in refs.items() if v is not None}
+    if named:
+        return named
+    latest = {k: str(store.latest_id(k)) for k in INPUT_KINDS if store.latest_id(k) is not None}
+    if not latest:
+        raise UsageError(f"nothing to report: store {store.root} holds no evaluation, model or demos artifact; "
+                         "fix: run `midle simulate` (and `midle fit`), or give --evaluation/--model/--demos, or --store")
+    return latest
+
+
+def run(cfg: ReportConfig, store: Store, *, evaluation: str | None = None, model: str | None = None, demos: str | None = None,
+        force: bool = False) -> StageResult:
+    """Build and publish the report artifact (or find it up to date)."""
+    chosen = choose_inputs(store, {"evaluation": evaluation, "model": model, "demos": demos})
+    arts = {kind: store.load(kind, ref) for kind, ref in chosen.items()}
+    inputs = _lineage({kind: art.id for kind, art in arts.items()})
+    config = {STAGE: dataclasses.asdict(cfg)}
+    aid = report_id(cfg, {kind: art.id for kind, art in arts.items()})
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    with store.writer(KIND, aid) as folder:
+        stats = build(aid, cfg, store, arts, folder)
+        _write(stats, cfg, folder)
+        summary = {"verdicts": {h["id"]: h["verdict"] for h in stats["hypotheses"]}, "figures": len(stats["figures"]),
+                   "inputs": {k: a.id for k, a in arts.items()}}
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, summary=summary, force=force)
+    return StageResult(art, False, summary)
+
+
+def _lineage(ids: dict[str, str]) -> list[dict[str, str]]:
+    return [{"kind": kind, "id": ids[kind], "role": kind} for kind in INPUT_KINDS if kind in ids]
+
+
+def report_id(cfg: ReportConfig, ids: dict[str, str]) -> str:
+    """The id a report of these inputs ({kind: artifact id}) with this config has, without building it."""
+    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(ids), [])
+
+
+def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path) -> dict[str, Any]:
+    """The stats object; figures are drawn into ``folder`` on the way."""
+    draw = any(f in cfg.formats for f in ("md", "html"))
+    parts: list[sections.Section] = []
+    ev = read_evaluation(arts["evaluation"]) if "evaluation" in arts else None
+    fit, model_part = (read_fit(arts["model"]) if "model" in arts else (None, None))
+    stats: dict[str, Any] = {"format_version": 1, "id": aid, "version": __version__, "inputs": {k: None for k in INPUT_KINDS},
+                             "criteria": criteria(), "evaluation": None, "fit": None, "demos": None, "user_study": None}
+    stats["inputs"].update({k: a.id for k, a in arts.items()})
+    if ev is not None:
+        parts.append(sections.evaluation(ev, cfg, folder, draw))
+        stats["evaluation"] = parts[-1].stats
+    if fit is not None:
+        stats["fit"] = fit.summary()
+        if draw:
+            parts.append(sections.Section(figures=[("fit", fit_figure(fit, folder, cfg.dpi))]))
+    study = None
+    if "demos" in arts:
+        study = _demos(arts["demos"], arts.get("model"), model_part, store, cfg, folder, draw, parts, stats)
+    found = [hypotheses.h1(fit), hypotheses.h2(ev), hypotheses.h3(ev), hypotheses.h4(ev), hypotheses.h5(ev),
+             realdata.h6(study, f"demos {arts['demos'].id}" if "demos" in arts else "demos"), hypotheses.h7()]
+    stats["hypotheses"] = [h.as_json() for h in found]
+    stats["figures"] = [{"section": s, **dataclasses.asdict(f)} for p in parts for s, f in p.figures]
+    stats["notes"] = [n for p in parts for n in p.notes]
+    return stats
+
+
+def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: Store, cfg: ReportConfig, folder: Path, draw: bool,
+           parts: list[sections.Section], stats: dict[str, Any]) -> dict[str, Any] | None:
+    data = demos_io.read(art.path)
+    stats["demos"] = sections.demos_stats(data, art.id)
+    if draw and model_part is not None and stats["demos"]["ground_truth"]:
+        model, meta = model_part
+        fitted_on = [i["id"] for i in (model_art.manifest["inputs"] if model_art else []) if i.get("role") == "demos"]
+        validation = meta["episodes"]["validation"] if art.id in fitted_on else None
+        parts.append(sections.theta_tracks(data, art.id, model, meta, validation, cfg, folder))
+    elif draw and not stats["demos"]["ground_truth"]:
+        parts.append(sections.Section(notes=[f"demos {art.id} carry no true theta: no true-vs-predicted theta figure"]))
+    elif draw:
+        parts.append(sections.Section(notes=[f"no model was given: the true-vs-predicted theta figure of demos {art.id} needs one"]))
+    parts.append(sections.user_study(data, art.id, cfg, folder, draw))
+    stats["user_study"] = parts[-1].stats
+    return stats["user_study"]
+
+
+def read_evaluation(art: Artifact) -> EvaluationTables:
+    """An evaluation artifact as tables; an empty one is invalid input."""
+    data = evaluation_io.read(art.path)
+    steps, episodes = data.steps.to_pandas(), data.episodes.to_pandas()
+    if steps.empty or episodes.empty:
+        raise InvalidInputError(f"evaluation {art.id} ({art.path}) has {len(steps)} step rows and {len(episodes)} episode rows: "
+                                "nothing to report; fix: re-run `midle evaluate` with at least one seed and episode")
+    return EvaluationTables(art.id, steps, episodes, data.info)
+
+
+def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
+    """A model artifact's curve and validation tables, and the model itself (for theta predictions)."""
+    model, meta = model_io.read(art.path)
+    try:
+        curve, validation = model_io.read_curve(art.path), model_io.read_validation(art.path)
+    except OSError as exc:
+        raise ArtifactError(f"{art.path}: cannot read the model's curve or validation scores ({exc}); re-run `midle fit` --force") from None
+    fit = FitTables(art.id, str(meta["task"]["name"]), pd.DataFrame(curve), pd.DataFrame(validation), int(meta["best_epoch"]))
+    return fit, (model, meta)
+
+
+def _write(stats: dict[str, Any], cfg: ReportConfig, folder: Path) -> None:
+    jsonschema.validate(stats, load_schema("report")["stats_json"])
+    (folder / STATS).write_text(json.dumps(stats, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    if "md" in cfg.formats:
+        (folder / MARKDOWN).write_text(render.markdown(stats), encoding="utf-8")
+    if "html" in cfg.formats:
+        (folder / HTML).write_text(render.html_page(stats, folder), encoding="utf-8")
+
+
+def read_stats(art: Artifact) -> dict[str, Any]:
+    """The stats object of a published report."""
+    try:
+        stats: dict[str, Any] = json.loads((art.path / STATS).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{art.path / STATS}: cannot read the report's statistics ({exc}); re-run `midle report --force`") from None
+    return stats
+
+
+def main_file(art: Artifact) -> Path:
+    """The report's main document: report.html, else report.md, else stats.json."""
+    for name in (HTML, MARKDOWN, STATS):
+        if (art.path / name).exists():
+            return art.path / name
+    return art.path
