@@ -114,7 +114,7 @@ def test_demos_without_strategy_conditions_skip_the_section_with_a_note(cli, sto
     aid, _ = study_demos(store, effect=1.0, participants=2, steps=6, conditions=False)
     out = run(cli, store, aid)
     assert out["user_study"]["status"] == "skipped" and "conditions found: 'bias-x', 'bias-y'" in out["user_study"]["reason"]
-    assert any("the user-study analysis is skipped" in n for n in out["notes"])
+    assert any(n.startswith(f"user study skipped: demos {aid} has no episode whose condition") for n in out["notes"])
     h6 = next(h for h in out["hypotheses"] if h["id"] == "H6")
     assert h6["verdict"] == "not testable" and "no-teaching / active-teaching" in h6["reason"]
     md = (store / "report" / out["id"] / "report.md").read_text()

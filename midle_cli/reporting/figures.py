@@ -76,7 +76,7 @@ def _band(ax: Axes, t: np.ndarray, mean: np.ndarray, low: np.ndarray | None, hig
 def evaluation_figure(ev: EvaluationTables, folder: Path, dpi: int) -> FigureFile:
     """Mean ± std over seeds per step of theta error, effort and (teaching) action optimality or (assistance) task cost."""
     metrics = ["theta_error", "effort", "task_cost" if ev.family == ASSISTANCE else "action_optimality"]
-    fig = new_figure(4.2 * len(metrics), 3.4)
+    fig = new_figure(4.2 * len(metrics), 3.7)
     axes = fig.subplots(1, len(metrics))
     unknown = ev.unexpected
     for ax, metric in zip(axes, metrics):
@@ -91,7 +91,8 @@ def evaluation_figure(ev: EvaluationTables, folder: Path, dpi: int) -> FigureFil
         ax.set_ylabel(PANELS[metric][0])
         ax.set_title(PANELS[metric][1])
         ax.grid(alpha=0.3)
-    axes[0].legend(frameon=False, fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncols=len(labels), frameon=False, fontsize=9)
     seeds = sorted({len(ev.seeds(b)) for b in ev.present})
     per_seed = ev.episodes.groupby(["baseline", "seed"]).size()
     caption = (f"{ev.family.capitalize()} baselines on {ev.task} (learner {(ev.info.get('learner') or {}).get('name', 'unknown')}, "

@@ -195,7 +195,7 @@ def analyse(data: DemosData, source: str) -> tuple[dict[str, Any], StudyFrames |
     shown = ", ".join(repr(c) for c in found.conditions[:6])
     if found.frames.empty:
         reason = (f"{source} has no episode whose condition names a robot strategy (no-teaching / active-teaching); "
-                  f"conditions found: {shown}; the user-study analysis is skipped")
+                  f"conditions found: {shown}")
         return {"status": "skipped", "reason": reason}, None
     means = units(found.frames)
     out: dict[str, Any] = {
