@@ -192,7 +192,7 @@ class Store:
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
-    def _clean_tmp(self) -> None:
+    def clean_tmp(self) -> None:
         """Remove build folders left behind by processes that no longer run."""
         tmp = self.root / TMP
         if not tmp.is_dir():
@@ -211,7 +211,7 @@ class Store:
         self.kind_dir(kind)
         tmp_root = self.root / TMP
         tmp_root.mkdir(parents=True, exist_ok=True)
-        self._clean_tmp()
+        self.clean_tmp()
         folder = tmp_root / f"{kind}-{id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         folder.mkdir()
         try:

@@ -114,6 +114,18 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     return rows
 
 
+def evaluation_inputs(policies: dict[str, str]) -> list[dict[str, str]]:
+    """The input records of an evaluation: one policy id per baseline, in baseline order."""
+    return [{"kind": "policy", "id": id, "role": b} for b, id in sorted(policies.items())]
+
+
+def evaluation_id(resolved: Resolved, policies: dict[str, str]) -> str:
+    """Id of the evaluation of ``{baseline: policy id}`` under these settings (how jobs run does not count)."""
+    config = resolved.as_dict(STAGE)
+    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
+    return artifact_id(KIND, STAGE, identity, evaluation_inputs(policies), [])
+
+
 def run(
     resolved: Resolved, store: Store, *, policies: list[str] | None = None, force: bool = False, progress: Progress | None = None,
 ) -> StageResult:
@@ -122,9 +134,9 @@ def run(
     arts = find_policies(store, policies, cfg.task)
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
     config = resolved.as_dict(STAGE)
-    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
-    inputs = [{"kind": "policy", "id": a.id, "role": b} for b, a in sorted(by_baseline.items())]
-    aid = artifact_id(KIND, STAGE, identity, inputs, [])
+    policy_ids = {b: a.id for b, a in by_baseline.items()}
+    inputs = evaluation_inputs(policy_ids)
+    aid = evaluation_id(resolved, policy_ids)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found

@@ -107,6 +107,19 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def model_inputs(demos_id: str, init_id: str | None) -> list[dict[str, str]]:
+    """The input records of a model: the demos it is fitted to and the model it starts from (if any)."""
+    inputs = [{"kind": "demos", "id": demos_id, "role": "demos"}]
+    if init_id is not None:
+        inputs.append({"kind": KIND, "id": init_id, "role": "init"})
+    return inputs
+
+
+def model_id(resolved: Resolved, demos_id: str, init_id: str | None = None) -> str:
+    """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
+    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(demos_id, init_id), [])
+
+
 def run(
     resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,
@@ -122,11 +135,9 @@ def run(
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
     parent, model = _parent_model(store, init_from, task) if init_from else (None, _new_model(task, cfg))
-    inputs = [{"kind": "demos", "id": demos_art.id, "role": "demos"}]
-    if parent is not None:
-        inputs.append({"kind": KIND, "id": parent.id, "role": "init"})
+    inputs = model_inputs(demos_art.id, parent.id if parent else None)
     config = resolved.as_dict(STAGE)
-    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    aid = model_id(resolved, demos_art.id, parent.id if parent else None)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found

@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -42,9 +42,19 @@ def mapping_template(fmt: str) -> str:
     return templates.template(fmt)
 
 
-def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
-    """Read, clean and resample the logs at ``paths`` and publish a demos artifact (or find it up to date)."""
-    cfg, task, _ = resolved
+class IngestPlan(NamedTuple):
+    """What an ingest of some paths would be: its id and what the id is made of."""
+
+    id: str
+    format: str
+    mapping: mapping_io.Mapping
+    config: dict[str, Any]
+    raw_inputs: list[dict[str, Any]]
+
+
+def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
+    """The demos id of ingesting ``paths`` under these settings: from the settings, the mapping and every file's sha256."""
+    cfg = resolved.stage
     if not paths:
         raise UsageError("no input: give the logs to ingest, e.g. midle ingest logs/*.csv --task robot-arm --mapping map.toml")
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
@@ -53,7 +63,13 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
     raw_inputs = [{"path": str(p.resolve()), "sha256": sha256_file(p), "size": p.stat().st_size} for p in files]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
-    aid = artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs)
+    return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
+
+
+def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
+    """Read, clean and resample the logs at ``paths`` and publish a demos artifact (or find it up to date)."""
+    cfg, task, _ = resolved
+    aid, fmt, mapping, config, raw_inputs = plan(resolved, paths)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found

@@ -21,12 +21,17 @@ STAGE = "simulate"
 KIND = "demos"
 
 
+def demos_id(resolved: Resolved) -> str:
+    """Id of the demos artifact these settings make (a hash of the resolved settings and the code version)."""
+    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), inputs=[], raw_inputs=[])
+
+
 def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
     """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
     cfg, task, learner_cfg = resolved
     assert learner_cfg is not None
     config = resolved.as_dict(STAGE)
-    aid = artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=[])
+    aid = demos_id(resolved)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
