@@ -271,6 +271,7 @@ def ingest(
     condition: str = typer.Option(None, "--condition", help="Study condition of episodes whose source names none."),
     assets: Path = typer.Option(None, "--assets", help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
     print_template: bool = typer.Option(False, "--print-mapping-template", help="Print a starting mapping file for --format."),
+    watch_dir: Path = typer.Option(None, "--watch-dir", help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -279,10 +280,11 @@ def ingest(
 ) -> None:
     """Normalise real teleoperation logs into a demos artifact on a fixed grid, keeping the raw stream.
 
-    Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5
+    Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5   |   midle ingest --watch-dir incoming --mapping map.toml
     """
     from midle_cli.config import resolve
     from midle_cli.stages import ingest as stage
+    from midle_cli.stages import watch
 
     if print_template:
         typer.echo(stage.mapping_template(format_ or "auto"), nl=False)
@@ -291,6 +293,10 @@ def ingest(
              "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
     resolved = resolve("ingest", flags=flags, sets=set_, config_file=config, uses_learner=False)
     with progress_bar("ingest") as bar:
+        if watch_dir is not None:
+            watched = watch.run(resolved, open_store(store), watch_dir, paths=list(paths or []), force=force, progress=bar)
+            emit(watched.as_json(), as_json, watched.text())
+            return
         result = stage.run(resolved, open_store(store), paths=list(paths or []), force=force, progress=bar)
     emit(result.as_json(), as_json, stage.summary_text(result))
 
@@ -351,6 +357,48 @@ def render(
     request = stage.RenderRequest(ref, episode, out, kind, baseline, seed, frames, width, height, force)
     result = stage.run(request, open_store(store))
     emit(result, as_json, f"wrote {result['out']} ({result['images']} image(s), episode {episode} of {result['artifact']['id']})")
+
+
+@app.command()
+@_errors
+def pipeline(
+    config: Path = typer.Option(None, "--config", help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
+    wait: float = typer.Option(0.0, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
+    log_file: Path = typer.Option(None, "--log-file", help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
+    store: Path = StoreOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Run a whole study, every chain of stages fed by artifact id, in one process; a failed stage stops it with that stage's exit code.
+
+    Example: midle pipeline --config data/examples/study.toml   |   midle pipeline --dry-run
+    """
+    from midle_cli import pipeline as runner
+
+    study = runner.load(config or runner.DEFAULT_STUDY)
+    result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait, log_file=log_file, bar=progress_bar)
+    emit(result.as_json(), as_json, result.text())
+    if result.error is not None:
+        raise result.error
+
+
+@app.command()
+@_errors
+def gc(
+    keep: int = typer.Option(0, "--keep", help="Also keep the N newest artifacts of each kind (and their inputs) [default: 0]."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed; remove nothing."),
+    wait: float = typer.Option(0.0, "--wait", help="Seconds to wait while a pipeline holds the store; then exit 4 [default: 0]."),
+    store: Path = StoreOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Remove the artifacts that no kind's latest needs (directly or as an input of an input), never one that is needed.
+
+    Example: midle gc --dry-run   |   midle gc --keep 2
+    """
+    from midle_cli.artifacts import gc as collector
+
+    found = collector.collect(open_store(store), keep, dry_run=dry_run, wait=wait)
+    emit(found.as_json(dry_run), as_json, found.text(dry_run))
 
 
 # ---- artifacts ------------------------------------------------------------------------

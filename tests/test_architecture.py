@@ -9,7 +9,8 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "midle_cli"
 CORE = ["lq", "tasks", "learners.py", "rollout.py", "model", "physics", "teaching"]
-FORBIDDEN_IN_CORE = {"midle_cli.stages", "midle_cli.cli", "midle_cli.artifacts", "midle_cli.config", "typer", "rich", "pyarrow", "pandas"}
+FORBIDDEN_IN_CORE = {"midle_cli.stages", "midle_cli.cli", "midle_cli.artifacts", "midle_cli.config", "midle_cli.pipeline", "typer", "rich",
+                     "pyarrow", "pandas"}
 
 
 def modules(*parts: str) -> list[Path]:
@@ -41,7 +42,12 @@ def test_core_imports_no_io_or_interface_layer(path: Path) -> None:
 
 @pytest.mark.parametrize("path", modules("stages"), ids=lambda p: p.name)
 def test_stages_never_import_the_cli(path: Path) -> None:
-    assert not {n for n in imported(path) if n.startswith("midle_cli.cli") or n == "typer"}
+    assert not {n for n in imported(path) if n.startswith(("midle_cli.cli", "midle_cli.pipeline")) or n == "typer"}
+
+
+@pytest.mark.parametrize("path", modules("pipeline", "artifacts"), ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_the_pipeline_and_the_store_never_import_the_cli(path: Path) -> None:
+    assert not {n for n in imported(path) if n.startswith("midle_cli.cli") or n in ("typer", "rich")}
 
 
 @pytest.mark.parametrize("path", modules(""), ids=lambda p: str(p.relative_to(PACKAGE)))

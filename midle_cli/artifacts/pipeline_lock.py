@@ -1,0 +1,58 @@
+"""One pipeline at a time per store: ``<store>/.pipeline.lock``, held (flock) for a whole `midle pipeline` or `midle gc`.
+
+The store's own lock serialises each publication; this one keeps two overlapping runs (two cron
+firings, two `make run`) from interleaving their chains. The holder writes its pid and start time
+into the file so that the one turned away can name it. The kernel drops the lock when its holder
+dies, even by SIGKILL, so a killed run never leaves the store locked.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import time
+from collections.abc import Iterator
+from datetime import datetime, timezone
+from pathlib import Path
+
+from midle_cli.errors import LockTimeoutError
+
+LOCK = ".pipeline.lock"
+
+
+def _holder(path: Path) -> str:
+    try:
+        text = path.read_text().strip()
+    except OSError:
+        return "another process"
+    pid, _, since = text.partition(" ")
+    return f"pid {pid}, running since {since}" if pid else "another process"
+
+
+@contextlib.contextmanager
+def pipeline_lock(root: Path, wait: float, what: str = "midle pipeline") -> Iterator[None]:
+    """Hold the store's pipeline lock, waiting up to ``wait`` seconds; else a LockTimeoutError (exit 4) naming the holder."""
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK
+    with open(path, "a+") as fh:
+        deadline = time.monotonic() + wait
+        while True:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise LockTimeoutError(
+                        f"store {root} is busy: another `midle pipeline` or `midle gc` ({_holder(path)}) holds {path}; "
+                        f"{what} waited {wait:g} s; fix: let it finish, or give --wait SECONDS"
+                    ) from None
+                time.sleep(0.1)
+        try:
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"{os.getpid()} {datetime.now(timezone.utc).isoformat(timespec='seconds').replace('+00:00', 'Z')}\n")
+            fh.flush()
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)

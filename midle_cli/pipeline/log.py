@@ -1,0 +1,60 @@
+"""The pipeline's log: stage by stage, with timestamps; to stderr on a terminal, else to a file (cron).
+
+Off a terminal (cron, CI, ``> out.txt``) the lines are appended to ``<store>/logs/pipeline.log``,
+or to ``--log-file FILE``, as ``2026-01-31T04:00:02Z pid 4242 INFO chain lander: fit ran ...``
+(UTC). Errors also reach stderr through the CLI's one-line error, which is what cron mails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+from midle_cli.errors import UsageError
+
+LOG_FILE = Path("logs") / "pipeline.log"
+FILE_FORMAT = "%(asctime)s pid %(process)d %(levelname)s %(message)s"
+
+
+def log_path(root: Path, log_file: Path | None) -> Path:
+    """Where the log goes off a terminal: --log-file, else <store>/logs/pipeline.log."""
+    return log_file if log_file is not None else root / LOG_FILE
+
+
+@contextlib.contextmanager
+def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) -> Iterator[logging.Logger]:
+    """A logger for one pipeline run: stderr on a terminal, the log file otherwise (and always when --log-file is given)."""
+    terminal = sys.stderr.isatty() if terminal is None else terminal
+    logger = logging.getLogger(f"midle.pipeline.{uuid.uuid4().hex[:8]}")
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    handlers: list[logging.Handler] = []
+    if terminal:
+        screen = logging.StreamHandler(sys.stderr)
+        screen.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%H:%M:%S"))
+        handlers.append(screen)
+    if log_file is not None or not terminal:
+        path = log_path(root, log_file)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            file = logging.FileHandler(path, mode="a", encoding="utf-8")
+        except OSError as exc:
+            raise UsageError(f"cannot write the log file {path} ({exc.strerror}); fix: give --log-file a writable file") from None
+        stamp = logging.Formatter(FILE_FORMAT, "%Y-%m-%dT%H:%M:%SZ")
+        stamp.converter = time.gmtime
+        file.setFormatter(stamp)
+        handlers.append(file)
+    for handler in handlers:
+        logger.addHandler(handler)
+    try:
+        yield logger
+    finally:
+        for handler in handlers:
+            logger.removeHandler(handler)
+            handler.close()
+        logging.Logger.manager.loggerDict.pop(logger.name, None)

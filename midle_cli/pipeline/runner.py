@@ -1,0 +1,154 @@
+"""`midle pipeline`: run (or plan) every chain of a study file, one step after another, in one process.
+
+A run holds the store's pipeline lock from start to end, logs each step with its time, and stops
+at the first step that fails: the result names that step and carries its exit code. A plan
+(--dry-run) takes no lock, writes no log and publishes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from midle_cli.artifacts import Store
+from midle_cli.artifacts.pipeline_lock import pipeline_lock
+from midle_cli.errors import MidleError
+from midle_cli.pipeline.log import open_log
+from midle_cli.pipeline.steps import FAILED, KIND, NOTHING_NEW, RAN, UP_TO_DATE, WOULD_RUN, Bar, Context, Outcome, units
+from midle_cli.pipeline.study import Study
+from midle_cli.stages.common import Progress
+
+DEFAULT_STUDY = Path("data/examples/study.toml")
+
+
+class StageFailed(MidleError):
+    """A stage of the pipeline failed; the exit code is the stage's own."""
+
+    def __init__(self, chain: str, step: str, cause: MidleError):
+        super().__init__(f"pipeline stopped at stage {step} of chain '{chain}' (exit {cause.exit_code}): {cause}")
+        self.exit_code = cause.exit_code
+        self.chain, self.step = chain, step
+
+
+class PipelineResult(NamedTuple):
+    """Every step's outcome, the reports' main files, and the error that stopped the run (if one did)."""
+
+    study: Study
+    store: Path
+    dry_run: bool
+    outcomes: list[Outcome]
+    seconds: float
+    error: StageFailed | None = None
+
+    @property
+    def reports(self) -> dict[str, str]:
+        """{chain: main file of its report}."""
+        return {o.chain: o.path for o in self.outcomes if o.kind == "report" and o.path and o.status in (RAN, UP_TO_DATE)}
+
+    @property
+    def up_to_date(self) -> bool:
+        """True when no step ran, would run or failed."""
+        return all(o.status in (UP_TO_DATE, NOTHING_NEW) for o in self.outcomes) and self.error is None
+
+    def as_json(self) -> dict[str, Any]:
+        """The --json form: {study, store, dry_run, up_to_date, steps, reports, error}."""
+        error = None if self.error is None else {"chain": self.error.chain, "stage": self.error.step, "exit_code": self.error.exit_code,
+                                                  "message": str(self.error)}
+        return {"study": str(self.study.path), "name": self.study.name, "store": str(self.store), "dry_run": self.dry_run,
+                "up_to_date": self.up_to_date, "seconds": round(self.seconds, 3), "steps": [o.as_json() for o in self.outcomes],
+                "reports": self.reports, "error": error}
+
+    def text(self) -> str:
+        """The plan or the run as a table, then where the reports are, then one line of totals."""
+        width = max([len(o.chain) for o in self.outcomes] + [5])
+        lines = [f"study {self.study.name} ({self.study.path}), store {self.store}"]
+        for o in self.outcomes:
+            detail = f"  {o.detail}" if o.detail else ""
+            lines.append(f"  {o.chain:<{width}}  {o.step:<20} {o.kind:<10} {o.id or '-':<16}  {o.status:<11} {o.seconds:7.1f} s{detail}")
+        if self.reports:
+            lines.append("reports:")
+            lines += [f"  {chain:<{width}}  {path}" for chain, path in self.reports.items()]
+        lines.append(self._totals())
+        return "\n".join(lines)
+
+    def _totals(self) -> str:
+        count = {s: sum(o.status == s for o in self.outcomes) for s in (RAN, UP_TO_DATE, WOULD_RUN, NOTHING_NEW)}
+        if self.dry_run:
+            return f"plan: {count[WOULD_RUN]} step(s) would run, {count[UP_TO_DATE]} up to date; nothing was written"
+        if self.error is not None:
+            return f"stopped at {self.error.step} of chain '{self.error.chain}' after {self.seconds:.1f} s"
+        if self.up_to_date:
+            new = " (nothing new to ingest)" if count[NOTHING_NEW] else ""
+            return f"everything up to date{new}: {len(self.outcomes)} step(s) in {self.seconds:.1f} s"
+        return f"ran {count[RAN]} of {len(self.outcomes)} step(s) in {self.seconds:.1f} s ({count[UP_TO_DATE]} up to date)"
+
+
+def store_path(flag: Path | None, study: Study) -> Path | None:
+    """The store: --store, else MIDLE_STORE, else the study's [study] store, else None (the default data/store)."""
+    if flag is not None or os.environ.get("MIDLE_STORE"):
+        return flag
+    return study.store
+
+
+@contextlib.contextmanager
+def _no_bar(label: str) -> Iterator[Progress | None]:
+    yield None
+
+
+def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0, log_file: Path | None = None,
+        bar: Bar = _no_bar) -> PipelineResult:
+    """Run every chain of the study (or, with ``dry_run``, plan it without writing anything)."""
+    if dry_run:
+        return _walk(study, store, False, _no_bar, logging.getLogger("midle.pipeline.plan"))
+    with open_log(store.root, log_file) as log:
+        log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
+        try:
+            with pipeline_lock(store.root, wait):
+                result = _walk(study, store, True, bar, log)
+        except MidleError as exc:
+            log.error(f"pipeline {study.name} did not start: {exc}")
+            raise
+        log.info(f"pipeline {study.name}: {result._totals()}")
+        return result
+
+
+def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logger) -> PipelineResult:
+    start, outcomes = time.monotonic(), []
+    for chain in study.chains:
+        ctx = Context(chain, store, execute, bar)
+        for label, step in units(ctx):
+            if ctx.stop:
+                break
+            if ctx.blocked:
+                outcomes.append(Outcome(chain.name, label, KIND[label.split()[0]], WOULD_RUN))
+                continue
+            outcome, error = _one(ctx, label, step, log)
+            outcomes.append(outcome)
+            if error is not None:
+                return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
+    return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start)
+
+
+def _one(ctx: Context, label: str, step: Any, log: logging.Logger) -> tuple[Outcome, StageFailed | None]:
+    """Run or plan one step, timed and logged; a MidleError becomes a failed outcome and the StageFailed that stops the run."""
+    name = ctx.chain.name
+    log.info(f"chain {name}: {label} starting")
+    t0 = time.monotonic()
+    try:
+        outcome: Outcome = step(ctx)
+    except MidleError as exc:
+        failed = StageFailed(name, label, exc)
+        log.error(str(failed))
+        return Outcome(name, label, KIND[label.split()[0]], FAILED, seconds=time.monotonic() - t0, detail=str(exc)), failed
+    except KeyboardInterrupt:
+        log.error(f"chain {name}: {label} interrupted; nothing of it was published")
+        raise
+    outcome = outcome._replace(seconds=time.monotonic() - t0)
+    where = f" at {outcome.path}" if outcome.path else ""
+    log.info(f"chain {name}: {label} {outcome.status}: {outcome.kind} {outcome.id or '-'}{where} ({outcome.seconds:.1f} s) {outcome.detail}".rstrip())
+    return outcome, None

@@ -1,0 +1,230 @@
+"""The steps of a chain: each resolves its stage's settings from the study and either plans (id, up to date?) or runs.
+
+Every step hands the next the id of the artifact it made or found, never 'latest', so a chain
+reads exactly its own lineage even while other chains publish into the same store. In a plan
+(--dry-run) a step only computes the id its stage would give and looks it up; once one step
+would run, the ids below it cannot be known and the steps there are "would run".
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+from midle_cli.artifacts import Store
+from midle_cli.config import Resolved, resolve
+from midle_cli.pipeline.study import SOURCES, Chain
+from midle_cli.stages import evaluate, fit, ingest, simulate, teach, watch
+from midle_cli.stages.common import Progress, StageResult
+
+UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, SKIPPED, FAILED = "up to date", "ran", "would run", "nothing new", "skipped", "failed"
+KIND = {"simulate": "demos", "ingest": "demos", "fit": "model", "teach": "policy", "evaluate": "evaluation", "report": "report"}
+SEEDED = ("simulate", "fit", "teach")
+Bar = Callable[[str], AbstractContextManager[Progress | None]]
+
+
+class Outcome(NamedTuple):
+    """What one step did or would do."""
+
+    chain: str
+    step: str
+    kind: str
+    status: str
+    id: str | None = None
+    path: str | None = None
+    seconds: float = 0.0
+    summary: dict[str, Any] = {}
+    detail: str = ""
+
+    def as_json(self) -> dict[str, Any]:
+        """The --json form of a step."""
+        return {**self._asdict(), "seconds": round(self.seconds, 3)}
+
+
+@dataclass
+class Context:
+    """What a chain carries from step to step: the ids made so far."""
+
+    chain: Chain
+    store: Store
+    execute: bool
+    bar: Bar
+    demos: str | None = None
+    model: str | None = None
+    policies: dict[str, str] = field(default_factory=dict)
+    evaluation: str | None = None
+    blocked: bool = False
+    """In a plan: a step above would run, so the ids from here on are unknown."""
+    stop: bool = False
+    """A watched folder had nothing new and nothing was ever ingested from it: the chain ends."""
+
+
+def environment() -> dict[str, str]:
+    """MIDLE_* settings of the environment, without MIDLE_CONFIG (a stage config file has no place in a study)."""
+    return {k: v for k, v in os.environ.items() if k != "MIDLE_CONFIG"}
+
+
+def flags(chain: Chain, stage: str) -> dict[str, Any]:
+    """The study's settings of one stage as {section.key: value}: chain seed, task and learner, then the stage's table."""
+    out: dict[str, Any] = {}
+    if stage in SEEDED and chain.seed is not None:
+        out[f"{stage}.seed"] = chain.seed
+    if stage in SOURCES:
+        out[f"{stage}.task"] = chain.task
+        out.update({f"task.{k}": v for k, v in chain.task_values.items()})
+    if stage == "simulate":
+        out["learner.name"] = chain.learner
+        out.update({f"learner.{k}": v for k, v in chain.learner_values.items()})
+    out.update({f"{stage}.{k}": v for k, v in chain.settings.get(stage, {}).items()})
+    return out
+
+
+def _resolve(ctx: Context, stage: str, extra: dict[str, Any] | None = None, task_base: dict[str, Any] | None = None) -> Resolved:
+    return resolve(stage, flags={**flags(ctx.chain, stage), **(extra or {})}, env=environment(), uses_learner=stage == "simulate",
+                   task_base=task_base)
+
+
+def _planned(ctx: Context, step: str, kind: str, aid: str) -> Outcome:
+    found = ctx.store.find(kind, aid)
+    if found is None:
+        ctx.blocked = True
+        return Outcome(ctx.chain.name, step, kind, WOULD_RUN, aid)
+    return Outcome(ctx.chain.name, step, kind, UP_TO_DATE, aid, str(found.path), summary=found.manifest["summary"])
+
+
+def _ran(ctx: Context, step: str, result: StageResult) -> Outcome:
+    art = result.artifact
+    return Outcome(ctx.chain.name, step, art.kind, UP_TO_DATE if result.up_to_date else RAN, art.id, str(art.path), summary=result.summary)
+
+
+def _simulate(ctx: Context) -> Outcome:
+    resolved = _resolve(ctx, "simulate")
+    if not ctx.execute:
+        out = _planned(ctx, "simulate", "demos", simulate.demos_id(resolved))
+    else:
+        with ctx.bar("simulate") as bar:
+            out = _ran(ctx, "simulate", simulate.run(resolved, ctx.store, progress=bar))
+    ctx.demos = out.id if out.status != WOULD_RUN else None
+    return out
+
+
+def _ingest(ctx: Context) -> Outcome:
+    resolved = _resolve(ctx, "ingest")
+    paths = list(ctx.chain.paths)
+    if ctx.chain.watch_dir is not None:
+        found = watch.scan(ctx.store, ctx.chain.watch_dir, resolved)
+        if not found.new:
+            return _nothing_new(ctx, found)
+        paths = found.new
+    if not ctx.execute:
+        out = _planned(ctx, "ingest", "demos", ingest.plan(resolved, paths).id)
+    else:
+        with ctx.bar("ingest") as bar:
+            out = _ran(ctx, "ingest", ingest.run(resolved, ctx.store, paths=paths, progress=bar))
+    ctx.demos = out.id if out.status != WOULD_RUN else None
+    return out._replace(detail=f"{len(paths)} log(s)" if ctx.chain.watch_dir is not None else "")
+
+
+def _nothing_new(ctx: Context, found: watch.Scan) -> Outcome:
+    """No new log: the chain goes on from the demos last ingested from the folder (finishing it if a run was cut short)."""
+    last = watch.newest_from(ctx.store, found.folder)
+    counts = {"watch_dir": str(found.folder), "new_logs": 0, "already_ingested": found.seen}
+    text = f"nothing new in {found.folder} ({found.seen} log(s) already ingested)"
+    if last is None:
+        ctx.stop = True
+        return Outcome(ctx.chain.name, "ingest", "demos", NOTHING_NEW, summary=counts, detail=text)
+    ctx.demos = last.id
+    return Outcome(ctx.chain.name, "ingest", "demos", NOTHING_NEW, last.id, str(last.path), summary=counts, detail=text)
+
+
+def _init_model(ctx: Context, resolved: Resolved, demos: str) -> str | None:
+    """The model fit starts from: none, an id, or for 'latest' this chain's own fit of these demos, else the task's newest model."""
+    ref = ctx.chain.init_from
+    if ref is None:
+        return None
+    if ref != "latest":
+        return ctx.store.resolve("model", ref).id
+    models = [m for m in (ctx.store.find("model", i) for i in ctx.store.ids("model")) if m is not None]
+    models.sort(key=lambda m: (m.manifest["created"], m.id), reverse=True)
+    for m in models:
+        roles = {i["role"]: i["id"] for i in m.manifest["inputs"]}
+        if roles.get("demos") == demos and fit.model_id(resolved, demos, roles.get("init")) == m.id:
+            return roles.get("init")
+    same_task = [m.id for m in models if m.manifest["summary"].get("task") == resolved.task.name]
+    return same_task[0] if same_task else None
+
+
+def _fit(ctx: Context) -> Outcome:
+    assert ctx.demos is not None
+    resolved = _resolve(ctx, "fit", task_base=fit.demos_task(ctx.store, ctx.demos))
+    init = _init_model(ctx, resolved, ctx.demos)
+    if not ctx.execute:
+        out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.demos, init))
+    else:
+        with ctx.bar("fit") as bar:
+            out = _ran(ctx, "fit", fit.run(resolved, ctx.store, demos=ctx.demos, init_from=init, progress=bar))
+    ctx.model = out.id if out.status != WOULD_RUN else None
+    return out._replace(detail=f"from model {init}" if init else "")
+
+
+def _teach(ctx: Context, baseline: str) -> Outcome:
+    assert ctx.model is not None
+    resolved = _resolve(ctx, "teach", {"teach.baseline": baseline}, task_base=teach.model_task(ctx.store, ctx.model))
+    step = f"teach {baseline}"
+    if not ctx.execute:
+        out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.model))
+    else:
+        with ctx.bar(step) as bar:
+            out = _ran(ctx, step, teach.run(resolved, ctx.store, model=ctx.model, progress=bar))
+    if out.id is not None and out.status != WOULD_RUN:
+        ctx.policies[baseline] = out.id
+    return out
+
+
+def _evaluate(ctx: Context) -> Outcome:
+    ids = [ctx.policies[b] for b in ctx.chain.baselines]
+    resolved = _resolve(ctx, "evaluate", task_base=evaluate.policies_task(ctx.store, ids, None))
+    if not ctx.execute:
+        out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, dict(ctx.policies)))
+    else:
+        with ctx.bar("evaluate") as bar:
+            out = _ran(ctx, "evaluate", evaluate.run(resolved, ctx.store, policies=ids, progress=bar))
+    ctx.evaluation = out.id if out.status != WOULD_RUN else None
+    return out
+
+
+def report_available() -> bool:
+    """Whether this build has `midle report`."""
+    return importlib.util.find_spec("midle_cli.stages.report") is not None
+
+
+def _report(ctx: Context) -> Outcome:
+    if not report_available():
+        return Outcome(ctx.chain.name, "report", "report", SKIPPED, detail="midle report is not in this build")
+    from midle_cli.stages import report
+
+    cfg = _resolve(ctx, "report").stage
+    inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
+    if not ctx.execute:
+        out = _planned(ctx, "report", "report", report.report_id(cfg, inputs))
+        found = ctx.store.find("report", out.id) if out.status == UP_TO_DATE and out.id else None
+        return out._replace(path=str(report.main_file(found))) if found else out
+    result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))
+    return _ran(ctx, "report", result)._replace(path=str(report.main_file(result.artifact)))
+
+
+def units(ctx: Context) -> list[tuple[str, Callable[[Context], Outcome]]]:
+    """The chain's steps in order, as (label, function); teach gives one step per baseline."""
+    table: dict[str, Callable[[Context], Outcome]] = {"simulate": _simulate, "ingest": _ingest, "fit": _fit, "evaluate": _evaluate,
+                                                      "report": _report}
+    out: list[tuple[str, Callable[[Context], Outcome]]] = []
+    for stage in ctx.chain.stages:
+        if stage == "teach":
+            out += [(f"teach {b}", lambda c, b=b: _teach(c, b)) for b in ctx.chain.baselines]  # type: ignore[misc]
+        else:
+            out.append((stage, table[stage]))
+    return out

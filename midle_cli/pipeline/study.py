@@ -1,0 +1,193 @@
+"""The study file: which chains of stages `midle pipeline` runs, on which tasks, learners and seeds, with which budgets.
+
+A study file is TOML::
+
+    [study]
+    name = "default"                # a label for logs and --json
+    store = "../store"              # optional; relative to this file; --store and MIDLE_STORE win
+
+    [[chain]]
+    name = "lander"
+    stages = ["simulate", "fit", "teach", "evaluate", "report"]
+    task = "lunar-lander"           # or a list (one chain per task), or a table {name = ..., beta = 30}
+    learner = "prediction-error"    # simulate only; a list or a table like task
+    seed = 0                        # simulate.seed, fit.seed and teach.seed; a list gives one chain per seed
+    baselines = ["active-teach", "oracle"]   # teach trains one policy per baseline [default: the task's]
+    [chain.fit]                     # any setting of a stage, as in its --config file
+    epochs = 50
+
+Ingest chains name their logs with ``paths = [...]`` or ``watch_dir = "incoming"`` (only logs not
+ingested before) and may fine-tune with ``init_from = "latest"``. Relative paths are relative to the
+study file's folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from midle_cli.config import STAGE_CONFIGS, TRAINED_BASELINES, apply, build_task, task_family
+from midle_cli.errors import UsageError
+from midle_cli.learners import learner_config
+
+SOURCES = ("simulate", "ingest")
+AFTER = ("fit", "teach", "evaluate", "report")
+NEEDS = {"teach": "fit", "evaluate": "teach"}
+CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", *STAGE_CONFIGS)
+PATH_SETTINGS = (("ingest", "mapping"), ("ingest", "assets"))
+
+
+@dataclass(frozen=True)
+class Chain:
+    """One chain of stages; each stage's artifact feeds the next by id."""
+
+    name: str
+    """Label of the chain in the plan, the logs and --json."""
+    stages: tuple[str, ...]
+    """The stages in order: simulate or ingest, then some of fit, teach, evaluate, report."""
+    task: str
+    """Task of the source stage (fit, teach and evaluate take it from their input artifact)."""
+    task_values: dict[str, Any]
+    """Task constants given for the source stage."""
+    learner: str | None
+    """Learner of simulate (None: the task's default)."""
+    learner_values: dict[str, Any]
+    """Learner constants of simulate."""
+    seed: int | None
+    """Seed of simulate, fit and teach (None: each stage's own setting)."""
+    baselines: tuple[str, ...]
+    """Policies teach trains, one per baseline."""
+    paths: tuple[Path, ...] = ()
+    """Logs that ingest reads."""
+    watch_dir: Path | None = None
+    """Folder whose logs not ingested before ingest reads (the cron path)."""
+    init_from: str | None = None
+    """Model fit starts from: None (afresh), 'latest' (the newest model of the task) or an id."""
+    settings: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    """Stage settings by section: {"fit": {"epochs": 50}, ...}."""
+
+
+@dataclass(frozen=True)
+class Study:
+    """A parsed study file."""
+
+    path: Path
+    name: str
+    store: Path | None
+    chains: tuple[Chain, ...]
+
+
+def load(path: Path) -> Study:
+    """Read and check a study file; every problem is a UsageError naming the file and the key."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise UsageError(f"study file {path} does not exist; fix: give --config FILE (data/examples/study.toml is an example)") from None
+    except IsADirectoryError:
+        raise UsageError(f"study file {path} is a directory; fix: give a TOML file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"study file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    unknown = sorted(set(data) - {"study", "chain"})
+    if unknown:
+        raise UsageError(f"study file {path}: unknown table '{unknown[0]}'; valid: [study], [[chain]]")
+    head = data.get("study", {})
+    extra = sorted(set(head) - {"name", "store"})
+    if not isinstance(head, dict) or extra:
+        raise UsageError(f"study file {path}: [study] takes name and store, got {extra or head}")
+    chains = data.get("chain")
+    if not isinstance(chains, list) or not chains:
+        raise UsageError(f"study file {path} has no [[chain]]; fix: add one (see README.md, 'midle pipeline')")
+    base = path.resolve().parent
+    parsed = [c for i, table in enumerate(chains) for c in _chains(path, base, i, table)]
+    names = [c.name for c in parsed]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise UsageError(f"study file {path}: chain name '{twice[0]}' is used twice; fix: give each [[chain]] its own name")
+    store = Path(head["store"]) if "store" in head else None
+    return Study(path, str(head.get("name", path.stem)), base / store if store else None, tuple(parsed))
+
+
+def _chains(path: Path, base: Path, index: int, table: dict[str, Any]) -> list[Chain]:
+    """The chains one [[chain]] table expands to (one per task x learner x seed)."""
+    where = f"study file {path}, chain {table.get('name', index + 1)}"
+    try:
+        unknown = sorted(set(table) - set(CHAIN_KEYS))
+        if unknown:
+            raise UsageError(f"unknown key '{unknown[0]}'; valid keys: {', '.join(CHAIN_KEYS)}")
+        stages = _stages(table.get("stages"))
+        tasks, learners, seeds = _values(table, "task", str), _values(table, "learner", str), _values(table, "seed", int)
+        out = []
+        for task, learner, seed in itertools.product(tasks, learners, seeds):
+            label = [str(v) for v, n in ((task, tasks), (learner, learners), (seed, seeds)) if len(n) > 1]
+            name = "/".join([str(table.get("name", f"chain-{index + 1}")), *label])
+            out.append(_chain(table, base, name, stages, task, learner, seed))
+        return out
+    except UsageError as exc:
+        raise UsageError(f"{where}: {exc}") from None
+
+
+def _stages(value: Any) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value or not all(isinstance(s, str) for s in value):
+        raise UsageError("stages must be a list such as [\"simulate\", \"fit\", \"report\"]")
+    source, rest = value[0], value[1:]
+    if source not in SOURCES:
+        raise UsageError(f"stages must start with simulate or ingest, got '{source}'")
+    if [s for s in rest if s not in AFTER] or rest != sorted(set(rest), key=AFTER.index):
+        raise UsageError(f"after {source}, stages are some of {', '.join(AFTER)} in that order, each once; got {rest}")
+    missing = [f"{s} needs {NEEDS[s]}" for s in rest if s in NEEDS and NEEDS[s] not in rest]
+    if missing:
+        raise UsageError(f"{missing[0]}; fix: add it to stages")
+    return tuple(value)
+
+
+def _values(table: dict[str, Any], key: str, typ: type) -> list[Any]:
+    """A scalar, a list of scalars (expanded), or for task/learner a table with a name (constants)."""
+    value = table.get(key)
+    if value is None:
+        return [None]
+    if isinstance(value, dict) and key != "seed":
+        return [value]
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, typ) and not isinstance(v, bool) for v in values):
+        raise UsageError(f"{key} must be a {typ.__name__} or a list of them, got {value!r}")
+    return values
+
+
+def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...], task: Any, learner: Any, seed: int | None) -> Chain:
+    task_values = dict(task) if isinstance(task, dict) else {}
+    task_name = task_values.pop("name", None) if isinstance(task, dict) else task
+    if task_name is None:
+        raise UsageError("task is required (e.g. task = \"lunar-lander\")")
+    learner_values = dict(learner) if isinstance(learner, dict) else {}
+    learner_name = learner_values.pop("name", None) if isinstance(learner, dict) else learner
+    task_obj = build_task(task_name, task_values)  # an unknown task or constant fails here, before any stage runs
+    if stages[0] == "simulate":
+        apply("learner", learner_config(task_obj, learner_name), learner_values).validate(task_obj)
+    settings = {s: dict(table[s]) for s in STAGE_CONFIGS if s in table}
+    for section, values in settings.items():
+        if not isinstance(values, dict):
+            raise UsageError(f"'{section}' must be a [chain.{section}] table of settings")
+        apply(section, STAGE_CONFIGS[section](), values)  # unknown keys and wrong types fail here, naming the key
+    for section, key in PATH_SETTINGS:
+        if section in settings and key in settings[section]:
+            settings[section][key] = str(base / settings[section][key])
+    baselines = tuple(table.get("baselines", TRAINED_BASELINES[task_family(task_name)]))
+    valid = TRAINED_BASELINES[task_family(task_name)]
+    if not baselines or [b for b in baselines if b not in valid]:
+        raise UsageError(f"baselines for task {task_name} are some of {', '.join(valid)}, got {list(baselines)}")
+    paths, watch = tuple(base / p for p in table.get("paths", [])), table.get("watch_dir")
+    if stages[0] == "ingest" and bool(paths) == (watch is not None):
+        raise UsageError("an ingest chain needs exactly one of paths = [...] or watch_dir = \"DIR\"")
+    if stages[0] == "simulate" and (paths or watch is not None):
+        raise UsageError("paths and watch_dir belong to ingest chains; fix: remove them or start stages with ingest")
+    init = table.get("init_from")
+    if init is not None and (not isinstance(init, str) or "fit" not in stages):
+        raise UsageError(f"init_from must be 'latest' or a model id, with fit in stages; got {init!r}")
+    return Chain(name, stages, task_name, task_values, learner_name, learner_values, seed, baselines, paths,
+                 base / watch if watch is not None else None, init, settings)

@@ -1,0 +1,137 @@
+"""`midle pipeline`: study files, chains fed by id, the plan of --dry-run, a failing stage, and the lock."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import pytest
+from conftest import snapshot
+from pipeline_data import midle, small_study
+
+from midle_cli.artifacts import Store
+from midle_cli.artifacts.pipeline_lock import pipeline_lock
+
+
+def steps(out: dict) -> dict[str, dict]:
+    return {s["step"]: s for s in out["steps"]}
+
+
+def test_a_run_feeds_each_stage_the_ids_of_the_one_before(study_store) -> None:
+    _, store, out = study_store
+    by = steps(out)
+    assert list(by) == ["simulate", "fit", "teach active-teach", "teach oracle", "evaluate", "report"]
+    assert {s["status"] for s in out["steps"]} == {"ran"} and not out["up_to_date"] and out["error"] is None
+    st = Store(store)
+    inputs = lambda kind, step: {i["role"]: i["id"] for i in st.find(kind, by[step]["id"]).manifest["inputs"]}  # noqa: E731
+    assert inputs("model", "fit") == {"demos": by["simulate"]["id"]}
+    assert inputs("policy", "teach oracle") == {"model": by["fit"]["id"]}
+    assert inputs("evaluation", "evaluate") == {"active-teach": by["teach active-teach"]["id"], "oracle": by["teach oracle"]["id"]}
+    assert inputs("report", "report") == {"evaluation": by["evaluate"]["id"], "model": by["fit"]["id"], "demos": by["simulate"]["id"]}
+    assert out["reports"] == {"lander": by["report"]["path"]} and by["report"]["path"].endswith("stats.json")
+    log = (store / "logs/pipeline.log").read_text().splitlines()
+    assert len([line for line in log if " ran: " in line]) == 6 and all(line[:4].isdigit() and line[19] == "Z" for line in log)
+
+
+def test_second_run_is_up_to_date_and_the_plan_names_the_same_ids(study_store) -> None:
+    study, store, first = study_store
+    before = snapshot(store / "report")
+    code, plan, _ = midle("pipeline", "--config", str(study), "--store", str(store), "--dry-run")
+    assert code == 0 and plan["dry_run"] and plan["up_to_date"]
+    assert [(s["step"], s["id"]) for s in plan["steps"]] == [(s["step"], s["id"]) for s in first["steps"]]
+    code, again, _ = midle("pipeline", "--config", str(study), "--store", str(store))
+    assert code == 0 and again["up_to_date"] and {s["status"] for s in again["steps"]} == {"up to date"}
+    assert [s["id"] for s in again["steps"]] == [s["id"] for s in first["steps"]] and again["seconds"] < 10
+    assert snapshot(store / "report") == before
+
+
+def test_the_pipeline_and_hand_run_stages_share_artifacts(study_store) -> None:
+    _, store, first = study_store
+    by = steps(first)
+    code, out, _ = midle("simulate", "--task", "lunar-lander", "--episodes", "10", "--steps", "8", "--store", str(store))
+    assert code == 0 and out["up_to_date"] and out["artifact"]["id"] == by["simulate"]["id"]
+    code, out, _ = midle("fit", "--demos", by["simulate"]["id"], "--epochs", "2", "--store", str(store))
+    assert code == 0 and out["up_to_date"] and out["artifact"]["id"] == by["fit"]["id"]
+
+
+def test_dry_run_on_an_empty_store_writes_nothing(tmp_path: Path) -> None:
+    study, store = small_study(tmp_path), tmp_path / "store"
+    code, plan, _ = midle("pipeline", "--config", str(study), "--store", str(store), "--dry-run")
+    assert code == 0 and not store.exists()
+    assert [s["status"] for s in plan["steps"]] == ["would run"] * 6
+    assert plan["steps"][0]["id"] is not None and [s["id"] for s in plan["steps"][1:]] == [None] * 5
+
+
+def test_dry_run_after_a_partial_run_shows_where_work_starts(study_store, tmp_path: Path) -> None:
+    study, store, first = study_store
+    longer = small_study(tmp_path, epochs=3)  # fit changes: simulate stays up to date, everything after would run
+    code, plan, _ = midle("pipeline", "--config", str(longer), "--store", str(store), "--dry-run")
+    assert code == 0 and [s["status"] for s in plan["steps"]] == ["up to date"] + ["would run"] * 5
+    assert plan["steps"][1]["id"] not in {s["id"] for s in first["steps"]} and not plan["up_to_date"]
+
+
+def test_a_failing_stage_stops_the_chain_with_its_exit_code_and_name(tmp_path: Path) -> None:
+    study = small_study(tmp_path, stages='["simulate", "fit", "report"]')
+    study.write_text(study.read_text().replace("epochs = 2", 'epochs = 2\nepisodes_where = ["participant=nobody"]'))
+    code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "store"))
+    assert code == 3 and "pipeline stopped at stage fit of chain 'lander' (exit 3)" in err and "no episode matches" in err
+    assert [(s["step"], s["status"]) for s in out["steps"]] == [("simulate", "ran"), ("fit", "failed")]
+    assert out["error"]["stage"] == "fit" and out["error"]["exit_code"] == 3 and Store(tmp_path / "store").ids("model") == []
+
+
+BAD_STUDIES = [
+    ("[[chain]]\nname = 'a'\nstages = ['fit']\ntask = 'lunar-lander'", "stages must start with simulate or ingest"),
+    ("[[chain]]\nstages = ['simulate', 'evaluate']\ntask = 'lunar-lander'", "evaluate needs teach"),
+    ("[[chain]]\nstages = ['simulate', 'report', 'fit']\ntask = 'lunar-lander'", "in that order"),
+    ("[[chain]]\nstages = ['ingest', 'fit']\ntask = 'robot-arm'", "needs exactly one of paths"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'\n[chain.fit]\nepoch = 3", "unknown setting 'fit.epoch'; valid keys: fit.task"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'\n[chain.fit]\nepochs = 'many'", "fit.epochs: expected an integer"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'moon'", "unknown task 'moon'"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'\nbaselines = ['static-assist']", "baselines for task lunar-lander"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'\nlearners = 'x'", "unknown key 'learners'; valid keys: name, stages"),
+    ("[[chain]]\nname = 'a'\nstages = ['simulate']\ntask = 'lunar-lander'\n[[chain]]\nname = 'a'\nstages = ['simulate']\ntask = 'robot-arm'",
+     "chain name 'a' is used twice"),
+    ("[study]\nname = 'x'", "has no \\[\\[chain\\]\\]"),
+    ("[chains]\nx = 1", "unknown table 'chains'"),
+    ("[[chain]\n", "is not valid TOML"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_STUDIES, ids=[m for _, m in BAD_STUDIES])
+def test_a_bad_study_file_is_a_usage_error_naming_the_file(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "study.toml"
+    path.write_text(text)
+    code, _, err = midle("pipeline", "--config", str(path), "--store", str(tmp_path / "store"))
+    assert code == 2 and err.count("\n") == 1 and str(path) in err and "Traceback" not in err
+    assert re.search(message, err), err
+    assert not (tmp_path / "store").exists()
+
+
+def test_a_missing_study_file_names_the_fix(tmp_path: Path) -> None:
+    code, _, err = midle("pipeline", "--config", str(tmp_path / "none.toml"))
+    assert code == 2 and "does not exist; fix: give --config FILE" in err
+
+
+def test_a_second_pipeline_is_turned_away_or_waits_for_the_lock(tmp_path: Path) -> None:
+    study, store = small_study(tmp_path, stages='["simulate"]'), tmp_path / "store"
+    with pipeline_lock(store, 0):
+        code, _, err = midle("pipeline", "--config", str(study), "--store", str(store))
+        assert code == 4 and f"store {store} is busy" in err and "--wait SECONDS" in err and "pid " in err
+        t0 = time.monotonic()
+        code, _, err = midle("pipeline", "--config", str(study), "--store", str(store), "--wait", "0.5")
+        assert code == 4 and "waited 0.5 s" in err and time.monotonic() - t0 >= 0.5
+    assert Store(store).ids("demos") == []
+    log = (store / "logs/pipeline.log").read_text()
+    assert log.count("did not start: store") == 2
+    code, out, _ = midle("pipeline", "--config", str(study), "--store", str(store), "--wait", "5")
+    assert code == 0 and out["steps"][0]["status"] == "ran"
+
+
+def test_json_is_one_object_with_every_step(study_store) -> None:
+    study, store, _ = study_store
+    code, out, _ = midle("pipeline", "--config", str(study), "--store", str(store))
+    assert code == 0 and set(out) == {"study", "name", "store", "dry_run", "up_to_date", "seconds", "steps", "reports", "error"}
+    assert json.loads(json.dumps(out)) == out and out["store"] == str(store) and out["name"] == "small"
+    assert len(out["steps"]) == 6 and all(set(s) >= {"chain", "step", "kind", "status", "id", "path", "seconds"} for s in out["steps"])
