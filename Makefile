@@ -1,4 +1,4 @@
-# midle: `make run` runs the default study on the embedded store (data/store); `make test` runs the tests.
+# midle: `make run` runs the default study (data/examples/study.toml) on the embedded store (data/store); `make test` runs the tests.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 run: setup
-	$(BIN)/midle simulate --task lunar-lander
+	$(BIN)/midle pipeline --config data/examples/study.toml
 
 test: setup
 	$(BIN)/pytest -q
