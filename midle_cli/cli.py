@@ -364,7 +364,7 @@ def render(
 def pipeline(
     config: Path = typer.Option(None, "--config", help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
-    wait: float = typer.Option(0.0, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
+    wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
     log_file: Path = typer.Option(None, "--log-file", help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
     store: Path = StoreOpt,
     as_json: bool = JsonOpt,
@@ -376,7 +376,8 @@ def pipeline(
     from midle_cli import pipeline as runner
 
     study = runner.load(config or runner.DEFAULT_STUDY)
-    result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait, log_file=log_file, bar=progress_bar)
+    result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait or 0.0, log_file=log_file,
+                        bar=progress_bar)
     emit(result.as_json(), as_json, result.text())
     if result.error is not None:
         raise result.error
@@ -385,9 +386,9 @@ def pipeline(
 @app.command()
 @_errors
 def gc(
-    keep: int = typer.Option(0, "--keep", help="Also keep the N newest artifacts of each kind (and their inputs) [default: 0]."),
+    keep: int = typer.Option(None, "--keep", help="Also keep the N newest artifacts of each kind (and their inputs) [default: 0]."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed; remove nothing."),
-    wait: float = typer.Option(0.0, "--wait", help="Seconds to wait while a pipeline holds the store; then exit 4 [default: 0]."),
+    wait: float = typer.Option(None, "--wait", help="Seconds to wait while a pipeline holds the store; then exit 4 [default: 0]."),
     store: Path = StoreOpt,
     as_json: bool = JsonOpt,
 ) -> None:
@@ -397,7 +398,7 @@ def gc(
     """
     from midle_cli.artifacts import gc as collector
 
-    found = collector.collect(open_store(store), keep, dry_run=dry_run, wait=wait)
+    found = collector.collect(open_store(store), keep or 0, dry_run=dry_run, wait=wait or 0.0)
     emit(found.as_json(dry_run), as_json, found.text(dry_run))
 
 

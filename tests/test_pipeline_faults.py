@@ -156,3 +156,18 @@ def test_one_edited_byte_fails_verify_and_every_reader_with_exit_4_naming_the_fi
     code, result, err = midle("pipeline", "--config", str(study), "--store", str(store))
     assert code == 4 and str(file) in err and "pipeline stopped at stage" in err and err.count("\n") == 1
     assert result["error"]["exit_code"] == 4
+
+
+def test_every_file_of_every_artifact_is_guarded_by_verify(study_store, tmp_path: Path) -> None:
+    store = copy_store(study_store[1], tmp_path / "store")
+    files = sorted(p for kind in KINDS for p in (store / kind).rglob("*") if p.is_file() and p.name != "latest")
+    assert len(files) >= 20 and {p.relative_to(store).parts[0] for p in files} == set(KINDS)
+    for file in files:
+        original = file.read_bytes()
+        edited = bytearray(original)
+        edited[len(edited) // 2] ^= 0x01
+        file.write_bytes(bytes(edited))
+        checked = CliRunner().invoke(app, ["verify", "--store", str(store)])
+        assert checked.exit_code == 4 and str(file) in checked.stderr, file
+        file.write_bytes(original)
+    assert CliRunner().invoke(app, ["verify", "--store", str(store)]).exit_code == 0

@@ -8,7 +8,6 @@ would run, the ids below it cannot be known and the steps there are "would run".
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from collections.abc import Callable
 from contextlib import AbstractContextManager
@@ -18,10 +17,10 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Store
 from midle_cli.config import Resolved, resolve
 from midle_cli.pipeline.study import SOURCES, Chain
-from midle_cli.stages import evaluate, fit, ingest, simulate, teach, watch
+from midle_cli.stages import evaluate, fit, ingest, report, simulate, teach, watch
 from midle_cli.stages.common import Progress, StageResult
 
-UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, SKIPPED, FAILED = "up to date", "ran", "would run", "nothing new", "skipped", "failed"
+UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, FAILED = "up to date", "ran", "would run", "nothing new", "failed"
 KIND = {"simulate": "demos", "ingest": "demos", "fit": "model", "teach": "policy", "evaluate": "evaluation", "report": "report"}
 SEEDED = ("simulate", "fit", "teach")
 Bar = Callable[[str], AbstractContextManager[Progress | None]]
@@ -197,16 +196,7 @@ def _evaluate(ctx: Context) -> Outcome:
     return out
 
 
-def report_available() -> bool:
-    """Whether this build has `midle report`."""
-    return importlib.util.find_spec("midle_cli.stages.report") is not None
-
-
 def _report(ctx: Context) -> Outcome:
-    if not report_available():
-        return Outcome(ctx.chain.name, "report", "report", SKIPPED, detail="midle report is not in this build")
-    from midle_cli.stages import report
-
     cfg = _resolve(ctx, "report").stage
     inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
     if not ctx.execute:
