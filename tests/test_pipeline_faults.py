@@ -58,7 +58,8 @@ def kill_trial(store: Path, args: list[str], after: float) -> bool:
     finished = proc.poll() is not None
     if not finished:
         proc.send_signal(signal.SIGKILL)
-    proc.communicate()
+    _, err = proc.communicate()
+    assert not finished or proc.returncode == 0, err
     return finished
 
 
@@ -80,12 +81,12 @@ def test_sigkill_of_every_stage_at_random_moments(study_store, tmp_path: Path) -
     for stage, args in stage_commands(study_store).items():
         calibrate = copy_store(study_store[1], tmp_path / f"{stage}-full")
         t0 = time.monotonic()
-        assert not kill_trial(calibrate, args, 600)
+        assert kill_trial(calibrate, args, 600)
         full = time.monotonic() - t0
         for trial in range(2):
             store = copy_store(study_store[1], tmp_path / f"{stage}-{trial}")
             before = visible(store)
-            after = rng.uniform(0.3, 1.0) * full
+            after = rng.uniform(*((0.3, 0.85), (0.85, 1.0))[trial]) * full  # the second trial aims at the writing, near the end
             finished = kill_trial(store, args, after)
             trials.append((stage, round(after, 2), round(full, 2), finished))
             check_after_kill(store, args, before)
