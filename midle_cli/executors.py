@@ -42,13 +42,17 @@ def run_jobs(fn: Callable[[S], T], jobs: Sequence[S], *, backend: str = "local",
         return results
     context = multiprocessing.get_context("spawn")  # torch's thread pools do not survive fork
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context, initializer=_one_thread) as pool:
-        futures = [pool.submit(fn, job) for job in jobs]
-        out = []
-        for i, future in enumerate(futures):
-            out.append(future.result())
-            if on_done:
-                on_done(i + 1)
-        return out
+        return _collect([pool.submit(fn, job) for job in jobs], on_done)
+
+
+def _collect(futures: Sequence[Any], on_done: Callable[[int], None] | None) -> list[Any]:
+    """Results of futures in submission order, reporting each as it is collected."""
+    out = []
+    for i, future in enumerate(futures):
+        out.append(future.result())
+        if on_done:
+            on_done(i + 1)
+    return out
 
 
 def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
@@ -67,13 +71,7 @@ def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str 
         raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); fix: start it, or leave out --scheduler") from None
     try:
         client.run(_one_thread)
-        futures = client.map(fn, list(jobs), pure=False)
-        results = []
-        for i, future in enumerate(futures):
-            results.append(future.result())
-            if on_done:
-                on_done(i + 1)
-        return results
+        return _collect(client.map(fn, list(jobs), pure=False), on_done)
     finally:
         client.close()
         if cluster is not None:
