@@ -81,6 +81,14 @@ def test_a_failing_stage_stops_the_chain_with_its_exit_code_and_name(tmp_path: P
     assert out["error"]["stage"] == "fit" and out["error"]["exit_code"] == 3 and Store(tmp_path / "store").ids("model") == []
 
 
+def test_a_plan_that_cannot_be_made_names_the_stage_in_one_line_and_writes_nothing(tmp_path: Path) -> None:
+    study = tmp_path / "study.toml"
+    study.write_text(f"[[chain]]\nname = 'logs'\nstages = ['ingest', 'fit']\ntask = 'robot-arm'\npaths = ['{tmp_path / 'none.csv'}']\n")
+    code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "store"), "--dry-run")
+    assert code == 2 and err.count("\n") == 1 and "pipeline stopped at stage ingest of chain 'logs' (exit 2): input" in err
+    assert [(s["step"], s["status"]) for s in out["steps"]] == [("ingest", "failed")] and not (tmp_path / "store").exists()
+
+
 BAD_STUDIES = [
     ("[[chain]]\nname = 'a'\nstages = ['fit']\ntask = 'lunar-lander'", "stages must start with simulate or ingest"),
     ("[[chain]]\nstages = ['simulate', 'evaluate']\ntask = 'lunar-lander'", "evaluate needs teach"),

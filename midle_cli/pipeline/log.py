@@ -37,6 +37,7 @@ def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) ->
     if terminal:
         screen = logging.StreamHandler(sys.stderr)
         screen.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%H:%M:%S"))
+        screen.addFilter(lambda record: record.levelno < logging.ERROR)  # errors reach the terminal as the CLI's one line
         handlers.append(screen)
     if log_file is not None or not terminal:
         path = log_path(root, log_file)

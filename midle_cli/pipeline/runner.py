@@ -78,10 +78,11 @@ class PipelineResult(NamedTuple):
 
     def _totals(self) -> str:
         count = {s: sum(o.status == s for o in self.outcomes) for s in (RAN, UP_TO_DATE, WOULD_RUN, NOTHING_NEW)}
+        if self.error is not None:
+            written = "; nothing was written" if self.dry_run else ""
+            return f"{'plan ' if self.dry_run else ''}stopped at {self.error.step} of chain '{self.error.chain}' after {self.seconds:.1f} s{written}"
         if self.dry_run:
             return f"plan: {count[WOULD_RUN]} step(s) would run, {count[UP_TO_DATE]} up to date; nothing was written"
-        if self.error is not None:
-            return f"stopped at {self.error.step} of chain '{self.error.chain}' after {self.seconds:.1f} s"
         if self.up_to_date:
             new = " (nothing new to ingest)" if count[NOTHING_NEW] else ""
             return f"everything up to date{new}: {len(self.outcomes)} step(s) in {self.seconds:.1f} s"
@@ -104,7 +105,11 @@ def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0,
         bar: Bar = _no_bar) -> PipelineResult:
     """Run every chain of the study (or, with ``dry_run``, plan it without writing anything)."""
     if dry_run:
-        return _walk(study, store, False, _no_bar, logging.getLogger("midle.pipeline.plan"))
+        quiet = logging.getLogger("midle.pipeline.plan")  # a plan logs nothing: its table is the output
+        quiet.propagate = False
+        if not quiet.handlers:
+            quiet.addHandler(logging.NullHandler())
+        return _walk(study, store, False, _no_bar, quiet)
     with open_log(store.root, log_file) as log:
         log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
         try:
