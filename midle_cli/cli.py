@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from midle_cli import __version__
 from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, MidleError, NotBuiltError
+from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, MidleError
 
 app = typer.Typer(
     name="midle",
@@ -248,15 +248,6 @@ def evaluate(
     with progress_bar("evaluate") as bar:
         result = stage.run(resolved, st, policies=policy, force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "evaluated"))
-
-
-def _not_built(name: str, summary: str, example: str) -> None:
-    @_errors
-    def command(ctx: typer.Context) -> None:
-        raise NotBuiltError(f"`midle {name}` is not available in this build yet; see README.md for the stages that are")
-
-    command.__doc__ = f"{summary}\n\nExample: {example}"
-    app.command(name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(command)
 
 
 @app.command()

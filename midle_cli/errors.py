@@ -28,10 +28,6 @@ class UsageError(MidleError):
     exit_code = EXIT_USAGE
 
 
-class NotBuiltError(UsageError):
-    """A command that exists in the interface but is not available in this build (exit 2)."""
-
-
 class InvalidInputError(MidleError):
     """Input data that cannot be used: a malformed file, NaN values, unstabilisable systems (exit 3)."""
 
