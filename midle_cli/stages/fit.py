@@ -25,7 +25,7 @@ from midle_cli.model import (
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
@@ -149,7 +149,7 @@ def run(
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed)
     device = _device(cfg.device)
     report = (lambda r: progress(r.epoch, cfg.epochs, _describe(r))) if progress else None
-    with torch.device(device):
+    with torch.device(device), torch_threads(1):
         model.to(device)
         _, curve, best = train(model, task, _to(train_seq, device), _to(val_seq, device), tcfg, report)
         _, _, per_episode = evaluate(model, task, _to(val_seq, device))
