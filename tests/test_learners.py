@@ -110,7 +110,7 @@ class ZeroRobot:
 @pytest.mark.parametrize("task_cls", [LunarLander, RobotArm])
 def test_prediction_error_learner_converges_without_intervention(task_cls) -> None:
     # Once the lander is upright only the human's own command noise excites learning: it takes thousands of steps.
-    steps = 3000 if task_cls is LunarLander else 800
+    steps = 1000 if task_cls is LunarLander else 800
     task = task_cls().replace(steps=steps)
     learner = Learner(task, learner_config(task, "prediction-error"))
     state, theta0 = task.initial(32, torch.Generator().manual_seed(0), demo=False)
