@@ -330,17 +330,22 @@ def _parse_scalar(raw: str) -> Any:
         return raw
 
 
-def read_toml(path: Path) -> dict[str, Any]:
-    """A TOML config file flattened to dotted keys."""
+def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
+    """Parse a TOML file; a missing, unreadable or malformed file is a UsageError naming it."""
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh)
     except FileNotFoundError:
-        raise UsageError(f"config file {path} does not exist; fix: give an existing --config FILE") from None
+        raise UsageError(f"{what} {path} does not exist; fix: {missing_fix}") from None
     except IsADirectoryError:
-        raise UsageError(f"config file {path} is a directory; fix: give a TOML file") from None
+        raise UsageError(f"{what} {path} is a directory; fix: give a TOML file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise UsageError(f"config file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+        raise UsageError(f"{what} {path} is not valid TOML ({exc}); fix: check its syntax") from None
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """A TOML config file flattened to dotted keys."""
+    data = load_toml(path, "config file", "give an existing --config FILE")
     flat: dict[str, Any] = {}
     for section, table in data.items():
         if not isinstance(table, dict):

@@ -29,9 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
-from midle_cli.config import STAGE_CONFIGS, TRAINED_BASELINES, apply, build_task, task_family
+from midle_cli.config import STAGE_CONFIGS, TRAINED_BASELINES, apply, build_task, load_toml, task_family
 from midle_cli.errors import UsageError
 from midle_cli.learners import learner_config
 
@@ -84,15 +82,7 @@ class Study:
 
 def load(path: Path) -> Study:
     """Read and check a study file; every problem is a UsageError naming the file and the key."""
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise UsageError(f"study file {path} does not exist; fix: give --config FILE (data/examples/study.toml is an example)") from None
-    except IsADirectoryError:
-        raise UsageError(f"study file {path} is a directory; fix: give a TOML file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise UsageError(f"study file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    data = load_toml(path, "study file", "give --config FILE (data/examples/study.toml is an example)")
     unknown = sorted(set(data) - {"study", "chain"})
     if unknown:
         raise UsageError(f"study file {path}: unknown table '{unknown[0]}'; valid: [study], [[chain]]")
