@@ -42,6 +42,10 @@ class DareError(InvalidInputError):
         self.failed_indices = failed_indices
         self.reasons = reasons
 
+    def __reduce__(self) -> tuple[type, tuple[str, list[tuple[int, ...]], dict[str, int]]]:
+        """Pickle with every argument, so the error survives the trip back from a worker process."""
+        return (type(self), (str(self), self.failed_indices, self.reasons))
+
 
 class SimulationError(InvalidInputError):
     """A physics simulation that became unstable (NaN/Inf accelerations) for the given inputs (exit 3)."""
