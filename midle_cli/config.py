@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import types
 import typing
@@ -410,6 +411,8 @@ def coerce(key: str, value: Any, typ: Any) -> Any:
         raise UsageError(f"{key}: expected an integer, got {json.dumps(value)}")
     if typ is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise UsageError(f"{key}: expected a finite number, got {json.dumps(value)}")
             return float(value)
         raise UsageError(f"{key}: expected a number, got {json.dumps(value)}")
     if typ is str:

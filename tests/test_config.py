@@ -42,6 +42,8 @@ def test_set_values_are_json_and_lists_become_tuples() -> None:
         (["simulate.episodes=0"], r"simulate.episodes must be >= 1, got 0"),
         (["simulate.alpha=1.5"], r"simulate.alpha must be in \[0, 1\], got 1.5"),
         (["task.beta=abc"], r'task.beta: expected a number, got "abc"'),
+        (["task.dt=Infinity"], r"task.dt: expected a finite number, got Infinity"),
+        (["task.A=[[1.0,NaN],[0.0,1.0]]"], r"task.A: expected a finite number, got NaN"),
         (["task.A=[1,2]"], r"task.A: expected a list"),
         (["banana.x=1"], r"unknown section 'banana'"),
         (["episodes=3"], r"must be SECTION.KEY"),
