@@ -50,11 +50,23 @@ def test_set_values_are_json_and_lists_become_tuples() -> None:
         (["task.beta"], r"--set expects KEY=VALUE"),
         (["learner.name=bayes"], r"learner 'bayes' does not apply to task lunar-lander"),
         (["learner.eta=-1"], r"learner.eta must be > 0"),
+        (["task.R=0"], r"lunar-lander: task.R must be > 0 \(every entry\), got 0.0; fix: e.g. --set task.R=0.5"),
+        (["task.Q=[-1,1]"], r"task.Q \(the human's state cost\) must be >= 0 per entry"),
+        (["task.B_star=[0.1,0.2,0.3]"], r"task.B_star needs 2 values, got \[0.1,0.2,0.3\]; fix: e.g. --set task.B_star=\[0.0,0.5\]"),
+        (["simulate.task=robot-arm", "task.theta_low=[0,0.05,-0.5,-0.5]"], r"task.theta_low must keep B_xx and B_yy > 0"),
+        (["simulate.task=robot-arm", "task.B_star=[0.4,-0.1,0.4]"], r"robot-arm: task.B_star must be > 0 \(every entry\)"),
+        (["simulate.task=goal-influence", "task.empty_tray=5"], r"task.empty_tray is a tray index 0..2, got 5"),
+        (["simulate.task=preference-influence", "task.theta_low=[0.0,0.1,0.1]"], r"task.theta_low must be > 0"),
     ],
 )
 def test_bad_settings_are_usage_errors(sets: list[str], message: str) -> None:
     with pytest.raises(UsageError, match=message):
         resolve("simulate", sets=sets, env={})
+
+
+def test_a_free_length_constant_takes_any_number_of_entries() -> None:
+    r = resolve("simulate", sets=["simulate.task=preference-influence", "task.bayes_grid=[0.2,0.5,1.0,2.0]"], env={})
+    assert r.task.bayes_grid == (0.2, 0.5, 1.0, 2.0)
 
 
 def test_unknown_environment_key_is_an_error() -> None:

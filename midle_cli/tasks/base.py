@@ -9,6 +9,7 @@ goal where theta is a belief over goals.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
@@ -84,6 +85,10 @@ class Task:
     n: ClassVar[int]  # state dimension
     m: ClassVar[int]  # command dimension
     conditions: ClassVar[tuple[str, ...]] = ("",)
+    positive: ClassVar[tuple[str, ...]] = ()
+    """Constants whose every entry must be > 0 (costs and responsiveness the human's Riccati equation needs)."""
+    free_length: ClassVar[tuple[str, ...]] = ()
+    """List constants that may hold any number of entries; every other list keeps the shape of its default."""
 
     steps: int = 20
     """Steps per episode."""
@@ -115,6 +120,7 @@ class Task:
         for ok, message in checks:
             if not ok:
                 raise UsageError(f"{self.name}: {message}")
+        self._check_constants()
         layout = self.layout
         for label, value in (("theta_star", self.theta_star), ("theta_0", self.theta_0)):
             if len(value) != layout.dim:
@@ -125,6 +131,21 @@ class Task:
                     f"{self.name}: task.{label} {list(value)} is outside the theta bounds for {', '.join(outside)} "
                     f"(low {list(layout.low)}, high {list(layout.high)})"
                 )
+
+    def _check_constants(self) -> None:
+        """Every list constant has the shape of its default, and the ``positive`` ones are > 0."""
+        for field in dataclasses.fields(self):
+            value, default = getattr(self, field.name), field.default
+            expected = _shape(default)
+            if isinstance(default, tuple) and field.name not in self.free_length and expected and _shape(value) != expected:
+                raise UsageError(f"{self.name}: task.{field.name} needs {_describe_shape(expected)}, got {_plain(value)}; "
+                                 f"fix: e.g. --set task.{field.name}={_plain(default)} (the default)")
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for key in self.positive:
+            value = getattr(self, key)
+            if not all(v > 0 for v in (value if isinstance(value, tuple) else (value,))):
+                raise UsageError(f"{self.name}: task.{key} must be > 0 (every entry), got {_plain(value)}; "
+                                 f"fix: e.g. --set task.{key}={_plain(defaults[key])} (the default)")
 
     # ---- layout and constants -------------------------------------------------------
     @property
@@ -230,6 +251,25 @@ class Task:
     def replace(self, **changes: Any) -> Task:
         """A copy with some constants changed."""
         return dataclasses.replace(self, **changes)
+
+
+def _shape(value: Any) -> tuple[int, ...] | None:
+    """(entries,) of a list of numbers, (rows, entries) of a list of lists; None when rows differ or mix."""
+    if not isinstance(value, tuple):
+        return ()
+    widths = {len(v) if isinstance(v, tuple) else -1 for v in value}
+    if not value or widths == {-1}:
+        return (len(value),)
+    return (len(value), widths.pop()) if len(widths) == 1 and -1 not in widths else None
+
+
+def _describe_shape(shape: tuple[int, ...]) -> str:
+    return f"{shape[0]} values" if len(shape) == 1 else f"{shape[0]} lists of {shape[1]} values"
+
+
+def _plain(value: Any) -> str:
+    """A constant as the JSON that --set reads."""
+    return json.dumps(value).replace(" ", "")
 
 
 def uniform(low: Vector, high: Vector, episodes: int, draws: Draws | torch.Generator) -> Tensor:

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
+from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, quad, uniform
 
@@ -38,6 +39,7 @@ class GoalInfluence(Task):
     }
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
+    positive: ClassVar[tuple[str, ...]] = ("R", "B")
 
     steps: int = 40
     dt: float = 0.2
@@ -60,6 +62,11 @@ class GoalInfluence(Task):
     """Half-width of the uniform jitter of the start (m)."""
     demo_spread: float = 0.3
     """Half-width of the demo start box around x0 (m)."""
+
+    def validate(self) -> None:
+        super().validate()
+        if not 0 <= self.empty_tray < len(self.trays):
+            raise UsageError(f"goal-influence: task.empty_tray is a tray index 0..{len(self.trays) - 1}, got {self.empty_tray}")
 
     @property
     def layout(self) -> ThetaLayout:

@@ -37,6 +37,8 @@ class PreferenceInfluence(Task):
     }
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
+    positive: ClassVar[tuple[str, ...]] = ("R", "B", "theta_low")
+    free_length: ClassVar[tuple[str, ...]] = ("bayes_grid",)
 
     steps: int = 40
     dt: float = 0.2

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
+from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
@@ -47,6 +48,7 @@ class RobotArm(Task):
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
     conditions: ClassVar[tuple[str, ...]] = ("bias-x", "bias-y")
+    positive: ClassVar[tuple[str, ...]] = ("R", "B_star")
 
     steps: int = 80
     dt: float = 0.2
@@ -76,6 +78,12 @@ class RobotArm(Task):
     """Lower bound of theta; B > 0 keeps the human's model stabilisable."""
     theta_high: Vector = (1.5, 1.5, 0.5, 0.5)
     """Upper bound of theta."""
+
+    def validate(self) -> None:
+        super().validate()
+        if not min(self.theta_low[:2]) > 0:
+            raise UsageError(f"robot-arm: task.theta_low must keep B_xx and B_yy > 0 (a believed B of 0 has no LQ solution), "
+                             f"got {list(self.theta_low)}; fix: e.g. --set task.theta_low=[0.05,0.05,-0.5,-0.5] (the default)")
 
     @property
     def layout(self) -> ThetaLayout:
