@@ -201,3 +201,26 @@ def test_wrong_widths_and_mapping_syntax_are_usage_errors(cli, store, tmp_path) 
     result = cli("ingest", str(log), "--mapping", str(tmp_path / "nope.toml"), "--task", "robot-arm", "--store", str(store))
     assert result.exit_code == 2 and "nope.toml does not exist" in result.stderr
     assert not (store / "demos").exists()
+
+
+
+@pytest.mark.parametrize(
+    ("mapping", "message"),
+    [
+        (MAPPING + "[scale]\nstate = nan\n", r"\[scale\] state must be a finite number"),
+        (MAPPING + "[offset]\ncommand = [0.0, inf, 0.0]\n", r"\[offset\] command must be a finite number"),
+        (MAPPING + "[limits]\ncommand = [-inf, inf]\n", r"\[limits\] command must be \[low, high\] .* finite numbers"),
+        (MAPPING.replace("goal = [0.5, 0.0, 0.2]", "goal = [0.5, nan, 0.2]"), r"\[signals\] goal must be .* finite numbers"),
+        (MAPPING.replace("[source]", "[source]\nrate = inf"), r"\[source\] rate must be a positive number"),
+    ],
+)
+def test_non_finite_mapping_numbers_are_usage_errors_naming_the_key(cli, store, tmp_path, mapping, message) -> None:
+    import re
+
+    log = write(tmp_path, "log.csv", csv_log([(k * 0.2, "a", "P", k, 0, 0, 1, 0, 0) for k in range(4)]))
+    mapfile = write(tmp_path, "map.toml", mapping)
+    result = cli("ingest", str(log), "--mapping", str(mapfile), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "map.toml" in result.stderr
+    assert re.search(message, result.stderr), result.stderr
+    assert not (store / "demos").exists()

@@ -10,6 +10,7 @@ per format; ``midle ingest --print-mapping-template --format F`` prints a starti
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,7 +130,7 @@ def parse(data: dict[str, Any], where: str) -> Mapping:
     scalars = {k: source.get(k) for k in SOURCE_KEYS if k in source}
     for key, value in scalars.items():
         if key == "rate":
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 problems.append(f"[source] rate must be a positive number (rows per second), got {value!r}")
         elif not isinstance(value, str) or not value:
             problems.append(f"[source] {key} must be a non-empty string, got {value!r}")
@@ -197,16 +198,21 @@ def _refs(name: str, value: Any, problems: list[str]) -> tuple[tuple[str, ...], 
         return (value,), None
     if isinstance(value, list) and value and all(isinstance(v, str) and v for v in value):
         return tuple(value), None
-    if isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+    if isinstance(value, list) and value and all(_finite(v) for v in value):
         return (), tuple(float(v) for v in value)
-    problems.append(f"[signals] {name} must be a reference, a list of references or a list of numbers, got {value!r}")
+    problems.append(f"[signals] {name} must be a reference, a list of references or a list of finite numbers, got {value!r}")
     return (), None
+
+
+def _finite(value: Any) -> bool:
+    """Whether a TOML value is a finite number (not a bool, NaN or inf: the manifest is JSON and the grid needs real numbers)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _numbers(label: str, value: Any, problems: list[str]) -> tuple[float, ...]:
     items = value if isinstance(value, list) else [value]
-    if not items or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
-        problems.append(f"{label} must be a number or a list of numbers, got {value!r}")
+    if not items or not all(_finite(v) for v in items):
+        problems.append(f"{label} must be a finite number or a list of finite numbers, got {value!r}")
         return (1.0,) if label.startswith("[scale]") else (0.0,)
     return tuple(float(v) for v in items)
 
@@ -214,10 +220,10 @@ def _numbers(label: str, value: Any, problems: list[str]) -> tuple[float, ...]:
 def _limits(name: str, value: Any, problems: list[str]) -> tuple[tuple[float, float], ...] | None:
     pairs = [value] if isinstance(value, list) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value) else value
     ok = isinstance(pairs, list) and pairs and all(
-        isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p) and p[0] <= p[1]
-        for p in pairs
+        isinstance(p, list) and len(p) == 2 and all(_finite(v) for v in p) and p[0] <= p[1] for p in pairs
     )
     if not ok:
-        problems.append(f"[limits] {name} must be [low, high] or a list of [low, high] pairs with low <= high, got {value!r}")
+        problems.append(f"[limits] {name} must be [low, high] or a list of [low, high] pairs of finite numbers with low <= high, "
+                        f"got {value!r}")
         return None
     return tuple((float(p[0]), float(p[1])) for p in pairs)
