@@ -224,3 +224,11 @@ def test_non_finite_mapping_numbers_are_usage_errors_naming_the_key(cli, store, 
     assert len(result.stderr.strip().splitlines()) == 1 and "map.toml" in result.stderr
     assert re.search(message, result.stderr), result.stderr
     assert not (store / "demos").exists()
+
+
+def test_an_integer_time_too_large_for_a_float_is_time_missing(cli, store, tmp_path) -> None:
+    rows = [(10**400 if k == 3 else k * 0.2, "a", "P", k, 0, 0, 1, 0, 0) for k in range(8)]
+    log, mapfile = write(tmp_path, "log.csv", csv_log(rows)), write(tmp_path, "map.toml", MAPPING)
+    out = ingest(cli, store, str(log), "--mapping", str(mapfile), "--fps", "5")
+    assert out["quarantine"] == {"time_missing": 1} and out["rows_used"] == 7
+    assert quarantine(out)["raw_row"].tolist() == [3]

@@ -67,7 +67,10 @@ def relative_seconds(cells: list[Any] | np.ndarray, unit: str, origin: int | flo
     if origin is not None:
         for i, v in enumerate(numbers):
             if v is not None:
-                out[i] = float(v - origin) * factor
+                try:
+                    out[i] = float(v - origin) * factor
+                except OverflowError:  # an integer time further from the origin than a float reaches: unreadable
+                    pass
     return out, origin
 
 
