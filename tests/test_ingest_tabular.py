@@ -173,6 +173,8 @@ def test_jsonl_nested_keys_lists_and_bad_lines(cli, store, tmp_path) -> None:
         ("t,trial,who,x,y,z,ux,uy,uz\n", MAPPING, r"log.csv: has a header \(t, trial"),
         ("t,a,b\n0,1,2\n", MAPPING, r"names 'trial' \(episode\), 'who' \(participant\), 'x' \(state\).*columns found: t, a, b"),
         (csv_log([(0.5, "a", "P", 1, 0, 0, 1, 0, 0)] * 4), MAPPING, r"episode a: all 4 timestamps of t are equal"),
+        (csv_log([(0.2 * (3 - k), "a", "P", k, 0, 0, 1, 0, 0) for k in range(4)]), MAPPING,
+         r"episode a: 3 of the 4 timestamps of t are earlier than the first one \(row 0\).*fix: --set ingest.time_order=sort"),
         ("t,x\n0,1\n", "[signals]\nstate = ['x']\n", r"no mapping for command; columns found: t, x"),
     ],
 )

@@ -9,7 +9,8 @@ Rules, in the order they apply (README, "Normalisation"):
   it is dropped; with ``sort`` the rows are sorted by time and each moved row is counted.
 - ``time_duplicate``: a row with the same time as the row kept before it is dropped (the first
   one is kept).
-- all times equal: the episode cannot be placed on a grid, an error (exit 3).
+- all times equal, or (``drop``) every time after the first earlier than it: the episode cannot
+  be placed on a grid, an error (exit 3).
 - ``missing`` / ``non_numeric`` / ``nan`` / ``inf`` / ``out_of_range``: a value that is absent,
   not a number, not finite or outside the mapping's ``[limits]`` (with ``out_of_range = drop``)
   is removed from its signal; the grid takes that signal from its valid neighbours (``filled``).
@@ -126,6 +127,12 @@ def clean_time(ep: SourceEpisode, ci: int, rules: Rules) -> tuple[np.ndarray, li
     out.append(_entries(ci, idx[back], "time_backwards", "dropped", clock.column, [raw[i] for i in idx[back]]))
     out.append(_entries(ci, idx[dup], "time_duplicate", "dropped", clock.column, [raw[i] for i in idx[dup]]))
     keep = idx[~(back | dup)]
+    if len(keep) == 1 and len(idx) > 1 and (t[idx] != t[keep[0]]).any():
+        raise InvalidInputError(
+            f"{ep.source}: episode {ep.key}: {int(back.sum())} of the {len(idx)} timestamps of {clock.column or 'the time column'} "
+            f"are earlier than the first one (row {clock.rows[keep[0]]}), so every row after it is dropped as time_backwards "
+            f"({_clock_label(clock)}); fix: --set ingest.time_order=sort to sort the rows by time, or map the right [source] time"
+        )
     if len(keep) == 1 and len(idx) > 1:
         raise InvalidInputError(
             f"{ep.source}: episode {ep.key}: all {len(idx)} timestamps of {clock.column or 'the time column'} are equal "
