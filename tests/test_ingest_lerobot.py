@@ -152,3 +152,42 @@ def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
     state = np.stack(first["observation.state"].to_numpy())
     assert data.episodes["length"][0] == len(first) - 1
     assert np.allclose(data.frames["observation.state"][: len(first) - 1], state[:-1][:, [7, 8, 10]], atol=1e-6)
+
+
+def _set_fps(root: Path, fps: object) -> None:
+    info = json.loads((root / "meta/info.json").read_text())
+    info["fps"] = fps
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda root: (root / "meta/tasks.jsonl").write_text('{"task_index": 0, "task": \n'),
+         r"meta/tasks.jsonl: line 1 is not a task \(JSONDecodeError"),
+        (lambda root: (root / "meta/tasks.jsonl").write_text('{"index": 0, "name": "x"}\n'),
+         r"meta/tasks.jsonl: line 1 is not a task \(KeyError: 'task'\)"),
+        (lambda root: _set_fps(root, "twenty"), r"meta/info.json: fps must be a positive number of frames per second, got 'twenty'"),
+        (lambda root: _set_fps(root, -20), r"meta/info.json: fps must be a positive number of frames per second, got -20"),
+    ],
+)
+def test_damaged_tasks_or_fps_metadata_is_one_line_exit_3(cli, store, tmp_path, edit, message) -> None:
+    import re
+
+    root = tmp_path / "ds"
+    shutil.copytree(EXAMPLE, root)
+    edit(root)
+    result = cli("ingest", str(root), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and re.search(message, result.stderr), result.stderr
+    assert not (store / "demos").exists()
+
+
+def test_a_metadata_text_file_that_is_not_utf8_is_kept_without_text(cli, store, tmp_path) -> None:
+    root = tmp_path / "ds"
+    shutil.copytree(EXAMPLE, root)
+    (root / "README.md").write_bytes(b"\xff\xfe notes in UTF-16")
+    out = ingest(cli, store, str(root))
+    files = pq.read_table(Path(out["artifact"]["path"]) / "raw/000-files.parquet").to_pydict()
+    assert files["text"][files["path"].index("README.md")] is None
+    assert files["text"][files["path"].index("meta/info.json")].startswith("{")

@@ -13,6 +13,7 @@ command ``action``.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,10 @@ def _info(folder: Path) -> dict[str, Any]:
             f"{path}: codebase_version {version!r} is not supported (known: {', '.join(VERSIONS)}); "
             "fix: convert the dataset with LeRobot's conversion script to v2.1 or v3.0"
         )
+    fps = info.get("fps")
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0):
+        raise InvalidInputError(f"{path}: fps must be a positive number of frames per second, got {fps!r}; "
+                                "fix: correct fps in meta/info.json (or remove it to use the timestamps' rate)")
     missing = [m for m in META_FILES[version] if not (folder / m).is_file()]
     if missing or not isinstance(info.get("features"), dict):
         what = ", ".join(missing) or "meta/info.json features"
@@ -87,16 +92,32 @@ def _info(folder: Path) -> dict[str, Any]:
 
 
 def _tasks(folder: Path, version: str) -> dict[int, str]:
+    """Task strings by task_index, from meta/tasks.parquet (v3.0) or meta/tasks.jsonl (v2.x)."""
     if version == "v3.0":
-        table = pq.read_table(folder / "meta" / "tasks.parquet").to_pydict()
+        path = folder / "meta" / "tasks.parquet"
+        try:
+            table = pq.read_table(path).to_pydict()
+        except (OSError, pa.ArrowException) as exc:
+            raise InvalidInputError(f"{path}: not a readable Parquet file ({exc}); the dataset is truncated or damaged") from None
         key = "task" if "task" in table else next((k for k in table if k != "task_index"), None)
         tasks = table.get(key, []) if key else []
         return dict(zip(table.get("task_index", range(len(tasks))), (str(t) for t in tasks)))
+    path = folder / "meta" / "tasks.jsonl"
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{path}: cannot be read ({exc}); the dataset is damaged") from None
     out = {}
-    for line in (folder / "meta" / "tasks.jsonl").read_text(encoding="utf-8").splitlines():
+    for number, line in enumerate(lines, 1):
         if line.strip():
-            row = json.loads(line)
-            out[int(row["task_index"])] = str(row["task"])
+            try:
+                row = json.loads(line)
+                out[int(row["task_index"])] = str(row["task"])
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                raise InvalidInputError(
+                    f"{path}: line {number} is not a task ({type(exc).__name__}: {exc}); expected "
+                    '{"task_index": <int>, "task": "<text>"}; fix: repair the line'
+                ) from None
     return out
 
 
@@ -110,9 +131,19 @@ def _raw(folder: Path, k: int) -> list[RawTable]:
             out.append(RawTable(f"{k:03d}-{rel.removesuffix('.parquet')}", path))
         else:
             paths.append(rel)
-            texts.append(path.read_text(encoding="utf-8") if path.suffix in (".json", ".jsonl", ".md", ".txt") else None)
+            texts.append(_text(path) if path.suffix in (".json", ".jsonl", ".md", ".txt") else None)
     out.append(RawTable(f"{k:03d}-files", pa.table({"path": pa.array(paths, pa.string()), "text": pa.array(texts, pa.string())})))
     return out
+
+
+def _text(path: Path) -> str | None:
+    """A metadata file's text for raw/, or None when it is not UTF-8 (like any other non-text file)."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        return None
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc}); fix: make it readable") from None
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
