@@ -122,6 +122,17 @@ def test_truncated_and_non_hdf5_files_are_exit_3(cli, store, tmp_path) -> None:
     assert not (store / "demos").exists()
 
 
+
+def test_a_mapped_dataset_of_text_is_exit_3_naming_it(cli, store, tmp_path) -> None:
+    path = tmp_path / "text.hdf5"
+    with h5py.File(path, "w") as f:
+        f["data/demo_0/obs/robot0_eef_pos"] = np.array([b"a"] * 10)
+        f["data/demo_0/actions"] = np.zeros((10, 7))
+    result = cli("ingest", str(path), "--mapping", str(EXAMPLES / "robomimic.toml"), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert "dataset obs/robot0_eef_pos of demo_0 is not numeric" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (store / "demos").exists()
+
 def test_model_file_by_name_is_found_in_the_models_folder(cli, store, tmp_path) -> None:
     folder = tmp_path / "rec"
     shutil.copytree(EXAMPLES / "robosuite_arm", folder)

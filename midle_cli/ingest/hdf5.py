@@ -158,7 +158,12 @@ def _values(path: Path, g: Any, demo: str, ref: str, ctx: ReadContext, where: st
         hint = "" if "obs/robot0_eef_pos" in datasets or "states" not in datasets else \
             "; the end-effector position is not stored: map state = 'site:NAME' to replay states"
         raise InvalidInputError(f"{where}: the mapping names '{ref}', not a dataset of {demo}; datasets: {', '.join(datasets)}{hint}")
-    values = _load(datasets[base], where).astype(np.float64)
+    loaded = _load(datasets[base], where)
+    try:
+        values = loaded.astype(np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{where}: dataset {base} of {demo} is not numeric ({loaded.dtype}); "
+                                "fix: map a numeric dataset in the mapping's [signals] / [source] time") from None
     values = values.reshape(len(values), -1)
     idx = select(parsed if base != ref else parse_ref(base), values.shape[1], None, where)
     return values[:, idx], [f"{base}[{i}]" for i in idx]
