@@ -176,6 +176,8 @@ def test_jsonl_nested_keys_lists_and_bad_lines(cli, store, tmp_path) -> None:
         (csv_log([(0.2 * (3 - k), "a", "P", k, 0, 0, 1, 0, 0) for k in range(4)]), MAPPING,
          r"episode a: 3 of the 4 timestamps of t are earlier than the first one \(row 0\).*fix: --set ingest.time_order=sort"),
         ("t,x\n0,1\n", "[signals]\nstate = ['x']\n", r"no mapping for command; columns found: t, x"),
+        (csv_log([(0.2 * k, "a", "P", 1e300 if k == 2 else 0.1 * k, 0, 0, 1, 0, 0) for k in range(5)]), MAPPING,
+         r"frame column 'observation.state' has values beyond the float32 range .* \(first at row 2\); fix: check the units"),
     ],
 )
 def test_bad_csv_is_one_line_exit_3_and_publishes_nothing(cli, store, tmp_path, text, mapping, message) -> None:
@@ -234,3 +236,20 @@ def test_an_integer_time_too_large_for_a_float_is_time_missing(cli, store, tmp_p
     out = ingest(cli, store, str(log), "--mapping", str(mapfile), "--fps", "5")
     assert out["quarantine"] == {"time_missing": 1} and out["rows_used"] == 7
     assert quarantine(out)["raw_row"].tolist() == [3]
+
+
+def test_an_unreadable_log_is_exit_3_naming_it(cli, store, tmp_path, monkeypatch) -> None:
+    log = write(tmp_path, "log.csv", csv_log([(0.2 * k, "a", "P", k, 0, 0, 1, 0, 0) for k in range(4)]))
+    mapfile = write(tmp_path, "map.toml", MAPPING)
+    real_open = open
+
+    def guarded(path, *args, **kwargs):  # chmod 000 does not stop root, so refuse the read here
+        if Path(path) == log:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", guarded)
+    result = cli("ingest", str(log), "--mapping", str(mapfile), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert f"{log}: cannot be read (Permission denied); fix: check that the file exists and is readable" in result.stderr
+    assert "Traceback" not in result.stderr and not (store / "demos").exists()

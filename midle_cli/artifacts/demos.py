@@ -20,6 +20,7 @@ from midle_cli.errors import ArtifactError, InvalidInputError
 
 CODEBASE_VERSION = "v3.0"
 STATS = ("min", "max", "mean", "std", "count")
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class DemosData(NamedTuple):
@@ -69,6 +70,10 @@ def validate(data: DemosData, source: str) -> None:
         elif arr.dtype.kind == "f" and not np.isfinite(arr).all():
             row = int(np.argwhere(~np.isfinite(arr.reshape(N, -1)).all(-1))[0, 0])
             problems.append(f"frame column '{name}' has NaN/inf values (first at row {row})")
+        elif col["dtype"] == "float32" and arr.size and np.abs(arr).max() > FLOAT32_MAX:
+            row = int(np.argwhere((np.abs(arr.reshape(N, -1)) > FLOAT32_MAX).any(-1))[0, 0])
+            problems.append(f"frame column '{name}' has values beyond the float32 range ±{FLOAT32_MAX:.3g} it is stored in "
+                            f"(first at row {row}); fix: check the units, or a [scale] in the mapping")
     for col in _schema()["episode_columns"]:
         if col["required"] and col["name"] not in data.episodes:
             problems.append(f"episode column '{col['name']}' is missing")
