@@ -52,6 +52,14 @@ class IngestPlan(NamedTuple):
     raw_inputs: list[dict[str, Any]]
 
 
+def input_digest(path: Path) -> str:
+    """The sha256 of an input log, or an InvalidInputError naming it when it cannot be read."""
+    try:
+        return sha256_file(path)
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc}); fix: check that the file exists and is readable") from None
+
+
 def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     """The demos id of ingesting ``paths`` under these settings: from the settings, the mapping and every file's sha256."""
     cfg = resolved.stage
@@ -60,7 +68,7 @@ def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
     fmt = _format(cfg.format, mapping.format, paths)
     files = ingest.input_files(paths)
-    raw_inputs = [{"path": str(p.resolve()), "sha256": sha256_file(p), "size": p.stat().st_size} for p in files]
+    raw_inputs = [{"path": str(p.resolve()), "sha256": input_digest(p), "size": p.stat().st_size} for p in files]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
     return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)

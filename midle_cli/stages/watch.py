@@ -13,7 +13,6 @@ from typing import Any, NamedTuple
 
 from midle_cli import ingest as readers
 from midle_cli.artifacts import Artifact, Store
-from midle_cli.artifacts.manifest import sha256_file
 from midle_cli.config import Resolved
 from midle_cli.errors import UsageError
 from midle_cli.ingest import mapping as mapping_io
@@ -78,7 +77,7 @@ def scan(store: Store, folder: Path, resolved: Resolved) -> Scan:
     known = ingested_hashes(store)
     new, hashes, seen = [], set(), 0
     for path in logs:
-        digest = sha256_file(path)
+        digest = ingest_stage.input_digest(path)
         if digest in known:
             seen += 1
         elif digest not in hashes:
