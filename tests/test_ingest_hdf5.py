@@ -133,6 +133,31 @@ def test_a_mapped_dataset_of_text_is_exit_3_naming_it(cli, store, tmp_path) -> N
     assert "dataset obs/robot0_eef_pos of demo_0 is not numeric" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not (store / "demos").exists()
 
+def test_datasets_of_different_lengths_are_cut_to_the_shortest_with_a_warning(cli, store, tmp_path) -> None:
+    path = tmp_path / "uneven.hdf5"
+    with h5py.File(path, "w") as f:
+        f["data/demo_0/obs/robot0_eef_pos"] = np.cumsum(np.full((10, 3), 0.01), 0)
+        f["data/demo_0/actions"] = np.zeros((6, 7))
+        f["data"].attrs["env_args"] = json.dumps({"env_kwargs": {"control_freq": 5}})
+    out = ingest(cli, store, str(path), "--mapping", str(EXAMPLES / "robomimic.toml"))
+    assert out["frames"] == 5 and out["rows_in"] == 6
+    assert any("demo_0: the mapped datasets differ in length (obs/robot0_eef_pos 10, actions 6); rows after the first 6 are not used" in w
+               for w in out["warnings"]), out["warnings"]
+
+
+@pytest.mark.parametrize("freq", ["fast", -20, 0])
+def test_a_control_freq_that_is_not_a_positive_number_is_exit_3(cli, store, tmp_path, freq) -> None:
+    path = tmp_path / "freq.hdf5"
+    with h5py.File(path, "w") as f:
+        f["data/demo_0/obs/robot0_eef_pos"] = np.zeros((10, 3))
+        f["data/demo_0/actions"] = np.zeros((10, 7))
+        f["data"].attrs["env_args"] = json.dumps({"env_kwargs": {"control_freq": freq}})
+    result = cli("ingest", str(path), "--mapping", str(EXAMPLES / "robomimic.toml"), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert "env_args control_freq must be a positive number of Hz" in result.stderr and "[source] rate = 20" in result.stderr
+    assert not (store / "demos").exists()
+
+
 def test_model_file_by_name_is_found_in_the_models_folder(cli, store, tmp_path) -> None:
     folder = tmp_path / "rec"
     shutil.copytree(EXAMPLES / "robosuite_arm", folder)

@@ -14,6 +14,7 @@ command ``actions[0:m]``.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -118,7 +119,7 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
 
     episodes: list[SourceEpisode] = []
     raw: list[RawTable] = []
-    rates = []
+    rates, warnings = [], []
     for k, path in enumerate(paths):
         try:
             f = h5py.File(path, "r")
@@ -131,7 +132,7 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
             if not demos:
                 raise InvalidInputError(f"{path}: no data/demo_N groups; fix: give a robomimic or robosuite recording (data/demo_1/...)")
             env = _env(group.attrs)
-            rate = mapping.rate or (float(env["control_freq"]) if env.get("control_freq") else None)
+            rate = mapping.rate or _control_freq(path, env)
             first = _datasets(group[demos[0]])
             m = mapping.with_defaults(
                 time=None if rate else ("states[0]" if "states" in first else None),
@@ -142,10 +143,30 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
             name = f"{k:03d}-{path.stem}"
             raw += [RawTable(name, data_t), RawTable(name + "-attrs", attrs_t)]
             for demo in demos:
-                episodes.append(_episode(path, group[demo], demo, m, rate, ctx, f"raw/{name}.parquet", offsets[demo]))
+                episode, lengths = _episode(path, group[demo], demo, m, rate, ctx, f"raw/{name}.parquet", offsets[demo])
+                episodes.append(episode)
+                if len(set(lengths.values())) > 1:
+                    shortest = min(lengths.values())
+                    warnings.append(f"{path}: {demo}: the mapped datasets differ in length "
+                                    f"({', '.join(f'{k} {v}' for k, v in lengths.items())}); rows after the first {shortest} are not used")
             rates.append(rate)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
-    return ReadResult(episodes, raw, rate, [])
+    return ReadResult(episodes, raw, rate, warnings)
+
+
+def _control_freq(path: Path, env: dict[str, Any]) -> float | None:
+    """The recording's control rate from ``env_args`` (Hz), or None when it declares none."""
+    value = env.get("control_freq")
+    if value is None or value == "":
+        return None
+    try:
+        rate = float(value)
+    except (TypeError, ValueError):
+        rate = math.nan
+    if not (math.isfinite(rate) and rate > 0):
+        raise InvalidInputError(f"{path}: env_args control_freq must be a positive number of Hz, got {value!r}; "
+                                "fix: give the rate in the mapping, e.g. [source] rate = 20")
+    return rate
 
 
 def _values(path: Path, g: Any, demo: str, ref: str, ctx: ReadContext, where: str) -> tuple[np.ndarray, list[str]]:
@@ -202,14 +223,18 @@ def _site_hint(path: Path, g: Any, demo: str, ctx: ReadContext, where: str) -> s
     return f"; the end-effector position is not stored: map state = 'site:NAME' to replay states (sites: {sites})"
 
 
-def _episode(path: Path, g: Any, demo: str, m: Mapping, rate: float | None, ctx: ReadContext, raw_file: str, offset: int) -> SourceEpisode:
+def _episode(
+    path: Path, g: Any, demo: str, m: Mapping, rate: float | None, ctx: ReadContext, raw_file: str, offset: int
+) -> tuple[SourceEpisode, dict[str, int]]:
+    """One demo group as a source episode, and the row count of every mapped dataset (they are cut to the shortest)."""
     where = f"{path} (mapping {m.where})"
-    signals, length = {}, None
+    signals, length, lengths = {}, None, {}
     for name in SIGNALS:
         refs = m.refs(name)
         if not refs:
             continue
         parts = [_values(path, g, demo, r, ctx, where) for r in refs]
+        lengths.update({r.split("[")[0]: len(p[0]) for r, p in zip(refs, parts)})
         n = min(len(p[0]) for p in parts)
         values = np.concatenate([p[0][:n] for p in parts], 1)
         labels = [label for p in parts for label in p[1]]
@@ -223,9 +248,10 @@ def _episode(path: Path, g: Any, demo: str, m: Mapping, rate: float | None, ctx:
             raise InvalidInputError(f"{where}: no {need} for {demo}; fix: map [signals] {need} (datasets: {', '.join(_datasets(g))}){hint}")
     if m.time:
         t, _ = timebase.relative_seconds(_values(path, g, demo, m.time, ctx, where)[0][:, 0], m.time_unit)
+        lengths[m.time.split("[")[0]] = len(t)
     else:
         t = np.arange(length or 0) / float(rate or 1.0)
     n = min(len(t), length or 0)
     signals = {k: s._replace(values=s.values[:n], status=s.status[:n]) for k, s in signals.items()}
     clock = Clock("", t[:n], raw_file, offset + np.arange(n), m.time or "step")
-    return SourceEpisode(str(path), demo, [clock], signals, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {})
+    return SourceEpisode(str(path), demo, [clock], signals, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {}), lengths
