@@ -138,6 +138,20 @@ def test_mapping_key_absent_from_the_dataset_and_truncated_parquet(cli, store, t
     assert not (store / "demos").exists()
 
 
+def test_a_missing_episode_file_warns_and_a_missing_participant_column_names_the_file(cli, store, tmp_path) -> None:
+    root = tmp_path / "part"
+    shutil.copytree(EXAMPLE, root)
+    (root / "data/chunk-000/episode_000001.parquet").unlink()
+    out = ingest(cli, store, str(root))
+    assert out["episodes"] == 1
+    assert f"{root}: meta/info.json declares total_episodes 2, the data files hold 1; the dataset may be incomplete" in out["warnings"][0]
+    mapping = tmp_path / "map.toml"
+    mapping.write_text('[source]\nparticipant = "subject"\n')
+    result = cli("ingest", str(root), "--mapping", str(mapping), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert "episode_000000.parquet: the mapping names 'subject' for a participant or condition, not a column" in result.stderr
+
+
 @pytest.mark.skipif(not (G1 / "meta/info.json").is_file(), reason="the G1 LeRobot v2.1 dataset is not in ../shared/data")
 def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
     mapping = tmp_path / "g1.toml"

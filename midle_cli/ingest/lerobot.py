@@ -168,8 +168,15 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
         tables = _raw(folder, k)
         raw += tables
         by_path = {t.table: f"raw/{t.name}.parquet" for t in tables if isinstance(t.table, Path)}
+        found = 0
         for file in files:
-            episodes += _file_episodes(folder, file, by_path[file], m, ctx, names, problems, tasks)
+            read = _file_episodes(folder, file, by_path[file], m, ctx, names, problems, tasks)
+            episodes += read
+            found += len(read)
+        declared = info.get("total_episodes")
+        if isinstance(declared, int) and not isinstance(declared, bool) and declared != found:
+            warnings.append(f"{folder}: meta/info.json declares total_episodes {declared}, the data files hold {found}; "
+                            "the dataset may be incomplete (missing episode files)")
         rates.append(float(info.get("fps") or 0) or None)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
     return ReadResult(episodes, raw, rate, warnings)
@@ -235,19 +242,20 @@ def _file_episodes(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: Rea
                                                   ctx.dims()[name], labels, m.where)
             signals[name] = Signal(0, values, status, labels)
         task = tasks.get(int(task_col[rows[0]]), "") if task_col is not None else ""
-        who = _first(table, m.participant, rows, task) or ctx.participant
-        cond = _first(table, m.condition, rows, task) or ctx.condition
+        who = _first(table, m.participant, rows, task, where) or ctx.participant
+        cond = _first(table, m.condition, rows, task, where) or ctx.condition
         clock = Clock("", seconds, raw_file, rows, m.time or "row")
         out.append(SourceEpisode(str(folder), str(key), [clock], signals, fixed, who, cond, {"source_task": task}))
     return out
 
 
-def _first(table: pa.Table, ref: str | None, rows: np.ndarray, task: str) -> str:
+def _first(table: pa.Table, ref: str | None, rows: np.ndarray, task: str, where: str) -> str:
+    """The participant or condition of an episode: its first row's value of column ``ref`` (or the source's task string)."""
     if not ref:
         return ""
     if ref == "task":
         return task
     if ref not in table.column_names:
-        raise InvalidInputError(f"the mapping names '{ref}' for a participant or condition, not a column; columns: "
+        raise InvalidInputError(f"{where}: the mapping names '{ref}' for a participant or condition, not a column; columns: "
                                 f"{', '.join(table.column_names)} (or 'task')")
     return str(table.column(ref)[int(rows[0])].as_py())
