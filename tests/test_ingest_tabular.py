@@ -253,3 +253,18 @@ def test_an_unreadable_log_is_exit_3_naming_it(cli, store, tmp_path, monkeypatch
     assert result.exit_code == 3, result.stderr
     assert f"{log}: cannot be read (Permission denied); fix: check that the file exists and is readable" in result.stderr
     assert "Traceback" not in result.stderr and not (store / "demos").exists()
+
+
+def test_a_folder_of_logs_is_read_file_by_file_and_an_empty_one_is_a_usage_error(cli, store, tmp_path) -> None:
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    for name, trial in (("a.csv", "a"), ("b.csv", "b")):
+        write(folder, name, csv_log([(0.2 * k, trial, "P", 0.1 * k, 0, 0, 1, 0, 0) for k in range(6)]))
+    write(folder, ".notes", "not a log")
+    mapfile = write(tmp_path, "map.toml", MAPPING)
+    out = ingest(cli, store, str(folder), "--mapping", str(mapfile))
+    assert out["format"] == "csv" and out["episodes"] == 2
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = cli("ingest", str(empty), "--format", "csv", "--mapping", str(mapfile), "--task", "robot-arm", "--store", str(tmp_path / "s2"))
+    assert result.exit_code == 2 and f"{empty}: a folder without csv files (*.csv, *.tsv, *.txt)" in result.stderr

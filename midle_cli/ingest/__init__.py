@@ -24,14 +24,34 @@ EXTRAS = {"hdf5": (("h5py",), "hdf5"), "rosbag": (("rosbags",), "ros"), "mcap": 
 
 
 def format_of(path: Path) -> str | None:
-    """The format a single path looks like, or None."""
+    """The format a single path looks like, or None; a plain folder has the one format of the log files in it."""
     if path.is_dir():
         if (path / "meta" / "info.json").is_file():
             return "lerobot"
         if (path / "metadata.yaml").is_file():
             return "rosbag"
-        return None
+        kinds = {SUFFIXES.get(f.suffix.lower()) for f in _files(path)} - {None}
+        return kinds.pop() if len(kinds) == 1 else None
     return SUFFIXES.get(path.suffix.lower())
+
+
+def _files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith("."))
+
+
+def expand(fmt: str, paths: list[Path]) -> list[Path]:
+    """The paths a reader of ``fmt`` opens: a plain folder (not a LeRobot dataset or ROS 2 bag) becomes its ``fmt`` files."""
+    out: list[Path] = []
+    for path in paths:
+        if not path.is_dir() or fmt == "lerobot" or fmt == "rosbag" and (path / "metadata.yaml").is_file():
+            out.append(path)
+            continue
+        files = [f for f in _files(path) if SUFFIXES.get(f.suffix.lower()) == fmt]
+        if not files:
+            suffixes = ", ".join(f"*{k}" for k, v in SUFFIXES.items() if v == fmt)
+            raise UsageError(f"{path}: a folder without {fmt} files ({suffixes}); fix: give the log files, or the folder that holds them")
+        out += files
+    return out
 
 
 def detect(paths: list[Path]) -> str:
@@ -51,7 +71,7 @@ def input_files(paths: list[Path]) -> list[Path]:
     out: list[Path] = []
     for path in paths:
         if path.is_dir():
-            out += sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+            out += _files(path)
         elif path.is_file():
             out.append(path)
         else:
@@ -73,7 +93,7 @@ def read(fmt: str, paths: list[Path], mapping: Mapping, ctx: ReadContext) -> Rea
     if fmt in EXTRAS:
         require(*EXTRAS[fmt], {"hdf5": "HDF5 files", "rosbag": "ROS bags", "mcap": "MCAP files"}[fmt])
     module = importlib.import_module(f"midle_cli.ingest.{MODULES[fmt]}")
-    result: ReadResult = module.read(paths, fmt, mapping, ctx)
+    result: ReadResult = module.read(expand(fmt, paths), fmt, mapping, ctx)
     if not result.episodes:
         raise InvalidInputError(f"{', '.join(str(p) for p in paths)}: no episode found; fix: check the paths and the mapping")
     return result
