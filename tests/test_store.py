@@ -87,6 +87,33 @@ def test_store_path_that_is_a_file(tmp_path: Path) -> None:
         Store(tmp_path / "file")
 
 
+def test_a_store_that_cannot_be_created_is_an_artifact_error_naming_it(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    store = Store(tmp_path / "file" / "sub")  # a file stands where the store's parent folder should be
+    with pytest.raises(ArtifactError, match=r"cannot write to store .*file/sub.*fix: give a writable folder"):
+        publish(store, "aaaa000000000001")
+    with pytest.raises(ArtifactError, match=r"cannot write to store"):
+        with store.lock():
+            pass
+    assert store.latest_id("demos") is None
+
+
+def test_a_kind_folder_that_cannot_be_written_fails_cleanly_and_publishes_nothing(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001", kind="model")
+    (tmp_path / "s" / "demos").write_text("not a folder")
+    with pytest.raises(ArtifactError, match=r"cannot write to store .*nothing was published"):
+        publish(store, "aaaa000000000002")
+    assert store.ids("demos") == [] and not list((tmp_path / "s" / ".tmp").iterdir())
+
+
+def test_an_unwritable_store_is_exit_4_on_one_line(cli, tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    result = cli("simulate", "--episodes", "2", "--steps", "3", "--store", str(tmp_path / "file" / "sub"))
+    assert result.exit_code == 4, result.stderr
+    assert result.stderr.count("\n") == 1 and "cannot write to store" in result.stderr and "internal error" not in result.stderr
+
+
 def test_stale_build_folders_of_dead_processes_are_removed(tmp_path: Path) -> None:
     store = Store(tmp_path / "s")
     stale = tmp_path / "s" / ".tmp" / "demos-aaaa000000000009-999999999-deadbeef"

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store
+from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, unwritable
 from midle_cli.errors import ArtifactError, UsageError
 
 
@@ -93,8 +93,11 @@ def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.
         trash = []
         for art in found.removed:
             target = store.root / TMP / f"gc-{art.kind}-{art.id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            target.parent.mkdir(exist_ok=True)
-            os.rename(art.path, target)
+            try:
+                target.parent.mkdir(exist_ok=True)
+                os.rename(art.path, target)
+            except OSError as exc:
+                raise unwritable(store.root, exc) from None
             trash.append(target)
         for kind in {a.kind for a in found.removed}:
             fd = os.open(store.kind_dir(kind), os.O_RDONLY)

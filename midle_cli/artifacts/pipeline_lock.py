@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
+from midle_cli.artifacts.store import unwritable
 from midle_cli.errors import LockTimeoutError
 
 LOCK = ".pipeline.lock"
@@ -33,9 +34,13 @@ def _holder(path: Path) -> str:
 @contextlib.contextmanager
 def pipeline_lock(root: Path, wait: float, what: str = "midle pipeline") -> Iterator[None]:
     """Hold the store's pipeline lock, waiting up to ``wait`` seconds; else a LockTimeoutError (exit 4) naming the holder."""
-    root.mkdir(parents=True, exist_ok=True)
     path = root / LOCK
-    with open(path, "a+") as fh:
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        lock_file = open(path, "a+")  # noqa: SIM115 - closed by the with below
+    except OSError as exc:
+        raise unwritable(root, exc) from None
+    with lock_file as fh:
         deadline = time.monotonic() + wait
         while True:
             try:

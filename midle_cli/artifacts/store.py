@@ -53,6 +53,15 @@ def _fsync_path(path: Path) -> None:
         os.close(fd)
 
 
+def unwritable(root: Path, exc: OSError) -> ArtifactError:
+    """The error for a store that cannot be created or written (read-only, no permission, a file in the way; exit 4)."""
+    where = exc.filename if exc.filename is not None else root
+    return ArtifactError(
+        f"cannot write to store {root}: {where}: {exc.strerror or exc}; nothing was published; "
+        "fix: give a writable folder with --store or MIDLE_STORE, or make this one writable"
+    )
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -83,7 +92,7 @@ class Store:
         """The id named by ``<kind>/latest``, or None when there is none."""
         try:
             return (self.kind_dir(kind) / LATEST).read_text().strip() or None
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
             return None
 
     def ids(self, kind: str) -> list[str]:
@@ -172,9 +181,13 @@ class Store:
     # ---- writing --------------------------------------------------------------------
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
-        """Hold the store's publication lock (waits up to ``lock_timeout`` seconds)."""
-        self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / LOCK, "a+") as fh:
+        """Hold the store's publication lock (waits up to ``lock_timeout`` seconds); an unwritable store is an ArtifactError."""
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            lock_file = open(self.root / LOCK, "a+")  # noqa: SIM115 - closed by the with below
+        except OSError as exc:
+            raise unwritable(self.root, exc) from None
+        with lock_file as fh:
             deadline = time.monotonic() + self.lock_timeout
             while True:
                 try:
@@ -207,13 +220,16 @@ class Store:
 
     @contextlib.contextmanager
     def writer(self, kind: str, id: str) -> Iterator[Path]:
-        """A fresh build folder for an artifact; removed again unless published."""
+        """A fresh build folder for an artifact; removed again unless published. An unwritable store is an ArtifactError."""
         self.kind_dir(kind)
         tmp_root = self.root / TMP
-        tmp_root.mkdir(parents=True, exist_ok=True)
-        self.clean_tmp()
         folder = tmp_root / f"{kind}-{id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        folder.mkdir()
+        try:
+            tmp_root.mkdir(parents=True, exist_ok=True)
+            self.clean_tmp()
+            folder.mkdir()
+        except OSError as exc:
+            raise unwritable(self.root, exc) from None
         try:
             yield folder
         finally:
@@ -258,27 +274,33 @@ class Store:
             _fsync_path(sub)
         target = self.kind_dir(kind) / id
         with self.lock():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            if target.exists():
-                if not force:
-                    return Artifact(kind, id, target, mf.read(target)), False
-                trash = self.root / TMP / f"trash-{id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-                os.rename(target, trash)
-                os.rename(folder, target)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.rename(folder, target)
-            _fsync_path(target.parent)
-            self.set_latest(kind, id)
+            if target.exists() and not force:
+                return Artifact(kind, id, target, mf.read(target)), False
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                if target.exists():
+                    trash = self.root / TMP / f"trash-{id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+                    os.rename(target, trash)
+                    os.rename(folder, target)
+                    shutil.rmtree(trash, ignore_errors=True)
+                else:
+                    os.rename(folder, target)
+                _fsync_path(target.parent)
+                self.set_latest(kind, id)
+            except OSError as exc:
+                raise unwritable(self.root, exc) from None
         return Artifact(kind, id, target, manifest), True
 
     def set_latest(self, kind: str, id: str) -> None:
-        """Point `<kind>/latest` at an id (call under the lock)."""
+        """Point `<kind>/latest` at an id (call under the lock); an unwritable store is an ArtifactError."""
         folder = self.kind_dir(kind)
         tmp = folder / f".{LATEST}.{os.getpid()}.tmp"
-        with open(tmp, "w") as fh:
-            fh.write(id + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, folder / LATEST)
-        _fsync_path(folder)
+        try:
+            with open(tmp, "w") as fh:
+                fh.write(id + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, folder / LATEST)
+            _fsync_path(folder)
+        except OSError as exc:
+            raise unwritable(self.root, exc) from None
