@@ -104,6 +104,14 @@ BAD_STUDIES = [
     ("[study]\nname = 'x'", "has no \\[\\[chain\\]\\]"),
     ("[chains]\nx = 1", "unknown table 'chains'"),
     ("[[chain]\n", "is not valid TOML"),
+    ("study = 5\n[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'", "'study' must be a \\[study\\] table"),
+    ("[study]\nstore = 5\n[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'", "store must be a folder path"),
+    ("chain = [5]", "chain 1 must be a \\[\\[chain\\]\\] table"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'\nsimulate = 5", "'simulate' must be a \\[chain.simulate\\] table"),
+    ("[[chain]]\nstages = ['ingest']\ntask = 'robot-arm'\npaths = 'a.csv'", "paths must be a list of strings"),
+    ("[[chain]]\nstages = ['ingest']\ntask = 'robot-arm'\npaths = [5]", "paths must be a list of strings"),
+    ("[[chain]]\nstages = ['ingest']\ntask = 'robot-arm'\nwatch_dir = 5", "watch_dir must be a folder path"),
+    ("[[chain]]\nstages = ['simulate']\ntask = 'lunar-lander'\nbaselines = 'oracle'", "baselines must be a list of strings"),
 ]
 
 

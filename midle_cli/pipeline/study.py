@@ -87,12 +87,19 @@ def load(path: Path) -> Study:
     if unknown:
         raise UsageError(f"study file {path}: unknown table '{unknown[0]}'; valid: [study], [[chain]]")
     head = data.get("study", {})
+    if not isinstance(head, dict):
+        raise UsageError(f"study file {path}: 'study' must be a [study] table with name and store, got {head!r}")
     extra = sorted(set(head) - {"name", "store"})
-    if not isinstance(head, dict) or extra:
-        raise UsageError(f"study file {path}: [study] takes name and store, got {extra or head}")
+    if extra:
+        raise UsageError(f"study file {path}: [study] takes name and store, got {extra}")
+    if not isinstance(head.get("store", ""), str):
+        raise UsageError(f"study file {path}: [study] store must be a folder path (a string), got {head['store']!r}")
     chains = data.get("chain")
     if not isinstance(chains, list) or not chains:
         raise UsageError(f"study file {path} has no [[chain]]; fix: add one (see README.md, 'midle pipeline')")
+    bad = [i + 1 for i, table in enumerate(chains) if not isinstance(table, dict)]
+    if bad:
+        raise UsageError(f"study file {path}: chain {bad[0]} must be a [[chain]] table, got {chains[bad[0] - 1]!r}")
     base = path.resolve().parent
     parsed = [c for i, table in enumerate(chains) for c in _chains(path, base, i, table)]
     names = [c.name for c in parsed]
@@ -149,6 +156,14 @@ def _values(table: dict[str, Any], key: str, typ: type) -> list[Any]:
     return values
 
 
+def _strings(table: dict[str, Any], key: str, default: list[str], example: str) -> list[str]:
+    """A chain key that holds a list of strings (a single string is a mistake, not a list of characters)."""
+    value = table.get(key, default)
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise UsageError(f"{key} must be a list of strings such as {key} = {example}, got {value!r}")
+    return value
+
+
 def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...], task: Any, learner: Any, seed: int | None) -> Chain:
     task_values = dict(task) if isinstance(task, dict) else {}
     task_name = task_values.pop("name", None) if isinstance(task, dict) else task
@@ -159,19 +174,22 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
     task_obj = build_task(task_name, task_values)  # an unknown task or constant fails here, before any stage runs
     if stages[0] == "simulate":
         apply("learner", learner_config(task_obj, learner_name), learner_values).validate(task_obj)
+    for section in STAGE_CONFIGS:
+        if section in table and not isinstance(table[section], dict):
+            raise UsageError(f"'{section}' must be a [chain.{section}] table of settings, got {table[section]!r}")
     settings = {s: dict(table[s]) for s in STAGE_CONFIGS if s in table}
     for section, values in settings.items():
-        if not isinstance(values, dict):
-            raise UsageError(f"'{section}' must be a [chain.{section}] table of settings")
         apply(section, STAGE_CONFIGS[section](), values)  # unknown keys and wrong types fail here, naming the key
     for section, key in PATH_SETTINGS:
         if section in settings and key in settings[section]:
             settings[section][key] = str(base / settings[section][key])
-    baselines = tuple(table.get("baselines", TRAINED_BASELINES[task_family(task_name)]))
     valid = TRAINED_BASELINES[task_family(task_name)]
+    baselines = tuple(_strings(table, "baselines", list(valid), '["oracle"]'))
     if not baselines or [b for b in baselines if b not in valid]:
         raise UsageError(f"baselines for task {task_name} are some of {', '.join(valid)}, got {list(baselines)}")
-    paths, watch = tuple(base / p for p in table.get("paths", [])), table.get("watch_dir")
+    paths, watch = tuple(base / p for p in _strings(table, "paths", [], '["logs/a.csv"]')), table.get("watch_dir")
+    if watch is not None and not isinstance(watch, str):
+        raise UsageError(f"watch_dir must be a folder path (a string) such as \"incoming\", got {watch!r}")
     if stages[0] == "ingest" and bool(paths) == (watch is not None):
         raise UsageError("an ingest chain needs exactly one of paths = [...] or watch_dir = \"DIR\"")
     if stages[0] == "simulate" and (paths or watch is not None):
