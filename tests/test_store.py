@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from midle_cli.artifacts import Store
+from midle_cli.artifacts import Store, inspect
 from midle_cli.artifacts.manifest import artifact_id, canonical_json
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
@@ -38,6 +38,27 @@ def test_publish_then_find_resolve_and_latest(tmp_path: Path) -> None:
         store.resolve("model")
     assert store.verify(store.resolve("demos")) == []
     assert not list((tmp_path / "s" / ".tmp").iterdir()), "no build folder is left behind"
+
+
+def test_an_empty_reference_is_a_usage_error_not_the_only_artifact(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    with pytest.raises(UsageError, match=r"an empty demos reference matches every demos artifact; fix: give an id"):
+        store.resolve("demos", "")
+    with pytest.raises(UsageError, match=r"an empty artifact reference"):
+        inspect.find_any(store, "", None)
+
+
+def test_a_folder_that_is_not_an_artifact_is_named_as_such_and_never_to_be_deleted(tmp_path: Path, cli) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    with pytest.raises(ArtifactError, match=r"is not an artifact folder \(no manifest.json\); fix: give an id") as exc:
+        inspect.find_any(store, str(tmp_path), None)
+    assert "delete" not in str(exc.value)
+    for command in ("show", "verify"):
+        result = cli(command, str(tmp_path), "--store", str(tmp_path / "s"))
+        assert result.exit_code == 4 and "is not an artifact folder" in result.stderr and "delete" not in result.stderr
+    assert inspect.find_any(store, str(tmp_path / "s" / "demos" / "aaaa000000000001"), None).id == "aaaa000000000001"
 
 
 def test_a_second_publication_of_the_same_id_keeps_the_first(tmp_path: Path) -> None:

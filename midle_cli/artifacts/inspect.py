@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
 from midle_cli.artifacts import manifest as mf
 from midle_cli.artifacts.store import KINDS, Artifact, Store
-from midle_cli.errors import ArtifactError
+from midle_cli.errors import ArtifactError, UsageError
 
 
 def listing(store: Store, kind: str | None) -> list[dict[str, Any]]:
@@ -30,8 +31,15 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
     """Resolve ``ref`` in one kind, or in every kind when it names exactly one artifact."""
     if kind:
         return store.resolve(kind, ref)
-    if Path(ref).is_dir():
-        return store.resolve(mf.read(Path(ref))["kind"], ref)
+    if not ref.strip():
+        raise UsageError("an empty artifact reference matches every artifact; fix: give an id, a unique id prefix or a folder "
+                         "(`midle ls` lists them)")
+    path = Path(ref)
+    if path.is_dir() and (path / mf.MANIFEST).exists():
+        return store.resolve(mf.read(path)["kind"], ref)
+    if os.sep in ref:
+        raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder "
+                            "(`midle ls` lists them)")
     kinds = [k for k in KINDS if any(i.startswith(ref) for i in store.ids(k))]
     if not kinds:
         raise ArtifactError(f"no artifact matches '{ref}' in store {store.root}; fix: `midle ls` lists them")

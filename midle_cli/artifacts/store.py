@@ -110,7 +110,10 @@ class Store:
         return Artifact(kind, id, path, mf.read(path))
 
     def resolve(self, kind: str, ref: str | None = None) -> Artifact:
-        """An artifact named by None/'latest', an id, a unique id prefix or a folder path (checked)."""
+        """An artifact named by None/'latest', an id, a unique id prefix or a folder path (checked); '' is a UsageError."""
+        if ref is not None and not ref.strip():
+            raise UsageError(f"an empty {kind} reference matches every {kind} artifact; "
+                             f"fix: give an id, a unique id prefix, a folder or 'latest' (`midle ls --kind {kind}` lists them)")
         if ref is None or ref == LATEST:
             latest = self.latest_id(kind)
             if latest is None:
