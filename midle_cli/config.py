@@ -210,6 +210,11 @@ class TeachConfig:
         for key in ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
             if getattr(self, key) < 1:
                 raise UsageError(f"teach.{key} must be >= 1, got {getattr(self, key)}")
+        if self.batch_size < 2:
+            raise UsageError(f"teach.batch_size must be >= 2 (PPO normalises advantages over each mini-batch), got {self.batch_size}; "
+                             "fix: --set teach.batch_size=512")
+        if any(width < 1 for width in self.net_arch):
+            raise UsageError(f"teach.net_arch widths must be >= 1, got {list(self.net_arch)}; fix: --set teach.net_arch=[64,64]")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
         if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
@@ -471,6 +476,8 @@ def resolve(
         task_base: the task (``name`` and constants) to start from instead of the stage's
             ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
     """
+    if stage not in STAGE_CONFIGS:
+        raise UsageError(f"unknown stage '{stage}'; valid stages: {', '.join(STAGE_CONFIGS)}")
     env = os.environ if env is None else env
     if config_file is None and env.get("MIDLE_CONFIG"):
         config_file = Path(env["MIDLE_CONFIG"])
@@ -486,7 +493,8 @@ def resolve(
         base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
         task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})
     else:
-        task = build_task(getattr(stage_cfg, "task", DEFAULT_TASK), merged.get("task", {}))
+        # fit, teach and evaluate leave their task unset (their input artifact's); without one, the default task's constants
+        task = build_task(getattr(stage_cfg, "task", None) or DEFAULT_TASK, merged.get("task", {}))
     learner = None
     if uses_learner:
         learner_values = dict(merged.get("learner", {}))

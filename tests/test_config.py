@@ -64,6 +64,25 @@ def test_bad_settings_are_usage_errors(sets: list[str], message: str) -> None:
         resolve("simulate", sets=sets, env={})
 
 
+@pytest.mark.parametrize(
+    "stage, sets, message",
+    [
+        ("teach", ["teach.batch_size=1"], r"teach.batch_size must be >= 2 \(PPO normalises advantages"),
+        ("teach", ["teach.net_arch=[64,0]"], r"teach.net_arch widths must be >= 1, got \[64, 0\]"),
+        ("junk", [], r"unknown stage 'junk'; valid stages: simulate, ingest, fit"),
+    ],
+)
+def test_bad_stage_settings_are_usage_errors(stage: str, sets: list[str], message: str) -> None:
+    with pytest.raises(UsageError, match=message):
+        resolve(stage, sets=sets, env={}, uses_learner=False)
+
+
+@pytest.mark.parametrize("stage", ["fit", "teach", "evaluate"])
+def test_stages_whose_task_comes_from_their_input_resolve_without_one(stage: str) -> None:
+    assert resolve(stage, env={}, uses_learner=False).task.name == "lunar-lander"
+    assert resolve(stage, flags={f"{stage}.task": "robot-arm"}, env={}, uses_learner=False).task.name == "robot-arm"
+
+
 def test_a_free_length_constant_takes_any_number_of_entries() -> None:
     r = resolve("simulate", sets=["simulate.task=preference-influence", "task.bayes_grid=[0.2,0.5,1.0,2.0]"], env={})
     assert r.task.bayes_grid == (0.2, 0.5, 1.0, 2.0)
