@@ -69,6 +69,9 @@ def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str 
             client = Client(cluster)
     except (OSError, TimeoutError) as exc:
         raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); fix: start it, or leave out --scheduler") from None
+    except ValueError as exc:  # distributed's parse of the address: no port, an unknown scheme
+        raise UsageError(f"--scheduler {scheduler} is not a Dask scheduler address ({exc}); fix: --scheduler tcp://HOST:PORT, "
+                         "or leave it out for a local cluster") from None
     try:
         client.run(_one_thread)
         return _collect(client.map(fn, list(jobs), pure=False), on_done)

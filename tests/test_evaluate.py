@@ -101,6 +101,8 @@ BAD = [
     (["evaluate", "--learner", "bayes"], 2, "learner 'bayes' does not apply to task lunar-lander"),
     (["evaluate", "--physics", "mujoco"], 2, "mujoco"),
     (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9"], 2, "dask"),
+    (["evaluate", "--backend", "dask", "--scheduler", "junk"], 2, "--scheduler junk is not a Dask scheduler address"),
+    (["evaluate", "--backend", "dask", "--scheduler", "foo://x:1"], 2, "--scheduler foo://x:1 is not a Dask scheduler address"),
     (["teach", "--baseline", "learning-assist"], 2, "baseline learning-assist does not apply to task lunar-lander"),
     (["teach", "--baseline", "nope"], 2, "teach.baseline must be one of"),
     (["teach", "--task", "robot-arm"], 3, "model was fitted to task lunar-lander, not robot-arm"),
