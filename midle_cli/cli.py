@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from midle_cli import __version__
 from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, MidleError
+from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, ArtifactError, MidleError
 
 app = typer.Typer(
     name="midle",
@@ -415,7 +415,7 @@ def list_artifacts(
         mark = "*" if r["latest"] else " "
         typer.echo(f"{mark} {r['kind']:<10} {r['id']}  {r['created']}  {r['stage']:<9} {r['summary']}")
     if not rows:
-        typer.echo("no artifacts", err=True)
+        typer.echo("no artifacts" if open_store(store).root.is_dir() else f"no store at {open_store(store).root}", err=True)
 
 
 @app.command()
@@ -457,7 +457,10 @@ def verify(
     """
     from midle_cli.artifacts import inspect
 
-    checked, problems = inspect.verify(open_store(store), ref, kind)
+    opened = open_store(store)
+    if not opened.root.is_dir():
+        raise ArtifactError(f"store {opened.root} does not exist; fix: give the store's folder with --store or MIDLE_STORE")
+    checked, problems = inspect.verify(opened, ref, kind)
     if as_json:
         emit({"checked": checked, "ok": not problems, "problems": problems}, True, "")
     else:

@@ -61,6 +61,31 @@ def test_a_folder_that_is_not_an_artifact_is_named_as_such_and_never_to_be_delet
     assert inspect.find_any(store, str(tmp_path / "s" / "demos" / "aaaa000000000001"), None).id == "aaaa000000000001"
 
 
+def test_a_latest_pointer_to_a_missing_artifact_is_named_and_verify_reports_it(tmp_path: Path, cli) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    publish(store, "aaaa000000000002")
+    (tmp_path / "s/demos/latest").write_text("aaaa\n")  # a prefix is not an id: it must not resolve to one of them
+    with pytest.raises(ArtifactError, match=r"demos/latest names demos aaaa, which is not in the store .*fix: re-run the stage"):
+        store.resolve("demos")
+    result = cli("verify", "--store", str(tmp_path / "s"))
+    assert result.exit_code == 4 and "demos/latest names demos aaaa, which is not in the store" in result.stderr
+
+
+def test_an_id_of_another_kind_is_named_as_such(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    with pytest.raises(ArtifactError, match=r"'aaaa' is a demos artifact, not a model artifact; fix: give a model artifact"):
+        store.resolve("model", "aaaa")
+
+
+def test_verify_of_a_store_that_does_not_exist_is_exit_4(tmp_path: Path, cli) -> None:
+    result = cli("verify", "--store", str(tmp_path / "typo"))
+    assert result.exit_code == 4 and f"store {tmp_path / 'typo'} does not exist" in result.stderr
+    result = cli("ls", "--store", str(tmp_path / "typo"))
+    assert result.exit_code == 0 and f"no store at {tmp_path / 'typo'}" in result.stderr
+
+
 def test_a_second_publication_of_the_same_id_keeps_the_first(tmp_path: Path) -> None:
     store = Store(tmp_path / "s")
     publish(store, "aaaa000000000001", b"first")

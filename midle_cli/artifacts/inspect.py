@@ -78,6 +78,9 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
         targets: list[Artifact] = []
         problems: list[str] = []
         for k in [kind] if kind else list(KINDS):
+            latest = store.latest_id(k)
+            if latest is not None and not (store.kind_dir(k) / latest).is_dir():
+                problems.append(store.broken_latest(k, latest))
             for id in store.ids(k):
                 try:
                     found = store.find(k, id)

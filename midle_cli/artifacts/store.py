@@ -95,6 +95,11 @@ class Store:
         except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
             return None
 
+    def broken_latest(self, kind: str, id: str) -> str:
+        """The message for a ``<kind>/latest`` that names an artifact not in the store."""
+        return (f"{self.kind_dir(kind) / LATEST} names {kind} {id}, which is not in the store (deleted by hand?); "
+                f"fix: re-run the stage that makes a {kind}, or give an id (`midle ls --kind {kind}` lists them)")
+
     def ids(self, kind: str) -> list[str]:
         """Ids of the published artifacts of a kind, sorted."""
         folder = self.kind_dir(kind)
@@ -118,12 +123,19 @@ class Store:
             latest = self.latest_id(kind)
             if latest is None:
                 raise ArtifactError(f"no {kind} artifact in store {self.root}; fix: run the stage that makes one, or give --store")
-            ref = latest
+            found = self.find(kind, latest)
+            if found is None:
+                raise ArtifactError(self.broken_latest(kind, latest))
+            return found
         path = Path(ref)
         if os.sep in ref or path.is_dir() and (path / mf.MANIFEST).exists():
             return self._from_path(kind, path)
         matches = [i for i in self.ids(kind) if i.startswith(ref)]
         if not matches:
+            others = [k for k in KINDS if k != kind and any(i.startswith(ref) for i in self.ids(k))]
+            if len(others) == 1:
+                raise ArtifactError(f"'{ref}' is a {others[0]} artifact, not a {kind} artifact; fix: give a {kind} artifact "
+                                    f"(`midle ls --kind {kind}` lists them)")
             raise ArtifactError(f"no {kind} artifact matches '{ref}' in store {self.root}; fix: `midle ls --kind {kind}` lists them")
         if len(matches) > 1:
             shown = ", ".join(matches[:4])
