@@ -68,6 +68,14 @@ def open_store(path: Path | None) -> Store:
     return Store(path or Path(os.environ.get("MIDLE_STORE") or "data/store"))
 
 
+def check_task(name: str | None) -> None:
+    """A --task that names no task is a usage error before any artifact is looked up for it."""
+    if name is not None:
+        from midle_cli.tasks import task_class
+
+        task_class(name)
+
+
 def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
     """Print a command's result: JSON or a human line, on stdout."""
     typer.echo(json.dumps(payload, sort_keys=True) if as_json else text)
@@ -206,6 +214,7 @@ def teach(
     from midle_cli.config import resolve
     from midle_cli.stages import teach as stage
 
+    check_task(task)
     st = open_store(store)
     flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
     resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model))
@@ -240,6 +249,7 @@ def evaluate(
     from midle_cli.config import resolve
     from midle_cli.stages import evaluate as stage
 
+    check_task(task)
     st = open_store(store)
     flags = {"evaluate.task": task, "evaluate.learner": learner, "evaluate.seeds": seeds, "evaluate.seed": seed, "evaluate.episodes": episodes,
              "evaluate.physics": physics, "evaluate.backend": backend, "evaluate.scheduler": scheduler, "evaluate.workers": workers}

@@ -142,6 +142,8 @@ class FitConfig:
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        if self.task is not None:
+            task_class(self.task)  # an unknown name is a usage error listing the tasks
         positive = {"epochs": self.epochs, "batch_size": self.batch_size, "patience": self.patience, "d_model": self.d_model,
                     "n_heads": self.n_heads, "n_layers": self.n_layers, "d_ff": self.d_ff, "encoder_hidden": self.encoder_hidden}
         for key, value in positive.items():
@@ -204,6 +206,8 @@ class TeachConfig:
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        if self.task is not None:
+            task_class(self.task)  # an unknown name is a usage error listing the tasks
         known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
         if self.baseline not in known:
             raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")
@@ -281,6 +285,8 @@ class EvaluateConfig:
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        if self.task is not None:
+            task_class(self.task)  # an unknown name is a usage error listing the tasks
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")

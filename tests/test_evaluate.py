@@ -107,6 +107,8 @@ BAD = [
     (["teach", "--baseline", "nope"], 2, "teach.baseline must be one of"),
     (["teach", "--task", "robot-arm"], 3, "model was fitted to task lunar-lander, not robot-arm"),
     (["teach", "--timesteps", "0"], 2, "teach.timesteps must be >= 1"),
+    (["teach", "--task", "junk"], 2, "unknown task 'junk'; valid tasks: lunar-lander, robot-arm"),
+    (["evaluate", "--task", "junk"], 2, "unknown task 'junk'; valid tasks: lunar-lander, robot-arm"),
     # a DARE failure inside a worker process comes back as the same error, not a broken process pool
     (["evaluate", "--seeds", "2", "--episodes", "1", "--workers", "2", "--set", "task.Q=[0,0]"], 3, "no certified stabilising solution"),
 ]

@@ -89,6 +89,7 @@ def test_score_only_flags_episodes_from_another_distribution(tmp_path: Path) -> 
 BAD = [
     (["--task", "robot-arm"], 3, "were recorded for task lunar-lander, not robot-arm"),
     (["--epochs", "0"], 2, "fit.epochs must be >= 1, got 0"),
+    (["--task", "junk"], 2, "unknown task 'junk'; valid tasks: lunar-lander, robot-arm"),
     (["--device", "tpu"], 2, "fit.device must be cpu or cuda"),
     (["--init-from", "ffffffff"], 4, "no model artifact matches 'ffffffff'"),
     (["--demos", "ffffffff"], 4, "no demos artifact matches 'ffffffff'"),
