@@ -55,23 +55,41 @@ def _collect(futures: Sequence[Any], on_done: Callable[[int], None] | None) -> l
     return out
 
 
+def _check_address(scheduler: str) -> None:
+    """A usage error unless ``scheduler`` reads as SCHEME://HOST:PORT with a scheme distributed knows."""
+    from distributed.comm import parse_address
+    from distributed.comm.registry import get_backend
+
+    try:
+        scheme, location = parse_address(scheduler)
+        get_backend(scheme)
+        host, _, port = location.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError("no HOST:PORT")
+    except ValueError as exc:
+        raise UsageError(f"--scheduler {scheduler} is not a Dask scheduler address ({exc}); fix: --scheduler tcp://HOST:PORT, "
+                         "or leave it out for a local cluster") from None
+
+
 def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
     try:
         from distributed import Client, LocalCluster
     except ImportError:
         raise UsageError("--backend dask needs the dask extra: pip install 'midle-cli[dask]'") from None
     cluster: Any = None
+    if scheduler is not None:
+        _check_address(scheduler)
     try:
         if scheduler is not None:
             client = Client(scheduler, timeout="10s")
         else:
             cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)
             client = Client(cluster)
-    except (OSError, TimeoutError) as exc:
-        raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); fix: start it, or leave out --scheduler") from None
-    except ValueError as exc:  # distributed's parse of the address: no port, an unknown scheme
-        raise UsageError(f"--scheduler {scheduler} is not a Dask scheduler address ({exc}); fix: --scheduler tcp://HOST:PORT, "
-                         "or leave it out for a local cluster") from None
+    # a server that is not a Dask scheduler answers bytes that read as absurd frame sizes: MemoryError or ValueError
+    except (OSError, TimeoutError, MemoryError, ValueError, EOFError) as exc:
+        reason = str(exc) or type(exc).__name__
+        raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({reason}); fix: start it, check the address, "
+                         "or leave out --scheduler") from None
     try:
         client.run(_one_thread)
         return _collect(client.map(fn, list(jobs), pure=False), on_done)

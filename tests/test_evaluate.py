@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.util
 import json
 import shutil
+import socket
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +123,29 @@ def test_bad_input_is_one_line_with_exit_code_and_nothing_published(study: Path,
     result = CliRunner().invoke(app, [*args, "--store", str(study)], catch_exceptions=False)
     assert result.exit_code == code, result.stderr
     assert message.lower() in result.stderr.lower() and "Traceback" not in result.stderr
+    assert snapshot(study) == before
+
+
+@pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="the dask extra is not installed")
+def test_a_server_that_is_not_a_dask_scheduler_is_a_usage_error(study: Path) -> None:
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+
+    def answer_garbage() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = server.accept()
+                conn.sendall(b"\xff" * 4096)  # read by distributed as an absurd frame size
+                conn.close()
+
+    threading.Thread(target=answer_garbage, daemon=True).start()
+    before = snapshot(study)
+    try:
+        result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--backend", "dask", "--scheduler", f"tcp://127.0.0.1:{port}",
+                                          "--store", str(study)], catch_exceptions=False)
+    finally:
+        server.close()
+    assert result.exit_code == 2 and f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in result.stderr, result.stderr
     assert snapshot(study) == before
 
 
