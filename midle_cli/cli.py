@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from midle_cli import __version__
 from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, ArtifactError, MidleError
+from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, ArtifactError, MidleError, UsageError
 
 app = typer.Typer(
     name="midle",
@@ -74,6 +74,12 @@ def check_task(name: str | None) -> None:
         from midle_cli.tasks import task_class
 
         task_class(name)
+
+
+def check_non_negative(option: str, value: float | None) -> None:
+    """A negative count or duration is a usage error naming the option."""
+    if value is not None and not value >= 0:
+        raise UsageError(f"{option} must be >= 0, got {value}; fix: give {option} 0 or more")
 
 
 def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
@@ -376,6 +382,7 @@ def pipeline(
     """
     from midle_cli import pipeline as runner
 
+    check_non_negative("--wait", wait)
     study = runner.load(config or runner.DEFAULT_STUDY)
     result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait or 0.0, log_file=log_file,
                         bar=progress_bar)
@@ -399,6 +406,8 @@ def gc(
     """
     from midle_cli.artifacts import gc as collector
 
+    check_non_negative("--wait", wait)
+    check_non_negative("--keep", keep)
     found = collector.collect(open_store(store), keep or 0, dry_run=dry_run, wait=wait or 0.0)
     emit(found.as_json(dry_run), as_json, found.text(dry_run))
 

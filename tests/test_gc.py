@@ -99,3 +99,10 @@ def _dead_pid() -> int:
     child = subprocess.Popen(["true"])
     child.wait()
     return child.pid
+
+
+@pytest.mark.parametrize("args", [("gc", "--wait", "-1"), ("gc", "--keep", "-2"), ("pipeline", "--dry-run", "--wait", "-1")])
+def test_a_negative_wait_or_keep_is_a_usage_error(cli, tmp_path: Path, args: tuple[str, ...]) -> None:
+    result = cli(*args, "--store", str(tmp_path / "s"))
+    assert result.exit_code == 2 and f"{args[-2]} must be >= 0, got {args[-1]}" in result.stderr, result.stderr
+    assert not (tmp_path / "s").exists()
