@@ -243,6 +243,13 @@ class ReportConfig:
     dpi: int = 110
     """Resolution of the PNG figures."""
 
+    def __post_init__(self) -> None:
+        # one order and no repeats, so that md,html and html,md,md name the same report
+        formats = tuple(self.formats) if isinstance(self.formats, (tuple, list)) else self.formats
+        if isinstance(formats, tuple):
+            known = tuple(f for f in REPORT_FORMATS if f in formats)
+            object.__setattr__(self, "formats", known + tuple(dict.fromkeys(f for f in formats if f not in REPORT_FORMATS)))
+
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         unknown = [f for f in self.formats if f not in REPORT_FORMATS]

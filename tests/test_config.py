@@ -111,3 +111,10 @@ def test_rendered_toml_reads_back_to_the_same_config(tmp_path: Path) -> None:
     path = tmp_path / "round.toml"
     path.write_text(render_toml(r.as_dict("simulate")))
     assert resolve("simulate", config_file=path, env={}).as_dict("simulate") == r.as_dict("simulate")
+
+
+def test_report_formats_in_any_order_or_repeated_name_the_same_report() -> None:
+    one = resolve("report", sets=['report.formats=["html","md","md"]'], env={}, uses_learner=False)
+    two = resolve("report", sets=['report.formats=["md","html"]'], env={}, uses_learner=False)
+    assert one.stage.formats == two.stage.formats == ("md", "html")
+    assert one.as_dict("report") == two.as_dict("report")
