@@ -179,7 +179,8 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
             raise UsageError(f"'{section}' must be a [chain.{section}] table of settings, got {table[section]!r}")
     settings = {s: dict(table[s]) for s in STAGE_CONFIGS if s in table}
     for section, values in settings.items():
-        apply(section, STAGE_CONFIGS[section](), values)  # unknown keys and wrong types fail here, naming the key
+        # unknown keys, wrong types and out-of-range values fail here, naming the key, before any stage runs
+        apply(section, STAGE_CONFIGS[section](), values).validate()
     for section, key in PATH_SETTINGS:
         if section in settings and key in settings[section]:
             settings[section][key] = str(base / settings[section][key])
