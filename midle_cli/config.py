@@ -28,6 +28,8 @@ from midle_cli.physics import check_physics
 from midle_cli.tasks import DEFAULT_TASK, Task, task_class
 
 ENV_PREFIX = "MIDLE_"
+MAX_SEED = 2**63 - 1
+"""Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,9 @@ class SimulateConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise UsageError(f"simulate.seed must be in 0..{MAX_SEED} (the random generator's range; -1 marks ingested "
+                             f"demos), got {self.seed}; fix: --seed 0")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha 0.5")
         check_physics(self.task, self.physics)
@@ -412,7 +417,7 @@ def coerce(key: str, value: Any, typ: Any) -> Any:
     if origin is tuple:
         args = typing.get_args(typ)
         if not isinstance(value, (list, tuple)):
-            raise UsageError(f"{key}: expected a list, got {json.dumps(value)}")
+            raise UsageError(f"{key}: expected a list, got {_show(value)}")
         inner = args[0]
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(coerce(key, v, inner) for v in value)
@@ -422,22 +427,27 @@ def coerce(key: str, value: Any, typ: Any) -> Any:
     if typ is bool:
         if isinstance(value, bool):
             return value
-        raise UsageError(f"{key}: expected true or false, got {json.dumps(value)}")
+        raise UsageError(f"{key}: expected true or false, got {_show(value)}")
     if typ is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
-        raise UsageError(f"{key}: expected an integer, got {json.dumps(value)}")
+        raise UsageError(f"{key}: expected an integer, got {_show(value)}")
     if typ is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             if not math.isfinite(value):
-                raise UsageError(f"{key}: expected a finite number, got {json.dumps(value)}")
+                raise UsageError(f"{key}: expected a finite number, got {_show(value)}")
             return float(value)
-        raise UsageError(f"{key}: expected a number, got {json.dumps(value)}")
+        raise UsageError(f"{key}: expected a number, got {_show(value)}")
     if typ is str:
         if isinstance(value, str):
             return value
-        raise UsageError(f"{key}: expected a string, got {json.dumps(value)}")
+        raise UsageError(f"{key}: expected a string, got {_show(value)}")
     raise TypeError(f"{key}: settings of type {typ} are not supported")
+
+
+def _show(value: Any) -> str:
+    """A setting's value as JSON for a message; values JSON has no form for (a TOML date) as their text."""
+    return json.dumps(value, default=str)
 
 
 def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
@@ -513,7 +523,7 @@ def resolve(
         learner_values = dict(merged.get("learner", {}))
         name = learner_values.pop("name", None)
         if name is not None and not isinstance(name, str):
-            raise UsageError(f"learner.name: expected a string, got {json.dumps(name)}")
+            raise UsageError(f"learner.name: expected a string, got {_show(name)}")
         learner = apply("learner", learner_config(task, name), learner_values)
         learner.validate(task)
     elif merged.get("learner"):

@@ -54,8 +54,9 @@ class LearnerConfig:
             raise UsageError(f"learner.eta must be > 0, got {self.eta}")
         if self.epsilon < 0:
             raise UsageError(f"learner.epsilon must be >= 0, got {self.epsilon}")
-        if self.name == "threshold" and self.rule not in GRADIENT_RULES:
-            raise UsageError(f"learner.rule must be one of {', '.join(GRADIENT_RULES)}, got '{self.rule}'")
+        if self.rule not in GRADIENT_RULES:  # checked for every learner: a junk value would still name the demos
+            raise UsageError(f"learner.rule must be one of {', '.join(GRADIENT_RULES)}, got '{self.rule}' "
+                             "(only the threshold learner uses it); fix: --set learner.rule=prediction-error")
 
 
 class LearnerState(NamedTuple):

@@ -50,6 +50,9 @@ def test_set_values_are_json_and_lists_become_tuples() -> None:
         (["task.beta"], r"--set expects KEY=VALUE"),
         (["learner.name=bayes"], r"learner 'bayes' does not apply to task lunar-lander"),
         (["learner.eta=-1"], r"learner.eta must be > 0"),
+        (["learner.rule=junk"], r"learner.rule must be one of prediction-error, likelihood, got 'junk' \(only the threshold"),
+        (["simulate.seed=-1"], r"simulate.seed must be in 0..9223372036854775807 .*got -1; fix: --seed 0"),
+        (["simulate.seed=18446744073709551616"], r"simulate.seed must be in 0..9223372036854775807 .*got 18446744073709551616"),
         (["task.R=0"], r"lunar-lander: task.R must be > 0 \(every entry\), got 0.0; fix: e.g. --set task.R=0.5"),
         (["task.Q=[-1,1]"], r"task.Q \(the human's state cost\) must be >= 0 per entry"),
         (["task.B_star=[0.1,0.2,0.3]"], r"task.B_star needs 2 values, got \[0.1,0.2,0.3\]; fix: e.g. --set task.B_star=\[0.0,0.5\]"),
@@ -104,6 +107,16 @@ def test_config_file_errors(tmp_path: Path) -> None:
     flat.write_text("episodes = 3\n")
     with pytest.raises(UsageError, match=r"'episodes' must be a \[table\]"):
         resolve("simulate", config_file=flat, env={})
+
+
+def test_a_toml_date_where_a_setting_expects_another_type_is_a_usage_error(tmp_path: Path) -> None:
+    cfg = tmp_path / "dated.toml"
+    cfg.write_text("[simulate]\nseed = 1979-05-27\n")
+    with pytest.raises(UsageError, match=r'simulate.seed: expected an integer, got "1979-05-27"'):
+        resolve("simulate", config_file=cfg, env={})
+    cfg.write_text("[learner]\nname = 1979-05-27T07:32:00\n")
+    with pytest.raises(UsageError, match=r'learner.name: expected a string, got "1979-05-27 07:32:00"'):
+        resolve("simulate", config_file=cfg, env={})
 
 
 def test_rendered_toml_reads_back_to_the_same_config(tmp_path: Path) -> None:

@@ -136,6 +136,12 @@ def test_learner_that_does_not_fit_the_task_is_a_usage_error() -> None:
         learner_config(LunarLander(), "gradient")
 
 
+@pytest.mark.parametrize("name", ["likelihood", "prediction-error"])
+def test_an_unknown_rule_is_a_usage_error_for_every_learner(name: str) -> None:
+    with pytest.raises(UsageError, match=r"learner.rule must be one of prediction-error, likelihood, got 'junk'"):
+        LearnerConfig(name=name, rule="junk").validate(LunarLander())
+
+
 def test_preference_bayes_prior_is_centred_on_theta0() -> None:
     task = PreferenceInfluence()
     learner = Learner(task, learner_config(task, "bayes"))
