@@ -93,6 +93,11 @@ BAD = [
     (["--steps", "0"], 2, "task.steps must be >= 1, got 0"),
     (["--alpha", "1.5"], 2, "simulate.alpha must be in [0, 1], got 1.5"),
     (["--set", "task.B_0=[0.0,0.0]"], 2, "outside the theta bounds for B_omega"),
+    (["--seed", "-1"], 2, "simulate.seed must be in 0..9223372036854775807"),
+    (["--seed", "99999999999999999999"], 2, "simulate.seed must be in 0..9223372036854775807"),
+    (["--episodes", "99999999999999999999"], 2, "simulate.episodes x task.steps = 99999999999999999999 x 8 frames is more than"),
+    (["--episodes", "10000000000"], 2, "frames is more than the 10000000 one run holds in memory"),
+    (["--task", "goal-influence", "--set", "task.beta=1e-300"], 3, "goal-influence diverged: observation.state is"),
 ]
 
 

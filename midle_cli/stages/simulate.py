@@ -9,8 +9,10 @@ import torch
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import Resolved
+from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Trajectory, rollout
@@ -19,6 +21,8 @@ from midle_cli.tasks import Task
 
 STAGE = "simulate"
 KIND = "demos"
+MAX_FRAMES = 10_000_000
+"""Most frames (episodes x steps) one run simulates: every episode is held in memory at once (~500 bytes a frame)."""
 
 
 def demos_id(resolved: Resolved) -> str:
@@ -30,6 +34,7 @@ def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Prog
     """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
     cfg, task, learner_cfg = resolved
     assert learner_cfg is not None
+    check_size(cfg.episodes, task.steps)
     config = resolved.as_dict(STAGE)
     aid = demos_id(resolved)
     found = existing(store, KIND, aid, force)
@@ -42,6 +47,7 @@ def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Prog
     report = (lambda t: progress(t, task.steps)) if progress else None
     dynamics = make_dynamics(task, cfg.physics, cfg.episodes)
     traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report, dynamics=dynamics)
+    check_finite(traj, task)
     data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data)
@@ -50,6 +56,36 @@ def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Prog
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def check_size(episodes: int, steps: int) -> None:
+    """Raise a UsageError when episodes x steps frames are more than one run can hold in memory (MAX_FRAMES)."""
+    if episodes * steps > MAX_FRAMES:
+        raise UsageError(
+            f"simulate.episodes x task.steps = {episodes} x {steps} frames is more than the {MAX_FRAMES} one run holds "
+            f"in memory (about {MAX_FRAMES * 500 // 10**9} GB); fix: fewer --episodes or --steps, or several runs with "
+            "different --seed values"
+        )
+
+
+COLUMNS = {"x": "observation.state", "x_next": "observation.next_state", "u_h": "action", "u_r": "assist.action",
+           "u": "action.executed", "theta": "learner.theta"}
+"""Trajectory fields and the demos columns they are stored in (as float32)."""
+
+
+def check_finite(traj: Trajectory, task: Task) -> None:
+    """Raise an InvalidInputError naming the first column, episode and step where the episodes left the float32 range."""
+    for field, column in COLUMNS.items():
+        values: torch.Tensor = getattr(traj, field)
+        bad = ~(values.abs() <= FLOAT32_MAX).reshape(*values.shape[:2], -1).all(-1)  # (E, T); NaN counts as bad
+        if bad.any():
+            episode, step = (int(i) for i in bad.nonzero()[0])
+            found = values[episode, step].flatten().tolist()
+            raise InvalidInputError(
+                f"simulate: {task.name} diverged: {column} is {found} in episode {episode} at step {step} (expected finite "
+                f"values within the float32 range the demos store); the task's or learner's constants make the closed loop "
+                f"unstable; fix: move the --set task.* / learner.* values back toward `midle config show --task {task.name}`"
+            )
 
 
 def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[str, Any]:
