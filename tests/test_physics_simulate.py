@@ -56,3 +56,12 @@ def test_unstable_simulation_exits_3_and_writes_nothing(cli, store: Path, monkey
     assert result.exit_code == EXIT_INVALID_INPUT
     assert "MuJoCo arm became unstable in episode 0 at step 0" in result.stderr and len(result.stderr.splitlines()) == 1
     assert not (store / "demos").exists() or not any(p for p in (store / "demos").iterdir())
+
+
+def test_mujoco_with_a_dt_that_is_not_a_whole_number_of_controller_updates_is_a_usage_error(cli, store: Path) -> None:
+    result = cli("simulate", *SMALL, "--physics", "mujoco", "--set", "task.dt=0.03", "--store", str(store))
+    assert result.exit_code == EXIT_USAGE and len(result.stderr.splitlines()) == 1
+    assert "task.dt = 0.03 s is not a whole number of the MuJoCo arm's 0.02 s controller updates" in result.stderr
+    assert "fix: --set task.dt=0.2" in result.stderr and snapshot(store) == {}
+    out = json.loads(cli("simulate", *SMALL, "--physics", "mujoco", "--set", "task.dt=0.06", "--store", str(store), "--json").stdout)
+    assert out["fps"] == round(1 / 0.06, 9)

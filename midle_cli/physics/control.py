@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from midle_cli.errors import SimulationError
+from midle_cli.errors import SimulationError, UsageError
 from midle_cli.physics.arm import JOINTS, WEAK_JOINT, ArmSpec, mjcf
 from midle_cli.physics.engine import mujoco
 from midle_cli.tasks.base import TaskState
@@ -27,6 +27,24 @@ BAD = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoc
 def build_model(task: RobotArm, spec: ArmSpec) -> mujoco.MjModel:
     """Compile the arm for the task's condition and goals."""
     return mujoco.MjModel.from_xml_string(mjcf(task, spec))
+
+
+def updates_per_step(dt: float, spec: ArmSpec) -> int:
+    """Controller updates (of ``substeps`` physics steps each) in one control step of ``dt`` seconds.
+
+    Raises a UsageError when dt is not a whole number of updates: the arm would then run for another
+    time than dt per step, and the command scale B*/dt would move it by another B* than the task's.
+    """
+    period = spec.timestep * spec.substeps
+    updates = max(1, round(dt / period))
+    if abs(updates * period - dt) > 1e-9 * max(dt, period):
+        raise UsageError(
+            f"robot-arm: task.dt = {dt:.6g} s is not a whole number of the MuJoCo arm's {period:.6g} s controller updates "
+            f"(expected a multiple of {period:.6g} s; it would run {updates * period:.6g} s per step and move the arm by "
+            f"another B* than the task's); fix: --set task.dt=0.2 (the default) or another multiple of {period:.6g}, "
+            "or --physics linear"
+        )
+    return updates
 
 
 class ArmKinematics:
@@ -101,7 +119,7 @@ class MujocoArm:
         self.kin = ArmKinematics(self.model, self.spec)
         self.datas = [mujoco.MjData(self.model) for _ in range(episodes)]
         self.scale = np.asarray(task.B_star) / task.dt  # (3,) site speed (m/s) per unit of command
-        self.updates = max(1, round(task.dt / (self.spec.timestep * self.spec.substeps)))
+        self.updates = updates_per_step(task.dt, self.spec)
         self.servo_gain = (self.spec.kv + self.spec.damping) / self.spec.kv
         self.weak = JOINTS.index(WEAK_JOINT[task.condition])
         self.defect_torque = self.spec.defect_torque(task.condition) if self.spec.defect == "torque" else 0.0
