@@ -106,6 +106,16 @@ def test_render_refuses_other_tasks_and_bad_options(cli, store: Path, tmp_path: 
     assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob(".*tmp"))
 
 
+def test_render_to_a_folder_that_does_not_exist_is_a_usage_error_before_drawing(cli, store: Path, tmp_path: Path) -> None:
+    arm = demos_id(cli, store)
+    result = cli("render", arm, "--out", str(tmp_path / "missing" / "x.png"), "--store", str(store))
+    assert result.exit_code == EXIT_USAGE and len(result.stderr.splitlines()) == 1
+    assert f"--out folder {tmp_path / 'missing'} does not exist; fix: create it" in result.stderr
+    (tmp_path / "file").write_text("")
+    result = cli("render", arm, "--out", str(tmp_path / "file" / "x.png"), "--store", str(store))
+    assert result.exit_code == EXIT_USAGE and "is a file, not a folder" in result.stderr
+
+
 @pytest.mark.parametrize("backend, needs", [("glfw", "a display"), ("nosuchgl", "is not an offscreen backend")])
 def test_render_without_a_gl_backend_is_one_clear_line(cli, store: Path, tmp_path: Path, backend: str, needs: str) -> None:
     aid = demos_id(cli, store)

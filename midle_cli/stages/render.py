@@ -82,6 +82,10 @@ def _check_request(request: RenderRequest) -> Path | None:
     problems = []
     if request.out is not None and request.out.suffix.lower() not in FORMATS:
         problems.append(f"--out must end in .png or .gif, got '{request.out.name}'")
+    elif request.out is not None and not request.out.parent.is_dir():
+        folder = request.out.parent
+        state = "is a file, not a folder" if folder.exists() else "does not exist"
+        problems.append(f"--out folder {folder} {state}; fix: create it (mkdir -p {folder}) or give another --out")
     if request.episode < 0:
         problems.append(f"--episode must be >= 0, got {request.episode}")
     if request.frames < 1:
