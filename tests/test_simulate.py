@@ -136,12 +136,15 @@ def test_truncated_or_edited_files_are_exit_4_naming_the_file(cli, store: Path, 
 
 
 def test_ids_that_match_nothing_or_several(cli, store: Path) -> None:
-    run_json(cli, "simulate", *SMALL, "--store", str(store))
-    run_json(cli, "simulate", *SMALL, "--seed", "1", "--store", str(store))
+    first: dict[str, list[str]] = {}
+    for seed in range(17):  # 17 ids over 16 hex digits: two of them share their first character
+        id = run_json(cli, "simulate", *SMALL, "--seed", str(seed), "--store", str(store))["artifact"]["id"]
+        first.setdefault(id[0], []).append(id)
+        if len(first[id[0]]) == 2:
+            break
     missing = cli("show", "ffffffffff", "--store", str(store))
     assert missing.exit_code == 4 and "no artifact matches 'ffffffffff'" in missing.stderr
-    ids = Store(store).ids("demos")
-    common = os.path.commonprefix(ids)
+    common = os.path.commonprefix(next(ids for ids in first.values() if len(ids) == 2))
     several = cli("show", common, "--kind", "demos", "--store", str(store))
     assert several.exit_code == 4 and "give more characters" in several.stderr
 
