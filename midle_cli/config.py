@@ -30,6 +30,14 @@ from midle_cli.tasks import DEFAULT_TASK, Task, task_class
 ENV_PREFIX = "MIDLE_"
 MAX_SEED = 2**63 - 1
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
+RANDOM_STREAM_OFFSET = 1_000_003
+"""Evaluate's Random baseline draws its perturbations from seed + this (a stream apart from the episodes')."""
+
+
+def check_seed(key: str, seed: int, highest: int) -> None:
+    """A usage error unless ``seed`` is in 0..highest (the range the stage's generators take)."""
+    if not 0 <= seed <= highest:
+        raise UsageError(f"{key} must be in 0..{highest}, got {seed}; fix: --seed 0")
 
 
 @dataclass(frozen=True)
@@ -149,6 +157,7 @@ class FitConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
+        check_seed("fit.seed", self.seed, MAX_SEED)
         positive = {"epochs": self.epochs, "batch_size": self.batch_size, "patience": self.patience, "d_model": self.d_model,
                     "n_heads": self.n_heads, "n_layers": self.n_layers, "d_ff": self.d_ff, "encoder_hidden": self.encoder_hidden}
         for key, value in positive.items():
@@ -219,6 +228,7 @@ class TeachConfig:
         for key in ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
             if getattr(self, key) < 1:
                 raise UsageError(f"teach.{key} must be >= 1, got {getattr(self, key)}")
+        check_seed("teach.seed", self.seed, 2**32 - self.n_envs)  # PPO seeds numpy (32-bit) with seed + env index
         if self.batch_size < 2:
             raise UsageError(f"teach.batch_size must be >= 2 (PPO normalises advantages over each mini-batch), got {self.batch_size}; "
                              "fix: --set teach.batch_size=512")
@@ -302,6 +312,7 @@ class EvaluateConfig:
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")
+        check_seed("evaluate.seed", self.seed, MAX_SEED - self.seeds - RANDOM_STREAM_OFFSET)  # seed + s, + the Random stream
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"evaluate.alpha must be in [0, 1], got {self.alpha}")
         if self.backend not in ("local", "dask"):

@@ -12,7 +12,7 @@ import torch
 
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import Resolved, build_task, task_family
+from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, build_task, task_family
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
@@ -80,7 +80,7 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
         return PassiveRobot()
     if baseline == "random":
         scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
-        return RandomCorrection(task, scale, Draws.shared(spec["seed"] + 1_000_003))
+        return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
     ppo, _ = load_policy(Path(spec["policy"]))
     policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
     if baseline in ("active-teach", "learning-assist"):
