@@ -504,8 +504,12 @@ def config_show(
 
     Example: midle config show --task robot-arm --set task.condition=bias-y --json
     """
-    from midle_cli.config import render_toml, resolve
+    import dataclasses
 
+    from midle_cli.config import STAGE_CONFIGS, render_toml, resolve
+
+    if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
+        raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
     resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config)
     values = resolved.as_dict(stage)
     typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))

@@ -145,3 +145,14 @@ def test_report_formats_in_any_order_or_repeated_name_the_same_report() -> None:
 def test_seeds_outside_what_each_stage_can_draw_from_are_usage_errors(stage: str, sets: list[str], message: str) -> None:
     with pytest.raises(UsageError, match=message):
         resolve(stage, sets=sets, env={}, uses_learner=False)
+
+
+@pytest.mark.parametrize("dt", ["0", "1e-300", "1e300"])
+def test_a_control_step_outside_what_float32_timestamps_hold_is_a_usage_error(dt: str) -> None:
+    with pytest.raises(UsageError, match=r"task.dt \(the control step, s\) must be in \[0.0001, 3600.0\]"):
+        resolve("simulate", sets=[f"task.dt={dt}"], env={})
+
+
+def test_config_show_of_a_stage_without_a_task_setting_refuses_task(cli) -> None:
+    result = cli("config", "show", "--stage", "report", "--task", "robot-arm")
+    assert result.exit_code == 2 and "--task does not apply to --stage report" in result.stderr

@@ -72,6 +72,14 @@ def test_a_latest_pointer_to_a_missing_artifact_is_named_and_verify_reports_it(t
     assert result.exit_code == 4 and "demos/latest names demos aaaa, which is not in the store" in result.stderr
 
 
+def test_latest_without_a_kind_asks_for_one(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    with pytest.raises(UsageError, match=r"'latest' needs a kind; fix: add --kind \(demos, model"):
+        inspect.find_any(store, "latest", None)
+    assert inspect.find_any(store, "latest", "demos").id == "aaaa000000000001"
+
+
 def test_an_id_of_another_kind_is_named_as_such(tmp_path: Path) -> None:
     store = Store(tmp_path / "s")
     publish(store, "aaaa000000000001")

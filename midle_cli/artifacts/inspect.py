@@ -34,6 +34,8 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
     if not ref.strip():
         raise UsageError("an empty artifact reference matches every artifact; fix: give an id, a unique id prefix or a folder "
                          "(`midle ls` lists them)")
+    if ref == "latest":
+        raise UsageError(f"'latest' needs a kind; fix: add --kind ({', '.join(KINDS)})")
     path = Path(ref)
     if path.is_dir() and (path / mf.MANIFEST).exists():
         return store.resolve(mf.read(path)["kind"], ref)

@@ -22,6 +22,7 @@ from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 
 DTYPE = torch.float64
+MIN_DT, MAX_DT = 1e-4, 3600.0  # a control step from 0.1 ms to an hour: outside it, timestamps and rates leave float32
 Vector = tuple[float, ...]
 
 
@@ -109,7 +110,7 @@ class Task:
         """Raise a UsageError naming the first invalid constant and its valid range."""
         checks = [
             (self.steps >= 1, f"task.steps must be >= 1, got {self.steps}"),
-            (self.dt > 0, f"task.dt must be > 0, got {self.dt}"),
+            (MIN_DT <= self.dt <= MAX_DT, f"task.dt (the control step, s) must be in [{MIN_DT}, {MAX_DT}], got {self.dt}"),
             (self.beta > 0, f"task.beta must be > 0, got {self.beta}"),
             (self.assist_scale >= 0, f"task.assist_scale must be >= 0, got {self.assist_scale}"),
             (self.action_bound > 0, f"task.action_bound must be > 0, got {self.action_bound}"),
