@@ -141,8 +141,8 @@ def test_a_server_that_is_not_a_dask_scheduler_is_a_usage_error(study: Path) -> 
     threading.Thread(target=answer_garbage, daemon=True).start()
     before = snapshot(study)
     try:
-        result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--backend", "dask", "--scheduler", f"tcp://127.0.0.1:{port}",
-                                          "--store", str(study)], catch_exceptions=False)
+        result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--force", "--backend", "dask", "--scheduler", f"tcp://127.0.0.1:{port}",
+                                          "--store", str(study)], catch_exceptions=False)  # --force: an up-to-date run connects nowhere
     finally:
         server.close()
     assert result.exit_code == 2 and f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in result.stderr, result.stderr
