@@ -55,30 +55,28 @@ def _collect(futures: Sequence[Any], on_done: Callable[[int], None] | None) -> l
     return out
 
 
-def _check_address(scheduler: str) -> None:
-    """A usage error unless ``scheduler`` reads as SCHEME://HOST:PORT with a scheme distributed knows."""
-    from distributed.comm import parse_address
-    from distributed.comm.registry import get_backend
+DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
 
-    try:
-        scheme, location = parse_address(scheduler)
-        get_backend(scheme)
-        host, _, port = location.rpartition(":")
-        if not host or not port.isdigit():
-            raise ValueError("no HOST:PORT")
-    except ValueError as exc:
-        raise UsageError(f"--scheduler {scheduler} is not a Dask scheduler address ({exc}); fix: --scheduler tcp://HOST:PORT, "
-                         "or leave it out for a local cluster") from None
+
+def _check_address(scheduler: str) -> None:
+    """A usage error unless ``scheduler`` reads as SCHEME://HOST:PORT with a scheme Dask's comms know (no import needed)."""
+    scheme, sep, location = scheduler.partition("://")
+    if not sep:  # HOST:PORT alone means tcp, as for Dask itself
+        scheme, location = "tcp", scheduler
+    host, _, port = location.rpartition(":")
+    if scheme not in DASK_SCHEMES or not host or not port.isdigit():
+        raise UsageError(f"--scheduler {scheduler} is not a Dask scheduler address (SCHEME://HOST:PORT, SCHEME one of "
+                         f"{', '.join(DASK_SCHEMES)}); fix: --scheduler tcp://HOST:PORT, or leave it out for a local cluster")
 
 
 def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
+    if scheduler is not None:
+        _check_address(scheduler)
     try:
         from distributed import Client, LocalCluster
     except ImportError:
         raise UsageError("--backend dask needs the dask extra: pip install 'midle-cli[dask]'") from None
     cluster: Any = None
-    if scheduler is not None:
-        _check_address(scheduler)
     try:
         if scheduler is not None:
             client = Client(scheduler, timeout="10s")
