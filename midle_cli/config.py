@@ -523,6 +523,9 @@ def resolve(
             merged.setdefault(section, {}).update(values)
     stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
     stage_cfg.validate()
+    for section, values in merged.items():
+        if section in STAGE_CONFIGS and section != stage:  # a typo in another stage's section fails now, not when that stage runs
+            apply(section, STAGE_CONFIGS[section](), values)
     if task_base is not None:
         base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
         task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})

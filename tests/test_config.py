@@ -156,3 +156,12 @@ def test_a_control_step_outside_what_float32_timestamps_hold_is_a_usage_error(dt
 def test_config_show_of_a_stage_without_a_task_setting_refuses_task(cli) -> None:
     result = cli("config", "show", "--stage", "report", "--task", "robot-arm")
     assert result.exit_code == 2 and "--task does not apply to --stage report" in result.stderr
+
+
+def test_an_unknown_key_in_another_stages_section_fails_in_every_stage(tmp_path: Path) -> None:
+    config = tmp_path / "c.toml"
+    config.write_text("[simulate]\nepisodes = 5\n[fit]\nepoch = 3\n")
+    with pytest.raises(UsageError, match=r"unknown setting 'fit.epoch'; valid keys: fit.task"):
+        resolve("simulate", config_file=config, env={})
+    with pytest.raises(UsageError, match=r"unknown setting 'teach.steps'"):
+        resolve("simulate", env={"MIDLE_TEACH__STEPS": "3"})
