@@ -518,14 +518,17 @@ def resolve(
     layers = [read_toml(config_file) if config_file else {}, read_env(env), parse_set(sets or [])]
     named = {k: v for k, v in (flags or {}).items() if v is not None}
     merged: dict[str, dict[str, Any]] = {}
-    for layer in (*layers, named):
-        for section, values in _split(layer, stage).items():
-            merged.setdefault(section, {}).update(values)
+    origins = (f"config file {config_file}", "environment (MIDLE_* variables)", "--set", "options")
+    for origin, layer in zip(origins, (*layers, named)):
+        try:
+            for section, values in _split(layer, stage).items():
+                if section in STAGE_CONFIGS:  # a bad key or type is reported with the layer it came from
+                    apply(section, STAGE_CONFIGS[section](), values)
+                merged.setdefault(section, {}).update(values)
+        except UsageError as exc:
+            raise UsageError(f"{origin}: {exc}" if origin not in ("--set", "options") else str(exc)) from None
     stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
     stage_cfg.validate()
-    for section, values in merged.items():
-        if section in STAGE_CONFIGS and section != stage:  # a typo in another stage's section fails now, not when that stage runs
-            apply(section, STAGE_CONFIGS[section](), values)
     if task_base is not None:
         base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
         task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})

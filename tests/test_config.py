@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -163,5 +164,7 @@ def test_an_unknown_key_in_another_stages_section_fails_in_every_stage(tmp_path:
     config.write_text("[simulate]\nepisodes = 5\n[fit]\nepoch = 3\n")
     with pytest.raises(UsageError, match=r"unknown setting 'fit.epoch'; valid keys: fit.task"):
         resolve("simulate", config_file=config, env={})
-    with pytest.raises(UsageError, match=r"unknown setting 'teach.steps'"):
+    with pytest.raises(UsageError, match=r"^environment \(MIDLE_\* variables\): unknown setting 'teach.steps'"):
         resolve("simulate", env={"MIDLE_TEACH__STEPS": "3"})
+    with pytest.raises(UsageError, match=rf"^config file {re.escape(str(config))}: unknown setting 'fit.epoch'"):
+        resolve("simulate", config_file=config, env={})
