@@ -426,7 +426,8 @@ def list_artifacts(
     """
     from midle_cli.artifacts import inspect
 
-    rows = inspect.listing(open_store(store), kind)
+    opened = open_store(store)
+    rows = inspect.listing(opened, kind)
     if as_json:
         emit({"artifacts": rows}, True, "")
         return
@@ -434,7 +435,7 @@ def list_artifacts(
         mark = "*" if r["latest"] else " "
         typer.echo(f"{mark} {r['kind']:<10} {r['id']}  {r['created']}  {r['stage']:<9} {r['summary']}")
     if not rows:
-        typer.echo("no artifacts" if open_store(store).root.is_dir() else f"no store at {open_store(store).root}", err=True)
+        typer.echo("no artifacts" if opened.root.is_dir() else f"no store at {opened.root}", err=True)
 
 
 @app.command()

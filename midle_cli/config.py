@@ -34,10 +34,10 @@ RANDOM_STREAM_OFFSET = 1_000_003
 """Evaluate's Random baseline draws its perturbations from seed + this (a stream apart from the episodes')."""
 
 
-def check_seed(key: str, seed: int, highest: int) -> None:
-    """A usage error unless ``seed`` is in 0..highest (the range the stage's generators take)."""
+def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
+    """A usage error unless ``seed`` is in 0..highest (the range the stage's generators take); ``why`` explains the range."""
     if not 0 <= seed <= highest:
-        raise UsageError(f"{key} must be in 0..{highest}, got {seed}; fix: --seed 0")
+        raise UsageError(f"{key} must be in 0..{highest}{f' ({why})' if why else ''}, got {seed}; fix: --seed 0")
 
 
 @dataclass(frozen=True)
@@ -59,9 +59,7 @@ class SimulateConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
-        if not 0 <= self.seed <= MAX_SEED:
-            raise UsageError(f"simulate.seed must be in 0..{MAX_SEED} (the random generator's range; -1 marks ingested "
-                             f"demos), got {self.seed}; fix: --seed 0")
+        check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha 0.5")
         check_physics(self.task, self.physics)
@@ -260,10 +258,9 @@ class ReportConfig:
 
     def __post_init__(self) -> None:
         # one order and no repeats, so that md,html and html,md,md name the same report
-        formats = tuple(self.formats) if isinstance(self.formats, (tuple, list)) else self.formats
-        if isinstance(formats, tuple):
-            known = tuple(f for f in REPORT_FORMATS if f in formats)
-            object.__setattr__(self, "formats", known + tuple(dict.fromkeys(f for f in formats if f not in REPORT_FORMATS)))
+        if isinstance(self.formats, (tuple, list)):  # any other type is coerce's error to report
+            known = tuple(f for f in REPORT_FORMATS if f in self.formats)
+            object.__setattr__(self, "formats", known + tuple(dict.fromkeys(f for f in self.formats if f not in REPORT_FORMATS)))
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""

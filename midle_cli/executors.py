@@ -86,6 +86,9 @@ def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str 
     # a server that is not a Dask scheduler answers bytes that read as absurd frame sizes: MemoryError or ValueError
     except (OSError, TimeoutError, MemoryError, ValueError, EOFError) as exc:
         reason = str(exc) or type(exc).__name__
+        if scheduler is None:
+            raise UsageError(f"cannot start a local Dask cluster on 127.0.0.1 ({reason}); fix: --backend local, "
+                             "or give --scheduler tcp://HOST:PORT") from None
         raise UsageError(f"cannot reach the Dask scheduler at {scheduler} ({reason}); fix: start it, check the address, "
                          "or leave out --scheduler") from None
     try:

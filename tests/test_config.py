@@ -55,7 +55,7 @@ def test_set_values_are_json_and_lists_become_tuples() -> None:
         (["simulate.seed=-1"], r"simulate.seed must be in 0..9223372036854775807 .*got -1; fix: --seed 0"),
         (["simulate.seed=18446744073709551616"], r"simulate.seed must be in 0..9223372036854775807 .*got 18446744073709551616"),
         (["task.R=0"], r"lunar-lander: task.R must be > 0 \(every entry\), got 0.0; fix: e.g. --set task.R=0.5"),
-        (["task.Q=[-1,1]"], r"task.Q \(the human's state cost\) must be >= 0 per entry"),
+        (["task.Q=[-1,1]"], r"lunar-lander: task.Q must be >= 0 \(every entry\), got \[-1.0,1.0\]; fix: e.g. --set task.Q=\[1.0,1.0\]"),
         (["task.B_star=[0.1,0.2,0.3]"], r"task.B_star needs 2 values, got \[0.1,0.2,0.3\]; fix: e.g. --set task.B_star=\[0.0,0.5\]"),
         (["simulate.task=robot-arm", "task.theta_low=[0,0.05,-0.5,-0.5]"], r"task.theta_low must keep B_xx and B_yy > 0"),
         (["simulate.task=robot-arm", "task.B_star=[0.4,-0.1,0.4]"], r"robot-arm: task.B_star must be > 0 \(every entry\)"),

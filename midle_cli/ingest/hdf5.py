@@ -146,9 +146,9 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
                 episode, lengths = _episode(path, group[demo], demo, m, rate, ctx, f"raw/{name}.parquet", offsets[demo])
                 episodes.append(episode)
                 if len(set(lengths.values())) > 1:
-                    shortest = min(lengths.values())
-                    warnings.append(f"{path}: {demo}: the mapped datasets differ in length "
-                                    f"({', '.join(f'{k} {v}' for k, v in lengths.items())}); rows after the first {shortest} are not used")
+                    counts = ", ".join(f"{dataset} {rows}" for dataset, rows in lengths.items())
+                    warnings.append(f"{path}: {demo}: the mapped datasets differ in length ({counts}); "
+                                    f"rows after the first {min(lengths.values())} are not used")
             rates.append(rate)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
     return ReadResult(episodes, raw, rate, warnings)
@@ -228,7 +228,7 @@ def _episode(
 ) -> tuple[SourceEpisode, dict[str, int]]:
     """One demo group as a source episode, and the row count of every mapped dataset (they are cut to the shortest)."""
     where = f"{path} (mapping {m.where})"
-    signals, length, lengths = {}, None, {}
+    signals, lengths = {}, {}
     for name in SIGNALS:
         refs = m.refs(name)
         if not refs:
@@ -241,7 +241,6 @@ def _episode(
         values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name), ctx.dims()[name],
                                               labels, m.where)
         signals[name] = Signal(0, values, status, labels)
-        length = n if length is None else min(length, n)
     for need in ("state", "command"):
         if need not in signals:
             hint = _site_hint(path, g, demo, ctx, where) if need == "state" else ""
@@ -250,8 +249,8 @@ def _episode(
         t, _ = timebase.relative_seconds(_values(path, g, demo, m.time, ctx, where)[0][:, 0], m.time_unit)
         lengths[m.time.split("[")[0]] = len(t)
     else:
-        t = np.arange(length or 0) / float(rate or 1.0)
-    n = min(len(t), length or 0)
+        t = np.arange(min(lengths.values())) / float(rate or 1.0)
+    n = min(lengths.values())  # state and command exist (checked above), so lengths is not empty
     signals = {k: s._replace(values=s.values[:n], status=s.status[:n]) for k, s in signals.items()}
     clock = Clock("", t[:n], raw_file, offset + np.arange(n), m.time or "step")
     return SourceEpisode(str(path), demo, [clock], signals, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {}), lengths

@@ -68,8 +68,8 @@ def check_size(episodes: int, steps: int) -> None:
         )
 
 
-COLUMNS = {"x": "observation.state", "x_next": "observation.next_state", "u_h": "action", "u_r": "assist.action",
-           "u": "action.executed", "theta": "learner.theta"}
+COLUMNS = {"x": "observation.state", "x_next": "observation.next_state", "goal": "observation.goal", "u_h": "action",
+           "u_r": "assist.action", "u": "action.executed", "theta": "learner.theta"}
 """Trajectory fields and the demos columns they are stored in (as float32)."""
 
 
@@ -119,9 +119,7 @@ def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: d
         "index": np.arange(E * T), "episode_index": np.repeat(np.arange(E), T), "frame_index": frame_index,
         "timestamp": frame_index * task.dt, "task_index": np.zeros(E * T, dtype=np.int64),
         "next.done": frame_index == T - 1,
-        "observation.state": flat(traj.x), "observation.next_state": flat(traj.x_next),
-        "observation.goal": flat(traj.goal), "action": flat(traj.u_h), "assist.action": flat(traj.u_r),
-        "action.executed": flat(traj.u), "learner.theta": flat(traj.theta),
+        **{column: flat(getattr(traj, field)) for field, column in COLUMNS.items()},
     }
     episodes: dict[str, list[Any]] = {
         "episode_index": list(range(E)), "tasks": [[task.name]] * E, "length": [T] * E,

@@ -88,6 +88,8 @@ class Task:
     conditions: ClassVar[tuple[str, ...]] = ("",)
     positive: ClassVar[tuple[str, ...]] = ()
     """Constants whose every entry must be > 0 (costs and responsiveness the human's Riccati equation needs)."""
+    non_negative: ClassVar[tuple[str, ...]] = ()
+    """Constants whose every entry must be >= 0 (state costs)."""
     free_length: ClassVar[tuple[str, ...]] = ()
     """List constants that may hold any number of entries; every other list keeps the shape of its default."""
 
@@ -142,11 +144,12 @@ class Task:
                 raise UsageError(f"{self.name}: task.{field.name} needs {_describe_shape(expected)}, got {_plain(value)}; "
                                  f"fix: e.g. --set task.{field.name}={_plain(default)} (the default)")
         defaults = {f.name: f.default for f in dataclasses.fields(self)}
-        for key in self.positive:
-            value = getattr(self, key)
-            if not all(v > 0 for v in (value if isinstance(value, tuple) else (value,))):
-                raise UsageError(f"{self.name}: task.{key} must be > 0 (every entry), got {_plain(value)}; "
-                                 f"fix: e.g. --set task.{key}={_plain(defaults[key])} (the default)")
+        for keys, bound, holds in ((self.positive, "> 0", lambda v: v > 0), (self.non_negative, ">= 0", lambda v: v >= 0)):
+            for key in keys:
+                value = getattr(self, key)
+                if not all(holds(v) for v in (value if isinstance(value, tuple) else (value,))):
+                    raise UsageError(f"{self.name}: task.{key} must be {bound} (every entry), got {_plain(value)}; "
+                                     f"fix: e.g. --set task.{key}={_plain(defaults[key])} (the default)")
 
     # ---- layout and constants -------------------------------------------------------
     @property

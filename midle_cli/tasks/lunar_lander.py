@@ -60,6 +60,7 @@ class LunarLander(Task):
     n: ClassVar[int] = 2
     m: ClassVar[int] = 1
     positive: ClassVar[tuple[str, ...]] = ("R",)
+    non_negative: ClassVar[tuple[str, ...]] = ("Q",)
 
     steps: int = 20
     dt: float = 0.2
@@ -91,9 +92,6 @@ class LunarLander(Task):
         if self.learned not in ("B_omega", "B"):
             raise UsageError(f"lunar-lander: task.learned must be 'B_omega' or 'B', got '{self.learned}'")
         super().validate()
-        if not all(q >= 0 for q in self.Q):
-            raise UsageError(f"lunar-lander: task.Q (the human's state cost) must be >= 0 per entry, got {list(self.Q)}; "
-                             "fix: e.g. --set task.Q=[1.0,1.0] (the default)")
 
     @property
     def _entries(self) -> list[int]:
