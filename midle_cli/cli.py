@@ -207,22 +207,25 @@ def teach(
     timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
     n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
     seed: int = typer.Option(None, "--seed", help="Seed of environments and PPO [default: 0]."),
+    planner: str = typer.Option(None, "--planner", help="ppo (train a policy network) or mpc (plan at run time; teach.mpc.*) [default: ppo]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
     force: bool = ForceOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Train a PPO robot policy in the MDP whose state holds the human's internal model; writes a policy artifact.
+    """Train a PPO robot policy in the MDP whose state holds the human's internal model (or record a planner); writes a policy artifact.
 
     Example: midle teach --model latest --baseline active-teach --timesteps 150000
+    Example: midle teach --baseline oracle --planner mpc --set teach.mpc.horizon=10
     """
     from midle_cli.config import resolve
     from midle_cli.stages import teach as stage
 
     check_task(task)
     st = open_store(store)
-    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
+    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed,
+             "teach.planner": planner}
     resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model))
     with progress_bar("teach") as bar:
         result = stage.run(resolved, st, model=model, force=force, progress=bar)

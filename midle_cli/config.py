@@ -4,7 +4,8 @@ Every value has a dotted key ``section.field``: the stage's own section (``simul
 ``task.<constant>`` for the chosen task, ``learner.<constant>`` for the chosen learner. The
 same keys work in a TOML file (``[simulate]`` / ``[task]`` / ``[learner]`` tables), in the
 environment (``MIDLE_SIMULATE__EPISODES=100``, value parsed as JSON) and on the command line
-(``--set task.beta=30``). An unknown key is a usage error that lists the valid keys.
+(``--set task.beta=30``). An unknown key is a usage error that lists the valid keys. A settings
+table inside a section takes one more dot: ``teach.mpc.horizon``, ``[teach.mpc]``, ``MIDLE_TEACH__MPC__HORIZON``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import tomllib
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
+from midle_cli.planning import PlannerSettings
 from midle_cli.tasks import DEFAULT_TASK, Task, task_class
 
 ENV_PREFIX = "MIDLE_"
@@ -177,6 +179,7 @@ class FitConfig:
 
 
 TEACHING_TASKS = ("lunar-lander", "robot-arm")
+PLANNERS = ("ppo", "mpc")
 TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
 
 
@@ -215,6 +218,10 @@ class TeachConfig:
     """Entropy bonus."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy and value networks."""
+    planner: str = "ppo"
+    """ppo (train a policy network, the paper's) or mpc (plan every step at run time through the human model, teach.mpc.*)."""
+    mpc: PlannerSettings = PlannerSettings()
+    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc only)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -236,6 +243,9 @@ class TeachConfig:
             raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
         if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
             raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
+        if self.planner not in PLANNERS:
+            raise UsageError(f"teach.planner must be one of {', '.join(PLANNERS)}, got '{self.planner}'; fix: --planner ppo")
+        self.mpc.validate()
 
 
 REPORT_FORMATS = ("md", "html", "json")
@@ -393,7 +403,7 @@ def read_env(env: Mapping[str, str]) -> dict[str, Any]:
     for name, raw in env.items():
         if name.startswith(ENV_PREFIX) and "__" in name:
             section, _, key = name[len(ENV_PREFIX) :].partition("__")
-            out[f"{section.lower()}.{key.lower()}"] = _parse_scalar(raw)
+            out[f"{section.lower()}.{key.lower().replace('__', '.')}"] = _parse_scalar(raw)
     return out
 
 
@@ -459,16 +469,33 @@ def _show(value: Any) -> str:
 
 
 def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
-    """A copy of the dataclass ``obj`` with ``{field: value}`` applied; unknown fields are usage errors."""
+    """A copy of the dataclass ``obj`` with ``{field: value}`` applied (``field.key`` or a table for a settings field such as teach.mpc)."""
     types_ = _field_types(type(obj))
-    unknown = sorted(set(values) - set(types_))
+    flat, nested = _nest(section, values, types_)
+    unknown = sorted(set(flat) - set(types_))
     if unknown:
         raise UsageError(
             f"unknown setting '{section}.{unknown[0]}'; valid keys: "
             + ", ".join(f"{section}.{k}" for k in types_)
         )
-    changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in values.items()}
+    changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in flat.items()}
+    for name, table in nested.items():
+        changes[name] = apply(f"{section}.{name}", getattr(obj, name), table)
     return dataclasses.replace(obj, **changes)
+
+
+def _nest(section: str, values: Mapping[str, Any], types_: dict[str, Any]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """Split values into plain fields and {sub-settings field: {key: value}}."""
+    flat, nested = {}, {}  # type: ignore[var-annotated]
+    for key, value in values.items():
+        head, dot, rest = key.partition(".")
+        if not dataclasses.is_dataclass(types_.get(head)):
+            flat[key] = value
+        elif not dot and not isinstance(value, dict):
+            raise UsageError(f"{section}.{head}: expected a table of settings ({section}.{head}.KEY), got {_show(value)}")
+        else:
+            nested.setdefault(head, {}).update({rest: value} if dot else value)
+    return flat, nested
 
 
 def _split(layer: Mapping[str, Any], stage: str) -> dict[str, dict[str, Any]]:
@@ -560,11 +587,12 @@ def render_toml(values: dict[str, Any]) -> str:
     for section, table in values.items():
         lines.append(f"[{section}]")
         for key, value in table.items():
-            if key == "name" and section == "task":
+            if (key == "name" and section == "task") or isinstance(value, dict):
                 continue
             text = json.dumps(_plain(value))
             lines.append(f"# {key} = (unset: default)" if value is None else f"{key} = {text}")
         lines.append("")
+        lines += [render_toml({f"{section}.{key}": value}) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
     return "\n".join(lines)
 
 

@@ -103,16 +103,24 @@ class Learner:
     def gradient_step(
         self, rule: str, theta: Tensor, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor
     ) -> Tensor:
-        """The unthresholded step eta * grad of the rule's objective: (E, d)."""
+        """The unthresholded step eta * grad of the rule's objective: (E, d).
+
+        Where grad mode is on and an input carries a graph (a planner differentiating through the
+        learner), the step keeps its graph, so it is differentiable in theta, the commands and x_next.
+        """
+        inputs = (theta, state.x, u_h, u, x_next)
+        keep = torch.is_grad_enabled() and any(v.requires_grad for v in inputs)
         with torch.enable_grad():
-            th = theta.detach().requires_grad_(True)
+            # the partial derivative in theta alone: a fresh offset, so paths through uH or x_next do not count
+            wrt = torch.zeros_like(theta, requires_grad=True)
+            th = (theta if keep else theta.detach()) + wrt
             if rule == "likelihood":
                 objective = self.task.log_likelihood(th, state, u).sum()
                 sign = 1.0
             else:
                 objective = (self.task.predict(th, state, u_h) - x_next).square().sum()
                 sign = -1.0
-            (grad,) = torch.autograd.grad(objective, th)
+            (grad,) = torch.autograd.grad(objective, wrt, create_graph=keep)
         return sign * self.config.eta * grad
 
     def _bayes(self, log_belief: Tensor, state: TaskState, u: Tensor) -> LearnerState:

@@ -18,6 +18,8 @@ from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
+from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning
+from midle_cli.planning.mpc import LearningModel
 from midle_cli.rollout import RandomCorrection, Robot, rollout
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.stages.teach import INFO, load_policy
@@ -81,6 +83,8 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
     if baseline == "random":
         scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
         return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
+    if _policy_info_at(Path(spec["policy"])).get("planner") == "mpc":
+        return _planning_robot(spec, task, theta0)
     ppo, _ = load_policy(Path(spec["policy"]))
     policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
     if baseline in ("active-teach", "learning-assist"):
@@ -89,6 +93,29 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
     if baseline == "oracle":
         return PolicyRobot(task, policy, TruthTracker())
     return PolicyRobot(task, policy, PriorTracker(theta0))
+
+
+def _policy_info_at(path: Path) -> dict[str, Any]:
+    info: dict[str, Any] = json.loads((path / INFO).read_text())
+    return info
+
+
+def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:
+    """The model-predictive robot a planner policy describes, planning through its human model."""
+    info = _policy_info_at(Path(spec["policy"]))
+    settings = PlannerSettings(**info["mpc"])
+    settings = dataclasses.replace(settings, seed=settings.seed + spec["seed"])  # each evaluation seed samples its own plans
+    model: LearningModel
+    if info["mode"] == "true":
+        truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
+        model, start = truth, truth.learner.init(theta0)
+    elif info["mode"] == "model":
+        f_phi, _ = model_io.read(Path(spec["model"]))
+        fitted = FittedLearning(task, f_phi)
+        model, start = fitted, fitted.begin(spec["episodes"])
+    else:
+        model, start = StaticLearning(task), theta0
+    return PlanningRobot(Planner(task, model, settings, spec["alpha"]), start, true_theta=info["mode"] == "true")
 
 
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -108,6 +135,8 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     for name, value in (("theta", traj.theta), ("theta_hat", traj.theta_hat), ("x", traj.x), ("goal", traj.goal), ("u_h", traj.u_h), ("u", traj.u)):
         rows[name] = value.reshape(E * T, -1).numpy()
     rows["episode"], rows["t"] = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    plan_ms = np.asarray(robot.plan_seconds) * 1000.0 / E if isinstance(robot, PlanningRobot) else np.full(T, np.nan)
+    rows["plan_ms"] = np.tile(plan_ms, E)  # the batch's planning time at t, per episode planned together
     summary = episode_summary(m)
     for name in summary._fields:
         rows[f"episode:{name}"] = getattr(summary, name).numpy()

@@ -1,4 +1,4 @@
-"""`midle teach`: train a PPO robot policy that plans with the human's learning dynamics."""
+"""`midle teach`: train a PPO robot policy that plans with the human's learning dynamics, or record a planner's settings."""
 
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
-from midle_cli.learners import LearnerConfig
+from midle_cli.learners import Learner, LearnerConfig
+from midle_cli.planning import Planner, TrueLearning
 from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching import TeachingVecEnv
@@ -66,15 +67,21 @@ def policy_inputs(model_id: str) -> list[dict[str, str]]:
     return [{"kind": "model", "id": model_id, "role": "model"}]
 
 
+PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch")
+
+
 def policy_id(resolved: Resolved, model_id: str) -> str:
-    """Id of the policy these settings train with model ``model_id``."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), policy_inputs(model_id), [])
+    """Id of the policy these settings train with model ``model_id``; settings the chosen planner ignores do not count."""
+    config = resolved.as_dict(STAGE)
+    ignored = ("planner", "mpc") if resolved.stage.planner == "ppo" else PPO_ONLY  # a PPO policy keeps the id it had before planners
+    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in ignored}}
+    return artifact_id(KIND, STAGE, identity, policy_inputs(model_id), [])
 
 
 def run(
     resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
 ) -> StageResult:
-    """Train the configured baseline's policy with PPO and publish a policy artifact."""
+    """Train the configured baseline's policy with PPO (or record the planner's settings) and publish a policy artifact."""
     cfg, task, _ = resolved
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
@@ -90,23 +97,37 @@ def run(
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
-    f_phi, _ = model_io.read(model_art.path)
-    with torch_threads(1):
-        ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
-    returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
     info = {
         "baseline": cfg.baseline, "mode": mode, "task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m},
-        "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha,
-        "observation": observation_names(task), "training": {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)},
+        "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
     }
-    summary = {"task": task.name, "baseline": cfg.baseline, "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
+    if cfg.planner == "mpc":
+        _check_planner(cfg, task, mode, learner)
+        ppo = None
+        info["mpc"] = dataclasses.asdict(cfg.mpc)  # a planner stores its settings alone: it plans when evaluated
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": "mpc", "horizon": cfg.mpc.horizon}
+    else:
+        f_phi, _ = model_io.read(model_art.path)
+        with torch_threads(1):
+            ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
+        returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
+        info.update(observation=observation_names(task), training={"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)})
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
-        ppo.save(folder / POLICY)
+        if ppo is not None:
+            ppo.save(folder / POLICY)
         (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def _check_planner(cfg: Any, task: Task, mode: str, learner: LearnerConfig | None) -> None:
+    """A usage error now, not at evaluation, where the planner cannot plan through this human model."""
+    if mode == "true" and learner is not None:
+        model = TrueLearning(task, Learner(task, learner))
+        Planner(task, model, cfg.mpc, cfg.alpha)  # raises for adam through the likelihood learner
 
 
 def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:

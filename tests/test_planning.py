@@ -1,0 +1,167 @@
+"""The model-predictive planner: its gradient, its optimum, batching, horizon 0, and the teach/evaluate wiring."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from scipy.linalg import solve_discrete_are
+from typer.testing import CliRunner
+
+from midle_cli.cli import app
+from midle_cli.config import build_task, resolve
+from midle_cli.draws import Draws
+from midle_cli.errors import UsageError
+from midle_cli.learners import Learner, learner_config
+from midle_cli.planning import Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning, mean_command
+from midle_cli.rollout import rollout
+from midle_cli.tasks import TaskState
+from midle_cli.teaching.robots import PassiveRobot
+
+f64 = torch.float64
+
+
+def _start(name: str, episodes: int, seed: int = 0):
+    task = build_task(name, {})
+    learner = Learner(task, learner_config(task, None))
+    draws = Draws.shared(seed)
+    state, theta0 = task.initial(episodes, draws, demo=False)
+    ls = learner.init(theta0)
+    return task, learner, state, ls, learner.act(ls, state, draws)
+
+
+@pytest.mark.parametrize("name", ["robot-arm", "lunar-lander"])
+def test_planned_return_gradient_matches_finite_differences(name: str) -> None:
+    task, learner, state, ls, u_h = _start(name, episodes=2)
+    planner = Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=3), alpha=0.5)
+    z = 0.4 * torch.randn(2, 3, task.m, generator=torch.Generator().manual_seed(3), dtype=f64)
+    zz = z.clone().requires_grad_(True)
+    with torch.enable_grad():
+        (grad,) = torch.autograd.grad(planner.predicted_return(ls, state, u_h, zz).sum(), zz)
+    numeric = torch.zeros_like(z)
+    h = 1e-6
+    with torch.no_grad():
+        for idx in np.ndindex(*z.shape):
+            up, down = z.clone(), z.clone()
+            up[idx] += h
+            down[idx] -= h
+            diff = planner.predicted_return(ls, state, u_h, up) - planner.predicted_return(ls, state, u_h, down)
+            numeric[idx] = diff.sum() / (2 * h)
+    assert grad.abs().max() > 1e-3  # the plan moves the return, so the check is not of zeros
+    assert torch.allclose(grad, numeric, rtol=1e-5, atol=1e-8)
+
+
+def test_the_human_command_the_planner_predicts_is_the_lq_optimum() -> None:
+    # the lander's human regulates x to its goal with gain K(theta) from the DARE: u = -K (x - x_g), K from scipy
+    task, learner, state, ls, _ = _start("lunar-lander", episodes=3)
+    u = mean_command(task, ls.theta, state)
+    for e in range(3):
+        model = task.human_model(ls.theta[e : e + 1], TaskState(*(v[e : e + 1] for v in state))).lq
+        A, B, Q, R = (getattr(model, k).reshape(getattr(model, k).shape[-2:]).numpy() for k in ("A", "B", "Q", "R"))
+        P = solve_discrete_are(A, B, Q, R)
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        goal = model.x_goal.reshape(-1).numpy()
+        assert np.allclose(u[e].numpy(), -K @ (state.x[e].numpy() - goal), atol=1e-9)
+
+
+def test_adam_and_cem_reach_the_closed_form_optimum_of_a_one_step_plan() -> None:
+    # goal-influence, horizon 1, a static human: J(a) = -(e + B(uH + alpha a))'(...) - R|uH + alpha a|^2 - |alpha a|^2,
+    # a least-squares problem in a with the closed-form optimum below
+    task = build_task("goal-influence", {"action_bound": 10.0})
+    draws = Draws.shared(1)
+    state, theta0 = task.initial(4, draws, demo=False)
+    u_h = task.sample_action(theta0, state, draws)
+    alpha, b, r = 0.5, float(task.B), float(task.R)
+    e = state.x + b * u_h - state.goal
+    a_star = -(b * alpha * e + r * alpha * u_h) / (b**2 * alpha**2 + r * alpha**2 + alpha**2)
+    for settings, tol in ((PlannerSettings(horizon=1, iterations=400, step_size=0.01), 1e-3),
+                          (PlannerSettings(horizon=1, iterations=30, method="cem", samples=256, elites=16), 2e-2)):
+        planner = Planner(task, StaticLearning(task), settings, alpha)
+        z = planner.plan(theta0, state, u_h, torch.zeros(4, 1, 3, dtype=f64))
+        assert torch.allclose(task.action_bound * z[:, 0], a_star, atol=tol * task.action_bound), settings.method
+
+
+def test_a_batch_is_planned_as_each_episode_alone() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=3)
+    planner = Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=4, iterations=6), alpha=0.5)
+    start = torch.zeros(3, 4, task.m, dtype=f64)
+    together = planner.plan(ls, state, u_h, start)
+    for e in range(3):
+        one = lambda v: v[e : e + 1]  # noqa: E731
+        alone = planner.plan(type(ls)(one(ls.theta), None), TaskState(*(one(v) for v in state)), one(u_h), one(start))
+        assert torch.allclose(together[e : e + 1], alone, atol=1e-10)
+
+
+def test_the_plan_beats_not_intervening_on_its_own_objective() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=4)
+    planner = Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=5, iterations=10), alpha=0.5)
+    zero = torch.zeros(4, 5, task.m, dtype=f64)
+    z = planner.plan(ls, state, u_h, zero)
+    with torch.no_grad():
+        gain = planner.predicted_return(ls, state, u_h, z) - planner.predicted_return(ls, state, u_h, zero)
+    assert (gain > 1e-4).all()
+
+
+def test_horizon_zero_is_passive_learn() -> None:
+    task, learner, state, ls, _ = _start("robot-arm", episodes=3)
+    theta0 = ls.theta
+    runs = []
+    for robot in (PassiveRobot(), PlanningRobot(Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=0), 0.5), ls, True)):
+        draws = Draws.shared(5)
+        state0, theta0 = task.initial(3, draws, demo=False)
+        runs.append(rollout(task, learner, robot, state0, theta0, 12, 0.5, draws))
+    for field in ("x", "u_h", "u", "theta"):
+        assert torch.equal(getattr(runs[0], field), getattr(runs[1], field)), field
+
+
+def test_adam_cannot_plan_through_the_likelihood_learner() -> None:
+    task = build_task("lunar-lander", {})
+    learner = Learner(task, learner_config(task, "likelihood"))
+    with pytest.raises(UsageError, match=r"teach.mpc.method=adam cannot plan through the likelihood learner.*teach.mpc.method=cem"):
+        Planner(task, TrueLearning(task, learner), PlannerSettings(), 0.5)
+    Planner(task, TrueLearning(task, learner), PlannerSettings(method="cem"), 0.5)  # cem needs no derivative
+
+
+def test_mpc_settings_come_from_every_layer(tmp_path: Path) -> None:
+    toml = tmp_path / "c.toml"
+    toml.write_text("[teach]\nplanner = \"mpc\"\n[teach.mpc]\nhorizon = 4\niterations = 7\n")
+    cfg = resolve("teach", config_file=toml, sets=["teach.mpc.iterations=9"], env={"MIDLE_TEACH__MPC__STEP_SIZE": "0.2"}, uses_learner=False).stage
+    assert (cfg.planner, cfg.mpc.horizon, cfg.mpc.iterations, cfg.mpc.step_size) == ("mpc", 4, 9, 0.2)
+    with pytest.raises(UsageError, match=r"unknown setting 'teach.mpc.horizn'; valid keys: teach.mpc.horizon"):
+        resolve("teach", sets=["teach.mpc.horizn=3"], env={}, uses_learner=False)
+    with pytest.raises(UsageError, match=r"teach.mpc.horizon must be >= 0, got -1; fix: --set teach.mpc.horizon=10"):
+        resolve("teach", sets=["teach.mpc.horizon=-1"], env={}, uses_learner=False)
+    with pytest.raises(UsageError, match=r"teach.mpc: expected a table of settings \(teach.mpc.KEY\), got 3"):
+        resolve("teach", sets=["teach.mpc=3"], env={}, uses_learner=False)
+    with pytest.raises(UsageError, match=r"teach.planner must be one of ppo, mpc, got 'dqn'; fix: --planner ppo"):
+        resolve("teach", sets=["teach.planner=dqn"], env={}, uses_learner=False)
+
+
+def _midle(*args: str) -> dict:
+    result = CliRunner().invoke(app, [*args, "--json"], catch_exceptions=False)
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def test_teach_records_a_planner_and_evaluate_runs_it_with_its_planning_time(tmp_path: Path) -> None:
+    s = ("--store", str(tmp_path / "store"))
+    _midle("simulate", "--episodes", "6", "--steps", "6", *s)
+    _midle("fit", "--epochs", "1", *s)
+    small = ("--planner", "mpc", "--set", "teach.mpc.horizon=2", "--set", "teach.mpc.iterations=2")
+    policies = [_midle("teach", "--baseline", b, *small, *s) for b in ("active-teach", "oracle")]
+    folder = Path(policies[1]["artifact"]["path"])
+    info = json.loads((folder / "policy.json").read_text())
+    assert info["planner"] == "mpc" and info["mpc"]["horizon"] == 2 and info["mode"] == "true"
+    assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "policy.json"]  # settings alone, no pickle
+    ppo_settings = _midle("teach", "--baseline", "oracle", *small, "--timesteps", "99", *s)
+    assert ppo_settings["up_to_date"]  # PPO's settings do not name a planner's policy
+    out = _midle("evaluate", "--seeds", "1", "--episodes", "2", "--workers", "1", *[f"--policy={p['artifact']['id']}" for p in policies], *s)
+    steps = pd.read_parquet(Path(out["artifact"]["path"]) / "steps.parquet")
+    planned = steps[steps.baseline.isin(["active-teach", "oracle"])]
+    assert len(planned) == 2 * 2 * 6 and (planned.plan_ms > 0).all() and steps[steps.baseline == "passive-learn"].plan_ms.isna().all()
+    oracle = steps[steps.baseline == "oracle"]
+    assert np.allclose(np.stack(oracle.theta), np.stack(oracle.theta_hat)) and (oracle.effort > 0).any()
