@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import builtins
+import importlib
 import json
 import shutil
 from pathlib import Path
@@ -118,8 +119,16 @@ def test_missing_extra_is_one_line_naming_the_pip_install(cli, store, monkeypatc
             raise ImportError(name)
         return real_import(name, *args, **kwargs)
 
+    real_import_module = importlib.import_module
+
+    def fake_import_module(name, *args, **kwargs):
+        # keeps import_module's full signature: other libraries (pydantic) import lazily through it
+        if name.split(".")[0] == package:
+            raise ImportError(name)
+        return real_import_module(name, *args, **kwargs)
+
     monkeypatch.setattr(builtins, "__import__", fake_import)
-    monkeypatch.setattr("importlib.import_module", lambda name: fake_import(name))
+    monkeypatch.setattr(importlib, "import_module", fake_import_module)
     result = cli("ingest", str(path), "--task", "robot-arm", "--store", str(store))
     assert result.exit_code == 2 and f"fix: pip install 'midle-cli[{extra}]'" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1

@@ -163,6 +163,9 @@ def _midle(*args: str, store: Path) -> subprocess.Popen:
 
 
 def test_sigkill_at_random_moments_leaves_a_readable_store(store: Path) -> None:
+    # The store exists before the first kill, so each check verifies what a kill left, whatever phase it hit.
+    first = _midle("simulate", *SMALL, store=store)
+    assert first.wait() == 0, first.stderr.read()
     rng = random.Random(0)
     args = ("simulate", "--episodes", "3000", "--steps", "20")
     for trial in range(3):
@@ -173,7 +176,7 @@ def test_sigkill_at_random_moments_leaves_a_readable_store(store: Path) -> None:
         checked = _midle("verify", store=store)
         checked.wait()
         assert checked.returncode == 0, checked.stderr.read()
-    done = _midle("simulate", *SMALL, store=store)
+    done = _midle("simulate", *SMALL, "--seed", "7", store=store)
     assert done.wait() == 0, done.stderr.read()
     assert _midle("verify", store=store).wait() == 0
 
