@@ -72,8 +72,8 @@ INGEST_FORMATS = ("auto", "csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
 class IngestConfig:
     """Settings of `midle ingest` (the mapping file's content is recorded beside them)."""
 
-    task: str = DEFAULT_TASK
-    """Task the logs demonstrate (sets the state size n, command size m and the theta layout)."""
+    task: str | None = None
+    """Task the logs demonstrate (sets the state size n, command size m and the theta layout); required."""
     format: str = "auto"
     """Input format: auto (from the paths), csv, jsonl, lerobot, hdf5, rosbag or mcap."""
     mapping: str | None = None

@@ -133,16 +133,17 @@ def test_a_mapped_dataset_of_text_is_exit_3_naming_it(cli, store, tmp_path) -> N
     assert "dataset obs/robot0_eef_pos of demo_0 is not numeric" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not (store / "demos").exists()
 
-def test_datasets_of_different_lengths_are_cut_to_the_shortest_with_a_warning(cli, store, tmp_path) -> None:
+def test_datasets_of_different_lengths_without_a_time_of_their_own_are_exit_3(cli, store, tmp_path) -> None:
     path = tmp_path / "uneven.hdf5"
     with h5py.File(path, "w") as f:
         f["data/demo_0/obs/robot0_eef_pos"] = np.cumsum(np.full((10, 3), 0.01), 0)
         f["data/demo_0/actions"] = np.zeros((6, 7))
         f["data"].attrs["env_args"] = json.dumps({"env_kwargs": {"control_freq": 5}})
-    out = ingest(cli, store, str(path), "--mapping", str(EXAMPLES / "robomimic.toml"))
-    assert out["frames"] == 5 and out["rows_in"] == 6
-    assert any("demo_0: the mapped datasets differ in length (obs/robot0_eef_pos 10, actions 6); rows after the first 6 are not used" in w
-               for w in out["warnings"]), out["warnings"]
+    result = cli("ingest", str(path), "--mapping", str(EXAMPLES / "robomimic.toml"), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert "demo_0: the signals without a time of their own differ in length (state obs/robot0_eef_pos 10, command actions 6)" \
+        in result.stderr and "[time] state = \"DATASET\"" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not (store / "demos").exists()
 
 
 @pytest.mark.parametrize("freq", ["fast", -20, 0])
@@ -191,3 +192,121 @@ def test_real_robosuite_teleoperation_recording(cli, store, tmp_path) -> None:
     u = data.frames["action"]
     lagged = [np.corrcoef(u[:-2, a], v[2:, a])[0, 1] for a in range(2)]
     assert min(lagged) > 0.4, lagged
+
+
+# A two-operator recording in the robosuite layout: states and each arm's end effector at the control rate with their
+# own epoch times, each operator's raw command stream (user_info/N/dpos) at its own rate with its own timestamps.
+STATE_HZ, COMMAND_HZ, LAG_S, T0 = 20.0, 43.0, 0.137, 1_700_000_000.0
+STREAMS_MAP = """[source]
+time = "time"
+time_unit = "epoch_s"
+participants = { 0 = "p01", 1 = "p02" }
+[signals]
+state = "obs/robot{operator}_eef_pos"
+command = "user_info/{operator}/dpos"
+goal = [0.5, 0.0, 0.2]
+[time]
+command = "user_info/{operator}/timestamp"
+"""
+
+
+def command_at(t: np.ndarray, operator: int) -> np.ndarray:
+    """The synthetic operator's command at times t (s since the stream began): distinct per operator and axis."""
+    return np.stack([np.sin(1.3 * t + operator + a) for a in range(3)], axis=1)
+
+
+def write_streams(path: Path, demos: int = 3) -> None:
+    with h5py.File(path, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps({"env_name": "TwoArmHandover", "env_kwargs": {"control_freq": STATE_HZ}})
+        for d in range(demos):
+            g = f.create_group(f"data/demo_{d + 1}")
+            steps = 40 + 7 * d
+            t_state = T0 + 100 * d + np.arange(steps) / STATE_HZ
+            g["time"] = t_state
+            g["states"] = np.zeros((steps, 5))
+            g["actions"] = np.zeros((steps, 14))
+            for op in range(2):
+                g[f"obs/robot{op}_eef_pos"] = np.cumsum(np.full((steps, 3), 0.001 * (op + 1)), 0)
+                n_cmd = int((steps / STATE_HZ - LAG_S) * COMMAND_HZ)
+                t_cmd = np.arange(n_cmd) / COMMAND_HZ
+                g[f"user_info/{op}/timestamp"] = t_state[0] + LAG_S + t_cmd
+                g[f"user_info/{op}/dpos"] = command_at(t_cmd, op)
+            # float32 in the first demos, float64 in the last: the raw archive must keep both exactly
+            dtype = np.float64 if d == demos - 1 else np.float32
+            g["teleop_controls/arm0/rotation"] = (np.arange(steps * 4).reshape(steps, 4) / 7.0).astype(dtype)
+
+
+def test_a_command_stream_with_its_own_timestamps_is_aligned_by_time_not_by_row(cli, store, tmp_path) -> None:
+    path = tmp_path / "handover.hdf5"
+    write_streams(path)
+    (tmp_path / "map.toml").write_text(STREAMS_MAP)
+    out = ingest(cli, store, str(path), "--mapping", str(tmp_path / "map.toml"), "--fps", "10")
+    data = demos_io.read(Path(out["artifact"]["path"]))
+    assert data.episodes["participant"] == ["p01"] * 3 + ["p02"] * 3 and data.episodes["operator"] == ["0"] * 3 + ["1"] * 3
+    for e in range(6):
+        op, a, k = e // 3, data.episodes["dataset_from_index"][e], data.episodes["length"][e]
+        # the grid starts where both streams have begun: the command's first sample, LAG_S after the first state
+        start = data.episodes["source_start_s"][e]
+        assert abs(start - LAG_S) < 1e-6  # epoch seconds in float64: sub-microsecond round-off
+        expect = []
+        for j in range(k):  # zero-order hold: the command's last sample at or before each grid time, by a plain loop
+            t = start + j / 10.0 - LAG_S
+            i = max(i for i in range(int(t * COMMAND_HZ) + 3) if i / COMMAND_HZ <= t + 1e-9)
+            expect.append(command_at(np.array([i / COMMAND_HZ]), op)[0])
+        assert np.allclose(data.frames["action"][a : a + k], np.array(expect), atol=1e-6)
+        steps = 40 + 7 * (e % 3)
+        ee = np.cumsum(np.full((steps, 3), 0.001 * (op + 1)), 0)
+        grid = start + np.arange(k) / 10.0
+        assert np.allclose(data.frames["observation.state"][a : a + k], np.interp(grid, np.arange(steps) / STATE_HZ, ee[:, 0])[:, None],
+                           atol=1e-6)
+
+
+def test_datasets_whose_dtype_differs_between_demos_are_archived_exactly(cli, store, tmp_path) -> None:
+    import pyarrow.parquet as pq
+
+    path = tmp_path / "handover.hdf5"
+    write_streams(path)
+    (tmp_path / "map.toml").write_text(STREAMS_MAP)
+    out = ingest(cli, store, str(path), "--mapping", str(tmp_path / "map.toml"), "--fps", "10")
+    raw = Path(out["artifact"]["path"]) / "raw"
+    table = pq.read_table(raw / "000-handover.parquet")
+    dtypes = pq.read_table(raw / "000-handover-dtypes.parquet").to_pylist()
+    assert [(r["demo"], r["dataset"], r["dtype"]) for r in dtypes] == [
+        ("demo_1", "teleop_controls/arm0/rotation", "float32"), ("demo_2", "teleop_controls/arm0/rotation", "float32"),
+        ("demo_3", "teleop_controls/arm0/rotation", "float64")]
+    with h5py.File(path) as f:
+        for demo in ("demo_1", "demo_3"):
+            rows = [i for i, d in enumerate(table.column("demo").to_pylist()) if d == demo]
+            cells = table.column("teleop_controls/arm0/rotation").take(rows).to_pylist()
+            got = np.array([c for c in cells if c is not None])  # a demo's rows run to its longest dataset (the commands)
+            stored = f[f"data/{demo}/teleop_controls/arm0/rotation"][()]
+            assert np.array_equal(got.astype(stored.dtype), stored) and np.array_equal(got, stored.astype(np.float64))
+
+
+def test_a_mixed_string_and_number_dataset_gets_one_column_per_kind(cli, store, tmp_path) -> None:
+    import pyarrow.parquet as pq
+
+    path = tmp_path / "mixed.hdf5"
+    with h5py.File(path, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps({"env_kwargs": {"control_freq": 5}})
+        for d in range(2):
+            f[f"data/demo_{d}/obs/robot0_eef_pos"] = np.cumsum(np.full((10, 3), 0.01), 0)
+            f[f"data/demo_{d}/actions"] = np.zeros((10, 7))
+            f[f"data/demo_{d}/note"] = np.array([b"a"] * 10) if d == 0 else np.arange(10.0)
+    out = ingest(cli, store, str(path), "--mapping", str(EXAMPLES / "robomimic.toml"))
+    table = pq.read_table(Path(out["artifact"]["path"]) / "raw/000-mixed.parquet")
+    assert table.column("note@|S1()").to_pylist()[:10] == [b"a"] * 10
+    assert table.column("note@float64()").to_pylist()[10:] == list(np.arange(10.0))
+
+
+def test_participants_without_an_operator_placeholder_and_time_outside_hdf5_are_exit_2(cli, store, tmp_path) -> None:
+    path = tmp_path / "handover.hdf5"
+    write_streams(path, demos=1)
+    (tmp_path / "map.toml").write_text(STREAMS_MAP.replace("{operator}", "0"))
+    result = cli("ingest", str(path), "--mapping", str(tmp_path / "map.toml"), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 2 and "[source] participants names operators, but no reference holds {operator}" in result.stderr
+    (tmp_path / "csv.toml").write_text('[signals]\nstate = ["x", "y", "z"]\ncommand = ["u", "v", "w"]\n[time]\ncommand = "t2"\n')
+    (tmp_path / "log.csv").write_text("time,x,y,z,u,v,w,t2\n0,0,0,0,0,0,0,0\n")
+    result = cli("ingest", str(tmp_path / "log.csv"), "--mapping", str(tmp_path / "csv.toml"), "--task", "robot-arm",
+                 "--store", str(store))
+    assert result.exit_code == 2 and "[time] command gives a signal its own time, which the hdf5 format reads" in result.stderr

@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
@@ -43,6 +44,20 @@ def ingest(cli, store: Path, *args: str, task: str = "robot-arm") -> dict:
 )
 def test_names_in_every_shape_flatten_and_mismatches_are_reported(names, flat, problem) -> None:
     assert flat_names("f", {"shape": [2], "names": names}) == (flat, problem)
+
+
+def test_each_frame_reads_back_its_task_text_as_lerobot_looks_it_up(cli, store, tmp_path) -> None:
+    out = ingest(cli, store, str(EXAMPLE), "--mapping", str(ROOT / "data/examples/lerobot/mapping.toml"))
+    folder = Path(out["artifact"]["path"])
+    tasks = pd.read_parquet(folder / "meta/tasks.parquet")
+    frames = pd.read_parquet(folder / "data/chunk-000/file-000.parquet")
+    # LeRobot v3.0: item["task"] = meta.tasks.iloc[task_index].name, the index being the task text
+    assert [tasks.iloc[int(i)].name for i in frames["task_index"]] == ["Trace the diamond."] * len(frames)
+    assert list(pd.read_parquet(folder / "meta/episodes/chunk-000/file-000.parquet")["tasks"].map(list)) == [["Trace the diamond."]] * 2
+    sim = cli("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "5", "--store", str(tmp_path / "s"), "--json")
+    folder = Path(json.loads(sim.stdout)["artifact"]["path"])
+    tasks = pd.read_parquet(folder / "meta/tasks.parquet")
+    assert tasks.index.tolist() == ["robot-arm"] and tasks["task_index"].tolist() == [0]
 
 
 def test_example_v21_dataset_with_default_keys(cli, store) -> None:

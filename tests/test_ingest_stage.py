@@ -50,7 +50,7 @@ def test_text_summary_names_counts_and_rates(cli, store) -> None:
                  "--store", str(store))
     assert result.exit_code == 0
     assert "4 episodes from 4 source episodes, 196 frames, 39.2 s" in result.stdout
-    assert "rows: 814 read, 800 used, 14 dropped; rate 20 Hz -> 5 Hz" in result.stdout
+    assert "rows: 814 read, 800 used, 14 dropped; rate 20 Hz -> 5 Hz (--fps)" in result.stdout
     assert "quarantine: missing 1, nan 1, time_backwards 1, time_duplicate 12, wrong_field_count 1" in result.stdout
     again = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--task", "robot-arm", "--fps", "5",
                 "--store", str(store))
@@ -105,10 +105,21 @@ def test_usage_errors_for_paths_and_settings(cli, store, tmp_path) -> None:
     assert not (store / "demos").exists()
 
 
+def test_without_a_task_ingest_is_exit_2_listing_the_tasks(cli, store) -> None:
+    result = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--store", str(store))
+    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert "ingest needs the task the logs demonstrate" in result.stderr
+    assert "--task NAME, one of lunar-lander, robot-arm, goal-influence, preference-influence" in result.stderr
+    assert not (store / "demos").exists()
+
+
 def test_task_dt_sets_the_grid_and_settings_come_from_the_environment(cli, store) -> None:
     out = ingest(cli, store, str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--task", "robot-arm",
                  "--set", "task.dt=0.5")
-    assert out["fps"] == 2.0 and out["frames"] == 4 * 19
+    assert out["fps"] == 2.0 and out["frames"] == 4 * 19 and out["fps_reason"] == "1/task.dt, task.dt = 0.5 s"
+    result = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--task", "robot-arm",
+                 "--store", str(store))
+    assert "rate 20 Hz -> 20 Hz (the source's median rate; --fps 5 would match robot-arm's dt 0.2 s)" in result.stdout
     env = {"MIDLE_INGEST__MIN_FRAMES": "50"}
     result = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--task", "robot-arm", "--fps", "5",
                  "--store", str(store), env=env)

@@ -132,6 +132,11 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
     """Validate and write a dataset into ``folder``; returns its summary (episodes, frames, fps)."""
     validate(data, source)
     schema = _schema()
+    texts = [t[0] if t else name for t, name in zip(data.episodes["tasks"], data.episodes["task"])]
+    tasks = sorted(set(texts))
+    per_episode_task = np.array([tasks.index(t) for t in texts], dtype=np.int64)
+    frames_in = {**data.frames, "task_index": per_episode_task[np.asarray(data.frames["episode_index"], dtype=np.int64)]}
+    data = data._replace(frames=frames_in)
     columns = [c for c in schema["frame_columns"] if c["name"] in data.frames]
     frames = pa.table({c["name"]: _column(data.frames[c["name"]], c["dtype"]) for c in columns})
     numeric = [c for c in columns if c["dtype"] != "bool"]
@@ -146,8 +151,12 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
         (folder / rel).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(frames, folder / files["data"])
     pq.write_table(pa.table(episodes), folder / files["episodes"])
-    tasks = sorted(set(data.episodes["task"]))
-    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": tasks}), folder / files["tasks"])
+    # LeRobot v3.0 indexes meta/tasks.parquet by the task string (a pandas index) and looks a frame's task up by position
+    import pandas as pd
+
+    index = pd.Index(tasks, name="task", dtype=object)
+    tasks_t = pa.Table.from_pandas(pd.DataFrame({"task_index": np.arange(len(tasks), dtype=np.int64)}, index=index))
+    pq.write_table(tasks_t, folder / files["tasks"])
     E, N = data.num_episodes, data.num_frames
     info = {
         "codebase_version": CODEBASE_VERSION,

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from types import ModuleType
 
 from midle_cli.errors import InvalidInputError, UsageError
-from midle_cli.ingest.mapping import Mapping
+from midle_cli.ingest.mapping import OPERATOR, Mapping
 from midle_cli.ingest.source import ReadContext, ReadResult
 
 FORMATS = ("csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
@@ -89,11 +90,35 @@ def require(modules: tuple[str, ...], extra: str, what: str) -> None:
 
 
 def read(fmt: str, paths: list[Path], mapping: Mapping, ctx: ReadContext) -> ReadResult:
-    """Read paths of one format into source episodes and raw tables."""
+    """Read paths of one format into source episodes and raw tables (one pass per operator of [source] participants)."""
     if fmt in EXTRAS:
         require(*EXTRAS[fmt], {"hdf5": "HDF5 files", "rosbag": "ROS bags", "mcap": "MCAP files"}[fmt])
+    timed = [name for name, spec in mapping.signals.items() if spec.time]
+    if timed and fmt != "hdf5":
+        raise UsageError(f"mapping file {mapping.where}: [time] {timed[0]} gives a signal its own time, which the hdf5 format reads; "
+                         f"{fmt} signals keep their source's clock; fix: remove [time]")
     module = importlib.import_module(f"midle_cli.ingest.{MODULES[fmt]}")
-    result: ReadResult = module.read(expand(fmt, paths), fmt, mapping, ctx)
+    files = expand(fmt, paths)
+    if not mapping.participants:
+        result: ReadResult = module.read(files, fmt, mapping, ctx)
+    else:
+        result = _per_operator(module, files, fmt, mapping, ctx)
     if not result.episodes:
         raise InvalidInputError(f"{', '.join(str(p) for p in paths)}: no episode found; fix: check the paths and the mapping")
     return result
+
+
+def _per_operator(module: ModuleType, files: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
+    """One read per operator of a multi-operator source, each episode its operator's participant; raw tables kept once."""
+    if not any(OPERATOR in r for spec in mapping.signals.values() for r in (*spec.refs, spec.time or "")):
+        raise UsageError(f"mapping file {mapping.where}: [source] participants names operators, but no reference holds {OPERATOR}; "
+                         f"fix: write it where the operators' fields differ, e.g. command = \"user_info/{OPERATOR}/dpos\"")
+    episodes, raw, warnings, rates = [], {}, [], []
+    for key, who in mapping.participants.items():
+        part: ReadResult = module.read(files, fmt, mapping.for_operator(key), ctx._replace(participant=who))
+        episodes += [ep._replace(participant=who, extra={**ep.extra, "operator": key}) for ep in part.episodes]
+        raw.update({table.name: table for table in part.raw})
+        warnings += [w for w in part.warnings if w not in warnings]
+        rates.append(part.rate)
+    rate = rates[0] if all(r == rates[0] for r in rates) else None
+    return ReadResult(episodes, list(raw.values()), rate, warnings)

@@ -95,8 +95,9 @@ def _data(cols: dict[str, list[np.ndarray]], extra: dict[str, list[Any]], length
     for feature, parts in cols.items():
         width = task.n if feature.startswith("observation") else task.m
         frames[feature] = np.concatenate(parts) if parts else np.zeros((0, width))
+    texts = extra.get("source_task") or [""] * E  # the source's own task text, where it has one, is what LeRobot shows per frame
     episodes: dict[str, list[Any]] = {
-        "episode_index": list(range(E)), "tasks": [[task.name]] * E, "length": list(lengths),
+        "episode_index": list(range(E)), "tasks": [[text or task.name] for text in texts], "length": list(lengths),
         "data/chunk_index": [0] * E, "data/file_index": [0] * E,
         "dataset_from_index": starts, "dataset_to_index": [a + k for a, k in zip(starts, lengths)],
         "meta/episodes/chunk_index": [0] * E, "meta/episodes/file_index": [0] * E,

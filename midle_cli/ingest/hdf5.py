@@ -89,14 +89,16 @@ def _column(values: np.ndarray, length: int) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(pa.array(padded.reshape(-1)), flat.shape[1], mask=pa.array(mask))
 
 
-def _raw_tables(f: Any, demos: list[str], where: str) -> tuple[pa.Table, pa.Table, dict[str, int]]:
-    """Every dataset of every demo (one row per step) and every attribute, as read; and each demo's first row."""
+def _raw_tables(f: Any, demos: list[str], where: str) -> tuple[pa.Table, pa.Table, pa.Table | None, dict[str, int]]:
+    """Every dataset of every demo (one row per step), every attribute, the dtypes where demos differ; each demo's first row."""
+    loaded = {demo: {k: _load(ds, f"{where} {demo}") for k, ds in _datasets(f["data"][demo]).items() if ds.shape} for demo in demos}
+    names, dtypes = _unified(loaded)
     tables, offsets, row = [], {}, 0
     for demo in demos:
-        data = {k: _load(ds, f"{where} {demo}") for k, ds in _datasets(f["data"][demo]).items() if ds.shape}
+        data = loaded[demo]
         length = max((len(v) for v in data.values()), default=0)
         cols = {"demo": pa.array([demo] * length, pa.string()), "step": pa.array(np.arange(length))}
-        cols.update({k: _column(v, length) for k, v in data.items()})
+        cols.update({names[demo][k]: _column(v.astype(dtypes.get(k, v.dtype), copy=False), length) for k, v in data.items()})
         tables.append(pa.table(cols))
         offsets[demo] = row
         row += length
@@ -110,7 +112,49 @@ def _raw_tables(f: Any, demos: list[str], where: str) -> tuple[pa.Table, pa.Tabl
 
     visit("/", f)
     f.visititems(visit)
-    return pa.concat_tables(tables, promote_options="default"), pa.table(attrs), offsets
+    mixed = sorted({k for k in dtypes} | {k for demo in demos for k, n in names[demo].items() if n != k})
+    stored = None if not mixed else pa.table({
+        "demo": [d for d in demos for k in mixed if k in loaded[d]], "dataset": [k for d in demos for k in mixed if k in loaded[d]],
+        "dtype": [str(loaded[d][k].dtype) for d in demos for k in mixed if k in loaded[d]],
+        "column": [names[d][k] for d in demos for k in mixed if k in loaded[d]],
+    })
+    return pa.concat_tables(tables, promote_options="default"), pa.table(attrs), stored, offsets
+
+
+def _unified(loaded: dict[str, dict[str, np.ndarray]]) -> tuple[dict[str, dict[str, str]], dict[str, np.dtype]]:
+    """Column names and common dtypes for datasets whose dtype or width differs between demos, without losing a value.
+
+    A dataset becomes one column of the common dtype when every demo's values survive the round trip (float32 in some
+    demos, float64 in others); otherwise each variant gets a column of its own, ``name@dtype(shape)``.
+    """
+    variants: dict[str, set[tuple[str, tuple[int, ...]]]] = {}
+    for data in loaded.values():
+        for k, v in data.items():
+            variants.setdefault(k, set()).add((v.dtype.str, v.shape[1:]))
+    dtypes: dict[str, np.dtype] = {}
+    split: set[str] = set()
+    for k, kinds in variants.items():
+        if len(kinds) == 1:
+            continue
+        shapes = {shape for _, shape in kinds}
+        numeric = all(np.dtype(d).kind in "biuf" for d, _ in kinds)  # text and numbers never share a column
+        common = np.result_type(*(np.dtype(d) for d, _ in kinds)) if numeric else None
+        values = [data[k] for data in loaded.values() if k in data]
+        if len(shapes) == 1 and common is not None and all(_exact(v, common) for v in values):
+            dtypes[k] = common
+        else:
+            split.add(k)
+    names = {demo: {k: (f"{k}@{v.dtype}{v.shape[1:]}" if k in split else k) for k, v in data.items()} for demo, data in loaded.items()}
+    return names, dtypes
+
+
+def _exact(values: np.ndarray, dtype: np.dtype) -> bool:
+    """Whether ``values`` cast to ``dtype`` and back are the same values (NaN for NaN)."""
+    try:
+        back = values.astype(dtype).astype(values.dtype)
+    except (TypeError, ValueError, OverflowError):
+        return False
+    return bool(np.array_equal(back, values, equal_nan=values.dtype.kind in "fc"))
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
@@ -139,16 +183,16 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
                 state="obs/robot0_eef_pos" if "obs/robot0_eef_pos" in first else None,
                 command=f"actions[0:{ctx.m}]" if "actions" in first else None,
             )
-            data_t, attrs_t, offsets = _raw_tables(f, demos, str(path))
+            data_t, attrs_t, dtypes_t, offsets = _raw_tables(f, demos, str(path))
             name = f"{k:03d}-{path.stem}"
             raw += [RawTable(name, data_t), RawTable(name + "-attrs", attrs_t)]
+            if dtypes_t is not None:  # the dtype each demo stored, where demos differ (the column holds the common one)
+                raw.append(RawTable(name + "-dtypes", dtypes_t))
             for demo in demos:
-                episode, lengths = _episode(path, group[demo], demo, m, rate, ctx, f"raw/{name}.parquet", offsets[demo])
+                episode, note = _episode(path, group[demo], demo, m, rate, ctx, f"raw/{name}.parquet", offsets[demo])
                 episodes.append(episode)
-                if len(set(lengths.values())) > 1:
-                    counts = ", ".join(f"{dataset} {rows}" for dataset, rows in lengths.items())
-                    warnings.append(f"{path}: {demo}: the mapped datasets differ in length ({counts}); "
-                                    f"rows after the first {min(lengths.values())} are not used")
+                if note and note not in warnings:
+                    warnings.append(note)
             rates.append(rate)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
     return ReadResult(episodes, raw, rate, warnings)
@@ -225,32 +269,77 @@ def _site_hint(path: Path, g: Any, demo: str, ctx: ReadContext, where: str) -> s
 
 def _episode(
     path: Path, g: Any, demo: str, m: Mapping, rate: float | None, ctx: ReadContext, raw_file: str, offset: int
-) -> tuple[SourceEpisode, dict[str, int]]:
-    """One demo group as a source episode, and the row count of every mapped dataset (they are cut to the shortest)."""
+) -> tuple[SourceEpisode, str | None]:
+    """One demo group as a source episode: a clock per time reference, each signal on its own; and a note on alignment."""
     where = f"{path} (mapping {m.where})"
-    signals, lengths = {}, {}
+    signals: dict[str, tuple[np.ndarray, list[str], str]] = {}
     for name in SIGNALS:
         refs = m.refs(name)
         if not refs:
             continue
         parts = [_values(path, g, demo, r, ctx, where) for r in refs]
-        lengths.update({r.split("[")[0]: len(p[0]) for r, p in zip(refs, parts)})
-        n = min(len(p[0]) for p in parts)
-        values = np.concatenate([p[0][:n] for p in parts], 1)
-        labels = [label for p in parts for label in p[1]]
-        values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name), ctx.dims()[name],
-                                              labels, m.where)
-        signals[name] = Signal(0, values, status, labels)
+        _same_length(where, demo, f"the references of {name}", {r: len(p[0]) for r, p in zip(refs, parts)}, name)
+        values = np.concatenate([p[0] for p in parts], 1)
+        signals[name] = (values, [label for p in parts for label in p[1]], refs[0])
     for need in ("state", "command"):
         if need not in signals:
             hint = _site_hint(path, g, demo, ctx, where) if need == "state" else ""
             raise InvalidInputError(f"{where}: no {need} for {demo}; fix: map [signals] {need} (datasets: {', '.join(_datasets(g))}){hint}")
+    times = [None, *sorted({t for t in (m.spec(name).time for name in signals) if t})]
+    raw_times = {ref: _time_values(g, demo, ref, where) for ref in times if ref}
     if m.time:
-        t, _ = timebase.relative_seconds(_values(path, g, demo, m.time, ctx, where)[0][:, 0], m.time_unit)
-        lengths[m.time.split("[")[0]] = len(t)
-    else:
-        t = np.arange(min(lengths.values())) / float(rate or 1.0)
-    n = min(lengths.values())  # state and command exist (checked above), so lengths is not empty
-    signals = {k: s._replace(values=s.values[:n], status=s.status[:n]) for k, s in signals.items()}
-    clock = Clock("", t[:n], raw_file, offset + np.arange(n), m.time or "step")
-    return SourceEpisode(str(path), demo, [clock], signals, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {}), lengths
+        raw_times[None] = _time_values(g, demo, m.time, where)
+    steps_clock = not m.time and any(m.spec(name).time is None for name in signals)
+    origins = [timebase.relative_seconds(v, m.time_unit)[1] for v in raw_times.values() if len(v)]
+    origin = min((o for o in origins if o is not None), default=None)
+    clocks, index, note = [], {}, None
+    for ref in times:
+        members = {name: v for name, v in signals.items() if m.spec(name).time == ref}
+        if not members and ref is None:
+            continue
+        lengths = {f"{name} {v[2].split('[')[0]}": len(v[0]) for name, v in members.items()}
+        if ref is None and not m.time:
+            _same_length(where, demo, "the signals without a time of their own", lengths, next(iter(members)))
+            t = np.arange(len(next(iter(members.values()))[0])) / float(rate or 1.0)
+        else:
+            label = f"time {ref}" if ref else f"[source] time {m.time}"
+            _same_length(where, demo, f"the signals on {label}", {**lengths, label: len(raw_times[ref])}, next(iter(members)))
+            own = None if not steps_clock else timebase.relative_seconds(raw_times[ref], m.time_unit)[1]
+            t, _ = timebase.relative_seconds(raw_times[ref], m.time_unit, own if own is not None else origin)
+            if own is not None:
+                note = (f"{path}: the signals without [time] run on the step count (no [source] time), so the ones with [time] "
+                        f"are taken to start with them; fix: give [source] time for a common clock")
+        index[ref] = len(clocks)
+        clocks.append(Clock(ref or "", t, raw_file, offset + np.arange(len(t)), ref or m.time or "step"))
+    out = {}
+    for name, (values, labels, _) in signals.items():
+        values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name), ctx.dims()[name],
+                                              labels, m.where)
+        out[name] = Signal(index[m.spec(name).time], values, status, labels)
+    return SourceEpisode(str(path), demo, clocks, out, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {}), note
+
+
+def _time_values(g: Any, demo: str, ref: str, where: str) -> np.ndarray:
+    """A time reference's values as stored (integer times stay integers, so epoch nanoseconds keep their precision)."""
+    datasets = _datasets(g)
+    parsed = parse_ref(ref)
+    base = ref if ref in datasets else parsed.base
+    if base not in datasets:
+        raise InvalidInputError(f"{where}: the mapping's time '{ref}' is not a dataset of {demo}; datasets: {', '.join(datasets)}")
+    values = _load(datasets[base], where)
+    if values.dtype.kind not in "iuf":
+        raise InvalidInputError(f"{where}: time dataset {base} of {demo} is not numeric ({values.dtype}); fix: map a numeric time")
+    values = values.reshape(len(values), -1)
+    idx = select(parsed if base != ref else parse_ref(base), values.shape[1], None, where)
+    if len(idx) != 1:
+        raise InvalidInputError(f"{where}: time '{ref}' of {demo} has {len(idx)} entries; fix: pick one, e.g. {base}[0]")
+    return values[:, idx[0]]
+
+
+def _same_length(where: str, demo: str, what: str, lengths: dict[str, int], signal: str) -> None:
+    """Datasets read on one clock must have one row per time; unequal lengths are an error, never a truncation."""
+    if len(set(lengths.values())) <= 1:
+        return
+    counts = ", ".join(f"{k} {v}" for k, v in lengths.items())
+    raise InvalidInputError(f"{where}: {demo}: {what} differ in length ({counts}), so their rows cannot be matched; "
+                            f"fix: give the longer stream its own timestamps in the mapping, e.g. [time] {signal} = \"DATASET\"")

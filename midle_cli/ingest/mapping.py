@@ -24,8 +24,10 @@ FEATURES = {"state": "observation.state", "command": "action", "assist": "assist
             "goal": "observation.goal"}
 TIME_UNITS = ("s", "ms", "us", "ns", "epoch_s", "epoch_ms", "epoch_us", "epoch_ns", "epoch", "iso8601")
 RESAMPLE = ("linear", "previous", "mean", "sum")
-SOURCE_KEYS = ("format", "time", "time_unit", "rate", "episode", "participant", "condition", "delimiter", "layout", "clock")
-PER_SIGNAL = ("units", "scale", "offset", "order", "limits", "resample")
+SOURCE_KEYS = ("format", "time", "time_unit", "rate", "episode", "participant", "condition", "delimiter", "layout", "clock",
+               "participants")
+PER_SIGNAL = ("units", "scale", "offset", "order", "limits", "resample", "time")
+OPERATOR = "{operator}"  # replaced in every reference by each key of [source] participants
 UNIT_NAMES = ("m", "cm", "mm", "um", "in", "ft", "rad", "deg", "m/s", "cm/s", "mm/s", "rad/s", "deg/s", "1")
 
 
@@ -49,6 +51,8 @@ class SignalSpec:
     """Valid [low, high] per entry (or one pair for all); values outside are out of range."""
     resample: str = "previous"
     """linear (continuous signals), previous (commands, flags, goals), mean or sum over each frame's interval."""
+    time: str | None = None
+    """The signal's own time reference (HDF5: a dataset of the demo), in [source] time_unit; None: the source's time."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,17 @@ class Mapping:
     options: dict[str, str] = field(default_factory=dict)
     """Format options from [source]: delimiter (csv), layout (hdf5), clock (rosbag, mcap)."""
     signals: dict[str, SignalSpec] = field(default_factory=dict)
+    participants: dict[str, str] = field(default_factory=dict)
+    """Operator key -> participant: one source episode per operator, ``{operator}`` in references replaced by its key."""
+
+    def for_operator(self, key: str) -> Mapping:
+        """A copy whose references and times name one operator's fields (``{operator}`` replaced by ``key``)."""
+        def sub(ref: str | None) -> str | None:
+            return None if ref is None else ref.replace(OPERATOR, key)
+
+        signals = {name: dataclasses.replace(spec, refs=tuple(r.replace(OPERATOR, key) for r in spec.refs), time=sub(spec.time))
+                   for name, spec in self.signals.items()}
+        return dataclasses.replace(self, signals=signals, time=sub(self.time), participants={})
 
     def spec(self, name: str) -> SignalSpec:
         """The signal's spec (an empty one when the mapping does not name it)."""
@@ -127,7 +142,8 @@ def parse(data: dict[str, Any], where: str) -> Mapping:
     for key in source:
         if key not in SOURCE_KEYS:
             problems.append(f"unknown key [source] {key} (valid: {', '.join(SOURCE_KEYS)})")
-    scalars = {k: source.get(k) for k in SOURCE_KEYS if k in source}
+    scalars = {k: source.get(k) for k in SOURCE_KEYS if k in source and k != "participants"}
+    participants = _participants(source.get("participants"), scalars, problems)
     for key, value in scalars.items():
         if key == "rate":
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
@@ -145,7 +161,21 @@ def parse(data: dict[str, Any], where: str) -> Mapping:
         where=where, format=scalars.get("format"), time=scalars.get("time"), time_unit="epoch_s" if unit == "epoch" else str(unit),
         rate=float(scalars["rate"] or 0) if "rate" in scalars else None, episode=scalars.get("episode"),
         participant=scalars.get("participant"), condition=scalars.get("condition"), options=options, signals=signals,
+        participants=participants,
     )
+
+
+def _participants(value: Any, scalars: dict[str, Any], problems: list[str]) -> dict[str, str]:
+    """[source] participants: a table of operator key -> participant (non-empty strings), exclusive with participant."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or not value or not all(isinstance(v, str) and v for v in value.values()):
+        problems.append(f"[source] participants must be a table of operator = \"participant\" (e.g. {{ 0 = \"p01\", 1 = \"p02\" }}), "
+                        f"got {value!r}")
+        return {}
+    if "participant" in scalars:
+        problems.append("[source] participants and participant exclude each other; fix: keep one")
+    return {str(k): str(v) for k, v in value.items()}
 
 
 def _table(data: dict[str, Any], name: str, problems: list[str]) -> dict[str, Any]:
@@ -176,6 +206,12 @@ def _signals(data: dict[str, Any], problems: list[str]) -> dict[str, SignalSpec]
         if unit is not None and unit not in UNIT_NAMES:
             problems.append(f"[units] {name} must be one of {', '.join(UNIT_NAMES)}, got {unit!r}")
         kwargs["unit"] = unit
+        if name in per["time"]:
+            time = per["time"][name]
+            if not isinstance(time, str) or not time:
+                problems.append(f"[time] {name} must be a reference to the signal's timestamps, got {time!r}")
+            else:
+                kwargs["time"] = time
         for key in ("scale", "offset"):
             if name in per[key]:
                 kwargs[key] = _numbers(f"[{key}] {name}", per[key][name], problems)

@@ -30,7 +30,7 @@ from midle_cli.ingest.resample import normalise
 from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.stages.simulate import feature_names, midle_info
-from midle_cli.tasks import Task
+from midle_cli.tasks import TASKS, Task
 
 STAGE = "ingest"
 KIND = "demos"
@@ -63,6 +63,8 @@ def input_digest(path: Path) -> str:
 def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     """The demos id of ingesting ``paths`` under these settings: from the settings, the mapping and every file's sha256."""
     cfg = resolved.stage
+    if cfg.task is None:
+        raise UsageError(f"ingest needs the task the logs demonstrate (its n, m and theta); fix: --task NAME, one of {', '.join(TASKS)}")
     if not paths:
         raise UsageError("no input: give the logs to ingest, e.g. midle ingest logs/*.csv --task robot-arm --mapping map.toml")
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
@@ -82,7 +84,7 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
     if found is not None:
         return found
     result = ingest.read(fmt, paths, mapping, ReadContext(task.n, task.m, cfg.participant, cfg.condition, cfg.assets))
-    fps = _fps(cfg.fps, task, result)
+    fps, why = _fps(cfg.fps, task, result)
     task = task.replace(dt=1.0 / fps)
     rules = _rules(cfg, mapping, task, fps)
     outcomes = []
@@ -104,7 +106,7 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data, source=str(paths[0]))
         _write_extra(folder, asm, result)
-        summary.update(task=task.name, format=fmt, **asm.summary, warnings=result.warnings + _warnings(asm.summary))
+        summary.update(task=task.name, format=fmt, fps_reason=why, **asm.summary, warnings=result.warnings + _warnings(asm.summary))
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
                                seed=None, summary=summary, force=force)
     return StageResult(art, False, summary)
@@ -122,21 +124,22 @@ def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
     return ingest.detect(paths)
 
 
-def _fps(flag: float | None, task: Task, result: ReadResult) -> float:
-    """The grid rate: --fps, else 1/task.dt when task.dt was set, else the source's declared or measured rate (3 digits)."""
+def _fps(flag: float | None, task: Task, result: ReadResult) -> tuple[float, str]:
+    """The grid rate and why: --fps, else 1/task.dt when task.dt was set, else the source's declared or measured rate (3 digits)."""
     default_dt = type(task)().dt
     if flag is not None:
         if task.dt != default_dt and abs(task.dt * flag - 1.0) > 1e-9:
             raise UsageError(f"--fps {flag} disagrees with task.dt = {task.dt} (1/dt = {1 / task.dt:.6g}); fix: give only one of them")
-        return float(flag)
+        return float(flag), "--fps"
     if task.dt != default_dt:
-        return 1.0 / task.dt
+        return 1.0 / task.dt, f"1/task.dt, task.dt = {task.dt:g} s"
     if result.rate:
-        return float(result.rate)
+        return float(result.rate), f"the rate the source declares; --fps {1 / default_dt:g} would match {task.name}'s dt {default_dt:g} s"
     rates = [r for r in (_median_rate(ep.clocks[0].time) for ep in result.episodes) if np.isfinite(r)]
     if not rates:  # no two distinct times: the cleaning rules will say why
-        return 1.0 / task.dt
-    return float(f"{np.median(rates):.3g}")
+        return 1.0 / task.dt, f"1/task.dt: the source gives no rate, task.dt = {task.dt:g} s"
+    return float(f"{np.median(rates):.3g}"), (f"the source's median rate; --fps {1 / default_dt:g} would match {task.name}'s "
+                                              f"dt {default_dt:g} s")
 
 
 def _median_rate(t: np.ndarray) -> float:
@@ -190,7 +193,8 @@ def summary_text(result: StageResult) -> str:
         f"wrote {art.kind} {art.id} at {art.path}",
         f"  {s['episodes']} episodes from {s['source_episodes']} source episodes, {s['frames']} frames, {s['duration_s']:.6g} s "
         f"({s['format']}, task {s['task']})",
-        f"  rows: {s['rows_in']} read, {s['rows_used']} used, {s['rows_dropped']} dropped; rate {rate} -> {s['rate_after_hz']:.6g} Hz",
+        f"  rows: {s['rows_in']} read, {s['rows_used']} used, {s['rows_dropped']} dropped; rate {rate} -> {s['rate_after_hz']:.6g} Hz "
+        f"({s.get('fps_reason', '')})",
         "  quarantine: " + (", ".join(f"{k} {v}" for k, v in sorted(s["quarantine"].items())) or "nothing"),
     ]
     if s["derived"]:
