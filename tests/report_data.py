@@ -210,7 +210,8 @@ def study_demos(store: Path, effect: float, participants: int = 8, steps: int = 
     """Robot-arm demos of a two-strategy x two-dynamics study with uH = u* + noise; returns the demos id and ||noise||^2.
 
     Each participant does both strategies, on opposite dynamics (counterbalanced). The noise's standard
-    deviation decays over the episode, faster under active-teaching by ``effect`` (0: no difference), so
+    deviation is 0.06 in the first half of an episode and 20% lower in the second, lower again by
+    70% x ``effect`` under active-teaching (0: no difference): a strategy x stage effect ("faster").
     ||uH - u*||^2 is known exactly: the squared noise, returned frame by frame in the demos' order.
     """
     rng = np.random.default_rng(seed)
@@ -223,11 +224,11 @@ def study_demos(store: Path, effect: float, participants: int = 8, steps: int = 
     for dynamics in ("bias-x", "bias-y"):
         idx = np.array([i for i, (_, _, d) in enumerate(plan) if d == dynamics])
         task = base.replace(condition=dynamics)
-        rate = np.array([1.0 + 3.0 * effect * (plan[i][1] == "active-teaching") for i in idx])
+        drop = np.array([0.2 + 0.7 * effect * (plan[i][1] == "active-teaching") for i in idx])
         x = torch.tensor(np.column_stack([0.35 + 0.02 * rng.standard_normal(len(idx)), np.zeros(len(idx)), np.full(len(idx), 0.2)]))
         state = TaskState(x, torch.zeros(len(idx), dtype=torch.int64), task.goals()[torch.zeros(len(idx), dtype=torch.int64)])
         for t in range(steps):
-            noise = rng.normal(0.0, 1.0, (len(idx), 3)) * (0.06 * np.exp(-t / steps * rate))[:, None]
+            noise = rng.normal(0.0, 1.0, (len(idx), 3)) * (0.06 * (1.0 - drop * (t >= steps / 2)))[:, None]
             u_h = task.optimal_action(state) + torch.tensor(noise)
             nxt = task.step(state, u_h)
             for key, value in (("x", state.x), ("x_next", nxt.x), ("goal", state.goal), ("u_h", u_h)):

@@ -1,4 +1,4 @@
-"""The user-study analysis of `midle report`: conditions, ||uH - u*||^2, the mixed-effects ANOVA and H6."""
+"""The user-study analysis of `midle report`: conditions, ||uH - u*||^2, the repeated-measures model, the paper's ANOVA and H6."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from midle_cli.tasks import TaskState
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory) -> tuple[Path, str, np.ndarray]:
-    """Arm demos of 8 participants x 2 strategies with a strong teaching effect, and each frame's ||uH - u*||^2."""
+    """Arm demos of 8 participants x 2 strategies where active teaching lowers the distance faster, and each frame's ||uH - u*||^2."""
     store = tmp_path_factory.mktemp("study") / "store"
     aid, noise2 = study_demos(store, effect=1.0, participants=8, steps=16)
     return store, aid, noise2
@@ -78,8 +78,16 @@ def test_anova_and_h6_agree_with_statsmodels_fitted_directly(cli, study) -> None
         index = {"strategy": 1, "stage": 2, "strategy:stage": 3}[term["term"]]
         z = fit.fe_params.iloc[index] / fit.bse_fe.iloc[index]
         assert term["F"] == pytest.approx(z**2, rel=1e-6) and term["df_num"] == 1 and term["df_denom"] == 32 - 4
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        crossed = smf.mixedlm(formula, units, groups=np.ones(len(units)), re_formula="0",
+                              vc_formula={"participant": "0 + C(participant)", "dynamics": "0 + C(dynamics)"}).fit(reml=True)
+    z = crossed.fe_params.iloc[3] / crossed.bse_fe.iloc[3]
+    rm = us["repeated_measures"]
+    assert rm["random_effects"] == ["dynamics", "participant"] and rm["terms"][2]["F"] == pytest.approx(z**2, rel=1e-6)
     h6 = next(h for h in out["hypotheses"] if h["id"] == "H6")
     assert h6["verdict"] == "supported" and h6["p_value"] < 0.01 and h6["effect"]["estimate"] < 0
+    assert h6["p_value"] == rm["terms"][2]["p_value"] and h6["tests"][1]["p_value"] == us["anova"]["terms"][0]["p_value"]
     cells = {(c["strategy"], c["stage"]): c for c in us["cells"]}
     for key, cell in cells.items():
         assert cell["mean"] == pytest.approx(cell_means[key], rel=1e-9) and cell["n"] == 8
@@ -128,5 +136,5 @@ def test_a_single_strategy_gives_curves_but_no_anova(tmp_path: Path) -> None:
     data.episodes["condition"] = [c.replace("active-teaching", "no-teaching") for c in data.episodes["condition"]]
     out, frames = realdata.analyse(data, "demos x")
     assert out["status"] == "analysed" and out["anova"] is None and frames is not None
-    assert out["reason"] == "only no-teaching present: the ANOVA needs both no-teaching and active-teaching"
+    assert out["reason"] == "only no-teaching present: the models need both no-teaching and active-teaching"
     assert realdata.h6(out, "demos x").verdict == "not testable"

@@ -95,6 +95,17 @@ def _fit(fit: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     return [Block("heading", f"Fit: model {fit['id']}"), Block("text", text)] + [Block("figure", figure=f) for f in figures]
 
 
+def _model_blocks(fit: dict[str, Any], detail: str) -> list[Block]:
+    """One fitted user-study model: its label and specification, its terms, its warnings."""
+    terms = [("term", "F", "df", "p")] + [(t["term"], fmt(t["F"]), f"{fmt(t['df_num'])}, {fmt(t['df_denom'])}", fmt(t["p_value"], 3))
+                                          for t in fit["terms"]]
+    out = [Block("text", f"{fit['label'][0].upper()}{fit['label'][1:]}. {fit['model']}: {fit['formula']}, {fit['n_obs']} observations, "
+                         f"{detail}."), Block("table", rows=tuple(terms))]
+    if fit["warnings"]:
+        out.append(Block("text", "Model warnings: " + "; ".join(fit["warnings"]) + "."))
+    return out
+
+
 def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     blocks = [Block("heading", "User study (real-data analysis)")]
     if study["status"] != "analysed":
@@ -107,17 +118,17 @@ def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     rows += [(c["strategy"], c["stage"], fmt(c["mean"]), f"[{fmt(c['ci_low'])}, {fmt(c['ci_high'])}]", fmt(c["n"]))
              for c in study["cells"]]
     blocks.append(Block("table", rows=tuple(rows)))
-    fit = study["anova"]
-    if fit is None:
-        blocks.append(Block("text", f"No ANOVA: {study['reason']}."))
+    if study["anova"] is None:
+        blocks.append(Block("text", f"No model fitted: {study['reason']}."))
     else:
-        terms = [("term", "F", "df", "p")] + [(t["term"], fmt(t["F"]), f"{fmt(t['df_num'])}, {fmt(t['df_denom'])}", fmt(t["p_value"], 3))
-                                              for t in fit["terms"]]
-        blocks += [Block("text", f"{fit['model']}: {fit['formula']}, {fit['n_obs']} observations, {fit['n_groups']} dynamics "
-                                 f"level(s); random-intercept variance {fmt(fit['random_effect_variance'])}."),
-                   Block("table", rows=tuple(terms))]
-        if fit["warnings"]:
-            blocks.append(Block("text", "Model warnings: " + "; ".join(fit["warnings"]) + "."))
+        rm, paper = study["repeated_measures"], study["anova"]
+        variances = ", ".join(f"{k} {fmt(v)}" for k, v in rm["variance_components"].items()) or "none"
+        effect = rm["interaction_effect"]
+        blocks += _model_blocks(rm, f"{rm['n_participants']} participants, {rm['n_dynamics']} dynamics level(s); random-intercept "
+                                    f"variances: {variances}; stage change under active-teaching minus no-teaching "
+                                    f"{fmt(effect['estimate'])} [{fmt(effect['ci_low'])}, {fmt(effect['ci_high'])}]")
+        blocks += _model_blocks(paper, f"{paper['n_groups']} dynamics level(s); random-intercept variance "
+                                       f"{fmt(paper['random_effect_variance'])}")
     return blocks + [Block("figure", figure=f) for f in figures]
 
 

@@ -1,4 +1,4 @@
-"""The user study (paper, section 7): human action optimality distance per condition, and its ANOVA.
+"""The user study (paper, section 7): human action optimality distance per condition, its models and H6.
 
 Condition convention. An episode's ``condition`` holds tokens joined by '/', '+', ',' or ';'
 (e.g. ``active-teaching/bias-x``). Exactly one token is the robot strategy: ``no-teaching``
@@ -9,20 +9,18 @@ of the task (robot-arm: bias-x, bias-y), u* is computed under that condition's t
 
 Measure: d_t = ||uH_t - u*_t||^2 (squared command units), u* = task.optimal_action(x_t) under the
 true dynamics and objective. Stage: frames in the first half of their episode (frame_index <
-length / 2) are ``first``, the others ``second``. Unit of the ANOVA: the mean d over the frames of
+length / 2) are ``first``, the others ``second``. Unit of the models: the mean d over the frames of
 one participant, condition and stage (a participant's demos in a condition are averaged, so they
 are not counted as independent; episodes without a participant are units of their own).
 
-Model: a linear mixed model (statsmodels MixedLM, REML) of the unit means with strategy, stage and
-their interaction as fixed effects (sum-to-zero coding) and a random intercept per dynamics
-condition; each term's Wald F(1, n - 4). With one dynamics level the random effect cannot be
-estimated and the same fixed effects are fitted by ordinary least squares (noted in stats.json).
+Models (``midle_cli.reporting.study_models``): the repeated-measures mixed model with random
+intercepts per participant and per dynamics, whose strategy x stage interaction is the test of H6
+("faster"), and the paper's ANOVA (random intercept per dynamics, strategy main effect) beside it.
 """
 
 from __future__ import annotations
 
 import re
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,15 +31,13 @@ import torch
 from midle_cli.artifacts.demos import DemosData
 from midle_cli.config import build_task
 from midle_cli.reporting.statistics import ALPHA, Check, Effect, Hypothesis, TestResult, mean_ci, number
+from midle_cli.reporting.study_models import paper_anova, repeated_measures
 from midle_cli.tasks import Task, TaskState, task_class
 
 NO, ACTIVE = "no-teaching", "active-teaching"
 STRATEGY_ALIASES = {"no-teaching": NO, "passive-learn": NO, "passive": NO,
                     "active-teaching": ACTIVE, "active-teach": ACTIVE, "teaching": ACTIVE}
 STAGES = ("first", "second")
-TERMS = {"strategy": "C(strategy, Sum, levels=['active-teaching', 'no-teaching'])",
-         "stage": "C(stage, Sum, levels=['first', 'second'])"}
-FORMULA = f"distance ~ {TERMS['strategy']} * {TERMS['stage']}"
 
 
 def parse_condition(condition: str) -> tuple[str | None, str]:
@@ -120,71 +116,39 @@ def cells(unit_means: pd.DataFrame) -> list[dict[str, Any]]:
     return out
 
 
-def anova(unit_means: pd.DataFrame) -> dict[str, Any]:
-    """Fit the mixed model (or OLS with one dynamics level); Wald F and p of each term, and the strategy effect."""
-    import statsmodels.formula.api as smf
-
-    groups = sorted(unit_means["dynamics"].unique())
-    mixed = len(groups) >= 2
-    scale = float(unit_means["distance"].std()) or 1.0  # fitted in units of its std: F and p do not change, the optimiser is better off
-    scaled = unit_means.assign(distance=unit_means["distance"] / scale)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        if mixed:
-            result = smf.mixedlm(FORMULA, scaled, groups=scaled["dynamics"]).fit(reml=True)
-        else:
-            result = smf.ols(FORMULA, scaled).fit()
-        terms = [_term(result, label, index) for label, index in _term_index(result.model.exog_names)]
-    names = list(result.model.exog_names)
-    k = names.index(f"{TERMS['strategy']}[S.{ACTIVE}]")
-    low, high = np.asarray(result.conf_int(alpha=0.05))[k]
-    beta = float(np.asarray(result.params)[k])
-    return {
-        "model": "MixedLM (REML), random intercept per dynamics" if mixed else "OLS (one dynamics level: no random effect)",
-        "formula": FORMULA, "groups": "dynamics" if mixed else None, "n_obs": int(result.nobs), "n_groups": len(groups),
-        "random_effect_variance": number(result.cov_re.iloc[0, 0] * scale**2) if mixed else None,
-        "terms": terms, "warnings": sorted({str(w.message).splitlines()[0] for w in caught}),
-        "strategy_effect": {"estimate": 2 * beta * scale, "ci_low": 2 * float(low) * scale, "ci_high": 2 * float(high) * scale},
-    }
-
-
-def _term_index(names: list[str]) -> list[tuple[str, int]]:
-    labels = {f"{TERMS['strategy']}[S.{ACTIVE}]": "strategy", f"{TERMS['stage']}[S.first]": "stage",
-              f"{TERMS['strategy']}[S.{ACTIVE}]:{TERMS['stage']}[S.first]": "strategy:stage"}
-    return [(labels[n], i) for i, n in enumerate(names) if n in labels]
-
-
-def _term(result: Any, label: str, index: int) -> dict[str, Any]:
-    r = np.zeros((1, len(result.params)))
-    r[0, index] = 1.0
-    wald = result.wald_test(r, use_f=True, scalar=True)
-    return {"term": label, "F": number(wald.statistic), "df_num": float(wald.df_num), "df_denom": float(wald.df_denom),
-            "p_value": number(wald.pvalue)}
-
-
 def h6(study: dict[str, Any] | None, source: str) -> Hypothesis:
-    """H6: the strategy term of the ANOVA is significant and active teaching lowers the distance."""
+    """H6: in the repeated-measures model, active teaching lowers the distance faster (strategy x stage, p < 0.01)."""
     h = Hypothesis("H6", "Participants taught actively become optimal teleoperators faster than those learning on their own "
                    "(user study).", source,
-                   "user-study demos: mixed-model Wald F of the strategy term (p < 0.01) and a negative effect "
-                   "active-teaching - no-teaching on the mean action optimality distance ||uH - u*||^2")
-    if study is None or study.get("status") != "analysed" or study.get("anova") is None:
+                   "user-study demos: repeated-measures mixed model (random intercepts per participant and per dynamics), "
+                   "Wald F of the strategy x stage interaction (p < 0.01) and a negative effect: the first-to-second-stage "
+                   "change of the mean distance ||uH - u*||^2 under active-teaching minus that under no-teaching; "
+                   "the paper's ANOVA (strategy main effect) is reported alongside, not decided on")
+    if study is None or study.get("status") != "analysed" or study.get("repeated_measures") is None:
         reason = (study or {}).get("reason") or "no demos with user-study conditions were given"
         return h.decide(reason)
-    fit = study["anova"]
-    term = next(t for t in fit["terms"] if t["term"] == "strategy")
     n = {c["strategy"]: 0 for c in study["cells"]}
     for c in study["cells"]:
         n[c["strategy"]] += c["n"]
-    effect = Effect("active-teaching - no-teaching of the mean distance (2 x the sum-coded strategy coefficient)",
-                    number(fit["strategy_effect"]["estimate"]), number(fit["strategy_effect"]["ci_low"]),
-                    number(fit["strategy_effect"]["ci_high"]))
-    test = TestResult("strategy", f"{fit['model']}: Wald F test of the strategy term (statsmodels wald_test, use_f=True)",
-                      "two-sided", ACTIVE, NO, n.get(ACTIVE, 0), n.get(NO, 0), fit["n_obs"], statistic=term["F"],
-                      df=term["df_denom"], p_value=term["p_value"], effect=effect)
-    h.tests = [test]
-    h.checks = [Check("p(strategy term)", term["p_value"], "<", ALPHA), Check("effect active-teaching - no-teaching", effect.estimate, "<", 0.0)]
+    rm, paper = study["repeated_measures"], study["anova"]
+    faster = _wald_test(rm, "strategy:stage", "interaction_effect", n,
+                        "change first -> second stage, active-teaching minus no-teaching (-4 x the sum-coded interaction coefficient)")
+    h.tests = [faster, _wald_test(paper, "strategy", "strategy_effect", n,
+                                  "active-teaching - no-teaching of the mean distance (2 x the sum-coded strategy coefficient)")]
+    effect = faster.effect.estimate if faster.effect else None
+    h.checks = [Check("p(strategy x stage interaction)", faster.p_value, "<", ALPHA),
+                Check("effect: stage change under active-teaching - under no-teaching", effect, "<", 0.0)]
     return h.decide()
+
+
+def _wald_test(fit: dict[str, Any], term: str, effect_key: str, n: dict[str, int], description: str) -> TestResult:
+    """One model's Wald F of a term as a test record, labelled with its model."""
+    row = next(t for t in fit["terms"] if t["term"] == term)
+    e = fit[effect_key]
+    effect = Effect(description, number(e["estimate"]), number(e["ci_low"]), number(e["ci_high"]))
+    return TestResult(term, f"{fit['label']}: {fit['model']}: Wald F test of the {term} term (statsmodels wald_test, use_f=True)",
+                      "two-sided", ACTIVE, NO, n.get(ACTIVE, 0), n.get(NO, 0), fit["n_obs"], statistic=row["F"],
+                      df=row["df_denom"], p_value=row["p_value"], effect=effect)
 
 
 def analyse(data: DemosData, source: str) -> tuple[dict[str, Any], StudyFrames | None]:
@@ -202,15 +166,16 @@ def analyse(data: DemosData, source: str) -> tuple[dict[str, Any], StudyFrames |
         "status": "analysed", "reason": None, "demos": source, "unit": "mean distance per participant, condition and stage",
         "measure": "||uH - u*||^2", "strategies": sorted(found.frames["strategy"].unique()),
         "dynamics": sorted(found.frames["dynamics"].unique()), "episodes": int(found.frames["episode"].nunique()),
-        "units": len(means), "excluded_episodes": found.excluded, "cells": cells(means), "anova": None,
+        "units": len(means), "excluded_episodes": found.excluded, "cells": cells(means), "repeated_measures": None, "anova": None,
     }
     if set(out["strategies"]) != {NO, ACTIVE}:
-        out["reason"] = f"only {', '.join(out['strategies'])} present: the ANOVA needs both no-teaching and active-teaching"
+        out["reason"] = f"only {', '.join(out['strategies'])} present: the models need both no-teaching and active-teaching"
     elif set(means["stage"]) != set(STAGES) or len(means) <= 4:
         out["reason"] = f"{len(means)} unit(s) over stages {sorted(set(means['stage']))}: too few to fit strategy x stage"
     else:
         try:
-            out["anova"] = anova(means)
+            out["repeated_measures"], out["anova"] = repeated_measures(means), paper_anova(means)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            out["reason"] = f"the mixed model could not be fitted ({type(exc).__name__}: {exc})"
+            out["repeated_measures"] = out["anova"] = None
+            out["reason"] = f"the mixed models could not be fitted ({type(exc).__name__}: {exc})"
     return out, found
