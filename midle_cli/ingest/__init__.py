@@ -10,9 +10,11 @@ naming the ``pip install`` that adds it.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from pathlib import Path
 
 from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.ingest import contain
 from midle_cli.ingest.mapping import Mapping
 from midle_cli.ingest.source import ReadContext, ReadResult
 
@@ -36,7 +38,7 @@ def format_of(path: Path) -> str | None:
 
 
 def _files(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith("."))
+    return contain.folder_files(folder)
 
 
 def expand(fmt: str, paths: list[Path]) -> list[Path]:
@@ -74,9 +76,21 @@ def input_files(paths: list[Path]) -> list[Path]:
             out += _files(path)
         elif path.is_file():
             out.append(path)
+        elif path.exists():
+            raise InvalidInputError(f"input {path} is not a regular file or folder (a FIFO, socket or device); "
+                                    "fix: give the log files themselves")
         else:
             raise UsageError(f"input {path} does not exist; fix: give existing log files or folders")
     return out
+
+
+def referenced_files(fmt: str, files: list[Path], assets: Path | None) -> list[Path]:
+    """Files outside ``files`` that a read of them opens (a recording's model and asset files), sorted, without repeats."""
+    if fmt != "hdf5" or importlib.util.find_spec("h5py") is None:
+        return []
+    from midle_cli.ingest import hdf5
+
+    return sorted({ref for file in files for ref in hdf5.referenced_files(file, assets)} - set(files))
 
 
 def require(modules: tuple[str, ...], extra: str, what: str) -> None:

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from midle_cli.errors import InvalidInputError
-from midle_cli.ingest import replay, timebase
+from midle_cli.ingest import contain, replay, timebase
 from midle_cli.ingest.mapping import SIGNALS, Mapping
 from midle_cli.ingest.source import (
     Clock,
@@ -196,12 +196,25 @@ def _model_xml(path: Path, g: Any, demo: str, where: str) -> str:
     xml = xml.decode() if isinstance(xml, bytes) else str(xml)
     if xml.lstrip().startswith("<"):
         return xml
-    candidates = [path.parent / "models" / xml, path.parent / xml]
-    found = next((c for c in candidates if c.is_file()), None)
+    found = model_path(path, xml)
     if found is None:
-        looked = " or ".join(str(c) for c in candidates)
-        raise InvalidInputError(f"{where}: model_file '{xml}' of {demo} is not at {looked}; fix: put it there")
+        raise InvalidInputError(f"{where}: model_file '{xml}' of {demo} names a path outside {path.parent / 'models'} "
+                                "(absolute, '..' or a symlink out); nothing was read; fix: put the file in models/ and name it relative to it")
+    if not found.is_file():
+        raise InvalidInputError(f"{where}: model_file '{xml}' of {demo} is not at {found}; fix: put it there")
     return found.read_text(encoding="utf-8")
+
+
+def model_path(path: Path, name: str) -> Path | None:
+    """Where a recording's model_file name points: in ``models/`` beside it (a bare name also beside it); None when it leaves."""
+    in_models = contain.safe_join(path.parent / "models", name)
+    if in_models is not None and in_models.is_file():
+        return in_models
+    if Path(name).name == name:  # a bare file name may also sit beside the recording
+        beside = contain.safe_join(path.parent, name)
+        if beside is not None and beside.is_file():
+            return beside
+    return in_models
 
 
 def _replay(path: Path, g: Any, demo: str, site: str, ctx: ReadContext, where: str) -> np.ndarray:
@@ -254,3 +267,32 @@ def _episode(
     signals = {k: s._replace(values=s.values[:n], status=s.status[:n]) for k, s in signals.items()}
     clock = Clock("", t[:n], raw_file, offset + np.arange(n), m.time or "step")
     return SourceEpisode(str(path), demo, [clock], signals, constants(m, ctx.n, ctx.m), ctx.participant, ctx.condition, {}), lengths
+
+
+def referenced_files(path: Path, assets: Path | None) -> list[Path]:
+    """The files a recording's demos name (model files in models/, meshes and textures in ``assets``), which shape the replay.
+
+    An unreadable recording or a reference that leaves its folder names nothing here: reading it reports the problem.
+    """
+    import h5py
+
+    out: set[Path] = set()
+    try:
+        with h5py.File(path, "r") as f:
+            group = f.get("data")
+            demos = [group[d] for d in group if isinstance(group[d], h5py.Group)] if isinstance(group, h5py.Group) else []
+            for g in demos:
+                if "model_file" not in g.attrs:
+                    continue
+                text = g.attrs["model_file"]
+                text = text.decode() if isinstance(text, bytes) else str(text)
+                if not text.lstrip().startswith("<"):
+                    file = model_path(path, text)
+                    if file is None or not file.is_file():
+                        continue
+                    out.add(file)
+                    text = file.read_text(encoding="utf-8", errors="replace")
+                out.update(replay.referenced_files(text, assets))
+    except (OSError, KeyError, ValueError):
+        return sorted(out)
+    return sorted(out)

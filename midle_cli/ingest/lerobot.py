@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from midle_cli.errors import InvalidInputError
-from midle_cli.ingest import timebase
+from midle_cli.ingest import contain, timebase
 from midle_cli.ingest.mapping import SIGNALS, Mapping
 from midle_cli.ingest.source import (
     Clock,
@@ -125,7 +125,7 @@ def _raw(folder: Path, k: int) -> list[RawTable]:
     """Every Parquet file copied as is, and the text of every other file, so nothing of the dataset is lost."""
     out: list[RawTable] = []
     paths, texts = [], []
-    for path in sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")):
+    for path in contain.folder_files(folder):
         rel = path.relative_to(folder).as_posix()
         if path.suffix == ".parquet":
             out.append(RawTable(f"{k:03d}-{rel.removesuffix('.parquet')}", path))
@@ -162,7 +162,7 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
                     problems[key] = problem
         warnings += [f"{folder}: {p}" for p in problems.values()]
         tasks = _tasks(folder, info["codebase_version"])
-        files = sorted((folder / "data").rglob("*.parquet"))
+        files = [p for p in contain.folder_files(folder) if p.suffix == ".parquet" and p.relative_to(folder).parts[0] == "data"]
         if not files:
             raise InvalidInputError(f"{folder}: no data/**/*.parquet files; the dataset is incomplete")
         tables = _raw(folder, k)

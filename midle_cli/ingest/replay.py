@@ -24,18 +24,27 @@ from typing import Any
 import numpy as np
 
 from midle_cli.errors import InvalidInputError
+from midle_cli.ingest import contain
 
 _LIST = re.compile(r"^\s*\[([^\[\]]*)\]\s*$")
 FILE_ASSETS = ("mesh", "hfield", "skin")
 
 
 def _find(assets: Path, recorded: str) -> Path | None:
-    parts = Path(recorded.replace("\\", "/")).parts
+    """The file of ``assets`` matching the longest tail of a recorded path (after its last '..'), never one outside ``assets``."""
+    parts = [p for p in Path(recorded.replace("\\", "/")).parts if p not in ("/", ".")]
+    if ".." in parts:
+        parts = parts[len(parts) - parts[::-1].index(".."):]
     for k in range(len(parts)):
-        candidate = assets.joinpath(*parts[k:])
-        if candidate.is_file():
+        candidate = contain.safe_join(assets, "/".join(parts[k:]))
+        if candidate is not None and candidate.is_file():
             return candidate
     return None
+
+
+def _file_attrs(el: ET.Element) -> dict[str, str]:
+    """An element's file references: ``file`` and the cube/skybox faces ``fileright``, ``fileleft``, ..."""
+    return {k: v for k, v in el.attrib.items() if k.startswith("file")}
 
 
 def strip_model(xml: str, assets: Path | None, where: str) -> str:
@@ -54,18 +63,7 @@ def strip_model(xml: str, assets: Path | None, where: str) -> str:
     for compiler in root.iter("compiler"):
         for key in ("meshdir", "texturedir", "assetdir"):
             compiler.attrib.pop(key, None)
-    removed: set[str] = set()
-    for asset in root.iter("asset"):
-        for el in list(asset):
-            file = el.get("file")
-            if file is None:
-                continue
-            found = _find(assets, file) if assets else None
-            if found is not None:
-                el.set("file", str(found.resolve()))
-            elif el.tag in FILE_ASSETS or el.tag == "texture":
-                removed.add(f"{el.tag}:{el.get('name') or Path(file).stem}")
-                asset.remove(el)
+    removed = _point_files(root, assets, where)
     for mat in root.iter("material"):
         if f"texture:{mat.get('texture')}" in removed:
             del mat.attrib["texture"]
@@ -78,6 +76,43 @@ def strip_model(xml: str, assets: Path | None, where: str) -> str:
             geom.set("type", "sphere")
             geom.set("size", "0.001")
     return ET.tostring(root, encoding="unicode")
+
+
+def _point_files(root: ET.Element, assets: Path | None, where: str) -> set[str]:
+    """Point every file reference into ``assets`` or drop its asset (``tag:name`` returned); refuse what cannot be dropped."""
+    parents = {child: parent for parent in root.iter() for child in parent}
+    removed: set[str] = set()
+    for el in list(root.iter()):
+        refs = _file_attrs(el)
+        if not refs:
+            continue
+        if el.tag == "model":
+            raise InvalidInputError(f"{where}: model_file uses <model file='{refs.get('file', '')}'>, a nested model whose files "
+                                    "cannot be checked; nothing was read; fix: inline it")
+        found = {k: _find(assets, v) if assets else None for k, v in refs.items()}
+        if all(f is not None for f in found.values()):
+            for key, file in found.items():
+                el.set(key, str(file.resolve()))  # type: ignore[union-attr]
+        elif el.tag in FILE_ASSETS or el.tag == "texture":
+            removed.add(f"{el.tag}:{el.get('name') or Path(next(iter(refs.values()))).stem}")
+            parents[el].remove(el)
+        else:
+            missing = ", ".join(f"{k}='{refs[k]}'" for k, f in found.items() if f is None)
+            raise InvalidInputError(f"{where}: model_file's <{el.tag}> names {missing}, not a file in --assets "
+                                    f"{assets if assets else '(none given)'}; nothing was read; fix: put it in --assets DIR")
+    return removed
+
+
+def referenced_files(xml: str, assets: Path | None) -> list[Path]:
+    """The --assets files a demo's MJCF points at (they shape the replay, so the demos id hashes them)."""
+    try:
+        root = ET.fromstring(xml)
+    except ET.ParseError:
+        return []
+    if assets is None:
+        return []
+    out = {f for el in root.iter() for v in _file_attrs(el).values() if (f := _find(assets, v)) is not None}
+    return sorted(out)
 
 
 @lru_cache(maxsize=16)

@@ -1,0 +1,63 @@
+"""Containment of what ingest reads: the files under an input folder, and paths named inside recordings.
+
+A dataset folder, a recording's ``models/`` folder and ``--assets DIR`` are the only places an
+ingest reads from (besides the files given on the command line). A symlink in a dataset that
+points out of it, or a path inside a recording (``model_file``, an MJCF ``file=``) that leaves
+the folder it is looked up in, is refused with the names of every such path, before anything
+is read.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from midle_cli.errors import InvalidInputError
+
+
+def inside(path: Path, root: Path) -> bool:
+    """Whether ``path``, with every symlink resolved, lies in ``root`` (also resolved)."""
+    try:
+        return path.resolve(strict=False).is_relative_to(root.resolve(strict=False))
+    except (OSError, RuntimeError):  # a symlink loop resolves nowhere
+        return False
+
+
+def folder_files(folder: Path) -> list[Path]:
+    """The non-hidden files under ``folder`` (sorted); symlinks leaving it are an InvalidInputError naming them all.
+
+    Symlinked folders inside ``folder`` are not entered (their target is walked where it lies);
+    a symlink to a file inside the folder is kept.
+    """
+    root = folder.resolve()
+    files: list[Path] = []
+    leaving: list[str] = []
+    for dirpath, dirnames, filenames in os.walk(folder, followlinks=False):
+        here = Path(dirpath)
+        for name in list(dirnames):
+            if (here / name).is_symlink():
+                dirnames.remove(name)
+                if not inside(here / name, root):
+                    leaving.append(str(here / name))
+        for name in filenames:
+            path = here / name
+            if path.is_symlink() and not inside(path, root):
+                leaving.append(str(path))
+            elif not name.startswith(".") and path.is_file():
+                files.append(path)
+    if leaving:
+        shown = ", ".join(sorted(leaving)[:5]) + (f" (and {len(leaving) - 5} more)" if len(leaving) > 5 else "")
+        raise InvalidInputError(
+            f"{folder}: {len(leaving)} symlink(s) point outside the dataset folder: {shown}; nothing was read; "
+            "fix: replace them with the files themselves, or remove them"
+        )
+    return sorted(files)
+
+
+def safe_join(root: Path, relative: str) -> Path | None:
+    """``root / relative`` when ``relative`` is a relative path that stays in ``root`` (symlinks resolved), else None."""
+    rel = Path(relative.replace("\\", "/"))
+    if rel.is_absolute() or not rel.parts:
+        return None
+    candidate = root / rel
+    return candidate if inside(candidate, root) else None
