@@ -88,17 +88,20 @@ def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
 
 
 @contextmanager
-def progress_bar(label: str) -> Iterator[Callable[[int, int], None] | None]:
-    """A stderr progress bar on a terminal; None (no output) otherwise."""
-    if not sys.stderr.isatty():
-        yield None
-        return
-    columns = (TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
-    with Progress(*columns, console=err_console, transient=True) as bar:
-        task_id = bar.add_task(label, total=None)
+def progress_bar(label: str, lines: bool = True) -> Iterator[Callable[..., None] | None]:
+    """A stderr progress bar on a terminal; off one, a line per epoch / PPO update on stderr (none when ``lines`` is off)."""
+    from midle_cli.pipeline.log import ProgressLines
 
-        def update(done: int, total: int, info: str = "") -> None:
-            bar.update(task_id, completed=done, total=total, description=f"{label} {info}")
+    if not sys.stderr.isatty():
+        yield ProgressLines(label, lambda line: print(line, file=sys.stderr, flush=True)) if lines else None
+        return
+    columns = (TextColumn(label), BarColumn(), TextColumn("{task.fields[count]}"), TimeElapsedColumn())
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        task_id = bar.add_task(label, total=None, count="")
+
+        def update(done: int, total: int | None, info: str = "") -> None:
+            count = f"{done}/{total}" if total else ""  # the total once a stage knows it, never "None"
+            bar.update(task_id, completed=done, total=total, description=f"{label} {info}", count=count)
 
         yield update
 
@@ -385,7 +388,7 @@ def pipeline(
     check_non_negative("--wait", wait)
     study = runner.load(config or runner.DEFAULT_STUDY)
     result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait or 0.0, log_file=log_file,
-                        bar=progress_bar)
+                        bar=functools.partial(progress_bar, lines=False))
     emit(result.as_json(), as_json, result.text())
     if result.error is not None:
         raise result.error

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -129,3 +130,16 @@ def test_demos_without_the_needed_columns_or_with_nan(fitted: Path, tmp_path: Pa
         del frames["action"]
         with pytest.raises(Exception, match="frame column 'action' is missing"):
             demos_io.write(folder, data._replace(frames=frames))
+
+
+def test_off_a_terminal_fit_writes_one_progress_line_per_epoch_with_its_log_likelihood(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    midle("simulate", "--episodes", "6", "--steps", "5", "--store", str(store))
+    result = invoke("fit", "--epochs", "2", "--store", str(store))
+    assert result.exit_code == 0, result.stderr
+    lines = result.stderr.strip().splitlines()
+    curve = pq.read_table(Store(store).resolve("model").path / "curve.parquet").to_pandas()
+    assert [line.split(" (")[0] for line in lines] == [
+        f"fit: epoch {e} train {curve.train_loglik[e]:.3f} val {curve.val_loglik[e]:.3f} theta err {curve.theta_error[e]:.3f}"
+        for e in range(3)]
+    assert re.search(r"\(1/2, elapsed \d+s, ETA \d+s\)$", lines[1]), lines

@@ -13,6 +13,7 @@ from pipeline_data import midle, small_study
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
+from midle_cli.pipeline.log import ProgressLines
 
 
 def steps(out: dict) -> dict[str, dict]:
@@ -33,6 +34,22 @@ def test_a_run_feeds_each_stage_the_ids_of_the_one_before(study_store) -> None:
     assert out["reports"] == {"lander": by["report"]["path"]} and by["report"]["path"].endswith("stats.json")
     log = (store / "logs/pipeline.log").read_text().splitlines()
     assert len([line for line in log if " ran: " in line]) == 6 and all(line[:4].isdigit() and line[19] == "Z" for line in log)
+    fit_lines = [line.split(" INFO ")[1] for line in log if " INFO fit: epoch " in line]
+    assert [re.sub(r" train .*", "", line) for line in fit_lines] == ["fit: epoch 0", "fit: epoch 1", "fit: epoch 2"]
+    assert all(re.search(r"\(\d/2, elapsed \d+s, ETA \d+s\)$", line) for line in fit_lines[1:]), fit_lines
+    teach_lines = [line.split(" INFO ")[1] for line in log if ": update " in line]
+    assert [re.sub(r" (mean|no) .*", "", line) for line in teach_lines] == [
+        f"teach {b}: update {k}/2" for b in ("active-teach", "oracle") for k in (1, 2)], teach_lines
+
+
+def test_progress_lines_give_elapsed_time_and_an_eta_from_the_rate_so_far() -> None:
+    now = iter([100.0, 130.0, 190.0])
+    written: list[str] = []
+    lines = ProgressLines("fit", written.append, clock=lambda: next(now))
+    lines(2, 10)  # a bar step: no line
+    lines(3, 10, "epoch 3 train 1.5")
+    lines(10, 10, "epoch 10 train 1.9")
+    assert written == ["fit: epoch 3 train 1.5 (3/10, elapsed 30s, ETA 1m10s)", "fit: epoch 10 train 1.9 (10/10, elapsed 1m30s, ETA 0s)"]
 
 
 def test_second_run_is_up_to_date_and_the_plan_names_the_same_ids(study_store) -> None:

@@ -12,7 +12,7 @@ import logging
 import sys
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from midle_cli.errors import UsageError
@@ -59,3 +59,36 @@ def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) ->
             logger.removeHandler(handler)
             handler.close()
         logging.Logger.manager.loggerDict.pop(logger.name, None)
+
+
+def _duration(seconds: float) -> str:
+    """12s, 3m05s, 1h02m: short enough for a progress line."""
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
+
+
+class ProgressLines:
+    """A stage's progress as one line per milestone (an epoch, a PPO update): what it reached, elapsed time and ETA.
+
+    Calls without ``info`` only move a bar and write nothing, so a line marks real work done, not every step.
+    """
+
+    def __init__(self, label: str, write: Callable[[str], None], clock: Callable[[], float] = time.monotonic) -> None:
+        self.label, self.write, self.clock = label, write, clock
+        self.start = clock()
+
+    def __call__(self, done: int, total: int | None, info: str = "") -> None:
+        """Write ``label: info (done/total, elapsed, ETA)`` when ``info`` is given."""
+        if not info:
+            return
+        elapsed = self.clock() - self.start
+        if total and done > 0:
+            eta = _duration(elapsed * max(total - done, 0) / done)
+            where = f"{done}/{total}, elapsed {_duration(elapsed)}, ETA {eta}"
+        else:
+            where = f"{done}/{total or '?'}, elapsed {_duration(elapsed)}"
+        self.write(f"{self.label}: {info} ({where})")

@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
 from midle_cli.errors import MidleError
-from midle_cli.pipeline.log import open_log
+from midle_cli.pipeline.log import ProgressLines, open_log
 from midle_cli.pipeline.steps import FAILED, KIND, NOTHING_NEW, RAN, UP_TO_DATE, WOULD_RUN, Bar, Context, Outcome, units
 from midle_cli.pipeline.study import Study
 from midle_cli.stages.common import Progress
@@ -101,6 +101,22 @@ def _no_bar(label: str) -> Iterator[Progress | None]:
     yield None
 
 
+def _logged(bar: Bar, log: logging.Logger) -> Bar:
+    """The bar, plus a line in the pipeline log per epoch / PPO update (cron reads the log, not a bar)."""
+    @contextlib.contextmanager
+    def wrapped(label: str) -> Iterator[Progress | None]:
+        lines = ProgressLines(label, log.info)
+        with bar(label) as inner:
+            def update(done: int, total: int | None, info: str = "") -> None:
+                if inner is not None:
+                    inner(done, total, info)
+                lines(done, total, info)
+
+            yield update
+
+    return wrapped
+
+
 def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0, log_file: Path | None = None,
         bar: Bar = _no_bar) -> PipelineResult:
     """Run every chain of the study (or, with ``dry_run``, plan it without writing anything)."""
@@ -114,7 +130,7 @@ def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0,
         log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
         try:
             with pipeline_lock(store.root, wait):
-                result = _walk(study, store, True, bar, log)
+                result = _walk(study, store, True, _logged(bar, log), log)
         except MidleError as exc:
             log.error(f"pipeline {study.name} did not start: {exc}")
             raise

@@ -141,6 +141,8 @@ def run(
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
+    if progress:
+        progress(0, cfg.epochs)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))

@@ -52,13 +52,25 @@ def check_baseline(baseline: str, task: Task) -> None:
 
 
 class _ProgressCallback(BaseCallback):
-    def __init__(self, progress: Progress, total: int):
+    """Moves the bar every step and reports each PPO update with the mean return of its recent episodes."""
+
+    def __init__(self, progress: Progress, total: int, per_update: int):
         super().__init__()
-        self.report, self.total = progress, total
+        self.report, self.total, self.per_update = progress, total, per_update
+        self.updates = -(-total // per_update)  # PPO collects whole rollouts: ceil(total / steps per rollout)
+
+    def _on_training_start(self) -> None:
+        self.report(0, self.total)
 
     def _on_step(self) -> bool:
         self.report(min(self.num_timesteps, self.total), self.total)
         return True
+
+    def _on_rollout_end(self) -> None:
+        returns = [info["r"] for info in self.model.ep_info_buffer or []]
+        mean = f"mean return {np.mean(returns):.4g}" if returns else "no episode finished yet"
+        update = self.num_timesteps // self.per_update
+        self.report(min(self.num_timesteps, self.total), self.total, f"update {update}/{self.updates} {mean}")
 
 
 def policy_inputs(model_id: str) -> list[dict[str, str]]:
@@ -116,7 +128,7 @@ def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig |
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    callback = _ProgressCallback(progress, cfg.timesteps) if progress else None
+    callback = _ProgressCallback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs) if progress else None
     ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
     return ppo
 
