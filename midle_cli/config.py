@@ -179,7 +179,6 @@ class FitConfig:
 
 
 TEACHING_TASKS = ("lunar-lander", "robot-arm")
-PLANNERS = ("ppo", "mpc")
 TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
 
 
@@ -243,8 +242,8 @@ class TeachConfig:
             raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
         if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
             raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
-        if self.planner not in PLANNERS:
-            raise UsageError(f"teach.planner must be one of {', '.join(PLANNERS)}, got '{self.planner}'; fix: --planner ppo")
+        if self.planner not in ("ppo", "mpc"):
+            raise UsageError(f"teach.planner must be one of ppo, mpc, got '{self.planner}'; fix: --planner ppo")
         self.mpc.validate()
 
 
@@ -474,19 +473,16 @@ def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
     flat, nested = _nest(section, values, types_)
     unknown = sorted(set(flat) - set(types_))
     if unknown:
-        raise UsageError(
-            f"unknown setting '{section}.{unknown[0]}'; valid keys: "
-            + ", ".join(f"{section}.{k}" for k in types_)
-        )
+        raise UsageError(f"unknown setting '{section}.{unknown[0]}'; valid keys: " + ", ".join(f"{section}.{k}" for k in types_))
     changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in flat.items()}
-    for name, table in nested.items():
-        changes[name] = apply(f"{section}.{name}", getattr(obj, name), table)
+    changes.update({name: apply(f"{section}.{name}", getattr(obj, name), table) for name, table in nested.items()})
     return dataclasses.replace(obj, **changes)
 
 
 def _nest(section: str, values: Mapping[str, Any], types_: dict[str, Any]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
     """Split values into plain fields and {sub-settings field: {key: value}}."""
-    flat, nested = {}, {}  # type: ignore[var-annotated]
+    flat: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
     for key, value in values.items():
         head, dot, rest = key.partition(".")
         if not dataclasses.is_dataclass(types_.get(head)):
