@@ -215,6 +215,36 @@ def ppo() -> dict[str, Any]:
     return {"ppo_steps_per_s": cfg.timesteps / seconds}
 
 
+@bench
+def mpc() -> dict[str, Any]:
+    """One re-planning step of the default MPC Oracle on the arm for 64 episodes at once, against the same plans one episode at a time."""
+    from midle_cli.planning import Planner, PlannerSettings, TrueLearning
+    from midle_cli.tasks.base import TaskState
+    from midle_cli.tasks.robot_arm import RobotArm
+
+    task, episodes, alone = RobotArm(), 64, 4
+    learner = Learner(task, learner_config(task, None))
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(episodes, g, demo=False)
+    ls = learner.init(theta0)
+    u_h = learner.act(ls, state, g)
+    settings = PlannerSettings()
+    planner = Planner(task, TrueLearning(task, learner), settings, 0.5)
+    start = torch.zeros(episodes, settings.horizon, task.m, dtype=torch.float64)
+    torch.set_num_threads(1)
+    batched = best_of(lambda: planner.plan(ls, state, u_h, start), repeats=2) / episodes
+
+    def one_at_a_time() -> None:
+        for e in range(alone):
+            pick = slice(e, e + 1)
+            planner.plan(type(ls)(ls.theta[pick], None), TaskState(*(v[pick] for v in state)), u_h[pick], start[pick])
+
+    single = best_of(one_at_a_time, repeats=1) / alone
+    torch.set_num_threads(2)
+    return {"mpc_plan_ms_per_episode_step": 1000 * batched, "mpc_plan_one_at_a_time_ms_per_episode_step": 1000 * single,
+            "mpc_plan_speedup_vs_one_at_a_time": single / batched}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")
