@@ -215,6 +215,83 @@ def ppo() -> dict[str, Any]:
     return {"ppo_steps_per_s": cfg.timesteps / seconds}
 
 
+def _median_process(argv: list[str], runs: int = 5) -> tuple[float, float]:
+    """Median wall and CPU (user + system) seconds of a whole process, start-up included, over ``runs`` runs after a warm-up.
+
+    CPU seconds are what the wall time would be on idle cores for a one-threaded start; on a loaded machine they are the
+    figure to read.
+    """
+    import resource
+    import statistics
+    import subprocess
+
+    subprocess.run(argv, capture_output=True, check=True)
+    walls, cpus = [], []
+    for _ in range(runs):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        subprocess.run(argv, capture_output=True, check=True)
+        walls.append(time.perf_counter() - start)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+SMALL_STUDY = """
+[study]
+name = "bench"
+[[chain]]
+name = "lander"
+stages = ["simulate", "fit", "teach", "evaluate", "report"]
+task = {{ name = "lunar-lander", steps = 8 }}
+baselines = ["active-teach", "oracle"]
+[chain.simulate]
+episodes = 10
+[chain.fit]
+epochs = 2
+[chain.teach]
+timesteps = 512
+n_envs = 8
+n_steps = 32
+batch_size = 64
+[chain.evaluate]
+seeds = 2
+episodes = 2
+[[chain]]
+name = "example-logs"
+stages = ["ingest", "fit", "report"]
+task = "robot-arm"
+paths = ["{csv}/arm_study.csv"]
+[chain.ingest]
+mapping = "{csv}/mapping.toml"
+fps = 5
+[chain.fit]
+epochs = 2
+"""
+
+
+@bench
+def startup() -> dict[str, Any]:
+    """Whole-process time of commands with nothing to do, against a bare Python start in the same run."""
+    import tempfile
+
+    midle = [sys.executable, "-m", "midle_cli"]
+    csv = Path(__file__).resolve().parents[1] / "data/examples/csv"
+    with tempfile.TemporaryDirectory() as tmp:
+        study = Path(tmp) / "study.toml"
+        study.write_text(SMALL_STUDY.format(csv=csv))
+        store = ["--store", str(Path(tmp) / "store")]
+        python_s, python_cpu = _median_process([sys.executable, "-c", "pass"])
+        ls_s, ls_cpu = _median_process(midle + ["ls", "--store", str(Path(tmp) / "empty")])
+        help_s, help_cpu = _median_process(midle + ["--help"])
+        # the warm-up run builds the study (the default study's shape, tiny sizes); the timed runs find every step up to date
+        pipeline_s, pipeline_cpu = _median_process(midle + ["pipeline", "--config", str(study)] + store, runs=3)
+    return {"python_start_s": python_s, "cli_noop_start_s": ls_s, "cli_help_start_s": help_s, "pipeline_up_to_date_s": pipeline_s,
+            "python_start_cpu_s": python_cpu, "cli_noop_start_cpu_s": ls_cpu, "cli_help_start_cpu_s": help_cpu,
+            "pipeline_up_to_date_cpu_s": pipeline_cpu, "cli_noop_start_vs_python": ls_s / python_s,
+            "pipeline_up_to_date_vs_python": pipeline_s / python_s}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")

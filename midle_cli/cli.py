@@ -501,19 +501,25 @@ def config_show(
     set_: list[str] = SetOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags).
+    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags), each with where its default comes from.
 
     Example: midle config show --task robot-arm --set task.condition=bias-y --json
     """
     import dataclasses
 
+    from midle_cli import provenance
     from midle_cli.config import STAGE_CONFIGS, render_toml, resolve
 
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
     resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config)
     values = resolved.as_dict(stage)
-    typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))
+    learner_name = resolved.learner.name if resolved.learner is not None else None
+    if as_json:
+        typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
+        return
+    defaults = resolve(stage, env={}, task_base={"name": resolved.task.name}, flags={"learner.name": learner_name}).as_dict(stage)
+    typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
 
 
 def main() -> None:

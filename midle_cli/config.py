@@ -554,8 +554,8 @@ def build_task(name: str, values: Mapping[str, Any]) -> Task:
     return task
 
 
-def render_toml(values: dict[str, Any]) -> str:
-    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented)."""
+def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None = None) -> str:
+    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented, ``notes`` as end-of-line comments)."""
     lines: list[str] = []
     for section, table in values.items():
         lines.append(f"[{section}]")
@@ -563,7 +563,9 @@ def render_toml(values: dict[str, Any]) -> str:
             if key == "name" and section == "task":
                 continue
             text = json.dumps(_plain(value))
-            lines.append(f"# {key} = (unset: default)" if value is None else f"{key} = {text}")
+            note = (notes or {}).get(section, {}).get(key)
+            line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
+            lines.append(f"{line}  # {note}" if note else line)
         lines.append("")
     return "\n".join(lines)
 

@@ -63,3 +63,8 @@ class ArtifactError(MidleError):
 
 class LockTimeoutError(ArtifactError):
     """Another process held the store's lock for longer than the timeout (exit 4)."""
+
+
+def install_extra(extra: str) -> str:
+    """The command that adds an optional extra: the editable form for a clone (the usual install), then the package form."""
+    return f"pip install -e '.[{extra}]' in the midle clone (or pip install 'midle-cli[{extra}]' where it was installed as a package)"

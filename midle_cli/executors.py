@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 import torch
 
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, install_extra
 
 BACKENDS = ("local", "dask")
 T = TypeVar("T")
@@ -75,7 +75,7 @@ def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str 
     try:
         from distributed import Client, LocalCluster
     except ImportError:
-        raise UsageError("--backend dask needs the dask extra: pip install 'midle-cli[dask]'") from None
+        raise UsageError(f"--backend dask needs the dask extra; fix: {install_extra('dask')}") from None
     cluster: Any = None
     try:
         if scheduler is not None:

@@ -62,3 +62,28 @@ def test_modules_and_functions_stay_small(path: Path) -> None:
 
 def test_no_grab_bag_modules() -> None:
     assert not [p for p in PACKAGE.rglob("*.py") if p.stem in {"utils", "helpers", "misc", "common_utils"}]
+
+
+HEAVY = {"torch", "numpy", "pyarrow", "pandas", "scipy", "matplotlib", "stable_baselines3", "gymnasium", "mujoco", "statsmodels",
+         "distributed", "dask"}
+"""Libraries that take from a tenth of a second to seconds to import."""
+
+
+def loaded_after(module: str) -> set[str]:
+    """The heavy top-level packages a fresh interpreter holds after importing ``module``."""
+    import subprocess
+    import sys
+
+    code = f"import sys, {module}; print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}})))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return set(out.split()) & HEAVY
+
+
+def test_the_cli_starts_without_the_numerical_libraries() -> None:
+    # `midle --help`, `ls`, `show`, `config show` must start fast: none of them needs tensors or Parquet writers
+    assert loaded_after("midle_cli.cli") == set()
+
+
+def test_an_up_to_date_pipeline_loads_no_training_or_reporting_library() -> None:
+    # planning a study and finding its steps up to date needs the tasks (torch) and manifests, not SB3, matplotlib or scipy
+    assert loaded_after("midle_cli.pipeline") <= {"torch", "numpy", "pyarrow"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import builtins
+import importlib
 import json
 import shutil
 from pathlib import Path
@@ -111,15 +112,21 @@ def test_mapping_topic_absent_from_the_bag(cli, store, tmp_path) -> None:
     ("path", "package", "extra"), [(BAGS / "arm_ros1.bag", "rosbags", "ros"), (MCAPS / "arm_json.mcap", "mcap_ros1", "mcap")]
 )
 def test_missing_extra_is_one_line_naming_the_pip_install(cli, store, monkeypatch, path, package, extra) -> None:
-    real_import = builtins.__import__
+    real_import, real_import_module = builtins.__import__, importlib.import_module
+    missing = package
 
     def fake_import(name, *args, **kwargs):
-        if name.split(".")[0] == package:
+        if name.split(".")[0] == missing:
             raise ImportError(name)
         return real_import(name, *args, **kwargs)
 
+    def fake_import_module(name, package=None):
+        if name.split(".")[0] == missing:
+            raise ImportError(name)
+        return real_import_module(name, package)
+
     monkeypatch.setattr(builtins, "__import__", fake_import)
-    monkeypatch.setattr("importlib.import_module", lambda name: fake_import(name))
+    monkeypatch.setattr("importlib.import_module", fake_import_module)
     result = cli("ingest", str(path), "--task", "robot-arm", "--store", str(store))
-    assert result.exit_code == 2 and f"fix: pip install 'midle-cli[{extra}]'" in result.stderr
+    assert result.exit_code == 2 and f"fix: pip install -e '.[{extra}]' in the midle clone" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1

@@ -18,7 +18,7 @@ from typing import Any
 import jsonschema
 
 from midle_cli import __version__
-from midle_cli.artifacts.schemas import load_schema
+from midle_cli.artifacts.schemas import load_schema, validate
 from midle_cli.errors import ArtifactError
 
 MANIFEST = "manifest.json"
@@ -100,7 +100,7 @@ def build(
         "summary": summary,
     }
     manifest["seal"] = seal(manifest)
-    jsonschema.validate(manifest, load_schema("manifest"))
+    validate(manifest, "manifest")
     return manifest
 
 
@@ -122,7 +122,7 @@ def read(folder: Path) -> dict[str, Any]:
     if not isinstance(manifest, dict) or manifest.get("seal") != seal(manifest) or canonical_json(manifest) != text:
         raise ArtifactError(f"{path} was modified after it was written (seal mismatch); re-run its stage with --force")
     try:
-        jsonschema.validate(manifest, load_schema("manifest"))
+        validate(manifest, "manifest")
     except jsonschema.ValidationError as exc:
         raise ArtifactError(f"{path} does not follow schemas/manifest.schema.json ({exc.message})") from None
     return manifest

@@ -11,6 +11,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import jsonschema
+
 _PACKAGE = Path(__file__).resolve().parents[1]
 
 
@@ -28,3 +30,19 @@ def load_schema(name: str) -> dict[str, Any]:
     with open(schema_dir() / f"{name}.schema.json", encoding="utf-8") as fh:
         schema: dict[str, Any] = json.load(fh)
     return schema
+
+
+@cache
+def validator(name: str) -> Any:
+    """A validator of ``schemas/<name>.schema.json``, built once: checking the schema itself costs more than checking a manifest."""
+    schema = load_schema(name)
+    cls = jsonschema.validators.validator_for(schema)
+    cls.check_schema(schema)
+    return cls(schema)
+
+
+def validate(instance: Any, name: str) -> None:
+    """Raise jsonschema's most relevant ValidationError when ``instance`` does not follow the schema ``name``."""
+    error = jsonschema.exceptions.best_match(validator(name).iter_errors(instance))
+    if error is not None:
+        raise error

@@ -25,8 +25,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import pyarrow.parquet as pq
-
 from midle_cli.artifacts import manifest as mf
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
@@ -269,6 +267,8 @@ class Store:
         ``published`` is False when an artifact with this id already existed (another run
         made it first) and ``force`` is not set: the build is discarded.
         """
+        import pyarrow.parquet as pq  # only a publication reads Parquet row counts; listing a store stays light
+
         files = []
         for file in sorted(p for p in folder.rglob("*") if p.is_file()):
             _fsync_path(file)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, UsageError, install_extra
 from midle_cli.ingest.mapping import Mapping
 from midle_cli.ingest.source import ReadContext, ReadResult
 
@@ -85,7 +85,7 @@ def require(modules: tuple[str, ...], extra: str, what: str) -> None:
         try:
             importlib.import_module(module)
         except ImportError:
-            raise UsageError(f"reading {what} needs the optional package '{module}'; fix: pip install 'midle-cli[{extra}]'") from None
+            raise UsageError(f"reading {what} needs the optional package '{module}'; fix: {install_extra(extra)}") from None
 
 
 def read(fmt: str, paths: list[Path], mapping: Mapping, ctx: ReadContext) -> ReadResult:

@@ -127,20 +127,21 @@ def run(
     """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
     cfg, task, _ = resolved
     demos_art = store.load("demos", demos)
-    data = demos_io.read(demos_art.path)
     source = f"demos {demos_art.id}"
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
-    episodes = select_episodes(data, cfg.episodes_where, source)
-    if len(episodes) < 2:
-        raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
-    parent, model = _parent_model(store, init_from, task) if init_from else (None, _new_model(task, cfg))
+    parent, model = _parent_model(store, init_from, task) if init_from else (None, None)
     inputs = model_inputs(demos_art.id, parent.id if parent else None)
     config = resolved.as_dict(STAGE)
     aid = model_id(resolved, demos_art.id, parent.id if parent else None)
     found = existing(store, KIND, aid, force)
-    if found is not None:
+    if found is not None:  # the id fixes the episodes chosen, so an up-to-date model needs no frames read
         return found
+    data = demos_io.read(demos_art.path)
+    episodes = select_episodes(data, cfg.episodes_where, source)
+    if len(episodes) < 2:
+        raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
+    model = model if model is not None else _new_model(task, cfg)
     seq = to_sequences(data, episodes, task, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))

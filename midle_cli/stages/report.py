@@ -11,10 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
-
-import jsonschema
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 from midle_cli import __version__
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
@@ -23,11 +20,11 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.config import ReportConfig
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
-from midle_cli.reporting import hypotheses, realdata, render, sections
-from midle_cli.reporting.figures import fit_figure
-from midle_cli.reporting.statistics import criteria
-from midle_cli.reporting.tables import EvaluationTables, FitTables
 from midle_cli.stages.common import StageResult, existing
+
+if TYPE_CHECKING:
+    from midle_cli.reporting import sections
+    from midle_cli.reporting.tables import EvaluationTables, FitTables
 
 STAGE = "report"
 KIND = "report"
@@ -78,6 +75,11 @@ def report_id(cfg: ReportConfig, ids: dict[str, str]) -> str:
 
 def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path) -> dict[str, Any]:
     """The stats object; figures are drawn into ``folder`` on the way."""
+    # scipy, matplotlib and pandas take seconds to import: only a report that is built pays for them
+    from midle_cli.reporting import hypotheses, realdata, sections
+    from midle_cli.reporting.figures import fit_figure
+    from midle_cli.reporting.statistics import criteria
+
     draw = any(f in cfg.formats for f in ("md", "html"))
     parts: list[sections.Section] = []
     ev = read_evaluation(arts["evaluation"]) if "evaluation" in arts else None
@@ -105,6 +107,8 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
 
 def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: Store, cfg: ReportConfig, folder: Path, draw: bool,
            parts: list[sections.Section], stats: dict[str, Any]) -> dict[str, Any] | None:
+    from midle_cli.reporting import sections
+
     data = demos_io.read(art.path)
     stats["demos"] = sections.demos_stats(data, art.id)
     if draw and model_part is not None and stats["demos"]["ground_truth"]:
@@ -123,6 +127,8 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
 
 def read_evaluation(art: Artifact) -> EvaluationTables:
     """An evaluation artifact as tables; an empty one is invalid input."""
+    from midle_cli.reporting.tables import EvaluationTables
+
     data = evaluation_io.read(art.path)
     steps, episodes = data.steps.to_pandas(), data.episodes.to_pandas()
     if steps.empty or episodes.empty:
@@ -133,6 +139,10 @@ def read_evaluation(art: Artifact) -> EvaluationTables:
 
 def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
     """A model artifact's curve and validation tables, and the model itself (for theta predictions)."""
+    import pandas as pd
+
+    from midle_cli.reporting.tables import FitTables
+
     model, meta = model_io.read(art.path)
     try:
         curve, validation = model_io.read_curve(art.path), model_io.read_validation(art.path)
@@ -143,6 +153,10 @@ def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
 
 
 def _write(stats: dict[str, Any], cfg: ReportConfig, folder: Path) -> None:
+    import jsonschema
+
+    from midle_cli.reporting import render
+
     jsonschema.validate(stats, load_schema("report")["stats_json"])
     (folder / STATS).write_text(json.dumps(stats, indent=2, sort_keys=True, allow_nan=False) + "\n")
     if "md" in cfg.formats:

@@ -5,13 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecMonitor
 
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
@@ -21,7 +18,9 @@ from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
 from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
 from midle_cli.tasks import Task
-from midle_cli.teaching import TeachingVecEnv
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
 
 STAGE = "teach"
 KIND = "policy"
@@ -49,16 +48,6 @@ def check_baseline(baseline: str, task: Task) -> None:
     valid = TRAINED_BASELINES[task_family(task.name)]
     if baseline not in valid:
         raise UsageError(f"baseline {baseline} does not apply to task {task.name}; trained baselines: {', '.join(valid)}")
-
-
-class _ProgressCallback(BaseCallback):
-    def __init__(self, progress: Progress, total: int):
-        super().__init__()
-        self.report, self.total = progress, total
-
-    def _on_step(self) -> bool:
-        self.report(min(self.num_timesteps, self.total), self.total)
-        return True
 
 
 def policy_inputs(model_id: str) -> list[dict[str, str]]:
@@ -109,14 +98,32 @@ def run(
     return StageResult(art, False, summary)
 
 
+def _progress_callback(progress: Progress, total: int) -> Any:
+    """An SB3 callback that reports the timesteps done; SB3 is imported here, only when a policy is trained."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _ProgressCallback(BaseCallback):
+        def _on_step(self) -> bool:
+            progress(min(self.num_timesteps, total), total)
+            return True
+
+    return _ProgressCallback()
+
+
 def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
+    # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from midle_cli.teaching import TeachingVecEnv
+
     torch.manual_seed(cfg.seed)
     env = VecMonitor(TeachingVecEnv(task, mode, cfg.alpha, cfg.n_envs, cfg.seed, model=f_phi, learner=learner))
     ppo = PPO(
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    callback = _ProgressCallback(progress, cfg.timesteps) if progress else None
+    callback = _progress_callback(progress, cfg.timesteps) if progress else None
     ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
     return ppo
 
@@ -133,6 +140,8 @@ def observation_names(task: Task) -> list[str]:
 
 def load_policy(path: Path) -> tuple[PPO, dict[str, Any]]:
     """A published policy and its policy.json; a file that fails to load is an ArtifactError."""
+    from stable_baselines3 import PPO
+
     try:
         info = json.loads((path / INFO).read_text())
         ppo = PPO.load(path / POLICY, device="cpu")

@@ -1,0 +1,84 @@
+"""Where each default constant comes from: the paper, the authors' later code, or our choice.
+
+`midle config show` prints the source beside every value. The tables restate, one word per
+constant, what the task modules' docstrings argue at length; a test checks that every field
+of every task, learner and stage config has exactly one entry here.
+"""
+
+from __future__ import annotations
+
+import json
+
+PAPER = "paper"
+LATER = "authors' later code"
+OURS = "our choice"
+SOURCES = (PAPER, LATER, OURS)
+
+_TASK_COMMON = {"steps": OURS, "dt": OURS, "beta": OURS, "condition": OURS, "assist_scale": OURS, "action_bound": OURS,
+                "demo_theta0_spread": OURS}
+
+TASKS: dict[str, dict[str, str]] = {
+    "lunar-lander": {
+        **_TASK_COMMON, "steps": LATER, "dt": LATER, "learned": LATER, "A": PAPER, "B_star": PAPER, "B_0": LATER, "Q": LATER,
+        "R": OURS, "x0_low": LATER, "x0_high": LATER, "demo_x0_low": OURS, "demo_x0_high": OURS,
+    },
+    "robot-arm": {
+        **_TASK_COMMON, "condition": PAPER, "B_star": PAPER, "bias": PAPER, "theta_0": OURS, "R": OURS, "centre": OURS, "radius": OURS,
+        "goal_tolerance": OURS, "start_spread": OURS, "demo_spread": OURS, "theta_low": OURS, "theta_high": OURS,
+    },
+    "goal-influence": {
+        **_TASK_COMMON, "trays": OURS, "empty_tray": OURS, "theta_0": OURS, "B": PAPER, "R": OURS, "x0": OURS, "start_spread": OURS,
+        "demo_spread": OURS,
+    },
+    "preference-influence": {
+        **_TASK_COMMON, "theta_star": LATER, "theta_0": PAPER, "B": PAPER, "R": OURS, "cup": OURS, "x0": OURS, "start_spread": OURS,
+        "demo_spread": OURS, "theta_low": OURS, "theta_high": OURS, "bayes_grid": OURS, "bayes_prior_width": OURS,
+    },
+}
+"""Per task: the source of each of its constants."""
+
+LEARNER_RULES = {"likelihood": PAPER, "threshold": PAPER, "bayes": PAPER, "prediction-error": LATER}
+"""The source of each learning rule (the learner's name); its step sizes are ours, tuned per task for stable steps."""
+LEARNER = {"eta": OURS, "epsilon": OURS, "rule": OURS}
+
+STAGES: dict[str, dict[str, str]] = {
+    "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS},
+    "ingest": {"task": OURS, "format": OURS, "mapping": OURS, "fps": OURS, "participant": OURS, "condition": OURS, "alpha": PAPER,
+               "max_gap": OURS, "on_gap": OURS, "time_order": OURS, "out_of_range": OURS, "min_frames": OURS, "assets": OURS},
+    "fit": {"task": OURS, "epochs": PAPER, "seed": OURS, "lr": OURS, "batch_size": OURS, "patience": OURS, "val_fraction": OURS,
+            "device": OURS, "d_model": OURS, "n_heads": OURS, "n_layers": OURS, "d_ff": OURS, "encoder_hidden": OURS,
+            "episodes_where": OURS, "ood_quantile": OURS},
+    "teach": {"baseline": PAPER, "task": OURS, "timesteps": LATER, "n_envs": OURS, "seed": OURS, "alpha": PAPER, "n_steps": OURS,
+              "batch_size": OURS, "n_epochs": OURS, "learning_rate": OURS, "gamma": OURS, "ent_coef": OURS, "net_arch": OURS},
+    "evaluate": {"task": OURS, "learner": OURS, "seeds": OURS, "seed": OURS, "episodes": OURS, "alpha": PAPER, "physics": OURS,
+                 "random_scale": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS},
+    "report": {"formats": OURS, "episodes": OURS, "trajectories": OURS, "strip": OURS, "dpi": OURS},
+}
+"""Per stage: the source of each setting's default."""
+
+
+def source(section: str, key: str, task: str | None = None, learner: str | None = None) -> str | None:
+    """The source of one resolved setting (``section.key``), or None for a key no table knows (a bug the tests catch)."""
+    if section == "task":
+        return PAPER if key == "name" and task in TASKS else TASKS.get(task or "", {}).get(key)
+    if section == "learner":
+        return LEARNER_RULES.get(learner or "") if key == "name" else LEARNER.get(key)
+    return STAGES.get(section, {}).get(key)
+
+
+def of(values: dict[str, dict[str, object]], task: str | None, learner: str | None) -> dict[str, dict[str, str | None]]:
+    """{section: {key: source}} for resolved settings shaped like ``midle config show --json``'s sections."""
+    return {section: {key: source(section, key, task, learner) for key in table} for section, table in values.items()}
+
+
+def notes(values: dict[str, dict[str, object]], defaults: dict[str, dict[str, object]], task: str | None,
+          learner: str | None) -> dict[str, dict[str, str]]:
+    """{section: {key: comment}}: the source of a default, or what a changed value replaced and where that came from."""
+    out: dict[str, dict[str, str]] = {}
+    for section, table in values.items():
+        out[section] = {}
+        for key, value in table.items():
+            origin = source(section, key, task, learner) or "unknown"
+            default = defaults.get(section, {}).get(key, value)
+            out[section][key] = origin if value == default else f"changed; default {json.dumps(default)} ({origin})"
+    return out
