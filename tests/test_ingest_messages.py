@@ -112,21 +112,23 @@ def test_mapping_topic_absent_from_the_bag(cli, store, tmp_path) -> None:
     ("path", "package", "extra"), [(BAGS / "arm_ros1.bag", "rosbags", "ros"), (MCAPS / "arm_json.mcap", "mcap_ros1", "mcap")]
 )
 def test_missing_extra_is_one_line_naming_the_pip_install(cli, store, monkeypatch, path, package, extra) -> None:
-    real_import, real_import_module = builtins.__import__, importlib.import_module
-    missing = package
+    real_import = builtins.__import__
 
     def fake_import(name, *args, **kwargs):
-        if name.split(".")[0] == missing:
+        if name.split(".")[0] == package:
             raise ImportError(name)
         return real_import(name, *args, **kwargs)
 
-    def fake_import_module(name, package=None):
-        if name.split(".")[0] == missing:
+    real_import_module = importlib.import_module
+
+    def fake_import_module(name, *args, **kwargs):
+        # keeps import_module's full signature: other libraries (pydantic) import lazily through it
+        if name.split(".")[0] == package:
             raise ImportError(name)
-        return real_import_module(name, package)
+        return real_import_module(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", fake_import)
-    monkeypatch.setattr("importlib.import_module", fake_import_module)
+    monkeypatch.setattr(importlib, "import_module", fake_import_module)
     result = cli("ingest", str(path), "--task", "robot-arm", "--store", str(store))
     assert result.exit_code == 2 and f"fix: pip install -e '.[{extra}]' in the midle clone" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1

@@ -142,6 +142,8 @@ def run(
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
     model = model if model is not None else _new_model(task, cfg)
+    if progress:
+        progress(0, cfg.epochs)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))

@@ -50,6 +50,31 @@ def check_baseline(baseline: str, task: Task) -> None:
         raise UsageError(f"baseline {baseline} does not apply to task {task.name}; trained baselines: {', '.join(valid)}")
 
 
+def _progress_callback(progress: Progress, total: int, per_update: int) -> Any:
+    """An SB3 callback that moves the bar every step and reports each PPO update with the mean return of its recent episodes."""
+    from stable_baselines3.common.callbacks import BaseCallback  # SB3 loads only when a policy is trained
+
+    class _ProgressCallback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.updates = -(-total // per_update)  # PPO collects whole rollouts: ceil(total / steps per rollout)
+
+        def _on_training_start(self) -> None:
+            progress(0, total)
+
+        def _on_step(self) -> bool:
+            progress(min(self.num_timesteps, total), total)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            returns = [info["r"] for info in self.model.ep_info_buffer or []]
+            mean = f"mean return {np.mean(returns):.4g}" if returns else "no episode finished yet"
+            update = self.num_timesteps // per_update
+            progress(min(self.num_timesteps, total), total, f"update {update}/{self.updates} {mean}")
+
+    return _ProgressCallback()
+
+
 def policy_inputs(model_id: str) -> list[dict[str, str]]:
     """The input record of a policy: the model it plans with."""
     return [{"kind": "model", "id": model_id, "role": "model"}]
@@ -98,18 +123,6 @@ def run(
     return StageResult(art, False, summary)
 
 
-def _progress_callback(progress: Progress, total: int) -> Any:
-    """An SB3 callback that reports the timesteps done; SB3 is imported here, only when a policy is trained."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class _ProgressCallback(BaseCallback):
-        def _on_step(self) -> bool:
-            progress(min(self.num_timesteps, total), total)
-            return True
-
-    return _ProgressCallback()
-
-
 def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
     from stable_baselines3 import PPO
@@ -123,7 +136,7 @@ def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig |
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    callback = _progress_callback(progress, cfg.timesteps) if progress else None
+    callback = _progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs) if progress else None
     ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
     return ppo
 
