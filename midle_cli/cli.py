@@ -43,6 +43,7 @@ StoreOpt = typer.Option(None, "--store", help="Artifact store folder [env: MIDLE
 JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout.")
 ConfigOpt = typer.Option(None, "--config", help="TOML file of settings ([simulate], [task], [learner] tables).")
 SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
+TaskFileOpt = typer.Option(None, "--task-file", help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
 ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
 
 
@@ -136,6 +137,7 @@ def _root(
 @_errors
 def simulate(
     task: str = typer.Option(None, "--task", help="lunar-lander, robot-arm, goal-influence or preference-influence."),
+    task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="likelihood, prediction-error, threshold or bayes (default: the task's)."),
     episodes: int = typer.Option(None, "--episodes", help="Number of demonstrations [default: 50]."),
     steps: int = typer.Option(None, "--steps", help="Steps per episode [default: the task's]."),
@@ -157,7 +159,7 @@ def simulate(
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
              "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics}
-    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config)
+    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config, task_file=task_file)
     with progress_bar("simulate") as bar:
         result = stage.run(resolved, open_store(store), force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "wrote"))
@@ -168,6 +170,7 @@ def simulate(
 def fit(
     demos: str = typer.Option(None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the demos (an error if they are another)."),
+    task_file: Path = TaskFileOpt,
     epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: 50]."),
     seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: 0]."),
     device: str = typer.Option(None, "--device", help="cpu or cuda [default: cpu]."),
@@ -195,7 +198,8 @@ def fit(
         emit(out, as_json, text)
         return
     flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
-    resolved = resolve("fit", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.demos_task(st, demos))
+    resolved = resolve("fit", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.demos_task(st, demos),
+                       task_file=task_file)
     with progress_bar("fit") as bar:
         result = stage.run(resolved, st, demos=demos, init_from=init_from, force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "fitted"))
@@ -206,6 +210,7 @@ def fit(
 def teach(
     model: str = typer.Option(None, "--model", help="model artifact f_phi: id, prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the model (an error if it is another)."),
+    task_file: Path = TaskFileOpt,
     baseline: str = typer.Option(None, "--baseline", help="active-teach, learning-assist, oracle or static-assist."),
     timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
     n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
@@ -226,7 +231,8 @@ def teach(
     check_task(task)
     st = open_store(store)
     flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
-    resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model))
+    resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model),
+                       task_file=task_file)
     with progress_bar("teach") as bar:
         result = stage.run(resolved, st, model=model, force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "trained"))
@@ -237,6 +243,7 @@ def teach(
 def evaluate(
     policy: list[str] = typer.Option(None, "--policy", help="Policy artifacts to evaluate (repeatable) [default: the newest per baseline]."),
     task: str = typer.Option(None, "--task", help="Task whose policies to evaluate [default: the newest policy's]."),
+    task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="Evaluate against another learner family (robustness)."),
     seeds: int = typer.Option(None, "--seeds", help="Seeds per baseline [default: 20]."),
     seed: int = typer.Option(None, "--seed", help="First seed [default: 0]."),
@@ -263,7 +270,7 @@ def evaluate(
     flags = {"evaluate.task": task, "evaluate.learner": learner, "evaluate.seeds": seeds, "evaluate.seed": seed, "evaluate.episodes": episodes,
              "evaluate.physics": physics, "evaluate.backend": backend, "evaluate.scheduler": scheduler, "evaluate.workers": workers}
     base = stage.policies_task(st, policy, task)
-    resolved = resolve("evaluate", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=base)
+    resolved = resolve("evaluate", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=base, task_file=task_file)
     with progress_bar("evaluate") as bar:
         result = stage.run(resolved, st, policies=policy, force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "evaluated"))
@@ -274,6 +281,7 @@ def evaluate(
 def ingest(
     paths: list[Path] = typer.Argument(None, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
     task: str = typer.Option(None, "--task", help="Task the logs demonstrate (sets n, m and the theta layout)."),
+    task_file: Path = TaskFileOpt,
     format_: str = typer.Option(None, "--format", help="auto, csv, jsonl, lerobot, hdf5, rosbag or mcap [default: auto]."),
     mapping: Path = typer.Option(None, "--mapping", help="Mapping file (TOML) naming the source's fields and units."),
     fps: float = typer.Option(None, "--fps", help="Grid rate in frames/s [default: 1/task.dt if set, else the source's]."),
@@ -301,7 +309,7 @@ def ingest(
         return
     flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
              "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
-    resolved = resolve("ingest", flags=flags, sets=set_, config_file=config, uses_learner=False)
+    resolved = resolve("ingest", flags=flags, sets=set_, config_file=config, uses_learner=False, task_file=task_file)
     with progress_bar("ingest") as bar:
         if watch_dir is not None:
             watched = watch.run(resolved, open_store(store), watch_dir, paths=list(paths or []), force=force, progress=bar)
@@ -499,6 +507,7 @@ def verify(
 def config_show(
     stage: str = typer.Option("simulate", "--stage", help="Stage whose settings to show."),
     task: str = typer.Option(None, "--task", help="Task whose constants to show."),
+    task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="Learner whose constants to show."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
@@ -514,7 +523,7 @@ def config_show(
 
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
-    resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config)
+    resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config, task_file=task_file)
     values = resolved.as_dict(stage)
     typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))
 

@@ -176,7 +176,7 @@ class FitConfig:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
 
 
-TEACHING_TASKS = ("lunar-lander", "robot-arm")
+TEACHING_TASKS = ("lunar-lander", "robot-arm", "linear")
 TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
 
 
@@ -494,6 +494,7 @@ def resolve(
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
     task_base: Mapping[str, Any] | None = None,
+    task_file: Path | None = None,
 ) -> Resolved:
     """Resolve a stage's configuration from all layers (defaults < file < env < --set < flags).
 
@@ -506,6 +507,7 @@ def resolve(
         uses_learner: whether the stage has a learner section.
         task_base: the task (``name`` and constants) to start from instead of the stage's
             ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
+        task_file: a task file (TOML, the linear task's constants): the task, instead of ``--task`` or ``task_base``.
     """
     if stage not in STAGE_CONFIGS:
         raise UsageError(f"unknown stage '{stage}'; valid stages: {', '.join(STAGE_CONFIGS)}")
@@ -526,7 +528,11 @@ def resolve(
             raise UsageError(f"{origin}: {exc}" if origin not in ("--set", "options") else str(exc)) from None
     stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
     stage_cfg.validate()
-    if task_base is not None:
+    if task_file is not None:
+        from midle_cli.taskfile import file_task
+
+        stage_cfg, task = file_task(stage, stage_cfg, task_file, named, merged.get("task", {}))
+    elif task_base is not None:
         base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
         task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})
     else:

@@ -109,7 +109,7 @@ def test_without_a_task_ingest_is_exit_2_listing_the_tasks(cli, store) -> None:
     result = cli("ingest", str(CSV / "arm_study.csv"), "--mapping", str(CSV / "mapping.toml"), "--store", str(store))
     assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
     assert "ingest needs the task the logs demonstrate" in result.stderr
-    assert "--task NAME, one of lunar-lander, robot-arm, goal-influence, preference-influence" in result.stderr
+    assert "--task NAME, one of lunar-lander, robot-arm, goal-influence, preference-influence, or --task-file FILE" in result.stderr
     assert not (store / "demos").exists()
 
 

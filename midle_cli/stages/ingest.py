@@ -31,6 +31,7 @@ from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.stages.simulate import feature_names, midle_info
 from midle_cli.tasks import TASKS, Task
+from midle_cli.tasks.linear import LinearTask
 
 STAGE = "ingest"
 KIND = "demos"
@@ -64,7 +65,8 @@ def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     """The demos id of ingesting ``paths`` under these settings: from the settings, the mapping and every file's sha256."""
     cfg = resolved.stage
     if cfg.task is None:
-        raise UsageError(f"ingest needs the task the logs demonstrate (its n, m and theta); fix: --task NAME, one of {', '.join(TASKS)}")
+        raise UsageError(f"ingest needs the task the logs demonstrate (its n, m and theta); fix: --task NAME, one of "
+                         f"{', '.join(t for t in TASKS if t != LinearTask.name)}, or --task-file FILE for your own robot")
     if not paths:
         raise UsageError("no input: give the logs to ingest, e.g. midle ingest logs/*.csv --task robot-arm --mapping map.toml")
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
@@ -127,11 +129,12 @@ def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
 def _fps(flag: float | None, task: Task, result: ReadResult) -> tuple[float, str]:
     """The grid rate and why: --fps, else 1/task.dt when task.dt was set, else the source's declared or measured rate (3 digits)."""
     default_dt = type(task)().dt
+    given = task.dt != default_dt or task.name == LinearTask.name  # a task file's dt is always the user's
     if flag is not None:
-        if task.dt != default_dt and abs(task.dt * flag - 1.0) > 1e-9:
+        if given and abs(task.dt * flag - 1.0) > 1e-9:
             raise UsageError(f"--fps {flag} disagrees with task.dt = {task.dt} (1/dt = {1 / task.dt:.6g}); fix: give only one of them")
         return float(flag), "--fps"
-    if task.dt != default_dt:
+    if given:
         return 1.0 / task.dt, f"1/task.dt, task.dt = {task.dt:g} s"
     if result.rate:
         return float(result.rate), f"the rate the source declares; --fps {1 / default_dt:g} would match {task.name}'s dt {default_dt:g} s"

@@ -1,16 +1,17 @@
-"""The tasks of the paper, by name."""
+"""The tasks of the paper, and the linear task of a task file, by name."""
 
 from __future__ import annotations
 
 from midle_cli.errors import UsageError
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout
 from midle_cli.tasks.goal_influence import GoalInfluence
+from midle_cli.tasks.linear import LinearTask
 from midle_cli.tasks.lunar_lander import LunarLander
 from midle_cli.tasks.preference_influence import PreferenceInfluence
 from midle_cli.tasks.robot_arm import RobotArm
 
 TASKS: dict[str, type[Task]] = {
-    cls.name: cls for cls in (LunarLander, RobotArm, GoalInfluence, PreferenceInfluence)
+    cls.name: cls for cls in (LunarLander, RobotArm, GoalInfluence, PreferenceInfluence, LinearTask)
 }
 DEFAULT_TASK = LunarLander.name
 

@@ -1,0 +1,101 @@
+"""Task files: the linear task of a lab's own robot, read by every stage that takes a task, and checked like any setting."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from midle_cli import taskfile
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.draws import Draws
+from midle_cli.tasks import RobotArm
+from midle_cli.tasks.linear import LinearTask
+
+
+def run_json(cli, *args: str) -> dict:
+    result = cli(*args, "--json")
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def arm_file(tmp_path: Path) -> Path:
+    """The built-in arm written as a task file, with its goals exactly as the arm computes them."""
+    task = LinearTask(goals=tuple(tuple(g) for g in RobotArm().goals().tolist()))
+    path = tmp_path / "arm.toml"
+    path.write_text(taskfile.render(task, ["the built-in robot arm (bias-x) as a task file"]))
+    return path
+
+
+def test_a_task_file_equal_to_the_robot_arm_reproduces_its_demos_and_fit_exactly(cli, tmp_path) -> None:
+    path = arm_file(tmp_path)
+    args = ("--episodes", "8", "--steps", "12", "--seed", "4")
+    arm = run_json(cli, "simulate", "--task", "robot-arm", *args, "--store", str(tmp_path / "a"))
+    own = run_json(cli, "simulate", "--task-file", str(path), *args, "--store", str(tmp_path / "b"))
+    frames_a = pq.read_table(Path(arm["artifact"]["path"]) / "data/chunk-000/file-000.parquet")
+    frames_b = pq.read_table(Path(own["artifact"]["path"]) / "data/chunk-000/file-000.parquet")
+    assert frames_a.equals(frames_b)  # the same bytes of every frame column
+    fits = [run_json(cli, "fit", "--epochs", "2", "--store", str(tmp_path / s)) for s in "ab"]
+    curves = [pq.read_table(Path(f["artifact"]["path"]) / "curve.parquet").to_pandas() for f in fits]
+    assert np.allclose(curves[0].drop(columns="epoch").to_numpy(), curves[1].drop(columns="epoch").to_numpy(), rtol=1e-12, atol=1e-12)
+
+
+def test_linear_task_hooks_match_the_arm_on_random_states() -> None:
+    arm, own = RobotArm(), LinearTask()
+    draws = Draws.of(torch.Generator().manual_seed(0))
+    state, theta = arm.initial(16, draws, demo=True)
+    theta = theta + 0.2 * torch.rand(theta.shape, generator=torch.Generator().manual_seed(1))
+    u = torch.randn(16, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    assert torch.allclose(own.next_state(state, u), arm.next_state(state, u), atol=1e-15)
+    assert torch.allclose(own.predict(theta, state, u), arm.predict(theta, state, u), atol=1e-15)
+    assert torch.allclose(own.log_likelihood(theta, state, u), arm.log_likelihood(theta, state, u), atol=1e-9)
+    assert own.theta_star == arm.theta_star and own.layout.names == ("B[0,0]", "B[1,1]", "w[0]", "w[1]")
+
+
+def test_the_task_file_is_recorded_in_the_artifact_and_hashed_into_its_id(cli, tmp_path) -> None:
+    path = tmp_path / "slider.toml"
+    path.write_text('label = "slider"\nA = [[1.0]]\nB = [[0.5]]\nw = [0.0]\nQ = [[1.0]]\nR = [[0.2]]\ntheta = ["B[0,0]"]\n'
+                    'theta_low = [0.05]\ntheta_high = [1.5]\ntheta_0 = [0.9]\ngoals = [[0.2], [-0.2]]\ndemo_centre = [0.0]\n'
+                    'demo_spread = [0.3]\nstart = [0.0]\nstart_spread = [0.02]\nstate_names = ["x"]\nstate_units = ["m"]\n'
+                    'command_names = ["v"]\ncommand_units = ["m/s"]\nsteps = 10\n')
+    first = run_json(cli, "simulate", "--task-file", str(path), "--episodes", "4", "--store", str(tmp_path / "s"))
+    info = json.loads((Path(first["artifact"]["path"]) / "meta/info.json").read_text())
+    assert info["midle"]["task"]["name"] == "linear" and info["midle"]["task"]["label"] == "slider"
+    assert info["midle"]["task"]["B"] == [[0.5]]
+    data = demos_io.read(Path(first["artifact"]["path"]))
+    assert data.frames["observation.state"].shape == (40, 1) and data.frames["learner.theta"].shape == (40, 1)
+    path.write_text(path.read_text().replace("B = [[0.5]]", "B = [[0.6]]"))
+    second = run_json(cli, "simulate", "--task-file", str(path), "--episodes", "4", "--store", str(tmp_path / "s"))
+    assert second["artifact"]["id"] != first["artifact"]["id"] and not second["up_to_date"]
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (None, r"task file .*missing.toml does not exist; fix: midle task identify --demos REF"),
+        ("A = [[1.0", r"task file .*bad.toml is not valid TOML"),
+        ('name = "robot-arm"\n', r"name must be 'linear' \(the task a file defines\), got 'robot-arm'"),
+        ("B = [[0.4, 0.0]]\n", r"task.B must be 3 x 2 \(n = 3 rows of A, m = 2 columns of B\)"),
+        ('theta = ["C[0,0]"]\ntheta_low = [0.0]\ntheta_high = [1.0]\ntheta_0 = [0.5]\n', r"task.theta entry 'C\[0,0\]' must be"),
+        ("R = [[0.2, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 0.2]]\n", r"task.R must be symmetric positive definite"),
+        ("colour = 3\n", r"unknown setting 'task.colour'"),
+    ],
+)
+def test_bad_task_files_are_one_line_exit_2_naming_the_file(cli, tmp_path, content, message) -> None:
+    path = tmp_path / ("missing.toml" if content is None else "bad.toml")
+    if content is not None:
+        path.write_text(content)
+    result = cli("simulate", "--task-file", str(path), "--store", str(tmp_path / "s"))
+    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert re.search(message, result.stderr), result.stderr
+    assert not (tmp_path / "s").exists()
+
+
+def test_task_and_task_file_together_are_a_usage_error(cli, tmp_path) -> None:
+    result = cli("simulate", "--task", "robot-arm", "--task-file", str(arm_file(tmp_path)), "--store", str(tmp_path / "s"))
+    assert result.exit_code == 2 and "--task robot-arm and --task-file" in result.stderr and "both name the task" in result.stderr
