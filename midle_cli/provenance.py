@@ -34,6 +34,13 @@ TASKS: dict[str, dict[str, str]] = {
         **_TASK_COMMON, "theta_star": LATER, "theta_0": PAPER, "B": PAPER, "R": OURS, "cup": OURS, "x0": OURS, "start_spread": OURS,
         "demo_spread": OURS, "theta_low": OURS, "theta_high": OURS, "bayes_grid": OURS, "bayes_prior_width": OURS,
     },
+    # a task file's robot: its defaults are the robot arm in linear form, so they share the arm's sources
+    "linear": {
+        **_TASK_COMMON, "label": OURS, "state_names": OURS, "state_units": OURS, "command_names": OURS, "command_units": OURS,
+        "A": PAPER, "B": PAPER, "w": PAPER, "Q": OURS, "R": OURS, "theta": PAPER, "theta_low": OURS, "theta_high": OURS,
+        "theta_0": OURS, "goals": PAPER, "goal_tolerance": OURS, "demo_centre": OURS, "demo_spread": OURS, "start": OURS,
+        "start_spread": OURS, "learner": LATER, "eta": OURS, "eta_likelihood": OURS, "epsilon": OURS,
+    },
 }
 """Per task: the source of each of its constants."""
 

@@ -11,12 +11,10 @@ import pytest
 from midle_cli import provenance
 from midle_cli.config import STAGE_CONFIGS
 from midle_cli.learners import LearnerConfig
-from midle_cli.tasks import task_class
-
-TASKS = ["lunar-lander", "robot-arm", "goal-influence", "preference-influence"]
+from midle_cli.tasks import TASKS, task_class
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", list(TASKS))
 def test_every_task_constant_has_exactly_one_known_source(task: str) -> None:
     fields = {f.name for f in dataclasses.fields(task_class(task))}
     table = provenance.TASKS[task]
