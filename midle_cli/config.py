@@ -27,6 +27,7 @@ from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
+from midle_cli.setting_tables import split_tables
 from midle_cli.tasks import DEFAULT_TASK, Task, task_class
 
 ENV_PREFIX = "MIDLE_"
@@ -178,7 +179,7 @@ class FitConfig:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
 
 
-TEACHING_TASKS = ("lunar-lander", "robot-arm")
+TEACHING_TASKS = ("lunar-lander", "robot-arm", "linear")
 TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
 
 
@@ -470,28 +471,13 @@ def _show(value: Any) -> str:
 def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
     """A copy of the dataclass ``obj`` with ``{field: value}`` applied (``field.key`` or a table for a settings field such as teach.mpc)."""
     types_ = _field_types(type(obj))
-    flat, nested = _nest(section, values, types_)
+    flat, nested = split_tables(section, values, types_)
     unknown = sorted(set(flat) - set(types_))
     if unknown:
         raise UsageError(f"unknown setting '{section}.{unknown[0]}'; valid keys: " + ", ".join(f"{section}.{k}" for k in types_))
     changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in flat.items()}
     changes.update({name: apply(f"{section}.{name}", getattr(obj, name), table) for name, table in nested.items()})
     return dataclasses.replace(obj, **changes)
-
-
-def _nest(section: str, values: Mapping[str, Any], types_: dict[str, Any]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """Split values into plain fields and {sub-settings field: {key: value}}."""
-    flat: dict[str, Any] = {}
-    nested: dict[str, dict[str, Any]] = {}
-    for key, value in values.items():
-        head, dot, rest = key.partition(".")
-        if not dataclasses.is_dataclass(types_.get(head)):
-            flat[key] = value
-        elif not dot and not isinstance(value, dict):
-            raise UsageError(f"{section}.{head}: expected a table of settings ({section}.{head}.KEY), got {_show(value)}")
-        else:
-            nested.setdefault(head, {}).update({rest: value} if dot else value)
-    return flat, nested
 
 
 def _split(layer: Mapping[str, Any], stage: str) -> dict[str, dict[str, Any]]:
@@ -517,6 +503,7 @@ def resolve(
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
     task_base: Mapping[str, Any] | None = None,
+    task_file: Path | None = None,
 ) -> Resolved:
     """Resolve a stage's configuration from all layers (defaults < file < env < --set < flags).
 
@@ -529,6 +516,7 @@ def resolve(
         uses_learner: whether the stage has a learner section.
         task_base: the task (``name`` and constants) to start from instead of the stage's
             ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
+        task_file: a task file (TOML, the linear task's constants): the task, instead of ``--task`` or ``task_base``.
     """
     if stage not in STAGE_CONFIGS:
         raise UsageError(f"unknown stage '{stage}'; valid stages: {', '.join(STAGE_CONFIGS)}")
@@ -549,7 +537,11 @@ def resolve(
             raise UsageError(f"{origin}: {exc}" if origin not in ("--set", "options") else str(exc)) from None
     stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
     stage_cfg.validate()
-    if task_base is not None:
+    if task_file is not None:
+        from midle_cli.taskfile import file_task
+
+        stage_cfg, task = file_task(stage, stage_cfg, task_file, named, merged.get("task", {}))
+    elif task_base is not None:
         base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
         task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})
     else:
@@ -577,8 +569,8 @@ def build_task(name: str, values: Mapping[str, Any]) -> Task:
     return task
 
 
-def render_toml(values: dict[str, Any]) -> str:
-    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented)."""
+def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None = None) -> str:
+    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented, ``notes`` as end-of-line comments)."""
     lines: list[str] = []
     for section, table in values.items():
         lines.append(f"[{section}]")
@@ -586,7 +578,9 @@ def render_toml(values: dict[str, Any]) -> str:
             if (key == "name" and section == "task") or isinstance(value, dict):
                 continue
             text = json.dumps(_plain(value))
-            lines.append(f"# {key} = (unset: default)" if value is None else f"{key} = {text}")
+            note = (notes or {}).get(section, {}).get(key)
+            line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
+            lines.append(f"{line}  # {note}" if note else line)
         lines.append("")
         lines += [render_toml({f"{section}.{key}": value}) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
     return "\n".join(lines)

@@ -5,13 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecMonitor
 
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
@@ -22,7 +19,9 @@ from midle_cli.learners import Learner, LearnerConfig
 from midle_cli.planning import Planner, TrueLearning
 from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
 from midle_cli.tasks import Task
-from midle_cli.teaching import TeachingVecEnv
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
 
 STAGE = "teach"
 KIND = "policy"
@@ -52,26 +51,29 @@ def check_baseline(baseline: str, task: Task) -> None:
         raise UsageError(f"baseline {baseline} does not apply to task {task.name}; trained baselines: {', '.join(valid)}")
 
 
-class _ProgressCallback(BaseCallback):
-    """Moves the bar every step and reports each PPO update with the mean return of its recent episodes."""
+def _progress_callback(progress: Progress, total: int, per_update: int) -> Any:
+    """An SB3 callback that moves the bar every step and reports each PPO update with the mean return of its recent episodes."""
+    from stable_baselines3.common.callbacks import BaseCallback  # SB3 loads only when a policy is trained
 
-    def __init__(self, progress: Progress, total: int, per_update: int):
-        super().__init__()
-        self.report, self.total, self.per_update = progress, total, per_update
-        self.updates = -(-total // per_update)  # PPO collects whole rollouts: ceil(total / steps per rollout)
+    class _ProgressCallback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.updates = -(-total // per_update)  # PPO collects whole rollouts: ceil(total / steps per rollout)
 
-    def _on_training_start(self) -> None:
-        self.report(0, self.total)
+        def _on_training_start(self) -> None:
+            progress(0, total)
 
-    def _on_step(self) -> bool:
-        self.report(min(self.num_timesteps, self.total), self.total)
-        return True
+        def _on_step(self) -> bool:
+            progress(min(self.num_timesteps, total), total)
+            return True
 
-    def _on_rollout_end(self) -> None:
-        returns = [info["r"] for info in self.model.ep_info_buffer or []]
-        mean = f"mean return {np.mean(returns):.4g}" if returns else "no episode finished yet"
-        update = self.num_timesteps // self.per_update
-        self.report(min(self.num_timesteps, self.total), self.total, f"update {update}/{self.updates} {mean}")
+        def _on_rollout_end(self) -> None:
+            returns = [info["r"] for info in self.model.ep_info_buffer or []]
+            mean = f"mean return {np.mean(returns):.4g}" if returns else "no episode finished yet"
+            update = self.num_timesteps // per_update
+            progress(min(self.num_timesteps, total), total, f"update {update}/{self.updates} {mean}")
+
+    return _ProgressCallback()
 
 
 def policy_inputs(model_id: str) -> list[dict[str, str]]:
@@ -143,13 +145,19 @@ def _check_planner(cfg: Any, task: Task, mode: str, learner: LearnerConfig | Non
 
 
 def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
+    # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from midle_cli.teaching import TeachingVecEnv
+
     torch.manual_seed(cfg.seed)
     env = VecMonitor(TeachingVecEnv(task, mode, cfg.alpha, cfg.n_envs, cfg.seed, model=f_phi, learner=learner))
     ppo = PPO(
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    callback = _ProgressCallback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs) if progress else None
+    callback = _progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs) if progress else None
     ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
     return ppo
 
@@ -166,6 +174,8 @@ def observation_names(task: Task) -> list[str]:
 
 def load_policy(path: Path) -> tuple[PPO, dict[str, Any]]:
     """A published policy and its policy.json; a file that fails to load is an ArtifactError."""
+    from stable_baselines3 import PPO
+
     try:
         info = json.loads((path / INFO).read_text())
         ppo = PPO.load(path / POLICY, device="cpu")
