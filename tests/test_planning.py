@@ -165,3 +165,16 @@ def test_teach_records_a_planner_and_evaluate_runs_it_with_its_planning_time(tmp
     assert len(planned) == 2 * 2 * 6 and (planned.plan_ms > 0).all() and steps[steps.baseline == "passive-learn"].plan_ms.isna().all()
     oracle = steps[steps.baseline == "oracle"]
     assert np.allclose(np.stack(oracle.theta), np.stack(oracle.theta_hat)) and (oracle.effort > 0).any()
+
+
+def test_a_job_of_several_seeds_gives_the_numbers_each_seed_gives_alone() -> None:
+    from midle_cli.stages.evaluate import run_job
+
+    task = build_task("robot-arm", {"steps": 5})
+    spec = {"baseline": "passive-learn", "episodes": 3, "task": {"name": task.name, "steps": 5}, "alpha": 0.5, "physics": "linear",
+            "random_scale": None, "policy": None, "model": None, "learner": {"name": "prediction-error", "eta": 0.2}}
+    together = run_job({**spec, "seed": 7, "seeds": [7, 8]})
+    alone = [run_job({**spec, "seed": s, "seeds": [s]}) for s in (7, 8)]
+    for key in ("theta", "u_h", "x", "episode", "t", "episode:theta_error_auc"):
+        assert np.array_equal(together[key], np.concatenate([a[key] for a in alone])), key
+    assert together["seed"].tolist() == [7] * 15 + [8] * 15 and together["episode:seed"].tolist() == [7, 7, 7, 8, 8, 8]

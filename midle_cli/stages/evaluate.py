@@ -68,16 +68,20 @@ def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Arti
     family = task_family(task.name)
     baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
     task_values = {**dataclasses.asdict(task), "name": task.name}
+    seeds = [cfg.seed + s for s in range(cfg.seeds)]
+    planners = {b for b in baselines if b in policies and _policy_info(policies[b]).get("planner") == "mpc"}
+    # a planner plans every seed's episodes as one batch: its cost is per call far more than per episode
+    groups = [(b, seeds) if b in planners else (b, [s]) for b in baselines for s in (seeds[:1] if b in planners else seeds)]
     return [
-        {"baseline": b, "seed": cfg.seed + s, "episodes": cfg.episodes, "task": task_values, "learner": dataclasses.asdict(learner),
-         "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
+        {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": task_values,
+         "learner": dataclasses.asdict(learner), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
          "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
-        for b in baselines for s in range(cfg.seeds)
+        for b, group in groups
     ]
 
 
 def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
-    baseline, E = spec["baseline"], spec["episodes"]
+    baseline, E = spec["baseline"], spec["episodes"] * len(spec["seeds"])
     if baseline == "passive-learn":
         return PassiveRobot()
     if baseline == "random":
@@ -112,18 +116,22 @@ def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> P
     elif info["mode"] == "model":
         f_phi, _ = model_io.read(Path(spec["model"]))
         fitted = FittedLearning(task, f_phi)
-        model, start = fitted, fitted.begin(spec["episodes"])
+        model, start = fitted, fitted.begin(theta0.shape[0])
     else:
         model, start = StaticLearning(task), theta0
     return PlanningRobot(Planner(task, model, settings, spec["alpha"]), start, true_theta=info["mode"] == "true")
 
 
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
-    """One baseline, one seed, all its episodes: per-step columns as arrays (E * T rows)."""
+    """One baseline, its seeds (one, or every seed for a planner), all their episodes: per-step columns (seeds * E * T rows).
+
+    Seed s's episodes draw from ``Draws.shared(s)`` as they would alone, so grouping seeds changes no number.
+    """
     torch.set_num_threads(1)
     task = build_task(spec["task"]["name"], {k: v for k, v in spec["task"].items() if k != "name"})
-    draws = Draws.shared(spec["seed"])
-    E = spec["episodes"]
+    seeds = spec["seeds"]
+    draws = Draws.blocks(seeds)
+    E = spec["episodes"] * len(seeds)
     state, theta0 = task.initial(E, draws, demo=False)
     robot = _robot(spec, task, theta0)
     learner = Learner(task, LearnerConfig(**spec["learner"]))
@@ -134,7 +142,9 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     rows = {name: getattr(m, name).reshape(-1).numpy() for name in m._fields}
     for name, value in (("theta", traj.theta), ("theta_hat", traj.theta_hat), ("x", traj.x), ("goal", traj.goal), ("u_h", traj.u_h), ("u", traj.u)):
         rows[name] = value.reshape(E * T, -1).numpy()
-    rows["episode"], rows["t"] = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    seed_of, episode_of = np.asarray(seeds)[np.arange(E) // spec["episodes"]], np.arange(E) % spec["episodes"]
+    rows["seed"], rows["episode"], rows["t"] = np.repeat(seed_of, T), np.repeat(episode_of, T), np.tile(np.arange(T), E)
+    rows["episode:seed"], rows["episode:episode"] = seed_of, episode_of
     plan_ms = np.asarray(robot.plan_seconds) * 1000.0 / E if isinstance(robot, PlanningRobot) else np.full(T, np.nan)
     rows["plan_ms"] = np.tile(plan_ms, E)  # the batch's planning time at t, per episode planned together
     summary = episode_summary(m)
@@ -215,7 +225,6 @@ def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) ->
     for job, rows in zip(jobs, results):
         n, e = len(rows["t"]), len(rows["episode:theta_error_auc"])
         steps.setdefault("baseline", []).extend([job["baseline"]] * n)
-        steps.setdefault("seed", []).extend([job["seed"]] * n)
         for key, array in rows.items():
             if key.startswith("episode:"):
                 name = key.split(":", 1)[1]
@@ -223,8 +232,6 @@ def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) ->
             else:
                 steps.setdefault(key, []).extend(array.tolist())
         episodes.setdefault("baseline", []).extend([job["baseline"]] * e)
-        episodes.setdefault("seed", []).extend([job["seed"]] * e)
-        episodes.setdefault("episode", []).extend(range(e))
     return steps, episodes
 
 
