@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -87,18 +85,11 @@ def test_a_gc_killed_before_deleting_leaves_nothing_visible_and_the_next_writer_
     st = Store(store)
     assert not orphans & {f"{k}/{i}" for k in KINDS for i in st.ids(k)} and inspect.verify(st, None, None)[1] == []
     trash = sorted((store / TMP).glob("gc-*"))
-    assert len(trash) == 2 and all(f"-{os.getpid()}-" in p.name for p in trash)
-    dead = _dead_pid()
-    for p in trash:  # as if the gc process had died: its pid no longer runs
-        p.rename(p.with_name(p.name.replace(f"-{os.getpid()}-", f"-{dead}-")))
-    st.clean_tmp()
+    assert len(trash) == 2 and not any((store / TMP / f"{p.name}.lock").exists() for p in trash)  # gc's trash has no builder
+    with st.writer("demos", "0" * 16) as live:  # another writer's live build, which the clean must keep
+        st.clean_tmp()
+        assert live.is_dir()
     assert not list((store / TMP).glob("gc-*"))
-
-
-def _dead_pid() -> int:
-    child = subprocess.Popen(["true"])
-    child.wait()
-    return child.pid
 
 
 @pytest.mark.parametrize("args", [("gc", "--wait", "-1"), ("gc", "--keep", "-2"), ("pipeline", "--dry-run", "--wait", "-1")])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import shutil
 import signal
 from pathlib import Path
 
@@ -65,11 +66,25 @@ def test_a_latest_pointer_to_a_missing_artifact_is_named_and_verify_reports_it(t
     store = Store(tmp_path / "s")
     publish(store, "aaaa000000000001")
     publish(store, "aaaa000000000002")
-    (tmp_path / "s/demos/latest").write_text("aaaa\n")  # a prefix is not an id: it must not resolve to one of them
-    with pytest.raises(ArtifactError, match=r"demos/latest names demos aaaa, which is not in the store .*fix: re-run the stage"):
+    (tmp_path / "s/demos/latest").write_text("aaaa000000000003\n")
+    with pytest.raises(ArtifactError, match=r"demos/latest names demos aaaa000000000003, which is not in the store .*fix: re-run"):
         store.resolve("demos")
     result = cli("verify", "--store", str(tmp_path / "s"))
-    assert result.exit_code == 4 and "demos/latest names demos aaaa, which is not in the store" in result.stderr
+    assert result.exit_code == 4 and "demos/latest names demos aaaa000000000003, which is not in the store" in result.stderr
+
+
+@pytest.mark.parametrize("text", ["aaaa", "../../outside/demos/aaaa000000000001", "/tmp/x/aaaa000000000001", "demos/aaaa000000000001"])
+def test_a_latest_pointer_that_is_not_a_bare_id_is_refused_and_reported_by_verify(tmp_path: Path, cli, text: str) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    outside = tmp_path / "outside/demos/aaaa000000000001"
+    outside.parent.mkdir(parents=True)
+    shutil.copytree(tmp_path / "s/demos/aaaa000000000001", outside)
+    (tmp_path / "s/demos/latest").write_text(text + "\n")
+    with pytest.raises(ArtifactError, match=r"demos/latest holds '.*', not the bare id of a demos artifact \(16 hex digits\); fix: del"):
+        store.resolve("demos")
+    result = cli("verify", "--store", str(tmp_path / "s"))
+    assert result.exit_code == 4 and "not the bare id of a demos artifact" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_latest_without_a_kind_asks_for_one(tmp_path: Path) -> None:
@@ -244,3 +259,39 @@ def test_id_depends_on_config_inputs_and_nothing_else() -> None:
     assert a != artifact_id("demos", "simulate", {"x": 2, "y": [1, 2]}, [], [])
     assert a != artifact_id("demos", "simulate", {"x": 1, "y": [1, 2]}, [{"kind": "demos", "id": "0" * 16}], [])
     assert len(a) == 16
+
+
+def _reseal(folder: Path, edit) -> None:
+    """Edit an artifact's manifest as an attacker would, and recompute its seal."""
+    from midle_cli.artifacts import manifest as mf
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    edit(manifest)
+    manifest["seal"] = mf.seal(manifest)
+    (folder / "manifest.json").write_text(mf.canonical_json(manifest))
+
+
+@pytest.mark.parametrize("path", ["/etc/hostname", "../../outside.bin", "data/../../../outside.bin", "data//x.bin", "manifest.json"])
+def test_a_manifest_listing_a_file_outside_its_artifact_is_refused_and_the_file_not_read(tmp_path: Path, cli, path: str) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    (tmp_path / "outside.bin").write_bytes(b"outside")
+    folder = tmp_path / "s/demos/aaaa000000000001"
+    entry = {"path": path, "sha256": "0" * 64, "size": 7}
+    _reseal(folder, lambda m: m["files"].append(entry))
+    with pytest.raises(ArtifactError, match=r"manifest.json lists files outside the artifact: '.*' (is not a relative|has an empty|names)"):
+        store.resolve("demos")
+    result = cli("verify", "--store", str(tmp_path / "s"))
+    assert result.exit_code == 4 and "lists files outside the artifact" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_symlinked_file_in_an_artifact_is_a_problem_even_with_the_right_hash(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    folder = tmp_path / "s/demos/aaaa000000000001"
+    (tmp_path / "copy.bin").write_bytes((folder / "data/x.bin").read_bytes())
+    (folder / "data/x.bin").unlink()
+    (folder / "data/x.bin").symlink_to(tmp_path / "copy.bin")
+    (folder / "extra").symlink_to(tmp_path)
+    problems = store.verify(store.resolve("demos"))
+    assert any("x.bin is a symlink (or under one)" in p for p in problems) and any("extra is a symlink" in p for p in problems)

@@ -1,7 +1,8 @@
 """`midle gc`: remove the artifacts that no ``latest`` lineage needs.
 
-Kept: every kind's ``latest`` and, transitively, every input of a kept artifact (a report keeps
-its evaluation, which keeps its policies, their model and its demos), plus with ``keep`` the
+Kept: every kind's ``latest``, every artifact a running stage holds as an input (its shared
+lock, see ``locks``), and, transitively, every input of a kept artifact (a report keeps its
+evaluation, which keeps its policies, their model and its demos), plus with ``keep`` the
 ``keep`` newest artifacts of each kind and their lineage. Everything else goes. Removal holds the
 store's lock (no stage publishes meanwhile) and is crash-safe: each artifact folder is first
 renamed into ``<store>/.tmp/`` (one atomic step: it is either in place or gone from view), then
@@ -10,12 +11,14 @@ deleted; a gc killed half way leaves only ``.tmp`` entries that the next writer 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import uuid
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from midle_cli.artifacts import locks
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
 from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, unwritable
 from midle_cli.errors import ArtifactError, UsageError
@@ -64,7 +67,8 @@ def _all(store: Store) -> dict[tuple[str, str], Artifact]:
 def plan(store: Store, keep: int = 0) -> GcPlan:
     """The artifacts referenced by a ``latest`` lineage (or among the ``keep`` newest of a kind), and the rest."""
     arts = _all(store)
-    roots = [(k, store.latest_id(k)) for k in KINDS if store.latest_id(k) is not None]
+    roots: list[tuple[str, str | None]] = [(k, store.latest_id(k)) for k in KINDS if store.latest_id(k) is not None]
+    roots += [key for key in arts if locks.in_use(store.root, *key)]
     for kind in KINDS:
         newest = sorted((a for a in arts.values() if a.kind == kind), key=lambda a: (a.manifest["created"], a.id), reverse=True)
         roots += [(a.kind, a.id) for a in newest[:keep]]
@@ -92,13 +96,15 @@ def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.
         store.clean_tmp()
         trash = []
         for art in found.removed:
-            target = store.root / TMP / f"gc-{art.kind}-{art.id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            target = store.root / TMP / f"gc-{art.kind}-{art.id}-{uuid.uuid4().hex}"
             try:
                 target.parent.mkdir(exist_ok=True)
                 os.rename(art.path, target)
             except OSError as exc:
                 raise unwritable(store.root, exc) from None
             trash.append(target)
+            with contextlib.suppress(OSError):  # no stage holds it (checked under the store lock we hold)
+                locks.input_lock_path(store.root, art.kind, art.id).unlink()
         for kind in {a.kind for a in found.removed}:
             fd = os.open(store.kind_dir(kind), os.O_RDONLY)
             try:

@@ -80,10 +80,19 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
         targets: list[Artifact] = []
         problems: list[str] = []
         for k in [kind] if kind else list(KINDS):
-            latest = store.latest_id(k)
+            try:
+                latest = store.latest_id(k)
+            except ArtifactError as exc:
+                latest = None
+                problems.append(str(exc))
             if latest is not None and not (store.kind_dir(k) / latest).is_dir():
                 problems.append(store.broken_latest(k, latest))
-            for id in store.ids(k):
+            try:
+                ids = store.ids(k)
+            except ArtifactError as exc:
+                problems.append(str(exc))
+                continue
+            for id in ids:
                 try:
                     found = store.find(k, id)
                 except ArtifactError as exc:

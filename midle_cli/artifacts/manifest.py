@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
 from datetime import datetime, timezone
 from importlib import metadata
@@ -104,6 +105,47 @@ def build(
     return manifest
 
 
+def bad_path(rel: str) -> str | None:
+    """Why a manifest's file path is not a plain relative path inside its artifact, or None when it is."""
+    parts = rel.split("/")
+    if not rel or rel.startswith("/") or "\\" in rel or ":" in parts[0] or "\0" in rel:
+        return "is not a relative POSIX path"
+    if any(p in ("", ".", "..") for p in parts):
+        return "has an empty, '.' or '..' part"
+    if rel == MANIFEST:
+        return "names the manifest itself"
+    return None
+
+
+def check_files(folder: Path, manifest: dict[str, Any]) -> list[str]:
+    """Every problem of an artifact's files: missing, changed, unreadable, a symlink, or on disk but not listed."""
+    problems = []
+    listed = {f["path"]: f for f in manifest["files"]}
+    root = folder.resolve()
+    for rel, entry in listed.items():
+        file = folder / rel
+        try:
+            if file.is_symlink() or (file.exists() and not file.resolve().is_relative_to(root)):
+                problems.append(f"{file} is a symlink (or under one); an artifact holds plain files only: re-run its stage with --force")
+            elif not file.is_file():
+                problems.append(f"{file} is missing; re-run its stage with --force")
+            elif file.stat().st_size != entry["size"] or sha256_file(file) != entry["sha256"]:
+                problems.append(f"{file} does not match its hash in the manifest (truncated or edited); re-run its stage with --force")
+        except OSError as exc:
+            problems.append(f"{file} cannot be read ({exc.strerror or exc}); fix: make it readable, or re-run its stage with --force")
+    for dirpath, dirnames, filenames in os.walk(folder, onerror=lambda exc: problems.append(
+            f"{exc.filename} cannot be listed ({exc.strerror}); fix: make it readable")):
+        here = Path(dirpath)
+        for name in sorted(dirnames + filenames):
+            path = here / name
+            rel = path.relative_to(folder).as_posix()
+            if path.is_symlink() and rel not in listed:
+                problems.append(f"{path} is a symlink; an artifact holds plain files only: remove it")
+            elif name in filenames and rel != MANIFEST and rel not in listed:
+                problems.append(f"{path} is not listed in the manifest; remove it")
+    return problems
+
+
 def read(folder: Path) -> dict[str, Any]:
     """Read and check a manifest: JSON, canonical bytes, seal and schema; raise ArtifactError naming the file."""
     path = folder / MANIFEST
@@ -124,5 +166,9 @@ def read(folder: Path) -> dict[str, Any]:
     try:
         jsonschema.validate(manifest, load_schema("manifest"))
     except jsonschema.ValidationError as exc:
-        raise ArtifactError(f"{path} does not follow schemas/manifest.schema.json ({exc.message})") from None
+        raise ArtifactError(f"{path} does not follow schemas/manifest.schema.json ({exc.message[:200]})") from None
+    bad = [f"'{f['path'][:80]}' {why}" for f in manifest["files"] if (why := bad_path(f["path"]))]
+    if bad:
+        raise ArtifactError(f"{path} lists files outside the artifact: {'; '.join(bad[:3])}; nothing was read from them; "
+                            "fix: delete the artifact, or re-run its stage with --force")
     return manifest

@@ -4,13 +4,14 @@ Layout::
 
     <store>/<kind>/<id>/...        an artifact (its files and manifest.json)
     <store>/<kind>/latest          the id of the newest artifact of that kind
-    <store>/.tmp/                  artifacts being built; never read
+    <store>/.tmp/                  artifacts being built (each with a ``.lock`` its builder holds); never read
+    <store>/.locks/                one lock file per artifact that running stages read (held shared)
     <store>/.lock                  serialises publication (flock)
 
 An artifact is built in ``.tmp/``, every file fsynced, the manifest written last, then the
-folder is renamed into place under the lock, so a reader sees either nothing or a complete
-artifact, and a run killed at any moment leaves only a stale ``.tmp`` entry that the next
-writer removes.
+folder is renamed into place under the lock (a ``--force`` republish swaps the two folders in
+one step), so a reader sees either the old or the new complete artifact, and a run killed at any
+moment leaves only a stale ``.tmp`` entry that the next writer removes once no process holds its lock.
 """
 
 from __future__ import annotations
@@ -18,15 +19,17 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import re
 import shutil
 import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import IO, Any, NamedTuple
 
 import pyarrow.parquet as pq
 
+from midle_cli.artifacts import locks
 from midle_cli.artifacts import manifest as mf
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
@@ -34,6 +37,8 @@ KINDS = ("demos", "model", "policy", "evaluation", "report")
 LATEST = "latest"
 TMP = ".tmp"
 LOCK = ".lock"
+ID = re.compile(r"[0-9a-f]{16}")
+REPLACED = "replaced-"  # an artifact moved aside by a --force republish that could not swap atomically
 
 
 class Artifact(NamedTuple):
@@ -62,22 +67,13 @@ def unwritable(root: Path, exc: OSError) -> ArtifactError:
     )
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class Store:
     """A store rooted at a folder; created on first publication."""
 
     def __init__(self, root: Path | str, lock_timeout: float = 120.0):
         self.root = Path(root)
         self.lock_timeout = lock_timeout
+        self._held: dict[str, IO[str]] = {}
         if self.root.exists() and not self.root.is_dir():
             raise UsageError(f"store path {self.root} is a file, not a folder; fix: give a folder with --store or MIDLE_STORE")
 
@@ -89,11 +85,18 @@ class Store:
         return self.root / kind
 
     def latest_id(self, kind: str) -> str | None:
-        """The id named by ``<kind>/latest``, or None when there is none."""
+        """The id named by ``<kind>/latest``, or None when there is none; anything but a bare id is an ArtifactError."""
+        path = self.kind_dir(kind) / LATEST
         try:
-            return (self.kind_dir(kind) / LATEST).read_text().strip() or None
+            text = path.read_text(encoding="utf-8", errors="replace").strip()
         except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
             return None
+        except OSError as exc:
+            raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or delete it") from None
+        if text and not ID.fullmatch(text):
+            raise ArtifactError(f"{path} holds {text[:60]!r}, not the bare id of a {kind} artifact (16 hex digits); "
+                                f"fix: delete it, or re-run the stage that makes a {kind}")
+        return text or None
 
     def broken_latest(self, kind: str, id: str) -> str:
         """The message for a ``<kind>/latest`` that names an artifact not in the store."""
@@ -105,17 +108,33 @@ class Store:
         folder = self.kind_dir(kind)
         if not folder.is_dir():
             return []
-        return sorted(p.name for p in folder.iterdir() if p.is_dir())
+        try:
+            return sorted(p.name for p in folder.iterdir() if ID.fullmatch(p.name) and p.is_dir() and not p.is_symlink())
+        except OSError as exc:
+            raise ArtifactError(f"{folder} cannot be listed ({exc.strerror or exc}); fix: make it readable") from None
 
     def find(self, kind: str, id: str) -> Artifact | None:
         """The artifact with exactly this id, or None; its manifest is checked."""
         path = self.kind_dir(kind) / id
-        if not path.is_dir():
+        if not ID.fullmatch(id) or not path.is_dir() or path.is_symlink():
             return None
         return Artifact(kind, id, path, mf.read(path))
 
     def resolve(self, kind: str, ref: str | None = None) -> Artifact:
-        """An artifact named by None/'latest', an id, a unique id prefix or a folder path (checked); '' is a UsageError."""
+        """An artifact named by None/'latest', an id, a unique id prefix or a folder path (checked); '' is a UsageError.
+
+        An artifact of this store is held as an input (see ``hold``) until ``release``.
+        """
+        for _ in range(3):  # 'latest' may move on, and gc remove what it named, between reading it and holding it
+            art = self._lookup(kind, ref)
+            if self.hold(art):
+                return art
+            if ref not in (None, LATEST):
+                break
+        raise ArtifactError(f"{kind} {art.id} was removed from store {self.root} (by `midle gc`?) while it was being opened; "
+                            f"fix: re-run, or give another {kind} (`midle ls --kind {kind}` lists them)")
+
+    def _lookup(self, kind: str, ref: str | None) -> Artifact:
         if ref is not None and not ref.strip():
             raise UsageError(f"an empty {kind} reference matches every {kind} artifact; "
                              f"fix: give an id, a unique id prefix, a folder or 'latest' (`midle ls --kind {kind}` lists them)")
@@ -141,8 +160,44 @@ class Store:
             shown = ", ".join(matches[:4])
             raise ArtifactError(f"'{ref}' matches {len(matches)} {kind} artifacts ({shown}); fix: give more characters of the id")
         found = self.find(kind, matches[0])
-        assert found is not None
+        if found is None:
+            raise ArtifactError(f"{kind} {matches[0]} was removed from store {self.root} while it was being opened; fix: re-run")
         return found
+
+    def hold(self, art: Artifact) -> bool:
+        """Hold an artifact of this store shared, so gc keeps it (and its lineage) until ``release``; False when it is gone.
+
+        Taken under the store's lock, where gc removes artifacts, so it cannot vanish between the check and the lock.
+        A folder outside the store, or a store this process cannot write (where it cannot make a lock), is not held.
+        """
+        key = f"{art.kind}/{art.id}"
+        in_store = art.path.resolve() == (self.kind_dir(art.kind) / art.id).resolve()
+        if key in self._held or not in_store or not os.access(self.root, os.W_OK):
+            return True
+        with self.lock():
+            if not art.path.is_dir():
+                return False
+            try:
+                fh = locks.open_lock(locks.input_lock_path(self.root, art.kind, art.id))
+            except OSError as exc:
+                raise unwritable(self.root, exc) from None
+            fcntl.flock(fh, fcntl.LOCK_SH)  # gc takes this lock only for an instant, and only under the store lock we hold
+            self._held[key] = fh
+        return True
+
+    def release(self, keep: set[str] | frozenset[str] = frozenset()) -> None:
+        """Let go of the artifacts held as inputs (all but those in ``keep``, as ``kind/id``)."""
+        for key in [k for k in self._held if k not in keep]:
+            self._held.pop(key).close()
+
+    @contextlib.contextmanager
+    def holding(self) -> Iterator[None]:
+        """Release, on leaving, whatever was held as input inside the block (a stage's whole run)."""
+        before = set(self._held)
+        try:
+            yield
+        finally:
+            self.release(keep=before)
 
     def _from_path(self, kind: str, path: Path) -> Artifact:
         if not (path / mf.MANIFEST).exists():
@@ -172,21 +227,11 @@ class Store:
 
     # ---- checking -------------------------------------------------------------------
     def verify(self, art: Artifact, check_lineage: bool = True) -> list[str]:
-        """Problems of an artifact: files missing, changed or unlisted, inputs missing."""
+        """Problems of an artifact: files missing, changed, unlisted or symlinked, inputs missing or changed."""
         problems = []
         if art.manifest["kind"] != art.kind or (art.path.parent.name == art.kind and art.manifest["id"] != art.path.name):
             problems.append(f"{art.path / mf.MANIFEST} names {art.manifest['kind']}/{art.manifest['id']}, not its folder")
-        listed = {f["path"]: f for f in art.manifest["files"]}
-        for rel, entry in listed.items():
-            file = art.path / rel
-            if not file.is_file():
-                problems.append(f"{file} is missing; re-run its stage with --force")
-            elif file.stat().st_size != entry["size"] or mf.sha256_file(file) != entry["sha256"]:
-                problems.append(f"{file} does not match its hash in the manifest (truncated or edited); re-run its stage with --force")
-        for file in sorted(art.path.rglob("*")):
-            rel = file.relative_to(art.path).as_posix()
-            if file.is_file() and rel != mf.MANIFEST and rel not in listed:
-                problems.append(f"{file} is not listed in the manifest; remove it")
+        problems += mf.check_files(art.path, art.manifest)
         if check_lineage:
             for inp in art.manifest["inputs"]:
                 if not (self.kind_dir(inp["kind"]) / inp["id"]).is_dir():
@@ -221,34 +266,62 @@ class Store:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
     def clean_tmp(self) -> None:
-        """Remove build folders left behind by processes that no longer run."""
+        """Remove what dead processes left in ``.tmp`` (call under the store's lock).
+
+        A build is dead when its ``.lock`` can be taken; a folder without one is what a killed gc or
+        republish left; an artifact a killed republish moved aside is put back if nothing replaced it.
+        """
         tmp = self.root / TMP
-        if not tmp.is_dir():
+        try:
+            entries = sorted(tmp.iterdir()) if tmp.is_dir() else []
+        except OSError:
             return
-        for entry in tmp.iterdir():
-            try:
-                pid = int(entry.name.rsplit("-", 2)[-2])
-            except (ValueError, IndexError):
-                pid = -1
-            if pid != os.getpid() and (pid < 0 or not _pid_alive(pid)):
+        names = {e.name for e in entries}
+        for entry in entries:
+            if entry.suffix == ".lock":
+                with contextlib.suppress(OSError), open(entry, "a+") as fh:
+                    if locks.try_lock(fh):
+                        shutil.rmtree(tmp / entry.stem, ignore_errors=True)
+                        entry.unlink(missing_ok=True)
+            elif entry.name.startswith(REPLACED) and entry.is_dir():
+                self._restore(entry)
+            elif f"{entry.name}.lock" not in names:
                 shutil.rmtree(entry, ignore_errors=True)
+
+    def _restore(self, entry: Path) -> None:
+        """Put back an artifact a killed ``--force`` republish moved aside, unless its new copy is in place."""
+        kind, _, rest = entry.name.removeprefix(REPLACED).partition("-")
+        id = rest.partition("-")[0]
+        target = self.root / kind / id if kind in KINDS and ID.fullmatch(id) else None
+        if target is not None and not target.exists():
+            with contextlib.suppress(OSError):
+                os.rename(entry, target)
+                return
+        shutil.rmtree(entry, ignore_errors=True)
 
     @contextlib.contextmanager
     def writer(self, kind: str, id: str) -> Iterator[Path]:
-        """A fresh build folder for an artifact; removed again unless published. An unwritable store is an ArtifactError."""
+        """A fresh build folder for an artifact, alive while its lock is held; removed again unless published.
+
+        An unwritable store is an ArtifactError.
+        """
         self.kind_dir(kind)
-        tmp_root = self.root / TMP
-        folder = tmp_root / f"{kind}-{id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        try:
-            tmp_root.mkdir(parents=True, exist_ok=True)
-            self.clean_tmp()
-            folder.mkdir()
-        except OSError as exc:
-            raise unwritable(self.root, exc) from None
+        folder = self.root / TMP / f"{kind}-{id}-{uuid.uuid4().hex}"
+        with self.lock():
+            try:
+                fh = locks.open_lock(folder.with_name(folder.name + ".lock"))
+                fcntl.flock(fh, fcntl.LOCK_EX)
+                folder.mkdir()
+                self.clean_tmp()
+            except OSError as exc:
+                raise unwritable(self.root, exc) from None
         try:
             yield folder
         finally:
             shutil.rmtree(folder, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                os.unlink(folder.with_name(folder.name + ".lock"))
+            fh.close()
 
     def publish(
         self,
@@ -294,10 +367,7 @@ class Store:
             try:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 if target.exists():
-                    trash = self.root / TMP / f"trash-{id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-                    os.rename(target, trash)
-                    os.rename(folder, target)
-                    shutil.rmtree(trash, ignore_errors=True)
+                    self._replace(folder, target)
                 else:
                     os.rename(folder, target)
                 _fsync_path(target.parent)
@@ -305,6 +375,16 @@ class Store:
             except OSError as exc:
                 raise unwritable(self.root, exc) from None
         return Artifact(kind, id, target, manifest), True
+
+    def _replace(self, folder: Path, target: Path) -> None:
+        """Put a rebuilt artifact in place of the old one: one atomic swap, else two renames that ``clean_tmp`` can undo."""
+        if locks.exchange(folder, target):
+            shutil.rmtree(folder, ignore_errors=True)  # the old copy, now at the build path
+            return
+        aside = self.root / TMP / f"{REPLACED}{target.parent.name}-{target.name}-{uuid.uuid4().hex}"
+        os.rename(target, aside)
+        os.rename(folder, target)
+        shutil.rmtree(aside, ignore_errors=True)
 
     def set_latest(self, kind: str, id: str) -> None:
         """Point `<kind>/latest` at an id (call under the lock); an unwritable store is an ArtifactError."""

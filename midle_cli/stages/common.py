@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import torch
 
@@ -12,6 +13,7 @@ from midle_cli.artifacts import Artifact, Store
 from midle_cli.errors import ArtifactError
 
 Progress = Callable[..., None]  # (done, total[, description])
+R = TypeVar("R")
 
 
 class StageResult(NamedTuple):
@@ -32,11 +34,14 @@ class StageResult(NamedTuple):
 
 
 def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | None:
-    """The verified artifact with this id when it exists and ``force`` is off; it becomes ``latest``."""
+    """The verified artifact with this id when it exists and ``force`` is off; it becomes ``latest``.
+
+    It is held (so gc keeps it) before it is verified, and ``latest`` names it only while it is held.
+    """
     if force:
         return None
     found = store.find(kind, id)
-    if found is None:
+    if found is None or not store.hold(found):
         return None
     problems = store.verify(found, check_lineage=False)
     if problems:
@@ -44,6 +49,17 @@ def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | Non
     with store.lock():
         store.set_latest(kind, id)
     return StageResult(found, True, found.manifest["summary"])
+
+
+def holds_inputs(run: Callable[..., R]) -> Callable[..., R]:
+    """Wrap a stage's ``run(resolved, store, ...)`` so the artifacts it reads stay held (gc keeps them) until it returns."""
+
+    @functools.wraps(run)
+    def wrapper(resolved: Any, store: Store, *args: Any, **kwargs: Any) -> R:
+        with store.holding():
+            return run(resolved, store, *args, **kwargs)
+
+    return wrapper
 
 
 @contextmanager

@@ -19,7 +19,7 @@ from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Robot, rollout
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.stages.teach import INFO, load_policy
 from midle_cli.tasks import Task
 from midle_cli.teaching.metrics import episode_summary, step_metrics
@@ -126,6 +126,7 @@ def evaluation_id(resolved: Resolved, policies: dict[str, str]) -> str:
     return artifact_id(KIND, STAGE, identity, evaluation_inputs(policies), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, policies: list[str] | None = None, force: bool = False, progress: Progress | None = None,
 ) -> StageResult:

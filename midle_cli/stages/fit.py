@@ -25,7 +25,7 @@ from midle_cli.model import (
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
@@ -120,6 +120,7 @@ def model_id(resolved: Resolved, demos_id: str, init_id: str | None = None) -> s
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(demos_id, init_id), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,

@@ -1,7 +1,8 @@
 """`midle ingest`: real teleoperation logs -> a demos artifact on a fixed grid, losing nothing.
 
 The artifact's id is a hash of the resolved settings, the mapping's content and the sha256 of
-every input file, so ingesting the same files again finds it up to date. Beside the demos
+every input file and of every file a recording names (its MJCF in ``models/``, the meshes and
+textures it finds in ``--assets``), so ingesting the same files again finds it up to date. Beside the demos
 files it holds ``raw/`` (the untouched source streams) and ``meta/quarantine.parquet`` (every
 dropped or altered row and why).
 """
@@ -28,7 +29,7 @@ from midle_cli.ingest.assemble import assemble
 from midle_cli.ingest.clean import Rules
 from midle_cli.ingest.resample import normalise
 from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.stages.simulate import feature_names, midle_info
 from midle_cli.tasks import Task
 
@@ -68,12 +69,14 @@ def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
     fmt = _format(cfg.format, mapping.format, paths)
     files = ingest.input_files(paths)
+    files += ingest.referenced_files(fmt, files, Path(cfg.assets) if cfg.assets else None)
     raw_inputs = [{"path": str(p.resolve()), "sha256": input_digest(p), "size": p.stat().st_size} for p in files]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
     return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
 
 
+@holds_inputs
 def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
     """Read, clean and resample the logs at ``paths`` and publish a demos artifact (or find it up to date)."""
     cfg, task, _ = resolved

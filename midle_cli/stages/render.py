@@ -23,6 +23,7 @@ from midle_cli.artifacts import Artifact, Store, inspect
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.config import build_task
 from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.stages.common import holds_inputs
 from midle_cli.tasks.robot_arm import RobotArm
 
 FORMATS = (".png", ".gif")
@@ -62,6 +63,7 @@ class Episode(NamedTuple):
     goal: np.ndarray  # (T + 1, 3) the goal at each position
 
 
+@holds_inputs
 def run(request: RenderRequest, store: Store) -> dict[str, Any]:
     """Render the episode and write the picture; returns where and what was drawn."""
     out = _check_request(request)

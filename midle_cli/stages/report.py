@@ -27,7 +27,7 @@ from midle_cli.reporting import hypotheses, realdata, render, sections
 from midle_cli.reporting.figures import fit_figure
 from midle_cli.reporting.statistics import criteria
 from midle_cli.reporting.tables import EvaluationTables, FitTables
-from midle_cli.stages.common import StageResult, existing
+from midle_cli.stages.common import StageResult, existing, holds_inputs
 
 STAGE = "report"
 KIND = "report"
@@ -47,6 +47,7 @@ def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
     return latest
 
 
+@holds_inputs
 def run(cfg: ReportConfig, store: Store, *, evaluation: str | None = None, model: str | None = None, demos: str | None = None,
         force: bool = False) -> StageResult:
     """Build and publish the report artifact (or find it up to date)."""

@@ -16,7 +16,7 @@ from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Trajectory, rollout
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import Task
 
 STAGE = "simulate"
@@ -30,6 +30,7 @@ def demos_id(resolved: Resolved) -> str:
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), inputs=[], raw_inputs=[])
 
 
+@holds_inputs
 def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
     """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
     cfg, task, learner_cfg = resolved

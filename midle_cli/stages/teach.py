@@ -19,7 +19,7 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching import TeachingVecEnv
 
@@ -71,6 +71,7 @@ def policy_id(resolved: Resolved, model_id: str) -> str:
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), policy_inputs(model_id), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
 ) -> StageResult:
