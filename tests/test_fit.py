@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from midle_cli.artifacts import Store, model_io
 from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import content_digest
 from midle_cli.cli import app
 
 
@@ -62,11 +63,12 @@ def test_same_seed_same_weights(fitted: Path, tmp_path: Path) -> None:
 def test_init_from_records_the_parent_and_episode_selection_filters(fitted: Path, tmp_path: Path) -> None:
     store = tmp_path / "s"
     shutil.copytree(fitted, store)
-    parent = Store(store).resolve("model").id
+    parent_art = Store(store).resolve("model")
+    parent = parent_art.id
     out = midle("fit", "--epochs", "1", "--init-from", "latest", "--episodes-where", "learner=prediction-error",
                 "--episodes-where", "seed=0", "--set", "fit.val_fraction=0.5", "--store", str(store))
     child = Store(store).resolve("model", out["artifact"]["id"])
-    assert {"kind": "model", "id": parent, "role": "init"} in child.manifest["inputs"]
+    assert {"kind": "model", "id": parent, "role": "init", "digest": content_digest(parent_art.manifest)} in child.manifest["inputs"]
     assert child.manifest["config"]["fit"]["episodes_where"] == ["learner=prediction-error", "seed=0"]
     bad = invoke("fit", "--episodes-where", "participant=nobody", "--store", str(store))
     assert bad.exit_code == 3 and "no episode matches participant=nobody" in bad.stderr

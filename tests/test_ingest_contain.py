@@ -208,3 +208,35 @@ def test_a_nested_model_and_an_unfound_flexcomp_file_are_refused(planted) -> Non
     flex = (f'<mujoco><worldbody><flexcomp name="f" type="mesh" file="{outside}/m.stl" dim="2"/></worldbody></mujoco>')
     with pytest.raises(InvalidInputError, match=r"test: model_file's <flexcomp> names file='.*outside/m.stl', not a file in --assets"):
         replay.strip_model(flex, assets, "test")
+
+
+def test_the_demos_id_hashes_the_recordings_model_file_and_the_assets_it_uses(cli, store, tmp_path, planted) -> None:
+    h5py = pytest.importorskip("h5py")
+    assets, _ = planted
+    rec = tmp_path / "rec"
+    shutil.copytree(HDF5 / "robosuite_arm", rec)
+    (rec / "models").mkdir()
+    xml = _arm_xml().replace('file="/home/recorder/robosuite/models/assets/robots/toy/meshes/link1.stl"', 'file="meshes/m.stl"')
+    (rec / "models/model_1.xml").write_text(xml)
+    with h5py.File(rec / "demo.hdf5", "r+") as f:
+        for demo in f["data"]:
+            f["data"][demo].attrs["model_file"] = "model_1.xml"
+    args = (str(rec / "demo.hdf5"), "--mapping", str(HDF5 / "robosuite.toml"), "--task", "robot-arm", "--store", str(store),
+            "--assets", str(assets), "--json")
+
+    def ingest() -> dict:
+        result = cli("ingest", *args)
+        assert result.exit_code == 0, result.stderr
+        return json.loads(result.stdout)
+
+    first = ingest()
+    from midle_cli.artifacts import Store
+
+    raw = Store(store).resolve("demos", first["artifact"]["id"]).manifest["raw_inputs"]
+    assert {Path(r["path"]).name: r.get("role") for r in raw} == {"demo.hdf5": None, "model_1.xml": "referenced", "m.stl": "referenced"}
+    (rec / "models/model_1.xml").write_text(xml.replace('pos="[0.3, 0, 0]"', 'pos="[0.35, 0, 0]"'))
+    second = ingest()
+    assert second["artifact"]["id"] != first["artifact"]["id"] and not second["up_to_date"]
+    (assets / "meshes/m.stl").write_bytes(STL + b"\0")
+    third = ingest()
+    assert third["artifact"]["id"] not in (first["artifact"]["id"], second["artifact"]["id"])

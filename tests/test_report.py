@@ -69,7 +69,7 @@ def test_report_of_all_inputs_writes_every_file_and_a_second_run_is_up_to_date(c
     jsonschema.validate(out, load_schema("report")["stats_json"])
     assert [h["id"] for h in out["hypotheses"]] == ["H1", "H2", "H3", "H4", "H5", "H6", "H7"]
     ids = {k: full[k] for k in ("evaluation", "model", "demos")}
-    assert {i["role"]: i["id"] for i in art.manifest["inputs"]} == ids and report_id(ReportConfig(), ids) == art.id == out["id"]
+    assert {i["role"]: i["id"] for i in art.manifest["inputs"]} == ids and report_id(ReportConfig(), Store(store), ids) == art.id == out["id"]
     files = {f["file"] for f in out["figures"]}
     assert files == {"figures/teaching.png", "figures/fit_curve.png", "figures/theta_tracks.png"}
     for name in files:

@@ -295,3 +295,39 @@ def test_a_symlinked_file_in_an_artifact_is_a_problem_even_with_the_right_hash(t
     (folder / "extra").symlink_to(tmp_path)
     problems = store.verify(store.resolve("demos"))
     assert any("x.bin is a symlink (or under one)" in p for p in problems) and any("extra is a symlink" in p for p in problems)
+
+
+def test_ids_hash_an_inputs_content_and_a_copy_whose_content_disagrees_with_its_id_is_refused(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001", b"weights")
+    record = store.input_record("demos", "aaaa000000000001", "demos")
+    copy = tmp_path / "elsewhere/demos/aaaa000000000001"
+    shutil.copytree(tmp_path / "s/demos/aaaa000000000001", copy)
+    (copy / "data/x.bin").write_bytes(b"foreign")
+    from midle_cli.artifacts.manifest import sha256_file
+
+    _reseal(copy, lambda m: m["files"][0].update(sha256=sha256_file(copy / "data/x.bin"), size=7))
+    with pytest.raises(ArtifactError, match=r"elsewhere/demos/aaaa000000000001 claims to be demos aaaa000000000001, but its files differ"):
+        store.resolve("demos", str(copy))
+    other = Store(tmp_path / "t")  # a store without that id takes the copy, but under another digest, so other ids downstream
+    assert other.resolve("demos", str(copy)).id == "aaaa000000000001"
+    foreign = other.input_record("demos", "aaaa000000000001", "demos")
+    assert foreign["digest"] != record["digest"]
+    assert artifact_id("model", "fit", {}, [foreign], []) != artifact_id("model", "fit", {}, [record], [])
+
+
+def test_verify_names_an_input_rebuilt_with_other_content_since(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001", b"v1")
+    with store.writer("model", "bbbb000000000001") as folder:
+        (folder / "w.bin").write_bytes(b"w")
+        store.publish(folder, kind="model", id="bbbb000000000001", stage="fit", config={}, seed=0,
+                      inputs=[store.input_record("demos", "aaaa000000000001", "demos")])
+    assert inspect.verify(store, None, None)[1] == []
+    with store.writer("demos", "aaaa000000000001") as folder:
+        (folder / "data").mkdir()
+        (folder / "data/x.bin").write_bytes(b"v2")
+        store.publish(folder, kind="demos", id="aaaa000000000001", stage="test", config={}, inputs=[], force=True)
+    assert inspect.verify(store, None, None)[1] == [
+        "input demos/aaaa000000000001 of model/bbbb000000000001 has other files than it had when model/bbbb000000000001 was made "
+        "(rebuilt or replaced); fix: re-run fit with --force"]

@@ -41,13 +41,19 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def content_digest(manifest: dict[str, Any]) -> str:
+    """sha256 of an artifact's content: every file's path and sha256 (not when or where it was made)."""
+    files = sorted((f["path"], f["sha256"]) for f in manifest["files"])
+    return hashlib.sha256(canonical_json(files).encode()).hexdigest()
+
+
 def artifact_id(kind: str, stage: str, config: dict[str, Any], inputs: list[dict[str, str]], raw_inputs: list[dict[str, Any]]) -> str:
-    """Id of an artifact: a hash of what determines its content (kind, config, inputs, code version)."""
+    """Id of an artifact: a hash of what determines its content (kind, config, inputs' ids and contents, raw files, code version)."""
     key = {
         "kind": kind,
         "stage": stage,
         "config": config,
-        "inputs": sorted(f"{i['kind']}/{i['id']}" for i in inputs),
+        "inputs": sorted(f"{i['kind']}/{i['id']}@{i.get('digest', '')}" for i in inputs),
         "raw_inputs": sorted(r["sha256"] for r in raw_inputs),
         "code": __version__,
         "schema_version": load_schema(kind)["schema_version"],

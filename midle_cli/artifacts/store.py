@@ -74,6 +74,7 @@ class Store:
         self.root = Path(root)
         self.lock_timeout = lock_timeout
         self._held: dict[str, IO[str]] = {}
+        self._digests: dict[str, str] = {}  # content digest of each artifact resolved, by kind/id (folders given by path too)
         if self.root.exists() and not self.root.is_dir():
             raise UsageError(f"store path {self.root} is a file, not a folder; fix: give a folder with --store or MIDLE_STORE")
 
@@ -128,6 +129,7 @@ class Store:
         for _ in range(3):  # 'latest' may move on, and gc remove what it named, between reading it and holding it
             art = self._lookup(kind, ref)
             if self.hold(art):
+                self._digests[f"{kind}/{art.id}"] = mf.content_digest(art.manifest)
                 return art
             if ref not in (None, LATEST):
                 break
@@ -163,6 +165,16 @@ class Store:
         if found is None:
             raise ArtifactError(f"{kind} {matches[0]} was removed from store {self.root} while it was being opened; fix: re-run")
         return found
+
+    def input_record(self, kind: str, id: str, role: str) -> dict[str, str]:
+        """The manifest record of an input: kind, id, role and content digest (of the copy resolved, else the store's)."""
+        digest = self._digests.get(f"{kind}/{id}")
+        if digest is None:
+            found = self.find(kind, id)
+            if found is None:
+                raise ArtifactError(f"input {kind} {id} is not in store {self.root}; fix: give it by path, or re-run the stage that makes it")
+            digest = mf.content_digest(found.manifest)
+        return {"kind": kind, "id": id, "role": role, "digest": digest}
 
     def hold(self, art: Artifact) -> bool:
         """Hold an artifact of this store shared, so gc keeps it (and its lineage) until ``release``; False when it is gone.
@@ -205,7 +217,14 @@ class Store:
         manifest = mf.read(path)
         if manifest["kind"] != kind:
             raise ArtifactError(f"{path} is a {manifest['kind']} artifact, expected {kind}; fix: give a {kind} artifact")
-        return Artifact(kind, manifest["id"], path, manifest)
+        id = manifest["id"]
+        own = self.kind_dir(kind) / id
+        if own.is_dir() and own.resolve() != path.resolve():
+            theirs = self.find(kind, id)
+            if theirs is not None and mf.content_digest(theirs.manifest) != mf.content_digest(manifest):
+                raise ArtifactError(f"{path} claims to be {kind} {id}, but its files differ from {own}; one of them was altered: "
+                                    f"fix: use the store's copy (give the id), or rebuild it with --force")
+        return Artifact(kind, id, path, manifest)
 
     def load(self, kind: str, ref: str | None = None) -> Artifact:
         """Resolve and verify every file's hash; raise ArtifactError naming the first bad file."""
@@ -234,8 +253,16 @@ class Store:
         problems += mf.check_files(art.path, art.manifest)
         if check_lineage:
             for inp in art.manifest["inputs"]:
-                if not (self.kind_dir(inp["kind"]) / inp["id"]).is_dir():
+                try:
+                    found = self.find(inp["kind"], inp["id"])
+                except ArtifactError as exc:
+                    problems.append(f"input {inp['kind']}/{inp['id']} of {art.kind}/{art.id} cannot be read: {exc}")
+                    continue
+                if found is None:
                     problems.append(f"input {inp['kind']}/{inp['id']} of {art.kind}/{art.id} is not in the store")
+                elif "digest" in inp and mf.content_digest(found.manifest) != inp["digest"]:
+                    problems.append(f"input {inp['kind']}/{inp['id']} of {art.kind}/{art.id} has other files than it had when "
+                                    f"{art.kind}/{art.id} was made (rebuilt or replaced); fix: re-run {art.manifest['stage']} with --force")
         return problems
 
     # ---- writing --------------------------------------------------------------------

@@ -151,7 +151,7 @@ def _init_model(ctx: Context, resolved: Resolved, demos: str) -> str | None:
     models.sort(key=lambda m: (m.manifest["created"], m.id), reverse=True)
     for m in models:
         roles = {i["role"]: i["id"] for i in m.manifest["inputs"]}
-        if roles.get("demos") == demos and fit.model_id(resolved, demos, roles.get("init")) == m.id:
+        if roles.get("demos") == demos and fit.model_id(resolved, ctx.store, demos, roles.get("init")) == m.id:
             return roles.get("init")
     same_task = [m.id for m in models if m.manifest["summary"].get("task") == resolved.task.name]
     return same_task[0] if same_task else None
@@ -162,7 +162,7 @@ def _fit(ctx: Context) -> Outcome:
     resolved = _resolve(ctx, "fit", task_base=fit.demos_task(ctx.store, ctx.demos))
     init = _init_model(ctx, resolved, ctx.demos)
     if not ctx.execute:
-        out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.demos, init))
+        out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.store, ctx.demos, init))
     else:
         with ctx.bar("fit") as bar:
             out = _ran(ctx, "fit", fit.run(resolved, ctx.store, demos=ctx.demos, init_from=init, progress=bar))
@@ -175,7 +175,7 @@ def _teach(ctx: Context, baseline: str) -> Outcome:
     resolved = _resolve(ctx, "teach", {"teach.baseline": baseline}, task_base=teach.model_task(ctx.store, ctx.model))
     step = f"teach {baseline}"
     if not ctx.execute:
-        out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.model))
+        out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.store, ctx.model))
     else:
         with ctx.bar(step) as bar:
             out = _ran(ctx, step, teach.run(resolved, ctx.store, model=ctx.model, progress=bar))
@@ -188,7 +188,7 @@ def _evaluate(ctx: Context) -> Outcome:
     ids = [ctx.policies[b] for b in ctx.chain.baselines]
     resolved = _resolve(ctx, "evaluate", task_base=evaluate.policies_task(ctx.store, ids, None))
     if not ctx.execute:
-        out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, dict(ctx.policies)))
+        out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, ctx.store, dict(ctx.policies)))
     else:
         with ctx.bar("evaluate") as bar:
             out = _ran(ctx, "evaluate", evaluate.run(resolved, ctx.store, policies=ids, progress=bar))
@@ -200,7 +200,7 @@ def _report(ctx: Context) -> Outcome:
     cfg = _resolve(ctx, "report").stage
     inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
     if not ctx.execute:
-        out = _planned(ctx, "report", "report", report.report_id(cfg, inputs))
+        out = _planned(ctx, "report", "report", report.report_id(cfg, ctx.store, inputs))
         found = ctx.store.find("report", out.id) if out.status == UP_TO_DATE and out.id else None
         return out._replace(path=str(report.main_file(found))) if found else out
     result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))

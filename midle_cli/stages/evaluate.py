@@ -114,16 +114,16 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     return rows
 
 
-def evaluation_inputs(policies: dict[str, str]) -> list[dict[str, str]]:
-    """The input records of an evaluation: one policy id per baseline, in baseline order."""
-    return [{"kind": "policy", "id": id, "role": b} for b, id in sorted(policies.items())]
+def evaluation_inputs(store: Store, policies: dict[str, str]) -> list[dict[str, str]]:
+    """The input records of an evaluation: one policy id (and digest) per baseline, in baseline order."""
+    return [store.input_record("policy", id, b) for b, id in sorted(policies.items())]
 
 
-def evaluation_id(resolved: Resolved, policies: dict[str, str]) -> str:
+def evaluation_id(resolved: Resolved, store: Store, policies: dict[str, str]) -> str:
     """Id of the evaluation of ``{baseline: policy id}`` under these settings (how jobs run does not count)."""
     config = resolved.as_dict(STAGE)
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
-    return artifact_id(KIND, STAGE, identity, evaluation_inputs(policies), [])
+    return artifact_id(KIND, STAGE, identity, evaluation_inputs(store, policies), [])
 
 
 @holds_inputs
@@ -136,8 +136,8 @@ def run(
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
     config = resolved.as_dict(STAGE)
     policy_ids = {b: a.id for b, a in by_baseline.items()}
-    inputs = evaluation_inputs(policy_ids)
-    aid = evaluation_id(resolved, policy_ids)
+    inputs = evaluation_inputs(store, policy_ids)
+    aid = evaluation_id(resolved, store, policy_ids)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found

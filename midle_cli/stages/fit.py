@@ -107,17 +107,17 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def model_inputs(demos_id: str, init_id: str | None) -> list[dict[str, str]]:
-    """The input records of a model: the demos it is fitted to and the model it starts from (if any)."""
-    inputs = [{"kind": "demos", "id": demos_id, "role": "demos"}]
+def model_inputs(store: Store, demos_id: str, init_id: str | None) -> list[dict[str, str]]:
+    """The input records of a model: the demos it is fitted to and the model it starts from (if any), with their digests."""
+    inputs = [store.input_record("demos", demos_id, "demos")]
     if init_id is not None:
-        inputs.append({"kind": KIND, "id": init_id, "role": "init"})
+        inputs.append(store.input_record(KIND, init_id, "init"))
     return inputs
 
 
-def model_id(resolved: Resolved, demos_id: str, init_id: str | None = None) -> str:
+def model_id(resolved: Resolved, store: Store, demos_id: str, init_id: str | None = None) -> str:
     """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(demos_id, init_id), [])
+    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(store, demos_id, init_id), [])
 
 
 @holds_inputs
@@ -136,9 +136,9 @@ def run(
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
     parent, model = _parent_model(store, init_from, task) if init_from else (None, _new_model(task, cfg))
-    inputs = model_inputs(demos_art.id, parent.id if parent else None)
+    inputs = model_inputs(store, demos_art.id, parent.id if parent else None)
     config = resolved.as_dict(STAGE)
-    aid = model_id(resolved, demos_art.id, parent.id if parent else None)
+    aid = artifact_id(KIND, STAGE, config, inputs, [])
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found

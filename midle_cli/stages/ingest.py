@@ -69,8 +69,9 @@ def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
     fmt = _format(cfg.format, mapping.format, paths)
     files = ingest.input_files(paths)
-    files += ingest.referenced_files(fmt, files, Path(cfg.assets) if cfg.assets else None)
     raw_inputs = [{"path": str(p.resolve()), "sha256": input_digest(p), "size": p.stat().st_size} for p in files]
+    raw_inputs += [{"path": str(p.resolve()), "sha256": input_digest(p), "size": p.stat().st_size, "role": "referenced"}
+                   for p in ingest.referenced_files(fmt, files, Path(cfg.assets) if cfg.assets else None)]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
     return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)

@@ -53,9 +53,9 @@ def run(cfg: ReportConfig, store: Store, *, evaluation: str | None = None, model
     """Build and publish the report artifact (or find it up to date)."""
     chosen = choose_inputs(store, {"evaluation": evaluation, "model": model, "demos": demos})
     arts = {kind: store.load(kind, ref) for kind, ref in chosen.items()}
-    inputs = _lineage({kind: art.id for kind, art in arts.items()})
+    inputs = _lineage(store, {kind: art.id for kind, art in arts.items()})
     config = {STAGE: dataclasses.asdict(cfg)}
-    aid = report_id(cfg, {kind: art.id for kind, art in arts.items()})
+    aid = report_id(cfg, store, {kind: art.id for kind, art in arts.items()})
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
@@ -68,13 +68,13 @@ def run(cfg: ReportConfig, store: Store, *, evaluation: str | None = None, model
     return StageResult(art, False, summary)
 
 
-def _lineage(ids: dict[str, str]) -> list[dict[str, str]]:
-    return [{"kind": kind, "id": ids[kind], "role": kind} for kind in INPUT_KINDS if kind in ids]
+def _lineage(store: Store, ids: dict[str, str]) -> list[dict[str, str]]:
+    return [store.input_record(kind, ids[kind], kind) for kind in INPUT_KINDS if kind in ids]
 
 
-def report_id(cfg: ReportConfig, ids: dict[str, str]) -> str:
+def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str]) -> str:
     """The id a report of these inputs ({kind: artifact id}) with this config has, without building it."""
-    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(ids), [])
+    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(store, ids), [])
 
 
 def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path) -> dict[str, Any]:

@@ -61,14 +61,14 @@ class _ProgressCallback(BaseCallback):
         return True
 
 
-def policy_inputs(model_id: str) -> list[dict[str, str]]:
-    """The input record of a policy: the model it plans with."""
-    return [{"kind": "model", "id": model_id, "role": "model"}]
+def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
+    """The input record of a policy: the model it plans with (with its digest)."""
+    return [store.input_record("model", model_id, "model")]
 
 
-def policy_id(resolved: Resolved, model_id: str) -> str:
+def policy_id(resolved: Resolved, store: Store, model_id: str) -> str:
     """Id of the policy these settings train with model ``model_id``."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), policy_inputs(model_id), [])
+    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), policy_inputs(store, model_id), [])
 
 
 @holds_inputs
@@ -86,8 +86,8 @@ def run(
     if mode == "true" and learner is None:
         raise InvalidInputError(f"oracle needs the true learner, but model {model_art.id} was fitted to demos without one (real data)")
     config = resolved.as_dict(STAGE)
-    inputs = policy_inputs(model_art.id)
-    aid = policy_id(resolved, model_art.id)
+    inputs = policy_inputs(store, model_art.id)
+    aid = artifact_id(KIND, STAGE, config, inputs, [])
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found

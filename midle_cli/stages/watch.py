@@ -56,7 +56,7 @@ def ingested_hashes(store: Store) -> set[str]:
     for id in store.ids(KIND):
         art = store.find(KIND, id)
         if art is not None:
-            out.update(r["sha256"] for r in art.manifest["raw_inputs"])
+            out.update(r["sha256"] for r in art.manifest["raw_inputs"] if "role" not in r)
     return out
 
 
@@ -92,7 +92,7 @@ def newest_from(store: Store, folder: Path) -> Artifact | None:
     found = []
     for id in store.ids(KIND):
         art = store.find(KIND, id)
-        raw = art.manifest["raw_inputs"] if art is not None else []
+        raw = [r for r in art.manifest["raw_inputs"] if "role" not in r] if art is not None else []
         if art is not None and raw and all(Path(r["path"]).is_relative_to(root) for r in raw):
             found.append(art)
     return max(found, key=lambda a: (a.manifest["created"], a.id), default=None)
