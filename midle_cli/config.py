@@ -360,6 +360,9 @@ def _parse_scalar(raw: str) -> Any:
         return json.loads(raw)
     except json.JSONDecodeError:
         return raw
+    except (RecursionError, ValueError):  # JSON nested thousands deep, or an integer of over 4300 digits
+        raise UsageError(f"the value {raw[:40]!r}... is nested too deep or holds an integer too long to read "
+                         "(over 4300 digits); fix: give a plain number, string or short list") from None
 
 
 def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
@@ -373,6 +376,11 @@ def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
         raise UsageError(f"{what} {path} is a directory; fix: give a TOML file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UsageError(f"{what} {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    except (RecursionError, ValueError):  # tables or arrays nested thousands deep, an integer of over 4300 digits
+        raise UsageError(f"{what} {path} nests too deep or holds an integer too long to read (over 4300 digits); "
+                         "fix: check its values") from None
+    except OSError as exc:
+        raise UsageError(f"{what} {path} cannot be read ({exc.strerror or exc}); fix: make it readable") from None
 
 
 def read_toml(path: Path) -> dict[str, Any]:

@@ -145,23 +145,22 @@ def test_gc_in_a_loop_never_removes_the_input_of_a_running_stage(tmp_path: Path,
     code, out, err = midle("simulate", *TINY, "--seed", "0", "--store", str(root))
     assert code == 0, err
     spare, real_train = out["artifact"]["id"], fit.train
-    for seed in (1,):
-        code, out, err = midle("simulate", *TINY, "--seed", str(seed), "--store", str(root))  # latest: the fit's input
-        target, removed = out["artifact"]["id"], []
-        started, gc_done, stop = threading.Event(), threading.Event(), threading.Event()
+    code, out, err = midle("simulate", *TINY, "--seed", "1", "--store", str(root))  # latest: the fit's input
+    target, removed = out["artifact"]["id"], []
+    started, gc_done, stop = threading.Event(), threading.Event(), threading.Event()
 
-        def train(*args, **kwargs):  # the fit has read its input; gc runs before it trains
-            started.set()
-            gc_done.wait(60)
-            return real_train(*args, **kwargs)
+    def train(*args, **kwargs):  # the fit has read its input; gc runs before it trains
+        started.set()
+        gc_done.wait(60)
+        return real_train(*args, **kwargs)
 
-        monkeypatch.setattr(fit, "train", train)
-        user = threading.Thread(target=_other_user, args=(root, spare, started, gc_done, stop, removed))
-        user.start()
-        code, out, err = midle("fit", "--epochs", "3", "--store", str(root))
-        stop.set()
-        user.join()
-        assert code == 0 and gc_done.is_set(), err
-        assert [i["id"] for i in Store(root).resolve("model", out["artifact"]["id"]).manifest["inputs"]] == [target]
-        assert target not in removed and target in Store(root).ids("demos")
-        assert inspect.verify(Store(root), None, None)[1] == []
+    monkeypatch.setattr(fit, "train", train)
+    user = threading.Thread(target=_other_user, args=(root, spare, started, gc_done, stop, removed))
+    user.start()
+    code, out, err = midle("fit", "--epochs", "3", "--store", str(root))
+    stop.set()
+    user.join()
+    assert code == 0 and gc_done.is_set(), err
+    assert [i["id"] for i in Store(root).resolve("model", out["artifact"]["id"]).manifest["inputs"]] == [target]
+    assert target not in removed and target in Store(root).ids("demos")
+    assert inspect.verify(Store(root), None, None)[1] == []

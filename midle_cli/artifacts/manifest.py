@@ -167,7 +167,14 @@ def read(folder: Path) -> dict[str, Any]:
         raise ArtifactError(
             f"{path} is not valid JSON ({exc.msg}, line {exc.lineno}); it was truncated or edited: re-run its stage with --force"
         ) from None
-    if not isinstance(manifest, dict) or manifest.get("seal") != seal(manifest) or canonical_json(manifest) != text:
+    except (RecursionError, ValueError):
+        raise ArtifactError(f"{path} nests too deep or holds an integer too long to read; it was edited: "
+                            "re-run its stage with --force") from None
+    try:
+        sealed = isinstance(manifest, dict) and manifest.get("seal") == seal(manifest) and canonical_json(manifest) == text
+    except (RecursionError, ValueError):  # a number such as 1e999999 reads as infinity, which no manifest holds
+        sealed = False
+    if not sealed:
         raise ArtifactError(f"{path} was modified after it was written (seal mismatch); re-run its stage with --force")
     try:
         jsonschema.validate(manifest, load_schema("manifest"))

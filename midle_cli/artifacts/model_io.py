@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import pickle
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -33,9 +35,14 @@ def read(folder: Path) -> tuple[LearningDynamicsModel, dict[str, Any]]:
         meta = json.loads((folder / META).read_text())
         cfg = meta["model_config"]
         model = LearningDynamicsModel(ModelConfig(**{**cfg, "theta_low": tuple(cfg["theta_low"]), "theta_high": tuple(cfg["theta_high"])}))
-        model.load_state_dict(torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True))
-    except (OSError, KeyError, TypeError, ValueError, RuntimeError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{folder}: cannot load the model ({type(exc).__name__}: {exc}); re-run `midle fit` with --force") from None
+        with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file before refusing it
+            warnings.simplefilter("ignore")
+            state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)
+        model.load_state_dict(state)
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError, RecursionError, pickle.UnpicklingError) as exc:
+        reason = str(exc).splitlines()[0][:200] if str(exc) else ""
+        raise ArtifactError(f"{folder}: cannot load the model ({type(exc).__name__}: {reason}); nothing in it was run; "
+                            "re-run `midle fit` with --force") from None
     model.eval()
     return model, meta
 

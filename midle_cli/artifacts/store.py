@@ -17,6 +17,7 @@ moment leaves only a stale ``.tmp`` entry that the next writer removes once no p
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 import re
@@ -38,6 +39,7 @@ LATEST = "latest"
 TMP = ".tmp"
 LOCK = ".lock"
 ID = re.compile(r"[0-9a-f]{16}")
+FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)  # a write refused by the disk, not by the code
 REPLACED = "replaced-"  # an artifact moved aside by a --force republish that could not swap atomically
 
 
@@ -344,6 +346,14 @@ class Store:
                 raise unwritable(self.root, exc) from None
         try:
             yield folder
+        except OSError as exc:
+            if exc.errno in FULL or "No space left" in str(exc):
+                raise unwritable(self.root, exc) from None
+            raise
+        except RuntimeError as exc:  # torch.save reports a failed write so
+            if "file write failed" in str(exc) or "failed writing file" in str(exc):
+                raise unwritable(self.root, OSError(errno.ENOSPC, "a write failed (is the disk full?)", str(folder))) from None
+            raise
         finally:
             shutil.rmtree(folder, ignore_errors=True)
             with contextlib.suppress(OSError):

@@ -113,6 +113,8 @@ def load(path: Path | None) -> Mapping:
         raise UsageError(f"mapping file {path} cannot be read ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"mapping file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    except (RecursionError, ValueError):  # nested thousands deep, or an integer of over 4300 digits
+        raise UsageError(f"mapping file {path} nests too deep or holds an integer too long to read; fix: check its values") from None
     return parse(data, str(path))
 
 

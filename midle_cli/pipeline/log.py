@@ -21,6 +21,18 @@ LOG_FILE = Path("logs") / "pipeline.log"
 FILE_FORMAT = "%(asctime)s pid %(process)d %(levelname)s %(message)s"
 
 
+class _LogFile(logging.FileHandler):
+    """A log file that remembers a failed write (a full disk) instead of printing a traceback per line."""
+
+    failure: OSError | None = None
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 - logging's name
+        """Keep the first write error; the run reports it once, at its end."""
+        exc = sys.exc_info()[1]
+        if self.failure is None and isinstance(exc, OSError):
+            self.failure = exc
+
+
 def log_path(root: Path, log_file: Path | None) -> Path:
     """Where the log goes off a terminal: --log-file, else <store>/logs/pipeline.log."""
     return log_file if log_file is not None else root / LOG_FILE
@@ -43,7 +55,7 @@ def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) ->
         path = log_path(root, log_file)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            file = logging.FileHandler(path, mode="a", encoding="utf-8")
+            file = _LogFile(path, mode="a", encoding="utf-8")
         except OSError as exc:
             raise UsageError(f"cannot write the log file {path} ({exc.strerror}); fix: give --log-file a writable file") from None
         stamp = logging.Formatter(FILE_FORMAT, "%Y-%m-%dT%H:%M:%SZ")
@@ -57,5 +69,11 @@ def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) ->
     finally:
         for handler in handlers:
             logger.removeHandler(handler)
-            handler.close()
+            with contextlib.suppress(OSError):
+                handler.close()
         logging.Logger.manager.loggerDict.pop(logger.name, None)
+    failed = next((h for h in handlers if isinstance(h, _LogFile) and h.failure is not None), None)
+    if failed is not None:
+        reason = failed.failure.strerror if failed.failure and failed.failure.strerror else failed.failure
+        raise UsageError(f"cannot write the log file {failed.baseFilename} ({reason}); the run itself finished and its "
+                         "artifacts are in the store; fix: free space there, or give --log-file a writable file")

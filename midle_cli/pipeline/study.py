@@ -107,6 +107,10 @@ def load(path: Path) -> Study:
     if twice:
         raise UsageError(f"study file {path}: chain name '{twice[0]}' is used twice; fix: give each [[chain]] its own name")
     store = Path(head["store"]) if "store" in head else None
+    for label in [str(head.get("name", "")), *names]:
+        if any(ord(c) < 32 or ord(c) == 127 for c in label):
+            raise UsageError(f"study file {path}: the name {label[:60]!r} holds a control character (a newline?), which would "
+                             "break the lines of pipeline.log; fix: use letters, digits, spaces and punctuation")
     return Study(path, str(head.get("name", path.stem)), base / store if store else None, tuple(parsed))
 
 
