@@ -19,7 +19,7 @@ from typing import Any
 import jsonschema
 
 from midle_cli import __version__
-from midle_cli.artifacts.schemas import load_schema
+from midle_cli.artifacts.schemas import load_schema, validate
 from midle_cli.errors import ArtifactError
 
 MANIFEST = "manifest.json"
@@ -107,7 +107,7 @@ def build(
         "summary": summary,
     }
     manifest["seal"] = seal(manifest)
-    jsonschema.validate(manifest, load_schema("manifest"))
+    validate(manifest, "manifest")
     return manifest
 
 
@@ -177,7 +177,7 @@ def read(folder: Path) -> dict[str, Any]:
     if not sealed:
         raise ArtifactError(f"{path} was modified after it was written (seal mismatch); re-run its stage with --force")
     try:
-        jsonschema.validate(manifest, load_schema("manifest"))
+        validate(manifest, "manifest")
     except jsonschema.ValidationError as exc:
         raise ArtifactError(f"{path} does not follow schemas/manifest.schema.json ({exc.message[:200]})") from None
     bad = [f"'{f['path'][:80]}' {why}" for f in manifest["files"] if (why := bad_path(f["path"]))]

@@ -1,27 +1,27 @@
-"""`midle teach`: train a PPO robot policy that plans with the human's learning dynamics."""
+"""`midle teach`: train a PPO robot policy that plans with the human's learning dynamics, or record a planner's settings."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecMonitor
 
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
-from midle_cli.learners import LearnerConfig
+from midle_cli.learners import Learner, LearnerConfig
+from midle_cli.planning import Planner, TrueLearning
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
-from midle_cli.teaching import TeachingVecEnv
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
 
 STAGE = "teach"
 KIND = "policy"
@@ -51,14 +51,29 @@ def check_baseline(baseline: str, task: Task) -> None:
         raise UsageError(f"baseline {baseline} does not apply to task {task.name}; trained baselines: {', '.join(valid)}")
 
 
-class _ProgressCallback(BaseCallback):
-    def __init__(self, progress: Progress, total: int):
-        super().__init__()
-        self.report, self.total = progress, total
+def _progress_callback(progress: Progress, total: int, per_update: int) -> Any:
+    """An SB3 callback that moves the bar every step and reports each PPO update with the mean return of its recent episodes."""
+    from stable_baselines3.common.callbacks import BaseCallback  # SB3 loads only when a policy is trained
 
-    def _on_step(self) -> bool:
-        self.report(min(self.num_timesteps, self.total), self.total)
-        return True
+    class _ProgressCallback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.updates = -(-total // per_update)  # PPO collects whole rollouts: ceil(total / steps per rollout)
+
+        def _on_training_start(self) -> None:
+            progress(0, total)
+
+        def _on_step(self) -> bool:
+            progress(min(self.num_timesteps, total), total)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            returns = [info["r"] for info in self.model.ep_info_buffer or []]
+            mean = f"mean return {np.mean(returns):.4g}" if returns else "no episode finished yet"
+            update = self.num_timesteps // per_update
+            progress(min(self.num_timesteps, total), total, f"update {update}/{self.updates} {mean}")
+
+    return _ProgressCallback()
 
 
 def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
@@ -66,16 +81,22 @@ def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
     return [store.input_record("model", model_id, "model")]
 
 
+PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch")
+
+
 def policy_id(resolved: Resolved, store: Store, model_id: str) -> str:
-    """Id of the policy these settings train with model ``model_id``."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), policy_inputs(store, model_id), [])
+    """Id of the policy these settings train with model ``model_id``; settings the chosen planner ignores do not count."""
+    config = resolved.as_dict(STAGE)
+    ignored = ("planner", "mpc") if resolved.stage.planner == "ppo" else PPO_ONLY  # a PPO policy keeps the id it had before planners
+    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in ignored}}
+    return artifact_id(KIND, STAGE, identity, policy_inputs(store, model_id), [])
 
 
 @holds_inputs
 def run(
     resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
 ) -> StageResult:
-    """Train the configured baseline's policy with PPO and publish a policy artifact."""
+    """Train the configured baseline's policy with PPO (or record the planner's settings) and publish a policy artifact."""
     cfg, task, _ = resolved
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
@@ -87,22 +108,29 @@ def run(
         raise InvalidInputError(f"oracle needs the true learner, but model {model_art.id} was fitted to demos without one (real data)")
     config = resolved.as_dict(STAGE)
     inputs = policy_inputs(store, model_art.id)
-    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    aid = policy_id(resolved, store, model_art.id)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
-    f_phi, _ = model_io.read(model_art.path)
-    with torch_threads(1):
-        ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
-    returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
     info = {
         "baseline": cfg.baseline, "mode": mode, "task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m},
-        "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha,
-        "observation": observation_names(task), "training": {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)},
+        "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
     }
-    summary = {"task": task.name, "baseline": cfg.baseline, "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
+    if cfg.planner == "mpc":
+        _check_planner(cfg, task, mode, learner)
+        ppo = None
+        info["mpc"] = dataclasses.asdict(cfg.mpc)  # a planner stores its settings alone: it plans when evaluated
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": "mpc", "horizon": cfg.mpc.horizon}
+    else:
+        f_phi, _ = model_io.read(model_art.path)
+        with torch_threads(1):
+            ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
+        returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
+        info.update(observation=observation_names(task), training={"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)})
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
-        ppo.save(folder / POLICY)
+        if ppo is not None:
+            ppo.save(folder / POLICY)
         (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
@@ -110,14 +138,27 @@ def run(
     return StageResult(art, False, summary)
 
 
+def _check_planner(cfg: Any, task: Task, mode: str, learner: LearnerConfig | None) -> None:
+    """A usage error now, not at evaluation, where the planner cannot plan through this human model."""
+    if mode == "true" and learner is not None:
+        model = TrueLearning(task, Learner(task, learner))
+        Planner(task, model, cfg.mpc, cfg.alpha)  # raises for adam through the likelihood learner
+
+
 def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
+    # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from midle_cli.teaching import TeachingVecEnv
+
     torch.manual_seed(cfg.seed)
     env = VecMonitor(TeachingVecEnv(task, mode, cfg.alpha, cfg.n_envs, cfg.seed, model=f_phi, learner=learner))
     ppo = PPO(
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    callback = _ProgressCallback(progress, cfg.timesteps) if progress else None
+    callback = _progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs) if progress else None
     ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
     return ppo
 
@@ -134,6 +175,8 @@ def observation_names(task: Task) -> list[str]:
 
 def load_policy(path: Path) -> tuple[PPO, dict[str, Any]]:
     """A published policy and its policy.json; a file that fails to load is an ArtifactError."""
+    from stable_baselines3 import PPO
+
     try:
         info = json.loads((path / INFO).read_text())
         ppo = PPO.load(path / POLICY, device="cpu")
