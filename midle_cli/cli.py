@@ -14,15 +14,17 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from midle_cli import __version__
-from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, ArtifactError, MidleError, UsageError
+from midle_cli.cli_artifacts import artifacts_app
+from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
+from midle_cli.cli_common import errors as _errors
+from midle_cli.errors import EXIT_INTERNAL, UsageError
 
 app = typer.Typer(
     name="midle",
@@ -34,39 +36,15 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect resolved configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+app.add_typer(artifacts_app)  # ls, show, verify, gc, tag, untag, compare: commands at the top level
 
-F = TypeVar("F", bound=Callable[..., Any])
 err_console = Console(stderr=True)
 
 # ---- shared options -------------------------------------------------------------------
-StoreOpt = typer.Option(None, "--store", help="Artifact store folder [env: MIDLE_STORE; default: data/store].")
-JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout.")
 ConfigOpt = typer.Option(None, "--config", help="TOML file of settings ([simulate], [task], [learner] tables).")
 SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
 TaskFileOpt = typer.Option(None, "--task-file", help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
 ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
-
-
-def _errors(fn: F) -> F:
-    """Turn MidleErrors and interrupts into one stderr line and the documented exit code."""
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return fn(*args, **kwargs)
-        except MidleError as exc:
-            typer.echo(f"midle: error: {exc}", err=True)
-            raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            typer.echo("midle: interrupted; nothing was published", err=True)
-            raise typer.Exit(EXIT_INTERRUPTED) from None
-
-    return wrapper  # type: ignore[return-value]
-
-
-def open_store(path: Path | None) -> Store:
-    """The store named by --store, else MIDLE_STORE, else data/store."""
-    return Store(path or Path(os.environ.get("MIDLE_STORE") or "data/store"))
 
 
 def check_task(name: str | None) -> None:
@@ -76,16 +54,6 @@ def check_task(name: str | None) -> None:
 
         task_class(name)
 
-
-def check_non_negative(option: str, value: float | None) -> None:
-    """A negative count or duration is a usage error naming the option."""
-    if value is not None and not value >= 0:
-        raise UsageError(f"{option} must be >= 0, got {value}; fix: give {option} 0 or more")
-
-
-def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
-    """Print a command's result: JSON or a human line, on stdout."""
-    typer.echo(json.dumps(payload, sort_keys=True) if as_json else text)
 
 
 @contextmanager
@@ -400,106 +368,6 @@ def pipeline(
     emit(result.as_json(), as_json, result.text())
     if result.error is not None:
         raise result.error
-
-
-@app.command()
-@_errors
-def gc(
-    keep: int = typer.Option(None, "--keep", help="Also keep the N newest artifacts of each kind (and their inputs) [default: 0]."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed; remove nothing."),
-    wait: float = typer.Option(None, "--wait", help="Seconds to wait while a pipeline holds the store; then exit 4 [default: 0]."),
-    store: Path = StoreOpt,
-    as_json: bool = JsonOpt,
-) -> None:
-    """Remove the artifacts that no kind's latest needs (directly or as an input of an input), never one that is needed.
-
-    Example: midle gc --dry-run   |   midle gc --keep 2
-    """
-    from midle_cli.artifacts import gc as collector
-
-    check_non_negative("--wait", wait)
-    check_non_negative("--keep", keep)
-    found = collector.collect(open_store(store), keep or 0, dry_run=dry_run, wait=wait or 0.0)
-    emit(found.as_json(dry_run), as_json, found.text(dry_run))
-
-
-# ---- artifacts ------------------------------------------------------------------------
-@app.command("ls")
-@_errors
-def list_artifacts(
-    kind: str = typer.Option(None, "--kind", help="Only this kind (demos, model, policy, evaluation, report)."),
-    store: Path = StoreOpt,
-    as_json: bool = JsonOpt,
-) -> None:
-    """List the artifacts in a store, newest last.
-
-    Example: midle ls --kind demos
-    """
-    from midle_cli.artifacts import inspect
-
-    opened = open_store(store)
-    rows = inspect.listing(opened, kind)
-    if as_json:
-        emit({"artifacts": rows}, True, "")
-        return
-    for r in rows:
-        mark = "*" if r["latest"] else " "
-        typer.echo(f"{mark} {r['kind']:<10} {r['id']}  {r['created']}  {r['stage']:<9} {r['summary']}")
-    if not rows:
-        typer.echo("no artifacts" if opened.root.is_dir() else f"no store at {opened.root}", err=True)
-
-
-@app.command()
-@_errors
-def show(
-    ref: str = typer.Argument(..., help="Artifact id, unique id prefix, 'latest' (with --kind) or folder path."),
-    kind: str = typer.Option(None, "--kind", help="Kind to look in (default: every kind)."),
-    store: Path = StoreOpt,
-    as_json: bool = JsonOpt,
-) -> None:
-    """Print an artifact's manifest and its lineage tree.
-
-    Example: midle show 3f9a2c --kind demos
-    """
-    from midle_cli.artifacts import inspect
-
-    art = inspect.find_any(open_store(store), ref, kind)
-    tree = inspect.lineage(open_store(store), art)
-    if as_json:
-        emit({"manifest": art.manifest, "lineage": tree}, True, "")
-        return
-    typer.echo(json.dumps(art.manifest, indent=2, sort_keys=True))
-    typer.echo("lineage:")
-    for line in inspect.render_tree(tree):
-        typer.echo(line)
-
-
-@app.command()
-@_errors
-def verify(
-    ref: str = typer.Argument(None, help="Artifact id or prefix (default: every artifact in the store)."),
-    kind: str = typer.Option(None, "--kind", help="Kind to look in."),
-    store: Path = StoreOpt,
-    as_json: bool = JsonOpt,
-) -> None:
-    """Check manifests, file hashes and lineage; exit 4 naming every bad file.
-
-    Example: midle verify   (the whole store)   |   midle verify 3f9a2c
-    """
-    from midle_cli.artifacts import inspect
-
-    opened = open_store(store)
-    if not opened.root.is_dir():
-        raise ArtifactError(f"store {opened.root} does not exist; fix: give the store's folder with --store or MIDLE_STORE")
-    checked, problems = inspect.verify(opened, ref, kind)
-    if as_json:
-        emit({"checked": checked, "ok": not problems, "problems": problems}, True, "")
-    else:
-        for p in problems:
-            typer.echo(f"midle: error: {p}", err=True)
-        typer.echo(f"{len(checked)} artifact(s) checked, {len(problems)} problem(s)")
-    if problems:
-        raise typer.Exit(4)
 
 
 @config_app.command("show")

@@ -1,6 +1,6 @@
-"""`midle gc`: remove the artifacts that no ``latest`` lineage needs.
+"""`midle gc`: remove the artifacts that no ``latest`` or tag lineage needs.
 
-Kept: every kind's ``latest`` and, transitively, every input of a kept artifact (a report keeps
+Kept: every kind's ``latest``, every tagged artifact and, transitively, every input of a kept artifact (a report keeps
 its evaluation, which keeps its policies, their model and its demos), plus with ``keep`` the
 ``keep`` newest artifacts of each kind and their lineage. Everything else goes. Removal holds the
 store's lock (no stage publishes meanwhile) and is crash-safe: each artifact folder is first
@@ -16,6 +16,7 @@ import uuid
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from midle_cli.artifacts import tags
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
 from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, unwritable
 from midle_cli.errors import ArtifactError, UsageError
@@ -62,9 +63,10 @@ def _all(store: Store) -> dict[tuple[str, str], Artifact]:
 
 
 def plan(store: Store, keep: int = 0) -> GcPlan:
-    """The artifacts referenced by a ``latest`` lineage (or among the ``keep`` newest of a kind), and the rest."""
+    """The artifacts referenced by a ``latest`` or a tag's lineage (or among the ``keep`` newest of a kind), and the rest."""
     arts = _all(store)
     roots = [(k, store.latest_id(k)) for k in KINDS if store.latest_id(k) is not None]
+    roots += [(t.kind, t.id) for t in tags.all_tags(store)]
     for kind in KINDS:
         newest = sorted((a for a in arts.values() if a.kind == kind), key=lambda a: (a.manifest["created"], a.id), reverse=True)
         roots += [(a.kind, a.id) for a in newest[:keep]]

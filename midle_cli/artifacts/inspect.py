@@ -2,29 +2,93 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
 
 from midle_cli.artifacts import manifest as mf
+from midle_cli.artifacts import tags
 from midle_cli.artifacts.store import KINDS, Artifact, Store
 from midle_cli.errors import ArtifactError, UsageError
 
 
-def listing(store: Store, kind: str | None) -> list[dict[str, Any]]:
-    """One row per artifact (oldest first), marking each kind's latest."""
-    kinds = [kind] if kind else list(KINDS)
-    rows = []
-    for k in kinds:
+def listing(store: Store, kind: str | None, where: list[str] | None = None) -> list[dict[str, Any]]:
+    """One row per artifact (oldest first), marking each kind's latest and naming its tags; ``where`` keeps KEY=VALUE matches."""
+    if kind is not None:
+        store.kind_dir(kind)  # an unknown kind is a usage error naming the valid ones
+    conditions = _conditions(where or [])
+    named = tags.by_artifact(store)
+    rows, seen = [], set()
+    for k in [kind] if kind else list(KINDS):
         latest = store.latest_id(k)
         for id in store.ids(k):
             art = store.find(k, id)
             if art is None:
                 continue
+            found = facts(art)
+            seen |= set(found)
+            if any(found.get(key) != value for key, value in conditions):
+                continue
             m = art.manifest
             rows.append({"kind": k, "id": id, "created": m["created"], "stage": m["stage"], "latest": id == latest,
-                         "path": str(art.path), "summary": m["summary"]})
+                         "path": str(art.path), "summary": m["summary"], "tags": named.get((k, id), [])})
+    unknown = [key for key, _ in conditions if key not in seen]
+    if unknown and seen:
+        raise UsageError(f"--where {unknown[0]}=...: no artifact has a field '{unknown[0]}'; fix: use one of "
+                         f"{', '.join(sorted(k for k in seen if '.' not in k))} or a setting such as fit.epochs")
     return sorted(rows, key=lambda r: (r["created"], r["kind"], r["id"]))
+
+
+def _conditions(where: list[str]) -> list[tuple[str, str]]:
+    out = []
+    for item in where:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"--where {item!r}: expected KEY=VALUE, e.g. task=robot-arm or fit.epochs=50")
+        out.append((key.strip(), value.strip()))
+    return out
+
+
+def _text(value: Any) -> str:
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def facts(art: Artifact) -> dict[str, str]:
+    """What ``--where`` can match, as text: kind, id, stage, task, every summary entry and every setting as section.key."""
+    m = art.manifest
+    out = {"kind": art.kind, "id": art.id, "stage": m["stage"]}
+    out.update({k: _text(v) for k, v in m["summary"].items() if not isinstance(v, dict)})
+    for section, table in m["config"].items():
+        if isinstance(table, dict):
+            out.update({f"{section}.{k}": _text(v) for k, v in table.items()})
+    task = m["config"].get("task", {}).get("name") if isinstance(m["config"].get("task"), dict) else None
+    if task or "task" in m["summary"]:
+        out["task"] = str(task or m["summary"]["task"])
+    return out
+
+
+def one_line(kind: str, summary: dict[str, Any]) -> str:
+    """A short human summary of an artifact for `midle ls`."""
+    def num(key: str, fmt: str = ".4g") -> str:
+        value = summary.get(key)
+        return format(value, fmt) if isinstance(value, (int, float)) else "-"
+
+    if kind == "demos":
+        origin = summary.get("learner") or summary.get("format") or ""
+        return f"{summary.get('task', '?')} {origin}: {summary.get('episodes', '?')} episodes, {summary.get('frames', '?')} frames"
+    if kind == "model":
+        err = f", theta error {num('theta_error_best')}" if "theta_error_best" in summary else ""
+        return f"{summary.get('task', '?')}: best epoch {summary.get('best_epoch', '?')}, val log-lik {num('val_loglik_best')}{err}"
+    if kind == "policy":
+        return f"{summary.get('task', '?')} {summary.get('baseline', '?')}: {summary.get('timesteps', '?')} steps, return {num('mean_return_last')}"
+    if kind == "evaluation":
+        aucs = [f"{b} {v['theta_error_auc']:.3g}" for b, v in summary.items() if isinstance(v, dict) and "theta_error_auc" in v]
+        return "AUC " + ", ".join(aucs) if aucs else ""
+    verdicts = summary.get("verdicts", {})
+    held = [h for h, v in verdicts.items() if v == "supported"]
+    failed = [h for h, v in verdicts.items() if v == "not supported"]
+    return f"supported: {' '.join(held) or '-'}; not supported: {' '.join(failed) or '-'}"
 
 
 def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
@@ -42,6 +106,8 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
     if os.sep in ref:
         raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder "
                             "(`midle ls` lists them)")
+    if tags.is_tag_name(ref):
+        return tags.resolve(store, ref, None)
     kinds = [k for k in KINDS if any(i.startswith(ref) for i in store.ids(k))]
     if not kinds:
         raise ArtifactError(f"no artifact matches '{ref}' in store {store.root}; fix: `midle ls` lists them")
@@ -95,4 +161,22 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
         targets, problems = [find_any(store, ref, kind)], []
     for art in targets:
         problems.extend(store.verify(art))
+    if ref is None:
+        problems.extend(_tag_problems(store, kind))
     return [f"{a.kind}/{a.id}" for a in targets], problems
+
+
+def _tag_problems(store: Store, kind: str | None) -> list[str]:
+    """Tags that cannot be read or that name an artifact not in the store."""
+    problems = []
+    root = tags.folder(store)
+    names = sorted(p.name for p in root.iterdir() if p.is_file() and tags.is_tag_name(p.name)) if root.is_dir() else []
+    for name in names:
+        try:
+            tag = tags.read(store, name)
+        except ArtifactError as exc:
+            problems.append(str(exc))
+            continue
+        if tag is not None and (kind is None or tag.kind == kind) and not (store.kind_dir(tag.kind) / tag.id).is_dir():
+            problems.append(f"tag '{name}' names {tag.kind} {tag.id}, which is not in the store; fix: `midle untag {name}`")
+    return problems

@@ -113,7 +113,7 @@ class Store:
         return Artifact(kind, id, path, mf.read(path))
 
     def resolve(self, kind: str, ref: str | None = None) -> Artifact:
-        """An artifact named by None/'latest', an id, a unique id prefix or a folder path (checked); '' is a UsageError."""
+        """An artifact named by None/'latest', an id, a unique id prefix, a tag or a folder path (checked); '' is a UsageError."""
         if ref is not None and not ref.strip():
             raise UsageError(f"an empty {kind} reference matches every {kind} artifact; "
                              f"fix: give an id, a unique id prefix, a folder or 'latest' (`midle ls --kind {kind}` lists them)")
@@ -128,6 +128,10 @@ class Store:
         path = Path(ref)
         if os.sep in ref or path.is_dir() and (path / mf.MANIFEST).exists():
             return self._from_path(kind, path)
+        from midle_cli.artifacts import tags  # tags build on the store: imported here, not at the top
+
+        if tags.is_tag_name(ref):  # a tag name is never an id prefix (it holds a non-hex character)
+            return tags.resolve(self, ref, kind)
         matches = [i for i in self.ids(kind) if i.startswith(ref)]
         if not matches:
             others = [k for k in KINDS if k != kind and any(i.startswith(ref) for i in self.ids(k))]

@@ -1,0 +1,146 @@
+"""Tags: names people give artifacts (``midle tag best-g1 3f9a``), usable wherever an artifact reference is.
+
+A tag is a one-line file ``<store>/tags/<name>`` holding ``<kind> <id>``, written like ``latest``:
+to a temporary file, fsynced, renamed into place under the store's lock, so a reader sees the old
+target or the new one, never half a file. A tag name holds at least one character that is not
+a lower-case hex digit, so it can never be read as an id prefix; ``latest`` is reserved. gc keeps
+every tagged artifact with its whole lineage.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import NamedTuple
+
+from midle_cli.artifacts.store import KINDS, LATEST, Artifact, Store, unwritable
+from midle_cli.errors import ArtifactError, UsageError
+
+TAGS = "tags"
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+HEX = re.compile(r"[0-9a-f]+")
+
+
+class Tag(NamedTuple):
+    """A tag and the artifact it names."""
+
+    name: str
+    kind: str
+    id: str
+
+
+def folder(store: Store) -> Path:
+    """The folder of a store's tags."""
+    return store.root / TAGS
+
+
+def check_name(name: str) -> str:
+    """A valid tag name, or a usage error saying what a tag name may hold."""
+    if not NAME.fullmatch(name) or HEX.fullmatch(name) or name == LATEST:
+        raise UsageError(f"tag name {name!r} is not allowed: a tag is 1-64 letters, digits, '.', '_' or '-', starting with a letter "
+                         "or digit, with at least one character that is not a hex digit (so it is never an id prefix), "
+                         "and not 'latest'; fix: e.g. best-g1")
+    return name
+
+
+def is_tag_name(ref: str) -> bool:
+    """Whether ``ref`` is shaped like a tag name (and therefore never an id prefix)."""
+    return bool(NAME.fullmatch(ref)) and not HEX.fullmatch(ref) and ref != LATEST
+
+
+def read(store: Store, name: str) -> Tag | None:
+    """The tag ``name``, or None when the store has none by that name; an unreadable tag file is an ArtifactError."""
+    path = folder(store) / name
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"tag file {path} cannot be read ({exc}); fix: `midle untag {name}` and tag again") from None
+    parts = text.split()
+    if len(parts) != 2 or parts[0] not in KINDS or not HEX.fullmatch(parts[1]):
+        raise ArtifactError(f"tag file {path} should hold '<kind> <id>', got {text.strip()[:80]!r}; fix: `midle untag {name}` and tag again")
+    return Tag(name, parts[0], parts[1])
+
+
+def all_tags(store: Store) -> list[Tag]:
+    """Every tag of the store, by name (stray files that are not tags are skipped)."""
+    root = folder(store)
+    if not root.is_dir():
+        return []
+    found = [read(store, p.name) for p in sorted(root.iterdir()) if p.is_file() and is_tag_name(p.name)]
+    return [t for t in found if t is not None]
+
+
+def by_artifact(store: Store) -> dict[tuple[str, str], list[str]]:
+    """{(kind, id): [tag names]} for every tagged artifact."""
+    out: dict[tuple[str, str], list[str]] = {}
+    for tag in all_tags(store):
+        out.setdefault((tag.kind, tag.id), []).append(tag.name)
+    return out
+
+
+def resolve(store: Store, name: str, kind: str | None) -> Artifact:
+    """The artifact a tag names, checked to be of ``kind`` (when given) and present in the store."""
+    tag = read(store, name)
+    if tag is None:
+        known = ", ".join(t.name for t in all_tags(store)[:8]) or "none"
+        raise ArtifactError(f"no artifact or tag matches '{name}' in store {store.root} (tags: {known}); "
+                            "fix: `midle ls` lists artifacts and their tags")
+    if kind is not None and tag.kind != kind:
+        raise ArtifactError(f"tag '{name}' names a {tag.kind} artifact ({tag.id}), not a {kind} artifact; fix: give a {kind} artifact")
+    found = store.find(tag.kind, tag.id)
+    if found is None:
+        raise ArtifactError(f"tag '{name}' names {tag.kind} {tag.id}, which is not in the store (deleted by hand?); "
+                            f"fix: `midle untag {name}`, or rebuild the artifact")
+    return found
+
+
+def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | None:
+    """Point tag ``name`` at an artifact (atomically, under the store's lock); returns the tag it replaced, if any.
+
+    Moving an existing tag to another artifact needs ``force``: nothing is silently overwritten.
+    """
+    check_name(name)
+    with store.lock():
+        old = read(store, name)
+        if old is not None and (old.kind, old.id) != (art.kind, art.id) and not force:
+            raise UsageError(f"tag '{name}' already names {old.kind} {old.id}; fix: add --force to move it to {art.kind} {art.id}, "
+                             f"or choose another name")
+        root = folder(store)
+        tmp = root / f".{name}.{os.getpid()}.tmp"
+        try:
+            root.mkdir(exist_ok=True)
+            with open(tmp, "w", encoding="utf-8") as fh:
+                fh.write(f"{art.kind} {art.id}\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, root / name)
+            _fsync_dir(root)
+        except OSError as exc:
+            raise unwritable(store.root, exc) from None
+    return old
+
+
+def remove(store: Store, name: str) -> Tag:
+    """Delete tag ``name`` (under the store's lock); the artifact stays. An unknown tag is an ArtifactError."""
+    check_name(name)
+    with store.lock():
+        old = read(store, name)
+        if old is None:
+            raise ArtifactError(f"no tag '{name}' in store {store.root}; fix: `midle ls` shows the tags")
+        try:
+            os.unlink(folder(store) / name)
+            _fsync_dir(folder(store))
+        except OSError as exc:
+            raise unwritable(store.root, exc) from None
+    return old
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

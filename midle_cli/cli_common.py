@@ -1,0 +1,81 @@
+"""What every `midle` command shares: the error handler, the store option, printing results and tables.
+
+The error handler is the one place where a MidleError becomes a stderr line and an exit code.
+Tables are rich tables on a terminal and plain aligned columns otherwise (pipes, files, cron).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import typer
+
+from midle_cli.artifacts import Store
+from midle_cli.errors import EXIT_INTERRUPTED, MidleError, UsageError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+StoreOpt = typer.Option(None, "--store", help="Artifact store folder [env: MIDLE_STORE; default: data/store].")
+JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout.")
+
+
+def errors(fn: F) -> F:
+    """Turn MidleErrors and interrupts into one stderr line and the documented exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except MidleError as exc:
+            typer.echo(f"midle: error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            typer.echo("midle: interrupted; nothing was published", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def open_store(path: Path | None) -> Store:
+    """The store named by --store, else MIDLE_STORE, else data/store."""
+    return Store(path or Path(os.environ.get("MIDLE_STORE") or "data/store"))
+
+
+def check_non_negative(option: str, value: float | None) -> None:
+    """A negative count or duration is a usage error naming the option."""
+    if value is not None and not value >= 0:
+        raise UsageError(f"{option} must be >= 0, got {value}; fix: give {option} 0 or more")
+
+
+def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
+    """Print a command's result: JSON or a human line, on stdout."""
+    typer.echo(json.dumps(payload, sort_keys=True) if as_json else text)
+
+
+def plain_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """Rows as left-aligned columns under a header, two spaces apart, no trailing blanks."""
+    widths = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(headers)]
+    lines = [[h.ljust(w) for h, w in zip(headers, widths)]] + [[c.ljust(w) for c, w in zip(r, widths)] for r in rows]
+    return "\n".join("  ".join(cells).rstrip() for cells in lines)
+
+
+def print_table(headers: Sequence[str], rows: Sequence[Sequence[str]], title: str | None = None) -> None:
+    """A table on stdout: rich on a terminal, plain columns otherwise (so scripts can cut and grep it)."""
+    if not sys.stdout.isatty():
+        if title:
+            typer.echo(title)
+        typer.echo(plain_table(headers, rows))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(*headers, title=title, title_justify="left", header_style="bold")
+    for row in rows:
+        table.add_row(*row)
+    Console().print(table)
