@@ -582,7 +582,7 @@ def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None 
             line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
             lines.append(f"{line}  # {note}" if note else line)
         lines.append("")
-        lines += [render_toml({f"{section}.{key}": value}) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
+        lines += [render_toml({f"{section}.{key}": value}, notes) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
     return "\n".join(lines)
 
 

@@ -8,6 +8,7 @@ of every task, learner and stage config has exactly one entry here.
 from __future__ import annotations
 
 import json
+from typing import Any
 
 PAPER = "paper"
 LATER = "authors' later code"
@@ -56,7 +57,10 @@ STAGES: dict[str, dict[str, str]] = {
             "device": OURS, "d_model": OURS, "n_heads": OURS, "n_layers": OURS, "d_ff": OURS, "encoder_hidden": OURS,
             "episodes_where": OURS, "ood_quantile": OURS},
     "teach": {"baseline": PAPER, "task": OURS, "timesteps": LATER, "n_envs": OURS, "seed": OURS, "alpha": PAPER, "n_steps": OURS,
-              "batch_size": OURS, "n_epochs": OURS, "learning_rate": OURS, "gamma": OURS, "ent_coef": OURS, "net_arch": OURS},
+              "batch_size": OURS, "n_epochs": OURS, "learning_rate": OURS, "gamma": OURS, "ent_coef": OURS, "net_arch": OURS,
+              "planner": PAPER, "mpc": OURS},
+    "teach.mpc": {"horizon": OURS, "iterations": OURS, "method": OURS, "step_size": OURS, "samples": OURS, "elites": OURS,
+                  "effort_weight": OURS, "discount": OURS, "warm_start": OURS, "seed": OURS},
     "evaluate": {"task": OURS, "learner": OURS, "seeds": OURS, "seed": OURS, "episodes": OURS, "alpha": PAPER, "physics": OURS,
                  "random_scale": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS},
     "report": {"formats": OURS, "episodes": OURS, "trajectories": OURS, "strip": OURS, "dpi": OURS},
@@ -73,18 +77,28 @@ def source(section: str, key: str, task: str | None = None, learner: str | None 
     return STAGES.get(section, {}).get(key)
 
 
-def of(values: dict[str, dict[str, object]], task: str | None, learner: str | None) -> dict[str, dict[str, str | None]]:
-    """{section: {key: source}} for resolved settings shaped like ``midle config show --json``'s sections."""
-    return {section: {key: source(section, key, task, learner) for key in table} for section, table in values.items()}
+def of(values: dict[str, Any], task: str | None, learner: str | None, prefix: str = "") -> dict[str, Any]:
+    """{section: {key: source}} for resolved settings shaped like ``midle config show --json``'s sections (tables nested alike)."""
+    out: dict[str, Any] = {}
+    for section, table in values.items():
+        name = f"{prefix}{section}"
+        out[section] = {key: of({key: value}, task, learner, f"{name}.")[key] if isinstance(value, dict)
+                        else source(name, key, task, learner) for key, value in table.items()}
+    return out
 
 
-def notes(values: dict[str, dict[str, object]], defaults: dict[str, dict[str, object]], task: str | None,
-          learner: str | None) -> dict[str, dict[str, str]]:
-    """{section: {key: comment}}: the source of a default, or what a changed value replaced and where that came from."""
+def notes(values: dict[str, Any], defaults: dict[str, Any], task: str | None, learner: str | None) -> dict[str, dict[str, str]]:
+    """{section: {key: comment}}: the source of a default, or what a changed value replaced and where that came from.
+
+    A table inside a section (``teach.mpc``) gets its own entry under its dotted name.
+    """
     out: dict[str, dict[str, str]] = {}
     for section, table in values.items():
         out[section] = {}
         for key, value in table.items():
+            if isinstance(value, dict):
+                out.update(notes({f"{section}.{key}": value}, {f"{section}.{key}": defaults.get(section, {}).get(key, {})}, task, learner))
+                continue
             origin = source(section, key, task, learner) or "unknown"
             default = defaults.get(section, {}).get(key, value)
             out[section][key] = origin if value == default else f"changed; default {json.dumps(default)} ({origin})"

@@ -24,9 +24,11 @@ def test_every_task_constant_has_exactly_one_known_source(task: str) -> None:
 
 @pytest.mark.parametrize("stage", list(STAGE_CONFIGS))
 def test_every_stage_setting_has_a_source(stage: str) -> None:
-    fields = {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}
-    assert set(provenance.STAGES[stage]) == fields
+    fields = dataclasses.fields(STAGE_CONFIGS[stage])
+    assert set(provenance.STAGES[stage]) == {f.name for f in fields}
     assert set(provenance.STAGES[stage].values()) <= set(provenance.SOURCES)
+    for table in (f for f in fields if dataclasses.is_dataclass(f.default)):  # a settings table such as teach.mpc
+        assert set(provenance.STAGES[f"{stage}.{table.name}"]) == {f.name for f in dataclasses.fields(table.default)}
 
 
 def test_every_learner_rule_and_constant_has_a_source() -> None:
@@ -54,4 +56,6 @@ def test_config_show_json_carries_the_source_of_every_value(cli) -> None:
     sources = out.pop("provenance")
     assert {s: set(t) for s, t in sources.items()} == {s: set(t) for s, t in out.items()}
     assert sources["teach"]["timesteps"] == "authors' later code" and sources["task"]["A"] == "paper"
-    assert None not in {v for table in sources.values() for v in table.values()}
+    assert sources["teach"]["mpc"]["horizon"] == "our choice"
+    flat = [v for table in sources.values() for v in table.values()]
+    assert None not in flat + [v for t in flat if isinstance(t, dict) for v in t.values()]
