@@ -34,6 +34,8 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect resolved configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+task_app = typer.Typer(help="Your own robot's task: identify its dynamics from demos into a task file.", no_args_is_help=True)
+app.add_typer(task_app, name="task")
 
 F = TypeVar("F", bound=Callable[..., Any])
 err_console = Console(stderr=True)
@@ -500,6 +502,26 @@ def verify(
         typer.echo(f"{len(checked)} artifact(s) checked, {len(problems)} problem(s)")
     if problems:
         raise typer.Exit(4)
+
+
+@task_app.command("identify")
+@_errors
+def task_identify(
+    demos: str = typer.Option("latest", "--demos", help="demos artifact: id, unique prefix, folder or 'latest'."),
+    out: Path = typer.Option(Path("task.toml"), "--out", help="Task file to write."),
+    bias: bool = typer.Option(None, "--bias/--no-bias", help="Fit a motor bias w [default: when n = m and the demos have goals]."),
+    store: Path = StoreOpt,
+    force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
+    as_json: bool = JsonOpt,
+) -> None:
+    """Estimate A, B (and bias) of the demos' robot by least squares, with standard errors, and write a task file.
+
+    Example: midle task identify --demos latest --out robot.toml && midle fit --demos latest --task-file robot.toml
+    """
+    from midle_cli.stages import identify as stage
+
+    out_ = stage.run(open_store(store), demos=demos, out=out, bias=bias, force=force)
+    emit(out_, as_json, stage.summary_text(out_))
 
 
 @config_app.command("show")

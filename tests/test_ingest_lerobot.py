@@ -181,6 +181,26 @@ def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
     state = np.stack(first["observation.state"].to_numpy())
     assert data.episodes["length"][0] == len(first) - 1
     assert np.allclose(data.frames["observation.state"][: len(first) - 1], state[:-1][:, [7, 8, 10]], atol=1e-6)
+    # joint angles (rad) given as the arm's end-effector position (m): the scale and the dynamics both say so
+    assert any("the logged state's scale is not task robot-arm's (entry 2: 1.24 vs 0.2;" in w for w in out["warnings"]), out["warnings"]
+    assert any("the logged dynamics are not task robot-arm's" in w for w in out["warnings"])
+    tasks = pd.read_parquet(Path(out["artifact"]["path"]) / "meta/tasks.parquet")
+    assert tasks.index.tolist() == ["Pick up the yellow bottle on the table."]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (G1 / "meta/info.json").is_file(), reason="the G1 LeRobot v2.1 dataset is not in ../shared/data")
+def test_g1_with_its_identified_task_file_ingests_without_a_wrong_task_warning(cli, store, tmp_path) -> None:
+    mapping = tmp_path / "g1.toml"
+    mapping.write_text(G1_MAPPING)
+    ingest(cli, store, str(G1), "--mapping", str(mapping))
+    result = cli("task", "identify", "--out", str(tmp_path / "g1-task.toml"), "--store", str(store))
+    assert result.exit_code == 0, result.stderr
+    again = cli("ingest", str(G1), "--mapping", str(mapping), "--task-file", str(tmp_path / "g1-task.toml"), "--store", str(store),
+                "--json")
+    assert again.exit_code == 0, again.stderr
+    warnings = json.loads(again.stdout)["warnings"]
+    assert not [w for w in warnings if "not task" in w], warnings
 
 
 def _set_fps(root: Path, fps: object) -> None:

@@ -30,7 +30,7 @@ from midle_cli.ingest.resample import normalise
 from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.stages.simulate import feature_names, midle_info
-from midle_cli.tasks import TASKS, Task
+from midle_cli.tasks import TASKS, Task, checks
 from midle_cli.tasks.linear import LinearTask
 
 STAGE = "ingest"
@@ -87,7 +87,7 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
         return found
     result = ingest.read(fmt, paths, mapping, ReadContext(task.n, task.m, cfg.participant, cfg.condition, cfg.assets))
     fps, why = _fps(cfg.fps, task, result)
-    task = task.replace(dt=1.0 / fps)
+    task_dt, task = task.dt, task.replace(dt=1.0 / fps)
     rules = _rules(cfg, mapping, task, fps)
     outcomes = []
     for i, ep in enumerate(result.episodes):
@@ -108,7 +108,9 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data, source=str(paths[0]))
         _write_extra(folder, asm, result)
-        summary.update(task=task.name, format=fmt, fps_reason=why, **asm.summary, warnings=result.warnings + _warnings(asm.summary))
+        task_warnings = _task_checks(task, data, fps, task_dt)
+        summary.update(task=task.name, format=fmt, fps_reason=why, **asm.summary,
+                       warnings=result.warnings + _warnings(asm.summary) + task_warnings)
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
                                seed=None, summary=summary, force=force)
     return StageResult(art, False, summary)
@@ -184,6 +186,14 @@ def _warnings(summary: dict[str, Any]) -> list[str]:
     if "observation.goal" in summary["derived"]:
         out.append("no goal in the mapping: observation.goal is zero; fix: map [signals] goal to columns or a constant")
     return out
+
+
+def _task_checks(task: Task, data: Any, fps: float, task_dt: float) -> list[str]:
+    """Warnings when the logs do not look like the task: the state's scale, and B identified from the steps."""
+    f = data.frames
+    found = [checks.scale_warning(task, f["observation.state"]),
+             checks.dynamics_warning(task, f["observation.state"], f["action.executed"], f["observation.next_state"], fps, task_dt)]
+    return [w for w in found if w]
 
 
 def summary_text(result: StageResult) -> str:

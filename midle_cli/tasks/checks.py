@@ -1,0 +1,64 @@
+"""Checks that logged demos fit the task they are given: the state's scale and the dynamics' B.
+
+A wrong task (joint angles fed as an end-effector position in metres, a robot ten times
+slower than the task says) still fits, badly and silently; these checks turn it into warnings
+with the numbers. The state's scale is compared per entry with the task's own (its demo starts
+and goals), the identified B (per second, so that any --fps compares) with the task's true B.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from midle_cli.errors import MidleError
+from midle_cli.tasks.base import Task
+from midle_cli.tasks.identify import identify
+
+SCALE_RATIO = 5.0  # a state entry this many times larger than the task's is another quantity or unit (rad as m, mm as m)
+SMALL_RATIO = 50.0  # this many times smaller is another unit too (m read as km); a person using part of the workspace is not
+B_MISMATCH = 0.5  # relative (Frobenius) difference of B per second beyond which the dynamics are another robot's
+
+
+def task_scale(task: Task) -> np.ndarray:
+    """(n,) the 99th percentile of |x| over the task's demo starts and goals: the size its states have."""
+    state, _ = task.initial(512, torch.Generator().manual_seed(0), demo=True)
+    values = torch.cat([state.x.abs(), state.goal.abs()]).numpy()
+    return np.percentile(values, 99, axis=0)
+
+
+def true_B(task: Task) -> np.ndarray:
+    """(n, m) the task's true input matrix (from its LQ model of the true dynamics)."""
+    state, _ = task.initial(1, torch.Generator().manual_seed(0), demo=True)
+    B = task.true_model(state).B
+    return B.reshape(-1, task.n, task.m)[0].numpy()
+
+
+def scale_warning(task: Task, x: np.ndarray) -> str | None:
+    """A warning when an entry of the logged states is SCALE_RATIO times larger (SMALL_RATIO smaller) than the task's, else None."""
+    data = np.percentile(np.abs(x), 99, axis=0)
+    ref = task_scale(task)
+    floor = 1e-6 * max(float(ref.max()), 1e-12)
+    odd = [i for i in range(len(ref)) if max(data[i], ref[i]) > floor
+           and not 1 / SMALL_RATIO <= max(data[i], floor) / max(ref[i], floor) <= SCALE_RATIO]
+    if not odd:
+        return None
+    entries = ", ".join(f"entry {i}: {data[i]:.3g} vs {ref[i]:.3g}" for i in odd)
+    return (f"the logged state's scale is not task {task.name}'s ({entries}; 99th percentile of |x|, logged vs task): "
+            f"another quantity or unit (joint angles for a position in metres?); fix: map the right fields and [units], "
+            f"or give --task-file with your robot's task")
+
+
+def dynamics_warning(task: Task, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, fps: float, task_dt: float) -> str | None:
+    """A warning when B identified from the logged steps differs from the task's by more than B_MISMATCH (per second)."""
+    try:
+        found = identify(x, u, x_next).B * fps
+    except (MidleError, np.linalg.LinAlgError):  # too few or degenerate steps: nothing to compare, the fit will say so
+        return None
+    ref = true_B(task) / task_dt
+    diff = float(np.linalg.norm(found - ref) / max(np.linalg.norm(ref), 1e-12))
+    if diff <= B_MISMATCH:
+        return None
+    show = lambda M: np.array2string(M, precision=3, separator=", ", suppress_small=True).replace("\n", "")  # noqa: E731
+    return (f"the logged dynamics are not task {task.name}'s: B identified by least squares {show(found)} per s, the task's "
+            f"{show(ref)} per s ({diff:.0%} apart); fix: midle task identify --demos ID --out robot.toml, then --task-file robot.toml")

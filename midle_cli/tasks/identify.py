@@ -1,0 +1,81 @@
+"""System identification of a linear task from logged steps: A, B (and the arm's motor bias w) by least squares.
+
+Model per output row r: x'_r = A_r x + B_r u + C_r (-sign(x - x_g)) + noise, with C = B diag(w)
+(the bias term of x' = A x + B (u - sign(x - x_g) * w)). Ordinary least squares per row gives
+the coefficients, their standard errors sigma_r^2 (X'X)^-1, and the residual; w = diag(B^-1 C)
+with standard errors by the delta method. u is the executed command (what moved the robot).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from midle_cli.errors import InvalidInputError
+
+
+class Identified(NamedTuple):
+    """Least-squares estimates of a linear task's dynamics, with standard errors and the fit's residual."""
+
+    A: np.ndarray  # (n, n)
+    B: np.ndarray  # (n, m)
+    w: np.ndarray | None  # (m,) motor bias, when fitted
+    se_A: np.ndarray  # (n, n) standard errors
+    se_B: np.ndarray  # (n, m)
+    se_w: np.ndarray | None  # (m,)
+    residual_rms: np.ndarray  # (n,) root-mean-square residual per state entry
+    r2: np.ndarray  # (n,) share of the variance of x' - x explained
+    frames: int  # steps used
+
+
+def identify(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, goal: np.ndarray | None = None, source: str = "demos") -> Identified:
+    """Fit x' = A x + B u (- B diag(w) sign(x - goal) when ``goal`` is given) to (N, n), (N, m), (N, n) steps."""
+    N, n = x.shape
+    m = u.shape[1]
+    parts = [x, u]
+    if goal is not None:
+        if n != m:
+            raise InvalidInputError(f"{source}: a motor bias needs as many commands as states (n = {n}, m = {m}); fix: --no-bias")
+        parts.append(-np.sign(x - goal))
+    X = np.concatenate(parts, axis=1)  # (N, p)
+    p = X.shape[1]
+    if N <= p:
+        raise InvalidInputError(f"{source}: {N} steps for {p} coefficients per state entry; fix: identify from more demos")
+    rank = np.linalg.matrix_rank(X)
+    if rank < p:
+        raise InvalidInputError(f"{source}: the logged states and commands do not excite every coefficient (rank {rank} of {p}): "
+                                "a command or state entry is constant or a copy of another; fix: demos that move every axis")
+    beta, *_ = np.linalg.lstsq(X, x_next, rcond=None)  # (p, n)
+    resid = x_next - X @ beta
+    sigma2 = (resid**2).sum(0) / (N - p)  # (n,)
+    inv = np.linalg.inv(X.T @ X)  # (p, p)
+    se = np.sqrt(np.outer(np.diag(inv), sigma2))  # (p, n)
+    A, B = beta[:n].T, beta[n : n + m].T
+    w = se_w = None
+    if goal is not None:
+        C = beta[n + m :].T
+        w = np.diag(np.linalg.solve(B, C)).copy()
+        se_w = _delta_se(beta, inv, sigma2, n, m)
+    change = x_next - x
+    total = ((change - change.mean(0)) ** 2).sum(0)
+    r2 = 1.0 - (resid**2).sum(0) / np.where(total > 0, total, np.nan)
+    return Identified(A, B, w, se[:n].T, se[n : n + m].T, se_w, np.sqrt((resid**2).mean(0)), r2, N)
+
+
+def _delta_se(beta: np.ndarray, inv: np.ndarray, sigma2: np.ndarray, n: int, m: int) -> np.ndarray:
+    """Standard errors of w = diag(B^-1 C) by the delta method (rows of beta independent, each with cov sigma_r^2 inv)."""
+    def w_of(b: np.ndarray) -> np.ndarray:
+        return np.diag(np.linalg.solve(b[n : n + m].T, b[n + m :].T))
+
+    base = w_of(beta)
+    var = np.zeros(m)
+    h = 1e-7
+    for r in range(beta.shape[1]):  # output row r: its coefficients beta[:, r]
+        grad = np.zeros((beta.shape[0], m))
+        for k in range(beta.shape[0]):
+            bumped = beta.copy()
+            bumped[k, r] += h
+            grad[k] = (w_of(bumped) - base) / h
+        var += sigma2[r] * np.einsum("km,kl,lm->m", grad, inv, grad)
+    return np.sqrt(var)
