@@ -217,22 +217,25 @@ def teach(
     timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
     n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
     seed: int = typer.Option(None, "--seed", help="Seed of environments and PPO [default: 0]."),
+    planner: str = typer.Option(None, "--planner", help="ppo (train a policy network) or mpc (plan at run time; teach.mpc.*) [default: ppo]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
     force: bool = ForceOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Train a PPO robot policy in the MDP whose state holds the human's internal model; writes a policy artifact.
+    """Train a PPO robot policy in the MDP whose state holds the human's internal model (or record a planner); writes a policy artifact.
 
     Example: midle teach --model latest --baseline active-teach --timesteps 150000
+    Example: midle teach --baseline oracle --planner mpc --set teach.mpc.horizon=10
     """
     from midle_cli.config import resolve
     from midle_cli.stages import teach as stage
 
     check_task(task)
     st = open_store(store)
-    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
+    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed,
+             "teach.planner": planner}
     resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model),
                        task_file=task_file)
     with progress_bar("teach") as bar:
@@ -535,19 +538,25 @@ def config_show(
     set_: list[str] = SetOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags).
+    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags), each with where its default comes from.
 
     Example: midle config show --task robot-arm --set task.condition=bias-y --json
     """
     import dataclasses
 
+    from midle_cli import provenance
     from midle_cli.config import STAGE_CONFIGS, render_toml, resolve
 
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
     resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config, task_file=task_file)
     values = resolved.as_dict(stage)
-    typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))
+    learner_name = resolved.learner.name if resolved.learner is not None else None
+    if as_json:
+        typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
+        return
+    defaults = resolve(stage, env={}, task_base={"name": resolved.task.name}, flags={"learner.name": learner_name}).as_dict(stage)
+    typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
 
 
 def main() -> None:
