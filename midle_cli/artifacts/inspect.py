@@ -106,8 +106,8 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
     if os.sep in ref:
         raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder "
                             "(`midle ls` lists them)")
-    if tags.is_tag_name(ref):
-        return tags.resolve(store, ref, None)
+    if tags.is_tag_name(ref):  # through the store's resolve, which holds the artifact as an input
+        return store.resolve(tags.resolve(store, ref, None).kind, ref)
     kinds = [k for k in KINDS if any(i.startswith(ref) for i in store.ids(k))]
     if not kinds:
         raise ArtifactError(f"no artifact matches '{ref}' in store {store.root}; fix: `midle ls` lists them")
@@ -146,10 +146,19 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
         targets: list[Artifact] = []
         problems: list[str] = []
         for k in [kind] if kind else list(KINDS):
-            latest = store.latest_id(k)
+            try:
+                latest = store.latest_id(k)
+            except ArtifactError as exc:
+                latest = None
+                problems.append(str(exc))
             if latest is not None and not (store.kind_dir(k) / latest).is_dir():
                 problems.append(store.broken_latest(k, latest))
-            for id in store.ids(k):
+            try:
+                ids = store.ids(k)
+            except ArtifactError as exc:
+                problems.append(str(exc))
+                continue
+            for id in ids:
                 try:
                     found = store.find(k, id)
                 except ArtifactError as exc:

@@ -104,6 +104,8 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
     """
     check_name(name)
     with store.lock():
+        if not art.path.is_dir():
+            raise ArtifactError(f"{art.kind} {art.id} is no longer in store {store.root} (removed by `midle gc`?); nothing was tagged")
         old = read(store, name)
         if old is not None and (old.kind, old.id) != (art.kind, art.id) and not force:
             raise UsageError(f"tag '{name}' already names {old.kind} {old.id}; fix: add --force to move it to {art.kind} {art.id}, "

@@ -17,7 +17,7 @@ from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import Learner, LearnerConfig
 from midle_cli.planning import Planner, TrueLearning
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
 
 if TYPE_CHECKING:
@@ -76,22 +76,23 @@ def _progress_callback(progress: Progress, total: int, per_update: int) -> Any:
     return _ProgressCallback()
 
 
-def policy_inputs(model_id: str) -> list[dict[str, str]]:
-    """The input record of a policy: the model it plans with."""
-    return [{"kind": "model", "id": model_id, "role": "model"}]
+def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
+    """The input record of a policy: the model it plans with (with its digest)."""
+    return [store.input_record("model", model_id, "model")]
 
 
 PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch")
 
 
-def policy_id(resolved: Resolved, model_id: str) -> str:
+def policy_id(resolved: Resolved, store: Store, model_id: str) -> str:
     """Id of the policy these settings train with model ``model_id``; settings the chosen planner ignores do not count."""
     config = resolved.as_dict(STAGE)
     ignored = ("planner", "mpc") if resolved.stage.planner == "ppo" else PPO_ONLY  # a PPO policy keeps the id it had before planners
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in ignored}}
-    return artifact_id(KIND, STAGE, identity, policy_inputs(model_id), [])
+    return artifact_id(KIND, STAGE, identity, policy_inputs(store, model_id), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
 ) -> StageResult:
@@ -106,8 +107,8 @@ def run(
     if mode == "true" and learner is None:
         raise InvalidInputError(f"oracle needs the true learner, but model {model_art.id} was fitted to demos without one (real data)")
     config = resolved.as_dict(STAGE)
-    inputs = policy_inputs(model_art.id)
-    aid = policy_id(resolved, model_art.id)
+    inputs = policy_inputs(store, model_art.id)
+    aid = policy_id(resolved, store, model_art.id)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
