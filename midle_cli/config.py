@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 
 import tomllib
 
+from midle_cli.corrections import DEMO_ROBOTS
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
@@ -54,9 +55,13 @@ class SimulateConfig:
     """Shared-control weight of the robot, u = alpha uR + (1 - alpha) uH (paper: 0.5)."""
     physics: str = "linear"
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
+    robot: str = "structured"
+    """The demos' robot: structured (per-episode corrections along the task's correction_basis, plus noise), noise (white noise only) or switching (the basis, redrawn each quarter)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        if self.robot not in DEMO_ROBOTS:
+            raise UsageError(f"simulate.robot must be one of {', '.join(DEMO_ROBOTS)}, got '{self.robot}'; fix: --robot structured")
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")

@@ -74,11 +74,12 @@ def test_init_from_records_the_parent_and_episode_selection_filters(fitted: Path
 
 def test_score_only_flags_episodes_from_another_distribution(tmp_path: Path) -> None:
     store = tmp_path / "s"
-    s = ("--store", str(store))
+    s = ("--store", str(store), "--set", "simulate.robot=noise", "--set", "task.demo_theta0_spread=0")  # one narrow demo distribution
     midle("simulate", "--episodes", "40", "--steps", "8", *s)
-    model = midle("fit", "--epochs", "3", "--set", "fit.val_fraction=0.5", *s)["artifact"]["id"]
+    model = midle("fit", "--epochs", "3", "--set", "fit.val_fraction=0.5", "--store", str(store))["artifact"]["id"]
     same = midle("simulate", "--episodes", "20", "--steps", "8", "--seed", "7", *s)["artifact"]["id"]
     other = midle("simulate", "--episodes", "6", "--steps", "8", "--set", "task.beta=5", "--set", "task.B_0=[0.0,0.3]", *s)["artifact"]["id"]
+    s = ("--store", str(store))
     in_dist = midle("fit", "--score-only", "--model", model, "--demos", same, *s)
     out_dist = midle("fit", "--score-only", "--model", model, "--demos", other, *s)
     assert out_dist["flagged"] == 6, "a much noisier human with another prior scores below the validation quantile"

@@ -82,7 +82,7 @@ def test_padding_at_the_end_leaves_real_steps_unchanged() -> None:
 
 
 def test_training_raises_likelihood_and_tracks_theta_on_a_reduced_problem() -> None:
-    task = TASKS["robot-arm"]().replace(steps=30)
+    task = TASKS["robot-arm"]().replace(steps=30, demo_theta0_spread=0.0)  # one prior, as in the paper
     g = torch.Generator().manual_seed(0)
     state, theta0 = task.initial(40, g, demo=True)
     traj = rollout(task, Learner(task, learner_config(task, None)), RandomCorrection(task, task.assist_scale, g), state, theta0, 30, 0.5, g)

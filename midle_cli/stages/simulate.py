@@ -15,7 +15,8 @@ from midle_cli.config import Resolved
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
-from midle_cli.rollout import RandomCorrection, Trajectory, rollout
+from midle_cli.corrections import demo_robot
+from midle_cli.rollout import Trajectory, rollout
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.tasks import Task
 
@@ -43,7 +44,7 @@ def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Prog
     generator = torch.Generator().manual_seed(cfg.seed)
     learner = Learner(task, learner_cfg)
     state, theta0 = task.initial(cfg.episodes, generator, demo=True)
-    robot = RandomCorrection(task, task.assist_scale, generator)
+    robot = demo_robot(cfg.robot, task, state, generator)
     report = (lambda t: progress(t, task.steps)) if progress else None
     dynamics = make_dynamics(task, cfg.physics, cfg.episodes)
     traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report, dynamics=dynamics)

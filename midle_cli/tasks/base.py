@@ -86,6 +86,8 @@ class Task:
     n: ClassVar[int]  # state dimension
     m: ClassVar[int]  # command dimension
     conditions: ClassVar[tuple[str, ...]] = ("",)
+    correction_choice: ClassVar[str] = "mix"
+    """How the structured demo robot weighs correction_basis: "mix" (every term, U(-1, 1) each) or "one" (one term, U(0, 1))."""
     positive: ClassVar[tuple[str, ...]] = ()
     """Constants whose every entry must be > 0 (costs and responsiveness the human's Riccati equation needs)."""
     non_negative: ClassVar[tuple[str, ...]] = ()
@@ -107,6 +109,8 @@ class Task:
     """Bound of the robot's correction a (uR = uH + a) per command axis."""
     demo_theta0_spread: float = 0.0
     """Half-width of a uniform jitter of theta_0 across demos (0: one shared prior, as in the paper)."""
+    demo_gain: float = 2.0
+    """Largest factor k of the structured demo robot's scaling a = k uH (k = -2 cancels the command at alpha = 0.5)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid constant and its valid range."""
@@ -117,6 +121,7 @@ class Task:
             (self.assist_scale >= 0, f"task.assist_scale must be >= 0, got {self.assist_scale}"),
             (self.action_bound > 0, f"task.action_bound must be > 0, got {self.action_bound}"),
             (self.demo_theta0_spread >= 0, f"task.demo_theta0_spread must be >= 0, got {self.demo_theta0_spread}"),
+            (self.demo_gain >= 0, f"task.demo_gain must be >= 0, got {self.demo_gain}"),
             (self.condition in self.conditions,
              f"task.condition must be one of {', '.join(repr(c) for c in self.conditions)}, got '{self.condition}'"),
         ]
@@ -221,6 +226,14 @@ class Task:
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
         """The task part of the robot's cost, under the true objective: (E,)."""
         raise NotImplementedError
+
+    def correction_basis(self, state: TaskState, u_h: Tensor) -> Tensor:
+        """(E, J, m) corrections that move theta, each at full strength; the structured demo robot weighs them.
+
+        The default scales the command along each axis (a = k uH, |k| <= demo_gain): the executed
+        u = (1 + alpha k) uH looks like a stronger or weaker actuator to the human.
+        """
+        return self.demo_gain * torch.diag_embed(u_h)  # (E, m, m)
 
     # ---- shared, derived from the hooks ---------------------------------------------
     def log_likelihood(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:

@@ -8,6 +8,12 @@ P(u | x; goal g) (paper, footnote on Bayesian humans), each component an LQ Bolt
 policy regulating to its tray with Q = I, R = r I. The robot knows the empty tray and is
 rewarded -(x - g*)'Q(x - g*) - u'Ru - ||u - uH||^2 (paper). Tray positions, start, belief,
 R and beta are our choices.
+
+Demos (simulate.robot = "structured", the default) push towards one randomly drawn tray per
+episode at a random strength up to action_bound, held or ramped, plus white noise; theta_0
+is jittered by demo_theta0_spread = 0.8 = max |theta* - theta_0| (b_1 0.8 -> 0). Measured at
+seed 0, 50 demos, one prior: under white noise alone every belief drifts to tray 1 (b_3
+never rises); under structured pushes b_3 and b_2 range over [0, 0.85] and more.
 """
 
 from __future__ import annotations
@@ -40,12 +46,14 @@ class GoalInfluence(Task):
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
     positive: ClassVar[tuple[str, ...]] = ("R", "B")
+    correction_choice: ClassVar[str] = "one"
 
     steps: int = 40
     dt: float = 0.2
     beta: float = 20.0
     assist_scale: float = 0.2
     action_bound: float = 0.5
+    demo_theta0_spread: float = 0.8
     trays: tuple[Vector, ...] = ((0.6, 0.3, 0.1), (0.6, 0.0, 0.1), (0.6, -0.3, 0.1))
     """Positions of the three trays (m) (our choice)."""
     empty_tray: int = 2
@@ -92,6 +100,11 @@ class GoalInfluence(Task):
 
     def next_state(self, state: TaskState, u: Tensor) -> Tensor:
         return state.x + self.B * u
+
+    def correction_basis(self, state: TaskState, u_h: Tensor) -> Tensor:
+        """Pushes of full strength towards each tray: executed commands then look aimed at that tray."""
+        to_tray = self.tensor(self.trays)[None] - state.x[:, None, :]  # (E, 3, 3)
+        return self.action_bound * to_tray / to_tray.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
     def _model(self, x_goal: Tensor) -> LQModel:
         eye = torch.eye(3, dtype=x_goal.dtype)

@@ -5,8 +5,12 @@ True dynamics x' = A* x + B* u with A* = [[1, 0.2], [0, 1]], B* = [0, 0.5] (pape
 The human is rewarded for x = 0 with Q = I (the authors' later code) and R = 0.5. Episode of
 20 steps of 0.2 s, start psi ~ U(0.3, 0.5), omega = 0, and the human's initial belief
 B_0 = (0, 1.0): the engine looks twice as strong as it is (authors' later code). Demos start
-from x_0 ~ U([-1, 1]^2) with randomised robot corrections (paper); every demo shares the
-human's prior theta_0 (paper; `demo_theta0_spread` jitters it).
+from x_0 ~ U([-1, 1]^2) with randomised robot corrections (paper): by default
+(simulate.robot = "structured") the robot scales the human's command by k in
+[-demo_gain, demo_gain], held or ramped over the episode, plus white noise; theta_0 is
+jittered by demo_theta0_spread = 0.5 = |B*_omega - B_0,omega|, so demo starts reach theta*.
+Measured at seed 0, 50 demos: the change of B_omega over an episode has std 0.14 under white
+noise, 0.30 under structured corrections (one prior).
 
 Identifiability sets R, beta and the demo range. An LQ human reveals B only through the
 gain K = (R + B'PB)^{-1} B'PA, which barely moves with B when commands are expensive: with
@@ -67,6 +71,7 @@ class LunarLander(Task):
     beta: float = 200.0
     assist_scale: float = 0.5
     action_bound: float = 1.0
+    demo_theta0_spread: float = 0.5
     learned: str = "B_omega"
     """Which entries of B the human learns: "B_omega" (default) or "B" (both)."""
     A: tuple[Vector, ...] = ((1.0, 0.2), (0.0, 1.0))

@@ -11,8 +11,14 @@ The goals are the user study's diamond, traced counter-clockwise in a horizontal
 `goal_tolerance` of it, cycling around the diamond. theta = (B_xx, B_yy, w_x, w_y): the
 human's belief about the in-plane responsiveness and bias (4 outputs, paper appendix C);
 B_zz is known to the human because the path never leaves the plane. Q = I, R, beta, the
-start belief (an over-responsive, unbiased arm) and the demo ranges are our choices. Every
-demo shares the human's prior theta_0 (paper; `demo_theta0_spread` jitters it).
+start belief (an over-responsive, unbiased arm) and the demo ranges are our choices.
+
+Demos (simulate.robot = "structured", the default) scale the human's in-plane commands by
+k in [-demo_gain, demo_gain] and push against the goal error along x and y (the directions
+that move B and w), held or ramped over an episode, plus the white noise of "noise"; theta_0
+is jittered by demo_theta0_spread = 0.3 = max |theta* - theta_0| (B 0.7 -> 0.4), so that
+demo starts reach theta*. Measured at seed 0, 50 demos: with white noise and one prior,
+B_xx stays in [0.59, 0.70] in every frame; structured with the spread, [0.19, 0.99].
 
 The human reveals B only through the LQ gain K(B), flat in B when commands are expensive:
 with R = 0.5 a fit of f_phi from 50 demos kept B about 0.13 too low while tracking w well.
@@ -56,6 +62,7 @@ class RobotArm(Task):
     condition: str = "bias-x"
     assist_scale: float = 0.1
     action_bound: float = 0.3
+    demo_theta0_spread: float = 0.3
     B_star: Vector = (0.4, 0.4, 0.4)
     """Diagonal of the true input matrix B* (paper)."""
     bias: float = -0.15
@@ -125,6 +132,15 @@ class RobotArm(Task):
         reached = (x_next - state.goal).norm(dim=-1) < self.goal_tolerance
         phase = torch.where(reached, (state.phase + 1) % 4, state.phase)
         return TaskState(x_next, phase, self.goals()[phase])
+
+    def correction_basis(self, state: TaskState, u_h: Tensor) -> Tensor:
+        """Scalings of the in-plane commands (move B_xx, B_yy) and pushes against the goal error (move w_x, w_y)."""
+        zeros = torch.zeros_like(u_h[:, 0])
+        side = torch.sign(state.x - state.goal)
+        terms = [self.demo_gain * u_h[:, 0], self.demo_gain * u_h[:, 1], self.action_bound * side[:, 0], self.action_bound * side[:, 1]]
+        axes = [0, 1, 0, 1]
+        rows = [torch.stack([v if i == axis else zeros for i in range(3)], dim=-1) for v, axis in zip(terms, axes)]
+        return torch.stack(rows, dim=1)  # (E, 4, 3)
 
     def _believed(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         """(E, 3) diag B and (E, 3) w the human believes in."""
