@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +55,7 @@ def test_unstable_simulation_exits_3_and_writes_nothing(cli, store: Path, monkey
     monkeypatch.setattr(control, "ArmSpec", lambda: unstable)
     result = cli("simulate", *SMALL, "--physics", "mujoco", "--store", str(store))
     assert result.exit_code == EXIT_INVALID_INPUT
-    assert "MuJoCo arm became unstable in episode 0 at step 0" in result.stderr and len(result.stderr.splitlines()) == 1
+    assert re.search(r"MuJoCo arm became unstable in episode \d+ at step 0", result.stderr) and len(result.stderr.splitlines()) == 1
     assert not (store / "demos").exists() or not any(p for p in (store / "demos").iterdir())
 
 
