@@ -203,6 +203,25 @@ def fit(
 
 @app.command()
 @_errors
+def predict(
+    model: str = typer.Option(None, "--model", help="model artifact: id, unique prefix, folder or 'latest' [default: latest]."),
+    demos: str = typer.Option(None, "--demos", help="demos artifact (simulated or ingested) [default: latest]."),
+    store: Path = StoreOpt,
+    force: bool = ForceOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """f_phi's theta^_t and log P(uH_t) for every frame of demos; writes a predictions artifact (predictions.parquet).
+
+    Example: midle predict --model latest --demos 3f9a && duckdb -c "select * from 'data/store/predictions/*/predictions.parquet'"
+    """
+    from midle_cli.stages import predict as stage
+
+    result = stage.run(open_store(store), model=model, demos=demos, force=force)
+    emit(result.as_json(), as_json, _stage_text(result, "predicted"))
+
+
+@app.command()
+@_errors
 def teach(
     model: str = typer.Option(None, "--model", help="model artifact f_phi: id, prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the model (an error if it is another)."),

@@ -10,12 +10,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 from conftest import snapshot
 from typer.testing import CliRunner
 
-from midle_cli.artifacts import Store, model_io
+from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.cli import app
+from midle_cli.stages.common import model_task
+from midle_cli.tasks import TaskState
 
 
 def invoke(*args: str):
@@ -144,3 +147,37 @@ def test_off_a_terminal_fit_writes_one_progress_line_per_epoch_with_its_log_like
         f"fit: epoch {e} train {curve.train_loglik[e]:.3f} val {curve.val_loglik[e]:.3f} theta err {curve.theta_error[e]:.3f}"
         for e in range(3)]
     assert re.search(r"\(1/2, elapsed \d+s, ETA \d+s\)$", lines[1]), lines
+
+
+def test_predict_matches_the_models_own_forward_pass(fitted: Path) -> None:
+    out = midle("predict", "--store", str(fitted))
+    st = Store(fitted)
+    pred = predictions_io.read(st.resolve("predictions").path).frames.to_pydict()
+    net, meta = model_io.read(st.resolve("model").path)
+    task = model_task(meta)
+    data = demos_io.read(st.resolve("demos").path)
+    assert out["frames"] == data.num_frames == len(pred["loglik"]) and pred["frame_index"][:8] == list(range(8))
+    E, T = data.num_episodes, 8
+    col = lambda c: torch.as_tensor(np.asarray(data.frames[c], dtype=np.float64)).reshape(E, T, -1)  # noqa: E731
+    x, u_h, x_next, goal = col("observation.state"), col("action"), col("observation.next_state"), col("observation.goal")
+    with torch.no_grad():
+        theta = net(net.features(x, u_h, x_next, goal))[:, :-1]  # theta^_0 .. theta^_{T-1}, each from the steps before it
+    assert np.allclose(np.asarray(pred["theta_hat"]), theta.reshape(E * T, -1).numpy(), atol=1e-6)
+    state = TaskState(x.reshape(E * T, -1), torch.zeros(E * T, dtype=torch.int64), goal.reshape(E * T, -1))
+    loglik = task.log_likelihood(theta.reshape(E * T, -1), state, u_h.reshape(E * T, -1))
+    assert np.allclose(pred["loglik"], loglik.numpy(), atol=1e-6)
+    assert np.allclose(np.asarray(pred["theta"]), np.asarray(data.frames["learner.theta"]), atol=1e-6)
+    assert set(pred["participant"]) == set(data.episodes["participant"])
+    again = midle("predict", "--store", str(fitted))
+    assert again["up_to_date"] and again["artifact"]["id"] == out["artifact"]["id"]
+
+
+def test_predict_on_demos_of_another_task_is_exit_3_and_writes_nothing(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    arm = midle("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "4", "--store", str(store))["artifact"]["id"]
+    before = Store(store).ids("predictions")
+    result = invoke("predict", "--demos", arm, "--store", str(store))
+    assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1
+    assert re.search(r"demos \w+ are robot-arm, model \w+ was fitted to lunar-lander; fix: ", result.stderr)
+    assert Store(store).ids("predictions") == before

@@ -24,7 +24,7 @@ def fit_linear_model(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mujoco_demos(condition: str, episodes: int = 20, seed: int = 0) -> Trajectory:
-    task = RobotArm(condition=condition)
+    task = RobotArm(condition=condition, demo_theta0_spread=0.0)  # one prior: commands of the size the arm is checked at
     g = torch.Generator().manual_seed(seed)
     state, theta0 = task.initial(episodes, g, demo=True)
     learner = Learner(task, learner_config(task, task.default_learner))

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 from midle_cli.artifacts import manifest as mf
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
-KINDS = ("demos", "model", "policy", "evaluation", "report")
+KINDS = ("demos", "model", "policy", "evaluation", "report", "predictions")
 LATEST = "latest"
 TMP = ".tmp"
 LOCK = ".lock"

@@ -6,10 +6,15 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 
 from midle_cli.artifacts import Artifact, Store
-from midle_cli.errors import ArtifactError
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.config import build_task
+from midle_cli.errors import ArtifactError, InvalidInputError
+from midle_cli.model import Sequences, pad_episodes
+from midle_cli.tasks import Task
 
 Progress = Callable[..., None]  # (done, total[, description])
 
@@ -55,3 +60,24 @@ def torch_threads(n: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def model_task(meta: dict[str, Any]) -> Task:
+    """The task a model was fitted to, rebuilt from its model.json."""
+    return build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+
+
+def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, source: str) -> Sequences:
+    """Padded sequences of the chosen episodes, checked against the task's sizes."""
+    names = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
+    width = {"x": task.n, "u_h": task.m, "x_next": task.n, "goal": task.n}
+    for key, column in names.items():
+        got = data.frames[column].shape[1]
+        if got != width[key]:
+            raise InvalidInputError(f"{source}: column '{column}' has {got} entries, task {task.name} needs {width[key]}")
+    starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
+    rows = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in episodes])
+    columns = {key: data.frames[column][rows] for key, column in names.items()}
+    if "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == task.layout.dim:
+        columns["theta"] = data.frames["learner.theta"][rows]
+    return pad_episodes(columns, [int(lengths[e]) for e in episodes])

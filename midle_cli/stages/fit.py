@@ -11,7 +11,7 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import FitConfig, Resolved, build_task
+from midle_cli.config import FitConfig, Resolved
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.model import (
     LearningDynamicsModel,
@@ -20,12 +20,11 @@ from midle_cli.model import (
     TrainConfig,
     episode_theta_errors,
     evaluate,
-    pad_episodes,
     score,
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, model_task, to_sequences, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
@@ -50,22 +49,6 @@ def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: st
     if not keep:
         raise InvalidInputError(f"{source}: no episode matches {' and '.join(where)}; fix: check the values with `midle show`")
     return keep
-
-
-def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, source: str) -> Sequences:
-    """Padded sequences of the chosen episodes, checked against the task's sizes."""
-    names = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
-    width = {"x": task.n, "u_h": task.m, "x_next": task.n, "goal": task.n}
-    for key, column in names.items():
-        got = data.frames[column].shape[1]
-        if got != width[key]:
-            raise InvalidInputError(f"{source}: column '{column}' has {got} entries, task {task.name} needs {width[key]}")
-    starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
-    rows = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in episodes])
-    columns = {key: data.frames[column][rows] for key, column in names.items()}
-    if "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == task.layout.dim:
-        columns["theta"] = data.frames["learner.theta"][rows]
-    return pad_episodes(columns, [int(lengths[e]) for e in episodes])
 
 
 def _split(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -203,7 +186,7 @@ def score_only(store: Store, model_ref: str | None, demos_ref: str | None) -> di
     model, meta = model_io.read(model_art.path)
     demos_art = store.load("demos", demos_ref)
     data = demos_io.read(demos_art.path)
-    task = build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+    task = model_task(meta)
     if data.midle["task"]["name"] != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {data.midle['task']['name']}, model {model_art.id} was fitted to {task.name}")
     seq = to_sequences(data, list(range(data.num_episodes)), task, f"demos {demos_art.id}")

@@ -12,10 +12,10 @@ from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import Resolved
+from midle_cli.corrections import demo_robot
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
-from midle_cli.corrections import demo_robot
 from midle_cli.rollout import Trajectory, rollout
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.tasks import Task

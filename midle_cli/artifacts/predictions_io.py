@@ -1,0 +1,59 @@
+"""Read and write ``predictions`` artifacts (schemas/predictions.schema.json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from midle_cli.artifacts.schemas import load_schema
+from midle_cli.errors import ArtifactError, InvalidInputError
+
+TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64()}
+
+
+class PredictionsData(NamedTuple):
+    """A predictions artifact in memory: the per-frame table and info.json."""
+
+    frames: pa.Table
+    info: dict[str, Any]
+
+
+def _column(values: Any, dtype: str) -> pa.Array:
+    if dtype == "list<float64>":
+        arr = np.asarray(values, dtype=np.float64)  # (N, d)
+        offsets = pa.array(np.arange(0, arr.size + 1, max(arr.shape[1], 1)), pa.int32())
+        return pa.ListArray.from_arrays(offsets, pa.array(arr.reshape(-1)))
+    return pa.array(values, type=TYPES[dtype])
+
+
+def write(folder: Path, columns: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
+    """Write predictions.parquet (every required column; theta where given) and info.json; returns a summary."""
+    schema = load_schema("predictions")
+    spec = [c for c in schema["columns"] if c["name"] in columns or not c.get("optional")]
+    missing = [c["name"] for c in spec if c["name"] not in columns]
+    if missing:
+        raise ValueError(f"predictions lack columns {missing}")
+    table = pa.table({c["name"]: _column(columns[c["name"]], c["dtype"]) for c in spec})
+    pq.write_table(table, folder / schema["files"]["predictions"])
+    (folder / schema["files"]["info"]).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    return {"frames": table.num_rows, "episodes": info["episodes"], "mean_loglik": info["mean_loglik"], "theta_error": info["theta_error"]}
+
+
+def read(folder: Path) -> PredictionsData:
+    """Read a predictions folder; raise InvalidInputError naming every missing required column."""
+    schema = load_schema("predictions")
+    files = schema["files"]
+    try:
+        frames = pq.read_table(folder / files["predictions"])
+        info = json.loads((folder / files["info"]).read_text())
+    except (OSError, json.JSONDecodeError, pa.ArrowException) as exc:
+        raise ArtifactError(f"{folder}: cannot read the predictions ({exc}); re-run `midle predict` with --force") from None
+    missing = [c["name"] for c in schema["columns"] if not c.get("optional") and c["name"] not in frames.column_names]
+    if missing:
+        raise InvalidInputError(f"{folder / files['predictions']} lacks columns {missing}; re-run `midle predict` with --force")
+    return PredictionsData(frames, info)

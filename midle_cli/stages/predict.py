@@ -1,0 +1,75 @@
+"""`midle predict`: f_phi's estimate theta^_t and the log-likelihood of uH_t for every frame of a demos artifact."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from midle_cli.artifacts import Store, model_io, predictions_io
+from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.errors import InvalidInputError
+from midle_cli.model import score
+from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
+
+STAGE = "predict"
+KIND = "predictions"
+
+
+def predictions_id(model_id: str, demos_id: str) -> str:
+    """Id of the predictions of model ``model_id`` on demos ``demos_id`` (inputs and code version alone)."""
+    return artifact_id(KIND, STAGE, {STAGE: {}}, _inputs(model_id, demos_id), [])
+
+
+def _inputs(model_id: str, demos_id: str) -> list[dict[str, str]]:
+    return [{"kind": "model", "id": model_id, "role": "model"}, {"kind": "demos", "id": demos_id, "role": "demos"}]
+
+
+def run(store: Store, *, model: str | None = None, demos: str | None = None, force: bool = False) -> StageResult:
+    """Predict theta^_t for every frame of the demos under the model and publish a predictions artifact."""
+    model_art, demos_art = store.load("model", model), store.load("demos", demos)
+    aid = predictions_id(model_art.id, demos_art.id)
+    found = existing(store, KIND, aid, force)
+    if found is not None:
+        return found
+    net, meta = model_io.read(model_art.path)
+    task = model_task(meta)
+    data = demos_io.read(demos_art.path)
+    recorded = data.midle["task"]["name"]
+    if recorded != task.name:
+        raise InvalidInputError(f"demos {demos_art.id} are {recorded}, model {model_art.id} was fitted to {task.name}; "
+                                f"fix: give demos of {task.name} or a model fitted to {recorded}")
+    columns, info = predict_frames(net, task, data, f"demos {demos_art.id}")
+    info.update(model=model_art.id, demos=demos_art.id)
+    with store.writer(KIND, aid) as folder:
+        summary = predictions_io.write(folder, columns, info)
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config={STAGE: {}}, inputs=_inputs(model_art.id, demos_art.id),
+                               seed=0, summary=summary, force=force)
+    return StageResult(art, False, summary)
+
+
+def predict_frames(net: Any, task: Any, data: demos_io.DemosData, source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The predictions columns (one row per demos frame, in its order) and the info block."""
+    episodes = list(range(data.num_episodes))
+    seq = to_sequences(data, episodes, task, source)
+    with torch.no_grad(), torch_threads(1):
+        scores = score(net, task, seq)
+    m = seq.mask
+    lengths = [int(v) for v in data.episodes["length"]]
+    columns: dict[str, Any] = {
+        "episode_index": np.repeat(np.asarray(data.episodes["episode_index"], dtype=np.int64), lengths),
+        "frame_index": np.concatenate([np.arange(k) for k in lengths]).astype(np.int64),
+        "participant": [str(p) for p, k in zip(data.episodes["participant"], lengths) for _ in range(k)],
+        "condition": [str(c) for c, k in zip(data.episodes["condition"], lengths) for _ in range(k)],
+        "theta_hat": scores.theta[m].numpy(), "loglik": scores.loglik[m].numpy(),
+    }
+    error = math.nan
+    if seq.theta is not None:
+        columns["theta"] = seq.theta[m].numpy()
+        error = float((scores.theta[m] - seq.theta[m]).abs().mean())
+    info = {"task": task.name, "theta_names": list(task.layout.names), "frames": int(m.sum()), "episodes": len(episodes),
+            "mean_loglik": float(scores.loglik[m].mean()), "theta_error": None if math.isnan(error) else error}
+    return columns, info
