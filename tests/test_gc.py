@@ -47,7 +47,7 @@ def test_gc_removes_the_orphans_and_keeps_every_latest_lineage_whole(pruned) -> 
     st = Store(store)
     left = {f"{k}/{i}" for k in KINDS for i in st.ids(k)}
     assert not left & orphans and newest <= left and len(left) == 7
-    for kind in KINDS:
+    for kind in (k for k in KINDS if st.ids(k)):  # the study makes no predictions
         tree = inspect.lineage(st, st.resolve(kind, "latest"))
         stack = [tree]
         while stack:
