@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -17,6 +18,7 @@ from midle_cli.model import Sequences, pad_episodes
 from midle_cli.tasks import Task
 
 Progress = Callable[..., None]  # (done, total[, description])
+R = TypeVar("R")
 
 
 class StageResult(NamedTuple):
@@ -37,11 +39,14 @@ class StageResult(NamedTuple):
 
 
 def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | None:
-    """The verified artifact with this id when it exists and ``force`` is off; it becomes ``latest``."""
+    """The verified artifact with this id when it exists and ``force`` is off; it becomes ``latest``.
+
+    It is held (so gc keeps it) before it is verified, and ``latest`` names it only while it is held.
+    """
     if force:
         return None
     found = store.find(kind, id)
-    if found is None:
+    if found is None or not store.hold(found):
         return None
     problems = store.verify(found, check_lineage=False)
     if problems:
@@ -49,6 +54,17 @@ def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | Non
     with store.lock():
         store.set_latest(kind, id)
     return StageResult(found, True, found.manifest["summary"])
+
+
+def holds_inputs(run: Callable[..., R]) -> Callable[..., R]:
+    """Wrap a stage's ``run(resolved, store, ...)`` so the artifacts it reads stay held (gc keeps them) until it returns."""
+
+    @functools.wraps(run)
+    def wrapper(resolved: Any, store: Store, *args: Any, **kwargs: Any) -> R:
+        with store.holding():
+            return run(resolved, store, *args, **kwargs)
+
+    return wrapper
 
 
 @contextmanager

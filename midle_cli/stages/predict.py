@@ -30,6 +30,11 @@ def _inputs(model_id: str, demos_id: str) -> list[dict[str, str]]:
 
 def run(store: Store, *, model: str | None = None, demos: str | None = None, force: bool = False) -> StageResult:
     """Predict theta^_t for every frame of the demos under the model and publish a predictions artifact."""
+    with store.holding():  # gc keeps the model and demos while they are read
+        return _run(store, model, demos, force)
+
+
+def _run(store: Store, model: str | None, demos: str | None, force: bool) -> StageResult:
     model_art, demos_art = store.load("model", model), store.load("demos", demos)
     aid = predictions_id(model_art.id, demos_art.id)
     found = existing(store, KIND, aid, force)
