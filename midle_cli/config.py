@@ -23,7 +23,8 @@ from typing import Any, NamedTuple
 
 import tomllib
 
-from midle_cli.corrections import DEMO_ROBOTS
+from midle_cli.config_toml import render_toml  # noqa: F401 - `midle config show` renders through config
+from midle_cli.corrections import check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
@@ -59,12 +60,11 @@ class SimulateConfig:
     physics: str = "linear"
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
     robot: str = "structured"
-    """The demos' robot: structured (per-episode corrections along the task's correction_basis, plus noise), noise (white noise only) or switching (the basis, redrawn each quarter)."""
+    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
-        if self.robot not in DEMO_ROBOTS:
-            raise UsageError(f"simulate.robot must be one of {', '.join(DEMO_ROBOTS)}, got '{self.robot}'; fix: --robot structured")
+        check_demo_robot(self.robot)
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
@@ -580,26 +580,3 @@ def build_task(name: str, values: Mapping[str, Any]) -> Task:
     task = apply("task", task_class(name)(), {k: v for k, v in values.items() if k != "name"})
     task.validate()
     return task
-
-
-def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None = None) -> str:
-    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented, ``notes`` as end-of-line comments)."""
-    lines: list[str] = []
-    for section, table in values.items():
-        lines.append(f"[{section}]")
-        for key, value in table.items():
-            if (key == "name" and section == "task") or isinstance(value, dict):
-                continue
-            text = json.dumps(_plain(value))
-            note = (notes or {}).get(section, {}).get(key)
-            line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
-            lines.append(f"{line}  # {note}" if note else line)
-        lines.append("")
-        lines += [render_toml({f"{section}.{key}": value}) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
-    return "\n".join(lines)
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    return value

@@ -21,12 +21,19 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
+from midle_cli.errors import UsageError
 from midle_cli.rollout import RandomCorrection, Robot
 from midle_cli.tasks import Task, TaskState
 
 DEMO_ROBOTS = ("structured", "noise", "switching")
 HELD_FRACTION = 0.5  # half the episodes hold one correction; the rest ramp between two
 SWITCHES = 4  # the switching robot holds each draw for a quarter of the episode
+
+
+def check_demo_robot(name: str) -> None:
+    """A usage error unless ``name`` is one of DEMO_ROBOTS (the simulate.robot setting)."""
+    if name not in DEMO_ROBOTS:
+        raise UsageError(f"simulate.robot must be one of {', '.join(DEMO_ROBOTS)}, got '{name}'; fix: --set simulate.robot=structured")
 
 
 def correction_weights(task: Task, episodes: int, terms: int, draws: Draws) -> Tensor:
