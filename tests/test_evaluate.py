@@ -156,3 +156,15 @@ def test_a_policy_that_fails_to_load_is_exit_4(study: Path, tmp_path: Path) -> N
     policy.write_bytes(b"not a zip")
     result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--store", str(store)], catch_exceptions=False)
     assert result.exit_code == 4 and "policy.zip" in result.stderr
+
+
+def test_a_ppo_policy_keeps_its_training_curve(study: Path) -> None:
+    out = midle("teach", "--baseline", "oracle", *SMALL_TEACH, "--store", str(study))
+    folder = Path(out["artifact"]["path"])
+    curve = pd.read_parquet(folder / "curve.parquet")
+    info = json.loads((folder / "policy.json").read_text())
+    # 512 steps in rollouts of 32 steps x 8 envs: two updates, each of 4 whole 8-step episodes per env
+    assert curve["update"].tolist() == [1, 2] and curve.timesteps.tolist() == [256, 512]
+    assert np.allclose(curve.return_effort + curve.return_rest, curve.return_mean) and (curve.return_effort <= 0).all()
+    # SB3's Monitor kept every one of those 64 episodes' returns: their mean is the mean of the two updates' means
+    assert np.isclose(curve.return_mean.mean(), info["training"]["mean_return_last"], atol=1e-5)

@@ -13,6 +13,7 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.policy_curve import write_curve
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import Learner, LearnerConfig
@@ -76,6 +77,32 @@ def _progress_callback(progress: Progress, total: int, per_update: int) -> Any:
     return _ProgressCallback()
 
 
+def _curve_callback(steps: int) -> Any:
+    """An SB3 callback that keeps, per PPO update, the mean episode return of its rollout and the return's effort part."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _CurveCallback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.rows: dict[str, list[Any]] = {"update": [], "timesteps": [], "return_mean": [], "return_effort": [], "return_rest": []}
+            self._reward, self._effort, self._count = 0.0, 0.0, 0
+
+        def _on_step(self) -> bool:
+            self._reward += float(np.sum(self.locals["rewards"]))
+            self._effort += sum(info.get("effort", 0.0) for info in self.locals["infos"])
+            self._count += len(self.locals["infos"])
+            return True
+
+        def _on_rollout_end(self) -> None:
+            # every episode has the task's length, so an episode's mean return is steps x the mean step reward
+            ret, effort = steps * self._reward / self._count, -steps * self._effort / self._count
+            for key, value in zip(self.rows, (len(self.rows["update"]) + 1, self.num_timesteps, ret, effort, ret - effort)):
+                self.rows[key].append(value)
+            self._reward, self._effort, self._count = 0.0, 0.0, 0
+
+    return _CurveCallback()
+
+
 def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
     """The input record of a policy: the model it plans with (with its digest)."""
     return [store.input_record("model", model_id, "model")]
@@ -124,13 +151,14 @@ def run(
     else:
         f_phi, _ = model_io.read(model_art.path)
         with torch_threads(1):
-            ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
+            ppo, curve = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
         returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
         info.update(observation=observation_names(task), training={"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)})
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
         if ppo is not None:
             ppo.save(folder / POLICY)
+            write_curve(folder, curve)
         (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
@@ -145,7 +173,10 @@ def _check_planner(cfg: Any, task: Task, mode: str, learner: LearnerConfig | Non
         Planner(task, model, cfg.mpc, cfg.alpha)  # raises for adam through the likelihood learner
 
 
-def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
+def _train(
+    cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None
+) -> tuple[PPO, dict[str, list[Any]]]:
+    """The trained PPO and its training curve (one row per update)."""
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor
@@ -158,9 +189,10 @@ def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig |
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    callback = _progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs) if progress else None
-    ppo.learn(total_timesteps=cfg.timesteps, callback=callback)
-    return ppo
+    curve = _curve_callback(task.steps)
+    callbacks = [curve] + ([_progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs)] if progress else [])
+    ppo.learn(total_timesteps=cfg.timesteps, callback=callbacks)
+    return ppo, curve.rows
 
 
 def _mean(values: list[float]) -> float | None:

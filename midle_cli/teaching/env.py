@@ -61,7 +61,8 @@ class TeachingVecEnv(VecEnv):
         """Step every environment; finished episodes restart at once (SB3 auto-reset)."""
         assert self._actions is not None, "step_async must come first"
         result = self.mdp.step(torch.as_tensor(np.asarray(self._actions), dtype=torch.float64).reshape(self.num_envs, -1))
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        effort = result.effort.numpy() if result.effort is not None else np.zeros(self.num_envs)
+        infos: list[dict[str, Any]] = [{"effort": float(e)} for e in effort]  # the reward's effort part, for the training curve
         if result.terminal_obs is not None:
             terminal = result.terminal_obs.numpy().astype(np.float32)
             for i, info in enumerate(infos):
@@ -121,4 +122,5 @@ class TeachingEnv(gym.Env):
         if result.terminal_obs is not None:
             self._pending = obs
             obs = result.terminal_obs.numpy()[0].astype(np.float32)
-        return obs, float(result.reward[0]), result.done, False, {}
+        effort = float(result.effort[0]) if result.effort is not None else 0.0
+        return obs, float(result.reward[0]), result.done, False, {"effort": effort}

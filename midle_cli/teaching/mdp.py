@@ -48,6 +48,7 @@ class StepResult(NamedTuple):
     reward: Tensor  # (N,)
     done: bool  # every episode ends at the same step
     terminal_obs: Tensor | None  # (N, obs) the last observation of the finished episodes
+    effort: Tensor | None = None  # (N,) ||u - uH||^2, the effort part of the reward (every task's r_R subtracts it)
 
 
 class TeachingMDP:
@@ -108,9 +109,10 @@ class TeachingMDP:
         self.state, self.t = next_state, self.t + 1
         self.u_h = self._human(next_state)
         obs = observation(task, next_state, self.theta, self.u_h, self.t)
+        effort = (u - u_h).square().sum(-1)
         if self.t < task.steps:
-            return StepResult(obs, reward, False, None)
-        return StepResult(self.reset(), reward, True, obs)
+            return StepResult(obs, reward, False, None, effort)
+        return StepResult(self.reset(), reward, True, obs, effort)
 
     def _next_theta(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Tensor:
         if self.mode == "model":
