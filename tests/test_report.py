@@ -219,8 +219,8 @@ def test_demos_without_true_theta_make_h1_not_testable(cli, store: Path) -> None
     out = ok(cli, "report", "--store", str(store), "--model", model, "--demos", demos)
     h1 = out["hypotheses"][0]
     assert h1["verdict"] == "not testable" and "without the true theta" in h1["reason"]
-    assert out["demos"]["ground_truth"] is False and any("carry no true theta" in n for n in out["notes"])
-    assert "figures/fit_curve.png" in {f["file"] for f in out["figures"]}
+    assert out["demos"]["ground_truth"] is False and len(out["participants"]["episodes"]) == out["demos"]["episodes"]
+    assert {"figures/fit_curve.png", "figures/participants_theta.png"} <= {f["file"] for f in out["figures"]}
     assert [h["verdict"] for h in out["hypotheses"][1:5]] == ["not testable"] * 4
 
 

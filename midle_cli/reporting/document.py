@@ -106,6 +106,23 @@ def _model_blocks(fit: dict[str, Any], detail: str) -> list[Block]:
     return out
 
 
+def _participants(p: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
+    """theta^_t per participant: the figure, then one row per episode with its fit against a constant theta."""
+    blocks = [Block("heading", "θ^_t per participant"),
+              Block("text", f"Demos {p['demos']}, participants {', '.join(p['participants']) or '(none named)'}; f_phi's "
+                            f"log-likelihood per step {fmt(p['loglik_per_step'])} against {fmt(p['constant_loglik_per_step'])} "
+                            f"under the constant θ = {', '.join(fmt(v) for v in p['constant_theta'])} ({p['constant_theta_is']}); "
+                            f"{p['flagged']} of {len(p['episodes'])} episodes fit worse than the constant θ.")]
+    blocks += [Block("figure", figure=f) for f in figures]
+    names = ", ".join(p["theta_names"])
+    rows = [("episode", "participant", "condition", "frames", "log-lik/step", "constant θ", "flag", f"θ^ first → last ({names})")]
+    rows += [(str(e["episode"]), e["participant"], e["condition"], str(e["frames"]), fmt(e["loglik_per_step"]),
+              fmt(e["constant_loglik_per_step"]), "worse" if e["worse_than_constant"] else "",
+              f"{', '.join(fmt(v) for v in e['theta_hat_first'])} → {', '.join(fmt(v) for v in e['theta_hat_last'])}")
+             for e in p["episodes"]]
+    return blocks + [Block("table", rows=tuple(rows))]
+
+
 def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     blocks = [Block("heading", "User study (real-data analysis)")]
     if study["status"] != "analysed":
@@ -149,6 +166,8 @@ def blocks(stats: dict[str, Any]) -> list[Block]:
         out += [Block("heading", f"Demos {d['id']}"),
                 Block("text", f"Task {d['task']}, {d['episodes']} episodes, {d['frames']} frames, true theta recorded: "
                               f"{fmt(d['ground_truth'])}.")] + [Block("figure", figure=f) for f in figures.get("demos", [])]
+    if stats.get("participants"):
+        out += _participants(stats["participants"], figures.get("participants", []))
     if stats["user_study"]:
         out += _study(stats["user_study"], figures.get("user_study", []))
     if stats["notes"]:

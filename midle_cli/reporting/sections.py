@@ -17,7 +17,7 @@ from midle_cli.artifacts.demos import DemosData
 from midle_cli.config import ReportConfig, build_task
 from midle_cli.errors import MidleError
 from midle_cli.model import LearningDynamicsModel, pad_episodes, score
-from midle_cli.reporting import realdata
+from midle_cli.reporting import participants, realdata
 from midle_cli.reporting.figures import COLOURS, STRATEGY_COLOURS, FigureFile, evaluation_figure, theta_tracks_figure, user_study_figure
 from midle_cli.reporting.tables import EvaluationTables
 from midle_cli.reporting.trajectories import Path2D, strip_figure, trajectory_figure
@@ -139,6 +139,26 @@ def predict_tracks(data: DemosData, chosen: list[int], model: LearningDynamicsMo
     assert seq.theta is not None
     true = [seq.theta[b, : int(lengths[i])].numpy() for b, i in enumerate(chosen)]
     return true, [predicted[b, : int(lengths[i])] for b, i in enumerate(chosen)]
+
+
+def participants_section(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], cfg: ReportConfig,
+                         folder: Path, draw: bool) -> Section:
+    """theta^_t per participant and condition, and the per-episode fit against a constant theta (demos without truth)."""
+    out = Section()
+    task = task_from(dict(meta["task"]), "the model", out.notes)
+    recorded = data.midle.get("task", {})
+    if task is None or recorded.get("name") != task.name or data.frames["observation.state"].shape[1] != task.n:
+        out.notes.append(f"demos {aid} ({recorded.get('name')}) are not of the model's task ({meta['task']['name']}): "
+                         "no theta^_t per participant")
+        return out
+    out.stats, theta_hat = participants.analyse(data, aid, model, meta, task)
+    if out.stats["flagged"]:
+        worse = [str(e["episode"]) for e in out.stats["episodes"] if e["worse_than_constant"]]
+        out.notes.append(f"demos {aid}: {out.stats['flagged']} episode(s) fit worse under f_phi than under a constant theta "
+                         f"({', '.join(worse[:20])}): check the task (midle task identify) and the model")
+    if draw:
+        out.figures.append(("participants", participants.figure(out.stats, theta_hat, data, folder, cfg.dpi)))
+    return out
 
 
 def user_study(data: DemosData, aid: str, cfg: ReportConfig, folder: Path, draw: bool) -> Section:

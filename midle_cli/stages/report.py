@@ -86,7 +86,8 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     ev = read_evaluation(arts["evaluation"]) if "evaluation" in arts else None
     fit, model_part = (read_fit(arts["model"]) if "model" in arts else (None, None))
     stats: dict[str, Any] = {"format_version": 1, "id": aid, "version": __version__, "inputs": {k: None for k in INPUT_KINDS},
-                             "criteria": criteria(), "evaluation": None, "fit": None, "demos": None, "user_study": None}
+                             "criteria": criteria(), "evaluation": None, "fit": None, "demos": None, "user_study": None,
+                             "participants": None}
     stats["inputs"].update({k: a.id for k, a in arts.items()})
     if ev is not None:
         parts.append(sections.evaluation(ev, cfg, folder, draw))
@@ -117,8 +118,11 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
         fitted_on = [i["id"] for i in (model_art.manifest["inputs"] if model_art else []) if i.get("role") == "demos"]
         validation = meta["episodes"]["validation"] if art.id in fitted_on else None
         parts.append(sections.theta_tracks(data, art.id, model, meta, validation, cfg, folder))
+    elif not stats["demos"]["ground_truth"] and model_part is not None:
+        parts.append(sections.participants_section(data, art.id, *model_part, cfg, folder, draw))
+        stats["participants"] = parts[-1].stats
     elif draw and not stats["demos"]["ground_truth"]:
-        parts.append(sections.Section(notes=[f"demos {art.id} carry no true theta: no true-vs-predicted theta figure"]))
+        parts.append(sections.Section(notes=[f"demos {art.id} carry no true theta and no model was given: no theta^_t per participant"]))
     elif draw:
         parts.append(sections.Section(notes=[f"no model was given: the true-vs-predicted theta figure of demos {art.id} needs one"]))
     parts.append(sections.user_study(data, art.id, cfg, folder, draw))

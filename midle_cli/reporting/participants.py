@@ -1,0 +1,106 @@
+"""theta^_t of real participants: f_phi's estimate per participant and condition, and the fit's quality per episode.
+
+For every episode of the demos, f_phi predicts theta^_t from the steps before t (as `midle predict`
+does) and scores log P(uH_t | x_t; theta^_t). The reference is a constant-theta model of the same
+task: the best of three constants (the mean of every theta^_t, the task's theta_0, its theta*),
+chosen by the mean log-likelihood over all frames. An episode whose mean log-likelihood per step
+under f_phi is below the reference's is flagged: there, modelling the human as learning fits
+worse than a human who does not learn, a sign of a wrong task or a poor model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from midle_cli.artifacts.demos import DemosData
+from midle_cli.model import LearningDynamicsModel, pad_episodes, score
+from midle_cli.reporting.figures import OTHER, FigureFile, new_figure, save
+from midle_cli.tasks import Task, TaskState
+
+NAMES = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
+LINESTYLES = ("-", "--", ":", "-.")
+
+
+def predictions(data: DemosData, model: LearningDynamicsModel, task: Task) -> tuple[np.ndarray, np.ndarray]:
+    """theta^_t (N, d) and log P(uH_t | x_t; theta^_t) (N,) for every frame of the demos, in their order."""
+    lengths = [int(k) for k in data.episodes["length"]]
+    seq = pad_episodes({k: data.frames[c] for k, c in NAMES.items()}, lengths)
+    with torch.no_grad():
+        found = score(model, task, seq)
+    return found.theta[seq.mask].numpy(), found.loglik[seq.mask].numpy()
+
+
+def constant_reference(data: DemosData, task: Task, theta_hat: np.ndarray) -> tuple[list[float], np.ndarray, str]:
+    """The best constant theta (of theta^'s mean, theta_0, theta*) and its log-likelihood per frame, with its name."""
+    x = torch.as_tensor(np.asarray(data.frames["observation.state"], dtype=np.float64))
+    goal = torch.as_tensor(np.asarray(data.frames["observation.goal"], dtype=np.float64))
+    u_h = torch.as_tensor(np.asarray(data.frames["action"], dtype=np.float64))
+    state = TaskState(x, torch.zeros(len(x), dtype=torch.int64), goal)
+    candidates = {"mean of theta^_t": theta_hat.mean(0), "theta_0": np.asarray(task.theta_0), "theta*": np.asarray(task.theta_star)}
+    best: tuple[float, str, np.ndarray, np.ndarray] | None = None
+    for name, value in candidates.items():
+        theta = task.layout.project(torch.as_tensor(value, dtype=torch.float64)[None].expand(len(x), -1))
+        with torch.no_grad():
+            loglik = task.log_likelihood(theta, state, u_h).numpy()
+        if best is None or loglik.mean() > best[0]:
+            best = (float(loglik.mean()), name, theta[0].numpy(), loglik)
+    assert best is not None
+    return [float(v) for v in best[2]], best[3], best[1]
+
+
+def analyse(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], task: Task) -> tuple[dict[str, Any], np.ndarray]:
+    """The participants part of stats.json, and theta^_t per frame (for the figure)."""
+    theta_hat, loglik = predictions(data, model, task)
+    constant, reference, chosen = constant_reference(data, task, theta_hat)
+    lengths = [int(k) for k in data.episodes["length"]]
+    bounds = np.concatenate([[0], np.cumsum(lengths)])
+    episodes = []
+    for e, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+        model_ll, const_ll = float(loglik[a:b].mean()), float(reference[a:b].mean())
+        episodes.append({"episode": int(data.episodes["episode_index"][e]), "participant": str(data.episodes["participant"][e]),
+                         "condition": str(data.episodes["condition"][e]), "frames": int(b - a), "loglik_per_step": model_ll,
+                         "constant_loglik_per_step": const_ll, "worse_than_constant": model_ll < const_ll,
+                         "theta_hat_first": theta_hat[a].tolist(), "theta_hat_last": theta_hat[b - 1].tolist()})
+    stats = {"demos": aid, "theta_names": list(task.layout.names), "constant_theta": constant, "constant_theta_is": chosen,
+             "loglik_per_step": float(loglik.mean()), "constant_loglik_per_step": float(reference.mean()),
+             "flagged": sum(e["worse_than_constant"] for e in episodes), "episodes": episodes,
+             "participants": sorted({e["participant"] for e in episodes})}
+    return stats, theta_hat
+
+
+def figure(stats: dict[str, Any], theta_hat: np.ndarray, data: DemosData, folder: Path, dpi: int) -> FigureFile:
+    """theta^_t over time per participant (colour) and condition (line style): mean across episodes and a band of +-1 std."""
+    names = stats["theta_names"]
+    fig = new_figure(6.4, 2.2 * len(names) + 0.6)
+    axes = np.atleast_1d(fig.subplots(len(names), 1, squeeze=False)[:, 0])
+    lengths = [int(k) for k in data.episodes["length"]]
+    bounds = np.concatenate([[0], np.cumsum(lengths)])
+    conditions = sorted({e["condition"] for e in stats["episodes"]})
+    groups: dict[tuple[str, str], list[np.ndarray]] = {}
+    for e, row in enumerate(stats["episodes"]):
+        groups.setdefault((row["participant"], row["condition"]), []).append(theta_hat[bounds[e] : bounds[e + 1]])
+    for k, ((who, cond), tracks) in enumerate(sorted(groups.items())):
+        T = min(len(t) for t in tracks)  # the band covers the steps every episode of the group reached
+        stack = np.stack([t[:T] for t in tracks])  # (episodes, T, d)
+        time = np.arange(T) / data.fps
+        colour_ = OTHER[sorted(stats["participants"]).index(who) % len(OTHER)] if who else "#444444"
+        style = LINESTYLES[conditions.index(cond) % len(LINESTYLES)]
+        for i, ax in enumerate(axes):
+            mean, std = stack[:, :, i].mean(0), stack[:, :, i].std(0)
+            ax.plot(time, mean, color=colour_, ls=style, lw=1.6, label=f"{who or '(no participant)'} {cond}".strip() if i == 0 else None)
+            if len(tracks) > 1:
+                ax.fill_between(time, mean - std, mean + std, color=colour_, alpha=0.15, lw=0)
+    for ax, name in zip(axes, names):
+        ax.set_ylabel(f"θ^ {name}")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time in episode (s)")
+    axes[0].legend(frameon=False, fontsize=7, ncol=2)
+    caption = (f"f_phi's estimate θ^_t of each participant's internal model ({', '.join(names)}) over the episode, from the steps "
+               f"before t: mean across that participant's episodes in a condition (colour: participant, line style: condition), "
+               f"band ±1 std across those episodes, demos {stats['demos']}; {stats['flagged']} of {len(stats['episodes'])} "
+               f"episodes fit worse than a constant θ ({stats['constant_theta_is']}).")
+    return save(fig, folder, "participants_theta", "θ^_t per participant", caption, dpi)
