@@ -163,3 +163,31 @@ def untag(
 
     old = tags.remove(open_store(store), name)
     emit({"tag": name, "kind": old.kind, "id": old.id}, as_json, f"removed tag {name} (was {old.kind} {old.id})")
+
+
+@artifacts_app.command()
+@_errors
+def compare(
+    refs: list[str] = typer.Argument(..., help="Two or more artifacts of one kind: ids, prefixes, tags or folders."),
+    kind: str = KindOpt,
+    store: Path = StoreOpt,
+    as_json: bool = JsonOpt,
+) -> None:
+    """Artifacts of one kind side by side: the settings and inputs that differ, and their headline numbers.
+
+    Example: midle compare 3f9a best-g1   |   midle compare EVAL_A EVAL_B --json   (AUC per baseline with 95% CIs)
+    """
+    from midle_cli.stages import compare as stage
+
+    found = stage.run(open_store(store), list(refs), kind)
+    if as_json:
+        emit(found.as_json(), True, "")
+        return
+    headers = ["", *found.ids]
+    sections = [("settings that differ", found.settings), ("inputs that differ", found.lineage), (f"{found.kind} results", found.results)]
+    for title, table in sections:
+        rows = [[key, *(stage.cell(v) for v in values)] for key, values in table.items()]
+        if rows:
+            print_table(headers, rows, title=title)
+        else:
+            typer.echo(f"{title}: none")

@@ -9,7 +9,7 @@ import pytest
 
 from midle_cli import __version__
 
-COMMANDS = ["simulate", "ingest", "fit", "teach", "evaluate", "report", "ls", "show", "verify", "gc", "tag", "untag", "config show"]
+COMMANDS = ["simulate", "ingest", "fit", "teach", "evaluate", "report", "ls", "show", "verify", "gc", "tag", "untag", "compare", "config show"]
 
 
 def test_version(cli) -> None:
