@@ -10,6 +10,8 @@ import pytest
 from pipeline_data import copy_store, midle
 from scipy import stats
 
+from midle_cli.artifacts import Store
+
 
 @pytest.fixture
 def two_evaluations(study_store, tmp_path: Path) -> tuple[Path, str, str]:
@@ -60,7 +62,8 @@ def test_compare_models_shows_lineage_and_fit_numbers(study_store, tmp_path: Pat
     study_demos = next(s for s in study_store[2]["steps"] if s["step"] == "simulate")["id"]
     assert code == 0 and out["lineage"] == {"demos": [study_demos, demos]}
     assert out["settings"]["fit.epochs"] == [2, 1]
-    assert out["results"]["best_epoch"] == [model["summary"]["best_epoch"], 0]
+    small = Store(store).find("model", other).manifest["summary"]
+    assert out["results"]["best_epoch"] == [model["summary"]["best_epoch"], small["best_epoch"]]
     assert out["results"]["val_loglik_best"][0] == model["summary"]["val_loglik_best"]
 
 
