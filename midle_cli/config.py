@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 import tomllib
 
 from midle_cli.config_toml import render_toml  # noqa: F401 - `midle config show` renders through config
-from midle_cli.corrections import check_demo_robot
+from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
@@ -158,6 +158,10 @@ class FitConfig:
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05
     """Episodes scoring below this quantile of the validation episodes' log-likelihood are flagged."""
+    response_episodes: int = 50
+    """Held-out episodes simulated with the demos' learner to score f_phi's response to another robot (0: none)."""
+    response_robot: str = "auto"
+    """Their robot: auto (switching; structured for switching demos), structured, noise or switching."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -175,6 +179,9 @@ class FitConfig:
             raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr=0.003")
         if not 0.0 < self.val_fraction < 1.0:
             raise UsageError(f"fit.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.response_episodes < 0 or self.response_robot not in ("auto", *DEMO_ROBOTS):
+            raise UsageError(f"fit.response_episodes must be >= 0 and fit.response_robot one of auto, {', '.join(DEMO_ROBOTS)}, got "
+                             f"{self.response_episodes} and '{self.response_robot}'; fix: --set fit.response_episodes=50")
         if not 0.0 < self.ood_quantile < 1.0:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
         if self.device not in ("cpu", "cuda"):

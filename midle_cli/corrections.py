@@ -22,10 +22,12 @@ from torch import Tensor
 
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
-from midle_cli.rollout import RandomCorrection, Robot
+from midle_cli.learners import Learner, LearnerConfig
+from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
 from midle_cli.tasks import Task, TaskState
 
 DEMO_ROBOTS = ("structured", "noise", "switching")
+RESPONSE_STREAM_OFFSET = 2_000_003  # held-out response episodes draw from the demos' seed + this, apart from the demos' stream
 HELD_FRACTION = 0.5  # half the episodes hold one correction; the rest ramp between two
 SWITCHES = 4  # the switching robot holds each draw for a quarter of the episode
 
@@ -87,3 +89,16 @@ class StructuredCorrection:
     def belief(self) -> Tensor | None:
         """A demo robot holds no estimate of theta."""
         return None
+
+
+def other_robot(demos_robot: str) -> str:
+    """The robot family held-out response episodes use: switching, or structured for demos made by switching."""
+    return "structured" if demos_robot == "switching" else "switching"
+
+
+def heldout_episodes(task: Task, learner: LearnerConfig, robot: str, episodes: int, alpha: float, seed: int) -> Trajectory:
+    """Episodes from the demos' start box under one prior theta_0 (so their changes of theta come from the robot), with ``robot``."""
+    task = task.replace(demo_theta0_spread=0.0)
+    generator = torch.Generator().manual_seed(seed + RESPONSE_STREAM_OFFSET)
+    state, theta0 = task.initial(episodes, generator, demo=True)
+    return rollout(task, Learner(task, learner), demo_robot(robot, task, state, generator), state, theta0, task.steps, alpha, generator)

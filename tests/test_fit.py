@@ -183,3 +183,12 @@ def test_predict_on_demos_of_another_task_is_exit_3_and_writes_nothing(fitted: P
     assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1
     assert re.search(r"demos \w+ are robot-arm, model \w+ was fitted to lunar-lander; fix: ", result.stderr)
     assert Store(store).ids("predictions") == before
+
+
+def test_model_json_holds_the_response_to_another_robot(fitted: Path) -> None:
+    art = Store(fitted).resolve("model")
+    response = model_io.read_meta(art.path)["response"]
+    assert response["robot"] == "switching" and response["demos_robot"] == "structured" and response["episodes"] == 50
+    assert set(response["slope"]) == set(response["correlation"]) == {"B_omega"}
+    assert -1.0 <= response["correlation"]["B_omega"] <= 1.0
+    assert art.manifest["summary"]["response_correlation_min"] == round(response["correlation"]["B_omega"], 6)

@@ -190,3 +190,26 @@ def test_episodes_that_disagree_with_their_steps_are_noted(cli, store: Path) -> 
     out = report_stats(cli, store, "--evaluation", publish_evaluation(store, steps, info, episodes=episodes))
     assert out["notes"] == [f"episodes.parquet theta_error_auc disagrees with steps.parquet for 1 of {len(episodes)} episodes "
                             "(largest difference 1); the statistics use episodes.parquet"]
+
+
+def _fit_tables(response: dict | None):
+    from midle_cli.reporting.tables import FitTables
+
+    curve = pd.DataFrame({"epoch": [0, 1], "train_loglik": [0.0, 1.0], "val_loglik": [0.0, 1.0], "theta_error": [0.3, 0.1],
+                          "theta_error_reference": [0.3, 0.3]})
+    rng = np.random.default_rng(0)
+    err = rng.uniform(0.05, 0.1, 12)
+    validation = pd.DataFrame({"episode_index": range(12), "participant": ["p"] * 12, "loglik_per_step": [1.0] * 12,
+                               "theta_error": err, "theta_error_reference": err + 0.2})
+    return FitTables("m", "lunar-lander", curve, validation, 1, response)
+
+
+def test_h1_needs_the_response_to_the_robot_when_the_model_has_one() -> None:
+    from midle_cli.reporting.hypotheses import h1
+
+    assert h1(_fit_tables(None)).verdict == "supported"
+    good = {"robot": "switching", "demos_robot": "structured", "episodes": 50, "slope": {"B_omega": 0.9}, "correlation": {"B_omega": 0.85}}
+    assert h1(_fit_tables(good)).verdict == "supported"
+    weak = {**good, "slope": {"B_omega": 0.68}}
+    h = h1(_fit_tables(weak))
+    assert h.verdict == "not supported" and "response slope(B_omega), held-out switching robot = 0.68 (needs >= 0.8)" in h.reason

@@ -6,8 +6,12 @@ import numpy as np
 import torch
 from scipy import stats
 
-from midle_cli.model import Sequences
+from midle_cli.corrections import heldout_episodes, other_robot
+from midle_cli.learners import learner_config
+from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, score
 from midle_cli.model.response import episode_change, response, sequence_response
+from midle_cli.tasks.goal_influence import GoalInfluence
+from midle_cli.tasks.robot_arm import RobotArm
 
 
 def test_slope_and_correlation_match_scipy() -> None:
@@ -40,3 +44,47 @@ def test_sequence_response_of_the_truth_itself_is_one() -> None:
     r = sequence_response(theta, seq)
     assert np.allclose(r.slope, 1.0) and np.allclose(r.correlation, 1.0)
     assert all(np.isnan(v) for v in sequence_response(theta, seq._replace(theta=None)).slope)
+
+
+class TimeCourse(LearningDynamicsModel):
+    """A stub f_phi that has learnt a time course and ignores what the robot does: theta^_t = theta_0 - 0.002 t."""
+
+    def forward(self, steps: torch.Tensor) -> torch.Tensor:
+        B, T, _ = steps.shape
+        start = torch.tensor([0.7, 0.7, 0.0, 0.0], dtype=torch.float64)
+        return (start - 0.002 * torch.arange(T + 1, dtype=torch.float64)[:, None]).expand(B, T + 1, 4)
+
+
+def heldout_sequences(task: RobotArm, robot: str, episodes: int) -> Sequences:
+    traj = heldout_episodes(task, learner_config(task, None), robot, episodes, 0.5, seed=0)
+    return Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(traj.x.shape[:2], dtype=torch.bool), traj.theta)
+
+
+def test_a_model_that_ignores_the_robot_scores_about_zero_on_heldout_episodes() -> None:
+    task = RobotArm(steps=20)
+    seq = heldout_sequences(task, "switching", 40)
+    layout = task.layout
+    stub = TimeCourse(ModelConfig(task.n, task.m, layout.low, layout.high))
+    with torch.no_grad():
+        r = sequence_response(score(stub, task, seq).theta, seq)
+    assert np.allclose(r.slope, 0.0, atol=1e-9) and np.allclose(r.correlation, 0.0, atol=1e-9)
+    truth = sequence_response(seq.theta, seq)  # the same held-out set read by a perfect tracker
+    assert np.allclose(truth.slope, 1.0) and np.allclose(truth.correlation, 1.0)
+    true_change = episode_change(seq.theta, seq.mask)
+    assert (true_change.std(0) > 1e-3).all()  # the robot moved every entry differently across episodes
+
+
+def test_heldout_episodes_share_one_prior_and_differ_from_the_demos_stream() -> None:
+    task = RobotArm(steps=6)
+    seq = heldout_sequences(task, "switching", 5)
+    assert torch.equal(seq.theta[:, 0], torch.tensor([task.theta_0] * 5, dtype=torch.float64))
+    again = heldout_sequences(task, "switching", 5)
+    assert torch.equal(seq.x, again.x)
+    assert other_robot("structured") == "switching" and other_robot("switching") == "structured" and other_robot("noise") == "switching"
+
+
+def test_a_beliefs_implied_probability_is_appended() -> None:
+    layout = GoalInfluence().layout
+    names, full = layout.with_implied(torch.tensor([[0.2, 0.5]], dtype=torch.float64))
+    assert names == ("b_tray1", "b_tray2", "b_tray3") and torch.allclose(full, torch.tensor([[0.2, 0.5, 0.3]], dtype=torch.float64))
+    assert RobotArm().layout.with_implied(torch.zeros(1, 4))[0] == RobotArm().layout.names

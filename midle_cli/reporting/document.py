@@ -92,6 +92,11 @@ def _fit(fit: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
             f"{fmt(fit['val_loglik_epoch0'])} at epoch 0, {fmt(fit['val_loglik_best'])} at the best epoch; theta error "
             f"{fmt(fit['theta_error_epoch0'])} → {fmt(fit['theta_error_best'])} (reference predictor "
             f"{fmt(fit['theta_error_reference_best'])}), over {fit['validation_episodes']} validation episodes.")
+    response = fit.get("response")
+    if response:
+        pairs = ", ".join(f"{n} {fmt(response['slope'][n])} / {fmt(response['correlation'][n])}" for n in response["slope"])
+        text += (f" Response to the robot ({response['episodes']} held-out episodes of the {response['robot']} robot, demos made by "
+                 f"{response['demos_robot']}; slope / correlation of predicted against true change of theta over an episode): {pairs}.")
     return [Block("heading", f"Fit: model {fit['id']}"), Block("text", text)] + [Block("figure", figure=f) for f in figures]
 
 

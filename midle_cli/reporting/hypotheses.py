@@ -21,11 +21,14 @@ Every p must be below ALPHA. H2-H3 apply to teaching tasks, H4-H5 to assistance 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from midle_cli.reporting.statistics import (
     EFFORT_RATIO_MAX,
     ORACLE_RATIO_MAX,
+    RESPONSE_MIN,
     Check,
     Hypothesis,
     number,
@@ -46,7 +49,9 @@ CLAIMS = {
 }
 OPERATIONALISATION = {
     "H1": "validation episodes of the model: paired one-sided t-test theta_error < theta_error_reference (p < 0.01); "
-          "curve: val_loglik(best epoch) > val_loglik(epoch 0) and theta_error(best epoch) < theta_error(epoch 0)",
+          "curve: val_loglik(best epoch) > val_loglik(epoch 0) and theta_error(best epoch) < theta_error(epoch 0); "
+          f"responds to the robot: on held-out episodes of another robot, slope and correlation of f_phi's predicted against "
+          f"the true change of each theta entry over an episode >= {RESPONSE_MIN}",
     "H2": "per-seed mean of theta_error_auc: Welch one-sided t-tests active-teach < passive-learn and active-teach < random "
           f"(p < 0.01 each), and mean(active-teach) / mean(oracle) <= {ORACLE_RATIO_MAX}",
     "H3": f"active-teach, per seed: mean effort_last_quarter / mean effort_first_quarter < {EFFORT_RATIO_MAX} "
@@ -77,8 +82,17 @@ def h1(fit: FitTables | None) -> Hypothesis:
     drop = None if s["theta_error_best"] is None or s["theta_error_epoch0"] is None else s["theta_error_best"] - s["theta_error_epoch0"]
     h.tests = [test]
     h.checks = [p_check(test), Check("val_loglik(best) - val_loglik(epoch 0)", number(gain), ">", 0.0),
-                Check("theta_error(best) - theta_error(epoch 0)", number(drop), "<", 0.0)]
+                Check("theta_error(best) - theta_error(epoch 0)", number(drop), "<", 0.0)] + response_checks(fit.response)
     return h.decide()
+
+
+def response_checks(response: dict[str, Any] | None) -> list[Check]:
+    """H1's second criterion, "responds to the robot": slope and correlation >= RESPONSE_MIN per theta entry."""
+    if response is None:
+        return []
+    where = f"held-out {response['robot']} robot"
+    return [Check(f"response {kind}({name}), {where}", number(value), ">=", RESPONSE_MIN)
+            for kind in ("slope", "correlation") for name, value in response[kind].items()]
 
 
 def _family_gate(h: Hypothesis, ev: EvaluationTables | None, family: str, needs: tuple[str, ...]) -> str | None:

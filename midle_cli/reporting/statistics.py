@@ -24,6 +24,8 @@ ALPHA = 0.01
 CONFIDENCE = 0.95
 """Level of every confidence interval."""
 ORACLE_RATIO_MAX = 1.5
+RESPONSE_MIN = 0.8
+"""H1's second criterion: slope and correlation of f_phi's predicted against the true change of each theta entry (issue target)."""
 """H2: mean theta-error AUC of Active Teach may be at most this multiple of Oracle's."""
 EFFORT_RATIO_MAX = 0.3
 """H3: mean effort in the last quarter must be below this fraction of the first quarter's."""
@@ -88,7 +90,8 @@ class Check:
 
     def __post_init__(self) -> None:
         if self.value is not None and self.passed is None:
-            ops = {"<": self.value < self.threshold, "<=": self.value <= self.threshold, ">": self.value > self.threshold}
+            ops = {"<": self.value < self.threshold, "<=": self.value <= self.threshold, ">": self.value > self.threshold,
+                   ">=": self.value >= self.threshold}
             self.passed = bool(ops[self.relation])
 
 
@@ -216,4 +219,5 @@ def mean_ci(values: np.ndarray) -> tuple[float | None, float | None, float | Non
 
 def criteria() -> dict[str, float]:
     """The fixed criteria, as recorded in stats.json."""
-    return {"alpha": ALPHA, "confidence": CONFIDENCE, "oracle_ratio_max": ORACLE_RATIO_MAX, "effort_ratio_max": EFFORT_RATIO_MAX}
+    return {"alpha": ALPHA, "confidence": CONFIDENCE, "oracle_ratio_max": ORACLE_RATIO_MAX, "effort_ratio_max": EFFORT_RATIO_MAX,
+            "response_min": RESPONSE_MIN}

@@ -134,6 +134,7 @@ class FitTables:
     curve: pd.DataFrame  # epoch, train_loglik, val_loglik, theta_error, theta_error_reference
     validation: pd.DataFrame  # episode_index, participant, loglik_per_step, theta_error, theta_error_reference
     best_epoch: int
+    response: dict[str, Any] | None = None  # model.json "response": robot, episodes, slope and correlation per theta entry
 
     @property
     def ground_truth(self) -> bool:
@@ -150,4 +151,5 @@ class FitTables:
             "theta_error_epoch0": _finite(c.at[first, "theta_error"]), "theta_error_best": _finite(c.at[best, "theta_error"]),
             "theta_error_reference_best": _finite(c.at[best, "theta_error_reference"]),
             "validation_episodes": len(self.validation),
+            "response": self.response,
         }

@@ -12,7 +12,9 @@ from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import FitConfig, Resolved
+from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, other_robot
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
     LearningDynamicsModel,
     ModelConfig,
@@ -24,6 +26,7 @@ from midle_cli.model import (
     set_feature_scale,
     train,
 )
+from midle_cli.model.response import sequence_response
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, model_task, to_sequences, torch_threads
 from midle_cli.tasks import Task
 
@@ -150,17 +153,44 @@ def run(
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
+        "response": response_score(model, task, data, cfg),
     }
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
                   "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
-    summary = _summary(curve, best, task)
+    summary = _summary(curve, best, task) | _response_summary(meta["response"])
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def response_score(model: LearningDynamicsModel, task: Task, data: demos_io.DemosData, cfg: FitConfig) -> dict[str, Any] | None:
+    """f_phi's response metric on held-out episodes of another robot, simulated with the demos' learner; None without one."""
+    info = data.midle
+    if cfg.response_episodes == 0 or not info.get("learner") or "learner.theta" not in data.frames or info.get("alpha") is None:
+        return None  # ingested demos: no simulated learner to hold episodes out from
+    demos_robot = str(info.get("robot") or "noise")  # demos made before simulate.robot existed used white noise
+    robot = other_robot(demos_robot) if cfg.response_robot == "auto" else cfg.response_robot
+    seed = int(data.episodes["seed"][0])
+    traj = heldout_episodes(task, LearnerConfig(**info["learner"]), robot, cfg.response_episodes, float(info["alpha"]), seed)
+    mask = torch.ones(traj.x.shape[:2], dtype=torch.bool)
+    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, mask, traj.theta)
+    with torch.no_grad(), torch_threads(1):
+        theta_hat = score(model, task, seq).theta
+    names, theta_hat = task.layout.with_implied(theta_hat)  # a belief's last probability (b_3) is scored too
+    r = sequence_response(theta_hat, seq._replace(theta=task.layout.with_implied(traj.theta)[1]))
+    return {"robot": robot, "demos_robot": demos_robot, "episodes": r.episodes, "seed": seed + RESPONSE_STREAM_OFFSET,
+            "slope": dict(zip(names, r.slope)), "correlation": dict(zip(names, r.correlation))}
+
+
+def _response_summary(response: dict[str, Any] | None) -> dict[str, Any]:
+    if response is None:
+        return {}
+    return {"response_slope_min": round(min(response["slope"].values()), 6),
+            "response_correlation_min": round(min(response["correlation"].values()), 6)}
 
 
 def _to(seq: Sequences, device: torch.device) -> Sequences:

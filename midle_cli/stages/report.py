@@ -149,7 +149,8 @@ def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
         curve, validation = model_io.read_curve(art.path), model_io.read_validation(art.path)
     except OSError as exc:
         raise ArtifactError(f"{art.path}: cannot read the model's curve or validation scores ({exc}); re-run `midle fit` --force") from None
-    fit = FitTables(art.id, str(meta["task"]["name"]), pd.DataFrame(curve), pd.DataFrame(validation), int(meta["best_epoch"]))
+    fit = FitTables(art.id, str(meta["task"]["name"]), pd.DataFrame(curve), pd.DataFrame(validation), int(meta["best_epoch"]),
+                    meta.get("response"))
     return fit, (model, meta)
 
 

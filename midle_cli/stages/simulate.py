@@ -97,6 +97,7 @@ def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[
         "learner": config.get("learner"),
         "alpha": alpha,
         "physics": config["simulate"].get("physics", "linear") if "simulate" in config else None,
+        "robot": config["simulate"].get("robot") if "simulate" in config else None,
         "theta_names": list(task.layout.names),
     }
 

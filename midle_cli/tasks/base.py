@@ -33,11 +33,19 @@ class ThetaLayout(NamedTuple):
     low: Vector
     high: Vector
     simplex: bool = False
+    implied: str = ""
+    """Name of the belief's last probability, 1 minus the others (simplex layouts)."""
 
     @property
     def dim(self) -> int:
         """Number of theta entries."""
         return len(self.names)
+
+    def with_implied(self, theta: Tensor) -> tuple[tuple[str, ...], Tensor]:
+        """Names and (..., d or d + 1) values of theta with a belief's implied last probability appended."""
+        if not self.simplex:
+            return self.names, theta
+        return (*self.names, self.implied or f"theta_{self.dim + 1}"), torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1)
 
     def project(self, theta: Tensor) -> Tensor:
         """Map (..., d) values into the layout's bounds (clamp; simplex projection for beliefs)."""

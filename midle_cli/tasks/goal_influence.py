@@ -78,7 +78,7 @@ class GoalInfluence(Task):
 
     @property
     def layout(self) -> ThetaLayout:
-        return ThetaLayout(("b_tray1", "b_tray2"), (0.0, 0.0), (1.0, 1.0), simplex=True)
+        return ThetaLayout(("b_tray1", "b_tray2"), (0.0, 0.0), (1.0, 1.0), simplex=True, implied="b_tray3")
 
     @property
     def theta_star(self) -> Vector:
