@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from midle_cli.errors import UsageError
 from midle_cli.tasks import Task
