@@ -3,9 +3,10 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-EXTRAS := dev,hdf5
+# the tests read ROS 1/2 bags and MCAP files and run the Dask backend, so they install those extras too
+EXTRAS := dev,hdf5,ros,mcap,dask
 
-.PHONY: setup run test test-slow bench lint clean
+.PHONY: setup run test test-slow bench claims readme-tables lint clean
 
 setup: $(STAMP)
 
@@ -23,17 +24,27 @@ $(STAMP): pyproject.toml constraints.txt
 run: setup
 	$(BIN)/midle pipeline --config data/examples/study.toml
 
+# the order is shuffled by pytest-randomly; the seed is printed at the end (replay: pytest --randomly-seed=N)
 test: setup
 	$(BIN)/pytest -q
 
+# reruns every chain of claims/study.toml and checks the report's verdicts against claims/recorded/ (hours on 2 cores)
 test-slow: setup
 	$(BIN)/pytest -q -m slow
 
 bench: setup
 	$(BIN)/python benchmarks/run.py
 
+# runs the chains behind the README's reproduction tables and records their stats.json (hours on 2 cores)
+claims: setup
+	$(BIN)/python claims/record.py
+
+# writes the README's reproduction and speed tables from claims/recorded/ and benchmarks/results.json
+readme-tables: setup
+	$(BIN)/python claims/readme_tables.py
+
 lint: setup
-	$(BIN)/ruff check midle_cli tests benchmarks
+	$(BIN)/ruff check midle_cli tests benchmarks claims
 	$(BIN)/mypy
 
 clean:

@@ -31,6 +31,13 @@ def cli():
     return invoke
 
 
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: pytest.Config) -> None:
+    """Print pytest-randomly's seed even under -q, so a failure that depends on the order can be replayed."""
+    seed = getattr(config.option, "randomly_seed", None)
+    if seed is not None and config.pluginmanager.hasplugin("randomly"):
+        terminalreporter.write_line(f"tests ran in a shuffled order: replay it with pytest --randomly-seed={seed} (or -p no:randomly for file order)")
+
+
 def snapshot(root: Path) -> dict[str, bytes]:
     """Every file under a folder with its bytes (to assert that a store did not change)."""
     if not root.exists():

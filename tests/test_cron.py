@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from pipeline_data import CSV, midle, retrain_study, second_log
@@ -32,9 +31,8 @@ def test_a_new_log_is_ingested_and_retrains_and_nothing_new_exits_0_at_once(tmp_
     st, ids1 = Store(store), [s["id"] for s in first["steps"]]
     assert [r["sha256"] for r in st.find("demos", ids1[0]).manifest["raw_inputs"]] == [sha256_file(incoming / "session1.csv")]
 
-    t0 = time.monotonic()
-    code, again, _ = midle(*args)
-    assert code == 0 and time.monotonic() - t0 < 5 and again["up_to_date"]
+    code, again, _ = midle(*args)  # up to date: every step found its artifact, none ran
+    assert code == 0 and again["up_to_date"]
     assert [s["status"] for s in again["steps"]] == ["nothing new"] + ["up to date"] * 4 and [s["id"] for s in again["steps"]] == ids1
     assert "nothing new in" in again["steps"][0]["detail"] and "(1 log(s) already ingested)" in again["steps"][0]["detail"]
 
@@ -73,15 +71,14 @@ def test_watch_dir_errors_are_usage_errors(tmp_path: Path) -> None:
     assert code == 2 and "not both" in err
 
 
-def test_cron_with_nothing_new_exits_0_in_seconds_and_logs_to_the_store(tmp_path: Path) -> None:
+def test_cron_with_nothing_new_exits_0_without_work_and_logs_to_the_store(tmp_path: Path) -> None:
     incoming, store = tmp_path / "incoming", tmp_path / "store"
     incoming.mkdir()
     study = retrain_study(tmp_path, incoming)
-    t0 = time.monotonic()
     done = subprocess.run([sys.executable, "-m", "midle_cli", "pipeline", "--config", str(study), "--store", str(store)],
                           capture_output=True, text=True, stdin=subprocess.DEVNULL)
-    elapsed = time.monotonic() - t0
     assert done.returncode == 0 and done.stderr == "" and "everything up to date (nothing new to ingest)" in done.stdout
-    assert elapsed < 20, f"{elapsed:.1f} s"
+    # nothing new means no stage did any work: no artifact of any kind was written
+    assert not [p for p in store.iterdir() if p.name not in ("logs", ".pipeline.lock", ".lock", ".tmp")], sorted(store.iterdir())
     log = (store / "logs/pipeline.log").read_text()
     assert "INFO chain arm: ingest nothing new" in log and log.startswith("20") and "pid " in log

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import snapshot
+from scipy import stats
 from typer.testing import CliRunner
 
 from midle_cli.artifacts import Store
@@ -39,6 +40,18 @@ def study(tmp_path_factory) -> Path:
     midle("simulate", "--episodes", "10", "--steps", "8", *s)
     midle("fit", "--epochs", "2", *s)
     for baseline in ("active-teach", "oracle"):
+        midle("teach", "--baseline", baseline, *SMALL_TEACH, *s)
+    return store
+
+
+@pytest.fixture(scope="module")
+def assist_study(tmp_path_factory) -> Path:
+    """A goal-influence store with demos, a model and the Learning Assist and Static Assist policies."""
+    store = tmp_path_factory.mktemp("assist") / "store"
+    s = ("--store", str(store))
+    midle("simulate", "--task", "goal-influence", "--episodes", "10", "--steps", "8", *s)
+    midle("fit", "--epochs", "2", *s)
+    for baseline in ("learning-assist", "static-assist"):
         midle("teach", "--baseline", baseline, *SMALL_TEACH, *s)
     return store
 
@@ -75,6 +88,30 @@ def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_p
     # every baseline faces the same starting states on the same seed
     first = steps[steps.t == 0].groupby(["baseline"])["x"].apply(lambda s: np.stack(s.to_numpy()))
     assert all(np.array_equal(first.iloc[0], v) for v in first)
+
+
+def test_the_assistance_chain_evaluates_learning_assist_and_static_assist(assist_study: Path) -> None:
+    out = midle("evaluate", *SMALL_EVAL, "--store", str(assist_study))
+    steps, episodes, info = evaluation_files(out)
+    assert info["baselines"] == ["learning-assist", "static-assist", "random"] and len(episodes) == 3 * 2 * 3
+    start = steps[steps.t == 0].set_index(["baseline", "seed", "episode"]).sort_index()
+    static, learning = steps[steps.baseline == "static-assist"], steps[steps.baseline == "learning-assist"]
+    # Static Assist believes theta_0 for ever; Learning Assist's belief moves with f_phi
+    theta0 = start.loc["static-assist", "theta"]
+    believed = np.stack(static.theta_hat)
+    assert np.allclose(believed, np.stack([theta0.loc[(s, e)] for s, e in zip(static.seed, static.episode)]))
+    first = np.stack([start.loc[("learning-assist", s, e), "theta_hat"] for s, e in zip(learning.seed, learning.episode)])
+    assert np.abs(np.stack(learning.theta_hat) - first).max() > 1e-3
+    assert np.allclose(steps.effort, [np.linalg.norm(np.asarray(u) - np.asarray(h)) for u, h in zip(steps.u, steps.u_h)], atol=1e-6)
+    x0 = start["x"].groupby(level=0).apply(lambda v: np.stack(v.to_numpy()))
+    assert all(np.array_equal(x0.iloc[0], v) for v in x0)
+    report = midle("report", "--evaluation", out["artifact"]["id"], "--format", "json", "--store", str(assist_study))
+    per_seed = episodes.groupby(["baseline", "seed"]).mean(numeric_only=True)
+    for hid, metric in (("H4", "theta_error_auc"), ("H5", "task_cost_total")):
+        h = next(h for h in report["hypotheses"] if h["id"] == hid)
+        expected = stats.ttest_ind(per_seed.loc["learning-assist", metric], per_seed.loc["static-assist", metric], equal_var=False,
+                                   alternative="less")
+        assert h["verdict"] in ("supported", "not supported") and h["p_value"] == pytest.approx(expected.pvalue, rel=1e-9)
 
 
 def test_results_are_the_same_bytes_whichever_backend_ran_them(study: Path, tmp_path: Path) -> None:

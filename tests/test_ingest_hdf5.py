@@ -170,6 +170,7 @@ def test_model_file_by_name_is_found_in_the_models_folder(cli, store, tmp_path) 
     assert out["episodes"] == 2 and out["frames"] == 198
 
 
+@pytest.mark.external
 @pytest.mark.skipif(not REAL, reason="set MIDLE_TEST_ROBOSUITE to a folder with a real robosuite demo.hdf5 and models/")
 def test_real_robosuite_teleoperation_recording(cli, store, tmp_path) -> None:
     path = Path(REAL) / "demo.hdf5"

@@ -1,63 +1,41 @@
-"""The paper's simulated claims with the default settings (slow: `make test-slow`).
+"""The README's reproduction claims (slow: `make test-slow`): each chain of claims/study.toml, rerun, gets its recorded verdicts.
 
-Each test runs the real stages through the CLI on 50 demos, as a user would, and asserts the
-parts of the claims that hold with these defaults; the README lists the measured numbers,
-including the criteria that do not hold.
+Each test runs one chain through `midle pipeline` at the documented settings in a fresh store and
+asserts that `midle report` gives every hypothesis the verdict recorded in claims/recorded/ (the
+one the README's tables show): a claim that holds must still hold, and one that fails must still
+fail, so a change in either direction is caught. After a deliberate change to the science:
+`make claims`, `make readme-tables`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
 import json
 from pathlib import Path
 
-import pandas as pd
 import pytest
-from scipy import stats
-from typer.testing import CliRunner
 
-from midle_cli.cli import app
+from midle_cli import pipeline
+from midle_cli.artifacts import Store
 
 pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("record", ROOT / "claims" / "record.py")
+record = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(record)
+STUDY = pipeline.load(record.STUDY)
 
 
-def midle(*args: str) -> dict:
-    result = CliRunner().invoke(app, [*args, "--json"], catch_exceptions=False)
-    assert result.exit_code == 0, result.stderr
-    return json.loads(result.stdout)
-
-
-@pytest.mark.parametrize("task, learner", [("lunar-lander", "prediction-error"), ("lunar-lander", "threshold"),
-                                           ("robot-arm", "prediction-error"), ("robot-arm", "threshold")])
-def test_h1_the_fit_recovers_theta(tmp_path: Path, task: str, learner: str) -> None:
-    s = ("--store", str(tmp_path))
-    midle("simulate", "--task", task, "--learner", learner, "--episodes", "50", *s)
-    fit = midle("fit", *s)
-    assert fit["val_loglik_best"] > fit["val_loglik_epoch0"]
-    assert fit["theta_error_best"] <= 0.7 * fit["theta_error_reference_best"]
-    if task == "robot-arm":  # the lander reaches 0.54 (prediction-error) and 0.58 (threshold) of its epoch-0 error
-        assert fit["theta_error_best"] <= 0.5 * fit["theta_error_epoch0"]
-
-
-@pytest.mark.parametrize("sets", [["--set", "task.B_star=[0.0,0.7]"], ["--set", "learner.eta=0.3"]])
-def test_h1_holds_with_other_lander_constants(tmp_path: Path, sets: list[str]) -> None:
-    s = ("--store", str(tmp_path))
-    midle("simulate", "--episodes", "50", *sets, *s)
-    fit = midle("fit", *s)
-    assert fit["theta_error_best"] <= 0.5 * fit["theta_error_epoch0"]
-    assert fit["theta_error_best"] <= 0.7 * fit["theta_error_reference_best"]
-
-
-def test_h2_h3_active_teach_aligns_theta_and_then_stops_on_the_lander(tmp_path: Path) -> None:
-    s = ("--store", str(tmp_path))
-    midle("simulate", "--episodes", "50", *s)
-    midle("fit", *s)
-    for baseline in ("active-teach", "oracle"):
-        midle("teach", "--baseline", baseline, *s)
-    out = midle("evaluate", "--seeds", "20", *s)
-    episodes = pd.read_parquet(Path(out["artifact"]["path"]) / "episodes.parquet")
-    per_seed = episodes.groupby(["baseline", "seed"]).mean(numeric_only=True).reset_index()
-    auc = {b: per_seed[per_seed.baseline == b].theta_error_auc for b in ("active-teach", "passive-learn", "random", "oracle")}
-    for other in ("passive-learn", "random"):
-        assert stats.ttest_ind(auc["active-teach"], auc[other], equal_var=False, alternative="less").pvalue < 0.01
-    teach = per_seed[per_seed.baseline == "active-teach"]
-    assert teach.effort_last_quarter.mean() < 0.3 * teach.effort_first_quarter.mean()
+@pytest.mark.parametrize("chain", STUDY.chains, ids=[c.name for c in STUDY.chains])
+def test_the_report_gives_the_recorded_verdicts(chain: pipeline.Chain, tmp_path: Path) -> None:
+    path = record.recording(chain.name)
+    assert path.is_file(), f"{path.name} is not recorded; fix: python claims/record.py --chain {chain.name}"
+    recorded = json.loads(path.read_text())
+    result = pipeline.run(dataclasses.replace(STUDY, chains=(chain,)), Store(tmp_path / "store"))
+    assert result.error is None, result.error
+    stats = record.report_stats(result, chain.name)
+    got = {h["id"]: (h["verdict"], h["reason"]) for h in stats["hypotheses"]}
+    want = {h["id"]: (h["verdict"], h["reason"]) for h in recorded["hypotheses"]}
+    assert {k: v[0] for k, v in got.items()} == {k: v[0] for k, v in want.items()}, (got, want)
+    assert stats["inputs"].keys() == recorded["inputs"].keys() and stats["criteria"] == recorded["criteria"]

@@ -1,0 +1,197 @@
+"""Write README.md's reproduction and speed tables from the recorded artifacts, between their markers.
+
+The tables come from the report stats.json of each chain of claims/study.toml, recorded under
+claims/recorded/ by `make claims`, and from benchmarks/results.json, written by `make bench`.
+Each table sits in README.md between ``<!-- table NAME -->`` and ``<!-- /table NAME -->``; run
+`make readme-tables` (this script) after re-recording, and `--check` to fail when the README
+differs from what the recordings give (tests/test_readme_tables.py does the same).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from record import STUDY, recording  # noqa: E402
+
+from midle_cli import pipeline  # noqa: E402
+from midle_cli.tasks import task_class  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+BENCH = ROOT / "benchmarks" / "results.json"
+BLOCK = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table (?P=name) -->)", re.S)
+NOT_RECORDED = "not recorded: run `make claims`"
+TEACHING = ("active-teach", "oracle", "passive-learn", "random")
+ASSISTANCE = ("learning-assist", "oracle", "static-assist", "random")
+SPEED = [  # (results.json key, what it measures, unit)
+    ("dare_forward_us_per_system", "DARE forward, batched structured doubling (20k lander-like systems)", "µs per system"),
+    ("dare_forward_speedup_vs_scipy", "DARE forward vs scipy's solve_discrete_are in a loop", "× faster"),
+    ("loglik_fwd_bwd_steps_per_s", "Boltzmann log-likelihood, forward and backward through the DARE", "steps/s"),
+    ("simulate_steps_per_s", "simulate, batched learners (lunar lander)", "steps/s"),
+    ("simulate_speedup_vs_loop", "simulate vs one episode at a time", "× faster"),
+    ("mujoco_control_steps_per_s", "MuJoCo arm, batched velocity control (50 episodes)", "control steps/s"),
+    ("mujoco_control_speedup_vs_one_at_a_time", "MuJoCo arm control vs one episode at a time", "× faster"),
+    ("mujoco_physics_steps_per_s", "MuJoCo arm, raw physics", "physics steps/s"),
+    ("fit_epoch_s", "fit, one epoch of the default model on 50 lander demos", "s"),
+    ("teach_env_steps_per_s", "teaching env with f_phi in the loop (64 envs)", "env steps/s"),
+    ("teach_env_speedup_vs_single", "teaching env vs one environment at a time", "× faster"),
+    ("ppo_steps_per_s", "PPO training in the batched env (default teach settings)", "env steps/s"),
+]
+
+
+def num(value: float | None, digits: int = 3) -> str:
+    """A number with ``digits`` significant digits, or 'n/a' for a missing one."""
+    return "n/a" if value is None else f"{value:.{digits}g}"
+
+
+def verdict(stats: dict[str, Any], hid: str) -> str:
+    """A hypothesis's verdict with its p-value, or the criteria that failed, or why it was not testable."""
+    h = next(h for h in stats["hypotheses"] if h["id"] == hid)
+    p = f"p = {num(h['p_value'], 2)}" if h["p_value"] is not None else ""
+    if h["verdict"] == "supported":
+        return f"supported ({p})" if p else "supported"
+    if h["verdict"] == "not testable":
+        return "not testable"
+    failed = [f"{c['name']} = {num(c['value'])}, needs {c['relation']} {c['threshold']:g}" for c in h["checks"] if c["passed"] is False]
+    return "**not supported** (" + "; ".join(failed) + ")"
+
+
+def label(chain: pipeline.Chain) -> str:
+    """Task, learner, the constants given and a seed other than 0, as the table's first cell."""
+    learner = chain.learner or task_class(chain.task).default_learner
+    given = [f"task.{k}={v}" for k, v in chain.task_values.items() if k != "name"]
+    given += [f"learner.{k}={v}" for k, v in chain.learner_values.items() if k != "name"]
+    given += [f"seed {chain.seed}"] if chain.seed else []
+    return ", ".join([chain.task, learner, *given]).replace("|", "\\|")
+
+
+def row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def h1_table(recorded: list[tuple[pipeline.Chain, dict | None]]) -> list[str]:
+    """One row per chain that fits without teaching: the fit's log-likelihood and theta error, and H1."""
+    out = [row(["task, learner, settings", "val log-lik per step, epoch 0 → best", "theta error, epoch 0 → best",
+                "reference (theta^_0 held)", "H1"]), row(["---"] * 5)]
+    for chain, stats in recorded:
+        if "teach" in chain.stages or "fit" not in chain.stages:
+            continue
+        if stats is None:
+            out.append(row([label(chain), NOT_RECORDED, "", "", ""]))
+            continue
+        f = stats["fit"]
+        ratio = f["theta_error_best"] / f["theta_error_epoch0"]
+        vs_ref = f["theta_error_best"] / f["theta_error_reference_best"]
+        out.append(row([label(chain), f"{num(f['val_loglik_epoch0'])} → {num(f['val_loglik_best'])}",
+                        f"{num(f['theta_error_epoch0'])} → {num(f['theta_error_best'])} ({num(ratio, 2)}×)",
+                        f"{num(f['theta_error_reference_best'])} (model {num(vs_ref, 2)}×)", verdict(stats, "H1")]))
+    return out
+
+
+def metric(stats: dict, baseline: str, name: str) -> float | None:
+    """The across-seed mean of a per-seed metric of one baseline in the report's evaluation summary."""
+    for entry in stats["evaluation"]["summary"]:
+        if entry["baseline"] == baseline:
+            return entry["metrics"][name]["mean"]
+    return None
+
+
+def evaluation_table(recorded: list[tuple[pipeline.Chain, dict | None]], family: tuple[str, ...], cell: Callable[[dict, str], str],
+                     hypotheses: tuple[str, str]) -> list[str]:
+    """One row per chain that evaluates this family of baselines: a cell per baseline, then both hypotheses' verdicts."""
+    names = {"active-teach": "Active Teach", "oracle": "Oracle", "passive-learn": "Passive Learn", "random": "Random",
+             "learning-assist": "Learning Assist", "static-assist": "Static Assist"}
+    out = [row(["task", *(names[b] for b in family), *hypotheses]), row(["---"] * (len(family) + 3))]
+    for chain, stats in recorded:
+        if "evaluate" not in chain.stages or (stats is not None and stats["evaluation"]["family"] != _family(family)):
+            continue
+        if stats is None:
+            if chain.task in _tasks(family):
+                out.append(row([label(chain), NOT_RECORDED, *[""] * (len(family) + 1)]))
+            continue
+        out.append(row([label(chain), *(cell(stats, b) for b in family), *(verdict(stats, h) for h in hypotheses)]))
+    return out
+
+
+def _family(family: tuple[str, ...]) -> str:
+    return "teaching" if family == TEACHING else "assistance"
+
+
+def _tasks(family: tuple[str, ...]) -> tuple[str, ...]:
+    return ("lunar-lander", "robot-arm") if family == TEACHING else ("goal-influence", "preference-influence")
+
+
+def teaching_cell(stats: dict, baseline: str) -> str:
+    auc = metric(stats, baseline, "theta_error_auc")
+    if baseline != "active-teach":
+        return num(auc)
+    last, first = metric(stats, baseline, "effort_last_quarter"), metric(stats, baseline, "effort_first_quarter")
+    effort = None if last is None or not first else last / first
+    return f"{num(auc)} (effort last / first quarter {num(effort, 2)})"
+
+
+def assistance_cell(stats: dict, baseline: str) -> str:
+    return f"{num(metric(stats, baseline, 'theta_error_auc'))} / {num(metric(stats, baseline, 'task_cost_total'))}"
+
+
+def speed_table(results: dict[str, Any]) -> list[str]:
+    """The benchmarks' numbers, each from results.json; a key it lacks is an error naming it."""
+    missing = [key for key, _, _ in SPEED if key not in results]
+    if missing:
+        raise SystemExit(f"{BENCH}: no {', '.join(missing)}; fix: run `make bench`, or update SPEED in {Path(__file__).name}")
+    out = [row(["what", "measured", "unit"]), row(["---"] * 3)]
+    out += [row([what, num(results[key]), unit]) for key, what, unit in SPEED]
+    m = results.get("machine", {})
+    return out + ["", f"Measured by `make bench` with Python {m.get('python')}, torch {m.get('torch')}, {m.get('threads')} threads "
+                      f"({m.get('processor')})."]
+
+
+def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording) -> dict[str, str]:
+    """Every table's text by marker name, from the recordings of the study's chains and the benchmark results."""
+    study = pipeline.load(study_path)
+    recorded = [(c, json.loads(record(c.name).read_text()) if record(c.name).is_file() else None) for c in study.chains]
+    out = {
+        "h1": h1_table(recorded),
+        "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3")),
+        "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5")),
+        "speed": speed_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
+    }
+    return {name: "\n".join(lines) + "\n" for name, lines in out.items()}
+
+
+def fill(text: str, made: dict[str, str]) -> str:
+    """The README text with each marked block replaced by its table; a marker without a table, or a table without one, is an error."""
+    found = [m.group("name") for m in BLOCK.finditer(text)]
+    unknown, unplaced = sorted(set(found) - set(made)), sorted(set(made) - set(found))
+    if unknown or unplaced:
+        raise SystemExit(f"README.md: markers for unknown tables {unknown}, tables without markers {unplaced}; "
+                         f"fix: each of {sorted(made)} needs one '<!-- table NAME -->' ... '<!-- /table NAME -->' block")
+    return BLOCK.sub(lambda m: m.group(1) + made[m.group("name")] + m.group(4), text)
+
+
+def main() -> None:
+    """Rewrite README.md's tables, or with --check exit 1 when they differ from the recordings."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 when README.md's tables are not the recordings'")
+    args = parser.parse_args()
+    text = README.read_text()
+    new = fill(text, tables())
+    if args.check:
+        if new != text:
+            raise SystemExit("README.md's tables differ from the recordings; fix: make readme-tables")
+        return
+    if new != text:
+        README.write_text(new)
+    print(f"{'updated' if new != text else 'unchanged'}: {README.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""README.md's reproduction and speed tables are what claims/readme_tables.py writes from the recorded artifacts."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def generator():
+    """claims/readme_tables.py as a module (it is a script, not part of the package)."""
+    spec = importlib.util.spec_from_file_location("readme_tables", ROOT / "claims" / "readme_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_table_in_the_readme_is_the_generators_output(generator) -> None:
+    text = (ROOT / "README.md").read_text()
+    made = generator.tables()
+    found = {m.group("name"): m.group("body") for m in generator.BLOCK.finditer(text)}
+    assert sorted(found) == sorted(made) == ["assistance", "h1", "speed", "teaching"]
+    for name, body in found.items():
+        assert body == made[name], f"README.md table {name} differs from the recordings; fix: make readme-tables"
+
+
+def test_each_recording_is_a_stats_json_of_its_chain(generator) -> None:
+    """Recorded chains are schema-valid reports of their stages (a chain not recorded shows as such in its table)."""
+    from jsonschema import Draft202012Validator
+
+    from midle_cli.artifacts.schemas import load_schema
+
+    validator = Draft202012Validator(load_schema("report")["stats_json"])
+    chains = generator.pipeline.load(generator.STUDY).chains
+    recorded = [c for c in chains if generator.recording(c.name).is_file()]
+    assert {p.name for p in generator.recording("x").parent.glob("*.json")} == {generator.recording(c.name).name for c in recorded}
+    for chain in recorded:
+        path = generator.recording(chain.name)
+        stats = json.loads(path.read_text())
+        assert not list(validator.iter_errors(stats)), path.name
+        assert (stats["fit"] is not None) == ("fit" in chain.stages) and (stats["evaluation"] is not None) == ("evaluate" in chain.stages)
+
+
+def test_a_changed_recording_changes_the_table_and_its_verdict(generator, tmp_path: Path) -> None:
+    chain = generator.pipeline.load(generator.STUDY).chains[0]
+    source = generator.recording(chain.name)
+    copy = tmp_path / source.name
+    shutil.copy(source, copy)
+
+    def record(name: str) -> Path:
+        return copy if name == chain.name else tmp_path / "absent.json"
+
+    stats = json.loads(copy.read_text())
+    stats["fit"]["theta_error_best"], stats["fit"]["theta_error_epoch0"] = 0.25, 0.5
+    h1 = stats["hypotheses"][0]
+    h1["verdict"], h1["checks"][0]["passed"], h1["checks"][0]["value"] = "not supported", False, 0.02
+    copy.write_text(json.dumps(stats))
+    lines = generator.tables(record=record)["h1"].splitlines()
+    first = next(line for line in lines if line.startswith(f"| {generator.label(chain)} |"))
+    assert "→ 0.25 (0.5×)" in first and "**not supported** (p(theta_error < theta_error_reference) = 0.02, needs < 0.01)" in first
+    assert sum(generator.NOT_RECORDED in line for line in lines) == len(lines) - 3
+
+
+def test_markers_without_a_table_or_tables_without_markers_are_named(generator) -> None:
+    made = {"h1": "| a |\n", "speed": "| b |\n"}
+    text = "x\n<!-- table h1 -->\nold\n<!-- /table h1 -->\ny\n<!-- table speed -->\n<!-- /table speed -->\n"
+    assert generator.fill(text, made) == "x\n<!-- table h1 -->\n| a |\n<!-- /table h1 -->\ny\n<!-- table speed -->\n| b |\n<!-- /table speed -->\n"
+    with pytest.raises(SystemExit, match=r"markers for unknown tables \['nope'\], tables without markers \['speed'\]"):
+        generator.fill("<!-- table h1 -->\n<!-- /table h1 -->\n<!-- table nope -->\n<!-- /table nope -->\n", made)
+
+
+def test_a_benchmark_key_that_results_json_lacks_is_named(generator) -> None:
+    with pytest.raises(SystemExit, match="no dare_forward_us_per_system, .*fix: run `make bench`"):
+        generator.speed_table({"dare_forward_speedup_vs_scipy": 3.0})
