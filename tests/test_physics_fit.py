@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -32,15 +34,29 @@ def mujoco_demos(condition: str, episodes: int = 20, seed: int = 0) -> Trajector
     return rollout(task, learner, robot, state, theta0, task.steps, 0.5, g, dynamics=make_dynamics(task, "mujoco", episodes))
 
 
+B_TOLERANCE, W_TOLERANCE, OTHER_W_MAX = 0.20, 0.20, 0.01
+"""What README.md claims for seeds 0-3 of both defects: |B - B*| < 20% of B*, |w - w*| < 20% of |w*| on the defect's axis, others < 0.01."""
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow),
+                                  pytest.param(3, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("condition, axis", [("bias-x", 0), ("bias-y", 1)])
-def test_linear_fit_recovers_b_star_and_the_defect_bias(condition: str, axis: int) -> None:
+def test_linear_fit_recovers_b_star_and_the_defect_bias(condition: str, axis: int, seed: int) -> None:
     task = RobotArm(condition=condition)
-    B, w = fit_linear_model(mujoco_demos(condition))
-    assert np.all(np.abs(B - np.asarray(task.B_star)) < 0.25 * np.asarray(task.B_star)), B
+    B, w = fit_linear_model(mujoco_demos(condition, seed=seed))
+    assert np.all(np.abs(B - np.asarray(task.B_star)) < B_TOLERANCE * np.asarray(task.B_star)), B
     w_star = np.asarray(task.w_star)
     assert int(np.argmax(np.abs(w))) == axis and np.sign(w[axis]) == np.sign(w_star[axis]) == -1, w
-    assert abs(w[axis] - w_star[axis]) < 0.35 * abs(w_star[axis]), w
-    assert np.all(np.abs(np.delete(w, axis)) < 0.05), w
+    assert abs(w[axis] - w_star[axis]) < W_TOLERANCE * abs(w_star[axis]), w
+    assert np.all(np.abs(np.delete(w, axis)) < OTHER_W_MAX), w
+
+
+def test_the_readme_claims_the_bounds_and_seeds_that_are_checked() -> None:
+    text = " ".join(README.read_text().split())
+    claim = (f"for seeds 0–3 of either defect recovers B within {B_TOLERANCE:.0%} of B* and w on the defect's axis within "
+             f"{W_TOLERANCE:.0%} of w* = -0.15, other components below {OTHER_W_MAX:g}")
+    assert claim in text
 
 
 def test_fit_on_linear_demos_is_exact() -> None:
