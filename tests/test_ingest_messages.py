@@ -130,5 +130,5 @@ def test_missing_extra_is_one_line_naming_the_pip_install(cli, store, monkeypatc
     monkeypatch.setattr(builtins, "__import__", fake_import)
     monkeypatch.setattr(importlib, "import_module", fake_import_module)
     result = cli("ingest", str(path), "--task", "robot-arm", "--store", str(store))
-    assert result.exit_code == 2 and f"fix: pip install 'midle-cli[{extra}]'" in result.stderr
+    assert result.exit_code == 2 and f"fix: pip install -e '.[{extra}]' in the midle clone" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1

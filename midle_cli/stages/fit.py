@@ -25,7 +25,7 @@ from midle_cli.model import (
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
@@ -107,19 +107,20 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def model_inputs(demos_id: str, init_id: str | None) -> list[dict[str, str]]:
-    """The input records of a model: the demos it is fitted to and the model it starts from (if any)."""
-    inputs = [{"kind": "demos", "id": demos_id, "role": "demos"}]
+def model_inputs(store: Store, demos_id: str, init_id: str | None) -> list[dict[str, str]]:
+    """The input records of a model: the demos it is fitted to and the model it starts from (if any), with their digests."""
+    inputs = [store.input_record("demos", demos_id, "demos")]
     if init_id is not None:
-        inputs.append({"kind": KIND, "id": init_id, "role": "init"})
+        inputs.append(store.input_record(KIND, init_id, "init"))
     return inputs
 
 
-def model_id(resolved: Resolved, demos_id: str, init_id: str | None = None) -> str:
+def model_id(resolved: Resolved, store: Store, demos_id: str, init_id: str | None = None) -> str:
     """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(demos_id, init_id), [])
+    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(store, demos_id, init_id), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,
@@ -127,20 +128,21 @@ def run(
     """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
     cfg, task, _ = resolved
     demos_art = store.load("demos", demos)
-    data = demos_io.read(demos_art.path)
     source = f"demos {demos_art.id}"
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
+    parent, model = _parent_model(store, init_from, task) if init_from else (None, None)
+    inputs = model_inputs(store, demos_art.id, parent.id if parent else None)
+    config = resolved.as_dict(STAGE)
+    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    found = existing(store, KIND, aid, force)
+    if found is not None:  # the id fixes the episodes chosen, so an up-to-date model needs no frames read
+        return found
+    data = demos_io.read(demos_art.path)
     episodes = select_episodes(data, cfg.episodes_where, source)
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
-    parent, model = _parent_model(store, init_from, task) if init_from else (None, _new_model(task, cfg))
-    inputs = model_inputs(demos_art.id, parent.id if parent else None)
-    config = resolved.as_dict(STAGE)
-    aid = model_id(resolved, demos_art.id, parent.id if parent else None)
-    found = existing(store, KIND, aid, force)
-    if found is not None:
-        return found
+    model = model if model is not None else _new_model(task, cfg)
     if progress:
         progress(0, cfg.epochs)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)

@@ -1,7 +1,8 @@
 """`midle ingest`: real teleoperation logs -> a demos artifact on a fixed grid, losing nothing.
 
 The artifact's id is a hash of the resolved settings, the mapping's content and the sha256 of
-every input file, so ingesting the same files again finds it up to date. Beside the demos
+every input file and of every file a recording names (its MJCF in ``models/``, the meshes and
+textures it finds in ``--assets``), so ingesting the same files again finds it up to date. Beside the demos
 files it holds ``raw/`` (the untouched source streams) and ``meta/quarantine.parquet`` (every
 dropped or altered row and why).
 """
@@ -28,9 +29,9 @@ from midle_cli.ingest.assemble import assemble
 from midle_cli.ingest.clean import Rules
 from midle_cli.ingest.resample import normalise
 from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.stages.simulate import feature_names, midle_info
-from midle_cli.tasks import TASKS, Task
+from midle_cli.tasks import TASKS, Task, checks
 from midle_cli.tasks.linear import LinearTask
 
 STAGE = "ingest"
@@ -73,11 +74,14 @@ def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     fmt = _format(cfg.format, mapping.format, paths)
     files = ingest.input_files(paths)
     raw_inputs = [{"path": str(p.resolve()), "sha256": input_digest(p), "size": p.stat().st_size} for p in files]
+    raw_inputs += [{"path": str(p.resolve()), "sha256": input_digest(p), "size": p.stat().st_size, "role": "referenced"}
+                   for p in ingest.referenced_files(fmt, files, Path(cfg.assets) if cfg.assets else None)]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
     return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
 
 
+@holds_inputs
 def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
     """Read, clean and resample the logs at ``paths`` and publish a demos artifact (or find it up to date)."""
     cfg, task, _ = resolved
@@ -87,7 +91,7 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
         return found
     result = ingest.read(fmt, paths, mapping, ReadContext(task.n, task.m, cfg.participant, cfg.condition, cfg.assets))
     fps, why = _fps(cfg.fps, task, result)
-    task = task.replace(dt=1.0 / fps)
+    task_dt, task = task.dt, task.replace(dt=1.0 / fps)
     rules = _rules(cfg, mapping, task, fps)
     outcomes = []
     for i, ep in enumerate(result.episodes):
@@ -108,7 +112,9 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data, source=str(paths[0]))
         _write_extra(folder, asm, result)
-        summary.update(task=task.name, format=fmt, fps_reason=why, **asm.summary, warnings=result.warnings + _warnings(asm.summary))
+        task_warnings = _task_checks(task, data, fps, task_dt)
+        summary.update(task=task.name, format=fmt, fps_reason=why, **asm.summary,
+                       warnings=result.warnings + _warnings(asm.summary) + task_warnings)
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
                                seed=None, summary=summary, force=force)
     return StageResult(art, False, summary)
@@ -184,6 +190,14 @@ def _warnings(summary: dict[str, Any]) -> list[str]:
     if "observation.goal" in summary["derived"]:
         out.append("no goal in the mapping: observation.goal is zero; fix: map [signals] goal to columns or a constant")
     return out
+
+
+def _task_checks(task: Task, data: Any, fps: float, task_dt: float) -> list[str]:
+    """Warnings when the logs do not look like the task: the state's scale, and B identified from the steps."""
+    f = data.frames
+    found = [checks.scale_warning(task, f["observation.state"]),
+             checks.dynamics_warning(task, f["observation.state"], f["action.executed"], f["observation.next_state"], fps, task_dt)]
+    return [w for w in found if w]
 
 
 def summary_text(result: StageResult) -> str:
