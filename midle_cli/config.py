@@ -23,6 +23,8 @@ from typing import Any, NamedTuple
 
 import tomllib
 
+from midle_cli.config_toml import render_toml  # noqa: F401 - `midle config show` renders through config
+from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
@@ -57,9 +59,12 @@ class SimulateConfig:
     """Shared-control weight of the robot, u = alpha uR + (1 - alpha) uH (paper: 0.5)."""
     physics: str = "linear"
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
+    robot: str = "structured"
+    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        check_demo_robot(self.robot)
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
@@ -153,6 +158,10 @@ class FitConfig:
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05
     """Episodes scoring below this quantile of the validation episodes' log-likelihood are flagged."""
+    response_episodes: int = 50
+    """Held-out episodes simulated with the demos' learner to score f_phi's response to another robot (0: none)."""
+    response_robot: str = "auto"
+    """Their robot: auto (switching; structured for switching demos), structured, noise or switching."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -170,6 +179,9 @@ class FitConfig:
             raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr=0.003")
         if not 0.0 < self.val_fraction < 1.0:
             raise UsageError(f"fit.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.response_episodes < 0 or self.response_robot not in ("auto", *DEMO_ROBOTS):
+            raise UsageError(f"fit.response_episodes must be >= 0 and fit.response_robot one of auto, {', '.join(DEMO_ROBOTS)}, got "
+                             f"{self.response_episodes} and '{self.response_robot}'; fix: --set fit.response_episodes=50")
         if not 0.0 < self.ood_quantile < 1.0:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
         if self.device not in ("cpu", "cuda"):
@@ -575,26 +587,3 @@ def build_task(name: str, values: Mapping[str, Any]) -> Task:
     task = apply("task", task_class(name)(), {k: v for k, v in values.items() if k != "name"})
     task.validate()
     return task
-
-
-def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None = None) -> str:
-    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented, ``notes`` as end-of-line comments)."""
-    lines: list[str] = []
-    for section, table in values.items():
-        lines.append(f"[{section}]")
-        for key, value in table.items():
-            if (key == "name" and section == "task") or isinstance(value, dict):
-                continue
-            text = json.dumps(_plain(value))
-            note = (notes or {}).get(section, {}).get(key)
-            line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
-            lines.append(f"{line}  # {note}" if note else line)
-        lines.append("")
-        lines += [render_toml({f"{section}.{key}": value}, notes) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
-    return "\n".join(lines)
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    return value

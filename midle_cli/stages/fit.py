@@ -11,8 +11,10 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import FitConfig, Resolved, build_task
+from midle_cli.config import FitConfig, Resolved
+from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, other_robot
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
     LearningDynamicsModel,
     ModelConfig,
@@ -20,12 +22,12 @@ from midle_cli.model import (
     TrainConfig,
     episode_theta_errors,
     evaluate,
-    pad_episodes,
     score,
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
+from midle_cli.model.response import sequence_response
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, model_task, to_sequences, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
@@ -50,22 +52,6 @@ def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: st
     if not keep:
         raise InvalidInputError(f"{source}: no episode matches {' and '.join(where)}; fix: check the values with `midle show`")
     return keep
-
-
-def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, source: str) -> Sequences:
-    """Padded sequences of the chosen episodes, checked against the task's sizes."""
-    names = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
-    width = {"x": task.n, "u_h": task.m, "x_next": task.n, "goal": task.n}
-    for key, column in names.items():
-        got = data.frames[column].shape[1]
-        if got != width[key]:
-            raise InvalidInputError(f"{source}: column '{column}' has {got} entries, task {task.name} needs {width[key]}")
-    starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
-    rows = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in episodes])
-    columns = {key: data.frames[column][rows] for key, column in names.items()}
-    if "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == task.layout.dim:
-        columns["theta"] = data.frames["learner.theta"][rows]
-    return pad_episodes(columns, [int(lengths[e]) for e in episodes])
 
 
 def _split(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -167,17 +153,44 @@ def run(
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
+        "response": response_score(model, task, data, cfg),
     }
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
                   "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
-    summary = _summary(curve, best, task)
+    summary = _summary(curve, best, task) | _response_summary(meta["response"])
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def response_score(model: LearningDynamicsModel, task: Task, data: demos_io.DemosData, cfg: FitConfig) -> dict[str, Any] | None:
+    """f_phi's response metric on held-out episodes of another robot, simulated with the demos' learner; None without one."""
+    info = data.midle
+    if cfg.response_episodes == 0 or not info.get("learner") or "learner.theta" not in data.frames or info.get("alpha") is None:
+        return None  # ingested demos: no simulated learner to hold episodes out from
+    demos_robot = str(info.get("robot") or "noise")  # demos made before simulate.robot existed used white noise
+    robot = other_robot(demos_robot) if cfg.response_robot == "auto" else cfg.response_robot
+    seed = int(data.episodes["seed"][0])
+    traj = heldout_episodes(task, LearnerConfig(**info["learner"]), robot, cfg.response_episodes, float(info["alpha"]), seed)
+    mask = torch.ones(traj.x.shape[:2], dtype=torch.bool)
+    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, mask, traj.theta)
+    with torch.no_grad(), torch_threads(1):
+        theta_hat = score(model, task, seq).theta
+    names, theta_hat = task.layout.with_implied(theta_hat)  # a belief's last probability (b_3) is scored too
+    r = sequence_response(theta_hat, seq._replace(theta=task.layout.with_implied(traj.theta)[1]))
+    return {"robot": robot, "demos_robot": demos_robot, "episodes": r.episodes, "seed": seed + RESPONSE_STREAM_OFFSET,
+            "slope": dict(zip(names, r.slope)), "correlation": dict(zip(names, r.correlation))}
+
+
+def _response_summary(response: dict[str, Any] | None) -> dict[str, Any]:
+    if response is None:
+        return {}
+    return {"response_slope_min": round(min(response["slope"].values()), 6),
+            "response_correlation_min": round(min(response["correlation"].values()), 6)}
 
 
 def _to(seq: Sequences, device: torch.device) -> Sequences:
@@ -205,7 +218,7 @@ def score_only(store: Store, model_ref: str | None, demos_ref: str | None) -> di
     model, meta = model_io.read(model_art.path)
     demos_art = store.load("demos", demos_ref)
     data = demos_io.read(demos_art.path)
-    task = build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+    task = model_task(meta)
     if data.midle["task"]["name"] != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {data.midle['task']['name']}, model {model_art.id} was fitted to {task.name}")
     seq = to_sequences(data, list(range(data.num_episodes)), task, f"demos {demos_art.id}")
