@@ -205,3 +205,14 @@ def test_a_ppo_policy_keeps_its_training_curve(study: Path) -> None:
     assert np.allclose(curve.return_effort + curve.return_rest, curve.return_mean) and (curve.return_effort <= 0).all()
     # SB3's Monitor kept every one of those 64 episodes' returns: their mean is the mean of the two updates' means
     assert np.isclose(curve.return_mean.mean(), info["training"]["mean_return_last"], atol=1e-5)
+
+
+def test_the_report_plots_the_evaluated_ppo_policies_training_curves(study: Path) -> None:
+    out = midle("evaluate", *SMALL_EVAL, "--store", str(study))
+    report = midle("report", "--evaluation", out["artifact"]["id"], "--store", str(study), "--set", "report.formats=[\"md\"]")
+    folder = Path(report["artifact"]["path"])
+    stats = json.loads((folder / "stats.json").read_text())
+    figure = [f for f in stats["figures"] if f["file"] == "figures/ppo_curve.png"]
+    assert len(figure) == 1 and figure[0]["section"] == "evaluation" and (folder / "figures/ppo_curve.png").stat().st_size > 0
+    assert "active-teach (policy " in figure[0]["caption"] and "oracle (policy " in figure[0]["caption"]
+    assert "figures/ppo_curve.png" in (folder / "report.md").read_text()

@@ -142,6 +142,25 @@ def fit_figure(fit: FitTables, folder: Path, dpi: int) -> FigureFile:
     return save(fig, folder, "fit_curve", "Fit curve", caption, dpi)
 
 
+def ppo_curve_figure(curves: dict[str, tuple[str, pd.DataFrame]], folder: Path, dpi: int) -> FigureFile:
+    """PPO's training curve per trained baseline: mean episode return per update and its two parts."""
+    fig = new_figure(9.0, 3.4)
+    axes = fig.subplots(1, 3, sharex=True)
+    parts = (("return_mean", "return r_R"), ("return_rest", "θ / task part"), ("return_effort", "effort part −Σ||u − uH||²"))
+    for ax, (column, title) in zip(axes, parts):
+        for baseline, (_, c) in curves.items():
+            ax.plot(c["timesteps"], c[column], color=colour(baseline, list(curves)), lw=1.6, label=baseline)
+        ax.set_title(title)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean per episode (reward units)")
+    axes[0].legend(frameon=False, fontsize=8)
+    named = ", ".join(f"{b} (policy {pid})" for b, (pid, _) in curves.items())
+    caption = (f"PPO's training curves of {named}: per PPO update, the mean episode return of the update's rollout in the "
+               "teaching MDP (left) and its two parts, the task's θ or cost part (middle) and the effort part (right).")
+    return save(fig, folder, "ppo_curve", "PPO training curve", caption, dpi)
+
+
 def theta_tracks_figure(true: list[np.ndarray], predicted: list[np.ndarray], episodes: list[int], names: list[str], fps: float,
                         note: str, folder: Path, dpi: int) -> FigureFile:
     """True theta_t (solid) vs predicted (dashed) for a few episodes: one row per theta entry, one column per episode."""

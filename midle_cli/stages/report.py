@@ -17,6 +17,7 @@ from midle_cli import __version__
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.policy_curve import read_curve
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.config import ReportConfig
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
@@ -78,7 +79,7 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     """The stats object; figures are drawn into ``folder`` on the way."""
     # scipy, matplotlib and pandas take seconds to import: only a report that is built pays for them
     from midle_cli.reporting import hypotheses, realdata, sections
-    from midle_cli.reporting.figures import fit_figure
+    from midle_cli.reporting.figures import fit_figure, ppo_curve_figure
     from midle_cli.reporting.statistics import criteria
 
     draw = any(f in cfg.formats for f in ("md", "html"))
@@ -92,6 +93,9 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     if ev is not None:
         parts.append(sections.evaluation(ev, cfg, folder, draw))
         stats["evaluation"] = parts[-1].stats
+        curves = _ppo_curves(store, ev.info.get("policies", {}))
+        if draw and curves:
+            parts.append(sections.Section(figures=[("evaluation", ppo_curve_figure(curves, folder, cfg.dpi))]))
     if fit is not None:
         stats["fit"] = fit.summary()
         if draw:
@@ -105,6 +109,19 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     stats["figures"] = [{"section": s, **dataclasses.asdict(f)} for p in parts for s, f in p.figures]
     stats["notes"] = [n for p in parts for n in p.notes]
     return stats
+
+
+def _ppo_curves(store: Store, policies: dict[str, str]) -> dict[str, tuple[str, Any]]:
+    """{baseline: (policy id, curve table)} of the evaluated PPO policies still in the store that kept a curve."""
+    import pandas as pd
+
+    out: dict[str, tuple[str, Any]] = {}
+    for baseline, pid in policies.items():
+        art = store.find("policy", pid)
+        curve = read_curve(art.path) if art is not None else None
+        if curve is not None:
+            out[baseline] = (pid, pd.DataFrame(curve))
+    return out
 
 
 def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: Store, cfg: ReportConfig, folder: Path, draw: bool,
