@@ -20,6 +20,30 @@ def random_lander_like_systems(N: int, seed: int) -> tuple[torch.Tensor, ...]:
     return A, B, Q, R
 
 
+def lander_models(N: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """The lunar lander's internal models: A = [[1, 0.2], [0, 1]], B = [0, b], b ~ U(0.05, 1.5), Q = I, R = 5."""
+    g = torch.Generator().manual_seed(seed)
+    b = 0.05 + 1.45 * torch.rand(N, generator=g, dtype=torch.float64)
+    A = torch.tensor([[1.0, 0.2], [0.0, 1.0]], dtype=torch.float64).expand(N, 2, 2)
+    B = torch.stack([torch.zeros_like(b), b], -1)[:, :, None]
+    return A, B, torch.eye(2, dtype=torch.float64).expand(N, 2, 2), torch.full((N, 1, 1), 5.0, dtype=torch.float64)
+
+
+def diagonal_systems(N: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """N diagonal systems (the arm's, goal and preference tasks' structure): a ~ U(0.5, 1.5), b ~ U(0.05, 1), q, r ~ U(0.1, 1.1)."""
+    g = torch.Generator().manual_seed(seed)
+    a, b, q, r = (lo + w * torch.rand(N, n, generator=g, dtype=torch.float64) for lo, w in ((0.5, 1.0), (0.05, 0.95), (0.1, 1.0), (0.1, 1.0)))
+    return tuple(torch.diag_embed(x) for x in (a, b, q, r))
+
+
+def random_systems(N: int, n: int, m: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """N random (n states, m inputs) systems for the general doubling path: A near I, Q = I, R = I."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.eye(n, dtype=torch.float64) + 0.3 * torch.randn(N, n, n, generator=g, dtype=torch.float64)
+    B = torch.randn(N, n, m, generator=g, dtype=torch.float64)
+    return A, B, torch.eye(n, dtype=torch.float64).expand(N, n, n), torch.eye(m, dtype=torch.float64).expand(N, m, m)
+
+
 def scipy_dare_loop(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor) -> np.ndarray:
     """scipy.linalg.solve_discrete_are, one system at a time."""
     a, b, q, r = (x.numpy() for x in (A, B, Q, R))

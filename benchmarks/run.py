@@ -46,19 +46,25 @@ def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
     return min(times)
 
 
+def _dare_vs_scipy(name: str, systems: tuple[torch.Tensor, ...], scipy_systems: int = 1000) -> dict[str, Any]:
+    """Our batched solve of all systems against scipy one system at a time on the first few, per system, best of several."""
+    N = systems[0].shape[0]
+    ours = best_of(lambda: solve_dare(*systems), repeats=7) / N
+    subset = tuple(x[:scipy_systems] for x in systems)
+    scipy = best_of(lambda: baselines.scipy_dare_loop(*subset), repeats=3) / scipy_systems
+    return {f"{name}_us_per_system": ours * 1e6, f"{name}_scipy_us_per_system": scipy * 1e6,
+            f"{name}_systems_per_s": 1 / ours, f"{name}_speedup_vs_scipy": scipy / ours}
+
+
 @bench
 def dare() -> dict[str, Any]:
-    A, B, Q, R = baselines.random_lander_like_systems(20_000, seed=0)
-    ours = best_of(lambda: solve_dare(A, B, Q, R))
-    start = time.perf_counter()
-    baselines.scipy_dare_loop(A, B, Q, R)
-    scipy_s = time.perf_counter() - start
-    return {
-        "dare_forward_s": ours,
-        "dare_scipy_loop_s": scipy_s,
-        "dare_forward_us_per_system": ours / 20_000 * 1e6,
-        "dare_forward_speedup_vs_scipy": scipy_s / ours,
-    }
+    """DARE forward: 20,000 random 2x2 one-input systems (the pair path), the lander's models, diagonal 3x3 systems."""
+    results = _dare_vs_scipy("dare_forward", baselines.random_lander_like_systems(20_000, seed=0))
+    results |= _dare_vs_scipy("dare_lander", baselines.lander_models(20_000, seed=0))
+    results |= _dare_vs_scipy("dare_diagonal", baselines.diagonal_systems(200_000, 3, seed=0))
+    general = baselines.random_systems(20_000, 3, 2, seed=0)
+    results["dare_general_3x2_systems_per_s"] = 20_000 / best_of(lambda: solve_dare(*general, return_mask=True))
+    return results
 
 
 @bench

@@ -1,4 +1,4 @@
-"""The batched DARE against scipy, its adjoint gradient against finite differences, its failures."""
+"""The batched DARE on each forward path against scipy, its adjoint gradient against finite differences, its failures."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import scipy.linalg as sl
 import torch
 
 from midle_cli.errors import DareError
-from midle_cli.lq import soa, solve_dare
-from midle_cli.lq.dare import solve_soa
+from midle_cli.lq import solve_dare
+from midle_cli.lq.dare import solve_gain, solve_parts, structure
 
 f64 = torch.float64
 
@@ -29,26 +29,88 @@ def random_systems(N: int, n: int, m: int, seed: int, radius: tuple[float, float
     return A, B, Q, R
 
 
-def scipy_rel_errors(A, B, Q, R, P) -> np.ndarray:
-    errs = []
+def diagonal_systems(N: int, n: int, seed: int):
+    """Random diagonal systems with |a| up to 1.5 (unstable open loop) and b away from zero."""
+    g = torch.Generator().manual_seed(seed)
+    a = 3.0 * torch.rand(N, n, generator=g, dtype=f64) - 1.5
+    b = (0.05 + torch.rand(N, n, generator=g, dtype=f64)) * torch.sign(torch.randn(N, n, generator=g, dtype=f64))
+    q = 0.05 + torch.rand(N, n, generator=g, dtype=f64)
+    r = 0.05 + 5.0 * torch.rand(N, n, generator=g, dtype=f64)
+    return tuple(torch.diag_embed(x) for x in (a, b, q, r))
+
+
+def lander_systems(N: int, seed: int):
+    """The lunar lander's internal models: A = [[1, 0.2], [0, 1]], B = [0, b], b in [0.05, 1.5], Q = I, R = 5."""
+    g = torch.Generator().manual_seed(seed)
+    b = 0.05 + 1.45 * torch.rand(N, generator=g, dtype=f64)
+    A = torch.tensor([[1.0, 0.2], [0.0, 1.0]], dtype=f64).expand(N, 2, 2)
+    B = torch.stack([torch.zeros_like(b), b], -1)[:, :, None]
+    return A, B, torch.eye(2, dtype=f64).expand(N, 2, 2), torch.full((N, 1, 1), 5.0, dtype=f64)
+
+
+def scipy_rel_errors(A, B, Q, R, P, conditioning: bool = False):
+    """Max-entry error of each P relative to scipy's; with ``conditioning`` also max|P| / max|Q| of scipy's P."""
+    errs, cond = [], []
     for i in range(A.shape[0]):
         ref = sl.solve_discrete_are(A[i].numpy(), B[i].numpy(), Q[i].numpy(), R[i].numpy())
         errs.append(np.abs(P[i].numpy() - ref).max() / np.abs(ref).max())
-    return np.array(errs)
+        cond.append(np.abs(ref).max() / np.abs(Q[i].numpy()).max())
+    return (np.array(errs), np.array(cond)) if conditioning else np.array(errs)
 
 
-@pytest.mark.parametrize("n,m,N", [(2, 1, 400), (3, 3, 300), (3, 1, 200), (4, 2, 200)])
-def test_matches_scipy_on_random_systems(n: int, m: int, N: int) -> None:
+CASES = {  # case -> (the path it is forced through, the path dispatch picks, systems: at least 1,000 each)
+    "diagonal": ("diagonal", "diagonal", lambda: diagonal_systems(1000, 3, seed=1)),
+    "pair": ("pair", "pair", lambda: random_systems(1000, 2, 1, seed=2)),
+    "pair-lander": ("pair", "pair", lambda: lander_systems(1000, seed=3)),
+    "doubling": ("doubling", "doubling", lambda: random_systems(1000, 3, 2, seed=4)),
+    "doubling-2x1": ("doubling", "pair", lambda: random_systems(1000, 2, 1, seed=2)),
+    "doubling-lander": ("doubling", "pair", lambda: lander_systems(1000, seed=3)),
+}
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_matches_scipy_on_each_path(case: str) -> None:
+    path, natural, systems = CASES[case]
+    A, B, Q, R = systems()
+    assert structure(*(x.contiguous().numpy() for x in (A, B, Q, R))) == natural
+    P = solve_dare(A, B, Q, R, path=path)  # type: ignore[arg-type]
+    errs, cond = scipy_rel_errors(A, B, Q, R, P, conditioning=True)
+    # A nearly uncontrollable pair has a huge P that no solver (scipy included) fixes to 1e-9; judge those loosely.
+    sound = cond < 1e4
+    assert sound.mean() > 0.97
+    assert errs[sound].max() <= 1e-9
+    assert errs.max() <= 1e-6
+
+
+@pytest.mark.parametrize("n,m,N", [(3, 3, 300), (3, 1, 200), (4, 2, 200)])
+def test_doubling_matches_scipy_on_other_sizes(n: int, m: int, N: int) -> None:
     A, B, Q, R = random_systems(N, n, m, seed=n * 10 + m)
-    P = solve_dare(A, B, Q, R)
-    assert scipy_rel_errors(A, B, Q, R, P).max() <= 1e-9
+    assert scipy_rel_errors(A, B, Q, R, solve_dare(A, B, Q, R)).max() <= 1e-9
 
 
-def test_matches_scipy_on_near_marginal_systems() -> None:
-    # Open-loop eigenvalues within 1e-3 of the unit circle, on both sides.
-    A, B, Q, R = random_systems(200, 3, 1, seed=7, radius=(0.999, 1.001))
-    P = solve_dare(A, B, Q, R)
-    assert scipy_rel_errors(A, B, Q, R, P).max() <= 1e-9
+@pytest.mark.parametrize("n,m", [(3, 1), (2, 1)])
+def test_matches_scipy_on_near_marginal_systems(n: int, m: int) -> None:
+    # Open-loop eigenvalues within 1e-3 of the unit circle, on both sides (2 x 1: the pair path).
+    A, B, Q, R = random_systems(200, n, m, seed=7, radius=(0.999, 1.001))
+    assert scipy_rel_errors(A, B, Q, R, solve_dare(A, B, Q, R)).max() <= 1e-9
+
+
+def test_every_path_gives_the_same_systems_the_same_answer() -> None:
+    # Diagonal systems through the closed form and the doubling; 2 x 1 systems through the pair path and the doubling;
+    # a few failures of each kind mixed in, which every path must report alike.
+    for paths, (A, B, Q, R) in ((("diagonal", "doubling"), diagonal_systems(300, 3, seed=5)),
+                                (("pair", "doubling"), random_systems(300, 2, 1, seed=6))):
+        A, B, Q, R = A.clone(), B.clone(), Q.clone(), R.clone()
+        A[10, 0, 0] = float("nan")
+        R[11] = -R[11]
+        A[12], B[12] = 2.0 * torch.eye(A.shape[-1], dtype=f64), 0.0
+        parts = [solve_parts(A, B, Q, R, path) for path in paths]
+        assert torch.equal(parts[0].status, parts[1].status)
+        assert parts[0].status[10:13].tolist() == [1, 2, 4] and int((parts[0].status != 0).sum()) == 3
+        ok = parts[0].status == 0
+        for X, Y in zip(parts[0][:4], parts[1][:4]):
+            rel = (X[ok] - Y[ok]).abs().amax((1, 2)) / X[ok].abs().amax((1, 2))
+            assert rel.max() < 1e-11
 
 
 def test_solution_satisfies_the_riccati_equation_and_is_stabilising() -> None:
@@ -62,6 +124,14 @@ def test_solution_satisfies_the_riccati_equation_and_is_stabilising() -> None:
     assert torch.allclose(P, P.transpose(1, 2))
 
 
+def test_gain_and_curvature_come_out_of_the_same_solve() -> None:
+    A, B, Q, R = random_systems(50, 3, 2, seed=12)
+    P, K, S = solve_gain(A, B, Q, R)
+    S_ref = R + B.transpose(1, 2) @ P @ B
+    assert torch.allclose(S, S_ref, rtol=1e-12, atol=0)
+    assert torch.allclose(K, torch.linalg.solve(S_ref, B.transpose(1, 2) @ P @ A), rtol=1e-10, atol=1e-13)
+
+
 def test_broadcasts_leading_dimensions() -> None:
     A, B, Q, R = random_systems(6, 2, 1, seed=1)
     P = solve_dare(A.reshape(2, 3, 2, 2), B.reshape(2, 3, 2, 1), Q[0], R[0])
@@ -70,10 +140,20 @@ def test_broadcasts_leading_dimensions() -> None:
     assert torch.allclose(P.reshape(6, 2, 2), ref, rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("n,m", [(2, 1), (3, 2)])
-def test_gradcheck_all_inputs(n: int, m: int) -> None:
-    A, B, Q, R = (x[:2].clone().requires_grad_(True) for x in random_systems(2, n, m, seed=11))
-    assert torch.autograd.gradcheck(lambda a, b, q, r: solve_dare(a, b, q, r), (A, B, Q, R), eps=1e-6, atol=1e-5)
+GRAD_CASES = {  # forced path or None (dispatch by structure), systems
+    "pair": (None, lambda: random_systems(2, 2, 1, seed=11)),
+    "doubling": ("doubling", lambda: random_systems(2, 3, 2, seed=11)),
+    "doubling-2x1": ("doubling", lambda: random_systems(2, 2, 1, seed=11)),
+    # perturbing an off-diagonal entry leaves the diagonal path, so its finite differences come from the doubling
+    "diagonal": (None, lambda: diagonal_systems(2, 2, seed=11)),
+}
+
+
+@pytest.mark.parametrize("case", GRAD_CASES)
+def test_gradcheck_of_P_K_S_in_all_inputs(case: str) -> None:
+    path, systems = GRAD_CASES[case]
+    A, B, Q, R = (x.clone().requires_grad_(True) for x in systems())
+    assert torch.autograd.gradcheck(lambda a, b, q, r: solve_gain(a, b, q, r, path=path), (A, B, Q, R), eps=1e-6, atol=1e-5)
 
 
 def test_gradient_of_a_scalar_loss_matches_finite_differences() -> None:
@@ -90,31 +170,57 @@ def test_gradient_of_a_scalar_loss_matches_finite_differences() -> None:
         assert abs(float(grad[0, i, j]) - float(fd)) <= 1e-6 * max(1.0, abs(float(fd)))
 
 
-def test_unstabilisable_systems_raise_with_count_and_indices() -> None:
+@pytest.mark.parametrize("path", ["pair", "doubling"])
+def test_unstabilisable_systems_raise_with_count_and_indices(path: str) -> None:
     A, B, Q, R = random_systems(10, 2, 1, seed=2)
     A[3] = torch.tensor([[1.5, 0.0], [0.0, 0.5]], dtype=f64)
     B[3] = torch.tensor([[0.0], [1.0]], dtype=f64)  # the unstable mode is not reachable
     A[7] = 2.0 * torch.eye(2, dtype=f64)
     B[7] = 0.0
     with pytest.raises(DareError, match=r"for 2 of 10 systems .*first: 3 \(not stabilisable.*7 \(") as exc:
-        solve_dare(A, B, Q, R)
+        solve_dare(A, B, Q, R, path=path)  # type: ignore[arg-type]
     assert exc.value.failed_indices == [(3,), (7,)]
 
 
-def test_indefinite_R_and_nan_inputs_raise() -> None:
-    A, B, Q, R = random_systems(5, 2, 2, seed=4)
-    R[1] = torch.tensor([[1.0, 0.0], [0.0, -1.0]], dtype=f64)
+def test_unreachable_unstable_diagonal_mode_raises_on_the_closed_form() -> None:
+    A, B, Q, R = diagonal_systems(5, 3, seed=8)
+    A[2, 1, 1], B[2, 1, 1] = 1.2, 0.0
+    with pytest.raises(DareError, match=r"for 1 of 5 systems \(1 not stabilisable \(closed loop not stable\)\); first: 2 "):
+        solve_dare(A, B, Q, R)
+
+
+@pytest.mark.parametrize("n,m", [(2, 2), (2, 1)])
+def test_indefinite_R_and_nan_inputs_raise(n: int, m: int) -> None:
+    A, B, Q, R = random_systems(5, n, m, seed=4) if m == 1 else diagonal_systems(5, n, seed=4)
+    R[1] = -torch.eye(m, dtype=f64) if m == 1 else torch.diag(torch.tensor([1.0, -1.0], dtype=f64))
     A[4, 0, 0] = float("nan")
     with pytest.raises(DareError, match=r"for 2 of 5 systems \(1 non-finite input; 1 R not positive definite\)"):
         solve_dare(A, B, Q, R)
 
 
-def test_zero_state_cost_with_unstable_A_is_not_accepted_as_P_zero() -> None:
+def test_indefinite_R_raises_on_the_doubling() -> None:
+    A, B, Q, R = random_systems(5, 3, 2, seed=4)
+    R[1] = torch.tensor([[1.0, 0.0], [0.0, -1.0]], dtype=f64)
+    with pytest.raises(DareError, match=r"for 1 of 5 systems \(1 R not positive definite\); first: 1 "):
+        solve_dare(A, B, Q, R)
+
+
+@pytest.mark.parametrize("path", ["pair", "doubling"])
+def test_zero_state_cost_with_unstable_A_is_not_accepted_as_P_zero(path: str) -> None:
     # Doubling settles on P = 0 here; only the closed-loop check reveals that it is wrong.
     A = torch.tensor([[[1.2, 0.0], [0.0, 0.5]]], dtype=f64)
     B = torch.tensor([[[1.0], [1.0]]], dtype=f64)
     with pytest.raises(DareError, match="not stabilisable"):
-        solve_dare(A, B, torch.zeros(1, 2, 2, dtype=f64), torch.eye(1, dtype=f64)[None])
+        solve_dare(A, B, torch.zeros(1, 2, 2, dtype=f64), torch.eye(1, dtype=f64)[None], path=path)  # type: ignore[arg-type]
+
+
+def test_closed_form_finds_the_stabilising_P_of_zero_state_cost() -> None:
+    # q = 0, |a| > 1: the stabilising solution is p = r (a^2 - 1) / b^2, closed loop 1 / a.
+    a, b, r = (torch.tensor(v, dtype=f64) for v in ([1.2, -2.0], [1.0, 0.5], [1.0, 3.0]))
+    A, B, R = (torch.diag(x)[None] for x in (a, b, r))
+    P, K, S = solve_gain(A, B, torch.zeros(1, 2, 2, dtype=f64), R)
+    assert torch.allclose(P[0].diagonal(), r * (a**2 - 1) / b**2, rtol=1e-14, atol=0)
+    assert torch.allclose((A - B @ K)[0].diagonal(), 1 / a, rtol=1e-14, atol=0)
 
 
 def test_mask_mode_returns_nan_for_failed_systems_only() -> None:
@@ -128,25 +234,16 @@ def test_mask_mode_returns_nan_for_failed_systems_only() -> None:
     assert torch.equal(P[[0, 1, 3]], good)
 
 
-def test_status_codes_of_the_batch_last_solver() -> None:
-    A, B, Q, R = random_systems(3, 2, 1, seed=8)
-    B[1] = 0.0
-    A[1] = 2.0 * torch.eye(2, dtype=f64)
-    sol = solve_soa(*(soa.to_soa(x) for x in (A, B, Q, R)))
-    assert sol.status.tolist() == [0, 4, 0]
+def test_failed_systems_get_zero_gradient_in_mask_mode() -> None:
+    A, B, Q, R = (x.clone() for x in random_systems(3, 3, 2, seed=10))
+    A[1], B[1] = 2.0 * torch.eye(3, dtype=f64), 0.0
+    A.requires_grad_(True)
+    P, ok = solve_dare(A, B, Q, R, return_mask=True)
+    P[ok].sum().backward()
+    assert A.grad is not None and torch.equal(A.grad[1], torch.zeros(3, 3, dtype=f64)) and A.grad[[0, 2]].abs().sum() > 0
 
 
-def test_soa_solve_matches_torch_linalg_solve() -> None:
-    g = torch.Generator().manual_seed(0)
-    W = torch.randn(500, 4, 4, generator=g, dtype=f64)
-    Y = torch.randn(500, 4, 3, generator=g, dtype=f64)
-    Z = soa.from_soa(soa.solve(soa.to_soa(W), soa.to_soa(Y)))
-    assert torch.allclose(Z, torch.linalg.solve(W, Y), rtol=1e-9, atol=1e-10)
-
-
-def test_soa_positive_definite_test_matches_eigenvalues() -> None:
-    g = torch.Generator().manual_seed(1)
-    M = torch.randn(300, 3, 3, generator=g, dtype=f64)
-    S = M + M.transpose(1, 2)
-    expected = torch.linalg.eigvalsh(S).amin(-1) > 0
-    assert torch.equal(soa.is_positive_definite(soa.to_soa(S)), expected)
+def test_a_path_that_does_not_fit_the_systems_is_refused() -> None:
+    A, B, Q, R = random_systems(3, 3, 2, seed=1)
+    with pytest.raises(ValueError, match="path 'diagonal' does not fit these systems"):
+        solve_dare(A, B, Q, R, path="diagonal")

@@ -1,6 +1,7 @@
 """Batched, differentiable linear-quadratic core: the DARE and the human's LQ Boltzmann policy."""
 
 from midle_cli.lq.dare import solve_dare
+from midle_cli.lq.likelihood import boltzmann_log_likelihood
 from midle_cli.lq.policy import (
     LQModel,
     LQSolution,
@@ -14,6 +15,7 @@ from midle_cli.lq.policy import (
 __all__ = [
     "LQModel",
     "LQSolution",
+    "boltzmann_log_likelihood",
     "log_likelihood",
     "optimal_action",
     "q_value",

@@ -2,157 +2,120 @@
 
     P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q
 
-Forward: the structured doubling algorithm (SDA; Chu, Fan and Lin 2005), which converges
-quadratically. A system counts as solved only when the iterate has settled *and* the closed
-loop A - BK is certified stable, because doubling can settle on a wrong fixed point (P = 0
-when Q = 0 and A is unstable).
+Each batch goes, by its structure, to one of three compiled forward paths: the closed form of
+decoupled scalar equations where A, B, Q and R are all diagonal (``closed_form``), the
+structured doubling algorithm (SDA; Chu, Fan and Lin 2005) unrolled for two states and one
+input (``pair``), or the same doubling for any other small system (``kernels``). A system
+counts as solved only when its closed loop A - BK is certified stable (and, for doubling, the
+iterate has settled), because doubling can settle on a wrong fixed point (P = 0 when Q = 0
+and A is unstable).
 
-Backward: implicit differentiation (East et al. 2020, Prop. 2) in adjoint form. At the
-optimal gain K the envelope theorem gives the Stein equation
+Backward, the same for every path: implicit differentiation (East et al. 2020, Prop. 2) in
+adjoint form. At the optimal gain K the envelope theorem gives the Stein equation
 
     dP = Acl' dP Acl + dQ + K' dR K + (dA - dB K)' P Acl + Acl' P (dA - dB K),
 
 so for an upstream gradient S = dL/dP one adjoint Stein equation Y = Acl Y Acl' + S gives
     dL/dQ = Y,  dL/dR = K Y K',  dL/dA = 2 P Acl Y,  dL/dB = -2 P Acl Y K'.
+The gain K and S = R + B'PB come out of the same solve, with their gradients carried onto P.
 """
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, Literal, NamedTuple, overload
 
+import numba
+import numpy as np
 import torch
 from torch import Tensor
 
 from midle_cli.errors import DareError
-from midle_cli.lq import soa
+from midle_cli.lq import closed_form, kernels, pair
 
-# Failure reasons, in the order they are reported.
+# Failure reasons, in the order of the status codes 1..4.
 REASON_NONFINITE = "non-finite input"
 REASON_R_NOT_PD = "R not positive definite"
 REASON_NOT_CONVERGED = "iteration did not settle"
 REASON_NOT_STABILISING = "not stabilisable (closed loop not stable)"
 REASONS = (REASON_NONFINITE, REASON_R_NOT_PD, REASON_NOT_CONVERGED, REASON_NOT_STABILISING)
 
-MAX_ITER = 64
-REL_TOL = 1e-6
-MAX_SQUARINGS = 40
+PATHS = ("diagonal", "pair", "doubling")
+Path = Literal["diagonal", "pair", "doubling"]
+_POOL = threading.Lock()  # numba's thread pool must not be entered from two threads at once
+PARALLEL_MIN = 2048
 
 
-class DareSolution(NamedTuple):
-    """Forward results in batch-last layout, shared by the solver and its backward."""
+class DareParts(NamedTuple):
+    """Forward results of a flat batch, shared by the solver and its backward."""
 
-    P: Tensor  # (n, n, N)
-    K: Tensor  # (m, n, N)
-    Acl: Tensor  # (n, n, N)
-    status: Tensor  # (N,) int: 0 ok, else 1 + index into REASONS
+    P: Tensor  # (N, n, n)
+    K: Tensor  # (N, m, n) the optimal gain (R + B'PB)^{-1} B'PA
+    S: Tensor  # (N, m, m) R + B'PB
+    Acl: Tensor  # (N, n, n) A - BK
+    status: Tensor  # (N,) int64: 0 ok, else 1 + index into REASONS
 
 
-def _sda(A: Tensor, G: Tensor, H: Tensor, active: Tensor) -> tuple[Tensor, Tensor]:
-    """Doubling iteration on (n, n, N) tensors; returns (P, settled mask).
+def structure(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> Path:
+    """The forward path for a whole batch (N, ., .): diagonal, pair (2 states, 1 input) or doubling."""
+    N, n, m = B.shape
+    if n == m and all(closed_form.is_diagonal(X) for X in (A, B, Q, R)):
+        return "diagonal"
+    return "pair" if (n, m) == (2, 1) else "doubling"
 
-    Systems leave the working batch as soon as they settle: most need 5-7 doublings, a few
-    near-marginal ones 12 or more, and the stragglers should not cost the whole batch.
+
+@contextmanager
+def pool(N: int) -> Iterator[None]:
+    """Numba's threads for a batch of N systems: as many as torch uses, one for small batches.
+
+    A stage that limits torch's threads limits the kernels too; below PARALLEL_MIN systems the
+    work is shorter than waking a second thread (and waiting for it on a busy machine).
     """
-    n = A.shape[0]
-    P = H.clone()
-    settled = torch.zeros_like(active)
-    idx = torch.nonzero(active).flatten()
-    A, G, H = A[..., idx], G[..., idx], H[..., idx]
-    pending = torch.ones(idx.numel(), dtype=torch.bool, device=A.device)
-    for _ in range(MAX_ITER):
-        if idx.numel() == 0:
-            break
-        W = soa.eye(n, idx.numel(), A) + soa.mm(G, H)
-        V = soa.solve(W, torch.cat([A, G], dim=1))  # W^{-1} [A | G]
-        WA, WG = V[:, :n], V[:, n:]
-        H_next = H + soa.mm(soa.mm(soa.tr(A), H), WA)  # H + A' H W^{-1} A
-        G = G + soa.mm(soa.mm(A, WG), soa.tr(A))  # G + A W^{-1} G A'
-        A = soa.mm(A, WA)  # A W^{-1} A
-        change = soa.frob(H_next - H)
-        H = H_next
-        size = soa.frob(H)
-        finite = torch.isfinite(size)  # also false when the norm overflows: a diverging iterate
-        done = pending & ((change <= REL_TOL * size) | ~finite)
-        if bool(done.any()):
-            P[..., idx[done]] = H[..., done]
-            settled[idx[done]] = finite[done]
-            pending = pending & ~done
-        remaining = int(pending.sum())
-        if remaining == 0:
-            break
-        if remaining <= idx.numel() // 2:  # shrink the working batch to the unsettled systems
-            A, G, H, idx, pending = A[..., pending], G[..., pending], H[..., pending], idx[pending], pending[pending]
-    P[..., idx[pending]] = H[..., pending]
-    return soa.sym(P), settled
+    with _POOL:
+        threads = 1 if N < PARALLEL_MIN else min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+        numba.set_num_threads(max(1, threads))
+        yield
 
 
-def stein(F: Tensor, S: Tensor) -> Tensor:
-    """Solve X = F X F' + S for X, as (I - F (x) F) vec(X) = vec(S); (n, n, N) tensors."""
-    n, N = F.shape[0], F.shape[-1]
-    kron = (F[:, None, :, None, :] * F[None, :, None, :, :]).reshape(n * n, n * n, N)
-    return soa.solve(soa.eye(n * n, N, F) - kron, S.reshape(n * n, 1, N)).reshape(n, n, N)
+def as_array(X: Tensor) -> np.ndarray:
+    """A float64 CPU array of a tensor's values (a view where it already is one)."""
+    return X.detach().to("cpu", torch.float64).contiguous().numpy()
 
 
-def _gain(A: Tensor, B: Tensor, R: Tensor, P: Tensor) -> tuple[Tensor, Tensor]:
-    """K = (R + B'PB)^{-1} B'PA and the closed loop Acl = A - BK."""
-    BtP = soa.mm(soa.tr(B), P)
-    K = soa.solve(R + soa.mm(BtP, B), soa.mm(BtP, A))
-    return K, A - soa.mm(B, K)
+def solve_arrays(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, path: Path | None = None) -> tuple[np.ndarray, ...]:
+    """solve_parts on float64 arrays: (P, K, S, Acl, status), never raising for bad systems."""
+    N, n, m = b.shape
+    natural = structure(a, b, q, r)
+    path = path or natural
+    if path != "doubling" and path != natural and not (path == "pair" and (n, m) == (2, 1)):
+        raise ValueError(f"solve_parts: path {path!r} does not fit these systems (n = {n}, m = {m}, structure {natural!r})")
+    P, K, S, Acl = np.empty((N, n, n)), np.empty((N, m, n)), np.empty((N, m, m)), np.empty((N, n, n))
+    status = np.empty(N, dtype=np.int64)
+    with pool(N):
+        if path == "diagonal":
+            diagonals = (np.ascontiguousarray(X.diagonal(axis1=1, axis2=2)) for X in (a, b, q, r))
+            closed_form.diagonal_forward(*diagonals, P, K, S, Acl, status)  # type: ignore[call-arg]
+        elif path == "pair":
+            pair.pair_forward(a, b, q, r, P, K, S, Acl, status)
+        else:
+            kernels.dare_forward(a, b, q, r, P, K, S, Acl, status)  # type: ignore[call-arg]
+    return P, K, S, Acl, status
 
 
-def _certified_stable(Acl: Tensor) -> Tensor:
-    """Sound test of spectral radius < 1: some power Acl^(2^k) has Frobenius norm < 1.
-
-    A power whose norm passes 1e100 counts as diverging (unstable, or so far from normal
-    that it is not a usable closed loop).
-    """
-    certified = torch.zeros(Acl.shape[-1], dtype=torch.bool, device=Acl.device)
-    idx = torch.arange(Acl.shape[-1], device=Acl.device)
-    M = Acl
-    for _ in range(MAX_SQUARINGS):
-        norm = soa.frob(M)
-        certified[idx[norm < 1.0]] = True
-        undecided = (norm >= 1.0) & (norm < 1e100)  # NaN norms fall out here too
-        if not bool(undecided.any()):
-            break
-        M, idx = M[..., undecided], idx[undecided]  # only undecided systems are squared again
-        M = soa.mm(M, M)
-    return certified
-
-
-def solve_soa(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> DareSolution:
-    """Solve a batch of DAREs given in batch-last layout; never raises for bad systems.
+def solve_parts(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, path: Path | None = None) -> DareParts:
+    """Solve a flat batch of DAREs; never raises for bad systems (their status says why).
 
     Args:
-        A: (n, n, N), B: (n, m, N), Q: (n, n, N), R: (m, m, N), float64.
+        A: (N, n, n), B: (N, n, m), Q: (N, n, n), R: (N, m, m).
+        path: force a forward path (tests); None picks it by structure().
     """
-    n, m, N = B.shape
-    finite = torch.stack([torch.isfinite(X).all(0).all(0) for X in (A, B, Q, R)]).all(0)
-    Rs = soa.sym(torch.where(finite, R, soa.eye(m, N, R)))
-    r_pd = soa.is_positive_definite(Rs) | ~finite
-    active = finite & r_pd
-    # Inactive systems get a harmless stand-in so that they cannot poison the batch.
-    A_ = torch.where(active, A, torch.zeros_like(A))
-    B_ = torch.where(active, B, torch.zeros_like(B))
-    Q_ = torch.where(active, soa.sym(Q), soa.eye(n, N, Q))
-    R_ = torch.where(active, Rs, soa.eye(m, N, R))
-    G = soa.mm(B_, soa.solve(R_, soa.tr(B_)))  # B R^{-1} B'
-    P, settled = _sda(A_, G, Q_, active)
-    K, Acl = _gain(A_, B_, R_, P)
-    # One Newton (Hewer) step removes the rounding doubling accumulates on ill-conditioned P.
-    residual = Q_ + soa.mm(soa.mm(soa.tr(K), R_), K) + soa.mm(soa.mm(soa.tr(Acl), P), Acl) - P
-    P = soa.sym(P + stein(soa.tr(Acl), soa.sym(residual)))
-    K, Acl = _gain(A_, B_, R_, P)
-    stable = _certified_stable(Acl)
-    status = torch.zeros(N, dtype=torch.int64, device=A.device)
-    diverged = ~torch.isfinite(P).all(0).all(0)
-    checks = ((1, ~finite), (2, ~r_pd), (4, diverged | ~stable), (3, ~settled))
-    for code, bad in checks:  # the first failing check names the reason
-        status = torch.where((status == 0) & bad, torch.full_like(status, code), status)
-    return DareSolution(P, K, Acl, status)
+    parts = solve_arrays(as_array(A), as_array(B), as_array(Q), as_array(R), path)
+    return DareParts(*(torch.from_numpy(X).to(A.device) for X in parts))
 
 
-def _failure_error(status: Tensor, batch_shape: torch.Size) -> DareError:
+def failure_error(status: Tensor, batch_shape: torch.Size) -> DareError:
     """One error naming how many systems failed, why, and the first few indices."""
     failed = torch.nonzero(status > 0).flatten()
     reasons: dict[str, int] = {}
@@ -173,40 +136,74 @@ def _failure_error(status: Tensor, batch_shape: torch.Size) -> DareError:
 
 
 class _DareFunction(torch.autograd.Function):
-    """P = DARE(A, B, Q, R) on flat batches (N, ., .), with the adjoint Stein backward."""
+    """(P, K, S) of flat batches (N, ., .), with the adjoint Stein backward; failed systems give NaN."""
 
     @staticmethod
-    def forward(ctx: Any, A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:  # type: ignore[override]
-        sol = solve_soa(soa.to_soa(A), soa.to_soa(B), soa.to_soa(Q), soa.to_soa(R))
-        ok = sol.status == 0
-        P = torch.where(ok, sol.P, torch.full_like(sol.P, float("nan")))
-        ctx.save_for_backward(sol.P, sol.K, sol.Acl, ok)
-        ctx.mark_non_differentiable(sol.status)
-        return soa.from_soa(P), sol.status
+    def forward(ctx: Any, A: Tensor, B: Tensor, Q: Tensor, R: Tensor, path: Path | None) -> tuple[Tensor, ...]:  # type: ignore[override]
+        parts = solve_parts(A, B, Q, R, path)
+        ctx.save_for_backward(A, B, *parts)
+        ctx.mark_non_differentiable(parts.status)
+        P, K, S = parts.P, parts.K, parts.S
+        if bool((parts.status != 0).any()):  # the copies are made only where some system failed
+            bad = (parts.status != 0)[:, None, None]
+            P, K, S = (X.masked_fill(bad, float("nan")) for X in (P, K, S))
+        return P, K, S, parts.status
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx: Any, grad_P: Tensor, _grad_status: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
-        P, K, Acl, ok = ctx.saved_tensors
-        S = soa.sym(soa.to_soa(torch.nan_to_num(grad_P)))
-        Y = stein(Acl, S)  # adjoint Stein equation Y = Acl Y Acl' + S
-        PAY = soa.mm(soa.mm(P, Acl), Y)
-        grad_A = 2.0 * PAY
-        grad_B = -2.0 * soa.mm(PAY, soa.tr(K))
-        grad_Q = Y
-        grad_R = soa.mm(soa.mm(K, Y), soa.tr(K))
-        grads = (grad_A, grad_B, grad_Q, grad_R)
-        return tuple(soa.from_soa(torch.where(ok, g, torch.zeros_like(g))) for g in grads)
+    def backward(ctx: Any, gP: Tensor, gK: Tensor, gS: Tensor, _g_status: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        A, B, P, K, S, Acl, status = ctx.saved_tensors
+        N = B.shape[0]
+        gA, gB, gQ, gR = (np.empty(X.shape) for X in (A, B, A, S))
+        ins = [as_array(torch.nan_to_num(X)) for X in (A, B, P, K, S, Acl)] + [status.cpu().numpy()]
+        ups = [as_array(torch.nan_to_num(X)) for X in (gP, gK, gS)]
+        with pool(N):
+            kernels.dare_backward(*ins, *ups, gA, gB, gQ, gR)  # type: ignore[call-arg]
+        return (*(torch.from_numpy(X).to(A.device) for X in (gA, gB, gQ, gR)), None)
+
+
+def _flat(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[torch.Size, list[Tensor]]:
+    """Check shapes, broadcast the batch dimensions and flatten them: (batch, [(N, ., .)] * 4)."""
+    n, m = B.shape[-2], B.shape[-1]
+    if A.shape[-2:] != (n, n) or Q.shape[-2:] != (n, n) or R.shape[-2:] != (m, m):
+        raise ValueError(
+            f"solve_dare: expected A (...,{n},{n}), B (...,{n},{m}), Q (...,{n},{n}), R (...,{m},{m}); "
+            f"got A {tuple(A.shape)}, B {tuple(B.shape)}, Q {tuple(Q.shape)}, R {tuple(R.shape)}"
+        )
+    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], Q.shape[:-2], R.shape[:-2])
+    flat = [X.to(torch.float64).expand(*batch, *X.shape[-2:]).reshape(-1, *X.shape[-2:]) for X in (A, B, Q, R)]
+    return batch, flat
+
+
+def solve_gain(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, path: Path | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """P, the gain K = (R + B'PB)^{-1} B'PA and S = R + B'PB in one solve, differentiable in all inputs.
+
+    Args:
+        A: (..., n, n), B: (..., n, m), Q: (..., n, n), R: (..., m, m), as for solve_dare.
+        path: force a forward path (tests); None picks it by structure.
+
+    Returns:
+        P (..., n, n), K (..., m, n), S (..., m, m), float64.
+
+    Raises:
+        DareError: as solve_dare.
+    """
+    batch, flat = _flat(A, B, Q, R)
+    P, K, S, status = _DareFunction.apply(*flat, path)
+    if not bool((status == 0).all()):
+        raise failure_error(status, batch)
+    n, m = B.shape[-2], B.shape[-1]
+    return P.reshape(*batch, n, n), K.reshape(*batch, m, n), S.reshape(*batch, m, m)
 
 
 @overload
-def solve_dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, return_mask: Literal[False] = False) -> Tensor: ...
+def solve_dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, return_mask: Literal[False] = False, path: Path | None = None) -> Tensor: ...
 @overload
-def solve_dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, return_mask: Literal[True]) -> tuple[Tensor, Tensor]: ...
+def solve_dare(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, return_mask: Literal[True], path: Path | None = None) -> tuple[Tensor, Tensor]: ...
 
 
 def solve_dare(
-    A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, return_mask: bool = False
+    A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, return_mask: bool = False, path: Path | None = None
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Stabilising solution P of the DARE for a batch of systems, differentiable in all inputs.
 
@@ -217,6 +214,7 @@ def solve_dare(
         R: (..., m, m) input costs (symmetrised; must be positive definite).
         return_mask: instead of raising for failed systems, return ``(P, ok)`` with NaN in
             the P of failed systems and ``ok`` a (...,) bool mask.
+        path: force a forward path, "diagonal", "pair" or "doubling" (tests); None picks it by structure.
 
     Returns:
         P: (..., n, n), float64; or ``(P, ok)`` when ``return_mask``.
@@ -225,22 +223,13 @@ def solve_dare(
         DareError: some systems have non-finite entries, a non-positive-definite R, or no
             certified stabilising solution; names how many and the first indices.
     """
-    n, m = B.shape[-2], B.shape[-1]
-    if A.shape[-2:] != (n, n) or Q.shape[-2:] != (n, n) or R.shape[-2:] != (m, m):
-        raise ValueError(
-            f"solve_dare: expected A (...,{n},{n}), B (...,{n},{m}), Q (...,{n},{n}), R (...,{m},{m}); "
-            f"got A {tuple(A.shape)}, B {tuple(B.shape)}, Q {tuple(Q.shape)}, R {tuple(R.shape)}"
-        )
-    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2], Q.shape[:-2], R.shape[:-2])
-    flat = [
-        X.to(torch.float64).expand(*batch, *X.shape[-2:]).reshape(-1, *X.shape[-2:])
-        for X in (A, B, Q, R)
-    ]
-    P, status = _DareFunction.apply(*flat)
+    batch, flat = _flat(A, B, Q, R)
+    P, _K, _S, status = _DareFunction.apply(*flat, path)
+    n = B.shape[-2]
     P = P.reshape(*batch, n, n)
     ok = (status == 0).reshape(batch)
     if return_mask:
         return P, ok
     if not bool(ok.all()):
-        raise _failure_error(status, batch)
+        raise failure_error(status, batch)
     return P

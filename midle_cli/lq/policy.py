@@ -24,7 +24,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from midle_cli.lq.dare import solve_dare
+from midle_cli.lq.dare import solve_gain
 
 
 class LQModel(NamedTuple):
@@ -43,16 +43,12 @@ class LQSolution(NamedTuple):
 
     P: Tensor  # (..., n, n)
     K: Tensor  # (..., m, n)
-    S: Tensor  # (..., m, m) R + B'PB, the curvature of -Q_H in u
+    S: Tensor  # (..., m, m) R + B'PB (R symmetrised), the curvature of -Q_H in u
 
 
 def solve(model: LQModel) -> LQSolution:
     """Solve the model's DARE (batched over its own leading shape) and form K and R + B'PB."""
-    P = solve_dare(model.A, model.B, model.Q, model.R)
-    BtP = model.B.transpose(-1, -2) @ P
-    S = model.R + BtP @ model.B  # (..., m, m)
-    K = torch.linalg.solve(S, BtP @ model.A)  # (..., m, n)
-    return LQSolution(P, K, S)
+    return LQSolution(*solve_gain(model.A, model.B, model.Q, model.R))
 
 
 def _matvec(M: Tensor, v: Tensor) -> Tensor:

@@ -226,8 +226,7 @@ class Task:
     def log_likelihood(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
         """log P(u | x; theta) of the human's (mixture) Boltzmann policy: (E,)."""
         model = self.human_model(theta, state)
-        sol = lq.solve(model.lq)
-        logp = lq.log_likelihood(model.lq, sol, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
+        logp = lq.boltzmann_log_likelihood(*model.lq, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
         return torch.logsumexp(model.log_weights + logp, dim=-1)
 
     def sample_action(self, theta: Tensor, state: TaskState, draws: Draws | torch.Generator) -> Tensor:

@@ -1,0 +1,71 @@
+"""The fused Boltzmann log-likelihood against the step-by-step policy functions, its gradients against finite differences."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from midle_cli import lq
+from midle_cli.errors import DareError
+from midle_cli.lq import LQModel
+
+f64 = torch.float64
+
+
+def models(kind: str, batch: int, seed: int) -> LQModel:
+    """Random models of one forward path: 'pair' (2 states, 1 input), 'diagonal' (3 x 3 diagonal), 'doubling' (3 states, 2 inputs)."""
+    g = torch.Generator().manual_seed(seed)
+    n, m = {"pair": (2, 1), "diagonal": (3, 3), "doubling": (3, 2)}[kind]
+    rand = lambda *s: torch.rand(*s, generator=g, dtype=f64)  # noqa: E731
+    if kind == "diagonal":
+        A, B, Q, R = (torch.diag_embed(lo + rand(batch, n)) for lo in (0.5, 0.1, 0.2, 0.2))
+    else:
+        A = torch.eye(n, dtype=f64) + 0.1 * torch.randn(batch, n, n, generator=g, dtype=f64)
+        B = torch.randn(batch, n, m, generator=g, dtype=f64)
+        M = torch.randn(batch, n, n, generator=g, dtype=f64)
+        Q = M @ M.transpose(1, 2) + 0.2 * torch.eye(n, dtype=f64)
+        R = torch.diag_embed(0.5 + rand(batch, m))
+    return LQModel(A, B, Q, R, 0.1 * torch.randn(batch, n, generator=g, dtype=f64), 0.1 * torch.randn(batch, m, generator=g, dtype=f64))
+
+
+@pytest.mark.parametrize("kind", ["pair", "diagonal", "doubling"])
+def test_matches_the_policy_functions(kind: str) -> None:
+    model = models(kind, 200, seed=1)
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(200, model.A.shape[-1], generator=g, dtype=f64)
+    u = torch.randn(200, model.B.shape[-1], generator=g, dtype=f64)
+    expected = lq.log_likelihood(model, lq.solve(model), x, u, 3.0)
+    assert torch.allclose(lq.boltzmann_log_likelihood(*model, x, u, 3.0), expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["pair", "diagonal", "doubling"])
+def test_gradcheck_in_every_input(kind: str) -> None:
+    model = models(kind, 2, seed=3)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(2, model.A.shape[-1], generator=g, dtype=f64)
+    u = torch.randn(2, model.B.shape[-1], generator=g, dtype=f64)
+    inputs = tuple(t.clone().requires_grad_(True) for t in (*model, x, u))
+    assert torch.autograd.gradcheck(lambda *t: lq.boltzmann_log_likelihood(*t, 2.0), inputs, eps=1e-6, atol=1e-5)
+
+
+def test_broadcast_inputs_get_summed_gradients() -> None:
+    # One shared A, Q, R and goal (as the tasks build them) against the same model expanded per row.
+    model = models("pair", 5, seed=5)
+    shared = LQModel(model.A[0], model.B, model.Q[0], model.R[0], model.x_goal[0], model.u_offset)
+    x, u = torch.randn(5, 2, dtype=f64), torch.randn(5, 1, dtype=f64)
+    A1 = shared.A.clone().requires_grad_(True)
+    lq.boltzmann_log_likelihood(A1, *shared[1:], x, u, 2.0).sum().backward()
+    A5 = shared.A.expand(5, 2, 2).clone().requires_grad_(True)
+    lq.boltzmann_log_likelihood(A5, *shared[1:], x, u, 2.0).sum().backward()
+    assert A1.grad is not None and A5.grad is not None
+    assert torch.allclose(A1.grad, A5.grad.sum(0), rtol=1e-12, atol=1e-14)
+
+
+def test_a_model_without_a_stabilising_solution_raises() -> None:
+    model = models("pair", 3, seed=6)
+    B = model.B.clone()
+    B[1] = 0.0
+    A = model.A.clone()
+    A[1] = 2.0 * torch.eye(2, dtype=f64)
+    with pytest.raises(DareError, match=r"for 1 of 3 systems \(1 not stabilisable"):
+        lq.boltzmann_log_likelihood(A, B, *model[2:], torch.zeros(3, 2, dtype=f64), torch.zeros(3, 1, dtype=f64), 1.0)
