@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
@@ -43,6 +44,20 @@ def ingest(cli, store: Path, *args: str, task: str = "robot-arm") -> dict:
 )
 def test_names_in_every_shape_flatten_and_mismatches_are_reported(names, flat, problem) -> None:
     assert flat_names("f", {"shape": [2], "names": names}) == (flat, problem)
+
+
+def test_each_frame_reads_back_its_task_text_as_lerobot_looks_it_up(cli, store, tmp_path) -> None:
+    out = ingest(cli, store, str(EXAMPLE), "--mapping", str(ROOT / "data/examples/lerobot/mapping.toml"))
+    folder = Path(out["artifact"]["path"])
+    tasks = pd.read_parquet(folder / "meta/tasks.parquet")
+    frames = pd.read_parquet(folder / "data/chunk-000/file-000.parquet")
+    # LeRobot v3.0: item["task"] = meta.tasks.iloc[task_index].name, the index being the task text
+    assert [tasks.iloc[int(i)].name for i in frames["task_index"]] == ["Trace the diamond."] * len(frames)
+    assert list(pd.read_parquet(folder / "meta/episodes/chunk-000/file-000.parquet")["tasks"].map(list)) == [["Trace the diamond."]] * 2
+    sim = cli("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "5", "--store", str(tmp_path / "s"), "--json")
+    folder = Path(json.loads(sim.stdout)["artifact"]["path"])
+    tasks = pd.read_parquet(folder / "meta/tasks.parquet")
+    assert tasks.index.tolist() == ["robot-arm"] and tasks["task_index"].tolist() == [0]
 
 
 def test_example_v21_dataset_with_default_keys(cli, store) -> None:
@@ -166,6 +181,26 @@ def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
     state = np.stack(first["observation.state"].to_numpy())
     assert data.episodes["length"][0] == len(first) - 1
     assert np.allclose(data.frames["observation.state"][: len(first) - 1], state[:-1][:, [7, 8, 10]], atol=1e-6)
+    # joint angles (rad) given as the arm's end-effector position (m): the scale and the dynamics both say so
+    assert any("the logged state's scale is not task robot-arm's (entry 2: 1.24 vs 0.2;" in w for w in out["warnings"]), out["warnings"]
+    assert any("the logged dynamics are not task robot-arm's" in w for w in out["warnings"])
+    tasks = pd.read_parquet(Path(out["artifact"]["path"]) / "meta/tasks.parquet")
+    assert tasks.index.tolist() == ["Pick up the yellow bottle on the table."]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (G1 / "meta/info.json").is_file(), reason="the G1 LeRobot v2.1 dataset is not in ../shared/data")
+def test_g1_with_its_identified_task_file_ingests_without_a_wrong_task_warning(cli, store, tmp_path) -> None:
+    mapping = tmp_path / "g1.toml"
+    mapping.write_text(G1_MAPPING)
+    ingest(cli, store, str(G1), "--mapping", str(mapping))
+    result = cli("task", "identify", "--out", str(tmp_path / "g1-task.toml"), "--store", str(store))
+    assert result.exit_code == 0, result.stderr
+    again = cli("ingest", str(G1), "--mapping", str(mapping), "--task-file", str(tmp_path / "g1-task.toml"), "--store", str(store),
+                "--json")
+    assert again.exit_code == 0, again.stderr
+    warnings = json.loads(again.stdout)["warnings"]
+    assert not [w for w in warnings if "not task" in w], warnings
 
 
 def _set_fps(root: Path, fps: object) -> None:

@@ -18,8 +18,10 @@ from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
+from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning
+from midle_cli.planning.mpc import LearningModel
 from midle_cli.rollout import RandomCorrection, Robot, rollout
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.stages.teach import INFO, load_policy
 from midle_cli.tasks import Task
 from midle_cli.teaching.metrics import episode_summary, step_metrics
@@ -66,21 +68,27 @@ def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Arti
     family = task_family(task.name)
     baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
     task_values = {**dataclasses.asdict(task), "name": task.name}
+    seeds = [cfg.seed + s for s in range(cfg.seeds)]
+    planners = {b for b in baselines if b in policies and _policy_info(policies[b]).get("planner") == "mpc"}
+    # a planner plans every seed's episodes as one batch: its cost is per call far more than per episode
+    groups = [(b, seeds) if b in planners else (b, [s]) for b in baselines for s in (seeds[:1] if b in planners else seeds)]
     return [
-        {"baseline": b, "seed": cfg.seed + s, "episodes": cfg.episodes, "task": task_values, "learner": dataclasses.asdict(learner),
-         "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
+        {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": task_values,
+         "learner": dataclasses.asdict(learner), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
          "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
-        for b in baselines for s in range(cfg.seeds)
+        for b, group in groups
     ]
 
 
 def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
-    baseline, E = spec["baseline"], spec["episodes"]
+    baseline, E = spec["baseline"], spec["episodes"] * len(spec["seeds"])
     if baseline == "passive-learn":
         return PassiveRobot()
     if baseline == "random":
         scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
         return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
+    if _policy_info_at(Path(spec["policy"])).get("planner") == "mpc":
+        return _planning_robot(spec, task, theta0)
     ppo, _ = load_policy(Path(spec["policy"]))
     policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
     if baseline in ("active-teach", "learning-assist"):
@@ -91,12 +99,39 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
     return PolicyRobot(task, policy, PriorTracker(theta0))
 
 
+def _policy_info_at(path: Path) -> dict[str, Any]:
+    info: dict[str, Any] = json.loads((path / INFO).read_text())
+    return info
+
+
+def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:
+    """The model-predictive robot a planner policy describes, planning through its human model."""
+    info = _policy_info_at(Path(spec["policy"]))
+    settings = PlannerSettings(**info["mpc"])
+    settings = dataclasses.replace(settings, seed=settings.seed + spec["seed"])  # each evaluation seed samples its own plans
+    model: LearningModel
+    if info["mode"] == "true":
+        truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
+        model, start = truth, truth.learner.init(theta0)
+    elif info["mode"] == "model":
+        f_phi, _ = model_io.read(Path(spec["model"]))
+        fitted = FittedLearning(task, f_phi)
+        model, start = fitted, fitted.begin(theta0.shape[0])
+    else:
+        model, start = StaticLearning(task), theta0
+    return PlanningRobot(Planner(task, model, settings, spec["alpha"]), start, true_theta=info["mode"] == "true")
+
+
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
-    """One baseline, one seed, all its episodes: per-step columns as arrays (E * T rows)."""
+    """One baseline, its seeds (one, or every seed for a planner), all their episodes: per-step columns (seeds * E * T rows).
+
+    Seed s's episodes draw from ``Draws.shared(s)`` as they would alone, so grouping seeds changes no number.
+    """
     torch.set_num_threads(1)
     task = build_task(spec["task"]["name"], {k: v for k, v in spec["task"].items() if k != "name"})
-    draws = Draws.shared(spec["seed"])
-    E = spec["episodes"]
+    seeds = spec["seeds"]
+    draws = Draws.blocks(seeds)
+    E = spec["episodes"] * len(seeds)
     state, theta0 = task.initial(E, draws, demo=False)
     robot = _robot(spec, task, theta0)
     learner = Learner(task, LearnerConfig(**spec["learner"]))
@@ -107,25 +142,30 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     rows = {name: getattr(m, name).reshape(-1).numpy() for name in m._fields}
     for name, value in (("theta", traj.theta), ("theta_hat", traj.theta_hat), ("x", traj.x), ("goal", traj.goal), ("u_h", traj.u_h), ("u", traj.u)):
         rows[name] = value.reshape(E * T, -1).numpy()
-    rows["episode"], rows["t"] = np.repeat(np.arange(E), T), np.tile(np.arange(T), E)
+    seed_of, episode_of = np.asarray(seeds)[np.arange(E) // spec["episodes"]], np.arange(E) % spec["episodes"]
+    rows["seed"], rows["episode"], rows["t"] = np.repeat(seed_of, T), np.repeat(episode_of, T), np.tile(np.arange(T), E)
+    rows["episode:seed"], rows["episode:episode"] = seed_of, episode_of
+    plan_ms = np.asarray(robot.plan_seconds) * 1000.0 / E if isinstance(robot, PlanningRobot) else np.full(T, np.nan)
+    rows["plan_ms"] = np.tile(plan_ms, E)  # the batch's planning time at t, per episode planned together
     summary = episode_summary(m)
     for name in summary._fields:
         rows[f"episode:{name}"] = getattr(summary, name).numpy()
     return rows
 
 
-def evaluation_inputs(policies: dict[str, str]) -> list[dict[str, str]]:
-    """The input records of an evaluation: one policy id per baseline, in baseline order."""
-    return [{"kind": "policy", "id": id, "role": b} for b, id in sorted(policies.items())]
+def evaluation_inputs(store: Store, policies: dict[str, str]) -> list[dict[str, str]]:
+    """The input records of an evaluation: one policy id (and digest) per baseline, in baseline order."""
+    return [store.input_record("policy", id, b) for b, id in sorted(policies.items())]
 
 
-def evaluation_id(resolved: Resolved, policies: dict[str, str]) -> str:
+def evaluation_id(resolved: Resolved, store: Store, policies: dict[str, str]) -> str:
     """Id of the evaluation of ``{baseline: policy id}`` under these settings (how jobs run does not count)."""
     config = resolved.as_dict(STAGE)
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
-    return artifact_id(KIND, STAGE, identity, evaluation_inputs(policies), [])
+    return artifact_id(KIND, STAGE, identity, evaluation_inputs(store, policies), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, policies: list[str] | None = None, force: bool = False, progress: Progress | None = None,
 ) -> StageResult:
@@ -135,8 +175,8 @@ def run(
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
     config = resolved.as_dict(STAGE)
     policy_ids = {b: a.id for b, a in by_baseline.items()}
-    inputs = evaluation_inputs(policy_ids)
-    aid = evaluation_id(resolved, policy_ids)
+    inputs = evaluation_inputs(store, policy_ids)
+    aid = evaluation_id(resolved, store, policy_ids)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
@@ -186,7 +226,6 @@ def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) ->
     for job, rows in zip(jobs, results):
         n, e = len(rows["t"]), len(rows["episode:theta_error_auc"])
         steps.setdefault("baseline", []).extend([job["baseline"]] * n)
-        steps.setdefault("seed", []).extend([job["seed"]] * n)
         for key, array in rows.items():
             if key.startswith("episode:"):
                 name = key.split(":", 1)[1]
@@ -194,8 +233,6 @@ def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) ->
             else:
                 steps.setdefault(key, []).extend(array.tolist())
         episodes.setdefault("baseline", []).extend([job["baseline"]] * e)
-        episodes.setdefault("seed", []).extend([job["seed"]] * e)
-        episodes.setdefault("episode", []).extend(range(e))
     return steps, episodes
 
 

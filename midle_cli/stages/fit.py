@@ -11,7 +11,7 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import FitConfig, Resolved, build_task
+from midle_cli.config import FitConfig, Resolved
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.model import (
     LearningDynamicsModel,
@@ -20,12 +20,11 @@ from midle_cli.model import (
     TrainConfig,
     episode_theta_errors,
     evaluate,
-    pad_episodes,
     score,
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, model_task, to_sequences, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
@@ -50,22 +49,6 @@ def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: st
     if not keep:
         raise InvalidInputError(f"{source}: no episode matches {' and '.join(where)}; fix: check the values with `midle show`")
     return keep
-
-
-def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, source: str) -> Sequences:
-    """Padded sequences of the chosen episodes, checked against the task's sizes."""
-    names = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
-    width = {"x": task.n, "u_h": task.m, "x_next": task.n, "goal": task.n}
-    for key, column in names.items():
-        got = data.frames[column].shape[1]
-        if got != width[key]:
-            raise InvalidInputError(f"{source}: column '{column}' has {got} entries, task {task.name} needs {width[key]}")
-    starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
-    rows = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in episodes])
-    columns = {key: data.frames[column][rows] for key, column in names.items()}
-    if "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == task.layout.dim:
-        columns["theta"] = data.frames["learner.theta"][rows]
-    return pad_episodes(columns, [int(lengths[e]) for e in episodes])
 
 
 def _split(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -107,19 +90,20 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def model_inputs(demos_id: str, init_id: str | None) -> list[dict[str, str]]:
-    """The input records of a model: the demos it is fitted to and the model it starts from (if any)."""
-    inputs = [{"kind": "demos", "id": demos_id, "role": "demos"}]
+def model_inputs(store: Store, demos_id: str, init_id: str | None) -> list[dict[str, str]]:
+    """The input records of a model: the demos it is fitted to and the model it starts from (if any), with their digests."""
+    inputs = [store.input_record("demos", demos_id, "demos")]
     if init_id is not None:
-        inputs.append({"kind": KIND, "id": init_id, "role": "init"})
+        inputs.append(store.input_record(KIND, init_id, "init"))
     return inputs
 
 
-def model_id(resolved: Resolved, demos_id: str, init_id: str | None = None) -> str:
+def model_id(resolved: Resolved, store: Store, demos_id: str, init_id: str | None = None) -> str:
     """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(demos_id, init_id), [])
+    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(store, demos_id, init_id), [])
 
 
+@holds_inputs
 def run(
     resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,
@@ -127,20 +111,23 @@ def run(
     """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
     cfg, task, _ = resolved
     demos_art = store.load("demos", demos)
-    data = demos_io.read(demos_art.path)
     source = f"demos {demos_art.id}"
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
+    parent, model = _parent_model(store, init_from, task) if init_from else (None, None)
+    inputs = model_inputs(store, demos_art.id, parent.id if parent else None)
+    config = resolved.as_dict(STAGE)
+    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    found = existing(store, KIND, aid, force)
+    if found is not None:  # the id fixes the episodes chosen, so an up-to-date model needs no frames read
+        return found
+    data = demos_io.read(demos_art.path)
     episodes = select_episodes(data, cfg.episodes_where, source)
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
-    parent, model = _parent_model(store, init_from, task) if init_from else (None, _new_model(task, cfg))
-    inputs = model_inputs(demos_art.id, parent.id if parent else None)
-    config = resolved.as_dict(STAGE)
-    aid = model_id(resolved, demos_art.id, parent.id if parent else None)
-    found = existing(store, KIND, aid, force)
-    if found is not None:
-        return found
+    model = model if model is not None else _new_model(task, cfg)
+    if progress:
+        progress(0, cfg.epochs)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
@@ -201,7 +188,7 @@ def score_only(store: Store, model_ref: str | None, demos_ref: str | None) -> di
     model, meta = model_io.read(model_art.path)
     demos_art = store.load("demos", demos_ref)
     data = demos_io.read(demos_art.path)
-    task = build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+    task = model_task(meta)
     if data.midle["task"]["name"] != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {data.midle['task']['name']}, model {model_art.id} was fitted to {task.name}")
     seq = to_sequences(data, list(range(data.num_episodes)), task, f"demos {demos_art.id}")

@@ -12,11 +12,12 @@ from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import Resolved
+from midle_cli.corrections import demo_robot
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
-from midle_cli.rollout import RandomCorrection, Trajectory, rollout
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.rollout import Trajectory, rollout
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import Task
 
 STAGE = "simulate"
@@ -30,6 +31,7 @@ def demos_id(resolved: Resolved) -> str:
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), inputs=[], raw_inputs=[])
 
 
+@holds_inputs
 def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
     """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
     cfg, task, learner_cfg = resolved
@@ -43,7 +45,7 @@ def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Prog
     generator = torch.Generator().manual_seed(cfg.seed)
     learner = Learner(task, learner_cfg)
     state, theta0 = task.initial(cfg.episodes, generator, demo=True)
-    robot = RandomCorrection(task, task.assist_scale, generator)
+    robot = demo_robot(cfg.robot, task, state, generator)
     report = (lambda t: progress(t, task.steps)) if progress else None
     dynamics = make_dynamics(task, cfg.physics, cfg.episodes)
     traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report, dynamics=dynamics)
