@@ -65,7 +65,7 @@ def test_no_grab_bag_modules() -> None:
 
 
 HEAVY = {"torch", "numpy", "pyarrow", "pandas", "scipy", "matplotlib", "stable_baselines3", "gymnasium", "mujoco", "statsmodels",
-         "distributed", "dask"}
+         "distributed", "dask", "numba"}
 """Libraries that take from a tenth of a second to seconds to import."""
 
 

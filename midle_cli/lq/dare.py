@@ -27,13 +27,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, Literal, NamedTuple, overload
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor
 
 from midle_cli.errors import DareError
-from midle_cli.lq import closed_form, kernels, pair
 
 # Failure reasons, in the order of the status codes 1..4.
 REASON_NONFINITE = "non-finite input"
@@ -60,6 +58,8 @@ class DareParts(NamedTuple):
 
 def structure(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> Path:
     """The forward path for a whole batch (N, ., .): diagonal, pair (2 states, 1 input) or doubling."""
+    from midle_cli.lq import closed_form
+
     N, n, m = B.shape
     if n == m and all(closed_form.is_diagonal(X) for X in (A, B, Q, R)):
         return "diagonal"
@@ -73,6 +73,8 @@ def pool(N: int) -> Iterator[None]:
     A stage that limits torch's threads limits the kernels too; below PARALLEL_MIN systems the
     work is shorter than waking a second thread (and waiting for it on a busy machine).
     """
+    import numba  # loaded on first use: a CLI command that solves nothing does not pay for it
+
     with _POOL:
         threads = 1 if N < PARALLEL_MIN else min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
         numba.set_num_threads(max(1, threads))
@@ -86,6 +88,7 @@ def as_array(X: Tensor) -> np.ndarray:
 
 def solve_arrays(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, path: Path | None = None) -> tuple[np.ndarray, ...]:
     """solve_parts on float64 arrays: (P, K, S, Acl, status), never raising for bad systems."""
+    from midle_cli.lq import closed_form, kernels, pair
     N, n, m = b.shape
     natural = structure(a, b, q, r)
     path = path or natural
@@ -152,6 +155,8 @@ class _DareFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, gP: Tensor, gK: Tensor, gS: Tensor, _g_status: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        from midle_cli.lq import kernels
+
         A, B, P, K, S, Acl, status = ctx.saved_tensors
         N = B.shape[0]
         gA, gB, gQ, gR = (np.empty(X.shape) for X in (A, B, A, S))
