@@ -209,9 +209,8 @@ def test_a_ppo_policy_keeps_its_training_curve(study: Path) -> None:
 
 def test_the_report_plots_the_evaluated_ppo_policies_training_curves(study: Path) -> None:
     out = midle("evaluate", *SMALL_EVAL, "--store", str(study))
-    report = midle("report", "--evaluation", out["artifact"]["id"], "--store", str(study), "--set", "report.formats=[\"md\"]")
-    folder = Path(report["artifact"]["path"])
-    stats = json.loads((folder / "stats.json").read_text())
+    stats = midle("report", "--evaluation", out["artifact"]["id"], "--store", str(study))
+    folder = Store(study).load("report", stats["id"]).path
     figure = [f for f in stats["figures"] if f["file"] == "figures/ppo_curve.png"]
     assert len(figure) == 1 and figure[0]["section"] == "evaluation" and (folder / "figures/ppo_curve.png").stat().st_size > 0
     assert "active-teach (policy " in figure[0]["caption"] and "oracle (policy " in figure[0]["caption"]
