@@ -75,7 +75,7 @@ def test_identify_recovers_a_simulated_linear_task_within_5_percent_and_writes_a
     plant = tmp_path / "plant.toml"
     plant.write_text(PLANT)
     store = str(tmp_path / "s")
-    run_json(cli, "simulate", "--task-file", str(plant), "--episodes", "20", "--store", store)
+    run_json(cli, "simulate", "--task-file", str(plant), "--episodes", "20", "--set", "simulate.robot=noise", "--store", store)
     out = run_json(cli, "task", "identify", "--out", str(tmp_path / "found.toml"), "--store", store)
     assert not out["bias"] or out["w"] == pytest.approx([0.0, 0.0], abs=0.02)
     for est, true in ((out["A"], A_TRUE), (out["B"], B_TRUE)):
@@ -91,7 +91,10 @@ def test_identify_recovers_a_simulated_linear_task_within_5_percent_and_writes_a
 
 def test_identify_recovers_the_mujoco_arms_b_within_25_percent(cli, tmp_path) -> None:
     store = str(tmp_path / "s")
-    run_json(cli, "simulate", "--task", "robot-arm", "--physics", "mujoco", "--episodes", "6", "--steps", "60", "--store", store)
+    # white-noise corrections excite every coefficient apart; the structured robot's pushes against the goal error follow
+    # sign(x - x_g), the bias regressor itself, and confound B with w
+    run_json(cli, "simulate", "--task", "robot-arm", "--physics", "mujoco", "--episodes", "6", "--steps", "60",
+             "--set", "simulate.robot=noise", "--store", store)
     out = run_json(cli, "task", "identify", "--out", str(tmp_path / "arm.toml"), "--store", store)
     assert out["bias"]
     B = np.array(out["B"])
