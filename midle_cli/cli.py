@@ -114,6 +114,8 @@ def simulate(
     seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: 0]."),
     alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: 0.5]."),
     physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: linear]."),
+    robot: str = typer.Option(None, "--robot", help="Demos' robot: structured, noise or switching [default: structured]."),
+    policy: str = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random); starts as in evaluate."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -128,10 +130,13 @@ def simulate(
     from midle_cli.stages import simulate as stage
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
-             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics}
-    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config, task_file=task_file)
+             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics, "simulate.robot": robot}
+    st = open_store(store)
+    base = stage.policy_task(st, policy) if task is None else None
+    flags["simulate.task"] = base["name"] if base else task  # the policy's task, unless --task names one
+    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config, task_file=task_file, task_base=base)
     with progress_bar("simulate") as bar:
-        result = stage.run(resolved, open_store(store), force=force, progress=bar)
+        result = stage.run(resolved, st, policy=policy, force=force, progress=bar)
     emit(result.as_json(), as_json, _stage_text(result, "wrote"))
 
 

@@ -14,12 +14,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from conftest import snapshot
 from typer.testing import CliRunner
 
 from midle_cli.artifacts import Store
+from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.cli import app
+from midle_cli.stages.teach import load_policy
+from midle_cli.tasks import TaskState
+from midle_cli.tasks.lunar_lander import LunarLander
+from midle_cli.teaching.mdp import observation
 
 SMALL_TEACH = ("--timesteps", "512", "--n-envs", "8", "--set", "teach.n_steps=32", "--set", "teach.batch_size=64")
 SMALL_EVAL = ("--seeds", "2", "--episodes", "3", "--workers", "1")
@@ -156,3 +162,25 @@ def test_a_policy_that_fails_to_load_is_exit_4(study: Path, tmp_path: Path) -> N
     policy.write_bytes(b"not a zip")
     result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--store", str(store)], catch_exceptions=False)
     assert result.exit_code == 4 and "policy.zip" in result.stderr
+
+
+def test_simulate_with_a_policy_records_its_corrections_and_its_id(study: Path) -> None:
+    st = Store(study)
+    oracle = next(a for a in (st.find("policy", i) for i in st.ids("policy")) if a.manifest["summary"]["baseline"] == "oracle")
+    out = midle("simulate", "--policy", oracle.id[:8], "--episodes", "4", "--store", str(study))
+    art = st.resolve("demos", out["artifact"]["id"])
+    assert [i["id"] for i in art.manifest["inputs"]] == [oracle.id] and out["policy"] == oracle.id
+    data = demos_io.read(art.path)
+    assert data.episodes["policy"] == [oracle.id] * 4
+    ppo, info = load_policy(oracle.path)
+    task = LunarLander(steps=8)
+    f = {k: torch.as_tensor(np.asarray(v, dtype=np.float64)) for k, v in data.frames.items() if k != "next.done"}
+    t = torch.as_tensor(np.asarray(data.frames["frame_index"]))
+    for step in range(8):
+        rows = t == step
+        state = TaskState(f["observation.state"][rows], torch.zeros(4, dtype=torch.int64), f["observation.goal"][rows])
+        obs = observation(task, state, f["learner.theta"][rows], f["action"][rows], step).numpy().astype(np.float32)
+        a = np.clip(ppo.predict(obs, deterministic=True)[0], -1, 1) * task.action_bound  # the Oracle reads the true theta
+        assert np.allclose(f["assist.action"][rows] - f["action"][rows], a.reshape(4, 1), atol=1e-5)
+    again = midle("simulate", "--policy", oracle.id, "--episodes", "4", "--store", str(study))
+    assert again["up_to_date"]

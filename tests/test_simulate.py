@@ -14,10 +14,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 from conftest import snapshot
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
+from midle_cli.learners import Learner, learner_config
+from midle_cli.rollout import rollout
+from midle_cli.tasks.robot_arm import RobotArm
+from midle_cli.teaching.robots import PassiveRobot
 
 SMALL = ("--episodes", "6", "--steps", "8")
 
@@ -187,3 +192,24 @@ def test_two_runs_at_once_on_one_store(store: Path) -> None:
     assert [p.returncode for p in procs] == [0, 0], outputs
     assert len(Store(store).ids("demos")) == 1
     assert _midle("verify", store=store).wait() == 0
+
+
+def test_policy_passive_learn_equals_the_rollout_with_ur_equal_to_uh(cli, store: Path) -> None:
+    out = run_json(cli, "simulate", "--task", "robot-arm", "--policy", "passive-learn", *SMALL, "--seed", "3", "--store", str(store))
+    data = demos_io.read(Path(out["artifact"]["path"]))
+    task = RobotArm(steps=8)
+    g = torch.Generator().manual_seed(3)
+    state, theta0 = task.initial(6, g, demo=False)  # a policy's rollouts start as in evaluation
+    traj = rollout(task, Learner(task, learner_config(task, None)), PassiveRobot(), state, theta0, 8, 0.5, g)
+    assert np.array_equal(data.frames["assist.action"], data.frames["action"])
+    assert np.allclose(data.frames["observation.state"], traj.x.reshape(48, 3).numpy().astype(np.float32))
+    assert np.allclose(data.frames["learner.theta"], traj.theta.reshape(48, 4).numpy().astype(np.float32))
+    assert data.episodes["policy"] == ["passive-learn"] * 6 and out["policy"] == "passive-learn"
+    plain = run_json(cli, "simulate", "--task", "robot-arm", *SMALL, "--seed", "3", "--store", str(store))
+    assert plain["artifact"]["id"] != out["artifact"]["id"]
+
+
+def test_an_unknown_robot_is_a_usage_error(cli, store: Path) -> None:
+    result = cli("simulate", "--robot", "wobbly", *SMALL, "--store", str(store))
+    assert result.exit_code == 2 and "simulate.robot must be one of structured, noise, switching, got 'wobbly'" in result.stderr
+    assert snapshot(store) == {}

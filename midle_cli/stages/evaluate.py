@@ -99,6 +99,9 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
     return PolicyRobot(task, policy, PriorTracker(theta0))
 
 
+baseline_robot = _robot  # simulate --policy runs a policy's robot exactly as evaluate does
+
+
 def _policy_info_at(path: Path) -> dict[str, Any]:
     info: dict[str, Any] = json.loads((path / INFO).read_text())
     return info

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from typing import Any
 
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Store
+from midle_cli.artifacts import Artifact, Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
@@ -16,9 +18,12 @@ from midle_cli.corrections import demo_robot
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
-from midle_cli.rollout import Trajectory, rollout
+from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
+from midle_cli.stages.evaluate import baseline_robot  # one construction of each baseline's robot, shared with evaluate
+from midle_cli.stages.teach import INFO
 from midle_cli.tasks import Task
+from midle_cli.teaching.robots import PassiveRobot
 
 STAGE = "simulate"
 KIND = "demos"
@@ -26,38 +31,95 @@ MAX_FRAMES = 10_000_000
 """Most frames (episodes x steps) one run simulates: every episode is held in memory at once (~500 bytes a frame)."""
 
 
-def demos_id(resolved: Resolved) -> str:
-    """Id of the demos artifact these settings make (a hash of the resolved settings and the code version)."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), inputs=[], raw_inputs=[])
+BUILTIN_POLICIES = ("passive-learn", "random")
+"""--policy values that name an untrained baseline instead of a policy artifact: uR = uH, or white noise."""
+
+
+def _identity(resolved: Resolved, store: Store | None, policy: str | None) -> tuple[dict[str, Any], list[dict[str, str]], Artifact | None]:
+    """The config recorded, the inputs and the policy artifact (None without one or for a built-in baseline)."""
+    config = resolved.as_dict(STAGE)
+    if policy is None:
+        return config, [], None
+    config[STAGE]["policy"] = policy if policy in BUILTIN_POLICIES else None
+    if policy in BUILTIN_POLICIES or store is None:
+        return config, [], None
+    art = store.load("policy", policy)
+    return config, [store.input_record("policy", art.id, "policy")], art
+
+
+def policy_task(store: Store, policy: str | None) -> dict[str, Any] | None:
+    """The task block a policy artifact was trained on (None without one, or for a built-in baseline)."""
+    if policy is None or policy in BUILTIN_POLICIES:
+        return None
+    task: dict[str, Any] = json.loads((store.load("policy", policy).path / INFO).read_text())["task"]
+    return task
+
+
+def demos_id(resolved: Resolved, store: Store | None = None, policy: str | None = None) -> str:
+    """Id of the demos artifact these settings (and policy) make: a hash of the resolved settings, inputs and code version."""
+    config, inputs, _ = _identity(resolved, store, policy)
+    return artifact_id(KIND, STAGE, config, inputs=inputs, raw_inputs=[])
 
 
 @holds_inputs
-def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
-    """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
+def run(
+    resolved: Resolved, store: Store, *, policy: str | None = None, force: bool = False, progress: Progress | None = None,
+) -> StageResult:
+    """Simulate the configured learners and publish a demos artifact (or find it up to date).
+
+    With ``policy`` (a policy artifact, or passive-learn / random) the robot's corrections come from
+    that baseline and episodes start as in evaluation (the task's start and theta_0): the policy's own rollouts.
+    """
     cfg, task, learner_cfg = resolved
     assert learner_cfg is not None
     check_size(cfg.episodes, task.steps)
-    config = resolved.as_dict(STAGE)
-    aid = demos_id(resolved)
+    config, inputs, policy_art = _identity(resolved, store, policy)
+    aid = artifact_id(KIND, STAGE, config, inputs=inputs, raw_inputs=[])
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
     generator = torch.Generator().manual_seed(cfg.seed)
     learner = Learner(task, learner_cfg)
-    state, theta0 = task.initial(cfg.episodes, generator, demo=True)
-    robot = demo_robot(cfg.robot, task, state, generator)
+    state, theta0 = task.initial(cfg.episodes, generator, demo=policy is None)
+    if policy is None:
+        robot = demo_robot(cfg.robot, task, state, generator)
+    else:
+        robot = policy_robot(store, policy_art, policy, task, theta0, resolved, generator)
     report = (lambda t: progress(t, task.steps)) if progress else None
     dynamics = make_dynamics(task, cfg.physics, cfg.episodes)
     traj = rollout(task, learner, robot, state, theta0, task.steps, cfg.alpha, generator, report, dynamics=dynamics)
     check_finite(traj, task)
     data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)
+    if policy is not None:
+        data.episodes["policy"] = [policy_art.id if policy_art else policy] * cfg.episodes
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data)
         summary.update(task=task.name, learner=learner_cfg.name)
+        if policy is not None:
+            summary.update(policy=policy_art.id if policy_art else policy)
         art, _ = store.publish(
-            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], seed=cfg.seed, summary=summary, force=force
+            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def policy_robot(
+    store: Store, art: Artifact | None, name: str, task: Task, theta0: torch.Tensor, resolved: Resolved, generator: torch.Generator,
+) -> Robot:
+    """The robot of a policy artifact (as evaluate runs it against the true learner) or of a built-in baseline."""
+    cfg, _, learner_cfg = resolved
+    assert learner_cfg is not None  # simulate always resolves a learner
+    if art is None:
+        return PassiveRobot() if name == "passive-learn" else RandomCorrection(task, task.assist_scale, generator)
+    info = json.loads((art.path / INFO).read_text())
+    if info["task"]["name"] != task.name:
+        raise InvalidInputError(f"--policy {art.id} was trained for task {info['task']['name']}, not {task.name}; "
+                                f"fix: give a policy of {task.name} or drop --task")
+    model = store.load("model", info["model"]).path if info.get("mode") == "model" else None
+    spec = {"baseline": info["baseline"], "episodes": cfg.episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
+            "policy": str(art.path), "model": str(model) if model else None, "learner": dataclasses.asdict(learner_cfg),
+            "alpha": cfg.alpha}
+    return baseline_robot(spec, task, theta0)
 
 
 def check_size(episodes: int, steps: int) -> None:
