@@ -101,6 +101,8 @@ BAD = [
     (["--init-from", "ffffffff"], 4, "no model artifact matches 'ffffffff'"),
     (["--demos", "ffffffff"], 4, "no demos artifact matches 'ffffffff'"),
     (["--set", "fit.lr=1e6"], 3, "training diverged"),
+    (["--set", "fit.response_robot=wobbly"], 2, "fit.response_robot one of auto, structured, noise, switching, got 50 and 'wobbly'"),
+    (["--set", "fit.response_episodes=-1"], 2, "fit.response_episodes must be >= 0"),
 ]
 
 
@@ -192,3 +194,10 @@ def test_model_json_holds_the_response_to_another_robot(fitted: Path) -> None:
     assert set(response["slope"]) == set(response["correlation"]) == {"B_omega"}
     assert -1.0 <= response["correlation"]["B_omega"] <= 1.0
     assert art.manifest["summary"]["response_correlation_min"] == round(response["correlation"]["B_omega"], 6)
+
+
+def test_no_response_episodes_means_no_response_in_model_json(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    out = midle("fit", "--epochs", "1", "--set", "fit.response_episodes=0", "--store", str(store))
+    assert model_io.read_meta(Path(out["artifact"]["path"]))["response"] is None and "response_slope_min" not in out
