@@ -201,3 +201,16 @@ def test_no_response_episodes_means_no_response_in_model_json(fitted: Path, tmp_
     shutil.copytree(fitted, store)
     out = midle("fit", "--epochs", "1", "--set", "fit.response_episodes=0", "--store", str(store))
     assert model_io.read_meta(Path(out["artifact"]["path"]))["response"] is None and "response_slope_min" not in out
+
+
+def test_predict_reads_ingested_demos_without_ground_truth(tmp_path: Path) -> None:
+    examples = Path(__file__).resolve().parents[1] / "data" / "examples" / "csv"
+    s = ("--store", str(tmp_path / "s"))
+    midle("ingest", str(examples / "arm_study.csv"), "--task", "robot-arm", "--set", f"ingest.mapping={examples / 'mapping.toml'}",
+          "--set", "ingest.fps=5", *s)
+    midle("fit", "--epochs", "1", *s)
+    out = midle("predict", *s)
+    frames = predictions_io.read(Path(out["artifact"]["path"])).frames
+    assert "theta" not in frames.column_names and out["theta_error"] is None and frames.num_rows == out["frames"]
+    assert set(frames.column("participant").to_pylist()) == {"P01", "P02"}
+    assert all(len(v) == 4 for v in frames.column("theta_hat").to_pylist())
