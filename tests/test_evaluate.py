@@ -53,7 +53,8 @@ def test_teach_writes_a_policy_and_is_up_to_date_the_second_time(study: Path) ->
     assert again["up_to_date"] and again["baseline"] == "oracle"
     policy = Path(again["artifact"]["path"])
     info = json.loads((policy / "policy.json").read_text())
-    assert info["mode"] == "true" and info["learner"]["name"] == "prediction-error" and (policy / "policy.zip").stat().st_size > 0
+    assert info["mode"] == "true" and info["learner"]["name"] == "prediction-error" and (policy / "policy.pt").stat().st_size > 0
+    assert info["policy_type"] == "sb3-actor-critic" and not (policy / "policy.zip").exists()
 
 
 def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_path: Path) -> None:
@@ -152,7 +153,7 @@ def test_a_server_that_is_not_a_dask_scheduler_is_a_usage_error(study: Path) -> 
 def test_a_policy_that_fails_to_load_is_exit_4(study: Path, tmp_path: Path) -> None:
     store = tmp_path / "s"
     shutil.copytree(study, store)
-    policy = Store(store).resolve("policy", Store(store).ids("policy")[0]).path / "policy.zip"
+    policy = Store(store).resolve("policy", Store(store).ids("policy")[0]).path / "policy.pt"
     policy.write_bytes(b"not a zip")
     result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--store", str(store)], catch_exceptions=False)
-    assert result.exit_code == 4 and "policy.zip" in result.stderr
+    assert result.exit_code == 4 and "policy.pt" in result.stderr

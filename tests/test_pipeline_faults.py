@@ -135,7 +135,7 @@ def test_two_pipelines_started_together_exit_with_documented_codes(tmp_path: Pat
 # ---- one edited byte -----------------------------------------------------------------------
 EDITS = [("demos", "data/chunk-000/file-000.parquet", ["fit", "--demos"]), ("demos", MANIFEST, ["fit", "--demos"]),
          ("model", "weights.pt", ["teach", "--baseline", "oracle", "--model"]), ("model", "curve.parquet", ["report", "--model"]),
-         ("policy", "policy.zip", ["evaluate", "--policy"]), ("evaluation", "steps.parquet", ["report", "--evaluation"]),
+         ("policy", "policy.pt", ["evaluate", "--policy"]), ("evaluation", "steps.parquet", ["report", "--evaluation"]),
          ("report", "stats.json", None)]
 
 

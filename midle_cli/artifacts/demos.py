@@ -192,8 +192,8 @@ def read_info(folder: Path) -> dict[str, Any]:
     """meta/info.json of a midle demos dataset (checked for its codebase version and 'midle' block)."""
     path = folder / _schema()["files"]["info"]
     try:
-        info: dict[str, Any] = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        info: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ArtifactError(f"{path}: cannot read the demos metadata ({exc}); re-run the stage that made it") from None
     if info.get("codebase_version") != CODEBASE_VERSION or "midle" not in info:
         raise InvalidInputError(

@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import platform
+import zipfile
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -24,6 +25,8 @@ from midle_cli.errors import ArtifactError
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 1
+PICKLED = (".zip", ".pkl", ".pickle")
+MAGIC = {".png": b"\x89PNG\r\n\x1a\n", ".gif": b"GIF8"}
 LIBRARIES = ("torch", "numpy", "pyarrow", "pandas", "stable-baselines3", "mujoco")
 
 
@@ -123,6 +126,46 @@ def bad_path(rel: str) -> str | None:
     return None
 
 
+def not_its_format(path: Path) -> str | None:
+    """Why a file is not what its name says (Parquet, JSON, tensors, a picture, text), or None; read, never executed.
+
+    The hashes only say a file is the one sealed; this says it is of its kind, so a planted file
+    (a pickle renamed ``.parquet``) is refused before any reader sees it.
+    """
+    suffix = path.suffix.lower()
+    if suffix in PICKLED:
+        return "is a format that loading would unpickle (a stable-baselines3 zip or a pickle), which midle never reads"
+    if suffix == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        try:
+            pq.read_metadata(path)
+        except (OSError, pa.ArrowException):
+            return "is not a Parquet file"
+    elif suffix in (".json", ".jsonl"):
+        try:
+            text = path.read_text(encoding="utf-8")
+            for line in (text.splitlines() if suffix == ".jsonl" else [text]):
+                if line.strip() or suffix == ".json":
+                    json.loads(line)
+        except (UnicodeDecodeError, ValueError, RecursionError):
+            return "is not a JSON file"
+    elif suffix == ".pt":
+        if not zipfile.is_zipfile(path):
+            return "is not a file of tensors (torch.save's zip)"
+    elif suffix in MAGIC:
+        with open(path, "rb") as fh:
+            if not fh.read(8).startswith(MAGIC[suffix]):
+                return f"is not a {suffix[1:].upper()} picture"
+    elif suffix in (".md", ".html", ".txt", ".csv", ".toml", ".svg"):
+        try:
+            path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            return "is not UTF-8 text"
+    return None
+
+
 def check_files(folder: Path, manifest: dict[str, Any]) -> list[str]:
     """Every problem of an artifact's files: missing, changed, unreadable, a symlink, or on disk but not listed."""
     problems = []
@@ -137,6 +180,8 @@ def check_files(folder: Path, manifest: dict[str, Any]) -> list[str]:
                 problems.append(f"{file} is missing; re-run its stage with --force")
             elif file.stat().st_size != entry["size"] or sha256_file(file) != entry["sha256"]:
                 problems.append(f"{file} does not match its hash in the manifest (truncated or edited); re-run its stage with --force")
+            elif (why := not_its_format(file)) is not None:
+                problems.append(f"{file} {why}; nothing in it was run: re-run its stage with --force")
         except OSError as exc:
             problems.append(f"{file} cannot be read ({exc.strerror or exc}); fix: make it readable, or re-run its stage with --force")
     for dirpath, dirnames, filenames in os.walk(folder, onerror=lambda exc: problems.append(

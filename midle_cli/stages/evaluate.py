@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
+from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, build_task, task_family
 from midle_cli.draws import Draws
@@ -22,7 +21,6 @@ from midle_cli.planning import FittedLearning, Planner, PlannerSettings, Plannin
 from midle_cli.planning.mpc import LearningModel
 from midle_cli.rollout import RandomCorrection, Robot, rollout
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
-from midle_cli.stages.teach import INFO, load_policy
 from midle_cli.tasks import Task
 from midle_cli.teaching.metrics import episode_summary, step_metrics
 from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
@@ -52,11 +50,7 @@ def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -
 
 
 def _policy_info(art: Artifact) -> dict[str, Any]:
-    try:
-        info: dict[str, Any] = json.loads((art.path / INFO).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{art.path / INFO}: cannot read the policy description ({exc}); re-run `midle teach` with --force") from None
-    return info
+    return policy_io.read_info(art.path)
 
 
 def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> dict[str, Any]:
@@ -85,8 +79,8 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
         return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
     if _policy_info_at(Path(spec["policy"])).get("planner") == "mpc":
         return _planning_robot(spec, task, theta0)
-    ppo, _ = load_policy(Path(spec["policy"]))
-    policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
+    network, _ = policy_io.read(Path(spec["policy"]))
+    policy = lambda obs: network.predict(obs, deterministic=True)[0]  # noqa: E731
     if baseline in ("active-teach", "learning-assist"):
         model, _ = model_io.read(Path(spec["model"]))
         return PolicyRobot(task, policy, ModelTracker(model, E))
@@ -96,8 +90,7 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
 
 
 def _policy_info_at(path: Path) -> dict[str, Any]:
-    info: dict[str, Any] = json.loads((path / INFO).read_text())
-    return info
+    return policy_io.read_info(path)
 
 
 def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:

@@ -34,7 +34,7 @@ KIND = "model"
 
 def demos_task(store: Store, ref: str | None) -> dict[str, Any]:
     """The task block (name and constants) recorded in a demos artifact."""
-    art = store.resolve("demos", ref)
+    art = store.load("demos", ref)
     return dict(demos_io.read_info(art.path)["midle"]["task"])
 
 

@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store, model_io
+from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
-from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner, LearnerConfig
 from midle_cli.planning import Planner, TrueLearning
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
@@ -25,13 +23,12 @@ if TYPE_CHECKING:
 
 STAGE = "teach"
 KIND = "policy"
-POLICY, INFO = "policy.zip", "policy.json"
 MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
 def model_task(store: Store, ref: str | None) -> dict[str, Any]:
     """The task block recorded in a model artifact (to resolve the stage's settings)."""
-    art = store.resolve("model", ref)
+    art = store.load("model", ref)
     return dict(model_io.read_meta(art.path)["task"])
 
 
@@ -130,8 +127,9 @@ def run(
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
         if ppo is not None:
-            ppo.save(folder / POLICY)
-        (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+            policy_io.write(folder, ppo, info)
+        else:
+            policy_io.write_info(folder, {**info, "policy_type": "mpc"})
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
@@ -171,16 +169,3 @@ def observation_names(task: Task) -> list[str]:
     """Names of the policy's observation entries."""
     state = [f"e{i}" for i in range(task.n)]
     return state + [f"theta:{n}" for n in task.layout.names] + [f"u_h{i}" for i in range(task.m)] + ["progress"]
-
-
-def load_policy(path: Path) -> tuple[PPO, dict[str, Any]]:
-    """A published policy and its policy.json; a file that fails to load is an ArtifactError."""
-    from stable_baselines3 import PPO
-
-    try:
-        info = json.loads((path / INFO).read_text())
-        ppo = PPO.load(path / POLICY, device="cpu")
-    except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds for a broken zip
-        reason = f"{type(exc).__name__}: {exc}"
-        raise ArtifactError(f"{path / POLICY}: cannot load the policy ({reason}); re-run `midle teach` with --force") from None
-    return ppo, info

@@ -1,0 +1,80 @@
+"""Artifacts from someone else: a pickle planted in any file of any kind, resealed, never runs, and every reader names the file.
+
+Whoever can write a store can recompute the hashes and the seal, so the seal is no defence here:
+each file is replaced by a pickle whose unpickling would create a marker folder, the manifest is
+resealed as an attacker would, and every command that reads that kind must exit 4 naming the file
+while the marker never appears.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import pytest
+from pipeline_data import copy_store, midle
+
+from midle_cli.artifacts import KINDS, Store
+from midle_cli.artifacts import manifest as mf
+
+
+class _Payload:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple:
+        return (Path.mkdir, (self.marker,))
+
+
+def _reseal(folder: Path, rel: str) -> None:
+    manifest = json.loads((folder / mf.MANIFEST).read_text())
+    for entry in manifest["files"]:
+        if entry["path"] == rel:
+            entry.update(sha256=mf.sha256_file(folder / rel), size=(folder / rel).stat().st_size)
+    manifest["seal"] = mf.seal(manifest)
+    (folder / mf.MANIFEST).write_text(mf.canonical_json(manifest))
+
+
+def _readers(kind: str, id: str) -> list[tuple[str, ...]]:
+    """Every command that reads an artifact of this kind, given by id."""
+    quick = {
+        "demos": [("fit", "--demos", id, "--epochs", "1"), ("report", "--demos", id)],
+        "model": [("teach", "--model", id, "--timesteps", "64"), ("report", "--model", id), ("fit", "--score-only", "--model", id)],
+        "policy": [("evaluate", "--policy", id)],
+        "evaluation": [("report", "--evaluation", id)],
+        "report": [],
+    }
+    return [("verify", id, "--kind", kind), *quick[kind]]
+
+
+@pytest.fixture(scope="module")
+def planted_store(study_store, tmp_path_factory) -> Path:
+    return copy_store(study_store[1], tmp_path_factory.mktemp("untrusted") / "store")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_pickle_planted_in_any_file_and_resealed_never_runs_and_every_reader_names_the_file(planted_store, tmp_path, kind) -> None:
+    store = Store(planted_store)
+    art = store.resolve(kind)
+    marker = tmp_path / "payload-ran"
+    payload = pickle.dumps(_Payload(marker))
+    files = [f["path"] for f in art.manifest["files"]]
+    assert files, kind
+    failures = []
+    for rel in files:
+        original, sealed = (art.path / rel).read_bytes(), (art.path / mf.MANIFEST).read_text()
+        (art.path / rel).write_bytes(payload)
+        _reseal(art.path, rel)
+        try:
+            for command in _readers(kind, art.id):
+                code, out, err = midle(*command, "--store", str(planted_store))
+                said = json.dumps(out) if command[0] == "verify" else err  # verify lists its problems in its --json
+                if code != 4 or rel not in said or len(err.strip().splitlines()) > 1:
+                    failures.append((rel, command[0], code, err.strip()[-300:]))
+        finally:
+            (art.path / rel).write_bytes(original)
+            (art.path / mf.MANIFEST).write_text(sealed)
+        assert not marker.exists(), f"unpickling {rel} of {kind} ran the payload"
+    assert failures == []
+    assert midle("verify", "--store", str(planted_store))[0] == 0
