@@ -44,13 +44,17 @@ def _readers(kind: str, id: str) -> list[tuple[str, ...]]:
         "policy": [("evaluate", "--policy", id)],
         "evaluation": [("report", "--evaluation", id)],
         "report": [],
+        "predictions": [],
     }
     return [("verify", id, "--kind", kind), *quick[kind]]
 
 
 @pytest.fixture(scope="module")
 def planted_store(study_store, tmp_path_factory) -> Path:
-    return copy_store(study_store[1], tmp_path_factory.mktemp("untrusted") / "store")
+    store = copy_store(study_store[1], tmp_path_factory.mktemp("untrusted") / "store")
+    code, _, err = midle("predict", "--store", str(store))
+    assert code == 0, err
+    return store
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -19,13 +19,13 @@ STAGE = "predict"
 KIND = "predictions"
 
 
-def predictions_id(model_id: str, demos_id: str) -> str:
-    """Id of the predictions of model ``model_id`` on demos ``demos_id`` (inputs and code version alone)."""
-    return artifact_id(KIND, STAGE, {STAGE: {}}, _inputs(model_id, demos_id), [])
+def predictions_id(store: Store, model_id: str, demos_id: str) -> str:
+    """Id of the predictions of model ``model_id`` on demos ``demos_id`` (their ids and contents, and the code version alone)."""
+    return artifact_id(KIND, STAGE, {STAGE: {}}, _inputs(store, model_id, demos_id), [])
 
 
-def _inputs(model_id: str, demos_id: str) -> list[dict[str, str]]:
-    return [{"kind": "model", "id": model_id, "role": "model"}, {"kind": "demos", "id": demos_id, "role": "demos"}]
+def _inputs(store: Store, model_id: str, demos_id: str) -> list[dict[str, str]]:
+    return [store.input_record("model", model_id, "model"), store.input_record("demos", demos_id, "demos")]
 
 
 def run(store: Store, *, model: str | None = None, demos: str | None = None, force: bool = False) -> StageResult:
@@ -36,7 +36,7 @@ def run(store: Store, *, model: str | None = None, demos: str | None = None, for
 
 def _run(store: Store, model: str | None, demos: str | None, force: bool) -> StageResult:
     model_art, demos_art = store.load("model", model), store.load("demos", demos)
-    aid = predictions_id(model_art.id, demos_art.id)
+    aid = predictions_id(store, model_art.id, demos_art.id)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
@@ -51,7 +51,7 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     info.update(model=model_art.id, demos=demos_art.id)
     with store.writer(KIND, aid) as folder:
         summary = predictions_io.write(folder, columns, info)
-        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config={STAGE: {}}, inputs=_inputs(model_art.id, demos_art.id),
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config={STAGE: {}}, inputs=_inputs(store, model_art.id, demos_art.id),
                                seed=0, summary=summary, force=force)
     return StageResult(art, False, summary)
 
