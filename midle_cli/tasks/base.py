@@ -33,11 +33,19 @@ class ThetaLayout(NamedTuple):
     low: Vector
     high: Vector
     simplex: bool = False
+    implied: str = ""
+    """Name of the belief's last probability, 1 minus the others (simplex layouts)."""
 
     @property
     def dim(self) -> int:
         """Number of theta entries."""
         return len(self.names)
+
+    def with_implied(self, theta: Tensor) -> tuple[tuple[str, ...], Tensor]:
+        """Names and (..., d or d + 1) values of theta with a belief's implied last probability appended."""
+        if not self.simplex:
+            return self.names, theta
+        return (*self.names, self.implied or f"theta_{self.dim + 1}"), torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1)
 
     def project(self, theta: Tensor) -> Tensor:
         """Map (..., d) values into the layout's bounds (clamp; simplex projection for beliefs)."""
@@ -239,8 +247,7 @@ class Task:
     def log_likelihood(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
         """log P(u | x; theta) of the human's (mixture) Boltzmann policy: (E,)."""
         model = self.human_model(theta, state)
-        sol = lq.solve(model.lq)
-        logp = lq.log_likelihood(model.lq, sol, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
+        logp = lq.boltzmann_log_likelihood(*model.lq, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
         return torch.logsumexp(model.log_weights + logp, dim=-1)
 
     def sample_action(self, theta: Tensor, state: TaskState, draws: Draws | torch.Generator) -> Tensor:
