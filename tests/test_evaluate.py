@@ -19,11 +19,10 @@ from conftest import snapshot
 from scipy import stats
 from typer.testing import CliRunner
 
-from midle_cli.artifacts import Store
+from midle_cli.artifacts import Store, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.cli import app
-from midle_cli.stages.teach import load_policy
 from midle_cli.tasks import TaskState
 from midle_cli.tasks.lunar_lander import LunarLander
 from midle_cli.teaching.mdp import observation
@@ -210,7 +209,7 @@ def test_simulate_with_a_policy_records_its_corrections_and_its_id(study: Path) 
     assert [i["id"] for i in art.manifest["inputs"]] == [oracle.id] and out["policy"] == oracle.id
     data = demos_io.read(art.path)
     assert data.episodes["policy"] == [oracle.id] * 4
-    ppo, info = load_policy(oracle.path)
+    ppo, info = policy_io.read(oracle.path)
     task = LunarLander(steps=8)
     f = {k: torch.as_tensor(np.asarray(v, dtype=np.float64)) for k, v in data.frames.items() if k != "next.done"}
     t = torch.as_tensor(np.asarray(data.frames["frame_index"]))

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Any
 
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store
+from midle_cli.artifacts import Artifact, Store, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
@@ -21,7 +20,6 @@ from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.stages.evaluate import baseline_robot  # one construction of each baseline's robot, shared with evaluate
-from midle_cli.stages.teach import INFO
 from midle_cli.tasks import Task
 from midle_cli.teaching.robots import PassiveRobot
 
@@ -51,7 +49,7 @@ def policy_task(store: Store, policy: str | None) -> dict[str, Any] | None:
     """The task block a policy artifact was trained on (None without one, or for a built-in baseline)."""
     if policy is None or policy in BUILTIN_POLICIES:
         return None
-    task: dict[str, Any] = json.loads((store.load("policy", policy).path / INFO).read_text())["task"]
+    task: dict[str, Any] = policy_io.read_info(store.load("policy", policy).path)["task"]
     return task
 
 
@@ -111,7 +109,7 @@ def policy_robot(
     assert learner_cfg is not None  # simulate always resolves a learner
     if art is None:
         return PassiveRobot() if name == "passive-learn" else RandomCorrection(task, task.assist_scale, generator)
-    info = json.loads((art.path / INFO).read_text())
+    info = policy_io.read_info(art.path)
     if info["task"]["name"] != task.name:
         raise InvalidInputError(f"--policy {art.id} was trained for task {info['task']['name']}, not {task.name}; "
                                 f"fix: give a policy of {task.name} or drop --task")
