@@ -16,7 +16,7 @@ OURS = "our choice"
 SOURCES = (PAPER, LATER, OURS)
 
 _TASK_COMMON = {"steps": OURS, "dt": OURS, "beta": OURS, "condition": OURS, "assist_scale": OURS, "action_bound": OURS,
-                "demo_theta0_spread": OURS}
+                "demo_theta0_spread": OURS, "demo_gain": OURS}
 
 TASKS: dict[str, dict[str, str]] = {
     "lunar-lander": {
@@ -50,12 +50,12 @@ LEARNER_RULES = {"likelihood": PAPER, "threshold": PAPER, "bayes": PAPER, "predi
 LEARNER = {"eta": OURS, "epsilon": OURS, "rule": OURS}
 
 STAGES: dict[str, dict[str, str]] = {
-    "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS},
+    "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS, "robot": OURS},
     "ingest": {"task": OURS, "format": OURS, "mapping": OURS, "fps": OURS, "participant": OURS, "condition": OURS, "alpha": PAPER,
                "max_gap": OURS, "on_gap": OURS, "time_order": OURS, "out_of_range": OURS, "min_frames": OURS, "assets": OURS},
     "fit": {"task": OURS, "epochs": PAPER, "seed": OURS, "lr": OURS, "batch_size": OURS, "patience": OURS, "val_fraction": OURS,
             "device": OURS, "d_model": OURS, "n_heads": OURS, "n_layers": OURS, "d_ff": OURS, "encoder_hidden": OURS,
-            "episodes_where": OURS, "ood_quantile": OURS},
+            "episodes_where": OURS, "ood_quantile": OURS, "response_episodes": OURS, "response_robot": OURS},
     "teach": {"baseline": PAPER, "task": OURS, "timesteps": LATER, "n_envs": OURS, "seed": OURS, "alpha": PAPER, "n_steps": OURS,
               "batch_size": OURS, "n_epochs": OURS, "learning_rate": OURS, "gamma": OURS, "ent_coef": OURS, "net_arch": OURS,
               "planner": PAPER, "mpc": OURS},
