@@ -19,11 +19,10 @@ from conftest import snapshot
 from scipy import stats
 from typer.testing import CliRunner
 
-from midle_cli.artifacts import Store
+from midle_cli.artifacts import Store, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.cli import app
-from midle_cli.stages.teach import load_policy
 from midle_cli.tasks import TaskState
 from midle_cli.tasks.lunar_lander import LunarLander
 from midle_cli.teaching.mdp import observation
@@ -72,7 +71,8 @@ def test_teach_writes_a_policy_and_is_up_to_date_the_second_time(study: Path) ->
     assert again["up_to_date"] and again["baseline"] == "oracle"
     policy = Path(again["artifact"]["path"])
     info = json.loads((policy / "policy.json").read_text())
-    assert info["mode"] == "true" and info["learner"]["name"] == "prediction-error" and (policy / "policy.zip").stat().st_size > 0
+    assert info["mode"] == "true" and info["learner"]["name"] == "prediction-error" and (policy / "policy.pt").stat().st_size > 0
+    assert info["policy_type"] == "sb3-actor-critic" and not (policy / "policy.zip").exists()
 
 
 def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_path: Path) -> None:
@@ -195,10 +195,10 @@ def test_a_server_that_is_not_a_dask_scheduler_is_a_usage_error(study: Path) -> 
 def test_a_policy_that_fails_to_load_is_exit_4(study: Path, tmp_path: Path) -> None:
     store = tmp_path / "s"
     shutil.copytree(study, store)
-    policy = Store(store).resolve("policy", Store(store).ids("policy")[0]).path / "policy.zip"
+    policy = Store(store).resolve("policy", Store(store).ids("policy")[0]).path / "policy.pt"
     policy.write_bytes(b"not a zip")
     result = CliRunner().invoke(app, ["evaluate", *SMALL_EVAL, "--store", str(store)], catch_exceptions=False)
-    assert result.exit_code == 4 and "policy.zip" in result.stderr
+    assert result.exit_code == 4 and "policy.pt" in result.stderr
 
 
 def test_simulate_with_a_policy_records_its_corrections_and_its_id(study: Path) -> None:
@@ -209,7 +209,7 @@ def test_simulate_with_a_policy_records_its_corrections_and_its_id(study: Path) 
     assert [i["id"] for i in art.manifest["inputs"]] == [oracle.id] and out["policy"] == oracle.id
     data = demos_io.read(art.path)
     assert data.episodes["policy"] == [oracle.id] * 4
-    ppo, info = load_policy(oracle.path)
+    ppo, info = policy_io.read(oracle.path)
     task = LunarLander(steps=8)
     f = {k: torch.as_tensor(np.asarray(v, dtype=np.float64)) for k, v in data.frames.items() if k != "next.done"}
     t = torch.as_tensor(np.asarray(data.frames["frame_index"]))
