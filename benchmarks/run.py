@@ -8,9 +8,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
+
+# scipy's baseline at its best: a 2x2 LAPACK call gains nothing from BLAS threads, and their hand-offs cost it 10x on a busy machine
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,7 +50,7 @@ def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
     return min(times)
 
 
-def _dare_vs_scipy(name: str, systems: tuple[torch.Tensor, ...], scipy_systems: int = 1000) -> dict[str, Any]:
+def _dare_vs_scipy(name: str, systems: tuple[torch.Tensor, ...], scipy_systems: int = 300) -> dict[str, Any]:
     """Our batched solve of all systems against scipy one system at a time on the first few, per system, best of several."""
     N = systems[0].shape[0]
     ours = best_of(lambda: solve_dare(*systems), repeats=7) / N

@@ -248,6 +248,8 @@ class Task:
         """log P(u | x; theta) of the human's (mixture) Boltzmann policy: (E,)."""
         model = self.human_model(theta, state)
         logp = lq.boltzmann_log_likelihood(*model.lq, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
+        if logp.shape[-1] == 1:  # one component: logsumexp is the identity, and a reduction costs more than the likelihood
+            return model.log_weights[:, 0] + logp[:, 0]
         return torch.logsumexp(model.log_weights + logp, dim=-1)
 
     def sample_action(self, theta: Tensor, state: TaskState, draws: Draws | torch.Generator) -> Tensor:
