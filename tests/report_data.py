@@ -154,7 +154,7 @@ def _steps_of(traj: Any, task: Task, baseline: str, seeds: int, episodes: int) -
         "action_optimality": (flat(traj.u_h) - u_star).norm(dim=-1).numpy(),
         "task_cost": task.task_cost(state, flat(traj.u)).numpy(),
         "reward": task.robot_reward(flat(traj.theta), state, flat(traj.u), flat(traj.u_h)).numpy(),
-        "plan_ms": np.full(E * T, np.nan),  # none of these robots plans
+        "plan_ms": np.full(E * T, np.nan),  # these robots do not plan
     }
     for name, key in (("theta", "theta"), ("theta_hat", "theta_hat"), ("x", "x"), ("goal", "goal"), ("u_h", "u_h"), ("u", "u")):
         rows[name] = list(flat(getattr(traj, key)).numpy())

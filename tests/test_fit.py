@@ -101,6 +101,8 @@ BAD = [
     (["--init-from", "ffffffff"], 4, "no model artifact matches 'ffffffff'"),
     (["--demos", "ffffffff"], 4, "no demos artifact matches 'ffffffff'"),
     (["--set", "fit.lr=1e6"], 3, "training diverged"),
+    (["--set", "fit.response_robot=wobbly"], 2, "fit.response_robot one of auto, structured, noise, switching, got 50 and 'wobbly'"),
+    (["--set", "fit.response_episodes=-1"], 2, "fit.response_episodes must be >= 0"),
 ]
 
 
@@ -192,3 +194,23 @@ def test_model_json_holds_the_response_to_another_robot(fitted: Path) -> None:
     assert set(response["slope"]) == set(response["correlation"]) == {"B_omega"}
     assert -1.0 <= response["correlation"]["B_omega"] <= 1.0
     assert art.manifest["summary"]["response_correlation_min"] == round(response["correlation"]["B_omega"], 6)
+
+
+def test_no_response_episodes_means_no_response_in_model_json(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    out = midle("fit", "--epochs", "1", "--set", "fit.response_episodes=0", "--store", str(store))
+    assert model_io.read_meta(Path(out["artifact"]["path"]))["response"] is None and "response_slope_min" not in out
+
+
+def test_predict_reads_ingested_demos_without_ground_truth(tmp_path: Path) -> None:
+    examples = Path(__file__).resolve().parents[1] / "data" / "examples" / "csv"
+    s = ("--store", str(tmp_path / "s"))
+    midle("ingest", str(examples / "arm_study.csv"), "--task", "robot-arm", "--set", f"ingest.mapping={examples / 'mapping.toml'}",
+          "--set", "ingest.fps=5", *s)
+    midle("fit", "--epochs", "1", *s)
+    out = midle("predict", *s)
+    frames = predictions_io.read(Path(out["artifact"]["path"])).frames
+    assert "theta" not in frames.column_names and out["theta_error"] is None and frames.num_rows == out["frames"]
+    assert set(frames.column("participant").to_pylist()) == {"P01", "P02"}
+    assert all(len(v) == 4 for v in frames.column("theta_hat").to_pylist())
