@@ -18,6 +18,8 @@ from numba import njit, prange
 
 from midle_cli.lq.kernels import NONFINITE, NOT_STABILISING, OK, PD_TOL, R_NOT_PD
 
+NOT_DIAGONAL = -1  # a status of the closed form alone: the system is for another path
+
 
 @njit(cache=True, error_model="numpy")
 def is_diagonal(X: np.ndarray) -> bool:
@@ -45,15 +47,19 @@ def scalar_dare(a: float, b: float, q: float, r: float) -> float:
 @njit(cache=True, error_model="numpy")
 def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                  Acl: np.ndarray) -> int:
-    """One diagonal system from its diagonals (n,): full P, K, S, Acl and the status code."""
+    """One system's full P, K, S, Acl and its status code, or NOT_DIAGONAL (nothing written) where it is not diagonal."""
     n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if i != j and (a[i, j] != 0.0 or b[i, j] != 0.0 or q[i, j] != 0.0 or r[i, j] != 0.0):  # NaN is != 0 too
+                return NOT_DIAGONAL
     scale = 1e-300
     for i in range(n):
-        if not (math.isfinite(a[i]) and math.isfinite(b[i]) and math.isfinite(q[i]) and math.isfinite(r[i])):
+        if not (math.isfinite(a[i, i]) and math.isfinite(b[i, i]) and math.isfinite(q[i, i]) and math.isfinite(r[i, i])):
             return NONFINITE
-        scale = max(scale, abs(r[i]))
+        scale = max(scale, abs(r[i, i]))
     for i in range(n):
-        if not r[i] > PD_TOL * scale:  # the pivot test of the general path's Cholesky, on a diagonal R
+        if not r[i, i] > PD_TOL * scale:  # the pivot test of the general path's Cholesky, on a diagonal R
             return R_NOT_PD
     P[:, :] = 0.0
     K[:, :] = 0.0
@@ -61,11 +67,12 @@ def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: 
     Acl[:, :] = 0.0
     stable = True
     for i in range(n):
-        p = scalar_dare(a[i], b[i], q[i], r[i])
-        s = r[i] + b[i] * b[i] * p
+        ai, bi, ri = a[i, i], b[i, i], r[i, i]
+        p = scalar_dare(ai, bi, q[i, i], ri)
+        s = ri + bi * bi * p
         P[i, i], S[i, i] = p, s
-        K[i, i] = b[i] * p * a[i] / s
-        Acl[i, i] = a[i] * r[i] / s
+        K[i, i] = bi * p * ai / s
+        Acl[i, i] = ai * ri / s
         stable = stable and math.isfinite(p) and abs(Acl[i, i]) < 1.0
     return OK if stable else NOT_STABILISING
 
@@ -73,6 +80,6 @@ def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: 
 @njit(cache=True, error_model="numpy", parallel=True)
 def diagonal_forward(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                      Acl: np.ndarray, status: np.ndarray) -> None:
-    """Batched closed form: diagonals (N, n) -> P, K, S, Acl (N, n, n) and status (N,) in place."""
+    """Batched closed form: (N, n, n) A, B, Q, R -> P, K, S, Acl (N, n, n) and status (N,) in place."""
     for i in prange(a.shape[0]):
         status[i] = diagonal_one(a[i], b[i], q[i], r[i], P[i], K[i], S[i], Acl[i])

@@ -87,20 +87,25 @@ def as_array(X: Tensor) -> np.ndarray:
 
 
 def solve_arrays(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, path: Path | None = None) -> tuple[np.ndarray, ...]:
-    """solve_parts on float64 arrays: (P, K, S, Acl, status), never raising for bad systems."""
+    """solve_parts on float64 arrays: (P, K, S, Acl, status), never raising for bad systems.
+
+    Square batches try the closed form first; it checks each system's structure as it goes (one
+    pass over the data), and one non-diagonal system sends the whole batch to the doubling.
+    """
     from midle_cli.lq import closed_form, kernels, pair
+
     N, n, m = b.shape
-    natural = structure(a, b, q, r)
-    path = path or natural
-    if path != "doubling" and path != natural and not (path == "pair" and (n, m) == (2, 1)):
-        raise ValueError(f"solve_parts: path {path!r} does not fit these systems (n = {n}, m = {m}, structure {natural!r})")
     P, K, S, Acl = np.empty((N, n, n)), np.empty((N, m, n)), np.empty((N, m, m)), np.empty((N, n, n))
     status = np.empty(N, dtype=np.int64)
     with pool(N):
-        if path == "diagonal":
-            diagonals = (np.ascontiguousarray(X.diagonal(axis1=1, axis2=2)) for X in (a, b, q, r))
-            closed_form.diagonal_forward(*diagonals, P, K, S, Acl, status)  # type: ignore[call-arg]
-        elif path == "pair":
+        if path in (None, "diagonal") and n == m:
+            closed_form.diagonal_forward(a, b, q, r, P, K, S, Acl, status)  # type: ignore[call-arg]
+            if not (status == closed_form.NOT_DIAGONAL).any():
+                return P, K, S, Acl, status
+        natural = "pair" if (n, m) == (2, 1) else "doubling"
+        if path not in (None, "doubling", natural):
+            raise ValueError(f"solve_parts: path {path!r} does not fit these systems (n = {n}, m = {m}, structure {natural!r})")
+        if (path or natural) == "pair":
             pair.pair_forward(a, b, q, r, P, K, S, Acl, status)
         else:
             kernels.dare_forward(a, b, q, r, P, K, S, Acl, status)  # type: ignore[call-arg]
@@ -147,7 +152,7 @@ class _DareFunction(torch.autograd.Function):
         ctx.save_for_backward(A, B, *parts)
         ctx.mark_non_differentiable(parts.status)
         P, K, S = parts.P, parts.K, parts.S
-        if bool((parts.status != 0).any()):  # the copies are made only where some system failed
+        if parts.status.numpy().any():  # the copies are made only where some system failed (numpy: no thread hand-off)
             bad = (parts.status != 0)[:, None, None]
             P, K, S = (X.masked_fill(bad, float("nan")) for X in (P, K, S))
         return P, K, S, parts.status
@@ -195,7 +200,7 @@ def solve_gain(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, path: Path | None 
     """
     batch, flat = _flat(A, B, Q, R)
     P, K, S, status = _DareFunction.apply(*flat, path)
-    if not bool((status == 0).all()):
+    if status.numpy().any():
         raise failure_error(status, batch)
     n, m = B.shape[-2], B.shape[-1]
     return P.reshape(*batch, n, n), K.reshape(*batch, m, n), S.reshape(*batch, m, m)
@@ -232,9 +237,8 @@ def solve_dare(
     P, _K, _S, status = _DareFunction.apply(*flat, path)
     n = B.shape[-2]
     P = P.reshape(*batch, n, n)
-    ok = (status == 0).reshape(batch)
     if return_mask:
-        return P, ok
-    if not bool(ok.all()):
+        return P, (status == 0).reshape(batch)
+    if status.numpy().any():
         raise failure_error(status, batch)
     return P
