@@ -7,6 +7,7 @@ import re
 import shlex
 from pathlib import Path
 
+import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
 from midle_cli.cli import app
@@ -27,7 +28,7 @@ def test_the_readme_walkthrough_goes_from_a_csv_log_to_theta_hat_per_participant
     env = {"MIDLE_STORE": str(tmp_path / "store")}
     commands = walkthrough()
     assert [c[:2] for c in commands] == [["midle", "ingest"], ["midle", "task"], ["midle", "ingest"], ["midle", "fit"],
-                                         ["midle", "report"]]
+                                         ["midle", "predict"], ["midle", "report"]]
     outputs = []
     for command in commands:
         result = CliRunner().invoke(app, [*command[1:], "--json"], env=env, catch_exceptions=False)
@@ -35,7 +36,9 @@ def test_the_readme_walkthrough_goes_from_a_csv_log_to_theta_hat_per_participant
         outputs.append(json.loads(result.stdout))
     assert outputs[0]["task"] == "robot-arm" and len(outputs[1]["B"]) == 3 and len(outputs[1]["B"][0]) == 3
     assert outputs[2]["task"] == "linear" and not [w for w in outputs[2]["warnings"] if "not task" in w]
-    stats = outputs[4]  # report --json prints stats.json
+    predictions = pq.read_table(Path(outputs[4]["artifact"]["path"]) / "predictions.parquet").to_pandas()
+    assert len(predictions) == outputs[2]["frames"] and set(predictions.participant) == {"P01", "P02"}
+    stats = outputs[5]  # report --json prints stats.json
     report = tmp_path / "store/report" / stats["id"]
     people = stats["participants"]
     assert people["participants"] == ["P01", "P02"] and len(people["episodes"]) == 4

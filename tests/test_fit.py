@@ -214,3 +214,22 @@ def test_predict_reads_ingested_demos_without_ground_truth(tmp_path: Path) -> No
     assert "theta" not in frames.column_names and out["theta_error"] is None and frames.num_rows == out["frames"]
     assert set(frames.column("participant").to_pylist()) == {"P01", "P02"}
     assert all(len(v) == 4 for v in frames.column("theta_hat").to_pylist())
+
+
+def test_predict_flags_the_episodes_a_constant_theta_fits_better(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    # humans who never learn and all start at the task's theta_0: the constant theta_0 is their truth
+    still = midle("simulate", "--episodes", "6", "--steps", "8", "--seed", "9", "--learner", "threshold", "--set", "learner.epsilon=1e9",
+                  "--set", "task.demo_theta0_spread=0", "--store", str(store))["artifact"]["id"]
+    out = midle("predict", "--demos", still, "--store", str(store))
+    info = json.loads((Path(out["artifact"]["path"]) / "info.json").read_text())
+    frames = predictions_io.read(Path(out["artifact"]["path"])).frames.to_pandas()
+    task = model_task(model_io.read(Store(store).resolve("model").path)[1])
+    assert info["constant_theta_is"] == "theta_0" and info["constant_theta"] == list(task.theta_0)
+    data = demos_io.read(Path(Store(store).resolve("demos").path))
+    x, g, u = (torch.as_tensor(np.asarray(data.frames[c], dtype=np.float64)) for c in ("observation.state", "observation.goal", "action"))
+    theta0 = torch.tensor(task.theta_0, dtype=torch.float64).expand(len(x), -1)
+    constant = task.log_likelihood(theta0, TaskState(x, torch.zeros(len(x), dtype=torch.int64), g), u).numpy()
+    expect = [e for e in range(6) if frames.loglik[frames.episode_index == e].mean() < constant[8 * e : 8 * e + 8].mean()]
+    assert info["worse_than_constant"] == expect and len(expect) >= 1 and out["worse_than_constant"] == len(expect)

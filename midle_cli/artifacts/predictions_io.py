@@ -41,7 +41,10 @@ def write(folder: Path, columns: dict[str, Any], info: dict[str, Any]) -> dict[s
     table = pa.table({c["name"]: _column(columns[c["name"]], c["dtype"]) for c in spec})
     pq.write_table(table, folder / schema["files"]["predictions"])
     (folder / schema["files"]["info"]).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
-    return {"frames": table.num_rows, "episodes": info["episodes"], "mean_loglik": info["mean_loglik"], "theta_error": info["theta_error"]}
+    summary = {"frames": table.num_rows, "episodes": info["episodes"], "mean_loglik": info["mean_loglik"], "theta_error": info["theta_error"]}
+    if "worse_than_constant" in info:  # episodes that fit worse than a human who does not learn
+        summary.update(constant_mean_loglik=info["constant_mean_loglik"], worse_than_constant=len(info["worse_than_constant"]))
+    return summary
 
 
 def read(folder: Path) -> PredictionsData:

@@ -19,7 +19,7 @@ import torch
 from midle_cli.artifacts.demos import DemosData
 from midle_cli.model import LearningDynamicsModel, pad_episodes, score
 from midle_cli.reporting.figures import OTHER, FigureFile, new_figure, save
-from midle_cli.tasks import Task, TaskState
+from midle_cli.tasks import Task, checks
 
 NAMES = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
 LINESTYLES = ("-", "--", ":", "-.")
@@ -34,28 +34,11 @@ def predictions(data: DemosData, model: LearningDynamicsModel, task: Task) -> tu
     return found.theta[seq.mask].numpy(), found.loglik[seq.mask].numpy()
 
 
-def constant_reference(data: DemosData, task: Task, theta_hat: np.ndarray) -> tuple[list[float], np.ndarray, str]:
-    """The best constant theta (of theta^'s mean, theta_0, theta*) and its log-likelihood per frame, with its name."""
-    x = torch.as_tensor(np.asarray(data.frames["observation.state"], dtype=np.float64))
-    goal = torch.as_tensor(np.asarray(data.frames["observation.goal"], dtype=np.float64))
-    u_h = torch.as_tensor(np.asarray(data.frames["action"], dtype=np.float64))
-    state = TaskState(x, torch.zeros(len(x), dtype=torch.int64), goal)
-    candidates = {"mean of theta^_t": theta_hat.mean(0), "theta_0": np.asarray(task.theta_0), "theta*": np.asarray(task.theta_star)}
-    best: tuple[float, str, np.ndarray, np.ndarray] | None = None
-    for name, value in candidates.items():
-        theta = task.layout.project(torch.as_tensor(value, dtype=torch.float64)[None].expand(len(x), -1))
-        with torch.no_grad():
-            loglik = task.log_likelihood(theta, state, u_h).numpy()
-        if best is None or loglik.mean() > best[0]:
-            best = (float(loglik.mean()), name, theta[0].numpy(), loglik)
-    assert best is not None
-    return [float(v) for v in best[2]], best[3], best[1]
-
-
 def analyse(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], task: Task) -> tuple[dict[str, Any], np.ndarray]:
     """The participants part of stats.json, and theta^_t per frame (for the figure)."""
     theta_hat, loglik = predictions(data, model, task)
-    constant, reference, chosen = constant_reference(data, task, theta_hat)
+    f = data.frames
+    constant, reference, chosen = checks.constant_reference(task, f["observation.state"], f["observation.goal"], f["action"], theta_hat)
     lengths = [int(k) for k in data.episodes["length"]]
     bounds = np.concatenate([[0], np.cumsum(lengths)])
     episodes = []

@@ -14,6 +14,7 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.errors import InvalidInputError
 from midle_cli.model import score
 from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
+from midle_cli.tasks import checks
 
 STAGE = "predict"
 KIND = "predictions"
@@ -77,4 +78,10 @@ def predict_frames(net: Any, task: Any, data: demos_io.DemosData, source: str) -
         error = float((scores.theta[m] - seq.theta[m]).abs().mean())
     info = {"task": task.name, "theta_names": list(task.layout.names), "frames": int(m.sum()), "episodes": len(episodes),
             "mean_loglik": float(scores.loglik[m].mean()), "theta_error": None if math.isnan(error) else error}
+    f = data.frames
+    constant, reference, chosen = checks.constant_reference(task, f["observation.state"], f["observation.goal"], f["action"],
+                                                            columns["theta_hat"])
+    worse = checks.worse_than_constant(columns["loglik"], reference, lengths)
+    info.update(constant_theta=constant, constant_theta_is=chosen, constant_mean_loglik=float(reference.mean()),
+                worse_than_constant=[int(e) for e, bad in zip(data.episodes["episode_index"], worse) if bad])
     return columns, info

@@ -1,4 +1,4 @@
-"""Checks that logged demos fit the task they are given: the state's scale and the dynamics' B.
+"""Checks that logged demos fit the task they are given: the state's scale, the dynamics' B, a fit against constant theta.
 
 A wrong task (joint angles fed as an end-effector position in metres, a robot ten times
 slower than the task says) still fits, badly and silently; these checks turn it into warnings
@@ -12,12 +12,40 @@ import numpy as np
 import torch
 
 from midle_cli.errors import MidleError
-from midle_cli.tasks.base import Task
+from midle_cli.tasks.base import Task, TaskState
 from midle_cli.tasks.identify import identify
 
 SCALE_RATIO = 5.0  # a state entry this many times larger than the task's is another quantity or unit (rad as m, mm as m)
 SMALL_RATIO = 50.0  # this many times smaller is another unit too (m read as km); a person using part of the workspace is not
 B_MISMATCH = 0.5  # relative (Frobenius) difference of B per second beyond which the dynamics are another robot's
+
+
+def constant_reference(task: Task, x: np.ndarray, goal: np.ndarray, u_h: np.ndarray,
+                       theta_hat: np.ndarray) -> tuple[list[float], np.ndarray, str]:
+    """The best constant theta (of theta^'s mean, theta_0, theta*) by mean log P(uH | x), its log-likelihood per frame, its name.
+
+    A human who does not learn is the reference a model of learning must beat: an episode whose log-likelihood under
+    theta^_t is below this one's fits worse than no learning at all (a wrong task, or a poor model).
+    """
+    state = TaskState(torch.as_tensor(x, dtype=torch.float64), torch.zeros(len(x), dtype=torch.int64),
+                      torch.as_tensor(goal, dtype=torch.float64))
+    u = torch.as_tensor(u_h, dtype=torch.float64)
+    candidates = {"mean of theta^_t": theta_hat.mean(0), "theta_0": np.asarray(task.theta_0), "theta*": np.asarray(task.theta_star)}
+    best: tuple[float, str, np.ndarray, np.ndarray] | None = None
+    for name, value in candidates.items():
+        theta = task.layout.project(torch.as_tensor(value, dtype=torch.float64)[None].expand(len(x), -1))
+        with torch.no_grad():
+            loglik = task.log_likelihood(theta, state, u).numpy()  # (N,)
+        if best is None or loglik.mean() > best[0]:
+            best = (float(loglik.mean()), name, theta[0].numpy(), loglik)
+    assert best is not None  # three candidates
+    return [float(v) for v in best[2]], best[3], best[1]
+
+
+def worse_than_constant(loglik: np.ndarray, reference: np.ndarray, lengths: list[int]) -> list[bool]:
+    """Per episode (frames contiguous, ``lengths`` each): whether its mean log-likelihood is below the constant theta's."""
+    bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    return [bool(loglik[a:b].mean() < reference[a:b].mean()) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def task_scale(task: Task) -> np.ndarray:
