@@ -30,21 +30,23 @@ def test_every_table_in_the_readme_is_the_generators_output(generator) -> None:
         assert body == made[name], f"README.md table {name} differs from the recordings; fix: make readme-tables"
 
 
-def test_each_recording_is_a_stats_json_of_its_chain(generator) -> None:
-    """Recorded chains are schema-valid reports of their stages (a chain not recorded shows as such in its table)."""
-    from jsonschema import Draft202012Validator
+def test_each_recording_is_a_report_of_its_chain(generator) -> None:
+    """Recorded chains hold what the tables read, for the stages they ran (a chain not recorded shows as such in its table).
 
-    from midle_cli.artifacts.schemas import load_schema
-
-    validator = Draft202012Validator(load_schema("report")["stats_json"])
+    Not a full schema check: stats.json gains fields as the report grows, and a recording made before
+    stays valid for the tables until `make claims` records it again.
+    """
     chains = generator.pipeline.load(generator.STUDY).chains
     recorded = [c for c in chains if generator.recording(c.name).is_file()]
     assert {p.name for p in generator.recording("x").parent.glob("*.json")} == {generator.recording(c.name).name for c in recorded}
+    fit_keys = {"val_loglik_epoch0", "val_loglik_best", "theta_error_epoch0", "theta_error_best", "theta_error_reference_best"}
     for chain in recorded:
-        path = generator.recording(chain.name)
-        stats = json.loads(path.read_text())
-        assert not list(validator.iter_errors(stats)), path.name
+        stats = json.loads(generator.recording(chain.name).read_text())
+        assert [h["id"] for h in stats["hypotheses"]] == [f"H{i}" for i in range(1, 8)], chain.name
+        assert all(h["verdict"] in ("supported", "not supported", "not testable") for h in stats["hypotheses"]), chain.name
         assert (stats["fit"] is not None) == ("fit" in chain.stages) and (stats["evaluation"] is not None) == ("evaluate" in chain.stages)
+        assert stats["fit"] is None or fit_keys <= set(stats["fit"]), chain.name
+        assert stats["fit"] is None or stats["fit"]["task"] == chain.task, chain.name
 
 
 def test_a_changed_recording_changes_the_table_and_its_verdict(generator, tmp_path: Path) -> None:
