@@ -42,4 +42,6 @@ def snapshot(root: Path) -> dict[str, bytes]:
     """Every file under a folder with its bytes (to assert that a store did not change)."""
     if not root.exists():
         return {}
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    # the lock files readers take on their inputs are not content
+    files = (p for p in sorted(root.rglob("*")) if p.is_file() and p.relative_to(root).parts[0] != ".locks")
+    return {str(p.relative_to(root)): p.read_bytes() for p in files}

@@ -82,6 +82,8 @@ class LinearTask(Task):
     """Upper bound of each theta entry."""
     theta_0: Vector = (0.7, 0.7, 0.0, 0.0)  # type: ignore[assignment]
     """The human's initial belief in evaluation episodes (and every demo's, unless demo_theta0_spread)."""
+    demo_theta0_spread: float = 0.3
+    """Jitter of theta_0 in demos, as the arm's (max |theta* - theta_0|), so time alone does not predict theta."""
     goals: Matrix = ARM_GOALS
     """Goal points (each n entries), visited in order and cycled."""
     goal_tolerance: float = 0.03
@@ -230,6 +232,27 @@ class LinearTask(Task):
         if self.n != self.m:
             return torch.zeros(state.x.shape[0], self.m, dtype=state.x.dtype)
         return torch.sign(state.x - state.goal)
+
+    def correction_basis(self, state: TaskState, u_h: Tensor) -> Tensor:
+        """Per theta entry, the demo robot's correction that moves it, as on the built-in arm: (E, J, m).
+
+        A ``B[i,j]`` entry gets a scaling of command j (the actuator looks stronger or weaker), a
+        ``w[i]`` entry a push against the goal error on command i (the bias looks larger or smaller);
+        each command axis once per kind. ``A`` entries are not moved by the robot's command: a task
+        whose theta holds only those keeps the default basis.
+        """
+        side = self._sign(state)  # (E, m)
+        rows, seen = [], set()
+        for mat, i, j in self.entries:
+            axis = j if mat == "B" else i
+            if mat == "A" or (mat, axis) in seen:
+                continue
+            seen.add((mat, axis))
+            value = self.demo_gain * u_h[:, axis] if mat == "B" else self.action_bound * side[:, axis]
+            row = torch.zeros_like(u_h)
+            row[:, axis] = value
+            rows.append(row)
+        return torch.stack(rows, dim=1) if rows else super().correction_basis(state, u_h)
 
     def advance(self, state: TaskState, x_next: Tensor) -> TaskState:
         reached = (x_next - state.goal).norm(dim=-1) < self.goal_tolerance
