@@ -311,3 +311,47 @@ def test_participants_without_an_operator_placeholder_and_time_outside_hdf5_are_
     result = cli("ingest", str(tmp_path / "log.csv"), "--mapping", str(tmp_path / "csv.toml"), "--task", "robot-arm",
                  "--store", str(store))
     assert result.exit_code == 2 and "[time] command gives a signal its own time, which the hdf5 format reads" in result.stderr
+
+
+def write_driven_streams(path: Path, demos: int = 4) -> None:
+    """Two operators whose arms move by their own commands (held between samples), float32 and float64 demos mixed."""
+    with h5py.File(path, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps({"env_name": "TwoArmHandover", "env_kwargs": {"control_freq": STATE_HZ}})
+        for d in range(demos):
+            g = f.create_group(f"data/demo_{d + 1}")
+            steps = 60 + 5 * d
+            t_state = T0 + 100 * d + np.arange(steps) / STATE_HZ
+            g["time"] = t_state
+            dtype = np.float64 if d % 2 else np.float32
+            for op in range(2):
+                n_cmd = int((steps / STATE_HZ - LAG_S) * COMMAND_HZ)
+                t_cmd = LAG_S + np.arange(n_cmd) / COMMAND_HZ
+                u = 0.3 * np.stack([np.sin(0.9 * t_cmd * (a + 1) + op + d) for a in range(3)], axis=1)
+                held = u[np.clip(np.searchsorted(t_cmd, t_state - T0 - 100 * d, side="right") - 1, 0, n_cmd - 1)]
+                ee = np.array([0.5, 0.1 * op, 0.2]) + np.concatenate([np.zeros((1, 3)), np.cumsum(0.4 / STATE_HZ * held, 0)[:-1]])
+                g[f"obs/robot{op}_eef_pos"] = ee.astype(dtype)
+                g[f"user_info/{op}/timestamp"] = t_state[0] + t_cmd
+                g[f"user_info/{op}/dpos"] = u.astype(dtype)
+
+
+def test_a_two_operator_recording_goes_ingest_identify_fit_predict_report_with_its_own_task_file(cli, store, tmp_path) -> None:
+    path = tmp_path / "handover.hdf5"
+    write_driven_streams(path)
+    mapping = tmp_path / "map.toml"
+    mapping.write_text(STREAMS_MAP)
+    s = ("--store", str(store))
+    ingest(cli, store, str(path), "--mapping", str(mapping), "--fps", "10")
+    found = cli("task", "identify", "--out", str(tmp_path / "handover.toml"), *s, "--json")
+    assert found.exit_code == 0, found.stderr
+    B = np.array(json.loads(found.stdout)["B"])
+    assert np.allclose(np.diag(B), 0.4 / 10, rtol=0.2), B  # 0.4 m/s per unit command, on the 10 Hz grid
+    own = cli("ingest", str(path), "--mapping", str(mapping), "--task-file", str(tmp_path / "handover.toml"), *s, "--json")
+    assert own.exit_code == 0, own.stderr
+    assert json.loads(own.stdout)["fps_reason"] == "1/task.dt, task.dt = 0.1 s"
+    for command in (("fit", "--epochs", "2"), ("predict",)):
+        result = cli(*command, *s, "--json")
+        assert result.exit_code == 0, result.stderr
+    report = cli("report", "--model", "latest", "--demos", "latest", "--format", "json", *s, "--json")
+    assert report.exit_code == 0, report.stderr
+    people = json.loads(report.stdout)["participants"]
+    assert people["participants"] == ["p01", "p02"] and len(people["episodes"]) == 8
