@@ -54,7 +54,6 @@ class LinearTask(Task):
     beta: float = 200.0
     assist_scale: float = 0.1
     action_bound: float = 0.3
-    demo_theta0_spread: float = 0.3
     label: str = "robot-arm (linear form)"
     """The robot's name in reports."""
     state_names: tuple[str, ...] = ("x", "y", "z")
@@ -271,17 +270,6 @@ class LinearTask(Task):
             else:
                 mats[mat][:, i, j] = theta[:, k]
         return mats["A"], mats["B"], mats["w"]
-
-    def correction_basis(self, state: TaskState, u_h: Tensor) -> Tensor:
-        """One correction per theta entry: B[i,j] scales command j, w[k] pushes against the goal error on axis k (as the arm's)."""
-        zeros = torch.zeros_like(u_h[:, 0])
-        side = self._sign(state)
-        rows = []
-        for mat, i, j in self.entries:
-            axis = i if mat == "w" else (j if mat == "B" else i % self.m)
-            value = self.action_bound * side[:, axis] if mat == "w" else self.demo_gain * u_h[:, axis]
-            rows.append(torch.stack([value if k == axis else zeros for k in range(self.m)], dim=-1))
-        return torch.stack(rows, dim=1)  # (E, d, m)
 
     # ---- the human ------------------------------------------------------------------
     def _model(self, A: Tensor, B: Tensor, w: Tensor, state: TaskState) -> LQModel:
