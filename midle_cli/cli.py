@@ -24,7 +24,7 @@ from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
 from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
 from midle_cli.cli_common import errors as _errors
-from midle_cli.errors import EXIT_INTERNAL, UsageError
+from midle_cli.errors import EXIT_INTERNAL, EXIT_USAGE, UsageError
 
 app = typer.Typer(
     name="midle",
@@ -462,5 +462,17 @@ def main() -> None:
     except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
         if os.environ.get("MIDLE_DEBUG"):
             raise
+        if out_of_memory(exc):
+            typer.echo(f"midle: error: out of memory ({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}): the "
+                       "settings ask for more memory than this machine has; fix: smaller sizes (fit.d_model, batch sizes, "
+                       "episodes x steps)", err=True)
+            sys.exit(EXIT_USAGE)
         typer.echo(f"midle: internal error: {type(exc).__name__}: {exc} (set MIDLE_DEBUG=1 for a traceback)", err=True)
         sys.exit(EXIT_INTERNAL)
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Whether an error is an allocation that failed (Python's MemoryError, torch's CPU or CUDA allocator)."""
+    text = str(exc)
+    return isinstance(exc, MemoryError) or isinstance(exc, RuntimeError) and (
+        "can't allocate memory" in text or "out of memory" in text.lower())

@@ -93,3 +93,25 @@ def test_a_pickle_in_the_weights_is_exit_4_and_never_run(tmp_path) -> None:
         with pytest.raises(ArtifactError, match=r"cannot load the model \(.*\); nothing in it was run"):
             model_io.read(tmp_path)
     assert not marker.exists()
+
+
+@pytest.mark.parametrize(("task", "setting", "pair"), [("lunar-lander", "task.x0_low=[0.6, 0.0]", "x0"),
+                                                     ("robot-arm", "task.theta_high=[1.5, 0.01, 0.5, 0.5]", "theta")])
+def test_a_box_with_low_above_high_is_a_usage_error(cli, store, task, setting, pair) -> None:
+    err = one_line(cli("simulate", "--task", task, "--set", setting, "--store", str(store)), 2)
+    assert f"task.{pair}_low must be <= task.{pair}_high entry by entry; entry {0 if pair == 'x0' else 1} is" in err
+    assert not store.exists()
+
+
+def test_an_allocation_that_fails_is_a_one_line_usage_error(monkeypatch, capsys) -> None:
+    from midle_cli import cli as cli_module
+
+    def huge() -> None:
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:118] DefaultCPUAllocator: can't allocate memory: you tried to allocate 40 GB")
+
+    monkeypatch.setattr(cli_module, "app", huge)
+    with pytest.raises(SystemExit) as exit_info:
+        cli_module.main()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert "out of memory" in err and "fix: smaller sizes (fit.d_model" in err

@@ -137,6 +137,7 @@ class Task:
             if not ok:
                 raise UsageError(f"{self.name}: {message}")
         self._check_constants()
+        self._check_ranges()
         layout = self.layout
         for label, value in (("theta_star", self.theta_star), ("theta_0", self.theta_0)):
             if len(value) != layout.dim:
@@ -147,6 +148,18 @@ class Task:
                     f"{self.name}: task.{label} {list(value)} is outside the theta bounds for {', '.join(outside)} "
                     f"(low {list(layout.low)}, high {list(layout.high)})"
                 )
+
+    def _check_ranges(self) -> None:
+        """Every ``<name>_low`` / ``<name>_high`` pair (a box random starts are drawn from) has low <= high entry by entry."""
+        names = {f.name for f in dataclasses.fields(self)}
+        for low_name in sorted(n for n in names if n.endswith("_low") and n[:-4] + "_high" in names):
+            high_name = low_name[:-4] + "_high"
+            low = torch.as_tensor(getattr(self, low_name), dtype=torch.float64).reshape(-1)  # (k,)
+            high = torch.as_tensor(getattr(self, high_name), dtype=torch.float64).reshape(-1)  # (k,)
+            bad = [i for i in range(min(len(low), len(high))) if not low[i] <= high[i]]
+            if bad:
+                raise UsageError(f"{self.name}: task.{low_name} must be <= task.{high_name} entry by entry; entry {bad[0]} is "
+                                 f"{low[bad[0]].item()} > {high[bad[0]].item()}; fix: swap or correct them")
 
     def _check_constants(self) -> None:
         """Every list constant has the shape of its default, and the ``positive`` ones are > 0."""
