@@ -240,3 +240,20 @@ def test_the_demos_id_hashes_the_recordings_model_file_and_the_assets_it_uses(cl
     (assets / "meshes/m.stl").write_bytes(STL + b"\0")
     third = ingest()
     assert third["artifact"]["id"] not in (first["artifact"]["id"], second["artifact"]["id"])
+
+
+@pytest.mark.parametrize("name", ["../outside.mcap", "/etc/hostname"])
+def test_a_ros2_bag_naming_storage_files_outside_its_folder_is_exit_3(cli, store, tmp_path, name) -> None:
+    pytest.importorskip("rosbags")
+    bag = tmp_path / "bag"
+    shutil.copytree(ROOT / "data/examples/rosbag/arm_ros2_mcap", bag)
+    (tmp_path / "outside.mcap").write_bytes((bag / "arm_ros2_mcap.mcap").read_bytes())
+    meta = (bag / "metadata.yaml").read_text()
+    (bag / "metadata.yaml").write_text(meta.replace("- arm_ros2_mcap.mcap", f"- {name}"))
+    with opened() as seen:
+        result = cli("ingest", str(bag), "--mapping", str(ROOT / "data/examples/rosbag/mapping.toml"), "--task", "robot-arm",
+                     "--store", str(store))
+    assert result.exit_code == 3, result.stderr
+    assert "relative_file_paths names files outside the bag folder" in result.stderr and name in result.stderr
+    assert (tmp_path / "outside.mcap").resolve() not in _resolved(seen)
+    assert not (store / "demos").exists()

@@ -13,7 +13,7 @@ from typing import Any
 import pyarrow as pa
 
 from midle_cli.errors import InvalidInputError, MidleError
-from midle_cli.ingest import messages
+from midle_cli.ingest import contain, messages
 from midle_cli.ingest.mapping import SIGNALS, Mapping
 from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode
 
@@ -22,10 +22,29 @@ def _topics(mapping: Mapping, topics: list[str], where: str) -> set[str]:
     return {messages.split_ref(r, topics, where)[0] for name in SIGNALS for r in mapping.refs(name)}
 
 
+def _check_bag_files(path: Path) -> None:
+    """A ROS 2 bag's metadata.yaml names its storage files: each must lie inside the bag's folder (exit 3 otherwise)."""
+    if not (path / "metadata.yaml").is_file():
+        return
+    from ruamel.yaml import YAML, YAMLError
+
+    try:
+        meta = YAML(typ="safe").load((path / "metadata.yaml").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, YAMLError) as exc:
+        raise InvalidInputError(f"{path / 'metadata.yaml'}: cannot be read ({str(exc).splitlines()[0][:160]})") from None
+    info = meta.get("rosbag2_bagfile_information", {}) if isinstance(meta, dict) else {}
+    names = info.get("relative_file_paths", []) if isinstance(info, dict) else []
+    leaving = [str(n) for n in names if not isinstance(n, str) or contain.safe_join(path, n) is None]
+    if leaving:
+        raise InvalidInputError(f"{path / 'metadata.yaml'}: relative_file_paths names files outside the bag folder "
+                                f"({', '.join(leaving[:3])}); nothing was read; fix: keep the bag's files in its folder")
+
+
 def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[SourceEpisode, RawTable]:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
+    _check_bag_files(path)
     with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as reader:
         connections = list(reader.connections)
         topics = sorted({c.topic for c in connections})
