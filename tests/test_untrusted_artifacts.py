@@ -39,9 +39,10 @@ def _reseal(folder: Path, rel: str) -> None:
 def _readers(kind: str, id: str) -> list[tuple[str, ...]]:
     """Every command that reads an artifact of this kind, given by id."""
     quick = {
-        "demos": [("fit", "--demos", id, "--epochs", "1"), ("report", "--demos", id)],
-        "model": [("teach", "--model", id, "--timesteps", "64"), ("report", "--model", id), ("fit", "--score-only", "--model", id)],
-        "policy": [("evaluate", "--policy", id)],
+        "demos": [("fit", "--demos", id, "--epochs", "1"), ("report", "--demos", id), ("predict", "--demos", id)],
+        "model": [("teach", "--model", id, "--timesteps", "64"), ("report", "--model", id), ("fit", "--score-only", "--model", id),
+                  ("predict", "--model", id)],
+        "policy": [("evaluate", "--policy", id), ("simulate", "--policy", id, "--episodes", "2")],
         "evaluation": [("report", "--evaluation", id)],
         "report": [],
         "predictions": [],
