@@ -291,7 +291,7 @@ def ingest(
     """
     from midle_cli.config import resolve
     from midle_cli.stages import ingest as stage
-    from midle_cli.stages import watch
+    from midle_cli.pipeline import watch
 
     if print_template:
         typer.echo(stage.mapping_template(format_ or "auto"), nl=False)
@@ -325,6 +325,7 @@ def report(
 
     Example: midle report --evaluation latest --model latest   |   midle report --demos 3f9a --format md
     """
+    from midle_cli.artifacts import report_io
     from midle_cli.config import resolve
     from midle_cli.reporting.render import terminal_table
     from midle_cli.stages import report as stage
@@ -332,11 +333,11 @@ def report(
     formats = [f.strip() for f in format_.split(",") if f.strip()] if format_ is not None else None
     resolved = resolve("report", flags={"report.formats": formats}, sets=set_, config_file=config, uses_learner=False)
     result = stage.run(resolved.stage, open_store(store), evaluation=evaluation, model=model, demos=demos, force=force)
-    stats = stage.read_stats(result.artifact)
+    stats = report_io.read_stats(result.artifact.path)
     if not as_json:
         Console(width=max(140, Console().width)).print(terminal_table(stats))
     state = "is up to date" if result.up_to_date else "written"
-    emit(stats, as_json, f"report {result.artifact.id} {state}: {stage.main_file(result.artifact)}")
+    emit(stats, as_json, f"report {result.artifact.id} {state}: {report_io.main_file(result.artifact.path)}")
 
 
 @app.command()

@@ -30,7 +30,6 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import build_task
 from midle_cli.learners import Learner, learner_config
 from midle_cli.rollout import RandomCorrection, rollout
-from midle_cli.stages.simulate import feature_names, midle_info
 from midle_cli.tasks import Task, TaskState
 
 TEACHING = ("active-teach", "oracle", "passive-learn", "random")
@@ -257,7 +256,8 @@ def _publish_demos(store: Path, task: Task, frames: dict[str, list[Any]], ep: di
         "participant": ep["participant"], "condition": ep["condition"], "seed": [-1] * E, "theta_star": [list(task.theta_star)] * E,
     }
     config = {"task": {"name": task.name, **dataclasses.asdict(task)}}
-    data = demos_io.DemosData(data_frames, episodes, feature_names(task), round(1.0 / task.dt, 9), midle_info(task, config, 0.5))
+    names, midle = demos_io.feature_names(task), demos_io.midle_info(task, config, 0.5)
+    data = demos_io.DemosData(data_frames, episodes, names, round(1.0 / task.dt, 9), midle)
     st = Store(store)
     aid = artifact_id("demos", "ingest", {"study": seed, "conditions": ep["condition"], "frames": float(data_frames["action"].sum())}, [], [])
     with st.writer("demos", aid) as folder:

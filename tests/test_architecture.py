@@ -45,6 +45,53 @@ def test_stages_never_import_the_cli(path: Path) -> None:
     assert not {n for n in imported(path) if n.startswith(("midle_cli.cli", "midle_cli.pipeline")) or n == "typer"}
 
 
+SHARED_BY_STAGES = {"common"}
+"""Modules of stages/ that are not a stage: what every stage shares."""
+STAGE_MODULES = sorted(p.stem for p in modules("stages") if p.stem not in SHARED_BY_STAGES | {"__init__"})
+
+
+def stage_modules_named(names: set[str]) -> set[str]:
+    """The stage modules among imported names (`midle_cli.stages.fit`, or `midle_cli.stages` with the name of one)."""
+    return {n for n in names if n.removeprefix("midle_cli.stages.") in STAGE_MODULES}
+
+
+def imported_from(path: Path, module: str) -> set[str]:
+    """Names imported with `from <module> import ...`."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module == module:
+            names |= {a.name for a in node.names}
+    return names
+
+
+@pytest.mark.parametrize("path", modules("stages"), ids=lambda p: p.name)
+def test_stages_never_import_a_sibling_stage(path: Path) -> None:
+    """A stage reads another stage's output through artifacts/, so no stage module imports another one."""
+    siblings = stage_modules_named(imported(path)) | (imported_from(path, "midle_cli.stages") & set(STAGE_MODULES))
+    assert not siblings - {path.stem}, f"{path.name} imports the stage module(s) {siblings - {path.stem}}"
+
+
+def test_the_sibling_rule_sees_both_import_forms(tmp_path: Path) -> None:
+    source = tmp_path / "probe.py"
+    source.write_text("from midle_cli.stages.teach import run\nfrom midle_cli.stages import fit, common\n")
+    assert stage_modules_named(imported(source)) == {"midle_cli.stages.teach"}
+    assert imported_from(source, "midle_cli.stages") & set(STAGE_MODULES) == {"fit"}
+
+
+def stage_config_classes() -> set[str]:
+    """Names of the stage config classes defined in config.py (read from its source)."""
+    tree = ast.parse((PACKAGE / "config.py").read_text())
+    return {n.name for n in tree.body if isinstance(n, ast.ClassDef) and n.name.endswith("Config")} | {"STAGE_CONFIGS"}
+
+
+@pytest.mark.parametrize("path", modules("reporting"), ids=lambda p: p.name)
+def test_reporting_never_imports_the_stage_configs(path: Path) -> None:
+    """reporting/ takes what it draws as arguments, so a stage's settings can change without touching it."""
+    assert "ReportConfig" in stage_config_classes()
+    bad = imported_from(path, "midle_cli.config") & stage_config_classes()
+    assert not bad, f"{path.name} imports {bad} from config.py"
+
+
 @pytest.mark.parametrize("path", modules("pipeline", "artifacts"), ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_the_pipeline_and_the_store_never_import_the_cli(path: Path) -> None:
     assert not {n for n in imported(path) if n.startswith("midle_cli.cli") or n in ("typer", "rich")}

@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.errors import ArtifactError, InvalidInputError
+from midle_cli.tasks import Task
 
 CODEBASE_VERSION = "v3.0"
 STATS = ("min", "max", "mean", "std", "count")
@@ -41,6 +42,28 @@ class DemosData(NamedTuple):
     def num_episodes(self) -> int:
         """Total episodes."""
         return int(len(self.episodes["episode_index"]))
+
+
+def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[str, Any]:
+    """The 'midle' block of meta/info.json: what fit and report need to rebuild the task."""
+    return {
+        "task": {**config["task"], "n": task.n, "m": task.m},
+        "learner": config.get("learner"),
+        "alpha": alpha,
+        "physics": config["simulate"].get("physics", "linear") if "simulate" in config else None,
+        "theta_names": list(task.layout.names),
+    }
+
+
+def feature_names(task: Task) -> dict[str, list[str]]:
+    """Names of the entries of each vector column."""
+    state = ["psi", "omega"] if task.n == 2 else ["x", "y", "z"]
+    command = [f"u_{s}" for s in state[: task.m]] if task.m > 1 else ["u"]
+    return {
+        "observation.state": state, "observation.next_state": state, "observation.goal": state,
+        "action": command, "assist.action": command, "action.executed": command,
+        "learner.theta": list(task.layout.names),
+    }
 
 
 def _schema() -> dict[str, Any]:

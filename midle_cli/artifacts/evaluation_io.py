@@ -64,3 +64,14 @@ def read(folder: Path) -> EvaluationData:
     if problems:
         raise InvalidInputError(f"{folder}: " + "; ".join(problems))
     return EvaluationData(steps, episodes, info)
+
+
+def read_steps(folder: Path, columns: list[str]) -> tuple[pa.Table, dict[str, Any]]:
+    """Some columns of steps.parquet, and info.json, without reading the rest of the evaluation."""
+    files = _files()
+    try:
+        info: dict[str, Any] = json.loads((folder / files["info"]).read_text())
+        steps = pq.read_table(folder / files["steps"], columns=columns)
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(f"{folder}: cannot read the evaluation's steps ({exc}); re-run `midle evaluate`") from None
+    return steps, info

@@ -14,10 +14,11 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
-from midle_cli.artifacts import Store
+from midle_cli.artifacts import Store, report_io
 from midle_cli.config import Resolved, resolve
+from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import SOURCES, Chain
-from midle_cli.stages import evaluate, fit, ingest, report, simulate, teach, watch
+from midle_cli.stages import evaluate, fit, ingest, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
 
 UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, FAILED = "up to date", "ran", "would run", "nothing new", "failed"
@@ -202,9 +203,9 @@ def _report(ctx: Context) -> Outcome:
     if not ctx.execute:
         out = _planned(ctx, "report", "report", report.report_id(cfg, inputs))
         found = ctx.store.find("report", out.id) if out.status == UP_TO_DATE and out.id else None
-        return out._replace(path=str(report.main_file(found))) if found else out
+        return out._replace(path=str(report_io.main_file(found.path))) if found else out
     result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))
-    return _ran(ctx, "report", result)._replace(path=str(report.main_file(result.artifact)))
+    return _ran(ctx, "report", result)._replace(path=str(report_io.main_file(result.artifact.path)))
 
 
 def units(ctx: Context) -> list[tuple[str, Callable[[Context], Outcome]]]:

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.config import ReportConfig, build_task
+from midle_cli.config import build_task
 from midle_cli.errors import MidleError
 from midle_cli.model import LearningDynamicsModel, pad_episodes, score
 from midle_cli.reporting import realdata
@@ -23,6 +23,26 @@ from midle_cli.reporting.tables import EvaluationTables
 from midle_cli.reporting.trajectories import Path2D, strip_figure, trajectory_figure
 from midle_cli.tasks import Task
 from midle_cli.tasks.robot_arm import RobotArm
+
+
+class Drawing(Protocol):
+    """The report settings the figures read (the report stage's config has them)."""
+
+    @property
+    def episodes(self) -> int:
+        """Demos episodes drawn in the true-vs-predicted theta figure."""
+
+    @property
+    def trajectories(self) -> int:
+        """Episodes per panel in the arm trajectory figures."""
+
+    @property
+    def strip(self) -> bool:
+        """Whether to embed a rendered frame strip of an arm episode."""
+
+    @property
+    def dpi(self) -> int:
+        """Resolution of the PNG figures."""
 
 
 @dataclass
@@ -43,7 +63,7 @@ def task_from(values: dict[str, Any], source: str, notes: list[str]) -> Task | N
         return None
 
 
-def evaluation(ev: EvaluationTables, cfg: ReportConfig, folder: Path, draw: bool) -> Section:
+def evaluation(ev: EvaluationTables, cfg: Drawing, folder: Path, draw: bool) -> Section:
     """Summary of an evaluation, its baselines-over-time figure, and for the arm the trajectories and a frame strip."""
     out = Section()
     learner = ev.info.get("learner") or {}
@@ -80,7 +100,7 @@ def _paths(ev: EvaluationTables, baseline: str, count: int) -> list[Path2D]:
     return out
 
 
-def _arm(ev: EvaluationTables, cfg: ReportConfig, folder: Path, out: Section) -> None:
+def _arm(ev: EvaluationTables, cfg: Drawing, folder: Path, out: Section) -> None:
     task = task_from(dict(ev.info.get("task", {})), f"evaluation {ev.id}", out.notes)
     wanted: list[str] = [b for b in ("active-teach", "passive-learn") if b in ev.present]
     if len(wanted) < 2:
@@ -107,7 +127,7 @@ def demos_stats(data: DemosData, aid: str) -> dict[str, Any]:
 
 
 def theta_tracks(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], validation: list[int] | None,
-                 cfg: ReportConfig, folder: Path) -> Section:
+                 cfg: Drawing, folder: Path) -> Section:
     """True vs predicted theta_t for a few episodes of demos with ground truth, predicted by the model."""
     out = Section()
     task = task_from(dict(meta["task"]), "the model", out.notes)
@@ -141,7 +161,7 @@ def predict_tracks(data: DemosData, chosen: list[int], model: LearningDynamicsMo
     return true, [predicted[b, : int(lengths[i])] for b, i in enumerate(chosen)]
 
 
-def user_study(data: DemosData, aid: str, cfg: ReportConfig, folder: Path, draw: bool) -> Section:
+def user_study(data: DemosData, aid: str, cfg: Drawing, folder: Path, draw: bool) -> Section:
     """The real-data analysis of demos with conditions, or the note that it is skipped."""
     out = Section()
     out.stats, found = realdata.analyse(data, f"demos {aid}")

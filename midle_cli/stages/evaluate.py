@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
+from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, build_task, task_family
 from midle_cli.draws import Draws
@@ -20,7 +19,6 @@ from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Robot, rollout
 from midle_cli.stages.common import Progress, StageResult, existing
-from midle_cli.stages.teach import INFO, load_policy
 from midle_cli.tasks import Task
 from midle_cli.teaching.metrics import episode_summary, step_metrics
 from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
@@ -49,17 +47,9 @@ def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -
     return [store.load("policy", a.id) for a in newest.values()]
 
 
-def _policy_info(art: Artifact) -> dict[str, Any]:
-    try:
-        info: dict[str, Any] = json.loads((art.path / INFO).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{art.path / INFO}: cannot read the policy description ({exc}); re-run `midle teach` with --force") from None
-    return info
-
-
 def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> dict[str, Any]:
     """The task block of the (first) policy to evaluate, to resolve the stage's settings."""
-    return dict(_policy_info(find_policies(store, refs, task_name)[0])["task"])
+    return dict(policy_io.read_info(find_policies(store, refs, task_name)[0].path)["task"])
 
 
 def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
@@ -81,7 +71,7 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
     if baseline == "random":
         scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
         return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
-    ppo, _ = load_policy(Path(spec["policy"]))
+    ppo, _ = policy_io.read(Path(spec["policy"]))
     policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
     if baseline in ("active-teach", "learning-assist"):
         model, _ = model_io.read(Path(spec["model"]))
@@ -159,7 +149,7 @@ def _check_policies(store: Store, arts: list[Artifact], task: Task, cfg: Any) ->
     models: dict[str, Path] = {}
     learners = []
     for art in arts:
-        info = _policy_info(art)
+        info = policy_io.read_info(art.path)
         if info["task"]["name"] != task.name:
             raise InvalidInputError(f"policy {art.id} was trained for task {info['task']['name']}, the evaluation is {task.name}; "
                                     "fix: give policies of one task")

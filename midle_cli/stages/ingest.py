@@ -29,7 +29,6 @@ from midle_cli.ingest.clean import Rules
 from midle_cli.ingest.resample import normalise
 from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
 from midle_cli.stages.common import Progress, StageResult, existing
-from midle_cli.stages.simulate import feature_names, midle_info
 from midle_cli.tasks import Task
 
 STAGE = "ingest"
@@ -97,9 +96,9 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
             f"quarantine {asm.summary['quarantine']}); fix: check the time column and units, or relax max_gap / min_frames"
         )
     labels = {name: sig.names for ep in result.episodes[:1] for name, sig in ep.signals.items()}
-    info = midle_info(task, {**config, "task": {**config["task"], "dt": task.dt}}, cfg.alpha)
+    info = demos_io.midle_info(task, {**config, "task": {**config["task"], "dt": task.dt}}, cfg.alpha)
     info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": asm.summary["derived"]}
-    names = {k: v for k, v in feature_names(task).items() if k != "learner.theta"}
+    names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
     data = asm.data._replace(names=names, midle=info)
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data, source=str(paths[0]))

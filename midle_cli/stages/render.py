@@ -9,7 +9,6 @@ file that is renamed into place, so a failure leaves no file behind.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,9 +16,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
-from midle_cli.artifacts import Artifact, Store, inspect
+from midle_cli.artifacts import Artifact, Store, evaluation_io, inspect
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.config import build_task
 from midle_cli.errors import ArtifactError, UsageError
@@ -122,11 +120,7 @@ def _evaluation_episode(store: Store, art: Artifact, request: RenderRequest) -> 
     problems = store.verify(art, check_lineage=False)
     if problems:
         raise ArtifactError(problems[0])
-    try:
-        info = json.loads((art.path / "info.json").read_text())
-        steps = pq.read_table(art.path / "steps.parquet", columns=["baseline", "seed", "episode", "t", "x", "goal"])
-    except (OSError, ValueError) as exc:
-        raise ArtifactError(f"{art.path}: cannot read the evaluation's steps ({exc}); re-run `midle evaluate`") from None
+    steps, info = evaluation_io.read_steps(art.path, ["baseline", "seed", "episode", "t", "x", "goal"])
     task = _arm_task(dict(info.get("task", {})), f"evaluation {art.id}")
     baseline = _pick(steps.column("baseline").to_pylist(), request.baseline, "--baseline", art.id)
     steps = steps.filter(pc.equal(steps["baseline"], baseline))

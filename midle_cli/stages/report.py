@@ -9,18 +9,15 @@ anything is published.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
-import jsonschema
 import pandas as pd
 
 from midle_cli import __version__
-from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
+from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, report_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.schemas import load_schema
 from midle_cli.config import ReportConfig
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.reporting import hypotheses, realdata, render, sections
@@ -32,7 +29,6 @@ from midle_cli.stages.common import StageResult, existing
 STAGE = "report"
 KIND = "report"
 INPUT_KINDS = ("evaluation", "model", "demos")
-STATS, MARKDOWN, HTML = "stats.json", "report.md", "report.html"
 
 
 def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
@@ -143,26 +139,6 @@ def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
 
 
 def _write(stats: dict[str, Any], cfg: ReportConfig, folder: Path) -> None:
-    jsonschema.validate(stats, load_schema("report")["stats_json"])
-    (folder / STATS).write_text(json.dumps(stats, indent=2, sort_keys=True, allow_nan=False) + "\n")
-    if "md" in cfg.formats:
-        (folder / MARKDOWN).write_text(render.markdown(stats), encoding="utf-8")
-    if "html" in cfg.formats:
-        (folder / HTML).write_text(render.html_page(stats, folder), encoding="utf-8")
-
-
-def read_stats(art: Artifact) -> dict[str, Any]:
-    """The stats object of a published report."""
-    try:
-        stats: dict[str, Any] = json.loads((art.path / STATS).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{art.path / STATS}: cannot read the report's statistics ({exc}); re-run `midle report --force`") from None
-    return stats
-
-
-def main_file(art: Artifact) -> Path:
-    """The report's main document: report.html, else report.md, else stats.json."""
-    for name in (HTML, MARKDOWN, STATS):
-        if (art.path / name).exists():
-            return art.path / name
-    return art.path
+    markdown = render.markdown(stats) if "md" in cfg.formats else None
+    html = render.html_page(stats, folder) if "html" in cfg.formats else None
+    report_io.write(folder, stats, markdown, html)

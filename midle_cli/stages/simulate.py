@@ -88,28 +88,6 @@ def check_finite(traj: Trajectory, task: Task) -> None:
             )
 
 
-def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[str, Any]:
-    """The 'midle' block of meta/info.json: what fit and report need to rebuild the task."""
-    return {
-        "task": {**config["task"], "n": task.n, "m": task.m},
-        "learner": config.get("learner"),
-        "alpha": alpha,
-        "physics": config["simulate"].get("physics", "linear") if "simulate" in config else None,
-        "theta_names": list(task.layout.names),
-    }
-
-
-def feature_names(task: Task) -> dict[str, list[str]]:
-    """Names of the entries of each vector column."""
-    state = ["psi", "omega"] if task.n == 2 else ["x", "y", "z"]
-    command = [f"u_{s}" for s in state[: task.m]] if task.m > 1 else ["u"]
-    return {
-        "observation.state": state, "observation.next_state": state, "observation.goal": state,
-        "action": command, "assist.action": command, "action.executed": command,
-        "learner.theta": list(task.layout.names),
-    }
-
-
 def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: dict[str, Any], alpha: float) -> demos_io.DemosData:
     """Flatten a batch of (E, T) trajectories into the demos columns, episode-major."""
     E, T = traj.x.shape[:2]
@@ -131,4 +109,4 @@ def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: d
         "seed": [seed] * E, "theta_star": [list(task.theta_star)] * E,
         "theta_0": traj.theta[:, 0].tolist(),
     }
-    return demos_io.DemosData(frames, episodes, feature_names(task), round(1.0 / task.dt, 9), midle_info(task, config, alpha))
+    return demos_io.DemosData(frames, episodes, demos_io.feature_names(task), round(1.0 / task.dt, 9), demos_io.midle_info(task, config, alpha))

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,11 +11,11 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecMonitor
 
-from midle_cli.artifacts import Artifact, Store, model_io
+from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
-from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
 from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
 from midle_cli.tasks import Task
@@ -25,7 +23,6 @@ from midle_cli.teaching import TeachingVecEnv
 
 STAGE = "teach"
 KIND = "policy"
-POLICY, INFO = "policy.zip", "policy.json"
 MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
@@ -101,8 +98,7 @@ def run(
     }
     summary = {"task": task.name, "baseline": cfg.baseline, "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
-        ppo.save(folder / POLICY)
-        (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+        policy_io.write(folder, ppo, info)
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
@@ -130,13 +126,3 @@ def observation_names(task: Task) -> list[str]:
     state = [f"e{i}" for i in range(task.n)]
     return state + [f"theta:{n}" for n in task.layout.names] + [f"u_h{i}" for i in range(task.m)] + ["progress"]
 
-
-def load_policy(path: Path) -> tuple[PPO, dict[str, Any]]:
-    """A published policy and its policy.json; a file that fails to load is an ArtifactError."""
-    try:
-        info = json.loads((path / INFO).read_text())
-        ppo = PPO.load(path / POLICY, device="cpu")
-    except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds for a broken zip
-        reason = f"{type(exc).__name__}: {exc}"
-        raise ArtifactError(f"{path / POLICY}: cannot load the policy ({reason}); re-run `midle teach` with --force") from None
-    return ppo, info
