@@ -290,8 +290,8 @@ def ingest(
     Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5   |   midle ingest --watch-dir incoming --mapping map.toml
     """
     from midle_cli.config import resolve
-    from midle_cli.stages import ingest as stage
     from midle_cli.pipeline import watch
+    from midle_cli.stages import ingest as stage
 
     if print_template:
         typer.echo(stage.mapping_template(format_ or "auto"), nl=False)

@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 
 import tomllib
 
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
@@ -334,7 +335,7 @@ class Resolved(NamedTuple):
     def as_dict(self, stage_name: str) -> dict[str, Any]:
         """Plain, JSON-able form used for ids, manifests and `midle config show`."""
         out: dict[str, Any] = {stage_name: dataclasses.asdict(self.stage)}
-        out["task"] = {"name": self.task.name, **dataclasses.asdict(self.task)}
+        out["task"] = TaskRecord.of(self.task).settings()
         if self.learner is not None:
             out["learner"] = dataclasses.asdict(self.learner)
         return out
@@ -493,7 +494,7 @@ def resolve(
     config_file: Path | None = None,
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
-    task_base: Mapping[str, Any] | None = None,
+    task_base: TaskRecord | None = None,
 ) -> Resolved:
     """Resolve a stage's configuration from all layers (defaults < file < env < --set < flags).
 
@@ -504,7 +505,7 @@ def resolve(
         config_file: an optional TOML file.
         env: the environment (defaults to os.environ).
         uses_learner: whether the stage has a learner section.
-        task_base: the task (``name`` and constants) to start from instead of the stage's
+        task_base: the task (name and constants) to start from instead of the stage's
             ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
     """
     if stage not in STAGE_CONFIGS:
@@ -527,8 +528,7 @@ def resolve(
     stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
     stage_cfg.validate()
     if task_base is not None:
-        base = {k: v for k, v in task_base.items() if k not in ("n", "m")}
-        task = build_task(str(base.pop("name")), {**base, **merged.get("task", {})})
+        task = task_base.build(merged.get("task", {}))
     else:
         # fit, teach and evaluate leave their task unset (their input artifact's); without one, the default task's constants
         task = build_task(getattr(stage_cfg, "task", None) or DEFAULT_TASK, merged.get("task", {}))

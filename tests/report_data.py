@@ -27,6 +27,7 @@ import torch
 from midle_cli.artifacts import Store, evaluation_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config import build_task
 from midle_cli.learners import Learner, learner_config
 from midle_cli.rollout import RandomCorrection, rollout
@@ -173,7 +174,7 @@ def rollout_evaluation(task_name: str, seeds: int, episodes: int, steps: int | N
             robot = _robot(baseline, task, learner_cfg, theta0, gen, alpha)
             traj = rollout(task, Learner(task, learner_cfg), robot, state, theta0, task.steps, alpha, gen)
             parts.append(_steps_of(traj, task, baseline, seeds, episodes))
-    info = {"task": {"name": task.name, **dataclasses.asdict(task), "n": task.n, "m": task.m}, "learner": dataclasses.asdict(learner_cfg),
+    info = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner_cfg),
             "physics": "linear", "steps": task.steps, "theta_names": list(task.layout.names), "baselines": list(baselines or family),
             "policies": {}}
     return pd.concat(parts, ignore_index=True), info
@@ -255,7 +256,7 @@ def _publish_demos(store: Path, task: Task, frames: dict[str, list[Any]], ep: di
         "meta/episodes/chunk_index": [0] * E, "meta/episodes/file_index": [0] * E, "task": [task.name] * E, "learner": [""] * E,
         "participant": ep["participant"], "condition": ep["condition"], "seed": [-1] * E, "theta_star": [list(task.theta_star)] * E,
     }
-    config = {"task": {"name": task.name, **dataclasses.asdict(task)}}
+    config = {"task": TaskRecord.of(task).settings()}
     names, midle = demos_io.feature_names(task), demos_io.midle_info(task, config, 0.5)
     data = demos_io.DemosData(data_frames, episodes, names, round(1.0 / task.dt, 9), midle)
     st = Store(store)

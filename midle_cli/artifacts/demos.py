@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from midle_cli.artifacts.schemas import load_schema
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, InvalidInputError
 from midle_cli.tasks import Task
 
@@ -47,7 +48,7 @@ class DemosData(NamedTuple):
 def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[str, Any]:
     """The 'midle' block of meta/info.json: what fit and report need to rebuild the task."""
     return {
-        "task": {**config["task"], "n": task.n, "m": task.m},
+        "task": TaskRecord.of(task).to_json(),
         "learner": config.get("learner"),
         "alpha": alpha,
         "physics": config["simulate"].get("physics", "linear") if "simulate" in config else None,

@@ -66,6 +66,16 @@ def read(folder: Path) -> EvaluationData:
     return EvaluationData(steps, episodes, info)
 
 
+def read_info(folder: Path) -> dict[str, Any]:
+    """The content of info.json (task, learner, baselines, policies)."""
+    path = folder / _files()["info"]
+    try:
+        info: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: cannot read the evaluation description ({exc}); re-run `midle evaluate` with --force") from None
+    return info
+
+
 def read_steps(folder: Path, columns: list[str]) -> tuple[pa.Table, dict[str, Any]]:
     """Some columns of steps.parquet, and info.json, without reading the rest of the evaluation."""
     files = _files()

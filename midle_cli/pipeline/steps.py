@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store, report_io
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config import Resolved, resolve
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import SOURCES, Chain
@@ -83,7 +84,7 @@ def flags(chain: Chain, stage: str) -> dict[str, Any]:
     return out
 
 
-def _resolve(ctx: Context, stage: str, extra: dict[str, Any] | None = None, task_base: dict[str, Any] | None = None) -> Resolved:
+def _resolve(ctx: Context, stage: str, extra: dict[str, Any] | None = None, task_base: TaskRecord | None = None) -> Resolved:
     return resolve(stage, flags={**flags(ctx.chain, stage), **(extra or {})}, env=environment(), uses_learner=stage == "simulate",
                    task_base=task_base)
 

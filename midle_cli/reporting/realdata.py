@@ -31,7 +31,7 @@ import pandas as pd
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.config import build_task
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.reporting.statistics import ALPHA, Check, Effect, Hypothesis, TestResult, mean_ci, number
 from midle_cli.tasks import Task, TaskState, task_class
 
@@ -62,11 +62,8 @@ class StudyFrames:
 
 
 def _task_for(values: dict[str, Any], dynamics: str) -> Task:
-    base = {k: v for k, v in values.items() if k not in ("name", "n", "m")}
-    name = str(values["name"])
-    if dynamics in task_class(name).conditions:
-        base["condition"] = dynamics
-    return build_task(name, base)
+    record = TaskRecord.from_json(values, "demos")
+    return record.build({"condition": dynamics} if dynamics in task_class(record.name).conditions else None)
 
 
 def study_frames(data: DemosData) -> StudyFrames:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.config import build_task
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import MidleError
 from midle_cli.model import LearningDynamicsModel, pad_episodes, score
 from midle_cli.reporting import realdata
@@ -57,8 +57,8 @@ class Section:
 def task_from(values: dict[str, Any], source: str, notes: list[str]) -> Task | None:
     """The task recorded in an artifact (name and constants), or None with a note when it cannot be rebuilt."""
     try:
-        return build_task(str(values["name"]), {k: v for k, v in values.items() if k not in ("name", "n", "m")})
-    except (MidleError, KeyError) as exc:
+        return TaskRecord.from_json(values, source).build()
+    except MidleError as exc:
         notes.append(f"{source}: its task cannot be rebuilt ({exc}); figures that need the task's goals use the recorded goals")
         return None
 

@@ -11,7 +11,8 @@ import torch
 
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, build_task, task_family
+from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, task_family
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
@@ -47,17 +48,17 @@ def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -
     return [store.load("policy", a.id) for a in newest.values()]
 
 
-def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> dict[str, Any]:
-    """The task block of the (first) policy to evaluate, to resolve the stage's settings."""
-    return dict(policy_io.read_info(find_policies(store, refs, task_name)[0].path)["task"])
+def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> TaskRecord:
+    """The task of the (first) policy to evaluate, to resolve the stage's settings."""
+    return task_of("policy", find_policies(store, refs, task_name)[0].path)
 
 
 def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
     family = task_family(task.name)
     baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
-    task_values = {**dataclasses.asdict(task), "name": task.name}
+    record = TaskRecord.of(task).to_json()
     return [
-        {"baseline": b, "seed": cfg.seed + s, "episodes": cfg.episodes, "task": task_values, "learner": dataclasses.asdict(learner),
+        {"baseline": b, "seed": cfg.seed + s, "episodes": cfg.episodes, "task": record, "learner": dataclasses.asdict(learner),
          "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
          "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
         for b in baselines for s in range(cfg.seeds)
@@ -84,7 +85,7 @@ def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     """One baseline, one seed, all its episodes: per-step columns as arrays (E * T rows)."""
     torch.set_num_threads(1)
-    task = build_task(spec["task"]["name"], {k: v for k, v in spec["task"].items() if k != "name"})
+    task = TaskRecord.from_json(spec["task"], f"job {spec['baseline']} seed {spec['seed']}").build()
     draws = Draws.shared(spec["seed"])
     E = spec["episodes"]
     state, theta0 = task.initial(E, draws, demo=False)
@@ -134,7 +135,7 @@ def run(
     done = (lambda n: progress(n, len(jobs))) if progress else None
     results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
     steps, episodes = _tables(jobs, results)
-    info = {"task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m}, "learner": dataclasses.asdict(learner),
+    info = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
             "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
     summary = _summary(task, info["baselines"], episodes, cfg)

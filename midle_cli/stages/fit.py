@@ -11,7 +11,8 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import FitConfig, Resolved, build_task
+from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.config import FitConfig, Resolved
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.model import (
     LearningDynamicsModel,
@@ -32,10 +33,9 @@ STAGE = "fit"
 KIND = "model"
 
 
-def demos_task(store: Store, ref: str | None) -> dict[str, Any]:
-    """The task block (name and constants) recorded in a demos artifact."""
-    art = store.resolve("demos", ref)
-    return dict(demos_io.read_info(art.path)["midle"]["task"])
+def demos_task(store: Store, ref: str | None) -> TaskRecord:
+    """The task recorded in a demos artifact."""
+    return task_of("demos", store.resolve("demos", ref).path)
 
 
 def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: str) -> list[int]:
@@ -157,8 +157,8 @@ def run(
     with torch.no_grad():
         err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
     scores = per_episode.cpu().tolist()
-    meta = {
-        "task": data.midle["task"] | dataclasses.asdict(task) | {"name": task.name},
+    meta: dict[str, Any] = {
+        "task": TaskRecord.of(task).to_json(),
         "theta_names": list(task.layout.names), "train": dataclasses.asdict(tcfg), "best_epoch": best,
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
@@ -201,7 +201,7 @@ def score_only(store: Store, model_ref: str | None, demos_ref: str | None) -> di
     model, meta = model_io.read(model_art.path)
     demos_art = store.load("demos", demos_ref)
     data = demos_io.read(demos_art.path)
-    task = build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+    task = TaskRecord.from_json(meta.get("task") or {}, f"model {model_art.id}").build()
     if data.midle["task"]["name"] != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {data.midle['task']['name']}, model {model_art.id} was fitted to {task.name}")
     seq = to_sequences(data, list(range(data.num_episodes)), task, f"demos {demos_art.id}")

@@ -96,7 +96,7 @@ def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = Fa
             f"quarantine {asm.summary['quarantine']}); fix: check the time column and units, or relax max_gap / min_frames"
         )
     labels = {name: sig.names for ep in result.episodes[:1] for name, sig in ep.signals.items()}
-    info = demos_io.midle_info(task, {**config, "task": {**config["task"], "dt": task.dt}}, cfg.alpha)
+    info = demos_io.midle_info(task, config, cfg.alpha)
     info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": asm.summary["derived"]}
     names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
     data = asm.data._replace(names=names, midle=info)

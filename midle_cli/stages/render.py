@@ -19,7 +19,7 @@ import pyarrow.compute as pc
 
 from midle_cli.artifacts import Artifact, Store, evaluation_io, inspect
 from midle_cli.artifacts import demos as demos_io
-from midle_cli.config import build_task
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.tasks.robot_arm import RobotArm
 
@@ -99,7 +99,7 @@ def _arm_task(values: dict[str, Any], source: str) -> RobotArm:
     name = values.get("name")
     if name != RobotArm.name:
         raise UsageError(f"render draws the robot-arm task; {source} is task {name}")
-    task = build_task(name, {k: v for k, v in values.items() if k not in ("name", "n", "m")})
+    task = TaskRecord.from_json(values, source).build()
     assert isinstance(task, RobotArm)
     return task
 

@@ -14,6 +14,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
@@ -26,10 +27,9 @@ KIND = "policy"
 MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
-def model_task(store: Store, ref: str | None) -> dict[str, Any]:
-    """The task block recorded in a model artifact (to resolve the stage's settings)."""
-    art = store.resolve("model", ref)
-    return dict(model_io.read_meta(art.path)["task"])
+def model_task(store: Store, ref: str | None) -> TaskRecord:
+    """The task recorded in a model artifact (to resolve the stage's settings)."""
+    return task_of("model", store.resolve("model", ref).path)
 
 
 def true_learner(store: Store, model_art: Artifact) -> LearnerConfig | None:
@@ -92,7 +92,7 @@ def run(
         ppo = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
     returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
     info = {
-        "baseline": cfg.baseline, "mode": mode, "task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m},
+        "baseline": cfg.baseline, "mode": mode, "task": TaskRecord.of(task).to_json(),
         "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha,
         "observation": observation_names(task), "training": {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)},
     }
