@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -23,6 +23,11 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from midle_cli import __version__
 from midle_cli.artifacts import Store
 from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, ArtifactError, MidleError, UsageError
+
+if TYPE_CHECKING:
+    from midle_cli.settings import Layers
+    from midle_cli.stages.common import Progress as StageProgress
+    from midle_cli.stages.common import StageResult
 
 app = typer.Typer(
     name="midle",
@@ -103,7 +108,21 @@ def progress_bar(label: str) -> Iterator[Callable[[int, int], None] | None]:
         yield update
 
 
-def _stage_text(result: Any, verb: str) -> str:
+def layers(flags: dict[str, Any], sets: list[str] | None, config: Path | None) -> Layers:
+    """The settings a stage command was given: its named options, --set items and --config file."""
+    from midle_cli.settings import Layers
+
+    return Layers(flags, tuple(sets or ()), config)
+
+
+def run_stage(label: str, verb: str, as_json: bool, call: Callable[[StageProgress | None], StageResult]) -> None:
+    """The tail every stage command shares: run the stage under a progress bar, then print its result."""
+    with progress_bar(label) as bar:
+        result = call(bar)
+    emit(result.as_json(), as_json, _stage_text(result, verb))
+
+
+def _stage_text(result: StageResult, verb: str) -> str:
     art = result.artifact
     if result.up_to_date:
         return f"{art.kind} {art.id} is up to date ({art.path})"
@@ -149,15 +168,12 @@ def simulate(
 
     Example: midle simulate --task robot-arm --learner threshold --episodes 50 --seed 1
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import simulate as stage
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
              "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics}
-    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config)
-    with progress_bar("simulate") as bar:
-        result = stage.run(resolved, open_store(store), force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "wrote"))
+    resolved = stage.resolve_settings(layers(flags, set_, config))
+    run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, open_store(store), force=force, progress=bar))
 
 
 @app.command()
@@ -182,7 +198,6 @@ def fit(
 
     Example: midle fit --demos latest --epochs 50   |   midle fit --score-only --model latest --demos 3f9a
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import fit as stage
 
     st = open_store(store)
@@ -192,10 +207,8 @@ def fit(
         emit(out, as_json, text)
         return
     flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
-    resolved = resolve("fit", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.demos_task(st, demos))
-    with progress_bar("fit") as bar:
-        result = stage.run(resolved, st, demos=demos, init_from=init_from, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "fitted"))
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config), demos)
+    run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=art, init_from=init_from, force=force, progress=bar))
 
 
 @app.command()
@@ -217,16 +230,13 @@ def teach(
 
     Example: midle teach --model latest --baseline active-teach --timesteps 150000
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import teach as stage
 
     check_task(task)
     st = open_store(store)
     flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
-    resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model))
-    with progress_bar("teach") as bar:
-        result = stage.run(resolved, st, model=model, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "trained"))
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config), model)
+    run_stage("teach", "trained", as_json, lambda bar: stage.run(resolved, st, model=art, force=force, progress=bar))
 
 
 @app.command()
@@ -252,18 +262,14 @@ def evaluate(
 
     Example: midle evaluate --seeds 20 --episodes 10 --backend dask
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import evaluate as stage
 
     check_task(task)
     st = open_store(store)
     flags = {"evaluate.task": task, "evaluate.learner": learner, "evaluate.seeds": seeds, "evaluate.seed": seed, "evaluate.episodes": episodes,
              "evaluate.physics": physics, "evaluate.backend": backend, "evaluate.scheduler": scheduler, "evaluate.workers": workers}
-    base = stage.policies_task(st, policy, task)
-    resolved = resolve("evaluate", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=base)
-    with progress_bar("evaluate") as bar:
-        result = stage.run(resolved, st, policies=policy, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "evaluated"))
+    resolved, arts = stage.resolve_settings(st, layers(flags, set_, config), policy, task)
+    run_stage("evaluate", "evaluated", as_json, lambda bar: stage.run(resolved, st, policies=arts, force=force, progress=bar))
 
 
 @app.command()
@@ -289,7 +295,6 @@ def ingest(
 
     Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5   |   midle ingest --watch-dir incoming --mapping map.toml
     """
-    from midle_cli.config import resolve
     from midle_cli.pipeline import watch
     from midle_cli.stages import ingest as stage
 
@@ -298,7 +303,7 @@ def ingest(
         return
     flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
              "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
-    resolved = resolve("ingest", flags=flags, sets=set_, config_file=config, uses_learner=False)
+    resolved = stage.resolve_settings(layers(flags, set_, config))
     with progress_bar("ingest") as bar:
         if watch_dir is not None:
             watched = watch.run(resolved, open_store(store), watch_dir, paths=list(paths or []), force=force, progress=bar)
@@ -326,12 +331,11 @@ def report(
     Example: midle report --evaluation latest --model latest   |   midle report --demos 3f9a --format md
     """
     from midle_cli.artifacts import report_io
-    from midle_cli.config import resolve
     from midle_cli.reporting.render import terminal_table
     from midle_cli.stages import report as stage
 
     formats = [f.strip() for f in format_.split(",") if f.strip()] if format_ is not None else None
-    resolved = resolve("report", flags={"report.formats": formats}, sets=set_, config_file=config, uses_learner=False)
+    resolved = stage.resolve_settings(layers({"report.formats": formats}, set_, config))
     result = stage.run(resolved.stage, open_store(store), evaluation=evaluation, model=model, demos=demos, force=force)
     stats = report_io.read_stats(result.artifact.path)
     if not as_json:
@@ -508,7 +512,8 @@ def config_show(
     """
     import dataclasses
 
-    from midle_cli.config import STAGE_CONFIGS, render_toml, resolve
+    from midle_cli.config import STAGE_CONFIGS, resolve
+    from midle_cli.settings import render_toml
 
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")

@@ -1,38 +1,24 @@
-"""Typed configuration: defaults < TOML file < MIDLE_* environment < flags and --set.
+"""Each stage's config class (a frozen dataclass of its settings, with their checks) and the typed ``resolve_stage``.
 
-Every value has a dotted key ``section.field``: the stage's own section (``simulate.episodes``),
-``task.<constant>`` for the chosen task, ``learner.<constant>`` for the chosen learner. The
-same keys work in a TOML file (``[simulate]`` / ``[task]`` / ``[learner]`` tables), in the
-environment (``MIDLE_SIMULATE__EPISODES=100``, value parsed as JSON) and on the command line
-(``--set task.beta=30``). An unknown key is a usage error that lists the valid keys.
+How values are layered and coerced is the settings engine's (settings.py); the settings
+themselves, their defaults and their valid ranges are here.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import os
-import types
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
-
-import tomllib
+from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import UsageError
-from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.physics import check_physics
-from midle_cli.tasks import DEFAULT_TASK, Task, task_class
+from midle_cli.settings import C, Layers, Resolved, resolve_layers
+from midle_cli.tasks import DEFAULT_TASK, task_class
 
-ENV_PREFIX = "MIDLE_"
 MAX_SEED = 2**63 - 1
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
-RANDOM_STREAM_OFFSET = 1_000_003
-"""Evaluate's Random baseline draws its perturbations from seed + this (a stream apart from the episodes')."""
 
 
 def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
@@ -177,15 +163,6 @@ class FitConfig:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
 
 
-TEACHING_TASKS = ("lunar-lander", "robot-arm")
-TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
-
-
-def task_family(task: str) -> str:
-    """'teaching' for the tasks where the robot teaches dynamics, else 'assistance'."""
-    return "teaching" if task in TEACHING_TASKS else "assistance"
-
-
 @dataclass(frozen=True)
 class TeachConfig:
     """Settings of `midle teach` (the task comes from the model artifact)."""
@@ -221,6 +198,8 @@ class TeachConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
+        from midle_cli.teaching.baselines import TRAINED_BASELINES  # here, not above: the teaching package loads SB3
+
         known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
         if self.baseline not in known:
             raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")
@@ -310,6 +289,8 @@ class EvaluateConfig:
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")
+        from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET  # here, not above: the teaching package loads SB3
+
         check_seed("evaluate.seed", self.seed, MAX_SEED - self.seeds - RANDOM_STREAM_OFFSET)  # seed + s, + the Random stream
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"evaluate.alpha must be in [0, 1], got {self.alpha}")
@@ -325,167 +306,6 @@ STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestCo
                                   "evaluate": EvaluateConfig, "report": ReportConfig}
 
 
-class Resolved(NamedTuple):
-    """A stage's fully resolved configuration."""
-
-    stage: Any  # the stage's config dataclass
-    task: Task
-    learner: LearnerConfig | None
-
-    def as_dict(self, stage_name: str) -> dict[str, Any]:
-        """Plain, JSON-able form used for ids, manifests and `midle config show`."""
-        out: dict[str, Any] = {stage_name: dataclasses.asdict(self.stage)}
-        out["task"] = TaskRecord.of(self.task).settings()
-        if self.learner is not None:
-            out["learner"] = dataclasses.asdict(self.learner)
-        return out
-
-
-# ---------------------------------------------------------------------------------------
-# Layers of values
-
-
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """``--set key=value`` items (value as JSON, else a plain string) -> {key: value}."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise UsageError(f"--set expects KEY=VALUE (e.g. task.beta=30), got '{item}'")
-        out[key.strip()] = _parse_scalar(raw.strip())
-    return out
-
-
-def _parse_scalar(raw: str) -> Any:
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError:
-        return raw
-
-
-def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
-    """Parse a TOML file; a missing, unreadable or malformed file is a UsageError naming it."""
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise UsageError(f"{what} {path} does not exist; fix: {missing_fix}") from None
-    except IsADirectoryError:
-        raise UsageError(f"{what} {path} is a directory; fix: give a TOML file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise UsageError(f"{what} {path} is not valid TOML ({exc}); fix: check its syntax") from None
-
-
-def read_toml(path: Path) -> dict[str, Any]:
-    """A TOML config file flattened to dotted keys."""
-    data = load_toml(path, "config file", "give an existing --config FILE")
-    flat: dict[str, Any] = {}
-    for section, table in data.items():
-        if not isinstance(table, dict):
-            raise UsageError(f"config file {path}: '{section}' must be a [table] of settings, got a value")
-        for key, value in table.items():
-            flat[f"{section}.{key}"] = value
-    return flat
-
-
-def read_env(env: Mapping[str, str]) -> dict[str, Any]:
-    """MIDLE_SECTION__KEY variables -> {section.key: value}."""
-    out: dict[str, Any] = {}
-    for name, raw in env.items():
-        if name.startswith(ENV_PREFIX) and "__" in name:
-            section, _, key = name[len(ENV_PREFIX) :].partition("__")
-            out[f"{section.lower()}.{key.lower()}"] = _parse_scalar(raw)
-    return out
-
-
-# ---------------------------------------------------------------------------------------
-# Coercion and application
-
-
-def _field_types(cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-def coerce(key: str, value: Any, typ: Any) -> Any:
-    """Convert a JSON/TOML value to the annotated type of ``key``, or raise a UsageError."""
-    origin = typing.get_origin(typ)
-    if origin in (typing.Union, types.UnionType):
-        options = typing.get_args(typ)
-        if value is None and type(None) in options:
-            return None
-        errors = []
-        for option in options:
-            if option is type(None):
-                continue
-            try:
-                return coerce(key, value, option)
-            except UsageError as exc:
-                errors.append(str(exc))
-        raise UsageError(errors[0])
-    if origin is tuple:
-        args = typing.get_args(typ)
-        if not isinstance(value, (list, tuple)):
-            raise UsageError(f"{key}: expected a list, got {_show(value)}")
-        inner = args[0]
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(coerce(key, v, inner) for v in value)
-        if len(args) != len(value):
-            raise UsageError(f"{key}: expected a list of {len(args)} values, got {len(value)}")
-        return tuple(coerce(key, v, t) for v, t in zip(value, args))
-    if typ is bool:
-        if isinstance(value, bool):
-            return value
-        raise UsageError(f"{key}: expected true or false, got {_show(value)}")
-    if typ is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise UsageError(f"{key}: expected an integer, got {_show(value)}")
-    if typ is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(value):
-                raise UsageError(f"{key}: expected a finite number, got {_show(value)}")
-            return float(value)
-        raise UsageError(f"{key}: expected a number, got {_show(value)}")
-    if typ is str:
-        if isinstance(value, str):
-            return value
-        raise UsageError(f"{key}: expected a string, got {_show(value)}")
-    raise TypeError(f"{key}: settings of type {typ} are not supported")
-
-
-def _show(value: Any) -> str:
-    """A setting's value as JSON for a message; values JSON has no form for (a TOML date) as their text."""
-    return json.dumps(value, default=str)
-
-
-def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
-    """A copy of the dataclass ``obj`` with ``{field: value}`` applied; unknown fields are usage errors."""
-    types_ = _field_types(type(obj))
-    unknown = sorted(set(values) - set(types_))
-    if unknown:
-        raise UsageError(
-            f"unknown setting '{section}.{unknown[0]}'; valid keys: "
-            + ", ".join(f"{section}.{k}" for k in types_)
-        )
-    changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in values.items()}
-    return dataclasses.replace(obj, **changes)
-
-
-def _split(layer: Mapping[str, Any], stage: str) -> dict[str, dict[str, Any]]:
-    """{section.key: v} -> {section: {key: v}}, rejecting sections that cannot apply."""
-    known = {stage, "task", "learner"} | set(STAGE_CONFIGS)
-    out: dict[str, dict[str, Any]] = {}
-    for dotted, value in layer.items():
-        section, sep, key = dotted.partition(".")
-        if not sep or not key:
-            raise UsageError(f"setting '{dotted}' must be SECTION.KEY (e.g. task.beta)")
-        if section not in known:
-            raise UsageError(f"unknown section '{section}' in '{dotted}'; valid sections: {', '.join(sorted(known))}")
-        out.setdefault(section, {})[key] = value
-    return out
-
-
 def resolve(
     stage: str,
     *,
@@ -495,80 +315,16 @@ def resolve(
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
     task_base: TaskRecord | None = None,
-) -> Resolved:
-    """Resolve a stage's configuration from all layers (defaults < file < env < --set < flags).
-
-    Args:
-        stage: the stage name (a key of STAGE_CONFIGS).
-        flags: ``{section.key: value}`` from named CLI flags; None values are ignored.
-        sets: ``--set key=value`` items.
-        config_file: an optional TOML file.
-        env: the environment (defaults to os.environ).
-        uses_learner: whether the stage has a learner section.
-        task_base: the task (name and constants) to start from instead of the stage's
-            ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
-    """
-    if stage not in STAGE_CONFIGS:
-        raise UsageError(f"unknown stage '{stage}'; valid stages: {', '.join(STAGE_CONFIGS)}")
-    env = os.environ if env is None else env
-    if config_file is None and env.get("MIDLE_CONFIG"):
-        config_file = Path(env["MIDLE_CONFIG"])
-    layers = [read_toml(config_file) if config_file else {}, read_env(env), parse_set(sets or [])]
-    named = {k: v for k, v in (flags or {}).items() if v is not None}
-    merged: dict[str, dict[str, Any]] = {}
-    origins = (f"config file {config_file}", "environment (MIDLE_* variables)", "--set", "options")
-    for origin, layer in zip(origins, (*layers, named)):
-        try:
-            for section, values in _split(layer, stage).items():
-                if section in STAGE_CONFIGS:  # a bad key or type is reported with the layer it came from
-                    apply(section, STAGE_CONFIGS[section](), values)
-                merged.setdefault(section, {}).update(values)
-        except UsageError as exc:
-            raise UsageError(f"{origin}: {exc}" if origin not in ("--set", "options") else str(exc)) from None
-    stage_cfg = apply(stage, STAGE_CONFIGS[stage](), merged.get(stage, {}))
-    stage_cfg.validate()
-    if task_base is not None:
-        task = task_base.build(merged.get("task", {}))
-    else:
-        # fit, teach and evaluate leave their task unset (their input artifact's); without one, the default task's constants
-        task = build_task(getattr(stage_cfg, "task", None) or DEFAULT_TASK, merged.get("task", {}))
-    learner = None
-    if uses_learner:
-        learner_values = dict(merged.get("learner", {}))
-        name = learner_values.pop("name", None)
-        if name is not None and not isinstance(name, str):
-            raise UsageError(f"learner.name: expected a string, got {_show(name)}")
-        learner = apply("learner", learner_config(task, name), learner_values)
-        learner.validate(task)
-    elif merged.get("learner"):
-        raise UsageError(f"stage {stage} has no learner settings; remove the learner.* keys")
-    return Resolved(stage_cfg, task, learner)
+) -> Resolved[Any]:
+    """The settings of the stage named ``stage`` from every layer (settings.resolve_layers over STAGE_CONFIGS)."""
+    return resolve_layers(stage, STAGE_CONFIGS, flags=flags, sets=sets, config_file=config_file, env=env, uses_learner=uses_learner,
+                          task_base=task_base)
 
 
-def build_task(name: str, values: Mapping[str, Any]) -> Task:
-    """The task ``name`` with ``{constant: value}`` applied and validated."""
-    if values.get("name", name) != name:
-        raise UsageError(f"task.name '{values['name']}' conflicts with the chosen task '{name}'; give one of them")
-    task = apply("task", task_class(name)(), {k: v for k, v in values.items() if k != "name"})
-    task.validate()
-    return task
-
-
-def render_toml(values: dict[str, Any]) -> str:
-    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented)."""
-    lines: list[str] = []
-    for section, table in values.items():
-        lines.append(f"[{section}]")
-        for key, value in table.items():
-            if key == "name" and section == "task":
-                continue
-            text = json.dumps(_plain(value))
-            lines.append(f"# {key} = (unset: default)" if value is None else f"{key} = {text}")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    return value
+def resolve_stage(cls: type[C], layers: Layers, *, uses_learner: bool = False, task_base: TaskRecord | None = None) -> Resolved[C]:
+    """``resolve`` for the stage whose config class is ``cls``, typed by it."""
+    stage = next(name for name, config in STAGE_CONFIGS.items() if config is cls)
+    resolved = resolve(stage, flags=layers.flags, sets=list(layers.sets), config_file=layers.config_file, env=layers.env,
+                       uses_learner=uses_learner, task_base=task_base)
+    stage_cfg: C = resolved.stage  # STAGE_CONFIGS[stage] is cls, so resolve built a cls
+    return Resolved(stage_cfg, resolved.task, resolved.learner)

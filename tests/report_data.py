@@ -28,9 +28,9 @@ from midle_cli.artifacts import Store, evaluation_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.task_record import TaskRecord
-from midle_cli.config import build_task
 from midle_cli.learners import Learner, learner_config
 from midle_cli.rollout import RandomCorrection, rollout
+from midle_cli.settings import build_task
 from midle_cli.tasks import Task, TaskState
 
 TEACHING = ("active-teach", "oracle", "passive-learn", "random")

@@ -109,3 +109,52 @@ def test_modules_and_functions_stay_small(path: Path) -> None:
 
 def test_no_grab_bag_modules() -> None:
     assert not [p for p in PACKAGE.rglob("*.py") if p.stem in {"utils", "helpers", "misc", "common_utils"}]
+
+
+def annotations(path: Path) -> list[ast.expr]:
+    """Every parameter and return annotation of the functions in a module."""
+    out: list[ast.expr] = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            args = node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+            out += [a.annotation for a in args if a.annotation is not None] + ([node.returns] if node.returns else [])
+    return out
+
+
+def settings_typed_loosely(path: Path) -> list[str]:
+    """Annotations that leave a stage's settings untyped: a bare `Resolved`, `Resolved[Any]`, or a `cfg` parameter typed Any."""
+    bad = [ast.unparse(a) for a in annotations(path) for n in ast.walk(a)
+           if isinstance(n, ast.Name) and n.id == "Resolved" and not any(isinstance(s, ast.Subscript) and s.value is n for s in ast.walk(a))]
+    bad += [ast.unparse(a) for a in annotations(path) if isinstance(a, ast.Subscript) and ast.unparse(a.value) == "Resolved"
+            and ast.unparse(a.slice) == "Any"]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            bad += [f"{a.arg}: Any" for a in node.args.args + node.args.kwonlyargs
+                    if a.arg == "cfg" and a.annotation is not None and ast.unparse(a.annotation) == "Any"]
+    return bad
+
+
+@pytest.mark.parametrize("path", modules("stages", "pipeline"), ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_a_stages_settings_are_typed_by_its_config_class(path: Path) -> None:
+    assert not settings_typed_loosely(path), f"{path.name}: {settings_typed_loosely(path)}"
+
+
+def test_the_settings_check_sees_loose_types(tmp_path: Path) -> None:
+    probe = tmp_path / "probe.py"
+    probe.write_text("def a(r: Resolved) -> None: ...\ndef b(r: Resolved[Any]) -> None: ...\ndef c(cfg: Any) -> None: ...\n"
+                     "def d(r: Resolved[FitConfig], cfg: FitConfig) -> Resolved[FitConfig]: ...\n")
+    assert settings_typed_loosely(probe) == ["Resolved", "Resolved[Any]", "cfg: Any"]
+
+
+@pytest.mark.parametrize("name", STAGE_MODULES)
+def test_each_stage_resolves_its_settings_in_one_place(name: str) -> None:
+    """Every stage with settings has one `resolve_settings`; the CLI and the pipeline call it instead of resolving themselves."""
+    tree = ast.parse((PACKAGE / "stages" / f"{name}.py").read_text())
+    defined = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    has_settings = "STAGE" in {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+    assert ("resolve_settings" in defined) == has_settings, name
+    for caller in ("cli.py", "pipeline/steps.py"):
+        called = {n.func.id for n in ast.walk(ast.parse((PACKAGE / caller).read_text()))
+                  if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+        assert "resolve_stage" not in called, caller
+    assert "resolve" not in imported_from(PACKAGE / "pipeline" / "steps.py", "midle_cli.config")

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from midle_cli.config import parse_set, render_toml, resolve
+from midle_cli.config import resolve
 from midle_cli.errors import UsageError
+from midle_cli.settings import parse_set, render_toml
 
 
 def test_precedence_of_every_layer(tmp_path: Path) -> None:

@@ -19,9 +19,10 @@ from scipy import stats
 from midle_cli.artifacts import Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.schemas import load_schema
-from midle_cli.config import ReportConfig, build_task
+from midle_cli.config import ReportConfig
 from midle_cli.reporting import sections
 from midle_cli.reporting.tables import BASELINES
+from midle_cli.settings import build_task
 from midle_cli.stages.report import report_id
 
 PNG = b"\x89PNG\r\n\x1a\n"

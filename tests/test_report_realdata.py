@@ -16,8 +16,8 @@ from report_data import study_demos
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
-from midle_cli.config import build_task
 from midle_cli.reporting import realdata
+from midle_cli.settings import build_task
 from midle_cli.tasks import TaskState
 
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from midle_cli.artifacts.task_record import TaskRecord, task_of
-from midle_cli.config import build_task
 from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.settings import build_task
 from midle_cli.tasks import TASKS
 
 

@@ -60,7 +60,7 @@ class TaskRecord:
 
     def build(self, overrides: Mapping[str, Any] | None = None) -> Task:
         """The task with its recorded constants, then ``overrides`` applied; both checked like any setting."""
-        from midle_cli.config import build_task  # here, not above: the settings import this record
+        from midle_cli.settings import build_task  # here, not above: the settings engine imports this record
 
         return build_task(self.name, {**self.constants, **(overrides or {})})
 

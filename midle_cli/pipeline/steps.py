@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store, report_io
-from midle_cli.artifacts.task_record import TaskRecord
-from midle_cli.config import Resolved, resolve
+from midle_cli.config import FitConfig
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import SOURCES, Chain
+from midle_cli.settings import Layers, Resolved
 from midle_cli.stages import evaluate, fit, ingest, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
 
@@ -84,9 +84,9 @@ def flags(chain: Chain, stage: str) -> dict[str, Any]:
     return out
 
 
-def _resolve(ctx: Context, stage: str, extra: dict[str, Any] | None = None, task_base: TaskRecord | None = None) -> Resolved:
-    return resolve(stage, flags={**flags(ctx.chain, stage), **(extra or {})}, env=environment(), uses_learner=stage == "simulate",
-                   task_base=task_base)
+def _layers(ctx: Context, stage: str, extra: dict[str, Any] | None = None) -> Layers:
+    """The study's settings of one stage, over the MIDLE_* environment."""
+    return Layers({**flags(ctx.chain, stage), **(extra or {})}, env=environment())
 
 
 def _planned(ctx: Context, step: str, kind: str, aid: str) -> Outcome:
@@ -103,7 +103,7 @@ def _ran(ctx: Context, step: str, result: StageResult) -> Outcome:
 
 
 def _simulate(ctx: Context) -> Outcome:
-    resolved = _resolve(ctx, "simulate")
+    resolved = simulate.resolve_settings(_layers(ctx, "simulate"))
     if not ctx.execute:
         out = _planned(ctx, "simulate", "demos", simulate.demos_id(resolved))
     else:
@@ -114,7 +114,7 @@ def _simulate(ctx: Context) -> Outcome:
 
 
 def _ingest(ctx: Context) -> Outcome:
-    resolved = _resolve(ctx, "ingest")
+    resolved = ingest.resolve_settings(_layers(ctx, "ingest"))
     paths = list(ctx.chain.paths)
     if ctx.chain.watch_dir is not None:
         found = watch.scan(ctx.store, ctx.chain.watch_dir, resolved)
@@ -142,7 +142,7 @@ def _nothing_new(ctx: Context, found: watch.Scan) -> Outcome:
     return Outcome(ctx.chain.name, "ingest", "demos", NOTHING_NEW, last.id, str(last.path), summary=counts, detail=text)
 
 
-def _init_model(ctx: Context, resolved: Resolved, demos: str) -> str | None:
+def _init_model(ctx: Context, resolved: Resolved[FitConfig], demos: str) -> str | None:
     """The model fit starts from: none, an id, or for 'latest' this chain's own fit of these demos, else the task's newest model."""
     ref = ctx.chain.init_from
     if ref is None:
@@ -161,26 +161,26 @@ def _init_model(ctx: Context, resolved: Resolved, demos: str) -> str | None:
 
 def _fit(ctx: Context) -> Outcome:
     assert ctx.demos is not None
-    resolved = _resolve(ctx, "fit", task_base=fit.demos_task(ctx.store, ctx.demos))
+    resolved, demos = fit.resolve_settings(ctx.store, _layers(ctx, "fit"), ctx.demos)
     init = _init_model(ctx, resolved, ctx.demos)
     if not ctx.execute:
         out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.demos, init))
     else:
         with ctx.bar("fit") as bar:
-            out = _ran(ctx, "fit", fit.run(resolved, ctx.store, demos=ctx.demos, init_from=init, progress=bar))
+            out = _ran(ctx, "fit", fit.run(resolved, ctx.store, demos=demos, init_from=init, progress=bar))
     ctx.model = out.id if out.status != WOULD_RUN else None
     return out._replace(detail=f"from model {init}" if init else "")
 
 
 def _teach(ctx: Context, baseline: str) -> Outcome:
     assert ctx.model is not None
-    resolved = _resolve(ctx, "teach", {"teach.baseline": baseline}, task_base=teach.model_task(ctx.store, ctx.model))
+    resolved, model = teach.resolve_settings(ctx.store, _layers(ctx, "teach", {"teach.baseline": baseline}), ctx.model)
     step = f"teach {baseline}"
     if not ctx.execute:
         out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.model))
     else:
         with ctx.bar(step) as bar:
-            out = _ran(ctx, step, teach.run(resolved, ctx.store, model=ctx.model, progress=bar))
+            out = _ran(ctx, step, teach.run(resolved, ctx.store, model=model, progress=bar))
     if out.id is not None and out.status != WOULD_RUN:
         ctx.policies[baseline] = out.id
     return out
@@ -188,18 +188,18 @@ def _teach(ctx: Context, baseline: str) -> Outcome:
 
 def _evaluate(ctx: Context) -> Outcome:
     ids = [ctx.policies[b] for b in ctx.chain.baselines]
-    resolved = _resolve(ctx, "evaluate", task_base=evaluate.policies_task(ctx.store, ids, None))
+    resolved, policies = evaluate.resolve_settings(ctx.store, _layers(ctx, "evaluate"), ids, None)
     if not ctx.execute:
         out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, dict(ctx.policies)))
     else:
         with ctx.bar("evaluate") as bar:
-            out = _ran(ctx, "evaluate", evaluate.run(resolved, ctx.store, policies=ids, progress=bar))
+            out = _ran(ctx, "evaluate", evaluate.run(resolved, ctx.store, policies=policies, progress=bar))
     ctx.evaluation = out.id if out.status != WOULD_RUN else None
     return out
 
 
 def _report(ctx: Context) -> Outcome:
-    cfg = _resolve(ctx, "report").stage
+    cfg = report.resolve_settings(_layers(ctx, "report")).stage
     inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
     if not ctx.execute:
         out = _planned(ctx, "report", "report", report.report_id(cfg, inputs))

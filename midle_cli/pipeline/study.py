@@ -29,9 +29,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from midle_cli.config import STAGE_CONFIGS, TRAINED_BASELINES, apply, build_task, load_toml, task_family
+from midle_cli.config import STAGE_CONFIGS
 from midle_cli.errors import UsageError
 from midle_cli.learners import learner_config
+from midle_cli.settings import apply, build_task, load_toml
+from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")

@@ -13,9 +13,10 @@ from typing import Any, NamedTuple
 
 from midle_cli import ingest as readers
 from midle_cli.artifacts import Artifact, Store
-from midle_cli.config import Resolved
+from midle_cli.config import IngestConfig
 from midle_cli.errors import UsageError
 from midle_cli.ingest import mapping as mapping_io
+from midle_cli.settings import Resolved
 from midle_cli.stages import ingest as ingest_stage
 from midle_cli.stages.common import Progress, StageResult
 
@@ -60,7 +61,7 @@ def ingested_hashes(store: Store) -> set[str]:
     return out
 
 
-def _format(resolved: Resolved) -> str:
+def _format(resolved: Resolved[IngestConfig]) -> str:
     """The one format the folder's logs are read as: --format, else the mapping's [source] format, else from each name."""
     cfg = resolved.stage
     if cfg.format != "auto":
@@ -68,7 +69,7 @@ def _format(resolved: Resolved) -> str:
     return mapping_io.load(Path(cfg.mapping) if cfg.mapping else None).format or "auto"
 
 
-def scan(store: Store, folder: Path, resolved: Resolved) -> Scan:
+def scan(store: Store, folder: Path, resolved: Resolved[IngestConfig]) -> Scan:
     """The log files under ``folder`` (of the ingest's format) whose content the store has not ingested."""
     if not folder.is_dir():
         raise UsageError(f"--watch-dir {folder} is not a folder; fix: create it, or give the folder the logs are dropped into")
@@ -98,7 +99,7 @@ def newest_from(store: Store, folder: Path) -> Artifact | None:
     return max(found, key=lambda a: (a.manifest["created"], a.id), default=None)
 
 
-def run(resolved: Resolved, store: Store, folder: Path, *, paths: list[Path] | None = None, force: bool = False,
+def run(resolved: Resolved[IngestConfig], store: Store, folder: Path, *, paths: list[Path] | None = None, force: bool = False,
         progress: Progress | None = None) -> WatchResult:
     """Ingest the new logs of ``folder`` into one demos artifact; nothing new: no artifact, and it says so."""
     if paths:

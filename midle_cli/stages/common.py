@@ -46,6 +46,11 @@ def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | Non
     return StageResult(found, True, found.manifest["summary"])
 
 
+def loaded(store: Store, kind: str, ref: str | Artifact | None) -> Artifact:
+    """An input artifact: as given when the stage's resolve_settings already loaded (and verified) it, else loaded now."""
+    return ref if isinstance(ref, Artifact) else store.load(kind, ref)
+
+
 @contextmanager
 def torch_threads(n: int) -> Iterator[None]:
     """Run with n intra-op threads: small batched tensors are fastest, and unaffected by busy cores, on one."""

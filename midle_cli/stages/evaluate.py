@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -12,15 +13,17 @@ import torch
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.task_record import TaskRecord, task_of
-from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, task_family
+from midle_cli.config import EvaluateConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Robot, rollout
-from midle_cli.stages.common import Progress, StageResult, existing
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.common import Progress, StageResult, existing, loaded
 from midle_cli.tasks import Task
+from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET, task_family
 from midle_cli.teaching.metrics import episode_summary, step_metrics
 from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
 
@@ -31,10 +34,10 @@ ORDER = ("active-teach", "learning-assist", "oracle", "static-assist", "passive-
 EXECUTION = ("backend", "scheduler", "workers")  # how jobs run never changes the result, nor the id
 
 
-def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -> list[Artifact]:
+def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name: str | None) -> list[Artifact]:
     """The given policies, or the newest policy of each trained baseline (for --task or the newest task)."""
     if refs:
-        return [store.load("policy", ref) for ref in refs]
+        return [loaded(store, "policy", ref) for ref in refs]
     found = [store.find("policy", i) for i in store.ids("policy")]
     arts = sorted((a for a in found if a is not None), key=lambda a: (a.manifest["created"], a.id))
     if task_name is None and arts:
@@ -48,12 +51,13 @@ def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -
     return [store.load("policy", a.id) for a in newest.values()]
 
 
-def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> TaskRecord:
-    """The task of the (first) policy to evaluate, to resolve the stage's settings."""
-    return task_of("policy", find_policies(store, refs, task_name)[0].path)
+def resolve_settings(store: Store, layers: Layers, policies: list[str] | None, task: str | None) -> tuple[Resolved[EvaluateConfig], list[Artifact]]:
+    """The stage's settings on the task of the (first) policy, and the policies (found, loaded and verified here, once)."""
+    arts = find_policies(store, policies, task)
+    return resolve_stage(EvaluateConfig, layers, task_base=task_of("policy", arts[0].path)), arts
 
 
-def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
+def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
     family = task_family(task.name)
     baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
     record = TaskRecord.of(task).to_json()
@@ -110,7 +114,7 @@ def evaluation_inputs(policies: dict[str, str]) -> list[dict[str, str]]:
     return [{"kind": "policy", "id": id, "role": b} for b, id in sorted(policies.items())]
 
 
-def evaluation_id(resolved: Resolved, policies: dict[str, str]) -> str:
+def evaluation_id(resolved: Resolved[EvaluateConfig], policies: dict[str, str]) -> str:
     """Id of the evaluation of ``{baseline: policy id}`` under these settings (how jobs run does not count)."""
     config = resolved.as_dict(STAGE)
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
@@ -118,10 +122,11 @@ def evaluation_id(resolved: Resolved, policies: dict[str, str]) -> str:
 
 
 def run(
-    resolved: Resolved, store: Store, *, policies: list[str] | None = None, force: bool = False, progress: Progress | None = None,
+    resolved: Resolved[EvaluateConfig], store: Store, *, policies: Sequence[str | Artifact] | None = None, force: bool = False,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Evaluate every baseline and publish an evaluation artifact (or find it up to date)."""
-    cfg, task, _ = resolved
+    cfg, task = resolved.stage, resolved.task
     arts = find_policies(store, policies, cfg.task)
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
     config = resolved.as_dict(STAGE)
@@ -135,7 +140,7 @@ def run(
     done = (lambda n: progress(n, len(jobs))) if progress else None
     results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
     steps, episodes = _tables(jobs, results)
-    info = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner),
+    info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
             "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
     summary = _summary(task, info["baselines"], episodes, cfg)
@@ -145,7 +150,9 @@ def run(
     return StageResult(art, False, summary)
 
 
-def _check_policies(store: Store, arts: list[Artifact], task: Task, cfg: Any) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
+def _check_policies(
+    store: Store, arts: list[Artifact], task: Task, cfg: EvaluateConfig
+) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
     by_baseline: dict[str, Artifact] = {}
     models: dict[str, Path] = {}
     learners = []
@@ -190,7 +197,7 @@ def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) ->
     return steps, episodes
 
 
-def _summary(task: Task, baselines: list[str], episodes: dict[str, Any], cfg: Any) -> dict[str, Any]:
+def _summary(task: Task, baselines: list[str], episodes: dict[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:
     out: dict[str, Any] = {"task": task.name, "seeds": cfg.seeds, "episodes": cfg.episodes, "physics": cfg.physics}
     names = np.asarray(episodes["baseline"])
     for b in baselines:

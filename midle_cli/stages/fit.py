@@ -12,7 +12,7 @@ from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.task_record import TaskRecord, task_of
-from midle_cli.config import FitConfig, Resolved
+from midle_cli.config import FitConfig, resolve_stage
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.model import (
     LearningDynamicsModel,
@@ -26,16 +26,18 @@ from midle_cli.model import (
     set_feature_scale,
     train,
 )
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.common import Progress, StageResult, existing, loaded, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
 KIND = "model"
 
 
-def demos_task(store: Store, ref: str | None) -> TaskRecord:
-    """The task recorded in a demos artifact."""
-    return task_of("demos", store.resolve("demos", ref).path)
+def resolve_settings(store: Store, layers: Layers, demos: str | None) -> tuple[Resolved[FitConfig], Artifact]:
+    """The stage's settings on the task the demos record, and the demos (loaded and verified here, once)."""
+    art = store.load("demos", demos)
+    return resolve_stage(FitConfig, layers, task_base=task_of("demos", art.path)), art
 
 
 def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: str) -> list[int]:
@@ -115,18 +117,18 @@ def model_inputs(demos_id: str, init_id: str | None) -> list[dict[str, str]]:
     return inputs
 
 
-def model_id(resolved: Resolved, demos_id: str, init_id: str | None = None) -> str:
+def model_id(resolved: Resolved[FitConfig], demos_id: str, init_id: str | None = None) -> str:
     """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(demos_id, init_id), [])
 
 
 def run(
-    resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
+    resolved: Resolved[FitConfig], store: Store, *, demos: str | Artifact | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,
 ) -> StageResult:
     """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
-    cfg, task, _ = resolved
-    demos_art = store.load("demos", demos)
+    cfg, task = resolved.stage, resolved.task
+    demos_art = loaded(store, "demos", demos)
     data = demos_io.read(demos_art.path)
     source = f"demos {demos_art.id}"
     if cfg.task is not None and cfg.task != task.name:

@@ -20,7 +20,7 @@ from midle_cli import ingest
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id, sha256_file
-from midle_cli.config import Resolved
+from midle_cli.config import IngestConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.ingest import mapping as mapping_io
 from midle_cli.ingest import templates
@@ -28,6 +28,7 @@ from midle_cli.ingest.assemble import assemble
 from midle_cli.ingest.clean import Rules
 from midle_cli.ingest.resample import normalise
 from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
+from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.tasks import Task
 
@@ -59,7 +60,12 @@ def input_digest(path: Path) -> str:
         raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc}); fix: check that the file exists and is readable") from None
 
 
-def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
+def resolve_settings(layers: Layers) -> Resolved[IngestConfig]:
+    """The stage's settings from these layers (the logs' task is the ingest.task setting)."""
+    return resolve_stage(IngestConfig, layers)
+
+
+def plan(resolved: Resolved[IngestConfig], paths: list[Path]) -> IngestPlan:
     """The demos id of ingesting ``paths`` under these settings: from the settings, the mapping and every file's sha256."""
     cfg = resolved.stage
     if not paths:
@@ -73,9 +79,9 @@ def plan(resolved: Resolved, paths: list[Path]) -> IngestPlan:
     return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
 
 
-def run(resolved: Resolved, store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
+def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], force: bool = False, progress: Progress | None = None) -> StageResult:
     """Read, clean and resample the logs at ``paths`` and publish a demos artifact (or find it up to date)."""
-    cfg, task, _ = resolved
+    cfg, task = resolved.stage, resolved.task
     aid, fmt, mapping, config, raw_inputs = plan(resolved, paths)
     found = existing(store, KIND, aid, force)
     if found is not None:
@@ -145,7 +151,7 @@ def _median_rate(t: np.ndarray) -> float:
         return float(1.0 / np.median(dt)) if len(dt) else float("nan")
 
 
-def _rules(cfg: Any, mapping: mapping_io.Mapping, task: Task, fps: float) -> Rules:
+def _rules(cfg: IngestConfig, mapping: mapping_io.Mapping, task: Task, fps: float) -> Rules:
     need = {"state": task.n, "goal": task.n, "command": task.m, "assist": task.m, "executed": task.m}
     limits = {name: limits_of(mapping.spec(name), dim, name, mapping.where) for name, dim in need.items()}
     resample = {name: mapping.spec(name).resample for name in need}

@@ -18,17 +18,23 @@ from midle_cli import __version__
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, report_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import ReportConfig
+from midle_cli.config import ReportConfig, resolve_stage
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.reporting import hypotheses, realdata, render, sections
 from midle_cli.reporting.figures import fit_figure
 from midle_cli.reporting.statistics import criteria
 from midle_cli.reporting.tables import EvaluationTables, FitTables
+from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import StageResult, existing
 
 STAGE = "report"
 KIND = "report"
 INPUT_KINDS = ("evaluation", "model", "demos")
+
+
+def resolve_settings(layers: Layers) -> Resolved[ReportConfig]:
+    """The stage's settings from these layers (a report has no task of its own)."""
+    return resolve_stage(ReportConfig, layers)
 
 
 def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
@@ -114,7 +120,7 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
         parts.append(sections.Section(notes=[f"no model was given: the true-vs-predicted theta figure of demos {art.id} needs one"]))
     parts.append(sections.user_study(data, art.id, cfg, folder, draw))
     stats["user_study"] = parts[-1].stats
-    return stats["user_study"]
+    return parts[-1].stats
 
 
 def read_evaluation(art: Artifact) -> EvaluationTables:

@@ -11,11 +11,12 @@ from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import Resolved
+from midle_cli.config import SimulateConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Trajectory, rollout
+from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing
 from midle_cli.tasks import Task
 
@@ -25,14 +26,19 @@ MAX_FRAMES = 10_000_000
 """Most frames (episodes x steps) one run simulates: every episode is held in memory at once (~500 bytes a frame)."""
 
 
-def demos_id(resolved: Resolved) -> str:
+def resolve_settings(layers: Layers) -> Resolved[SimulateConfig]:
+    """The stage's settings from these layers (simulate reads no artifact)."""
+    return resolve_stage(SimulateConfig, layers, uses_learner=True)
+
+
+def demos_id(resolved: Resolved[SimulateConfig]) -> str:
     """Id of the demos artifact these settings make (a hash of the resolved settings and the code version)."""
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), inputs=[], raw_inputs=[])
 
 
-def run(resolved: Resolved, store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
+def run(resolved: Resolved[SimulateConfig], store: Store, *, force: bool = False, progress: Progress | None = None) -> StageResult:
     """Simulate the configured learners and publish a demos artifact (or find it up to date)."""
-    cfg, task, learner_cfg = resolved
+    cfg, task, learner_cfg = resolved.stage, resolved.task, resolved.learner
     assert learner_cfg is not None
     check_size(cfg.episodes, task.steps)
     config = resolved.as_dict(STAGE)
@@ -91,7 +97,10 @@ def check_finite(traj: Trajectory, task: Task) -> None:
 def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: dict[str, Any], alpha: float) -> demos_io.DemosData:
     """Flatten a batch of (E, T) trajectories into the demos columns, episode-major."""
     E, T = traj.x.shape[:2]
-    flat = lambda v: v.reshape(E * T, *v.shape[2:]).numpy()  # noqa: E731
+
+    def flat(v: torch.Tensor) -> np.ndarray:
+        return v.reshape(E * T, *v.shape[2:]).numpy()
+
     frame_index = np.tile(np.arange(T), E)
     frames = {
         "index": np.arange(E * T), "episode_index": np.repeat(np.arange(E), T), "frame_index": frame_index,

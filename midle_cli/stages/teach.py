@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import numpy as np
 import torch
@@ -15,21 +14,25 @@ from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.task_record import TaskRecord, task_of
-from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
+from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
-from midle_cli.stages.common import Progress, StageResult, existing, torch_threads
+from midle_cli.model import LearningDynamicsModel
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.common import Progress, StageResult, existing, loaded, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching import TeachingVecEnv
+from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 
 STAGE = "teach"
 KIND = "policy"
 MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
-def model_task(store: Store, ref: str | None) -> TaskRecord:
-    """The task recorded in a model artifact (to resolve the stage's settings)."""
-    return task_of("model", store.resolve("model", ref).path)
+def resolve_settings(store: Store, layers: Layers, model: str | None) -> tuple[Resolved[TeachConfig], Artifact]:
+    """The stage's settings on the task the model records, and the model (loaded and verified here, once)."""
+    art = store.load("model", model)
+    return resolve_stage(TeachConfig, layers, task_base=task_of("model", art.path)), art
 
 
 def true_learner(store: Store, model_art: Artifact) -> LearnerConfig | None:
@@ -63,20 +66,20 @@ def policy_inputs(model_id: str) -> list[dict[str, str]]:
     return [{"kind": "model", "id": model_id, "role": "model"}]
 
 
-def policy_id(resolved: Resolved, model_id: str) -> str:
+def policy_id(resolved: Resolved[TeachConfig], model_id: str) -> str:
     """Id of the policy these settings train with model ``model_id``."""
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), policy_inputs(model_id), [])
 
 
 def run(
-    resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
+    resolved: Resolved[TeachConfig], store: Store, *, model: str | Artifact | None = None, force: bool = False, progress: Progress | None = None
 ) -> StageResult:
     """Train the configured baseline's policy with PPO and publish a policy artifact."""
-    cfg, task, _ = resolved
+    cfg, task = resolved.stage, resolved.task
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
     check_baseline(cfg.baseline, task)
-    model_art = store.load("model", model)
+    model_art = loaded(store, "model", model)
     mode = MODE[cfg.baseline]
     learner = true_learner(store, model_art)
     if mode == "true" and learner is None:
@@ -105,7 +108,9 @@ def run(
     return StageResult(art, False, summary)
 
 
-def _train(cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None) -> PPO:
+def _train(
+    cfg: TeachConfig, task: Task, mode: str, f_phi: LearningDynamicsModel | None, learner: LearnerConfig | None, progress: Progress | None
+) -> PPO:
     torch.manual_seed(cfg.seed)
     env = VecMonitor(TeachingVecEnv(task, mode, cfg.alpha, cfg.n_envs, cfg.seed, model=f_phi, learner=learner))
     ppo = PPO(
