@@ -48,6 +48,7 @@ StoreOpt = typer.Option(None, "--store", help="Artifact store folder [env: MIDLE
 JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout.")
 ConfigOpt = typer.Option(None, "--config", help="TOML file of settings ([simulate], [task], [learner] tables).")
 SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
+TaskFileOpt = typer.Option(None, "--task-file", help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
 ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
 
 
@@ -93,26 +94,29 @@ def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
 
 
 @contextmanager
-def progress_bar(label: str) -> Iterator[Callable[[int, int], None] | None]:
-    """A stderr progress bar on a terminal; None (no output) otherwise."""
-    if not sys.stderr.isatty():
-        yield None
-        return
-    columns = (TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
-    with Progress(*columns, console=err_console, transient=True) as bar:
-        task_id = bar.add_task(label, total=None)
+def progress_bar(label: str, lines: bool = True) -> Iterator[Callable[..., None] | None]:
+    """A stderr progress bar on a terminal; off one, a line per epoch / PPO update on stderr (none when ``lines`` is off)."""
+    from midle_cli.pipeline.log import ProgressLines
 
-        def update(done: int, total: int, info: str = "") -> None:
-            bar.update(task_id, completed=done, total=total, description=f"{label} {info}")
+    if not sys.stderr.isatty():
+        yield ProgressLines(label, lambda line: print(line, file=sys.stderr, flush=True)) if lines else None
+        return
+    columns = (TextColumn(label), BarColumn(), TextColumn("{task.fields[count]}"), TimeElapsedColumn())
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        task_id = bar.add_task(label, total=None, count="")
+
+        def update(done: int, total: int | None, info: str = "") -> None:
+            count = f"{done}/{total}" if total else ""  # the total once a stage knows it, never "None"
+            bar.update(task_id, completed=done, total=total, description=f"{label} {info}", count=count)
 
         yield update
 
 
-def layers(flags: dict[str, Any], sets: list[str] | None, config: Path | None) -> Layers:
-    """The settings a stage command was given: its named options, --set items and --config file."""
+def layers(flags: dict[str, Any], sets: list[str] | None, config: Path | None, task_file: Path | None = None) -> Layers:
+    """The settings a stage command was given: its named options, --set items, --config file and --task-file."""
     from midle_cli.settings import Layers
 
-    return Layers(flags, tuple(sets or ()), config)
+    return Layers(flags, tuple(sets or ()), config, task_file=task_file)
 
 
 def run_stage(label: str, verb: str, as_json: bool, call: Callable[[StageProgress | None], StageResult]) -> None:
@@ -152,6 +156,7 @@ def _root(
 @_errors
 def simulate(
     task: str = typer.Option(None, "--task", help="lunar-lander, robot-arm, goal-influence or preference-influence."),
+    task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="likelihood, prediction-error, threshold or bayes (default: the task's)."),
     episodes: int = typer.Option(None, "--episodes", help="Number of demonstrations [default: 50]."),
     steps: int = typer.Option(None, "--steps", help="Steps per episode [default: the task's]."),
@@ -172,7 +177,7 @@ def simulate(
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
              "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics}
-    resolved = stage.resolve_settings(layers(flags, set_, config))
+    resolved = stage.resolve_settings(layers(flags, set_, config, task_file))
     run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, open_store(store), force=force, progress=bar))
 
 
@@ -181,6 +186,7 @@ def simulate(
 def fit(
     demos: str = typer.Option(None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the demos (an error if they are another)."),
+    task_file: Path = TaskFileOpt,
     epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: 50]."),
     seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: 0]."),
     device: str = typer.Option(None, "--device", help="cpu or cuda [default: cpu]."),
@@ -207,7 +213,7 @@ def fit(
         emit(out, as_json, text)
         return
     flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
-    resolved, art = stage.resolve_settings(st, layers(flags, set_, config), demos)
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), demos)
     run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=art, init_from=init_from, force=force, progress=bar))
 
 
@@ -216,6 +222,7 @@ def fit(
 def teach(
     model: str = typer.Option(None, "--model", help="model artifact f_phi: id, prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the model (an error if it is another)."),
+    task_file: Path = TaskFileOpt,
     baseline: str = typer.Option(None, "--baseline", help="active-teach, learning-assist, oracle or static-assist."),
     timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
     n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
@@ -235,7 +242,7 @@ def teach(
     check_task(task)
     st = open_store(store)
     flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
-    resolved, art = stage.resolve_settings(st, layers(flags, set_, config), model)
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), model)
     run_stage("teach", "trained", as_json, lambda bar: stage.run(resolved, st, model=art, force=force, progress=bar))
 
 
@@ -244,6 +251,7 @@ def teach(
 def evaluate(
     policy: list[str] = typer.Option(None, "--policy", help="Policy artifacts to evaluate (repeatable) [default: the newest per baseline]."),
     task: str = typer.Option(None, "--task", help="Task whose policies to evaluate [default: the newest policy's]."),
+    task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="Evaluate against another learner family (robustness)."),
     seeds: int = typer.Option(None, "--seeds", help="Seeds per baseline [default: 20]."),
     seed: int = typer.Option(None, "--seed", help="First seed [default: 0]."),
@@ -268,7 +276,7 @@ def evaluate(
     st = open_store(store)
     flags = {"evaluate.task": task, "evaluate.learner": learner, "evaluate.seeds": seeds, "evaluate.seed": seed, "evaluate.episodes": episodes,
              "evaluate.physics": physics, "evaluate.backend": backend, "evaluate.scheduler": scheduler, "evaluate.workers": workers}
-    resolved, arts = stage.resolve_settings(st, layers(flags, set_, config), policy, task)
+    resolved, arts = stage.resolve_settings(st, layers(flags, set_, config, task_file), policy, task)
     run_stage("evaluate", "evaluated", as_json, lambda bar: stage.run(resolved, st, policies=arts, force=force, progress=bar))
 
 
@@ -277,6 +285,7 @@ def evaluate(
 def ingest(
     paths: list[Path] = typer.Argument(None, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
     task: str = typer.Option(None, "--task", help="Task the logs demonstrate (sets n, m and the theta layout)."),
+    task_file: Path = TaskFileOpt,
     format_: str = typer.Option(None, "--format", help="auto, csv, jsonl, lerobot, hdf5, rosbag or mcap [default: auto]."),
     mapping: Path = typer.Option(None, "--mapping", help="Mapping file (TOML) naming the source's fields and units."),
     fps: float = typer.Option(None, "--fps", help="Grid rate in frames/s [default: 1/task.dt if set, else the source's]."),
@@ -303,7 +312,7 @@ def ingest(
         return
     flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
              "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
-    resolved = stage.resolve_settings(layers(flags, set_, config))
+    resolved = stage.resolve_settings(layers(flags, set_, config, task_file))
     with progress_bar("ingest") as bar:
         if watch_dir is not None:
             watched = watch.run(resolved, open_store(store), watch_dir, paths=list(paths or []), force=force, progress=bar)
@@ -390,7 +399,7 @@ def pipeline(
     check_non_negative("--wait", wait)
     study = runner.load(config or runner.DEFAULT_STUDY)
     result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait or 0.0, log_file=log_file,
-                        bar=progress_bar)
+                        bar=functools.partial(progress_bar, lines=False))
     emit(result.as_json(), as_json, result.text())
     if result.error is not None:
         raise result.error
@@ -501,6 +510,7 @@ def verify(
 def config_show(
     stage: str = typer.Option("simulate", "--stage", help="Stage whose settings to show."),
     task: str = typer.Option(None, "--task", help="Task whose constants to show."),
+    task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="Learner whose constants to show."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
@@ -517,7 +527,7 @@ def config_show(
 
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
-    resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config)
+    resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config, task_file=task_file)
     values = resolved.as_dict(stage)
     typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))
 

@@ -59,8 +59,8 @@ INGEST_FORMATS = ("auto", "csv", "jsonl", "lerobot", "hdf5", "rosbag", "mcap")
 class IngestConfig:
     """Settings of `midle ingest` (the mapping file's content is recorded beside them)."""
 
-    task: str = DEFAULT_TASK
-    """Task the logs demonstrate (sets the state size n, command size m and the theta layout)."""
+    task: str | None = None
+    """Task the logs demonstrate (sets the state size n, command size m and the theta layout); required."""
     format: str = "auto"
     """Input format: auto (from the paths), csv, jsonl, lerobot, hdf5, rosbag or mcap."""
     mapping: str | None = None
@@ -315,16 +315,17 @@ def resolve(
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
     task_base: TaskRecord | None = None,
+    task_file: Path | None = None,
 ) -> Resolved[Any]:
     """The settings of the stage named ``stage`` from every layer (settings.resolve_layers over STAGE_CONFIGS)."""
     return resolve_layers(stage, STAGE_CONFIGS, flags=flags, sets=sets, config_file=config_file, env=env, uses_learner=uses_learner,
-                          task_base=task_base)
+                          task_base=task_base, task_file=task_file)
 
 
 def resolve_stage(cls: type[C], layers: Layers, *, uses_learner: bool = False, task_base: TaskRecord | None = None) -> Resolved[C]:
     """``resolve`` for the stage whose config class is ``cls``, typed by it."""
     stage = next(name for name, config in STAGE_CONFIGS.items() if config is cls)
     resolved = resolve(stage, flags=layers.flags, sets=list(layers.sets), config_file=layers.config_file, env=layers.env,
-                       uses_learner=uses_learner, task_base=task_base)
+                       uses_learner=uses_learner, task_base=task_base, task_file=layers.task_file)
     stage_cfg: C = resolved.stage  # STAGE_CONFIGS[stage] is cls, so resolve built a cls
     return Resolved(stage_cfg, resolved.task, resolved.learner)

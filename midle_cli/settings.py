@@ -211,6 +211,7 @@ def resolve_layers(
     env: Mapping[str, str] | None = None,
     uses_learner: bool = True,
     task_base: TaskRecord | None = None,
+    task_file: Path | None = None,
 ) -> Resolved[Any]:
     """Resolve a stage's configuration from all layers (defaults < file < env < --set < flags).
 
@@ -224,6 +225,7 @@ def resolve_layers(
         uses_learner: whether the stage has a learner section.
         task_base: the task (name and constants) to start from instead of the stage's
             ``task`` setting with its defaults, e.g. the task recorded in a demos artifact.
+        task_file: a task file (TOML, the linear task's constants): the task, instead of ``--task`` or ``task_base``.
     """
     if stage not in configs:
         raise UsageError(f"unknown stage '{stage}'; valid stages: {', '.join(configs)}")
@@ -244,7 +246,11 @@ def resolve_layers(
             raise UsageError(f"{origin}: {exc}" if origin not in ("--set", "options") else str(exc)) from None
     stage_cfg = apply(stage, configs[stage](), merged.get(stage, {}))
     stage_cfg.validate()
-    if task_base is not None:
+    if task_file is not None:
+        from midle_cli.taskfile import file_task
+
+        stage_cfg, task = file_task(stage, stage_cfg, task_file, named, merged.get("task", {}))
+    elif task_base is not None:
         task = task_base.build(merged.get("task", {}))
     else:
         # fit, teach and evaluate leave their task unset (their input artifact's); without one, the default task's constants
@@ -273,6 +279,8 @@ class Layers(NamedTuple):
     """A TOML file of settings; None: MIDLE_CONFIG, else none."""
     env: Mapping[str, str] | None = None
     """The environment; None: os.environ."""
+    task_file: Path | None = None
+    """A task file (the linear task's constants), the task instead of --task or the input artifact's."""
 
 
 def build_task(name: str, values: Mapping[str, Any]) -> Task:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-TEACHING_TASKS = ("lunar-lander", "robot-arm")
+TEACHING_TASKS = ("lunar-lander", "robot-arm", "linear")
 """Tasks where the robot teaches the human the dynamics; the others are assistance tasks."""
 TRAINED_BASELINES = {"teaching": ("active-teach", "oracle"), "assistance": ("learning-assist", "oracle", "static-assist")}
 """Baselines whose policy `midle teach` trains, by task family."""
