@@ -39,6 +39,8 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect resolved configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+task_app = typer.Typer(help="Your own robot's task: identify its dynamics from demos into a task file.", no_args_is_help=True)
+app.add_typer(task_app, name="task")
 
 F = TypeVar("F", bound=Callable[..., Any])
 err_console = Console(stderr=True)
@@ -227,21 +229,24 @@ def teach(
     timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
     n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
     seed: int = typer.Option(None, "--seed", help="Seed of environments and PPO [default: 0]."),
+    planner: str = typer.Option(None, "--planner", help="ppo (train a policy network) or mpc (plan at run time; teach.mpc.*) [default: ppo]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
     force: bool = ForceOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Train a PPO robot policy in the MDP whose state holds the human's internal model; writes a policy artifact.
+    """Train a PPO robot policy in the MDP whose state holds the human's internal model (or record a planner); writes a policy artifact.
 
     Example: midle teach --model latest --baseline active-teach --timesteps 150000
+    Example: midle teach --baseline oracle --planner mpc --set teach.mpc.horizon=10
     """
     from midle_cli.stages import teach as stage
 
     check_task(task)
     st = open_store(store)
-    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed}
+    flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed,
+             "teach.planner": planner}
     resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), model)
     run_stage("teach", "trained", as_json, lambda bar: stage.run(resolved, st, model=art, force=force, progress=bar))
 
@@ -505,6 +510,26 @@ def verify(
         raise typer.Exit(4)
 
 
+@task_app.command("identify")
+@_errors
+def task_identify(
+    demos: str = typer.Option("latest", "--demos", help="demos artifact: id, unique prefix, folder or 'latest'."),
+    out: Path = typer.Option(Path("task.toml"), "--out", help="Task file to write."),
+    bias: bool = typer.Option(None, "--bias/--no-bias", help="Fit a motor bias w [default: when n = m and the demos have goals]."),
+    store: Path = StoreOpt,
+    force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
+    as_json: bool = JsonOpt,
+) -> None:
+    """Estimate A, B (and bias) of the demos' robot by least squares, with standard errors, and write a task file.
+
+    Example: midle task identify --demos latest --out robot.toml && midle fit --demos latest --task-file robot.toml
+    """
+    from midle_cli.stages import identify as stage
+
+    out_ = stage.run(open_store(store), demos=demos, out=out, bias=bias, force=force)
+    emit(out_, as_json, stage.summary_text(out_))
+
+
 @config_app.command("show")
 @_errors
 def config_show(
@@ -516,12 +541,14 @@ def config_show(
     set_: list[str] = SetOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags).
+    """Print the resolved settings (defaults < --config < MIDLE_* env < --set < flags), each with where its default comes from.
 
     Example: midle config show --task robot-arm --set task.condition=bias-y --json
     """
     import dataclasses
 
+    from midle_cli import provenance
+    from midle_cli.artifacts.task_record import TaskRecord
     from midle_cli.config import STAGE_CONFIGS, resolve
     from midle_cli.settings import render_toml
 
@@ -529,7 +556,12 @@ def config_show(
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
     resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config, task_file=task_file)
     values = resolved.as_dict(stage)
-    typer.echo(json.dumps(values, indent=2) if as_json else render_toml(values))
+    learner_name = resolved.learner.name if resolved.learner is not None else None
+    if as_json:
+        typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
+        return
+    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage)
+    typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
 
 
 def main() -> None:

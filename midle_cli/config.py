@@ -14,6 +14,7 @@ from typing import Any
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import UsageError
 from midle_cli.physics import check_physics
+from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
 
@@ -193,6 +194,10 @@ class TeachConfig:
     """Entropy bonus."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy and value networks."""
+    planner: str = "ppo"
+    """ppo (train a policy network, the paper's) or mpc (plan every step at run time through the human model, teach.mpc.*)."""
+    mpc: PlannerSettings = PlannerSettings()
+    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc only)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -216,6 +221,9 @@ class TeachConfig:
             raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
         if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
             raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
+        if self.planner not in ("ppo", "mpc"):
+            raise UsageError(f"teach.planner must be one of ppo, mpc, got '{self.planner}'; fix: --planner ppo")
+        self.mpc.validate()
 
 
 REPORT_FORMATS = ("md", "html", "json")

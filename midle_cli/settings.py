@@ -4,7 +4,8 @@ Every value has a dotted key ``section.field``: the stage's own section (``simul
 ``task.<constant>`` for the chosen task, ``learner.<constant>`` for the chosen learner. The
 same keys work in a TOML file (``[simulate]`` / ``[task]`` / ``[learner]`` tables), in the
 environment (``MIDLE_SIMULATE__EPISODES=100``, value parsed as JSON) and on the command line
-(``--set task.beta=30``). An unknown key is a usage error that lists the valid keys. The
+(``--set task.beta=30``). An unknown key is a usage error that lists the valid keys. A settings
+table inside a section takes one more dot: ``teach.mpc.horizon``, ``[teach.mpc]``, ``MIDLE_TEACH__MPC__HORIZON``. The
 engine knows no stage: the stages' config classes (config.py) are handed to ``resolve_layers``.
 """
 
@@ -26,6 +27,7 @@ import tomllib
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import UsageError
 from midle_cli.learners import LearnerConfig, learner_config
+from midle_cli.setting_tables import split_tables
 from midle_cli.tasks import DEFAULT_TASK, Task, task_class
 
 ENV_PREFIX = "MIDLE_"
@@ -76,6 +78,9 @@ def _parse_scalar(raw: str) -> Any:
         return json.loads(raw)
     except json.JSONDecodeError:
         return raw
+    except (RecursionError, ValueError):  # JSON nested thousands deep, or an integer of over 4300 digits
+        raise UsageError(f"the value {raw[:40]!r}... is nested too deep or holds an integer too long to read "
+                         "(over 4300 digits); fix: give a plain number, string or short list") from None
 
 
 def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
@@ -89,6 +94,11 @@ def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
         raise UsageError(f"{what} {path} is a directory; fix: give a TOML file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UsageError(f"{what} {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    except (RecursionError, ValueError):  # tables or arrays nested thousands deep, an integer of over 4300 digits
+        raise UsageError(f"{what} {path} nests too deep or holds an integer too long to read (over 4300 digits); "
+                         "fix: check its values") from None
+    except OSError as exc:
+        raise UsageError(f"{what} {path} cannot be read ({exc.strerror or exc}); fix: make it readable") from None
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -109,7 +119,7 @@ def read_env(env: Mapping[str, str]) -> dict[str, Any]:
     for name, raw in env.items():
         if name.startswith(ENV_PREFIX) and "__" in name:
             section, _, key = name[len(ENV_PREFIX) :].partition("__")
-            out[f"{section.lower()}.{key.lower()}"] = _parse_scalar(raw)
+            out[f"{section.lower()}.{key.lower().replace('__', '.')}"] = _parse_scalar(raw)
     return out
 
 
@@ -175,15 +185,14 @@ def _show(value: Any) -> str:
 
 
 def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
-    """A copy of the dataclass ``obj`` with ``{field: value}`` applied; unknown fields are usage errors."""
+    """A copy of the dataclass ``obj`` with ``{field: value}`` applied (``field.key`` or a table for a settings field such as teach.mpc)."""
     types_ = _field_types(type(obj))
-    unknown = sorted(set(values) - set(types_))
+    flat, nested = split_tables(section, values, types_)
+    unknown = sorted(set(flat) - set(types_))
     if unknown:
-        raise UsageError(
-            f"unknown setting '{section}.{unknown[0]}'; valid keys: "
-            + ", ".join(f"{section}.{k}" for k in types_)
-        )
-    changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in values.items()}
+        raise UsageError(f"unknown setting '{section}.{unknown[0]}'; valid keys: " + ", ".join(f"{section}.{k}" for k in types_))
+    changes = {k: coerce(f"{section}.{k}", v, types_[k]) for k, v in flat.items()}
+    changes.update({name: apply(f"{section}.{name}", getattr(obj, name), table) for name, table in nested.items()})
     return dataclasses.replace(obj, **changes)
 
 
@@ -292,17 +301,20 @@ def build_task(name: str, values: Mapping[str, Any]) -> Task:
     return task
 
 
-def render_toml(values: dict[str, Any]) -> str:
-    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented)."""
+def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None = None) -> str:
+    """Resolved settings as a TOML file that ``--config`` reads back (unset values commented, ``notes`` as end-of-line comments)."""
     lines: list[str] = []
     for section, table in values.items():
         lines.append(f"[{section}]")
         for key, value in table.items():
-            if key == "name" and section == "task":
+            if (key == "name" and section == "task") or isinstance(value, dict):
                 continue
             text = json.dumps(_plain(value))
-            lines.append(f"# {key} = (unset: default)" if value is None else f"{key} = {text}")
+            note = (notes or {}).get(section, {}).get(key)
+            line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
+            lines.append(f"{line}  # {note}" if note else line)
         lines.append("")
+        lines += [render_toml({f"{section}.{key}": value}) for key, value in table.items() if isinstance(value, dict)]  # [teach.mpc]
     return "\n".join(lines)
 
 

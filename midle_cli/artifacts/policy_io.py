@@ -14,9 +14,10 @@ if TYPE_CHECKING:
 POLICY, INFO = "policy.zip", "policy.json"
 
 
-def write(folder: Path, ppo: PPO, info: dict[str, Any]) -> None:
-    """Write the network (POLICY) and its description (INFO, sorted keys)."""
-    ppo.save(folder / POLICY)
+def write(folder: Path, ppo: PPO | None, info: dict[str, Any]) -> None:
+    """Write the network (POLICY; none for a planner, which stores its settings in INFO alone) and its description (INFO, sorted keys)."""
+    if ppo is not None:
+        ppo.save(folder / POLICY)
     (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
 
 

@@ -153,7 +153,7 @@ def _init_model(ctx: Context, resolved: Resolved[FitConfig], demos: str) -> str 
     models.sort(key=lambda m: (m.manifest["created"], m.id), reverse=True)
     for m in models:
         roles = {i["role"]: i["id"] for i in m.manifest["inputs"]}
-        if roles.get("demos") == demos and fit.model_id(resolved, demos, roles.get("init")) == m.id:
+        if roles.get("demos") == demos and fit.model_id(resolved, ctx.store, demos, roles.get("init")) == m.id:
             return roles.get("init")
     same_task = [m.id for m in models if m.manifest["summary"].get("task") == resolved.task.name]
     return same_task[0] if same_task else None
@@ -164,7 +164,7 @@ def _fit(ctx: Context) -> Outcome:
     resolved, demos = fit.resolve_settings(ctx.store, _layers(ctx, "fit"), ctx.demos)
     init = _init_model(ctx, resolved, ctx.demos)
     if not ctx.execute:
-        out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.demos, init))
+        out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.store, ctx.demos, init))
     else:
         with ctx.bar("fit") as bar:
             out = _ran(ctx, "fit", fit.run(resolved, ctx.store, demos=demos, init_from=init, progress=bar))
@@ -177,7 +177,7 @@ def _teach(ctx: Context, baseline: str) -> Outcome:
     resolved, model = teach.resolve_settings(ctx.store, _layers(ctx, "teach", {"teach.baseline": baseline}), ctx.model)
     step = f"teach {baseline}"
     if not ctx.execute:
-        out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.model))
+        out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.store, ctx.model))
     else:
         with ctx.bar(step) as bar:
             out = _ran(ctx, step, teach.run(resolved, ctx.store, model=model, progress=bar))
@@ -190,7 +190,7 @@ def _evaluate(ctx: Context) -> Outcome:
     ids = [ctx.policies[b] for b in ctx.chain.baselines]
     resolved, policies = evaluate.resolve_settings(ctx.store, _layers(ctx, "evaluate"), ids, None)
     if not ctx.execute:
-        out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, dict(ctx.policies)))
+        out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, ctx.store, dict(ctx.policies)))
     else:
         with ctx.bar("evaluate") as bar:
             out = _ran(ctx, "evaluate", evaluate.run(resolved, ctx.store, policies=policies, progress=bar))
@@ -202,7 +202,7 @@ def _report(ctx: Context) -> Outcome:
     cfg = report.resolve_settings(_layers(ctx, "report")).stage
     inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
     if not ctx.execute:
-        out = _planned(ctx, "report", "report", report.report_id(cfg, inputs))
+        out = _planned(ctx, "report", "report", report.report_id(cfg, ctx.store, inputs))
         found = ctx.store.find("report", out.id) if out.status == UP_TO_DATE and out.id else None
         return out._replace(path=str(report_io.main_file(found.path))) if found else out
     result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))
