@@ -15,8 +15,15 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import UsageError
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
-from midle_cli.settings import C, Layers, Resolved, resolve_layers
+from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, render_toml, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
+from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
+
+__all__ = [  # with the names code imported from here before the settings engine and the baselines moved out
+    "MAX_SEED", "STAGE_CONFIGS", "EvaluateConfig", "FitConfig", "IngestConfig", "Layers", "ReportConfig", "Resolved",
+    "SimulateConfig", "TeachConfig", "apply", "build_task", "check_seed", "load_toml", "parse_set", "render_toml", "resolve",
+    "resolve_stage", "task_family",
+]
 
 MAX_SEED = 2**63 - 1
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
@@ -203,8 +210,6 @@ class TeachConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
-        from midle_cli.teaching.baselines import TRAINED_BASELINES  # here, not above: the teaching package loads SB3
-
         known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
         if self.baseline not in known:
             raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")
@@ -297,8 +302,6 @@ class EvaluateConfig:
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")
-        from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET  # here, not above: the teaching package loads SB3
-
         check_seed("evaluate.seed", self.seed, MAX_SEED - self.seeds - RANDOM_STREAM_OFFSET)  # seed + s, + the Random stream
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"evaluate.alpha must be in [0, 1], got {self.alpha}")

@@ -13,12 +13,13 @@ from scipy.linalg import solve_discrete_are
 from typer.testing import CliRunner
 
 from midle_cli.cli import app
-from midle_cli.config import build_task, resolve
+from midle_cli.config import resolve
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.planning import Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning, mean_command
 from midle_cli.rollout import rollout
+from midle_cli.settings import build_task
 from midle_cli.tasks import TaskState
 from midle_cli.teaching.robots import PassiveRobot
 
