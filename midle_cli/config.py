@@ -12,10 +12,12 @@ from pathlib import Path
 from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.config_toml import render_toml
+from midle_cli.corrections import check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
-from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, render_toml, resolve_layers
+from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
 from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
 
@@ -49,9 +51,12 @@ class SimulateConfig:
     """Shared-control weight of the robot, u = alpha uR + (1 - alpha) uH (paper: 0.5)."""
     physics: str = "linear"
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
+    robot: str = "structured"
+    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        check_demo_robot(self.robot)
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
