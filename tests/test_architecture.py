@@ -146,12 +146,24 @@ def test_the_settings_check_sees_loose_types(tmp_path: Path) -> None:
     assert settings_typed_loosely(probe) == ["Resolved", "Resolved[Any]", "cfg: Any"]
 
 
+STAGE_NAMES = ("simulate", "ingest", "fit", "teach", "evaluate", "report")
+"""The stages with a config class of their own (config.STAGE_CONFIGS)."""
+
+
+def test_the_stage_names_are_the_config_classes_stages() -> None:
+    from midle_cli.config import STAGE_CONFIGS
+
+    assert tuple(STAGE_CONFIGS) == STAGE_NAMES
+
+
 @pytest.mark.parametrize("name", STAGE_MODULES)
 def test_each_stage_resolves_its_settings_in_one_place(name: str) -> None:
     """Every stage with settings has one `resolve_settings`; the CLI and the pipeline call it instead of resolving themselves."""
     tree = ast.parse((PACKAGE / "stages" / f"{name}.py").read_text())
     defined = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
-    has_settings = "STAGE" in {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+    stage = [n.value.value for n in tree.body if isinstance(n, ast.Assign) and isinstance(n.value, ast.Constant)
+             for t in n.targets if isinstance(t, ast.Name) and t.id == "STAGE"]
+    has_settings = bool(stage) and stage[0] in STAGE_NAMES
     assert ("resolve_settings" in defined) == has_settings, name
     for caller in ("cli.py", "pipeline/steps.py"):
         called = {n.func.id for n in ast.walk(ast.parse((PACKAGE / caller).read_text()))

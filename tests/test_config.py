@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from midle_cli.config import resolve
-from midle_cli.errors import UsageError
 from midle_cli.config_toml import render_toml
+from midle_cli.errors import UsageError
 from midle_cli.settings import parse_set
 
 
