@@ -173,7 +173,7 @@ def test_each_stage_resolves_its_settings_in_one_place(name: str) -> None:
 
 
 HEAVY = {"torch", "numpy", "pyarrow", "pandas", "scipy", "matplotlib", "stable_baselines3", "gymnasium", "mujoco", "statsmodels",
-         "distributed", "dask"}
+         "distributed", "dask", "numba"}
 """Libraries that take from a tenth of a second to seconds to import."""
 
 

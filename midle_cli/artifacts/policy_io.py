@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from midle_cli.artifacts.policy_curve import write_curve
 from midle_cli.errors import ArtifactError
 
 if TYPE_CHECKING:
@@ -14,10 +15,12 @@ if TYPE_CHECKING:
 POLICY, INFO = "policy.zip", "policy.json"
 
 
-def write(folder: Path, ppo: PPO | None, info: dict[str, Any]) -> None:
-    """Write the network (POLICY; none for a planner, which stores its settings in INFO alone) and its description (INFO, sorted keys)."""
+def write(folder: Path, ppo: PPO | None, info: dict[str, Any], curve: dict[str, list[Any]] | None = None) -> None:
+    """Write the network (POLICY) and its training curve (none for a planner, which stores its settings in INFO alone), then INFO."""
     if ppo is not None:
         ppo.save(folder / POLICY)
+    if curve is not None:
+        write_curve(folder, curve)
     (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
 
 
