@@ -133,6 +133,8 @@ def simulate(
     seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: 0]."),
     alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: 0.5]."),
     physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: linear]."),
+    robot: str = typer.Option(None, "--robot", help="Demos' robot: structured, noise or switching [default: structured]."),
+    policy: str = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random); starts as in evaluate."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -146,9 +148,10 @@ def simulate(
     from midle_cli.stages import simulate as stage
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
-             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics}
-    resolved = stage.resolve_settings(layers(flags, set_, config, task_file))
-    run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, open_store(store), force=force, progress=bar))
+             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics, "simulate.robot": robot}
+    st = open_store(store)
+    resolved = stage.resolve_settings(layers(flags, set_, config, task_file), st, policy)
+    run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, st, policy=policy, force=force, progress=bar))
 
 
 @app.command()

@@ -45,8 +45,8 @@ def test_stages_never_import_the_cli(path: Path) -> None:
     assert not {n for n in imported(path) if n.startswith(("midle_cli.cli", "midle_cli.pipeline")) or n == "typer"}
 
 
-SHARED_BY_STAGES = {"common"}
-"""Modules of stages/ that are not a stage: what every stage shares."""
+SHARED_BY_STAGES = {"common", "baseline_robots"}
+"""Modules of stages/ that are not a stage: what stages share (the baselines' robots: evaluate and simulate --policy)."""
 STAGE_MODULES = sorted(p.stem for p in modules("stages") if p.stem not in SHARED_BY_STAGES | {"__init__"})
 
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, policy_io
+from midle_cli.artifacts import Artifact, Store, evaluation_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import EvaluateConfig, resolve_stage
@@ -19,15 +19,14 @@ from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
-from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning
-from midle_cli.planning.mpc import LearningModel
-from midle_cli.rollout import RandomCorrection, Robot, rollout
+from midle_cli.planning import PlanningRobot
+from midle_cli.rollout import rollout
 from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded
 from midle_cli.tasks import Task
-from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET, task_family
+from midle_cli.teaching.baselines import task_family
 from midle_cli.teaching.metrics import episode_summary, step_metrics
-from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
 
 STAGE = "evaluate"
 KIND = "evaluation"
@@ -59,6 +58,10 @@ def resolve_settings(store: Store, layers: Layers, policies: list[str] | None, t
     return resolve_stage(EvaluateConfig, layers, task_base=task_of("policy", arts[0].path)), arts
 
 
+def _policy_info(art: Artifact) -> dict[str, Any]:
+    return policy_io.read_info(art.path)
+
+
 def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
     family = task_family(task.name)
     baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
@@ -75,44 +78,6 @@ def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dic
     ]
 
 
-def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
-    baseline, E = spec["baseline"], spec["episodes"] * len(spec["seeds"])
-    if baseline == "passive-learn":
-        return PassiveRobot()
-    if baseline == "random":
-        scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
-        return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
-    if policy_io.read_info(Path(spec["policy"])).get("planner") == "mpc":
-        return _planning_robot(spec, task, theta0)
-    ppo, _ = policy_io.read(Path(spec["policy"]))
-    policy = lambda obs: ppo.predict(obs, deterministic=True)[0]  # noqa: E731
-    if baseline in ("active-teach", "learning-assist"):
-        model, _ = model_io.read(Path(spec["model"]))
-        return PolicyRobot(task, policy, ModelTracker(model, E))
-    if baseline == "oracle":
-        return PolicyRobot(task, policy, TruthTracker())
-    return PolicyRobot(task, policy, PriorTracker(theta0))
-
-
-def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:
-    """The model-predictive robot a planner policy describes, planning through its human model."""
-    info = policy_io.read_info(Path(spec["policy"]))
-    settings = PlannerSettings(**info["mpc"])
-    settings = dataclasses.replace(settings, seed=settings.seed + spec["seed"])  # each evaluation seed samples its own plans
-    model: LearningModel
-    start: Any  # the model's own state: a learner's, f_phi's, or theta itself
-    if info["mode"] == "true":
-        truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
-        model, start = truth, truth.learner.init(theta0)
-    elif info["mode"] == "model":
-        f_phi, _ = model_io.read(Path(spec["model"]))
-        fitted = FittedLearning(task, f_phi)
-        model, start = fitted, fitted.begin(theta0.shape[0])
-    else:
-        model, start = StaticLearning(task), theta0
-    return PlanningRobot(Planner(task, model, settings, spec["alpha"]), start, true_theta=info["mode"] == "true")
-
-
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     """One baseline, its seeds (one, or every seed for a planner), all their episodes: per-step columns (seeds * E * T rows).
 
@@ -124,7 +89,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     draws = Draws.blocks(seeds)
     E = spec["episodes"] * len(seeds)
     state, theta0 = task.initial(E, draws, demo=False)
-    robot = _robot(spec, task, theta0)
+    robot = baseline_robot(spec, task, theta0)
     learner = Learner(task, LearnerConfig(**spec["learner"]))
     dynamics = make_dynamics(task, spec["physics"], E)
     traj = rollout(task, learner, robot, state, theta0, task.steps, spec["alpha"], draws, dynamics=dynamics)

@@ -11,6 +11,7 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.policy_curve import write_curve
 from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
@@ -157,7 +158,11 @@ def run(
         info.update(observation=observation_names(task), training={"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)})
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
-        policy_io.write(folder, ppo, info, curve)
+        if ppo is not None:
+            policy_io.write(folder, ppo, info)
+            write_curve(folder, curve)
+        else:
+            policy_io.write_info(folder, {**info, "policy_type": "mpc"})
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
@@ -201,4 +206,3 @@ def observation_names(task: Task) -> list[str]:
     """Names of the policy's observation entries."""
     state = [f"e{i}" for i in range(task.n)]
     return state + [f"theta:{n}" for n in task.layout.names] + [f"u_h{i}" for i in range(task.m)] + ["progress"]
-
