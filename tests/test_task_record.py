@@ -50,7 +50,7 @@ def test_a_bad_recorded_constant_is_a_usage_error_naming_it() -> None:
 
 def test_task_of_reads_each_kind_from_its_own_file(tmp_path: Path) -> None:
     block = TaskRecord.of(build_task("robot-arm", {"steps": 5})).to_json()
-    files = {"model": ("model.json", {"task": block}), "policy": ("policy.json", {"task": block}),
+    files = {"model": ("model.json", {"task": block}), "policy": ("policy.json", {"task": block, "policy_type": "mpc"}),
              "evaluation": ("info.json", {"task": block}),
              "demos": ("meta/info.json", {"codebase_version": "v3.0", "midle": {"task": block}})}
     for kind, (rel, content) in files.items():
