@@ -45,7 +45,7 @@ def load(path: Path) -> dict[str, Any]:
 
 def file_task(stage: str, stage_cfg: Any, path: Path, named: Mapping[str, Any], values: Mapping[str, Any]) -> tuple[Any, Task]:
     """A stage's settings and task when the task comes from a task file (its constants < config < env < --set)."""
-    from midle_cli.config import build_task  # here: the settings import this module when a task file is given
+    from midle_cli.settings import build_task  # here: the settings import this module when a task file is given
 
     if named.get(f"{stage}.task") not in (None, NAME):
         raise UsageError(f"--task {named[f'{stage}.task']} and --task-file {path} both name the task; fix: give one of them")

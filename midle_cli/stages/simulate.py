@@ -12,14 +12,16 @@ from midle_cli.artifacts import Artifact, Store, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import Resolved
+from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.config import SimulateConfig, resolve_stage
 from midle_cli.corrections import demo_robot
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
-from midle_cli.stages.evaluate import baseline_robot  # one construction of each baseline's robot, shared with evaluate
 from midle_cli.tasks import Task
 from midle_cli.teaching.robots import PassiveRobot
 
@@ -33,7 +35,9 @@ BUILTIN_POLICIES = ("passive-learn", "random")
 """--policy values that name an untrained baseline instead of a policy artifact: uR = uH, or white noise."""
 
 
-def _identity(resolved: Resolved, store: Store | None, policy: str | None) -> tuple[dict[str, Any], list[dict[str, str]], Artifact | None]:
+def _identity(
+    resolved: Resolved[SimulateConfig], store: Store | None, policy: str | None
+) -> tuple[dict[str, Any], list[dict[str, str]], Artifact | None]:
     """The config recorded, the inputs and the policy artifact (None without one or for a built-in baseline)."""
     config = resolved.as_dict(STAGE)
     if policy is None:
@@ -45,15 +49,22 @@ def _identity(resolved: Resolved, store: Store | None, policy: str | None) -> tu
     return config, [store.input_record("policy", art.id, "policy")], art
 
 
-def policy_task(store: Store, policy: str | None) -> dict[str, Any] | None:
-    """The task block a policy artifact was trained on (None without one, or for a built-in baseline)."""
+def policy_task(store: Store, policy: str | None) -> TaskRecord | None:
+    """The task a policy artifact was trained on (None without one, or for a built-in baseline)."""
     if policy is None or policy in BUILTIN_POLICIES:
         return None
-    task: dict[str, Any] = policy_io.read_info(store.load("policy", policy).path)["task"]
-    return task
+    return task_of("policy", store.load("policy", policy).path)
 
 
-def demos_id(resolved: Resolved, store: Store | None = None, policy: str | None = None) -> str:
+def resolve_settings(layers: Layers, store: Store | None = None, policy: str | None = None) -> Resolved[SimulateConfig]:
+    """The stage's settings; with a policy artifact and no simulate.task, on the task the policy was trained on."""
+    base = policy_task(store, policy) if store is not None and layers.flags.get("simulate.task") is None else None
+    if base is not None:
+        layers = layers._replace(flags={**layers.flags, "simulate.task": base.name})
+    return resolve_stage(SimulateConfig, layers, uses_learner=True, task_base=base)
+
+
+def demos_id(resolved: Resolved[SimulateConfig], store: Store | None = None, policy: str | None = None) -> str:
     """Id of the demos artifact these settings (and policy) make: a hash of the resolved settings, inputs and code version."""
     config, inputs, _ = _identity(resolved, store, policy)
     return artifact_id(KIND, STAGE, config, inputs=inputs, raw_inputs=[])
@@ -61,14 +72,15 @@ def demos_id(resolved: Resolved, store: Store | None = None, policy: str | None 
 
 @holds_inputs
 def run(
-    resolved: Resolved, store: Store, *, policy: str | None = None, force: bool = False, progress: Progress | None = None,
+    resolved: Resolved[SimulateConfig], store: Store, *, policy: str | None = None, force: bool = False,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Simulate the configured learners and publish a demos artifact (or find it up to date).
 
     With ``policy`` (a policy artifact, or passive-learn / random) the robot's corrections come from
     that baseline and episodes start as in evaluation (the task's start and theta_0): the policy's own rollouts.
     """
-    cfg, task, learner_cfg = resolved
+    cfg, task, learner_cfg = resolved.stage, resolved.task, resolved.learner
     assert learner_cfg is not None
     check_size(cfg.episodes, task.steps)
     config, inputs, policy_art = _identity(resolved, store, policy)
@@ -102,10 +114,11 @@ def run(
 
 
 def policy_robot(
-    store: Store, art: Artifact | None, name: str, task: Task, theta0: torch.Tensor, resolved: Resolved, generator: torch.Generator,
+    store: Store, art: Artifact | None, name: str, task: Task, theta0: torch.Tensor, resolved: Resolved[SimulateConfig],
+    generator: torch.Generator,
 ) -> Robot:
     """The robot of a policy artifact (as evaluate runs it against the true learner) or of a built-in baseline."""
-    cfg, _, learner_cfg = resolved
+    cfg, learner_cfg = resolved.stage, resolved.learner
     assert learner_cfg is not None  # simulate always resolves a learner
     if art is None:
         return PassiveRobot() if name == "passive-learn" else RandomCorrection(task, task.assist_scale, generator)
@@ -150,33 +163,13 @@ def check_finite(traj: Trajectory, task: Task) -> None:
             )
 
 
-def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[str, Any]:
-    """The 'midle' block of meta/info.json: what fit and report need to rebuild the task."""
-    return {
-        "task": {**config["task"], "n": task.n, "m": task.m},
-        "learner": config.get("learner"),
-        "alpha": alpha,
-        "physics": config["simulate"].get("physics", "linear") if "simulate" in config else None,
-        "robot": config["simulate"].get("robot") if "simulate" in config else None,
-        "theta_names": list(task.layout.names),
-    }
-
-
-def feature_names(task: Task) -> dict[str, list[str]]:
-    """Names of the entries of each vector column."""
-    state = ["psi", "omega"] if task.n == 2 else ["x", "y", "z"]
-    command = [f"u_{s}" for s in state[: task.m]] if task.m > 1 else ["u"]
-    return {
-        "observation.state": state, "observation.next_state": state, "observation.goal": state,
-        "action": command, "assist.action": command, "action.executed": command,
-        "learner.theta": list(task.layout.names),
-    }
-
-
 def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: dict[str, Any], alpha: float) -> demos_io.DemosData:
     """Flatten a batch of (E, T) trajectories into the demos columns, episode-major."""
     E, T = traj.x.shape[:2]
-    flat = lambda v: v.reshape(E * T, *v.shape[2:]).numpy()  # noqa: E731
+
+    def flat(v: torch.Tensor) -> np.ndarray:
+        return v.reshape(E * T, *v.shape[2:]).numpy()
+
     frame_index = np.tile(np.arange(T), E)
     frames = {
         "index": np.arange(E * T), "episode_index": np.repeat(np.arange(E), T), "frame_index": frame_index,
@@ -194,4 +187,4 @@ def to_demos(traj: Trajectory, task: Task, *, seed: int, learner: str, config: d
         "seed": [seed] * E, "theta_star": [list(task.theta_star)] * E,
         "theta_0": traj.theta[:, 0].tolist(),
     }
-    return demos_io.DemosData(frames, episodes, feature_names(task), round(1.0 / task.dt, 9), midle_info(task, config, alpha))
+    return demos_io.DemosData(frames, episodes, demos_io.feature_names(task), round(1.0 / task.dt, 9), demos_io.midle_info(task, config, alpha))
