@@ -45,6 +45,53 @@ def test_stages_never_import_the_cli(path: Path) -> None:
     assert not {n for n in imported(path) if n.startswith(("midle_cli.cli", "midle_cli.pipeline")) or n == "typer"}
 
 
+SHARED_BY_STAGES = {"common", "baseline_robots"}
+"""Modules of stages/ that are not a stage: what stages share (the baselines' robots: evaluate and simulate --policy)."""
+STAGE_MODULES = sorted(p.stem for p in modules("stages") if p.stem not in SHARED_BY_STAGES | {"__init__"})
+
+
+def stage_modules_named(names: set[str]) -> set[str]:
+    """The stage modules among imported names (`midle_cli.stages.fit`, or `midle_cli.stages` with the name of one)."""
+    return {n for n in names if n.removeprefix("midle_cli.stages.") in STAGE_MODULES}
+
+
+def imported_from(path: Path, module: str) -> set[str]:
+    """Names imported with `from <module> import ...`."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module == module:
+            names |= {a.name for a in node.names}
+    return names
+
+
+@pytest.mark.parametrize("path", modules("stages"), ids=lambda p: p.name)
+def test_stages_never_import_a_sibling_stage(path: Path) -> None:
+    """A stage reads another stage's output through artifacts/, so no stage module imports another one."""
+    siblings = stage_modules_named(imported(path)) | (imported_from(path, "midle_cli.stages") & set(STAGE_MODULES))
+    assert not siblings - {path.stem}, f"{path.name} imports the stage module(s) {siblings - {path.stem}}"
+
+
+def test_the_sibling_rule_sees_both_import_forms(tmp_path: Path) -> None:
+    source = tmp_path / "probe.py"
+    source.write_text("from midle_cli.stages.teach import run\nfrom midle_cli.stages import fit, common\n")
+    assert stage_modules_named(imported(source)) == {"midle_cli.stages.teach"}
+    assert imported_from(source, "midle_cli.stages") & set(STAGE_MODULES) == {"fit"}
+
+
+def stage_config_classes() -> set[str]:
+    """Names of the stage config classes defined in config.py (read from its source)."""
+    tree = ast.parse((PACKAGE / "config.py").read_text())
+    return {n.name for n in tree.body if isinstance(n, ast.ClassDef) and n.name.endswith("Config")} | {"STAGE_CONFIGS"}
+
+
+@pytest.mark.parametrize("path", modules("reporting"), ids=lambda p: p.name)
+def test_reporting_never_imports_the_stage_configs(path: Path) -> None:
+    """reporting/ takes what it draws as arguments, so a stage's settings can change without touching it."""
+    assert "ReportConfig" in stage_config_classes()
+    bad = imported_from(path, "midle_cli.config") & stage_config_classes()
+    assert not bad, f"{path.name} imports {bad} from config.py"
+
+
 @pytest.mark.parametrize("path", modules("pipeline", "artifacts"), ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_the_pipeline_and_the_store_never_import_the_cli(path: Path) -> None:
     assert not {n for n in imported(path) if n.startswith("midle_cli.cli") or n in ("typer", "rich")}
@@ -62,6 +109,67 @@ def test_modules_and_functions_stay_small(path: Path) -> None:
 
 def test_no_grab_bag_modules() -> None:
     assert not [p for p in PACKAGE.rglob("*.py") if p.stem in {"utils", "helpers", "misc", "common_utils"}]
+
+
+def annotations(path: Path) -> list[ast.expr]:
+    """Every parameter and return annotation of the functions in a module."""
+    out: list[ast.expr] = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            args = node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+            out += [a.annotation for a in args if a.annotation is not None] + ([node.returns] if node.returns else [])
+    return out
+
+
+def settings_typed_loosely(path: Path) -> list[str]:
+    """Annotations that leave a stage's settings untyped: a bare `Resolved`, `Resolved[Any]`, or a `cfg` parameter typed Any."""
+    bad = [ast.unparse(a) for a in annotations(path) for n in ast.walk(a)
+           if isinstance(n, ast.Name) and n.id == "Resolved" and not any(isinstance(s, ast.Subscript) and s.value is n for s in ast.walk(a))]
+    bad += [ast.unparse(a) for a in annotations(path) if isinstance(a, ast.Subscript) and ast.unparse(a.value) == "Resolved"
+            and ast.unparse(a.slice) == "Any"]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            bad += [f"{a.arg}: Any" for a in node.args.args + node.args.kwonlyargs
+                    if a.arg == "cfg" and a.annotation is not None and ast.unparse(a.annotation) == "Any"]
+    return bad
+
+
+@pytest.mark.parametrize("path", modules("stages", "pipeline"), ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_a_stages_settings_are_typed_by_its_config_class(path: Path) -> None:
+    assert not settings_typed_loosely(path), f"{path.name}: {settings_typed_loosely(path)}"
+
+
+def test_the_settings_check_sees_loose_types(tmp_path: Path) -> None:
+    probe = tmp_path / "probe.py"
+    probe.write_text("def a(r: Resolved) -> None: ...\ndef b(r: Resolved[Any]) -> None: ...\ndef c(cfg: Any) -> None: ...\n"
+                     "def d(r: Resolved[FitConfig], cfg: FitConfig) -> Resolved[FitConfig]: ...\n")
+    assert settings_typed_loosely(probe) == ["Resolved", "Resolved[Any]", "cfg: Any"]
+
+
+STAGE_NAMES = ("simulate", "ingest", "fit", "teach", "evaluate", "report")
+"""The stages with a config class of their own (config.STAGE_CONFIGS)."""
+
+
+def test_the_stage_names_are_the_config_classes_stages() -> None:
+    from midle_cli.config import STAGE_CONFIGS
+
+    assert tuple(STAGE_CONFIGS) == STAGE_NAMES
+
+
+@pytest.mark.parametrize("name", STAGE_MODULES)
+def test_each_stage_resolves_its_settings_in_one_place(name: str) -> None:
+    """Every stage with settings has one `resolve_settings`; the CLI and the pipeline call it instead of resolving themselves."""
+    tree = ast.parse((PACKAGE / "stages" / f"{name}.py").read_text())
+    defined = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    stage = [n.value.value for n in tree.body if isinstance(n, ast.Assign) and isinstance(n.value, ast.Constant)
+             for t in n.targets if isinstance(t, ast.Name) and t.id == "STAGE"]
+    has_settings = bool(stage) and stage[0] in STAGE_NAMES
+    assert ("resolve_settings" in defined) == has_settings, name
+    for caller in ("cli.py", "pipeline/steps.py"):
+        called = {n.func.id for n in ast.walk(ast.parse((PACKAGE / caller).read_text()))
+                  if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+        assert "resolve_stage" not in called, caller
+    assert "resolve" not in imported_from(PACKAGE / "pipeline" / "steps.py", "midle_cli.config")
 
 
 HEAVY = {"torch", "numpy", "pyarrow", "pandas", "scipy", "matplotlib", "stable_baselines3", "gymnasium", "mujoco", "statsmodels",

@@ -12,12 +12,16 @@ from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.policy_curve import write_curve
-from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
+from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner, LearnerConfig
+from midle_cli.model import LearningDynamicsModel
 from midle_cli.planning import Planner, TrueLearning
-from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, torch_threads
 from midle_cli.tasks import Task
+from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
@@ -27,10 +31,10 @@ KIND = "policy"
 MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
-def model_task(store: Store, ref: str | None) -> dict[str, Any]:
-    """The task block recorded in a model artifact (to resolve the stage's settings)."""
-    art = store.load("model", ref)
-    return dict(model_io.read_meta(art.path)["task"])
+def resolve_settings(store: Store, layers: Layers, model: str | None) -> tuple[Resolved[TeachConfig], Artifact]:
+    """The stage's settings on the task the model records, and the model (loaded and verified here, once)."""
+    art = store.load("model", model)
+    return resolve_stage(TeachConfig, layers, task_base=task_of("model", art.path)), art
 
 
 def true_learner(store: Store, model_art: Artifact) -> LearnerConfig | None:
@@ -108,7 +112,7 @@ def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
 PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch")
 
 
-def policy_id(resolved: Resolved, store: Store, model_id: str) -> str:
+def policy_id(resolved: Resolved[TeachConfig], store: Store, model_id: str) -> str:
     """Id of the policy these settings train with model ``model_id``; settings the chosen planner ignores do not count."""
     config = resolved.as_dict(STAGE)
     ignored = ("planner", "mpc") if resolved.stage.planner == "ppo" else PPO_ONLY  # a PPO policy keeps the id it had before planners
@@ -118,14 +122,15 @@ def policy_id(resolved: Resolved, store: Store, model_id: str) -> str:
 
 @holds_inputs
 def run(
-    resolved: Resolved, store: Store, *, model: str | None = None, force: bool = False, progress: Progress | None = None
+    resolved: Resolved[TeachConfig], store: Store, *, model: str | Artifact | None = None, force: bool = False,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Train the configured baseline's policy with PPO (or record the planner's settings) and publish a policy artifact."""
-    cfg, task, _ = resolved
+    cfg, task = resolved.stage, resolved.task
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
     check_baseline(cfg.baseline, task)
-    model_art = store.load("model", model)
+    model_art = loaded(store, "model", model)
     mode = MODE[cfg.baseline]
     learner = true_learner(store, model_art)
     if mode == "true" and learner is None:
@@ -136,8 +141,8 @@ def run(
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
-    info = {
-        "baseline": cfg.baseline, "mode": mode, "task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m},
+    info: dict[str, Any] = {
+        "baseline": cfg.baseline, "mode": mode, "task": TaskRecord.of(task).to_json(),
         "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
     }
     if cfg.planner == "mpc":
@@ -164,7 +169,7 @@ def run(
     return StageResult(art, False, summary)
 
 
-def _check_planner(cfg: Any, task: Task, mode: str, learner: LearnerConfig | None) -> None:
+def _check_planner(cfg: TeachConfig, task: Task, mode: str, learner: LearnerConfig | None) -> None:
     """A usage error now, not at evaluation, where the planner cannot plan through this human model."""
     if mode == "true" and learner is not None:
         model = TrueLearning(task, Learner(task, learner))
@@ -172,7 +177,7 @@ def _check_planner(cfg: Any, task: Task, mode: str, learner: LearnerConfig | Non
 
 
 def _train(
-    cfg: Any, task: Task, mode: str, f_phi: Any, learner: LearnerConfig | None, progress: Progress | None
+    cfg: TeachConfig, task: Task, mode: str, f_phi: LearningDynamicsModel | None, learner: LearnerConfig | None, progress: Progress | None
 ) -> tuple[PPO, dict[str, list[Any]]]:
     """The trained PPO and its training curve (one row per update)."""
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
