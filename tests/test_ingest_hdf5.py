@@ -334,6 +334,7 @@ def write_driven_streams(path: Path, demos: int = 4) -> None:
                 g[f"user_info/{op}/dpos"] = u.astype(dtype)
 
 
+@pytest.mark.slow
 def test_a_two_operator_recording_goes_ingest_identify_fit_predict_report_with_its_own_task_file(cli, store, tmp_path) -> None:
     path = tmp_path / "handover.hdf5"
     write_driven_streams(path)
