@@ -27,9 +27,9 @@ def constant_reference(task: Task, x: np.ndarray, goal: np.ndarray, u_h: np.ndar
     A human who does not learn is the reference a model of learning must beat: an episode whose log-likelihood under
     theta^_t is below this one's fits worse than no learning at all (a wrong task, or a poor model).
     """
-    state = TaskState(torch.as_tensor(x, dtype=torch.float64), torch.zeros(len(x), dtype=torch.int64),
-                      torch.as_tensor(goal, dtype=torch.float64))
-    u = torch.as_tensor(u_h, dtype=torch.float64)
+    as_tensor = lambda v: torch.from_numpy(np.array(v, dtype=np.float64))  # noqa: E731 - a copy: demos columns are read-only
+    state = TaskState(as_tensor(x), torch.zeros(len(x), dtype=torch.int64), as_tensor(goal))
+    u = as_tensor(u_h)
     candidates = {"mean of theta^_t": theta_hat.mean(0), "theta_0": np.asarray(task.theta_0), "theta*": np.asarray(task.theta_star)}
     best: tuple[float, str, np.ndarray, np.ndarray] | None = None
     for name, value in candidates.items():
