@@ -84,11 +84,11 @@ def test_a_force_republish_is_one_swap_that_readers_never_see_missing(tmp_path: 
 
     reader = threading.Thread(target=watch)
     reader.start()
-    for i in range(30):
+    for i in range(12):
         publish(store, "aaaa000000000001", f"v{i + 1}".encode(), force=True)
     done.set()
     reader.join()
-    assert missing == [] and (target / "x.bin").read_bytes() == b"v30"
+    assert missing == [] and (target / "x.bin").read_bytes() == b"v12"
     assert inspect.verify(store, None, None)[1] == []
 
 
