@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.config import ReportConfig, build_task
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import MidleError
 from midle_cli.model import LearningDynamicsModel, pad_episodes, score
 from midle_cli.reporting import participants, realdata
@@ -23,6 +23,26 @@ from midle_cli.reporting.tables import EvaluationTables
 from midle_cli.reporting.trajectories import Path2D, strip_figure, trajectory_figure
 from midle_cli.tasks import Task
 from midle_cli.tasks.robot_arm import RobotArm
+
+
+class Drawing(Protocol):
+    """The report settings the figures read (the report stage's config has them)."""
+
+    @property
+    def episodes(self) -> int:
+        """Demos episodes drawn in the true-vs-predicted theta figure."""
+
+    @property
+    def trajectories(self) -> int:
+        """Episodes per panel in the arm trajectory figures."""
+
+    @property
+    def strip(self) -> bool:
+        """Whether to embed a rendered frame strip of an arm episode."""
+
+    @property
+    def dpi(self) -> int:
+        """Resolution of the PNG figures."""
 
 
 @dataclass
@@ -37,13 +57,13 @@ class Section:
 def task_from(values: dict[str, Any], source: str, notes: list[str]) -> Task | None:
     """The task recorded in an artifact (name and constants), or None with a note when it cannot be rebuilt."""
     try:
-        return build_task(str(values["name"]), {k: v for k, v in values.items() if k not in ("name", "n", "m")})
-    except (MidleError, KeyError) as exc:
+        return TaskRecord.from_json(values, source).build()
+    except MidleError as exc:
         notes.append(f"{source}: its task cannot be rebuilt ({exc}); figures that need the task's goals use the recorded goals")
         return None
 
 
-def evaluation(ev: EvaluationTables, cfg: ReportConfig, folder: Path, draw: bool) -> Section:
+def evaluation(ev: EvaluationTables, cfg: Drawing, folder: Path, draw: bool) -> Section:
     """Summary of an evaluation, its baselines-over-time figure, and for the arm the trajectories and a frame strip."""
     out = Section()
     learner = ev.info.get("learner") or {}
@@ -80,7 +100,7 @@ def _paths(ev: EvaluationTables, baseline: str, count: int) -> list[Path2D]:
     return out
 
 
-def _arm(ev: EvaluationTables, cfg: ReportConfig, folder: Path, out: Section) -> None:
+def _arm(ev: EvaluationTables, cfg: Drawing, folder: Path, out: Section) -> None:
     task = task_from(dict(ev.info.get("task", {})), f"evaluation {ev.id}", out.notes)
     wanted: list[str] = [b for b in ("active-teach", "passive-learn") if b in ev.present]
     if len(wanted) < 2:
@@ -107,7 +127,7 @@ def demos_stats(data: DemosData, aid: str) -> dict[str, Any]:
 
 
 def theta_tracks(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], validation: list[int] | None,
-                 cfg: ReportConfig, folder: Path) -> Section:
+                 cfg: Drawing, folder: Path) -> Section:
     """True vs predicted theta_t for a few episodes of demos with ground truth, predicted by the model."""
     out = Section()
     task = task_from(dict(meta["task"]), "the model", out.notes)
@@ -141,7 +161,7 @@ def predict_tracks(data: DemosData, chosen: list[int], model: LearningDynamicsMo
     return true, [predicted[b, : int(lengths[i])] for b, i in enumerate(chosen)]
 
 
-def participants_section(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], cfg: ReportConfig,
+def participants_section(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], cfg: Drawing,
                          folder: Path, draw: bool) -> Section:
     """theta^_t per participant and condition, and the per-episode fit against a constant theta (demos without truth)."""
     out = Section()
@@ -161,7 +181,7 @@ def participants_section(data: DemosData, aid: str, model: LearningDynamicsModel
     return out
 
 
-def user_study(data: DemosData, aid: str, cfg: ReportConfig, folder: Path, draw: bool) -> Section:
+def user_study(data: DemosData, aid: str, cfg: Drawing, folder: Path, draw: bool) -> Section:
     """The real-data analysis of demos with conditions, or the note that it is skipped."""
     out = Section()
     out.stats, found = realdata.analyse(data, f"demos {aid}")

@@ -11,7 +11,8 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import FitConfig, Resolved
+from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.config import FitConfig, resolve_stage
 from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, other_robot
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
@@ -27,17 +28,18 @@ from midle_cli.model import (
     train,
 )
 from midle_cli.model.response import sequence_response
-from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, model_task, to_sequences, torch_threads
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads
 from midle_cli.tasks import Task
 
 STAGE = "fit"
 KIND = "model"
 
 
-def demos_task(store: Store, ref: str | None) -> dict[str, Any]:
-    """The task block (name and constants) recorded in a demos artifact."""
-    art = store.load("demos", ref)
-    return dict(demos_io.read_info(art.path)["midle"]["task"])
+def resolve_settings(store: Store, layers: Layers, demos: str | None) -> tuple[Resolved[FitConfig], Artifact]:
+    """The stage's settings on the task the demos record, and the demos (loaded and verified here, once)."""
+    art = store.load("demos", demos)
+    return resolve_stage(FitConfig, layers, task_base=task_of("demos", art.path)), art
 
 
 def select_episodes(data: demos_io.DemosData, where: tuple[str, ...], source: str) -> list[int]:
@@ -101,19 +103,20 @@ def model_inputs(store: Store, demos_id: str, init_id: str | None) -> list[dict[
     return inputs
 
 
-def model_id(resolved: Resolved, store: Store, demos_id: str, init_id: str | None = None) -> str:
+def model_id(resolved: Resolved[FitConfig], store: Store, demos_id: str, init_id: str | None = None) -> str:
     """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
     return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(store, demos_id, init_id), [])
 
 
 @holds_inputs
 def run(
-    resolved: Resolved, store: Store, *, demos: str | None = None, init_from: str | None = None,
+    resolved: Resolved[FitConfig], store: Store, *, demos: str | Artifact | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,
 ) -> StageResult:
     """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
-    cfg, task, _ = resolved
-    demos_art = store.load("demos", demos)
+    cfg, task = resolved.stage, resolved.task
+    demos_art = loaded(store, "demos", demos)
+    data = demos_io.read(demos_art.path)
     source = f"demos {demos_art.id}"
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
@@ -147,8 +150,8 @@ def run(
     with torch.no_grad():
         err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
     scores = per_episode.cpu().tolist()
-    meta = {
-        "task": data.midle["task"] | dataclasses.asdict(task) | {"name": task.name},
+    meta: dict[str, Any] = {
+        "task": TaskRecord.of(task).to_json(),
         "theta_names": list(task.layout.names), "train": dataclasses.asdict(tcfg), "best_epoch": best,
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
