@@ -13,7 +13,7 @@ Demos (simulate.robot = "structured", the default) push towards one randomly dra
 episode at a random strength up to action_bound, held or ramped, plus white noise; theta_0
 is jittered by demo_theta0_spread = 0.8 = max |theta* - theta_0| (b_1 0.8 -> 0). Measured at
 seed 0, 50 demos, one prior: under white noise alone every belief drifts to tray 1 (b_3
-never rises); under structured pushes b_3 and b_2 range over [0, 0.85] and more.
+never rises); under structured pushes b_1 ranges over [0, 1] and b_2 over [0, 0.85].
 """
 
 from __future__ import annotations
