@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.console import Console
@@ -24,7 +24,12 @@ from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
 from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
 from midle_cli.cli_common import errors as _errors
-from midle_cli.errors import EXIT_INTERNAL, UsageError
+from midle_cli.errors import EXIT_INTERNAL, EXIT_USAGE, UsageError
+
+if TYPE_CHECKING:
+    from midle_cli.settings import Layers
+    from midle_cli.stages.common import Progress as StageProgress
+    from midle_cli.stages.common import StageResult
 
 app = typer.Typer(
     name="midle",
@@ -77,7 +82,21 @@ def progress_bar(label: str, lines: bool = True) -> Iterator[Callable[..., None]
         yield update
 
 
-def _stage_text(result: Any, verb: str) -> str:
+def layers(flags: dict[str, Any], sets: list[str] | None, config: Path | None, task_file: Path | None = None) -> Layers:
+    """The settings a stage command was given: its named options, --set items, --config file and --task-file."""
+    from midle_cli.settings import Layers
+
+    return Layers(flags, tuple(sets or ()), config, task_file=task_file)
+
+
+def run_stage(label: str, verb: str, as_json: bool, call: Callable[[StageProgress | None], StageResult]) -> None:
+    """The tail every stage command shares: run the stage under a progress bar, then print its result."""
+    with progress_bar(label) as bar:
+        result = call(bar)
+    emit(result.as_json(), as_json, _stage_text(result, verb))
+
+
+def _stage_text(result: StageResult, verb: str) -> str:
     art = result.artifact
     if result.up_to_date:
         return f"{art.kind} {art.id} is up to date ({art.path})"
@@ -126,18 +145,13 @@ def simulate(
 
     Example: midle simulate --task robot-arm --learner threshold --episodes 50 --seed 1
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import simulate as stage
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
              "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics, "simulate.robot": robot}
     st = open_store(store)
-    base = stage.policy_task(st, policy) if task is None else None
-    flags["simulate.task"] = base["name"] if base else task  # the policy's task, unless --task names one
-    resolved = resolve("simulate", flags=flags, sets=set_, config_file=config, task_file=task_file, task_base=base)
-    with progress_bar("simulate") as bar:
-        result = stage.run(resolved, st, policy=policy, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "wrote"))
+    resolved = stage.resolve_settings(layers(flags, set_, config, task_file), st, policy)
+    run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, st, policy=policy, force=force, progress=bar))
 
 
 @app.command()
@@ -163,7 +177,6 @@ def fit(
 
     Example: midle fit --demos latest --epochs 50   |   midle fit --score-only --model latest --demos 3f9a
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import fit as stage
 
     st = open_store(store)
@@ -173,11 +186,8 @@ def fit(
         emit(out, as_json, text)
         return
     flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
-    resolved = resolve("fit", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.demos_task(st, demos),
-                       task_file=task_file)
-    with progress_bar("fit") as bar:
-        result = stage.run(resolved, st, demos=demos, init_from=init_from, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "fitted"))
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), demos)
+    run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=art, init_from=init_from, force=force, progress=bar))
 
 
 @app.command()
@@ -221,18 +231,14 @@ def teach(
     Example: midle teach --model latest --baseline active-teach --timesteps 150000
     Example: midle teach --baseline oracle --planner mpc --set teach.mpc.horizon=10
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import teach as stage
 
     check_task(task)
     st = open_store(store)
     flags = {"teach.task": task, "teach.baseline": baseline, "teach.timesteps": timesteps, "teach.n_envs": n_envs, "teach.seed": seed,
              "teach.planner": planner}
-    resolved = resolve("teach", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=stage.model_task(st, model),
-                       task_file=task_file)
-    with progress_bar("teach") as bar:
-        result = stage.run(resolved, st, model=model, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "trained"))
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), model)
+    run_stage("teach", "trained", as_json, lambda bar: stage.run(resolved, st, model=art, force=force, progress=bar))
 
 
 @app.command()
@@ -259,18 +265,14 @@ def evaluate(
 
     Example: midle evaluate --seeds 20 --episodes 10 --backend dask
     """
-    from midle_cli.config import resolve
     from midle_cli.stages import evaluate as stage
 
     check_task(task)
     st = open_store(store)
     flags = {"evaluate.task": task, "evaluate.learner": learner, "evaluate.seeds": seeds, "evaluate.seed": seed, "evaluate.episodes": episodes,
              "evaluate.physics": physics, "evaluate.backend": backend, "evaluate.scheduler": scheduler, "evaluate.workers": workers}
-    base = stage.policies_task(st, policy, task)
-    resolved = resolve("evaluate", flags=flags, sets=set_, config_file=config, uses_learner=False, task_base=base, task_file=task_file)
-    with progress_bar("evaluate") as bar:
-        result = stage.run(resolved, st, policies=policy, force=force, progress=bar)
-    emit(result.as_json(), as_json, _stage_text(result, "evaluated"))
+    resolved, arts = stage.resolve_settings(st, layers(flags, set_, config, task_file), policy, task)
+    run_stage("evaluate", "evaluated", as_json, lambda bar: stage.run(resolved, st, policies=arts, force=force, progress=bar))
 
 
 @app.command()
@@ -297,16 +299,15 @@ def ingest(
 
     Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5   |   midle ingest --watch-dir incoming --mapping map.toml
     """
-    from midle_cli.config import resolve
+    from midle_cli.pipeline import watch
     from midle_cli.stages import ingest as stage
-    from midle_cli.stages import watch
 
     if print_template:
         typer.echo(stage.mapping_template(format_ or "auto"), nl=False)
         return
     flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
              "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
-    resolved = resolve("ingest", flags=flags, sets=set_, config_file=config, uses_learner=False, task_file=task_file)
+    resolved = stage.resolve_settings(layers(flags, set_, config, task_file))
     with progress_bar("ingest") as bar:
         if watch_dir is not None:
             watched = watch.run(resolved, open_store(store), watch_dir, paths=list(paths or []), force=force, progress=bar)
@@ -333,18 +334,18 @@ def report(
 
     Example: midle report --evaluation latest --model latest   |   midle report --demos 3f9a --format md
     """
-    from midle_cli.config import resolve
+    from midle_cli.artifacts import report_io
     from midle_cli.reporting.render import terminal_table
     from midle_cli.stages import report as stage
 
     formats = [f.strip() for f in format_.split(",") if f.strip()] if format_ is not None else None
-    resolved = resolve("report", flags={"report.formats": formats}, sets=set_, config_file=config, uses_learner=False)
+    resolved = stage.resolve_settings(layers({"report.formats": formats}, set_, config))
     result = stage.run(resolved.stage, open_store(store), evaluation=evaluation, model=model, demos=demos, force=force)
-    stats = stage.read_stats(result.artifact)
+    stats = report_io.read_stats(result.artifact.path)
     if not as_json:
         Console(width=max(140, Console().width)).print(terminal_table(stats))
     state = "is up to date" if result.up_to_date else "written"
-    emit(stats, as_json, f"report {result.artifact.id} {state}: {stage.main_file(result.artifact)}")
+    emit(stats, as_json, f"report {result.artifact.id} {state}: {report_io.main_file(result.artifact.path)}")
 
 
 @app.command()
@@ -437,7 +438,9 @@ def config_show(
     import dataclasses
 
     from midle_cli import provenance
-    from midle_cli.config import STAGE_CONFIGS, render_toml, resolve
+    from midle_cli.artifacts.task_record import TaskRecord
+    from midle_cli.config import STAGE_CONFIGS, resolve
+    from midle_cli.config_toml import render_toml
 
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
@@ -447,7 +450,7 @@ def config_show(
     if as_json:
         typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
         return
-    defaults = resolve(stage, env={}, task_base={"name": resolved.task.name}, flags={"learner.name": learner_name}).as_dict(stage)
+    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage)
     typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
 
 
@@ -462,5 +465,17 @@ def main() -> None:
     except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
         if os.environ.get("MIDLE_DEBUG"):
             raise
+        if out_of_memory(exc):
+            typer.echo(f"midle: error: out of memory ({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}): the "
+                       "settings ask for more memory than this machine has; fix: smaller sizes (fit.d_model, batch sizes, "
+                       "episodes x steps)", err=True)
+            sys.exit(EXIT_USAGE)
         typer.echo(f"midle: internal error: {type(exc).__name__}: {exc} (set MIDLE_DEBUG=1 for a traceback)", err=True)
         sys.exit(EXIT_INTERNAL)
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Whether an error is an allocation that failed (Python's MemoryError, torch's CPU or CUDA allocator)."""
+    text = str(exc)
+    return isinstance(exc, MemoryError) or isinstance(exc, RuntimeError) and (
+        "can't allocate memory" in text or "out of memory" in text.lower())

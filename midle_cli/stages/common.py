@@ -12,7 +12,7 @@ import torch
 
 from midle_cli.artifacts import Artifact, Store
 from midle_cli.artifacts import demos as demos_io
-from midle_cli.config import build_task
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, InvalidInputError
 from midle_cli.model import Sequences, pad_episodes
 from midle_cli.tasks import Task
@@ -56,6 +56,11 @@ def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | Non
     return StageResult(found, True, found.manifest["summary"])
 
 
+def loaded(store: Store, kind: str, ref: str | Artifact | None) -> Artifact:
+    """An input artifact: as given when the stage's resolve_settings already loaded (and verified) it, else loaded now."""
+    return ref if isinstance(ref, Artifact) else store.load(kind, ref)
+
+
 def holds_inputs(run: Callable[..., R]) -> Callable[..., R]:
     """Wrap a stage's ``run(resolved, store, ...)`` so the artifacts it reads stay held (gc keeps them) until it returns."""
 
@@ -80,7 +85,7 @@ def torch_threads(n: int) -> Iterator[None]:
 
 def model_task(meta: dict[str, Any]) -> Task:
     """The task a model was fitted to, rebuilt from its model.json."""
-    return build_task(meta["task"]["name"], {k: v for k, v in meta["task"].items() if k not in ("name", "n", "m")})
+    return TaskRecord.from_json(meta.get("task") or {}, "model.json").build()
 
 
 def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, source: str) -> Sequences:
