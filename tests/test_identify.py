@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
 import statsmodels.api as sm
+import tomllib
 
 from midle_cli.tasks.identify import identify
 

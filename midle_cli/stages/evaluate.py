@@ -3,27 +3,30 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, policy_io
+from midle_cli.artifacts import Artifact, Store, evaluation_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import RANDOM_STREAM_OFFSET, Resolved, build_task, task_family
+from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.config import EvaluateConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import make_dynamics
-from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning
-from midle_cli.planning.mpc import LearningModel
-from midle_cli.rollout import RandomCorrection, Robot, rollout
-from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
+from midle_cli.planning import PlanningRobot
+from midle_cli.rollout import rollout
+from midle_cli.settings import Layers, Resolved
+from midle_cli.stages.baseline_robots import baseline_robot
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded
 from midle_cli.tasks import Task
+from midle_cli.teaching.baselines import task_family
 from midle_cli.teaching.metrics import episode_summary, step_metrics
-from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
 
 STAGE = "evaluate"
 KIND = "evaluation"
@@ -32,10 +35,10 @@ ORDER = ("active-teach", "learning-assist", "oracle", "static-assist", "passive-
 EXECUTION = ("backend", "scheduler", "workers")  # how jobs run never changes the result, nor the id
 
 
-def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -> list[Artifact]:
+def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name: str | None) -> list[Artifact]:
     """The given policies, or the newest policy of each trained baseline (for --task or the newest task)."""
     if refs:
-        return [store.load("policy", ref) for ref in refs]
+        return [loaded(store, "policy", ref) for ref in refs]
     found = [store.find("policy", i) for i in store.ids("policy")]
     arts = sorted((a for a in found if a is not None), key=lambda a: (a.manifest["created"], a.id))
     if task_name is None and arts:
@@ -49,73 +52,30 @@ def find_policies(store: Store, refs: list[str] | None, task_name: str | None) -
     return [store.load("policy", a.id) for a in newest.values()]
 
 
+def resolve_settings(store: Store, layers: Layers, policies: list[str] | None, task: str | None) -> tuple[Resolved[EvaluateConfig], list[Artifact]]:
+    """The stage's settings on the task of the (first) policy, and the policies (found, loaded and verified here, once)."""
+    arts = find_policies(store, policies, task)
+    return resolve_stage(EvaluateConfig, layers, task_base=task_of("policy", arts[0].path)), arts
+
+
 def _policy_info(art: Artifact) -> dict[str, Any]:
     return policy_io.read_info(art.path)
 
 
-def policies_task(store: Store, refs: list[str] | None, task_name: str | None) -> dict[str, Any]:
-    """The task block of the (first) policy to evaluate, to resolve the stage's settings."""
-    return dict(_policy_info(find_policies(store, refs, task_name)[0])["task"])
-
-
-def _jobs(cfg: Any, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
+def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
     family = task_family(task.name)
     baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
-    task_values = {**dataclasses.asdict(task), "name": task.name}
+    record = TaskRecord.of(task).to_json()
     seeds = [cfg.seed + s for s in range(cfg.seeds)]
-    planners = {b for b in baselines if b in policies and _policy_info(policies[b]).get("planner") == "mpc"}
+    planners = {b for b in baselines if b in policies and policy_io.read_info(policies[b].path).get("planner") == "mpc"}
     # a planner plans every seed's episodes as one batch: its cost is per call far more than per episode
     groups = [(b, seeds) if b in planners else (b, [s]) for b in baselines for s in (seeds[:1] if b in planners else seeds)]
     return [
-        {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": task_values,
+        {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": record,
          "learner": dataclasses.asdict(learner), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
          "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
         for b, group in groups
     ]
-
-
-def _robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
-    baseline, E = spec["baseline"], spec["episodes"] * len(spec["seeds"])
-    if baseline == "passive-learn":
-        return PassiveRobot()
-    if baseline == "random":
-        scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
-        return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
-    if _policy_info_at(Path(spec["policy"])).get("planner") == "mpc":
-        return _planning_robot(spec, task, theta0)
-    network, _ = policy_io.read(Path(spec["policy"]))
-    policy = lambda obs: network.predict(obs, deterministic=True)[0]  # noqa: E731
-    if baseline in ("active-teach", "learning-assist"):
-        model, _ = model_io.read(Path(spec["model"]))
-        return PolicyRobot(task, policy, ModelTracker(model, E))
-    if baseline == "oracle":
-        return PolicyRobot(task, policy, TruthTracker())
-    return PolicyRobot(task, policy, PriorTracker(theta0))
-
-
-baseline_robot = _robot  # simulate --policy runs a policy's robot exactly as evaluate does
-
-
-def _policy_info_at(path: Path) -> dict[str, Any]:
-    return policy_io.read_info(path)
-
-
-def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:
-    """The model-predictive robot a planner policy describes, planning through its human model."""
-    info = _policy_info_at(Path(spec["policy"]))
-    settings = PlannerSettings(**info["mpc"])
-    settings = dataclasses.replace(settings, seed=settings.seed + spec["seed"])  # each evaluation seed samples its own plans
-    model: LearningModel
-    if info["mode"] == "true":
-        truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
-        model, start = truth, truth.learner.init(theta0)
-    elif info["mode"] == "model":
-        f_phi, _ = model_io.read(Path(spec["model"]))
-        fitted = FittedLearning(task, f_phi)
-        model, start = fitted, fitted.begin(theta0.shape[0])
-    else:
-        model, start = StaticLearning(task), theta0
-    return PlanningRobot(Planner(task, model, settings, spec["alpha"]), start, true_theta=info["mode"] == "true")
 
 
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -124,12 +84,12 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     Seed s's episodes draw from ``Draws.shared(s)`` as they would alone, so grouping seeds changes no number.
     """
     torch.set_num_threads(1)
-    task = build_task(spec["task"]["name"], {k: v for k, v in spec["task"].items() if k != "name"})
+    task = TaskRecord.from_json(spec["task"], f"job {spec['baseline']} seed {spec['seed']}").build()
     seeds = spec["seeds"]
     draws = Draws.blocks(seeds)
     E = spec["episodes"] * len(seeds)
     state, theta0 = task.initial(E, draws, demo=False)
-    robot = _robot(spec, task, theta0)
+    robot = baseline_robot(spec, task, theta0)
     learner = Learner(task, LearnerConfig(**spec["learner"]))
     dynamics = make_dynamics(task, spec["physics"], E)
     traj = rollout(task, learner, robot, state, theta0, task.steps, spec["alpha"], draws, dynamics=dynamics)
@@ -154,7 +114,7 @@ def evaluation_inputs(store: Store, policies: dict[str, str]) -> list[dict[str, 
     return [store.input_record("policy", id, b) for b, id in sorted(policies.items())]
 
 
-def evaluation_id(resolved: Resolved, store: Store, policies: dict[str, str]) -> str:
+def evaluation_id(resolved: Resolved[EvaluateConfig], store: Store, policies: dict[str, str]) -> str:
     """Id of the evaluation of ``{baseline: policy id}`` under these settings (how jobs run does not count)."""
     config = resolved.as_dict(STAGE)
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
@@ -163,10 +123,11 @@ def evaluation_id(resolved: Resolved, store: Store, policies: dict[str, str]) ->
 
 @holds_inputs
 def run(
-    resolved: Resolved, store: Store, *, policies: list[str] | None = None, force: bool = False, progress: Progress | None = None,
+    resolved: Resolved[EvaluateConfig], store: Store, *, policies: Sequence[str | Artifact] | None = None, force: bool = False,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Evaluate every baseline and publish an evaluation artifact (or find it up to date)."""
-    cfg, task, _ = resolved
+    cfg, task = resolved.stage, resolved.task
     arts = find_policies(store, policies, cfg.task)
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
     config = resolved.as_dict(STAGE)
@@ -180,7 +141,7 @@ def run(
     done = (lambda n: progress(n, len(jobs))) if progress else None
     results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
     steps, episodes = _tables(jobs, results)
-    info = {"task": {**dataclasses.asdict(task), "name": task.name, "n": task.n, "m": task.m}, "learner": dataclasses.asdict(learner),
+    info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
             "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
     summary = _summary(task, info["baselines"], episodes, cfg)
@@ -190,12 +151,14 @@ def run(
     return StageResult(art, False, summary)
 
 
-def _check_policies(store: Store, arts: list[Artifact], task: Task, cfg: Any) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
+def _check_policies(
+    store: Store, arts: list[Artifact], task: Task, cfg: EvaluateConfig
+) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
     by_baseline: dict[str, Artifact] = {}
     models: dict[str, Path] = {}
     learners = []
     for art in arts:
-        info = _policy_info(art)
+        info = policy_io.read_info(art.path)
         if info["task"]["name"] != task.name:
             raise InvalidInputError(f"policy {art.id} was trained for task {info['task']['name']}, the evaluation is {task.name}; "
                                     "fix: give policies of one task")
@@ -232,7 +195,7 @@ def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) ->
     return steps, episodes
 
 
-def _summary(task: Task, baselines: list[str], episodes: dict[str, Any], cfg: Any) -> dict[str, Any]:
+def _summary(task: Task, baselines: list[str], episodes: dict[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:
     out: dict[str, Any] = {"task": task.name, "seeds": cfg.seeds, "episodes": cfg.episodes, "physics": cfg.physics}
     names = np.asarray(episodes["baseline"])
     for b in baselines:

@@ -18,8 +18,8 @@ import numpy as np
 from midle_cli import taskfile
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
-from midle_cli.config import build_task
 from midle_cli.errors import UsageError
+from midle_cli.settings import build_task
 from midle_cli.tasks.identify import Identified, identify
 from midle_cli.tasks.linear import LinearTask
 

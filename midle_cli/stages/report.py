@@ -9,17 +9,16 @@ anything is published.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from midle_cli import __version__
-from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io
+from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, report_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.schemas import load_schema
-from midle_cli.config import ReportConfig
+from midle_cli.config import ReportConfig, resolve_stage
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import StageResult, existing, holds_inputs
 
 if TYPE_CHECKING:
@@ -29,7 +28,11 @@ if TYPE_CHECKING:
 STAGE = "report"
 KIND = "report"
 INPUT_KINDS = ("evaluation", "model", "demos")
-STATS, MARKDOWN, HTML = "stats.json", "report.md", "report.html"
+
+
+def resolve_settings(layers: Layers) -> Resolved[ReportConfig]:
+    """The stage's settings from these layers (a report has no task of its own)."""
+    return resolve_stage(ReportConfig, layers)
 
 
 def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
@@ -119,7 +122,8 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
         validation = meta["episodes"]["validation"] if art.id in fitted_on else None
         parts.append(sections.theta_tracks(data, art.id, model, meta, validation, cfg, folder))
     elif not stats["demos"]["ground_truth"] and model_part is not None:
-        parts.append(sections.participants_section(data, art.id, *model_part, cfg, folder, draw))
+        model, meta = model_part
+        parts.append(sections.participants_section(data, art.id, model, meta, cfg, folder, draw))
         stats["participants"] = parts[-1].stats
     elif draw and not stats["demos"]["ground_truth"]:
         parts.append(sections.Section(notes=[f"demos {art.id} carry no true theta and no model was given: no theta^_t per participant"]))
@@ -127,7 +131,7 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
         parts.append(sections.Section(notes=[f"no model was given: the true-vs-predicted theta figure of demos {art.id} needs one"]))
     parts.append(sections.user_study(data, art.id, cfg, folder, draw))
     stats["user_study"] = parts[-1].stats
-    return stats["user_study"]
+    return parts[-1].stats
 
 
 def read_evaluation(art: Artifact) -> EvaluationTables:
@@ -159,30 +163,8 @@ def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
 
 
 def _write(stats: dict[str, Any], cfg: ReportConfig, folder: Path) -> None:
-    import jsonschema
-
     from midle_cli.reporting import render
 
-    jsonschema.validate(stats, load_schema("report")["stats_json"])
-    (folder / STATS).write_text(json.dumps(stats, indent=2, sort_keys=True, allow_nan=False) + "\n")
-    if "md" in cfg.formats:
-        (folder / MARKDOWN).write_text(render.markdown(stats), encoding="utf-8")
-    if "html" in cfg.formats:
-        (folder / HTML).write_text(render.html_page(stats, folder), encoding="utf-8")
-
-
-def read_stats(art: Artifact) -> dict[str, Any]:
-    """The stats object of a published report."""
-    try:
-        stats: dict[str, Any] = json.loads((art.path / STATS).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{art.path / STATS}: cannot read the report's statistics ({exc}); re-run `midle report --force`") from None
-    return stats
-
-
-def main_file(art: Artifact) -> Path:
-    """The report's main document: report.html, else report.md, else stats.json."""
-    for name in (HTML, MARKDOWN, STATS):
-        if (art.path / name).exists():
-            return art.path / name
-    return art.path
+    markdown = render.markdown(stats) if "md" in cfg.formats else None
+    html = render.html_page(stats, folder) if "html" in cfg.formats else None
+    report_io.write(folder, stats, markdown, html)
