@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[$(EXTRAS)]'
+	@# compile the DARE kernels once into numba's disk cache, so the first solve of a test or a run does not
+	$(BIN)/python -m midle_cli.lq.warmup
 	@# offscreen rendering (midle render) needs libEGL or libOSMesa; install them only where that needs no prompt
 	-@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
 		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libosmesa6 >/dev/null 2>&1 \

@@ -24,9 +24,9 @@ from midle_cli.lq.dare import as_array, failure_error, pool, solve_arrays
 
 
 def _broadcast(X: Tensor, batch: tuple[int, ...], core: int) -> np.ndarray:
-    """X's values broadcast to (N, *core dims) as float64, without a copy where X already has that shape."""
+    """X's values broadcast to (N, *core dims) as a C-contiguous float64 array (one layout: one compiled kernel)."""
     shape = tuple(X.shape[X.dim() - core:])
-    return np.broadcast_to(as_array(X), batch + shape).reshape((-1, *shape))
+    return np.ascontiguousarray(np.broadcast_to(as_array(X), batch + shape).reshape((-1, *shape)))
 
 
 class _LogLikelihood(torch.autograd.Function):
