@@ -376,19 +376,22 @@ def pipeline(
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
     wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
     log_file: Path = typer.Option(None, "--log-file", help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
+    backend: str = typer.Option("local", "--backend", help="local (steps one after another here) or dask (ready steps as Dask tasks)."),
+    scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
+    workers: int = typer.Option(2, "--workers", help="With --backend dask and no --scheduler: LocalCluster worker processes [default: 2]."),
     store: Path = StoreOpt,
     as_json: bool = JsonOpt,
 ) -> None:
-    """Run a whole study, every chain of stages fed by artifact id, in one process; a failed stage stops it with that stage's exit code.
+    """Run a whole study, every chain of stages fed by artifact id, here or on a Dask cluster; a failed stage stops it with that stage's exit code.
 
-    Example: midle pipeline --config data/examples/study.toml   |   midle pipeline --dry-run
+    Example: midle pipeline --config data/examples/study.toml   |   midle pipeline --dry-run   |   midle pipeline --backend dask
     """
     from midle_cli import pipeline as runner
 
     check_non_negative("--wait", wait)
     study = runner.load(config or runner.DEFAULT_STUDY)
     result = runner.run(study, open_store(runner.store_path(store, study)), dry_run=dry_run, wait=wait or 0.0, log_file=log_file,
-                        bar=functools.partial(progress_bar, lines=False))
+                        bar=functools.partial(progress_bar, lines=False), backend=runner.Backend(backend, scheduler, workers))
     emit(result.as_json(), as_json, result.text())
     if result.error is not None:
         raise result.error

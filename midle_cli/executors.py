@@ -6,8 +6,9 @@ one thread), so the results are the same whichever backend ran them.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, TypeVar
 
@@ -69,7 +70,9 @@ def _check_address(scheduler: str) -> None:
                          f"{', '.join(DASK_SCHEMES)}); fix: --scheduler tcp://HOST:PORT, or leave it out for a local cluster")
 
 
-def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
+@contextlib.contextmanager
+def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
+    """A Dask client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers`` one-thread processes on 127.0.0.1."""
     if scheduler is not None:
         _check_address(scheduler)
     try:
@@ -93,8 +96,13 @@ def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str 
                          "or leave out --scheduler") from None
     try:
         client.run(_one_thread)
-        return _collect(client.map(fn, list(jobs), pure=False), on_done)
+        yield client
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
+    with dask_client(workers, scheduler) as client:
+        return _collect(client.map(fn, list(jobs), pure=False), on_done)

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.errors import MidleError
+from midle_cli.errors import MidleError, UsageError
 from midle_cli.pipeline.log import ProgressLines, open_log
 from midle_cli.pipeline.steps import FAILED, KIND, NOTHING_NEW, RAN, UP_TO_DATE, WOULD_RUN, Bar, Context, Outcome, units
 from midle_cli.pipeline.study import Study
@@ -117,9 +117,29 @@ def _logged(bar: Bar, log: logging.Logger) -> Bar:
     return wrapped
 
 
+class Backend(NamedTuple):
+    """Where the steps run: ``local`` (this process, one step after another) or ``dask`` (a cluster's workers)."""
+
+    name: str = "local"
+    scheduler: str | None = None
+    """The Dask scheduler's address; None starts a LocalCluster of ``workers`` processes."""
+    workers: int = 2
+
+
+def check_backend(backend: Backend) -> None:
+    """A usage error for an unknown backend, a scheduler without dask, or fewer than one worker."""
+    if backend.name not in ("local", "dask"):
+        raise UsageError(f"--backend must be local or dask, got '{backend.name}'; fix: --backend local")
+    if backend.scheduler is not None and backend.name != "dask":
+        raise UsageError("--scheduler needs --backend dask; fix: add --backend dask, or drop --scheduler")
+    if backend.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {backend.workers}; fix: --workers 2")
+
+
 def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0, log_file: Path | None = None,
-        bar: Bar = _no_bar) -> PipelineResult:
-    """Run every chain of the study (or, with ``dry_run``, plan it without writing anything)."""
+        bar: Bar = _no_bar, backend: Backend = Backend()) -> PipelineResult:
+    """Run every chain of the study, here or on a Dask cluster (or, with ``dry_run``, plan it here without writing anything)."""
+    check_backend(backend)
     if dry_run:
         quiet = logging.getLogger("midle.pipeline.plan")  # a plan logs nothing: its table is the output
         quiet.propagate = False
@@ -130,7 +150,7 @@ def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0,
         log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
         try:
             with pipeline_lock(store.root, wait):
-                result = _walk(study, store, True, _logged(bar, log), log)
+                result = _walk(study, store, True, _logged(bar, log), log) if backend.name == "local" else _on_cluster(study, store, log, backend)
         except MidleError as exc:
             log.error(f"pipeline {study.name} did not start: {exc}")
             raise
@@ -153,6 +173,14 @@ def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logg
             if error is not None:
                 return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
     return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start)
+
+
+def _on_cluster(study: Study, store: Store, log: logging.Logger, backend: Backend) -> PipelineResult:
+    from midle_cli.pipeline import cluster  # distributed loads only for --backend dask
+
+    start = time.monotonic()
+    outcomes, error = cluster.walk(study, store, log, backend.workers, backend.scheduler)
+    return PipelineResult(study, store.root, False, outcomes, time.monotonic() - start, error)
 
 
 def _one(ctx: Context, label: str, step: Any, log: logging.Logger) -> tuple[Outcome, StageFailed | None]:

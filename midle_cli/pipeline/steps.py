@@ -60,6 +60,8 @@ class Context:
     """In a plan: a step above would run, so the ids from here on are unknown."""
     stop: bool = False
     """A watched folder had nothing new and nothing was ever ingested from it: the chain ends."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Settings ({section.key: value}) laid over the study's for every stage, e.g. how evaluate's jobs run (never in an id)."""
 
 
 def environment() -> dict[str, str]:
@@ -83,7 +85,8 @@ def flags(chain: Chain, stage: str) -> dict[str, Any]:
 
 
 def _resolve(ctx: Context, stage: str, extra: dict[str, Any] | None = None, task_base: dict[str, Any] | None = None) -> Resolved:
-    return resolve(stage, flags={**flags(ctx.chain, stage), **(extra or {})}, env=environment(), uses_learner=stage == "simulate",
+    laid = {k: v for k, v in ctx.extra.items() if k.startswith(f"{stage}.")}
+    return resolve(stage, flags={**flags(ctx.chain, stage), **laid, **(extra or {})}, env=environment(), uses_learner=stage == "simulate",
                    task_base=task_base)
 
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from midle_cli.artifacts import Artifact, Store, model_io
+from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.config import TRAINED_BASELINES, Resolved, task_family
@@ -130,7 +130,7 @@ def run(
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
         if ppo is not None:
-            ppo.save(folder / POLICY)
+            policy_io.save(ppo, folder / POLICY)
         (folder / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
