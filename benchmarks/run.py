@@ -255,6 +255,12 @@ def _median_process(argv: list[str], runs: int = 5) -> tuple[float, float]:
     import statistics
     import subprocess
 
+    if runs == 0:  # one run, timed: a first run that builds a store cannot be repeated
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        subprocess.run(argv, capture_output=True, check=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return time.perf_counter() - start, after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
     subprocess.run(argv, capture_output=True, check=True)
     walls, cpus = [], []
     for _ in range(runs):
@@ -320,6 +326,28 @@ def startup() -> dict[str, Any]:
             "python_start_cpu_s": python_cpu, "cli_noop_start_cpu_s": ls_cpu, "cli_help_start_cpu_s": help_cpu,
             "pipeline_up_to_date_cpu_s": pipeline_cpu, "cli_noop_start_vs_python": ls_s / python_s,
             "pipeline_up_to_date_vs_python": pipeline_s / python_s}
+
+
+@bench
+def pipeline_backends() -> dict[str, Any]:
+    """A small study of the default study's shape from an empty store: here, step after step, and on a 2-worker LocalCluster."""
+    import importlib.util
+    import tempfile
+
+    if importlib.util.find_spec("distributed") is None:
+        print("pipeline_backends: the dask extra is not installed; skipped", file=sys.stderr)
+        return {}
+    midle = [sys.executable, "-m", "midle_cli", "pipeline"]
+    csv = Path(__file__).resolve().parents[1] / "data/examples/csv"
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        study = Path(tmp) / "study.toml"
+        study.write_text(SMALL_STUDY.format(csv=csv))
+        for backend in ("local", "dask"):
+            argv = midle + ["--config", str(study), "--store", str(Path(tmp) / backend), "--backend", backend]
+            out[f"pipeline_{backend}_first_run_s"] = _median_process(argv, runs=0)[0]
+    out["pipeline_dask_vs_local"] = out["pipeline_dask_first_run_s"] / out["pipeline_local_first_run_s"]
+    return out
 
 
 def main() -> None:

@@ -59,7 +59,7 @@ def _collect(futures: Sequence[Any], on_done: Callable[[int], None] | None) -> l
 DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
 
 
-def _check_address(scheduler: str) -> None:
+def check_address(scheduler: str) -> None:
     """A usage error unless ``scheduler`` reads as SCHEME://HOST:PORT with a scheme Dask's comms know (no import needed)."""
     scheme, sep, location = scheduler.partition("://")
     if not sep:  # HOST:PORT alone means tcp, as for Dask itself
@@ -74,7 +74,7 @@ def _check_address(scheduler: str) -> None:
 def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
     """A Dask client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers`` one-thread processes on 127.0.0.1."""
     if scheduler is not None:
-        _check_address(scheduler)
+        check_address(scheduler)
     try:
         from distributed import Client, LocalCluster
     except ImportError:

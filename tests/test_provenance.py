@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 
 import pytest
+import tomllib
 
 from midle_cli import provenance
 from midle_cli.config import STAGE_CONFIGS

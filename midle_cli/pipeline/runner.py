@@ -134,6 +134,10 @@ def check_backend(backend: Backend) -> None:
         raise UsageError("--scheduler needs --backend dask; fix: add --backend dask, or drop --scheduler")
     if backend.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {backend.workers}; fix: --workers 2")
+    if backend.scheduler is not None:
+        from midle_cli.executors import check_address
+
+        check_address(backend.scheduler)
 
 
 def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0, log_file: Path | None = None,

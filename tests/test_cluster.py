@@ -1,0 +1,83 @@
+"""`midle pipeline --backend dask`: the study's ready steps as tasks of a 2-worker LocalCluster, the same artifacts as a local run."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from pipeline_data import CSV, SMALL, midle
+
+from midle_cli.pipeline import load
+from midle_cli.pipeline.cluster import groups
+
+# the default study's shape in miniature: a simulated chain to the report, and the example logs to a fitted model
+TWO_CHAINS = SMALL.format(stages='["simulate", "fit", "teach", "evaluate", "report"]', epochs=2) + f"""
+[[chain]]
+name = "logs"
+stages = ["ingest", "fit"]
+task = "robot-arm"
+paths = ["{CSV / 'arm_study.csv'}"]
+[chain.ingest]
+mapping = "{CSV / 'mapping.toml'}"
+fps = 5
+[chain.fit]
+epochs = 2
+"""
+
+needs_dask = pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="the dask extra is not installed")
+
+
+def contents(store: Path) -> dict[str, list[tuple[str, str]]]:
+    """Every artifact of a store by kind/id, with each file's path and sha256 from its manifest."""
+    out = {}
+    for manifest in sorted(store.glob("*/*/manifest.json")):
+        m = json.loads(manifest.read_text())
+        out[f"{m['kind']}/{m['id']}"] = sorted((f["path"], f["sha256"]) for f in m["files"])
+    return out
+
+
+def test_teach_steps_of_a_chain_form_one_group_and_the_rest_run_alone(tmp_path: Path) -> None:
+    study = tmp_path / "study.toml"
+    study.write_text(TWO_CHAINS)
+    lander, logs = load(study).chains
+    assert groups(lander) == [["simulate"], ["fit"], ["teach active-teach", "teach oracle"], ["evaluate"], ["report"]]
+    assert groups(logs) == [["ingest"], ["fit"]]
+
+
+@pytest.mark.slow  # two whole studies, one on a LocalCluster: minutes on 2 cores
+@needs_dask
+def test_a_study_on_a_two_worker_local_cluster_makes_the_same_artifacts_byte_for_byte(tmp_path: Path) -> None:
+    study = tmp_path / "study.toml"
+    study.write_text(TWO_CHAINS)
+    code, here, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "local"))
+    assert code == 0, err
+    code, there, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "dask"), "--backend", "dask", "--workers", "2")
+    assert code == 0, err
+    steps = [(s["chain"], s["step"], s["id"], s["status"]) for s in there["steps"]]
+    assert steps == [(s["chain"], s["step"], s["id"], s["status"]) for s in here["steps"]] and {s[3] for s in steps} == {"ran"}
+    assert contents(tmp_path / "dask") == contents(tmp_path / "local")
+    again = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "dask"), "--backend", "dask", "--workers", "2")[1]
+    assert again["up_to_date"] and [s["id"] for s in again["steps"]] == [s[2] for s in steps]
+
+
+@pytest.mark.slow  # starts a LocalCluster of 2 workers
+@needs_dask
+def test_a_failing_step_on_the_cluster_stops_the_study_with_its_exit_code(tmp_path: Path) -> None:
+    study = tmp_path / "study.toml"
+    study.write_text(TWO_CHAINS.replace('paths = ["', 'paths = ["/nonexistent/'))
+    code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), "--backend", "dask", "--workers", "2")
+    assert code == out["error"]["exit_code"] != 0 and out["error"]["chain"] == "logs" and out["error"]["stage"] == "ingest"
+    assert "pipeline stopped at stage ingest of chain 'logs'" in err
+
+
+@pytest.mark.parametrize(("args", "message"), [(["--backend", "spark"], "--backend must be local or dask"),
+                                               (["--scheduler", "tcp://h:1"], "--scheduler needs --backend dask"),
+                                               (["--backend", "dask", "--scheduler", "nowhere"], "is not a Dask scheduler address"),
+                                               (["--backend", "dask", "--workers", "0"], "--workers must be >= 1")])
+def test_bad_backend_options_are_usage_errors_before_anything_runs(tmp_path: Path, args: list[str], message: str) -> None:
+    study = tmp_path / "study.toml"
+    study.write_text(TWO_CHAINS)
+    code, _, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), *args)
+    assert code == 2 and message in err and not (tmp_path / "s" / "demos").exists()
