@@ -27,10 +27,10 @@ import torch
 from midle_cli.artifacts import Store, evaluation_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.config import build_task
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.learners import Learner, learner_config
 from midle_cli.rollout import RandomCorrection, rollout
-from midle_cli.stages.simulate import feature_names, midle_info
+from midle_cli.settings import build_task
 from midle_cli.tasks import Task, TaskState
 
 TEACHING = ("active-teach", "oracle", "passive-learn", "random")
@@ -154,6 +154,7 @@ def _steps_of(traj: Any, task: Task, baseline: str, seeds: int, episodes: int) -
         "action_optimality": (flat(traj.u_h) - u_star).norm(dim=-1).numpy(),
         "task_cost": task.task_cost(state, flat(traj.u)).numpy(),
         "reward": task.robot_reward(flat(traj.theta), state, flat(traj.u), flat(traj.u_h)).numpy(),
+        "plan_ms": np.full(E * T, np.nan),  # these robots do not plan
     }
     for name, key in (("theta", "theta"), ("theta_hat", "theta_hat"), ("x", "x"), ("goal", "goal"), ("u_h", "u_h"), ("u", "u")):
         rows[name] = list(flat(getattr(traj, key)).numpy())
@@ -174,7 +175,7 @@ def rollout_evaluation(task_name: str, seeds: int, episodes: int, steps: int | N
             robot = _robot(baseline, task, learner_cfg, theta0, gen, alpha)
             traj = rollout(task, Learner(task, learner_cfg), robot, state, theta0, task.steps, alpha, gen)
             parts.append(_steps_of(traj, task, baseline, seeds, episodes))
-    info = {"task": {"name": task.name, **dataclasses.asdict(task), "n": task.n, "m": task.m}, "learner": dataclasses.asdict(learner_cfg),
+    info = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner_cfg),
             "physics": "linear", "steps": task.steps, "theta_names": list(task.layout.names), "baselines": list(baselines or family),
             "policies": {}}
     return pd.concat(parts, ignore_index=True), info
@@ -199,7 +200,7 @@ def table_evaluation(levels: dict[str, float], seeds: int, episodes: int = 2, st
                     rows.append({"baseline": baseline, "seed": s, "episode": e, "t": i, "theta_error": err[i], "effort": effort[i],
                                  "action_optimality": 0.5 * err[i], "task_cost": c[i], "reward": -err[i] ** 2 - effort[i] ** 2,
                                  "theta": [err[i]], "theta_hat": [np.nan], "x": [0.1 * i, 0.0, 0.2], "goal": [0.0, 0.0, 0.2],
-                                 "u_h": [0.0], "u": [effort[i]]})
+                                 "u_h": [0.0], "u": [effort[i]], "plan_ms": np.nan})
     info = {"task": {"name": task, "dt": 0.2, "steps": steps}, "learner": {"name": "prediction-error"}, "physics": "linear",
             "steps": steps, "theta_names": ["B_omega"], "baselines": list(levels), "policies": {}}
     return pd.DataFrame(rows), info
@@ -257,8 +258,9 @@ def _publish_demos(store: Path, task: Task, frames: dict[str, list[Any]], ep: di
         "meta/episodes/chunk_index": [0] * E, "meta/episodes/file_index": [0] * E, "task": [task.name] * E, "learner": [""] * E,
         "participant": ep["participant"], "condition": ep["condition"], "seed": [-1] * E, "theta_star": [list(task.theta_star)] * E,
     }
-    config = {"task": {"name": task.name, **dataclasses.asdict(task)}}
-    data = demos_io.DemosData(data_frames, episodes, feature_names(task), round(1.0 / task.dt, 9), midle_info(task, config, 0.5))
+    config = {"task": TaskRecord.of(task).settings()}
+    names, midle = demos_io.feature_names(task), demos_io.midle_info(task, config, 0.5)
+    data = demos_io.DemosData(data_frames, episodes, names, round(1.0 / task.dt, 9), midle)
     st = Store(store)
     aid = artifact_id("demos", "ingest", {"study": seed, "conditions": ep["condition"], "frames": float(data_frames["action"].sum())}, [], [])
     with st.writer("demos", aid) as folder:

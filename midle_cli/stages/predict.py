@@ -14,18 +14,19 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.errors import InvalidInputError
 from midle_cli.model import score
 from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
+from midle_cli.tasks import checks
 
 STAGE = "predict"
 KIND = "predictions"
 
 
-def predictions_id(model_id: str, demos_id: str) -> str:
-    """Id of the predictions of model ``model_id`` on demos ``demos_id`` (inputs and code version alone)."""
-    return artifact_id(KIND, STAGE, {STAGE: {}}, _inputs(model_id, demos_id), [])
+def predictions_id(store: Store, model_id: str, demos_id: str) -> str:
+    """Id of the predictions of model ``model_id`` on demos ``demos_id`` (their ids and contents, and the code version alone)."""
+    return artifact_id(KIND, STAGE, {STAGE: {}}, _inputs(store, model_id, demos_id), [])
 
 
-def _inputs(model_id: str, demos_id: str) -> list[dict[str, str]]:
-    return [{"kind": "model", "id": model_id, "role": "model"}, {"kind": "demos", "id": demos_id, "role": "demos"}]
+def _inputs(store: Store, model_id: str, demos_id: str) -> list[dict[str, str]]:
+    return [store.input_record("model", model_id, "model"), store.input_record("demos", demos_id, "demos")]
 
 
 def run(store: Store, *, model: str | None = None, demos: str | None = None, force: bool = False) -> StageResult:
@@ -36,7 +37,7 @@ def run(store: Store, *, model: str | None = None, demos: str | None = None, for
 
 def _run(store: Store, model: str | None, demos: str | None, force: bool) -> StageResult:
     model_art, demos_art = store.load("model", model), store.load("demos", demos)
-    aid = predictions_id(model_art.id, demos_art.id)
+    aid = predictions_id(store, model_art.id, demos_art.id)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
@@ -51,7 +52,7 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     info.update(model=model_art.id, demos=demos_art.id)
     with store.writer(KIND, aid) as folder:
         summary = predictions_io.write(folder, columns, info)
-        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config={STAGE: {}}, inputs=_inputs(model_art.id, demos_art.id),
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config={STAGE: {}}, inputs=_inputs(store, model_art.id, demos_art.id),
                                seed=0, summary=summary, force=force)
     return StageResult(art, False, summary)
 
@@ -77,4 +78,10 @@ def predict_frames(net: Any, task: Any, data: demos_io.DemosData, source: str) -
         error = float((scores.theta[m] - seq.theta[m]).abs().mean())
     info = {"task": task.name, "theta_names": list(task.layout.names), "frames": int(m.sum()), "episodes": len(episodes),
             "mean_loglik": float(scores.loglik[m].mean()), "theta_error": None if math.isnan(error) else error}
+    f = data.frames
+    constant, reference, chosen = checks.constant_reference(task, f["observation.state"], f["observation.goal"], f["action"],
+                                                            columns["theta_hat"])
+    worse = checks.worse_than_constant(columns["loglik"], reference, lengths)
+    info.update(constant_theta=constant, constant_theta_is=chosen, constant_mean_loglik=float(reference.mean()),
+                worse_than_constant=[int(e) for e, bad in zip(data.episodes["episode_index"], worse) if bad])
     return columns, info
