@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import locks, tags
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, unwritable
+from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, age, unwritable
 from midle_cli.errors import ArtifactError, UsageError
 
 
@@ -71,7 +71,7 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
     roots += [(t.kind, t.id) for t in tags.all_tags(store)]
     roots += [key for key in arts if locks.in_use(store.root, *key)]
     for kind in KINDS:
-        newest = sorted((a for a in arts.values() if a.kind == kind), key=lambda a: (a.manifest["created"], a.id), reverse=True)
+        newest = sorted((a for a in arts.values() if a.kind == kind), key=age, reverse=True)
         roots += [(a.kind, a.id) for a in newest[:keep]]
     needed: set[tuple[str, str]] = set()
     todo = [r for r in roots if r in arts]
@@ -80,9 +80,9 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
         if key in needed:
             continue
         needed.add(key)
-        todo += [(i["kind"], i["id"]) for i in arts[key].manifest["inputs"] if (i["kind"], i["id"]) in arts]
+        todo += [(i.kind, i.id) for i in arts[key].record.inputs if (i.kind, i.id) in arts]
     kept = [a for k, a in arts.items() if k in needed]
-    removed = sorted((a for k, a in arts.items() if k not in needed), key=lambda a: (KINDS.index(a.kind), a.manifest["created"], a.id))
+    removed = sorted((a for k, a in arts.items() if k not in needed), key=lambda a: (KINDS.index(a.kind), *age(a)))
     return GcPlan(kept, removed, {f"{a.kind}/{a.id}": _size(a.path) for a in removed})
 
 

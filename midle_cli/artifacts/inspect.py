@@ -30,9 +30,9 @@ def listing(store: Store, kind: str | None, where: list[str] | None = None) -> l
             seen |= set(found)
             if any(found.get(key) != value for key, value in conditions):
                 continue
-            m = art.manifest
-            rows.append({"kind": k, "id": id, "created": m["created"], "stage": m["stage"], "latest": id == latest,
-                         "path": str(art.path), "summary": m["summary"], "tags": named.get((k, id), [])})
+            m = art.record
+            rows.append({"kind": k, "id": id, "created": m.created, "stage": m.stage, "latest": id == latest,
+                         "path": str(art.path), "summary": m.summary, "tags": named.get((k, id), [])})
     unknown = [key for key, _ in conditions if key not in seen]
     if unknown and seen:
         raise UsageError(f"--where {unknown[0]}=...: no artifact has a field '{unknown[0]}'; fix: use one of "
@@ -102,7 +102,7 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
         raise UsageError(f"'latest' needs a kind; fix: add --kind ({', '.join(KINDS)})")
     path = Path(ref)
     if path.is_dir() and (path / mf.MANIFEST).exists():
-        return store.resolve(mf.read(path)["kind"], ref)
+        return store.resolve(mf.Manifest.from_json(mf.read(path)).kind, ref)
     if os.sep in ref:
         raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder "
                             "(`midle ls` lists them)")
@@ -119,14 +119,15 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
 def lineage(store: Store, art: Artifact) -> dict[str, Any]:
     """The tree of inputs of an artifact (missing inputs marked)."""
     children = []
-    for inp in art.manifest["inputs"]:
-        child = store.find(inp["kind"], inp["id"]) if (store.kind_dir(inp["kind"]) / inp["id"]).is_dir() else None
+    record = art.record
+    for inp in record.inputs:
+        child = store.find(inp.kind, inp.id) if (store.kind_dir(inp.kind) / inp.id).is_dir() else None
         if child is None:
-            children.append({"kind": inp["kind"], "id": inp["id"], "missing": True, "inputs": []})
+            children.append({"kind": inp.kind, "id": inp.id, "missing": True, "inputs": []})
         else:
             children.append(lineage(store, child))
-    raw = [{"path": r["path"], "sha256": r["sha256"][:12]} for r in art.manifest["raw_inputs"]]
-    return {"kind": art.kind, "id": art.id, "stage": art.manifest["stage"], "raw_inputs": raw, "inputs": children}
+    raw = [{"path": r.path, "sha256": r.sha256[:12]} for r in record.raw_inputs]
+    return {"kind": art.kind, "id": art.id, "stage": record.stage, "raw_inputs": raw, "inputs": children}
 
 
 def render_tree(tree: dict[str, Any], indent: str = "") -> list[str]:

@@ -15,7 +15,7 @@ import zipfile
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jsonschema
 
@@ -28,6 +28,66 @@ MANIFEST_VERSION = 1
 PICKLED = (".zip", ".pkl", ".pickle")
 MAGIC = {".png": b"\x89PNG\r\n\x1a\n", ".gif": b"GIF8"}
 LIBRARIES = ("torch", "numpy", "pyarrow", "pandas", "stable-baselines3", "mujoco")
+
+
+class InputRef(NamedTuple):
+    """An artifact this one was computed from."""
+
+    kind: str
+    id: str
+    role: str | None
+    digest: str | None
+    """The input's content digest when this artifact was made (None in manifests from before digests)."""
+
+
+class RawInput(NamedTuple):
+    """A file outside the store this artifact was computed from."""
+
+    path: str
+    sha256: str
+    size: int
+    role: str | None
+    """None for an input log; 'referenced' for a file a log names (a recording's MJCF, meshes)."""
+
+
+class FileEntry(NamedTuple):
+    """One file of the artifact, with its hash (and its rows, for Parquet)."""
+
+    path: str
+    sha256: str
+    size: int
+    rows: int | None
+
+
+class Manifest(NamedTuple):
+    """A read manifest, typed (the fields of schemas/manifest.schema.json that code looks up)."""
+
+    kind: str
+    id: str
+    created: str
+    """UTC time of publication, ISO 8601 (sorts as text)."""
+    stage: str
+    config: dict[str, Any]
+    inputs: tuple[InputRef, ...]
+    raw_inputs: tuple[RawInput, ...]
+    files: tuple[FileEntry, ...]
+    seed: int | None
+    summary: dict[str, Any]
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Manifest:
+        """The record of a manifest that ``read`` or ``build`` checked against the schema."""
+        return cls(
+            data["kind"], data["id"], data["created"], data["stage"], data["config"],
+            tuple(InputRef(i["kind"], i["id"], i.get("role"), i.get("digest")) for i in data["inputs"]),
+            tuple(RawInput(r["path"], r["sha256"], r["size"], r.get("role")) for r in data["raw_inputs"]),
+            tuple(FileEntry(f["path"], f["sha256"], f["size"], f.get("rows")) for f in data["files"]),
+            data["seed"], data["summary"],
+        )
+
+    def input_ids(self, kind: str | None = None, role: str | None = None) -> list[str]:
+        """Ids of the inputs of a kind and/or role (all inputs when neither is given), in manifest order."""
+        return [i.id for i in self.inputs if kind in (None, i.kind) and role in (None, i.role)]
 
 
 def canonical_json(obj: Any) -> str:

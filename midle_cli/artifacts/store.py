@@ -24,7 +24,7 @@ import re
 import shutil
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
@@ -48,6 +48,17 @@ class Artifact(NamedTuple):
     id: str
     path: Path
     manifest: dict[str, Any]
+    """The manifest as read (for `midle show` and --json); code reads ``record``."""
+
+    @property
+    def record(self) -> mf.Manifest:
+        """The manifest, typed."""
+        return mf.Manifest.from_json(self.manifest)
+
+
+def age(art: Artifact) -> tuple[str, str]:
+    """The order artifacts were published in: creation time, then id (to order those of the same second)."""
+    return art.record.created, art.id
 
 
 def _fsync_path(path: Path) -> None:
@@ -247,6 +258,21 @@ class Store:
                 if found is not None:
                     out.append(found)
         return out
+
+    # ---- queries --------------------------------------------------------------------
+    # Each question code asks of a store's artifacts, answered once here; a query by tag belongs beside these.
+    def artifacts(self, kind: str) -> list[Artifact]:
+        """Every published artifact of a kind, oldest first (by ``age``)."""
+        found = (self.find(kind, id) for id in self.ids(kind))
+        return sorted((a for a in found if a is not None), key=age)
+
+    def newest(self, kind: str, where: Callable[[Artifact], bool] | None = None) -> Artifact | None:
+        """The most recently published artifact of a kind (among those ``where`` accepts), or None."""
+        return next((a for a in reversed(self.artifacts(kind)) if where is None or where(a)), None)
+
+    def made_from(self, kind: str, input_id: str, role: str | None = None) -> list[Artifact]:
+        """The artifacts of a kind that have ``input_id`` among their inputs (in that role, if given), newest first."""
+        return [a for a in reversed(self.artifacts(kind)) if input_id in a.record.input_ids(role=role)]
 
     # ---- checking -------------------------------------------------------------------
     def verify(self, art: Artifact, check_lineage: bool = True) -> list[str]:

@@ -94,7 +94,7 @@ def _planned(ctx: Context, step: str, kind: str, aid: str) -> Outcome:
     if found is None:
         ctx.blocked = True
         return Outcome(ctx.chain.name, step, kind, WOULD_RUN, aid)
-    return Outcome(ctx.chain.name, step, kind, UP_TO_DATE, aid, str(found.path), summary=found.manifest["summary"])
+    return Outcome(ctx.chain.name, step, kind, UP_TO_DATE, aid, str(found.path), summary=found.record.summary)
 
 
 def _ran(ctx: Context, step: str, result: StageResult) -> Outcome:
@@ -149,14 +149,12 @@ def _init_model(ctx: Context, resolved: Resolved[FitConfig], demos: str) -> str 
         return None
     if ref != "latest":
         return ctx.store.resolve("model", ref).id
-    models = [m for m in (ctx.store.find("model", i) for i in ctx.store.ids("model")) if m is not None]
-    models.sort(key=lambda m: (m.manifest["created"], m.id), reverse=True)
-    for m in models:
-        roles = {i["role"]: i["id"] for i in m.manifest["inputs"]}
-        if roles.get("demos") == demos and fit.model_id(resolved, ctx.store, demos, roles.get("init")) == m.id:
-            return roles.get("init")
-    same_task = [m.id for m in models if m.manifest["summary"].get("task") == resolved.task.name]
-    return same_task[0] if same_task else None
+    for m in ctx.store.made_from("model", demos, role="demos"):
+        init = next(iter(m.record.input_ids(role="init")), None)
+        if fit.model_id(resolved, ctx.store, demos, init) == m.id:
+            return init
+    same_task = ctx.store.newest("model", where=lambda m: m.record.summary.get("task") == resolved.task.name)
+    return same_task.id if same_task else None
 
 
 def _fit(ctx: Context) -> Outcome:

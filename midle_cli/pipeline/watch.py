@@ -53,12 +53,7 @@ class WatchResult(NamedTuple):
 
 def ingested_hashes(store: Store) -> set[str]:
     """The sha256 of every raw input file of every demos artifact in the store."""
-    out: set[str] = set()
-    for id in store.ids(KIND):
-        art = store.find(KIND, id)
-        if art is not None:
-            out.update(r["sha256"] for r in art.manifest["raw_inputs"] if "role" not in r)
-    return out
+    return {r.sha256 for art in store.artifacts(KIND) for r in art.record.raw_inputs if r.role is None}
 
 
 def _format(resolved: Resolved[IngestConfig]) -> str:
@@ -90,13 +85,12 @@ def scan(store: Store, folder: Path, resolved: Resolved[IngestConfig]) -> Scan:
 def newest_from(store: Store, folder: Path) -> Artifact | None:
     """The newest demos artifact whose raw inputs all came from ``folder`` (what the cron chain last ingested)."""
     root = folder.resolve()
-    found = []
-    for id in store.ids(KIND):
-        art = store.find(KIND, id)
-        raw = [r for r in art.manifest["raw_inputs"] if "role" not in r] if art is not None else []
-        if art is not None and raw and all(Path(r["path"]).is_relative_to(root) for r in raw):
-            found.append(art)
-    return max(found, key=lambda a: (a.manifest["created"], a.id), default=None)
+
+    def from_folder(art: Artifact) -> bool:
+        raw = [r for r in art.record.raw_inputs if r.role is None]  # the logs, not the files they reference
+        return bool(raw) and all(Path(r.path).is_relative_to(root) for r in raw)
+
+    return store.newest(KIND, where=from_folder)
 
 
 def run(resolved: Resolved[IngestConfig], store: Store, folder: Path, *, paths: list[Path] | None = None, force: bool = False,

@@ -53,7 +53,7 @@ def existing(store: Store, kind: str, id: str, force: bool) -> StageResult | Non
         raise ArtifactError(problems[0].replace("re-run its stage with --force", "re-run with --force to rebuild it"))
     with store.lock():
         store.set_latest(kind, id)
-    return StageResult(found, True, found.manifest["summary"])
+    return StageResult(found, True, found.record.summary)
 
 
 def loaded(store: Store, kind: str, ref: str | Artifact | None) -> Artifact:

@@ -39,14 +39,13 @@ def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name
     """The given policies, or the newest policy of each trained baseline (for --task or the newest task)."""
     if refs:
         return [loaded(store, "policy", ref) for ref in refs]
-    found = [store.find("policy", i) for i in store.ids("policy")]
-    arts = sorted((a for a in found if a is not None), key=lambda a: (a.manifest["created"], a.id))
+    arts = store.artifacts("policy")
     if task_name is None and arts:
-        task_name = arts[-1].manifest["summary"]["task"]
+        task_name = arts[-1].record.summary["task"]
     newest: dict[str, Artifact] = {}
-    for art in arts:
-        if art.manifest["summary"]["task"] == task_name:
-            newest[art.manifest["summary"]["baseline"]] = art
+    for art in arts:  # oldest first, so the newest of each baseline stays
+        if art.record.summary["task"] == task_name:
+            newest[art.record.summary["baseline"]] = art
     if not newest:
         raise ArtifactError(f"no policy artifact{' for ' + task_name if task_name else ''} in store {store.root}; fix: run `midle teach` first")
     return [store.load("policy", a.id) for a in newest.values()]

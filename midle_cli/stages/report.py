@@ -118,7 +118,7 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
     stats["demos"] = sections.demos_stats(data, art.id)
     if draw and model_part is not None and stats["demos"]["ground_truth"]:
         model, meta = model_part
-        fitted_on = [i["id"] for i in (model_art.manifest["inputs"] if model_art else []) if i.get("role") == "demos"]
+        fitted_on = model_art.record.input_ids(role="demos") if model_art else []
         validation = meta["episodes"]["validation"] if art.id in fitted_on else None
         parts.append(sections.theta_tracks(data, art.id, model, meta, validation, cfg, folder))
     elif not stats["demos"]["ground_truth"] and model_part is not None:

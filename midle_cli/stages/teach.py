@@ -39,7 +39,7 @@ def resolve_settings(store: Store, layers: Layers, model: str | None) -> tuple[R
 
 def true_learner(store: Store, model_art: Artifact) -> LearnerConfig | None:
     """The learner of the demos the model was fitted to (None for ingested real data)."""
-    demos_ids = [i["id"] for i in model_art.manifest["inputs"] if i["kind"] == "demos"]
+    demos_ids = model_art.record.input_ids(kind="demos")
     if not demos_ids or store.find("demos", demos_ids[0]) is None:
         return None
     block = demos_io.read_info(store.kind_dir("demos") / demos_ids[0])["midle"].get("learner")
