@@ -6,9 +6,7 @@ themselves, their defaults and their valid ranges are here.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
@@ -329,20 +327,9 @@ STAGE_CONFIGS: dict[str, type] = {"simulate": SimulateConfig, "ingest": IngestCo
                                   "evaluate": EvaluateConfig, "report": ReportConfig}
 
 
-def resolve(
-    stage: str,
-    *,
-    flags: Mapping[str, Any] | None = None,
-    sets: list[str] | None = None,
-    config_file: Path | None = None,
-    env: Mapping[str, str] | None = None,
-    uses_learner: bool = True,
-    task_base: TaskRecord | None = None,
-    task_file: Path | None = None,
-) -> Resolved[Any]:
-    """The settings of the stage named ``stage`` from every layer (settings.resolve_layers over STAGE_CONFIGS)."""
-    return resolve_layers(stage, STAGE_CONFIGS, flags=flags, sets=sets, config_file=config_file, env=env, uses_learner=uses_learner,
-                          task_base=task_base, task_file=task_file)
+def resolve(stage: str, **layers: Any) -> Resolved[Any]:
+    """The settings of the stage named ``stage``: ``settings.resolve_layers`` over STAGE_CONFIGS, with its keyword arguments."""
+    return resolve_layers(stage, STAGE_CONFIGS, **layers)
 
 
 def resolve_stage(cls: type[C], layers: Layers, *, uses_learner: bool = False, task_base: TaskRecord | None = None) -> Resolved[C]:
