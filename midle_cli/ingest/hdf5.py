@@ -298,14 +298,16 @@ def _episode(
         if need not in signals:
             hint = _site_hint(path, g, demo, ctx, where) if need == "state" else ""
             raise InvalidInputError(f"{where}: no {need} for {demo}; fix: map [signals] {need} (datasets: {', '.join(_datasets(g))}){hint}")
-    times = [None, *sorted({t for t in (m.spec(name).time for name in signals) if t})]
-    raw_times = {ref: _time_values(g, demo, ref, where) for ref in times if ref}
+    times: list[str | None] = [None, *sorted({t for t in (m.spec(name).time for name in signals) if t})]
+    raw_times: dict[str | None, np.ndarray] = {ref: _time_values(g, demo, ref, where) for ref in times if ref}
     if m.time:
         raw_times[None] = _time_values(g, demo, m.time, where)
     steps_clock = not m.time and any(m.spec(name).time is None for name in signals)
     origins = [timebase.relative_seconds(v, m.time_unit)[1] for v in raw_times.values() if len(v)]
     origin = min((o for o in origins if o is not None), default=None)
-    clocks, index, note = [], {}, None
+    clocks: list[Clock] = []
+    index: dict[str | None, int] = {}
+    note: str | None = None
     for ref in times:
         members = {name: v for name, v in signals.items() if m.spec(name).time == ref}
         if not members and ref is None:

@@ -66,7 +66,7 @@ def figure(stats: dict[str, Any], theta_hat: np.ndarray, data: DemosData, folder
     groups: dict[tuple[str, str], list[np.ndarray]] = {}
     for e, row in enumerate(stats["episodes"]):
         groups.setdefault((row["participant"], row["condition"]), []).append(theta_hat[bounds[e] : bounds[e + 1]])
-    for k, ((who, cond), tracks) in enumerate(sorted(groups.items())):
+    for (who, cond), tracks in sorted(groups.items()):
         T = min(len(t) for t in tracks)  # the band covers the steps every episode of the group reached
         stack = np.stack([t[:T] for t in tracks])  # (episodes, T, d)
         time = np.arange(T) / data.fps

@@ -84,7 +84,7 @@ def dynamics_warning(task: Task, x: np.ndarray, u: np.ndarray, x_next: np.ndarra
     except (MidleError, np.linalg.LinAlgError):  # too few or degenerate steps: nothing to compare, the fit will say so
         return None
     ref = true_B(task) / task_dt
-    diff = float(np.linalg.norm(found - ref) / max(np.linalg.norm(ref), 1e-12))
+    diff = float(np.linalg.norm(found - ref)) / max(float(np.linalg.norm(ref)), 1e-12)
     if diff <= B_MISMATCH:
         return None
     show = lambda M: np.array2string(M, precision=3, separator=", ", suppress_small=True).replace("\n", "")  # noqa: E731
