@@ -16,6 +16,7 @@ from midle_cli import __version__
 from midle_cli.artifacts import Artifact, Store, evaluation_io, model_io, report_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.policy_curve import read_curve
 from midle_cli.config import ReportConfig, resolve_stage
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.settings import Layers, Resolved
@@ -81,7 +82,7 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     """The stats object; figures are drawn into ``folder`` on the way."""
     # scipy, matplotlib and pandas take seconds to import: only a report that is built pays for them
     from midle_cli.reporting import hypotheses, realdata, sections
-    from midle_cli.reporting.figures import fit_figure
+    from midle_cli.reporting.figures import fit_figure, ppo_curve_figure
     from midle_cli.reporting.statistics import criteria
 
     draw = any(f in cfg.formats for f in ("md", "html"))
@@ -95,6 +96,9 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     if ev is not None:
         parts.append(sections.evaluation(ev, cfg, folder, draw))
         stats["evaluation"] = parts[-1].stats
+        curves = _ppo_curves(store, ev.info.get("policies", {}))
+        if draw and curves:
+            parts.append(sections.Section(figures=[("evaluation", ppo_curve_figure(curves, folder, cfg.dpi))]))
     if fit is not None:
         stats["fit"] = fit.summary()
         if draw:
@@ -110,6 +114,19 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     return stats
 
 
+def _ppo_curves(store: Store, policies: dict[str, str]) -> dict[str, tuple[str, Any]]:
+    """{baseline: (policy id, curve table)} of the evaluated PPO policies still in the store that kept a curve."""
+    import pandas as pd
+
+    out: dict[str, tuple[str, Any]] = {}
+    for baseline, pid in policies.items():
+        art = store.find("policy", pid)
+        curve = read_curve(art.path) if art is not None else None
+        if curve is not None:
+            out[baseline] = (pid, pd.DataFrame(curve))
+    return out
+
+
 def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: Store, cfg: ReportConfig, folder: Path, draw: bool,
            parts: list[sections.Section], stats: dict[str, Any]) -> dict[str, Any] | None:
     from midle_cli.reporting import sections
@@ -118,7 +135,7 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
     stats["demos"] = sections.demos_stats(data, art.id)
     if draw and model_part is not None and stats["demos"]["ground_truth"]:
         model, meta = model_part
-        fitted_on = [i["id"] for i in (model_art.manifest["inputs"] if model_art else []) if i.get("role") == "demos"]
+        fitted_on = model_art.record.input_ids(role="demos") if model_art else []
         validation = meta["episodes"]["validation"] if art.id in fitted_on else None
         parts.append(sections.theta_tracks(data, art.id, model, meta, validation, cfg, folder))
     elif not stats["demos"]["ground_truth"] and model_part is not None:
