@@ -63,6 +63,25 @@ def kill_trial(store: Path, args: list[str], after: float) -> bool:
     return finished
 
 
+def kill_at_progress(store: Path, args: list[str], lines: int) -> bool:
+    """Start `midle ARGS`, SIGKILL it once the pipeline log has ``lines`` more progress lines; True when it was killed.
+
+    The kill follows the run's own progress (an epoch done), not the clock, so a slow or fast machine hits the same phase.
+    """
+    log = store / "logs" / "pipeline.log"
+    progress = lambda: log.read_text().count(", elapsed ") if log.exists() else 0  # noqa: E731
+    target = progress() + lines
+    proc = spawn(*args, "--store", str(store))
+    while proc.poll() is None and progress() < target:
+        time.sleep(0.02)
+    killed = proc.poll() is None
+    if killed:
+        proc.send_signal(signal.SIGKILL)
+    _, err = proc.communicate()
+    assert killed or proc.returncode == 0, err
+    return killed
+
+
 def check_after_kill(store: Path, args: list[str], before: dict[str, set[str]]) -> None:
     """Nothing half-written is visible, the store verifies, and running the command again completes."""
     after = visible(store)
@@ -101,8 +120,8 @@ def test_sigkill_of_a_pipeline_at_random_moments_then_the_next_run_completes(tmp
     killed = []
     for _ in range(2):
         before = visible(store) if store.exists() else {k: set() for k in KINDS}
-        after = rng.uniform(2.5, 7.0)
-        killed.append((round(after, 2), not kill_trial(store, args, after)))
+        lines = rng.randint(1, 12)  # of the fit's 15 epoch lines
+        killed.append((lines, kill_at_progress(store, args, lines)))
         if store.exists():
             assert all(v >= before[k] for k, v in visible(store).items())
             assert_store_verifies(store)
