@@ -34,8 +34,10 @@ test: setup
 test-slow: setup
 	$(BIN)/pytest -q -m slow
 
+# writes benchmarks/results.json, then the README's speed table from it (so `make test` keeps agreeing with both)
 bench: setup
 	$(BIN)/python benchmarks/run.py
+	$(BIN)/python claims/readme_tables.py
 
 # runs the chains behind the README's reproduction tables and records their stats.json (hours on 2 cores)
 claims: setup
