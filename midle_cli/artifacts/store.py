@@ -61,12 +61,26 @@ def age(art: Artifact) -> tuple[str, str]:
     return art.record.created, art.id
 
 
-def _fsync_path(path: Path) -> None:
+def fsync_path(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def write_pointer(path: Path, text: str) -> None:
+    """Replace a small file (``latest``, a tag) atomically: write a sibling, fsync it, rename it over, fsync the folder.
+
+    Raises OSError for the caller to name the store.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    fsync_path(path.parent)
 
 
 def unwritable(root: Path, exc: OSError) -> ArtifactError:
@@ -411,7 +425,7 @@ class Store:
 
         files = []
         for file in sorted(p for p in folder.rglob("*") if p.is_file()):
-            _fsync_path(file)
+            fsync_path(file)
             rel = file.relative_to(folder).as_posix()
             entry: dict[str, Any] = {"path": rel, "sha256": mf.sha256_file(file), "size": file.stat().st_size}
             if file.suffix == ".parquet":
@@ -426,7 +440,7 @@ class Store:
             fh.flush()
             os.fsync(fh.fileno())
         for sub in sorted({p.parent for p in folder.rglob("*")} | {folder}, key=lambda p: -len(p.parts)):
-            _fsync_path(sub)
+            fsync_path(sub)
         target = self.kind_dir(kind) / id
         with self.lock():
             if target.exists() and not force:
@@ -437,7 +451,7 @@ class Store:
                     self._replace(folder, target)
                 else:
                     os.rename(folder, target)
-                _fsync_path(target.parent)
+                fsync_path(target.parent)
                 self.set_latest(kind, id)
             except OSError as exc:
                 raise unwritable(self.root, exc) from None
@@ -455,14 +469,7 @@ class Store:
 
     def set_latest(self, kind: str, id: str) -> None:
         """Point `<kind>/latest` at an id (call under the lock); an unwritable store is an ArtifactError."""
-        folder = self.kind_dir(kind)
-        tmp = folder / f".{LATEST}.{os.getpid()}.tmp"
         try:
-            with open(tmp, "w") as fh:
-                fh.write(id + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, folder / LATEST)
-            _fsync_path(folder)
+            write_pointer(self.kind_dir(kind) / LATEST, id + "\n")
         except OSError as exc:
             raise unwritable(self.root, exc) from None

@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 from typing import NamedTuple
 
-from midle_cli.artifacts.store import KINDS, LATEST, Artifact, Store, unwritable
+from midle_cli.artifacts.store import KINDS, LATEST, Artifact, Store, fsync_path, unwritable, write_pointer
 from midle_cli.errors import ArtifactError, UsageError
 
 TAGS = "tags"
@@ -111,15 +111,9 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
             raise UsageError(f"tag '{name}' already names {old.kind} {old.id}; fix: add --force to move it to {art.kind} {art.id}, "
                              f"or choose another name")
         root = folder(store)
-        tmp = root / f".{name}.{os.getpid()}.tmp"
         try:
             root.mkdir(exist_ok=True)
-            with open(tmp, "w", encoding="utf-8") as fh:
-                fh.write(f"{art.kind} {art.id}\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, root / name)
-            _fsync_dir(root)
+            write_pointer(root / name, f"{art.kind} {art.id}\n")
         except OSError as exc:
             raise unwritable(store.root, exc) from None
     return old
@@ -134,15 +128,7 @@ def remove(store: Store, name: str) -> Tag:
             raise ArtifactError(f"no tag '{name}' in store {store.root}; fix: `midle ls` shows the tags")
         try:
             os.unlink(folder(store) / name)
-            _fsync_dir(folder(store))
+            fsync_path(folder(store))
         except OSError as exc:
             raise unwritable(store.root, exc) from None
     return old
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
