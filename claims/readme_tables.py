@@ -10,6 +10,7 @@ differs from what the recordings give (tests/test_readme_tables.py does the same
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -108,24 +109,37 @@ def metric(stats: dict, baseline: str, name: str) -> float | None:
 
 
 def evaluation_table(recorded: list[tuple[pipeline.Chain, dict | None]], family: tuple[str, ...], cell: Callable[[dict, str], str],
-                     hypotheses: tuple[str, str]) -> list[str]:
-    """One row per chain that evaluates this family of baselines: a cell per baseline, then both hypotheses' verdicts."""
+                     hypotheses: tuple[str, str], pooled: dict[str, dict | None] | None = None) -> list[str]:
+    """One row per chain that evaluates this family of baselines (each seed of a pooled chain), then the pooled row after its seeds."""
     names = {"active-teach": "Active Teach", "oracle": "Oracle", "passive-learn": "Passive Learn", "random": "Random",
              "learning-assist": "Learning Assist", "static-assist": "Static Assist"}
     out = [row(["task", *(names[b] for b in family), *hypotheses]), row(["---"] * (len(family) + 3))]
+    last = {c.pool: c.name for c, _ in recorded if c.pool is not None}
     for chain, stats in recorded:
-        if "evaluate" not in chain.stages or (stats is not None and stats["evaluation"]["family"] != _family(family)):
+        if "evaluate" not in chain.stages or chain.task not in _tasks(family):
             continue
-        if stats is None:
-            if chain.task in _tasks(family):
-                out.append(row([label(chain), NOT_RECORDED, *[""] * (len(family) + 1)]))
-            continue
-        out.append(row([label(chain), *(cell(stats, b) for b in family), *(verdict(stats, h) for h in hypotheses)]))
+        seed = f", seed {chain.seed}" if chain.pool is not None and not chain.seed else ""
+        out.append(_evaluation_row(label(chain) + seed, stats, family, cell, hypotheses))
+        if chain.pool is not None and last[chain.pool] == chain.name:
+            members = [c.seed for c, _ in recorded if c.pool == chain.pool]
+            what = f"{label(dataclasses.replace(chain, seed=None))}, seeds {', '.join(map(str, members))} pooled"
+            out.append(_evaluation_row(f"**{what}**", (pooled or {}).get(chain.pool), family, cell, hypotheses))
     return out
 
 
-def _family(family: tuple[str, ...]) -> str:
-    return "teaching" if family == TEACHING else "assistance"
+def _evaluation_row(first: str, stats: dict | None, family: tuple[str, ...], cell: Callable[[dict, str], str],
+                    hypotheses: tuple[str, str]) -> str:
+    if stats is None:
+        return row([first, NOT_RECORDED, *[""] * (len(family) + 1)])
+    return row([first, *(cell(stats, b) for b in family), *(pooled_verdict(stats, h) for h in hypotheses)])
+
+
+def pooled_verdict(stats: dict[str, Any], hid: str) -> str:
+    """The verdict, and for a pooled report how many of its evaluations support the hypothesis alone."""
+    h = next(h for h in stats["hypotheses"] if h["id"] == hid)
+    each = h.get("per_evaluation")
+    alone = f"; alone: {sum(e['verdict'] == 'supported' for e in each)} of {len(each)} seeds" if each else ""
+    return verdict(stats, hid) + alone
 
 
 def _tasks(family: tuple[str, ...]) -> tuple[str, ...]:
@@ -160,11 +174,16 @@ def speed_table(results: dict[str, Any]) -> list[str]:
 def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording) -> dict[str, str]:
     """Every table's text by marker name, from the recordings of the study's chains and the benchmark results."""
     study = pipeline.load(study_path)
-    recorded = [(c, json.loads(record(c.name).read_text()) if record(c.name).is_file() else None) for c in study.chains]
+
+    def read(name: str) -> dict | None:
+        return json.loads(record(name).read_text()) if record(name).is_file() else None
+
+    recorded = [(c, read(c.name)) for c in study.chains]
+    pooled = {name: read(name) for name in study.pools}
     out = {
         "h1": h1_table(recorded),
-        "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3")),
-        "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5")),
+        "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3"), pooled),
+        "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5"), pooled),
         "speed": speed_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
     }
     return {name: "\n".join(lines) + "\n" for name, lines in out.items()}

@@ -1,7 +1,7 @@
 """Run the claims study (claims/study.toml) and record each chain's report stats.json under claims/recorded/.
 
 `make claims` runs it (hours of PPO on 2 cores: every teaching and assistance chain trains its
-policies with 150k steps); `--chain` picks chains by name prefix. The recordings are what
+policies with 150k steps, for each of 3 whole-pipeline seeds); `--chain` picks chains by name prefix. The recordings are what
 `make readme-tables` writes the README's tables from and what `make test-slow` checks a fresh run
 against, so after a change to the science: `make claims`, `make readme-tables`, commit the three.
 """
@@ -28,38 +28,59 @@ def recording(chain: str) -> Path:
 
 
 def chains(prefixes: list[str]) -> pipeline.Study:
-    """The claims study, cut to the chains whose names start with one of the prefixes (all without any)."""
+    """The claims study, cut to the chains whose names start with one of the prefixes (all without any).
+
+    A pooled report needs every seed of its chain: where only some are picked, they run without it.
+    """
     study = pipeline.load(STUDY)
     picked = tuple(c for c in study.chains if not prefixes or c.name.startswith(tuple(prefixes)))
     if not picked:
         names = ", ".join(c.name for c in study.chains)
         raise SystemExit(f"record.py: no chain of {STUDY} starts with {' or '.join(prefixes)}; chains: {names}")
-    return dataclasses.replace(study, chains=picked)
+    whole = {name for name, members in study.pools.items() if all(m in picked for m in members)}
+    return dataclasses.replace(study, chains=tuple(c if c.pool in whole else dataclasses.replace(c, pool=None) for c in picked))
+
+
+def groups(study: pipeline.Study) -> list[pipeline.Study]:
+    """The study as the runs record.py makes one after another: each pooled chain's seeds together, every other chain alone."""
+    out, done = [], set()
+    for chain in study.chains:
+        if chain.pool is None:
+            out.append(dataclasses.replace(study, chains=(chain,)))
+        elif chain.pool not in done:
+            done.add(chain.pool)
+            out.append(dataclasses.replace(study, chains=study.pools[chain.pool]))
+    return out
+
+
+def names(study: pipeline.Study) -> list[str]:
+    """Every recording a run of the study makes: its chains', then its pooled reports'."""
+    return [c.name for c in study.chains] + list(study.pools)
 
 
 def report_stats(result: pipeline.PipelineResult, chain: str) -> dict:
-    """The stats.json of the report a chain made (or found up to date)."""
+    """The stats.json of the report a chain (or a pooled chain) made (or found up to date)."""
     main = Path(result.reports[chain])
     folder = main.parent if main.is_file() else main
     return json.loads((folder / "stats.json").read_text())
 
 
 def main() -> None:
-    """Run the chosen chains one at a time, writing each chain's recording as soon as its report exists."""
+    """Run the chosen chains (a pooled chain's seeds together), writing each recording as soon as its reports exist."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--chain", action="append", default=[], help="run the chains whose names start with this (repeatable)")
     parser.add_argument("--store", type=Path, default=Path("data/store"), help="store to run in [default: data/store]")
     args = parser.parse_args()
-    study = chains(args.chain)
     RECORDED.mkdir(exist_ok=True)
-    for chain in study.chains:
-        print(f"running {chain.name} ...", file=sys.stderr, flush=True)
-        result = pipeline.run(dataclasses.replace(study, chains=(chain,)), Store(args.store))
+    for part in groups(chains(args.chain)):
+        print(f"running {', '.join(c.name for c in part.chains)} ...", file=sys.stderr, flush=True)
+        result = pipeline.run(part, Store(args.store))
         if result.error is not None:
-            raise SystemExit(f"record.py: chain {chain.name} failed: {result.error}")
-        out = recording(chain.name)
-        out.write_text(json.dumps(report_stats(result, chain.name), indent=1, sort_keys=True) + "\n")
-        print(f"written {out.relative_to(ROOT.parent)}", file=sys.stderr, flush=True)
+            raise SystemExit(f"record.py: {result.error}")
+        for name in names(part):
+            out = recording(name)
+            out.write_text(json.dumps(report_stats(result, name), indent=1, sort_keys=True) + "\n")
+            print(f"written {out.relative_to(ROOT.parent)}", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

@@ -320,7 +320,8 @@ def ingest(
 @app.command()
 @_errors
 def report(
-    evaluation: str = typer.Option(None, "--evaluation", help="evaluation artifact: id, unique prefix, folder or 'latest'."),
+    evaluation: list[str] = typer.Option(None, "--evaluation", help="evaluation artifact: id, unique prefix, folder or 'latest'; "
+                                         "repeat it to pool evaluations of several pipeline seeds (H2-H5 per evaluation and pooled)."),
     model: str = typer.Option(None, "--model", help="model artifact (fit curve, H1, theta predictions): id, prefix, folder or 'latest'."),
     demos: str = typer.Option(None, "--demos", help="demos artifact (true vs predicted theta, user-study analysis)."),
     format_: str = typer.Option(None, "--format", help="Documents, comma-separated: md, html, json [default: md,html,json]."),
@@ -332,7 +333,7 @@ def report(
 ) -> None:
     """Statistics, figures and verdicts of the paper's hypotheses; writes a report artifact (no input named: the latest of each kind).
 
-    Example: midle report --evaluation latest --model latest   |   midle report --demos 3f9a --format md
+    Example: midle report --evaluation latest --model latest   |   midle report --evaluation 3f9a --evaluation 77c0 --evaluation 9e21
     """
     from midle_cli.artifacts import report_io
     from midle_cli.reporting.render import terminal_table
@@ -340,7 +341,7 @@ def report(
 
     formats = [f.strip() for f in format_.split(",") if f.strip()] if format_ is not None else None
     resolved = stage.resolve_settings(layers({"report.formats": formats}, set_, config))
-    result = stage.run(resolved.stage, open_store(store), evaluation=evaluation, model=model, demos=demos, force=force)
+    result = stage.run(resolved.stage, open_store(store), evaluation=evaluation or None, model=model, demos=demos, force=force)
     stats = report_io.read_stats(result.artifact.path)
     if not as_json:
         Console(width=max(140, Console().width)).print(terminal_table(stats))
@@ -384,7 +385,8 @@ def pipeline(
     log_file: Path = typer.Option(None, "--log-file", help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
     backend: str = typer.Option("local", "--backend", help="local (steps one after another here) or dask (ready steps as Dask tasks)."),
     scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
-    workers: int = typer.Option(2, "--workers", help="With --backend dask and no --scheduler: LocalCluster worker processes [default: 2]."),
+    workers: int = typer.Option(2, "--workers", help="Local: processes a chain's teach steps run side by side in (1: one after "
+                                "another); with --backend dask and no --scheduler: LocalCluster worker processes [default: 2]."),
     store: Path = StoreOpt,
     as_json: bool = JsonOpt,
 ) -> None:

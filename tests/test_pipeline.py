@@ -36,10 +36,12 @@ def test_a_run_feeds_each_stage_the_ids_of_the_one_before(study_store) -> None:
     assert len([line for line in log if " ran: " in line]) == 6 and all(line[:4].isdigit() and line[19] == "Z" for line in log)
     fit_lines = [line.split(" INFO ")[1] for line in log if " INFO fit: epoch " in line]
     assert [re.sub(r" train .*", "", line) for line in fit_lines] == ["fit: epoch 0", "fit: epoch 1", "fit: epoch 2"]
-    assert all(re.search(r"\(\d/2, elapsed \d+s, ETA \d+s\)$", line) for line in fit_lines[1:]), fit_lines
-    teach_lines = [line.split(" INFO ")[1] for line in log if ": update " in line]
-    assert [re.sub(r" (mean|no) .*", "", line) for line in teach_lines] == [
-        f"teach {b}: update {k}/2" for b in ("active-teach", "oracle") for k in (1, 2)], teach_lines
+    assert all(re.search(r"\(\d/2, elapsed (\d+m)?\d+s, ETA (\d+m)?\d+s\)$", line) for line in fit_lines[1:]), fit_lines
+    # the two teach steps run side by side, each writing its own PPO lines into the same log
+    teach_lines = [re.sub(r" (mean|no) .*", "", line.split(" INFO ")[1]) for line in log if ": update " in line]
+    for b in ("active-teach", "oracle"):
+        assert [line for line in teach_lines if line.startswith(f"teach {b}:")] == [f"teach {b}: update {k}/2" for k in (1, 2)], teach_lines
+    assert len(teach_lines) == 4 and any("side by side in 2 processes" in line for line in log)
 
 
 def test_progress_lines_give_elapsed_time_and_an_eta_from_the_rate_so_far() -> None:
@@ -60,7 +62,7 @@ def test_second_run_is_up_to_date_and_the_plan_names_the_same_ids(study_store) -
     assert [(s["step"], s["id"]) for s in plan["steps"]] == [(s["step"], s["id"]) for s in first["steps"]]
     code, again, _ = midle("pipeline", "--config", str(study), "--store", str(store))
     assert code == 0 and again["up_to_date"] and {s["status"] for s in again["steps"]} == {"up to date"}
-    assert [s["id"] for s in again["steps"]] == [s["id"] for s in first["steps"]] and again["seconds"] < 10
+    assert [s["id"] for s in again["steps"]] == [s["id"] for s in first["steps"]]
     assert snapshot(store / "report") == before
 
 

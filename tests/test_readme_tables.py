@@ -36,9 +36,15 @@ def test_each_recording_is_a_report_of_its_chain(generator) -> None:
     Not a full schema check: stats.json gains fields as the report grows, and a recording made before
     stays valid for the tables until `make claims` records it again.
     """
-    chains = generator.pipeline.load(generator.STUDY).chains
+    study = generator.pipeline.load(generator.STUDY)
+    chains = study.chains
     recorded = [c for c in chains if generator.recording(c.name).is_file()]
-    assert {p.name for p in generator.recording("x").parent.glob("*.json")} == {generator.recording(c.name).name for c in recorded}
+    pools = [name for name in study.pools if generator.recording(name).is_file()]
+    assert {p.name for p in generator.recording("x").parent.glob("*.json")} == {generator.recording(n).name for n in
+                                                                                 [c.name for c in recorded] + pools}
+    for name in pools:  # a pooled recording holds each seed's evaluation, in the order of the chain's seeds
+        stats = json.loads(generator.recording(name).read_text())
+        assert len(stats["pooled"]["evaluations"]) == len(study.pools[name]), name
     fit_keys = {"val_loglik_epoch0", "val_loglik_best", "theta_error_epoch0", "theta_error_best", "theta_error_reference_best"}
     for chain in recorded:
         stats = json.loads(generator.recording(chain.name).read_text())

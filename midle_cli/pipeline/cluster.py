@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store
 from midle_cli.errors import MidleError
-from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, units
+from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, StepError, units
 from midle_cli.pipeline.study import Chain
 
 
@@ -130,7 +130,7 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
             done.append(got.outcome)
             _log(log, got.outcome)
             if got.error is not None and failure is None:
-                failure = StageFailed(c.chain.name, got.outcome.step, _Failure(*got.error))
+                failure = StageFailed(c.chain.name, got.outcome.step, StepError(*got.error))
                 log.error(str(failure))
                 for pending in list(owner):
                     pending.cancel()
@@ -141,14 +141,6 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
                 start(c)
     order = {(c.chain.name, label): (c.index, n) for c in chains for n, label in enumerate(x for g in c.groups for x in g)}
     return sorted(done, key=lambda o: order[(o.chain, o.step)]), failure
-
-
-class _Failure(MidleError):
-    """A stage's error as it came back from a worker: its message and exit code."""
-
-    def __init__(self, exit_code: int, message: str):
-        super().__init__(message)
-        self.exit_code = exit_code
 
 
 def _log(log: logging.Logger, o: Outcome) -> None:

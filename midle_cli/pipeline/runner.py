@@ -8,8 +8,10 @@ at the first step that fails: the result names that step and carries its exit co
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,7 +21,24 @@ from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
 from midle_cli.errors import MidleError, UsageError
 from midle_cli.pipeline.log import ProgressLines, open_log
-from midle_cli.pipeline.steps import FAILED, KIND, NOTHING_NEW, RAN, UP_TO_DATE, WOULD_RUN, Bar, Context, Outcome, units
+from midle_cli.pipeline.steps import (
+    FAILED,
+    KIND,
+    NOTHING_NEW,
+    POOLED,
+    RAN,
+    UP_TO_DATE,
+    WOULD_RUN,
+    Bar,
+    Context,
+    Outcome,
+    StepError,
+    TeachJob,
+    planned_teach,
+    pooled_report,
+    teach_job,
+    units,
+)
 from midle_cli.pipeline.study import Study
 from midle_cli.stages.common import Progress
 
@@ -124,6 +143,7 @@ class Backend(NamedTuple):
     scheduler: str | None = None
     """The Dask scheduler's address; None starts a LocalCluster of ``workers`` processes."""
     workers: int = 2
+    """Locally: processes a chain's teach steps run side by side in (1: one after another, here); dask: LocalCluster workers."""
 
 
 def check_backend(backend: Backend) -> None:
@@ -154,7 +174,9 @@ def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0,
         log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
         try:
             with pipeline_lock(store.root, wait):
-                result = _walk(study, store, True, _logged(bar, log), log) if backend.name == "local" else _on_cluster(study, store, log, backend)
+                result = (_walk(study, store, True, _logged(bar, log), log, backend.workers, (log_file, sys.stderr.isatty()))
+                          if backend.name == "local"
+                          else _on_cluster(study, store, log, backend))
         except MidleError as exc:
             log.error(f"pipeline {study.name} did not start: {exc}")
             raise
@@ -162,21 +184,98 @@ def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0,
         return result
 
 
-def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logger) -> PipelineResult:
+def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logger, workers: int = 1,
+          log_to: tuple[Path | None, bool] = (None, False)) -> PipelineResult:
+    """Every chain's steps in order (a chain's teach steps side by side in ``workers`` processes), then the pooled reports.
+
+    ``log_to``: the run's --log-file and whether it logs to a terminal, for the processes that run teach steps.
+    """
     start, outcomes = time.monotonic(), []
     for chain in study.chains:
         ctx = Context(chain, store, execute, bar)
-        for label, step in units(ctx):
-            if ctx.stop:
-                break
-            if ctx.blocked:
-                outcomes.append(Outcome(chain.name, label, KIND[label.split()[0]], WOULD_RUN))
+        for group in _side_by_side(units(ctx)):
+            if execute and workers > 1 and len(group) > 1 and not ctx.stop and not ctx.blocked:
+                done, error = _teach_group(ctx, [label for label, _ in group], log, workers, log_to)
+                outcomes += done
+                if error is not None:
+                    return PipelineResult(study, store.root, False, outcomes, time.monotonic() - start, error)
                 continue
-            outcome, error = _one(ctx, label, step, log)
-            outcomes.append(outcome)
-            if error is not None:
-                return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
-    return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start)
+            for label, step in group:
+                if ctx.stop:
+                    break
+                if ctx.blocked:
+                    outcomes.append(Outcome(chain.name, label, KIND[label.split()[0]], WOULD_RUN))
+                    continue
+                outcome, error = _one(ctx, label, step, log)
+                outcomes.append(outcome)
+                if error is not None:
+                    return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
+    error = _pooled(study, store, execute, outcomes, log)
+    return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
+
+
+def _side_by_side(steps: list[tuple[str, Any]]) -> list[list[tuple[str, Any]]]:
+    """The chain's steps as groups that may run at once: its teach steps (one per baseline) together, every other step alone."""
+    out: list[list[tuple[str, Any]]] = []
+    for label, step in steps:
+        if label.startswith("teach ") and out and out[-1][0][0].startswith("teach "):
+            out[-1].append((label, step))
+        else:
+            out.append([(label, step)])
+    return out
+
+
+def _teach_group(ctx: Context, labels: list[str], log: logging.Logger, workers: int,
+                 log_to: tuple[Path | None, bool]) -> tuple[list[Outcome], StageFailed | None]:
+    """A chain's teach steps: those up to date found here, the rest side by side in a process pool (the executor evaluate uses)."""
+    from midle_cli.executors import run_jobs
+
+    assert ctx.model is not None
+    name = ctx.chain.name
+    found = {label: planned_teach(ctx, label.split(" ", 1)[1]) for label in labels}
+    todo = [label for label in labels if found[label].status != UP_TO_DATE]
+    if len(todo) < 2:  # nothing to gain from other processes
+        todo = []
+    for label in todo:
+        log.info(f"chain {name}: {label} starting (side by side in {min(workers, len(todo))} processes)")
+    log_file, terminal = log_to
+    jobs = [TeachJob(ctx.chain, str(ctx.store.root), ctx.model, label.split(" ", 1)[1], str(log_file) if log_file else None, terminal)
+            for label in todo]
+    ran = dict(zip(todo, run_jobs(teach_job, jobs, backend="local", workers=workers))) if jobs else {}
+    done: list[Outcome] = []
+    for label in labels:
+        if label not in ran:
+            outcome, failed = _one(ctx, label, dict(units(ctx))[label], log)
+            done.append(outcome)
+            if failed is not None:
+                return done, failed
+            continue
+        outcome, error = ran[label]
+        done.append(outcome)
+        if error is not None:
+            failed = StageFailed(name, label, StepError(*error))
+            log.error(str(failed))
+            return done, failed
+        ctx.policies[label.split(" ", 1)[1]] = str(outcome.id)
+        where = f" at {outcome.path}" if outcome.path else ""
+        log.info(f"chain {name}: {label} {outcome.status}: {outcome.kind} {outcome.id or '-'}{where} ({outcome.seconds:.1f} s)")
+    return done, None
+
+
+def _pooled(study: Study, store: Store, execute: bool, outcomes: list[Outcome], log: logging.Logger) -> StageFailed | None:
+    """After every chain: one report per pooled chain over its seeds' evaluations (appended to ``outcomes``); the first failure."""
+    evaluations = {o.chain: o.id for o in outcomes if o.kind == "evaluation" and o.status in (RAN, UP_TO_DATE) and o.id}
+    for name, members in study.pools.items():
+        ids = [evaluations.get(c.name) for c in members]
+        if any(i is None for i in ids):  # in a plan, a seed's evaluation would run: the pooled report's id is unknown
+            outcomes.append(Outcome(name, POOLED, "report", WOULD_RUN))
+            continue
+        ctx = Context(dataclasses.replace(members[0], name=name), store, execute, _no_bar)
+        outcome, error = _one(ctx, POOLED, lambda c, ids=ids: pooled_report(c, [str(i) for i in ids]), log)
+        outcomes.append(outcome)
+        if error is not None:
+            return error
+    return None
 
 
 def _on_cluster(study: Study, store: Store, log: logging.Logger, backend: Backend) -> PipelineResult:
@@ -184,6 +283,8 @@ def _on_cluster(study: Study, store: Store, log: logging.Logger, backend: Backen
 
     start = time.monotonic()
     outcomes, error = cluster.walk(study, store, log, backend.workers, backend.scheduler)
+    if error is None:  # pooled reports are quick: the driver writes them once every chain is done
+        error = _pooled(study, store, True, outcomes, log)
     return PipelineResult(study, store.root, False, outcomes, time.monotonic() - start, error)
 
 

@@ -9,13 +9,16 @@ would run, the ids below it cannot be known and the steps there are "would run".
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store, report_io
-from midle_cli.config import FitConfig
+from midle_cli.config import EvaluateConfig, FitConfig
+from midle_cli.errors import MidleError
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import SOURCES, Chain
 from midle_cli.settings import Layers, Resolved
@@ -25,6 +28,8 @@ from midle_cli.stages.common import Progress, StageResult
 UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, FAILED = "up to date", "ran", "would run", "nothing new", "failed"
 KIND = {"simulate": "demos", "ingest": "demos", "fit": "model", "teach": "policy", "evaluate": "evaluation", "report": "report"}
 SEEDED = ("simulate", "fit", "teach")
+POOLED = "report (pooled)"
+"""Label of the step that reports a pooled chain's evaluations together (after all of its seeds' chains)."""
 Bar = Callable[[str], AbstractContextManager[Progress | None]]
 
 
@@ -79,6 +84,8 @@ def flags(chain: Chain, stage: str) -> dict[str, Any]:
     if stage in SOURCES:
         out[f"{stage}.task"] = chain.task
         out.update({f"task.{k}": v for k, v in chain.task_values.items()})
+    if stage == "evaluate" and chain.seed is not None:  # chains of different seeds evaluate disjoint seeds, so pooling is sound
+        out["evaluate.seed"] = chain.seed * int(chain.settings.get("evaluate", {}).get("seeds", EvaluateConfig.seeds))
     if stage == "simulate":
         out["learner.name"] = chain.learner
         out.update({f"learner.{k}": v for k, v in chain.learner_values.items()})
@@ -187,6 +194,49 @@ def _teach(ctx: Context, baseline: str) -> Outcome:
     return out
 
 
+def planned_teach(ctx: Context, baseline: str) -> Outcome:
+    """What a teach step would do (its id; up to date or would run), computed without running it or changing ``ctx``."""
+    return _teach(Context(ctx.chain, ctx.store, False, ctx.bar, ctx.demos, ctx.model), baseline)
+
+
+class StepError(MidleError):
+    """A stage's error as it came back from another process: its message and exit code."""
+
+    def __init__(self, exit_code: int, message: str):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class TeachJob(NamedTuple):
+    """One teach step to run in another process: the chain, the store's path, the model it reads, the baseline, where to log."""
+
+    chain: Chain
+    root: str
+    model: str
+    baseline: str
+    log_file: str | None = None
+    """The run's --log-file (None: the store's pipeline.log when off a terminal)."""
+    terminal: bool = False
+    """Whether the run logs to a terminal (stderr, which the worker process shares)."""
+
+
+def teach_job(job: TeachJob) -> tuple[Outcome, tuple[int, str] | None]:
+    """Run one teach step (in a worker process), its PPO lines in the run's log: the outcome, and its error as (exit code, message)."""
+    import contextlib
+
+    from midle_cli.pipeline.log import ProgressLines, open_log
+
+    step = f"teach {job.baseline}"
+    with open_log(Path(job.root), Path(job.log_file) if job.log_file else None, job.terminal) as log:
+        ctx = Context(job.chain, Store(job.root), True, lambda label: contextlib.nullcontext(ProgressLines(label, log.info)),
+                      model=job.model)
+        t0 = time.monotonic()
+        try:
+            return _teach(ctx, job.baseline)._replace(seconds=time.monotonic() - t0), None
+        except MidleError as exc:
+            return Outcome(job.chain.name, step, "policy", FAILED, seconds=time.monotonic() - t0, detail=str(exc)), (exc.exit_code, str(exc))
+
+
 def _evaluate(ctx: Context) -> Outcome:
     ids = [ctx.policies[b] for b in ctx.chain.baselines]
     resolved, policies = evaluate.resolve_settings(ctx.store, _layers(ctx, "evaluate"), ids, None)
@@ -200,14 +250,23 @@ def _evaluate(ctx: Context) -> Outcome:
 
 
 def _report(ctx: Context) -> Outcome:
-    cfg = report.resolve_settings(_layers(ctx, "report")).stage
     inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
+    return _reported(ctx, "report", inputs)
+
+
+def pooled_report(ctx: Context, evaluations: list[str]) -> Outcome:
+    """The report of a pooled chain: every seed's evaluation together (H2-H5 per evaluation and pooled), with its settings."""
+    return _reported(ctx, POOLED, {"evaluation": evaluations})
+
+
+def _reported(ctx: Context, step: str, inputs: dict[str, Any]) -> Outcome:
+    cfg = report.resolve_settings(_layers(ctx, "report")).stage
     if not ctx.execute:
-        out = _planned(ctx, "report", "report", report.report_id(cfg, ctx.store, inputs))
+        out = _planned(ctx, step, "report", report.report_id(cfg, ctx.store, inputs))
         found = ctx.store.find("report", out.id) if out.status == UP_TO_DATE and out.id else None
         return out._replace(path=str(report_io.main_file(found.path))) if found else out
     result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))
-    return _ran(ctx, "report", result)._replace(path=str(report_io.main_file(result.artifact.path)))
+    return _ran(ctx, step, result)._replace(path=str(report_io.main_file(result.artifact.path)))
 
 
 def units(ctx: Context) -> list[tuple[str, Callable[[Context], Outcome]]]:

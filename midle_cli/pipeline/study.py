@@ -38,7 +38,7 @@ from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")
 NEEDS = {"teach": "fit", "evaluate": "teach"}
-CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", *STAGE_CONFIGS)
+CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "pool", *STAGE_CONFIGS)
 PATH_SETTINGS = (("ingest", "mapping"), ("ingest", "assets"))
 
 
@@ -70,6 +70,8 @@ class Chain:
     """Model fit starts from: None (afresh), 'latest' (the newest model of the task) or an id."""
     settings: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     """Stage settings by section: {"fit": {"epochs": 50}, ...}."""
+    pool: str | None = None
+    """Name of the pooled report over this chain's seeds (``pool = true`` with several seeds); None: no pooled report."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,15 @@ class Study:
     name: str
     store: Path | None
     chains: tuple[Chain, ...]
+
+    @property
+    def pools(self) -> dict[str, tuple[Chain, ...]]:
+        """{pooled report's name: the chains (one per seed) whose evaluations it pools}, in the study's order."""
+        out: dict[str, tuple[Chain, ...]] = {}
+        for chain in self.chains:
+            if chain.pool is not None:
+                out[chain.pool] = (*out.get(chain.pool, ()), chain)
+        return out
 
 
 def load(path: Path) -> Study:
@@ -104,7 +115,7 @@ def load(path: Path) -> Study:
         raise UsageError(f"study file {path}: chain {bad[0]} must be a [[chain]] table, got {chains[bad[0] - 1]!r}")
     base = path.resolve().parent
     parsed = [c for i, table in enumerate(chains) for c in _chains(path, base, i, table)]
-    names = [c.name for c in parsed]
+    names = [c.name for c in parsed] + sorted({c.pool for c in parsed if c.pool is not None})
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise UsageError(f"study file {path}: chain name '{twice[0]}' is used twice; fix: give each [[chain]] its own name")
@@ -125,14 +136,28 @@ def _chains(path: Path, base: Path, index: int, table: dict[str, Any]) -> list[C
             raise UsageError(f"unknown key '{unknown[0]}'; valid keys: {', '.join(CHAIN_KEYS)}")
         stages = _stages(table.get("stages"))
         tasks, learners, seeds = _values(table, "task", str), _values(table, "learner", str), _values(table, "seed", int)
+        pool = _pool(table, stages, seeds)
         out = []
         for task, learner, seed in itertools.product(tasks, learners, seeds):
-            label = [str(v) for v, n in ((task, tasks), (learner, learners), (seed, seeds)) if len(n) > 1]
-            name = "/".join([str(table.get("name", f"chain-{index + 1}")), *label])
-            out.append(_chain(table, base, name, stages, task, learner, seed))
+            label = [str(v) for v, n in ((task, tasks), (learner, learners)) if len(n) > 1]
+            head = "/".join([str(table.get("name", f"chain-{index + 1}")), *label])
+            name = f"{head}/{seed}" if len(seeds) > 1 else head
+            out.append(dataclasses.replace(_chain(table, base, name, stages, task, learner, seed), pool=head if pool else None))
         return out
     except UsageError as exc:
         raise UsageError(f"{where}: {exc}") from None
+
+
+def _pool(table: dict[str, Any], stages: tuple[str, ...], seeds: list[Any]) -> bool:
+    """Whether the chain asks for a pooled report over its seeds (``pool = true``), checked against its stages and seeds."""
+    pool = table.get("pool", False)
+    if not isinstance(pool, bool):
+        raise UsageError(f"pool must be true or false, got {pool!r}")
+    if pool and "evaluate" not in stages:
+        raise UsageError("pool = true pools the chain's evaluations, but its stages have no evaluate; fix: add evaluate, or drop pool")
+    if pool and len(seeds) < 2:
+        raise UsageError(f"pool = true needs several seeds (e.g. seed = [0, 1, 2]), got seed = {seeds[0]!r}; fix: list the seeds, or drop pool")
+    return pool
 
 
 def _stages(value: Any) -> tuple[str, ...]:

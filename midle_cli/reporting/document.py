@@ -61,6 +61,9 @@ def _hypotheses(stats: dict[str, Any]) -> list[Block]:
     items = []
     for h in stats["hypotheses"]:
         extra = "".join(f" {t['name']}: p = {fmt(t['p_value'], 3)}, effect {effect_text(t['effect'])}." for t in h["tests"][1:])
+        if h.get("per_evaluation"):
+            extra += " Each evaluation: " + "; ".join(f"{e['evaluation']} {e['verdict']} (p = {fmt(e['p_value'], 3)})"
+                                                      for e in h["per_evaluation"]) + "."
         items.append((f"**{h['id']}** ({h['verdict']}) {h['claim']} Tested as: {h['operationalisation'] or '—'}. "
                       f"Verdict: {h['reason']}.{extra}",))
     blocks.append(Block("list", rows=tuple(items)))

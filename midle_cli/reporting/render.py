@@ -87,7 +87,9 @@ def terminal_table(stats: dict[str, Any]) -> Table:
     for h in stats["hypotheses"]:
         met = f"{sum(bool(c['passed']) for c in h['checks'])}/{len(h['checks'])}" if h["checks"] else "—"
         test = h["tests"][0]["name"] if h["tests"] else _short(h["reason"])
-        table.add_row(h["id"], f"[{styles[h['verdict']]}]{h['verdict']}[/]", met, test, effect_text(h["effect"]), fmt(h["p_value"], 3),
+        each = h.get("per_evaluation")
+        alone = f" (alone: {sum(e['verdict'] == 'supported' for e in each)}/{len(each)} supported)" if each else ""
+        table.add_row(h["id"], f"[{styles[h['verdict']]}]{h['verdict']}[/]{alone}", met, test, effect_text(h["effect"]), fmt(h["p_value"], 3),
                       fmt(h["n"]))
     return table
 

@@ -107,6 +107,8 @@ class Hypothesis:
     reason: str = ""
     tests: list[TestResult] = field(default_factory=list)
     checks: list[Check] = field(default_factory=list)
+    per_evaluation: list[dict[str, Any]] | None = None
+    """When pooled over several evaluations: each one's id, verdict, first p-value and reason (None: one evaluation)."""
 
     def decide(self, missing: str | None = None) -> Hypothesis:
         """Set the verdict from the checks: all passed -> supported; one failed -> not supported; else not testable."""
@@ -139,6 +141,7 @@ class Hypothesis:
             "n": first.n if first else None,
             "tests": [_test_json(t) for t in self.tests],
             "checks": [vars(c).copy() for c in self.checks],
+            **({"per_evaluation": self.per_evaluation} if self.per_evaluation is not None else {}),
         }
 
 

@@ -9,6 +9,7 @@ anything is published.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -49,54 +50,80 @@ def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
 
 
 @holds_inputs
-def run(cfg: ReportConfig, store: Store, *, evaluation: str | None = None, model: str | None = None, demos: str | None = None,
-        force: bool = False) -> StageResult:
-    """Build and publish the report artifact (or find it up to date)."""
-    chosen = choose_inputs(store, {"evaluation": evaluation, "model": model, "demos": demos})
+def run(cfg: ReportConfig, store: Store, *, evaluation: str | Sequence[str] | None = None, model: str | None = None,
+        demos: str | None = None, force: bool = False) -> StageResult:
+    """Build and publish the report artifact (or find it up to date); several evaluations are pooled (reporting/pooling.py)."""
+    evaluations = [evaluation] if isinstance(evaluation, str) else list(evaluation or [])
+    chosen = choose_inputs(store, {"evaluation": evaluations[0] if evaluations else None, "model": model, "demos": demos})
     arts = {kind: store.load(kind, ref) for kind, ref in chosen.items()}
-    inputs = _lineage(store, {kind: art.id for kind, art in arts.items()})
+    pooled = [store.load("evaluation", ref) for ref in evaluations[1:]]
+    if any(a.id == arts["evaluation"].id for a in pooled) or len({a.id for a in pooled}) < len(pooled):
+        raise UsageError(f"--evaluation names one evaluation twice ({', '.join(evaluations)}); fix: give each evaluation once")
+    ids = _ids(arts, pooled)
+    inputs = _lineage(store, ids)
     config = {STAGE: dataclasses.asdict(cfg)}
-    aid = report_id(cfg, store, {kind: art.id for kind, art in arts.items()})
+    aid = report_id(cfg, store, ids)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
     with store.writer(KIND, aid) as folder:
-        stats = build(aid, cfg, store, arts, folder)
+        stats = build(aid, cfg, store, arts, folder, pooled)
         _write(stats, cfg, folder)
         summary = {"verdicts": {h["id"]: h["verdict"] for h in stats["hypotheses"]}, "figures": len(stats["figures"]),
                    "inputs": {k: a.id for k, a in arts.items()}}
+        if pooled:
+            summary["pooled_evaluations"] = [arts["evaluation"].id, *(a.id for a in pooled)]
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, summary=summary, force=force)
     return StageResult(art, False, summary)
 
 
-def _lineage(store: Store, ids: dict[str, str]) -> list[dict[str, str]]:
-    return [store.input_record(kind, ids[kind], kind) for kind in INPUT_KINDS if kind in ids]
+def _ids(arts: dict[str, Artifact], pooled: list[Artifact]) -> dict[str, str | list[str]]:
+    """{kind: id}, with the evaluation a list of ids when several are pooled."""
+    ids: dict[str, str | list[str]] = {kind: art.id for kind, art in arts.items()}
+    if pooled:
+        ids["evaluation"] = [arts["evaluation"].id, *(a.id for a in pooled)]
+    return ids
 
 
-def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str]) -> str:
-    """The id a report of these inputs ({kind: artifact id}) with this config has, without building it."""
+def _lineage(store: Store, ids: dict[str, str | list[str]]) -> list[dict[str, str]]:
+    out = []
+    for kind in INPUT_KINDS:
+        refs = ids.get(kind)
+        for ref in [refs] if isinstance(refs, str) else refs or []:
+            out.append(store.input_record(kind, ref, kind))
+    return out
+
+
+def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str | list[str]]) -> str:
+    """The id a report of these inputs ({kind: artifact id}, evaluation a list when pooled) with this config has, without building it."""
     return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(store, ids), [])
 
 
-def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path) -> dict[str, Any]:
-    """The stats object; figures are drawn into ``folder`` on the way."""
+def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path,
+          pooled: Sequence[Artifact] = ()) -> dict[str, Any]:
+    """The stats object; figures are drawn into ``folder`` on the way; ``pooled``: more evaluations, pooled with arts' one."""
     # scipy, matplotlib and pandas take seconds to import: only a report that is built pays for them
-    from midle_cli.reporting import hypotheses, realdata, sections
+    from midle_cli.reporting import hypotheses, pooling, realdata, sections
     from midle_cli.reporting.figures import fit_figure, ppo_curve_figure
     from midle_cli.reporting.statistics import criteria
 
     draw = any(f in cfg.formats for f in ("md", "html"))
     parts: list[sections.Section] = []
-    ev = read_evaluation(arts["evaluation"]) if "evaluation" in arts else None
+    evs = [read_evaluation(a) for a in ([arts["evaluation"], *pooled] if "evaluation" in arts else [])]
+    if len(evs) > 1:
+        pooling.check_poolable(evs)
+    ev = (pooling.concat(evs) if len(evs) > 1 else evs[0]) if evs else None
     fit, model_part = (read_fit(arts["model"]) if "model" in arts else (None, None))
     stats: dict[str, Any] = {"format_version": 1, "id": aid, "version": __version__, "inputs": {k: None for k in INPUT_KINDS},
                              "criteria": criteria(), "evaluation": None, "fit": None, "demos": None, "user_study": None,
-                             "participants": None}
+                             "participants": None, "pooled": None}
     stats["inputs"].update({k: a.id for k, a in arts.items()})
+    if len(evs) > 1:
+        stats["pooled"] = {"evaluations": [e.id for e in evs], "rule": pooling.RULE}
     if ev is not None:
         parts.append(sections.evaluation(ev, cfg, folder, draw))
         stats["evaluation"] = parts[-1].stats
-        curves = _ppo_curves(store, ev.info.get("policies", {}))
+        curves = _ppo_curves(store, evs[0].info.get("policies", {}))
         if draw and curves:
             parts.append(sections.Section(figures=[("evaluation", ppo_curve_figure(curves, folder, cfg.dpi))]))
     if fit is not None:
@@ -106,7 +133,9 @@ def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], 
     study = None
     if "demos" in arts:
         study = _demos(arts["demos"], arts.get("model"), model_part, store, cfg, folder, draw, parts, stats)
-    found = [hypotheses.h1(fit), hypotheses.h2(ev), hypotheses.h3(ev), hypotheses.h4(ev), hypotheses.h5(ev),
+    on_evaluation = [hypotheses.h2, hypotheses.h3, hypotheses.h4, hypotheses.h5]
+    decided = [pooling.pooled(h, evs) if len(evs) > 1 else h(ev) for h in on_evaluation]
+    found = [hypotheses.h1(fit), *decided,
              realdata.h6(study, f"demos {arts['demos'].id}" if "demos" in arts else "demos"), hypotheses.h7()]
     stats["hypotheses"] = [h.as_json() for h in found]
     stats["figures"] = [{"section": s, **dataclasses.asdict(f)} for p in parts for s, f in p.figures]

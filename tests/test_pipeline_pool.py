@@ -1,0 +1,85 @@
+"""Study chains over several whole-pipeline seeds: disjoint evaluation seeds, and one pooled report of their evaluations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from pipeline_data import midle
+
+from midle_cli import pipeline
+from midle_cli.errors import UsageError
+from midle_cli.pipeline.steps import flags
+
+POOLED = """
+[study]
+name = "pooled"
+
+[[chain]]
+name = "lander"
+stages = ["simulate", "fit", "teach", "evaluate"]
+task = {{ name = "lunar-lander", steps = 8 }}
+seed = [0, 1]
+pool = {pool}
+baselines = ["active-teach"]
+[chain.simulate]
+episodes = 8
+[chain.fit]
+epochs = 1
+[chain.teach]
+timesteps = 256
+n_envs = 8
+n_steps = 32
+batch_size = 64
+[chain.evaluate]
+seeds = 2
+episodes = 2
+workers = 1
+[chain.report]
+formats = ["json"]
+"""
+
+
+def study(tmp_path: Path, pool: str = "true", text: str = POOLED) -> Path:
+    path = tmp_path / "study.toml"
+    path.write_text(text.format(pool=pool))
+    return path
+
+
+def test_a_pooled_chain_names_its_seeds_and_its_pooled_report(tmp_path: Path) -> None:
+    s = pipeline.load(study(tmp_path))
+    assert [c.name for c in s.chains] == ["lander/0", "lander/1"] and {c.pool for c in s.chains} == {"lander"}
+    assert list(s.pools) == ["lander"] and [c.seed for c in s.pools["lander"]] == [0, 1]
+    assert pipeline.load(study(tmp_path, "false")).pools == {}
+
+
+def test_chain_seeds_evaluate_disjoint_seeds_unless_the_table_sets_one(tmp_path: Path) -> None:
+    first, second = pipeline.load(study(tmp_path)).chains
+    assert flags(first, "evaluate")["evaluate.seed"] == 0 and flags(second, "evaluate")["evaluate.seed"] == 2
+    text = POOLED.replace("workers = 1", "workers = 1\nseed = 7")
+    assert flags(pipeline.load(study(tmp_path, text=text)).chains[1], "evaluate")["evaluate.seed"] == 7
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (("pool = {pool}", "pool = 1"), "pool must be true or false, got 1"),
+    (("seed = [0, 1]", "seed = 3"), r"pool = true needs several seeds \(e.g. seed = \[0, 1, 2\]\), got seed = 3"),
+    (('"teach", "evaluate"]', '"teach"]'), "pool = true pools the chain's evaluations, but its stages have no evaluate"),
+])
+def test_a_bad_pool_is_a_usage_error_naming_the_chain(tmp_path: Path, change: tuple[str, str], message: str) -> None:
+    with pytest.raises(UsageError, match=rf"study file .*, chain lander: {message}"):
+        pipeline.load(study(tmp_path, text=POOLED.replace(*change)))
+
+
+def test_the_pipeline_pools_the_seeds_evaluations_in_one_report(tmp_path: Path) -> None:
+    path, store = study(tmp_path), tmp_path / "store"
+    code, out, err = midle("pipeline", "--config", str(path), "--store", str(store))
+    assert code == 0, err
+    by = {(s["chain"], s["step"]): s for s in out["steps"]}
+    assert out["steps"][-1]["step"] == "report (pooled)" and out["steps"][-1]["chain"] == "lander"
+    evaluations = [by[(f"lander/{k}", "evaluate")]["id"] for k in (0, 1)]
+    stats = json.loads(Path(out["reports"]["lander"]).read_text())
+    assert stats["pooled"]["evaluations"] == evaluations and stats["evaluation"]["seeds"] == 4
+    assert [e["evaluation"] for e in next(h for h in stats["hypotheses"] if h["id"] == "H2")["per_evaluation"]] == evaluations
+    code, plan, _ = midle("pipeline", "--config", str(path), "--store", str(store), "--dry-run")
+    assert code == 0 and plan["up_to_date"] and plan["steps"][-1]["id"] == out["steps"][-1]["id"]
