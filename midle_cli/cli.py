@@ -409,6 +409,7 @@ def task_identify(
     demos: str = typer.Option("latest", "--demos", help="demos artifact: id, unique prefix, folder or 'latest'."),
     out: Path = typer.Option(Path("task.toml"), "--out", help="Task file to write."),
     bias: bool = typer.Option(None, "--bias/--no-bias", help="Fit a motor bias w [default: when n = m and the demos have goals]."),
+    bias_form: str = typer.Option("auto", "--bias-form", help="The bias's sign: goal (-sign(x - x_g)), command (sign(u)) or auto (the better fit)."),
     store: Path = StoreOpt,
     force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
     as_json: bool = JsonOpt,
@@ -419,7 +420,7 @@ def task_identify(
     """
     from midle_cli.stages import identify as stage
 
-    out_ = stage.run(open_store(store), demos=demos, out=out, bias=bias, force=force)
+    out_ = stage.run(open_store(store), demos=demos, out=out, bias=bias, bias_form=bias_form, force=force)
     emit(out_, as_json, stage.summary_text(out_))
 
 

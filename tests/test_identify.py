@@ -88,14 +88,37 @@ def test_identify_recovers_a_simulated_linear_task_within_5_percent_and_writes_a
     assert again.exit_code == 2 and "found.toml exists; fix: --out another file, or --force" in again.stderr
 
 
-def test_identify_recovers_the_mujoco_arms_b_within_25_percent(cli, tmp_path) -> None:
+def test_the_bias_form_with_the_smaller_residual_is_chosen_and_each_matches_its_own_least_squares() -> None:
+    rng = np.random.default_rng(1)
+    N, B, w = 600, np.diag([0.4, 0.3]), np.array([-0.15, 0.05])
+    x, goal = rng.normal(size=(N, 2)), rng.normal(size=(N, 2)) * 0.5
+    u = -0.8 * (x - goal) + 0.3 * rng.normal(size=(N, 2))  # mostly towards the goal, sometimes away from it
+    for form, sign in (("goal", -np.sign(x - goal)), ("command", np.sign(u))):
+        x_next = x + (u + sign * w) @ B.T + 0.005 * rng.normal(size=(N, 2))
+        got = identify(x, u, x_next, goal, bias="auto")
+        other = "command" if form == "goal" else "goal"
+        assert got.bias_form == form and set(got.rss) == {"goal", "command"} and got.rss[form] < 0.5 * got.rss[other]
+        X = np.concatenate([x, u, sign], 1)
+        for r in range(2):
+            ols = sm.OLS(x_next[:, r], X).fit()
+            assert np.allclose(np.concatenate([got.A[r], got.B[r]]), ols.params[:4], atol=1e-12)
+            assert got.rss[form] == pytest.approx(sum(sm.OLS(x_next[:, k], X).fit().ssr for k in range(2)), rel=1e-9)
+        assert np.allclose(got.B, B, atol=0.01) and np.allclose(got.w, w, atol=0.01)
+        assert identify(x, u, x_next, goal, bias=other).bias_form == other
+
+
+def test_identify_recovers_the_mujoco_arms_b_within_25_percent_from_the_default_demos(cli, tmp_path) -> None:
     store = str(tmp_path / "s")
-    # white-noise corrections excite every coefficient apart; the structured robot's pushes against the goal error follow
-    # sign(x - x_g), the bias regressor itself, and confound B with w
-    run_json(cli, "simulate", "--task", "robot-arm", "--physics", "mujoco", "--episodes", "6", "--steps", "60",
-             "--set", "simulate.robot=noise", "--store", store)
+    # the default (structured) demo robot turns some executed commands away from the goal; the weak motor loses torque
+    # against the direction it is driven, so the bias is read from the command's sign (auto picks it by the residual)
+    run_json(cli, "simulate", "--task", "robot-arm", "--physics", "mujoco", "--episodes", "6", "--steps", "60", "--store", store)
     out = run_json(cli, "task", "identify", "--out", str(tmp_path / "arm.toml"), "--store", store)
-    assert out["bias"]
+    assert out["bias"] and out["bias_form"] == "command" and out["rss"]["command"] < out["rss"]["goal"]
     B = np.array(out["B"])
     assert np.abs(np.diag(B) - 0.4).max() <= 0.25 * 0.4, B
     assert np.abs(B - np.diag(np.diag(B))).max() < 0.05 and out["w"][0] == pytest.approx(-0.15, abs=0.25 * 0.15)
+    assert abs(out["w"][1]) < 0.02
+    goal = run_json(cli, "task", "identify", "--bias-form", "goal", "--out", str(tmp_path / "goal.toml"), "--store", store)
+    assert goal["bias_form"] == "goal" and goal["rss"]["goal"] == pytest.approx(out["rss"]["goal"])
+    bad = cli("task", "identify", "--bias-form", "sideways", "--out", str(tmp_path / "x.toml"), "--store", store)
+    assert bad.exit_code == 2 and "--bias-form must be one of auto, goal, command, got 'sideways'" in bad.stderr

@@ -20,14 +20,21 @@ from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.errors import UsageError
 from midle_cli.settings import build_task
-from midle_cli.tasks.identify import Identified, identify
+from midle_cli.tasks.identify import BIAS_FORMS, Identified, identify
 from midle_cli.tasks.linear import LinearTask
 
 THETA0_RATIO = 1.75  # the human starts believing the robot 1.75x as responsive as it is (the arm's 0.7 against 0.4)
 
 
-def run(store: Store, *, demos: str | None, out: Path, bias: bool | None = None, force: bool = False) -> dict[str, Any]:
-    """Identify the demos' dynamics, write the task file ``out`` and return the estimates (the --json form)."""
+def run(
+    store: Store, *, demos: str | None, out: Path, bias: bool | None = None, bias_form: str = "auto", force: bool = False,
+) -> dict[str, Any]:
+    """Identify the demos' dynamics, write the task file ``out`` and return the estimates (the --json form).
+
+    ``bias_form`` reads the motor bias's sign from the goal error, the command, or whichever fits better ('auto').
+    """
+    if bias_form not in BIAS_FORMS:
+        raise UsageError(f"--bias-form must be one of {', '.join(BIAS_FORMS)}, got '{bias_form}'; fix: --bias-form auto")
     if out.exists() and not force:
         raise UsageError(f"{out} exists; fix: --out another file, or --force to replace it")
     art = store.load("demos", demos)
@@ -37,11 +44,14 @@ def run(store: Store, *, demos: str | None, out: Path, bias: bool | None = None,
                           ("observation.state", "action.executed", "observation.next_state", "observation.goal"))
     n, m = x.shape[1], u.shape[1]
     use_bias = (n == m and bool(np.abs(goal).max() > 0)) if bias is None else bias
-    found = identify(x, u, x_next, goal if use_bias else None, source=f"demos {art.id}")
+    found = identify(x, u, x_next, goal if use_bias else None, source=f"demos {art.id}", bias=bias_form)
     task = _task(found, data, use_bias)
     notes = [f"identified by `midle task identify` from demos {art.id} ({found.frames} steps, {data.fps:g} frames/s)",
              "A, B and w are least-squares estimates; Q, R, beta, theta and its bounds describe the human and are not",
              "identifiable from the dynamics: edit them (README, 'Bring your own robot')"]
+    if found.bias_form == "command":
+        notes.append("w was fitted against the command's direction (x' = A x + B (u + sign(u) w)); the linear task applies it "
+                     "against the goal error, which is the same while commands point towards the goal")
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text(taskfile.render(task, notes), encoding="utf-8")
     tmp.replace(out)  # a reader never sees half a file
@@ -122,7 +132,7 @@ def _estimates(found: Identified) -> dict[str, Any]:
     out = {"A": found.A.tolist(), "B": found.B.tolist(), "se_A": found.se_A.tolist(), "se_B": found.se_B.tolist(),
            "residual_rms": found.residual_rms.tolist(), "r2": [None if np.isnan(v) else float(v) for v in found.r2]}
     if found.w is not None and found.se_w is not None:
-        out.update(w=found.w.tolist(), se_w=found.se_w.tolist())
+        out.update(w=found.w.tolist(), se_w=found.se_w.tolist(), bias_form=found.bias_form, rss=found.rss)
     return out
 
 
@@ -136,6 +146,9 @@ def summary_text(out: dict[str, Any]) -> str:
     lines += rows("A", out["A"], out["se_A"]) + rows("B", out["B"], out["se_B"])
     if "w" in out:
         lines += rows("w", [out["w"]], [out["se_w"]])
+        against = {"goal": "the goal error, sign(x - x_g)", "command": "the command's direction, -sign(u)"}[out["bias_form"]]
+        compared = ", ".join(f"{k} {v:.4g}" for k, v in out["rss"].items())
+        lines.append(f"  bias against {against} (residual sum of squares: {compared})")
     lines.append("  residual rms per state entry: " + ", ".join(f"{v:.3g}" for v in out["residual_rms"]) +
                  "; R^2 of the change: " + ", ".join("-" if v is None else f"{v:.3f}" for v in out["r2"]))
     lines.append(f"wrote task file {out['task_file']} (Q, R, beta and theta describe the human: check them)")

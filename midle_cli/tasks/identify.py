@@ -1,8 +1,17 @@
 """System identification of a linear task from logged steps: A, B (and the arm's motor bias w) by least squares.
 
-Model per output row r: x'_r = A_r x + B_r u + C_r (-sign(x - x_g)) + noise, with C = B diag(w)
-(the bias term of x' = A x + B (u - sign(x - x_g) * w)). Ordinary least squares per row gives
-the coefficients, their standard errors sigma_r^2 (X'X)^-1, and the residual; w = diag(B^-1 C)
+Model per output row r: x'_r = A_r x + B_r u + C_r s + noise, with C = B diag(w) and s the bias's
+sign regressor, in one of two forms:
+
+- ``goal``: s = -sign(x - x_g), the linear task's own x' = A x + B (u - sign(x - x_g) * w);
+- ``command``: s = sign(u), a motor that loses a constant amount against the direction it is
+  driven (x' = A x + B (u + sign(u) * w)), as the MuJoCo arm's weak motor does. The two agree
+  while a person commands toward the goal (sign(u) = -sign(x - x_g)); they part where a robot's
+  correction turns the executed command away from it, which demo robots do on purpose.
+
+``auto`` fits both and keeps the one with the smaller residual sum of squares (same number of
+coefficients, so this is also the AIC choice). Ordinary least squares per row gives the
+coefficients, their standard errors sigma_r^2 (X'X)^-1, and the residual; w = diag(B^-1 C)
 with standard errors by the delta method. u is the executed command (what moved the robot).
 """
 
@@ -13,6 +22,9 @@ from typing import NamedTuple
 import numpy as np
 
 from midle_cli.errors import InvalidInputError
+
+BIAS_FORMS = ("auto", "goal", "command")
+"""How the motor bias's sign is read: the better of the two by residual, from the goal error, or from the command."""
 
 
 class Identified(NamedTuple):
@@ -27,18 +39,34 @@ class Identified(NamedTuple):
     residual_rms: np.ndarray  # (n,) root-mean-square residual per state entry
     r2: np.ndarray  # (n,) share of the variance of x' - x explained
     frames: int  # steps used
+    bias_form: str | None = None  # 'goal' or 'command' when w was fitted
+    rss: dict[str, float] = {}  # residual sum of squares of each bias form fitted
 
 
-def identify(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, goal: np.ndarray | None = None, source: str = "demos") -> Identified:
-    """Fit x' = A x + B u (- B diag(w) sign(x - goal) when ``goal`` is given) to (N, n), (N, m), (N, n) steps."""
+def identify(
+    x: np.ndarray, u: np.ndarray, x_next: np.ndarray, goal: np.ndarray | None = None, source: str = "demos", bias: str = "goal",
+) -> Identified:
+    """Fit x' = A x + B u (+ B diag(w) s, s the ``bias`` form's sign regressor, when ``goal`` is given) to (N, n), (N, m), (N, n) steps."""
+    if goal is None:
+        return _fit(x, u, x_next, None, source)
+    if bias not in BIAS_FORMS:
+        raise ValueError(f"bias form must be one of {BIAS_FORMS}, got {bias!r}")
+    n, m = x.shape[1], u.shape[1]
+    if n != m:
+        raise InvalidInputError(f"{source}: a motor bias needs as many commands as states (n = {n}, m = {m}); fix: --no-bias")
+    signs = {"goal": -np.sign(x - goal), "command": np.sign(u)}
+    forms = ("goal", "command") if bias == "auto" else (bias,)
+    fits = {form: _fit(x, u, x_next, signs[form], source, form) for form in forms}
+    rss = {form: float(f.residual_rms @ f.residual_rms * f.frames) for form, f in fits.items()}
+    best = min(forms, key=lambda form: rss[form])
+    return fits[best]._replace(rss=rss)
+
+
+def _fit(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, sign: np.ndarray | None, source: str, form: str | None = None) -> Identified:
+    """One least-squares fit of x' on [x, u] (and the bias's sign regressor ``sign`` (N, m))."""
     N, n = x.shape
     m = u.shape[1]
-    parts = [x, u]
-    if goal is not None:
-        if n != m:
-            raise InvalidInputError(f"{source}: a motor bias needs as many commands as states (n = {n}, m = {m}); fix: --no-bias")
-        parts.append(-np.sign(x - goal))
-    X = np.concatenate(parts, axis=1)  # (N, p)
+    X = np.concatenate([x, u] + ([] if sign is None else [sign]), axis=1)  # (N, p)
     p = X.shape[1]
     if N <= p:
         raise InvalidInputError(f"{source}: {N} steps for {p} coefficients per state entry; fix: identify from more demos")
@@ -53,14 +81,14 @@ def identify(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, goal: np.ndarray 
     se = np.sqrt(np.outer(np.diag(inv), sigma2))  # (p, n)
     A, B = beta[:n].T, beta[n : n + m].T
     w = se_w = None
-    if goal is not None:
+    if sign is not None:
         C = beta[n + m :].T
         w = np.diag(np.linalg.solve(B, C)).copy()
         se_w = _delta_se(beta, inv, sigma2, n, m)
     change = x_next - x
     total = ((change - change.mean(0)) ** 2).sum(0)
     r2 = 1.0 - (resid**2).sum(0) / np.where(total > 0, total, np.nan)
-    return Identified(A, B, w, se[:n].T, se[n : n + m].T, se_w, np.sqrt((resid**2).mean(0)), r2, N)
+    return Identified(A, B, w, se[:n].T, se[n : n + m].T, se_w, np.sqrt((resid**2).mean(0)), r2, N, form, {})
 
 
 def _delta_se(beta: np.ndarray, inv: np.ndarray, sigma2: np.ndarray, n: int, m: int) -> np.ndarray:
