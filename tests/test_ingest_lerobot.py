@@ -240,3 +240,74 @@ def test_a_metadata_text_file_that_is_not_utf8_is_kept_without_text(cli, store, 
     files = pq.read_table(Path(out["artifact"]["path"]) / "raw/000-files.parquet").to_pydict()
     assert files["text"][files["path"].index("README.md")] is None
     assert files["text"][files["path"].index("meta/info.json")].startswith("{")
+
+
+def _with_images(root: Path, bytes_per_row: int, rows: int) -> int:
+    """Rewrite a copy of the example as one data file of ``rows`` rows plus an unmapped image column; its size in bytes."""
+    shutil.copytree(EXAMPLE, root)
+    source = pq.read_table(root / "data/chunk-000/episode_000000.parquet")
+    (root / "data/chunk-000/episode_000001.parquet").unlink()
+    table = source.take(np.arange(rows) % source.num_rows)
+    import pyarrow as pa
+
+    table = table.set_column(table.schema.get_field_index("timestamp"), "timestamp", pa.array(np.arange(rows) / 20.0, pa.float32()))
+    table = table.set_column(table.schema.get_field_index("episode_index"), "episode_index", pa.array(np.arange(rows) // 1000))
+    image = pa.array([np.random.default_rng(i).bytes(bytes_per_row) for i in range(rows)], pa.binary())
+    pq.write_table(table.append_column("observation.image", image), root / "data/chunk-000/episode_000000.parquet", compression="none")
+    return int(image.nbytes)
+
+
+READ_PEAK = """
+import json, sys, tracemalloc
+from pathlib import Path
+import pandas  # imported by pyarrow on first use: its own memory is not the read's
+import pyarrow as pa
+from midle_cli.ingest import lerobot
+from midle_cli.ingest.mapping import load
+from midle_cli.ingest.source import ReadContext
+tracemalloc.start()
+result = lerobot.read([Path(sys.argv[1])], "lerobot", load(None), ReadContext(3, 3, "", "", None))
+print(json.dumps({"rows": sum(len(ep.clocks[0].time) for ep in result.episodes), "episodes": len(result.episodes),
+                  "numpy_peak": tracemalloc.get_traced_memory()[1], "arrow_peak": pa.default_memory_pool().max_memory()}))
+"""
+
+
+def test_the_reader_holds_the_mapped_columns_only_and_no_whole_file(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    root, rows = tmp_path / "ds", 20_000
+    image_bytes = _with_images(root, 2_000, rows)
+    # a fresh interpreter, so that Arrow's high-water mark (which tracemalloc does not see) is this read's alone
+    out = subprocess.run([sys.executable, "-c", READ_PEAK, str(root)], capture_output=True, text=True, check=True).stdout
+    got = json.loads(out)
+    assert (got["rows"], got["episodes"]) == (rows, rows // 1000)
+    mapped = rows * (3 + 3) * 8  # observation.state and action as float64
+    # the unmapped 40 MB image column is never read: Arrow's peak is a batch of the mapped columns, numpy's a few copies of them
+    assert got["arrow_peak"] < image_bytes / 10, (got, image_bytes)
+    assert got["numpy_peak"] < 5 * mapped + 2_000_000, (got, mapped)
+
+
+def test_episodes_are_grouped_as_a_plain_loop_groups_them_in_any_row_order() -> None:
+    from midle_cli.ingest.lerobot import _groups
+
+    keys = np.random.default_rng(0).integers(0, 7, 500)
+    keys[:40] = 3  # a contiguous run, read as a slice
+    expected = {str(k): np.flatnonzero(keys == k) for k in dict.fromkeys(keys.tolist())}
+    got = _groups(keys)
+    assert [k for k, _ in got] == list(expected)
+    for key, rows in got:
+        assert np.array_equal(np.arange(500)[rows], expected[key]), key
+    assert _groups(np.zeros(5, dtype=np.int64)) == [("0", slice(0, 5))]
+
+
+def test_a_dataset_over_the_row_limit_is_refused_from_its_footers_before_reading(cli, store, monkeypatch) -> None:
+    from midle_cli.ingest import lerobot, source
+
+    monkeypatch.setattr(source, "MAX_ROWS", 239)  # the example holds 240 rows
+    monkeypatch.setattr(lerobot, "_read_columns", lambda *a: pytest.fail("data read past the limit"))
+    result = cli("ingest", str(EXAMPLE), "--task", "robot-arm", "--store", str(store))
+    assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert (f"{EXAMPLE}: 240 rows in data/, more than the 239 source rows one ingest run reads (it holds them in memory"
+            in result.stderr and "fix: ingest the logs in parts of at most 239 rows" in result.stderr)
+    assert not store.exists()

@@ -31,6 +31,7 @@ from midle_cli.ingest.source import (
     ReadResult,
     Signal,
     SourceEpisode,
+    check_rows,
     constants,
     parse_ref,
     select,
@@ -38,6 +39,7 @@ from midle_cli.ingest.source import (
 )
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
+BATCH_ROWS = 65_536  # rows converted at a time: the file's other columns and Arrow's copies never sit in memory whole
 META_FILES = {"v2.0": ("meta/episodes.jsonl", "meta/tasks.jsonl"), "v2.1": ("meta/episodes.jsonl", "meta/tasks.jsonl"),
               "v3.0": ("meta/tasks.parquet",)}
 
@@ -147,12 +149,13 @@ def _text(path: Path) -> str | None:
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
-    """Read LeRobot dataset folders into source episodes."""
+    """Read LeRobot dataset folders into source episodes (refused before reading when they hold more than MAX_ROWS rows)."""
     episodes: list[SourceEpisode] = []
     raw: list[RawTable] = []
     rates, warnings = [], []
-    for k, folder in enumerate(paths):
-        info = _info(folder)
+    datasets = [(folder, _info(folder), _data_files(folder)) for folder in paths]
+    check_rows(sum(_rows(file) for _, _, files in datasets for file in files), ", ".join(str(p) for p in paths), "rows in data/")
+    for k, (folder, info, files) in enumerate(datasets):
         m = mapping.with_defaults(time="timestamp", episode="episode_index", state="observation.state", command="action")
         names, problems = {}, {}
         for key, feature in info["features"].items():
@@ -162,9 +165,6 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
                     problems[key] = problem
         warnings += [f"{folder}: {p}" for p in problems.values()]
         tasks = _tasks(folder, info["codebase_version"])
-        files = [p for p in contain.folder_files(folder) if p.suffix == ".parquet" and p.relative_to(folder).parts[0] == "data"]
-        if not files:
-            raise InvalidInputError(f"{folder}: no data/**/*.parquet files; the dataset is incomplete")
         tables = _raw(folder, k)
         raw += tables
         by_path = {t.table: f"raw/{t.name}.parquet" for t in tables if isinstance(t.table, Path)}
@@ -182,13 +182,24 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
     return ReadResult(episodes, raw, rate, warnings)
 
 
-def _columns(table: pa.Table, ref: str, names: dict[str, list[str] | None], problems: dict[str, str], where: str,
-             rows: np.ndarray) -> tuple[np.ndarray, list[str]]:
+def _data_files(folder: Path) -> list[Path]:
+    files = [p for p in contain.folder_files(folder) if p.suffix == ".parquet" and p.relative_to(folder).parts[0] == "data"]
+    if not files:
+        raise InvalidInputError(f"{folder}: no data/**/*.parquet files; the dataset is incomplete")
+    return files
+
+
+def _rows(file: Path) -> int:
+    """A data file's row count from its footer alone."""
+    return int(_open(file).metadata.num_rows)
+
+
+def _columns(data: dict[str, np.ndarray], available: list[str], ref: str, names: dict[str, list[str] | None],
+             problems: dict[str, str], where: str) -> tuple[np.ndarray, list[str]]:
+    """The (N, k) entries of one mapping reference over the whole file, and their labels."""
     parsed = parse_ref(ref)
-    base = ref if ref in table.column_names else parsed.base
-    if base not in table.column_names:
-        raise InvalidInputError(f"{where}: the mapping names '{ref}', not a column of the data; columns: {', '.join(table.column_names)}")
-    values = _numbers(table.column(base), where, base)[rows]
+    base = ref if ref in available else parsed.base
+    values = data[base]
     labels = names.get(base) or [f"{base}[{i}]" for i in range(values.shape[1])]
     if len(labels) != values.shape[1]:
         labels = [f"{base}[{i}]" for i in range(values.shape[1])]
@@ -198,8 +209,8 @@ def _columns(table: pa.Table, ref: str, names: dict[str, list[str] | None], prob
     return values[:, idx], [labels[i] for i in idx]
 
 
-def _numbers(column: pa.ChunkedArray, where: str, name: str) -> np.ndarray:
-    arr = column.combine_chunks()
+def _numbers(arr: pa.Array, where: str, name: str) -> np.ndarray:
+    """A numeric or fixed-size list column (one batch of it) as (N, k) float64."""
     if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
         flat = arr.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
         if len(arr) and len(flat) % len(arr):
@@ -211,51 +222,122 @@ def _numbers(column: pa.ChunkedArray, where: str, name: str) -> np.ndarray:
         raise InvalidInputError(f"{where}: column {name} is not numeric ({arr.type})") from None
 
 
-def _file_episodes(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: ReadContext, names: dict[str, list[str] | None],
-                   problems: dict[str, str], tasks: dict[int, str]) -> list[SourceEpisode]:
+def _open(file: Path) -> pq.ParquetFile:
     try:
-        table = pq.read_table(file)
+        return pq.ParquetFile(file)
     except (OSError, pa.ArrowException) as exc:
         raise InvalidInputError(f"{file}: not a readable Parquet file ({exc}); the dataset is truncated or damaged") from None
-    where = str(file)
-    for ref in [r for r in (m.time, m.episode) if r]:
-        if ref not in table.column_names:
-            columns = ", ".join(table.column_names)
-            raise InvalidInputError(f"{where}: the mapping names '{ref}', not a column of the data; columns: {columns}")
-    ep_col = table.column(m.episode).to_numpy() if m.episode else np.zeros(table.num_rows, dtype=np.int64)
-    task_col = table.column("task_index").to_numpy() if "task_index" in table.column_names else None
-    fixed = constants(m, ctx.n, ctx.m)
-    out = []
-    for key in dict.fromkeys(ep_col.tolist()):
-        rows = np.flatnonzero(ep_col == key)
-        t = table.column(m.time).to_numpy()[rows] if m.time else np.arange(len(rows)) / float(m.rate or 1.0)
-        seconds, _ = timebase.relative_seconds(np.asarray(t), m.time_unit if m.time else "s")
-        signals = {}
-        for name in SIGNALS:
-            refs = m.refs(name)
-            if not refs:
-                continue
-            parts = [_columns(table, r, names, problems, f"{where} (mapping {m.where})", rows) for r in refs]
-            values = np.concatenate([p[0] for p in parts], 1)
-            labels = [label for p in parts for label in p[1]]
-            values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name),
-                                                  ctx.dims()[name], labels, m.where)
-            signals[name] = Signal(0, values, status, labels)
-        task = tasks.get(int(task_col[rows[0]]), "") if task_col is not None else ""
-        who = _first(table, m.participant, rows, task, where) or ctx.participant
-        cond = _first(table, m.condition, rows, task, where) or ctx.condition
-        clock = Clock("", seconds, raw_file, rows, m.time or "row")
-        out.append(SourceEpisode(str(folder), str(key), [clock], signals, fixed, who, cond, {"source_task": task}))
+
+
+def _read_columns(parquet: pq.ParquetFile, file: Path, numeric: list[str], plain: list[str], where: str) -> dict[str, np.ndarray]:
+    """Only the named columns, batch by batch into arrays allocated once: numeric ones as (N, k) float64, the rest as read."""
+    rows = parquet.metadata.num_rows
+    out: dict[str, np.ndarray] = {}
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in plain}
+    start = 0
+    try:
+        for batch in parquet.iter_batches(batch_size=BATCH_ROWS, columns=list(dict.fromkeys(numeric + plain))):
+            stop = start + batch.num_rows
+            for name in numeric:
+                values = _numbers(batch.column(name), where, name)
+                if name not in out:
+                    out[name] = np.empty((rows, values.shape[1]))  # (N, k): one allocation per column, filled in place
+                if values.shape[1] != out[name].shape[1]:
+                    raise InvalidInputError(f"{where}: column {name} holds lists of different lengths; fix: map a fixed-size feature")
+                out[name][start:stop] = values
+            for name in plain:
+                parts[name].append(batch.column(name).to_numpy(zero_copy_only=False))
+            start = stop
+    except (OSError, pa.ArrowException) as exc:
+        raise InvalidInputError(f"{file}: not a readable Parquet file ({exc}); the dataset is truncated or damaged") from None
+    for name in numeric:
+        out.setdefault(name, np.empty((0, 1)))
+    for name, chunks in parts.items():
+        out[name] = np.concatenate(chunks) if chunks else np.zeros(0)
     return out
 
 
-def _first(table: pa.Table, ref: str | None, rows: np.ndarray, task: str, where: str) -> str:
+def _groups(keys: np.ndarray) -> list[tuple[str, np.ndarray | slice]]:
+    """Each episode key (in order of first appearance) with its rows: a slice when they are contiguous, as LeRobot writes them."""
+    if keys.dtype == object:  # text keys, or nulls: compared as the text they are named by
+        keys = np.array([str(k) for k in keys], dtype=object)
+    uniques, first, codes = np.unique(keys, return_index=True, return_inverse=True)
+    rank = np.argsort(first)  # unique keys by first appearance
+    codes = np.argsort(rank)[codes.reshape(-1)]
+    order = np.argsort(codes, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(codes, minlength=len(uniques)))])
+    out: list[tuple[str, np.ndarray | slice]] = []
+    for code, key in enumerate(uniques[rank]):
+        rows = order[bounds[code]:bounds[code + 1]]
+        whole = rows[-1] - rows[0] + 1 == len(rows)
+        out.append((str(key.item() if isinstance(key, np.generic) else key), slice(int(rows[0]), int(rows[-1]) + 1) if whole else rows))
+    return out
+
+
+def _file_episodes(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: ReadContext, names: dict[str, list[str] | None],
+                   problems: dict[str, str], tasks: dict[int, str]) -> list[SourceEpisode]:
+    parquet = _open(file)
+    available = parquet.schema_arrow.names
+    where = str(file)
+    for ref in [r for r in (m.time, m.episode) if r]:
+        if ref not in available:
+            raise InvalidInputError(f"{where}: the mapping names '{ref}', not a column of the data; columns: {', '.join(available)}")
+    mapped = f"{where} (mapping {m.where})"
+    bases = {}
+    for name in SIGNALS:
+        for ref in m.refs(name):
+            base = ref if ref in available else parse_ref(ref).base
+            if base not in available:
+                raise InvalidInputError(f"{mapped}: the mapping names '{ref}', not a column of the data; columns: {', '.join(available)}")
+            bases[base] = None
+    labels = [r for r in (m.participant, m.condition) if r and r != "task"]
+    for ref in labels:
+        if ref not in available:
+            raise InvalidInputError(f"{where}: the mapping names '{ref}' for a participant or condition, not a column; columns: "
+                                    f"{', '.join(available)} (or 'task')")
+    plain = [r for r in (m.time, m.episode) if r] + (["task_index"] if "task_index" in available else [])
+    data = _read_columns(parquet, file, list(bases), plain, mapped)
+    signals = _signals(data, available, m, ctx, names, problems, mapped)
+    rows = parquet.metadata.num_rows
+    keys = data[m.episode] if m.episode else np.zeros(rows, dtype=np.int64)
+    text = {ref: parquet.read(columns=[ref]).column(ref) for ref in labels}
+    fixed = constants(m, ctx.n, ctx.m)
+    out = []
+    for key, span in _groups(keys):
+        index = np.arange(span.start, span.stop) if isinstance(span, slice) else span
+        first = int(index[0])
+        t = data[m.time][span] if m.time else np.arange(len(index)) / float(m.rate or 1.0)
+        seconds, _ = timebase.relative_seconds(np.asarray(t), m.time_unit if m.time else "s")
+        episode = {name: Signal(0, values[span], status[span], sig_labels) for name, (values, status, sig_labels) in signals.items()}
+        task = tasks.get(int(data["task_index"][first]), "") if "task_index" in data else ""
+        who = _first(text, m.participant, first, task) or ctx.participant
+        cond = _first(text, m.condition, first, task) or ctx.condition
+        clock = Clock("", seconds, raw_file, index, m.time or "row")
+        out.append(SourceEpisode(str(folder), key, [clock], episode, fixed, who, cond, {"source_task": task}))
+    return out
+
+
+def _signals(data: dict[str, np.ndarray], available: list[str], m: Mapping, ctx: ReadContext, names: dict[str, list[str] | None],
+             problems: dict[str, str], where: str) -> dict[str, tuple[np.ndarray, np.ndarray, list[str]]]:
+    """Every mapped signal over the whole file, in output units: (N, k) values and their labels."""
+    out = {}
+    for name in SIGNALS:
+        refs = m.refs(name)
+        if not refs:
+            continue
+        parts = [_columns(data, available, r, names, problems, where) for r in refs]
+        values = parts[0][0] if len(parts) == 1 else np.concatenate([p[0] for p in parts], 1)
+        labels = [label for p in parts for label in p[1]]
+        values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name),
+                                              ctx.dims()[name], labels, m.where)
+        out[name] = (values, status, labels)
+    return out
+
+
+def _first(text: dict[str, pa.ChunkedArray], ref: str | None, row: int, task: str) -> str:
     """The participant or condition of an episode: its first row's value of column ``ref`` (or the source's task string)."""
     if not ref:
         return ""
     if ref == "task":
         return task
-    if ref not in table.column_names:
-        raise InvalidInputError(f"{where}: the mapping names '{ref}' for a participant or condition, not a column; columns: "
-                                f"{', '.join(table.column_names)} (or 'task')")
-    return str(table.column(ref)[int(rows[0])].as_py())
+    return str(text[ref][row].as_py())

@@ -23,6 +23,9 @@ from midle_cli.ingest.mapping import SIGNALS, Mapping, SignalSpec
 OK, MISSING, NON_NUMERIC = 0, 1, 2
 STATUS_REASON = {MISSING: "missing", NON_NUMERIC: "non_numeric"}
 
+MAX_ROWS = 10_000_000  # source rows one ingest run reads: the run holds them, and the demos made of them, in memory
+ROW_BYTES = 500  # peak memory per source row of a run, as measured on 10M LeRobot rows (README, `midle ingest`)
+
 UNITS: dict[str, float] = {
     "m": 1.0, "cm": 0.01, "mm": 0.001, "um": 1e-6, "in": 0.0254, "ft": 0.3048,
     "rad": 1.0, "deg": math.pi / 180.0, "m/s": 1.0, "cm/s": 0.01, "mm/s": 0.001,
@@ -173,6 +176,15 @@ def limits_of(spec: SignalSpec, dim: int, name: str, where: str) -> np.ndarray |
     if len(spec.limits) != dim:
         raise UsageError(f"{where}: [limits] {name} has {len(spec.limits)} pairs; give 1 or {dim}")
     return np.asarray(spec.limits, dtype=np.float64)
+
+
+def check_rows(rows: int, where: str, what: str) -> None:
+    """Refuse, before reading them, more source rows than one run holds (MAX_ROWS): the limit, the count and the fix."""
+    if rows > MAX_ROWS:
+        raise InvalidInputError(
+            f"{where}: {rows} {what}, more than the {MAX_ROWS} source rows one ingest run reads (it holds them in memory, about "
+            f"{MAX_ROWS * ROW_BYTES // 10**9} GB at that size); fix: ingest the logs in parts of at most {MAX_ROWS} rows"
+        )
 
 
 def parse_numbers(cells: list[Any]) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ from midle_cli.ingest.source import (
     ReadResult,
     Signal,
     SourceEpisode,
+    check_rows,
     constants,
     parse_numbers,
     parse_ref,
@@ -125,6 +126,18 @@ def _read_text(path: Path) -> str:
     return text
 
 
+def _lines(path: Path) -> int:
+    """How many lines a log has (a bound on its rows), counted in blocks without holding the file."""
+    count, last = 0, b"\n"
+    try:
+        with open(path, "rb") as f:
+            while block := f.read(1 << 20):
+                count, last = count + block.count(b"\n"), block[-1:]
+    except OSError as exc:
+        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    return count + (last != b"\n")
+
+
 def read_csv(path: Path, delimiter: str | None) -> tuple[Table, pa.Table]:
     """A CSV file as a Table and its raw text cells."""
     text = _read_text(path)
@@ -177,6 +190,7 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
     """Read CSV (fmt 'csv') or JSON Lines (fmt 'jsonl') files into source episodes."""
     episodes: list[SourceEpisode] = []
     raw: list[RawTable] = []
+    check_rows(sum(_lines(path) for path in paths), ", ".join(str(p) for p in paths), "lines")
     for k, path in enumerate(paths):
         table, raw_table = read_csv(path, mapping.options.get("delimiter")) if fmt == "csv" else read_jsonl(path)
         raw_name = f"{k:03d}-{path.stem}"

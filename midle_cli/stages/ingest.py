@@ -27,8 +27,8 @@ from midle_cli.ingest import mapping as mapping_io
 from midle_cli.ingest import templates
 from midle_cli.ingest.assemble import assemble
 from midle_cli.ingest.clean import Rules
-from midle_cli.ingest.resample import normalise
-from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
+from midle_cli.ingest.resample import Outcome, normalise
+from midle_cli.ingest.source import ReadContext, ReadResult, SourceEpisode, limits_of
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import TASKS, Task, checks
@@ -98,18 +98,13 @@ def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], fo
     fps, why = _fps(cfg.fps, task, result)
     task_dt, task = task.dt, task.replace(dt=1.0 / fps)
     rules = _rules(cfg, mapping, task, fps)
-    outcomes = []
-    for i, ep in enumerate(result.episodes):
-        outcomes.append((ep, normalise(ep, rules)))
-        if progress:
-            progress(i + 1, len(result.episodes))
-    asm = assemble(outcomes, task, rules, cfg.alpha)
+    labels = {name: sig.names for ep in result.episodes[:1] for name, sig in ep.signals.items()}
+    asm = assemble(_normalised(result, rules, progress), task, rules, cfg.alpha)  # the segments are freed once assembled
     if asm.data.num_episodes == 0:
         raise InvalidInputError(
             f"{paths[0]}{' ...' if len(paths) > 1 else ''}: no episode is left after cleaning ({asm.summary['rows_in']} rows; "
             f"quarantine {asm.summary['quarantine']}); fix: check the time column and units, or relax max_gap / min_frames"
         )
-    labels = {name: sig.names for ep in result.episodes[:1] for name, sig in ep.signals.items()}
     info = demos_io.midle_info(task, config, cfg.alpha)
     info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": asm.summary["derived"]}
     names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
@@ -123,6 +118,17 @@ def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], fo
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
                                seed=None, summary=summary, force=force)
     return StageResult(art, False, summary)
+
+
+def _normalised(result: ReadResult, rules: Rules, progress: Progress | None) -> list[tuple[SourceEpisode, Outcome]]:
+    """Every source episode on the grid; the reader's values are dropped as soon as the last episode is placed."""
+    outcomes = []
+    for i, ep in enumerate(result.episodes):
+        outcomes.append((ep._replace(signals={}), normalise(ep, rules)))
+        result.episodes[i] = outcomes[-1][0]  # keeps the clocks, which the quarantine names rows by
+        if progress:
+            progress(i + 1, len(result.episodes))
+    return outcomes
 
 
 def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
