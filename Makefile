@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # the tests read ROS 1/2 bags and MCAP files and run the Dask backend, so they install those extras too
 EXTRAS := dev,hdf5,ros,mcap,dask
 
-.PHONY: setup run test test-slow bench claims readme-tables lint clean
+.PHONY: setup run test test-slow bench claims paper readme-tables lint clean
 
 setup: $(STAMP)
 
@@ -42,6 +42,10 @@ bench: setup
 # runs the chains behind the README's reproduction tables and records their stats.json (hours on 2 cores)
 claims: setup
 	$(BIN)/python claims/record.py
+
+# every experiment of the paper (data/examples/paper.toml) into one paper artifact, its claims table recorded into the README
+paper: setup
+	$(BIN)/python claims/paper.py
 
 # writes the README's reproduction and speed tables from claims/recorded/ and benchmarks/results.json
 readme-tables: setup

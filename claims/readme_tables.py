@@ -1,7 +1,8 @@
 """Write README.md's reproduction and speed tables from the recorded artifacts, between their markers.
 
 The tables come from the report stats.json of each chain of claims/study.toml, recorded under
-claims/recorded/ by `make claims`, and from benchmarks/results.json, written by `make bench`.
+claims/recorded/ by `make claims`, from benchmarks/results.json, written by `make bench`, and from
+the paper artifact's claims.json that `make paper` records as claims/recorded/paper.json.
 Each table sits in README.md between ``<!-- table NAME -->`` and ``<!-- /table NAME -->``; run
 `make readme-tables` (this script) after re-recording, and `--check` to fail when the README
 differs from what the recordings give (tests/test_readme_tables.py does the same).
@@ -23,11 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
+from midle_cli.reporting.paper import table as claims_table  # noqa: E402
 from midle_cli.tasks import task_class  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BENCH = ROOT / "benchmarks" / "results.json"
+PAPER = ROOT / "claims" / "recorded" / "paper.json"
 BLOCK = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table (?P=name) -->)", re.S)
 NOT_RECORDED = "not recorded: run `make claims`"
 TEACHING = ("active-teach", "oracle", "passive-learn", "random")
@@ -171,7 +174,16 @@ def speed_table(results: dict[str, Any]) -> list[str]:
                       f"({m.get('processor')})."]
 
 
-def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording) -> dict[str, str]:
+def paper_table(path: Path) -> list[str]:
+    """The claims table of `make paper`'s paper artifact (claims/recorded/paper.json), with the study's reports it read."""
+    if not path.is_file():
+        return ["not recorded: run `make paper`"]
+    claims = json.loads(path.read_text())
+    reports = ", ".join(f"{p['chain']} {p['report']}" for p in claims["parts"])
+    return [*claims_table(claims["claims"]), "", f"Paper artifact {claims['id']} of study {claims['study']}; reports: {reports}."]
+
+
+def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording, paper: Path = PAPER) -> dict[str, str]:
     """Every table's text by marker name, from the recordings of the study's chains and the benchmark results."""
     study = pipeline.load(study_path)
 
@@ -185,6 +197,7 @@ def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str]
         "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3"), pooled),
         "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5"), pooled),
         "speed": speed_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
+        "paper": paper_table(paper),
     }
     return {name: "\n".join(lines) + "\n" for name, lines in out.items()}
 

@@ -25,7 +25,7 @@ def test_every_table_in_the_readme_is_the_generators_output(generator) -> None:
     text = (ROOT / "README.md").read_text()
     made = generator.tables()
     found = {m.group("name"): m.group("body") for m in generator.BLOCK.finditer(text)}
-    assert sorted(found) == sorted(made) == ["assistance", "h1", "speed", "teaching"]
+    assert sorted(found) == sorted(made) == ["assistance", "h1", "paper", "speed", "teaching"]
     for name, body in found.items():
         assert body == made[name], f"README.md table {name} differs from the recordings; fix: make readme-tables"
 
@@ -40,8 +40,9 @@ def test_each_recording_is_a_report_of_its_chain(generator) -> None:
     chains = study.chains
     recorded = [c for c in chains if generator.recording(c.name).is_file()]
     pools = [name for name in study.pools if generator.recording(name).is_file()]
-    assert {p.name for p in generator.recording("x").parent.glob("*.json")} == {generator.recording(n).name for n in
-                                                                                 [c.name for c in recorded] + pools}
+    made = {generator.recording(n).name for n in [c.name for c in recorded] + pools}
+    paper = {generator.PAPER.name} if generator.PAPER.is_file() else set()  # `make paper`'s claims, not a chain of the claims study
+    assert {p.name for p in generator.recording("x").parent.glob("*.json")} == made | paper
     for name in pools:  # a pooled recording holds each seed's evaluation, in the order of the chain's seeds
         stats = json.loads(generator.recording(name).read_text())
         assert len(stats["pooled"]["evaluations"]) == len(study.pools[name]), name

@@ -32,7 +32,7 @@ from midle_cli.artifacts import locks
 from midle_cli.artifacts import manifest as mf
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
-KINDS = ("demos", "model", "policy", "evaluation", "report", "predictions")
+KINDS = ("demos", "model", "policy", "evaluation", "report", "predictions", "paper")
 LATEST = "latest"
 TMP = ".tmp"
 LOCK = ".lock"

@@ -34,12 +34,15 @@ from midle_cli.pipeline.steps import (
     Outcome,
     StepError,
     TeachJob,
+    paper_step,
     planned_teach,
     pooled_report,
+    setting,
     teach_job,
     units,
 )
 from midle_cli.pipeline.study import Study
+from midle_cli.stages import paper
 from midle_cli.stages.common import Progress
 
 DEFAULT_STUDY = Path("data/examples/study.toml")
@@ -70,6 +73,11 @@ class PipelineResult(NamedTuple):
         return {o.chain: o.path for o in self.outcomes if o.kind == "report" and o.path and o.status in (RAN, UP_TO_DATE)}
 
     @property
+    def paper(self) -> str | None:
+        """The paper.md of the study's paper artifact (``[study] paper = true``), when it was made or found."""
+        return next((o.path for o in self.outcomes if o.kind == "paper" and o.path and o.status in (RAN, UP_TO_DATE)), None)
+
+    @property
     def up_to_date(self) -> bool:
         """True when no step ran, would run or failed."""
         return all(o.status in (UP_TO_DATE, NOTHING_NEW) for o in self.outcomes) and self.error is None
@@ -80,7 +88,7 @@ class PipelineResult(NamedTuple):
                                                   "message": str(self.error)}
         return {"study": str(self.study.path), "name": self.study.name, "store": str(self.store), "dry_run": self.dry_run,
                 "up_to_date": self.up_to_date, "seconds": round(self.seconds, 3), "steps": [o.as_json() for o in self.outcomes],
-                "reports": self.reports, "error": error}
+                "reports": self.reports, "paper": self.paper, "error": error}
 
     def text(self) -> str:
         """The plan or the run as a table, then where the reports are, then one line of totals."""
@@ -92,6 +100,8 @@ class PipelineResult(NamedTuple):
         if self.reports:
             lines.append("reports:")
             lines += [f"  {chain:<{width}}  {path}" for chain, path in self.reports.items()]
+        if self.paper:
+            lines.append(f"the paper's claims: {self.paper}")
         lines.append(self._totals())
         return "\n".join(lines)
 
@@ -210,8 +220,25 @@ def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logg
                 outcomes.append(outcome)
                 if error is not None:
                     return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
-    error = _pooled(study, store, execute, outcomes, log)
+    error = _pooled(study, store, execute, outcomes, log) or _paper(study, store, execute, outcomes, log)
     return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
+
+
+def _paper(study: Study, store: Store, execute: bool, outcomes: list[Outcome], log: logging.Logger) -> StageFailed | None:
+    """With ``[study] paper = true``: the paper artifact of every report the study made (appended to ``outcomes``)."""
+    if not study.paper:
+        return None
+    reports = {o.chain: o.id for o in outcomes if o.kind == "report" and o.status in (RAN, UP_TO_DATE) and o.id}
+    chains = {c.name: c for c in study.chains}
+    named = [(c.name, c) for c in study.chains if "report" in c.stages] + [(n, m[0]) for n, m in study.pools.items()]
+    if not named or any(name not in reports for name, _ in named):  # in a plan, a report would run: the paper's id is unknown
+        outcomes.append(Outcome(study.name, "paper", "paper", WOULD_RUN))
+        return None
+    sources = [paper.Source(name, setting(chains.get(name, chain)), str(reports[name])) for name, chain in named]
+    ctx = Context(dataclasses.replace(study.chains[0], name=study.name), store, execute, _no_bar)
+    outcome, error = _one(ctx, "paper", lambda c: paper_step(c, study.name, sources), log)
+    outcomes.append(outcome)
+    return error
 
 
 def _side_by_side(steps: list[tuple[str, Any]]) -> list[list[tuple[str, Any]]]:
@@ -283,8 +310,8 @@ def _on_cluster(study: Study, store: Store, log: logging.Logger, backend: Backen
 
     start = time.monotonic()
     outcomes, error = cluster.walk(study, store, log, backend.workers, backend.scheduler)
-    if error is None:  # pooled reports are quick: the driver writes them once every chain is done
-        error = _pooled(study, store, True, outcomes, log)
+    if error is None:  # pooled reports and the paper are quick: the driver writes them once every chain is done
+        error = _pooled(study, store, True, outcomes, log) or _paper(study, store, True, outcomes, log)
     return PipelineResult(study, store.root, False, outcomes, time.monotonic() - start, error)
 
 

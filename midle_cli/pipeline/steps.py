@@ -19,14 +19,16 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Store, report_io
 from midle_cli.config import EvaluateConfig, FitConfig
 from midle_cli.errors import MidleError
+from midle_cli.learners import learner_config
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import SOURCES, Chain
-from midle_cli.settings import Layers, Resolved
-from midle_cli.stages import evaluate, fit, ingest, report, simulate, teach
+from midle_cli.settings import Layers, Resolved, build_task
+from midle_cli.stages import evaluate, fit, ingest, paper, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
 
 UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, FAILED = "up to date", "ran", "would run", "nothing new", "failed"
-KIND = {"simulate": "demos", "ingest": "demos", "fit": "model", "teach": "policy", "evaluate": "evaluation", "report": "report"}
+KIND = {"simulate": "demos", "ingest": "demos", "fit": "model", "teach": "policy", "evaluate": "evaluation", "report": "report",
+        "paper": "paper"}
 SEEDED = ("simulate", "fit", "teach")
 POOLED = "report (pooled)"
 """Label of the step that reports a pooled chain's evaluations together (after all of its seeds' chains)."""
@@ -267,6 +269,32 @@ def _reported(ctx: Context, step: str, inputs: dict[str, Any]) -> Outcome:
         return out._replace(path=str(report_io.main_file(found.path))) if found else out
     result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))
     return _ran(ctx, step, result)._replace(path=str(report_io.main_file(result.artifact.path)))
+
+
+RULE_SOURCES = {"likelihood": "the paper's rule, theta + eta grad P(u | x; theta)", "prediction-error": "the authors' later code",
+                "bayes": "the paper's Bayesian learner"}
+"""Where each learning rule comes from, as the paper's claims table labels a setting."""
+
+
+def setting(chain: Chain) -> str:
+    """A chain's task and learner, with where the learning rule comes from (the label of its rows in the paper's claims)."""
+    given = [f"task.{k}={v}" for k, v in chain.task_values.items()] + [f"learner.{k}={v}" for k, v in chain.learner_values.items()]
+    extra = f", {', '.join(given)}" if given else ""
+    if chain.stages[0] != "simulate":
+        return f"{chain.task}, logs{extra}"
+    cfg = learner_config(build_task(chain.task, chain.task_values), chain.learner, chain.learner_values)
+    source = RULE_SOURCES.get(cfg.name) or f"the paper's threshold variant of the {cfg.rule} rule ({RULE_SOURCES[cfg.rule]})"
+    return f"{chain.task}, {cfg.name}: {source}{extra}"
+
+
+def paper_step(ctx: Context, study: str, sources: list[paper.Source]) -> Outcome:
+    """The study's `paper` artifact: its reports combined under the paper's claims (planned, found or built)."""
+    if not ctx.execute:
+        out = _planned(ctx, "paper", "paper", paper.paper_id(ctx.store, study, sources))
+        found = ctx.store.find("paper", out.id) if out.status == UP_TO_DATE and out.id else None
+        return out._replace(path=str(found.path / "paper.md")) if found else out
+    result = paper.run(study, ctx.store, sources)
+    return _ran(ctx, "paper", result)._replace(path=str(result.artifact.path / "paper.md"))
 
 
 def units(ctx: Context) -> list[tuple[str, Callable[[Context], Outcome]]]:

@@ -5,6 +5,7 @@ A study file is TOML::
     [study]
     name = "default"                # a label for logs and --json
     store = "../store"              # optional; relative to this file; --store and MIDLE_STORE win
+    paper = true                    # optional: after every chain, one `paper` artifact of the paper's claims and every report
 
     [[chain]]
     name = "lander"
@@ -82,6 +83,8 @@ class Study:
     name: str
     store: Path | None
     chains: tuple[Chain, ...]
+    paper: bool = False
+    """Whether a `paper` artifact combines every report of the study after its chains ([study] paper = true)."""
 
     @property
     def pools(self) -> dict[str, tuple[Chain, ...]]:
@@ -102,9 +105,11 @@ def load(path: Path) -> Study:
     head = data.get("study", {})
     if not isinstance(head, dict):
         raise UsageError(f"study file {path}: 'study' must be a [study] table with name and store, got {head!r}")
-    extra = sorted(set(head) - {"name", "store"})
+    extra = sorted(set(head) - {"name", "store", "paper"})
     if extra:
-        raise UsageError(f"study file {path}: [study] takes name and store, got {extra}")
+        raise UsageError(f"study file {path}: [study] takes name, store and paper, got {extra}")
+    if not isinstance(head.get("paper", False), bool):
+        raise UsageError(f"study file {path}: [study] paper must be true or false, got {head['paper']!r}")
     if not isinstance(head.get("store", ""), str):
         raise UsageError(f"study file {path}: [study] store must be a folder path (a string), got {head['store']!r}")
     chains = data.get("chain")
@@ -124,7 +129,7 @@ def load(path: Path) -> Study:
         if any(ord(c) < 32 or ord(c) == 127 for c in label):
             raise UsageError(f"study file {path}: the name {label[:60]!r} holds a control character (a newline?), which would "
                              "break the lines of pipeline.log; fix: use letters, digits, spaces and punctuation")
-    return Study(path, str(head.get("name", path.stem)), base / store if store else None, tuple(parsed))
+    return Study(path, str(head.get("name", path.stem)), base / store if store else None, tuple(parsed), bool(head.get("paper", False)))
 
 
 def _chains(path: Path, base: Path, index: int, table: dict[str, Any]) -> list[Chain]:
