@@ -134,7 +134,11 @@ def simulate(
     alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: 0.5]."),
     physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: linear]."),
     robot: str = typer.Option(None, "--robot", help="Demos' robot: structured, noise or switching [default: structured]."),
-    policy: str = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random); starts as in evaluate."),
+    policy: list[str] = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random); starts as in evaluate. "
+                                     "Repeatable for a user study: one per dynamics."),
+    condition: list[str] = typer.Option(None, "--condition", help="User study: a condition such as active-teaching/bias-x (repeatable)."),
+    participants: int = typer.Option(None, "--participants", help="User study: simulated participants [default: 10]."),
+    trials: int = typer.Option(None, "--trials", help="User study: episodes per participant and condition [default: 3]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -144,11 +148,16 @@ def simulate(
     """Simulate human learners teleoperating with a randomised robot; writes a demos artifact.
 
     Example: midle simulate --task robot-arm --learner threshold --episodes 50 --seed 1
+    User study: midle simulate --policy P --condition active-teaching/bias-x --condition no-teaching/bias-x --participants 20
     """
     from midle_cli.stages import simulate as stage
 
     flags = {"simulate.task": task, "learner.name": learner, "simulate.episodes": episodes, "task.steps": steps,
-             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics, "simulate.robot": robot}
+             "simulate.seed": seed, "simulate.alpha": alpha, "simulate.physics": physics, "simulate.robot": robot,
+             "simulate.conditions": condition or None, "simulate.participants": participants, "simulate.trials": trials}
+    if not condition and (participants is not None or trials is not None):
+        raise UsageError("--participants and --trials set up a user study, which needs its conditions; "
+                         "fix: add --condition active-teaching/... --condition no-teaching/..., or drop them")
     st = open_store(store)
     resolved = stage.resolve_settings(layers(flags, set_, config, task_file), st, policy)
     run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, st, policy=policy, force=force, progress=bar))

@@ -51,10 +51,19 @@ class SimulateConfig:
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
     robot: str = "structured"
     """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
+    conditions: tuple[str, ...] = ()
+    """A simulated user study's conditions, e.g. active-teaching/bias-x, no-teaching/bias-y (empty: demos, not a study)."""
+    participants: int = 10
+    """User study: simulated participants, each taking every condition (paper: 10 took the study)."""
+    trials: int = 3
+    """User study: consecutive episodes per participant and condition (paper: 3 demos per condition)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         check_demo_robot(self.robot)
+        if self.participants < 1 or self.trials < 1:
+            raise UsageError(f"simulate.participants and simulate.trials must be >= 1, got {self.participants} and {self.trials}; "
+                             "fix: --participants 10 --trials 3")
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")

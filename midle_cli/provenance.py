@@ -50,7 +50,8 @@ LEARNER_RULES = {"likelihood": PAPER, "threshold": PAPER, "bayes": PAPER, "predi
 LEARNER = {"eta": OURS, "epsilon": OURS, "rule": OURS}
 
 STAGES: dict[str, dict[str, str]] = {
-    "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS, "robot": OURS},
+    "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS, "robot": OURS, "conditions": OURS,
+                 "participants": PAPER, "trials": PAPER},
     "ingest": {"task": OURS, "format": OURS, "mapping": OURS, "fps": OURS, "participant": OURS, "condition": OURS, "alpha": PAPER,
                "max_gap": OURS, "on_gap": OURS, "time_order": OURS, "out_of_range": OURS, "min_frames": OURS, "assets": OURS},
     "fit": {"task": OURS, "epochs": PAPER, "seed": OURS, "lr": OURS, "batch_size": OURS, "patience": OURS, "val_fraction": OURS,

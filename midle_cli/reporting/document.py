@@ -140,15 +140,16 @@ def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     rows += [(c["strategy"], c["stage"], fmt(c["mean"]), f"[{fmt(c['ci_low'])}, {fmt(c['ci_high'])}]", fmt(c["n"]))
              for c in study["cells"]]
     blocks.append(Block("table", rows=tuple(rows)))
-    if study["anova"] is None:
-        blocks.append(Block("text", f"No model fitted: {study['reason']}."))
-    else:
-        rm, paper = study["repeated_measures"], study["anova"]
+    rm, paper = study["repeated_measures"], study["anova"]
+    if study["reason"]:
+        blocks.append(Block("text", f"{'No model fitted' if rm is None and paper is None else 'Note'}: {study['reason']}."))
+    if rm is not None:
         variances = ", ".join(f"{k} {fmt(v)}" for k, v in rm["variance_components"].items()) or "none"
         effect = rm["interaction_effect"]
         blocks += _model_blocks(rm, f"{rm['n_participants']} participants, {rm['n_dynamics']} dynamics level(s); random-intercept "
                                     f"variances: {variances}; stage change under active-teaching minus no-teaching "
                                     f"{fmt(effect['estimate'])} [{fmt(effect['ci_low'])}, {fmt(effect['ci_high'])}]")
+    if paper is not None:
         blocks += _model_blocks(paper, f"{paper['n_groups']} dynamics level(s); random-intercept variance "
                                        f"{fmt(paper['random_effect_variance'])}")
     return blocks + [Block("figure", figure=f) for f in figures]

@@ -20,7 +20,6 @@ intercepts per participant and per dynamics, whose strategy x stage interaction 
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,19 +32,9 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.reporting.statistics import ALPHA, Check, Effect, Hypothesis, TestResult, mean_ci, number
 from midle_cli.reporting.study_models import paper_anova, repeated_measures
 from midle_cli.tasks import Task, TaskState, task_class
+from midle_cli.teaching.study import ACTIVE, NO, parse_condition
 
-NO, ACTIVE = "no-teaching", "active-teaching"
-STRATEGY_ALIASES = {"no-teaching": NO, "passive-learn": NO, "passive": NO,
-                    "active-teaching": ACTIVE, "active-teach": ACTIVE, "teaching": ACTIVE}
 STAGES = ("first", "second")
-
-
-def parse_condition(condition: str) -> tuple[str | None, str]:
-    """(strategy or None, dynamics) from a condition string such as 'active-teaching/bias-x'."""
-    tokens = [t.strip() for t in re.split(r"[/+,;]", condition or "") if t.strip()]
-    strategies = [STRATEGY_ALIASES[t.lower()] for t in tokens if t.lower() in STRATEGY_ALIASES]
-    rest = [t for t in tokens if t.lower() not in STRATEGY_ALIASES]
-    return (strategies[0] if len(strategies) == 1 else None), "/".join(rest)
 
 
 @dataclass(frozen=True)
@@ -130,8 +119,8 @@ def h6(study: dict[str, Any] | None, source: str) -> Hypothesis:
     rm, paper = study["repeated_measures"], study["anova"]
     faster = _wald_test(rm, "strategy:stage", "interaction_effect", n,
                         "change first -> second stage, active-teaching minus no-teaching (-4 x the sum-coded interaction coefficient)")
-    h.tests = [faster, _wald_test(paper, "strategy", "strategy_effect", n,
-                                  "active-teaching - no-teaching of the mean distance (2 x the sum-coded strategy coefficient)")]
+    h.tests = [faster] + ([] if paper is None else [_wald_test(
+        paper, "strategy", "strategy_effect", n, "active-teaching - no-teaching of the mean distance (2 x the sum-coded strategy coefficient)")])
     effect = faster.effect.estimate if faster.effect else None
     h.checks = [Check("p(strategy x stage interaction)", faster.p_value, "<", ALPHA),
                 Check("effect: stage change under active-teaching - under no-teaching", effect, "<", 0.0)]
@@ -170,9 +159,12 @@ def analyse(data: DemosData, source: str) -> tuple[dict[str, Any], StudyFrames |
     elif set(means["stage"]) != set(STAGES) or len(means) <= 4:
         out["reason"] = f"{len(means)} unit(s) over stages {sorted(set(means['stage']))}: too few to fit strategy x stage"
     else:
-        try:
-            out["repeated_measures"], out["anova"] = repeated_measures(means), paper_anova(means)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            out["repeated_measures"] = out["anova"] = None
-            out["reason"] = f"the mixed models could not be fitted ({type(exc).__name__}: {exc})"
+        failed = []
+        for key, model in (("repeated_measures", repeated_measures), ("anova", paper_anova)):
+            try:
+                out[key] = model(means)
+            except (np.linalg.LinAlgError, ValueError) as exc:  # each model alone: the paper's ANOVA failing leaves H6 decidable
+                failed.append(f"the {'repeated-measures model' if key == 'repeated_measures' else 'paper ANOVA'} could not be "
+                              f"fitted ({type(exc).__name__}: {exc})")
+        out["reason"] = "; ".join(failed) or None
     return out, found

@@ -187,7 +187,7 @@ def user_study(data: DemosData, aid: str, cfg: Drawing, folder: Path, draw: bool
     out.stats, found = realdata.analyse(data, f"demos {aid}")
     if out.stats["status"] != "analysed":
         out.notes.append(f"user study skipped: {out.stats['reason']}")
-    elif out.stats["anova"] is None:
+    elif out.stats["reason"]:
         out.notes.append(f"user study in demos {aid}: {out.stats['reason']}")
     if found is None or not draw:
         return out

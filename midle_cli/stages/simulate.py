@@ -23,6 +23,7 @@ from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import Task
+from midle_cli.teaching import study
 from midle_cli.teaching.robots import PassiveRobot
 
 STAGE = "simulate"
@@ -35,59 +36,99 @@ BUILTIN_POLICIES = ("passive-learn", "random")
 """--policy values that name an untrained baseline instead of a policy artifact: uR = uH, or white noise."""
 
 
+STUDY_KEYS = ("conditions", "participants", "trials")
+"""Settings of a simulated user study, recorded (and hashed) only when there are conditions, so demos keep their ids."""
+
+
 def _identity(
-    resolved: Resolved[SimulateConfig], store: Store | None, policy: str | None
-) -> tuple[dict[str, Any], list[dict[str, str]], Artifact | None]:
-    """The config recorded, the inputs and the policy artifact (None without one or for a built-in baseline)."""
+    resolved: Resolved[SimulateConfig], store: Store | None, policies: list[str]
+) -> tuple[dict[str, Any], list[dict[str, str]], list[Artifact | None]]:
+    """The config recorded, the inputs and each policy's artifact (None for a built-in baseline, or without a store)."""
     config = resolved.as_dict(STAGE)
-    if policy is None:
-        return config, [], None
-    config[STAGE]["policy"] = policy if policy in BUILTIN_POLICIES else None
-    if policy in BUILTIN_POLICIES or store is None:
-        return config, [], None
-    art = store.load("policy", policy)
-    return config, [store.input_record("policy", art.id, "policy")], art
+    if not resolved.stage.conditions:
+        for key in STUDY_KEYS:
+            config[STAGE].pop(key)
+    if not policies:
+        return config, [], []
+    named = [p for p in policies if p in BUILTIN_POLICIES]
+    config[STAGE]["policy"] = (named[0] if len(policies) == 1 else named) if named else None
+    arts = [None if p in BUILTIN_POLICIES or store is None else store.load("policy", p) for p in policies]
+    found = [a for a in arts if a is not None]
+    roles = ["policy"] if len(found) == 1 else [f"policy {i}" for i in range(len(found))]
+    return config, [store.input_record("policy", a.id, role) for a, role in zip(found, roles)] if store else [], arts
 
 
-def policy_task(store: Store, policy: str | None) -> TaskRecord | None:
-    """The task a policy artifact was trained on (None without one, or for a built-in baseline)."""
-    if policy is None or policy in BUILTIN_POLICIES:
-        return None
-    return task_of("policy", store.load("policy", policy).path)
+def policy_task(store: Store, policies: list[str]) -> TaskRecord | None:
+    """The task the first policy artifact was trained on (None without one, or for built-in baselines alone)."""
+    trained = [p for p in policies if p not in BUILTIN_POLICIES]
+    return task_of("policy", store.load("policy", trained[0]).path) if trained else None
 
 
-def resolve_settings(layers: Layers, store: Store | None = None, policy: str | None = None) -> Resolved[SimulateConfig]:
-    """The stage's settings; with a policy artifact and no simulate.task, on the task the policy was trained on."""
-    base = policy_task(store, policy) if store is not None and layers.flags.get("simulate.task") is None else None
+def resolve_settings(layers: Layers, store: Store | None = None, policy: str | list[str] | None = None) -> Resolved[SimulateConfig]:
+    """The stage's settings; with a policy artifact and no simulate.task, on the task the (first) policy was trained on."""
+    policies = _policies(policy)
+    base = policy_task(store, policies) if store is not None and layers.flags.get("simulate.task") is None else None
     if base is not None:
         layers = layers._replace(flags={**layers.flags, "simulate.task": base.name})
     return resolve_stage(SimulateConfig, layers, uses_learner=True, task_base=base)
 
 
-def demos_id(resolved: Resolved[SimulateConfig], store: Store | None = None, policy: str | None = None) -> str:
-    """Id of the demos artifact these settings (and policy) make: a hash of the resolved settings, inputs and code version."""
-    config, inputs, _ = _identity(resolved, store, policy)
+def _policies(policy: str | list[str] | None) -> list[str]:
+    return [] if policy is None else [policy] if isinstance(policy, str) else list(policy)
+
+
+def demos_id(resolved: Resolved[SimulateConfig], store: Store | None = None, policy: str | list[str] | None = None) -> str:
+    """Id of the demos artifact these settings (and policies) make: a hash of the resolved settings, inputs and code version."""
+    config, inputs, _ = _identity(resolved, store, _policies(policy))
     return artifact_id(KIND, STAGE, config, inputs=inputs, raw_inputs=[])
 
 
 @holds_inputs
 def run(
-    resolved: Resolved[SimulateConfig], store: Store, *, policy: str | None = None, force: bool = False,
+    resolved: Resolved[SimulateConfig], store: Store, *, policy: str | list[str] | None = None, force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
     """Simulate the configured learners and publish a demos artifact (or find it up to date).
 
     With ``policy`` (a policy artifact, or passive-learn / random) the robot's corrections come from
     that baseline and episodes start as in evaluation (the task's start and theta_0): the policy's own rollouts.
+    With ``simulate.conditions`` it is a simulated user study (``midle_cli.teaching.study``): active-teaching
+    conditions run the policy trained for their dynamics, no-teaching ones Passive Learn.
     """
     cfg, task, learner_cfg = resolved.stage, resolved.task, resolved.learner
     assert learner_cfg is not None
-    check_size(cfg.episodes, task.steps)
-    config, inputs, policy_art = _identity(resolved, store, policy)
+    policies = _policies(policy)
+    check_size(cfg.participants * cfg.trials * len(cfg.conditions) if cfg.conditions else cfg.episodes, task.steps)
+    config, inputs, arts = _identity(resolved, store, policies)
     aid = artifact_id(KIND, STAGE, config, inputs=inputs, raw_inputs=[])
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
+    if cfg.conditions:
+        data = _user_study(resolved, store, policies, arts, config)
+    else:
+        data = _demos(resolved, store, policies[0] if policies else None, arts[0] if arts else None, config, progress)
+    with store.writer(KIND, aid) as folder:
+        summary = demos_io.write(folder, data)
+        summary.update(task=task.name, learner=learner_cfg.name)
+        if policies:
+            ids = [a.id if a else p for p, a in zip(policies, arts)]
+            summary.update(policy=ids[0] if len(ids) == 1 else ids)
+        if cfg.conditions:
+            summary.update(participants=cfg.participants, trials=cfg.trials, conditions=list(cfg.conditions))
+        art, _ = store.publish(
+            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
+        )
+    return StageResult(art, False, summary)
+
+
+def _demos(
+    resolved: Resolved[SimulateConfig], store: Store, policy: str | None, policy_art: Artifact | None, config: dict[str, Any],
+    progress: Progress | None,
+) -> demos_io.DemosData:
+    """Demos of cfg.episodes learners under the demo robot, or under one policy's robot."""
+    cfg, task, learner_cfg = resolved.stage, resolved.task, resolved.learner
+    assert learner_cfg is not None
     generator = torch.Generator().manual_seed(cfg.seed)
     learner = Learner(task, learner_cfg)
     state, theta0 = task.initial(cfg.episodes, generator, demo=policy is None)
@@ -102,23 +143,64 @@ def run(
     data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)
     if policy is not None:
         data.episodes["policy"] = [policy_art.id if policy_art else policy] * cfg.episodes
-    with store.writer(KIND, aid) as folder:
-        summary = demos_io.write(folder, data)
-        summary.update(task=task.name, learner=learner_cfg.name)
-        if policy is not None:
-            summary.update(policy=policy_art.id if policy_art else policy)
-        art, _ = store.publish(
-            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
-        )
-    return StageResult(art, False, summary)
+    return data
+
+
+def _user_study(
+    resolved: Resolved[SimulateConfig], store: Store, policies: list[str], arts: list[Artifact | None], config: dict[str, Any],
+) -> demos_io.DemosData:
+    """The simulated user study's demos: participants x conditions x trials episodes, ordered by participant."""
+    cfg, task, learner_cfg = resolved.stage, resolved.task, resolved.learner
+    assert learner_cfg is not None
+    conditions = study.study_conditions(task, cfg.conditions)
+    chosen = [_condition_policy(c, policies, arts) for c in conditions]
+
+    def robot_for(cond: study.StudyCondition, theta0: torch.Tensor) -> Robot:
+        name, art = chosen[conditions.index(cond)]
+        generator = torch.Generator().manual_seed(cfg.seed)  # used by the random baseline alone
+        return policy_robot(store, art, name, cond.task, theta0, resolved, generator, episodes=cfg.participants)
+
+    runs = study.simulate_study(conditions, learner_cfg, cfg.participants, cfg.trials, cfg.alpha, cfg.seed, robot_for,
+                                lambda t, episodes: make_dynamics(t, cfg.physics, episodes))
+    traj, keys = study.stack(runs)
+    check_finite(traj, task)
+    data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)
+    seeds = study.participant_seeds(cfg.seed, cfg.participants)
+    e = data.episodes
+    e["participant"] = [f"p{p + 1:02d}" for p, _, _ in keys]
+    e["condition"] = [conditions[c].label for _, c, _ in keys]
+    e["trial"] = [trial + 1 for _, _, trial in keys]
+    e["seed"] = [seeds[p] for p, _, _ in keys]
+    e["theta_star"] = [list(conditions[c].task.theta_star) for _, c, _ in keys]
+    e["policy"] = [chosen[c][1].id if chosen[c][1] else chosen[c][0] for _, c, _ in keys]
+    return data
+
+
+def _condition_policy(cond: study.StudyCondition, policies: list[str], arts: list[Artifact | None]) -> tuple[str, Artifact | None]:
+    """(name, artifact) of the robot a condition runs: Passive Learn without teaching, else the policy trained for its dynamics."""
+    if cond.strategy == study.NO:
+        return "passive-learn", None
+    trained = [(p, a) for p, a in zip(policies, arts) if a is not None]
+    dynamics = {a.id: str(task_of("policy", a.path).constants.get("condition", "")) for _, a in trained}
+    fits = [(p, a) for p, a in trained if not cond.dynamics or dynamics[a.id] == cond.dynamics]
+    if len(fits) != 1:
+        listed = ", ".join(f"{a.id} ({dynamics[a.id] or 'no condition'})" for _, a in trained) or "none"
+        raise UsageError(f"--condition '{cond.label}' needs exactly one --policy trained for dynamics "
+                         f"'{cond.dynamics or cond.task.condition}', found {len(fits)} among the policies given: {listed}; "
+                         f"fix: --policy a policy of `midle teach` on task.condition={cond.dynamics or cond.task.condition}")
+    return fits[0]
 
 
 def policy_robot(
     store: Store, art: Artifact | None, name: str, task: Task, theta0: torch.Tensor, resolved: Resolved[SimulateConfig],
-    generator: torch.Generator,
+    generator: torch.Generator, episodes: int | None = None,
 ) -> Robot:
-    """The robot of a policy artifact (as evaluate runs it against the true learner) or of a built-in baseline."""
+    """The robot of a policy artifact (as evaluate runs it against the true learner) or of a built-in baseline.
+
+    ``episodes`` is the batch it acts on (default simulate.episodes).
+    """
     cfg, learner_cfg = resolved.stage, resolved.learner
+    episodes = cfg.episodes if episodes is None else episodes
     assert learner_cfg is not None  # simulate always resolves a learner
     if art is None:
         return PassiveRobot() if name == "passive-learn" else RandomCorrection(task, task.assist_scale, generator)
@@ -127,7 +209,7 @@ def policy_robot(
         raise InvalidInputError(f"--policy {art.id} was trained for task {info['task']['name']}, not {task.name}; "
                                 f"fix: give a policy of {task.name} or drop --task")
     model = store.load("model", info["model"]).path if info.get("mode") == "model" else None
-    spec = {"baseline": info["baseline"], "episodes": cfg.episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
+    spec = {"baseline": info["baseline"], "episodes": episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
             "policy": str(art.path), "model": str(model) if model else None, "learner": dataclasses.asdict(learner_cfg),
             "alpha": cfg.alpha}
     return baseline_robot(spec, task, theta0)
