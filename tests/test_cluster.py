@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 from pathlib import Path
@@ -29,12 +30,17 @@ epochs = 2
 needs_dask = pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="the dask extra is not installed")
 
 
-def contents(store: Path) -> dict[str, list[tuple[str, str]]]:
-    """Every artifact of a store by kind/id, with each file's path and sha256 from its manifest."""
+def contents(store: Path) -> dict[str, tuple[list[tuple[str, str]], dict]]:
+    """Every artifact of a store by kind/id: each file's path and the sha256 of its bytes, and its manifest's inputs and file list.
+
+    The rest of a manifest says when and how it was made (the time, evaluate's backend and scheduler), which no id includes.
+    """
     out = {}
     for manifest in sorted(store.glob("*/*/manifest.json")):
         m = json.loads(manifest.read_text())
-        out[f"{m['kind']}/{m['id']}"] = sorted((f["path"], f["sha256"]) for f in m["files"])
+        files = sorted((str(p.relative_to(manifest.parent)), hashlib.sha256(p.read_bytes()).hexdigest())
+                       for p in manifest.parent.rglob("*") if p.is_file() and p != manifest)
+        out[f"{m['kind']}/{m['id']}"] = (files, {k: m[k] for k in ("inputs", "files")})
     return out
 
 
@@ -57,7 +63,9 @@ def test_a_study_on_a_two_worker_local_cluster_makes_the_same_artifacts(tmp_path
     assert code == 0, err
     steps = [(s["chain"], s["step"], s["id"], s["status"]) for s in there["steps"]]
     assert steps == [(s["chain"], s["step"], s["id"], s["status"]) for s in here["steps"]] and {s[3] for s in steps} == {"ran"}
-    assert contents(tmp_path / "dask").keys() == contents(tmp_path / "local").keys()  # the same artifacts, nothing more
+    local, dask = contents(tmp_path / "local"), contents(tmp_path / "dask")
+    assert dask.keys() == local.keys()  # the same artifacts, nothing more
+    assert {k for k in local if dask[k] != local[k]} == set()  # and every file of each the same bytes
     again = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "dask"), "--backend", "dask", "--workers", "2")[1]
     assert again["up_to_date"] and [s["id"] for s in again["steps"]] == [s[2] for s in steps]
 

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import scipy.linalg as sl
@@ -247,3 +251,17 @@ def test_a_path_that_does_not_fit_the_systems_is_refused() -> None:
     A, B, Q, R = random_systems(3, 3, 2, seed=1)
     with pytest.raises(ValueError, match="path 'diagonal' does not fit these systems"):
         solve_dare(A, B, Q, R, path="diagonal")
+
+
+def test_the_first_solve_of_a_process_leaves_torch_on_the_threads_it_was_given() -> None:
+    # numba's OpenMP pool starts on the first solve and shares torch's OpenMP runtime; a fresh process sees that start
+    code = ("import torch\n"
+            "from midle_cli.lq import solve_dare\n"
+            "torch.set_num_threads(1)\n"
+            "torch.ones(4).sum()\n"
+            "solve_dare(*(torch.eye(2, dtype=torch.float64)[None] for _ in range(4)))\n"
+            "print(torch.get_num_threads())\n")
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2"}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["1"]

@@ -44,6 +44,7 @@ PATHS = ("diagonal", "pair", "doubling")
 Path = Literal["diagonal", "pair", "doubling"]
 _POOL = threading.Lock()  # numba's thread pool must not be entered from two threads at once
 PARALLEL_MIN = 2048
+_launched = False  # numba's thread pool has been started in this process
 
 
 class DareParts(NamedTuple):
@@ -76,9 +77,27 @@ def pool(N: int) -> Iterator[None]:
     import numba  # loaded on first use: a CLI command that solves nothing does not pay for it
 
     with _POOL:
+        _launch_keeping_torch_threads(numba)
         threads = 1 if N < PARALLEL_MIN else min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
         numba.set_num_threads(max(1, threads))
         yield
+
+
+def _launch_keeping_torch_threads(numba: Any) -> None:
+    """Start numba's thread pool (once per process) without changing torch's intra-op thread count.
+
+    Numba's OpenMP layer runs on the OpenMP runtime torch loaded, and starting it sets that
+    runtime's thread count to NUMBA_NUM_THREADS. Left alone, a first solve inside a stage that
+    runs torch on one thread would switch torch to every core for the rest of the stage, so the
+    stage's bytes would depend on whether an earlier stage in the same process had solved a DARE.
+    """
+    global _launched
+    if _launched:
+        return
+    before = torch.get_num_threads()
+    numba.get_num_threads()  # the first query starts the pool
+    torch.set_num_threads(before)
+    _launched = True
 
 
 def as_array(X: Tensor) -> np.ndarray:
