@@ -48,9 +48,9 @@ app.add_typer(task_app, name="task")
 err_console = Console(stderr=True)
 
 # ---- shared options -------------------------------------------------------------------
-ConfigOpt = typer.Option(None, "--config", help="TOML file of settings ([simulate], [task], [learner] tables).")
+ConfigOpt = typer.Option(None, "--config", readable=False, help="TOML file of settings ([simulate], [task], [learner] tables).")
 SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
-TaskFileOpt = typer.Option(None, "--task-file", help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
+TaskFileOpt = typer.Option(None, "--task-file", readable=False, help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
 ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
 
 
@@ -278,17 +278,17 @@ def evaluate(
 @app.command()
 @_errors
 def ingest(
-    paths: list[Path] = typer.Argument(None, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
+    paths: list[Path] = typer.Argument(None, readable=False, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
     task: str = typer.Option(None, "--task", help="Task the logs demonstrate (sets n, m and the theta layout)."),
     task_file: Path = TaskFileOpt,
     format_: str = typer.Option(None, "--format", help="auto, csv, jsonl, lerobot, hdf5, rosbag or mcap [default: auto]."),
-    mapping: Path = typer.Option(None, "--mapping", help="Mapping file (TOML) naming the source's fields and units."),
+    mapping: Path = typer.Option(None, "--mapping", readable=False, help="Mapping file (TOML) naming the source's fields and units."),
     fps: float = typer.Option(None, "--fps", help="Grid rate in frames/s [default: 1/task.dt if set, else the source's]."),
     participant: str = typer.Option(None, "--participant", help="Participant of episodes whose source names none."),
     condition: str = typer.Option(None, "--condition", help="Study condition of episodes whose source names none."),
-    assets: Path = typer.Option(None, "--assets", help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
+    assets: Path = typer.Option(None, "--assets", readable=False, help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
     print_template: bool = typer.Option(False, "--print-mapping-template", help="Print a starting mapping file for --format."),
-    watch_dir: Path = typer.Option(None, "--watch-dir", help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
+    watch_dir: Path = typer.Option(None, "--watch-dir", readable=False, help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -353,7 +353,7 @@ def report(
 def render(
     ref: str = typer.Argument(..., help="demos or evaluation artifact: id, unique prefix or folder."),
     episode: int = typer.Option(0, "--episode", help="Episode to draw [default: 0]."),
-    out: Path = typer.Option(None, "--out", help="FILE.png (a strip of frames) or FILE.gif (one frame per step)."),
+    out: Path = typer.Option(None, "--out", readable=False, help="FILE.png (a strip of frames) or FILE.gif (one frame per step)."),
     baseline: str = typer.Option(None, "--baseline", help="Evaluation only: the baseline whose episode to draw."),
     seed: int = typer.Option(None, "--seed", help="Evaluation only: the evaluation seed."),
     frames: int = typer.Option(6, "--frames", help="Pictures in a PNG strip [default: 6]."),
@@ -378,10 +378,10 @@ def render(
 @app.command()
 @_errors
 def pipeline(
-    config: Path = typer.Option(None, "--config", help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
+    config: Path = typer.Option(None, "--config", readable=False, help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
     wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
-    log_file: Path = typer.Option(None, "--log-file", help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
+    log_file: Path = typer.Option(None, "--log-file", readable=False, help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
     backend: str = typer.Option("local", "--backend", help="local (steps one after another here) or dask (ready steps as Dask tasks)."),
     scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
     workers: int = typer.Option(2, "--workers", help="With --backend dask and no --scheduler: LocalCluster worker processes [default: 2]."),
@@ -407,7 +407,7 @@ def pipeline(
 @_errors
 def task_identify(
     demos: str = typer.Option("latest", "--demos", help="demos artifact: id, unique prefix, folder or 'latest'."),
-    out: Path = typer.Option(Path("task.toml"), "--out", help="Task file to write."),
+    out: Path = typer.Option(Path("task.toml"), "--out", readable=False, help="Task file to write."),
     bias: bool = typer.Option(None, "--bias/--no-bias", help="Fit a motor bias w [default: when n = m and the demos have goals]."),
     bias_form: str = typer.Option("auto", "--bias-form", help="The bias's sign: goal (-sign(x - x_g)), command (sign(u)) or auto (the better fit)."),
     store: Path = StoreOpt,

@@ -32,7 +32,7 @@ def load(path: Path) -> dict[str, Any]:
         raise UsageError(f"task file {path} does not exist; fix: midle task identify --demos REF --out {path}, "
                          "or write one (README, 'Bring your own robot')") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"task file {path} cannot be read ({exc})") from None
+        raise UsageError(f"task file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); fix: make it a readable UTF-8 file") from None
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"task file {path} is not valid TOML ({exc}); fix: check its syntax") from None
     if set(data) == {"task"} and isinstance(data["task"], dict):

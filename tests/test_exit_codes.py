@@ -115,3 +115,159 @@ def test_an_allocation_that_fails_is_a_one_line_usage_error(monkeypatch, capsys)
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
     assert "out of memory" in err and "fix: smaller sizes (fit.d_model" in err
+
+
+def _without_file_access_override() -> list[str]:
+    """A command prefix under which chmod 000 really denies reads: root loses the capabilities that bypass file modes."""
+    import os
+    import shutil
+    import subprocess
+
+    if os.geteuid() != 0:
+        return []
+    if shutil.which("setpriv") is None:
+        pytest.skip("running as root without setpriv: an unreadable file cannot be made")
+    prefix = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--"]
+    if subprocess.run([*prefix, "true"], capture_output=True).returncode != 0:
+        pytest.skip("setpriv cannot drop capabilities here")
+    return prefix
+
+
+def _denied(prefix: list[str], *args: str) -> tuple[int, str]:
+    import subprocess
+    import sys
+
+    done = subprocess.run([*prefix, sys.executable, "-m", "midle_cli", *args], capture_output=True, text=True)
+    return done.returncode, done.stderr
+
+
+@pytest.fixture
+def unreadable():
+    """chmod 000 on paths for the test, restored afterwards (so tmp_path can be cleaned)."""
+    import os
+
+    changed: list[tuple[Path, int]] = []
+
+    def deny(path: Path) -> Path:
+        changed.append((path, path.stat().st_mode))
+        os.chmod(path, 0)
+        return path
+
+    yield deny
+    for path, mode in reversed(changed):
+        os.chmod(path, mode)
+
+
+def test_verify_ls_and_gc_name_an_unreadable_file_manifest_or_kind_folder_on_one_line_with_exit_4(cli, store, unreadable) -> None:
+    prefix = _without_file_access_override()
+    assert cli("simulate", *TINY, "--store", str(store)).exit_code == 0
+    folder = Store(store).resolve("demos").path
+    data = unreadable(folder / "data/chunk-000/file-000.parquet")
+    code, err = _denied(prefix, "verify", "--store", str(store))
+    assert code == 4 and f"{data} cannot be read (Permission denied); fix: make it readable" in err, err
+    data.chmod(0o644)  # only the manifest is unreadable below
+    manifest = unreadable(folder / mf.MANIFEST)
+    for command in (("verify",), ("ls",), ("gc", "--dry-run")):
+        code, err = _denied(prefix, *command, "--store", str(store))
+        assert code == 4 and f"{manifest} cannot be read (Permission denied); fix: make it readable" in err, (command, err)
+        assert "Traceback" not in err and len(err.strip().splitlines()) <= 2, err  # verify adds its count line
+    manifest.chmod(0o644)
+    kind = unreadable(store / "demos")
+    for command in (("verify",), ("ls",), ("gc", "--dry-run")):
+        code, err = _denied(prefix, *command, "--store", str(store))
+        assert code == 4 and f"{kind}" in err and "Permission denied" in err and "Traceback" not in err, (command, err)
+
+
+@pytest.mark.slow  # two ingest processes, each importing torch
+def test_ingest_of_an_unreadable_log_or_dataset_folder_is_exit_3_on_one_line(store, tmp_path, unreadable) -> None:
+    import shutil
+
+    prefix = _without_file_access_override()
+    root = Path(__file__).resolve().parents[1] / "data/examples"
+    log = unreadable(Path(shutil.copy(root / "csv/arm_study.csv", tmp_path / "log.csv")))
+    code, err = _denied(prefix, "ingest", str(log), "--mapping", str(root / "csv/mapping.toml"), "--task", "robot-arm",
+                        "--store", str(store))
+    assert (code, err.strip()) == (3, f"midle: error: {log}: cannot be read (Permission denied); fix: check that the file exists "
+                                      "and is readable")
+    dataset = Path(shutil.copytree(root / "lerobot/arm_v21", tmp_path / "ds"))
+    chunk = unreadable(dataset / "data/chunk-000")
+    code, err = _denied(prefix, "ingest", str(dataset), "--task", "robot-arm", "--store", str(store))
+    assert (code, err.strip()) == (3, f"midle: error: {chunk}: the folder cannot be listed (Permission denied); fix: make it readable")
+    assert not store.exists()
+
+
+def test_a_dataset_folder_that_cannot_be_listed_is_exit_3_not_an_empty_dataset(cli, store, tmp_path, monkeypatch) -> None:
+    import os
+    import shutil
+
+    dataset = Path(shutil.copytree(Path(__file__).resolve().parents[1] / "data/examples/lerobot/arm_v21", tmp_path / "ds"))
+    chunk, real = dataset / "data/chunk-000", os.scandir
+
+    def scandir(path):  # what listing a folder of mode 000 raises for a user without root's override
+        if Path(path) == chunk:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+
+    monkeypatch.setattr(os, "scandir", scandir)
+    err = one_line(cli("ingest", str(dataset), "--task", "robot-arm", "--store", str(store)), 3)
+    assert f"{chunk}: the folder cannot be listed (Permission denied); fix: make it readable" in err
+    assert not store.exists()
+
+
+class SmallDisk:
+    """A 4 MB tmpfs mounted for one test, which ``fill`` fills up to its last ``room`` bytes."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def fill(self, room: int) -> None:
+        import os
+
+        st = os.statvfs(self.path)
+        with open(self.path / "filler", "ab") as f:
+            f.write(b"\0" * max(0, st.f_bavail * st.f_frsize - room))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    import subprocess
+
+    path = tmp_path / "disk"
+    path.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(path)], capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount rights)")
+    try:
+        yield SmallDisk(path)
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def _nothing_half_written(store: Path, kind: str, before: list[str]) -> None:
+    assert Store(store).ids(kind) == before
+    assert [p.name for p in (store / ".tmp").iterdir() if p.is_dir()] == []
+
+
+@pytest.mark.parametrize("room", [0, 16_000])
+def test_simulate_and_fit_on_a_full_file_system_are_exit_4_on_one_line_and_publish_nothing(cli, small_disk, room) -> None:
+    store = small_disk.path / "store"
+    assert cli("simulate", *TINY, "--store", str(store)).exit_code == 0
+    demos = Store(store).ids("demos")
+    small_disk.fill(room)  # room 0: not even a lock file fits; 16 kB: the build starts and a write stops part way
+    err = one_line(cli("simulate", "--task", "lunar-lander", "--set", "task.steps=40", "--episodes", "60", "--store", str(store)), 4)
+    assert f"cannot write to store {store}" in err and "nothing was published" in err
+    _nothing_half_written(store, "demos", demos)
+    result = cli("fit", "--epochs", "1", "--store", str(store))
+    errors = [line for line in result.stderr.splitlines() if not line.startswith("fit: epoch")]  # its progress lines
+    assert result.exit_code == 4 and len(errors) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert f"cannot write to store {store}" in errors[0] and "nothing was published" in errors[0]
+    _nothing_half_written(store, "model", [])
+
+
+def test_a_log_file_on_a_full_file_system_is_one_line_and_the_run_is_kept(cli, small_disk, tmp_path) -> None:
+    study = small_study(tmp_path / "study", stages='["simulate"]')
+    store = tmp_path / "store"
+    small_disk.fill(0)
+    log = small_disk.path / "pipeline.log"
+    err = one_line(cli("pipeline", "--config", str(study), "--store", str(store), "--log-file", str(log)), 2)
+    assert f"cannot write the log file {log} (No space left on device); the run itself finished" in err
+    assert Store(store).ids("demos") != []

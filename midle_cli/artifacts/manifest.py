@@ -264,8 +264,10 @@ def read(folder: Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ArtifactError(f"{path} is missing; the artifact is incomplete: delete {folder} or re-run its stage with --force") from None
+    except PermissionError as exc:
+        raise ArtifactError(f"{path} cannot be read ({exc.strerror}); fix: make it readable") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{path} cannot be read ({exc}); re-run its stage with --force") from None
+        raise ArtifactError(f"{path} cannot be read ({getattr(exc, 'strerror', None) or exc}); re-run its stage with --force") from None
     try:
         manifest = json.loads(text)
     except json.JSONDecodeError as exc:

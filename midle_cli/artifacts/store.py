@@ -38,6 +38,9 @@ TMP = ".tmp"
 LOCK = ".lock"
 ID = re.compile(r"[0-9a-f]{16}")
 FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)  # a write refused by the disk, not by the code
+# torch's zip writer reports a short write in these words (the last when a write stopped part way)
+TORCH_WRITE_FAILED = ("file write failed", "failed writing file", "unexpected pos")
+FULL_BYTES = 1 << 20  # free space under which a failed write is taken for a full disk
 REPLACED = "replaced-"  # an artifact moved aside by a --force republish that could not swap atomically
 
 
@@ -81,6 +84,15 @@ def write_pointer(path: Path, text: str) -> None:
         os.fsync(fh.fileno())
     os.replace(tmp, path)
     fsync_path(path.parent)
+
+
+def _full(folder: Path) -> bool:
+    """Whether the file system holding ``folder`` has (next to) no space left for an unprivileged writer."""
+    try:
+        st = os.statvfs(folder.parent)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < FULL_BYTES
 
 
 def unwritable(root: Path, exc: OSError) -> ArtifactError:
@@ -392,8 +404,8 @@ class Store:
             if exc.errno in FULL or "No space left" in str(exc):
                 raise unwritable(self.root, exc) from None
             raise
-        except RuntimeError as exc:  # torch.save reports a failed write so
-            if "file write failed" in str(exc) or "failed writing file" in str(exc):
+        except RuntimeError as exc:  # torch.save reports a failed write so, not as an OSError
+            if any(text in str(exc) for text in TORCH_WRITE_FAILED) or _full(folder):
                 raise unwritable(self.root, OSError(errno.ENOSPC, "a write failed (is the disk full?)", str(folder))) from None
             raise
         finally:

@@ -23,6 +23,11 @@ def inside(path: Path, root: Path) -> bool:
         return False
 
 
+def _unlisted(exc: OSError) -> None:
+    """A folder of the input that cannot be listed is an error, not a folder without files."""
+    raise InvalidInputError(f"{exc.filename}: the folder cannot be listed ({exc.strerror or exc}); fix: make it readable") from None
+
+
 def folder_files(folder: Path) -> list[Path]:
     """The non-hidden files under ``folder`` (sorted); symlinks leaving it are an InvalidInputError naming them all.
 
@@ -32,7 +37,7 @@ def folder_files(folder: Path) -> list[Path]:
     root = folder.resolve()
     files: list[Path] = []
     leaving: list[str] = []
-    for dirpath, dirnames, filenames in os.walk(folder, followlinks=False):
+    for dirpath, dirnames, filenames in os.walk(folder, onerror=_unlisted, followlinks=False):
         here = Path(dirpath)
         for name in list(dirnames):
             if (here / name).is_symlink():

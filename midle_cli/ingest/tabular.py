@@ -134,7 +134,7 @@ def _lines(path: Path) -> int:
             while block := f.read(1 << 20):
                 count, last = count + block.count(b"\n"), block[-1:]
     except OSError as exc:
-        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        raise InvalidInputError(f"{path}: cannot be read ({exc.strerror or exc}); fix: make it readable") from None
     return count + (last != b"\n")
 
 
