@@ -392,7 +392,7 @@ def pipeline(
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
     wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
     log_file: Path = typer.Option(None, "--log-file", readable=False, help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
-    backend: str = typer.Option("local", "--backend", help="local (steps one after another here) or dask (ready steps as Dask tasks)."),
+    backend: str = typer.Option("local", "--backend", help="local (here; teach steps side by side) or dask (ready steps as Dask tasks)."),
     scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
     workers: int = typer.Option(2, "--workers", help="Local: processes a chain's teach steps run side by side in (1: one after "
                                 "another); with --backend dask and no --scheduler: LocalCluster worker processes [default: 2]."),

@@ -83,3 +83,57 @@ def test_the_pipeline_pools_the_seeds_evaluations_in_one_report(tmp_path: Path) 
     assert [e["evaluation"] for e in next(h for h in stats["hypotheses"] if h["id"] == "H2")["per_evaluation"]] == evaluations
     code, plan, _ = midle("pipeline", "--config", str(path), "--store", str(store), "--dry-run")
     assert code == 0 and plan["up_to_date"] and plan["steps"][-1]["id"] == out["steps"][-1]["id"]
+
+
+TEACHER_AND_STUDY = """
+[[chain]]
+name = "teacher"
+stages = ["simulate", "fit", "teach"]
+task = { name = "lunar-lander", steps = 8 }
+baselines = ["active-teach"]
+[chain.simulate]
+episodes = 8
+[chain.fit]
+epochs = 1
+[chain.teach]
+timesteps = 256
+n_envs = 8
+n_steps = 32
+batch_size = 64
+
+[[chain]]
+name = "study"
+stages = ["simulate", "report"]
+task = { name = "lunar-lander", steps = 8 }
+policies_from = ["teacher"]
+[chain.simulate]
+conditions = ["active-teaching", "no-teaching"]
+participants = 3
+trials = 1
+[chain.report]
+formats = ["json"]
+"""
+
+
+def test_a_simulated_user_study_runs_the_active_teach_policy_of_an_earlier_chain(tmp_path: Path) -> None:
+    path, store = tmp_path / "study.toml", tmp_path / "store"
+    path.write_text(TEACHER_AND_STUDY)
+    code, out, err = midle("pipeline", "--config", str(path), "--store", str(store))
+    assert code == 0, err
+    by = {(s["chain"], s["step"]): s for s in out["steps"]}
+    demos = by[("study", "simulate")]["id"]
+    manifest = json.loads((store / "demos" / demos / "manifest.json").read_text())
+    assert [i["id"] for i in manifest["inputs"]] == [by[("teacher", "teach active-teach")]["id"]]
+    stats = json.loads(Path(out["reports"]["study"]).read_text())
+    assert stats["user_study"]["status"] == "analysed" and stats["inputs"]["demos"] == demos
+    code, plan, _ = midle("pipeline", "--config", str(path), "--store", str(store), "--dry-run")
+    assert code == 0 and plan["up_to_date"]
+
+
+def test_policies_from_must_name_an_earlier_chain_that_teaches(tmp_path: Path) -> None:
+    path = tmp_path / "study.toml"
+    head, tail = TEACHER_AND_STUDY.split("[[chain]]\nname = \"study\"")
+    path.write_text("[[chain]]\nname = \"study\"" + tail + head)
+    with pytest.raises(UsageError, match=r"chain study: policies_from names 'teacher', which is not an earlier chain that teaches "
+                                         r"active-teach \(earlier chains: none\)"):
+        pipeline.load(path)

@@ -104,6 +104,12 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
     from midle_cli.executors import dask_client
     from midle_cli.pipeline.runner import StageFailed
 
+    linked = [c.name for c in study.chains if c.policies_from]
+    if linked:
+        from midle_cli.errors import UsageError
+
+        raise UsageError(f"chain {linked[0]} simulates with the policies of other chains (policies_from), which --backend dask does not "
+                         "order yet; fix: --backend local")
     chains = [_Chain(i, c) for i, c in enumerate(study.chains)]
     done: list[Outcome] = []
     failure: StageFailed | None = None

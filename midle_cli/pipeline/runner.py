@@ -201,8 +201,11 @@ def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logg
     ``log_to``: the run's --log-file and whether it logs to a terminal, for the processes that run teach steps.
     """
     start, outcomes = time.monotonic(), []
+    earlier: dict[str, dict[str, str]] = {}
     for chain in study.chains:
-        ctx = Context(chain, store, execute, bar)
+        ctx = Context(chain, store, execute, bar, earlier=earlier)
+        if any("active-teach" not in earlier.get(name, {}) for name in chain.policies_from):  # in a plan: its teachers would run
+            ctx.blocked = True
         for group in _side_by_side(units(ctx)):
             if execute and workers > 1 and len(group) > 1 and not ctx.stop and not ctx.blocked:
                 done, error = _teach_group(ctx, [label for label, _ in group], log, workers, log_to)
@@ -220,6 +223,7 @@ def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logg
                 outcomes.append(outcome)
                 if error is not None:
                     return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
+        earlier[chain.name] = dict(ctx.policies)
     error = _pooled(study, store, execute, outcomes, log) or _paper(study, store, execute, outcomes, log)
     return PipelineResult(study, store.root, not execute, outcomes, time.monotonic() - start, error)
 

@@ -71,6 +71,8 @@ class Context:
     """A watched folder had nothing new and nothing was ever ingested from it: the chain ends."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Settings ({section.key: value}) laid over the study's for every stage, e.g. how evaluate's jobs run (never in an id)."""
+    earlier: dict[str, dict[str, str]] = field(default_factory=dict)
+    """The policies ({baseline: id}) of the chains run before this one, by chain name (for policies_from)."""
 
 
 def environment() -> dict[str, str]:
@@ -115,12 +117,13 @@ def _ran(ctx: Context, step: str, result: StageResult) -> Outcome:
 
 
 def _simulate(ctx: Context) -> Outcome:
-    resolved = simulate.resolve_settings(_layers(ctx, "simulate"))
+    policy = [ctx.earlier[name]["active-teach"] for name in ctx.chain.policies_from] or None
+    resolved = simulate.resolve_settings(_layers(ctx, "simulate"), ctx.store, policy)
     if not ctx.execute:
-        out = _planned(ctx, "simulate", "demos", simulate.demos_id(resolved))
+        out = _planned(ctx, "simulate", "demos", simulate.demos_id(resolved, ctx.store, policy))
     else:
         with ctx.bar("simulate") as bar:
-            out = _ran(ctx, "simulate", simulate.run(resolved, ctx.store, progress=bar))
+            out = _ran(ctx, "simulate", simulate.run(resolved, ctx.store, policy=policy, progress=bar))
     ctx.demos = out.id if out.status != WOULD_RUN else None
     return out
 

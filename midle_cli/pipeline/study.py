@@ -39,7 +39,8 @@ from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")
 NEEDS = {"teach": "fit", "evaluate": "teach"}
-CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "pool", *STAGE_CONFIGS)
+CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "pool", "policies_from",
+              *STAGE_CONFIGS)
 PATH_SETTINGS = (("ingest", "mapping"), ("ingest", "assets"))
 
 
@@ -73,6 +74,8 @@ class Chain:
     """Stage settings by section: {"fit": {"epochs": 50}, ...}."""
     pool: str | None = None
     """Name of the pooled report over this chain's seeds (``pool = true`` with several seeds); None: no pooled report."""
+    policies_from: tuple[str, ...] = ()
+    """Earlier chains whose Active Teach policy simulate runs (a simulated user study's teachers); empty: the demo robot."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +127,7 @@ def load(path: Path) -> Study:
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise UsageError(f"study file {path}: chain name '{twice[0]}' is used twice; fix: give each [[chain]] its own name")
+    _check_policies_from(path, parsed)
     store = Path(head["store"]) if "store" in head else None
     for label in [str(head.get("name", "")), *names]:
         if any(ord(c) < 32 or ord(c) == 127 for c in label):
@@ -151,6 +155,19 @@ def _chains(path: Path, base: Path, index: int, table: dict[str, Any]) -> list[C
         return out
     except UsageError as exc:
         raise UsageError(f"{where}: {exc}") from None
+
+
+def _check_policies_from(path: Path, chains: list[Chain]) -> None:
+    """Each chain a policies_from names must come earlier in the study and train Active Teach."""
+    before: dict[str, Chain] = {}
+    for chain in chains:
+        for name in chain.policies_from:
+            source = before.get(name)
+            if source is None or "teach" not in source.stages or "active-teach" not in source.baselines:
+                raise UsageError(f"study file {path}, chain {chain.name}: policies_from names '{name}', which is not an earlier chain "
+                                 f"that teaches active-teach (earlier chains: {', '.join(before) or 'none'}); fix: name one, or move "
+                                 "this chain after it")
+        before[chain.name] = chain
 
 
 def _pool(table: dict[str, Any], stages: tuple[str, ...], seeds: list[Any]) -> bool:
@@ -231,8 +248,11 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
         raise UsageError("an ingest chain needs exactly one of paths = [...] or watch_dir = \"DIR\"")
     if stages[0] == "simulate" and (paths or watch is not None):
         raise UsageError("paths and watch_dir belong to ingest chains; fix: remove them or start stages with ingest")
+    sources = tuple(_strings(table, "policies_from", [], '["figure-3/robot-arm"]'))
+    if sources and stages[0] != "simulate":
+        raise UsageError("policies_from gives simulate its robots; fix: start stages with simulate, or drop policies_from")
     init = table.get("init_from")
     if init is not None and (not isinstance(init, str) or "fit" not in stages):
         raise UsageError(f"init_from must be 'latest' or a model id, with fit in stages; got {init!r}")
     return Chain(name, stages, task_name, task_values, learner_name, learner_values, seed, baselines, paths,
-                 base / watch if watch is not None else None, init, settings)
+                 base / watch if watch is not None else None, init, settings, policies_from=sources)
