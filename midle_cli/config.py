@@ -6,6 +6,7 @@ themselves, their defaults and their valid ranges are here.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,6 +28,8 @@ __all__ = [  # with the names code imported from here before the settings engine
 
 MAX_SEED = 2**63 - 1
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
+
+TRAINING_BYTES_PER_WEIGHT = 16  # float32 weight, its gradient and Adam's two moments: a floor, activations come on top
 
 
 def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
@@ -183,6 +186,19 @@ class FitConfig:
                              f"{self.response_episodes} and '{self.response_robot}'; fix: --set fit.response_episodes=50")
         if not 0.0 < self.ood_quantile < 1.0:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
+        self._check_memory()
+
+    def _check_memory(self) -> None:
+        """Refuse, before any allocation, a transformer whose training state alone is more than this machine's memory."""
+        weights = self.n_layers * (4 * self.d_model**2 + 2 * self.d_model * self.d_ff)  # attention (q, k, v, out) + feed-forward
+        need = TRAINING_BYTES_PER_WEIGHT * weights
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        if need > have:
+            raise UsageError(
+                f"fit.d_model = {self.d_model}, fit.d_ff = {self.d_ff}, fit.n_layers = {self.n_layers} make {weights:.3g} weights, "
+                f"{need / 1e9:.3g} GB to train (weights, gradients and Adam's two moments in float32), more than this machine's "
+                f"{have / 1e9:.3g} GB; fix: smaller fit.d_model, fit.d_ff or fit.n_layers (default 64, 128, 2)"
+            )
         if self.device not in ("cpu", "cuda"):
             raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
         for item in self.episodes_where:

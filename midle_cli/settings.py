@@ -85,6 +85,8 @@ def _parse_scalar(raw: str) -> Any:
 
 def load_toml(path: Path, what: str, missing_fix: str) -> dict[str, Any]:
     """Parse a TOML file; a missing, unreadable or malformed file is a UsageError naming it."""
+    if path.exists() and not path.is_file() and not path.is_dir():  # opening a FIFO would wait for a writer forever
+        raise UsageError(f"{what} {path} is not a regular file (a FIFO, socket or device); fix: give a TOML file")
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)

@@ -26,6 +26,8 @@ NAME = LinearTask.name
 
 def load(path: Path) -> dict[str, Any]:
     """The task constants of a task file (unchecked values; the settings layer checks them)."""
+    if path.exists() and not path.is_file():  # a FIFO would block the read forever
+        raise UsageError(f"task file {path} is not a regular file (a FIFO, socket, device or folder); fix: give a TOML file")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -271,3 +271,44 @@ def test_a_log_file_on_a_full_file_system_is_one_line_and_the_run_is_kept(cli, s
     err = one_line(cli("pipeline", "--config", str(study), "--store", str(store), "--log-file", str(log)), 2)
     assert f"cannot write the log file {log} (No space left on device); the run itself finished" in err
     assert Store(store).ids("demos") != []
+
+
+def test_an_infinite_number_in_a_setting_flag_variable_or_config_is_a_usage_error(cli, store, tmp_path) -> None:
+    config = tmp_path / "c.toml"
+    config.write_text("[simulate]\nepisodes = 1e999999\n")
+    for args, env, where in [(("--set", "simulate.episodes=1e999999"), None, ""),
+                             ((), {"MIDLE_SIMULATE__EPISODES": "1e999999"}, "environment (MIDLE_* variables): "),
+                             (("--config", str(config)), None, f"config file {config}: ")]:
+        err = one_line(cli("simulate", *args, "--store", str(store), env=env), 2)
+        assert f"midle: error: {where}simulate.episodes: expected an integer, got Infinity" in err, err
+    err = one_line(cli("simulate", "--set", "learner.eta=1e999999", "--store", str(store)), 2)
+    assert "learner.eta: expected a finite number, got Infinity" in err
+    assert not store.exists()
+
+
+def test_a_transformer_larger_than_the_machine_is_refused_before_any_allocation(cli, store, monkeypatch) -> None:
+    import os
+
+    from midle_cli.config import TRAINING_BYTES_PER_WEIGHT
+
+    assert cli("simulate", *TINY, "--store", str(store)).exit_code == 0
+    weights = 2 * (4 * 100_000**2 + 2 * 100_000 * 128)  # two blocks: q, k, v, out (d x d each) and the d x d_ff feed-forward pair
+    err = one_line(cli("fit", "--set", "fit.d_model=100000", "--store", str(store)), 2)
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    assert (f"fit.d_model = 100000, fit.d_ff = 128, fit.n_layers = 2 make {weights:.3g} weights, "
+            f"{TRAINING_BYTES_PER_WEIGHT * weights / 1e9:.3g} GB to train" in err and f"more than this machine's {have / 1e9:.3g} GB" in err)
+    assert Store(store).ids("model") == []
+
+
+@pytest.mark.parametrize("flag", ["input", "--mapping", "--config", "--task-file"])
+def test_a_fifo_given_as_any_input_file_is_named_as_not_a_regular_file_and_never_opened(cli, store, tmp_path, flag) -> None:
+    import os
+
+    fifo = tmp_path / "x.csv"
+    os.mkfifo(fifo)  # opening it for reading would wait for a writer forever
+    log = Path(__file__).resolve().parents[1] / "data/examples/csv/arm_study.csv"
+    args = {"input": (str(fifo),), "--mapping": (str(log), "--mapping", str(fifo)), "--config": (str(log), "--config", str(fifo)),
+            "--task-file": (str(log), "--task-file", str(fifo))}[flag]
+    task = () if flag == "--task-file" else ("--task", "robot-arm")
+    err = one_line(cli("ingest", *args, *task, "--store", str(store)), 3 if flag == "input" else 2)
+    assert f"{fifo} is not a regular file" in err and "(a FIFO, socket" in err, err

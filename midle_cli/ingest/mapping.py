@@ -120,6 +120,8 @@ def load(path: Path | None) -> Mapping:
     """Read and check a mapping file; None gives the empty mapping (readers' defaults)."""
     if path is None:
         return Mapping()
+    if path.exists() and not path.is_file():  # a FIFO would block the read forever
+        raise UsageError(f"mapping file {path} is not a regular file (a FIFO, socket, device or folder); fix: give a TOML file")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
