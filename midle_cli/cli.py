@@ -448,12 +448,12 @@ def config_show(
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
     resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config, task_file=task_file)
-    values = resolved.as_dict(stage)
+    values = resolved.as_dict(stage, every_key=True)
     learner_name = resolved.learner.name if resolved.learner is not None else None
     if as_json:
         typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
         return
-    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage)
+    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage, every_key=True)
     typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
 
 

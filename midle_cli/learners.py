@@ -6,6 +6,10 @@ Each learner turns one observed step (x_t, uH_t, u_t, x_{t+1}) into theta_{t+1}:
   with u_t the executed command.
 - ``prediction-error`` (the authors' later code): theta -= eta * grad_theta ||x^_{t+1}(theta) - x_{t+1}||^2,
   where x^ is the human's own prediction for their command uH_t.
+
+Either gradient rule may scale its step per theta entry (``step_scale``, a diagonal
+preconditioner s: theta += eta * s ⊙ grad), so that entries in different units learn at
+comparable rates; empty (the default) is the plain rule with one eta for every entry.
 - ``threshold``: either rule (``rule``), applied only when the step's norm exceeds ``epsilon``.
 - ``bayes``: a belief b over a finite theta set, b'(theta) ∝ P(u_t | x_t; theta)^eta b(theta)
   (eta = 1 is exact Bayes; eta < 1 a conservative updater); theta is the posterior mean and
@@ -16,6 +20,7 @@ Every theta is projected back into the task's bounds after a step.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -42,6 +47,20 @@ class LearnerConfig:
     """threshold: the smallest step norm that changes theta."""
     rule: str = "prediction-error"
     """threshold: the gradient rule it thresholds."""
+    step_scale: tuple[float, ...] = ()
+    """Gradient rules: per-theta-entry multipliers of eta (a diagonal preconditioner); empty: 1 for every entry."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "step_scale", tuple(float(v) for v in self.step_scale))  # JSON gives a list
+
+    def to_json(self) -> dict[str, object]:
+        """The plain form stored in manifests and ids; an empty step_scale is left out, so plain rules keep their ids."""
+        out: dict[str, object] = dataclasses.asdict(self)
+        if not self.step_scale:
+            del out["step_scale"]
+        else:
+            out["step_scale"] = list(self.step_scale)
+        return out
 
     def validate(self, task: Task) -> None:
         """Raise a UsageError when the learner does not fit the task or a constant is invalid."""
@@ -57,6 +76,10 @@ class LearnerConfig:
         if self.rule not in GRADIENT_RULES:  # checked for every learner: a junk value would still name the demos
             raise UsageError(f"learner.rule must be one of {', '.join(GRADIENT_RULES)}, got '{self.rule}' "
                              "(only the threshold learner uses it); fix: --set learner.rule=prediction-error")
+        d = task.layout.dim
+        if self.step_scale and (len(self.step_scale) != d or not all(v > 0 for v in self.step_scale)):
+            raise UsageError(f"learner.step_scale needs {d} values > 0 (one per theta entry: {', '.join(task.layout.names)}) "
+                             f"or none, got {list(self.step_scale)}; fix: e.g. --set learner.step_scale=[{','.join(['1.0'] * d)}]")
 
 
 class LearnerState(NamedTuple):
@@ -121,6 +144,8 @@ class Learner:
                 objective = (self.task.predict(th, state, u_h) - x_next).square().sum()
                 sign = -1.0
             (grad,) = torch.autograd.grad(objective, wrt, create_graph=keep)
+        if self.config.step_scale:
+            grad = grad * torch.tensor(self.config.step_scale, dtype=grad.dtype)  # (d,) per-entry preconditioner
         return sign * self.config.eta * grad
 
     def _bayes(self, log_belief: Tensor, state: TaskState, u: Tensor) -> LearnerState:

@@ -40,14 +40,14 @@ TASKS: dict[str, dict[str, str]] = {
         **_TASK_COMMON, "label": OURS, "state_names": OURS, "state_units": OURS, "command_names": OURS, "command_units": OURS,
         "A": PAPER, "B": PAPER, "w": PAPER, "Q": OURS, "R": OURS, "theta": PAPER, "theta_low": OURS, "theta_high": OURS,
         "theta_0": OURS, "goals": PAPER, "goal_tolerance": OURS, "demo_centre": OURS, "demo_spread": OURS, "start": OURS,
-        "start_spread": OURS, "learner": LATER, "eta": OURS, "eta_likelihood": OURS, "epsilon": OURS,
+        "start_spread": OURS, "learner": LATER, "eta": OURS, "eta_likelihood": OURS, "epsilon": OURS, "step_scale": OURS,
     },
 }
 """Per task: the source of each of its constants."""
 
 LEARNER_RULES = {"likelihood": PAPER, "threshold": PAPER, "bayes": PAPER, "prediction-error": LATER}
 """The source of each learning rule (the learner's name); its step sizes are ours, tuned per task for stable steps."""
-LEARNER = {"eta": OURS, "epsilon": OURS, "rule": OURS}
+LEARNER = {"eta": OURS, "epsilon": OURS, "rule": OURS, "step_scale": OURS}
 
 STAGES: dict[str, dict[str, str]] = {
     "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS, "robot": OURS},

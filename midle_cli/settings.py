@@ -49,12 +49,12 @@ class Resolved(Generic[C]):
     learner: LearnerConfig | None
     """The learner (simulate only; None for the other stages)."""
 
-    def as_dict(self, stage_name: str) -> dict[str, Any]:
-        """Plain, JSON-able form used for ids, manifests and `midle config show`."""
+    def as_dict(self, stage_name: str, every_key: bool = False) -> dict[str, Any]:
+        """Plain, JSON-able form used for ids and manifests; ``every_key`` (`midle config show`) keeps empty learner keys."""
         out: dict[str, Any] = {stage_name: dataclasses.asdict(self.stage)}
         out["task"] = TaskRecord.of(self.task).settings()
         if self.learner is not None:
-            out["learner"] = dataclasses.asdict(self.learner)
+            out["learner"] = dataclasses.asdict(self.learner) if every_key else self.learner.to_json()
         return out
 
 

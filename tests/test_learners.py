@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from midle_cli.errors import UsageError
-from midle_cli.learners import Learner, LearnerConfig, learner_config
+from midle_cli.learners import Learner, LearnerConfig, LearnerState, learner_config
 from midle_cli.rollout import rollout
 from midle_cli.tasks import TaskState
 from midle_cli.tasks.goal_influence import GoalInfluence
@@ -40,6 +40,45 @@ def test_prediction_error_step_by_hand() -> None:
         error = A @ state.x[e] + B * u_h[e, 0] - x_next[e]  # the human's prediction error
         expected = theta[e] - 0.3 * 2.0 * error[1] * u_h[e, 0]
         assert torch.allclose(new[e], task.layout.project(expected), rtol=1e-12)
+
+
+def test_arm_step_scale_multiplies_each_entry_of_a_hand_computed_step() -> None:
+    task = RobotArm()
+    x = torch.tensor([[0.55, 0.1, 0.2], [0.4, -0.05, 0.2]], dtype=f64)
+    goal = torch.tensor([[0.65, 0.0, 0.2], [0.5, -0.15, 0.2]], dtype=f64)
+    state = TaskState(x, torch.zeros(2, dtype=torch.int64), goal)
+    theta = torch.tensor([[0.7, 0.6, -0.05, 0.02], [0.5, 0.8, 0.1, -0.1]], dtype=f64)
+    u_h = torch.tensor([[0.2, -0.15, 0.01], [0.12, -0.2, -0.03]], dtype=f64)
+    u = u_h + 0.5 * torch.tensor([[-0.3, 0.1, 0.0], [0.2, 0.3, -0.1]], dtype=f64)
+    x_next = task.step(state, u).x
+    scale = (40.0, 30.0, 1.0, 2.0)
+    learner = Learner(task, LearnerConfig("prediction-error", eta=0.1, step_scale=scale))
+    new = learner.update(learner.init(theta), state, u_h, u, x_next).theta
+    for e in range(2):
+        expected = theta[e].clone()
+        for i in range(2):  # axis x, then y: B_i and w_i see only that axis's prediction error
+            s = float(torch.sign(x[e, i] - goal[e, i]))
+            B, w = float(theta[e, i]), float(theta[e, 2 + i])
+            r = float(x[e, i] + B * (u_h[e, i] - s * w) - x_next[e, i])
+            expected[i] -= 0.1 * scale[i] * 2.0 * r * (float(u_h[e, i]) - s * w)
+            expected[2 + i] -= 0.1 * scale[2 + i] * 2.0 * r * (-B * s)
+        assert torch.allclose(new[e], task.layout.project(expected), rtol=1e-12)
+
+
+def test_an_empty_step_scale_is_the_plain_rule_and_keeps_its_stored_form() -> None:
+    task, state, theta, u_h, u, x_next = lander_step()
+    plain = Learner(task, LearnerConfig("prediction-error", eta=0.3)).update(LearnerState(theta, None), state, u_h, u, x_next)
+    ones = Learner(task, LearnerConfig("prediction-error", eta=0.3, step_scale=(1.0,))).update(LearnerState(theta, None), state, u_h, u, x_next)
+    assert torch.equal(plain.theta, ones.theta)
+    assert LearnerConfig("prediction-error", eta=0.3).to_json() == {"name": "prediction-error", "eta": 0.3, "epsilon": 0.0, "rule": "prediction-error"}
+    assert LearnerConfig(**LearnerConfig("threshold", step_scale=[2.0]).to_json()).step_scale == (2.0,)
+
+
+def test_a_step_scale_of_the_wrong_size_is_a_usage_error() -> None:
+    with pytest.raises(UsageError, match=r"learner.step_scale needs 4 values > 0 \(one per theta entry: B_xx, B_yy, w_x, w_y\) or none, got \[1.0, 2.0\]"):
+        Learner(RobotArm(), LearnerConfig("prediction-error", step_scale=(1.0, 2.0)))
+    with pytest.raises(UsageError, match="learner.step_scale needs 1 values > 0"):
+        Learner(LunarLander(), LearnerConfig("prediction-error", step_scale=(0.0,)))
 
 
 def test_likelihood_step_matches_finite_differences() -> None:
@@ -117,9 +156,11 @@ def test_prediction_error_learner_converges_without_intervention(task_cls) -> No
     traj = rollout(task, learner, ZeroRobot(), state, theta0, steps, 0.5, torch.Generator().manual_seed(1))
     error = (traj.theta - torch.tensor(task.theta_star, dtype=f64)).norm(dim=-1).mean(0)
     assert error[-1] < 0.25 * error[0]
+    if task_cls is RobotArm:  # one episode: clearly better, yet twice the error ten episodes leave (room to teach)
+        assert 2.0 * error[-1] < error[RobotArm().steps] < 0.9 * error[0]
 
 
-@pytest.mark.parametrize("task_cls", [LunarLander, RobotArm])
+@pytest.mark.parametrize("task_cls", [LunarLander])
 def test_default_learner_improves_visibly_but_slowly_in_one_episode(task_cls) -> None:
     task = task_cls()
     learner = Learner(task, learner_config(task, None))

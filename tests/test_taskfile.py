@@ -26,7 +26,9 @@ def run_json(cli, *args: str) -> dict:
 
 def arm_file(tmp_path: Path) -> Path:
     """The built-in arm written as a task file, with its goals exactly as the arm computes them."""
-    task = LinearTask(goals=tuple(tuple(g) for g in RobotArm().goals().tolist()))
+    learner = RobotArm.learner_defaults["prediction-error"]
+    task = LinearTask(goals=tuple(tuple(g) for g in RobotArm().goals().tolist()), eta=float(learner["eta"]),  # type: ignore[arg-type]
+                      step_scale=tuple(learner["step_scale"]))  # type: ignore[arg-type]
     path = tmp_path / "arm.toml"
     path.write_text(taskfile.render(task, ["the built-in robot arm (bias-x) as a task file"]))
     return path

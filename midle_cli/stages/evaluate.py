@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -71,7 +70,7 @@ def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dic
     groups = [(b, seeds) if b in planners else (b, [s]) for b in baselines for s in (seeds[:1] if b in planners else seeds)]
     return [
         {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": record,
-         "learner": dataclasses.asdict(learner), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
+         "learner": learner.to_json(), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
          "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
         for b, group in groups
     ]
@@ -140,7 +139,7 @@ def run(
     done = (lambda n: progress(n, len(jobs))) if progress else None
     results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
     steps, episodes = _tables(jobs, results)
-    info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner),
+    info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": learner.to_json(),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
             "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
     summary = _summary(task, info["baselines"], episodes, cfg)

@@ -65,7 +65,7 @@ def _task(found: Identified, data: demos_io.DemosData, use_bias: bool) -> Linear
     }
     if recorded.get("name") == LinearTask.name and len(recorded.get("A", [])) == n:
         keep = ("label", "state_names", "state_units", "command_names", "command_units", "Q", "R", "beta", "learner", "eta",
-                "eta_likelihood", "epsilon", "theta", "theta_low", "theta_high", "theta_0")
+                "eta_likelihood", "epsilon", "step_scale", "theta", "theta_low", "theta_high", "theta_0")
         values.update({k: recorded[k] for k in keep if k in recorded})
     else:
         fields = data.midle.get("ingest", {}).get("source_fields", {})  # the log's own field names, where ingest kept them

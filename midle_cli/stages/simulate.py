@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
@@ -128,7 +127,7 @@ def policy_robot(
                                 f"fix: give a policy of {task.name} or drop --task")
     model = store.load("model", info["model"]).path if info.get("mode") == "model" else None
     spec = {"baseline": info["baseline"], "episodes": cfg.episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
-            "policy": str(art.path), "model": str(model) if model else None, "learner": dataclasses.asdict(learner_cfg),
+            "policy": str(art.path), "model": str(model) if model else None, "learner": learner_cfg.to_json(),
             "alpha": cfg.alpha}
     return baseline_robot(spec, task, theta0)
 

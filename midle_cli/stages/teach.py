@@ -143,7 +143,7 @@ def run(
         return found
     info: dict[str, Any] = {
         "baseline": cfg.baseline, "mode": mode, "task": TaskRecord.of(task).to_json(),
-        "learner": dataclasses.asdict(learner) if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
+        "learner": learner.to_json() if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
     }
     if cfg.planner == "mpc":
         _check_planner(cfg, task, mode, learner)

@@ -90,7 +90,7 @@ class Task:
     name: ClassVar[str]
     learners: ClassVar[tuple[str, ...]]
     default_learner: ClassVar[str]
-    learner_defaults: ClassVar[dict[str, dict[str, float | str]]]
+    learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]]
     n: ClassVar[int]  # state dimension
     m: ClassVar[int]  # command dimension
     conditions: ClassVar[tuple[str, ...]] = ("",)

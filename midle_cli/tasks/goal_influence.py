@@ -39,7 +39,7 @@ class GoalInfluence(Task):
     name: ClassVar[str] = "goal-influence"
     learners: ClassVar[tuple[str, ...]] = ("bayes", "likelihood")
     default_learner: ClassVar[str] = "bayes"
-    learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
+    learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]] = {
         "bayes": {"eta": 0.05},
         "likelihood": {"eta": 0.002},
     }

@@ -46,7 +46,7 @@ class LinearTask(Task):
     learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
     free_length: ClassVar[tuple[str, ...]] = (
         "A", "B", "w", "Q", "R", "theta", "theta_low", "theta_high", "theta_0", "goals", "demo_centre", "demo_spread", "start",
-        "start_spread", "state_names", "state_units", "command_names", "command_units")
+        "start_spread", "state_names", "state_units", "command_names", "command_units", "step_scale")
     positive: ClassVar[tuple[str, ...]] = ("goal_tolerance",)
 
     steps: int = 80
@@ -104,6 +104,8 @@ class LinearTask(Task):
     """Step size of the likelihood learner (its gradient scales with beta)."""
     epsilon: float = 0.005
     """The threshold learner's smallest step."""
+    step_scale: Vector = ()
+    """Per-theta-entry multipliers of eta for the prediction-error and threshold learners; empty: the plain rule."""
 
     @property  # type: ignore[misc]
     def n(self) -> int:  # type: ignore[override]
@@ -121,10 +123,11 @@ class LinearTask(Task):
         return self.learner
 
     @property  # type: ignore[misc]
-    def learner_defaults(self) -> dict[str, dict[str, float | str]]:  # type: ignore[override]
+    def learner_defaults(self) -> dict[str, dict[str, float | str | tuple[float, ...]]]:  # type: ignore[override]
         """Each learner's constants from the task file."""
-        return {"prediction-error": {"eta": self.eta}, "likelihood": {"eta": self.eta_likelihood},
-                "threshold": {"eta": self.eta, "epsilon": self.epsilon, "rule": "prediction-error"}}
+        scale = {"step_scale": self.step_scale} if self.step_scale else {}
+        return {"prediction-error": {"eta": self.eta, **scale}, "likelihood": {"eta": self.eta_likelihood},
+                "threshold": {"eta": self.eta, "epsilon": self.epsilon, "rule": "prediction-error", **scale}}
 
     def validate(self) -> None:
         """Shapes, entries and costs, each problem naming the constant; then the base checks (bounds of theta*, theta_0)."""
@@ -148,6 +151,8 @@ class LinearTask(Task):
         out += [f"task.goals[{i}] needs {n} entries, got {len(g)}" for i, g in enumerate(self.goals) if len(g) != n]
         if not self.goals:
             out.append("task.goals needs at least one point")
+        if self.step_scale and (len(self.step_scale) != len(self.theta) or not all(v > 0 for v in self.step_scale)):
+            out.append(f"task.step_scale needs one value > 0 per task.theta entry ({len(self.theta)}) or none, got {list(self.step_scale)}")
         if self.learner not in self.learners:
             out.append(f"task.learner must be one of {', '.join(self.learners)}, got '{self.learner}'")
         entries = [self._entry(e, out) for e in self.theta]

@@ -56,7 +56,7 @@ class LunarLander(Task):
     name: ClassVar[str] = "lunar-lander"
     learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
     default_learner: ClassVar[str] = "prediction-error"
-    learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
+    learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]] = {
         "prediction-error": {"eta": 0.4},
         "likelihood": {"eta": 0.0002},
         "threshold": {"eta": 0.4, "epsilon": 0.005, "rule": "prediction-error"},

@@ -31,7 +31,7 @@ class PreferenceInfluence(Task):
     name: ClassVar[str] = "preference-influence"
     learners: ClassVar[tuple[str, ...]] = ("likelihood", "bayes")
     default_learner: ClassVar[str] = "likelihood"
-    learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
+    learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]] = {
         "likelihood": {"eta": 0.002},
         "bayes": {"eta": 0.05},
     }

@@ -22,7 +22,27 @@ B_xx stays in [0.59, 0.70] in every frame; structured with the spread, [0.19, 0.
 
 The human reveals B only through the LQ gain K(B), flat in B when commands are expensive:
 with R = 0.5 a fit of f_phi from 50 demos kept B about 0.13 too low while tracking w well.
-R = 0.2 makes K (about 1/B) informative, and eta = 0.2 keeps the learner's steps stable.
+R = 0.2 makes K (about 1/B) informative.
+
+The learner's step (prediction-error and threshold; the paper gives the rule, not its scale).
+One prediction error r moves w_i by eta 2 r B^_i and B_i by eta 2 r (uH_i - s_i w^_i): under
+Passive Learn at the defaults the mean squared factor is 0.42-0.45 for w and 0.010-0.011 for
+B, so with one eta (0.2, before) w absorbs the error, B goes 0.7 -> 0.62 in an episode and
+97 % of the final squared error is in B. The step is therefore preconditioned by the inverse
+of that diagonal (a diagonal Gauss-Newton step): step_scale = (40, 40, 1, 1), B's ratio
+37-45 rounded, and eta = 0.1 keeps the mean fraction of the error corrected per step at
+the one-eta rule's 0.17 (2 eta sum_j s_j E[J_j^2]). Measured (200 Passive episodes, seed
+0): theta-error AUC 29.6 -> 15.9, B's share of the final squared error 0.97 -> 0.81. It also
+makes the robot's effect on B visible in commands: over held-out episodes of the switching
+robot the true change of B_xx varies by std 0.03 (one eta) against 0.18 (scaled), while
+the Cramer-Rao std of B_xx from an episode's last 20 commands is 0.12 / 0.10; with one eta
+no model of the commands could follow the response in B. ``likelihood`` stays the
+paper's plain rule (one eta); ``--set learner.step_scale=[]`` gives the plain rule here.
+
+The correction bound action_bound = 0.3 lets the robot change the executed command by
+alpha 0.3 = 0.15 m/s per axis, about half the human's typical in-plane command (rms 0.25
+along x, Passive): the human keeps most of the control (a shared-control choice, not set
+from teaching results).
 """
 
 from __future__ import annotations
@@ -38,6 +58,8 @@ from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
+STEP_SCALE = (40.0, 40.0, 1.0, 1.0)  # B's step over w's: the ratio of their mean squared gradients (37-45, Passive, defaults)
+
 
 @dataclass(frozen=True)
 class RobotArm(Task):
@@ -46,10 +68,10 @@ class RobotArm(Task):
     name: ClassVar[str] = "robot-arm"
     learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
     default_learner: ClassVar[str] = "prediction-error"
-    learner_defaults: ClassVar[dict[str, dict[str, float | str]]] = {
-        "prediction-error": {"eta": 0.2},
+    learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]] = {
+        "prediction-error": {"eta": 0.1, "step_scale": STEP_SCALE},
         "likelihood": {"eta": 0.0002},
-        "threshold": {"eta": 0.2, "epsilon": 0.005, "rule": "prediction-error"},
+        "threshold": {"eta": 0.1, "epsilon": 0.005, "rule": "prediction-error", "step_scale": STEP_SCALE},
     }
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
