@@ -61,6 +61,9 @@ def _hypotheses(stats: dict[str, Any]) -> list[Block]:
     items = []
     for h in stats["hypotheses"]:
         extra = "".join(f" {t['name']}: p = {fmt(t['p_value'], 3)}, effect {effect_text(t['effect'])}." for t in h["tests"][1:])
+        if h.get("per_evaluation"):
+            extra += " Each evaluation: " + "; ".join(f"{e['evaluation']} {e['verdict']} (p = {fmt(e['p_value'], 3)})"
+                                                      for e in h["per_evaluation"]) + "."
         items.append((f"**{h['id']}** ({h['verdict']}) {h['claim']} Tested as: {h['operationalisation'] or '—'}. "
                       f"Verdict: {h['reason']}.{extra}",))
     blocks.append(Block("list", rows=tuple(items)))
@@ -140,15 +143,16 @@ def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     rows += [(c["strategy"], c["stage"], fmt(c["mean"]), f"[{fmt(c['ci_low'])}, {fmt(c['ci_high'])}]", fmt(c["n"]))
              for c in study["cells"]]
     blocks.append(Block("table", rows=tuple(rows)))
-    if study["anova"] is None:
-        blocks.append(Block("text", f"No model fitted: {study['reason']}."))
-    else:
-        rm, paper = study["repeated_measures"], study["anova"]
+    rm, paper = study["repeated_measures"], study["anova"]
+    if study["reason"]:
+        blocks.append(Block("text", f"{'No model fitted' if rm is None and paper is None else 'Note'}: {study['reason']}."))
+    if rm is not None:
         variances = ", ".join(f"{k} {fmt(v)}" for k, v in rm["variance_components"].items()) or "none"
         effect = rm["interaction_effect"]
         blocks += _model_blocks(rm, f"{rm['n_participants']} participants, {rm['n_dynamics']} dynamics level(s); random-intercept "
                                     f"variances: {variances}; stage change under active-teaching minus no-teaching "
                                     f"{fmt(effect['estimate'])} [{fmt(effect['ci_low'])}, {fmt(effect['ci_high'])}]")
+    if paper is not None:
         blocks += _model_blocks(paper, f"{paper['n_groups']} dynamics level(s); random-intercept variance "
                                        f"{fmt(paper['random_effect_variance'])}")
     return blocks + [Block("figure", figure=f) for f in figures]
