@@ -154,7 +154,6 @@ def _steps_of(traj: Any, task: Task, baseline: str, seeds: int, episodes: int) -
         "action_optimality": (flat(traj.u_h) - u_star).norm(dim=-1).numpy(),
         "task_cost": task.task_cost(state, flat(traj.u)).numpy(),
         "reward": task.robot_reward(flat(traj.theta), state, flat(traj.u), flat(traj.u_h)).numpy(),
-        "plan_ms": np.full(E * T, np.nan),  # these robots do not plan
     }
     for name, key in (("theta", "theta"), ("theta_hat", "theta_hat"), ("x", "x"), ("goal", "goal"), ("u_h", "u_h"), ("u", "u")):
         rows[name] = list(flat(getattr(traj, key)).numpy())
@@ -200,7 +199,7 @@ def table_evaluation(levels: dict[str, float], seeds: int, episodes: int = 2, st
                     rows.append({"baseline": baseline, "seed": s, "episode": e, "t": i, "theta_error": err[i], "effort": effort[i],
                                  "action_optimality": 0.5 * err[i], "task_cost": c[i], "reward": -err[i] ** 2 - effort[i] ** 2,
                                  "theta": [err[i]], "theta_hat": [np.nan], "x": [0.1 * i, 0.0, 0.2], "goal": [0.0, 0.0, 0.2],
-                                 "u_h": [0.0], "u": [effort[i]], "plan_ms": np.nan})
+                                 "u_h": [0.0], "u": [effort[i]]})
     info = {"task": {"name": task, "dt": 0.2, "steps": steps}, "learner": {"name": "prediction-error"}, "physics": "linear",
             "steps": steps, "theta_names": ["B_omega"], "baselines": list(levels), "policies": {}}
     return pd.DataFrame(rows), info

@@ -148,7 +148,7 @@ def _midle(*args: str) -> dict:
     return json.loads(result.stdout)
 
 
-def test_teach_records_a_planner_and_evaluate_runs_it_with_its_planning_time(tmp_path: Path) -> None:
+def test_teach_records_a_planner_and_evaluate_runs_it_reproducibly_with_its_planning_time_aside(tmp_path: Path) -> None:
     s = ("--store", str(tmp_path / "store"))
     _midle("simulate", "--episodes", "6", "--steps", "6", *s)
     _midle("fit", "--epochs", "1", *s)
@@ -160,12 +160,18 @@ def test_teach_records_a_planner_and_evaluate_runs_it_with_its_planning_time(tmp
     assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "policy.json"]  # settings alone, no pickle
     ppo_settings = _midle("teach", "--baseline", "oracle", *small, "--timesteps", "99", *s)
     assert ppo_settings["up_to_date"]  # PPO's settings do not name a planner's policy
-    out = _midle("evaluate", "--seeds", "1", "--episodes", "2", "--workers", "1", *[f"--policy={p['artifact']['id']}" for p in policies], *s)
-    steps = pd.read_parquet(Path(out["artifact"]["path"]) / "steps.parquet")
-    planned = steps[steps.baseline.isin(["active-teach", "oracle"])]
-    assert len(planned) == 2 * 2 * 6 and (planned.plan_ms > 0).all() and steps[steps.baseline == "passive-learn"].plan_ms.isna().all()
+    evaluate = ("evaluate", "--seeds", "1", "--episodes", "2", "--workers", "1", *[f"--policy={p['artifact']['id']}" for p in policies], *s)
+    folder = Path(_midle(*evaluate)["artifact"]["path"])
+    steps = pd.read_parquet(folder / "steps.parquet")
+    assert len(steps[steps.baseline.isin(["active-teach", "oracle"])]) == 2 * 2 * 6 and "plan_ms" not in steps.columns
     oracle = steps[steps.baseline == "oracle"]
     assert np.allclose(np.stack(oracle.theta), np.stack(oracle.theta_hat)) and (oracle.effort > 0).any()
+    manifest = json.loads((folder / "manifest.json").read_text())
+    plan_ms = manifest["measured"]["plan_ms"]  # one time per step for each planning baseline, none for the others
+    assert sorted(plan_ms) == ["active-teach", "oracle"] and all(len(v) == 6 and min(v) > 0 for v in plan_ms.values())
+    first = {p.name: p.read_bytes() for p in folder.iterdir() if p.name != "manifest.json"}
+    assert _midle(*evaluate, "--force")["artifact"]["id"] == manifest["id"]
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.name != "manifest.json"} == first  # the same bytes, timings aside
 
 
 def test_a_job_of_several_seeds_gives_the_numbers_each_seed_gives_alone() -> None:

@@ -13,6 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import snapshot
+from report_data import episode_table as report_data_episodes
 from report_data import publish_evaluation, rollout_evaluation, study_demos, table_evaluation
 from scipy import stats
 
@@ -235,3 +236,15 @@ def test_arm_evaluation_embeds_a_rendered_strip_where_a_gl_backend_works(cli, st
     strip = store / "report" / out["id"] / "figures" / "arm_strip.png"
     assert strip.read_bytes().startswith(PNG) and "figures/arm_strip.png" in {f["file"] for f in out["figures"]}
     assert (store / "report" / out["id"] / "report.html").read_text().count("data:image/png;base64,") == 3
+
+
+def test_the_evaluation_section_shows_the_measured_planning_time_of_each_planning_baseline(tmp_path: Path) -> None:
+    from midle_cli.reporting.tables import EvaluationTables
+
+    steps, info = table_evaluation({"oracle": 1.0, "passive-learn": 2.0}, seeds=2)
+    measured = {"plan_ms": {"oracle": [2.0, 4.0, 9.0]}}
+    ev = EvaluationTables("e1", steps, report_data_episodes(steps), info, measured)
+    notes = sections.evaluation(ev, ReportConfig(), tmp_path, draw=False).notes
+    assert "planning time per episode-step (mean over the steps, measured while evaluating): oracle 5.00 ms" in notes
+    plain = EvaluationTables("e1", steps, report_data_episodes(steps), info)
+    assert not [n for n in sections.evaluation(plain, ReportConfig(), tmp_path, draw=False).notes if "planning time" in n]

@@ -152,8 +152,9 @@ def build(
     files: list[dict[str, Any]],
     seed: int | None,
     summary: dict[str, Any],
+    measured: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """A sealed, schema-valid manifest."""
+    """A sealed, schema-valid manifest (with ``measured`` wall times only where a stage gives them)."""
     manifest: dict[str, Any] = {
         "manifest_version": MANIFEST_VERSION,
         "kind": kind,
@@ -169,6 +170,8 @@ def build(
         "versions": versions(),
         "summary": summary,
     }
+    if measured is not None:
+        manifest["measured"] = measured
     manifest["seal"] = seal(manifest)
     validate(manifest, "manifest")
     return manifest

@@ -426,9 +426,13 @@ class Store:
         raw_inputs: list[dict[str, Any]] | None = None,
         seed: int | None = None,
         summary: dict[str, Any] | None = None,
+        measured: dict[str, Any] | None = None,
         force: bool = False,
     ) -> tuple[Artifact, bool]:
         """Seal a built folder and move it into place; returns (artifact, published).
+
+        ``measured``: wall times taken while building it, sealed in the manifest but, like its time of
+        creation, outside the content digest, so they never change an id downstream.
 
         ``published`` is False when an artifact with this id already existed (another run
         made it first) and ``force`` is not set: the build is discarded.
@@ -445,7 +449,7 @@ class Store:
             files.append(entry)
         manifest = mf.build(
             kind=kind, id=id, stage=stage, config=config, inputs=inputs, raw_inputs=raw_inputs or [],
-            files=files, seed=seed, summary=summary or {},
+            files=files, seed=seed, summary=summary or {}, measured=measured,
         )
         with open(folder / mf.MANIFEST, "w", encoding="utf-8") as fh:
             fh.write(mf.canonical_json(manifest))

@@ -100,8 +100,8 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     seed_of, episode_of = np.asarray(seeds)[np.arange(E) // spec["episodes"]], np.arange(E) % spec["episodes"]
     rows["seed"], rows["episode"], rows["t"] = np.repeat(seed_of, T), np.repeat(episode_of, T), np.tile(np.arange(T), E)
     rows["episode:seed"], rows["episode:episode"] = seed_of, episode_of
-    plan_ms = np.asarray(robot.plan_seconds) * 1000.0 / E if isinstance(robot, PlanningRobot) else np.full(T, np.nan)
-    rows["plan_ms"] = np.tile(plan_ms, E)  # the batch's planning time at t, per episode planned together
+    if isinstance(robot, PlanningRobot):  # measured, so kept out of the reproduced tables (the manifest's `measured`)
+        rows["measured:plan_ms"] = np.asarray(robot.plan_seconds) * 1000.0 / E
     summary = episode_summary(m)
     for name in summary._fields:
         rows[f"episode:{name}"] = getattr(summary, name).numpy()
@@ -139,14 +139,15 @@ def run(
     jobs = _jobs(cfg, task, learner, by_baseline, models)
     done = (lambda n: progress(n, len(jobs))) if progress else None
     results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
-    steps, episodes = _tables(jobs, results)
+    steps, episodes, measured = _tables(jobs, results)
     info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": dataclasses.asdict(learner),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
             "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
     summary = _summary(task, info["baselines"], episodes, cfg)
     with store.writer(KIND, aid) as folder:
         evaluation_io.write(folder, steps, episodes, info)
-        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force)
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary,
+                               measured=measured, force=force)
     return StageResult(art, False, summary)
 
 
@@ -178,20 +179,24 @@ def _check_policies(
     return by_baseline, models, learner
 
 
-def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) -> tuple[dict[str, Any], dict[str, Any]]:
+def _tables(jobs: list[dict[str, Any]], results: list[dict[str, np.ndarray]]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None]:
+    """(step columns, episode columns, the measured wall times: {"plan_ms": {baseline: ms per episode at each t}} or None)."""
     steps: dict[str, list[Any]] = {}
     episodes: dict[str, list[Any]] = {}
+    plan_ms: dict[str, list[float]] = {}
     for job, rows in zip(jobs, results):
         n, e = len(rows["t"]), len(rows["episode:theta_error_auc"])
         steps.setdefault("baseline", []).extend([job["baseline"]] * n)
         for key, array in rows.items():
-            if key.startswith("episode:"):
+            if key == "measured:plan_ms":
+                plan_ms[job["baseline"]] = [round(float(v), 6) for v in array]
+            elif key.startswith("episode:"):
                 name = key.split(":", 1)[1]
                 episodes.setdefault("return" if name == "ret" else name, []).extend(array.tolist())
             else:
                 steps.setdefault(key, []).extend(array.tolist())
         episodes.setdefault("baseline", []).extend([job["baseline"]] * e)
-    return steps, episodes
+    return steps, episodes, ({"plan_ms": plan_ms} if plan_ms else None)
 
 
 def _summary(task: Task, baselines: list[str], episodes: dict[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:

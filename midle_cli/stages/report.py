@@ -189,7 +189,7 @@ def read_evaluation(art: Artifact) -> EvaluationTables:
     if steps.empty or episodes.empty:
         raise InvalidInputError(f"evaluation {art.id} ({art.path}) has {len(steps)} step rows and {len(episodes)} episode rows: "
                                 "nothing to report; fix: re-run `midle evaluate` with at least one seed and episode")
-    return EvaluationTables(art.id, steps, episodes, data.info)
+    return EvaluationTables(art.id, steps, episodes, data.info, dict(art.manifest.get("measured", {})))
 
 
 def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
