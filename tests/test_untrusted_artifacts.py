@@ -83,3 +83,25 @@ def test_a_pickle_planted_in_any_file_and_resealed_never_runs_and_every_reader_n
         assert not marker.exists(), f"unpickling {rel} of {kind} ran the payload"
     assert failures == []
     assert midle("verify", "--store", str(planted_store))[0] == 0
+
+
+def test_a_copied_model_folder_with_other_weights_is_refused_by_path_and_hashed_apart_elsewhere(tmp_path) -> None:
+    import shutil
+
+    import torch
+
+    store = tmp_path / "store"
+    assert midle("simulate", "--task", "lunar-lander", "--set", "task.steps=4", "--episodes", "4", "--store", str(store))[0] == 0
+    code, out, err = midle("fit", "--epochs", "1", "--set", "fit.response_episodes=0", "--store", str(store))
+    assert code == 0, err
+    model = Store(store).resolve("model", out["artifact"]["id"])
+    copy = tmp_path / "elsewhere" / model.id
+    shutil.copytree(model.path, copy)
+    weights = torch.load(copy / "weights.pt", weights_only=True)
+    torch.save({k: v + 1.0 if v.is_floating_point() else v for k, v in weights.items()}, copy / "weights.pt")  # foreign weights
+    _reseal(copy, "weights.pt")
+    code, _, err = midle("teach", "--model", str(copy), "--timesteps", "64", "--store", str(store))
+    assert code == 4 and f"{copy} claims to be model {model.id}, but its files differ" in err, err
+    other = Store(tmp_path / "other")  # a store without that id takes the copy, but its digest (so every id made from it) differs
+    assert other.resolve("model", str(copy)).id == model.id
+    assert other.input_record("model", model.id, "model")["digest"] != Store(store).input_record("model", model.id, "model")["digest"]
