@@ -37,7 +37,9 @@ makes the robot's effect on B visible in commands: over held-out episodes of the
 robot the true change of B_xx varies by std 0.03 (one eta) against 0.18 (scaled), while
 the Cramer-Rao std of B_xx from an episode's last 20 commands is 0.12 / 0.10; with one eta
 no model of the commands could follow the response in B. ``likelihood`` stays the
-paper's plain rule (one eta); ``--set learner.step_scale=[]`` gives the plain rule here.
+paper's plain rule (one eta): under Passive Learn it cannot move (the score of the human's
+own draw has mean zero: AUC 36.0), and an exaggerating robot (a = 2 uH) drives w to its
+bound while B only reaches 0.55. ``--set learner.step_scale=[]`` gives the plain rule here.
 
 The correction bound action_bound = 0.3 lets the robot change the executed command by
 alpha 0.3 = 0.15 m/s per axis, about half the human's typical in-plane command (rms 0.25
