@@ -45,41 +45,51 @@ def scalar_dare(a: float, b: float, q: float, r: float) -> float:
 
 
 @njit(cache=True, error_model="numpy")
-def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
-                 Acl: np.ndarray) -> int:
-    """One system's full P, K, S, Acl and its status code, or NOT_DIAGONAL (nothing written) where it is not diagonal."""
-    n = a.shape[0]
-    for i in range(n):
-        for j in range(n):
-            if i != j and (a[i, j] != 0.0 or b[i, j] != 0.0 or q[i, j] != 0.0 or r[i, j] != 0.0):  # NaN is != 0 too
-                return NOT_DIAGONAL
+def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, s: int, n: int, P: np.ndarray, K: np.ndarray,
+                 S: np.ndarray, Acl: np.ndarray) -> int:
+    """System s of flat (N, n*n) batches: its P (and K, S, Acl where they have rows) and status, or NOT_DIAGONAL (nothing written)."""
+    nn = n * n
+    for k in range(nn):
+        if k % (n + 1) != 0 and (a[s, k] != 0.0 or b[s, k] != 0.0 or q[s, k] != 0.0 or r[s, k] != 0.0):  # NaN is != 0 too
+            return NOT_DIAGONAL
     scale = 1e-300
-    for i in range(n):
-        if not (math.isfinite(a[i, i]) and math.isfinite(b[i, i]) and math.isfinite(q[i, i]) and math.isfinite(r[i, i])):
+    for k in range(0, nn, n + 1):
+        if not (math.isfinite(a[s, k]) and math.isfinite(b[s, k]) and math.isfinite(q[s, k]) and math.isfinite(r[s, k])):
             return NONFINITE
-        scale = max(scale, abs(r[i, i]))
-    for i in range(n):
-        if not r[i, i] > PD_TOL * scale:  # the pivot test of the general path's Cholesky, on a diagonal R
+        scale = max(scale, abs(r[s, k]))
+    for k in range(0, nn, n + 1):
+        if not r[s, k] > PD_TOL * scale:  # the pivot test of the general path's Cholesky, on a diagonal R
             return R_NOT_PD
-    P[:, :] = 0.0
-    K[:, :] = 0.0
-    S[:, :] = 0.0
-    Acl[:, :] = 0.0
+    gains = K.shape[0] > 0
+    for k in range(nn):
+        P[s, k] = 0.0
+        if gains:
+            K[s, k], S[s, k], Acl[s, k] = 0.0, 0.0, 0.0
     stable = True
-    for i in range(n):
-        ai, bi, ri = a[i, i], b[i, i], r[i, i]
-        p = scalar_dare(ai, bi, q[i, i], ri)
-        s = ri + bi * bi * p
-        P[i, i], S[i, i] = p, s
-        K[i, i] = bi * p * ai / s
-        Acl[i, i] = ai * ri / s
-        stable = stable and math.isfinite(p) and abs(Acl[i, i]) < 1.0
+    for k in range(0, nn, n + 1):
+        ak, bk, rk = a[s, k], b[s, k], r[s, k]
+        p = scalar_dare(ak, bk, q[s, k], rk)
+        sk = rk + bk * bk * p
+        P[s, k] = p
+        closed = ak * rk / sk  # a - b k
+        if gains:
+            K[s, k], S[s, k], Acl[s, k] = bk * p * ak / sk, sk, closed
+        stable = stable and math.isfinite(p) and abs(closed) < 1.0
     return OK if stable else NOT_STABILISING
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def diagonal_forward(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                      Acl: np.ndarray, status: np.ndarray) -> None:
-    """Batched closed form: (N, n, n) A, B, Q, R -> P, K, S, Acl (N, n, n) and status (N,) in place."""
-    for i in prange(a.shape[0]):
-        status[i] = diagonal_one(a[i], b[i], q[i], r[i], P[i], K[i], S[i], Acl[i])
+    """Batched closed form: (N, n, n) A, B, Q, R -> P and status (N,) in place, and K, S, Acl unless they have no rows.
+
+    One flat pass over contiguous rows, no per-system views: the work per system is a few
+    dozen flops, so memory traffic and loop overhead are the cost.
+    """
+    N, n, _ = a.shape
+    nn = n * n
+    af, bf, qf, rf, Pf = a.reshape(N, nn), b.reshape(N, nn), q.reshape(N, nn), r.reshape(N, nn), P.reshape(N, nn)
+    rows = K.shape[0]
+    Kf, Sf, Cf = K.reshape(rows, nn), S.reshape(rows, nn), Acl.reshape(rows, nn)
+    for s in prange(N):
+        status[s] = diagonal_one(af, bf, qf, rf, s, n, Pf, Kf, Sf, Cf)

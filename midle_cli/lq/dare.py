@@ -75,6 +75,9 @@ def pool(N: int) -> Iterator[None]:
     """
     import numba  # loaded on first use: a CLI command that solves nothing does not pay for it
 
+    # OpenMP's workers spin for a while after each parallel call, taking a core from torch and from
+    # every other process on a shared machine; numba's own work queue sleeps instead.
+    numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
     with _POOL:
         threads = 1 if N < PARALLEL_MIN else min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
         numba.set_num_threads(max(1, threads))
@@ -86,16 +89,20 @@ def as_array(X: Tensor) -> np.ndarray:
     return X.detach().to("cpu", torch.float64).contiguous().numpy()
 
 
-def solve_arrays(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, path: Path | None = None) -> tuple[np.ndarray, ...]:
+def solve_arrays(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, path: Path | None = None,
+                 gains: bool = True) -> tuple[np.ndarray, ...]:
     """solve_parts on float64 arrays: (P, K, S, Acl, status), never raising for bad systems.
 
     Square batches try the closed form first; it checks each system's structure as it goes (one
     pass over the data), and one non-diagonal system sends the whole batch to the doubling.
+    Without ``gains`` K, S and Acl come back with no rows: a solve for P alone writes a quarter
+    of the memory, which is most of the cost of the closed form.
     """
     from midle_cli.lq import closed_form, kernels, pair
 
     N, n, m = b.shape
-    P, K, S, Acl = np.empty((N, n, n)), np.empty((N, m, n)), np.empty((N, m, m)), np.empty((N, n, n))
+    rows = N if gains else 0
+    P, K, S, Acl = np.empty((N, n, n)), np.empty((rows, m, n)), np.empty((rows, m, m)), np.empty((rows, n, n))
     status = np.empty(N, dtype=np.int64)
     with pool(N):
         if path in (None, "diagonal") and n == m:
@@ -234,8 +241,14 @@ def solve_dare(
             certified stabilising solution; names how many and the first indices.
     """
     batch, flat = _flat(A, B, Q, R)
-    P, _K, _S, status = _DareFunction.apply(*flat, path)
     n = B.shape[-2]
+    if torch.is_grad_enabled() and any(X.requires_grad for X in (A, B, Q, R)):
+        P, _K, _S, status = _DareFunction.apply(*flat, path)
+    else:  # nothing to differentiate: P alone, no gains kept for a backward
+        p, _k, _s, _acl, st = solve_arrays(*(as_array(X) for X in flat), path, gains=False)
+        P, status = torch.from_numpy(p).to(A.device), torch.from_numpy(st)
+        if st.any():
+            P = P.masked_fill(torch.from_numpy(st != 0)[:, None, None].to(A.device), float("nan"))
     P = P.reshape(*batch, n, n)
     if return_mask:
         return P, (status == 0).reshape(batch)

@@ -264,12 +264,17 @@ def workspace(n: int, m: int) -> tuple:
 @njit(cache=True, error_model="numpy", parallel=True)
 def dare_forward(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                  Acl: np.ndarray, status: np.ndarray) -> None:
-    """Batched doubling solve: (N, n, n), (N, n, m), (N, n, n), (N, m, m) -> P, K, S, Acl, status in place."""
+    """Batched doubling solve: (N, n, n), (N, n, m), (N, n, n), (N, m, m) -> P, status and (unless they have no rows) K, S, Acl in place."""
     N, n, m = B.shape
+    gains = K.shape[0] > 0
     for c in prange((N + CHUNK - 1) // CHUNK):
         w = workspace(n, m)
+        k, s, acl = np.empty((m, n)), np.empty((m, m)), np.empty((n, n))  # where the caller wants P alone
         for i in range(c * CHUNK, min(N, (c + 1) * CHUNK)):
-            status[i] = solve_one(A[i], B[i], Q[i], R[i], P[i], K[i], S[i], Acl[i], w)
+            if gains:
+                status[i] = solve_one(A[i], B[i], Q[i], R[i], P[i], K[i], S[i], Acl[i], w)
+            else:
+                status[i] = solve_one(A[i], B[i], Q[i], R[i], P[i], k, s, acl, w)
 
 
 @njit(cache=True, error_model="numpy")

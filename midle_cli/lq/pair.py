@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from midle_cli.lq.kernels import MAX_ITER, MAX_SQUARINGS, NONFINITE, NOT_CONVERGED, NOT_STABILISING, OK, R_NOT_PD, REL_TOL
+from midle_cli.lq.kernels import CHUNK, MAX_ITER, MAX_SQUARINGS, NONFINITE, NOT_CONVERGED, NOT_STABILISING, OK, R_NOT_PD, REL_TOL
 
 
 @njit(cache=True, error_model="numpy")
@@ -124,6 +124,12 @@ def pair_one(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.n
 @njit(cache=True, error_model="numpy", parallel=True)
 def pair_forward(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                  Acl: np.ndarray, status: np.ndarray) -> None:
-    """Batched 2-state, 1-input solve: (N, 2, 2), (N, 2, 1), (N, 2, 2), (N, 1, 1) -> outputs in place."""
-    for i in prange(A.shape[0]):
-        status[i] = pair_one(A[i], B[i], Q[i], R[i], P[i], K[i], S[i], Acl[i])
+    """Batched 2-state, 1-input solve: (N, 2, 2), (N, 2, 1), (N, 2, 2), (N, 1, 1) -> outputs in place (K, S, Acl unless they have no rows)."""
+    N, gains = A.shape[0], K.shape[0] > 0
+    for c in prange((N + CHUNK - 1) // CHUNK):
+        k, s, acl = np.empty((1, 2)), np.empty((1, 1)), np.empty((2, 2))  # where the caller wants P alone
+        for i in range(c * CHUNK, min(N, (c + 1) * CHUNK)):
+            if gains:
+                status[i] = pair_one(A[i], B[i], Q[i], R[i], P[i], K[i], S[i], Acl[i])
+            else:
+                status[i] = pair_one(A[i], B[i], Q[i], R[i], P[i], k, s, acl)
