@@ -38,14 +38,49 @@ def test_matches_the_policy_functions(kind: str) -> None:
     assert torch.allclose(lq.boltzmann_log_likelihood(*model, x, u, 3.0), expected, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("kind", ["pair", "diagonal", "doubling"])
-def test_gradcheck_in_every_input(kind: str) -> None:
+def test_gradcheck_in_every_input(kind: str, fused: bool) -> None:
+    # Diagonal models: perturbing an off-diagonal entry leaves the structure, so finite differences come from the general kernels.
     model = models(kind, 2, seed=3)
     g = torch.Generator().manual_seed(4)
     x = torch.randn(2, model.A.shape[-1], generator=g, dtype=f64)
     u = torch.randn(2, model.B.shape[-1], generator=g, dtype=f64)
     inputs = tuple(t.clone().requires_grad_(True) for t in (*model, x, u))
-    assert torch.autograd.gradcheck(lambda *t: lq.boltzmann_log_likelihood(*t, 2.0), inputs, eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda *t: lq.boltzmann_log_likelihood(*t, 2.0, fused=fused), inputs, eps=1e-6, atol=1e-5)
+
+
+def _value_and_gradients(route: str, model: LQModel, x: torch.Tensor, u: torch.Tensor, w: torch.Tensor) -> list[torch.Tensor]:
+    """log P and the gradient of sum_i w_i log P_i in every input, by one route: fused kernel, general kernels, or torch autograd."""
+    inputs = [t.clone().requires_grad_(True) for t in (*model, x, u)]
+    if route == "torch":  # the policy functions on solve_gain: torch operations, the DARE's own adjoint backward
+        m = LQModel(*inputs[:6])
+        logp = lq.log_likelihood(m, lq.solve(m), inputs[6], inputs[7], 3.0)
+    else:
+        logp = lq.boltzmann_log_likelihood(*inputs, 3.0, fused=route == "fused")
+    (logp * w).sum().backward()
+    return [logp.detach()] + [t.grad for t in inputs]  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("kind", ["pair", "diagonal", "doubling"])
+def test_every_route_gives_the_same_values_and_gradients(kind: str) -> None:
+    # 1,000 models through the fused kernel (the doubling structure has none: it falls back), the general kernels and torch autograd.
+    model = models(kind, 1000, seed=7)
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(1000, model.A.shape[-1], generator=g, dtype=f64)
+    u = torch.randn(1000, model.B.shape[-1], generator=g, dtype=f64)
+    w = 0.5 + torch.rand(1000, generator=g, dtype=f64)
+    fused, general, autograd = (_value_and_gradients(r, model, x, u, w) for r in ("fused", "general", "torch"))
+    # As for the DARE against scipy: a nearly uncontrollable model (huge P) is judged loosely, the rest to 1e-9.
+    P = lq.solve_dare(*model[:4])
+    sound = P.flatten(1).abs().amax(1) / model.Q.flatten(1).abs().amax(1) < 1e4
+    assert sound.float().mean() > 0.97
+    for other in (general, autograd):
+        assert torch.allclose(fused[0], other[0], rtol=1e-12, atol=1e-12)
+        for G, H in zip(fused[1:], other[1:]):
+            scale = H.flatten(1).abs().amax(1).clamp_min(1e-12)  # per model: its gradients span orders of magnitude
+            rel = (G - H).flatten(1).abs().amax(1) / scale
+            assert rel[sound].max() <= 1e-9 and rel.max() <= 1e-6
 
 
 def test_broadcast_inputs_get_summed_gradients() -> None:
@@ -59,6 +94,21 @@ def test_broadcast_inputs_get_summed_gradients() -> None:
     lq.boltzmann_log_likelihood(A5, *shared[1:], x, u, 2.0).sum().backward()
     assert A1.grad is not None and A5.grad is not None
     assert torch.allclose(A1.grad, A5.grad.sum(0), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_a_diagonal_model_with_indefinite_R_raises_and_an_off_diagonal_entry_leaves_the_closed_form(fused: bool) -> None:
+    model = models("diagonal", 4, seed=9)
+    x, u = torch.zeros(4, 3, dtype=f64), torch.zeros(4, 3, dtype=f64)
+    R = model.R.clone()
+    R[2, 1, 1] = -1.0
+    with pytest.raises(DareError, match=r"for 1 of 4 systems \(1 R not positive definite\); first: 2 "):
+        lq.boltzmann_log_likelihood(*model[:3], R, *model[4:], x, u, 1.0, fused=fused)
+    A = model.A.clone()
+    A[1, 0, 2] = 0.05  # one coupled model: the whole batch goes the general way, with the same answer for the others
+    mixed = lq.boltzmann_log_likelihood(A, *model[1:], x, u, 1.0, fused=fused)
+    alone = lq.boltzmann_log_likelihood(*model, x, u, 1.0, fused=fused)
+    assert torch.allclose(mixed[[0, 2, 3]], alone[[0, 2, 3]], rtol=1e-12, atol=0) and not torch.isclose(mixed[1], alone[1])
 
 
 def test_a_model_without_a_stabilising_solution_raises() -> None:

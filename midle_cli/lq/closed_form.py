@@ -46,8 +46,8 @@ def scalar_dare(a: float, b: float, q: float, r: float) -> float:
 
 @njit(cache=True, error_model="numpy")
 def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, s: int, n: int, P: np.ndarray, K: np.ndarray,
-                 S: np.ndarray, Acl: np.ndarray) -> int:
-    """System s of flat (N, n*n) batches: its P (and K, S, Acl where they have rows) and status, or NOT_DIAGONAL (nothing written)."""
+                 S: np.ndarray, Acl: np.ndarray, o: int) -> int:
+    """System s of flat (N, n*n) batches: its status, P into row o (and K, S, Acl where they have rows); NOT_DIAGONAL writes nothing."""
     nn = n * n
     for k in range(nn):
         if k % (n + 1) != 0 and (a[s, k] != 0.0 or b[s, k] != 0.0 or q[s, k] != 0.0 or r[s, k] != 0.0):  # NaN is != 0 too
@@ -62,18 +62,18 @@ def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, s: 
             return R_NOT_PD
     gains = K.shape[0] > 0
     for k in range(nn):
-        P[s, k] = 0.0
+        P[o, k] = 0.0
         if gains:
-            K[s, k], S[s, k], Acl[s, k] = 0.0, 0.0, 0.0
+            K[o, k], S[o, k], Acl[o, k] = 0.0, 0.0, 0.0
     stable = True
     for k in range(0, nn, n + 1):
         ak, bk, rk = a[s, k], b[s, k], r[s, k]
         p = scalar_dare(ak, bk, q[s, k], rk)
         sk = rk + bk * bk * p
-        P[s, k] = p
+        P[o, k] = p
         closed = ak * rk / sk  # a - b k
         if gains:
-            K[s, k], S[s, k], Acl[s, k] = bk * p * ak / sk, sk, closed
+            K[o, k], S[o, k], Acl[o, k] = bk * p * ak / sk, sk, closed
         stable = stable and math.isfinite(p) and abs(closed) < 1.0
     return OK if stable else NOT_STABILISING
 
@@ -92,4 +92,4 @@ def diagonal_forward(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
     rows = K.shape[0]
     Kf, Sf, Cf = K.reshape(rows, nn), S.reshape(rows, nn), Acl.reshape(rows, nn)
     for s in prange(N):
-        status[s] = diagonal_one(af, bf, qf, rf, s, n, Pf, Kf, Sf, Cf)
+        status[s] = diagonal_one(af, bf, qf, rf, s, n, Pf, Kf, Sf, Cf, s)
