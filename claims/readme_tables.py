@@ -1,7 +1,8 @@
 """Write README.md's reproduction and speed tables from the recorded artifacts, between their markers.
 
 The tables come from the report stats.json of each chain of claims/study.toml, recorded under
-claims/recorded/ by `make claims`, and from benchmarks/results.json, written by `make bench`.
+claims/recorded/ by `make claims`, from benchmarks/results.json, written by `make bench`, and from
+the paper artifact's claims.json that `make paper` records as claims/recorded/paper.json.
 Each table sits in README.md between ``<!-- table NAME -->`` and ``<!-- /table NAME -->``; run
 `make readme-tables` (this script) after re-recording, and `--check` to fail when the README
 differs from what the recordings give (tests/test_readme_tables.py does the same).
@@ -10,6 +11,7 @@ differs from what the recordings give (tests/test_readme_tables.py does the same
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -22,11 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
+from midle_cli.reporting.paper import table as claims_table  # noqa: E402
 from midle_cli.tasks import task_class  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BENCH = ROOT / "benchmarks" / "results.json"
+PAPER = ROOT / "claims" / "recorded" / "paper.json"
 BLOCK = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table (?P=name) -->)", re.S)
 NOT_RECORDED = "not recorded: run `make claims`"
 TEACHING = ("active-teach", "oracle", "passive-learn", "random")
@@ -108,24 +112,37 @@ def metric(stats: dict, baseline: str, name: str) -> float | None:
 
 
 def evaluation_table(recorded: list[tuple[pipeline.Chain, dict | None]], family: tuple[str, ...], cell: Callable[[dict, str], str],
-                     hypotheses: tuple[str, str]) -> list[str]:
-    """One row per chain that evaluates this family of baselines: a cell per baseline, then both hypotheses' verdicts."""
+                     hypotheses: tuple[str, str], pooled: dict[str, dict | None] | None = None) -> list[str]:
+    """One row per chain that evaluates this family of baselines (each seed of a pooled chain), then the pooled row after its seeds."""
     names = {"active-teach": "Active Teach", "oracle": "Oracle", "passive-learn": "Passive Learn", "random": "Random",
              "learning-assist": "Learning Assist", "static-assist": "Static Assist"}
     out = [row(["task", *(names[b] for b in family), *hypotheses]), row(["---"] * (len(family) + 3))]
+    last = {c.pool: c.name for c, _ in recorded if c.pool is not None}
     for chain, stats in recorded:
-        if "evaluate" not in chain.stages or (stats is not None and stats["evaluation"]["family"] != _family(family)):
+        if "evaluate" not in chain.stages or chain.task not in _tasks(family):
             continue
-        if stats is None:
-            if chain.task in _tasks(family):
-                out.append(row([label(chain), NOT_RECORDED, *[""] * (len(family) + 1)]))
-            continue
-        out.append(row([label(chain), *(cell(stats, b) for b in family), *(verdict(stats, h) for h in hypotheses)]))
+        seed = f", seed {chain.seed}" if chain.pool is not None and not chain.seed else ""
+        out.append(_evaluation_row(label(chain) + seed, stats, family, cell, hypotheses))
+        if chain.pool is not None and last[chain.pool] == chain.name:
+            members = [c.seed for c, _ in recorded if c.pool == chain.pool]
+            what = f"{label(dataclasses.replace(chain, seed=None))}, seeds {', '.join(map(str, members))} pooled"
+            out.append(_evaluation_row(f"**{what}**", (pooled or {}).get(chain.pool), family, cell, hypotheses))
     return out
 
 
-def _family(family: tuple[str, ...]) -> str:
-    return "teaching" if family == TEACHING else "assistance"
+def _evaluation_row(first: str, stats: dict | None, family: tuple[str, ...], cell: Callable[[dict, str], str],
+                    hypotheses: tuple[str, str]) -> str:
+    if stats is None:
+        return row([first, NOT_RECORDED, *[""] * (len(family) + 1)])
+    return row([first, *(cell(stats, b) for b in family), *(pooled_verdict(stats, h) for h in hypotheses)])
+
+
+def pooled_verdict(stats: dict[str, Any], hid: str) -> str:
+    """The verdict, and for a pooled report how many of its evaluations support the hypothesis alone."""
+    h = next(h for h in stats["hypotheses"] if h["id"] == hid)
+    each = h.get("per_evaluation")
+    alone = f"; alone: {sum(e['verdict'] == 'supported' for e in each)} of {len(each)} seeds" if each else ""
+    return verdict(stats, hid) + alone
 
 
 def _tasks(family: tuple[str, ...]) -> tuple[str, ...]:
@@ -157,15 +174,30 @@ def speed_table(results: dict[str, Any]) -> list[str]:
                       f"({m.get('processor')})."]
 
 
-def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording) -> dict[str, str]:
+def paper_table(path: Path) -> list[str]:
+    """The claims table of `make paper`'s paper artifact (claims/recorded/paper.json), with the study's reports it read."""
+    if not path.is_file():
+        return ["not recorded: run `make paper`"]
+    claims = json.loads(path.read_text())
+    reports = ", ".join(f"{p['chain']} {p['report']}" for p in claims["parts"])
+    return [*claims_table(claims["claims"]), "", f"Paper artifact {claims['id']} of study {claims['study']}; reports: {reports}."]
+
+
+def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording, paper: Path = PAPER) -> dict[str, str]:
     """Every table's text by marker name, from the recordings of the study's chains and the benchmark results."""
     study = pipeline.load(study_path)
-    recorded = [(c, json.loads(record(c.name).read_text()) if record(c.name).is_file() else None) for c in study.chains]
+
+    def read(name: str) -> dict | None:
+        return json.loads(record(name).read_text()) if record(name).is_file() else None
+
+    recorded = [(c, read(c.name)) for c in study.chains]
+    pooled = {name: read(name) for name in study.pools}
     out = {
         "h1": h1_table(recorded),
-        "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3")),
-        "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5")),
+        "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3"), pooled),
+        "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5"), pooled),
         "speed": speed_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
+        "paper": paper_table(paper),
     }
     return {name: "\n".join(lines) + "\n" for name, lines in out.items()}
 
