@@ -187,6 +187,30 @@ def fit() -> dict[str, Any]:
 
 
 @bench
+def fit_g1() -> dict[str, Any]:
+    """One epoch of the default fit on G1-sized demos: 100 simulated arm episodes of 360 frames (80 train, 20 validation)."""
+    from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, set_feature_scale, train
+    from midle_cli.tasks.robot_arm import RobotArm
+
+    task, episodes, steps = RobotArm(), 100, 360
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(episodes, g, demo=True)
+    traj = rollout(task, Learner(task, learner_config(task, None)), RandomCorrection(task, task.assist_scale, g), state, theta0,
+                   steps, 0.5, g)
+    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(episodes, steps, dtype=torch.bool), traj.theta)
+    train_seq, val_seq = seq.select(torch.arange(80)), seq.select(torch.arange(80, 100))
+    layout = task.layout
+    torch.manual_seed(0)
+    model = LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
+    set_feature_scale(model, train_seq)
+    torch.set_num_threads(1)
+    seconds = best_of(lambda: train(model, task, train_seq, val_seq, TrainConfig(epochs=1)), repeats=2)
+    torch.set_num_threads(2)
+    # an epoch: the training steps on 80 episodes plus the epoch's evaluation of all 100
+    return {"fit_g1_epoch_s": seconds, "fit_frames_per_s": 80 * steps / seconds}
+
+
+@bench
 def teach_env() -> dict[str, Any]:
     """The batched teaching env with f_phi in the loop (64 envs) against the same env one environment at a time."""
     import numpy as np
@@ -363,12 +387,14 @@ def pipeline_backends() -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")
+    parser.add_argument("--prefix", default="", help="put before each result's key: `PYTHONPATH=OLD_CHECKOUT python benchmarks/run.py "
+                        "--prefix before_ loglik` records older code's numbers beside this code's")
     args = parser.parse_args()
     torch.set_num_threads(2)
     results: dict[str, Any] = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     for name in args.names or list(BENCHES):
         print(f"running {name} ...", file=sys.stderr, flush=True)
-        results.update(BENCHES[name]())
+        results.update({args.prefix + key: value for key, value in BENCHES[name]().items()})
     results["machine"] = {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
                           "processor": platform.processor() or platform.machine()}
     RESULTS.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")

@@ -89,8 +89,8 @@ def pool(N: int) -> Iterator[None]:
 def _launch_keeping_torch_threads(numba: Any) -> None:
     """Start numba's thread pool (once per process) without changing torch's intra-op thread count.
 
-    Numba's OpenMP layer runs on the OpenMP runtime torch loaded, and starting it sets that
-    runtime's thread count to NUMBA_NUM_THREADS. Left alone, a first solve inside a stage that
+    An OpenMP layer (numba's, were it chosen over the work queue) runs on the OpenMP runtime torch
+    loaded, and starting it sets that runtime's thread count to NUMBA_NUM_THREADS. Left alone, a first solve inside a stage that
     runs torch on one thread would switch torch to every core for the rest of the stage, so the
     stage's bytes would depend on whether an earlier stage in the same process had solved a DARE.
     """
