@@ -392,7 +392,7 @@ def pipeline(
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
     wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
     log_file: Path = typer.Option(None, "--log-file", readable=False, help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
-    backend: str = typer.Option("local", "--backend", help="local (steps one after another here) or dask (ready steps as Dask tasks)."),
+    backend: str = typer.Option("local", "--backend", help="local (here; teach steps side by side) or dask (ready steps as Dask tasks)."),
     scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
     workers: int = typer.Option(2, "--workers", help="Local: processes a chain's teach steps run side by side in (1: one after "
                                 "another); with --backend dask and no --scheduler: LocalCluster worker processes [default: 2]."),
@@ -460,12 +460,12 @@ def config_show(
     if task is not None and stage in STAGE_CONFIGS and "task" not in {f.name for f in dataclasses.fields(STAGE_CONFIGS[stage])}:
         raise UsageError(f"--task does not apply to --stage {stage} (it reads the task from its input artifacts); fix: drop --task")
     resolved = resolve(stage, flags={f"{stage}.task": task, "learner.name": learner}, sets=set_, config_file=config, task_file=task_file)
-    values = resolved.as_dict(stage)
+    values = resolved.as_dict(stage, every_key=True)
     learner_name = resolved.learner.name if resolved.learner is not None else None
     if as_json:
         typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
         return
-    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage)
+    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage, every_key=True)
     typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
 
 
