@@ -69,6 +69,8 @@ def test_a_changed_recording_changes_the_table_and_its_verdict(generator, tmp_pa
     stats["fit"]["theta_error_best"], stats["fit"]["theta_error_epoch0"] = 0.25, 0.5
     h1 = stats["hypotheses"][0]
     h1["verdict"], h1["checks"][0]["passed"], h1["checks"][0]["value"] = "not supported", False, 0.02
+    for check in h1["checks"][1:]:  # only the changed criterion fails, whatever the recording's others did
+        check["passed"] = True
     copy.write_text(json.dumps(stats))
     lines = generator.tables(record=record)["h1"].splitlines()
     first = next(line for line in lines if line.startswith(f"| {generator.label(chain)} |"))
