@@ -32,7 +32,8 @@ TASKS: dict[str, dict[str, str]] = {
         "demo_spread": OURS,
     },
     "preference-influence": {
-        **_TASK_COMMON, "theta_star": LATER, "theta_0": PAPER, "B": PAPER, "R": OURS, "cup": OURS, "x0": OURS, "start_spread": OURS,
+        **_TASK_COMMON, "theta_star": LATER, "theta_0": PAPER, "B": PAPER, "R": OURS, "goals": OURS, "reach_steps": OURS, "x0": OURS,
+        "start_spread": OURS,
         "demo_spread": OURS, "theta_low": OURS, "theta_high": OURS, "bayes_grid": OURS, "bayes_prior_width": OURS,
     },
     # a task file's robot: its defaults are the robot arm in linear form, so they share the arm's sources

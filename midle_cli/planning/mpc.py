@@ -211,7 +211,8 @@ class Planner:
             next_state = task.advance(state, task.next_state(state, u))
             s = self.model.update(s, state, u_h, u, next_state)
             theta = self.model.theta(s).to(torch.float64)
-            r = task.robot_reward(theta, next_state, u, u_h) + (1.0 - cfg.effort_weight) * (u - u_h).square().sum(-1)
+            scored = TaskState(next_state.x, state.phase, state.goal)  # x' against the step's own goal, as evaluate scores it
+            r = task.robot_reward(theta, scored, u, u_h) + (1.0 - cfg.effort_weight) * (u - u_h).square().sum(-1)
             total = total + cfg.discount**k * r
             state = next_state
             if k + 1 < z.shape[1]:

@@ -35,6 +35,8 @@ class ThetaLayout(NamedTuple):
     simplex: bool = False
     implied: str = ""
     """Name of the belief's last probability, 1 minus the others (simplex layouts)."""
+    total: float = 0.0
+    """Fixed sum of the entries (> 0: theta keeps this sum, e.g. a trace-normalised diag Q; 0: no constraint)."""
 
     @property
     def dim(self) -> int:
@@ -51,6 +53,8 @@ class ThetaLayout(NamedTuple):
         """Map (..., d) values into the layout's bounds (clamp; simplex projection for beliefs)."""
         low = torch.tensor(self.low, dtype=theta.dtype, device=theta.device)
         high = torch.tensor(self.high, dtype=theta.dtype, device=theta.device)
+        if self.total > 0:
+            return _project_capped_sum(theta, low, high, self.total)
         if not self.simplex:
             return torch.maximum(torch.minimum(theta, high), low)
         full = torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1)
@@ -68,11 +72,34 @@ def _project_simplex(v: Tensor) -> Tensor:
     return (v - tau).clamp_min(0.0)
 
 
+def _project_capped_sum(v: Tensor, low: Tensor, high: Tensor, total: float, iterations: int = 60) -> Tensor:
+    """Euclidean projection of (..., d) vectors onto {low <= theta <= high, sum(theta) = total}.
+
+    The projection is clamp(v - tau, low, high) for the shift tau that meets the sum. The sum falls
+    monotonically in tau, so bisection finds which entries sit at a bound; tau then follows in
+    closed form from the free entries (exact, and differentiable in v).
+    """
+    lo_tau = (v - high).amin(-1, keepdim=True)  # every entry at its upper bound: the sum is sum(high) >= total
+    hi_tau = (v - low).amax(-1, keepdim=True)  # every entry at its lower bound: the sum is sum(low) <= total
+    with torch.no_grad():
+        for _ in range(iterations):  # 60 halvings shrink the bracket below float64 resolution
+            tau = 0.5 * (lo_tau + hi_tau)
+            over = torch.maximum(torch.minimum(v - tau, high), low).sum(-1, keepdim=True) > total
+            lo_tau, hi_tau = torch.where(over, tau, lo_tau), torch.where(over, hi_tau, tau)
+        shifted = v - 0.5 * (lo_tau + hi_tau)
+        at_low, at_high = shifted <= low, shifted >= high
+    free = ~(at_low | at_high)
+    pinned = torch.where(at_low, low, torch.zeros_like(v)) + torch.where(at_high, high, torch.zeros_like(v))
+    n_free = free.sum(-1, keepdim=True).clamp_min(1)
+    tau = (torch.where(free, v, torch.zeros_like(v)).sum(-1, keepdim=True) - (total - pinned.sum(-1, keepdim=True))) / n_free
+    return torch.maximum(torch.minimum(v - tau, high), low)
+
+
 class TaskState(NamedTuple):
     """Physical state of a batch of episodes and the goal the task asks for."""
 
     x: Tensor  # (E, n) state
-    phase: Tensor  # (E,) int64: index of the current goal (0 where the task has one goal)
+    phase: Tensor  # (E,) int64: index of the current goal (0 where the task has one goal), or steps done where goals follow a clock
     goal: Tensor  # (E, n) the current goal x_g (recorded as observation.goal)
 
 

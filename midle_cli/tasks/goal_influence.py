@@ -14,6 +14,18 @@ episode at a random strength up to action_bound, held or ramped, plus white nois
 is jittered by demo_theta0_spread = 0.8 = max |theta* - theta_0| (b_1 0.8 -> 0). Measured at
 seed 0, 50 demos, one prior: under white noise alone every belief drifts to tray 1 (b_3
 never rises); under structured pushes b_1 ranges over [0, 1] and b_2 over [0, 0.85].
+
+Why Learning Assist paid in task cost (4.05 against Static Assist's 2.22) when its f_phi was fitted
+to white-noise demos: that f_phi held b_3 at 0.01-0.02 under every robot, so in its MDP the human
+never gave in. Fitted to the structured demos (seed 0, 50 demos, 50 epochs), f_phi follows the
+rise: under a full push towards tray 3 the true b_3 goes 0.10 -> 0.65 over the 40 steps and f_phi's
+0.17 -> 0.71 (too fast early: 0.32 against 0.12 at step 5). The reward's cost term ranks the robots
+alike in the three MDPs (mean return of 256 episodes; f_phi / true learner / theta held at theta_0):
+a push proportional to the distance to u* (a = k (u* - uH) / alpha) at k = 0.5 scores -3.5 / -5.0 /
+-7.1, at k = 1 -3.8 / -5.0 / -7.6, a constant full-bound push towards tray 3 -10.7 / -10.4 / -10.7
+(it overshoots the tray: task cost 8.0 against 2.2 at k = 1, for the same final b_3), no push
+-13.1 / -16.6 / -15.0. So f_phi's MDP no longer rewards pushing all episode; it is optimistic (the
+human gives in sooner than the truth).
 """
 
 from __future__ import annotations

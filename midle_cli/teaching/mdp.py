@@ -105,7 +105,8 @@ class TeachingMDP:
         u = u_h + self.alpha * a
         next_state = task.advance(state, task.next_state(state, u))
         self.theta = self._next_theta(state, u_h, u, next_state)
-        reward = task.robot_reward(self.theta, next_state, u, u_h)
+        # scored at x' against the goal of the step taken, as evaluate scores it (goals on a clock move on after the step)
+        reward = task.robot_reward(self.theta, TaskState(next_state.x, state.phase, state.goal), u, u_h)
         self.state, self.t = next_state, self.t + 1
         self.u_h = self._human(next_state)
         obs = observation(task, next_state, self.theta, self.u_h, self.t)
