@@ -356,3 +356,27 @@ def test_a_two_operator_recording_goes_ingest_identify_fit_predict_report_with_i
     assert report.exit_code == 0, report.stderr
     people = json.loads(report.stdout)["participants"]
     assert people["participants"] == ["p01", "p02"] and len(people["episodes"]) == 8
+
+
+@pytest.mark.slow
+def test_a_lift_like_robosuite_recording_goes_ingest_identify_fit_predict_report_with_its_own_task_file(cli, store, tmp_path) -> None:
+    # the bundled raw robosuite file: states and actions only, the end effector replayed through its model_file
+    path, mapping, s = str(EXAMPLES / "robosuite_arm/demo.hdf5"), str(EXAMPLES / "robosuite.toml"), ("--store", str(store))
+    ingest(cli, store, path, "--mapping", mapping)
+    found = cli("task", "identify", "--out", str(tmp_path / "lift.toml"), *s, "--json")
+    assert found.exit_code == 0, found.stderr
+    out = json.loads(found.stdout)
+    v_per_command = np.diag(np.array(out["B"])) * 20.0  # the grid is the source's 20 Hz
+    assert np.all(v_per_command > 0) and max(out["r2"]) > 0.9, out
+    own = cli("ingest", path, "--mapping", mapping, "--task-file", str(tmp_path / "lift.toml"), *s, "--json")
+    assert own.exit_code == 0, own.stderr
+    own_out = json.loads(own.stdout)
+    assert own_out["fps_reason"] == "1/task.dt, task.dt = 0.05 s" and not [w for w in own_out["warnings"] if "not task" in w]
+    for command in (("fit", "--epochs", "2", "--set", "fit.response_episodes=0"), ("predict",)):
+        result = cli(*command, *s, "--json")
+        assert result.exit_code == 0, result.stderr
+    report = cli("report", "--model", "latest", "--demos", "latest", *s, "--json")
+    assert report.exit_code == 0, report.stderr
+    people = json.loads(report.stdout)["participants"]
+    assert len(people["episodes"]) == 2 and len(people["episodes"][0]["theta_hat_first"]) == len(people["theta_names"])
+    assert any(f["file"] == "figures/participants_theta.png" for f in json.loads(report.stdout)["figures"])

@@ -201,6 +201,13 @@ def test_g1_with_its_identified_task_file_ingests_without_a_wrong_task_warning(c
     assert again.exit_code == 0, again.stderr
     warnings = json.loads(again.stdout)["warnings"]
     assert not [w for w in warnings if "not task" in w], warnings
+    for command in (("fit", "--epochs", "1", "--set", "fit.response_episodes=0"), ("predict",)):
+        result = cli(*command, "--store", str(store), "--json")
+        assert result.exit_code == 0, result.stderr
+    report = cli("report", "--model", "latest", "--demos", "latest", "--format", "json", "--store", str(store), "--json")
+    assert report.exit_code == 0, report.stderr
+    people = json.loads(report.stdout)["participants"]
+    assert len(people["episodes"]) == json.loads(again.stdout)["episodes"] and people["participants"]
 
 
 def _set_fps(root: Path, fps: object) -> None:
