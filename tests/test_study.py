@@ -46,6 +46,10 @@ def study(participants: int, trials: int = 2, labels=LABELS):
 
 def test_each_trial_starts_from_the_internal_model_the_previous_one_ended_with() -> None:
     conditions, runs = study(3, trials=3)
+    lines: list[tuple[int, int, str]] = []
+    simulate_study(conditions[:1], LEARNER, 1, 2, 0.5, 0, lambda c, t: PassiveRobot(), lambda task, e: LinearDynamics(task),
+                   lambda *a: lines.append(a))
+    assert lines == [(1, 2, "trial 1/2 of active-teaching/bias-x"), (2, 2, "trial 2/2 of active-teaching/bias-x")]
     for c, cond in enumerate(conditions):
         mine = [r.trajectory for r in runs if r.condition == c]
         for before, after in zip(mine, mine[1:]):

@@ -105,7 +105,7 @@ def run(
     if found is not None:
         return found
     if cfg.conditions:
-        data = _user_study(resolved, store, policies, arts, config)
+        data = _user_study(resolved, store, policies, arts, config, progress)
     else:
         data = _demos(resolved, store, policies[0] if policies else None, arts[0] if arts else None, config, progress)
     with store.writer(KIND, aid) as folder:
@@ -148,6 +148,7 @@ def _demos(
 
 def _user_study(
     resolved: Resolved[SimulateConfig], store: Store, policies: list[str], arts: list[Artifact | None], config: dict[str, Any],
+    progress: Progress | None = None,
 ) -> demos_io.DemosData:
     """The simulated user study's demos: participants x conditions x trials episodes, ordered by participant."""
     cfg, task, learner_cfg = resolved.stage, resolved.task, resolved.learner
@@ -161,7 +162,7 @@ def _user_study(
         return policy_robot(store, art, name, cond.task, theta0, resolved, generator, episodes=cfg.participants)
 
     runs = study.simulate_study(conditions, learner_cfg, cfg.participants, cfg.trials, cfg.alpha, cfg.seed, robot_for,
-                                lambda t, episodes: make_dynamics(t, cfg.physics, episodes))
+                                lambda t, episodes: make_dynamics(t, cfg.physics, episodes), progress)
     traj, keys = study.stack(runs)
     check_finite(traj, task)
     data = to_demos(traj, task, seed=cfg.seed, learner=learner_cfg.name, config=config, alpha=cfg.alpha)

@@ -96,9 +96,12 @@ DynamicsFor = Callable[[Task, int], Dynamics]
 
 def simulate_study(
     conditions: Sequence[StudyCondition], learner: LearnerConfig, participants: int, trials: int, alpha: float, seed: int,
-    robot_for: RobotFor, dynamics_for: DynamicsFor,
+    robot_for: RobotFor, dynamics_for: DynamicsFor, progress: Callable[[int, int, str], None] | None = None,
 ) -> list[StudyRun]:
-    """Every participant through every condition, ``trials`` episodes each, theta carried from trial to trial."""
+    """Every participant through every condition, ``trials`` episodes each, theta carried from trial to trial.
+
+    ``progress(done, total, what)`` is called after each condition's trial.
+    """
     seeds = participant_seeds(seed, participants)
     base = conditions[0].task
     theta0 = base.initial_theta(participants, Draws.per_row(seeds), demo=True)  # (P, d) each participant's prior
@@ -112,6 +115,8 @@ def simulate_study(
             traj = rollout(cond.task, Learner(cond.task, learner), robot, state, theta, cond.task.steps, alpha, draws,
                            dynamics=dynamics_for(cond.task, participants))
             runs.append(StudyRun(c, trial, traj))
+            if progress is not None:
+                progress(len(runs), len(conditions) * trials, f"trial {trial + 1}/{trials} of {cond.label}")
             theta = traj.theta_next[:, -1].clone()  # the next trial starts where this one's learning ended
     return runs
 
