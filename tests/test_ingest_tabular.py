@@ -283,3 +283,23 @@ def test_logs_over_the_row_limit_are_refused_by_their_line_count_before_parsing(
     assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert f"{a}, {b}: 9 lines, more than the 8 source rows one ingest run reads" in result.stderr
     assert not store.exists()
+
+
+def test_csv_rows_split_from_the_text_exactly_as_from_a_file_opened_with_newline_empty() -> None:
+    import csv
+    import io
+    import random
+
+    from midle_cli.ingest.tabular import LINE
+
+    rng = random.Random(1)
+    pieces = ["a", ",", '"', "\n", "\r", "\r\n", " ", "\x0b", "\u2028", "x;y", '""', "\t"]
+    for _ in range(1000):
+        text = "".join(rng.choice(pieces) for _ in range(rng.randint(0, 30)))
+        got, expected = [], []
+        for rows, out in ((csv.reader(m.group() for m in LINE.finditer(text)), got), (csv.reader(io.StringIO(text, newline="")), expected)):
+            try:
+                out += list(rows)
+            except csv.Error as exc:
+                out.append(str(exc))
+        assert got == expected, repr(text)

@@ -46,6 +46,7 @@ def _readers(kind: str, id: str) -> list[tuple[str, ...]]:
         "evaluation": [("report", "--evaluation", id)],
         "report": [],
         "predictions": [],
+        "paper": [],
     }
     return [("verify", id, "--kind", kind), *quick[kind]]
 
@@ -55,6 +56,9 @@ def planted_store(study_store, tmp_path_factory) -> Path:
     store = copy_store(study_store[1], tmp_path_factory.mktemp("untrusted") / "store")
     code, _, err = midle("predict", "--store", str(store))
     assert code == 0, err
+    from midle_cli.stages import paper  # a study with paper = true makes one; the miniature study does not
+
+    paper.run("small", Store(store), [paper.Source("lander", "lunar-lander, likelihood learner", Store(store).resolve("report").id)])
     return store
 
 

@@ -8,8 +8,8 @@ path into nested objects (``pose.position.x``), an entry of a list (``pos[0]``) 
 from __future__ import annotations
 
 import csv
-import io
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +37,15 @@ from midle_cli.ingest.source import (
 )
 
 TIME_DEFAULTS = ("timestamp", "time", "t")
+BATCH_ROWS = 65_536  # CSV rows held as Python lists at a time before they become Arrow strings
+# one line with its ending, as a file opened with newline="" yields it (\n, \r\n or a lone \r), without copying the text
+LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+$")
 
 
 class Table:
     """Rows of one file as a lookup of references to cell lists."""
 
-    def __init__(self, path: Path, columns: dict[str, list[Any]], records: list[Any] | None, bad: np.ndarray):
+    def __init__(self, path: Path, columns: dict[str, pa.ChunkedArray], records: list[Any] | None, bad: np.ndarray):
         self.path, self.columns, self.records, self.bad = path, columns, records, bad
         self.length = len(bad)
 
@@ -55,7 +58,7 @@ class Table:
     def cells(self, ref: str, rows: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """(N, k) numbers and statuses of one reference over some rows, and the entries' labels."""
         if self.records is None:
-            values, status = parse_numbers([self.columns[ref][i] for i in rows])
+            values, status = parse_numbers(self.columns[ref].take(rows).to_pylist())
             return values[:, None], status[:, None], [ref]
         return _json_cells(self.records, rows, ref, where)
 
@@ -139,30 +142,59 @@ def _lines(path: Path) -> int:
 
 
 def read_csv(path: Path, delimiter: str | None) -> tuple[Table, pa.Table]:
-    """A CSV file as a Table and its raw text cells."""
+    """A CSV file as a Table and its raw text cells (held as Arrow strings, converted BATCH_ROWS rows at a time)."""
     text = _read_text(path)
-    first = text.splitlines()[0]
+    first = text[:1 << 16].splitlines()[0]
     delim = delimiter or max([",", ";", "\t", "|"], key=first.count)
+    rows = csv.reader((m.group() for m in LINE.finditer(text)), delimiter=delim)
     try:
-        rows = list(csv.reader(io.StringIO(text, newline=""), delimiter=delim))
+        header = next(rows)
+        dupes = sorted({h for h in header if header.count(h) > 1})
+        if dupes:
+            raise InvalidInputError(f"{path}: column '{dupes[0]}' appears more than once in the header; fix: rename one of them")
+        cells = _Cells(header)
+        batch: list[list[str]] = []
+        for row in rows:
+            if row:
+                batch.append(row)
+            if len(batch) == BATCH_ROWS:
+                cells.add(batch)
+                batch = []
+        cells.add(batch)
     except csv.Error as exc:
         raise InvalidInputError(f"{path}: not a readable CSV file ({exc}); fix: check the quoting and the delimiter") from None
-    header, body = rows[0], [r for r in rows[1:] if r]
-    dupes = sorted({h for h in header if header.count(h) > 1})
-    if dupes:
-        raise InvalidInputError(f"{path}: column '{dupes[0]}' appears more than once in the header; fix: rename one of them")
-    if not body:
+    del text, rows  # the cells are Arrow strings now
+    if not cells.length:
         raise InvalidInputError(f"{path}: has a header ({', '.join(header[:20])}) but no rows")
-    width = len(header)
-    bad = np.array(["" if len(r) == width else "wrong_field_count" for r in body], dtype=object)
-    columns = {h: [r[j] if j < len(r) else None for r in body] for j, h in enumerate(header)}
-    arrays = {h: pa.array(v, type=pa.string()) for h, v in columns.items()}
+    bad = np.concatenate(cells.bad)
+    columns = {h: pa.chunked_array(parts, pa.string()) for h, parts in cells.columns.items()}
+    arrays = dict(columns)
     if (bad != "").any():
         extra = "_extra_fields"
         while extra in arrays:
             extra += "_"
-        arrays[extra] = pa.array([json.dumps(r[width:]) if len(r) > width else None for r in body], type=pa.string())
+        arrays[extra] = pa.chunked_array(cells.extra, pa.string())
     return Table(path, columns, None, bad), pa.table(arrays)
+
+
+class _Cells:
+    """A CSV body converted batch by batch: each column's Arrow chunks, the fields past the header's width, a reason per row."""
+
+    def __init__(self, header: list[str]) -> None:
+        self.width, self.length = len(header), 0
+        self.columns: dict[str, list[pa.Array]] = {h: [] for h in header}
+        self.extra: list[pa.Array] = []
+        self.bad: list[np.ndarray] = []
+
+    def add(self, batch: list[list[str]]) -> None:
+        """Append a batch of rows (a row short of fields gets nulls, a longer one keeps the rest as JSON)."""
+        if not batch and self.length:
+            return
+        for j, cells in enumerate(self.columns.values()):
+            cells.append(pa.array([r[j] if j < len(r) else None for r in batch], type=pa.string()))
+        self.extra.append(pa.array([json.dumps(r[self.width:]) if len(r) > self.width else None for r in batch], type=pa.string()))
+        self.bad.append(np.array(["" if len(r) == self.width else "wrong_field_count" for r in batch], dtype=object))
+        self.length += len(batch)
 
 
 def read_jsonl(path: Path) -> tuple[Table, pa.Table]:
@@ -271,7 +303,7 @@ def _episodes(table: Table, mapping: Mapping, ctx: ReadContext, raw_file: str) -
 
 def _texts(table: Table, ref: str, rows: np.ndarray) -> list[Any]:
     if table.records is None:
-        return [table.columns[ref][i] for i in rows]
+        return table.columns[ref].take(rows).to_pylist()
     return [_lookup(table.records[i], ref)[1] for i in rows]
 
 
