@@ -157,10 +157,13 @@ def simulate(
 @app.command()
 @_errors
 def fit(
-    demos: str = typer.Option(None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]."),
+    demos: list[str] = typer.Option(
+        None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]; repeat to pool several of one task."
+    ),
     task: str = typer.Option(None, "--task", help="Expected task of the demos (an error if they are another)."),
     task_file: Path = TaskFileOpt,
     epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: 50]."),
+    ensemble: int = typer.Option(None, "--ensemble", help="Members K of the model, each fitted to a bootstrap resample [default: 1]."),
     seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: 0]."),
     device: str = typer.Option(None, "--device", help="cpu or cuda [default: cpu]."),
     init_from: str = typer.Option(None, "--init-from", help="Fine-tune this model artifact (e.g. 'latest') instead of starting afresh."),
@@ -175,19 +178,23 @@ def fit(
 ) -> None:
     """Fit f_phi, the transformer model of how the human learns, to demos; writes a model artifact.
 
-    Example: midle fit --demos latest --epochs 50   |   midle fit --score-only --model latest --demos 3f9a
+    Example: midle fit --demos latest --epochs 50   |   midle fit --demos 3f9a --demos 7c21 --ensemble 5
     """
     from midle_cli.stages import fit as stage
 
-    st = open_store(store)
+    st, first, more = open_store(store), (demos[0] if demos else None), (demos or [])[1:]
     if score_only:
-        out = stage.score_only(st, model, demos)
+        if more:
+            raise UsageError(f"--score-only scores one demos artifact, got {len(demos)} --demos; fix: give --demos once")
+        out = stage.score_only(st, model, first)
         text = f"{out['flagged']} of {len(out['episodes'])} episodes below the {out['quantile']} quantile ({out['threshold']:.3f})"
         emit(out, as_json, text)
         return
-    flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
-    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), demos)
-    run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=art, init_from=init_from, force=force, progress=bar))
+    flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None,
+             "fit.ensemble": ensemble}
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), first)
+    pooled = [art, *more]
+    run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=pooled, init_from=init_from, force=force, progress=bar))
 
 
 @app.command()

@@ -26,6 +26,7 @@ __all__ = [  # with the names code imported from here before the settings engine
 ]
 
 MAX_SEED = 2**63 - 1
+MAX_ENSEMBLE = 64  # members of one model: each is a whole fit, so more is a mistake rather than a plan
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
 
 
@@ -152,6 +153,8 @@ class FitConfig:
     """Held-out episodes simulated with the demos' learner to score f_phi's response to another robot (0: none)."""
     response_robot: str = "auto"
     """Their robot: auto (switching; structured for switching demos), structured, noise or switching."""
+    ensemble: int = 1
+    """Members K: K > 1 fits K models, member k on a bootstrap resample of the training episodes with seed + k (1: one model)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -174,6 +177,8 @@ class FitConfig:
                              f"{self.response_episodes} and '{self.response_robot}'; fix: --set fit.response_episodes=50")
         if not 0.0 < self.ood_quantile < 1.0:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
+        if not 1 <= self.ensemble <= MAX_ENSEMBLE:
+            raise UsageError(f"fit.ensemble must be in [1, {MAX_ENSEMBLE}] members, got {self.ensemble}; fix: --set fit.ensemble=5")
         if self.device not in ("cpu", "cuda"):
             raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
         for item in self.episodes_where:

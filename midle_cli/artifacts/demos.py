@@ -244,3 +244,39 @@ def read(folder: Path) -> DemosData:
     data = DemosData(frames, episodes, names, float(info["fps"]), info["midle"])
     validate(data, str(folder))
     return data
+
+
+def concatenate(parts: list[DemosData], ids: list[str]) -> DemosData:
+    """Several demos of one task as one dataset: episodes in order, those of each later part numbered on after the last.
+
+    Frame columns are the ones every part has; an episode column some part lacks is None there.
+    The task and rate must agree; the first part's 'midle' block (learner, robot, alpha) is kept.
+    """
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    for data, aid in zip(parts[1:], ids[1:]):
+        if data.midle["task"] != first.midle["task"] or data.fps != first.fps:
+            raise InvalidInputError(
+                f"demos {aid} ({data.midle['task']['name']}, {data.fps:g} fps) cannot be pooled with demos {ids[0]} "
+                f"({first.midle['task']['name']}, {first.fps:g} fps): the task's constants and the rate must be the same; "
+                "fix: fit demos of one task and rate together"
+            )
+    columns = [c for c in first.frames if all(c in p.frames for p in parts)]
+    frames = {c: np.concatenate([p.frames[c] for p in parts]) for c in columns}
+    keys = list(dict.fromkeys(k for p in parts for k in p.episodes))
+    episodes: dict[str, list[Any]] = {k: [] for k in keys}
+    offset_frames, offset_episodes = 0, 0
+    for p in parts:
+        shift = {"dataset_from_index": offset_frames, "dataset_to_index": offset_frames, "episode_index": offset_episodes}
+        for k in keys:
+            values = p.episodes.get(k, [None] * p.num_episodes)
+            episodes[k] += [v + shift[k] for v in values] if k in shift else values
+        offset_frames += p.num_frames
+        offset_episodes = max(episodes["episode_index"]) + 1
+    frames["index"] = np.arange(len(frames["index"]), dtype=frames["index"].dtype)
+    frames["episode_index"] = np.repeat(np.asarray(episodes["episode_index"], dtype=frames["episode_index"].dtype),
+                                        np.asarray(episodes["length"]))
+    data = DemosData(frames, episodes, first.names, first.fps, first.midle)
+    validate(data, "demos " + " + ".join(ids))
+    return data

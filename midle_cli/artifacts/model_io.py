@@ -14,27 +14,36 @@ import pyarrow.parquet as pq
 import torch
 
 from midle_cli.errors import ArtifactError
-from midle_cli.model import EpochRecord, LearningDynamicsModel, ModelConfig
+from midle_cli.model import EpochRecord, FPhi, LearningDynamicsModel, ModelConfig, ModelEnsemble
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
 
 
 def write(
-    folder: Path, model: LearningDynamicsModel, meta: dict[str, Any], curve: list[EpochRecord], validation: dict[str, list[Any]]
+    folder: Path, model: FPhi, meta: dict[str, Any], curve: list[EpochRecord], validation: dict[str, list[Any]]
 ) -> None:
-    """Write the weights, model.json (with the model config), the curve and the validation scores."""
+    """Write the weights, model.json (with the model config), the curve and the validation scores.
+
+    An ensemble's weights are one state dict whose keys are ``members.<k>.<name>``; its
+    model.json holds an ``ensemble`` block (``members``: K, ...) that ``read`` goes by.
+    """
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, folder / WEIGHTS)
     (folder / META).write_text(json.dumps({"model_config": asdict(model.cfg), **meta}, indent=2, sort_keys=True) + "\n")
     pq.write_table(pa.table({name: [getattr(r, name) for r in curve] for name in EpochRecord._fields}), folder / CURVE)
     pq.write_table(pa.table(validation), folder / VALIDATION)
 
 
-def read(folder: Path) -> tuple[LearningDynamicsModel, dict[str, Any]]:
-    """The model (in eval mode, on the CPU) and the content of model.json."""
+def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
+    """The model or ensemble (in eval mode, on the CPU) and the content of model.json."""
     try:
         meta = json.loads((folder / META).read_text())
         cfg = meta["model_config"]
-        model = LearningDynamicsModel(ModelConfig(**{**cfg, "theta_low": tuple(cfg["theta_low"]), "theta_high": tuple(cfg["theta_high"])}))
+        config = ModelConfig(**{**cfg, "theta_low": tuple(cfg["theta_low"]), "theta_high": tuple(cfg["theta_high"])})
+        members = int(meta.get("ensemble", {}).get("members", 1))
+        if members < 1:
+            raise ValueError(f"ensemble.members is {members}, expected at least 1")
+        model: FPhi = (LearningDynamicsModel(config) if members == 1 else
+                       ModelEnsemble([LearningDynamicsModel(config) for _ in range(members)]))
         with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file before refusing it
             warnings.simplefilter("ignore")
             state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)

@@ -13,7 +13,7 @@ import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -22,6 +22,9 @@ from midle_cli.errors import InvalidInputError
 from midle_cli.model.sequences import Sequences
 from midle_cli.model.transformer import LearningDynamicsModel
 from midle_cli.tasks import Task, TaskState
+
+if TYPE_CHECKING:
+    from midle_cli.model.ensemble import ModelEnsemble
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,7 @@ class Scores(NamedTuple):
     theta: Tensor  # (B, T, d) predicted theta_t
 
 
-def score(model: LearningDynamicsModel, task: Task, seq: Sequences) -> Scores:
+def score(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences) -> Scores:
     """log P(uH_t | x_t; theta_t) for every step, theta_t predicted from the steps before t."""
     steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
     theta = model(steps)[:, :-1]  # (B, T, d): theta_0 .. theta_{T-1}
@@ -102,7 +105,7 @@ def episode_theta_errors(scores: Scores, seq: Sequences) -> tuple[Tensor, Tensor
     return err, ref
 
 
-def evaluate(model: LearningDynamicsModel, task: Task, seq: Sequences) -> tuple[float, tuple[float, float], Tensor]:
+def evaluate(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences) -> tuple[float, tuple[float, float], Tensor]:
     """(mean log-likelihood per step, theta errors, per-episode mean log-likelihood (B,))."""
     model.eval()
     with torch.no_grad():

@@ -31,7 +31,7 @@ from torch import Tensor
 from midle_cli import lq
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerState
-from midle_cli.model import KVCache, LearningDynamicsModel
+from midle_cli.model import FPhi, KVCache
 from midle_cli.tasks import Task, TaskState
 
 METHODS = ("adam", "cem")
@@ -147,7 +147,7 @@ class FittedState(NamedTuple):
 class FittedLearning:
     """The fitted learning-dynamics model f_phi (Active Teach, Learning Assist)."""
 
-    def __init__(self, task: Task, model: LearningDynamicsModel):
+    def __init__(self, task: Task, model: FPhi):
         self.task, self.model = task, model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)  # plans differentiate in the robot's actions, never in phi

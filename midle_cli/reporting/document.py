@@ -97,6 +97,12 @@ def _fit(fit: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
         pairs = ", ".join(f"{n} {fmt(response['slope'][n])} / {fmt(response['correlation'][n])}" for n in response["slope"])
         text += (f" Response to the robot ({response['episodes']} held-out episodes of the {response['robot']} robot, demos made by "
                  f"{response['demos_robot']}; slope / correlation of predicted against true change of theta over an episode): {pairs}.")
+    ensemble = fit.get("ensemble")
+    if ensemble:
+        spread = ", ".join(f"{n} {fmt(v)}" for n, v in ensemble["disagreement"].items())
+        text += (f" An ensemble of {ensemble['members']} members ({ensemble['resample']}; best epochs "
+                 f"{', '.join(str(b) for b in ensemble['best_epochs'])}); theta^_t is their mean; the members' disagreement "
+                 f"(standard deviation of theta^_t, mean over validation frames): {spread}.")
     return [Block("heading", f"Fit: model {fit['id']}"), Block("text", text)] + [Block("figure", figure=f) for f in figures]
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.model import LearningDynamicsModel, pad_episodes, score
+from midle_cli.model import FPhi, pad_episodes, score
 from midle_cli.reporting.figures import OTHER, FigureFile, new_figure, save
 from midle_cli.tasks import Task, checks
 
@@ -25,7 +25,7 @@ NAMES = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_
 LINESTYLES = ("-", "--", ":", "-.")
 
 
-def predictions(data: DemosData, model: LearningDynamicsModel, task: Task) -> tuple[np.ndarray, np.ndarray]:
+def predictions(data: DemosData, model: FPhi, task: Task) -> tuple[np.ndarray, np.ndarray]:
     """theta^_t (N, d) and log P(uH_t | x_t; theta^_t) (N,) for every frame of the demos, in their order."""
     lengths = [int(k) for k in data.episodes["length"]]
     seq = pad_episodes({k: data.frames[c] for k, c in NAMES.items()}, lengths)
@@ -34,7 +34,7 @@ def predictions(data: DemosData, model: LearningDynamicsModel, task: Task) -> tu
     return found.theta[seq.mask].numpy(), found.loglik[seq.mask].numpy()
 
 
-def analyse(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], task: Task) -> tuple[dict[str, Any], np.ndarray]:
+def analyse(data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], task: Task) -> tuple[dict[str, Any], np.ndarray]:
     """The participants part of stats.json, and theta^_t per frame (for the figure)."""
     theta_hat, loglik = predictions(data, model, task)
     f = data.frames

@@ -16,7 +16,7 @@ import torch
 from midle_cli.artifacts.demos import DemosData
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import MidleError
-from midle_cli.model import LearningDynamicsModel, pad_episodes, score
+from midle_cli.model import FPhi, pad_episodes, score
 from midle_cli.reporting import participants, realdata
 from midle_cli.reporting.figures import COLOURS, STRATEGY_COLOURS, FigureFile, evaluation_figure, theta_tracks_figure, user_study_figure
 from midle_cli.reporting.tables import EvaluationTables
@@ -126,7 +126,7 @@ def demos_stats(data: DemosData, aid: str) -> dict[str, Any]:
             "ground_truth": "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == len(data.midle["theta_names"])}
 
 
-def theta_tracks(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], validation: list[int] | None,
+def theta_tracks(data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], validation: list[int] | None,
                  cfg: Drawing, folder: Path) -> Section:
     """True vs predicted theta_t for a few episodes of demos with ground truth, predicted by the model."""
     out = Section()
@@ -147,7 +147,7 @@ def theta_tracks(data: DemosData, aid: str, model: LearningDynamicsModel, meta: 
     return out
 
 
-def predict_tracks(data: DemosData, chosen: list[int], model: LearningDynamicsModel, task: Task) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def predict_tracks(data: DemosData, chosen: list[int], model: FPhi, task: Task) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """True theta_t (T, d) and f_phi's prediction from the steps before t, for the episodes at positions ``chosen``."""
     starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
     rows = np.concatenate([np.arange(starts[i], starts[i] + lengths[i]) for i in chosen])
@@ -161,7 +161,7 @@ def predict_tracks(data: DemosData, chosen: list[int], model: LearningDynamicsMo
     return true, [predicted[b, : int(lengths[i])] for b, i in enumerate(chosen)]
 
 
-def participants_section(data: DemosData, aid: str, model: LearningDynamicsModel, meta: dict[str, Any], cfg: Drawing,
+def participants_section(data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], cfg: Drawing,
                          folder: Path, draw: bool) -> Section:
     """theta^_t per participant and condition, and the per-episode fit against a constant theta (demos without truth)."""
     out = Section()

@@ -135,6 +135,7 @@ class FitTables:
     validation: pd.DataFrame  # episode_index, participant, loglik_per_step, theta_error, theta_error_reference
     best_epoch: int
     response: dict[str, Any] | None = None  # model.json "response": robot, episodes, slope and correlation per theta entry
+    ensemble: dict[str, Any] | None = None  # model.json "ensemble": members, seeds, best epochs, disagreement per theta entry
 
     @property
     def ground_truth(self) -> bool:
@@ -152,4 +153,4 @@ class FitTables:
             "theta_error_reference_best": _finite(c.at[best, "theta_error_reference"]),
             "validation_episodes": len(self.validation),
             "response": self.response,
-        }
+        } | ({"ensemble": self.ensemble} if self.ensemble else {})

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -17,14 +19,18 @@ from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, othe
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
+    FPhi,
     LearningDynamicsModel,
     ModelConfig,
+    ModelEnsemble,
     Sequences,
     TrainConfig,
     episode_theta_errors,
     evaluate,
+    fit_members,
     score,
     set_feature_scale,
+    spread,
     train,
 )
 from midle_cli.model.response import sequence_response
@@ -34,6 +40,7 @@ from midle_cli.tasks import Task
 
 STAGE = "fit"
 KIND = "model"
+DemosRef = str | Artifact
 
 
 def resolve_settings(store: Store, layers: Layers, demos: str | None) -> tuple[Resolved[FitConfig], Artifact]:
@@ -71,7 +78,7 @@ def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
     ))
 
 
-def _parent_model(store: Store, ref: str, task: Task) -> tuple[Artifact, LearningDynamicsModel]:
+def _parent_model(store: Store, ref: str, task: Task) -> tuple[Artifact, FPhi]:
     try:
         parent = store.load(KIND, ref)
     except ArtifactError:
@@ -95,58 +102,51 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def model_inputs(store: Store, demos_id: str, init_id: str | None) -> list[dict[str, str]]:
-    """The input records of a model: the demos it is fitted to and the model it starts from (if any), with their digests."""
-    inputs = [store.input_record("demos", demos_id, "demos")]
+def model_inputs(store: Store, demos_id: str | Sequence[str], init_id: str | None) -> list[dict[str, str]]:
+    """The input records of a model: the demos it is fitted to (one or more) and the model it starts from (if any), with their digests."""
+    inputs = [store.input_record("demos", d, "demos") for d in ([demos_id] if isinstance(demos_id, str) else demos_id)]
     if init_id is not None:
         inputs.append(store.input_record(KIND, init_id, "init"))
     return inputs
 
 
-def model_id(resolved: Resolved[FitConfig], store: Store, demos_id: str, init_id: str | None = None) -> str:
-    """Id of the model these settings fit to demos ``demos_id`` (fine-tuning model ``init_id`` if given)."""
-    return artifact_id(KIND, STAGE, resolved.as_dict(STAGE), model_inputs(store, demos_id, init_id), [])
+def model_id(resolved: Resolved[FitConfig], store: Store, demos_id: str | Sequence[str], init_id: str | None = None) -> str:
+    """Id of the model these settings fit to demos ``demos_id`` (one id or several; fine-tuning model ``init_id`` if given)."""
+    return artifact_id(KIND, STAGE, _identity(resolved.as_dict(STAGE)), model_inputs(store, demos_id, init_id), [])
 
 
 @holds_inputs
 def run(
-    resolved: Resolved[FitConfig], store: Store, *, demos: str | Artifact | None = None, init_from: str | None = None,
+    resolved: Resolved[FitConfig], store: Store, *, demos: DemosRef | list[DemosRef] | None = None, init_from: str | None = None,
     force: bool = False, progress: Progress | None = None,
 ) -> StageResult:
-    """Fit f_phi to a demos artifact and publish a model artifact (or find it up to date)."""
+    """Fit f_phi to one or more demos artifacts (their episodes pooled) and publish a model artifact (or find it up to date)."""
     cfg, task = resolved.stage, resolved.task
-    demos_art = loaded(store, "demos", demos)
-    data = demos_io.read(demos_art.path)
-    source = f"demos {demos_art.id}"
+    refs: list[DemosRef] | list[DemosRef | None] = demos if isinstance(demos, list) else [demos]
+    demos_arts = [loaded(store, "demos", d) for d in refs]
+    source = "demos " + " + ".join(a.id for a in demos_arts)
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
     parent, model = _parent_model(store, init_from, task) if init_from else (None, None)
-    inputs = model_inputs(store, demos_art.id, parent.id if parent else None)
+    inputs = model_inputs(store, [a.id for a in demos_arts], parent.id if parent else None)
     config = resolved.as_dict(STAGE)
-    aid = artifact_id(KIND, STAGE, config, inputs, [])
+    aid = artifact_id(KIND, STAGE, _identity(config), inputs, [])
     found = existing(store, KIND, aid, force)
     if found is not None:  # the id fixes the episodes chosen, so an up-to-date model needs no frames read
         return found
-    data = demos_io.read(demos_art.path)
+    data = demos_io.concatenate([demos_io.read(a.path) for a in demos_arts], [a.id for a in demos_arts])
     episodes = select_episodes(data, cfg.episodes_where, source)
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
-    model = model if model is not None else _new_model(task, cfg)
     if progress:
-        progress(0, cfg.epochs)  # the bar shows its total while the sequences are built
+        progress(0, cfg.epochs * cfg.ensemble)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
-    if parent is None:
-        set_feature_scale(model, train_seq)
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed)
-    device = _device(cfg.device)
-    report = (lambda r: progress(r.epoch, cfg.epochs, _describe(r))) if progress else None
-    with torch.device(device), torch_threads(1):
-        model.to(device)
-        _, curve, best = train(model, task, _to(train_seq, device), _to(val_seq, device), tcfg, report)
-        _, _, per_episode = evaluate(model, task, _to(val_seq, device))
-    model.cpu()
+    model, curve, best, members = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress)
+    with torch_threads(1):
+        _, _, per_episode = evaluate(model, task, val_seq)
     with torch.no_grad():
         err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
     scores = per_episode.cpu().tolist()
@@ -157,11 +157,11 @@ def run(
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
         "response": response_score(model, task, data, cfg),
-    }
+    } | ({"ensemble": members} if members else {})
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
                   "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
-    summary = _summary(curve, best, task) | _response_summary(meta["response"])
+    summary = _summary(curve, best, task) | _response_summary(meta["response"]) | _ensemble_summary(members)
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)
         art, _ = store.publish(
@@ -170,7 +170,77 @@ def run(
     return StageResult(art, False, summary)
 
 
-def response_score(model: LearningDynamicsModel, task: Task, data: demos_io.DemosData, cfg: FitConfig) -> dict[str, Any] | None:
+def _identity(config: dict[str, Any]) -> dict[str, Any]:
+    """The settings an id hashes: one model (fit.ensemble = 1) keeps the id it had before ensembles existed."""
+    if config[STAGE].get("ensemble", 1) != 1:
+        return config
+    return {**config, STAGE: {k: v for k, v in config[STAGE].items() if k != "ensemble"}}
+
+
+def _fit_model(
+    cfg: FitConfig, task: Task, parent: FPhi | None, train_seq: Sequences, val_seq: Sequences, tcfg: TrainConfig,
+    progress: Progress | None,
+) -> tuple[FPhi, list[Any], int, dict[str, Any] | None]:
+    """Train one model, or K ensemble members; returns f_phi, the (first member's) curve, its best epoch and the ensemble block."""
+    device = _device(cfg.device)
+    total = cfg.epochs * cfg.ensemble
+    with torch.device(device), torch_threads(1):
+        if cfg.ensemble == 1:
+            if isinstance(parent, ModelEnsemble):
+                raise UsageError(f"--init-from: the model is an ensemble of {parent.size} members; fix: --set fit.ensemble={parent.size}")
+            model = parent if parent is not None else _new_model(task, cfg)
+            if parent is None:
+                set_feature_scale(model, train_seq)
+            report = (lambda r: progress(r.epoch, total, _describe(r))) if progress else None
+            model.to(device)
+            _, curve, best = train(model, task, _to(train_seq, device), _to(val_seq, device), tcfg, report)
+            return model.cpu(), curve, best, None
+        make = _member_factory(cfg, task, parent, train_seq)
+        member_report = (lambda k, r: progress(k * cfg.epochs + r.epoch, total, f"member {k + 1}/{cfg.ensemble} {_describe(r)}")) \
+            if progress else None
+        ensemble, curves, bests = fit_members(lambda k: make(k).to(device), task, _to(train_seq, device), _to(val_seq, device), tcfg,
+                                              cfg.ensemble, member_report)
+    ensemble.cpu()
+    return ensemble, curves[0], bests[0], _ensemble_block(ensemble, task, val_seq, curves, bests, cfg.seed)
+
+
+def _member_factory(cfg: FitConfig, task: Task, parent: FPhi | None, train_seq: Sequences) -> Callable[[int], LearningDynamicsModel]:
+    """Member k's starting model: fresh with seed + k, standardised on the whole training set, or a copy of the parent's."""
+    if isinstance(parent, ModelEnsemble) and parent.size != cfg.ensemble:
+        raise UsageError(f"--init-from: the model is an ensemble of {parent.size} members, fit.ensemble is {cfg.ensemble}; "
+                         f"fix: --set fit.ensemble={parent.size} (or 1 member's parent for any K)")
+
+    def make(k: int) -> LearningDynamicsModel:
+        if isinstance(parent, ModelEnsemble):
+            return copy.deepcopy(parent.member(k))
+        if parent is not None:
+            return copy.deepcopy(parent)
+        model = _new_model(task, dataclasses.replace(cfg, seed=cfg.seed + k))
+        set_feature_scale(model, train_seq)
+        return model
+
+    return make
+
+
+def _ensemble_block(
+    ensemble: ModelEnsemble, task: Task, val_seq: Sequences, curves: list[list[Any]], bests: list[int], seed: int
+) -> dict[str, Any]:
+    """model.json's ensemble block: members, their seeds and best epochs, and their disagreement on the validation episodes."""
+    with torch.no_grad():
+        steps = ensemble.features(val_seq.x, val_seq.u_h, val_seq.x_next, val_seq.goal)
+        per_frame = spread(ensemble.member_thetas(steps)[:, :, :-1])[val_seq.mask]  # (frames, d): members' std of theta^_t
+    return {"members": ensemble.size, "resample": "bootstrap of the training episodes", "seeds": [seed + k for k in range(ensemble.size)],
+            "best_epochs": bests, "member_val_loglik": [c[b].val_loglik for c, b in zip(curves, bests)],
+            "disagreement": dict(zip(task.layout.names, per_frame.mean(0).tolist()))}
+
+
+def _ensemble_summary(members: dict[str, Any] | None) -> dict[str, Any]:
+    if members is None:
+        return {}
+    return {"ensemble": members["members"], "disagreement_max": round(max(members["disagreement"].values()), 6)}
+
+
+def response_score(model: FPhi, task: Task, data: demos_io.DemosData, cfg: FitConfig) -> dict[str, Any] | None:
     """f_phi's response metric on held-out episodes of another robot, simulated with the demos' learner; None without one."""
     info = data.midle
     if cfg.response_episodes == 0 or not info.get("learner") or "learner.theta" not in data.frames or info.get("alpha") is None:

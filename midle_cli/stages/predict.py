@@ -12,7 +12,7 @@ from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.errors import InvalidInputError
-from midle_cli.model import score
+from midle_cli.model import FPhi, ModelEnsemble, score, spread
 from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
 from midle_cli.tasks import checks
 
@@ -57,7 +57,7 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     return StageResult(art, False, summary)
 
 
-def predict_frames(net: Any, task: Any, data: demos_io.DemosData, source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """The predictions columns (one row per demos frame, in its order) and the info block."""
     episodes = list(range(data.num_episodes))
     seq = to_sequences(data, episodes, task, source)
@@ -72,12 +72,19 @@ def predict_frames(net: Any, task: Any, data: demos_io.DemosData, source: str) -
         "condition": [str(c) for c, k in zip(data.episodes["condition"], lengths) for _ in range(k)],
         "theta_hat": scores.theta[m].numpy(), "loglik": scores.loglik[m].numpy(),
     }
+    members = net.size if isinstance(net, ModelEnsemble) else 1
+    if isinstance(net, ModelEnsemble):  # the mean is theta_hat; the members' spread says how sure the fit is of it
+        with torch.no_grad(), torch_threads(1):
+            steps = net.features(seq.x, seq.u_h, seq.x_next, seq.goal)
+            columns["theta_hat_std"] = spread(net.member_thetas(steps)[:, :, :-1])[m].numpy()
     error = math.nan
     if seq.theta is not None:
         columns["theta"] = seq.theta[m].numpy()
         error = float((scores.theta[m] - seq.theta[m]).abs().mean())
     info = {"task": task.name, "theta_names": list(task.layout.names), "frames": int(m.sum()), "episodes": len(episodes),
-            "mean_loglik": float(scores.loglik[m].mean()), "theta_error": None if math.isnan(error) else error}
+            "mean_loglik": float(scores.loglik[m].mean()), "theta_error": None if math.isnan(error) else error, "ensemble": members}
+    if "theta_hat_std" in columns:
+        info["theta_hat_std_mean"] = dict(zip(task.layout.names, columns["theta_hat_std"].mean(0).tolist()))
     f = data.frames
     constant, reference, chosen = checks.constant_reference(task, f["observation.state"], f["observation.goal"], f["action"],
                                                             columns["theta_hat"])

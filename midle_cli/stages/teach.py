@@ -16,7 +16,7 @@ from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner, LearnerConfig
-from midle_cli.model import LearningDynamicsModel
+from midle_cli.model import FPhi
 from midle_cli.planning import Planner, TrueLearning
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, torch_threads
@@ -177,7 +177,7 @@ def _check_planner(cfg: TeachConfig, task: Task, mode: str, learner: LearnerConf
 
 
 def _train(
-    cfg: TeachConfig, task: Task, mode: str, f_phi: LearningDynamicsModel | None, learner: LearnerConfig | None, progress: Progress | None
+    cfg: TeachConfig, task: Task, mode: str, f_phi: FPhi | None, learner: LearnerConfig | None, progress: Progress | None
 ) -> tuple[PPO, dict[str, list[Any]]]:
     """The trained PPO and its training curve (one row per update)."""
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check

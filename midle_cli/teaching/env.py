@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from midle_cli.draws import Draws
 from midle_cli.learners import LearnerConfig
-from midle_cli.model import LearningDynamicsModel
+from midle_cli.model import FPhi
 from midle_cli.tasks import Task
 from midle_cli.teaching.mdp import TeachingMDP, observation_size
 
@@ -35,7 +35,7 @@ class TeachingVecEnv(VecEnv):
 
     def __init__(
         self, task: Task, mode: str, alpha: float, num_envs: int, seed: int,
-        model: LearningDynamicsModel | None = None, learner: LearnerConfig | None = None,
+        model: FPhi | None = None, learner: LearnerConfig | None = None,
     ):
         obs_space, act_space = spaces(task)
         self.mdp = TeachingMDP(task, mode, alpha, Draws.per_row(range(seed, seed + num_envs)), model, learner)
@@ -99,7 +99,7 @@ class TeachingEnv(gym.Env):
 
     def __init__(
         self, task: Task, mode: str, alpha: float, seed: int,
-        model: LearningDynamicsModel | None = None, learner: LearnerConfig | None = None,
+        model: FPhi | None = None, learner: LearnerConfig | None = None,
     ):
         self.observation_space, self.action_space = spaces(task)
         self.mdp = TeachingMDP(task, mode, alpha, Draws.per_row([seed]), model, learner)

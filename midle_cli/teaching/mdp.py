@@ -5,7 +5,8 @@ robot's correction (uR = uH + a, executed u = uH + alpha a), given to the policy
 in [-1, 1]. One step:
 
     x'     = f(x, u)                           (the task's linear physics)
-    theta' = f_phi(history)    mode "model"    (Active Teach / Learning Assist, Dyna-style)
+    theta' = f_phi(history)    mode "model"    (Active Teach / Learning Assist, Dyna-style; with an
+                                               ensemble, one member drawn per episode runs it)
            = f_L(theta, ...)   mode "true"     (Oracle: the true learner)
            = theta             mode "static"   (Static Assist: the human never changes)
     r      = r_R(theta', x', u, uH)            (the task's robot reward)
@@ -24,7 +25,7 @@ from torch import Tensor
 
 from midle_cli.draws import Draws
 from midle_cli.learners import Learner, LearnerConfig, LearnerState
-from midle_cli.model import KVCache, LearningDynamicsModel
+from midle_cli.model import FPhi, KVCache, ModelEnsemble
 from midle_cli.tasks import Task, TaskState
 
 MODES = ("model", "true", "static")
@@ -39,6 +40,11 @@ def observation(task: Task, state: TaskState, theta: Tensor, u_h: Tensor, t: int
 def observation_size(task: Task) -> int:
     """Length of one observation vector."""
     return task.n + task.layout.dim + task.m + 1
+
+
+def draw_members(draws: Draws, rows: int, k: int) -> Tensor:
+    """The ensemble member that runs each new episode (rows,), uniform over the K members, from the episodes' own streams."""
+    return (draws.uniform(rows, 1)[:, 0] * k).long().clamp_max(k - 1)
 
 
 class StepResult(NamedTuple):
@@ -56,7 +62,7 @@ class TeachingMDP:
 
     def __init__(
         self, task: Task, mode: str, alpha: float, draws: Draws,
-        model: LearningDynamicsModel | None = None, learner: LearnerConfig | None = None,
+        model: FPhi | None = None, learner: LearnerConfig | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -77,10 +83,15 @@ class TeachingMDP:
         self.state = state
         self.ls: LearnerState | None = None
         self.cache: KVCache | None = None
+        self.caches: list[KVCache | None] = []
         if self.mode == "model":
             assert self.model is not None
             with torch.no_grad():
-                theta, self.cache = self.model.begin(N)
+                if isinstance(self.model, ModelEnsemble):
+                    self.member = draw_members(self.draws, N, self.model.size)
+                    theta, self.caches = self.model.begin_members(self.member)
+                else:
+                    theta, self.cache = self.model.begin(N)
         elif self.mode == "true":
             assert self.learner is not None
             self.ls = self.learner.init(theta0)
@@ -116,10 +127,14 @@ class TeachingMDP:
 
     def _next_theta(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Tensor:
         if self.mode == "model":
-            assert self.model is not None and self.cache is not None
+            assert self.model is not None
             with torch.no_grad():
                 features = self.model.features(state.x, u_h, next_state.x, state.goal)
-                theta, self.cache = self.model.advance(self.cache, features)
+                if isinstance(self.model, ModelEnsemble):
+                    theta, self.caches = self.model.advance_members(self.member, self.caches, features)
+                else:
+                    assert self.cache is not None
+                    theta, self.cache = self.model.advance(self.cache, features)
             return theta
         if self.mode == "true":
             assert self.learner is not None and self.ls is not None

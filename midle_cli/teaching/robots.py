@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from midle_cli.model import LearningDynamicsModel
+from midle_cli.model import FPhi
 from midle_cli.tasks import Task, TaskState
 from midle_cli.teaching.mdp import observation
 
@@ -24,7 +24,7 @@ PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (E, obs) float32 -
 class ModelTracker:
     """theta^_t from f_phi, fed the observed (x, uH, x') step by step (key/value cache)."""
 
-    def __init__(self, model: LearningDynamicsModel, episodes: int):
+    def __init__(self, model: FPhi, episodes: int):
         self.model = model.eval()
         with torch.no_grad():
             self.theta, self.cache = model.begin(episodes)
