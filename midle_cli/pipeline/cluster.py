@@ -33,6 +33,8 @@ class Carried(NamedTuple):
     policies: dict[str, str] = {}
     evaluation: str | None = None
     stop: bool = False
+    pool: tuple[str, ...] = ()
+    rounds: tuple[dict[str, Any], ...] = ()
 
 
 class StepResult(NamedTuple):
@@ -65,9 +67,10 @@ def remote_step(chain: Chain, root: str, label: str, carried: Carried) -> StepRe
     from distributed import get_worker, rejoin, secede
 
     store = Store(Path(root))
-    ctx = Context(chain, store, True, _no_bar, carried.demos, carried.model, dict(carried.policies), carried.evaluation)
+    ctx = Context(chain, store, True, _no_bar, carried.demos, carried.model, dict(carried.policies), carried.evaluation,
+                  pool=list(carried.pool), rounds=list(carried.rounds))
     step = dict(units(ctx))[label]
-    evaluating = label == "evaluate"
+    evaluating = label.split()[0] == "evaluate"
     if evaluating:  # its jobs become tasks of this cluster; this task gives its slot to them while it waits
         ctx.extra = {"evaluate.backend": "dask", "evaluate.scheduler": get_worker().scheduler.address}
         secede()
@@ -81,7 +84,8 @@ def remote_step(chain: Chain, root: str, label: str, carried: Carried) -> StepRe
     finally:
         if evaluating:
             rejoin()
-    return StepResult(outcome, Carried(ctx.demos, ctx.model, dict(ctx.policies), ctx.evaluation, ctx.stop), error)
+    return StepResult(outcome, Carried(ctx.demos, ctx.model, dict(ctx.policies), ctx.evaluation, ctx.stop, tuple(ctx.pool),
+                                       tuple(ctx.rounds)), error)
 
 
 class _Chain:

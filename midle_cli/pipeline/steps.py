@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Store, report_io
 from midle_cli.config import FitConfig
 from midle_cli.pipeline import watch
-from midle_cli.pipeline.study import SOURCES, Chain
+from midle_cli.pipeline.study import MODEL_BASELINES, SOURCES, Chain
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages import evaluate, fit, ingest, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
@@ -64,6 +64,10 @@ class Context:
     """A watched folder had nothing new and nothing was ever ingested from it: the chain ends."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Settings ({section.key: value}) laid over the study's for every stage, e.g. how evaluate's jobs run (never in an id)."""
+    pool: list[str] = field(default_factory=list)
+    """Dyna rounds: the demos f_phi is fitted to, the first demos then each later round's rollouts."""
+    rounds: list[dict[str, Any]] = field(default_factory=list)
+    """Dyna rounds done: {round, model, evaluation} each, for the report."""
 
 
 def environment() -> dict[str, str]:
@@ -113,6 +117,7 @@ def _simulate(ctx: Context) -> Outcome:
         with ctx.bar("simulate") as bar:
             out = _ran(ctx, "simulate", simulate.run(resolved, ctx.store, progress=bar))
     ctx.demos = out.id if out.status != WOULD_RUN else None
+    ctx.pool = [ctx.demos] if ctx.demos else []
     return out
 
 
@@ -173,10 +178,10 @@ def _fit(ctx: Context) -> Outcome:
     return out._replace(detail=f"from model {init}" if init else "")
 
 
-def _teach(ctx: Context, baseline: str) -> Outcome:
+def _teach(ctx: Context, baseline: str, step: str = "") -> Outcome:
     assert ctx.model is not None
     resolved, model = teach.resolve_settings(ctx.store, _layers(ctx, "teach", {"teach.baseline": baseline}), ctx.model)
-    step = f"teach {baseline}"
+    step = step or f"teach {baseline}"
     if not ctx.execute:
         out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.store, ctx.model))
     else:
@@ -187,37 +192,86 @@ def _teach(ctx: Context, baseline: str) -> Outcome:
     return out
 
 
-def _evaluate(ctx: Context) -> Outcome:
+def _evaluate(ctx: Context, step: str = "evaluate") -> Outcome:
     ids = [ctx.policies[b] for b in ctx.chain.baselines]
     resolved, policies = evaluate.resolve_settings(ctx.store, _layers(ctx, "evaluate"), ids, None)
     if not ctx.execute:
-        out = _planned(ctx, "evaluate", "evaluation", evaluate.evaluation_id(resolved, ctx.store, dict(ctx.policies)))
+        out = _planned(ctx, step, "evaluation", evaluate.evaluation_id(resolved, ctx.store, dict(ctx.policies)))
     else:
-        with ctx.bar("evaluate") as bar:
-            out = _ran(ctx, "evaluate", evaluate.run(resolved, ctx.store, policies=policies, progress=bar))
+        with ctx.bar(step) as bar:
+            out = _ran(ctx, step, evaluate.run(resolved, ctx.store, policies=policies, progress=bar))
     ctx.evaluation = out.id if out.status != WOULD_RUN else None
+    if ctx.chain.rounds > 1 and ctx.evaluation and ctx.model:
+        ctx.rounds.append({"round": len(ctx.rounds) + 1, "model": ctx.model, "evaluation": ctx.evaluation})
     return out
+
+
+def _rollouts(ctx: Context, r: int) -> Outcome:
+    """Round r's demos: the last round's f_phi baseline policy run against the chain's learner (simulate --policy)."""
+    policy = next(ctx.policies[b] for b in ctx.chain.baselines if b in MODEL_BASELINES)
+    first = simulate.resolve_settings(_layers(ctx, "simulate")).stage
+    extra = {"simulate.seed": first.seed + r - 1, "simulate.episodes": ctx.chain.rollouts or first.episodes}
+    resolved = simulate.resolve_settings(_layers(ctx, "simulate", extra), ctx.store, policy)
+    step = f"simulate round {r}"
+    if not ctx.execute:
+        out = _planned(ctx, step, "demos", simulate.demos_id(resolved, ctx.store, policy))
+    else:
+        with ctx.bar(step) as bar:
+            out = _ran(ctx, step, simulate.run(resolved, ctx.store, policy=policy, progress=bar))
+    if out.id is not None and out.status != WOULD_RUN:
+        ctx.pool.append(out.id)
+    return out._replace(detail=f"rollouts of policy {policy}")
+
+
+def _refit(ctx: Context, r: int) -> Outcome:
+    """Round r's f_phi: the last round's model fine-tuned on the first demos and every round's rollouts so far."""
+    assert ctx.model is not None and ctx.pool
+    resolved, _ = fit.resolve_settings(ctx.store, _layers(ctx, "fit"), ctx.pool[0])
+    step, init = f"fit round {r}", ctx.model
+    if not ctx.execute:
+        out = _planned(ctx, step, "model", fit.model_id(resolved, ctx.store, list(ctx.pool), init))
+    else:
+        with ctx.bar(step) as bar:
+            out = _ran(ctx, step, fit.run(resolved, ctx.store, demos=list(ctx.pool), init_from=init, progress=bar))
+    ctx.model = out.id if out.status != WOULD_RUN else None
+    return out._replace(detail=f"from model {init} on {len(ctx.pool)} demos")
 
 
 def _report(ctx: Context) -> Outcome:
     cfg = report.resolve_settings(_layers(ctx, "report")).stage
     inputs = {k: v for k, v in (("evaluation", ctx.evaluation), ("model", ctx.model), ("demos", ctx.demos)) if v is not None}
     if not ctx.execute:
-        out = _planned(ctx, "report", "report", report.report_id(cfg, ctx.store, inputs))
+        out = _planned(ctx, "report", "report", report.report_id(cfg, ctx.store, inputs, ctx.rounds or None))
         found = ctx.store.find("report", out.id) if out.status == UP_TO_DATE and out.id else None
         return out._replace(path=str(report_io.main_file(found.path))) if found else out
-    result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"))
+    result = report.run(cfg, ctx.store, evaluation=inputs.get("evaluation"), model=inputs.get("model"), demos=inputs.get("demos"),
+                        rounds=ctx.rounds or None)
     return _ran(ctx, "report", result)._replace(path=str(report_io.main_file(result.artifact.path)))
 
 
 def units(ctx: Context) -> list[tuple[str, Callable[[Context], Outcome]]]:
-    """The chain's steps in order, as (label, function); teach gives one step per baseline."""
+    """The chain's steps in order, as (label, function); teach gives one step per baseline, and each Dyna round after the first
+    four steps (rollouts, re-fit, teach of the f_phi baselines, evaluate) before the report."""
     table: dict[str, Callable[[Context], Outcome]] = {"simulate": _simulate, "ingest": _ingest, "fit": _fit, "evaluate": _evaluate,
                                                       "report": _report}
     out: list[tuple[str, Callable[[Context], Outcome]]] = []
     for stage in ctx.chain.stages:
+        if stage == "report":
+            out += _round_units(ctx.chain.rounds, [b for b in ctx.chain.baselines if b in MODEL_BASELINES])
         if stage == "teach":
             out += [(f"teach {b}", lambda c, b=b: _teach(c, b)) for b in ctx.chain.baselines]  # type: ignore[misc]
         else:
             out.append((stage, table[stage]))
+    if "report" not in ctx.chain.stages:
+        out += _round_units(ctx.chain.rounds, [b for b in ctx.chain.baselines if b in MODEL_BASELINES])
+    return out
+
+
+def _round_units(rounds: int, learning: list[str]) -> list[tuple[str, Callable[[Context], Outcome]]]:
+    """The steps of Dyna rounds 2..rounds."""
+    out: list[tuple[str, Callable[[Context], Outcome]]] = []
+    for r in range(2, rounds + 1):
+        out += [(f"simulate round {r}", lambda c, r=r: _rollouts(c, r)), (f"fit round {r}", lambda c, r=r: _refit(c, r))]  # type: ignore[misc]
+        out += [(f"teach {b} round {r}", lambda c, b=b, r=r: _teach(c, b, f"teach {b} round {r}")) for b in learning]  # type: ignore[misc]
+        out.append((f"evaluate round {r}", lambda c, r=r: _evaluate(c, f"evaluate round {r}")))  # type: ignore[misc]
     return out

@@ -18,7 +18,10 @@ A study file is TOML::
 
 Ingest chains name their logs with ``paths = [...]`` or ``watch_dir = "incoming"`` (only logs not
 ingested before) and may fine-tune with ``init_from = "latest"``. Relative paths are relative to the
-study file's folder.
+study file's folder. ``rounds = K`` (with simulate, fit, teach and evaluate, and a baseline that plans
+with f_phi) adds K - 1 Dyna rounds before the report: rollouts of that baseline's last policy
+(``rollouts`` episodes), f_phi fine-tuned on the demos and all rollouts so far, that baseline taught
+and the chain evaluated again.
 """
 
 from __future__ import annotations
@@ -38,7 +41,11 @@ from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")
 NEEDS = {"teach": "fit", "evaluate": "teach"}
-CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", *STAGE_CONFIGS)
+CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "rounds", "rollouts",
+              *STAGE_CONFIGS)
+MODEL_BASELINES = ("active-teach", "learning-assist")
+"""The baselines that plan with f_phi: a Dyna round re-fits f_phi to their rollouts and trains them again."""
+MAX_ROUNDS = 100
 PATH_SETTINGS = (("ingest", "mapping"), ("ingest", "assets"))
 
 
@@ -70,6 +77,10 @@ class Chain:
     """Model fit starts from: None (afresh), 'latest' (the newest model of the task) or an id."""
     settings: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     """Stage settings by section: {"fit": {"epochs": 50}, ...}."""
+    rounds: int = 1
+    """Dyna rounds: each after the first rolls out the last f_phi baseline policy, re-fits f_phi and trains that policy again."""
+    rollouts: int | None = None
+    """Episodes of each later round's rollouts (None: simulate.episodes)."""
 
 
 @dataclass(frozen=True)
@@ -204,5 +215,25 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
     init = table.get("init_from")
     if init is not None and (not isinstance(init, str) or "fit" not in stages):
         raise UsageError(f"init_from must be 'latest' or a model id, with fit in stages; got {init!r}")
+    rounds, rollouts = _rounds(table, stages, baselines)
     return Chain(name, stages, task_name, task_values, learner_name, learner_values, seed, baselines, paths,
-                 base / watch if watch is not None else None, init, settings)
+                 base / watch if watch is not None else None, init, settings, rounds, rollouts)
+
+
+def _rounds(table: dict[str, Any], stages: tuple[str, ...], baselines: tuple[str, ...]) -> tuple[int, int | None]:
+    """The chain's Dyna rounds and rollout episodes, checked: later rounds need simulate, fit, teach and evaluate, and a baseline using f_phi."""
+    rounds, rollouts = table.get("rounds", 1), table.get("rollouts")
+    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 1 <= rounds <= MAX_ROUNDS:
+        raise UsageError(f"rounds must be an integer in [1, {MAX_ROUNDS}], got {rounds!r}; fix: rounds = 3")
+    if rollouts is not None and (not isinstance(rollouts, int) or isinstance(rollouts, bool) or rollouts < 1):
+        raise UsageError(f"rollouts must be a positive integer (episodes per round), got {rollouts!r}; fix: rollouts = 50")
+    if rounds > 1:
+        missing = [s for s in ("simulate", "fit", "teach", "evaluate") if s not in stages]
+        if missing:
+            raise UsageError(f"rounds = {rounds} needs stages simulate, fit, teach and evaluate, got {list(stages)}; fix: add {missing[0]}")
+        if not any(b in MODEL_BASELINES for b in baselines):
+            raise UsageError(f"rounds = {rounds} re-trains a baseline that plans with f_phi ({' or '.join(MODEL_BASELINES)}), "
+                             f"baselines are {list(baselines)}; fix: add one")
+    elif rollouts is not None:
+        raise UsageError("rollouts belongs to chains with rounds > 1; fix: set rounds or remove rollouts")
+    return rounds, rollouts

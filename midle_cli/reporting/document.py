@@ -160,6 +160,22 @@ def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     return blocks + [Block("figure", figure=f) for f in figures]
 
 
+def _rounds(rounds: list[dict[str, Any]]) -> list[Block]:
+    """The Dyna rounds: per round, f_phi's response to another robot and each baseline's theta-error AUC."""
+    baselines = list(dict.fromkeys(b for r in rounds for b in r["theta_error_auc"]))
+    names = list(dict.fromkeys(n for r in rounds if r["response"] for n in r["response"]["slope"]))
+    rows: list[tuple[str, ...]] = [("round", "model", *(f"response {n} slope / corr" for n in names),
+                                    *(f"AUC {b}" for b in baselines), "f_phi baseline / oracle")]
+    for r in rounds:
+        resp = r["response"]
+        pairs = [f"{fmt(resp['slope'][n])} / {fmt(resp['correlation'][n])}" if resp else "—" for n in names]
+        rows.append((str(r["round"]), r["model"], *pairs, *(fmt(r["theta_error_auc"].get(b)) for b in baselines), fmt(r["oracle_ratio"])))
+    text = ("Round 1 fits f_phi to the demos; each later round rolls out the last round's policy that plans with f_phi, "
+            "fine-tunes f_phi on the demos and every round's rollouts, trains that policy again and evaluates it against the "
+            "true learner (the other baselines keep their first-round policies). Theta-error AUC: mean over seeds.")
+    return [Block("heading", "Dyna rounds"), Block("text", text), Block("table", rows=tuple(rows))]
+
+
 def blocks(stats: dict[str, Any]) -> list[Block]:
     """The whole document: title, inputs, hypotheses, then one section per input, then notes."""
     figures: dict[str, list[FigureFile]] = {}
@@ -172,6 +188,8 @@ def blocks(stats: dict[str, Any]) -> list[Block]:
         out += _evaluation(stats["evaluation"], figures.get("evaluation", []))
     if stats["fit"]:
         out += _fit(stats["fit"], figures.get("fit", []))
+    if stats.get("rounds"):
+        out += _rounds(stats["rounds"])
     if stats["demos"]:
         d = stats["demos"]
         out += [Block("heading", f"Demos {d['id']}"),

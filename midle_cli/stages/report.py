@@ -50,32 +50,54 @@ def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
 
 @holds_inputs
 def run(cfg: ReportConfig, store: Store, *, evaluation: str | None = None, model: str | None = None, demos: str | None = None,
-        force: bool = False) -> StageResult:
-    """Build and publish the report artifact (or find it up to date)."""
+        rounds: list[dict[str, Any]] | None = None, force: bool = False) -> StageResult:
+    """Build and publish the report artifact (or find it up to date); ``rounds`` ({round, model, evaluation} each) adds a Dyna table."""
     chosen = choose_inputs(store, {"evaluation": evaluation, "model": model, "demos": demos})
     arts = {kind: store.load(kind, ref) for kind, ref in chosen.items()}
-    inputs = _lineage(store, {kind: art.id for kind, art in arts.items()})
+    inputs = _lineage(store, {kind: art.id for kind, art in arts.items()}, rounds)
     config = {STAGE: dataclasses.asdict(cfg)}
-    aid = report_id(cfg, store, {kind: art.id for kind, art in arts.items()})
+    aid = report_id(cfg, store, {kind: art.id for kind, art in arts.items()}, rounds)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
     with store.writer(KIND, aid) as folder:
         stats = build(aid, cfg, store, arts, folder)
+        if rounds:
+            stats["rounds"] = dyna_rounds(store, rounds)
         _write(stats, cfg, folder)
         summary = {"verdicts": {h["id"]: h["verdict"] for h in stats["hypotheses"]}, "figures": len(stats["figures"]),
                    "inputs": {k: a.id for k, a in arts.items()}}
+        if rounds:
+            summary["rounds_oracle_ratio"] = [r["oracle_ratio"] for r in stats["rounds"]]
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, summary=summary, force=force)
     return StageResult(art, False, summary)
 
 
-def _lineage(store: Store, ids: dict[str, str]) -> list[dict[str, str]]:
-    return [store.input_record(kind, ids[kind], kind) for kind in INPUT_KINDS if kind in ids]
+def _lineage(store: Store, ids: dict[str, str], rounds: list[dict[str, Any]] | None = None) -> list[dict[str, str]]:
+    main = [store.input_record(kind, ids[kind], kind) for kind in INPUT_KINDS if kind in ids]
+    return main + [store.input_record(kind, r[kind], f"round {r['round']} {kind}") for r in rounds or [] for kind in ("model", "evaluation")]
 
 
-def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str]) -> str:
-    """The id a report of these inputs ({kind: artifact id}) with this config has, without building it."""
-    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(store, ids), [])
+def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str], rounds: list[dict[str, Any]] | None = None) -> str:
+    """The id a report of these inputs ({kind: artifact id}, and Dyna rounds) with this config has, without building it."""
+    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(store, ids, rounds), [])
+
+
+def dyna_rounds(store: Store, rounds: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per Dyna round: its model's response metric and disagreement, and each baseline's theta-error AUC in its evaluation."""
+    out = []
+    for r in rounds:
+        meta = model_io.read_meta(store.load("model", r["model"]).path)
+        summary = store.load("evaluation", r["evaluation"]).record.summary
+        auc = {b: v["theta_error_auc"] for b, v in summary.items() if isinstance(v, dict) and "theta_error_auc" in v}
+        learning = next((b for b in ("active-teach", "learning-assist") if b in auc), None)
+        ratio = auc[learning] / auc["oracle"] if learning and auc.get("oracle") else None
+        response = meta.get("response")
+        out.append({"round": r["round"], "model": r["model"], "evaluation": r["evaluation"],
+                    "response": {k: response[k] for k in ("slope", "correlation")} if response else None,
+                    "disagreement": meta.get("ensemble", {}).get("disagreement"), "theta_error_auc": auc,
+                    "oracle_ratio": ratio})
+    return out
 
 
 def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path) -> dict[str, Any]:

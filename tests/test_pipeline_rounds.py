@@ -1,0 +1,121 @@
+"""Dyna rounds in a study (`rounds = K`): rollouts of the last f_phi policy, a re-fit on demos and rollouts, teach, evaluate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from pipeline_data import midle
+
+from midle_cli.artifacts import Store, model_io
+from midle_cli.artifacts import demos as demos_io
+
+# two rounds of the lunar lander in miniature: 8 demos x 6 steps, 1 epoch, 2 ensemble members, 256 PPO steps, 4 rollouts
+ROUNDS = """
+[study]
+name = "dyna"
+
+[[chain]]
+name = "lander"
+stages = ["simulate", "fit", "teach", "evaluate", "report"]
+task = { name = "lunar-lander", steps = 6 }
+seed = 0
+rounds = 2
+rollouts = 4
+[chain.simulate]
+episodes = 8
+[chain.fit]
+epochs = 1
+ensemble = 2
+response_episodes = 6
+[chain.teach]
+timesteps = 256
+n_envs = 8
+n_steps = 16
+batch_size = 64
+[chain.evaluate]
+seeds = 2
+episodes = 2
+workers = 1
+[chain.report]
+formats = ["md", "json"]
+"""
+
+
+@pytest.fixture(scope="module")
+def rounds_store(tmp_path_factory) -> tuple[Path, Path, dict]:
+    folder = tmp_path_factory.mktemp("rounds")
+    study = folder / "study.toml"
+    study.write_text(ROUNDS)
+    code, out, err = midle("pipeline", "--config", str(study), "--store", str(folder / "store"))
+    assert code == 0, err
+    return study, folder / "store", out
+
+
+def test_a_second_round_rolls_out_the_policy_refits_on_demos_and_rollouts_and_teaches_again(rounds_store) -> None:
+    _, store, out = rounds_store
+    by = {s["step"]: s for s in out["steps"]}
+    assert list(by) == ["simulate", "fit", "teach active-teach", "teach oracle", "evaluate", "simulate round 2", "fit round 2",
+                        "teach active-teach round 2", "evaluate round 2", "report"]
+    st = Store(store)
+    inputs = lambda kind, step: [(i["role"], i["id"]) for i in st.find(kind, by[step]["id"]).manifest["inputs"]]  # noqa: E731
+    assert inputs("demos", "simulate round 2") == [("policy", by["teach active-teach"]["id"])]
+    rollouts = demos_io.read(st.find("demos", by["simulate round 2"]["id"]).path)
+    assert rollouts.num_episodes == 4 and set(rollouts.episodes["policy"]) == {by["teach active-teach"]["id"]}
+    assert inputs("model", "fit round 2") == [("demos", by["simulate"]["id"]), ("demos", by["simulate round 2"]["id"]),
+                                              ("init", by["fit"]["id"])]
+    meta = model_io.read_meta(st.find("model", by["fit round 2"]["id"]).path)
+    assert meta["ensemble"]["members"] == 2
+    assert len(meta["episodes"]["train"]) + len(meta["episodes"]["validation"]) == 8 + 4  # the demos and the rollouts pooled
+    assert inputs("policy", "teach active-teach round 2") == [("model", by["fit round 2"]["id"])]
+    assert dict(inputs("evaluation", "evaluate round 2")) == {"active-teach": by["teach active-teach round 2"]["id"],
+                                                              "oracle": by["teach oracle"]["id"]}  # Oracle needs no f_phi: kept
+
+
+def test_the_report_shows_each_rounds_response_and_auc(rounds_store) -> None:
+    _, store, out = rounds_store
+    by = {s["step"]: s for s in out["steps"]}
+    st = Store(store)
+    report = st.find("report", by["report"]["id"])
+    stats = json.loads((report.path / "stats.json").read_text())
+    assert stats["inputs"]["model"] == by["fit round 2"]["id"] and stats["inputs"]["evaluation"] == by["evaluate round 2"]["id"]
+    assert [r["round"] for r in stats["rounds"]] == [1, 2]
+    for r, (fit_step, eval_step) in zip(stats["rounds"], [("fit", "evaluate"), ("fit round 2", "evaluate round 2")]):
+        assert r["model"] == by[fit_step]["id"] and r["evaluation"] == by[eval_step]["id"]
+        summary = st.find("evaluation", r["evaluation"]).manifest["summary"]
+        assert r["theta_error_auc"] == {b: summary[b]["theta_error_auc"] for b in ("active-teach", "oracle", "passive-learn", "random")}
+        assert r["oracle_ratio"] == pytest.approx(summary["active-teach"]["theta_error_auc"] / summary["oracle"]["theta_error_auc"])
+        response = model_io.read_meta(st.find("model", r["model"]).path)["response"]
+        assert r["response"] == {"slope": response["slope"], "correlation": response["correlation"]}
+    assert stats["rounds"][0]["theta_error_auc"]["oracle"] == stats["rounds"][1]["theta_error_auc"]["oracle"]
+    markdown = (report.path / "report.md").read_text()
+    assert "## Dyna rounds" in markdown and by["fit round 2"]["id"] in markdown
+    roles = {i["role"] for i in report.manifest["inputs"]}
+    assert {"round 1 model", "round 1 evaluation", "round 2 model", "round 2 evaluation"} <= roles
+
+
+def test_a_second_run_of_the_rounds_is_up_to_date_with_the_same_ids(rounds_store) -> None:
+    study, store, first = rounds_store
+    code, plan, err = midle("pipeline", "--config", str(study), "--store", str(store), "--dry-run")
+    assert code == 0, err
+    assert plan["up_to_date"] and [(s["step"], s["id"]) for s in plan["steps"]] == [(s["step"], s["id"]) for s in first["steps"]]
+
+
+@pytest.mark.parametrize("change, message", [
+    ('rounds = 2\nstages = ["simulate", "fit", "report"]', "rounds = 2 needs stages simulate, fit, teach and evaluate"),
+    ('rounds = 2\nbaselines = ["oracle"]', "rounds = 2 re-trains a baseline that plans with f_phi (active-teach or learning-assist)"),
+    ("rounds = 0", "rounds must be an integer in [1, 100], got 0; fix: rounds = 3"),
+    ("rollouts = 5", "rollouts belongs to chains with rounds > 1"),
+])
+def test_bad_rounds_are_a_usage_error_naming_the_chain(tmp_path: Path, change: str, message: str) -> None:
+    text = ROUNDS.replace("rounds = 2\nrollouts = 4\n", "").replace(
+        'stages = ["simulate", "fit", "teach", "evaluate", "report"]\n', "")
+    text = text.replace('name = "lander"\n', f'name = "lander"\n{change}\n')
+    if "stages" not in change:
+        text = text.replace(f"{change}\n", f'{change}\nstages = ["simulate", "fit", "teach", "evaluate", "report"]\n')
+    study = tmp_path / "bad.toml"
+    study.write_text(text)
+    code, _, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), "--dry-run")
+    assert code == 2 and f"chain lander: {message}" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists() or not any((tmp_path / "s").iterdir())
