@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store
 from midle_cli.errors import MidleError
-from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, units
+from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, StepError, units
 from midle_cli.pipeline.study import Chain
 
 
@@ -33,7 +33,7 @@ class Carried(NamedTuple):
     policies: dict[str, str] = {}
     evaluation: str | None = None
     stop: bool = False
-    pool: tuple[str, ...] = ()
+    demos_pool: tuple[str, ...] = ()
     rounds: tuple[dict[str, Any], ...] = ()
 
 
@@ -68,7 +68,7 @@ def remote_step(chain: Chain, root: str, label: str, carried: Carried) -> StepRe
 
     store = Store(Path(root))
     ctx = Context(chain, store, True, _no_bar, carried.demos, carried.model, dict(carried.policies), carried.evaluation,
-                  pool=list(carried.pool), rounds=list(carried.rounds))
+                  demos_pool=list(carried.demos_pool), rounds=list(carried.rounds))
     step = dict(units(ctx))[label]
     evaluating = label.split()[0] == "evaluate"
     if evaluating:  # its jobs become tasks of this cluster; this task gives its slot to them while it waits
@@ -84,7 +84,7 @@ def remote_step(chain: Chain, root: str, label: str, carried: Carried) -> StepRe
     finally:
         if evaluating:
             rejoin()
-    return StepResult(outcome, Carried(ctx.demos, ctx.model, dict(ctx.policies), ctx.evaluation, ctx.stop, tuple(ctx.pool),
+    return StepResult(outcome, Carried(ctx.demos, ctx.model, dict(ctx.policies), ctx.evaluation, ctx.stop, tuple(ctx.demos_pool),
                                        tuple(ctx.rounds)), error)
 
 
@@ -134,7 +134,7 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
             done.append(got.outcome)
             _log(log, got.outcome)
             if got.error is not None and failure is None:
-                failure = StageFailed(c.chain.name, got.outcome.step, _Failure(*got.error))
+                failure = StageFailed(c.chain.name, got.outcome.step, StepError(*got.error))
                 log.error(str(failure))
                 for pending in list(owner):
                     pending.cancel()
@@ -145,14 +145,6 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
                 start(c)
     order = {(c.chain.name, label): (c.index, n) for c in chains for n, label in enumerate(x for g in c.groups for x in g)}
     return sorted(done, key=lambda o: order[(o.chain, o.step)]), failure
-
-
-class _Failure(MidleError):
-    """A stage's error as it came back from a worker: its message and exit code."""
-
-    def __init__(self, exit_code: int, message: str):
-        super().__init__(message)
-        self.exit_code = exit_code
 
 
 def _log(log: logging.Logger, o: Outcome) -> None:
