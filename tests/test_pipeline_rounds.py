@@ -48,7 +48,7 @@ def rounds_store(tmp_path_factory) -> tuple[Path, Path, dict]:
     folder = tmp_path_factory.mktemp("rounds")
     study = folder / "study.toml"
     study.write_text(ROUNDS)
-    code, out, err = midle("pipeline", "--config", str(study), "--store", str(folder / "store"))
+    code, out, err = midle("pipeline", "--config", str(study), "--store", str(folder / "store"), "--workers", "1")
     assert code == 0, err
     return study, folder / "store", out
 
