@@ -6,6 +6,7 @@ themselves, their defaults and their valid ranges are here.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +29,8 @@ __all__ = [  # with the names code imported from here before the settings engine
 MAX_SEED = 2**63 - 1
 MAX_ENSEMBLE = 64  # members of one model: each is a whole fit, so more is a mistake rather than a plan
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
+
+TRAINING_BYTES_PER_WEIGHT = 16  # float32 weight, its gradient and Adam's two moments: a floor, activations come on top
 
 
 def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
@@ -52,10 +55,19 @@ class SimulateConfig:
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
     robot: str = "structured"
     """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
+    conditions: tuple[str, ...] = ()
+    """A simulated user study's conditions, e.g. active-teaching/bias-x, no-teaching/bias-y (empty: demos, not a study)."""
+    participants: int = 10
+    """User study: simulated participants, each taking every condition (paper: 10 took the study)."""
+    trials: int = 3
+    """User study: consecutive episodes per participant and condition (paper: 3 demos per condition)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         check_demo_robot(self.robot)
+        if self.participants < 1 or self.trials < 1:
+            raise UsageError(f"simulate.participants and simulate.trials must be >= 1, got {self.participants} and {self.trials}; "
+                             "fix: --participants 10 --trials 3")
         if self.episodes < 1:
             raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
@@ -179,6 +191,19 @@ class FitConfig:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
         if not 1 <= self.ensemble <= MAX_ENSEMBLE:
             raise UsageError(f"fit.ensemble must be in [1, {MAX_ENSEMBLE}] members, got {self.ensemble}; fix: --set fit.ensemble=5")
+        self._check_memory()
+
+    def _check_memory(self) -> None:
+        """Refuse, before any allocation, a transformer whose training state alone is more than this machine's memory."""
+        weights = self.n_layers * (4 * self.d_model**2 + 2 * self.d_model * self.d_ff)  # attention (q, k, v, out) + feed-forward
+        need = TRAINING_BYTES_PER_WEIGHT * weights
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        if need > have:
+            raise UsageError(
+                f"fit.d_model = {self.d_model}, fit.d_ff = {self.d_ff}, fit.n_layers = {self.n_layers} make {weights:.3g} weights, "
+                f"{need / 1e9:.3g} GB to train (weights, gradients and Adam's two moments in float32), more than this machine's "
+                f"{have / 1e9:.3g} GB; fix: smaller fit.d_model, fit.d_ff or fit.n_layers (default 64, 128, 2)"
+            )
         if self.device not in ("cpu", "cuda"):
             raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
         for item in self.episodes_where:

@@ -26,13 +26,15 @@ NAME = LinearTask.name
 
 def load(path: Path) -> dict[str, Any]:
     """The task constants of a task file (unchecked values; the settings layer checks them)."""
+    if path.exists() and not path.is_file():  # a FIFO would block the read forever
+        raise UsageError(f"task file {path} is not a regular file (a FIFO, socket, device or folder); fix: give a TOML file")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise UsageError(f"task file {path} does not exist; fix: midle task identify --demos REF --out {path}, "
                          "or write one (README, 'Bring your own robot')") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"task file {path} cannot be read ({exc})") from None
+        raise UsageError(f"task file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); fix: make it a readable UTF-8 file") from None
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"task file {path} is not valid TOML ({exc}); fix: check its syntax") from None
     if set(data) == {"task"} and isinstance(data["task"], dict):

@@ -152,8 +152,9 @@ def build(
     files: list[dict[str, Any]],
     seed: int | None,
     summary: dict[str, Any],
+    measured: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """A sealed, schema-valid manifest."""
+    """A sealed, schema-valid manifest (with ``measured`` wall times only where a stage gives them)."""
     manifest: dict[str, Any] = {
         "manifest_version": MANIFEST_VERSION,
         "kind": kind,
@@ -169,6 +170,8 @@ def build(
         "versions": versions(),
         "summary": summary,
     }
+    if measured is not None:
+        manifest["measured"] = measured
     manifest["seal"] = seal(manifest)
     validate(manifest, "manifest")
     return manifest
@@ -264,8 +267,10 @@ def read(folder: Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ArtifactError(f"{path} is missing; the artifact is incomplete: delete {folder} or re-run its stage with --force") from None
+    except PermissionError as exc:
+        raise ArtifactError(f"{path} cannot be read ({exc.strerror}); fix: make it readable") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{path} cannot be read ({exc}); re-run its stage with --force") from None
+        raise ArtifactError(f"{path} cannot be read ({getattr(exc, 'strerror', None) or exc}); re-run its stage with --force") from None
     try:
         manifest = json.loads(text)
     except json.JSONDecodeError as exc:

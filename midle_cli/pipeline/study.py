@@ -5,6 +5,7 @@ A study file is TOML::
     [study]
     name = "default"                # a label for logs and --json
     store = "../store"              # optional; relative to this file; --store and MIDLE_STORE win
+    paper = true                    # optional: after every chain, one `paper` artifact of the paper's claims and every report
 
     [[chain]]
     name = "lander"
@@ -41,8 +42,8 @@ from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")
 NEEDS = {"teach": "fit", "evaluate": "teach"}
-CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "pool", "rounds", "rollouts",
-              *STAGE_CONFIGS)
+CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "pool", "policies_from", "rounds",
+              "rollouts", *STAGE_CONFIGS)
 MODEL_BASELINES = ("active-teach", "learning-assist")
 """The baselines that plan with f_phi: a Dyna round re-fits f_phi to their rollouts and trains them again."""
 MAX_ROUNDS = 100
@@ -79,6 +80,8 @@ class Chain:
     """Stage settings by section: {"fit": {"epochs": 50}, ...}."""
     pool: str | None = None
     """Name of the pooled report over this chain's seeds (``pool = true`` with several seeds); None: no pooled report."""
+    policies_from: tuple[str, ...] = ()
+    """Earlier chains whose Active Teach policy simulate runs (a simulated user study's teachers); empty: the demo robot."""
     rounds: int = 1
     """Dyna rounds: each after the first rolls out the last f_phi baseline policy, re-fits f_phi and trains that policy again."""
     rollouts: int | None = None
@@ -93,6 +96,8 @@ class Study:
     name: str
     store: Path | None
     chains: tuple[Chain, ...]
+    paper: bool = False
+    """Whether a `paper` artifact combines every report of the study after its chains ([study] paper = true)."""
 
     @property
     def pools(self) -> dict[str, tuple[Chain, ...]]:
@@ -113,9 +118,11 @@ def load(path: Path) -> Study:
     head = data.get("study", {})
     if not isinstance(head, dict):
         raise UsageError(f"study file {path}: 'study' must be a [study] table with name and store, got {head!r}")
-    extra = sorted(set(head) - {"name", "store"})
+    extra = sorted(set(head) - {"name", "store", "paper"})
     if extra:
-        raise UsageError(f"study file {path}: [study] takes name and store, got {extra}")
+        raise UsageError(f"study file {path}: [study] takes name, store and paper, got {extra}")
+    if not isinstance(head.get("paper", False), bool):
+        raise UsageError(f"study file {path}: [study] paper must be true or false, got {head['paper']!r}")
     if not isinstance(head.get("store", ""), str):
         raise UsageError(f"study file {path}: [study] store must be a folder path (a string), got {head['store']!r}")
     chains = data.get("chain")
@@ -130,12 +137,13 @@ def load(path: Path) -> Study:
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise UsageError(f"study file {path}: chain name '{twice[0]}' is used twice; fix: give each [[chain]] its own name")
+    _check_policies_from(path, parsed)
     store = Path(head["store"]) if "store" in head else None
     for label in [str(head.get("name", "")), *names]:
         if any(ord(c) < 32 or ord(c) == 127 for c in label):
             raise UsageError(f"study file {path}: the name {label[:60]!r} holds a control character (a newline?), which would "
                              "break the lines of pipeline.log; fix: use letters, digits, spaces and punctuation")
-    return Study(path, str(head.get("name", path.stem)), base / store if store else None, tuple(parsed))
+    return Study(path, str(head.get("name", path.stem)), base / store if store else None, tuple(parsed), bool(head.get("paper", False)))
 
 
 def _chains(path: Path, base: Path, index: int, table: dict[str, Any]) -> list[Chain]:
@@ -157,6 +165,19 @@ def _chains(path: Path, base: Path, index: int, table: dict[str, Any]) -> list[C
         return out
     except UsageError as exc:
         raise UsageError(f"{where}: {exc}") from None
+
+
+def _check_policies_from(path: Path, chains: list[Chain]) -> None:
+    """Each chain a policies_from names must come earlier in the study and train Active Teach."""
+    before: dict[str, Chain] = {}
+    for chain in chains:
+        for name in chain.policies_from:
+            source = before.get(name)
+            if source is None or "teach" not in source.stages or "active-teach" not in source.baselines:
+                raise UsageError(f"study file {path}, chain {chain.name}: policies_from names '{name}', which is not an earlier chain "
+                                 f"that teaches active-teach (earlier chains: {', '.join(before) or 'none'}); fix: name one, or move "
+                                 "this chain after it")
+        before[chain.name] = chain
 
 
 def _pool(table: dict[str, Any], stages: tuple[str, ...], seeds: list[Any]) -> bool:
@@ -237,12 +258,16 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
         raise UsageError("an ingest chain needs exactly one of paths = [...] or watch_dir = \"DIR\"")
     if stages[0] == "simulate" and (paths or watch is not None):
         raise UsageError("paths and watch_dir belong to ingest chains; fix: remove them or start stages with ingest")
+    sources = tuple(_strings(table, "policies_from", [], '["figure-3/robot-arm"]'))
+    if sources and stages[0] != "simulate":
+        raise UsageError("policies_from gives simulate its robots; fix: start stages with simulate, or drop policies_from")
     init = table.get("init_from")
     if init is not None and (not isinstance(init, str) or "fit" not in stages):
         raise UsageError(f"init_from must be 'latest' or a model id, with fit in stages; got {init!r}")
     rounds, rollouts = _rounds(table, stages, baselines)
     return Chain(name, stages, task_name, task_values, learner_name, learner_values, seed, baselines, paths,
-                 base / watch if watch is not None else None, init, settings, rounds=rounds, rollouts=rollouts)
+                 base / watch if watch is not None else None, init, settings, policies_from=sources, rounds=rounds,
+                 rollouts=rollouts)
 
 
 def _rounds(table: dict[str, Any], stages: tuple[str, ...], baselines: tuple[str, ...]) -> tuple[int, int | None]:
