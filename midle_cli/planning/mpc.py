@@ -31,7 +31,7 @@ from torch import Tensor
 from midle_cli import lq
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerState
-from midle_cli.model import KVCache, LearningDynamicsModel
+from midle_cli.model import FPhi, KVCache
 from midle_cli.tasks import Task, TaskState
 
 METHODS = ("adam", "cem")
@@ -147,7 +147,7 @@ class FittedState(NamedTuple):
 class FittedLearning:
     """The fitted learning-dynamics model f_phi (Active Teach, Learning Assist)."""
 
-    def __init__(self, task: Task, model: LearningDynamicsModel):
+    def __init__(self, task: Task, model: FPhi):
         self.task, self.model = task, model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)  # plans differentiate in the robot's actions, never in phi
@@ -211,7 +211,8 @@ class Planner:
             next_state = task.advance(state, task.next_state(state, u))
             s = self.model.update(s, state, u_h, u, next_state)
             theta = self.model.theta(s).to(torch.float64)
-            r = task.robot_reward(theta, next_state, u, u_h) + (1.0 - cfg.effort_weight) * (u - u_h).square().sum(-1)
+            scored = TaskState(next_state.x, state.phase, state.goal)  # x' against the step's own goal, as evaluate scores it
+            r = task.robot_reward(theta, scored, u, u_h) + (1.0 - cfg.effort_weight) * (u - u_h).square().sum(-1)
             total = total + cfg.discount**k * r
             state = next_state
             if k + 1 < z.shape[1]:
