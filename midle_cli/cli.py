@@ -465,8 +465,9 @@ def config_show(
     if as_json:
         typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
         return
-    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage, every_key=True)
-    typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
+    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name})
+    defaults_values = defaults.as_dict(stage, every_key=True)
+    typer.echo(render_toml(values, provenance.notes(values, defaults_values, resolved.task.name, learner_name)))
 
 
 def main() -> None:

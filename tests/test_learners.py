@@ -70,12 +70,14 @@ def test_an_empty_step_scale_is_the_plain_rule_and_keeps_its_stored_form() -> No
     plain = Learner(task, LearnerConfig("prediction-error", eta=0.3)).update(LearnerState(theta, None), state, u_h, u, x_next)
     ones = Learner(task, LearnerConfig("prediction-error", eta=0.3, step_scale=(1.0,))).update(LearnerState(theta, None), state, u_h, u, x_next)
     assert torch.equal(plain.theta, ones.theta)
-    assert LearnerConfig("prediction-error", eta=0.3).to_json() == {"name": "prediction-error", "eta": 0.3, "epsilon": 0.0, "rule": "prediction-error"}
+    stored = LearnerConfig("prediction-error", eta=0.3).to_json()
+    assert stored == {"name": "prediction-error", "eta": 0.3, "epsilon": 0.0, "rule": "prediction-error"}
     assert LearnerConfig(**LearnerConfig("threshold", step_scale=[2.0]).to_json()).step_scale == (2.0,)
 
 
 def test_a_step_scale_of_the_wrong_size_is_a_usage_error() -> None:
-    with pytest.raises(UsageError, match=r"learner.step_scale needs 4 values > 0 \(one per theta entry: B_xx, B_yy, w_x, w_y\) or none, got \[1.0, 2.0\]"):
+    message = r"learner.step_scale needs 4 values > 0 \(one per theta entry: B_xx, B_yy, w_x, w_y\) or none, got \[1.0, 2.0\]"
+    with pytest.raises(UsageError, match=message):
         Learner(RobotArm(), LearnerConfig("prediction-error", step_scale=(1.0, 2.0)))
     with pytest.raises(UsageError, match="learner.step_scale needs 1 values > 0"):
         Learner(LunarLander(), LearnerConfig("prediction-error", step_scale=(0.0,)))
