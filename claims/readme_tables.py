@@ -35,6 +35,7 @@ BLOCK = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /tabl
 NOT_RECORDED = "not recorded: run `make claims`"
 TEACHING = ("active-teach", "oracle", "passive-learn", "random")
 ASSISTANCE = ("learning-assist", "oracle", "static-assist", "random")
+BEFORE = "46c0a4a"  # the code the speed table's before column was measured on
 SPEED = [  # (results.json key, what it measures, unit)
     ("dare_forward_us_per_system", "DARE forward, 2-state 1-input doubling kernel (20k random systems)", "µs per system"),
     ("dare_forward_speedup_vs_scipy", "DARE forward vs scipy's solve_discrete_are in a loop (same systems)", "× faster"),
@@ -48,6 +49,8 @@ SPEED = [  # (results.json key, what it measures, unit)
     ("mujoco_control_speedup_vs_one_at_a_time", "MuJoCo arm control vs one episode at a time", "× faster"),
     ("mujoco_physics_steps_per_s", "MuJoCo arm, raw physics", "physics steps/s"),
     ("fit_epoch_s", "fit, one epoch of the default model on 50 lander demos", "s"),
+    ("fit_g1_epoch_s", "fit, one epoch of the default model on G1-sized demos (100 arm episodes x 360 frames)", "s"),
+    ("fit_frames_per_s", "fit on G1-sized demos, training frames per second of an epoch", "frames/s"),
     ("teach_env_steps_per_s", "teaching env with f_phi in the loop (64 envs)", "env steps/s"),
     ("teach_env_speedup_vs_single", "teaching env vs one environment at a time", "× faster"),
     ("ppo_steps_per_s", "PPO training in the batched env (default teach settings)", "env steps/s"),
@@ -167,11 +170,13 @@ def speed_table(results: dict[str, Any]) -> list[str]:
     missing = [key for key, _, _ in SPEED if key not in results]
     if missing:
         raise SystemExit(f"{BENCH}: no {', '.join(missing)}; fix: run `make bench`, or update SPEED in {Path(__file__).name}")
-    out = [row(["what", "measured", "unit"]), row(["---"] * 3)]
-    out += [row([what, num(results[key]), unit]) for key, what, unit in SPEED]
+    out = [row(["what", "measured", f"before ({BEFORE})", "unit"]), row(["---"] * 4)]
+    out += [row([what, num(results[key]), num(results[f"before_{key}"]) if f"before_{key}" in results else "", unit])
+            for key, what, unit in SPEED]
     m = results.get("machine", {})
     return out + ["", f"Measured by `make bench` with Python {m.get('python')}, torch {m.get('torch')}, {m.get('threads')} threads "
-                      f"({m.get('processor')})."]
+                      f"({m.get('processor')}); the before column by the same benchmarks on the code of commit {BEFORE} "
+                      f"(`PYTHONPATH=<its checkout> python benchmarks/run.py --prefix before_ NAMES`) in the same session."]
 
 
 def paper_table(path: Path) -> list[str]:
