@@ -33,6 +33,8 @@ class Carried(NamedTuple):
     policies: dict[str, str] = {}
     evaluation: str | None = None
     stop: bool = False
+    demos_pool: tuple[str, ...] = ()
+    rounds: tuple[dict[str, Any], ...] = ()
 
 
 class StepResult(NamedTuple):
@@ -65,9 +67,10 @@ def remote_step(chain: Chain, root: str, label: str, carried: Carried) -> StepRe
     from distributed import get_worker, rejoin, secede
 
     store = Store(Path(root))
-    ctx = Context(chain, store, True, _no_bar, carried.demos, carried.model, dict(carried.policies), carried.evaluation)
+    ctx = Context(chain, store, True, _no_bar, carried.demos, carried.model, dict(carried.policies), carried.evaluation,
+                  demos_pool=list(carried.demos_pool), rounds=list(carried.rounds))
     step = dict(units(ctx))[label]
-    evaluating = label == "evaluate"
+    evaluating = label.split()[0] == "evaluate"
     if evaluating:  # its jobs become tasks of this cluster; this task gives its slot to them while it waits
         ctx.extra = {"evaluate.backend": "dask", "evaluate.scheduler": get_worker().scheduler.address}
         secede()
@@ -81,7 +84,8 @@ def remote_step(chain: Chain, root: str, label: str, carried: Carried) -> StepRe
     finally:
         if evaluating:
             rejoin()
-    return StepResult(outcome, Carried(ctx.demos, ctx.model, dict(ctx.policies), ctx.evaluation, ctx.stop), error)
+    return StepResult(outcome, Carried(ctx.demos, ctx.model, dict(ctx.policies), ctx.evaluation, ctx.stop, tuple(ctx.demos_pool),
+                                       tuple(ctx.rounds)), error)
 
 
 class _Chain:
@@ -104,6 +108,12 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
     from midle_cli.executors import dask_client
     from midle_cli.pipeline.runner import StageFailed
 
+    linked = [c.name for c in study.chains if c.policies_from]
+    if linked:
+        from midle_cli.errors import UsageError
+
+        raise UsageError(f"chain {linked[0]} simulates with the policies of other chains (policies_from), which --backend dask does not "
+                         "order yet; fix: --backend local")
     chains = [_Chain(i, c) for i, c in enumerate(study.chains)]
     done: list[Outcome] = []
     failure: StageFailed | None = None
