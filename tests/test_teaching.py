@@ -126,3 +126,18 @@ def test_step_metrics_against_a_plain_loop() -> None:
             assert float(m.theta_error[e, t]) == pytest.approx(abs(float(traj.theta[e, t, 0]) - task.theta_star[0]), abs=1e-12)
         assert float(s.theta_error_auc[e]) == pytest.approx(float(m.theta_error[e].sum()), abs=1e-12)
     assert (m.effort == 0).all()
+
+
+def test_the_mdp_scores_each_step_against_that_steps_goal_when_goals_follow_a_clock() -> None:
+    """On preference influence the goal moves on after every reach: the step that ends a reach is scored against its own goal."""
+    task = TASKS["preference-influence"]()
+    mdp = TeachingMDP(task, "static", 0.5, Draws.per_row([0, 1]))
+    mdp.reset()
+    q_star = np.array(task.theta_star)
+    for t in range(task.reach_steps + 1):
+        x, u_h, goal = mdp.state.x.numpy(), mdp.u_h.numpy(), np.array(task.goals[(t // task.reach_steps) % len(task.goals)])
+        result = mdp.step(torch.zeros(2, 3))
+        e = x + task.B * u_h - goal  # zero correction: u = uH, x' = x + B u
+        expected = -(e * e * q_star).sum(-1) - task.R * (u_h * u_h).sum(-1)
+        assert np.allclose(result.reward.numpy(), expected, atol=1e-12), f"step {t}"
+    assert np.allclose(mdp.state.goal.numpy(), np.array(task.goals[1]))  # the clock did move the goal on
