@@ -50,7 +50,8 @@ err_console = Console(stderr=True)
 # ---- shared options -------------------------------------------------------------------
 ConfigOpt = typer.Option(None, "--config", readable=False, help="TOML file of settings ([simulate], [task], [learner] tables).")
 SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
-TaskFileOpt = typer.Option(None, "--task-file", readable=False, help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
+TaskFileOpt = typer.Option(None, "--task-file", readable=False,
+                           help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
 ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
 
 
@@ -304,7 +305,8 @@ def ingest(
     condition: str = typer.Option(None, "--condition", help="Study condition of episodes whose source names none."),
     assets: Path = typer.Option(None, "--assets", readable=False, help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
     print_template: bool = typer.Option(False, "--print-mapping-template", help="Print a starting mapping file for --format."),
-    watch_dir: Path = typer.Option(None, "--watch-dir", readable=False, help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
+    watch_dir: Path = typer.Option(None, "--watch-dir", readable=False,
+                                   help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -395,10 +397,12 @@ def render(
 @app.command()
 @_errors
 def pipeline(
-    config: Path = typer.Option(None, "--config", readable=False, help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
+    config: Path = typer.Option(None, "--config", readable=False,
+                                help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
     wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
-    log_file: Path = typer.Option(None, "--log-file", readable=False, help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
+    log_file: Path = typer.Option(None, "--log-file", readable=False,
+                                  help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
     backend: str = typer.Option("local", "--backend", help="local (here; teach steps side by side) or dask (ready steps as Dask tasks)."),
     scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
     workers: int = typer.Option(2, "--workers", help="Local: processes a chain's teach steps run side by side in (1: one after "

@@ -283,7 +283,7 @@ def _file_episodes(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: Rea
         if ref not in available:
             raise InvalidInputError(f"{where}: the mapping names '{ref}', not a column of the data; columns: {', '.join(available)}")
     mapped = f"{where} (mapping {m.where})"
-    bases = {}
+    bases: dict[str, None] = {}  # the mapped columns, in order, once each
     for name in SIGNALS:
         for ref in m.refs(name):
             base = ref if ref in available else parse_ref(ref).base

@@ -127,7 +127,8 @@ def load(path: Path | None) -> Mapping:
     except FileNotFoundError:
         raise UsageError(f"mapping file {path} does not exist; fix: midle ingest --print-mapping-template --format F > {path}") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"mapping file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); fix: make it a readable UTF-8 file") from None
+        raise UsageError(f"mapping file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); "
+                         "fix: make it a readable UTF-8 file") from None
     except tomllib.TOMLDecodeError as exc:
         raise UsageError(f"mapping file {path} is not valid TOML ({exc}); fix: check its syntax") from None
     except (RecursionError, ValueError):  # nested thousands deep, or an integer of over 4300 digits
