@@ -233,3 +233,22 @@ def test_predict_flags_the_episodes_a_constant_theta_fits_better(fitted: Path, t
     constant = task.log_likelihood(theta0, TaskState(x, torch.zeros(len(x), dtype=torch.int64), g), u).numpy()
     expect = [e for e in range(6) if frames.loglik[frames.episode_index == e].mean() < constant[8 * e : 8 * e + 8].mean()]
     assert info["worse_than_constant"] == expect and len(expect) >= 1 and out["worse_than_constant"] == len(expect)
+
+
+def test_fit_pools_several_demos_of_one_task_and_refuses_another_task(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    first = Store(store).resolve("demos").id
+    second = midle("simulate", "--episodes", "5", "--steps", "8", "--seed", "3", "--store", str(store))["artifact"]["id"]
+    out = midle("fit", "--epochs", "1", "--demos", first, "--demos", second, "--store", str(store))
+    art = Store(store).resolve("model", out["artifact"]["id"])
+    assert [(i["role"], i["id"]) for i in art.manifest["inputs"]] == [("demos", first), ("demos", second)]
+    meta = model_io.read_meta(art.path)
+    episodes = sorted(meta["episodes"]["train"] + meta["episodes"]["validation"])
+    assert episodes == list(range(12 + 5))  # the second demos' episodes numbered on after the first's 12
+    arm = midle("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "4", "--store", str(store))["artifact"]["id"]
+    before = Store(store).ids("model")
+    bad = invoke("fit", "--epochs", "1", "--demos", first, "--demos", arm, "--store", str(store))
+    assert bad.exit_code == 3 and len(bad.stderr.strip().splitlines()) == 1
+    assert f"demos {arm} (robot-arm, 5 fps) cannot be pooled with demos {first} (lunar-lander, 5 fps)" in bad.stderr
+    assert Store(store).ids("model") == before
