@@ -50,7 +50,8 @@ err_console = Console(stderr=True)
 # ---- shared options -------------------------------------------------------------------
 ConfigOpt = typer.Option(None, "--config", readable=False, help="TOML file of settings ([simulate], [task], [learner] tables).")
 SetOpt = typer.Option(None, "--set", help="Override any setting: KEY=VALUE, value as JSON (repeatable).")
-TaskFileOpt = typer.Option(None, "--task-file", readable=False, help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
+TaskFileOpt = typer.Option(None, "--task-file", readable=False,
+                           help="Task file (TOML) of your own robot: the linear task's constants, instead of --task.")
 ForceOpt = typer.Option(False, "--force", help="Recompute even when an identical artifact exists.")
 
 
@@ -166,10 +167,13 @@ def simulate(
 @app.command()
 @_errors
 def fit(
-    demos: str = typer.Option(None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]."),
+    demos: list[str] = typer.Option(
+        None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]; repeat to pool several of one task."
+    ),
     task: str = typer.Option(None, "--task", help="Expected task of the demos (an error if they are another)."),
     task_file: Path = TaskFileOpt,
     epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: 50]."),
+    ensemble: int = typer.Option(None, "--ensemble", help="Members K of the model, each fitted to a bootstrap resample [default: 1]."),
     seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: 0]."),
     device: str = typer.Option(None, "--device", help="cpu or cuda [default: cpu]."),
     init_from: str = typer.Option(None, "--init-from", help="Fine-tune this model artifact (e.g. 'latest') instead of starting afresh."),
@@ -184,19 +188,23 @@ def fit(
 ) -> None:
     """Fit f_phi, the transformer model of how the human learns, to demos; writes a model artifact.
 
-    Example: midle fit --demos latest --epochs 50   |   midle fit --score-only --model latest --demos 3f9a
+    Example: midle fit --demos latest --epochs 50   |   midle fit --demos 3f9a --demos 7c21 --ensemble 5
     """
     from midle_cli.stages import fit as stage
 
-    st = open_store(store)
+    st, first, more = open_store(store), (demos[0] if demos else None), (demos or [])[1:]
     if score_only:
-        out = stage.score_only(st, model, demos)
+        if more:
+            raise UsageError(f"--score-only scores one demos artifact, got {len(demos)} --demos; fix: give --demos once")
+        out = stage.score_only(st, model, first)
         text = f"{out['flagged']} of {len(out['episodes'])} episodes below the {out['quantile']} quantile ({out['threshold']:.3f})"
         emit(out, as_json, text)
         return
-    flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None}
-    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), demos)
-    run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=art, init_from=init_from, force=force, progress=bar))
+    flags = {"fit.task": task, "fit.epochs": epochs, "fit.seed": seed, "fit.device": device, "fit.episodes_where": episodes_where or None,
+             "fit.ensemble": ensemble}
+    resolved, art = stage.resolve_settings(st, layers(flags, set_, config, task_file), first)
+    pooled = [art, *more]
+    run_stage("fit", "fitted", as_json, lambda bar: stage.run(resolved, st, demos=pooled, init_from=init_from, force=force, progress=bar))
 
 
 @app.command()
@@ -297,7 +305,8 @@ def ingest(
     condition: str = typer.Option(None, "--condition", help="Study condition of episodes whose source names none."),
     assets: Path = typer.Option(None, "--assets", readable=False, help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
     print_template: bool = typer.Option(False, "--print-mapping-template", help="Print a starting mapping file for --format."),
-    watch_dir: Path = typer.Option(None, "--watch-dir", readable=False, help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
+    watch_dir: Path = typer.Option(None, "--watch-dir", readable=False,
+                                   help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -388,10 +397,12 @@ def render(
 @app.command()
 @_errors
 def pipeline(
-    config: Path = typer.Option(None, "--config", readable=False, help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
+    config: Path = typer.Option(None, "--config", readable=False,
+                                help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (what would run, what is up to date) and write nothing."),
     wait: float = typer.Option(None, "--wait", help="Seconds to wait while another pipeline or gc holds the store; then exit 4 [default: 0]."),
-    log_file: Path = typer.Option(None, "--log-file", readable=False, help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
+    log_file: Path = typer.Option(None, "--log-file", readable=False,
+                                  help="Append the timestamped log here [default: <store>/logs/pipeline.log off a terminal]."),
     backend: str = typer.Option("local", "--backend", help="local (here; teach steps side by side) or dask (ready steps as Dask tasks)."),
     scheduler: str = typer.Option(None, "--scheduler", help="With --backend dask: the scheduler, tcp://HOST:PORT [default: a LocalCluster]."),
     workers: int = typer.Option(2, "--workers", help="Local: processes a chain's teach steps run side by side in (1: one after "
@@ -465,8 +476,9 @@ def config_show(
     if as_json:
         typer.echo(json.dumps({**values, "provenance": provenance.of(values, resolved.task.name, learner_name)}, indent=2))
         return
-    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name}).as_dict(stage, every_key=True)
-    typer.echo(render_toml(values, provenance.notes(values, defaults, resolved.task.name, learner_name)))
+    defaults = resolve(stage, env={}, task_base=TaskRecord(resolved.task.name, {}), flags={"learner.name": learner_name})
+    defaults_values = defaults.as_dict(stage, every_key=True)
+    typer.echo(render_toml(values, provenance.notes(values, defaults_values, resolved.task.name, learner_name)))
 
 
 def main() -> None:

@@ -51,8 +51,9 @@ def choose_inputs(store: Store, refs: dict[str, str | None]) -> dict[str, str]:
 
 @holds_inputs
 def run(cfg: ReportConfig, store: Store, *, evaluation: str | Sequence[str] | None = None, model: str | None = None,
-        demos: str | None = None, force: bool = False) -> StageResult:
-    """Build and publish the report artifact (or find it up to date); several evaluations are pooled (reporting/pooling.py)."""
+        demos: str | None = None, rounds: list[dict[str, Any]] | None = None, force: bool = False) -> StageResult:
+    """Build and publish the report artifact (or find it up to date); several evaluations are pooled (reporting/pooling.py);
+    ``rounds`` ({round, model, evaluation} each) adds the Dyna rounds table."""
     evaluations = [evaluation] if isinstance(evaluation, str) else list(evaluation or [])
     chosen = choose_inputs(store, {"evaluation": evaluations[0] if evaluations else None, "model": model, "demos": demos})
     arts = {kind: store.load(kind, ref) for kind, ref in chosen.items()}
@@ -60,19 +61,23 @@ def run(cfg: ReportConfig, store: Store, *, evaluation: str | Sequence[str] | No
     if any(a.id == arts["evaluation"].id for a in pooled) or len({a.id for a in pooled}) < len(pooled):
         raise UsageError(f"--evaluation names one evaluation twice ({', '.join(evaluations)}); fix: give each evaluation once")
     ids = _ids(arts, pooled)
-    inputs = _lineage(store, ids)
+    inputs = _lineage(store, ids, rounds)
     config = {STAGE: dataclasses.asdict(cfg)}
-    aid = report_id(cfg, store, ids)
+    aid = report_id(cfg, store, ids, rounds)
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
     with store.writer(KIND, aid) as folder:
         stats = build(aid, cfg, store, arts, folder, pooled)
+        if rounds:
+            stats["rounds"] = dyna_rounds(store, rounds)
         _write(stats, cfg, folder)
         summary = {"verdicts": {h["id"]: h["verdict"] for h in stats["hypotheses"]}, "figures": len(stats["figures"]),
                    "inputs": {k: a.id for k, a in arts.items()}}
         if pooled:
             summary["pooled_evaluations"] = [arts["evaluation"].id, *(a.id for a in pooled)]
+        if rounds:
+            summary["rounds_oracle_ratio"] = [r["oracle_ratio"] for r in stats["rounds"]]
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, summary=summary, force=force)
     return StageResult(art, False, summary)
 
@@ -85,18 +90,35 @@ def _ids(arts: dict[str, Artifact], pooled: list[Artifact]) -> dict[str, str | l
     return ids
 
 
-def _lineage(store: Store, ids: dict[str, str | list[str]]) -> list[dict[str, str]]:
+def _lineage(store: Store, ids: dict[str, str | list[str]], rounds: list[dict[str, Any]] | None = None) -> list[dict[str, str]]:
     out = []
     for kind in INPUT_KINDS:
         refs = ids.get(kind)
         for ref in [refs] if isinstance(refs, str) else refs or []:
             out.append(store.input_record(kind, ref, kind))
+    return out + [store.input_record(kind, r[kind], f"round {r['round']} {kind}") for r in rounds or [] for kind in ("model", "evaluation")]
+
+
+def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str | list[str]], rounds: list[dict[str, Any]] | None = None) -> str:
+    """The id a report of these inputs ({kind: artifact id}, evaluation a list when pooled; Dyna rounds) with this config has."""
+    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(store, ids, rounds), [])
+
+
+def dyna_rounds(store: Store, rounds: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per Dyna round: its model's response metric and disagreement, and each baseline's theta-error AUC in its evaluation."""
+    out = []
+    for r in rounds:
+        meta = model_io.read_meta(store.load("model", r["model"]).path)
+        summary = store.load("evaluation", r["evaluation"]).record.summary
+        auc = {b: v["theta_error_auc"] for b, v in summary.items() if isinstance(v, dict) and "theta_error_auc" in v}
+        learning = next((b for b in ("active-teach", "learning-assist") if b in auc), None)
+        ratio = auc[learning] / auc["oracle"] if learning and auc.get("oracle") else None
+        response = meta.get("response")
+        out.append({"round": r["round"], "model": r["model"], "evaluation": r["evaluation"],
+                    "response": {k: response[k] for k in ("slope", "correlation")} if response else None,
+                    "disagreement": meta.get("ensemble", {}).get("disagreement"), "theta_error_auc": auc,
+                    "oracle_ratio": ratio})
     return out
-
-
-def report_id(cfg: ReportConfig, store: Store, ids: dict[str, str | list[str]]) -> str:
-    """The id a report of these inputs ({kind: artifact id}, evaluation a list when pooled) with this config has, without building it."""
-    return artifact_id(KIND, STAGE, {STAGE: dataclasses.asdict(cfg)}, _lineage(store, ids), [])
 
 
 def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path,
@@ -204,7 +226,7 @@ def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
     except OSError as exc:
         raise ArtifactError(f"{art.path}: cannot read the model's curve or validation scores ({exc}); re-run `midle fit` --force") from None
     fit = FitTables(art.id, str(meta["task"]["name"]), pd.DataFrame(curve), pd.DataFrame(validation), int(meta["best_epoch"]),
-                    meta.get("response"))
+                    meta.get("response"), meta.get("ensemble"))
     return fit, (model, meta)
 
 
