@@ -168,6 +168,7 @@ def test_a_second_pipeline_is_turned_away_or_waits_for_the_lock(tmp_path: Path) 
 def test_json_is_one_object_with_every_step(study_store) -> None:
     study, store, _ = study_store
     code, out, _ = midle("pipeline", "--config", str(study), "--store", str(store))
-    assert code == 0 and set(out) == {"study", "name", "store", "dry_run", "up_to_date", "seconds", "steps", "reports", "error"}
+    assert code == 0 and set(out) == {"study", "name", "store", "dry_run", "up_to_date", "seconds", "steps", "reports", "paper",
+                                     "error"}
     assert json.loads(json.dumps(out)) == out and out["store"] == str(store) and out["name"] == "small"
     assert len(out["steps"]) == 6 and all(set(s) >= {"chain", "step", "kind", "status", "id", "path", "seconds"} for s in out["steps"])
