@@ -145,7 +145,7 @@ def test_two_pipelines_started_together_exit_with_documented_codes(tmp_path: Pat
     for _, err, code in results:
         assert code == 0 or ("is busy: another `midle pipeline`" in err and err.count("\n") == 1)
     assert {k: len(v) for k, v in visible(store).items()} == {"demos": 1, "model": 1, "policy": 0, "evaluation": 0, "report": 1,
-                                                             "predictions": 0}
+                                                             "predictions": 0, "paper": 0}
     assert assert_store_verifies(store) == 3
     if codes == [0, 0]:
         log = (store / "logs/pipeline.log").read_text()
@@ -182,7 +182,7 @@ def test_one_edited_byte_fails_verify_and_every_reader_with_exit_4_naming_the_fi
 def test_every_file_of_every_artifact_is_guarded_by_verify(study_store, tmp_path: Path) -> None:
     store = copy_store(study_store[1], tmp_path / "store")
     files = sorted(p for kind in KINDS for p in (store / kind).rglob("*") if p.is_file() and p.name != "latest")
-    assert len(files) >= 20 and {p.relative_to(store).parts[0] for p in files} == set(KINDS) - {"predictions"}  # no chain predicts
+    assert len(files) >= 20 and {p.relative_to(store).parts[0] for p in files} == set(KINDS) - {"predictions", "paper"}  # no chain predicts; no paper
     for file in files:
         original = file.read_bytes()
         edited = bytearray(original)
