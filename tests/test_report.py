@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import torch
 from conftest import snapshot
 from report_data import episode_table as report_data_episodes
 from report_data import publish_evaluation, rollout_evaluation, study_demos, table_evaluation
@@ -224,6 +225,34 @@ def test_demos_without_true_theta_make_h1_not_testable(cli, store: Path) -> None
     assert out["demos"]["ground_truth"] is False and len(out["participants"]["episodes"]) == out["demos"]["episodes"]
     assert {"figures/fit_curve.png", "figures/participants_theta.png"} <= {f["file"] for f in out["figures"]}
     assert [h["verdict"] for h in out["hypotheses"][1:5]] == ["not testable"] * 4
+
+
+def test_an_ensembles_members_disagreement_is_in_the_participants_figure_and_matches_predict(cli, store: Path) -> None:
+    from midle_cli.model import pad_episodes
+
+    demos, _ = study_demos(store, effect=1.0, participants=2, steps=6)
+    s = ("--store", str(store))
+    model = ok(cli, "fit", *s, "--demos", demos, "--epochs", "1", "--ensemble", "2", "--set", "fit.response_episodes=0")["artifact"]
+    out = ok(cli, "report", *s, "--model", model["id"], "--demos", demos)
+    people = out["participants"]
+    predicted = ok(cli, "predict", *s, "--model", model["id"], "--demos", demos)
+    frames = pq.read_table(Path(predicted["artifact"]["path"]) / "predictions.parquet").to_pandas()
+    by_predict = np.stack(frames["theta_hat_std"].to_numpy()).mean(0)
+    # the members' std by hand: each member's forward pass, population std across the two
+    net, _ = model_io.read(Path(model["path"]))
+    data = demos_io.read(store / "demos" / demos)
+    names = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_state", "goal": "observation.goal"}
+    seq = pad_episodes({k: data.frames[c] for k, c in names.items()}, [int(k) for k in data.episodes["length"]])
+    with torch.no_grad():
+        steps = net.features(seq.x, seq.u_h, seq.x_next, seq.goal)
+        each = [net.member(k)(steps)[:, :-1][seq.mask].numpy() for k in range(2)]
+    by_hand = np.abs(each[0] - each[1]).mean(0) / 2  # the population std of two values is half their distance
+    assert people["ensemble"] == 2 and np.allclose(people["theta_hat_std_mean"], by_hand, rtol=1e-6)
+    assert np.allclose(by_predict, by_hand, rtol=1e-4) and max(by_hand) > 0
+    caption = next(f["caption"] for f in out["figures"] if f["file"] == "figures/participants_theta.png")
+    assert "Hatched: ±1 std of the 2 ensemble members' θ^_t around the mean" in caption
+    single = ok(cli, "report", *s, "--model", ok(cli, "fit", *s, "--demos", demos, "--epochs", "1")["artifact"]["id"], "--demos", demos)
+    assert single["participants"]["ensemble"] == 1 and single["participants"]["theta_hat_std_mean"] is None
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.model import FPhi, pad_episodes, score
+from midle_cli.model import FPhi, ModelEnsemble, pad_episodes, score, spread
 from midle_cli.reporting.figures import OTHER, FigureFile, new_figure, save
 from midle_cli.tasks import Task, checks
 
@@ -25,18 +25,24 @@ NAMES = {"x": "observation.state", "u_h": "action", "x_next": "observation.next_
 LINESTYLES = ("-", "--", ":", "-.")
 
 
-def predictions(data: DemosData, model: FPhi, task: Task) -> tuple[np.ndarray, np.ndarray]:
-    """theta^_t (N, d) and log P(uH_t | x_t; theta^_t) (N,) for every frame of the demos, in their order."""
+def predictions(data: DemosData, model: FPhi, task: Task) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """theta^_t (N, d), log P(uH_t | x_t; theta^_t) (N,) and, for an ensemble, its members' std of theta^_t (N, d)."""
     lengths = [int(k) for k in data.episodes["length"]]
     seq = pad_episodes({k: data.frames[c] for k, c in NAMES.items()}, lengths)
     with torch.no_grad():
         found = score(model, task, seq)
-    return found.theta[seq.mask].numpy(), found.loglik[seq.mask].numpy()
+        members = None
+        if isinstance(model, ModelEnsemble) and model.size > 1:  # how much the members disagree about each theta^_t
+            steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
+            members = spread(model.member_thetas(steps)[:, :, :-1])[seq.mask].numpy()
+    return found.theta[seq.mask].numpy(), found.loglik[seq.mask].numpy(), members
 
 
-def analyse(data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], task: Task) -> tuple[dict[str, Any], np.ndarray]:
-    """The participants part of stats.json, and theta^_t per frame (for the figure)."""
-    theta_hat, loglik = predictions(data, model, task)
+def analyse(
+    data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], task: Task,
+) -> tuple[dict[str, Any], np.ndarray, np.ndarray | None]:
+    """The participants part of stats.json, theta^_t per frame and the ensemble members' std per frame (for the figure)."""
+    theta_hat, loglik, members = predictions(data, model, task)
     f = data.frames
     constant, reference, chosen = checks.constant_reference(task, f["observation.state"], f["observation.goal"], f["action"], theta_hat)
     lengths = [int(k) for k in data.episodes["length"]]
@@ -51,24 +57,34 @@ def analyse(data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], task: 
     stats = {"demos": aid, "theta_names": list(task.layout.names), "constant_theta": constant, "constant_theta_is": chosen,
              "loglik_per_step": float(loglik.mean()), "constant_loglik_per_step": float(reference.mean()),
              "flagged": sum(e["worse_than_constant"] for e in episodes), "episodes": episodes,
-             "participants": sorted({e["participant"] for e in episodes})}
-    return stats, theta_hat
+             "participants": sorted({e["participant"] for e in episodes}),
+             "ensemble": model.size if isinstance(model, ModelEnsemble) else 1,
+             "theta_hat_std_mean": None if members is None else members.mean(0).tolist()}
+    return stats, theta_hat, members
 
 
-def figure(stats: dict[str, Any], theta_hat: np.ndarray, data: DemosData, folder: Path, dpi: int) -> FigureFile:
-    """theta^_t over time per participant (colour) and condition (line style): mean across episodes and a band of +-1 std."""
+def figure(
+    stats: dict[str, Any], theta_hat: np.ndarray, data: DemosData, folder: Path, dpi: int, members: np.ndarray | None = None,
+) -> FigureFile:
+    """theta^_t over time per participant (colour) and condition (line style): mean across episodes and a band of +-1 std.
+
+    With ``members`` (an ensemble's std of theta^_t per frame, (N, d)) a hatched band of +-1 members' std
+    (their mean over the group's episodes) shows how sure the fit is of the curve.
+    """
     names = stats["theta_names"]
     fig = new_figure(6.4, 2.2 * len(names) + 0.6)
     axes = np.atleast_1d(fig.subplots(len(names), 1, squeeze=False)[:, 0])
     lengths = [int(k) for k in data.episodes["length"]]
     bounds = np.concatenate([[0], np.cumsum(lengths)])
     conditions = sorted({e["condition"] for e in stats["episodes"]})
-    groups: dict[tuple[str, str], list[np.ndarray]] = {}
+    groups: dict[tuple[str, str], list[int]] = {}
     for e, row in enumerate(stats["episodes"]):
-        groups.setdefault((row["participant"], row["condition"]), []).append(theta_hat[bounds[e] : bounds[e + 1]])
-    for (who, cond), tracks in sorted(groups.items()):
+        groups.setdefault((row["participant"], row["condition"]), []).append(e)
+    for (who, cond), rows in sorted(groups.items()):
+        tracks = [theta_hat[bounds[e] : bounds[e + 1]] for e in rows]
         T = min(len(t) for t in tracks)  # the band covers the steps every episode of the group reached
         stack = np.stack([t[:T] for t in tracks])  # (episodes, T, d)
+        disagree = None if members is None else np.stack([members[bounds[e] : bounds[e] + T] for e in rows]).mean(0)  # (T, d)
         time = np.arange(T) / data.fps
         colour_ = OTHER[sorted(stats["participants"]).index(who) % len(OTHER)] if who else "#444444"
         style = LINESTYLES[conditions.index(cond) % len(LINESTYLES)]
@@ -77,6 +93,9 @@ def figure(stats: dict[str, Any], theta_hat: np.ndarray, data: DemosData, folder
             ax.plot(time, mean, color=colour_, ls=style, lw=1.6, label=f"{who or '(no participant)'} {cond}".strip() if i == 0 else None)
             if len(tracks) > 1:
                 ax.fill_between(time, mean - std, mean + std, color=colour_, alpha=0.15, lw=0)
+            if disagree is not None:
+                ax.fill_between(time, mean - disagree[:, i], mean + disagree[:, i], facecolor="none", edgecolor=colour_,
+                                hatch="///", lw=0, alpha=0.6)
     for ax, name in zip(axes, names):
         ax.set_ylabel(f"θ^ {name}")
         ax.grid(alpha=0.3)
@@ -86,4 +105,7 @@ def figure(stats: dict[str, Any], theta_hat: np.ndarray, data: DemosData, folder
                f"before t: mean across that participant's episodes in a condition (colour: participant, line style: condition), "
                f"band ±1 std across those episodes, demos {stats['demos']}; {stats['flagged']} of {len(stats['episodes'])} "
                f"episodes fit worse than a constant θ ({stats['constant_theta_is']}).")
+    if members is not None:
+        caption += (f" Hatched: ±1 std of the {stats['ensemble']} ensemble members' θ^_t around the mean (the members' "
+                    "disagreement, averaged over the group's episodes).")
     return save(fig, folder, "participants_theta", "θ^_t per participant", caption, dpi)

@@ -175,13 +175,13 @@ def participants_section(data: DemosData, aid: str, model: FPhi, meta: dict[str,
         out.notes.append(f"demos {aid} ({recorded.get('name')}) are not of the model's task ({meta['task']['name']}): "
                          "no theta^_t per participant")
         return out
-    out.stats, theta_hat = participants.analyse(data, aid, model, meta, task)
+    out.stats, theta_hat, members = participants.analyse(data, aid, model, meta, task)
     if out.stats["flagged"]:
         worse = [str(e["episode"]) for e in out.stats["episodes"] if e["worse_than_constant"]]
         out.notes.append(f"demos {aid}: {out.stats['flagged']} episode(s) fit worse under f_phi than under a constant theta "
                          f"({', '.join(worse[:20])}): check the task (midle task identify) and the model")
     if draw:
-        out.figures.append(("participants", participants.figure(out.stats, theta_hat, data, folder, cfg.dpi)))
+        out.figures.append(("participants", participants.figure(out.stats, theta_hat, data, folder, cfg.dpi, members)))
     return out
 
 
