@@ -14,14 +14,20 @@ from midle_cli.rollout import RandomCorrection, Trajectory, rollout
 from midle_cli.tasks.robot_arm import RobotArm
 
 
-def fit_linear_model(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
-    """Per-axis least squares of x' - x = B u - B w sign(x - x_g): diagonal B (3,) and w (3,)."""
+def fit_linear_model(traj: Trajectory, form: str = "command") -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis least squares of x' - x = B u + B w s: diagonal B (3,) and w (3,).
+
+    s is sign(u) for ``command`` (the weak motor loses torque against the direction it is driven) and
+    -sign(x - x_g) for ``goal`` (the linear task's own form); they agree only while the human commands
+    towards the goal, and the arm's learner with per-entry steps overshoots and reverses often.
+    """
     x, x_next, goal, u = (v.reshape(-1, 3).numpy() for v in (traj.x, traj.x_next, traj.goal, traj.u))
     B, w = np.empty(3), np.empty(3)
     for i in range(3):
-        A = np.stack([u[:, i], np.sign(x[:, i] - goal[:, i])], axis=1)
+        s = np.sign(u[:, i]) if form == "command" else -np.sign(x[:, i] - goal[:, i])
+        A = np.stack([u[:, i], s], axis=1)
         (b, c), *_ = np.linalg.lstsq(A, x_next[:, i] - x[:, i], rcond=None)
-        B[i], w[i] = b, -c / b
+        B[i], w[i] = b, c / b
     return B, w
 
 
@@ -66,5 +72,5 @@ def test_fit_on_linear_demos_is_exact() -> None:
     state, theta0 = task.initial(5, g, demo=True)
     learner = Learner(task, learner_config(task, task.default_learner))
     traj = rollout(task, learner, RandomCorrection(task, task.assist_scale, g), state, theta0, 20, 0.5, g)
-    B, w = fit_linear_model(traj)
+    B, w = fit_linear_model(traj, form="goal")
     assert np.allclose(B, task.B_star) and np.allclose(w, task.w_star, atol=1e-9)
