@@ -384,6 +384,35 @@ def pipeline_backends() -> dict[str, Any]:
     return out
 
 
+STAGES = (  # (key, argv after `midle`): the default study's lander chain up to teach, then a G1-sized fit
+    ("default_simulate", ["simulate", "--task", "lunar-lander", "--learner", "prediction-error", "--episodes", "50"]),
+    ("default_fit", ["fit", "--epochs", "50"]),
+    ("default_teach", ["teach", "--baseline", "active-teach", "--timesteps", "150000"]),
+    ("g1_simulate", ["simulate", "--task", "robot-arm", "--episodes", "100", "--steps", "360"]),
+    ("g1_fit", ["fit", "--epochs", "50"]),
+)
+
+
+@bench
+def stages() -> dict[str, Any]:
+    """Whole-command wall time of the stages the math core serves, from an empty store: the default study's fit and teach, a G1 fit.
+
+    Each command reads the artifact the one before it made (``latest``). The load average of the
+    machine is recorded beside the times: on a shared machine they are only comparable with
+    numbers measured right before or after.
+    """
+    import tempfile
+
+    midle = [sys.executable, "-m", "midle_cli"]
+    out: dict[str, Any] = {"stages_load_avg_start": os.getloadavg()[0]}
+    with tempfile.TemporaryDirectory() as tmp:
+        for key, argv in STAGES:
+            store = ["--store", str(Path(tmp) / key.split("_")[0])]
+            out[f"stage_{key}_s"], out[f"stage_{key}_cpu_s"] = _median_process(midle + argv + store, runs=0)
+    out["stages_load_avg_end"] = os.getloadavg()[0]
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {', '.join(BENCHES)})")

@@ -117,6 +117,23 @@ def test_every_path_gives_the_same_systems_the_same_answer() -> None:
             assert rel.max() < 1e-11
 
 
+def test_a_system_gets_the_same_bits_alone_as_among_any_neighbours() -> None:
+    # The pair path iterates systems side by side; each must come out as if solved alone, whichever systems share its
+    # block (fast, slow, failing) and wherever the batch ends, so that results never depend on how a batch is cut.
+    A, B, Q, R = (x.clone() for x in random_systems(203, 2, 1, seed=8))
+    A[:40:3], B[:40:3] = lander_systems(14, seed=9)[0], lander_systems(14, seed=9)[1]
+    A[5, 1, 1], R[17], B[18] = float("inf"), 0.0, 0.0
+    whole = solve_parts(A, B, Q, R, "pair")
+    for i in range(A.shape[0]):
+        alone = solve_parts(A[i:i + 1], B[i:i + 1], Q[i:i + 1], R[i:i + 1], "pair")
+        assert int(alone.status[0]) == int(whole.status[i])
+        if int(alone.status[0]) in (0, 3, 4):  # solved (or tried): every output has the same bits (NaN where it failed)
+            assert all(torch.allclose(X[0], Y[i], rtol=0, atol=0, equal_nan=True) for X, Y in zip(alone[:4], whole[:4])), i
+    assert whole.status[[5, 17, 18]].tolist() == [1, 2, 4]
+    rest = solve_parts(A[100:], B[100:], Q[100:], R[100:], "pair")
+    assert all(torch.equal(X, Y[100:]) for X, Y in zip(rest[:4], whole[:4]))
+
+
 def test_solution_satisfies_the_riccati_equation_and_is_stabilising() -> None:
     A, B, Q, R = random_systems(500, 3, 2, seed=3)
     P = solve_dare(A, B, Q, R)

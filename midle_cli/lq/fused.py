@@ -138,14 +138,15 @@ def pair_loglik(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, e: n
     """Batched 2-state, 1-input solve + log P (+ gradient unless gA has no rows), in place."""
     N, grads = A.shape[0], gA.shape[0] > 0
     for ch in prange((N + CHUNK - 1) // CHUNK):
-        P, K, S, Acl, W = np.empty((2, 2)), np.empty((1, 2)), np.empty((1, 1)), np.empty((2, 2)), np.empty((3, 4))
-        for i in range(ch * CHUNK, min(N, (ch + 1) * CHUNK)):
-            st = pair.pair_one(A[i], B[i], Q[i], R[i], P, K, S, Acl)
-            status[i] = st
-            if st != OK:
-                continue
-            k1, k2, s = K[0, 0], K[0, 1], S[0, 0]
-            d = un[i, 0] + k1 * e[i, 0] + k2 * e[i, 1]
-            logp[i] = 0.5 * (math.log(2.0 * beta) + math.log(s)) - 0.5 * LOG_2PI - beta * s * d * d
-            if grads:
-                pair_gradient(A[i], B[i], P, k1, k2, s, Acl, e[i], d, beta, W, gA[i], gB[i], gQ[i], gR[i], ge[i], gd[i])
+        w, P, Acl, W = np.empty((pair.ROWS, pair.LANES)), np.empty((2, 2)), np.empty((2, 2)), np.empty((3, 4))
+        end = min(N, (ch + 1) * CHUNK)
+        for lo in range(ch * CHUNK, end, pair.LANES):
+            pair.solve_block(A, B, Q, R, lo, min(end, lo + pair.LANES), w, status)
+            for i in range(lo, min(end, lo + pair.LANES)):
+                if status[i] != OK:
+                    continue
+                k1, k2, s = pair.lane_result(w, i - lo, P, Acl)
+                d = un[i, 0] + k1 * e[i, 0] + k2 * e[i, 1]
+                logp[i] = 0.5 * (math.log(2.0 * beta) + math.log(s)) - 0.5 * LOG_2PI - beta * s * d * d
+                if grads:
+                    pair_gradient(A[i], B[i], P, k1, k2, s, Acl, e[i], d, beta, W, gA[i], gB[i], gQ[i], gR[i], ge[i], gd[i])

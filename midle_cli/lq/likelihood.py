@@ -24,11 +24,16 @@ from torch import Tensor
 
 from midle_cli.lq.dare import as_array, failure_error, pool, solve_arrays
 
+CORES = (2, 2, 2, 2, 1, 1, 1, 1)  # trailing (core) dimensions of A, B, Q, R, x_goal, u_offset, x, u
+
 
 def _broadcast(X: Tensor, batch: tuple[int, ...], core: int) -> np.ndarray:
     """X's values broadcast to (N, *core dims) as a C-contiguous float64 array (one layout: one compiled kernel)."""
-    shape = tuple(X.shape[X.dim() - core:])
-    return np.ascontiguousarray(np.broadcast_to(as_array(X), batch + shape).reshape((-1, *shape)))
+    a = as_array(X)
+    shape = a.shape[a.ndim - core:]
+    if a.shape != batch + shape:  # a copy only where the batch really broadcasts (the task's constant A, Q, R)
+        a = np.ascontiguousarray(np.broadcast_to(a, batch + shape))
+    return a.reshape((-1, *shape))
 
 
 def _fused(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, e: np.ndarray, un: np.ndarray, beta: float,
@@ -72,9 +77,8 @@ class _LogLikelihood(torch.autograd.Function):
     def forward(ctx: Any, beta: float, fused: bool, A: Tensor, B: Tensor, Q: Tensor, R: Tensor, x_goal: Tensor,  # type: ignore[override]
                 u_offset: Tensor, x: Tensor, u: Tensor) -> Tensor:
         inputs = (A, B, Q, R, x_goal, u_offset, x, u)
-        cores = (2, 2, 2, 2, 1, 1, 1, 1)
-        batch = tuple(torch.broadcast_shapes(*(X.shape[: X.dim() - c] for X, c in zip(inputs, cores))))
-        a, b, q, r, xg, c, xs, us = (_broadcast(X, batch, k) for X, k in zip(inputs, cores))
+        batch = np.broadcast_shapes(*(tuple(X.shape[: X.dim() - c]) for X, c in zip(inputs, CORES)))  # torch's costs 60 us a call
+        a, b, q, r, xg, c, xs, us = (_broadcast(X, batch, k) for X, k in zip(inputs, CORES))
         e, un = xs - xg, us - c
         grads = any(ctx.needs_input_grad[2:])
         done = _fused(a, b, q, r, e, un, float(beta), grads) if fused else None
@@ -91,8 +95,10 @@ class _LogLikelihood(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         gg = as_array(g).reshape(-1)
-        if ctx.fused:  # the kernel gave each system's gradient of its own log P: scale by the upstream one
-            gA, gB, gQ, gR, ge, gd = (G * gg.reshape(-1, *(1,) * (G.ndim - 1)) for G in ctx.arrays)
+        needs = ctx.needs_input_grad[2:]
+        if ctx.fused:  # the kernel gave each system's gradient of its own log P: scale by the upstream one, where asked
+            want = (needs[0], needs[1], needs[2], needs[3], needs[4] or needs[6], needs[5] or needs[7])
+            gA, gB, gQ, gR, ge, gd = (G * gg.reshape(-1, *(1,) * (G.ndim - 1)) if w else G for G, w in zip(ctx.arrays, want))
         else:
             from midle_cli.lq import boltzmann
 
@@ -103,9 +109,12 @@ class _LogLikelihood(torch.autograd.Function):
                 boltzmann.boltzmann_backward(a, b, P, K, S, Acl, e, d, ctx.beta, gg, gA, gB, gQ, gR, ge, gd)  # type: ignore[call-arg]
         grads = (gA, gB, gQ, gR, -ge, -gd, ge, gd)  # x_goal enters as -e, the offset c as -u~
         out: list[Tensor | None] = [None, None]
-        for need, G, shape, dtype in zip(ctx.needs_input_grad[2:], grads, ctx.shapes, ctx.dtypes):
+        for need, G, shape, dtype in zip(needs, grads, ctx.shapes, ctx.dtypes):
+            if not need:
+                out.append(None)
+                continue
             full = torch.from_numpy(G).reshape(*ctx.batch, *G.shape[1:])
-            out.append(full.sum_to_size(shape).to(dtype=dtype, device=g.device) if need else None)
+            out.append((full if full.shape == shape else full.sum_to_size(shape)).to(dtype=dtype, device=g.device))
         return tuple(out)
 
 
