@@ -54,6 +54,8 @@ SPEED = [  # (results.json key, what it measures, unit)
     ("teach_env_steps_per_s", "teaching env with f_phi in the loop (64 envs)", "env steps/s"),
     ("teach_env_speedup_vs_single", "teaching env vs one environment at a time", "× faster"),
     ("ppo_steps_per_s", "PPO training in the batched env (default teach settings)", "env steps/s"),
+    ("mpc_plan_ms_per_episode_step", "MPC Oracle on the arm, one re-planning step of 64 episodes at once (default teach.mpc)", "ms per episode-step"),
+    ("mpc_plan_speedup_vs_one_at_a_time", "MPC planning, 64 episodes at once vs one episode at a time", "× faster"),
 ]
 
 
