@@ -363,6 +363,8 @@ def report(
     stats = report_io.read_stats(result.artifact.path)
     if not as_json:
         Console(width=max(140, Console().width)).print(terminal_table(stats))
+        for line in stage.planning_lines(result.artifact):
+            typer.echo(line)
     state = "is up to date" if result.up_to_date else "written"
     emit(stats, as_json, f"report {result.artifact.id} {state}: {report_io.main_file(result.artifact.path)}")
 

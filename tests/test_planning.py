@@ -148,22 +148,29 @@ def _midle(*args: str) -> dict:
     return json.loads(result.stdout)
 
 
-def test_teach_records_a_planner_and_evaluate_runs_it_reproducibly_with_its_planning_time_aside(tmp_path: Path) -> None:
-    s = ("--store", str(tmp_path / "store"))
+def _planner_policies(s: tuple[str, str]) -> tuple[list[dict], tuple[str, ...]]:
+    """Two small planner policies (active-teach, oracle) in store ``s``, and the evaluate command that runs them."""
     _midle("simulate", "--episodes", "6", "--steps", "6", *s)
     _midle("fit", "--epochs", "1", *s)
     small = ("--planner", "mpc", "--set", "teach.mpc.horizon=2", "--set", "teach.mpc.iterations=2")
     policies = [_midle("teach", "--baseline", b, *small, *s) for b in ("active-teach", "oracle")]
+    evaluate = ("evaluate", "--seeds", "2", "--episodes", "2", "--workers", "1", *[f"--policy={p['artifact']['id']}" for p in policies], *s)
+    return policies, evaluate
+
+
+def test_teach_records_a_planner_and_evaluate_runs_it_reproducibly_with_its_planning_time_aside(tmp_path: Path) -> None:
+    s = ("--store", str(tmp_path / "store"))
+    policies, evaluate = _planner_policies(s)
+    small = ("--planner", "mpc", "--set", "teach.mpc.horizon=2", "--set", "teach.mpc.iterations=2")
     folder = Path(policies[1]["artifact"]["path"])
     info = json.loads((folder / "policy.json").read_text())
     assert info["planner"] == "mpc" and info["mpc"]["horizon"] == 2 and info["mode"] == "true"
     assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "policy.json"]  # settings alone, no pickle
     ppo_settings = _midle("teach", "--baseline", "oracle", *small, "--timesteps", "99", *s)
     assert ppo_settings["up_to_date"]  # PPO's settings do not name a planner's policy
-    evaluate = ("evaluate", "--seeds", "1", "--episodes", "2", "--workers", "1", *[f"--policy={p['artifact']['id']}" for p in policies], *s)
     folder = Path(_midle(*evaluate)["artifact"]["path"])
     steps = pd.read_parquet(folder / "steps.parquet")
-    assert len(steps[steps.baseline.isin(["active-teach", "oracle"])]) == 2 * 2 * 6 and "plan_ms" not in steps.columns
+    assert len(steps[steps.baseline.isin(["active-teach", "oracle"])]) == 2 * 2 * 2 * 6 and "plan_ms" not in steps.columns
     oracle = steps[steps.baseline == "oracle"]
     assert np.allclose(np.stack(oracle.theta), np.stack(oracle.theta_hat)) and (oracle.effort > 0).any()
     manifest = json.loads((folder / "manifest.json").read_text())
@@ -172,6 +179,33 @@ def test_teach_records_a_planner_and_evaluate_runs_it_reproducibly_with_its_plan
     first = {p.name: p.read_bytes() for p in folder.iterdir() if p.name != "manifest.json"}
     assert _midle(*evaluate, "--force")["artifact"]["id"] == manifest["id"]
     assert {p.name: p.read_bytes() for p in folder.iterdir() if p.name != "manifest.json"} == first  # the same bytes, timings aside
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file() and p.name != "manifest.json"}
+
+
+def test_two_reports_of_one_planner_evaluation_are_byte_identical_and_its_planning_time_is_shown_aside(tmp_path: Path) -> None:
+    s = ("--store", str(tmp_path / "store"))
+    _, evaluate = _planner_policies(s)
+    reports, timings = [], []
+    for again in ((), ("--force",)):  # the second evaluation measures its planning anew, under the same id
+        evaluation = Path(_midle(*evaluate, *again)["artifact"]["path"])
+        plan_ms = json.loads((evaluation / "manifest.json").read_text())["measured"]["plan_ms"]
+        report = _midle("report", "--evaluation", evaluation.name, *again, *s)
+        folder = tmp_path / "store" / "report" / report["id"]
+        measured = json.loads((folder / "manifest.json").read_text())["measured"]["plan_ms"]
+        assert measured == {evaluation.name: {b: pytest.approx(float(np.mean(v)), abs=1e-6) for b, v in plan_ms.items()}}
+        assert not [n for n in report["notes"] if "planning" in n]
+        reports.append(_files(folder))
+        timings.append(measured)
+    assert {"report.md", "report.html", "stats.json"} <= set(reports[0]) and any(f.endswith(".png") for f in reports[0])
+    assert reports[0] == reports[1]  # report.md, stats.json, report.html and the figures: the same bytes
+    shown = CliRunner().invoke(app, ["report", "--evaluation", evaluation.name, *s], catch_exceptions=False)
+    assert shown.exit_code == 0, shown.stderr
+    line = next(x for x in shown.stdout.splitlines() if x.startswith("planning time per episode-step"))
+    for baseline, ms in timings[1][evaluation.name].items():
+        assert f"{baseline} {ms:.2f} ms" in line
 
 
 def test_a_job_of_several_seeds_gives_the_numbers_each_seed_gives_alone() -> None:

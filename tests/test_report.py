@@ -267,13 +267,18 @@ def test_arm_evaluation_embeds_a_rendered_strip_where_a_gl_backend_works(cli, st
     assert (store / "report" / out["id"] / "report.html").read_text().count("data:image/png;base64,") == 3
 
 
-def test_the_evaluation_section_shows_the_measured_planning_time_of_each_planning_baseline(tmp_path: Path) -> None:
+def test_planning_times_are_the_mean_of_each_evaluations_measured_times_and_stay_out_of_the_report(tmp_path: Path) -> None:
+    from midle_cli.artifacts.store import Artifact
     from midle_cli.reporting.tables import EvaluationTables
+    from midle_cli.stages.report import planning_lines, planning_times
 
+    planned = Artifact("evaluation", "e1", tmp_path, {"measured": {"plan_ms": {"oracle": [2.0, 4.0, 9.0], "active-teach": [1.0, 2.0]}}})
+    plain = Artifact("evaluation", "e2", tmp_path, {})
+    assert planning_times([planned, plain]) == {"e1": {"active-teach": 1.5, "oracle": 5.0}}
+    report = Artifact("report", "r1", tmp_path, {"measured": {"plan_ms": planning_times([planned, plain])}})
+    assert planning_lines(report) == ["planning time per episode-step in evaluation e1 (mean over the steps, measured while "
+                                      "evaluating; not part of the report's files): active-teach 1.50 ms, oracle 5.00 ms"]
+    assert planning_lines(Artifact("report", "r2", tmp_path, {})) == []
     steps, info = table_evaluation({"oracle": 1.0, "passive-learn": 2.0}, seeds=2)
-    measured = {"plan_ms": {"oracle": [2.0, 4.0, 9.0]}}
-    ev = EvaluationTables("e1", steps, report_data_episodes(steps), info, measured)
-    notes = sections.evaluation(ev, ReportConfig(), tmp_path, draw=False).notes
-    assert "planning time per episode-step (mean over the steps, measured while evaluating): oracle 5.00 ms" in notes
-    plain = EvaluationTables("e1", steps, report_data_episodes(steps), info)
-    assert not [n for n in sections.evaluation(plain, ReportConfig(), tmp_path, draw=False).notes if "planning time" in n]
+    ev = EvaluationTables("e1", steps, report_data_episodes(steps), info)
+    assert not [n for n in sections.evaluation(ev, ReportConfig(), tmp_path, draw=False).notes if "planning" in n]

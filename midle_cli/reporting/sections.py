@@ -83,10 +83,6 @@ def evaluation(ev: EvaluationTables, cfg: Drawing, folder: Path, draw: bool) -> 
     if single:
         out.notes.append(f"one seed only for {', '.join(single)}: tests across seeds are not possible; fix: evaluate more seeds")
     out.notes += ev.consistency()
-    planned = ev.measured.get("plan_ms") or {}
-    if planned:  # a wall time: shown, but no number of the report's tests depends on it
-        times = ", ".join(f"{b} {np.mean(v):.2f} ms" for b, v in sorted(planned.items()))
-        out.notes.append(f"planning time per episode-step (mean over the steps, measured while evaluating): {times}")
     if draw:
         out.figures.append(("evaluation", evaluation_figure(ev, folder, cfg.dpi)))
         if ev.task == RobotArm.name:

@@ -6,7 +6,7 @@ expects; baselines that are absent are named, unknown ones are kept and named to
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,8 +39,6 @@ class EvaluationTables:
     steps: pd.DataFrame
     episodes: pd.DataFrame
     info: dict[str, Any]
-    measured: dict[str, Any] = field(default_factory=dict)
-    """The manifest's measured wall times (plan_ms per planning baseline), outside every id."""
 
     @property
     def task(self) -> str | None:

@@ -78,8 +78,32 @@ def run(cfg: ReportConfig, store: Store, *, evaluation: str | Sequence[str] | No
             summary["pooled_evaluations"] = [arts["evaluation"].id, *(a.id for a in pooled)]
         if rounds:
             summary["rounds_oracle_ratio"] = [r["oracle_ratio"] for r in stats["rounds"]]
-        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, summary=summary, force=force)
+        planned = planning_times([arts["evaluation"], *pooled]) if "evaluation" in arts else {}
+        art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, summary=summary,
+                               measured={"plan_ms": planned} if planned else None, force=force)
     return StageResult(art, False, summary)
+
+
+def planning_times(evaluations: Sequence[Artifact]) -> dict[str, dict[str, float]]:
+    """{evaluation id: {baseline: mean ms per episode-step}} from each evaluation manifest's ``measured.plan_ms``.
+
+    Wall times differ from run to run under the same id, so the report keeps them out of its files
+    (report.md, stats.json, and so every id downstream): its manifest's ``measured`` and the terminal show them.
+    """
+    out: dict[str, dict[str, float]] = {}
+    for art in evaluations:
+        planned = (art.manifest.get("measured") or {}).get("plan_ms") or {}
+        if planned:
+            out[art.id] = {b: round(sum(v) / len(v), 6) for b, v in sorted(planned.items()) if v}
+    return out
+
+
+def planning_lines(art: Artifact) -> list[str]:
+    """The planning times a report's manifest holds, one line per evaluation, for the terminal (none without a planner)."""
+    planned = (art.manifest.get("measured") or {}).get("plan_ms") or {}
+    return [f"planning time per episode-step in evaluation {eid} (mean over the steps, measured while evaluating; not part "
+            f"of the report's files): " + ", ".join(f"{b} {ms:.2f} ms" for b, ms in times.items())
+            for eid, times in planned.items()]
 
 
 def _ids(arts: dict[str, Artifact], pooled: list[Artifact]) -> dict[str, str | list[str]]:
@@ -211,7 +235,7 @@ def read_evaluation(art: Artifact) -> EvaluationTables:
     if steps.empty or episodes.empty:
         raise InvalidInputError(f"evaluation {art.id} ({art.path}) has {len(steps)} step rows and {len(episodes)} episode rows: "
                                 "nothing to report; fix: re-run `midle evaluate` with at least one seed and episode")
-    return EvaluationTables(art.id, steps, episodes, data.info, dict(art.manifest.get("measured", {})))
+    return EvaluationTables(art.id, steps, episodes, data.info)
 
 
 def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
