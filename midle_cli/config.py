@@ -109,6 +109,8 @@ class IngestConfig:
     """Shortest episode kept, in frames; shorter pieces are quarantined."""
     assets: str | None = None
     """Folder of the mesh files named in an HDF5 demo's model_file; None: replay without mesh geometry."""
+    max_rows: int = 10_000_000
+    """Most source rows one run reads (data rows, lines, HDF5 steps, messages), counted before parsing; more is refused (exit 3)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid choices."""
@@ -125,6 +127,8 @@ class IngestConfig:
             raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha=0.5")
         if self.min_frames < 1:
             raise UsageError(f"ingest.min_frames must be >= 1, got {self.min_frames}")
+        if self.max_rows < 1:
+            raise UsageError(f"ingest.max_rows must be >= 1, got {self.max_rows}; fix: --set ingest.max_rows=10000000")
 
 
 @dataclass(frozen=True)

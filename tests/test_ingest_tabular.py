@@ -271,17 +271,17 @@ def test_a_folder_of_logs_is_read_file_by_file_and_an_empty_one_is_a_usage_error
 
 
 def test_logs_over_the_row_limit_are_refused_by_their_line_count_before_parsing(cli, store, tmp_path, monkeypatch) -> None:
-    from midle_cli.ingest import source, tabular
+    from midle_cli.ingest import tabular
 
     a = write(tmp_path, "a.csv", csv_log([(0.2 * k, "a", "P", k, 0, 0, 1, 0, 0) for k in range(4)]))  # 5 lines
     b = write(tmp_path, "b.csv", csv_log([(0.2 * k, "b", "P", k, 0, 0, 1, 0, 0) for k in range(3)]).rstrip("\n"))  # 4, no final newline
     mapfile = write(tmp_path, "map.toml", MAPPING)
     assert [tabular._lines(p) for p in (a, b)] == [len(p.read_text().splitlines()) for p in (a, b)] == [5, 4]
-    monkeypatch.setattr(source, "MAX_ROWS", 8)
     monkeypatch.setattr(tabular, "read_csv", lambda *a: pytest.fail("parsed past the limit"))
-    result = cli("ingest", str(a), str(b), "--mapping", str(mapfile), "--task", "robot-arm", "--store", str(store))
+    result = cli("ingest", str(a), str(b), "--mapping", str(mapfile), "--task", "robot-arm", "--store", str(store),
+                 "--set", "ingest.max_rows=8")
     assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1, result.stderr
-    assert f"{a}, {b}: 9 lines, more than the 8 source rows one ingest run reads" in result.stderr
+    assert f"{a}, {b}: 9 lines, more than ingest.max_rows = 8, the source rows one run reads" in result.stderr
     assert not store.exists()
 
 

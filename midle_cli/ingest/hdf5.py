@@ -32,6 +32,7 @@ from midle_cli.ingest.source import (
     ReadResult,
     Signal,
     SourceEpisode,
+    check_rows,
     constants,
     parse_ref,
     select,
@@ -158,23 +159,14 @@ def _exact(values: np.ndarray, dtype: np.dtype) -> bool:
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
-    """Read HDF5 recordings into source episodes (one per demo group)."""
-    import h5py
-
+    """Read HDF5 recordings into source episodes (one per demo group), refused before reading past ``ctx.max_rows`` steps."""
     episodes: list[SourceEpisode] = []
     raw: list[RawTable] = []
     rates, warnings = [], []
+    check_rows(sum(_steps(path) for path in paths), ", ".join(str(p) for p in paths), "steps in data/demo_*", ctx.max_rows)
     for k, path in enumerate(paths):
-        try:
-            f = h5py.File(path, "r")
-        except OSError as exc:
-            problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise InvalidInputError(f"{path}: not a readable HDF5 file ({problem}); the file is truncated or damaged") from None
-        with f:
-            group = f.get("data")
-            demos = sorted((d for d in group if isinstance(group[d], h5py.Group)), key=_natural) if isinstance(group, h5py.Group) else []
-            if not demos:
-                raise InvalidInputError(f"{path}: no data/demo_N groups; fix: give a robomimic or robosuite recording (data/demo_1/...)")
+        with _open(path) as f:
+            group, demos = _demos(f, path)
             env = _env(group.attrs)
             rate = mapping.rate or _control_freq(path, env)
             first = _datasets(group[demos[0]])
@@ -196,6 +188,37 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
             rates.append(rate)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
     return ReadResult(episodes, raw, rate, warnings)
+
+
+def _open(path: Path) -> Any:
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InvalidInputError(f"{path}: not a readable HDF5 file ({problem}); the file is truncated or damaged") from None
+
+
+def _demos(f: Any, path: Path) -> tuple[Any, list[str]]:
+    """The file's data group and its demo groups in natural order (demo_2 before demo_10)."""
+    import h5py
+
+    group = f.get("data")
+    demos = sorted((d for d in group if isinstance(group[d], h5py.Group)), key=_natural) if isinstance(group, h5py.Group) else []
+    if not demos:
+        raise InvalidInputError(f"{path}: no data/demo_N groups; fix: give a robomimic or robosuite recording (data/demo_1/...)")
+    return group, demos
+
+
+def _steps(path: Path) -> int:
+    """A recording's rows from its datasets' shapes alone (no data read): each demo's longest dataset, summed."""
+    with _open(path) as f:
+        group, demos = _demos(f, path)
+        try:
+            return sum(max((ds.shape[0] for ds in _datasets(group[d]).values() if ds.shape), default=0) for d in demos)
+        except (OSError, KeyError, ValueError) as exc:
+            raise InvalidInputError(f"{path}: its datasets cannot be listed ({exc}); the file is truncated or damaged") from None
 
 
 def _control_freq(path: Path, env: dict[str, Any]) -> float | None:

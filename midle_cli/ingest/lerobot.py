@@ -154,7 +154,7 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
     raw: list[RawTable] = []
     rates, warnings = [], []
     datasets = [(folder, _info(folder), _data_files(folder)) for folder in paths]
-    check_rows(sum(_rows(file) for _, _, files in datasets for file in files), ", ".join(str(p) for p in paths), "rows in data/")
+    check_rows(sum(_rows(file) for _, _, files in datasets for file in files), ", ".join(str(p) for p in paths), "rows in data/", ctx.max_rows)
     for k, (folder, info, files) in enumerate(datasets):
         m = mapping.with_defaults(time="timestamp", episode="episode_index", state="observation.state", command="action")
         names, problems = {}, {}

@@ -16,7 +16,7 @@ import pyarrow as pa
 from midle_cli.errors import InvalidInputError, MidleError
 from midle_cli.ingest import messages
 from midle_cli.ingest.mapping import SIGNALS, Mapping
-from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode
+from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode, check_rows
 
 
 def _decoders() -> list[Any]:
@@ -38,7 +38,16 @@ def _decode(factories: list[Any], cache: dict[int, Any], schema: Any, channel: A
     return decoder(data)
 
 
-def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[SourceEpisode, RawTable]:
+def _count(path: Path) -> int:
+    """A file's messages as its summary's statistics count them (0 without a summary: counted while reading)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    return int(summary.statistics.message_count) if summary and summary.statistics else 0
+
+
+def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext, earlier: int) -> tuple[SourceEpisode, RawTable]:
     from mcap.reader import make_reader
 
     factories = _decoders()
@@ -54,6 +63,7 @@ def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[
         logs = {t: messages.TopicLog([], [], [], []) for t in wanted}
         schemas = {}
         for row, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=False)):
+            check_rows(earlier + row + 1, str(path), "messages", ctx.max_rows, " (counted while reading: its summary declares fewer)")
             raw["topic"].append(channel.topic)
             raw["encoding"].append(channel.message_encoding)
             raw["log_time_ns"].append(int(message.log_time))
@@ -79,16 +89,25 @@ def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
-    """Read MCAP files, one episode each."""
+    """Read MCAP files, one episode each; refused before reading when their summaries count more than ``ctx.max_rows`` messages."""
     episodes, raw = [], []
+    counts = [_guarded(path, lambda p=path: _count(p)) for path in paths]
+    check_rows(sum(counts), ", ".join(str(p) for p in paths), "messages", ctx.max_rows)
+    used = 0  # messages the earlier files held
     for k, path in enumerate(paths):
-        try:
-            ep, table = _read_file(path, k, mapping, ctx)
-        except MidleError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - the mcap readers signal a damaged file with many exception types
-            problem = f"{type(exc).__name__}: {exc}"
-            raise InvalidInputError(f"{path}: not a readable MCAP file ({problem}); the file is truncated or damaged") from None
+        ep, table = _guarded(path, lambda p=path, k=k, u=used: _read_file(p, k, mapping, ctx, u))
         episodes.append(ep)
         raw.append(table)
+        used += table.table.num_rows if isinstance(table.table, pa.Table) else 0
     return ReadResult(episodes, raw, None, [])
+
+
+def _guarded(path: Path, read: Any) -> Any:
+    """``read()``, with a damaged file's many exception types turned into one InvalidInputError naming it."""
+    try:
+        return read()
+    except MidleError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the mcap readers signal a damaged file with many exception types
+        problem = f"{type(exc).__name__}: {exc}"
+        raise InvalidInputError(f"{path}: not a readable MCAP file ({problem}); the file is truncated or damaged") from None

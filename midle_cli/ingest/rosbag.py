@@ -15,7 +15,7 @@ import pyarrow as pa
 from midle_cli.errors import InvalidInputError, MidleError
 from midle_cli.ingest import contain, messages
 from midle_cli.ingest.mapping import SIGNALS, Mapping
-from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode
+from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode, check_rows
 
 
 def _topics(mapping: Mapping, topics: list[str], where: str) -> set[str]:
@@ -40,18 +40,29 @@ def _check_bag_files(path: Path) -> None:
                                 f"({', '.join(leaving[:3])}); nothing was read; fix: keep the bag's files in its folder")
 
 
-def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[SourceEpisode, RawTable]:
+def _reader(path: Path) -> Any:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     _check_bag_files(path)
-    with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as reader:
+    return AnyReader([path], default_typestore=get_typestore(Stores.LATEST))
+
+
+def _count(path: Path) -> int:
+    """A bag's messages as its index or metadata.yaml counts them (no message read)."""
+    with _reader(path) as reader:
+        return int(reader.message_count)
+
+
+def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext, earlier: int) -> tuple[SourceEpisode, RawTable]:
+    with _reader(path) as reader:
         connections = list(reader.connections)
         topics = sorted({c.topic for c in connections})
         wanted = _topics(mapping, topics, f"{path} (mapping {mapping.where})")
         logs = {t: messages.TopicLog([], [], [], []) for t in wanted}
         raw: dict[str, list[Any]] = {"topic": [], "msgtype": [], "log_time_ns": [], "data": []}
         for row, (conn, timestamp, data) in enumerate(reader.messages(connections=connections)):
+            check_rows(earlier + row + 1, str(path), "messages", ctx.max_rows, " (counted while reading: more than its index declares)")
             raw["topic"].append(conn.topic)
             raw["msgtype"].append(conn.msgtype)
             raw["log_time_ns"].append(int(timestamp))
@@ -75,16 +86,25 @@ def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext) -> tuple[S
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
-    """Read ROS 1 / ROS 2 bags, one episode each."""
+    """Read ROS 1 / ROS 2 bags, one episode each; refused before reading when they hold more than ``ctx.max_rows`` messages."""
     episodes, raw = [], []
+    counts = [_guarded(path, lambda p=path: _count(p)) for path in paths]
+    check_rows(sum(counts), ", ".join(str(p) for p in paths), "messages", ctx.max_rows)
+    used = 0  # messages the earlier files held
     for k, path in enumerate(paths):
-        try:
-            ep, table = _read_bag(path, k, mapping, ctx)
-        except MidleError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - rosbags signals a damaged bag with many exception types
-            problem = f"{type(exc).__name__}: {exc}"
-            raise InvalidInputError(f"{path}: not a readable ROS bag ({problem}); the bag is truncated or damaged") from None
+        ep, table = _guarded(path, lambda p=path, k=k, u=used: _read_bag(p, k, mapping, ctx, u))
         episodes.append(ep)
         raw.append(table)
+        used += table.table.num_rows if isinstance(table.table, pa.Table) else 0
     return ReadResult(episodes, raw, None, [])
+
+
+def _guarded(path: Path, read: Any) -> Any:
+    """``read()``, with a damaged bag's many exception types turned into one InvalidInputError naming it."""
+    try:
+        return read()
+    except MidleError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags signals a damaged bag with many exception types
+        problem = f"{type(exc).__name__}: {exc}"
+        raise InvalidInputError(f"{path}: not a readable ROS bag ({problem}); the bag is truncated or damaged") from None

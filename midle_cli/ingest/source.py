@@ -23,8 +23,7 @@ from midle_cli.ingest.mapping import SIGNALS, Mapping, SignalSpec
 OK, MISSING, NON_NUMERIC = 0, 1, 2
 STATUS_REASON = {MISSING: "missing", NON_NUMERIC: "non_numeric"}
 
-MAX_ROWS = 10_000_000  # source rows one ingest run reads: the run holds them, and the demos made of them, in memory
-ROW_BYTES = 500  # peak memory per source row of a run, as measured on 10M LeRobot rows (README, `midle ingest`)
+MAX_ROWS = 10_000_000  # default of ingest.max_rows, the source rows one run reads (README, `midle ingest`, "Size")
 
 UNITS: dict[str, float] = {
     "m": 1.0, "cm": 0.01, "mm": 0.001, "um": 1e-6, "in": 0.0254, "ft": 0.3048,
@@ -90,6 +89,7 @@ class ReadContext(NamedTuple):
     participant: str  # default participant (--participant)
     condition: str  # default condition (--condition)
     assets: str | None  # mesh folder for kinematic replay (--assets)
+    max_rows: int = MAX_ROWS  # source rows one run reads (ingest.max_rows)
 
     def dims(self) -> dict[str, int]:
         """How many entries each signal needs."""
@@ -178,12 +178,13 @@ def limits_of(spec: SignalSpec, dim: int, name: str, where: str) -> np.ndarray |
     return np.asarray(spec.limits, dtype=np.float64)
 
 
-def check_rows(rows: int, where: str, what: str) -> None:
-    """Refuse, before reading them, more source rows than one run holds (MAX_ROWS): the limit, the count and the fix."""
-    if rows > MAX_ROWS:
+def check_rows(rows: int, where: str, what: str, limit: int, counted: str = "") -> None:
+    """Refuse more source rows than one run reads (``ingest.max_rows``), naming the files, the count, the limit and the fix."""
+    if rows > limit:
+        count = f"at least {rows}" if counted else str(rows)
         raise InvalidInputError(
-            f"{where}: {rows} {what}, more than the {MAX_ROWS} source rows one ingest run reads (it holds them in memory, about "
-            f"{MAX_ROWS * ROW_BYTES // 10**9} GB at that size); fix: ingest the logs in parts of at most {MAX_ROWS} rows"
+            f"{where}: {count} {what}{counted}, more than ingest.max_rows = {limit}, the source rows one run reads; "
+            f"fix: ingest the logs in parts of at most {limit} rows, or --set ingest.max_rows=N on a machine with the memory"
         )
 
 

@@ -222,7 +222,7 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
     """Read CSV (fmt 'csv') or JSON Lines (fmt 'jsonl') files into source episodes."""
     episodes: list[SourceEpisode] = []
     raw: list[RawTable] = []
-    check_rows(sum(_lines(path) for path in paths), ", ".join(str(p) for p in paths), "lines")
+    check_rows(sum(_lines(path) for path in paths), ", ".join(str(p) for p in paths), "lines", ctx.max_rows)
     for k, path in enumerate(paths):
         table, raw_table = read_csv(path, mapping.options.get("delimiter")) if fmt == "csv" else read_jsonl(path)
         raw_name = f"{k:03d}-{path.stem}"

@@ -83,7 +83,12 @@ def plan(resolved: Resolved[IngestConfig], paths: list[Path]) -> IngestPlan:
                    for p in ingest.referenced_files(fmt, files, Path(cfg.assets) if cfg.assets else None)]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
-    return IngestPlan(artifact_id(KIND, STAGE, config, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
+    return IngestPlan(artifact_id(KIND, STAGE, _identity(config), inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
+
+
+def _identity(config: dict[str, Any]) -> dict[str, Any]:
+    """The settings an id hashes: ingest.max_rows refuses a run or not, it never shapes the demos, so it is left out."""
+    return {**config, STAGE: {k: v for k, v in config[STAGE].items() if k != "max_rows"}}
 
 
 @holds_inputs
@@ -94,7 +99,8 @@ def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], fo
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
-    result = ingest.read(fmt, paths, mapping, ReadContext(task.n, task.m, cfg.participant, cfg.condition, cfg.assets))
+    result = ingest.read(fmt, paths, mapping, ReadContext(task.n, task.m, cfg.participant, cfg.condition, cfg.assets,
+                                                                cfg.max_rows))
     fps, why = _fps(cfg.fps, task, result)
     task_dt, task = task.dt, task.replace(dt=1.0 / fps)
     rules = _rules(cfg, mapping, task, fps)
