@@ -334,11 +334,15 @@ class EvaluateConfig:
     """Dask scheduler address (tcp://host:port); None: a LocalCluster on 127.0.0.1."""
     workers: int = 2
     """Processes (local) or Dask workers to start."""
+    connect_timeout: float = 10.0
+    """Seconds to wait for the Dask scheduler at ``scheduler`` to answer before giving up."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
+        if not self.connect_timeout > 0:  # also refuses nan
+            raise UsageError(f"evaluate.connect_timeout must be > 0 seconds, got {self.connect_timeout}; fix: --set evaluate.connect_timeout=10")
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")

@@ -26,12 +26,15 @@ def _one_thread() -> None:
 
 
 def run_jobs(fn: Callable[[S], T], jobs: Sequence[S], *, backend: str = "local", workers: int = 2, scheduler: str | None = None,
-             on_done: Callable[[int], None] | None = None) -> list[T]:
-    """Apply ``fn`` to every job; ``on_done(count)`` is called as jobs finish."""
+             on_done: Callable[[int], None] | None = None, connect_timeout: float = 10.0) -> list[T]:
+    """Apply ``fn`` to every job; ``on_done(count)`` is called as jobs finish.
+
+    ``connect_timeout`` is how many seconds a Dask ``scheduler`` has to answer.
+    """
     if backend not in BACKENDS:
         raise UsageError(f"backend must be one of {', '.join(BACKENDS)}, got '{backend}'")
     if backend == "dask":
-        return _dask(fn, jobs, workers, scheduler, on_done)
+        return _dask(fn, jobs, workers, scheduler, on_done, connect_timeout)
     if scheduler is not None:
         raise UsageError("--scheduler needs --backend dask")
     if workers <= 1 or len(jobs) <= 1:
@@ -71,8 +74,11 @@ def check_address(scheduler: str) -> None:
 
 
 @contextlib.contextmanager
-def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
-    """A Dask client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers`` one-thread processes on 127.0.0.1."""
+def dask_client(workers: int, scheduler: str | None, timeout: float = 10.0) -> Iterator[Any]:
+    """A Dask client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers`` one-thread processes on 127.0.0.1.
+
+    ``timeout`` is how many seconds the scheduler has to answer before the client gives up.
+    """
     if scheduler is not None:
         check_address(scheduler)
     try:
@@ -82,7 +88,7 @@ def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
     cluster: Any = None
     try:
         if scheduler is not None:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=timeout)
         else:
             cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)
             client = Client(cluster)
@@ -103,6 +109,7 @@ def dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
             cluster.close()
 
 
-def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None) -> list[T]:
-    with dask_client(workers, scheduler) as client:
+def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None,
+          timeout: float) -> list[T]:
+    with dask_client(workers, scheduler, timeout) as client:
         return _collect(client.map(fn, list(jobs), pure=False), on_done)

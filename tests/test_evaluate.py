@@ -146,7 +146,10 @@ BAD = [
     (["evaluate", "--task", "robot-arm"], 4, "no policy artifact for robot-arm"),
     (["evaluate", "--learner", "bayes"], 2, "learner 'bayes' does not apply to task lunar-lander"),
     (["evaluate", "--physics", "mujoco"], 2, "mujoco"),
-    (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9"], 2, "dask"),
+    # nothing listens on port 9: the client gives up after connect_timeout
+    (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9", "--set", "evaluate.connect_timeout=1"], 2,
+     "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),
+    (["evaluate", "--set", "evaluate.connect_timeout=0"], 2, "evaluate.connect_timeout must be > 0 seconds, got 0"),
     (["evaluate", "--backend", "dask", "--scheduler", "junk"], 2, "--scheduler junk is not a Dask scheduler address"),
     (["evaluate", "--backend", "dask", "--scheduler", "foo://x:1"], 2, "--scheduler foo://x:1 is not a Dask scheduler address"),
     (["teach", "--baseline", "learning-assist"], 2, "baseline learning-assist does not apply to task lunar-lander"),

@@ -17,7 +17,7 @@ from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
-from midle_cli.physics import make_dynamics
+from midle_cli.physics import check_physics, make_dynamics
 from midle_cli.planning import PlanningRobot
 from midle_cli.rollout import rollout
 from midle_cli.settings import Layers, Resolved
@@ -31,7 +31,7 @@ STAGE = "evaluate"
 KIND = "evaluation"
 UNTRAINED = {"teaching": ("passive-learn", "random"), "assistance": ("random",)}
 ORDER = ("active-teach", "learning-assist", "oracle", "static-assist", "passive-learn", "random")
-EXECUTION = ("backend", "scheduler", "workers")  # how jobs run never changes the result, nor the id
+EXECUTION = ("backend", "scheduler", "workers", "connect_timeout")  # how jobs run never changes the result, nor the id
 
 
 def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name: str | None) -> list[Artifact]:
@@ -126,6 +126,7 @@ def run(
 ) -> StageResult:
     """Evaluate every baseline and publish an evaluation artifact (or find it up to date)."""
     cfg, task = resolved.stage, resolved.task
+    check_physics(task.name, cfg.physics)  # here, not in a job: a wrong physics fails before any worker starts
     arts = find_policies(store, policies, cfg.task)
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
     config = resolved.as_dict(STAGE)
@@ -137,7 +138,8 @@ def run(
         return found
     jobs = _jobs(cfg, task, learner, by_baseline, models)
     done = (lambda n: progress(n, len(jobs))) if progress else None
-    results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done)
+    results = run_jobs(run_job, jobs, backend=cfg.backend, workers=cfg.workers, scheduler=cfg.scheduler, on_done=done,
+                       connect_timeout=cfg.connect_timeout)
     steps, episodes, measured = _tables(jobs, results)
     info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": learner.to_json(),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
