@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
+from click.testing import Result
 from pipeline_data import study_store  # noqa: F401 - the miniature pipeline study shared by the pipeline, gc and cron tests
 from typer.testing import CliRunner
 
@@ -20,14 +23,21 @@ def store(tmp_path: Path) -> Path:
     return tmp_path / "store"
 
 
+def invoke(*args: str, env: dict[str, str] | None = None) -> Result:
+    """Run `midle ARGS` in-process (stdout and stderr kept apart): invoke("simulate", "--episodes", "3") -> click Result."""
+    return CliRunner().invoke(app, list(args), env=env, catch_exceptions=False)
+
+
+def run_json(*args: str) -> Any:
+    """Run `midle ARGS --json` in-process and return what it printed; the test fails with its stderr unless it exits 0."""
+    result = invoke(*args, "--json")
+    assert result.exit_code == 0, result.stderr
+    return json.loads(result.stdout)
+
+
 @pytest.fixture
 def cli():
     """Invoke `midle` in-process: cli("simulate", "--episodes", "3") -> click Result."""
-    runner = CliRunner()
-
-    def invoke(*args: str, env: dict[str, str] | None = None):
-        return runner.invoke(app, list(args), env=env, catch_exceptions=False)
-
     return invoke
 
 

@@ -17,6 +17,14 @@ from midle_cli.cli import app
 ROOT = Path(__file__).resolve().parents[1]
 CSV = ROOT / "data/examples/csv"
 
+
+def stage_tables(*, episodes: int | None = 8, epochs: int = 1, timesteps: int = 256, n_steps: int = 32) -> str:
+    """A chain's simulate, fit and teach tables at test sizes: PPO in 8 envs, batches of 64 (``episodes=None``: no simulate table)."""
+    simulate = "" if episodes is None else f"[chain.simulate]\nepisodes = {episodes}\n"
+    return (f"{simulate}[chain.fit]\nepochs = {epochs}\n"
+            f"[chain.teach]\ntimesteps = {timesteps}\nn_envs = 8\nn_steps = {n_steps}\nbatch_size = 64\n")
+
+
 # the lunar lander in miniature: 10 demos x 8 steps, 2 epochs, 512 PPO steps, 2 seeds x 3 episodes
 SMALL = """
 [study]
@@ -27,16 +35,7 @@ name = "lander"
 stages = {stages}
 task = {{ name = "lunar-lander", steps = 8 }}
 seed = 0
-[chain.simulate]
-episodes = 10
-[chain.fit]
-epochs = {epochs}
-[chain.teach]
-timesteps = 512
-n_envs = 8
-n_steps = 32
-batch_size = 64
-[chain.evaluate]
+{tables}[chain.evaluate]
 seeds = 2
 episodes = 3
 workers = 1
@@ -60,14 +59,7 @@ baselines = ["active-teach"]
 [chain.ingest]
 mapping = "{mapping}"
 fps = 5
-[chain.fit]
-epochs = 2
-[chain.teach]
-timesteps = 256
-n_envs = 8
-n_steps = 32
-batch_size = 64
-[chain.evaluate]
+{tables}[chain.evaluate]
 learner = "prediction-error"
 seeds = 1
 episodes = 2
@@ -77,11 +69,16 @@ formats = ["json"]
 """
 
 
+def small_text(stages: str = FULL, epochs: int = 2) -> str:
+    """The miniature lunar-lander study's text."""
+    return SMALL.format(stages=stages, tables=stage_tables(episodes=10, epochs=epochs, timesteps=512))
+
+
 def small_study(folder: Path, stages: str = FULL, epochs: int = 2) -> Path:
     """Write the miniature lunar-lander study file into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "study.toml"
-    path.write_text(SMALL.format(stages=stages, epochs=epochs))
+    path.write_text(small_text(stages, epochs))
     return path
 
 
@@ -89,7 +86,7 @@ def retrain_study(folder: Path, watch: Path) -> Path:
     """Write the cron study (watching ``watch``) into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "retrain.toml"
-    path.write_text(RETRAIN.format(watch=watch, mapping=CSV / "mapping.toml"))
+    path.write_text(RETRAIN.format(watch=watch, mapping=CSV / "mapping.toml", tables=stage_tables(episodes=None, epochs=2)))
     return path
 
 

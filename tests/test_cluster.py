@@ -8,13 +8,13 @@ import json
 from pathlib import Path
 
 import pytest
-from pipeline_data import CSV, SMALL, midle
+from pipeline_data import CSV, midle, small_text
 
 from midle_cli.pipeline import load
 from midle_cli.pipeline.cluster import groups
 
 # the default study's shape in miniature: a simulated chain to the report, and the example logs to a fitted model
-TWO_CHAINS = SMALL.format(stages='["simulate", "fit", "teach", "evaluate", "report"]', epochs=2) + f"""
+TWO_CHAINS = small_text() + f"""
 [[chain]]
 name = "logs"
 stages = ["ingest", "fit"]

@@ -10,12 +10,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from typer.testing import CliRunner
+from conftest import invoke, run_json
 
 from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.cli import app
 from midle_cli.draws import Draws
 from midle_cli.model import LearningDynamicsModel, ModelConfig, ModelEnsemble
 from midle_cli.model.ensemble import bootstrap
@@ -23,16 +22,6 @@ from midle_cli.stages import fit as fit_stage
 from midle_cli.stages.common import model_task
 from midle_cli.tasks import TASKS
 from midle_cli.teaching import TeachingMDP, TeachingVecEnv
-
-
-def invoke(*args: str):
-    return CliRunner().invoke(app, list(args), catch_exceptions=False)
-
-
-def midle(*args: str) -> dict:
-    result = invoke(*args, "--json")
-    assert result.exit_code == 0, result.stderr
-    return json.loads(result.stdout)
 
 
 def member(task, seed: int) -> LearningDynamicsModel:
@@ -48,9 +37,9 @@ def member(task, seed: int) -> LearningDynamicsModel:
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("ens") / "store"
-    midle("simulate", "--episodes", "12", "--steps", "8", "--store", str(root))
-    midle("fit", "--epochs", "2", "--store", str(root))
-    midle("fit", "--epochs", "2", "--ensemble", "3", "--store", str(root))
+    run_json("simulate", "--episodes", "12", "--steps", "8", "--store", str(root))
+    run_json("fit", "--epochs", "2", "--store", str(root))
+    run_json("fit", "--epochs", "2", "--ensemble", "3", "--store", str(root))
     return root
 
 
@@ -100,7 +89,7 @@ def test_fit_ensemble_1_is_the_plain_fit_with_the_id_of_before(store: Path, tmp_
     single, _ = models(store)
     copy = tmp_path / "s"
     shutil.copytree(store, copy)
-    out = midle("fit", "--epochs", "2", "--ensemble", "1", "--store", str(copy), "--demos", single.manifest["inputs"][0]["id"],
+    out = run_json("fit", "--epochs", "2", "--ensemble", "1", "--store", str(copy), "--demos", single.manifest["inputs"][0]["id"],
                 "--force")
     assert out["artifact"]["id"] == single.id
     assert (Path(out["artifact"]["path"]) / "weights.pt").read_bytes() == (single.path / "weights.pt").read_bytes()
@@ -139,7 +128,7 @@ def test_fit_ensemble_members_differ_and_model_json_describes_them(store: Path) 
 def test_predict_with_an_ensemble_gives_the_members_mean_and_spread(store: Path) -> None:
     _, ens_art = models(store)
     st = Store(store)
-    midle("predict", "--model", ens_art.id, "--store", str(store))
+    run_json("predict", "--model", ens_art.id, "--store", str(store))
     pred = predictions_io.read(st.resolve("predictions").path)
     frames = pred.frames.to_pydict()
     net, _ = model_io.read(ens_art.path)
@@ -156,7 +145,7 @@ def test_predict_with_an_ensemble_gives_the_members_mean_and_spread(store: Path)
 
 def test_a_single_models_predictions_have_no_spread_column(store: Path) -> None:
     single, _ = models(store)
-    out = midle("predict", "--model", single.id, "--store", str(store))
+    out = run_json("predict", "--model", single.id, "--store", str(store))
     table = pq.read_table(Path(out["artifact"]["path"]) / "predictions.parquet")
     assert "theta_hat_std" not in table.column_names and "theta_hat" in table.column_names
 
@@ -200,7 +189,7 @@ def test_init_from_an_ensemble_needs_the_same_number_of_members(store: Path, tmp
     assert result.exit_code == 2 and "the model is an ensemble of 3 members, fit.ensemble is 2; fix: --set fit.ensemble=3" in result.stderr
     result = invoke("fit", "--epochs", "1", "--init-from", ens_art.id, "--store", str(copy))
     assert result.exit_code == 2 and "fix: --set fit.ensemble=3" in result.stderr
-    out = midle("fit", "--epochs", "1", "--init-from", ens_art.id, "--ensemble", "3", "--store", str(copy))
+    out = run_json("fit", "--epochs", "1", "--init-from", ens_art.id, "--ensemble", "3", "--store", str(copy))
     assert out["ensemble"] == 3
     bad = invoke("fit", "--ensemble", "0", "--store", str(copy))
     assert bad.exit_code == 2 and "fit.ensemble must be in [1, 64] members, got 0" in bad.stderr

@@ -11,32 +11,20 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from conftest import snapshot
-from typer.testing import CliRunner
+from conftest import invoke, run_json, snapshot
 
 from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import content_digest
-from midle_cli.cli import app
 from midle_cli.stages.common import model_task
 from midle_cli.tasks import TaskState
-
-
-def invoke(*args: str):
-    return CliRunner().invoke(app, list(args), catch_exceptions=False)
-
-
-def midle(*args: str) -> dict:
-    result = invoke(*args, "--json")
-    assert result.exit_code == 0, result.stderr
-    return json.loads(result.stdout)
 
 
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory) -> Path:
     store = tmp_path_factory.mktemp("fit") / "store"
-    midle("simulate", "--episodes", "12", "--steps", "8", "--store", str(store))
-    midle("fit", "--epochs", "3", "--store", str(store))
+    run_json("simulate", "--episodes", "12", "--steps", "8", "--store", str(store))
+    run_json("fit", "--epochs", "3", "--store", str(store))
     return store
 
 
@@ -51,7 +39,7 @@ def test_model_artifact_files_curve_and_reload(fitted: Path) -> None:
     assert len(val["episode_index"]) == len(meta["episodes"]["validation"]) >= 1
     assert not set(meta["episodes"]["train"]) & set(meta["episodes"]["validation"])
     assert art.manifest["summary"]["best_epoch"] == int(curve.val_loglik.idxmax())
-    again = midle("fit", "--epochs", "3", "--store", str(fitted))
+    again = run_json("fit", "--epochs", "3", "--store", str(fitted))
     assert again["up_to_date"]
 
 
@@ -59,7 +47,7 @@ def test_same_seed_same_weights(fitted: Path, tmp_path: Path) -> None:
     store = tmp_path / "s"
     shutil.copytree(fitted, store)
     first = Store(fitted).resolve("model")
-    out = midle("fit", "--epochs", "3", "--store", str(store), "--force")
+    out = run_json("fit", "--epochs", "3", "--store", str(store), "--force")
     assert out["artifact"]["id"] == first.id
     assert (Path(out["artifact"]["path"]) / "weights.pt").read_bytes() == (first.path / "weights.pt").read_bytes()
 
@@ -69,7 +57,7 @@ def test_init_from_records_the_parent_and_episode_selection_filters(fitted: Path
     shutil.copytree(fitted, store)
     parent_art = Store(store).resolve("model")
     parent = parent_art.id
-    out = midle("fit", "--epochs", "1", "--init-from", "latest", "--episodes-where", "learner=prediction-error",
+    out = run_json("fit", "--epochs", "1", "--init-from", "latest", "--episodes-where", "learner=prediction-error",
                 "--episodes-where", "seed=0", "--set", "fit.val_fraction=0.5", "--store", str(store))
     child = Store(store).resolve("model", out["artifact"]["id"])
     assert {"kind": "model", "id": parent, "role": "init", "digest": content_digest(parent_art.manifest)} in child.manifest["inputs"]
@@ -81,13 +69,13 @@ def test_init_from_records_the_parent_and_episode_selection_filters(fitted: Path
 def test_score_only_flags_episodes_from_another_distribution(tmp_path: Path) -> None:
     store = tmp_path / "s"
     s = ("--store", str(store), "--set", "simulate.robot=noise", "--set", "task.demo_theta0_spread=0")  # one narrow demo distribution
-    midle("simulate", "--episodes", "40", "--steps", "8", *s)
-    model = midle("fit", "--epochs", "3", "--set", "fit.val_fraction=0.5", "--store", str(store))["artifact"]["id"]
-    same = midle("simulate", "--episodes", "20", "--steps", "8", "--seed", "7", *s)["artifact"]["id"]
-    other = midle("simulate", "--episodes", "6", "--steps", "8", "--set", "task.beta=5", "--set", "task.B_0=[0.0,0.3]", *s)["artifact"]["id"]
+    run_json("simulate", "--episodes", "40", "--steps", "8", *s)
+    model = run_json("fit", "--epochs", "3", "--set", "fit.val_fraction=0.5", "--store", str(store))["artifact"]["id"]
+    same = run_json("simulate", "--episodes", "20", "--steps", "8", "--seed", "7", *s)["artifact"]["id"]
+    other = run_json("simulate", "--episodes", "6", "--steps", "8", "--set", "task.beta=5", "--set", "task.B_0=[0.0,0.3]", *s)["artifact"]["id"]
     s = ("--store", str(store))
-    in_dist = midle("fit", "--score-only", "--model", model, "--demos", same, *s)
-    out_dist = midle("fit", "--score-only", "--model", model, "--demos", other, *s)
+    in_dist = run_json("fit", "--score-only", "--model", model, "--demos", same, *s)
+    out_dist = run_json("fit", "--score-only", "--model", model, "--demos", other, *s)
     assert out_dist["flagged"] == 6, "a much noisier human with another prior scores below the validation quantile"
     assert in_dist["flagged"] <= 4 and in_dist["quantile"] == 0.05
     assert np.isclose(in_dist["threshold"], out_dist["threshold"])
@@ -142,7 +130,7 @@ def test_demos_without_the_needed_columns_or_with_nan(fitted: Path, tmp_path: Pa
 
 def test_off_a_terminal_fit_writes_one_progress_line_per_epoch_with_its_log_likelihood(tmp_path: Path) -> None:
     store = tmp_path / "store"
-    midle("simulate", "--episodes", "6", "--steps", "5", "--store", str(store))
+    run_json("simulate", "--episodes", "6", "--steps", "5", "--store", str(store))
     result = invoke("fit", "--epochs", "2", "--store", str(store))
     assert result.exit_code == 0, result.stderr
     lines = result.stderr.strip().splitlines()
@@ -154,7 +142,7 @@ def test_off_a_terminal_fit_writes_one_progress_line_per_epoch_with_its_log_like
 
 
 def test_predict_matches_the_models_own_forward_pass(fitted: Path) -> None:
-    out = midle("predict", "--store", str(fitted))
+    out = run_json("predict", "--store", str(fitted))
     st = Store(fitted)
     pred = predictions_io.read(st.resolve("predictions").path).frames.to_pydict()
     net, meta = model_io.read(st.resolve("model").path)
@@ -172,14 +160,14 @@ def test_predict_matches_the_models_own_forward_pass(fitted: Path) -> None:
     assert np.allclose(pred["loglik"], loglik.numpy(), atol=1e-6)
     assert np.allclose(np.asarray(pred["theta"]), np.asarray(data.frames["learner.theta"]), atol=1e-6)
     assert set(pred["participant"]) == set(data.episodes["participant"])
-    again = midle("predict", "--store", str(fitted))
+    again = run_json("predict", "--store", str(fitted))
     assert again["up_to_date"] and again["artifact"]["id"] == out["artifact"]["id"]
 
 
 def test_predict_on_demos_of_another_task_is_exit_3_and_writes_nothing(fitted: Path, tmp_path: Path) -> None:
     store = tmp_path / "s"
     shutil.copytree(fitted, store)
-    arm = midle("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "4", "--store", str(store))["artifact"]["id"]
+    arm = run_json("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "4", "--store", str(store))["artifact"]["id"]
     before = Store(store).ids("predictions")
     result = invoke("predict", "--demos", arm, "--store", str(store))
     assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1
@@ -199,17 +187,17 @@ def test_model_json_holds_the_response_to_another_robot(fitted: Path) -> None:
 def test_no_response_episodes_means_no_response_in_model_json(fitted: Path, tmp_path: Path) -> None:
     store = tmp_path / "s"
     shutil.copytree(fitted, store)
-    out = midle("fit", "--epochs", "1", "--set", "fit.response_episodes=0", "--store", str(store))
+    out = run_json("fit", "--epochs", "1", "--set", "fit.response_episodes=0", "--store", str(store))
     assert model_io.read_meta(Path(out["artifact"]["path"]))["response"] is None and "response_slope_min" not in out
 
 
 def test_predict_reads_ingested_demos_without_ground_truth(tmp_path: Path) -> None:
     examples = Path(__file__).resolve().parents[1] / "data" / "examples" / "csv"
     s = ("--store", str(tmp_path / "s"))
-    midle("ingest", str(examples / "arm_study.csv"), "--task", "robot-arm", "--set", f"ingest.mapping={examples / 'mapping.toml'}",
+    run_json("ingest", str(examples / "arm_study.csv"), "--task", "robot-arm", "--set", f"ingest.mapping={examples / 'mapping.toml'}",
           "--set", "ingest.fps=5", *s)
-    midle("fit", "--epochs", "1", *s)
-    out = midle("predict", *s)
+    run_json("fit", "--epochs", "1", *s)
+    out = run_json("predict", *s)
     frames = predictions_io.read(Path(out["artifact"]["path"])).frames
     assert "theta" not in frames.column_names and out["theta_error"] is None and frames.num_rows == out["frames"]
     assert set(frames.column("participant").to_pylist()) == {"P01", "P02"}
@@ -220,9 +208,9 @@ def test_predict_flags_the_episodes_a_constant_theta_fits_better(fitted: Path, t
     store = tmp_path / "s"
     shutil.copytree(fitted, store)
     # humans who never learn and all start at the task's theta_0: the constant theta_0 is their truth
-    still = midle("simulate", "--episodes", "6", "--steps", "8", "--seed", "9", "--learner", "threshold", "--set", "learner.epsilon=1e9",
+    still = run_json("simulate", "--episodes", "6", "--steps", "8", "--seed", "9", "--learner", "threshold", "--set", "learner.epsilon=1e9",
                   "--set", "task.demo_theta0_spread=0", "--store", str(store))["artifact"]["id"]
-    out = midle("predict", "--demos", still, "--store", str(store))
+    out = run_json("predict", "--demos", still, "--store", str(store))
     info = json.loads((Path(out["artifact"]["path"]) / "info.json").read_text())
     frames = predictions_io.read(Path(out["artifact"]["path"])).frames.to_pandas()
     task = model_task(model_io.read(Store(store).resolve("model").path)[1])
@@ -239,14 +227,14 @@ def test_fit_pools_several_demos_of_one_task_and_refuses_another_task(fitted: Pa
     store = tmp_path / "s"
     shutil.copytree(fitted, store)
     first = Store(store).resolve("demos").id
-    second = midle("simulate", "--episodes", "5", "--steps", "8", "--seed", "3", "--store", str(store))["artifact"]["id"]
-    out = midle("fit", "--epochs", "1", "--demos", first, "--demos", second, "--store", str(store))
+    second = run_json("simulate", "--episodes", "5", "--steps", "8", "--seed", "3", "--store", str(store))["artifact"]["id"]
+    out = run_json("fit", "--epochs", "1", "--demos", first, "--demos", second, "--store", str(store))
     art = Store(store).resolve("model", out["artifact"]["id"])
     assert [(i["role"], i["id"]) for i in art.manifest["inputs"]] == [("demos", first), ("demos", second)]
     meta = model_io.read_meta(art.path)
     episodes = sorted(meta["episodes"]["train"] + meta["episodes"]["validation"])
     assert episodes == list(range(12 + 5))  # the second demos' episodes numbered on after the first's 12
-    arm = midle("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "4", "--store", str(store))["artifact"]["id"]
+    arm = run_json("simulate", "--task", "robot-arm", "--episodes", "2", "--steps", "4", "--store", str(store))["artifact"]["id"]
     before = Store(store).ids("model")
     bad = invoke("fit", "--epochs", "1", "--demos", first, "--demos", arm, "--store", str(store))
     assert bad.exit_code == 3 and len(bad.stderr.strip().splitlines()) == 1

@@ -26,7 +26,7 @@ def test_mujoco_demos_are_a_standard_robot_arm_demos_artifact(cli, store: Path) 
     same = data.frames["episode_index"][1:] == data.frames["episode_index"][:-1]
     assert np.array_equal(x_next[:-1][same], x[1:][same])
     # the arm is not the linear model: x' differs from x + B*(u + sign(u) w*) by millimetres or more
-    u, goal = data.frames["action.executed"], data.frames["observation.goal"]
+    u = data.frames["action.executed"]
     linear = x + 0.4 * (u + np.sign(u) * np.array([-0.15, 0.0, 0.0]))
     assert 1e-3 < np.abs(x_next - linear).max() < 0.15  # the executed command reaches 0.6 m/s, 0.12 m a step
     linear_out = json.loads(cli("simulate", *SMALL, "--store", str(store), "--json").stdout)

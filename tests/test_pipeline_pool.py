@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from pipeline_data import midle
+from pipeline_data import midle, stage_tables
 
 from midle_cli import pipeline
 from midle_cli.errors import UsageError
@@ -23,16 +23,7 @@ task = {{ name = "lunar-lander", steps = 8 }}
 seed = [0, 1]
 pool = {pool}
 baselines = ["active-teach"]
-[chain.simulate]
-episodes = 8
-[chain.fit]
-epochs = 1
-[chain.teach]
-timesteps = 256
-n_envs = 8
-n_steps = 32
-batch_size = 64
-[chain.evaluate]
+""" + stage_tables() + """[chain.evaluate]
 seeds = 2
 episodes = 2
 workers = 1
@@ -91,16 +82,7 @@ name = "teacher"
 stages = ["simulate", "fit", "teach"]
 task = { name = "lunar-lander", steps = 8 }
 baselines = ["active-teach"]
-[chain.simulate]
-episodes = 8
-[chain.fit]
-epochs = 1
-[chain.teach]
-timesteps = 256
-n_envs = 8
-n_steps = 32
-batch_size = 64
-
+""" + stage_tables() + """
 [[chain]]
 name = "study"
 stages = ["simulate", "report"]

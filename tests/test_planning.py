@@ -92,7 +92,7 @@ def test_a_batch_is_planned_as_each_episode_alone() -> None:
     start = torch.zeros(3, 4, task.m, dtype=f64)
     together = planner.plan(ls, state, u_h, start)
     for e in range(3):
-        one = lambda v: v[e : e + 1]  # noqa: E731
+        one = lambda v, e=e: v[e : e + 1]  # noqa: E731
         alone = planner.plan(type(ls)(one(ls.theta), None), TaskState(*(one(v) for v in state)), one(u_h), one(start))
         assert torch.allclose(together[e : e + 1], alone, atol=1e-10)
 

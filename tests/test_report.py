@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from conftest import snapshot
+from conftest import run_json, snapshot
 from report_data import episode_table as report_data_episodes
 from report_data import publish_evaluation, rollout_evaluation, study_demos, table_evaluation
 from scipy import stats
@@ -30,28 +30,12 @@ from midle_cli.stages.report import report_id
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def ok(cli, *args: str) -> dict:
-    result = cli(*args, "--json")
-    assert result.exit_code == 0, result.stderr
-    return json.loads(result.stdout)
-
-
 @pytest.fixture(scope="module")
 def full(tmp_path_factory) -> dict[str, object]:
     """A store with lunar-lander demos, a model fitted to them and an evaluation."""
-    from typer.testing import CliRunner
-
-    from midle_cli.cli import app
-
     store = tmp_path_factory.mktemp("full") / "store"
-
-    def run(*args: str) -> dict:
-        result = CliRunner().invoke(app, [*args, "--store", str(store), "--json"], catch_exceptions=False)
-        assert result.exit_code == 0, result.stderr
-        return json.loads(result.stdout)
-
-    demos = run("simulate", "--episodes", "10", "--steps", "10")["artifact"]["id"]
-    model = run("fit", "--epochs", "3")["artifact"]["id"]
+    demos = run_json("simulate", "--episodes", "10", "--steps", "10", "--store", str(store))["artifact"]["id"]
+    model = run_json("fit", "--epochs", "3", "--store", str(store))["artifact"]["id"]
     steps, info = rollout_evaluation("lunar-lander", seeds=3, episodes=2, steps=10)
     evaluation = publish_evaluation(store, steps, info)
     return {"store": store, "demos": demos, "model": model, "evaluation": evaluation}
@@ -90,8 +74,8 @@ def test_report_of_all_inputs_writes_every_file_and_a_second_run_is_up_to_date(c
     assert "is up to date" in cli(*args).stdout
 
 
-def test_h1_and_the_theta_tracks_agree_with_the_models_own_files(cli, full) -> None:
-    out = ok(cli, "report", "--store", str(full["store"]), "--model", full["model"], "--format", "json")
+def test_h1_and_the_theta_tracks_agree_with_the_models_own_files(full) -> None:
+    out = run_json("report", "--store", str(full["store"]), "--model", full["model"], "--format", "json")
     folder = full["store"] / "model" / full["model"]
     val = pq.read_table(folder / "validation.parquet").to_pandas()
     one = stats.ttest_rel(val["theta_error"], val["theta_error_reference"], alternative="less")
@@ -115,7 +99,7 @@ def test_h1_and_the_theta_tracks_agree_with_the_models_own_files(cli, full) -> N
 
 
 def test_no_input_reports_the_latest_of_each_kind_and_an_empty_store_is_a_usage_error(cli, full, tmp_path: Path) -> None:
-    out = ok(cli, "report", "--store", str(full["store"]), "--format", "json")
+    out = run_json("report", "--store", str(full["store"]), "--format", "json")
     assert out["inputs"] == {k: full[k] for k in ("evaluation", "model", "demos")}
     empty = cli("report", "--store", str(tmp_path / "nothing"))
     assert empty.exit_code == 2 and empty.stderr.startswith("midle: error: nothing to report: store")
@@ -127,8 +111,8 @@ def test_no_input_reports_the_latest_of_each_kind_and_an_empty_store_is_a_usage_
     ("json", {"stats.json"}, {"report.md", "report.html", "figures"}),
     ("html,json", {"report.html", "stats.json"}, {"report.md"}),
 ])
-def test_format_selects_the_documents(cli, full, formats: str, present: set, absent: set) -> None:
-    out = ok(cli, "report", "--store", str(full["store"]), "--evaluation", full["evaluation"], "--format", formats)
+def test_format_selects_the_documents(full, formats: str, present: set, absent: set) -> None:
+    out = run_json("report", "--store", str(full["store"]), "--evaluation", full["evaluation"], "--format", formats)
     folder = full["store"] / "report" / out["id"]
     assert all((folder / p).exists() for p in present) and not any((folder / a).exists() for a in absent)
     assert bool(out["figures"]) == (formats != "json")
@@ -177,7 +161,7 @@ def _empty_evaluation(store: Path, info: dict) -> str:
 def test_a_corrupted_figure_folder_is_exit_4_until_forced(cli, full) -> None:
     store = full["store"]
     args = ("report", "--store", str(store), "--evaluation", full["evaluation"], "--format", "md")
-    out = ok(cli, *args)
+    out = run_json(*args)
     folder = store / "report" / out["id"]
     (folder / "figures" / "teaching.png").write_bytes(b"not a picture")
     result = cli(*args)
@@ -185,7 +169,7 @@ def test_a_corrupted_figure_folder_is_exit_4_until_forced(cli, full) -> None:
     assert "re-run with --force to rebuild it" in result.stderr
     shutil.rmtree(folder / "figures")
     assert cli(*args).exit_code == 4 and cli("verify", out["id"], "--store", str(store)).exit_code == 4
-    assert ok(cli, *args, "--force")["id"] == out["id"]
+    assert run_json(*args, "--force")["id"] == out["id"]
     assert (folder / "figures" / "teaching.png").read_bytes().startswith(PNG)
     assert cli("verify", out["id"], "--store", str(store)).exit_code == 0
 
@@ -203,11 +187,11 @@ def test_a_failure_while_writing_publishes_nothing(cli, store: Path, monkeypatch
     assert Store(store).ids("report") == [] and not any((store / ".tmp").iterdir())
 
 
-def test_arm_evaluation_draws_trajectories_and_says_when_the_strip_cannot_be_rendered(cli, store: Path, monkeypatch) -> None:
+def test_arm_evaluation_draws_trajectories_and_says_when_the_strip_cannot_be_rendered(store: Path, monkeypatch) -> None:
     steps, info = rollout_evaluation("robot-arm", seeds=2, episodes=1, steps=16, baselines=("active-teach", "passive-learn", "random"))
     eid = publish_evaluation(store, steps, info)
     monkeypatch.setenv("MUJOCO_GL", "nonsense")
-    out = ok(cli, "report", "--store", str(store), "--evaluation", eid, "--format", "md")
+    out = run_json("report", "--store", str(store), "--evaluation", eid, "--format", "md")
     assert {f["file"] for f in out["figures"]} == {"figures/teaching.png", "figures/trajectories.png"}
     strip = [n for n in out["notes"] if n.startswith("The arm frame strip was not rendered")]
     assert len(strip) == 1 and "MUJOCO_GL='nonsense' is not an offscreen backend" in strip[0]
@@ -216,10 +200,10 @@ def test_arm_evaluation_draws_trajectories_and_says_when_the_strip_cannot_be_ren
     assert out["evaluation"]["missing_baselines"] == ["oracle"] and out["hypotheses"][1]["verdict"] == "not testable"
 
 
-def test_demos_without_true_theta_make_h1_not_testable(cli, store: Path) -> None:
+def test_demos_without_true_theta_make_h1_not_testable(store: Path) -> None:
     demos, _ = study_demos(store, effect=1.0, participants=2, steps=6)
-    model = ok(cli, "fit", "--store", str(store), "--demos", demos, "--epochs", "1")["artifact"]["id"]
-    out = ok(cli, "report", "--store", str(store), "--model", model, "--demos", demos)
+    model = run_json("fit", "--store", str(store), "--demos", demos, "--epochs", "1")["artifact"]["id"]
+    out = run_json("report", "--store", str(store), "--model", model, "--demos", demos)
     h1 = out["hypotheses"][0]
     assert h1["verdict"] == "not testable" and "without the true theta" in h1["reason"]
     assert out["demos"]["ground_truth"] is False and len(out["participants"]["episodes"]) == out["demos"]["episodes"]
@@ -227,15 +211,15 @@ def test_demos_without_true_theta_make_h1_not_testable(cli, store: Path) -> None
     assert [h["verdict"] for h in out["hypotheses"][1:5]] == ["not testable"] * 4
 
 
-def test_an_ensembles_members_disagreement_is_in_the_participants_figure_and_matches_predict(cli, store: Path) -> None:
+def test_an_ensembles_members_disagreement_is_in_the_participants_figure_and_matches_predict(store: Path) -> None:
     from midle_cli.model import pad_episodes
 
     demos, _ = study_demos(store, effect=1.0, participants=2, steps=6)
     s = ("--store", str(store))
-    model = ok(cli, "fit", *s, "--demos", demos, "--epochs", "1", "--ensemble", "2", "--set", "fit.response_episodes=0")["artifact"]
-    out = ok(cli, "report", *s, "--model", model["id"], "--demos", demos)
+    model = run_json("fit", *s, "--demos", demos, "--epochs", "1", "--ensemble", "2", "--set", "fit.response_episodes=0")["artifact"]
+    out = run_json("report", *s, "--model", model["id"], "--demos", demos)
     people = out["participants"]
-    predicted = ok(cli, "predict", *s, "--model", model["id"], "--demos", demos)
+    predicted = run_json("predict", *s, "--model", model["id"], "--demos", demos)
     frames = pq.read_table(Path(predicted["artifact"]["path"]) / "predictions.parquet").to_pandas()
     by_predict = np.stack(frames["theta_hat_std"].to_numpy()).mean(0)
     # the members' std by hand: each member's forward pass, population std across the two
@@ -251,14 +235,14 @@ def test_an_ensembles_members_disagreement_is_in_the_participants_figure_and_mat
     assert np.allclose(by_predict, by_hand, rtol=1e-4) and max(by_hand) > 0
     caption = next(f["caption"] for f in out["figures"] if f["file"] == "figures/participants_theta.png")
     assert "Hatched: ±1 std of the 2 ensemble members' θ^_t around the mean" in caption
-    single = ok(cli, "report", *s, "--model", ok(cli, "fit", *s, "--demos", demos, "--epochs", "1")["artifact"]["id"], "--demos", demos)
+    single = run_json("report", *s, "--model", run_json("fit", *s, "--demos", demos, "--epochs", "1")["artifact"]["id"], "--demos", demos)
     assert single["participants"]["ensemble"] == 1 and single["participants"]["theta_hat_std_mean"] is None
 
 
 @pytest.mark.slow
-def test_arm_evaluation_embeds_a_rendered_strip_where_a_gl_backend_works(cli, store: Path) -> None:
+def test_arm_evaluation_embeds_a_rendered_strip_where_a_gl_backend_works(store: Path) -> None:
     steps, info = rollout_evaluation("robot-arm", seeds=2, episodes=1, steps=16, baselines=("active-teach", "passive-learn"))
-    out = ok(cli, "report", "--store", str(store), "--evaluation", publish_evaluation(store, steps, info), "--format", "html")
+    out = run_json("report", "--store", str(store), "--evaluation", publish_evaluation(store, steps, info), "--format", "html")
     failed = [n for n in out["notes"] if n.startswith("The arm frame strip was not rendered")]
     if failed:
         pytest.skip(failed[0])

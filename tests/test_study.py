@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import run_json
 
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.errors import UsageError
@@ -100,36 +100,20 @@ def test_bad_conditions_are_usage_errors_naming_them(labels, message) -> None:
 SMALL_TEACH = ("--timesteps", "256", "--n-envs", "8", "--set", "teach.n_steps=32", "--set", "teach.batch_size=64")
 
 
-def run_json(cli, *args: str) -> dict:
-    result = cli(*args, "--json")
-    assert result.exit_code == 0, result.stderr
-    return json.loads(result.stdout)
-
-
 @pytest.fixture(scope="module")
 def taught(tmp_path_factory) -> tuple[Path, str]:
     """A store with an arm (bias-x) model and its Active Teach policy, both tiny."""
-    from typer.testing import CliRunner
-
-    from midle_cli.cli import app
-
     store = tmp_path_factory.mktemp("study") / "store"
     s = ("--store", str(store))
-
-    def midle(*args: str) -> dict:
-        result = CliRunner().invoke(app, [*args, "--json"], catch_exceptions=False)
-        assert result.exit_code == 0, result.stderr
-        return json.loads(result.stdout)
-
-    midle("simulate", "--task", "robot-arm", "--episodes", "6", "--steps", "8", *s)
-    midle("fit", "--epochs", "1", "--set", "fit.response_episodes=0", *s)
-    return store, midle("teach", "--baseline", "active-teach", *SMALL_TEACH, *s)["artifact"]["id"]
+    run_json("simulate", "--task", "robot-arm", "--episodes", "6", "--steps", "8", *s)
+    run_json("fit", "--epochs", "1", "--set", "fit.response_episodes=0", *s)
+    return store, run_json("teach", "--baseline", "active-teach", *SMALL_TEACH, *s)["artifact"]["id"]
 
 
-def test_a_simulated_user_study_goes_through_report_with_h6_computed(cli, taught) -> None:
+def test_a_simulated_user_study_goes_through_report_with_h6_computed(taught) -> None:
     store, policy = taught
     s = ("--store", str(store))
-    out = run_json(cli, "simulate", "--policy", policy, "--condition", "active-teaching/bias-x", "--condition", "no-teaching/bias-x",
+    out = run_json("simulate", "--policy", policy, "--condition", "active-teaching/bias-x", "--condition", "no-teaching/bias-x",
                    "--participants", "4", "--trials", "2", "--steps", "8", *s)
     assert out["episodes"] == 16 and out["participants"] == 4 and out["trials"] == 2 and out["policy"] == policy
     data = demos_io.read(Path(out["artifact"]["path"]))
@@ -140,13 +124,13 @@ def test_a_simulated_user_study_goes_through_report_with_h6_computed(cli, taught
     a = (np.asarray(data.frames["assist.action"]) - np.asarray(data.frames["action"])).reshape(16, 8, 3)
     passive = np.array(["no-teaching" in c for c in e["condition"]])
     assert np.abs(a[passive]).max() == 0 and np.abs(a[~passive]).max() > 0  # the policy corrects; Passive Learn does not
-    stats = run_json(cli, "report", "--demos", out["artifact"]["id"], "--format", "json", *s)  # --json prints stats.json
+    stats = run_json("report", "--demos", out["artifact"]["id"], "--format", "json", *s)  # --json prints stats.json
     rm = stats["user_study"]["repeated_measures"]
     assert stats["user_study"]["status"] == "analysed" and rm["n_participants"] == 4 and rm["random_effects"] == ["participant"]
     h6 = next(h for h in stats["hypotheses"] if h["id"] == "H6")
     assert h6["verdict"] in ("supported", "not supported") and h6["tests"][0]["statistic"] == rm["terms"][2]["F"]
     assert 0 <= h6["p_value"] <= 1 and h6["p_value"] == rm["terms"][2]["p_value"]
-    again = run_json(cli, "simulate", "--policy", policy, "--condition", "active-teaching/bias-x", "--condition", "no-teaching/bias-x",
+    again = run_json("simulate", "--policy", policy, "--condition", "active-teaching/bias-x", "--condition", "no-teaching/bias-x",
                      "--participants", "4", "--trials", "2", "--steps", "8", *s)
     assert again["up_to_date"]
 

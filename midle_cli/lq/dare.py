@@ -264,7 +264,8 @@ def solve_dare(
     if torch.is_grad_enabled() and any(X.requires_grad for X in (A, B, Q, R)):
         P, _K, _S, status = _DareFunction.apply(*flat, path)
     else:  # nothing to differentiate: P alone, no gains kept for a backward
-        p, _k, _s, _acl, st = solve_arrays(*(as_array(X) for X in flat), path, gains=False)
+        a, b, q, r = (as_array(X) for X in flat)
+        p, _k, _s, _acl, st = solve_arrays(a, b, q, r, path, gains=False)
         P, status = torch.from_numpy(p).to(A.device), torch.from_numpy(st)
         if st.any():
             P = P.masked_fill(torch.from_numpy(st != 0)[:, None, None].to(A.device), float("nan"))

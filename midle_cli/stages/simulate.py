@@ -172,7 +172,7 @@ def _user_study(
     e["trial"] = [trial + 1 for _, _, trial in keys]
     e["seed"] = [seeds[p] for p, _, _ in keys]
     e["theta_star"] = [list(conditions[c].task.theta_star) for _, c, _ in keys]
-    e["policy"] = [chosen[c][1].id if chosen[c][1] else chosen[c][0] for _, c, _ in keys]
+    e["policy"] = [picked.id if (picked := chosen[c][1]) else chosen[c][0] for _, c, _ in keys]
     return data
 
 
