@@ -72,12 +72,18 @@ def pool(N: int) -> Iterator[None]:
     """Numba's threads for a batch of N systems: as many as torch uses, one for small batches.
 
     A stage that limits torch's threads limits the kernels too; below PARALLEL_MIN systems the
-    work is shorter than waking a second thread (and waiting for it on a busy machine).
+    work is shorter than waking a second thread (and waiting for it on a busy machine). Each
+    system is solved alone, so the thread count never changes a result's bits. Measured on 2
+    loaded cores (best of 15, pair path): 20,000 lander models 2.5 M/s on 2 threads against 2.0 M/s
+    on 1, 1,000 systems no faster on 2; a serial compiled copy of a kernel saves about 20 us a call
+    (64 systems: median 34 us against 55 us), under 0.1 % of a teach stage, so there is one copy.
     """
     import numba  # loaded on first use: a CLI command that solves nothing does not pay for it
 
     # OpenMP's workers spin for a while after each parallel call, taking a core from torch and from
-    # every other process on a shared machine; numba's own work queue sleeps instead.
+    # every other process on a shared machine; numba's own work queue sleeps instead. Measured in the
+    # same run on 2 loaded cores, pair path on 2 threads: 1,000 systems 0.09-0.13 M/s on OpenMP against 2.9 M/s on the
+    # work queue, 20,000 systems 1.9-2.6 M/s on either.
     numba.config.THREADING_LAYER = "workqueue"  # type: ignore[attr-defined]
     with _POOL:
         _launch_keeping_torch_threads(numba)

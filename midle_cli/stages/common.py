@@ -74,7 +74,14 @@ def holds_inputs(run: Callable[..., R]) -> Callable[..., R]:
 
 @contextmanager
 def torch_threads(n: int) -> Iterator[None]:
-    """Run with n intra-op threads: small batched tensors are fastest, and unaffected by busy cores, on one."""
+    """Run with n intra-op threads: small batched tensors are fastest, and unaffected by busy cores, on one.
+
+    Stages pass 1. Two threads change a fit's bytes (35 of the 41 weight tensors after two lander
+    epochs), and a Dask worker has one core, so only one thread gives the same artifact on every
+    backend. Measured on this 2-core machine, loaded (load average 6 to 14), best of 4: a lander fit
+    epoch 0.059 s on 1 thread against 1.84 s on 2, PPO 1,804 against 69 steps/s; on idle cores 2
+    threads were 1.7x faster for the epoch (0.041 s against 0.070 s, the speed table's before column).
+    """
     before = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
