@@ -58,6 +58,12 @@ SPEED = [  # (results.json key, what it measures, unit)
     ("mpc_plan_speedup_vs_one_at_a_time", "MPC planning, 64 episodes at once vs one episode at a time", "× faster"),
 ]
 
+STAGE_BEFORE = "3764dd6"  # the code the stage table's before column was measured on (the math-core issue's baseline)
+STAGES = [  # (results.json key stem of `make bench`'s stages benchmark, what the command is)
+    ("default_fit", "`midle fit --epochs 50`: the default study's lander fit (50 demos)"),
+    ("default_teach", "`midle teach --baseline active-teach`: the default study's Active Teach (150k PPO steps)"),
+    ("g1_fit", "`midle fit --epochs 50` on G1-sized demos (`simulate --task robot-arm --episodes 100 --steps 360`)"),
+]
 
 def num(value: float | None, digits: int = 3) -> str:
     """A number with ``digits`` significant digits, or 'n/a' for a missing one."""
@@ -181,6 +187,27 @@ def speed_table(results: dict[str, Any]) -> list[str]:
                       f"(`PYTHONPATH=<its checkout> python benchmarks/run.py --prefix before_ NAMES`) in the same session."]
 
 
+def stage_table(results: dict[str, Any]) -> list[str]:
+    """Whole-command times of the stages the math core serves, now and at STAGE_BEFORE, with the machine's load during each."""
+    missing = [f"stage_{key}_s" for key, _ in STAGES if f"stage_{key}_s" not in results]
+    if missing:
+        raise SystemExit(f"{BENCH}: no {', '.join(missing)}; fix: run `make bench` (its stages benchmark)")
+
+    def cell(prefix: str, key: str) -> str:
+        wall, cpu = results.get(f"{prefix}stage_{key}_s"), results.get(f"{prefix}stage_{key}_cpu_s")
+        return "" if wall is None or cpu is None else f"{num(cpu)} ({num(wall)})"
+
+    def load(prefix: str) -> str:
+        start, end = results.get(f"{prefix}stages_load_avg_start"), results.get(f"{prefix}stages_load_avg_end")
+        return "not measured" if start is None or end is None else f"{num(start, 2)} at the start, {num(end, 2)} at the end"
+
+    out = [row(["command", "CPU s (wall s)", f"before ({STAGE_BEFORE}): CPU s (wall s)"]), row(["---"] * 3)]
+    out += [row([what, cell("", key), cell("baseline_", key)]) for key, what in STAGES]
+    return out + ["", f"Measured by `make bench` (benchmark `stages`; the before column by `PYTHONPATH=<a checkout of {STAGE_BEFORE}> "
+                      "python benchmarks/run.py --prefix baseline_ stages`), each command a fresh process on an empty store. "
+                      f"Load average of the machine: {load('')} (now); {load('baseline_')} (before). CPU seconds are the figure to "
+                      "compare on a loaded machine; on idle cores they are the wall time of these one-threaded commands."]
+
 def paper_table(path: Path) -> list[str]:
     """The claims table of `make paper`'s paper artifact (claims/recorded/paper.json), with the study's reports it read."""
     if not path.is_file():
@@ -204,6 +231,7 @@ def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str]
         "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3"), pooled),
         "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5"), pooled),
         "speed": speed_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
+        "stages": stage_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
         "paper": paper_table(paper),
     }
     return {name: "\n".join(lines) + "\n" for name, lines in out.items()}

@@ -25,7 +25,7 @@ def test_every_table_in_the_readme_is_the_generators_output(generator) -> None:
     text = (ROOT / "README.md").read_text()
     made = generator.tables()
     found = {m.group("name"): m.group("body") for m in generator.BLOCK.finditer(text)}
-    assert sorted(found) == sorted(made) == ["assistance", "h1", "paper", "speed", "teaching"]
+    assert sorted(found) == sorted(made) == ["assistance", "h1", "paper", "speed", "stages", "teaching"]
     for name, body in found.items():
         assert body == made[name], f"README.md table {name} differs from the recordings; fix: make readme-tables"
 
@@ -89,3 +89,14 @@ def test_markers_without_a_table_or_tables_without_markers_are_named(generator) 
 def test_a_benchmark_key_that_results_json_lacks_is_named(generator) -> None:
     with pytest.raises(SystemExit, match="no dare_forward_us_per_system, .*fix: run `make bench`"):
         generator.speed_table({"dare_forward_speedup_vs_scipy": 3.0})
+    with pytest.raises(SystemExit, match=r"no stage_default_teach_s, stage_g1_fit_s; fix: run `make bench` \(its stages benchmark\)"):
+        generator.stage_table({"stage_default_fit_s": 3.0})
+
+
+def test_the_stage_table_shows_cpu_and_wall_seconds_now_and_before_with_the_load(generator) -> None:
+    results = {f"stage_{k}_s": 10.0 * (i + 1) for i, (k, _) in enumerate(generator.STAGES)}
+    results |= {f"stage_{k}_cpu_s": 1.0 * (i + 1) for i, (k, _) in enumerate(generator.STAGES)}
+    results |= {"baseline_stage_g1_fit_s": 99.0, "baseline_stage_g1_fit_cpu_s": 9.5, "stages_load_avg_start": 0.5, "stages_load_avg_end": 1.25}
+    lines = generator.stage_table(results)
+    assert lines[2].endswith("| 1 (10) |  |") and lines[4].endswith("| 3 (30) | 9.5 (99) |")
+    assert "0.5 at the start, 1.2 at the end (now); not measured (before)" in lines[-1]
