@@ -55,7 +55,7 @@ def _dare_vs_scipy(name: str, systems: tuple[torch.Tensor, ...], scipy_systems: 
     N = systems[0].shape[0]
     ours = best_of(lambda: solve_dare(*systems), repeats=7) / N
     subset = tuple(x[:scipy_systems] for x in systems)
-    scipy = best_of(lambda: baselines.scipy_dare_loop(*subset), repeats=3) / scipy_systems
+    scipy = best_of(lambda: baselines.scipy_dare_loop(*subset), repeats=5) / scipy_systems
     return {f"{name}_us_per_system": ours * 1e6, f"{name}_scipy_us_per_system": scipy * 1e6,
             f"{name}_systems_per_s": 1 / ours, f"{name}_speedup_vs_scipy": scipy / ours}
 
@@ -84,7 +84,7 @@ def loglik() -> dict[str, Any]:
         th = theta.clone().requires_grad_(True)
         task.log_likelihood(th, state, u).sum().backward()
 
-    seconds = best_of(fwd_bwd)
+    seconds = best_of(fwd_bwd, repeats=20)  # a call is about a millisecond: enough repeats to find a quiet one
     return {"loglik_fwd_bwd_s": seconds, "loglik_fwd_bwd_steps_per_s": steps / seconds}
 
 

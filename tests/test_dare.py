@@ -134,6 +134,32 @@ def test_a_system_gets_the_same_bits_alone_as_among_any_neighbours() -> None:
     assert all(torch.equal(X, Y[100:]) for X, Y in zip(rest[:4], whole[:4]))
 
 
+@pytest.mark.parametrize("path", ["diagonal", "pair", "doubling"])
+def test_the_threaded_and_the_serial_copy_of_each_kernel_agree_bit_for_bit(path: str) -> None:
+    # A batch of PARALLEL_MIN systems or more runs a kernel's threaded copy, a smaller one its serial copy (same source).
+    from midle_cli.lq.kernels import PARALLEL_MIN
+
+    N = PARALLEL_MIN + 37
+    systems = {"diagonal": lambda: diagonal_systems(N, 3, seed=11), "pair": lambda: random_systems(N, 2, 1, seed=12),
+               "doubling": lambda: random_systems(N, 3, 2, seed=13)}[path]()
+    whole = solve_parts(*systems, path)
+    cut = N // 2
+    pieces = [solve_parts(*(X[part] for X in systems), path) for part in (slice(None, cut), slice(cut, None))]
+    for X, Y, Z in zip(whole[:5], pieces[0][:5], pieces[1][:5]):
+        assert torch.equal(X, torch.cat([Y, Z]))
+    A, B, Q, R = (X.clone().requires_grad_(True) for X in systems)
+    P, K, S = solve_gain(A, B, Q, R)
+    (P.sum() + K.sum() + S.sum()).backward()
+    parts = []
+    for part in (slice(None, cut), slice(cut, None)):
+        a, b, q, r = (X[part].detach().clone().requires_grad_(True) for X in systems)
+        p, k, s = solve_gain(a, b, q, r)
+        (p.sum() + k.sum() + s.sum()).backward()
+        parts.append((a.grad, b.grad, q.grad, r.grad))
+    for G, g0, g1 in zip((A.grad, B.grad, Q.grad, R.grad), *parts):
+        assert torch.equal(G, torch.cat([g0, g1]))
+
+
 def test_solution_satisfies_the_riccati_equation_and_is_stabilising() -> None:
     A, B, Q, R = random_systems(500, 3, 2, seed=3)
     P = solve_dare(A, B, Q, R)

@@ -8,6 +8,7 @@ import numpy as np
 from numba import njit, prange
 
 from midle_cli.lq import kernels
+from midle_cli.lq.kernels import BatchKernel
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -41,7 +42,7 @@ def boltzmann_one(K: np.ndarray, S: np.ndarray, e: np.ndarray, un: np.ndarray, b
     return 0.5 * (m * math.log(2.0 * beta) + logdet) - 0.5 * m * LOG_2PI - beta * quad
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def boltzmann_forward(K: np.ndarray, S: np.ndarray, e: np.ndarray, un: np.ndarray, beta: float, d: np.ndarray,
                       logp: np.ndarray) -> None:
     """Batched log P: K (N, m, n), S (N, m, m), e (N, n), u~ (N, m) -> d (N, m), logp (N,) in place."""
@@ -52,7 +53,7 @@ def boltzmann_forward(K: np.ndarray, S: np.ndarray, e: np.ndarray, un: np.ndarra
             logp[i] = boltzmann_one(K[i], S[i], e[i], un[i], beta, d[i], L)
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def boltzmann_backward(A: np.ndarray, B: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray, Acl: np.ndarray, e: np.ndarray,
                        d: np.ndarray, beta: float, g: np.ndarray, gA: np.ndarray, gB: np.ndarray, gQ: np.ndarray, gR: np.ndarray,
                        ge: np.ndarray, gd: np.ndarray) -> None:

@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from midle_cli.lq.kernels import NONFINITE, NOT_STABILISING, OK, PD_TOL, R_NOT_PD
+from midle_cli.lq.kernels import NONFINITE, NOT_STABILISING, OK, PD_TOL, R_NOT_PD, BatchKernel
 
 NOT_DIAGONAL = -1  # a status of the closed form alone: the system is for another path
 
@@ -78,7 +78,7 @@ def diagonal_one(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, s: 
     return OK if stable else NOT_STABILISING
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def diagonal_forward(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                      Acl: np.ndarray, status: np.ndarray) -> None:
     """Batched closed form: (N, n, n) A, B, Q, R -> P and status (N,) in place, and K, S, Acl unless they have no rows.

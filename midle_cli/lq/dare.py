@@ -43,7 +43,6 @@ REASONS = (REASON_NONFINITE, REASON_R_NOT_PD, REASON_NOT_CONVERGED, REASON_NOT_S
 PATHS = ("diagonal", "pair", "doubling")
 Path = Literal["diagonal", "pair", "doubling"]
 _POOL = threading.Lock()  # numba's thread pool must not be entered from two threads at once
-PARALLEL_MIN = 2048
 _launched = False  # numba's thread pool has been started in this process
 
 
@@ -79,6 +78,8 @@ def pool(N: int) -> Iterator[None]:
     (64 systems: median 34 us against 55 us), under 0.1 % of a teach stage, so there is one copy.
     """
     import numba  # loaded on first use: a CLI command that solves nothing does not pay for it
+
+    from midle_cli.lq.kernels import PARALLEL_MIN
 
     # OpenMP's workers spin for a while after each parallel call, taking a core from torch and from
     # every other process on a shared machine; numba's own work queue sleeps instead. Measured in the

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit, prange
 
 from midle_cli.lq import closed_form, kernels, pair
-from midle_cli.lq.kernels import CHUNK, OK
+from midle_cli.lq.kernels import CHUNK, OK, BatchKernel
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -59,7 +59,7 @@ def diagonal_gradient(a: np.ndarray, b: np.ndarray, p: np.ndarray, k: np.ndarray
             gR[i, j] = 0.5 * (T[i, j] + T[j, i]) + k[i] * y * k[j]
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def diagonal_loglik(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, e: np.ndarray, un: np.ndarray, beta: float,
                     logp: np.ndarray, status: np.ndarray, gA: np.ndarray, gB: np.ndarray, gQ: np.ndarray, gR: np.ndarray,
                     ge: np.ndarray, gd: np.ndarray) -> None:
@@ -131,7 +131,7 @@ def pair_gradient(A: np.ndarray, B: np.ndarray, P: np.ndarray, k1: float, k2: fl
     gR[0, 0] = t + k1 * k1 * y11 + 2.0 * k1 * k2 * y12 + k2 * k2 * y22
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def pair_loglik(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, e: np.ndarray, un: np.ndarray, beta: float,
                 logp: np.ndarray, status: np.ndarray, gA: np.ndarray, gB: np.ndarray, gQ: np.ndarray, gR: np.ndarray,
                 ge: np.ndarray, gd: np.ndarray) -> None:

@@ -18,6 +18,9 @@ gives dL/dQ = Y, dL/dR += K Y K', dL/dA += 2 P Acl Y, dL/dB -= 2 P Acl Y K'.
 from __future__ import annotations
 
 import math
+import types
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numba import njit, prange
@@ -28,8 +31,31 @@ MAX_SQUARINGS = 40
 PD_TOL = 1e-12
 CHUNK = 256  # systems per scratch set: enough to amortise the allocation, small enough to balance threads
 
+PARALLEL_MIN = 2048  # smaller batches run serially, on the calling thread
+
 # Status codes: 0 ok, else 1 + index into dare.REASONS.
 OK, NONFINITE, R_NOT_PD, NOT_CONVERGED, NOT_STABILISING = 0, 1, 2, 3, 4
+
+
+class BatchKernel:
+    """A batch loop compiled twice from its one source: over numba's threads (prange) and serially.
+
+    A call picks by the batch size (the first argument's rows): below PARALLEL_MIN the serial copy
+    runs on the calling thread. Handing even one thread's work to numba's pool costs two thread
+    switches a call, which a loaded machine makes slow: in a teach stage on 2 cores at load 17, 68
+    solves of 64 systems took 1.8 s in all, median 0.15 ms and up to 0.8 s each, on the pool.
+    """
+
+    def __init__(self, fn: Callable[..., None]) -> None:
+        self.parallel = njit(cache=True, error_model="numpy", parallel=True)(fn)
+        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+        twin.__qualname__ = f"{fn.__qualname__}_serial"  # numba names its cache file after this: one file per copy
+        self.serial = njit(cache=True, error_model="numpy")(twin)
+        self.__doc__ = fn.__doc__
+
+    def __call__(self, *args: Any) -> None:
+        """Run the copy that fits the batch: (N, ...) arrays as the kernel's source takes them."""
+        (self.serial if args[0].shape[0] < PARALLEL_MIN else self.parallel)(*args)
 
 
 @njit(cache=True, error_model="numpy")
@@ -261,7 +287,7 @@ def workspace(n: int, m: int) -> tuple:
             np.empty((n, n)), np.empty((n, n)))
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def dare_forward(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                  Acl: np.ndarray, status: np.ndarray) -> None:
     """Batched doubling solve: (N, n, n), (N, n, m), (N, n, n), (N, m, m) -> P, status and (unless they have no rows) K, S, Acl in place."""
@@ -328,7 +354,7 @@ def backward_one(A: np.ndarray, B: np.ndarray, P: np.ndarray, K: np.ndarray, S: 
             gR[i, j] = s
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def dare_backward(A: np.ndarray, B: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray, Acl: np.ndarray, status: np.ndarray,
                   gP: np.ndarray, gK: np.ndarray, gS: np.ndarray, gA: np.ndarray, gB: np.ndarray, gQ: np.ndarray,
                   gR: np.ndarray) -> None:

@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from midle_cli.lq.kernels import CHUNK, MAX_ITER, MAX_SQUARINGS, NONFINITE, NOT_CONVERGED, NOT_STABILISING, OK, R_NOT_PD, REL_TOL
+from midle_cli.lq.kernels import CHUNK, MAX_ITER, MAX_SQUARINGS, NONFINITE, NOT_CONVERGED, NOT_STABILISING, OK, R_NOT_PD, REL_TOL, BatchKernel
 
 
 @njit(cache=True, error_model="numpy")
@@ -187,7 +187,7 @@ def lane_result(w: np.ndarray, l: int, P: np.ndarray, Acl: np.ndarray) -> tuple[
     return w[_K1, l], w[_K2, l], w[_S, l]
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
+@BatchKernel
 def pair_forward(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray, K: np.ndarray, S: np.ndarray,
                  Acl: np.ndarray, status: np.ndarray) -> None:
     """Batched 2-state, 1-input solve: (N, 2, 2), (N, 2, 1), (N, 2, 2), (N, 1, 1) -> outputs in place (K, S, Acl unless they have no rows)."""
