@@ -26,6 +26,12 @@ a push proportional to the distance to u* (a = k (u* - uH) / alpha) at k = 0.5 s
 (it overshoots the tray: task cost 8.0 against 2.2 at k = 1, for the same final b_3), no push
 -13.1 / -16.6 / -15.0. So f_phi's MDP no longer rewards pushing all episode; it is optimistic (the
 human gives in sooner than the truth).
+
+What knowing that the human learns is worth (evaluation seeds 0-19 x 10 episodes, true learner):
+the push a = k (u* - uH) / alpha has its best return at k = 0.6 with the belief held at theta_0
+and at k = 0.7 with the Bayesian learner, and the larger gain lowers task cost 2.87 -> 2.49 and
+theta-error AUC 23.9 -> 22.3. What moves Learning Assist's AUC from seed to seed is the fit more
+than PPO: 18.9-19.7 with the seed-0 f_phi under three PPO seeds, 16.4-16.8 with two other fits.
 """
 
 from __future__ import annotations

@@ -27,6 +27,13 @@ Why the task is built this way (measured at seed 0 with the task's closed-form L
   3.21 for one who holds Q* (8.8 %, mean of 2000 episodes; about 2 of either is the Boltzmann
   noise). LQ costs are flat near their optimum; a larger gap needs a Q* far from the straight
   line in gain, such as (1.49, 1.49, 0.02) (14 %), which hardly descends within a reach.
+- What knowing that the human learns is worth (evaluation seeds 0-19 x 10 episodes, true
+  learner). An assistant closing a fixed share k of the gap to the optimal command,
+  a = k (u*(Q*) - uH) / alpha, does best at k = 0.55 with a human held at theta_0 and at k = 0.6
+  with the true learner: teaching pays back within the 4 reaches. Under the true learner the
+  larger gain lowers task cost 2.824 -> 2.789 and theta-error AUC 61.7 -> 59.1, yet raises the
+  return by only 0.0024 (-2.9976 -> -2.9952), while PPO's return moves by 0.03-0.1 between
+  checkpoints: the reward hardly separates a learning-aware from a static assistant.
 
 Learners: ``likelihood`` (the paper's gradient rule, trace-preserving; eta = 0.01: a robot that
 executes u*(Q*) moves Q_zz from 1.0 to 0.26 within one episode, while under Passive theta drifts
