@@ -215,6 +215,9 @@ class FitConfig:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
 
 
+WARM_STARTS = ("none", "mpc")
+
+
 @dataclass(frozen=True)
 class TeachConfig:
     """Settings of `midle teach` (the task comes from the model artifact)."""
@@ -248,7 +251,15 @@ class TeachConfig:
     planner: str = "ppo"
     """ppo (train a policy network, the paper's) or mpc (plan every step at run time through the human model, teach.mpc.*)."""
     mpc: PlannerSettings = PlannerSettings()
-    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc only)."""
+    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc, or PPO's warm start)."""
+    warm_start: str = "none"
+    """PPO's start: none (SB3's random network) or mpc (clone the teach.mpc planner's rollouts in the MDP first)."""
+    warm_start_episodes: int = 128
+    """mpc warm start: planner episodes rolled out in the MDP (whole batches of n_envs)."""
+    warm_start_epochs: int = 50
+    """mpc warm start: regression epochs over the planner's steps (mini-batches of batch_size)."""
+    warm_start_std: float = 0.3
+    """mpc warm start: the actor's std after cloning, in action bounds (PPO's exploration while it fine-tunes)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -272,6 +283,13 @@ class TeachConfig:
             raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
         if self.planner not in ("ppo", "mpc"):
             raise UsageError(f"teach.planner must be one of ppo, mpc, got '{self.planner}'; fix: --planner ppo")
+        if self.warm_start not in WARM_STARTS:
+            raise UsageError(f"teach.warm_start must be one of {', '.join(WARM_STARTS)}, got '{self.warm_start}'; fix: --set teach.warm_start=none")
+        for key, ok, rng in (("warm_start_episodes", self.warm_start_episodes >= 1, ">= 1"),
+                             ("warm_start_epochs", self.warm_start_epochs >= 1, ">= 1"), ("warm_start_std", self.warm_start_std > 0, "> 0")):
+            if not ok:
+                raise UsageError(f"teach.{key} must be {rng}, got {getattr(self, key)}; "
+                                 f"fix: --set teach.{key}={getattr(TeachConfig(), key)} (the default)")
         self.mpc.validate()
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -14,20 +15,24 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.policy_curve import write_curve
 from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import TeachConfig, resolve_stage
+from midle_cli.draws import Draws
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner, LearnerConfig
-from midle_cli.model import FPhi
-from midle_cli.planning import Planner, TrueLearning
+from midle_cli.model import FPhi, ModelEnsemble
+from midle_cli.planning import FittedLearning, Planner, StaticLearning, TrueLearning
+from midle_cli.planning.mpc import LearningModel
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
+from midle_cli.teaching.mdp import TeachingMDP
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
 
 STAGE = "teach"
 KIND = "policy"
+WARM_START_STREAM_OFFSET = 2_000_029  # the warm start's planner episodes: streams apart from PPO's environments (seed + i)
 MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
@@ -109,13 +114,19 @@ def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
     return [store.input_record("model", model_id, "model")]
 
 
-PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch")
+WARM_START = ("warm_start", "warm_start_episodes", "warm_start_epochs", "warm_start_std")
+PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch", *WARM_START)
 
 
 def policy_id(resolved: Resolved[TeachConfig], store: Store, model_id: str) -> str:
     """Id of the policy these settings train with model ``model_id``; settings the chosen planner ignores do not count."""
-    config = resolved.as_dict(STAGE)
-    ignored = ("planner", "mpc") if resolved.stage.planner == "ppo" else PPO_ONLY  # a PPO policy keeps the id it had before planners
+    config, cfg = resolved.as_dict(STAGE), resolved.stage
+    if cfg.planner == "mpc":
+        ignored: tuple[str, ...] = PPO_ONLY
+    elif cfg.warm_start == "none":
+        ignored = ("planner", "mpc", *WARM_START)  # a PPO policy keeps the id it had before planners and warm starts
+    else:
+        ignored = ("planner",)  # the planner PPO clones is part of what it learnt
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in ignored}}
     return artifact_id(KIND, STAGE, identity, policy_inputs(store, model_id), [])
 
@@ -145,17 +156,19 @@ def run(
         "baseline": cfg.baseline, "mode": mode, "task": TaskRecord.of(task).to_json(),
         "learner": learner.to_json() if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
     }
-    if cfg.planner == "mpc":
+    if cfg.planner == "mpc" or cfg.warm_start == "mpc":
         _check_planner(cfg, task, mode, learner)
+    if cfg.planner == "mpc":
         ppo = None
         info["mpc"] = dataclasses.asdict(cfg.mpc)  # a planner stores its settings alone: it plans when evaluated
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": "mpc", "horizon": cfg.mpc.horizon}
     else:
         f_phi, _ = model_io.read(model_art.path)
         with torch_threads(1):
-            ppo, curve = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
+            ppo, curve, warm = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
         returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
-        info.update(observation=observation_names(task), training={"timesteps": cfg.timesteps, "mean_return_last": _mean(returns)})
+        training = {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns), **({"warm_start": warm} if warm else {})}
+        info.update(observation=observation_names(task), training=training)
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
         if ppo is not None:
@@ -178,8 +191,8 @@ def _check_planner(cfg: TeachConfig, task: Task, mode: str, learner: LearnerConf
 
 def _train(
     cfg: TeachConfig, task: Task, mode: str, f_phi: FPhi | None, learner: LearnerConfig | None, progress: Progress | None
-) -> tuple[PPO, dict[str, list[Any]]]:
-    """The trained PPO and its training curve (one row per update)."""
+) -> tuple[PPO, dict[str, list[Any]], dict[str, Any] | None]:
+    """The trained PPO, its training curve (one row per update) and what its warm start measured (None without one)."""
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor
@@ -192,10 +205,29 @@ def _train(
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
+    warm = _warm_start(cfg, task, mode, f_phi, learner, ppo) if cfg.warm_start == "mpc" else None
     curve = _curve_callback(task.steps)
     callbacks = [curve] + ([_progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs)] if progress else [])
     ppo.learn(total_timesteps=cfg.timesteps, callback=callbacks)
-    return ppo, curve.rows
+    return ppo, curve.rows, warm
+
+
+def _warm_start(cfg: TeachConfig, task: Task, mode: str, f_phi: FPhi | None, learner: LearnerConfig | None, ppo: PPO) -> dict[str, Any]:
+    """Clone the teach.mpc planner's rollouts in the same MDP into PPO's networks; returns what the cloning measured."""
+    from midle_cli.teaching.warm_start import clone, planner_rollouts
+
+    if isinstance(f_phi, ModelEnsemble):
+        raise UsageError("teach.warm_start=mpc plans through one f_phi, and this model is an ensemble; "
+                         "fix: --set teach.warm_start=none, or fit with fit.ensemble=1")
+    human: LearningModel = (TrueLearning(task, Learner(task, learner)) if mode == "true" and learner is not None
+                            else FittedLearning(task, f_phi) if f_phi is not None else StaticLearning(task))
+    # the planner's MDP draws from streams of its own, so PPO's own episodes are not the ones it was shown
+    mdp = TeachingMDP(task, mode, cfg.alpha, Draws.per_row(range(cfg.seed + WARM_START_STREAM_OFFSET,
+                                                                 cfg.seed + WARM_START_STREAM_OFFSET + cfg.n_envs)), f_phi, learner)
+    demos = planner_rollouts(mdp, Planner(task, human, cfg.mpc, cfg.alpha), cfg.warm_start_episodes, cfg.gamma)
+    fit = clone(ppo.policy, demos, cfg.warm_start_epochs, math.log(cfg.warm_start_std), cfg.seed, cfg.batch_size)
+    return {"planner_return_mean": round(float(demos.episode_return.mean()), 6), "episodes": int(demos.episode_return.shape[0]),
+            "steps": int(demos.obs.shape[0]), "action_mse": round(fit.action_mse, 6), "value_mse": round(fit.value_mse, 6)}
 
 
 def _mean(values: list[float]) -> float | None:
