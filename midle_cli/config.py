@@ -14,6 +14,7 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
+from midle_cli.model.rule import ARCHS
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, resolve_layers
@@ -156,7 +157,9 @@ class FitConfig:
     d_ff: int = 128
     """Feed-forward width per block."""
     encoder_hidden: int = 64
-    """Width of the per-step MLP encoder."""
+    """Width of the per-step MLP encoder (and of the rule's MLP)."""
+    arch: str = "rule"
+    """f_phi's form: rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t)) or transformer (attention over the history)."""
     episodes_where: tuple[str, ...] = ()
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05
@@ -178,6 +181,8 @@ class FitConfig:
         for key, value in positive.items():
             if value < 1:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
+        if self.arch not in ARCHS:
+            raise UsageError(f"fit.arch must be one of {', '.join(ARCHS)}, got '{self.arch}'; fix: --set fit.arch=rule")
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:

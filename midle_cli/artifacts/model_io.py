@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import torch
 
 from midle_cli.errors import ArtifactError
-from midle_cli.model import EpochRecord, FPhi, LearningDynamicsModel, ModelConfig, ModelEnsemble
+from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
 
@@ -42,8 +42,7 @@ def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
         members = int(meta.get("ensemble", {}).get("members", 1))
         if members < 1:
             raise ValueError(f"ensemble.members is {members}, expected at least 1")
-        model: FPhi = (LearningDynamicsModel(config) if members == 1 else
-                       ModelEnsemble([LearningDynamicsModel(config) for _ in range(members)]))
+        model: FPhi = build_model(config) if members == 1 else ModelEnsemble([build_model(config) for _ in range(members)])
         with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file before refusing it
             warnings.simplefilter("ignore")
             state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)

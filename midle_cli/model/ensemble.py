@@ -66,7 +66,7 @@ class ModelEnsemble(nn.Module):
 
     def advance(self, cache: KVCache, step: Tensor) -> tuple[Tensor, KVCache]:
         """Feed one standardised step (B, features) to every member -> (mean theta_{t+1} (B, d), cache)."""
-        blocks = len(self.member(0).blocks)
+        blocks = self.member(0).cache_blocks
         out = [self.member(k).advance(part, step) for k, part in enumerate(_split(cache, blocks))]
         return torch.stack([theta for theta, _ in out]).mean(0), _join([c for _, c in out])
 

@@ -49,6 +49,8 @@ class ModelConfig:
     """Width of the per-step MLP encoder."""
     dropout: float = 0.0
     """Dropout inside the transformer (0 keeps small fits deterministic and exact)."""
+    arch: str = "transformer"
+    """transformer (theta_t read from the whole history by attention) or rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t))."""
 
     @property
     def d(self) -> int:
@@ -171,6 +173,11 @@ class LearningDynamicsModel(nn.Module):
         h = h + sinusoid(torch.arange(T + 1, device=steps.device), self.cfg.d_model)
         out, _ = self._run(h, None)
         return self.to_theta(out)
+
+    @property
+    def cache_blocks(self) -> int:
+        """Entries of ``KVCache.keys`` one model's cache holds (an ensemble joins its members' caches)."""
+        return len(self.blocks)
 
     def begin(self, batch: int) -> tuple[Tensor, KVCache]:
         """Start tracking B episodes: (theta_0 (B, d), cache)."""

@@ -25,6 +25,7 @@ from midle_cli.model import (
     ModelEnsemble,
     Sequences,
     TrainConfig,
+    build_model,
     episode_theta_errors,
     evaluate,
     fit_members,
@@ -72,9 +73,9 @@ def _split(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
 def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
     layout = task.layout
     torch.manual_seed(cfg.seed)  # nn.Module initialisation draws from the global generator
-    return LearningDynamicsModel(ModelConfig(
+    return build_model(ModelConfig(
         task.n, task.m, layout.low, layout.high, layout.simplex,
-        d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden,
+        d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden, arch=cfg.arch,
     ))
 
 
