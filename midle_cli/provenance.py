@@ -54,7 +54,8 @@ STAGES: dict[str, dict[str, str]] = {
     "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS, "robot": OURS, "conditions": OURS,
                  "participants": PAPER, "trials": PAPER},
     "ingest": {"task": OURS, "format": OURS, "mapping": OURS, "fps": OURS, "participant": OURS, "condition": OURS, "alpha": PAPER,
-               "max_gap": OURS, "on_gap": OURS, "time_order": OURS, "out_of_range": OURS, "min_frames": OURS, "assets": OURS},
+               "max_gap": OURS, "on_gap": OURS, "time_order": OURS, "out_of_range": OURS, "min_frames": OURS, "assets": OURS,
+               "max_rows": OURS},
     "fit": {"task": OURS, "epochs": PAPER, "seed": OURS, "lr": OURS, "batch_size": OURS, "patience": OURS, "val_fraction": OURS,
             "device": OURS, "d_model": OURS, "n_heads": OURS, "n_layers": OURS, "d_ff": OURS, "encoder_hidden": OURS,
             "episodes_where": OURS, "ood_quantile": OURS, "response_episodes": OURS, "response_robot": OURS, "ensemble": OURS,
@@ -65,7 +66,8 @@ STAGES: dict[str, dict[str, str]] = {
     "teach.mpc": {"horizon": OURS, "iterations": OURS, "method": OURS, "step_size": OURS, "samples": OURS, "elites": OURS,
                   "effort_weight": OURS, "discount": OURS, "warm_start": OURS, "seed": OURS},
     "evaluate": {"task": OURS, "learner": OURS, "seeds": OURS, "seed": OURS, "episodes": OURS, "alpha": PAPER, "physics": OURS,
-                 "random_scale": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS},
+                 "random_scale": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS,
+                 "connect_timeout": OURS},
     "report": {"formats": OURS, "episodes": OURS, "trajectories": OURS, "strip": OURS, "dpi": OURS},
 }
 """Per stage: the source of each setting's default."""
