@@ -13,9 +13,16 @@ from midle_cli.artifacts import model_io
 from midle_cli.errors import ArtifactError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.model import (
-    LearnedRuleModel, LearningDynamicsModel, ModelConfig, ModelEnsemble, Sequences, TrainConfig, build_model, set_feature_scale, train,
+    LearnedRuleModel,
+    LearningDynamicsModel,
+    ModelConfig,
+    ModelEnsemble,
+    Sequences,
+    TrainConfig,
+    build_model,
+    set_feature_scale,
+    train,
 )
-
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.stages.common import torch_threads
 from midle_cli.tasks import TASKS

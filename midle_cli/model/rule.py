@@ -32,9 +32,10 @@ class LearnedRuleModel(LearningDynamicsModel):
         self.blocks = nn.ModuleList()  # the rule replaces attention and the step encoder; start token and head stay
         self.encoder = nn.Sequential()
         out, h = cfg.d + int(cfg.simplex), cfg.encoder_hidden
-        self.rule = nn.Sequential(nn.Linear(cfg.step_features + cfg.d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, out))
-        nn.init.zeros_(self.rule[-1].weight)  # before training theta_t = theta_0: no change is learnt by chance
-        nn.init.zeros_(self.rule[-1].bias)
+        first, middle, last = nn.Linear(cfg.step_features + cfg.d, h), nn.Linear(h, h), nn.Linear(h, out)
+        nn.init.zeros_(last.weight)  # before training theta_t = theta_0: no change is learnt by chance
+        nn.init.zeros_(last.bias)
+        self.rule = nn.Sequential(first, nn.GELU(), middle, nn.GELU(), last)
 
     @property
     def cache_blocks(self) -> int:
