@@ -55,7 +55,8 @@ def assist_study(tmp_path_factory) -> Path:
     store = tmp_path_factory.mktemp("assist") / "store"
     s = ("--store", str(store))
     midle("simulate", "--task", "goal-influence", "--episodes", "10", "--steps", "8", *s)
-    midle("fit", "--epochs", "2", *s)
+    # a 2-epoch rule may still hold theta_0 (its last layer starts at zero); the transformer's random weights move theta
+    midle("fit", "--epochs", "2", "--set", "fit.arch=transformer", *s)
     for baseline in ("learning-assist", "static-assist"):
         midle("teach", "--baseline", baseline, *SMALL_TEACH, *s)
     return store
