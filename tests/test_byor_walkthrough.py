@@ -29,6 +29,9 @@ def test_the_readme_walkthrough_goes_from_a_csv_log_to_theta_hat_per_participant
     commands = walkthrough()
     assert [c[:2] for c in commands] == [["midle", "ingest"], ["midle", "task"], ["midle", "ingest"], ["midle", "fit"],
                                          ["midle", "predict"], ["midle", "report"]]
+    # the walk-through's path, not the quality of its fit, is under test: the fit runs 2 of the README's 10 epochs
+    assert commands[3][-2:] == ["--epochs", "10"]
+    commands[3][-1] = "2"
     outputs = []
     for command in commands:
         result = CliRunner().invoke(app, [*command[1:], "--json"], env=env, catch_exceptions=False)

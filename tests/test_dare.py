@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -52,33 +53,52 @@ def lander_systems(N: int, seed: int):
     return A, B, torch.eye(2, dtype=f64).expand(N, 2, 2), torch.full((N, 1, 1), 5.0, dtype=f64)
 
 
-def scipy_rel_errors(A, B, Q, R, P, conditioning: bool = False):
-    """Max-entry error of each P relative to scipy's; with ``conditioning`` also max|P| / max|Q| of scipy's P."""
-    errs, cond = [], []
-    for i in range(A.shape[0]):
-        ref = sl.solve_discrete_are(A[i].numpy(), B[i].numpy(), Q[i].numpy(), R[i].numpy())
-        errs.append(np.abs(P[i].numpy() - ref).max() / np.abs(ref).max())
-        cond.append(np.abs(ref).max() / np.abs(Q[i].numpy()).max())
-    return (np.array(errs), np.array(cond)) if conditioning else np.array(errs)
+def scipy_solutions(A, B, Q, R) -> np.ndarray:
+    """scipy's stabilising P of each system: (N, n, n)."""
+    return np.stack([sl.solve_discrete_are(A[i].numpy(), B[i].numpy(), Q[i].numpy(), R[i].numpy()) for i in range(A.shape[0])])
 
 
-CASES = {  # case -> (the path it is forced through, the path dispatch picks, systems: at least 1,000 each)
-    "diagonal": ("diagonal", "diagonal", lambda: diagonal_systems(1000, 3, seed=1)),
-    "pair": ("pair", "pair", lambda: random_systems(1000, 2, 1, seed=2)),
-    "pair-lander": ("pair", "pair", lambda: lander_systems(1000, seed=3)),
-    "doubling": ("doubling", "doubling", lambda: random_systems(1000, 3, 2, seed=4)),
-    "doubling-2x1": ("doubling", "pair", lambda: random_systems(1000, 2, 1, seed=2)),
-    "doubling-lander": ("doubling", "pair", lambda: lander_systems(1000, seed=3)),
+def scipy_rel_errors(A, B, Q, R, P, conditioning: bool = False, refs: np.ndarray | None = None):
+    """Max-entry error of each P relative to scipy's (``refs``, or solved here); with ``conditioning`` also max|P| / max|Q| of scipy's P."""
+    refs = scipy_solutions(A, B, Q, R) if refs is None else refs
+    scale = np.abs(refs).max(axis=(1, 2))
+    errs = np.abs(P.numpy() - refs).max(axis=(1, 2)) / scale
+    cond = scale / np.abs(Q.numpy()).max(axis=(1, 2))
+    return (errs, cond) if conditioning else errs
+
+
+SYSTEMS = {  # systems: at least 1,000 each
+    "diagonal 3x3": lambda: diagonal_systems(1000, 3, seed=1),
+    "random 2x1": lambda: random_systems(1000, 2, 1, seed=2),
+    "lander": lambda: lander_systems(1000, seed=3),
+    "random 3x2": lambda: random_systems(1000, 3, 2, seed=4),
+}
+
+
+@functools.cache
+def reference(systems: str) -> tuple[tuple[torch.Tensor, ...], np.ndarray]:
+    """The named systems and scipy's P of each, solved once for every path that is checked on them."""
+    A, B, Q, R = SYSTEMS[systems]()
+    return (A, B, Q, R), scipy_solutions(A, B, Q, R)
+
+
+CASES = {  # case -> (the path it is forced through, the path dispatch picks, the systems)
+    "diagonal": ("diagonal", "diagonal", "diagonal 3x3"),
+    "pair": ("pair", "pair", "random 2x1"),
+    "pair-lander": ("pair", "pair", "lander"),
+    "doubling": ("doubling", "doubling", "random 3x2"),
+    "doubling-2x1": ("doubling", "pair", "random 2x1"),
+    "doubling-lander": ("doubling", "pair", "lander"),
 }
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_matches_scipy_on_each_path(case: str) -> None:
     path, natural, systems = CASES[case]
-    A, B, Q, R = systems()
+    (A, B, Q, R), refs = reference(systems)
     assert structure(*(x.contiguous().numpy() for x in (A, B, Q, R))) == natural
     P = solve_dare(A, B, Q, R, path=path)  # type: ignore[arg-type]
-    errs, cond = scipy_rel_errors(A, B, Q, R, P, conditioning=True)
+    errs, cond = scipy_rel_errors(A, B, Q, R, P, conditioning=True, refs=refs)
     # A nearly uncontrollable pair has a huge P that no solver (scipy included) fixes to 1e-9; judge those loosely.
     sound = cond < 1e4
     assert sound.mean() > 0.97

@@ -17,7 +17,11 @@ from midle_cli.ingest.lerobot import flat_names
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "data/examples/lerobot/arm_v21"
-G1 = Path(os.environ.get("MIDLE_TEST_G1", ROOT.parent / "shared/data/lerobot_v21_unitree_g1"))
+# the shared data folder sits beside the main checkout; worktrees and clones live one or more levels further down
+G1_SHARED = [p / "shared/data/lerobot_v21_unitree_g1" for p in ROOT.parents]
+G1 = Path(os.environ.get("MIDLE_TEST_G1", next((p for p in G1_SHARED if (p / "meta/info.json").is_file()), G1_SHARED[0])))
+needs_g1 = pytest.mark.skipif(not (G1 / "meta/info.json").is_file(),
+                              reason="the G1 LeRobot v2.1 dataset is in no shared/data folder above the checkout (MIDLE_TEST_G1 names it)")
 G1_MAPPING = """
 [signals]
 state = ["observation.state[kRightShoulderPitch]", "observation.state[kRightShoulderRoll]", "observation.state[kRightElbow]"]
@@ -167,7 +171,7 @@ def test_a_missing_episode_file_warns_and_a_missing_participant_column_names_the
     assert "episode_000000.parquet: the mapping names 'subject' for a participant or condition, not a column" in result.stderr
 
 
-@pytest.mark.skipif(not (G1 / "meta/info.json").is_file(), reason="the G1 LeRobot v2.1 dataset is not in ../shared/data")
+@needs_g1
 def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
     mapping = tmp_path / "g1.toml"
     mapping.write_text(G1_MAPPING)
@@ -189,7 +193,7 @@ def test_real_g1_dataset_with_nested_names(cli, store, tmp_path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (G1 / "meta/info.json").is_file(), reason="the G1 LeRobot v2.1 dataset is not in ../shared/data")
+@needs_g1
 def test_g1_with_its_identified_task_file_ingests_without_a_wrong_task_warning(cli, store, tmp_path) -> None:
     mapping = tmp_path / "g1.toml"
     mapping.write_text(G1_MAPPING)

@@ -167,31 +167,31 @@ def _midle(*args: str, store: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "midle_cli", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_sigkill_at_random_moments_leaves_a_readable_store(store: Path) -> None:
+def test_sigkill_at_random_moments_leaves_a_readable_store(cli, store: Path) -> None:
     # The store exists before the first kill, so each check verifies what a kill left, whatever phase it hit.
-    first = _midle("simulate", *SMALL, store=store)
-    assert first.wait() == 0, first.stderr.read()
+    # Only the killed runs are processes of their own; the set-up and the checks run in-process.
+    run_json(cli, "simulate", *SMALL, "--store", str(store))
     rng = random.Random(0)
     args = ("simulate", "--episodes", "3000", "--steps", "20")
     for trial in range(3):
         proc = _midle(*args, "--seed", str(trial), store=store)
         time.sleep(rng.uniform(1.0, 4.0))
         proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        checked = _midle("verify", store=store)
-        checked.wait()
-        assert checked.returncode == 0, checked.stderr.read()
-    done = _midle("simulate", *SMALL, "--seed", "7", store=store)
-    assert done.wait() == 0, done.stderr.read()
-    assert _midle("verify", store=store).wait() == 0
+        proc.communicate()
+        checked = cli("verify", "--store", str(store))
+        assert checked.exit_code == 0, checked.stderr
+    run_json(cli, "simulate", *SMALL, "--seed", "7", "--store", str(store))
+    checked = cli("verify", "--store", str(store))
+    assert checked.exit_code == 0, checked.stderr
 
 
-def test_two_runs_at_once_on_one_store(store: Path) -> None:
+def test_two_runs_at_once_on_one_store(cli, store: Path) -> None:
     procs = [_midle("simulate", "--episodes", "200", store=store) for _ in range(2)]
     outputs = [p.communicate() for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outputs
     assert len(Store(store).ids("demos")) == 1
-    assert _midle("verify", store=store).wait() == 0
+    checked = cli("verify", "--store", str(store))
+    assert checked.exit_code == 0, checked.stderr
 
 
 def test_policy_passive_learn_equals_the_rollout_with_ur_equal_to_uh(cli, store: Path) -> None:
