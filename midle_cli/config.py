@@ -14,6 +14,7 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
+from midle_cli.model.rule import ARCHS
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, resolve_layers
@@ -160,7 +161,9 @@ class FitConfig:
     d_ff: int = 128
     """Feed-forward width per block."""
     encoder_hidden: int = 64
-    """Width of the per-step MLP encoder."""
+    """Width of the per-step MLP encoder (and of the rule's MLP)."""
+    arch: str = "rule"
+    """f_phi's form: rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t)) or transformer (attention over the history)."""
     episodes_where: tuple[str, ...] = ()
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05
@@ -182,6 +185,8 @@ class FitConfig:
         for key, value in positive.items():
             if value < 1:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
+        if self.arch not in ARCHS:
+            raise UsageError(f"fit.arch must be one of {', '.join(ARCHS)}, got '{self.arch}'; fix: --set fit.arch=rule")
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:
@@ -213,6 +218,9 @@ class FitConfig:
         for item in self.episodes_where:
             if "=" not in item:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
+
+
+WARM_STARTS = ("none", "mpc")
 
 
 @dataclass(frozen=True)
@@ -248,7 +256,15 @@ class TeachConfig:
     planner: str = "ppo"
     """ppo (train a policy network, the paper's) or mpc (plan every step at run time through the human model, teach.mpc.*)."""
     mpc: PlannerSettings = PlannerSettings()
-    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc only)."""
+    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc, or PPO's warm start)."""
+    warm_start: str = "none"
+    """PPO's start: none (SB3's random network) or mpc (clone the teach.mpc planner's rollouts in the MDP first)."""
+    warm_start_episodes: int = 128
+    """mpc warm start: planner episodes rolled out in the MDP (whole batches of n_envs)."""
+    warm_start_epochs: int = 50
+    """mpc warm start: regression epochs over the planner's steps (mini-batches of batch_size)."""
+    warm_start_std: float = 0.3
+    """mpc warm start: the actor's std after cloning, in action bounds (PPO's exploration while it fine-tunes)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -272,6 +288,13 @@ class TeachConfig:
             raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
         if self.planner not in ("ppo", "mpc"):
             raise UsageError(f"teach.planner must be one of ppo, mpc, got '{self.planner}'; fix: --planner ppo")
+        if self.warm_start not in WARM_STARTS:
+            raise UsageError(f"teach.warm_start must be one of {', '.join(WARM_STARTS)}, got '{self.warm_start}'; fix: --set teach.warm_start=none")
+        for key, ok, rng in (("warm_start_episodes", self.warm_start_episodes >= 1, ">= 1"),
+                             ("warm_start_epochs", self.warm_start_epochs >= 1, ">= 1"), ("warm_start_std", self.warm_start_std > 0, "> 0")):
+            if not ok:
+                raise UsageError(f"teach.{key} must be {rng}, got {getattr(self, key)}; "
+                                 f"fix: --set teach.{key}={getattr(TeachConfig(), key)} (the default)")
         self.mpc.validate()
 
 
