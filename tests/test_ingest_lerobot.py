@@ -311,7 +311,7 @@ def test_episodes_are_grouped_as_a_plain_loop_groups_them_in_any_row_order() -> 
 def test_a_dataset_over_the_row_limit_is_refused_from_its_footers_before_reading(cli, store, monkeypatch) -> None:
     from midle_cli.ingest import lerobot
 
-    monkeypatch.setattr(lerobot, "_read_columns", lambda *a: pytest.fail("data read past the limit"))
+    monkeypatch.setattr(lerobot, "_batches", lambda *a: pytest.fail("data read past the limit"))
     result = cli("ingest", str(EXAMPLE), "--task", "robot-arm", "--store", str(store), "--set", "ingest.max_rows=239")  # 240 rows
     assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert (f"{EXAMPLE}: 240 rows in data/, more than ingest.max_rows = 239, the source rows one run reads"

@@ -30,7 +30,7 @@ def message(where: str, count: str, what: str, limit: int) -> str:
 def test_a_lerobot_dataset_one_row_over_the_limit_is_refused_from_its_footers(cli, store, monkeypatch) -> None:
     from midle_cli.ingest import lerobot
 
-    monkeypatch.setattr(lerobot, "_read_columns", lambda *a: pytest.fail("data read past the limit"))
+    monkeypatch.setattr(lerobot, "_batches", lambda *a: pytest.fail("data read past the limit"))
     dataset = EXAMPLES / "lerobot/arm_v21"  # 2 episodes of 120 rows
     assert message(str(dataset), "240", "rows in data/", 239) in refused(cli, store, 239, str(dataset))
 

@@ -92,13 +92,8 @@ def validate(data: DemosData, source: str) -> None:
         want = () if col["shape"] == "scalar" else (sizes[col["shape"]],)
         if arr.shape != (N, *want):
             problems.append(f"frame column '{name}': expected shape {(N, *want)}, got {arr.shape}")
-        elif arr.dtype.kind == "f" and not np.isfinite(arr).all():
-            row = int(np.argwhere(~np.isfinite(arr.reshape(N, -1)).all(-1))[0, 0])
-            problems.append(f"frame column '{name}' has NaN/inf values (first at row {row})")
-        elif col["dtype"] == "float32" and arr.size and np.abs(arr).max() > FLOAT32_MAX:
-            row = int(np.argwhere((np.abs(arr.reshape(N, -1)) > FLOAT32_MAX).any(-1))[0, 0])
-            problems.append(f"frame column '{name}' has values beyond the float32 range ±{FLOAT32_MAX:.3g} it is stored in "
-                            f"(first at row {row}); fix: check the units, or a [scale] in the mapping")
+        else:
+            problems += value_problems(name, arr, col["dtype"])
     for col in _schema()["episode_columns"]:
         if col["required"] and col["name"] not in data.episodes:
             problems.append(f"episode column '{col['name']}' is missing")
@@ -106,6 +101,19 @@ def validate(data: DemosData, source: str) -> None:
         problems += _index_problems(data)
     if problems:
         raise InvalidInputError(f"{source}: " + "; ".join(problems[:6]) + (f" (+{len(problems) - 6} more)" if len(problems) > 6 else ""))
+
+
+def value_problems(name: str, arr: np.ndarray, dtype: str, first_row: int = 0) -> list[str]:
+    """The problem of a frame column's values (NaN/inf, beyond float32), naming the first bad row (rows from ``first_row``)."""
+    N = len(arr)
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        row = first_row + int(np.argwhere(~np.isfinite(arr.reshape(N, -1)).all(-1))[0, 0])
+        return [f"frame column '{name}' has NaN/inf values (first at row {row})"]
+    if dtype == "float32" and arr.size and np.abs(arr).max() > FLOAT32_MAX:
+        row = first_row + int(np.argwhere((np.abs(arr.reshape(N, -1)) > FLOAT32_MAX).any(-1))[0, 0])
+        return [f"frame column '{name}' has values beyond the float32 range ±{FLOAT32_MAX:.3g} it is stored in "
+                f"(first at row {row}); fix: check the units, or a [scale] in the mapping"]
+    return []
 
 
 def _index_problems(data: DemosData) -> list[str]:
@@ -132,7 +140,8 @@ def _index_problems(data: DemosData) -> list[str]:
     return problems
 
 
-def _column(values: np.ndarray, dtype: str) -> pa.Array:
+def column(values: np.ndarray, dtype: str) -> pa.Array:
+    """A frame column as stored: scalars as ``dtype``, (N, k) vectors as fixed-size lists of ``dtype``."""
     if values.ndim == 1:
         return pa.array(values.astype(dtype) if dtype != "bool" else values.astype(bool))
     flat = pa.array(values.astype(dtype).reshape(-1))
@@ -145,8 +154,9 @@ def _feature(col: dict[str, Any], data: DemosData) -> dict[str, Any]:
     return {"dtype": col["dtype"], "shape": shape, "names": data.names.get(col["name"]) if arr.ndim > 1 else None}
 
 
-def _stats(values: np.ndarray) -> dict[str, list[float]]:
-    v = values.reshape(len(values), -1).astype(np.float64)
+def column_stats(values: np.ndarray) -> dict[str, list[float]]:
+    """min, max, mean, std and count of a column over its rows (per entry of a vector column), as LeRobot keeps them."""
+    v = values.reshape(len(values), -1).astype(np.float64, copy=False)  # read only: a float64 column needs no copy
     return {
         "min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
         "std": v.std(0).tolist(), "count": [int(len(v))],
@@ -163,11 +173,11 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
     frames_in = {**data.frames, "task_index": per_episode_task[np.asarray(data.frames["episode_index"], dtype=np.int64)]}
     data = data._replace(frames=frames_in)
     columns = [c for c in schema["frame_columns"] if c["name"] in data.frames]
-    frames = pa.table({c["name"]: _column(data.frames[c["name"]], c["dtype"]) for c in columns})
+    frames = pa.table({c["name"]: column(data.frames[c["name"]], c["dtype"]) for c in columns})
     numeric = [c for c in columns if c["dtype"] != "bool"]
     episodes = dict(data.episodes)
     bounds = zip(data.episodes["dataset_from_index"], data.episodes["length"])
-    per_episode = [{c["name"]: _stats(data.frames[c["name"]][a : a + k]) for c in numeric} for a, k in bounds]
+    per_episode = [{c["name"]: column_stats(data.frames[c["name"]][a : a + k]) for c in numeric} for a, k in bounds]
     for c in numeric:
         for stat in STATS:
             episodes[f"stats/{c['name']}/{stat}"] = [s[c["name"]][stat] for s in per_episode]
@@ -175,6 +185,17 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
     for rel in files.values():
         (folder / rel).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(frames, folder / files["data"])
+    totals = {c["name"]: column_stats(data.frames[c["name"]]) for c in numeric}
+    features = {c["name"]: _feature(c, data) for c in columns}
+    return write_meta(folder, data._replace(frames={}), episodes, tasks, features, totals, data.num_frames)
+
+
+def write_meta(folder: Path, data: DemosData, episodes: dict[str, list[Any]], tasks: list[str], features: dict[str, Any],
+               stats: dict[str, Any], frames: int) -> dict[str, Any]:
+    """Every file but the frames: the episodes table (with its stats columns), the tasks, meta/info.json and meta/stats.json."""
+    files = _schema()["files"]
+    for rel in files.values():
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(episodes), folder / files["episodes"])
     # LeRobot v3.0 indexes meta/tasks.parquet by the task string (a pandas index) and looks a frame's task up by position
     import pandas as pd
@@ -182,7 +203,7 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
     index = pd.Index(tasks, name="task", dtype=object)
     tasks_t = pa.Table.from_pandas(pd.DataFrame({"task_index": np.arange(len(tasks), dtype=np.int64)}, index=index))
     pq.write_table(tasks_t, folder / files["tasks"])
-    E, N = data.num_episodes, data.num_frames
+    E, N = data.num_episodes, frames
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": data.midle.get("task", {}).get("name"),
@@ -196,11 +217,10 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
         "splits": {"train": f"0:{E}"},
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": None,
-        "features": {c["name"]: _feature(c, data) for c in columns},
+        "features": features,
         "midle": data.midle,
     }
     (folder / files["info"]).write_text(json.dumps(info, indent=2) + "\n")
-    stats = {c["name"]: _stats(data.frames[c["name"]]) for c in numeric}
     (folder / files["stats"]).write_text(json.dumps(stats, indent=2) + "\n")
     return {"episodes": E, "frames": N, "fps": data.fps}
 

@@ -50,43 +50,66 @@ def _derive(seg: Segment, fixed: dict[str, np.ndarray], alpha: float, K: int, n:
     return v
 
 
-def assemble(results: list[tuple[SourceEpisode, Outcome]], task: Task, rules: Rules, alpha: float) -> Assembled:
-    """Concatenate every kept segment into demos frames and episodes; log the quarantine."""
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("observation.state", "observation.next_state", *FRAME_SIGNALS.values())}
-    episodes: dict[str, list[Any]] = {k: [] for k in ("participant", "condition", *EXTRA_COLUMNS)}
-    extra_keys = sorted({k for ep, _ in results for k in ep.extra})
-    for k in extra_keys:
-        episodes[k] = []
-    lengths: list[int] = []
-    log = QuarantineLog()
-    derived: set[str] = set()
-    for ep, out in results:
+class Assembler:
+    """Turns normalised source episodes, one at a time, into demos frames; keeps the episodes table, quarantine and counts."""
+
+    def __init__(self, task: Task, alpha: float) -> None:
+        self.task, self.alpha = task, alpha
+        self.rows: list[dict[str, Any]] = []  # one per output episode: participant, condition, EXTRA_COLUMNS, the source's extras
+        self.lengths: list[int] = []
+        self.log = QuarantineLog()
+        self.derived: set[str] = set()
+        self.outcomes: list[tuple[int, int, float]] = []  # (rows_in, rows_dropped, rate) per source episode
+        self.extra_keys: set[str] = set()  # every source episode's extras, kept or not, is a column
+
+    def add(self, ep: SourceEpisode, out: Outcome) -> list[dict[str, np.ndarray]]:
+        """The frames of each kept segment of one source episode (vector columns, (K, k) each); logs its quarantine."""
         for e in out.dropped:
-            log.add(ep, e, -1)
-        first = len(lengths)
+            self.log.add(ep, e, -1)
+        first = len(self.lengths)
         for s, entries in out.altered:
-            log.add(ep, entries, first + s)
+            self.log.add(ep, entries, first + s)
+        self.outcomes.append((out.rows_in, out.rows_dropped, out.rate))
+        self.extra_keys.update(ep.extra)
+        blocks = []
         for s, seg in enumerate(out.segments):
             K = len(seg.grid) - 1
-            v = _derive(seg, ep.constants, alpha, K, task.n, derived)
-            cols["observation.state"].append(seg.values["state"][:K])
-            cols["observation.next_state"].append(seg.values["state"][1 : K + 1])
-            for name, feature in FRAME_SIGNALS.items():
-                cols[feature].append(v[name])
-            lengths.append(K)
-            for key, value in (("participant", ep.participant), ("condition", ep.condition), ("source_file", ep.source),
-                               ("source_episode", ep.key), ("segment", s), ("source_start_s", float(seg.grid[0]))):
-                episodes[key].append(value)
-            for k in extra_keys:
-                episodes[k].append(ep.extra.get(k, ""))
-    data = _data(cols, episodes, lengths, task, rules.fps)
-    return Assembled(data, log, _summary(results, lengths, log, derived, rules))
+            v = _derive(seg, ep.constants, self.alpha, K, self.task.n, self.derived)
+            block = {"observation.state": seg.values["state"][:K], "observation.next_state": seg.values["state"][1 : K + 1]}
+            block.update({feature: v[name] for name, feature in FRAME_SIGNALS.items()})
+            blocks.append(block)
+            self.lengths.append(K)
+            self.rows.append({"participant": ep.participant, "condition": ep.condition, "source_file": ep.source,
+                              "source_episode": ep.key, "segment": s, "source_start_s": float(seg.grid[0]),
+                              **{f"extra:{k}": v for k, v in ep.extra.items()}})
+        return blocks
+
+    def episodes(self) -> dict[str, list[Any]]:
+        """The episodes table (without the stats columns the writer adds)."""
+        extra = {k: [row[k] for row in self.rows] for k in ("participant", "condition", *EXTRA_COLUMNS)}
+        extra.update({k: [row.get(f"extra:{k}", "") for row in self.rows] for k in sorted(self.extra_keys)})
+        return _episodes(extra, self.lengths, self.task)
+
+    def summary(self, rules: Rules) -> dict[str, Any]:
+        """What the run read, used and dropped (the manifest's summary)."""
+        return _summary(self.outcomes, self.lengths, self.log, self.derived, rules)
 
 
-def _data(cols: dict[str, list[np.ndarray]], extra: dict[str, list[Any]], lengths: list[int], task: Task, fps: float) -> DemosData:
+def assemble(results: list[tuple[SourceEpisode, Outcome]], task: Task, rules: Rules, alpha: float) -> Assembled:
+    """Concatenate every kept segment into demos frames and episodes (the whole dataset in memory); log the quarantine."""
+    asm = Assembler(task, alpha)
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("observation.state", "observation.next_state", *FRAME_SIGNALS.values())}
+    for ep, out in results:
+        for block in asm.add(ep, out):
+            for name, values in block.items():
+                cols[name].append(values)
+    data = _data(cols, asm.episodes(), asm.lengths, task, rules.fps)
+    return Assembled(data, asm.log, asm.summary(rules))
+
+
+def _data(cols: dict[str, list[np.ndarray]], episodes: dict[str, list[Any]], lengths: list[int], task: Task, fps: float) -> DemosData:
     E, N = len(lengths), int(sum(lengths))
     frame_index = np.concatenate([np.arange(k) for k in lengths]) if lengths else np.zeros(0, dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int).tolist() if lengths else []
     frames: dict[str, np.ndarray] = {
         "index": np.arange(N), "episode_index": np.repeat(np.arange(E), lengths), "frame_index": frame_index,
         "timestamp": frame_index / fps, "task_index": np.zeros(N, dtype=np.int64),
@@ -95,8 +118,14 @@ def _data(cols: dict[str, list[np.ndarray]], extra: dict[str, list[Any]], length
     for feature, parts in cols.items():
         width = task.n if feature.startswith("observation") else task.m
         frames[feature] = np.concatenate(parts) if parts else np.zeros((0, width))
+    return DemosData(frames, episodes, {}, fps, {})
+
+
+def _episodes(extra: dict[str, list[Any]], lengths: list[int], task: Task) -> dict[str, list[Any]]:
+    E = len(lengths)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int).tolist() if lengths else []
     texts = extra.get("source_task") or [""] * E  # the source's own task text, where it has one, is what LeRobot shows per frame
-    episodes: dict[str, list[Any]] = {
+    return {
         "episode_index": list(range(E)), "tasks": [[text or task.name] for text in texts], "length": list(lengths),
         "data/chunk_index": [0] * E, "data/file_index": [0] * E,
         "dataset_from_index": starts, "dataset_to_index": [a + k for a, k in zip(starts, lengths)],
@@ -104,16 +133,15 @@ def _data(cols: dict[str, list[np.ndarray]], extra: dict[str, list[Any]], length
         "task": [task.name] * E, "learner": [""] * E, "participant": extra.pop("participant"), "condition": extra.pop("condition"),
         "seed": [-1] * E, "theta_star": [list(task.theta_star)] * E, **extra,
     }
-    return DemosData(frames, episodes, {}, fps, {})
 
 
-def _summary(results: list[tuple[SourceEpisode, Outcome]], lengths: list[int], log: QuarantineLog, derived: set[str],
-             rules: Rules) -> dict[str, Any]:
-    rows_in = sum(o.rows_in for _, o in results)
-    rows_dropped = sum(o.rows_dropped for _, o in results)
-    rates = [o.rate for _, o in results if np.isfinite(o.rate)]
+def _summary(outcomes: list[tuple[int, int, float]], lengths: list[int], log: QuarantineLog, derived: set[str],
+              rules: Rules) -> dict[str, Any]:
+    rows_in = sum(o[0] for o in outcomes)
+    rows_dropped = sum(o[1] for o in outcomes)
+    rates = [o[2] for o in outcomes if np.isfinite(o[2])]
     return {
-        "source_episodes": len(results),
+        "source_episodes": len(outcomes),
         "duration_s": round(float(sum(lengths)) / rules.fps, 6),
         "rows_in": rows_in,
         "rows_used": rows_in - rows_dropped,

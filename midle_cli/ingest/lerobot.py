@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -26,6 +27,7 @@ from midle_cli.ingest import contain, timebase
 from midle_cli.ingest.mapping import SIGNALS, Mapping
 from midle_cli.ingest.source import (
     Clock,
+    EpisodeStream,
     RawTable,
     ReadContext,
     ReadResult,
@@ -40,6 +42,7 @@ from midle_cli.ingest.source import (
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
 BATCH_ROWS = 65_536  # rows converted at a time: the file's other columns and Arrow's copies never sit in memory whole
+READ_BUFFER = 1 << 20  # bytes of a column chunk read at a time, so that a large row group is not read whole
 META_FILES = {"v2.0": ("meta/episodes.jsonl", "meta/tasks.jsonl"), "v2.1": ("meta/episodes.jsonl", "meta/tasks.jsonl"),
               "v3.0": ("meta/tasks.parquet",)}
 
@@ -149,12 +152,12 @@ def _text(path: Path) -> str | None:
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
-    """Read LeRobot dataset folders into source episodes (refused before reading when they hold more than MAX_ROWS rows)."""
-    episodes: list[SourceEpisode] = []
+    """Read LeRobot dataset folders into source episodes, made one at a time (refused before reading past ``ctx.max_rows`` rows)."""
     raw: list[RawTable] = []
-    rates, warnings = [], []
+    rates, warnings, plans = [], [], []
     datasets = [(folder, _info(folder), _data_files(folder)) for folder in paths]
-    check_rows(sum(_rows(file) for _, _, files in datasets for file in files), ", ".join(str(p) for p in paths), "rows in data/", ctx.max_rows)
+    check_rows(sum(_rows(file) for _, _, files in datasets for file in files), ", ".join(str(p) for p in paths), "rows in data/",
+               ctx.max_rows)
     for k, (folder, info, files) in enumerate(datasets):
         m = mapping.with_defaults(time="timestamp", episode="episode_index", state="observation.state", command="action")
         names, problems = {}, {}
@@ -170,16 +173,40 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
         by_path = {t.table: f"raw/{t.name}.parquet" for t in tables if isinstance(t.table, Path)}
         found = 0
         for file in files:
-            read = _file_episodes(folder, file, by_path[file], m, ctx, names, problems, tasks)
-            episodes += read
-            found += len(read)
+            plans.append(_plan(folder, file, by_path[file], m, ctx, _Meta(names, problems, tasks)))
+            found += len(plans[-1].spans)
         declared = info.get("total_episodes")
         if isinstance(declared, int) and not isinstance(declared, bool) and declared != found:
             warnings.append(f"{folder}: meta/info.json declares total_episodes {declared}, the data files hold {found}; "
                             "the dataset may be incomplete (missing episode files)")
         rates.append(float(info.get("fps") or 0) or None)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
+    episodes = EpisodeStream(sum(len(p.spans) for p in plans), lambda: (ep for plan in plans for ep in _episodes(plan)))
     return ReadResult(episodes, raw, rate, warnings)
+
+
+class _Meta(NamedTuple):
+    """What a dataset's metadata says of its features: entry names, problems with them, and the task strings."""
+
+    names: dict[str, list[str] | None]
+    problems: dict[str, str]
+    tasks: dict[int, str]
+
+
+class _Plan(NamedTuple):
+    """How to read one data file's episodes: the checked mapping, the columns to read, and each episode's rows."""
+
+    folder: Path
+    file: Path
+    raw_file: str
+    m: Mapping
+    ctx: ReadContext
+    meta: _Meta
+    available: list[str]
+    numeric: list[str]  # mapped signal columns
+    plain: list[str]  # time, episode, task_index
+    labels: list[str]  # participant / condition columns
+    spans: list[tuple[str, np.ndarray | slice]]  # episode key -> its rows (slices, in order, when the file keeps episodes whole)
 
 
 def _data_files(folder: Path) -> list[Path]:
@@ -224,58 +251,62 @@ def _numbers(arr: pa.Array, where: str, name: str) -> np.ndarray:
 
 def _open(file: Path) -> pq.ParquetFile:
     try:
-        return pq.ParquetFile(file)
+        # no pre-buffering: it caches every row group read so far, so a scan of the file would end up holding all of it
+        return pq.ParquetFile(file, pre_buffer=False, buffer_size=READ_BUFFER)
     except (OSError, pa.ArrowException) as exc:
         raise InvalidInputError(f"{file}: not a readable Parquet file ({exc}); the dataset is truncated or damaged") from None
 
 
-def _read_columns(parquet: pq.ParquetFile, file: Path, numeric: list[str], plain: list[str], where: str) -> dict[str, np.ndarray]:
-    """Only the named columns, batch by batch into arrays allocated once: numeric ones as (N, k) float64, the rest as read."""
-    rows = parquet.metadata.num_rows
-    out: dict[str, np.ndarray] = {}
-    parts: dict[str, list[np.ndarray]] = {name: [] for name in plain}
-    start = 0
+def _batches(parquet: pq.ParquetFile, file: Path, columns: list[str]) -> Iterator[pa.RecordBatch]:
+    """The named columns, BATCH_ROWS rows at a time; a damaged file is an InvalidInputError naming it."""
     try:
-        for batch in parquet.iter_batches(batch_size=BATCH_ROWS, columns=list(dict.fromkeys(numeric + plain))):
-            stop = start + batch.num_rows
-            for name in numeric:
-                values = _numbers(batch.column(name), where, name)
-                if name not in out:
-                    out[name] = np.empty((rows, values.shape[1]))  # (N, k): one allocation per column, filled in place
-                if values.shape[1] != out[name].shape[1]:
-                    raise InvalidInputError(f"{where}: column {name} holds lists of different lengths; fix: map a fixed-size feature")
-                out[name][start:stop] = values
-            for name in plain:
-                parts[name].append(batch.column(name).to_numpy(zero_copy_only=False))
-            start = stop
+        yield from parquet.iter_batches(batch_size=BATCH_ROWS, columns=columns)
     except (OSError, pa.ArrowException) as exc:
         raise InvalidInputError(f"{file}: not a readable Parquet file ({exc}); the dataset is truncated or damaged") from None
-    for name in numeric:
-        out.setdefault(name, np.empty((0, 1)))
-    for name, chunks in parts.items():
-        out[name] = np.concatenate(chunks) if chunks else np.zeros(0)
-    return out
 
 
-def _groups(keys: np.ndarray) -> list[tuple[str, np.ndarray | slice]]:
-    """Each episode key (in order of first appearance) with its rows: a slice when they are contiguous, as LeRobot writes them."""
+def _keys(parquet: pq.ParquetFile, file: Path, episode: str | None) -> list[tuple[str, np.ndarray | slice]]:
+    """Each episode's rows, from the episode column alone: contiguous runs of distinct keys (LeRobot's layout) as slices."""
+    rows = parquet.metadata.num_rows
+    if not episode:
+        return [("0", slice(0, rows))] if rows else []
+    keys = _column(parquet, file, episode)
     if keys.dtype == object:  # text keys, or nulls: compared as the text they are named by
         keys = np.array([str(k) for k in keys], dtype=object)
-    uniques, first, codes = np.unique(keys, return_index=True, return_inverse=True)
-    rank = np.argsort(first)  # unique keys by first appearance
-    codes = np.argsort(rank)[codes.reshape(-1)]
-    order = np.argsort(codes, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(codes, minlength=len(uniques)))])
-    out: list[tuple[str, np.ndarray | slice]] = []
-    for code, key in enumerate(uniques[rank]):
-        rows = order[bounds[code]:bounds[code + 1]]
-        whole = rows[-1] - rows[0] + 1 == len(rows)
-        out.append((str(key.item() if isinstance(key, np.generic) else key), slice(int(rows[0]), int(rows[-1]) + 1) if whole else rows))
-    return out
+    if not len(keys):
+        return []
+    starts = np.concatenate([[0], np.flatnonzero(keys[1:] != keys[:-1]) + 1])
+    names = [str(k.item() if isinstance(k, np.generic) else k) for k in keys[starts]]
+    if len(set(names)) < len(names):  # an episode's rows apart from each other: grouped over the whole column
+        return _groups(keys)
+    stops = np.append(starts[1:], len(keys))
+    return [(name, slice(int(a), int(b))) for name, a, b in zip(names, starts, stops)]
 
 
-def _file_episodes(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: ReadContext, names: dict[str, list[str] | None],
-                   problems: dict[str, str], tasks: dict[int, str]) -> list[SourceEpisode]:
+def _column(parquet: pq.ParquetFile, file: Path, name: str) -> np.ndarray:
+    """One column of a whole file as numpy, filled in place where its batches share a dtype (one copy of it in memory)."""
+    rows = parquet.metadata.num_rows
+    out: np.ndarray | None = None
+    parts: list[np.ndarray] = []
+    start = 0
+    for batch in _batches(parquet, file, [name]):
+        values = batch.column(0).to_numpy(zero_copy_only=False)
+        if out is None and not parts and values.dtype != object:
+            out = np.empty(rows, dtype=values.dtype)
+        if out is not None and values.dtype == out.dtype:
+            out[start:start + len(values)] = values
+        else:  # text, nulls, or a dtype that changes between batches: gathered, then joined
+            parts += [out[:start]] if out is not None else []
+            out = None
+            parts.append(values)
+        start += len(values)
+    if out is not None:
+        return out
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _plan(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: ReadContext, meta: _Meta) -> _Plan:
+    """Check the mapping against a data file's columns and find its episodes' rows (the episode column is read, nothing else)."""
     parquet = _open(file)
     available = parquet.schema_arrow.names
     where = str(file)
@@ -296,24 +327,70 @@ def _file_episodes(folder: Path, file: Path, raw_file: str, m: Mapping, ctx: Rea
             raise InvalidInputError(f"{where}: the mapping names '{ref}' for a participant or condition, not a column; columns: "
                                     f"{', '.join(available)} (or 'task')")
     plain = [r for r in (m.time, m.episode) if r] + (["task_index"] if "task_index" in available else [])
-    data = _read_columns(parquet, file, list(bases), plain, mapped)
-    signals = _signals(data, available, m, ctx, names, problems, mapped)
-    rows = parquet.metadata.num_rows
-    keys = data[m.episode] if m.episode else np.zeros(rows, dtype=np.int64)
-    text = {ref: parquet.read(columns=[ref]).column(ref) for ref in labels}
-    fixed = constants(m, ctx.n, ctx.m)
-    out = []
-    for key, span in _groups(keys):
-        index = np.arange(span.start, span.stop) if isinstance(span, slice) else span
-        first = int(index[0])
-        t = data[m.time][span] if m.time else np.arange(len(index)) / float(m.rate or 1.0)
-        seconds, _ = timebase.relative_seconds(np.asarray(t), m.time_unit if m.time else "s")
-        episode = {name: Signal(0, values[span], status[span], sig_labels) for name, (values, status, sig_labels) in signals.items()}
-        task = tasks.get(int(data["task_index"][first]), "") if "task_index" in data else ""
-        who = _first(text, m.participant, first, task) or ctx.participant
-        cond = _first(text, m.condition, first, task) or ctx.condition
-        clock = Clock("", seconds, raw_file, index, m.time or "row")
-        out.append(SourceEpisode(str(folder), key, [clock], episode, fixed, who, cond, {"source_task": task}))
+    return _Plan(folder, file, raw_file, m, ctx, meta, available, list(bases), plain, labels, _keys(parquet, file, m.episode))
+
+
+def _episodes(plan: _Plan) -> Iterator[SourceEpisode]:
+    """A data file's episodes in order; a file that keeps each episode's rows together is read batch by batch, one episode held."""
+    parquet = _open(plan.file)
+    columns = list(dict.fromkeys(plan.numeric + plan.plain + plan.labels))
+    if not all(isinstance(rows, slice) for _, rows in plan.spans):  # rows of an episode apart: the mapped columns read whole
+        table = pa.Table.from_batches(list(_batches(parquet, plan.file, columns)), schema=parquet.schema_arrow.select(columns))
+        for key, rows in plan.spans:
+            index = np.arange(rows.start, rows.stop) if isinstance(rows, slice) else rows
+            yield _episode(plan, key, index, table.take(index))
+        return
+    pending: list[pa.RecordBatch] = []
+    start = 0  # the file row of pending's first row
+    spans = iter(plan.spans)
+    span = next(spans, None)
+    for batch in _batches(parquet, plan.file, columns):
+        pending.append(batch)
+        end = start + sum(b.num_rows for b in pending)
+        if span is None or span[1].stop > end:  # type: ignore[union-attr]
+            continue
+        table = pa.Table.from_batches(pending)
+        while span is not None and span[1].stop <= end:  # type: ignore[union-attr]
+            key, rows = span
+            assert isinstance(rows, slice)  # checked above
+            yield _episode(plan, key, np.arange(rows.start, rows.stop), table.slice(rows.start - start, rows.stop - rows.start))
+            span = next(spans, None)
+        cut = (span[1].start if span is not None else end) - start  # type: ignore[union-attr]
+        pending, start = table.slice(cut).combine_chunks().to_batches(), start + cut
+
+
+def _episode(plan: _Plan, key: str, index: np.ndarray, table: pa.Table) -> SourceEpisode:
+    """One episode from its rows of the file (``index``: their row numbers in it)."""
+    m, ctx, meta = plan.m, plan.ctx, plan.meta
+    mapped = f"{plan.file} (mapping {m.where})"
+    values = {name: _numbers(table.column(name).combine_chunks(), mapped, name) for name in plan.numeric}  # (K, k) float64
+    data = {name: table.column(name).to_numpy() for name in plan.plain}  # as stored
+    signals = _signals(values, plan.available, m, ctx, meta.names, meta.problems, mapped)
+    t = data[m.time] if m.time else np.arange(len(index)) / float(m.rate or 1.0)
+    seconds, _ = timebase.relative_seconds(np.asarray(t), m.time_unit if m.time else "s")
+    episode = {name: Signal(0, values, status, sig_labels) for name, (values, status, sig_labels) in signals.items()}
+    task = meta.tasks.get(int(data["task_index"][0]), "") if "task_index" in data else ""
+    text = {ref: table.column(ref)[0].as_py() for ref in plan.labels}
+    who = _first(text, m.participant, task) or ctx.participant
+    cond = _first(text, m.condition, task) or ctx.condition
+    clock = Clock("", seconds, plan.raw_file, index, m.time or "row")
+    return SourceEpisode(str(plan.folder), key, [clock], episode, constants(m, ctx.n, ctx.m), who, cond, {"source_task": task})
+
+
+def _groups(keys: np.ndarray) -> list[tuple[str, np.ndarray | slice]]:
+    """Each episode key (in order of first appearance) with its rows: a slice when they are contiguous, as LeRobot writes them."""
+    if keys.dtype == object:  # text keys, or nulls: compared as the text they are named by
+        keys = np.array([str(k) for k in keys], dtype=object)
+    uniques, first, codes = np.unique(keys, return_index=True, return_inverse=True)
+    rank = np.argsort(first)  # unique keys by first appearance
+    codes = np.argsort(rank)[codes.reshape(-1)]
+    order = np.argsort(codes, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(codes, minlength=len(uniques)))])
+    out: list[tuple[str, np.ndarray | slice]] = []
+    for code, key in enumerate(uniques[rank]):
+        rows = order[bounds[code]:bounds[code + 1]]
+        whole = rows[-1] - rows[0] + 1 == len(rows)
+        out.append((str(key.item() if isinstance(key, np.generic) else key), slice(int(rows[0]), int(rows[-1]) + 1) if whole else rows))
     return out
 
 
@@ -334,10 +411,10 @@ def _signals(data: dict[str, np.ndarray], available: list[str], m: Mapping, ctx:
     return out
 
 
-def _first(text: dict[str, pa.ChunkedArray], ref: str | None, row: int, task: str) -> str:
+def _first(text: dict[str, Any], ref: str | None, task: str) -> str:
     """The participant or condition of an episode: its first row's value of column ``ref`` (or the source's task string)."""
     if not ref:
         return ""
     if ref == "task":
         return task
-    return str(text[ref][row].as_py())
+    return str(text[ref])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -72,10 +73,23 @@ class RawTable(NamedTuple):
     table: pa.Table | Path
 
 
+class EpisodeStream:
+    """Source episodes a reader makes one at a time, reading its files again on each pass, so that no pass holds them all."""
+
+    def __init__(self, count: int, make: Callable[[], Iterator[SourceEpisode]]) -> None:
+        self.count, self.make = count, make
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[SourceEpisode]:
+        return self.make()
+
+
 class ReadResult(NamedTuple):
     """A reader's output."""
 
-    episodes: list[SourceEpisode]
+    episodes: list[SourceEpisode] | EpisodeStream
     raw: list[RawTable]
     rate: float | None  # the rate the source declares (fps, control_freq), if any
     warnings: list[str]

@@ -20,15 +20,17 @@ import pyarrow.parquet as pq
 from midle_cli import ingest
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts.demos import DemosData
+from midle_cli.artifacts.demos_stream import DemosStream
 from midle_cli.artifacts.manifest import artifact_id, sha256_file
 from midle_cli.config import IngestConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.ingest import mapping as mapping_io
 from midle_cli.ingest import templates
-from midle_cli.ingest.assemble import assemble
-from midle_cli.ingest.clean import Rules
-from midle_cli.ingest.resample import Outcome, normalise
-from midle_cli.ingest.source import ReadContext, ReadResult, SourceEpisode, limits_of
+from midle_cli.ingest.assemble import Assembler
+from midle_cli.ingest.clean import QuarantineLog, Rules
+from midle_cli.ingest.resample import normalise
+from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import TASKS, Task, checks
@@ -37,6 +39,8 @@ from midle_cli.tasks.linear import LinearTask
 STAGE = "ingest"
 KIND = "demos"
 QUARANTINE = "meta/quarantine.parquet"
+CHECK_FRAMES = 262_144  # frames the task checks (state scale, identified B) look at: the first ones, so memory stays bounded
+CHECKED = ("observation.state", "action.executed", "observation.next_state")
 
 
 def mapping_template(fmt: str) -> str:
@@ -104,37 +108,53 @@ def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], fo
     fps, why = _fps(cfg.fps, task, result)
     task_dt, task = task.dt, task.replace(dt=1.0 / fps)
     rules = _rules(cfg, mapping, task, fps)
-    labels = {name: sig.names for ep in result.episodes[:1] for name, sig in ep.signals.items()}
-    asm = assemble(_normalised(result, rules, progress), task, rules, cfg.alpha)  # the segments are freed once assembled
-    if asm.data.num_episodes == 0:
-        raise InvalidInputError(
-            f"{paths[0]}{' ...' if len(paths) > 1 else ''}: no episode is left after cleaning ({asm.summary['rows_in']} rows; "
-            f"quarantine {asm.summary['quarantine']}); fix: check the time column and units, or relax max_gap / min_frames"
-        )
-    info = demos_io.midle_info(task, config, cfg.alpha)
-    info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": asm.summary["derived"]}
-    names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
-    data = asm.data._replace(names=names, midle=info)
     with store.writer(KIND, aid) as folder:
-        summary = demos_io.write(folder, data, source=str(paths[0]))
-        _write_extra(folder, asm, result)
-        task_warnings = _task_checks(task, data, fps, task_dt)
-        summary.update(task=task.name, format=fmt, fps_reason=why, **asm.summary,
-                       warnings=result.warnings + _warnings(asm.summary) + task_warnings)
+        stream = DemosStream(folder, str(paths[0]))
+        asm, labels, steps = _stream(result, rules, Assembler(task, cfg.alpha), stream, progress)
+        if not asm.lengths:
+            s = asm.summary(rules)
+            raise InvalidInputError(
+                f"{paths[0]}{' ...' if len(paths) > 1 else ''}: no episode is left after cleaning ({s['rows_in']} rows; "
+                f"quarantine {s['quarantine']}); fix: check the time column and units, or relax max_gap / min_frames"
+            )
+        counts = asm.summary(rules)
+        info = demos_io.midle_info(task, config, cfg.alpha)
+        info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": counts["derived"]}
+        names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
+        summary = stream.close(DemosData({}, asm.episodes(), names, fps, info))
+        _write_extra(folder, asm.log, result)
+        task_warnings = _task_checks(task, steps, fps, task_dt)
+        summary.update(task=task.name, format=fmt, fps_reason=why, **counts,
+                       warnings=result.warnings + _warnings(counts) + task_warnings)
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
                                seed=None, summary=summary, force=force)
     return StageResult(art, False, summary)
 
 
-def _normalised(result: ReadResult, rules: Rules, progress: Progress | None) -> list[tuple[SourceEpisode, Outcome]]:
-    """Every source episode on the grid; the reader's values are dropped as soon as the last episode is placed."""
-    outcomes = []
+def _stream(result: ReadResult, rules: Rules, asm: Assembler, stream: DemosStream,
+            progress: Progress | None) -> tuple[Assembler, dict[str, list[str]], dict[str, np.ndarray]]:
+    """Every source episode onto the grid and into the demos file, one at a time: its source values are freed once placed.
+
+    Returns the assembler (episodes, quarantine, counts), the source fields of each signal (first episode's), and the first
+    CHECK_FRAMES frames of the states and executed commands, which the task checks look at.
+    """
+    labels: dict[str, list[str]] | None = None
+    steps: dict[str, list[np.ndarray]] = {name: [] for name in CHECKED}
+    kept, total = 0, len(result.episodes)
     for i, ep in enumerate(result.episodes):
-        outcomes.append((ep._replace(signals={}), normalise(ep, rules)))
-        result.episodes[i] = outcomes[-1][0]  # keeps the clocks, which the quarantine names rows by
+        if labels is None:
+            labels = {name: sig.names for name, sig in ep.signals.items()}
+        if isinstance(result.episodes, list):
+            result.episodes[i] = ep._replace(signals={}, clocks=[])  # the list's copy; ep itself goes once placed
+        for block in asm.add(ep, normalise(ep, rules)):
+            stream.add(block)
+            take = min(len(block["observation.state"]), CHECK_FRAMES - kept)
+            for name in CHECKED[: 3 if take else 0]:
+                steps[name].append(block[name][:take].copy())  # a copy: a view would keep the whole block alive
+            kept += take
         if progress:
-            progress(i + 1, len(result.episodes))
-    return outcomes
+            progress(i + 1, total)
+    return asm, labels or {}, {name: np.concatenate(parts) if parts else np.zeros((0, 0)) for name, parts in steps.items()}
 
 
 def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
@@ -187,8 +207,8 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
 
 
-def _write_extra(folder: Path, asm: Any, result: ReadResult) -> None:
-    pq.write_table(asm.quarantine.table(), folder / QUARANTINE)
+def _write_extra(folder: Path, log: QuarantineLog, result: ReadResult) -> None:
+    pq.write_table(log.table(), folder / QUARANTINE)
     raw_dir = folder / "raw"
     raw_dir.mkdir(exist_ok=True)
     for raw in result.raw:
@@ -209,9 +229,8 @@ def _warnings(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def _task_checks(task: Task, data: Any, fps: float, task_dt: float) -> list[str]:
-    """Warnings when the logs do not look like the task: the state's scale, and B identified from the steps."""
-    f = data.frames
+def _task_checks(task: Task, f: dict[str, np.ndarray], fps: float, task_dt: float) -> list[str]:
+    """Warnings when the logs do not look like the task: the state's scale, and B identified from the steps (the first frames)."""
     found = [checks.scale_warning(task, f["observation.state"]),
              checks.dynamics_warning(task, f["observation.state"], f["action.executed"], f["observation.next_state"], fps, task_dt)]
     return [w for w in found if w]

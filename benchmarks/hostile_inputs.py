@@ -1,0 +1,257 @@
+"""Hostile inputs and artifacts replayed through the real `midle` command: each must give its documented exit code in one line.
+
+Not part of `make test` or `make bench` (it runs `midle` some thirty times): run it after a change
+to the store, the readers or the error handling::
+
+    python benchmarks/hostile_inputs.py [--work /tmp/midle-hostile]
+
+Each case builds what an attacker or a careless user would hand over (a pickle planted in an
+artifact and resealed, a manifest path leaving the artifact, a symlink out of a dataset, settings
+nested 100,000 deep, a FIFO for a log, a dataset over the row limit, ...), runs one command,
+and checks: the exit code the README's table gives, one line on stderr without a traceback, no
+build folder left in the store, and that no planted payload ran. Prints one line per case and
+exits 1 when any case fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "data/examples"
+MIDLE = str(Path(sys.executable).with_name("midle"))
+TINY = ("--task", "lunar-lander", "--set", "task.steps=4", "--episodes", "3")
+
+
+class Case(NamedTuple):
+    """One hostile input: how to make it, the command, and the exit code and stderr lines it must give."""
+
+    name: str
+    make: Callable[[Path], list[str]]  # builds the input under the work folder, returns the command's arguments
+    code: int
+    lines: int = 1  # stderr lines (verify lists every problem, one a line)
+
+
+class _Payload:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple:
+        return (Path.mkdir, (self.marker,))
+
+
+def midle(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([MIDLE, *args], capture_output=True, text=True, env={**os.environ, **(env or {})})
+
+
+def reseal(folder: Path, rel: str | None = None) -> None:
+    """Recompute a file's sha256 in the manifest, and the seal, as anyone who can write the store can."""
+    sys.path.insert(0, str(ROOT))
+    from midle_cli.artifacts import manifest as mf
+
+    manifest = json.loads((folder / mf.MANIFEST).read_text())
+    for entry in manifest["files"]:
+        if entry["path"] == rel:
+            entry.update(sha256=mf.sha256_file(folder / rel), size=(folder / rel).stat().st_size)
+    manifest["seal"] = mf.seal(manifest)
+    (folder / mf.MANIFEST).write_text(mf.canonical_json(manifest))
+
+
+def latest(store: Path, kind: str) -> Path:
+    return store / kind / (store / kind / "latest").read_text().strip()
+
+
+def base_store(work: Path) -> Path:
+    """A store with demos, a model and a policy of the lander (small sizes), made once and copied per case."""
+    store = work / "base"
+    if not (store / "policy" / "latest").is_file():
+        shutil.rmtree(store, ignore_errors=True)
+        for args in (("simulate", *TINY), ("fit", "--epochs", "1"), ("teach", "--timesteps", "64")):
+            done = midle(*args, "--store", str(store))
+            if done.returncode:
+                raise SystemExit(f"building the base store failed at {args[0]}: {done.stderr.strip()}")
+    return store
+
+
+def copy(work: Path, name: str) -> Path:
+    target = work / name / "store"
+    shutil.rmtree(target.parent, ignore_errors=True)
+    shutil.copytree(base_store(work), target)
+    return target
+
+
+def _pickle_in_weights(work: Path) -> list[str]:
+    store = copy(work, "weights")
+    folder = latest(store, "model")
+    weights = next(p for p in folder.iterdir() if p.name.startswith("weights"))
+    weights.write_bytes(pickle.dumps(_Payload(work / "weights" / "ran")))
+    reseal(folder, weights.name)
+    return ["teach", "--model", folder.name, "--timesteps", "64", "--store", str(store)]
+
+
+def _policy_zip(work: Path) -> list[str]:
+    store = copy(work, "policyzip")
+    folder = latest(store, "policy")
+    (folder / "policy.zip").write_bytes(pickle.dumps(_Payload(work / "policyzip" / "ran")))
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"].append({"path": "policy.zip", "sha256": "0" * 64, "size": 0})
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    reseal(folder, "policy.zip")
+    return ["evaluate", "--policy", str(folder), "--store", str(store)]
+
+
+def _manifest_path(work: Path, path: str) -> list[str]:
+    store = copy(work, "path" + str(abs(hash(path)) % 1000))
+    folder = latest(store, "demos")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"][0]["path"] = path
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    reseal(folder)
+    return ["verify", folder.name, "--store", str(store)]
+
+
+def _latest_escape(work: Path) -> list[str]:
+    store = copy(work, "latest")
+    aid = (store / "demos" / "latest").read_text().strip()
+    (store / "demos" / "latest").write_text(f"../../outside/demos/{aid}")
+    return ["fit", "--epochs", "1", "--store", str(store)]
+
+
+def _manifest_body(work: Path, body: str) -> list[str]:
+    store = copy(work, "body" + str(len(body)))
+    folder = latest(store, "demos")
+    text = (folder / "manifest.json").read_text()
+    manifest = json.loads(text)
+    (folder / "manifest.json").write_text(json.dumps({**manifest, "summary": {"x": 0}}).replace('"x": 0', f'"x": {body}'))
+    return ["verify", folder.name, "--store", str(store)]
+
+
+def _two_tampered(work: Path) -> list[str]:
+    store = copy(work, "tampered")
+    folder = latest(store, "demos")
+    for rel in ("meta/info.json", "meta/stats.json"):
+        (folder / rel).write_text((folder / rel).read_text() + " ")
+    return ["verify", folder.name, "--store", str(store)]
+
+
+def _symlinked_readme(work: Path) -> list[str]:
+    root = work / "symlink" / "ds"
+    shutil.rmtree(root.parent, ignore_errors=True)
+    shutil.copytree(EXAMPLES / "lerobot/arm_v21", root)
+    (work / "symlink" / "secret.txt").write_text("private\n")
+    (root / "README.md").symlink_to(work / "symlink" / "secret.txt")
+    return ["ingest", str(root), "--task", "robot-arm", "--store", str(work / "symlink" / "store")]
+
+
+def _fifo(work: Path) -> list[str]:
+    folder = work / "fifo"
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    os.mkfifo(folder / "log.csv")
+    return ["ingest", str(folder / "log.csv"), "--task", "robot-arm", "--mapping", str(EXAMPLES / "csv/mapping.toml"),
+            "--store", str(folder / "store")]
+
+
+def _over_limit(work: Path) -> list[str]:
+    return ["ingest", str(EXAMPLES / "lerobot/arm_v21"), "--task", "robot-arm", "--set", "ingest.max_rows=100",
+            "--store", str(work / "limit" / "store")]
+
+
+def _study_newline(work: Path) -> list[str]:
+    study = work / "study.toml"
+    study.write_text(STUDY.replace("NAME", "x\\n2026-01-01T00:00:00Z pid 1 INFO forged"))
+    return ["pipeline", "--config", str(study), "--store", str(work / "study-store"), "--dry-run"]
+
+
+def _deep_config(work: Path) -> list[str]:
+    config = work / "deep.toml"
+    config.write_text(f"[simulate]\nepisodes = {DEEP}\n")
+    return ["simulate", "--config", str(config), "--store", str(work / "s6")]
+
+
+def _huge_model(work: Path) -> list[str]:
+    return ["fit", "--set", "fit.d_model=100000", "--epochs", "1", "--store", str(copy(work, "dmodel"))]
+
+
+STUDY = '[study]\nname = "NAME"\n\n[[chain]]\nname = "a"\nstages = ["simulate"]\ntask = { name = "lunar-lander", steps = 4 }\n'
+
+
+def _full_log(work: Path) -> list[str]:
+    study = work / "log-study.toml"
+    study.write_text(STUDY.replace("NAME", "small"))
+    return ["pipeline", "--config", str(study), "--store", str(work / "log-store"), "--log-file", "/dev/full"]
+
+
+DEEP = "[" * 100_000 + "]" * 100_000
+CASES = [
+    Case("1 policy.zip planted in a policy and resealed: refused, never unpickled", _policy_zip, 4),
+    Case("2 LeRobot README.md a symlink out of the dataset", _symlinked_readme, 3),
+    Case("7 manifest lists an absolute system file", lambda w: _manifest_path(w, "/etc/passwd"), 4),
+    Case("7 manifest lists ../../x", lambda w: _manifest_path(w, "../../x"), 4),
+    Case("7 latest holds ../../outside/demos/<id>", _latest_escape, 4),
+    Case("8 manifest of 100k nested arrays", lambda w: _manifest_body(w, DEEP), 4),
+    Case("8 manifest with a 5000-digit integer", lambda w: _manifest_body(w, "9" * 5000), 4),
+    Case("8 manifest with 1e999999", lambda w: _manifest_body(w, "1e999999"), 4),
+    Case("8 verify lists every problem (two tampered files, one line each)", _two_tampered, 4, lines=2),
+    Case("8 pickle in weights.pt, resealed", _pickle_in_weights, 4),
+    Case("8 --set nested 50k deep (a longer argument is refused by the OS)",
+         lambda w: ["simulate", "--set", f"simulate.episodes={'[' * 50_000}{']' * 50_000}", "--store", str(w / "s1")], 2),
+    Case("8 a config file nested 100k deep", _deep_config, 2),
+    Case("8 --set with a 4301-digit integer", lambda w: ["simulate", "--set", f"simulate.episodes={'9' * 4301}",
+                                                         "--store", str(w / "s2")], 2),
+    Case("8 fit.d_model=100000 (more memory than the machine)", _huge_model, 2),
+    Case("8 --log-file on a full device", _full_log, 2),
+    Case("8 a FIFO given as the log", _fifo, 3),
+    Case("8 task.x0_low > task.x0_high", lambda w: ["simulate", "--task", "lunar-lander", "--set", "task.x0_low=[0.6, 0.0]",
+                                                    "--store", str(w / "s4")], 2),
+    Case("8 a newline in a study name", _study_newline, 2),
+    Case("8 a LeRobot dataset over ingest.max_rows", _over_limit, 3),
+]
+ENV_CASE = Case("8 MIDLE_* variable with a 5000-digit integer", lambda w: ["simulate", "--store", str(w / "s5")], 2)
+
+
+def run_case(case: Case, work: Path, env: dict[str, str] | None = None) -> tuple[bool, str]:
+    """Run one case; (held, what happened)."""
+    args = case.make(work)
+    done = midle(*args, env=env)
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    stores = [Path(a) for a in args if "store" in a]
+    leftovers = [p for s in stores for p in (s / ".tmp").glob("*") if not p.name.endswith(".lock")] if stores else []
+    ran = [m for m in work.rglob("ran")]
+    problems = []
+    if done.returncode != case.code:
+        problems.append(f"exit {done.returncode}, expected {case.code}")
+    if len(lines) != case.lines or "Traceback" in done.stderr:
+        problems.append(f"{len(lines)} stderr lines, expected {case.lines}")
+    if leftovers or ran:
+        problems.append(f"left behind {leftovers + ran}")
+    first = lines[0][:150] if lines else ""
+    return not problems, "; ".join(problems) or f"exit {done.returncode}: {first}"
+
+
+def main() -> None:
+    """Run every case and print one line each; exit 1 if any failed."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--work", type=Path, default=Path("/tmp/midle-hostile"))
+    args = parser.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    results = [(case, *run_case(case, args.work)) for case in CASES]
+    results.append((ENV_CASE, *run_case(ENV_CASE, args.work, env={"MIDLE_SIMULATE__EPISODES": "9" * 5000})))
+    for case, held, what in results:
+        print(f"{'held' if held else 'FAILED'}  {case.name}: {what}")
+    failed = sum(not held for _, held, _ in results)
+    print(f"{len(results) - failed} of {len(results)} held")
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
