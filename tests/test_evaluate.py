@@ -55,7 +55,8 @@ def assist_study(tmp_path_factory) -> Path:
     store = tmp_path_factory.mktemp("assist") / "store"
     s = ("--store", str(store))
     midle("simulate", "--task", "goal-influence", "--episodes", "10", "--steps", "8", *s)
-    midle("fit", "--epochs", "2", *s)
+    # a 2-epoch rule may still hold theta_0 (its last layer starts at zero); the transformer's random weights move theta
+    midle("fit", "--epochs", "2", "--set", "fit.arch=transformer", *s)
     for baseline in ("learning-assist", "static-assist"):
         midle("teach", "--baseline", baseline, *SMALL_TEACH, *s)
     return store
@@ -146,7 +147,10 @@ BAD = [
     (["evaluate", "--task", "robot-arm"], 4, "no policy artifact for robot-arm"),
     (["evaluate", "--learner", "bayes"], 2, "learner 'bayes' does not apply to task lunar-lander"),
     (["evaluate", "--physics", "mujoco"], 2, "mujoco"),
-    (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9"], 2, "dask"),
+    # nothing listens on port 9: the client gives up after connect_timeout
+    (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9", "--set", "evaluate.connect_timeout=1"], 2,
+     "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),
+    (["evaluate", "--set", "evaluate.connect_timeout=0"], 2, "evaluate.connect_timeout must be > 0 seconds, got 0"),
     (["evaluate", "--backend", "dask", "--scheduler", "junk"], 2, "--scheduler junk is not a Dask scheduler address"),
     (["evaluate", "--backend", "dask", "--scheduler", "foo://x:1"], 2, "--scheduler foo://x:1 is not a Dask scheduler address"),
     (["teach", "--baseline", "learning-assist"], 2, "baseline learning-assist does not apply to task lunar-lander"),
