@@ -10,7 +10,10 @@ artifact and resealed, a manifest path leaving the artifact, a symlink out of a 
 nested 100,000 deep, a FIFO for a log, a dataset over the row limit, ...), runs one command,
 and checks: the exit code the README's table gives, one line on stderr without a traceback, no
 build folder left in the store, and that no planted payload ran. Prints one line per case and
-exits 1 when any case fails.
+exits 1 when any case fails. Races and kills (gc against running stages, builds of another PID
+namespace, a kill inside a --force republish, a kill during simulate) and a full disk are the
+test suite's (tests/test_locks.py, tests/test_gc.py, tests/test_simulate.py,
+tests/test_exit_codes.py): they need timing or a small file system, not a replay.
 """
 
 from __future__ import annotations
@@ -96,6 +99,20 @@ def _pickle_in_weights(work: Path) -> list[str]:
     weights.write_bytes(pickle.dumps(_Payload(work / "weights" / "ran")))
     reseal(folder, weights.name)
     return ["teach", "--model", folder.name, "--timesteps", "64", "--store", str(store)]
+
+
+def _foreign_model(work: Path) -> list[str]:
+    """A copy of a model folder, its weights replaced and resealed, handed over by path under the original's id."""
+    import torch
+
+    store = copy(work, "foreign")
+    folder = latest(store, "model")
+    other = work / "foreign" / "elsewhere" / folder.name
+    shutil.copytree(folder, other)
+    weights = torch.load(other / "weights.pt", weights_only=True)
+    torch.save({k: v + 1.0 if v.is_floating_point() else v for k, v in weights.items()}, other / "weights.pt")
+    reseal(other, "weights.pt")
+    return ["teach", "--model", str(other), "--timesteps", "64", "--store", str(store)]
 
 
 def _policy_zip(work: Path) -> list[str]:
@@ -195,6 +212,7 @@ DEEP = "[" * 100_000 + "]" * 100_000
 CASES = [
     Case("1 policy.zip planted in a policy and resealed: refused, never unpickled", _policy_zip, 4),
     Case("2 LeRobot README.md a symlink out of the dataset", _symlinked_readme, 3),
+    Case("4 a copied model folder with other weights, given by path under the original's id", _foreign_model, 4),
     Case("7 manifest lists an absolute system file", lambda w: _manifest_path(w, "/etc/passwd"), 4),
     Case("7 manifest lists ../../x", lambda w: _manifest_path(w, "../../x"), 4),
     Case("7 latest holds ../../outside/demos/<id>", _latest_escape, 4),
