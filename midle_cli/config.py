@@ -261,7 +261,7 @@ class TeachConfig:
     """PPO's start: none (SB3's random network) or mpc (clone the teach.mpc planner's rollouts in the MDP first)."""
     warm_start_episodes: int = 128
     """mpc warm start: planner episodes rolled out in the MDP (whole batches of n_envs)."""
-    warm_start_epochs: int = 50
+    warm_start_epochs: int = 200
     """mpc warm start: regression epochs over the planner's steps (mini-batches of batch_size)."""
     warm_start_std: float = 0.3
     """mpc warm start: the actor's std after cloning, in action bounds (PPO's exploration while it fine-tunes)."""
