@@ -31,7 +31,8 @@ What knowing that the human learns is worth (evaluation seeds 0-19 x 10 episodes
 the push a = k (u* - uH) / alpha has its best return at k = 0.6 with the belief held at theta_0
 and at k = 0.7 with the Bayesian learner, and the larger gain lowers task cost 2.87 -> 2.49 and
 theta-error AUC 23.9 -> 22.3. What moves Learning Assist's AUC from seed to seed is the fit more
-than PPO: 18.9-19.7 with the seed-0 f_phi under three PPO seeds, 16.4-16.8 with two other fits.
+than PPO (transformer f_phi): 18.9-19.7 with the seed-0 fit under three PPO seeds, 16.4-16.8 with
+two other fits; the rule f_phi predicts b_3's change with a response slope of 0.01-0.08.
 """
 
 from __future__ import annotations
