@@ -162,8 +162,8 @@ class FitConfig:
     """Feed-forward width per block."""
     encoder_hidden: int = 64
     """Width of the per-step MLP encoder (and of the rule's MLP)."""
-    arch: str = "rule"
-    """f_phi's form: rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t)) or transformer (attention over the history)."""
+    arch: str = "transformer"
+    """f_phi's form: transformer (the paper's, attention over the history) or rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t))."""
     episodes_where: tuple[str, ...] = ()
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05
@@ -186,7 +186,7 @@ class FitConfig:
             if value < 1:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
         if self.arch not in ARCHS:
-            raise UsageError(f"fit.arch must be one of {', '.join(ARCHS)}, got '{self.arch}'; fix: --set fit.arch=rule")
+            raise UsageError(f"fit.arch must be one of {', '.join(ARCHS)}, got '{self.arch}'; fix: --set fit.arch=transformer")
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:
