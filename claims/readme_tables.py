@@ -37,7 +37,7 @@ TEACHING = ("active-teach", "oracle", "passive-learn", "random")
 ASSISTANCE = ("learning-assist", "oracle", "static-assist", "random")
 BEFORE = "46c0a4a"  # the code the speed table's before column was measured on
 SPEED = [  # (results.json key, what it measures, unit)
-    ("dare_forward_us_per_system", "DARE forward, 2-state 1-input doubling kernel (20k random systems)", "µs per system"),
+    ("dare_forward_us_per_system", "DARE forward, 2-state 1-input doubling kernel (20k random systems, 1 thread like a stage)", "µs per system"),
     ("dare_forward_speedup_vs_scipy", "DARE forward vs scipy's solve_discrete_are in a loop (same systems)", "× faster"),
     ("dare_lander_speedup_vs_scipy", "DARE forward vs scipy on the lander's models (B = [0, b], b in [0.05, 1.5])", "× faster"),
     ("dare_diagonal_systems_per_s", "DARE forward, closed form for diagonal 3x3 systems (200k)", "systems/s"),
