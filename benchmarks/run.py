@@ -64,16 +64,17 @@ def _dare_vs_scipy(name: str, systems: tuple[torch.Tensor, ...], scipy_systems: 
 def dare() -> dict[str, Any]:
     """DARE forward: 20,000 random 2x2 one-input systems (the pair path), the lander's models, diagonal 3x3 systems.
 
-    On one thread, as the stages run it: on 2 cores with one other busy process, 2 threads solved the
-    lander's models at 0.80 us per system against 0.165 us on one (437x scipy against 2,733x).
+    The 2-state paths on one thread, as the stages run them: on 2 cores with one other busy process, 2
+    threads solved the lander's models at 0.80 us per system against 0.165 us on one (437x scipy against
+    2,733x). The closed form on 2: memory-bound, it gains from the second core (14 against 8.6 M/s there).
     """
     torch.set_num_threads(1)
     results = _dare_vs_scipy("dare_forward", baselines.random_lander_like_systems(20_000, seed=0))
     results |= _dare_vs_scipy("dare_lander", baselines.lander_models(20_000, seed=0))
+    torch.set_num_threads(2)
     results |= _dare_vs_scipy("dare_diagonal", baselines.diagonal_systems(200_000, 3, seed=0))
     general = baselines.random_systems(20_000, 3, 2, seed=0)
     results["dare_general_3x2_systems_per_s"] = 20_000 / best_of(lambda: solve_dare(*general, return_mask=True))
-    torch.set_num_threads(2)
     return results
 
 

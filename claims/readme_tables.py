@@ -39,9 +39,9 @@ BEFORE = "46c0a4a"  # the code the speed table's before column was measured on
 SPEED = [  # (results.json key, what it measures, unit)
     ("dare_forward_us_per_system", "DARE forward, 2-state 1-input doubling kernel (20k random systems, 1 thread like a stage)", "µs per system"),
     ("dare_forward_speedup_vs_scipy", "DARE forward vs scipy's solve_discrete_are in a loop (same systems)", "× faster"),
-    ("dare_lander_speedup_vs_scipy", "DARE forward vs scipy on the lander's models (B = [0, b], b in [0.05, 1.5])", "× faster"),
-    ("dare_diagonal_systems_per_s", "DARE forward, closed form for diagonal 3x3 systems (200k)", "systems/s"),
-    ("dare_general_3x2_systems_per_s", "DARE forward, general doubling kernel (20k 3-state 2-input systems)", "systems/s"),
+    ("dare_lander_speedup_vs_scipy", "DARE forward vs scipy on the lander's models (B = [0, b], b in [0.05, 1.5]), 1 thread", "× faster"),
+    ("dare_diagonal_systems_per_s", "DARE forward, closed form for diagonal 3x3 systems (200k), 2 threads", "systems/s"),
+    ("dare_general_3x2_systems_per_s", "DARE forward, general doubling kernel (20k 3-state 2-input systems), 2 threads", "systems/s"),
     ("loglik_fwd_bwd_steps_per_s", "Boltzmann log-likelihood, forward and backward through the DARE", "steps/s"),
     ("simulate_steps_per_s", "simulate, batched learners (lunar lander)", "steps/s"),
     ("simulate_speedup_vs_loop", "simulate vs one episode at a time", "× faster"),
