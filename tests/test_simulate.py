@@ -185,6 +185,7 @@ def test_sigkill_at_random_moments_leaves_a_readable_store(cli, store: Path) -> 
     assert checked.exit_code == 0, checked.stderr
 
 
+@pytest.mark.slow  # two whole processes; the default suite keeps tests/test_store.py's concurrent writers of one id
 def test_two_runs_at_once_on_one_store(cli, store: Path) -> None:
     procs = [_midle("simulate", "--episodes", "200", store=store) for _ in range(2)]
     outputs = [p.communicate() for p in procs]
