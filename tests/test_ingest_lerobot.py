@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +18,19 @@ from midle_cli.ingest.lerobot import flat_names
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "data/examples/lerobot/arm_v21"
+
+
+def _checkouts() -> list[Path]:
+    """This checkout and, for a clone of a local repository, the repository it was cloned from."""
+    found = [ROOT]
+    done = subprocess.run(["git", "-C", str(ROOT), "remote", "get-url", "origin"], capture_output=True, text=True)
+    if done.returncode == 0 and Path(done.stdout.strip()).is_dir():
+        found.append(Path(done.stdout.strip()).resolve())
+    return found
+
+
 # the shared data folder sits beside the main checkout; worktrees and clones live one or more levels further down
-G1_SHARED = [p / "shared/data/lerobot_v21_unitree_g1" for p in ROOT.parents]
+G1_SHARED = [p / "shared/data/lerobot_v21_unitree_g1" for c in _checkouts() for p in c.parents]
 G1 = Path(os.environ.get("MIDLE_TEST_G1", next((p for p in G1_SHARED if (p / "meta/info.json").is_file()), G1_SHARED[0])))
 needs_g1 = pytest.mark.skipif(not (G1 / "meta/info.json").is_file(),
                               reason="the G1 LeRobot v2.1 dataset is in no shared/data folder above the checkout (MIDLE_TEST_G1 names it)")
