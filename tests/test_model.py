@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from model_steps import online_thetas, random_steps
 
 from midle_cli.learners import Learner, learner_config
 from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, pad_episodes, score, set_feature_scale, train
@@ -17,10 +18,6 @@ def model_for(task, **sizes) -> LearningDynamicsModel:
     layout = task.layout
     torch.manual_seed(0)
     return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, **sizes))
-
-
-def random_steps(B: int, T: int, features: int, seed: int = 0) -> torch.Tensor:
-    return torch.randn(B, T, features, generator=torch.Generator().manual_seed(seed))
 
 
 def test_shapes_and_bounds_for_every_task() -> None:
@@ -60,12 +57,7 @@ def test_incremental_tracking_equals_the_whole_sequence() -> None:
     model = model_for(TASKS["robot-arm"]()).eval()
     steps = random_steps(3, 12, model.cfg.step_features)
     whole = model(steps)
-    theta, cache = model.begin(3)
-    online = [theta]
-    for t in range(12):
-        theta, cache = model.advance(cache, steps[:, t])
-        online.append(theta)
-    assert torch.allclose(torch.stack(online, 1), whole, atol=1e-5)
+    assert torch.allclose(online_thetas(model, steps), whole, atol=1e-5)
 
 
 def test_padding_at_the_end_leaves_real_steps_unchanged() -> None:

@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from model_steps import online_thetas, random_steps
 
 from midle_cli.artifacts import model_io
 from midle_cli.errors import ArtifactError
@@ -48,13 +49,9 @@ def with_random_rule(model: LearnedRuleModel, seed: int = 1) -> LearnedRuleModel
     return model.eval()
 
 
-def steps(B: int, T: int, features: int, seed: int = 0) -> torch.Tensor:
-    return torch.randn(B, T, features, generator=torch.Generator().manual_seed(seed))
-
-
 def test_an_untrained_rule_holds_theta_at_theta0() -> None:
     model = rule_for(TASKS["robot-arm"]())
-    theta = model(steps(3, 9, model.cfg.step_features))
+    theta = model(random_steps(3, 9, model.cfg.step_features))
     assert torch.equal(theta, theta[:, :1].expand_as(theta))
 
 
@@ -63,7 +60,7 @@ def test_a_constant_rule_moves_theta_along_the_bounds_map_in_closed_form() -> No
     model = rule_for(task)
     with torch.no_grad():
         model.rule[-1].bias.fill_(0.25)  # g = 0.25 whatever the step: z_t = z_0 + 0.25 t
-    theta = model(steps(2, 6, model.cfg.step_features))
+    theta = model(random_steps(2, 6, model.cfg.step_features))
     z0 = float(model.head(model.ln_out(model.start))[0].detach())
     low, high = task.layout.low[0], task.layout.high[0]
     expected = [low + (high - low) / (1.0 + math.exp(-(z0 + 0.25 * t))) for t in range(7)]
@@ -75,18 +72,18 @@ def test_bounds_and_the_simplex_hold_for_every_task() -> None:
     for cls in TASKS.values():
         task = cls()
         model = with_random_rule(rule_for(task))
-        theta = model(5.0 * steps(3, 7, model.cfg.step_features))
+        theta = model(5.0 * random_steps(3, 7, model.cfg.step_features))
         low, high = torch.tensor(task.layout.low, dtype=f64), torch.tensor(task.layout.high, dtype=f64)
         assert theta.shape == (3, 8, task.layout.dim) and theta.dtype == f64
         assert (theta >= low).all() and (theta <= high).all()
     simplex = with_random_rule(rule_for(GoalInfluence()))
-    beliefs = simplex(10.0 * steps(4, 6, simplex.cfg.step_features))
+    beliefs = simplex(10.0 * random_steps(4, 6, simplex.cfg.step_features))
     assert (beliefs >= 0).all() and (beliefs.sum(-1) <= 1 + 1e-9).all()
 
 
 def test_a_future_step_never_changes_an_earlier_theta() -> None:
     model = with_random_rule(rule_for(TASKS["robot-arm"]()))
-    s = steps(2, 10, model.cfg.step_features)
+    s = random_steps(2, 10, model.cfg.step_features)
     changed = s.clone()
     changed[:, 6] += 3.0  # step 6 may only influence theta_7 and later
     base, after = model(s), model(changed)
@@ -99,14 +96,9 @@ def test_online_tracking_equals_the_whole_sequence(members: int) -> None:
     task = TASKS["robot-arm"]()
     parts = [with_random_rule(rule_for(task, seed=k), seed=k + 1) for k in range(members)]
     model = parts[0] if members == 1 else ModelEnsemble(parts).eval()
-    s = steps(3, 12, parts[0].cfg.step_features)
+    s = random_steps(3, 12, parts[0].cfg.step_features)
     whole = model(s)
-    theta, cache = model.begin(3)
-    online = [theta]
-    for t in range(12):
-        theta, cache = model.advance(cache, s[:, t])
-        online.append(theta)
-    assert torch.allclose(torch.stack(online, 1), whole, atol=1e-6)
+    assert torch.allclose(online_thetas(model, s), whole, atol=1e-6)
 
 
 def test_storage_round_trip_keeps_the_rule_and_old_models_read_as_transformers(tmp_path) -> None:
@@ -114,7 +106,7 @@ def test_storage_round_trip_keeps_the_rule_and_old_models_read_as_transformers(t
     model = with_random_rule(rule_for(task))
     model_io.write(tmp_path, model, {}, [], {"episode_index": [0]})
     again, _ = model_io.read(tmp_path)
-    s = steps(2, 5, model.cfg.step_features)
+    s = random_steps(2, 5, model.cfg.step_features)
     assert isinstance(again, LearnedRuleModel) and torch.equal(again(s), model(s))
     meta = json.loads((tmp_path / model_io.META).read_text())
     del meta["model_config"]["arch"]
