@@ -174,9 +174,15 @@ class FitConfig:
     """Their robot: auto (switching; structured for switching demos), structured, noise or switching."""
     ensemble: int = 1
     """Members K: K > 1 fits K models, member k on a bootstrap resample of the training episodes with seed + k (1: one model)."""
+    confidence: bool = False
+    """f_phi also predicts the human's rationality beta_hat_t per step, and the fit's likelihood uses it (false: the task's beta)."""
+    confidence_floor: float = 0.01
+    """Lowest beta_hat_t / beta the confidence head may give (keeps log beta_hat finite; the fit sets where it sits)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
+        if not 0.0 < self.confidence_floor < 1.0:
+            raise UsageError(f"fit.confidence_floor must be in (0, 1), got {self.confidence_floor}; fix: --set fit.confidence_floor=0.01")
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         check_seed("fit.seed", self.seed, MAX_SEED)

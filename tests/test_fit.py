@@ -16,7 +16,8 @@ from conftest import invoke, run_json, snapshot
 from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import content_digest
-from midle_cli.stages.common import model_task
+from midle_cli.model import score
+from midle_cli.stages.common import model_task, to_sequences
 from midle_cli.tasks import TaskState
 
 
@@ -92,6 +93,9 @@ BAD = [
     (["--set", "fit.arch=lstm"], 2, "fit.arch must be one of rule, transformer, got 'lstm'; fix: --set fit.arch=transformer"),
     (["--set", "fit.response_robot=wobbly"], 2, "fit.response_robot one of auto, structured, noise, switching, got 50 and 'wobbly'"),
     (["--set", "fit.response_episodes=-1"], 2, "fit.response_episodes must be >= 0"),
+    (["--set", "fit.confidence_floor=0"], 2, "fit.confidence_floor must be in (0, 1), got 0.0; fix: --set fit.confidence_floor=0.01"),
+    (["--init-from", "latest", "--set", "fit.confidence=true"], 2,
+     "the model has no confidence head, fit.confidence is true (floor 0.01); fix: --set fit.confidence=false"),
 ]
 
 
@@ -241,3 +245,29 @@ def test_fit_pools_several_demos_of_one_task_and_refuses_another_task(fitted: Pa
     assert bad.exit_code == 3 and len(bad.stderr.strip().splitlines()) == 1
     assert f"demos {arm} (robot-arm, 5 fps) cannot be pooled with demos {first} (lunar-lander, 5 fps)" in bad.stderr
     assert Store(store).ids("model") == before
+
+
+def test_the_confidence_head_is_off_by_default_with_the_ids_and_files_of_before_and_on_is_read_back(fitted: Path, tmp_path: Path) -> None:
+    store = tmp_path / "s"
+    shutil.copytree(fitted, store)
+    plain = Store(store).resolve("model")
+    again = run_json("fit", "--epochs", "3", "--set", "fit.confidence=false", "--set", "fit.confidence_floor=0.5", "--store", str(store))
+    assert again["up_to_date"] and again["artifact"]["id"] == plain.id  # the floor of an absent head changes nothing
+    assert "confidence" not in json.loads((plain.path / "model.json").read_text())["model_config"]
+    out = run_json("fit", "--epochs", "3", "--set", "fit.confidence=true", "--set", "fit.confidence_floor=0.2", "--store", str(store))
+    assert out["artifact"]["id"] != plain.id
+    model, meta = model_io.read(Path(out["artifact"]["path"]))
+    assert meta["model_config"]["confidence"] == 0.2 and model.cfg.outputs == model.cfg.d + 1
+    task = model_task(meta)
+    data = demos_io.read(Store(store).resolve("demos").path)
+    seq = to_sequences(data, list(range(data.num_episodes)), task, "demos")
+    with torch.no_grad():
+        s = score(model, task, seq)
+    assert s.scale is not None and (s.scale[seq.mask] >= 0.2).all() and (s.scale[seq.mask] <= 1.0).all()
+    val = model_io.read_validation(Path(out["artifact"]["path"]))
+    per_episode = (s.loglik.sum(1) / seq.mask.sum(1)).tolist()
+    episodes = list(data.episodes["episode_index"])
+    expected = [per_episode[episodes.index(e)] for e in meta["episodes"]["validation"]]
+    assert np.allclose(val["loglik_per_step"], expected, rtol=1e-9)  # the published scores use beta_hat_t
+    bad = invoke("fit", "--epochs", "1", "--init-from", out["artifact"]["id"], "--store", str(store))
+    assert bad.exit_code == 2 and "the model has a confidence head with floor 0.2, fit.confidence is false" in bad.stderr

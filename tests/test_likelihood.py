@@ -119,3 +119,34 @@ def test_a_model_without_a_stabilising_solution_raises() -> None:
     A[1] = 2.0 * torch.eye(2, dtype=f64)
     with pytest.raises(DareError, match=r"for 1 of 3 systems \(1 not stabilisable"):
         lq.boltzmann_log_likelihood(A, B, *model[2:], torch.zeros(3, 2, dtype=f64), torch.zeros(3, 1, dtype=f64), 1.0)
+
+
+@pytest.mark.parametrize("kind", ["pair", "diagonal", "doubling"])
+def test_a_rationality_per_sample_equals_one_call_per_sample_and_the_closed_form_in_beta(kind: str) -> None:
+    model = models(kind, 6, seed=11)
+    g = torch.Generator().manual_seed(12)
+    m = model.B.shape[-1]
+    x = torch.randn(6, model.A.shape[-1], generator=g, dtype=f64)
+    u = torch.randn(6, m, generator=g, dtype=f64)
+    scale = 0.05 + torch.rand(6, generator=g, dtype=f64)
+    got = lq.scaled_boltzmann_log_likelihood(*model, x, u, 3.0, scale)
+    one_by_one = torch.stack([lq.boltzmann_log_likelihood(*(t[i] for t in model), x[i], u[i], 3.0 * float(scale[i])) for i in range(6)])
+    assert torch.allclose(got, one_by_one, rtol=1e-12, atol=1e-12)
+    # log P_b = (m/2) log b + b q + c: q and c from beta = 1 and 2, any b from them
+    l1, l2 = (lq.boltzmann_log_likelihood(*model, x, u, b) for b in (1.0, 2.0))
+    q = l2 - l1 - 0.5 * m * torch.log(torch.tensor(2.0, dtype=f64))
+    b = 3.0 * scale
+    assert torch.allclose(got, 0.5 * m * b.log() + b * q + (l1 - q), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("kind", ["pair", "diagonal"])
+def test_the_per_sample_rationality_has_the_gradient_of_finite_differences(kind: str) -> None:
+    model = models(kind, 3, seed=13)
+    g = torch.Generator().manual_seed(14)
+    x = torch.randn(3, model.A.shape[-1], generator=g, dtype=f64)
+    u = torch.randn(3, model.B.shape[-1], generator=g, dtype=f64)
+    scale = (0.2 + torch.rand(3, generator=g, dtype=f64)).requires_grad_(True)
+    B = model.B.clone().requires_grad_(True)
+    offset = model.u_offset.clone().requires_grad_(True)
+    f = lambda s, b, c: lq.scaled_boltzmann_log_likelihood(model.A, b, model.Q, model.R, model.x_goal, c, x, u, 2.0, s)  # noqa: E731
+    assert torch.autograd.gradcheck(f, (scale, B, offset), eps=1e-6, atol=1e-5)

@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from model_steps import online_thetas, random_steps
 
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, pad_episodes, score, set_feature_scale, train
+from midle_cli.model import (
+    LearningDynamicsModel,
+    ModelConfig,
+    Sequences,
+    TrainConfig,
+    build_model,
+    pad_episodes,
+    score,
+    set_feature_scale,
+    train,
+)
 from midle_cli.rollout import RandomCorrection, rollout
-from midle_cli.tasks import TASKS
+from midle_cli.tasks import TASKS, TaskState
 from midle_cli.tasks.goal_influence import GoalInfluence
 
 f64 = torch.float64
@@ -86,3 +97,54 @@ def test_training_raises_likelihood_and_tracks_theta_on_a_reduced_problem() -> N
     assert curve[best].val_loglik > curve[0].val_loglik + 1.0
     assert curve[best].theta_error <= 0.5 * curve[0].theta_error
     assert curve[best].theta_error <= 0.7 * curve[best].theta_error_reference
+
+
+def _with_confidence(task, plain: LearningDynamicsModel, arch: str, floor: float = 0.1) -> LearningDynamicsModel:
+    """A model with a confidence head whose theta outputs carry ``plain``'s weights (the head's extra row kept as drawn)."""
+    layout = task.layout
+    torch.manual_seed(1)
+    model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch=arch, confidence=floor))
+    own = model.state_dict()
+    for name, value in plain.state_dict().items():
+        if own[name].shape != value.shape:  # the last layer of the head (or the rule): one more output row
+            own[name][: value.shape[0]] = value
+        else:
+            own[name] = value
+    model.load_state_dict(own)
+    return model
+
+
+@pytest.mark.parametrize("arch", ["transformer", "rule"])
+def test_a_confidence_head_leaves_theta_as_it_was_and_keeps_its_share_of_beta_within_the_floor(arch: str) -> None:
+    task = TASKS["robot-arm"]()
+    layout = task.layout
+    torch.manual_seed(0)
+    plain = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, arch=arch))
+    if arch == "rule":  # an untrained rule never moves theta: give its last layer weights so that it does
+        torch.nn.init.normal_(plain.rule[-1].weight, std=0.3)
+    model = _with_confidence(task, plain, arch)
+    if arch == "rule":  # and its confidence row, which also starts at zero
+        with torch.no_grad():
+            model.rule[-1].weight[-1].normal_(std=0.3)
+    steps = 3.0 * random_steps(3, 9, model.cfg.step_features)
+    theta, scale = model.with_scale(steps)
+    assert plain.with_scale(steps)[1] is None and model.cfg.outputs == plain.cfg.outputs + 1
+    assert torch.allclose(theta, plain(steps), atol=1e-6) and torch.equal(theta, model(steps))
+    assert scale is not None and scale.shape == (3, 10) and (scale >= 0.1).all() and (scale <= 1.0).all()
+    assert scale.std() > 1e-3  # it answers the steps, not a constant
+    assert torch.allclose(online_thetas(model.eval(), steps), theta, atol=1e-5)
+
+
+def test_the_fit_scores_each_command_at_its_own_predicted_rationality() -> None:
+    task = TASKS["lunar-lander"]()
+    torch.manual_seed(0)
+    model = _with_confidence(task, model_for(task), "transformer", floor=0.2)
+    g = torch.Generator().manual_seed(3)
+    cols = {k: torch.randn(10, w, generator=g, dtype=f64).numpy() for k, w in (("x", 2), ("u_h", 1), ("x_next", 2), ("goal", 2))}
+    seq = pad_episodes(cols, [6, 4])
+    s = score(model, task, seq)
+    assert s.scale is not None and s.scale.shape == (2, 6)
+    for b, t in ((0, 0), (0, 5), (1, 3)):  # one command at a time, under a task whose beta is beta_hat_t
+        state = TaskState(seq.x[b, t][None], torch.zeros(1, dtype=torch.int64), seq.goal[b, t][None])
+        alone = task.replace(beta=task.beta * float(s.scale[b, t])).log_likelihood(s.theta[b, t][None], state, seq.u_h[b, t][None])
+        assert torch.allclose(s.loglik[b, t], alone[0], rtol=1e-10, atol=1e-10)

@@ -28,7 +28,10 @@ def write(
     model.json holds an ``ensemble`` block (``members``: K, ...) that ``read`` goes by.
     """
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, folder / WEIGHTS)
-    (folder / META).write_text(json.dumps({"model_config": asdict(model.cfg), **meta}, indent=2, sort_keys=True) + "\n")
+    config = asdict(model.cfg)
+    if not config["confidence"]:  # a model without the confidence head keeps the model.json of models made before it
+        del config["confidence"]
+    (folder / META).write_text(json.dumps({"model_config": config, **meta}, indent=2, sort_keys=True) + "\n")
     pq.write_table(pa.table({name: [getattr(r, name) for r in curve] for name in EpochRecord._fields}), folder / CURVE)
     pq.write_table(pa.table(validation), folder / VALIDATION)
 

@@ -1,7 +1,7 @@
 """Batched, differentiable linear-quadratic core: the DARE and the human's LQ Boltzmann policy."""
 
 from midle_cli.lq.dare import solve_dare
-from midle_cli.lq.likelihood import boltzmann_log_likelihood
+from midle_cli.lq.likelihood import boltzmann_log_likelihood, scaled_boltzmann_log_likelihood
 from midle_cli.lq.policy import (
     LQModel,
     LQSolution,
@@ -20,6 +20,7 @@ __all__ = [
     "optimal_action",
     "q_value",
     "sample_action",
+    "scaled_boltzmann_log_likelihood",
     "solve",
     "solve_dare",
 ]

@@ -134,3 +134,23 @@ def boltzmann_log_likelihood(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, x_goal:
         DareError: some models have no certified stabilising solution.
     """
     return _LogLikelihood.apply(beta, fused, A, B, Q, R, x_goal, u_offset, x, u)
+
+
+def scaled_boltzmann_log_likelihood(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, x_goal: Tensor, u_offset: Tensor, x: Tensor,
+                                    u: Tensor, beta: float, scale: Tensor) -> Tensor:
+    """log P(u | x) of the LQ Boltzmann policy at rationality beta * scale, a scale per sample: (...,).
+
+    The deviation d = (u - c) + K (x - x_g) is linear in (x, x_g, u, c), so multiplying all four
+    by sqrt(s) multiplies d by sqrt(s) and the quadratic term by s, while the log-determinant
+    grows by (m/2) log s: log P_{beta s}(u | x) = log P_beta(sqrt(s) u | sqrt(s) x) + (m/2) log s,
+    with one call of the kernels and gradients in s through the same backward.
+
+    Args:
+        A, B, Q, R, x_goal, u_offset, x, u: as in ``boltzmann_log_likelihood``.
+        beta: rationality (> 0).
+        scale: (...,) share of beta per sample (> 0), broadcasting with the batch shape.
+    """
+    root = scale.sqrt()[..., None]  # (..., 1)
+    m = u.shape[-1]
+    logp = boltzmann_log_likelihood(A, B, Q, R, root * x_goal, root * u_offset, root * x, root * u, beta)
+    return logp + 0.5 * m * scale.log()

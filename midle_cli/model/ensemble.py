@@ -59,6 +59,12 @@ class ModelEnsemble(nn.Module):
         """The members' mean thetas (B, T + 1, d): theta^_0 .. theta^_T."""
         return self.member_thetas(steps).mean(0)
 
+    def with_scale(self, steps: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The members' mean thetas (B, T + 1, d) and mean confidence share of beta (B, T + 1), None without the head."""
+        thetas, scales = zip(*(self.member(k).with_scale(steps) for k in range(self.size)))
+        scale = None if scales[0] is None else torch.stack(scales).mean(0)
+        return torch.stack(thetas).mean(0), scale
+
     def begin(self, batch: int) -> tuple[Tensor, KVCache]:
         """Start tracking B episodes with every member: (mean theta_0 (B, d), the members' caches joined)."""
         thetas, caches = zip(*(self.member(k).begin(batch) for k in range(self.size)))

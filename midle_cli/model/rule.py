@@ -10,7 +10,9 @@ as the transformer's does:
     z_0     = head(start)                     theta_t = bounds(z_t)
     z_{t+1} = z_t + g_phi(step_t, theta_t)    (g_phi's last layer starts at 0: theta stays at theta_0)
 
-The cache of online tracking is z itself (one entry), so each step costs one small MLP.
+The cache of online tracking is z itself (one entry), so each step costs one small MLP. With
+a confidence head (``ModelConfig.confidence``) z holds one more coordinate, the rationality's
+share, carried by the same recurrence.
 Fitted by the same maximum likelihood of the human's commands as the transformer.
 """
 
@@ -31,7 +33,7 @@ class LearnedRuleModel(LearningDynamicsModel):
         super().__init__(cfg)
         self.blocks = nn.ModuleList()  # the rule replaces attention and the step encoder; start token and head stay
         self.encoder = nn.Sequential()
-        out, h = cfg.d + int(cfg.simplex), cfg.encoder_hidden
+        out, h = cfg.outputs, cfg.encoder_hidden
         first, middle, last = nn.Linear(cfg.step_features + cfg.d, h), nn.Linear(h, h), nn.Linear(h, out)
         nn.init.zeros_(last.weight)  # before training theta_t = theta_0: no change is learnt by chance
         nn.init.zeros_(last.bias)
@@ -51,14 +53,14 @@ class LearnedRuleModel(LearningDynamicsModel):
         scaled = theta if self.cfg.simplex else 2.0 * (theta - self.low) / (self.high - self.low) - 1.0  # each entry in [-1, 1]
         return z + self.rule(torch.cat([step, scaled], dim=-1))
 
-    def forward(self, steps: Tensor) -> Tensor:
-        """thetas (B, T + 1, d) for standardised steps (B, T, features): theta_0 .. theta_T."""
+    def raw(self, steps: Tensor) -> Tensor:
+        """z_0 .. z_T (B, T + 1, outputs) for standardised steps (B, T, features)."""
         z = self._z0(steps.shape[0])
         zs = [z]
         for t in range(steps.shape[1]):
             z = self._step(z, steps[:, t])
             zs.append(z)
-        return self.to_theta(torch.stack(zs, dim=1))
+        return torch.stack(zs, dim=1)
 
     def begin(self, batch: int) -> tuple[Tensor, KVCache]:
         """Start tracking B episodes: (theta_0 (B, d), cache holding z_0)."""

@@ -60,21 +60,24 @@ class Scores(NamedTuple):
 
     loglik: Tensor  # (B, T), 0 where masked
     theta: Tensor  # (B, T, d) predicted theta_t
+    scale: Tensor | None = None  # (B, T) predicted beta_hat_t / beta where the model has a confidence head
 
 
 def score(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences) -> Scores:
-    """log P(uH_t | x_t; theta_t) for every step, theta_t predicted from the steps before t."""
+    """log P(uH_t | x_t; theta_t, beta_hat_t) for every step, theta_t (and beta_hat_t) predicted from the steps before t."""
     steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
-    theta = model(steps)[:, :-1]  # (B, T, d): theta_0 .. theta_{T-1}
+    thetas, scales = model.with_scale(steps)
+    theta = thetas[:, :-1]  # (B, T, d): theta_0 .. theta_{T-1}
+    scale = None if scales is None else scales[:, :-1]  # (B, T)
     if not bool(torch.isfinite(theta).all()):
         raise InvalidInputError(
             "training diverged: f_phi predicts non-finite theta; fix: lower --set fit.lr (e.g. 1e-3) or check the demos for outliers"
         )
     m = seq.mask
     state = TaskState(seq.x[m], torch.zeros(int(m.sum()), dtype=torch.int64), seq.goal[m])
-    flat = task.log_likelihood(theta[m], state, seq.u_h[m])
+    flat = task.log_likelihood(theta[m], state, seq.u_h[m], None if scale is None else scale[m])
     loglik = torch.zeros(m.shape, dtype=flat.dtype).masked_scatter(m, flat)
-    return Scores(loglik, theta)
+    return Scores(loglik, theta, scale)
 
 
 def set_feature_scale(model: LearningDynamicsModel, seq: Sequences) -> None:

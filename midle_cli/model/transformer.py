@@ -51,11 +51,18 @@ class ModelConfig:
     """Dropout inside the transformer (0 keeps small fits deterministic and exact)."""
     arch: str = "transformer"
     """transformer (theta_t read from the whole history by attention) or rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t))."""
+    confidence: float = 0.0
+    """Floor of a confidence head: f_phi also predicts the human's rationality beta_hat_t in [confidence * beta, beta] (0: no head)."""
 
     @property
     def d(self) -> int:
         """Number of theta entries."""
         return len(self.theta_low)
+
+    @property
+    def outputs(self) -> int:
+        """Raw outputs per position: theta's (d, or d + 1 for a belief) and one more for the confidence head."""
+        return self.d + int(self.simplex) + int(self.confidence > 0)
 
     @property
     def step_features(self) -> int:
@@ -137,7 +144,7 @@ class LearningDynamicsModel(nn.Module):
         self.start = nn.Parameter(torch.zeros(cfg.d_model))
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_out = nn.LayerNorm(cfg.d_model)
-        self.head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.d + int(cfg.simplex)))
+        self.head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.outputs))
         # Standardisation of step features, set from the training data (buffers travel with the weights).
         self.register_buffer("feature_mean", torch.zeros(cfg.step_features))
         self.register_buffer("feature_std", torch.ones(cfg.step_features))
@@ -150,12 +157,20 @@ class LearningDynamicsModel(nn.Module):
         return (raw - self.feature_mean) / self.feature_std
 
     def to_theta(self, out: Tensor) -> Tensor:
-        """Map head outputs into the theta bounds: (..., d or d + 1) -> (..., d), float64."""
+        """Map head outputs into the theta bounds: (..., outputs) -> (..., d), float64."""
+        out = out[..., : self.cfg.d + int(self.cfg.simplex)]  # the confidence output, if any, is last
         if self.cfg.simplex:
             theta = torch.softmax(out, dim=-1)[..., :-1]
         else:
             theta = self.low + (self.high - self.low) * torch.sigmoid(out)
         return theta.double()
+
+    def to_scale(self, out: Tensor) -> Tensor | None:
+        """The confidence head's share of beta, (..., outputs) -> (...) in [confidence, 1], float64; None without the head."""
+        floor = self.cfg.confidence
+        if floor <= 0:
+            return None
+        return (floor + (1.0 - floor) * torch.sigmoid(out[..., -1])).double()
 
     def _run(self, h: Tensor, cache: KVCache | None) -> tuple[Tensor, KVCache]:
         keys, values = [], []
@@ -166,13 +181,24 @@ class LearningDynamicsModel(nn.Module):
             values.append(v)
         return self.head(self.ln_out(h)), KVCache(keys, values)
 
-    def forward(self, steps: Tensor) -> Tensor:
-        """thetas (B, T + 1, d) for standardised steps (B, T, features): theta_0 .. theta_T."""
+    def raw(self, steps: Tensor) -> Tensor:
+        """Head outputs (B, T + 1, outputs) for standardised steps (B, T, features), positions 0 .. T."""
         B, T, _ = steps.shape
         h = torch.cat([self.start.expand(B, 1, -1), self.encoder(steps)], dim=1)  # (B, T + 1, d_model)
         h = h + sinusoid(torch.arange(T + 1, device=steps.device), self.cfg.d_model)
         out, _ = self._run(h, None)
-        return self.to_theta(out)
+        return out
+
+    def forward(self, steps: Tensor) -> Tensor:
+        """thetas (B, T + 1, d) for standardised steps (B, T, features): theta_0 .. theta_T."""
+        return self.to_theta(self.raw(steps))
+
+    def with_scale(self, steps: Tensor) -> tuple[Tensor, Tensor | None]:
+        """thetas (B, T + 1, d) and the confidence head's share of beta (B, T + 1), None without the head, from one pass."""
+        if self.cfg.confidence <= 0:
+            return self(steps), None
+        out = self.raw(steps)
+        return self.to_theta(out), self.to_scale(out)
 
     @property
     def cache_blocks(self) -> int:

@@ -76,10 +76,16 @@ def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
     return build_model(ModelConfig(
         task.n, task.m, layout.low, layout.high, layout.simplex,
         d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden, arch=cfg.arch,
+        confidence=_confidence(cfg),
     ))
 
 
-def _parent_model(store: Store, ref: str, task: Task) -> tuple[Artifact, FPhi]:
+def _confidence(cfg: FitConfig) -> float:
+    """ModelConfig.confidence of these settings: the head's floor, 0 without the head."""
+    return cfg.confidence_floor if cfg.confidence else 0.0
+
+
+def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[Artifact, FPhi]:
     try:
         parent = store.load(KIND, ref)
     except ArtifactError:
@@ -94,6 +100,12 @@ def _parent_model(store: Store, ref: str, task: Task) -> tuple[Artifact, FPhi]:
             f"--init-from {parent.id}: the model was fitted to {meta['task']['name']} with theta {meta['theta_names']}, "
             f"these demos are {task.name} with theta {list(task.layout.names)}; fix: start from a model of the same task"
         )
+    if model.cfg.confidence != _confidence(cfg):
+        has = f"a confidence head with floor {model.cfg.confidence}" if model.cfg.confidence else "no confidence head"
+        fix = f"--set fit.confidence=true --set fit.confidence_floor={model.cfg.confidence}" if model.cfg.confidence else \
+            "--set fit.confidence=false"
+        raise UsageError(f"--init-from {parent.id}: the model has {has}, fit.confidence is {str(cfg.confidence).lower()} "
+                         f"(floor {cfg.confidence_floor}); fix: {fix}")
     return parent, model
 
 
@@ -128,7 +140,7 @@ def run(
     source = "demos " + " + ".join(a.id for a in demos_arts)
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"{source} were recorded for task {task.name}, not {cfg.task}; fix: drop --task or give {cfg.task} demos")
-    parent, model = _parent_model(store, init_from, task) if init_from else (None, None)
+    parent, model = _parent_model(store, init_from, task, cfg) if init_from else (None, None)
     inputs = model_inputs(store, [a.id for a in demos_arts], parent.id if parent else None)
     config = resolved.as_dict(STAGE)
     aid = artifact_id(KIND, STAGE, _identity(config), inputs, [])
@@ -172,10 +184,12 @@ def run(
 
 
 def _identity(config: dict[str, Any]) -> dict[str, Any]:
-    """The settings an id hashes: one model (fit.ensemble = 1) keeps the id it had before ensembles existed."""
-    if config[STAGE].get("ensemble", 1) != 1:
-        return config
-    return {**config, STAGE: {k: v for k, v in config[STAGE].items() if k != "ensemble"}}
+    """The settings an id hashes: one model (fit.ensemble = 1) and no confidence head keep the id they had before either existed."""
+    fit = config[STAGE]
+    dropped = set() if fit.get("ensemble", 1) != 1 else {"ensemble"}
+    if not fit.get("confidence", False):
+        dropped |= {"confidence", "confidence_floor"}
+    return {**config, STAGE: {k: v for k, v in fit.items() if k not in dropped}}
 
 
 def _fit_model(

@@ -284,10 +284,18 @@ class Task:
         return self.demo_gain * torch.diag_embed(u_h)  # (E, m, m)
 
     # ---- shared, derived from the hooks ---------------------------------------------
-    def log_likelihood(self, theta: Tensor, state: TaskState, u: Tensor) -> Tensor:
-        """log P(u | x; theta) of the human's (mixture) Boltzmann policy: (E,)."""
+    def log_likelihood(self, theta: Tensor, state: TaskState, u: Tensor, scale: Tensor | None = None) -> Tensor:
+        """log P(u | x; theta) of the human's (mixture) Boltzmann policy: (E,).
+
+        ``scale`` (E,), where given, sets each command's rationality to beta * scale (a fitted
+        model's confidence in its theta); None keeps the task's beta.
+        """
         model = self.human_model(theta, state)
-        logp = lq.boltzmann_log_likelihood(*model.lq, state.x[:, None, :], u[:, None, :], self.beta)  # (E, C)
+        x, u = state.x[:, None, :], u[:, None, :]
+        if scale is None:
+            logp = lq.boltzmann_log_likelihood(*model.lq, x, u, self.beta)  # (E, C)
+        else:
+            logp = lq.scaled_boltzmann_log_likelihood(*model.lq, x, u, self.beta, scale[:, None])  # (E, C)
         if logp.shape[-1] == 1:  # one component: logsumexp is the identity, and a reduction costs more than the likelihood
             return model.log_weights[:, 0] + logp[:, 0]
         return torch.logsumexp(model.log_weights + logp, dim=-1)
