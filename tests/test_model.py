@@ -6,6 +6,7 @@ import pytest
 import torch
 from model_steps import online_thetas, random_steps
 
+from midle_cli.corrections import demo_robot
 from midle_cli.learners import Learner, learner_config
 from midle_cli.model import (
     LearningDynamicsModel,
@@ -148,3 +149,32 @@ def test_the_fit_scores_each_command_at_its_own_predicted_rationality() -> None:
         state = TaskState(seq.x[b, t][None], torch.zeros(1, dtype=torch.int64), seq.goal[b, t][None])
         alone = task.replace(beta=task.beta * float(s.scale[b, t])).log_likelihood(s.theta[b, t][None], state, seq.u_h[b, t][None])
         assert torch.allclose(s.loglik[b, t], alone[0], rtol=1e-10, atol=1e-10)
+
+
+def _structured_demos(task, episodes: int, seed: int) -> Sequences:
+    g = torch.Generator().manual_seed(seed)
+    state, theta0 = task.initial(episodes, g, demo=True)
+    robot = demo_robot("structured", task, state, g)
+    traj = rollout(task, Learner(task, learner_config(task, None)), robot, state, theta0, task.steps, 0.5, g)
+    return Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(traj.x.shape[:2], dtype=torch.bool), traj.theta)
+
+
+@pytest.mark.slow  # two 30-epoch fits, about a minute each on a busy core
+def test_the_fitted_confidence_is_low_at_the_start_of_demos_whose_theta0_is_spread_and_rises_as_theta_shows() -> None:
+    first, last = {}, {}
+    for spread in (0.5, 0.0):  # the lander's default jitter of theta_0, and one shared prior
+        task = TASKS["lunar-lander"]().replace(demo_theta0_spread=spread)
+        seq = _structured_demos(task, 48, seed=0)
+        train_seq, val_seq = seq.select(torch.arange(40)), seq.select(torch.arange(40, 48))
+        layout = task.layout
+        torch.manual_seed(0)
+        model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, arch="rule", encoder_hidden=32, confidence=0.01))
+        set_feature_scale(model, train_seq)
+        train(model, task, train_seq, val_seq, TrainConfig(epochs=30, patience=30))
+        with torch.no_grad():
+            scale = score(model, task, val_seq).scale
+        assert scale is not None
+        first[spread], last[spread] = float(scale[:, 0].mean()), float(scale[:, -1].mean())
+    # Measured: 0.18 with the spread against 0.47 with one prior at t = 0; both above 0.98 at the last step.
+    assert first[0.5] < 0.5 * first[0.0]
+    assert last[0.5] > 0.9 and last[0.5] > 3.0 * first[0.5]
