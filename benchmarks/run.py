@@ -393,29 +393,51 @@ def pipeline_backends() -> dict[str, Any]:
 
 STAGES = (  # (key, argv after `midle`): the default study's lander chain up to teach, then a G1-sized fit
     ("default_simulate", ["simulate", "--task", "lunar-lander", "--learner", "prediction-error", "--episodes", "50"]),
-    ("default_fit", ["fit", "--epochs", "50"]),
+    ("default_fit", ["fit", "--epochs", "50", "--json"]),
     ("default_teach", ["teach", "--baseline", "active-teach", "--timesteps", "150000"]),
     ("g1_simulate", ["simulate", "--task", "robot-arm", "--episodes", "100", "--steps", "360"]),
-    ("g1_fit", ["fit", "--epochs", "50"]),
+    ("g1_fit", ["fit", "--epochs", "50", "--json"]),
 )
+
+
+def _probed_stage(argv: list[str], tmp: Path, key: str) -> dict[str, Any]:
+    """One command in a fresh process under benchmarks/stage_probe.py: its wall and CPU seconds, the math core's, epochs run."""
+    import resource
+    import subprocess
+
+    clock = tmp / f"{key}.mathcore.json"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, str(Path(__file__).resolve().parent / "stage_probe.py"), str(clock), "--", *argv],
+                          capture_output=True, check=True, text=True)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    core = json.loads(clock.read_text())
+    out = {f"stage_{key}_s": wall, f"stage_{key}_cpu_s": after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime,
+           f"stage_{key}_mathcore_s": core["forward"] + core["backward"],
+           f"stage_{key}_mathcore_cpu_s": core["forward_cpu"] + core["backward_cpu"]}
+    if "--json" in argv and "epochs" in (summary := json.loads(done.stdout)):
+        out[f"stage_{key}_epochs"] = summary["epochs"]
+    return out
 
 
 @bench
 def stages() -> dict[str, Any]:
-    """Whole-command wall time of the stages the math core serves, from an empty store: the default study's fit and teach, a G1 fit.
+    """Whole-command times of the stages the math core serves, from an empty store, and the seconds each spends in the core.
 
-    Each command reads the artifact the one before it made (``latest``). The load average of the
-    machine is recorded beside the times: on a shared machine they are only comparable with
-    numbers measured right before or after.
+    The default study's fit and teach, a G1-sized fit. Each command reads the artifact the one
+    before it made (``latest``). The math core's seconds are its public functions' forward and
+    backward (benchmarks/stage_probe.py), so a run on an older checkout's code gives the seconds
+    that its kernels' speed-up alone would save. The load average of the machine is recorded
+    beside the times: on a shared machine they are only comparable with numbers measured right
+    before or after.
     """
     import tempfile
 
-    midle = [sys.executable, "-m", "midle_cli"]
     out: dict[str, Any] = {"stages_load_avg_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as tmp:
         for key, argv in STAGES:
-            store = ["--store", str(Path(tmp) / key.split("_")[0])]
-            out[f"stage_{key}_s"], out[f"stage_{key}_cpu_s"] = _median_process(midle + argv + store, runs=0)
+            out |= _probed_stage(argv + ["--store", str(Path(tmp) / key.split("_")[0])], Path(tmp), key)
     out["stages_load_avg_end"] = os.getloadavg()[0]
     return out
 

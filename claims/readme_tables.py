@@ -188,25 +188,47 @@ def speed_table(results: dict[str, Any]) -> list[str]:
 
 
 def stage_table(results: dict[str, Any]) -> list[str]:
-    """Whole-command times of the stages the math core serves, now and at STAGE_BEFORE, with the machine's load during each."""
+    """Whole-command times of the stages the math core serves, now and at STAGE_BEFORE, the core's part, and what its speed-up predicts.
+
+    predicted = before - before's math core + now's math core: the command's time had only the
+    kernels changed since STAGE_BEFORE.
+    """
     missing = [f"stage_{key}_s" for key, _ in STAGES if f"stage_{key}_s" not in results]
     if missing:
         raise SystemExit(f"{BENCH}: no {', '.join(missing)}; fix: run `make bench` (its stages benchmark)")
 
-    def cell(prefix: str, key: str) -> str:
-        wall, cpu = results.get(f"{prefix}stage_{key}_s"), results.get(f"{prefix}stage_{key}_cpu_s")
-        return "" if wall is None or cpu is None else f"{num(cpu)} ({num(wall)})"
+    def seconds(prefix: str, key: str, part: str = "") -> tuple[float, float] | None:
+        cpu, wall = results.get(f"{prefix}stage_{key}{part}_cpu_s"), results.get(f"{prefix}stage_{key}{part}_s")
+        return None if cpu is None or wall is None else (cpu, wall)
+
+    def cell(value: tuple[float, float] | None) -> str:
+        return "" if value is None else f"{num(value[0])} ({num(value[1])})"
+
+    def predicted(key: str) -> tuple[float, float] | None:
+        parts = [seconds("baseline_", key), seconds("baseline_", key, "_mathcore"), seconds("", key, "_mathcore")]
+        if any(p is None for p in parts):
+            return None
+        (total_cpu, total_wall), (old_cpu, old_wall), (new_cpu, new_wall) = parts  # type: ignore[misc]
+        return total_cpu - old_cpu + new_cpu, total_wall - old_wall + new_wall
 
     def load(prefix: str) -> str:
         start, end = results.get(f"{prefix}stages_load_avg_start"), results.get(f"{prefix}stages_load_avg_end")
         return "not measured" if start is None or end is None else f"{num(start, 2)} at the start, {num(end, 2)} at the end"
 
-    out = [row(["command", "CPU s (wall s)", f"before ({STAGE_BEFORE}): CPU s (wall s)"]), row(["---"] * 3)]
-    out += [row([what, cell("", key), cell("baseline_", key)]) for key, what in STAGES]
+    def epochs(key: str) -> str:
+        now, before = results.get(f"stage_{key}_epochs"), results.get(f"baseline_stage_{key}_epochs")
+        return "" if now is None else f" ({now} epochs run" + ("" if before is None else f", before {before}") + ")"
+
+    out = [row(["command", "CPU s (wall s)", "in the math core", f"before ({STAGE_BEFORE})", "in its math core",
+                "predicted by the math core alone"]), row(["---"] * 6)]
+    out += [row([what + epochs(key), cell(seconds("", key)), cell(seconds("", key, "_mathcore")), cell(seconds("baseline_", key)),
+                 cell(seconds("baseline_", key, "_mathcore")), cell(predicted(key))]) for key, what in STAGES]
     return out + ["", f"Measured by `make bench` (benchmark `stages`; the before column by `PYTHONPATH=<a checkout of {STAGE_BEFORE}> "
-                      "python benchmarks/run.py --prefix baseline_ stages`), each command a fresh process on an empty store. "
+                      "python benchmarks/run.py --prefix baseline_ stages`), each command a fresh process on an empty store; the "
+                      "math core's seconds are its public functions' forward and backward (benchmarks/stage_probe.py). "
                       f"Load average of the machine: {load('')} (now); {load('baseline_')} (before). CPU seconds are the figure to "
                       "compare on a loaded machine; on idle cores they are the wall time of these one-threaded commands."]
+
 
 def paper_table(path: Path) -> list[str]:
     """The claims table of `make paper`'s paper artifact (claims/recorded/paper.json), with the study's reports it read."""

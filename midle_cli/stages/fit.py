@@ -146,10 +146,11 @@ def run(
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed)
     model, curve, best, members = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress)
-    with torch_threads(1):
+    with torch_threads(1):  # like training: small batched tensors, whose hand-offs to a second thread cost more than they share
         _, _, per_episode = evaluate(model, task, val_seq)
-    with torch.no_grad():
-        err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
+        with torch.no_grad():
+            err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
+        response = response_score(model, task, data, cfg)
     scores = per_episode.cpu().tolist()
     meta: dict[str, Any] = {
         "task": TaskRecord.of(task).to_json(),
@@ -157,7 +158,7 @@ def run(
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
-        "response": response_score(model, task, data, cfg),
+        "response": response,
     } | ({"ensemble": members} if members else {})
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
@@ -249,11 +250,12 @@ def response_score(model: FPhi, task: Task, data: demos_io.DemosData, cfg: FitCo
     demos_robot = str(info.get("robot") or "noise")  # demos made before simulate.robot existed used white noise
     robot = other_robot(demos_robot) if cfg.response_robot == "auto" else cfg.response_robot
     seed = int(data.episodes["seed"][0])
-    traj = heldout_episodes(task, LearnerConfig(**info["learner"]), robot, cfg.response_episodes, float(info["alpha"]), seed)
-    mask = torch.ones(traj.x.shape[:2], dtype=torch.bool)
-    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, mask, traj.theta)
-    with torch.no_grad(), torch_threads(1):
-        theta_hat = score(model, task, seq).theta
+    with torch_threads(1):  # a 2-thread batched Cholesky of 50 3x3 matrices took 4.7 ms against 6.5 us on one (2 shared cores)
+        traj = heldout_episodes(task, LearnerConfig(**info["learner"]), robot, cfg.response_episodes, float(info["alpha"]), seed)
+        mask = torch.ones(traj.x.shape[:2], dtype=torch.bool)
+        seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, mask, traj.theta)
+        with torch.no_grad():
+            theta_hat = score(model, task, seq).theta
     names, theta_hat = task.layout.with_implied(theta_hat)  # a belief's last probability (b_3) is scored too
     r = sequence_response(theta_hat, seq._replace(theta=task.layout.with_implied(traj.theta)[1]))
     return {"robot": robot, "demos_robot": demos_robot, "episodes": r.episodes, "seed": seed + RESPONSE_STREAM_OFFSET,
