@@ -20,7 +20,7 @@ from midle_cli.physics import make_dynamics
 from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.baseline_robots import baseline_robot
-from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching import study
 from midle_cli.teaching.robots import PassiveRobot
@@ -103,10 +103,11 @@ def run(
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
-    if cfg.conditions:
-        data = _user_study(resolved, store, policies, arts, config, progress)
-    else:
-        data = _demos(resolved, store, policies[0] if policies else None, arts[0] if arts else None, config, progress)
+    with torch_threads(1):  # as on a Dask worker; a batched Cholesky of 50 3x3 matrices took 4.7 ms on 2 threads, 6.5 us on 1 (load 5)
+        if cfg.conditions:
+            data = _user_study(resolved, store, policies, arts, config, progress)
+        else:
+            data = _demos(resolved, store, policies[0] if policies else None, arts[0] if arts else None, config, progress)
     with store.writer(KIND, aid) as folder:
         summary = demos_io.write(folder, data)
         summary.update(task=task.name, learner=learner_cfg.name)
