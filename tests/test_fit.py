@@ -271,3 +271,9 @@ def test_the_confidence_head_is_off_by_default_with_the_ids_and_files_of_before_
     assert np.allclose(val["loglik_per_step"], expected, rtol=1e-9)  # the published scores use beta_hat_t
     bad = invoke("fit", "--epochs", "1", "--init-from", out["artifact"]["id"], "--store", str(store))
     assert bad.exit_code == 2 and "the model has a confidence head with floor 0.2, fit.confidence is false" in bad.stderr
+    pred = run_json("predict", "--model", out["artifact"]["id"], "--store", str(store))
+    frames = pq.read_table(Path(pred["artifact"]["path"]) / "predictions.parquet").to_pandas()
+    assert np.allclose(frames["beta_hat"], task.beta * s.scale[seq.mask].numpy(), rtol=1e-12)
+    assert np.allclose(frames["loglik"], s.loglik[seq.mask].numpy(), rtol=1e-9)
+    plain_pred = run_json("predict", "--model", plain.id, "--store", str(store))
+    assert "beta_hat" not in pq.read_table(Path(plain_pred["artifact"]["path"]) / "predictions.parquet").column_names

@@ -72,6 +72,8 @@ def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str) 
         "condition": [str(c) for c, k in zip(data.episodes["condition"], lengths) for _ in range(k)],
         "theta_hat": scores.theta[m].numpy(), "loglik": scores.loglik[m].numpy(),
     }
+    if scores.scale is not None:  # a confidence head: the rationality each command was scored at
+        columns["beta_hat"] = (task.beta * scores.scale[m]).numpy()
     members = net.size if isinstance(net, ModelEnsemble) else 1
     if isinstance(net, ModelEnsemble):  # the mean is theta_hat; the members' spread says how sure the fit is of it
         with torch.no_grad(), torch_threads(1):
