@@ -391,12 +391,14 @@ def pipeline_backends() -> dict[str, Any]:
     return out
 
 
-STAGES = (  # (key, argv after `midle`): the default study's lander chain up to teach, then a G1-sized fit
+# Fits run all 50 epochs (fit.patience=50): the learners have changed since older code, so its demos differ and early
+# stopping would end its fits at other epochs (3764dd6's G1-sized fit at 26, today's at 50; the lander's at 32 and 21).
+STAGES = (  # (key, argv after `midle`): the default study's lander chain up to teach, then a G1-sized simulate and fit
     ("default_simulate", ["simulate", "--task", "lunar-lander", "--learner", "prediction-error", "--episodes", "50"]),
-    ("default_fit", ["fit", "--epochs", "50", "--json"]),
+    ("default_fit", ["fit", "--epochs", "50", "--set", "fit.patience=50", "--json"]),
     ("default_teach", ["teach", "--baseline", "active-teach", "--timesteps", "150000"]),
     ("g1_simulate", ["simulate", "--task", "robot-arm", "--episodes", "100", "--steps", "360"]),
-    ("g1_fit", ["fit", "--epochs", "50", "--json"]),
+    ("g1_fit", ["fit", "--epochs", "50", "--set", "fit.patience=50", "--json"]),
 )
 
 

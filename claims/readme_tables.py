@@ -60,9 +60,11 @@ SPEED = [  # (results.json key, what it measures, unit)
 
 STAGE_BEFORE = "3764dd6"  # the code the stage table's before column was measured on (the math-core issue's baseline)
 STAGES = [  # (results.json key stem of `make bench`'s stages benchmark, what the command is)
-    ("default_fit", "`midle fit --epochs 50`: the default study's lander fit (50 demos)"),
+    ("default_simulate", "`midle simulate --task lunar-lander --episodes 50`: the default study's demos"),
+    ("default_fit", "`midle fit --epochs 50 --set fit.patience=50`: the default study's lander fit, every epoch run"),
     ("default_teach", "`midle teach --baseline active-teach`: the default study's Active Teach (150k PPO steps)"),
-    ("g1_fit", "`midle fit --epochs 50` on G1-sized demos (`simulate --task robot-arm --episodes 100 --steps 360`)"),
+    ("g1_simulate", "`midle simulate --task robot-arm --episodes 100 --steps 360`: G1-sized demos"),
+    ("g1_fit", "`midle fit --epochs 50 --set fit.patience=50` on the G1-sized demos"),
 ]
 
 def num(value: float | None, digits: int = 3) -> str:

@@ -89,7 +89,8 @@ def test_markers_without_a_table_or_tables_without_markers_are_named(generator) 
 def test_a_benchmark_key_that_results_json_lacks_is_named(generator) -> None:
     with pytest.raises(SystemExit, match="no dare_forward_us_per_system, .*fix: run `make bench`"):
         generator.speed_table({"dare_forward_speedup_vs_scipy": 3.0})
-    with pytest.raises(SystemExit, match=r"no stage_default_teach_s, stage_g1_fit_s; fix: run `make bench` \(its stages benchmark\)"):
+    with pytest.raises(SystemExit, match=r"no stage_default_simulate_s, stage_default_teach_s, stage_g1_simulate_s, stage_g1_fit_s; "
+                                         r"fix: run `make bench` \(its stages benchmark\)"):
         generator.stage_table({"stage_default_fit_s": 3.0})
 
 
@@ -98,7 +99,8 @@ def test_the_stage_table_shows_cpu_and_wall_seconds_now_and_before_with_the_load
     results |= {f"stage_{k}_cpu_s": 1.0 * (i + 1) for i, (k, _) in enumerate(generator.STAGES)}
     results |= {"baseline_stage_g1_fit_s": 99.0, "baseline_stage_g1_fit_cpu_s": 9.5, "stages_load_avg_start": 0.5, "stages_load_avg_end": 1.25}
     lines = generator.stage_table(results)
-    assert lines[2].endswith("| 1 (10) |  |  |  |  |") and lines[4].endswith("| 3 (30) |  | 9.5 (99) |  |  |")
+    g1 = 2 + [k for k, _ in generator.STAGES].index("g1_fit")  # the header and its rule come first
+    assert lines[2].endswith("| 1 (10) |  |  |  |  |") and lines[g1].endswith(f"| {g1 - 1:g} ({10 * (g1 - 1):g}) |  | 9.5 (99) |  |  |")
     assert "0.5 at the start, 1.2 at the end (now); not measured (before)" in lines[-1]
 
 
@@ -108,7 +110,7 @@ def test_the_stage_table_predicts_the_time_from_the_math_core_alone(generator) -
     results |= {"stage_g1_fit_s": 30.0, "stage_g1_fit_cpu_s": 29.0, "stage_g1_fit_mathcore_s": 4.0, "stage_g1_fit_mathcore_cpu_s": 3.5,
                 "baseline_stage_g1_fit_s": 60.0, "baseline_stage_g1_fit_cpu_s": 58.0, "baseline_stage_g1_fit_mathcore_s": 40.0,
                 "baseline_stage_g1_fit_mathcore_cpu_s": 39.5, "stage_g1_fit_epochs": 50, "baseline_stage_g1_fit_epochs": 26}
-    g1 = generator.stage_table(results)[4].split(" | ")
+    g1 = generator.stage_table(results)[2 + [k for k, _ in generator.STAGES].index("g1_fit")].split(" | ")
     assert g1[0].endswith("(50 epochs run, before 26)")
     assert g1[1:] == ["29 (30)", "3.5 (4)", "58 (60)", "39.5 (40)", f"{58 - 39.5 + 3.5:g} ({60 - 40 + 4:g}) |"]
 
