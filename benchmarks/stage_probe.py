@@ -32,6 +32,7 @@ class Clock:
         self.depth = 0  # > 0 inside a timed call: the core's calls of its own public functions are not timed twice
 
     def add(self, part: str, wall: float, cpu: float) -> None:
+        """Add one timed call's seconds to ``part`` (forward or backward)."""
         self.seconds[part] += wall
         self.seconds[part + "_cpu"] += cpu
 
@@ -117,6 +118,7 @@ def install() -> list[str]:
 
 
 def main() -> None:
+    """Run the command after ``--`` with the core wrapped, write the clock to OUT.json, exit with the command's status."""
     out, argv = Path(sys.argv[1]), sys.argv[sys.argv.index("--") + 1:]
     names = install()
     sys.argv = ["midle", *argv]
