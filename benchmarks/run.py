@@ -281,9 +281,44 @@ def mpc() -> dict[str, Any]:
             planner.plan(type(ls)(ls.theta[pick], None), TaskState(*(v[pick] for v in state)), u_h[pick], start[pick])
 
     single = best_of(one_at_a_time, repeats=1) / alone
+    dare_share = _dare_share(lambda: planner.plan(ls, state, u_h, start))
     torch.set_num_threads(2)
     return {"mpc_plan_ms_per_episode_step": 1000 * batched, "mpc_plan_one_at_a_time_ms_per_episode_step": 1000 * single,
-            "mpc_plan_speedup_vs_one_at_a_time": single / batched}
+            "mpc_plan_speedup_vs_one_at_a_time": single / batched, "mpc_plan_dare_share": dare_share}
+
+
+def _dare_share(step: Callable[[], object], repeats: int = 3) -> float:
+    """Share of one call's wall time spent in the DARE's autograd function, forward and backward (the fastest of several calls)."""
+    import functools
+
+    from midle_cli.lq import dare
+
+    fn, spent = dare._DareFunction, [0.0]
+    originals = {name: getattr(fn, name) for name in ("forward", "backward")}
+
+    def clocked(f: Callable[..., Any]) -> Callable[..., Any]:
+        @functools.wraps(f)
+        def run(*args: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return f(*args)
+            finally:
+                spent[0] += time.perf_counter() - start
+        return run
+
+    for name, f in originals.items():
+        setattr(fn, name, staticmethod(clocked(f)))
+    try:
+        shares = []
+        for _ in range(repeats):
+            spent[0], start = 0.0, time.perf_counter()
+            step()
+            shares.append((spent[0], time.perf_counter() - start))
+    finally:
+        for name, f in originals.items():
+            setattr(fn, name, staticmethod(f))
+    core, total = min(shares, key=lambda s: s[1])
+    return core / total
 
 
 def _median_process(argv: list[str], runs: int = 5) -> tuple[float, float]:

@@ -56,6 +56,7 @@ SPEED = [  # (results.json key, what it measures, unit)
     ("ppo_steps_per_s", "PPO training in the batched env (default teach settings)", "env steps/s"),
     ("mpc_plan_ms_per_episode_step", "MPC Oracle on the arm, one re-planning step of 64 episodes at once (default teach.mpc)", "ms per episode-step"),
     ("mpc_plan_speedup_vs_one_at_a_time", "MPC planning, 64 episodes at once vs one episode at a time", "× faster"),
+    ("mpc_plan_dare_share", "MPC re-planning step's share spent in the DARE, forward and backward (its autograd function)", "of the step"),
 ]
 
 STAGE_BEFORE = "3764dd6"  # the code the stage table's before column was measured on (the math-core issue's baseline)
