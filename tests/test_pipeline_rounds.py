@@ -119,3 +119,18 @@ def test_bad_rounds_are_a_usage_error_naming_the_chain(tmp_path: Path, change: s
     code, _, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), "--dry-run")
     assert code == 2 and f"chain lander: {message}" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists() or not any((tmp_path / "s").iterdir())
+
+
+def test_rounds_of_a_planner_roll_out_and_replan_through_each_rounds_model(tmp_path: Path) -> None:
+    text = ROUNDS.replace('task = { name = "lunar-lander", steps = 6 }', 'task = { name = "robot-arm", steps = 6 }')
+    text = text.replace("ensemble = 2\n", "").replace("[chain.teach]\n", '[chain.teach]\nplanner = "mpc"\nmpc = { horizon = 2, iterations = 2 }\n')
+    study = tmp_path / "study.toml"
+    study.write_text(text)
+    code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "store"), "--workers", "1")
+    assert code == 0, err
+    by = {s["step"]: s for s in out["steps"]}
+    st = Store(tmp_path / "store")
+    rollouts = demos_io.read(st.find("demos", by["simulate round 2"]["id"]).path)
+    assert set(rollouts.episodes["policy"]) == {by["teach active-teach"]["id"]}
+    replanned = json.loads((st.find("policy", by["teach active-teach round 2"]["id"]).path / "policy.json").read_text())
+    assert replanned["planner"] == "mpc" and replanned["model"] == by["fit round 2"]["id"]

@@ -12,6 +12,7 @@ import torch
 from scipy.linalg import solve_discrete_are
 from typer.testing import CliRunner
 
+from midle_cli.artifacts import demos as demos_io
 from midle_cli.cli import app
 from midle_cli.config import resolve
 from midle_cli.draws import Draws
@@ -219,3 +220,26 @@ def test_a_job_of_several_seeds_gives_the_numbers_each_seed_gives_alone() -> Non
     for key in ("theta", "u_h", "x", "episode", "t", "episode:theta_error_auc"):
         assert np.array_equal(together[key], np.concatenate([a[key] for a in alone])), key
     assert together["seed"].tolist() == [7] * 15 + [8] * 15 and together["episode:seed"].tolist() == [7, 7, 7, 8, 8, 8]
+
+
+def test_rollouts_of_a_planner_that_never_intervenes_are_passive_learns(tmp_path: Path) -> None:
+    s = ("--store", str(tmp_path / "store"))
+    _midle("simulate", "--task", "robot-arm", "--episodes", "6", "--steps", "6", *s)
+    _midle("fit", "--epochs", "1", *s)
+    idle = _midle("teach", "--baseline", "active-teach", "--planner", "mpc", "--set", "teach.mpc.horizon=0", *s)["artifact"]["id"]
+    small = ("--episodes", "4", "--seed", "5", *s)
+    planned = demos_io.read(Path(_midle("simulate", "--policy", idle, *small)["artifact"]["path"]))
+    built_in = ("--policy", "passive-learn", "--task", "robot-arm", "--steps", "6")  # a planner's rollouts run on its own task
+    passive = demos_io.read(Path(_midle("simulate", *built_in, *small)["artifact"]["path"]))
+    assert planned.episodes["policy"] == [idle] * 4
+    for column in ("observation.state", "action", "assist.action", "learner.theta"):
+        assert np.array_equal(planned.frames[column], passive.frames[column]), column
+
+
+def test_rollouts_of_a_planner_record_its_corrections(tmp_path: Path) -> None:
+    s = ("--store", str(tmp_path / "store"))
+    policies, _ = _planner_policies(s)
+    oracle = policies[1]["artifact"]["id"]
+    data = demos_io.read(Path(_midle("simulate", "--policy", oracle, "--episodes", "3", "--seed", "5", *s)["artifact"]["path"]))
+    correction = np.asarray(data.frames["assist.action"]) - np.asarray(data.frames["action"])
+    assert data.episodes["policy"] == [oracle] * 3 and np.abs(correction).max() > 1e-3
