@@ -90,8 +90,11 @@ def label(chain: pipeline.Chain) -> str:
     learner = chain.learner or task_class(chain.task).default_learner
     given = [f"task.{k}={v}" for k, v in chain.task_values.items() if k != "name"]
     given += [f"learner.{k}={v}" for k, v in chain.learner_values.items() if k != "name"]
+    arch = chain.settings.get("fit", {}).get("arch")
+    given += [f"fit.arch={arch}"] if arch else []
     planner = chain.settings.get("teach", {}).get("planner")
     given += [f"teach.planner={planner}"] if planner else []
+    given += [f"round {chain.rounds} of Dyna"] if chain.rounds > 1 else []
     given += [f"seed {chain.seed}"] if chain.seed else []
     return ", ".join([chain.task, learner, *given]).replace("|", "\\|")
 
