@@ -115,3 +115,16 @@ def test_the_stage_table_predicts_the_time_from_the_math_core_alone(generator) -
     assert g1[1:] == ["29 (30)", "3.5 (4)", "58 (60)", "39.5 (40)", f"{58 - 39.5 + 3.5:g} ({60 - 40 + 4:g}) |"]
 
 
+
+
+def test_a_rows_label_names_the_model_form_the_planner_and_the_dyna_round(generator, tmp_path: Path) -> None:
+    from midle_cli import pipeline
+
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nname = "s"\n\n[[chain]]\nname = "c"\nstages = ["simulate", "fit", "teach", "evaluate"]\n'
+                     'task = "robot-arm"\nseed = 1\nrounds = 3\n[chain.fit]\narch = "rule"\n[chain.teach]\nplanner = "mpc"\n')
+    chain = pipeline.load(study).chains[0]
+    assert generator.label(chain) == "robot-arm, prediction-error, fit.arch=rule, teach.planner=mpc, round 3 of Dyna, seed 1"
+    study.write_text(study.read_text().replace("rounds = 3\n", ""))
+    plain = pipeline.load(study).chains[0]
+    assert generator.label(plain) == "robot-arm, prediction-error, fit.arch=rule, teach.planner=mpc, seed 1"
