@@ -14,7 +14,8 @@ import pyarrow.parquet as pq
 import torch
 
 from midle_cli.errors import ArtifactError
-from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model
+from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model, goal_relative_predictor
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
 
@@ -45,7 +46,10 @@ def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
         members = int(meta.get("ensemble", {}).get("members", 1))
         if members < 1:
             raise ValueError(f"ensemble.members is {members}, expected at least 1")
-        model: FPhi = build_model(config) if members == 1 else ModelEnsemble([build_model(config) for _ in range(members)])
+        predictor = goal_relative_predictor(TaskRecord.from_json(meta["task"], str(folder / META)).build()) \
+            if config.arch == "gradient" else None  # the gradient form follows the task's own prediction
+        model: FPhi = build_model(config, predictor) if members == 1 else \
+            ModelEnsemble([build_model(config, predictor) for _ in range(members)])
         with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file before refusing it
             warnings.simplefilter("ignore")
             state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.errors import InvalidInputError
+from midle_cli.model.rule import GradientRuleModel
 from midle_cli.model.sequences import Sequences
 from midle_cli.model.transformer import LearningDynamicsModel
 from midle_cli.tasks import Task, TaskState
@@ -85,6 +86,13 @@ def set_feature_scale(model: LearningDynamicsModel, seq: Sequences) -> None:
     raw = torch.cat([seq.x - seq.goal, seq.u_h, seq.x_next - seq.goal], dim=-1)[seq.mask]
     model.feature_mean.copy_(raw.mean(0).float())
     model.feature_std.copy_(raw.std(0).clamp_min(1e-6).float())
+    if isinstance(model, GradientRuleModel):  # G_t's spread over the training steps at mid-range theta
+        steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)[seq.mask]
+        mid = ((model.low + model.high) / 2).double().expand(steps.shape[0], -1)
+        model.grad_std.fill_(1.0)
+        with torch.no_grad():
+            spread = model.prediction_gradient(mid, steps).std(0)
+        model.grad_std.copy_(torch.where(spread > 1e-12, spread, torch.ones_like(spread)).float())  # an entry G never moves keeps 1
 
 
 def theta_errors(scores: Scores, seq: Sequences) -> tuple[float, float]:

@@ -27,6 +27,7 @@ from midle_cli.model import (
     TrainConfig,
     build_model,
     episode_theta_errors,
+    goal_relative_predictor,
     evaluate,
     fit_members,
     score,
@@ -37,7 +38,7 @@ from midle_cli.model import (
 from midle_cli.model.response import sequence_response
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads
-from midle_cli.tasks import Task
+from midle_cli.tasks import Task, TaskState
 
 STAGE = "fit"
 KIND = "model"
@@ -77,7 +78,29 @@ def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
         task.n, task.m, layout.low, layout.high, layout.simplex,
         d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden, arch=cfg.arch,
         confidence=_confidence(cfg),
-    ))
+    ), goal_relative_predictor(task) if cfg.arch == "gradient" else None)
+
+
+def check_goal_frame(task: Task, seq: Sequences, source: str) -> None:
+    """Refuse fit.arch = gradient where the human's prediction is not the same in the goal's frame on these steps.
+
+    f_phi's step features are relative to the goal, so the gradient form predicts x' - x_g from
+    x - x_g; that equals the task's own prediction where the dynamics do not depend on where the
+    goal is (the arm) or the goal is the origin (the lander).
+    """
+    fix = "fix: --set fit.arch=rule"
+    theta = torch.tensor([(lo + hi) / 2 for lo, hi in zip(task.layout.low, task.layout.high)], dtype=torch.float64)
+    x, u_h, goal = seq.x[seq.mask], seq.u_h[seq.mask], seq.goal[seq.mask]
+    theta = theta.expand(x.shape[0], -1)
+    try:
+        absolute = task.predict(theta, TaskState(x, torch.zeros(x.shape[0], dtype=torch.long), goal), u_h) - goal
+    except NotImplementedError:
+        raise UsageError(f"fit.arch=gradient: in task {task.name} theta does not enter the human's prediction of the next state, "
+                         f"so there is no prediction error to follow; {fix}") from None
+    gap = float((absolute - goal_relative_predictor(task)(theta, x - goal, u_h)).abs().max()) if x.shape[0] else 0.0
+    if gap > 1e-9:
+        raise UsageError(f"fit.arch=gradient: {source}: task {task.name}'s prediction of the next state depends on where the goal is "
+                         f"(it moves by {gap:.3g} in the goal's frame), which f_phi's goal-relative steps do not show; {fix}")
 
 
 def _confidence(cfg: FitConfig) -> float:
@@ -100,6 +123,9 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
             f"--init-from {parent.id}: the model was fitted to {meta['task']['name']} with theta {meta['theta_names']}, "
             f"these demos are {task.name} with theta {list(task.layout.names)}; fix: start from a model of the same task"
         )
+    if model.cfg.arch != cfg.arch:
+        raise UsageError(f"--init-from {parent.id}: the model's form is {model.cfg.arch}, fit.arch is {cfg.arch}; "
+                         f"fix: --set fit.arch={model.cfg.arch}")
     if model.cfg.confidence != _confidence(cfg):
         has = f"a confidence head with floor {model.cfg.confidence}" if model.cfg.confidence else "no confidence head"
         fix = f"--set fit.confidence=true --set fit.confidence_floor={model.cfg.confidence}" if model.cfg.confidence else \
@@ -154,6 +180,8 @@ def run(
     if progress:
         progress(0, cfg.epochs * cfg.ensemble)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
+    if cfg.arch == "gradient":
+        check_goal_frame(task, seq, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed)
