@@ -163,7 +163,8 @@ class FitConfig:
     encoder_hidden: int = 64
     """Width of the per-step MLP encoder (and of the rule's MLP)."""
     arch: str = "transformer"
-    """f_phi's form: transformer (the paper's, attention over the history), rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t)) or gradient (rule, with g also reading the gradient of the human's prediction error at theta_t)."""
+    """f_phi's form: transformer (the paper's, attention over the history), rule (a learned update theta_{t+1} = theta_t +
+    g(step_t, theta_t)) or gradient (rule, with g also reading the gradient of the human's prediction error at theta_t)."""
     episodes_where: tuple[str, ...] = ()
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05

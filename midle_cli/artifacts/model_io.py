@@ -13,8 +13,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from midle_cli.errors import ArtifactError
 from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.errors import ArtifactError
 from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model, goal_relative_predictor
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"

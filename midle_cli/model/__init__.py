@@ -10,7 +10,9 @@ FPhi = LearningDynamicsModel | ModelEnsemble
 """f_phi as fitted: one model, or an ensemble answering as its members' mean."""
 
 __all__ = [
-    "ARCHS", "EpochRecord", "FPhi", "GradientRuleModel", "KVCache", "LearnedRuleModel", "LearningDynamicsModel", "ModelConfig", "ModelEnsemble", "Scores",
+    "ARCHS", "EpochRecord", "FPhi", "GradientRuleModel", "KVCache",
+    "LearnedRuleModel", "LearningDynamicsModel", "ModelConfig", "ModelEnsemble", "Scores",
     "Sequences", "TrainConfig",
-    "build_model", "episode_theta_errors", "evaluate", "fit_members", "goal_relative_predictor", "pad_episodes", "score", "set_feature_scale", "spread", "train",
+    "build_model", "episode_theta_errors", "evaluate", "fit_members", "goal_relative_predictor",
+    "pad_episodes", "score", "set_feature_scale", "spread", "train",
 ]
