@@ -10,6 +10,7 @@ import pytest
 import torch
 from conftest import invoke, run_json
 
+from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts import model_io
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
@@ -21,11 +22,12 @@ from midle_cli.model import (
     TrainConfig,
     build_model,
     goal_relative_predictor,
+    score,
     set_feature_scale,
     train,
 )
 from midle_cli.rollout import RandomCorrection, Trajectory, rollout
-from midle_cli.stages.common import torch_threads
+from midle_cli.stages.common import to_sequences, torch_threads
 from midle_cli.stages.fit import check_goal_frame
 from midle_cli.tasks import TASKS, Task, TaskState
 from midle_cli.tasks.goal_influence import GoalInfluence
@@ -143,7 +145,8 @@ def test_a_planner_differentiates_through_the_gradient_it_reads() -> None:
 
 
 def test_storage_round_trip_rebuilds_the_prediction_from_the_recorded_task(tmp_path: Path) -> None:
-    task = TASKS["robot-arm"]()
+    """A lander with another A: the model read back follows the recorded task's prediction, not the default task's."""
+    task = TASKS["lunar-lander"]().replace(A=((1.0, 0.2), (0.0, 0.8)))
     _, seq = demo_rollout(task, 3, 6)
     model = gradient_for(task)
     set_feature_scale(model, seq)
@@ -154,11 +157,38 @@ def test_storage_round_trip_rebuilds_the_prediction_from_the_recorded_task(tmp_p
     again, _ = model_io.read(tmp_path)
     steps = steps_of(model, seq)
     assert isinstance(again, GradientRuleModel) and torch.equal(again(steps), model(steps))
+    default = gradient_for(TASKS["lunar-lander"]())
+    default.load_state_dict(model.state_dict())
+    assert not torch.allclose(default(steps), model(steps))  # the recorded A matters: the check above can fail
     meta = json.loads((tmp_path / model_io.META).read_text())
+    meta["task"]["bogus"] = 1
+    (tmp_path / model_io.META).write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="cannot load the model .*UsageError"):  # a recorded task that no longer builds
+        model_io.read(tmp_path)
     del meta["task"]
     (tmp_path / model_io.META).write_text(json.dumps(meta))
     with pytest.raises(ArtifactError, match="cannot load the model .*KeyError"):
         model_io.read(tmp_path)
+
+
+def test_a_fine_tune_follows_the_new_demos_task(tmp_path: Path) -> None:
+    """--init-from a gradient model on demos with other task constants: the stored scores are those of the model read back."""
+    store = tmp_path / "store"
+    run_json("simulate", "--episodes", "6", "--steps", "6", "--store", str(store))
+    parent = run_json("fit", "--epochs", "2", "--set", "fit.arch=gradient", "--set", "fit.response_episodes=0", "--store", str(store))
+    other = run_json("simulate", "--episodes", "6", "--steps", "6", "--set", "task.A=[[1.0,0.2],[0.0,0.8]]", "--store", str(store))
+    child = run_json("fit", "--epochs", "1", "--init-from", parent["artifact"]["id"], "--demos", other["artifact"]["id"],
+                     "--set", "fit.arch=gradient", "--set", "fit.response_episodes=0", "--store", str(store))
+    folder = Path(child["artifact"]["path"])
+    model, meta = model_io.read(folder)
+    data = demos_io.read(Path(other["artifact"]["path"]))
+    task = TaskRecord.from_json(meta["task"], "model.json").build()
+    seq = to_sequences(data, list(range(len(data.episodes["episode_index"]))), task, "demos")
+    val = seq.select(torch.tensor([data.episodes["episode_index"].index(e) for e in meta["episodes"]["validation"]]))
+    with torch.no_grad():
+        s = score(model, task, val)
+    stored = model_io.read_validation(folder)["loglik_per_step"]
+    assert (s.loglik.sum(1) / val.mask.sum(1)).tolist() == pytest.approx(stored, rel=1e-6)
 
 
 def test_the_gradient_form_needs_a_task_prediction_and_box_bounds() -> None:

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import torch
 
 from midle_cli.artifacts.task_record import TaskRecord
-from midle_cli.errors import ArtifactError
+from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model, goal_relative_predictor
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
@@ -54,7 +54,8 @@ def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
             warnings.simplefilter("ignore")
             state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)
         model.load_state_dict(state)
-    except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError, RecursionError, pickle.UnpicklingError) as exc:
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError, RecursionError, pickle.UnpicklingError,
+            UsageError) as exc:  # UsageError: a recorded task that no longer builds
         reason = str(exc).splitlines()[0][:200] if str(exc) else ""
         raise ArtifactError(f"{folder}: cannot load the model ({type(exc).__name__}: {reason}); nothing in it was run; "
                             "re-run `midle fit` with --force") from None

@@ -135,7 +135,7 @@ class GradientRuleModel(LearnedRuleModel):
         scaled = 2.0 * (theta - self.low) / width - 1.0
         out = self.rule(torch.cat([step, scaled.float(), G.float()], dim=-1))  # (B, outputs)
         theta_next = theta + width * (out[:, :d].double() + self.gain.double() * G)
-        share = ((theta_next - self.low) / width).clamp(EDGE, 1.0 - EDGE)
+        share = ((theta_next - self.low) / width).clamp(EDGE, 1.0 - EDGE)  # no gradient at the clip: a straight-through one taught worse (README)
         return torch.cat([torch.logit(share).float(), z[:, d:] + out[:, d:]], dim=-1)  # the confidence coordinate, if any, moves as in rule
 
 

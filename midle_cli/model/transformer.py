@@ -50,7 +50,8 @@ class ModelConfig:
     dropout: float = 0.0
     """Dropout inside the transformer (0 keeps small fits deterministic and exact)."""
     arch: str = "transformer"
-    """transformer (theta_t read from the whole history by attention) or rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t))."""
+    """transformer (theta_t read from the whole history by attention), rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t))
+    or gradient (rule, g also reading the gradient of the human's prediction error at theta_t)."""
     confidence: float = 0.0
     """Floor of a confidence head: f_phi also predicts the human's rationality beta_hat_t in [confidence * beta, beta] (0: no head)."""
 

@@ -20,6 +20,7 @@ from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
     FPhi,
+    GradientRuleModel,
     LearningDynamicsModel,
     ModelConfig,
     ModelEnsemble,
@@ -132,6 +133,9 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
             "--set fit.confidence=false"
         raise UsageError(f"--init-from {parent.id}: the model has {has}, fit.confidence is {str(cfg.confidence).lower()} "
                          f"(floor {cfg.confidence_floor}); fix: {fix}")
+    for part in model.modules():  # the gradient form follows these demos' task, whose constants may differ from the parent's
+        if isinstance(part, GradientRuleModel):
+            part.predictor = goal_relative_predictor(task)
     return parent, model
 
 
