@@ -57,12 +57,18 @@ def steps_of(model: GradientRuleModel, seq: Sequences) -> torch.Tensor:
     return model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
 
 
+def scaled_on_demos(task: Task, episodes: int, steps: int) -> tuple[Trajectory, Sequences, GradientRuleModel]:
+    """Demos of the task's learner and a fresh gradient-form f_phi standardised on them."""
+    traj, seq = demo_rollout(task, episodes, steps)
+    model = gradient_for(task)
+    set_feature_scale(model, seq)
+    return traj, seq, model
+
+
 @pytest.mark.parametrize("name", PHYSICAL)
 def test_an_untrained_gradient_form_holds_theta_at_theta0(name: str) -> None:
     task = TASKS[name]()
-    _, seq = demo_rollout(task, 3, 8)
-    model = gradient_for(task)
-    set_feature_scale(model, seq)
+    _, seq, model = scaled_on_demos(task, 3, 8)
     theta = model(steps_of(model, seq))
     assert torch.allclose(theta, theta[:, :1].expand_as(theta), atol=1e-6)
 
@@ -71,9 +77,7 @@ def test_an_untrained_gradient_form_holds_theta_at_theta0(name: str) -> None:
 def test_the_gradient_it_reads_is_the_prediction_error_learners_step(name: str) -> None:
     """G_t times its stored spread is -grad ||x^' - x'||^2, the step of a prediction-error learner with eta 1, from the learner's own code."""
     task = TASKS[name]()
-    _, seq = demo_rollout(task, 4, 6)
-    model = gradient_for(task)
-    set_feature_scale(model, seq)
+    _, seq, model = scaled_on_demos(task, 4, 6)
     g = torch.Generator().manual_seed(3)
     low, high = torch.tensor(task.layout.low, dtype=torch.float64), torch.tensor(task.layout.high, dtype=torch.float64)
     plain = Learner(task, learner_config(task, None, {"eta": 1.0, "step_scale": ()}))
@@ -87,9 +91,7 @@ def test_the_gradient_it_reads_is_the_prediction_error_learners_step(name: str) 
 
 def test_the_stored_spread_is_the_gradients_std_at_mid_range_theta() -> None:
     task = TASKS["robot-arm"]()
-    _, seq = demo_rollout(task, 5, 10)
-    model = gradient_for(task)
-    set_feature_scale(model, seq)
+    _, seq, model = scaled_on_demos(task, 5, 10)
     mid = torch.tensor([(lo + hi) / 2 for lo, hi in zip(task.layout.low, task.layout.high)], dtype=torch.float64)
     learner = Learner(task, learner_config(task, None, {"eta": 1.0, "step_scale": ()}))
     rows = [learner.gradient_step("prediction-error", mid.expand(5, -1), TaskState(seq.x[:, t], torch.zeros(5, dtype=torch.long),
@@ -101,9 +103,7 @@ def test_the_stored_spread_is_the_gradients_std_at_mid_range_theta() -> None:
 def test_with_the_learners_gain_and_theta0_the_gradient_form_is_the_prediction_error_learner(name: str) -> None:
     """MLP at 0, gain = eta * step_scale in G's units, theta^_0 = theta_0: f_phi reproduces the simulated learner's theta_t."""
     task = TASKS[name]().replace(demo_theta0_spread=0.0)  # one theta_0, which the start token can hold
-    traj, seq = demo_rollout(task, 3, 12)
-    model = gradient_for(task)
-    set_feature_scale(model, seq)
+    traj, seq, model = scaled_on_demos(task, 3, 12)
     cfg = learner_config(task, None)
     scale = torch.tensor(cfg.step_scale or (1.0,) * task.layout.dim)
     low, high = torch.tensor(task.layout.low), torch.tensor(task.layout.high)
@@ -120,9 +120,7 @@ def test_with_the_learners_gain_and_theta0_the_gradient_form_is_the_prediction_e
 def test_a_planner_differentiates_through_the_gradient_it_reads() -> None:
     """d theta^_T / d x_{t+1} along the gradient path equals central finite differences (the MLP at 0)."""
     task = TASKS["robot-arm"]()
-    _, seq = demo_rollout(task, 2, 5)
-    model = gradient_for(task)
-    set_feature_scale(model, seq)
+    _, seq, model = scaled_on_demos(task, 2, 5)
     with torch.no_grad():
         model.gain.fill_(0.5)
     steps = steps_of(model, seq).double()
@@ -147,9 +145,7 @@ def test_a_planner_differentiates_through_the_gradient_it_reads() -> None:
 def test_storage_round_trip_rebuilds_the_prediction_from_the_recorded_task(tmp_path: Path) -> None:
     """A lander with another A: the model read back follows the recorded task's prediction, not the default task's."""
     task = TASKS["lunar-lander"]().replace(A=((1.0, 0.2), (0.0, 0.8)))
-    _, seq = demo_rollout(task, 3, 6)
-    model = gradient_for(task)
-    set_feature_scale(model, seq)
+    _, seq, model = scaled_on_demos(task, 3, 6)
     with torch.no_grad():
         model.gain.fill_(0.05)
         model.rule[-1].bias.fill_(0.01)

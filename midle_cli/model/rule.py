@@ -123,7 +123,7 @@ class GradientRuleModel(LearnedRuleModel):
         with torch.enable_grad():
             wrt = torch.zeros_like(theta, dtype=torch.float64, requires_grad=True)  # the partial in theta alone
             th = (theta.double() if keep else theta.detach().double()) + wrt
-            error = (self.predictor(th, x_rel if keep else x_rel.detach(), u_h) - x_next_rel).square().sum()
+            error = (self.predictor(th, x_rel, u_h) - x_next_rel).square().sum()  # the step carries a graph only where keep
             (grad,) = torch.autograd.grad(error, wrt, create_graph=keep)
         return -grad / self.grad_std.double()
 
