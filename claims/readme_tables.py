@@ -92,8 +92,12 @@ def label(chain: pipeline.Chain) -> str:
     given += [f"learner.{k}={v}" for k, v in chain.learner_values.items() if k != "name"]
     arch = chain.settings.get("fit", {}).get("arch")
     given += [f"fit.arch={arch}"] if arch else []
+    start = chain.settings.get("fit", {}).get("start")
+    given += [f"fit.start={start}"] if start else []
     planner = chain.settings.get("teach", {}).get("planner")
     given += [f"teach.planner={planner}"] if planner else []
+    belief = chain.settings.get("teach", {}).get("belief")
+    given += [f"teach.belief={belief}"] if belief else []
     given += [f"round {chain.rounds} of Dyna"] if chain.rounds > 1 else []
     given += [f"seed {chain.seed}"] if chain.seed else []
     return ", ".join([chain.task, learner, *given]).replace("|", "\\|")

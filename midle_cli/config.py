@@ -14,7 +14,8 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
-from midle_cli.model.rule import ARCHS
+from midle_cli.model.rule import ARCHS, RECURRENT_ARCHS
+from midle_cli.model.train import START_FORMS
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, resolve_layers
@@ -164,7 +165,14 @@ class FitConfig:
     """Width of the per-step MLP encoder (and of the rule's MLP)."""
     arch: str = "transformer"
     """f_phi's form: transformer (the paper's, attention over the history), rule (a learned update theta_{t+1} = theta_t +
-    g(step_t, theta_t)) or gradient (rule, with g also reading the gradient of the human's prediction error at theta_t)."""
+    g(step_t, theta_t)), gradient (rule, with g also reading the gradient of the human's prediction error at theta_t) or
+    gradient-step (that gradient alone times a learned per-entry step: a gradient learner whose step and start are fitted) or
+    bayes-step (a belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood)."""
+    start: str = "shared"
+    """theta_0 of the episodes: shared (one for every episode) or episode (each training episode fits a start of its own, the
+    model's start is their mean, and validation episodes are scored from starts fitted to their own commands; recurrent
+    forms only: rule, gradient, gradient-step). Demos whose people began with different beliefs need it: with one shared start
+    the fit hedges (robot arm, gradient form: theta^_0 B 0.52 / 0.56 against 0.7)."""
     episodes_where: tuple[str, ...] = ()
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
     ood_quantile: float = 0.05
@@ -194,6 +202,14 @@ class FitConfig:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
         if self.arch not in ARCHS:
             raise UsageError(f"fit.arch must be one of {', '.join(ARCHS)}, got '{self.arch}'; fix: --set fit.arch=transformer")
+        if self.arch == "bayes-step" and self.confidence:
+            raise UsageError("fit.arch=bayes-step reads the human's rationality from its fitted temperature, so it takes no confidence "
+                             "head; fix: --set fit.confidence=false")
+        if self.start not in START_FORMS:
+            raise UsageError(f"fit.start must be one of {', '.join(START_FORMS)}, got '{self.start}'; fix: --set fit.start=shared")
+        if self.start == "episode" and self.arch not in RECURRENT_ARCHS:
+            raise UsageError(f"fit.start=episode needs a recurrent f_phi ({', '.join(RECURRENT_ARCHS)}), fit.arch is {self.arch}, whose theta_t "
+                             "is read afresh from the history at every step; fix: --set fit.arch=gradient (or fit.start=shared)")
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:
@@ -272,11 +288,17 @@ class TeachConfig:
     """mpc warm start: regression epochs over the planner's steps (mini-batches of batch_size)."""
     warm_start_std: float = 0.3
     """mpc warm start: the actor's std after cloning, in action bounds (PPO's exploration while it fine-tunes)."""
+    belief: str = "filter"
+    """What the robot believes about the person's theta_t when it runs (active-teach, learning-assist): filter (f_phi fitted
+    with fit.start=episode: each person's start is inferred from their commands by an extended Kalman filter through f_phi;
+    any other f_phi: its own recurrence) or model (f_phi's own recurrence from the fitted shared start, always)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
+        if self.belief not in BELIEFS:
+            raise UsageError(f"teach.belief must be one of {', '.join(BELIEFS)}, got '{self.belief}'; fix: --set teach.belief=filter")
         known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
         if self.baseline not in known:
             raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")
@@ -305,6 +327,7 @@ class TeachConfig:
         self.mpc.validate()
 
 
+BELIEFS = ("filter", "model")
 REPORT_FORMATS = ("md", "html", "json")
 
 

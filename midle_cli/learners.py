@@ -150,10 +150,7 @@ class Learner:
 
     def _bayes(self, log_belief: Tensor, state: TaskState, u: Tensor) -> LearnerState:
         assert self.theta_set is not None
-        E, K = log_belief.shape
-        states = TaskState(*(v.repeat_interleave(K, 0) for v in state))
-        thetas = self.theta_set.repeat(E, 1)  # (E * K, d), episode-major
-        loglik = self.task.log_likelihood(thetas, states, u.repeat_interleave(K, 0)).reshape(E, K)
+        loglik = self.task.theta_set_log_likelihood(state, u)  # (E, K)
         log_belief = torch.log_softmax(log_belief + self.config.eta * loglik, dim=-1)
         return LearnerState(log_belief.exp() @ self.theta_set, log_belief)
 

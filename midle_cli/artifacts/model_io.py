@@ -15,7 +15,7 @@ import torch
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
-from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model, goal_relative_predictor
+from midle_cli.model import GRADIENT_ARCHS, EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model, goal_relative_predictor
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
 
@@ -46,10 +46,11 @@ def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
         members = int(meta.get("ensemble", {}).get("members", 1))
         if members < 1:
             raise ValueError(f"ensemble.members is {members}, expected at least 1")
-        predictor = goal_relative_predictor(TaskRecord.from_json(meta["task"], str(folder / META)).build()) \
-            if config.arch == "gradient" else None  # the gradient form follows the task's own prediction
-        model: FPhi = build_model(config, predictor) if members == 1 else \
-            ModelEnsemble([build_model(config, predictor) for _ in range(members)])
+        task = TaskRecord.from_json(meta["task"], str(folder / META)).build() if config.arch in (*GRADIENT_ARCHS, "bayes-step") else None
+        predictor = goal_relative_predictor(task) if task is not None and config.arch in GRADIENT_ARCHS else None  # the task's own prediction
+        evidence = task.goal_relative_evidence if task is not None and config.arch == "bayes-step" else None
+        model: FPhi = build_model(config, predictor, evidence) if members == 1 else \
+            ModelEnsemble([build_model(config, predictor, evidence) for _ in range(members)])
         with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file before refusing it
             warnings.simplefilter("ignore")
             state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)

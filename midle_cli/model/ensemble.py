@@ -14,6 +14,7 @@ so one feature vector feeds them all. The teaching MDP instead draws one member 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import torch
@@ -134,7 +135,7 @@ def fit_members(
         model = make(i)
         resample = train_seq.select(bootstrap(train_seq.episodes, cfg.seed, i))
         report = (lambda r, i=i: progress(i, r)) if progress else None
-        mcfg = TrainConfig(cfg.epochs, cfg.lr, cfg.batch_size, cfg.patience, cfg.grad_clip, cfg.seed + i)
+        mcfg = dataclasses.replace(cfg, seed=cfg.seed + i)
         _, curve, best = train(model, task, resample, val_seq, mcfg, report)
         members.append(model)
         curves.append(curve)

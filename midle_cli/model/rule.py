@@ -27,7 +27,16 @@ standardised per entry, as an input of the MLP and through a linear gain, in the
 A robot's correction changes x_{t+1} and so G_t in the way it changes the human's learning,
 whether or not the demos showed corrections of that size: the MLP alone must learn that
 product of residual and command from the demos, and extrapolates it poorly. Both the MLP's last
-layer and the gain start at 0, so theta stays at theta_0 until training moves it.
+layer and the gain start at 0, so theta stays at theta_0 until training moves it. The
+``gradient-step`` form keeps the gain alone (no MLP): a gradient learner whose step per entry
+and start are fitted.
+
+The ``bayes-step`` form is the same idea for a belief over a finite set of thetas (goal
+influence): the log-odds move by a fitted multiple of the evidence log P(u_t | x_t; theta_k).
+
+Every recurrent form can start each episode from a start of its own (``start_offset``, z_0 + delta_i):
+the fit's ``start = "episode"`` gives every training episode one, so people who began with
+different beliefs need not share one hedged theta_0.
 """
 
 from __future__ import annotations
@@ -40,8 +49,14 @@ from torch import Tensor, nn
 from midle_cli.model.transformer import KVCache, LearningDynamicsModel, ModelConfig
 from midle_cli.tasks import Task, TaskState
 
-ARCHS = ("rule", "gradient", "transformer")
+ARCHS = ("rule", "gradient", "gradient-step", "bayes-step", "transformer")
+GRADIENT_ARCHS = ("gradient", "gradient-step")
+"""The forms that read the gradient of the human's prediction error (they need the task's prediction)."""
+RECURRENT_ARCHS = ("rule", *GRADIENT_ARCHS, "bayes-step")
+"""The forms whose theta_t carries over from theta_0 (a start of each episode's own is meaningful there)."""
 Predictor = Callable[[Tensor, Tensor, Tensor], Tensor]
+Evidence = Callable[[Tensor, Tensor], Tensor]
+"""A Bayesian learner's evidence from a step in the goal's frame: (x_t - x_g (B, n), x_{t+1} - x_g (B, n)) -> log P(u_t | x_t; theta_k) (B, K)."""
 """The human's one-step prediction in the goal's frame: (theta (B, d), x_t - x_g (B, n), uH_t (B, m)) -> x^_{t+1} - x_g (B, n)."""
 EDGE = 1e-4
 """The gradient form keeps theta this share of its range inside the bounds, where the sigmoid of z is still invertible."""
@@ -68,15 +83,21 @@ class LearnedRuleModel(LearningDynamicsModel):
     def _z0(self, batch: int) -> Tensor:
         return self.head(self.ln_out(self.start)).expand(batch, -1)  # (B, d or d + 1)
 
+    def start_z(self) -> Tensor:
+        """z_0 (outputs,): the start every episode shares before an offset of its own."""
+        return self._z0(1)[0]
+
     def _step(self, z: Tensor, step: Tensor) -> Tensor:
         """z_{t+1} (B, d') from z_t and the standardised step (B, features)."""
         theta = self.to_theta(z).float()
         scaled = theta if self.cfg.simplex else 2.0 * (theta - self.low) / (self.high - self.low) - 1.0  # each entry in [-1, 1]
         return z + self.rule(torch.cat([step, scaled], dim=-1))
 
-    def raw(self, steps: Tensor) -> Tensor:
-        """z_0 .. z_T (B, T + 1, outputs) for standardised steps (B, T, features)."""
+    def raw(self, steps: Tensor, start_offset: Tensor | None = None) -> Tensor:
+        """z_0 .. z_T (B, T + 1, outputs) for standardised steps (B, T, features), each episode's z_0 moved by ``start_offset`` (B, outputs)."""
         z = self._z0(steps.shape[0])
+        if start_offset is not None:
+            z = z + start_offset
         zs = [z]
         for t in range(steps.shape[1]):
             z = self._step(z, steps[:, t])
@@ -139,6 +160,49 @@ class GradientRuleModel(LearnedRuleModel):
         return torch.cat([torch.logit(share).float(), z[:, d:] + out[:, d:]], dim=-1)  # the confidence coordinate, if any, moves as in rule
 
 
+class GradientStepModel(GradientRuleModel):
+    """f_phi as a gradient learner of unknown step: theta_{t+1} = clip(theta_t + (high - low) * gain * G_t).
+
+    The prediction-error learners (and any learner that descends the human's one-step prediction
+    error with a fixed diagonal preconditioner) are members of this family, so a fit identifies
+    their step per entry and their start; learners of another rule (threshold, likelihood) are
+    outside it. Without the MLP, no drift of theta can be learnt from the demos alone: every
+    change of theta follows from how x_{t+1} answered the command. The MLP's weights stay in the
+    model (zero, unused), so the form shares the gradient form's storage.
+    """
+
+    def _step(self, z: Tensor, step: Tensor) -> Tensor:
+        theta = self.to_theta(z)  # (B, d) float64
+        width = (self.high - self.low).double()
+        theta_next = theta + width * self.gain.double() * self.prediction_gradient(theta, step)
+        share = ((theta_next - self.low) / width).clamp(EDGE, 1.0 - EDGE)
+        return torch.cat([torch.logit(share).float(), z[:, self.cfg.d:]], dim=-1)  # a confidence coordinate, if any, stays at its start
+
+
+class BayesStepModel(LearnedRuleModel):
+    """f_phi as a tempered Bayesian learner over the task's finite theta set, of fitted temperature.
+
+        z_{t+1} = log_softmax(z_t + gain * l_t),   l_t,k = log P(u_t | x_t; theta_k),   theta_t = softmax(z_t)
+
+    with u_t the executed command the step gives back (the task's evidence, in the goal's frame).
+    The task's ``bayes`` learner is the member with gain = its eta and the start at its prior;
+    the fit finds both. The MLP's weights stay in the model (zero, unused).
+    """
+
+    def __init__(self, cfg: ModelConfig, evidence: Evidence):
+        super().__init__(cfg)
+        if not cfg.simplex or cfg.confidence > 0:
+            raise ValueError("the bayes-step form of f_phi needs theta as a belief over a finite set and no confidence head")
+        self.evidence = evidence
+        self.gain = nn.Parameter(torch.zeros(1))
+
+    def _step(self, z: Tensor, step: Tensor) -> Tensor:
+        n, m = self.cfg.n, self.cfg.m
+        raw = step.double() * self.feature_std.double() + self.feature_mean.double()
+        evidence = self.evidence(raw[:, :n], raw[:, n + m:])  # (B, K) log P(u_t | x_t; theta_k)
+        return torch.log_softmax(z.double() + self.gain.double() * evidence, dim=-1).float()
+
+
 def goal_relative_predictor(task: Task) -> Predictor:
     """The task's ``predict`` in the goal's frame (the frame of f_phi's step features): x^' - x_g from x - x_g with x_g = 0."""
 
@@ -149,12 +213,16 @@ def goal_relative_predictor(task: Task) -> Predictor:
     return predict
 
 
-def build_model(cfg: ModelConfig, predictor: Predictor | None = None) -> LearningDynamicsModel:
-    """A fresh f_phi of the architecture ``cfg.arch`` names (the gradient form needs the task's ``predictor``)."""
+def build_model(cfg: ModelConfig, predictor: Predictor | None = None, evidence: Evidence | None = None) -> LearningDynamicsModel:
+    """A fresh f_phi of the architecture ``cfg.arch`` names (the gradient forms need the task's ``predictor``, bayes-step its ``evidence``)."""
     if cfg.arch not in ARCHS:
         raise ValueError(f"model_config.arch is '{cfg.arch}', expected one of {', '.join(ARCHS)}")
-    if cfg.arch == "gradient":
+    if cfg.arch == "bayes-step":
+        if evidence is None:
+            raise ValueError("model_config.arch is 'bayes-step', which needs the task's Bayesian evidence; none was given")
+        return BayesStepModel(cfg, evidence)
+    if cfg.arch in GRADIENT_ARCHS:
         if predictor is None:
-            raise ValueError("model_config.arch is 'gradient', which needs the task's one-step prediction; none was given")
-        return GradientRuleModel(cfg, predictor)
+            raise ValueError(f"model_config.arch is '{cfg.arch}', which needs the task's one-step prediction; none was given")
+        return GradientStepModel(cfg, predictor) if cfg.arch == "gradient-step" else GradientRuleModel(cfg, predictor)
     return LearnedRuleModel(cfg) if cfg.arch == "rule" else LearningDynamicsModel(cfg)

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.errors import InvalidInputError
-from midle_cli.model.rule import GradientRuleModel
+from midle_cli.model.rule import GradientRuleModel, LearnedRuleModel
 from midle_cli.model.sequences import Sequences
 from midle_cli.model.transformer import LearningDynamicsModel
 from midle_cli.tasks import Task, TaskState
@@ -44,6 +44,34 @@ class TrainConfig:
     """Largest gradient norm per step."""
     seed: int = 0
     """Seed of the initial weights and the episode shuffling."""
+    start: str = "shared"
+    """shared (one theta^_0 for every episode) or episode (each episode a start of its own, inferred with the fit)."""
+
+
+START_FORMS = ("shared", "episode")
+START_LR = 0.05
+"""Adam step of the per-episode starts, in z (the logit of theta's share of its range). A start moves about this much per
+epoch, so 50 epochs reach +-2.5, the span of the middle 85 % of the bounds. Measured on the lunar lander (seed 2 demos,
+gradient-step form): 0.05 and 0.3 give per-episode starts of mean 0.867 and 0.875 (truth 0.896), slope 0.91 and 0.94
+against the true starts: the fit does not hang on it."""
+
+
+class EpisodeStarts:
+    """Each episode's own start delta_i in z, for a set of episodes; ``offsets`` are what the model's start is moved by.
+
+    The training episodes' deltas are centred (offset delta_i - mean delta), so the model's shared start stays their mean
+    and is what a new person's episode starts from. The validation episodes' deltas are fitted to their own commands with
+    f_phi held fixed, the way a new person's start would be, so early stopping compares like with like.
+    """
+
+    def __init__(self, episodes: int, outputs: int, centred: bool):
+        self.delta = torch.zeros(episodes, outputs, requires_grad=True)
+        self.centred = centred
+
+    def offsets(self, index: Tensor | None = None) -> Tensor:
+        """(B, outputs) offsets of the episodes at ``index`` (all where None)."""
+        delta = self.delta - self.delta.mean(0) if self.centred else self.delta
+        return delta if index is None else delta[index]
 
 
 class EpochRecord(NamedTuple):
@@ -64,10 +92,18 @@ class Scores(NamedTuple):
     scale: Tensor | None = None  # (B, T) predicted beta_hat_t / beta where the model has a confidence head
 
 
-def score(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences) -> Scores:
-    """log P(uH_t | x_t; theta_t, beta_hat_t) for every step, theta_t (and beta_hat_t) predicted from the steps before t."""
+def score(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences, start_offset: Tensor | None = None) -> Scores:
+    """log P(uH_t | x_t; theta_t, beta_hat_t) for every step, theta_t (and beta_hat_t) predicted from the steps before t.
+
+    ``start_offset`` (B, outputs) moves each episode's start (a recurrent f_phi fitted with a start per episode).
+    """
     steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
-    thetas, scales = model.with_scale(steps)
+    if start_offset is None:
+        thetas, scales = model.with_scale(steps)
+    elif isinstance(model, LearningDynamicsModel):
+        thetas, scales = model.with_scale(steps, start_offset)
+    else:
+        raise ValueError("an ensemble is scored from its members' own starts; a start offset applies to one model")
     theta = thetas[:, :-1]  # (B, T, d): theta_0 .. theta_{T-1}
     scale = None if scales is None else scales[:, :-1]  # (B, T)
     if not bool(torch.isfinite(theta).all()):
@@ -116,11 +152,13 @@ def episode_theta_errors(scores: Scores, seq: Sequences) -> tuple[Tensor, Tensor
     return err, ref
 
 
-def evaluate(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences) -> tuple[float, tuple[float, float], Tensor]:
+def evaluate(
+    model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences, start_offset: Tensor | None = None,
+) -> tuple[float, tuple[float, float], Tensor]:
     """(mean log-likelihood per step, theta errors, per-episode mean log-likelihood (B,))."""
     model.eval()
     with torch.no_grad():
-        s = score(model, task, seq)
+        s = score(model, task, seq, None if start_offset is None else start_offset.detach())
     per_episode = s.loglik.sum(1) / seq.mask.sum(1)
     return float(s.loglik.sum() / seq.mask.sum()), theta_errors(s, seq), per_episode
 
@@ -141,11 +179,20 @@ def train(
     cfg: TrainConfig,
     progress: Callable[[EpochRecord], None] | None = None,
 ) -> tuple[dict[str, Any], list[EpochRecord], int]:
-    """Fit with Adam and early stopping; returns (best weights, curve from epoch 0, best epoch)."""
+    """Fit with Adam and early stopping; returns (best weights, curve from epoch 0, best epoch).
+
+    With ``cfg.start = "episode"`` every training episode also fits a start of its own (``EpisodeStarts``), and the
+    model's ``episode_starts`` holds their theta_0 (E, d) at the best epoch.
+    """
+    if cfg.start not in START_FORMS:
+        raise ValueError(f"start is '{cfg.start}', expected one of {', '.join(START_FORMS)}")
     generator = torch.Generator().manual_seed(cfg.seed)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    curve = [_record(model, task, train_seq, val_seq, 0)]
-    best_state, best_epoch = copy.deepcopy(model.state_dict()), 0
+    starts = (EpisodeStarts(train_seq.episodes, model.cfg.outputs, True), EpisodeStarts(val_seq.episodes, model.cfg.outputs, False)) \
+        if cfg.start == "episode" else None
+    start_optimisers = [torch.optim.Adam([s.delta], lr=START_LR) for s in starts] if starts else []
+    curve = [_record(model, task, train_seq, val_seq, 0, starts)]
+    best_state, best_epoch, best_starts = copy.deepcopy(model.state_dict()), 0, _start_thetas(model, starts)
     if progress:
         progress(curve[0])
     for epoch in range(1, cfg.epochs + 1):
@@ -153,27 +200,54 @@ def train(
         order = torch.randperm(train_seq.episodes, generator=generator)
         for batch in order.split(cfg.batch_size):
             part = train_seq.select(batch)
-            s = score(model, task, part)
+            s = score(model, task, part, None if starts is None else starts[0].offsets(batch))
             loss = -s.loglik.sum() / part.mask.sum()
             _check_finite(float(loss.detach()), epoch)
             optimiser.zero_grad()
+            for opt in start_optimisers:
+                opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimiser.step()
-        curve.append(_record(model, task, train_seq, val_seq, epoch))
+            if start_optimisers:
+                start_optimisers[0].step()
+        if starts is not None:
+            _fit_validation_starts(model, task, val_seq, starts[1], start_optimisers[1])
+        curve.append(_record(model, task, train_seq, val_seq, epoch, starts))
         if progress:
             progress(curve[-1])
         if curve[-1].val_loglik > curve[best_epoch].val_loglik:
-            best_state, best_epoch = copy.deepcopy(model.state_dict()), epoch
+            best_state, best_epoch, best_starts = copy.deepcopy(model.state_dict()), epoch, _start_thetas(model, starts)
         elif epoch - best_epoch >= cfg.patience:
             break
     model.load_state_dict(best_state)
+    model.episode_starts = best_starts
     return best_state, curve, best_epoch
 
 
-def _record(model: LearningDynamicsModel, task: Task, train_seq: Sequences, val_seq: Sequences, epoch: int) -> EpochRecord:
-    train_ll, _, _ = evaluate(model, task, train_seq)
-    val_ll, (err, ref), _ = evaluate(model, task, val_seq)
+def _fit_validation_starts(model: LearningDynamicsModel, task: Task, val_seq: Sequences, starts: EpisodeStarts,
+                           optimiser: torch.optim.Optimizer) -> None:
+    """One Adam step of the validation episodes' own starts on their commands, f_phi held fixed."""
+    model.eval()
+    loss = -score(model, task, val_seq, starts.offsets()).loglik.sum() / val_seq.mask.sum()
+    optimiser.zero_grad()
+    (grad,) = torch.autograd.grad(loss, starts.delta)  # f_phi's weights get no gradient
+    starts.delta.grad = grad
+    optimiser.step()
+
+
+def _start_thetas(model: LearningDynamicsModel, starts: tuple[EpisodeStarts, EpisodeStarts] | None) -> Tensor | None:
+    """The training episodes' own theta_0 (E, d), None with a shared start."""
+    if starts is None or not isinstance(model, LearnedRuleModel):
+        return None
+    with torch.no_grad():
+        return model.to_theta(model.start_z() + starts[0].offsets()).detach().cpu()
+
+
+def _record(model: LearningDynamicsModel, task: Task, train_seq: Sequences, val_seq: Sequences, epoch: int,
+            starts: tuple[EpisodeStarts, EpisodeStarts] | None = None) -> EpochRecord:
+    train_ll, _, _ = evaluate(model, task, train_seq, None if starts is None else starts[0].offsets())
+    val_ll, (err, ref), _ = evaluate(model, task, val_seq, None if starts is None else starts[1].offsets())
     _check_finite(train_ll, epoch)
     _check_finite(val_ll, epoch)
     return EpochRecord(epoch, train_ll, val_ll, err, ref)

@@ -50,8 +50,9 @@ class ModelConfig:
     dropout: float = 0.0
     """Dropout inside the transformer (0 keeps small fits deterministic and exact)."""
     arch: str = "transformer"
-    """transformer (theta_t read from the whole history by attention), rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t))
-    or gradient (rule, g also reading the gradient of the human's prediction error at theta_t)."""
+    """transformer (theta_t read from the whole history by attention), rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t)),
+    gradient (rule, g also reading the gradient of the human's prediction error at theta_t) or gradient-step (that gradient alone,
+    times a learned per-entry step)."""
     confidence: float = 0.0
     """Floor of a confidence head: f_phi also predicts the human's rationality beta_hat_t in [confidence * beta, beta] (0: no head)."""
 
@@ -143,6 +144,7 @@ class LearningDynamicsModel(nn.Module):
             nn.Linear(cfg.step_features, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.d_model)
         )
         self.start = nn.Parameter(torch.zeros(cfg.d_model))
+        self.episode_starts: Tensor | None = None  # set by a fit with a start per episode: each training episode's theta_0 (E, d)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_out = nn.LayerNorm(cfg.d_model)
         self.head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.outputs))
@@ -182,8 +184,14 @@ class LearningDynamicsModel(nn.Module):
             values.append(v)
         return self.head(self.ln_out(h)), KVCache(keys, values)
 
-    def raw(self, steps: Tensor) -> Tensor:
-        """Head outputs (B, T + 1, outputs) for standardised steps (B, T, features), positions 0 .. T."""
+    def raw(self, steps: Tensor, start_offset: Tensor | None = None) -> Tensor:
+        """Head outputs (B, T + 1, outputs) for standardised steps (B, T, features), positions 0 .. T.
+
+        ``start_offset`` (B, outputs) moves each episode's start (the recurrent forms alone: here theta_t
+        is read afresh from the history at every t, so a start of its own would not carry over).
+        """
+        if start_offset is not None:
+            raise ValueError("a start of each episode's own needs a recurrent f_phi (model_config.arch rule, gradient or gradient-step)")
         B, T, _ = steps.shape
         h = torch.cat([self.start.expand(B, 1, -1), self.encoder(steps)], dim=1)  # (B, T + 1, d_model)
         h = h + sinusoid(torch.arange(T + 1, device=steps.device), self.cfg.d_model)
@@ -194,11 +202,14 @@ class LearningDynamicsModel(nn.Module):
         """thetas (B, T + 1, d) for standardised steps (B, T, features): theta_0 .. theta_T."""
         return self.to_theta(self.raw(steps))
 
-    def with_scale(self, steps: Tensor) -> tuple[Tensor, Tensor | None]:
-        """thetas (B, T + 1, d) and the confidence head's share of beta (B, T + 1), None without the head, from one pass."""
-        if self.cfg.confidence <= 0:
-            return self(steps), None
-        out = self.raw(steps)
+    def with_scale(self, steps: Tensor, start_offset: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """thetas (B, T + 1, d) and the confidence head's share of beta (B, T + 1), None without the head, from one pass.
+
+        ``start_offset`` (B, outputs), where given, moves each episode's start (see ``raw``).
+        """
+        if start_offset is None and self.cfg.confidence <= 0:
+            return self(steps), None  # a form that redefines forward alone is still scored by its forward
+        out = self.raw(steps, start_offset)
         return self.to_theta(out), self.to_scale(out)
 
     @property

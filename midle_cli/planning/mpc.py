@@ -32,6 +32,7 @@ from midle_cli import lq
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerState
 from midle_cli.model import FPhi, KVCache
+from midle_cli.model.belief import Belief, CommandFilter
 from midle_cli.tasks import Task, TaskState
 
 METHODS = ("adam", "cem")
@@ -94,6 +95,10 @@ class LearningModel(Protocol):
         """s after the human saw one step."""
         ...
 
+    def observe(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any:
+        """s after a step the robot observed (a predicted step is ``update``'s): where the model reads the person's commands."""
+        ...
+
     def repeat(self, s: Any, k: int) -> Any:
         """Each episode's state repeated k times (episode-major), for sampled candidates."""
         ...
@@ -132,30 +137,45 @@ class TrueLearning:
     def update(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
         return self.learner.update(s, state, u_h, u, next_state.x)
 
+    def observe(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
+        return self.update(s, state, u_h, u, next_state)
+
     def repeat(self, s: LearnerState, k: int) -> LearnerState:
         belief = None if s.log_belief is None else s.log_belief.repeat_interleave(k, 0)
         return LearnerState(s.theta.repeat_interleave(k, 0), belief)
 
 
 class FittedState(NamedTuple):
-    """f_phi's estimate and its key/value cache."""
+    """f_phi's estimate, its key/value cache and, where the robot filters the person's commands, the estimate's covariance."""
 
     theta: Tensor  # (E, d)
     cache: KVCache
+    cov: Tensor | None = None  # (E, d, d)
 
 
 class FittedLearning:
-    """The fitted learning-dynamics model f_phi (Active Teach, Learning Assist)."""
+    """The fitted learning-dynamics model f_phi (Active Teach, Learning Assist).
 
-    def __init__(self, task: Task, model: FPhi):
-        self.task, self.model = task, model.eval()
+    With a ``CommandFilter`` (a model fitted with a start per episode) every observed step also
+    corrects the estimate by the person's command; planned steps move by f_phi alone.
+    """
+
+    def __init__(self, task: Task, model: FPhi, belief: CommandFilter | None = None):
+        self.task, self.model, self.belief = task, model.eval(), belief
         for p in self.model.parameters():
             p.requires_grad_(False)  # plans differentiate in the robot's actions, never in phi
 
     def begin(self, episodes: int) -> FittedState:
         """f_phi's prior estimate theta_0 for a batch of new episodes."""
+        if self.belief is not None:
+            return FittedState(*_from_belief(self.belief.begin(episodes)))
         with torch.no_grad():
             return FittedState(*self.model.begin(episodes))
+
+    def observe(self, s: FittedState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> FittedState:
+        if self.belief is None or s.cov is None:
+            return self.update(s, state, u_h, u, next_state)
+        return FittedState(*_from_belief(self.belief.observe(Belief(s.theta, s.cov, s.cache), state, u_h, next_state)))
 
     def theta(self, s: FittedState) -> Tensor:
         return s.theta
@@ -172,6 +192,10 @@ class FittedLearning:
         return FittedState(s.theta.repeat_interleave(k, 0), cache)
 
 
+def _from_belief(b: Belief) -> tuple[Tensor, KVCache, Tensor]:
+    return b.theta, b.cache, b.cov
+
+
 class StaticLearning:
     """A human who never learns (Static Assist's model); s is theta (E, d)."""
 
@@ -185,6 +209,9 @@ class StaticLearning:
         return mean_command(self.task, s, state)
 
     def update(self, s: Tensor, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Tensor:
+        return s
+
+    def observe(self, s: Tensor, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Tensor:
         return s
 
     def repeat(self, s: Tensor, k: int) -> Tensor:
@@ -301,7 +328,7 @@ class PlanningRobot:
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
         with torch.no_grad():
-            self.s = self.planner.model.update(self.s, state, u_h, u, next_state)
+            self.s = self.planner.model.observe(self.s, state, u_h, u, next_state)
 
     def belief(self) -> Tensor | None:
         return self._belief

@@ -11,6 +11,8 @@ import torch
 from midle_cli.artifacts import model_io, policy_io
 from midle_cli.draws import Draws
 from midle_cli.learners import Learner, LearnerConfig
+from midle_cli.model import FPhi
+from midle_cli.model.belief import CommandFilter, command_filter
 from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning
 from midle_cli.planning.mpc import LearningModel
 from midle_cli.rollout import RandomCorrection, Robot
@@ -32,11 +34,18 @@ def baseline_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Ro
     network, _ = policy_io.read(Path(spec["policy"]))
     policy = lambda obs: network.predict(obs, deterministic=True)[0]  # noqa: E731
     if baseline in ("active-teach", "learning-assist"):
-        model, _ = model_io.read(Path(spec["model"]))
-        return PolicyRobot(task, policy, ModelTracker(model, E))
+        model, meta = model_io.read(Path(spec["model"]))
+        return PolicyRobot(task, policy, ModelTracker(model, E, _belief(spec, task, model, meta)))
     if baseline == "oracle":
         return PolicyRobot(task, policy, TruthTracker())
     return PolicyRobot(task, policy, PriorTracker(theta0))
+
+
+def _belief(spec: dict[str, Any], task: Task, model: FPhi, meta: dict[str, Any]) -> CommandFilter | None:
+    """The command filter the policy's teach.belief asks for (policies made before the setting filter, as its default does)."""
+    if policy_io.read_info(Path(spec["policy"])).get("belief", "filter") != "filter":
+        return None
+    return command_filter(task, model, meta)
 
 
 def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:
@@ -50,8 +59,8 @@ def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> P
         truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
         model, start = truth, truth.learner.init(theta0)
     elif info["mode"] == "model":
-        f_phi, _ = model_io.read(Path(spec["model"]))
-        fitted = FittedLearning(task, f_phi)
+        f_phi, meta = model_io.read(Path(spec["model"]))
+        fitted = FittedLearning(task, f_phi, _belief(spec, task, f_phi, meta))
         model, start = fitted, fitted.begin(theta0.shape[0])
     else:
         model, start = StaticLearning(task), theta0

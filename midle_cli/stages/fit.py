@@ -19,6 +19,8 @@ from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, othe
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
+    GRADIENT_ARCHS,
+    BayesStepModel,
     FPhi,
     GradientRuleModel,
     LearningDynamicsModel,
@@ -79,11 +81,12 @@ def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
         task.n, task.m, layout.low, layout.high, layout.simplex,
         d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden, arch=cfg.arch,
         confidence=_confidence(cfg),
-    ), goal_relative_predictor(task) if cfg.arch == "gradient" else None)
+    ), goal_relative_predictor(task) if cfg.arch in GRADIENT_ARCHS else None,
+        task.goal_relative_evidence if cfg.arch == "bayes-step" else None)
 
 
-def check_goal_frame(task: Task, seq: Sequences, source: str) -> None:
-    """Refuse fit.arch = gradient where the human's prediction is not the same in the goal's frame on these steps.
+def check_goal_frame(task: Task, seq: Sequences, source: str, arch: str = "gradient") -> None:
+    """Refuse a gradient form of f_phi (fit.arch gradient, gradient-step) where the human's prediction differs in the goal's frame on these steps.
 
     f_phi's step features are relative to the goal, so the gradient form predicts x' - x_g from
     x - x_g; that equals the task's own prediction where the dynamics do not depend on where the
@@ -96,12 +99,30 @@ def check_goal_frame(task: Task, seq: Sequences, source: str) -> None:
     try:
         absolute = task.predict(theta, TaskState(x, torch.zeros(x.shape[0], dtype=torch.long), goal), u_h) - goal
     except NotImplementedError:
-        raise UsageError(f"fit.arch=gradient: in task {task.name} theta does not enter the human's prediction of the next state, "
+        raise UsageError(f"fit.arch={arch}: in task {task.name} theta does not enter the human's prediction of the next state, "
                          f"so there is no prediction error to follow; {fix}") from None
     gap = float((absolute - goal_relative_predictor(task)(theta, x - goal, u_h)).abs().max()) if x.shape[0] else 0.0
     if gap > 1e-9:
-        raise UsageError(f"fit.arch=gradient: {source}: task {task.name}'s prediction of the next state depends on where the goal is "
+        raise UsageError(f"fit.arch={arch}: {source}: task {task.name}'s prediction of the next state depends on where the goal is "
                          f"(it moves by {gap:.3g} in the goal's frame), which f_phi's goal-relative steps do not show; {fix}")
+
+
+def check_evidence_frame(task: Task, seq: Sequences, source: str) -> None:
+    """Refuse fit.arch = bayes-step where theta is not a belief over a finite set or the demos' goal is not the task's one goal.
+
+    The form reads the executed command back from each goal-relative step, which needs the goal itself.
+    """
+    fix = "fix: --set fit.arch=rule"
+    try:
+        task.theta_set()
+        goal = task.frame_goal()
+    except NotImplementedError:
+        raise UsageError(f"fit.arch=bayes-step: task {task.name}'s human is not a Bayesian learner over a finite set of thetas with one "
+                         f"goal; {fix}") from None
+    gap = float((seq.goal[seq.mask] - goal).abs().max()) if bool(seq.mask.any()) else 0.0
+    if gap > 1e-5:  # demos store positions in float32
+        raise UsageError(f"fit.arch=bayes-step: {source}: the demos' goal moves {gap:.3g} from task {task.name}'s one goal "
+                         f"{goal.tolist()}; {fix}")
 
 
 def _confidence(cfg: FitConfig) -> float:
@@ -133,9 +154,11 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
             "--set fit.confidence=false"
         raise UsageError(f"--init-from {parent.id}: the model has {has}, fit.confidence is {str(cfg.confidence).lower()} "
                          f"(floor {cfg.confidence_floor}); fix: {fix}")
-    for part in model.modules():  # the gradient form follows these demos' task, whose constants may differ from the parent's
+    for part in model.modules():  # the gradient and Bayes forms follow these demos' task, whose constants may differ from the parent's
         if isinstance(part, GradientRuleModel):
             part.predictor = goal_relative_predictor(task)
+        elif isinstance(part, BayesStepModel):
+            part.evidence = task.goal_relative_evidence
     return parent, model
 
 
@@ -184,11 +207,13 @@ def run(
     if progress:
         progress(0, cfg.epochs * cfg.ensemble)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
-    if cfg.arch == "gradient":
-        check_goal_frame(task, seq, source)
+    if cfg.arch in GRADIENT_ARCHS:
+        check_goal_frame(task, seq, source, cfg.arch)
+    if cfg.arch == "bayes-step":
+        check_evidence_frame(task, seq, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
-    tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed)
+    tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed, start=cfg.start)
     model, curve, best, members = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress)
     with torch_threads(1):  # like training: small batched tensors, whose hand-offs to a second thread cost more than they share
         _, _, per_episode = evaluate(model, task, val_seq)
@@ -203,7 +228,7 @@ def run(
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
         "response": response,
-    } | ({"ensemble": members} if members else {})
+    } | ({"ensemble": members} if members else {}) | _start_block(model, task)
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
                   "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
@@ -216,10 +241,25 @@ def run(
     return StageResult(art, False, summary)
 
 
+def _start_block(model: FPhi, task: Task) -> dict[str, Any]:
+    """model.json's start block where each training episode had a start of its own: their mean and spread per theta entry."""
+    members = [model.member(k) for k in range(model.size)] if isinstance(model, ModelEnsemble) else [model]
+    starts = [m.episode_starts for m in members if m.episode_starts is not None]
+    if not starts:
+        return {}
+    theta0 = torch.cat(starts)  # (members * E, d)
+    names = task.layout.names
+    return {"start": {"form": "episode", "episodes": int(starts[0].shape[0]),
+                      "mean": dict(zip(names, theta0.mean(0).tolist())), "std": dict(zip(names, theta0.std(0).tolist()))}}
+
+
 def _identity(config: dict[str, Any]) -> dict[str, Any]:
-    """The settings an id hashes: one model (fit.ensemble = 1) and no confidence head keep the id they had before either existed."""
+    """The settings an id hashes: one model (fit.ensemble = 1), no confidence head and a shared start keep the id they had before
+    any of them existed."""
     fit = config[STAGE]
     dropped = set() if fit.get("ensemble", 1) != 1 else {"ensemble"}
+    if fit.get("start", "shared") == "shared":
+        dropped |= {"start"}
     if not fit.get("confidence", False):
         dropped |= {"confidence", "confidence_floor"}
     return {**config, STAGE: {k: v for k, v in fit.items() if k not in dropped}}

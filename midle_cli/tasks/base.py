@@ -224,6 +224,28 @@ class Task:
         """(K, d) candidate thetas for the Bayesian learner."""
         raise NotImplementedError(f"task {self.name} has no finite theta set")
 
+    def theta_set_log_likelihood(self, state: TaskState, u: Tensor) -> Tensor:
+        """(E, K) log P(u | x; theta_k) of commands u (E, m) under every theta of theta_set(): the Bayesian learner's evidence."""
+        thetas = self.theta_set()
+        K = thetas.shape[0]
+        E = u.shape[0]
+        states = TaskState(*(v.repeat_interleave(K, 0) for v in state))
+        return self.log_likelihood(thetas.repeat(E, 1), states, u.repeat_interleave(K, 0)).reshape(E, K)
+
+    def frame_goal(self) -> Tensor:
+        """(n,) the one goal of every episode, where the task has one (so a step in the goal's frame gives the state back)."""
+        raise NotImplementedError(f"task {self.name} has no single goal")
+
+    def executed_command(self, state: TaskState, x_next: Tensor) -> Tensor:
+        """(E, m) the executed command that took the state to x_next, where the true dynamics give it back."""
+        raise NotImplementedError(f"task {self.name}: the next state does not give the executed command back")
+
+    def goal_relative_evidence(self, x_rel: Tensor, x_next_rel: Tensor) -> Tensor:
+        """theta_set_log_likelihood of the executed command of a step given in the goal's frame (x - x_g, x' - x_g): (E, K)."""
+        goal = self.frame_goal().expand_as(x_rel)
+        state = TaskState(x_rel + goal, torch.zeros(x_rel.shape[0], dtype=torch.int64), goal)
+        return self.theta_set_log_likelihood(state, self.executed_command(state, x_next_rel + goal))
+
     def prior_log_belief(self, theta: Tensor) -> Tensor:
         """(E, K) the Bayesian learner's initial log-belief over theta_set() for thetas (E, d)."""
         raise NotImplementedError(f"task {self.name} has no finite theta set")

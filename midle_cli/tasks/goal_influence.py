@@ -130,6 +130,12 @@ class GoalInfluence(Task):
         zeros_u = torch.zeros(x_goal.shape[:-1] + (self.m,), dtype=x_goal.dtype)
         return LQModel(eye, self.B * eye, eye, self.R * eye, x_goal, zeros_u)
 
+    def frame_goal(self) -> Tensor:
+        return self.tensor(self.trays[self.empty_tray])  # every episode's goal: the empty tray
+
+    def executed_command(self, state: TaskState, x_next: Tensor) -> Tensor:
+        return (x_next - state.x) / self.B  # x' = x + B u
+
     def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
         trays = self.tensor(self.trays)[None].expand(theta.shape[0], -1, -1)  # (E, 3, 3)
         return HumanModel(self._model(trays), _log_belief(theta))

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.model import FPhi
+from midle_cli.model.belief import Belief, CommandFilter
 from midle_cli.tasks import Task, TaskState
 from midle_cli.teaching.mdp import observation
 
@@ -22,12 +23,17 @@ PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (E, obs) float32 -
 
 
 class ModelTracker:
-    """theta^_t from f_phi, fed the observed (x, uH, x') step by step (key/value cache)."""
+    """theta^_t from f_phi, fed the observed (x, uH, x') step by step (key/value cache).
 
-    def __init__(self, model: FPhi, episodes: int):
-        self.model = model.eval()
+    With a ``CommandFilter`` (a model fitted with a start per episode) each step's command also
+    corrects the estimate (model/belief.py).
+    """
+
+    def __init__(self, model: FPhi, episodes: int, belief: CommandFilter | None = None):
+        self.model, self.belief = model.eval(), belief
+        self._filtered: Belief | None = belief.begin(episodes) if belief is not None else None
         with torch.no_grad():
-            self.theta, self.cache = model.begin(episodes)
+            self.theta, self.cache = (self._filtered.theta, self._filtered.cache) if self._filtered is not None else model.begin(episodes)
 
     def current(self, theta: Tensor) -> Tensor:
         """The estimate the robot acts on (the true theta is ignored)."""
@@ -35,6 +41,10 @@ class ModelTracker:
 
     def observe(self, state: TaskState, u_h: Tensor, next_state: TaskState) -> None:
         """Feed one observed step."""
+        if self.belief is not None and self._filtered is not None:
+            self._filtered = self.belief.observe(self._filtered, state, u_h, next_state)
+            self.theta, self.cache = self._filtered.theta, self._filtered.cache
+            return
         with torch.no_grad():
             features = self.model.features(state.x, u_h, next_state.x, state.goal)
             self.theta, self.cache = self.model.advance(self.cache, features)

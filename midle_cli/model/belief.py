@@ -1,0 +1,127 @@
+"""The robot's online belief about one person's theta: f_phi's recurrence, corrected by that person's commands.
+
+A recurrent f_phi fitted with a start per training episode (``fit.start = "episode"``) knows how
+theta moves and how widely people's starts spread (``start_std``, per entry). A new person's
+start is unknown, so the robot treats theta_t as the state of an extended Kalman filter whose
+motion is f_phi and whose measurement is the human's command, uH_t ~ N(u*(theta_t), H_t^-1)
+with H_t = 2 beta (R + B'PB) (the LQ Boltzmann human, one component):
+
+    update   J = d u*/d theta at theta^_t,   G = Sigma_t J' (H_t^-1 + J Sigma_t J')^-1
+             theta+ = theta^_t + G (uH_t - u*(theta^_t))  (clipped into the bounds),   Sigma+ = (I - G J) Sigma_t
+    predict  theta^_{t+1} = f_phi(theta+, step_t),   Sigma_{t+1} = F Sigma+ F',   F = d f_phi / d theta at theta+
+
+starting from theta^_0 = f_phi's start and Sigma_0 = diag(start_std^2). f_phi's rule is
+deterministic, so the only uncertainty carried is the start's: as commands accumulate Sigma
+shrinks and the belief settles on f_phi's own recurrence from this person's start. H_t is held
+fixed within the update (its change with theta is O(1) against J'HJ's O(beta)); iterating the
+update (Gauss-Newton on the posterior) changed the arm's tracking error by under 0.002.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from midle_cli import lq
+from midle_cli.model.rule import EDGE, LearnedRuleModel
+from midle_cli.model.transformer import KVCache
+from midle_cli.tasks import Task, TaskState
+
+
+class Belief(NamedTuple):
+    """theta^_t (E, d), its covariance Sigma_t (E, d, d) and f_phi's cache (z_t)."""
+
+    theta: Tensor
+    cov: Tensor
+    cache: KVCache
+
+
+class CommandFilter:
+    """Track theta^_t of E people with f_phi as the motion and their commands as the measurement (module docstring)."""
+
+    def __init__(self, task: Task, model: LearnedRuleModel, start_std: Tensor):
+        if model.cfg.simplex:
+            raise ValueError("the command filter needs theta in box bounds, not a belief over a simplex")
+        if start_std.shape != (model.cfg.d,) or not bool((start_std > 0).all()):
+            raise ValueError(f"start_std must hold {model.cfg.d} positive entries, got {start_std.tolist()}")
+        self.task, self.model = task, model.eval()
+        self.start_std = start_std.double()
+
+    def begin(self, episodes: int) -> Belief:
+        """f_phi's start for E new people, with the spread of the training episodes' starts."""
+        with torch.no_grad():
+            theta, cache = self.model.begin(episodes)
+        cov = torch.diag_embed(self.start_std.square()).expand(episodes, -1, -1).clone()
+        return Belief(theta.double(), cov, cache)
+
+    def condition(self, b: Belief, state: TaskState, u_h: Tensor) -> Belief:
+        """The belief after seeing the command uH_t (E, m) at ``state`` (the EKF's update)."""
+        u_star, J, H = self._measure(b.theta, state)
+        # The gain form inverts only the innovation's covariance: Sigma may be singular (an entry held at its bound).
+        gain = torch.linalg.solve(torch.linalg.inv(H) + J @ b.cov @ J.transpose(1, 2), J @ b.cov).transpose(1, 2)  # (E, d, m)
+        theta = b.theta + (gain @ (u_h - u_star).unsqueeze(-1)).squeeze(-1)
+        low, high = self.model.low.double(), self.model.high.double()
+        margin = EDGE * (high - low)
+        theta = torch.maximum(torch.minimum(theta, high - margin), low + margin)
+        keep = torch.eye(b.cov.shape[-1], dtype=b.cov.dtype) - gain @ J
+        cov = keep @ b.cov @ keep.transpose(1, 2) + gain @ torch.linalg.solve(H, gain.transpose(1, 2))  # Joseph form: symmetric PSD
+        return Belief(theta, cov, _cache_at(self.model, b.cache, theta))
+
+    def _measure(self, theta: Tensor, state: TaskState) -> tuple[Tensor, Tensor, Tensor]:
+        """u*(theta) (E, m), its Jacobian J (E, m, d) and the command's precision H = 2 beta (R + B'PB) (E, m, m) at theta."""
+        with torch.enable_grad():
+            at = theta.detach().clone().requires_grad_(True)
+            model = self.task.human_model(at, state)
+            if model.log_weights.shape[-1] != 1:
+                raise ValueError(f"task {self.task.name}'s human is a mixture of {model.log_weights.shape[-1]} components; the command "
+                                 "filter measures one")
+            sol = lq.solve(model.lq)
+            u_star = lq.optimal_action(model.lq, sol, state.x[:, None, :])[:, 0]
+            J = _jacobian(u_star, at)
+        return u_star.detach(), J, 2.0 * self.task.beta * sol.S[:, 0].detach()
+
+    def predict(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
+        """The belief about theta_{t+1} after the step (x_t, uH_t, x_{t+1}) (the EKF's prediction through f_phi)."""
+        features = self.model.features(state.x, u_h, next_state.x, state.goal)
+        with torch.enable_grad():
+            theta = b.theta.detach().clone().requires_grad_(True)
+            nxt, cache = self.model.advance(_cache_at(self.model, b.cache, theta), features)
+            F = _jacobian(nxt.double(), theta)  # (E, d, d)
+        cov = F @ b.cov @ F.transpose(1, 2)
+        detached = KVCache([k.detach() for k in cache.keys], [v.detach() for v in cache.values])
+        return Belief(nxt.detach().double(), 0.5 * (cov + cov.transpose(1, 2)), detached)
+
+    def observe(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
+        """Condition on uH_t, then move through f_phi: the belief about theta_{t+1} from the steps up to t."""
+        return self.predict(self.condition(b, state, u_h), state, u_h, next_state)
+
+
+def _cache_at(model: LearnedRuleModel, cache: KVCache, theta: Tensor) -> KVCache:
+    """The rule's cache (z) holding ``theta`` (E, d); a confidence coordinate, if any, is kept."""
+    low, high = model.low.double(), model.high.double()
+    share = ((theta - low) / (high - low)).clamp(EDGE, 1.0 - EDGE)
+    z = cache.keys[0]
+    return KVCache([torch.cat([torch.logit(share).to(z.dtype), z[:, model.cfg.d:]], dim=-1)], [z[:, :0]])
+
+
+def _jacobian(y: Tensor, x: Tensor) -> Tensor:
+    """Per-episode Jacobians dy_e/dx_e (E, k, d) of y (E, k) in x (E, d), episodes independent: one backward pass per output."""
+    rows = [torch.autograd.grad(y[:, i].sum(), x, retain_graph=True, allow_unused=True)[0] for i in range(y.shape[1])]
+    return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], dim=1).detach()
+
+
+def command_filter(task: Task, model: object, meta: dict[str, object]) -> CommandFilter | None:
+    """The filter of a model fitted with a start per episode (its model.json's start block); None for any other model.
+
+    An ensemble, a transformer or a model fitted with one shared start keeps f_phi's own recurrence.
+    """
+    block = meta.get("start")
+    if not isinstance(block, dict) or not isinstance(model, LearnedRuleModel) or model.cfg.simplex:
+        return None
+    std = block.get("std")
+    if not isinstance(std, dict):
+        return None
+    values = torch.tensor([float(std[name]) for name in task.layout.names], dtype=torch.float64)
+    return CommandFilter(task, model, values.clamp_min(1e-6))

@@ -1,0 +1,169 @@
+"""The robot's command filter: an extended Kalman filter of theta_t through a recurrent f_phi, measured by the human's commands."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import invoke, run_json
+from test_episode_starts import as_learner, step_model
+from test_gradient_rule import demo_rollout
+
+from midle_cli import lq
+from midle_cli.learners import Learner, learner_config
+from midle_cli.model import ModelConfig, ModelEnsemble, build_model, set_feature_scale
+from midle_cli.model.belief import CommandFilter, command_filter
+from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot
+from midle_cli.planning.mpc import mean_command
+from midle_cli.rollout import RandomCorrection, rollout
+from midle_cli.stages.baseline_robots import baseline_robot
+from midle_cli.tasks import TASKS, Task, TaskState
+from midle_cli.teaching.robots import ModelTracker
+
+PHYSICAL = ["lunar-lander", "robot-arm"]
+
+
+def exact_model(task: Task, seq_task: Task | None = None):
+    """A gradient-step f_phi holding the task learner's own step, started at the task's theta_0, standardised on its demos."""
+    _, seq = demo_rollout(seq_task or task, 8, 10)
+    model = step_model(task)
+    set_feature_scale(model, seq)
+    as_learner(model, task, torch.tensor(task.theta_0, dtype=torch.float64))
+    return model
+
+
+def spread_std(task: Task) -> torch.Tensor:
+    """The standard deviation of a uniform start jitter of +-demo_theta0_spread."""
+    return torch.full((task.layout.dim,), task.demo_theta0_spread / math.sqrt(3.0), dtype=torch.float64)
+
+
+def step_at(traj, t: int) -> tuple[TaskState, torch.Tensor, TaskState]:
+    return (TaskState(traj.x[:, t], traj.phase[:, t], traj.goal[:, t]), traj.u_h[:, t],
+            TaskState(traj.x_next[:, t], traj.phase[:, t], traj.goal[:, t]))
+
+
+def test_the_update_is_the_gaussian_posterior_of_the_linearised_command() -> None:
+    """Lunar lander (one theta entry, one command): the update against a hand computation with a finite-difference slope of u*."""
+    task = TASKS["lunar-lander"]()
+    model = exact_model(task)
+    filt = CommandFilter(task, model, torch.tensor([0.25], dtype=torch.float64))
+    traj, _ = demo_rollout(task, 3, 2, seed=4)
+    state, u_h, _ = step_at(traj, 0)
+    b = filt.begin(3)
+    got = filt.condition(b, state, u_h)
+    h = 1e-6
+    slope = (mean_command(task, b.theta + h, state) - mean_command(task, b.theta - h, state))[:, 0] / (2 * h)
+    u_star = mean_command(task, b.theta, state)[:, 0]
+    var_u = 1.0 / (2.0 * task.beta * lq.solve(task.human_model(b.theta, state).lq).S[:, 0, 0, 0])  # the Boltzmann command's variance
+    prior_var = 0.25**2
+    post_var = 1.0 / (1.0 / prior_var + slope**2 / var_u)
+    post_mean = b.theta[:, 0] + post_var * slope / var_u * (u_h[:, 0] - u_star)
+    assert torch.allclose(got.theta[:, 0], post_mean, rtol=1e-5, atol=1e-7)
+    assert torch.allclose(got.cov[:, 0, 0], post_var, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", PHYSICAL)
+def test_people_who_start_apart_are_tracked_better_by_the_filter(name: str) -> None:
+    """Episodes whose theta_0 spreads as the demos': f_phi with the learner's own step, from the shared start, tracks theta_t
+    with a mean error several times the filter's, which reads each person's start from their commands."""
+    task = TASKS[name]()
+    model = exact_model(task)
+    g = torch.Generator().manual_seed(11)
+    E = 24
+    state, theta0 = task.initial(E, g, demo=True)
+    learner = Learner(task, learner_config(task, None))
+    traj = rollout(task, learner, RandomCorrection(task, task.assist_scale, g), state, theta0, task.steps, 0.5, g)
+    errors = {}
+    for label, filt in (("recurrence", None), ("filter", CommandFilter(task, model, spread_std(task)))):
+        tracker = ModelTracker(model, E, filt)
+        err = []
+        for t in range(task.steps):
+            err.append((tracker.current(traj.theta[:, t]) - traj.theta[:, t]).abs().mean())
+            tracker.observe(*step_at(traj, t))
+        errors[label] = float(torch.stack(err).mean())
+    assert errors["filter"] < 0.6 * errors["recurrence"], errors
+
+
+def test_a_start_known_exactly_leaves_f_phi_as_it_is() -> None:
+    """A prior spread near 0: the filter's theta^_t is f_phi's own recurrence."""
+    task = TASKS["robot-arm"]()
+    model = exact_model(task)
+    traj, _ = demo_rollout(task, 5, 12, seed=2)
+    plain, filtered = ModelTracker(model, 5), ModelTracker(model, 5, CommandFilter(task, model, torch.full((4,), 1e-7, dtype=torch.float64)))
+    for t in range(12):
+        plain.observe(*step_at(traj, t))
+        filtered.observe(*step_at(traj, t))
+        assert torch.allclose(plain.theta.double(), filtered.theta, atol=1e-5)
+
+
+def test_the_covariance_stays_symmetric_positive_and_theta_in_its_bounds() -> None:
+    task = TASKS["robot-arm"]()
+    model = exact_model(task)
+    filt = CommandFilter(task, model, torch.full((4,), 0.3, dtype=torch.float64))
+    traj, _ = demo_rollout(task, 6, 20, seed=3)
+    b = filt.begin(6)
+    low, high = torch.tensor(task.layout.low, dtype=torch.float64), torch.tensor(task.layout.high, dtype=torch.float64)
+    for t in range(20):
+        b = filt.observe(b, *step_at(traj, t))
+        assert torch.allclose(b.cov, b.cov.transpose(1, 2), atol=1e-12)
+        assert bool((torch.linalg.eigvalsh(b.cov) > -1e-12).all())
+        assert bool(((b.theta >= low) & (b.theta <= high)).all())
+    assert float(torch.diagonal(b.cov, dim1=1, dim2=2).max()) < 0.3**2  # the commands told it something
+
+
+def test_only_a_recurrent_model_fitted_with_a_start_per_episode_gets_a_filter() -> None:
+    task = TASKS["lunar-lander"]()
+    model = exact_model(task)
+    block = {"start": {"form": "episode", "episodes": 40, "mean": {"B_omega": 1.0}, "std": {"B_omega": 0.29}}}
+    filt = command_filter(task, model, block)
+    assert isinstance(filt, CommandFilter) and torch.allclose(filt.start_std, torch.tensor([0.29], dtype=torch.float64))
+    assert command_filter(task, model, {}) is None  # one shared start: f_phi's own recurrence
+    layout = task.layout
+    transformer = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
+    assert command_filter(task, transformer, block) is None
+    assert command_filter(task, ModelEnsemble([model, exact_model(task)]), block) is None
+
+
+def test_the_planner_filters_observed_steps_and_plans_through_f_phi_alone() -> None:
+    """PlanningRobot feeds observed steps to the filter (the covariance shrinks); a planned step moves by f_phi and keeps no covariance."""
+    task = TASKS["lunar-lander"]()
+    model = exact_model(task)
+    fitted = FittedLearning(task, model, CommandFilter(task, model, torch.tensor([0.29], dtype=torch.float64)))
+    traj, _ = demo_rollout(task, 2, 3, seed=6)
+    robot = PlanningRobot(Planner(task, fitted, PlannerSettings(horizon=2, iterations=2), 0.5), fitted.begin(2), true_theta=False)
+    state, u_h, next_state = step_at(traj, 0)
+    robot.act(0, state, u_h, traj.theta[:, 0])
+    robot.observe(state, u_h, u_h, next_state)
+    assert robot.s.cov is not None and float(robot.s.cov.max()) < 0.29**2
+    planned = fitted.update(robot.s, state, u_h, u_h, next_state)
+    assert planned.cov is None
+    expected = FittedLearning(task, model).update(robot.s, state, u_h, u_h, next_state)
+    assert torch.allclose(planned.theta, expected.theta)
+
+
+def test_the_filter_refuses_a_prior_that_is_not_a_spread() -> None:
+    task = TASKS["lunar-lander"]()
+    with pytest.raises(ValueError, match="positive"):
+        CommandFilter(task, exact_model(task), torch.tensor([0.0], dtype=torch.float64))
+
+
+def test_teach_belief_picks_the_robots_belief_and_its_default_keeps_policy_ids(store) -> None:
+    run_json("simulate", "--task", "lunar-lander", "--episodes", "10", "--store", str(store))
+    fit = run_json("fit", "--epochs", "3", "--set", "fit.arch=gradient-step", "--set", "fit.start=episode", "--store", str(store))
+    model = fit["artifact"]["id"]
+    teach = ("teach", "--model", model, "--planner", "mpc", "--store", str(store))
+    plain = run_json(*teach)
+    explicit = run_json(*teach, "--set", "teach.belief=filter")
+    recurrence = run_json(*teach, "--set", "teach.belief=model")
+    assert explicit["artifact"]["id"] == plain["artifact"]["id"] != recurrence["artifact"]["id"]
+    task = TASKS["lunar-lander"]()
+    spec = {"baseline": "active-teach", "seed": 0, "seeds": [0], "episodes": 2, "alpha": 0.5,
+            "model": str(Path(fit["artifact"]["path"]))}
+    robots = {name: baseline_robot({**spec, "policy": art["artifact"]["path"]}, task, torch.ones(2, 1))
+              for name, art in (("filter", plain), ("model", recurrence))}
+    assert isinstance(robots["filter"].planner.model.belief, CommandFilter)
+    assert robots["model"].planner.model.belief is None
+    bad = invoke(*teach, "--set", "teach.belief=guess")
+    assert bad.exit_code == 2 and "teach.belief must be one of filter, model" in bad.output and "Traceback" not in bad.output
