@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import torch
 from conftest import invoke, run_json
@@ -167,3 +169,18 @@ def test_teach_belief_picks_the_robots_belief_and_its_default_keeps_policy_ids(s
     assert robots["model"].planner.model.belief is None
     bad = invoke(*teach, "--set", "teach.belief=guess")
     assert bad.exit_code == 2 and "teach.belief must be one of filter, model" in bad.output and "Traceback" not in bad.output
+
+
+def test_predict_adds_the_filters_estimate_and_keeps_f_phis_own(store) -> None:
+    """On demos whose people start apart, predict's theta_filtered tracks the true theta better than theta_hat (f_phi's forward)."""
+    run_json("simulate", "--task", "lunar-lander", "--episodes", "30", "--store", str(store))
+    fit = run_json("fit", "--epochs", "30", "--set", "fit.arch=gradient-step", "--set", "fit.start=episode", "--store", str(store))
+    out = run_json("predict", "--model", fit["artifact"]["id"], "--store", str(store))
+    folder = Path(out["artifact"]["path"])
+    frames = pd.read_parquet(folder / "predictions.parquet")
+    info = json.loads((folder / "info.json").read_text())
+    assert "theta_filtered" in frames.columns
+    assert info["theta_error_filtered"] < 0.8 * info["theta_error"], info
+    plain = run_json("fit", "--epochs", "2", "--set", "fit.arch=gradient-step", "--store", str(store))
+    shared = run_json("predict", "--model", plain["artifact"]["id"], "--store", str(store))
+    assert "theta_filtered" not in pd.read_parquet(Path(shared["artifact"]["path"]) / "predictions.parquet").columns

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from midle_cli import lq
 from midle_cli.model.rule import EDGE, LearnedRuleModel
+from midle_cli.model.sequences import Sequences
 from midle_cli.model.transformer import KVCache
 from midle_cli.tasks import Task, TaskState
 
@@ -125,3 +126,15 @@ def command_filter(task: Task, model: object, meta: dict[str, object]) -> Comman
         return None
     values = torch.tensor([float(std[name]) for name in task.layout.names], dtype=torch.float64)
     return CommandFilter(task, model, values.clamp_min(1e-6))
+
+
+def filtered_thetas(belief: CommandFilter, seq: Sequences) -> Tensor:
+    """The filter's theta^_t (B, T, d) for every step of padded episodes, each from the steps before t (padding is scored, then masked)."""
+    B, T = seq.mask.shape
+    b = belief.begin(B)
+    out = []
+    for t in range(T):
+        out.append(b.theta)
+        state = TaskState(seq.x[:, t], torch.zeros(B, dtype=torch.int64), seq.goal[:, t])
+        b = belief.observe(b, state, seq.u_h[:, t], TaskState(seq.x_next[:, t], state.phase, seq.goal[:, t]))
+    return torch.stack(out, dim=1)

@@ -51,8 +51,8 @@ class ModelConfig:
     """Dropout inside the transformer (0 keeps small fits deterministic and exact)."""
     arch: str = "transformer"
     """transformer (theta_t read from the whole history by attention), rule (a learned update theta_{t+1} = theta_t + g(step_t, theta_t)),
-    gradient (rule, g also reading the gradient of the human's prediction error at theta_t) or gradient-step (that gradient alone,
-    times a learned per-entry step)."""
+    gradient (rule, g also reading the gradient of the human's prediction error at theta_t), gradient-step (that gradient alone,
+    times a learned per-entry step) or bayes-step (a belief over a finite theta set moved by a fitted multiple of the evidence)."""
     confidence: float = 0.0
     """Floor of a confidence head: f_phi also predicts the human's rationality beta_hat_t in [confidence * beta, beta] (0: no head)."""
 

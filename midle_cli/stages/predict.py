@@ -13,6 +13,7 @@ from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.errors import InvalidInputError
 from midle_cli.model import FPhi, ModelEnsemble, score, spread
+from midle_cli.model.belief import CommandFilter, command_filter, filtered_thetas
 from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
 from midle_cli.tasks import checks
 
@@ -48,7 +49,7 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     if recorded != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {recorded}, model {model_art.id} was fitted to {task.name}; "
                                 f"fix: give demos of {task.name} or a model fitted to {recorded}")
-    columns, info = predict_frames(net, task, data, f"demos {demos_art.id}")
+    columns, info = predict_frames(net, task, data, f"demos {demos_art.id}", command_filter(task, net, meta))
     info.update(model=model_art.id, demos=demos_art.id)
     with store.writer(KIND, aid) as folder:
         summary = predictions_io.write(folder, columns, info)
@@ -57,8 +58,13 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     return StageResult(art, False, summary)
 
 
-def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The predictions columns (one row per demos frame, in its order) and the info block."""
+def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str,
+                   belief: CommandFilter | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The predictions columns (one row per demos frame, in its order) and the info block.
+
+    With a ``belief`` (a model fitted with a start per episode) ``theta_filtered`` also holds what the robot's command
+    filter believes at each frame (teach.belief = filter).
+    """
     episodes = list(range(data.num_episodes))
     seq = to_sequences(data, episodes, task, source)
     with torch.no_grad(), torch_threads(1):
@@ -72,6 +78,9 @@ def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str) 
         "condition": [str(c) for c, k in zip(data.episodes["condition"], lengths) for _ in range(k)],
         "theta_hat": scores.theta[m].numpy(), "loglik": scores.loglik[m].numpy(),
     }
+    if belief is not None:
+        with torch.no_grad(), torch_threads(1):
+            columns["theta_filtered"] = filtered_thetas(belief, seq)[m].numpy()
     if scores.scale is not None:  # a confidence head: the rationality each command was scored at
         columns["beta_hat"] = (task.beta * scores.scale[m]).numpy()
     members = net.size if isinstance(net, ModelEnsemble) else 1
@@ -85,6 +94,8 @@ def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str) 
         error = float((scores.theta[m] - seq.theta[m]).abs().mean())
     info = {"task": task.name, "theta_names": list(task.layout.names), "frames": int(m.sum()), "episodes": len(episodes),
             "mean_loglik": float(scores.loglik[m].mean()), "theta_error": None if math.isnan(error) else error, "ensemble": members}
+    if "theta_filtered" in columns and "theta" in columns:
+        info["theta_error_filtered"] = float(np.abs(columns["theta_filtered"] - columns["theta"]).mean())
     if "theta_hat_std" in columns:
         info["theta_hat_std_mean"] = dict(zip(task.layout.names, columns["theta_hat_std"].mean(0).tolist()))
     f = data.frames
