@@ -171,7 +171,7 @@ class FitConfig:
     start: str = "shared"
     """theta_0 of the episodes: shared (one for every episode) or episode (each training episode fits a start of its own, the
     model's start is their mean, and validation episodes are scored from starts fitted to their own commands; recurrent
-    forms only: rule, gradient, gradient-step). Demos whose people began with different beliefs need it: with one shared start
+    forms only: rule, gradient, gradient-step, bayes-step). Demos whose people began with different beliefs need it: with one shared start
     the fit hedges (robot arm, gradient form: theta^_0 B 0.52 / 0.56 against 0.7)."""
     episodes_where: tuple[str, ...] = ()
     """Keep only episodes whose column equals a value, e.g. ["participant=p03"] (all must hold)."""
@@ -291,7 +291,8 @@ class TeachConfig:
     belief: str = "filter"
     """What the robot believes about the person's theta_t when it runs (active-teach, learning-assist): filter (f_phi fitted
     with fit.start=episode: each person's start is inferred from their commands by an extended Kalman filter through f_phi;
-    any other f_phi: its own recurrence) or model (f_phi's own recurrence from the fitted shared start, always)."""
+    an ensemble, a bayes-step belief, a confidence head or any other f_phi: its own recurrence) or model (f_phi's own
+    recurrence from the fitted shared start, always)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""

@@ -13,9 +13,9 @@ from conftest import invoke, run_json
 from test_episode_starts import as_learner, step_model
 from test_gradient_rule import demo_rollout
 
-from midle_cli import lq
+from midle_cli.errors import ArtifactError
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import ModelConfig, ModelEnsemble, build_model, set_feature_scale
+from midle_cli.model import ModelConfig, ModelEnsemble, build_model, goal_relative_predictor, set_feature_scale
 from midle_cli.model.belief import CommandFilter, command_filter
 from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot
 from midle_cli.planning.mpc import mean_command
@@ -47,7 +47,8 @@ def step_at(traj, t: int) -> tuple[TaskState, torch.Tensor, TaskState]:
 
 
 def test_the_update_is_the_gaussian_posterior_of_the_linearised_command() -> None:
-    """Lunar lander (one theta entry, one command): the update against a hand computation with a finite-difference slope of u*."""
+    """Lunar lander (one theta entry, one command): the update against a hand computation, the slope of u* by finite
+    differences of each episode alone and the command's precision from the likelihood's own curvature in u."""
     task = TASKS["lunar-lander"]()
     model = exact_model(task)
     filt = CommandFilter(task, model, torch.tensor([0.25], dtype=torch.float64))
@@ -56,14 +57,37 @@ def test_the_update_is_the_gaussian_posterior_of_the_linearised_command() -> Non
     b = filt.begin(3)
     got = filt.condition(b, state, u_h)
     h = 1e-6
-    slope = (mean_command(task, b.theta + h, state) - mean_command(task, b.theta - h, state))[:, 0] / (2 * h)
+    slope = torch.zeros(3, dtype=torch.float64)
+    for e in range(3):  # one episode moved at a time: a Jacobian that leaked across episodes would show
+        up, down = b.theta.clone(), b.theta.clone()
+        up[e] += h
+        down[e] -= h
+        slope[e] = (mean_command(task, up, state) - mean_command(task, down, state))[e, 0] / (2 * h)
     u_star = mean_command(task, b.theta, state)[:, 0]
-    var_u = 1.0 / (2.0 * task.beta * lq.solve(task.human_model(b.theta, state).lq).S[:, 0, 0, 0])  # the Boltzmann command's variance
+    delta = 0.01  # log P is quadratic in u, so its curvature from three points is exact
+    at = lambda u: task.log_likelihood(b.theta, state, u[:, None])  # noqa: E731
+    precision = -(at(u_star + delta) - 2 * at(u_star) + at(u_star - delta)) / delta**2
     prior_var = 0.25**2
-    post_var = 1.0 / (1.0 / prior_var + slope**2 / var_u)
-    post_mean = b.theta[:, 0] + post_var * slope / var_u * (u_h[:, 0] - u_star)
+    post_var = 1.0 / (1.0 / prior_var + slope**2 * precision)
+    post_mean = b.theta[:, 0] + post_var * slope * precision * (u_h[:, 0] - u_star)
     assert torch.allclose(got.theta[:, 0], post_mean, rtol=1e-5, atol=1e-7)
     assert torch.allclose(got.cov[:, 0, 0], post_var, rtol=1e-5)
+    assert bool((got.cov[:, 0, 0] < prior_var).all())
+
+
+def test_an_entry_held_at_its_bound_keeps_its_variance() -> None:
+    """f_phi's clip has no derivative; the filter passes it straight through, so the entry can still be corrected later."""
+    task = TASKS["lunar-lander"]()
+    model = exact_model(task)
+    with torch.no_grad():
+        model.gain.fill_(50.0)  # a step so large that theta lands on a bound
+    filt = CommandFilter(task, model, torch.tensor([0.25], dtype=torch.float64))
+    traj, _ = demo_rollout(task, 4, 2, seed=1)
+    b = filt.predict(filt.begin(4), *step_at(traj, 0)[:2], step_at(traj, 0)[2])
+    low, high = task.layout.low[0], task.layout.high[0]
+    at_bound = (b.theta[:, 0] - low < 1e-3) | (high - b.theta[:, 0] < 1e-3)
+    assert bool(at_bound.any())
+    assert bool((b.cov[at_bound, 0, 0] > 0.2**2).all())
 
 
 @pytest.mark.parametrize("name", PHYSICAL)
@@ -115,6 +139,16 @@ def test_the_covariance_stays_symmetric_positive_and_theta_in_its_bounds() -> No
     assert float(torch.diagonal(b.cov, dim1=1, dim2=2).max()) < 0.3**2  # the commands told it something
 
 
+def test_a_start_block_that_is_not_a_spread_is_an_artifact_error() -> None:
+    task = TASKS["lunar-lander"]()
+    model = exact_model(task)
+    for std in ({"B_omega": float("nan")}, {"B_omega": -0.1}, {"B_psi": 0.2}, None):
+        with pytest.raises(ArtifactError, match="start.std"):
+            command_filter(task, model, {"start": {"form": "episode", "std": std}})
+    spread0 = command_filter(task, model, {"start": {"form": "episode", "std": {"B_omega": 0.0}}})
+    assert spread0 is not None and float(spread0.start_std[0]) == pytest.approx(1e-6)  # best epoch 0: the filter is the recurrence
+
+
 def test_only_a_recurrent_model_fitted_with_a_start_per_episode_gets_a_filter() -> None:
     task = TASKS["lunar-lander"]()
     model = exact_model(task)
@@ -126,6 +160,9 @@ def test_only_a_recurrent_model_fitted_with_a_start_per_episode_gets_a_filter() 
     transformer = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
     assert command_filter(task, transformer, block) is None
     assert command_filter(task, ModelEnsemble([model, exact_model(task)]), block) is None
+    confident = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="gradient-step", confidence=0.01),
+                            goal_relative_predictor(task))
+    assert command_filter(task, confident, block) is None  # its commands are scored at beta^_t, which the filter does not model
 
 
 def test_the_planner_filters_observed_steps_and_plans_through_f_phi_alone() -> None:
@@ -160,6 +197,10 @@ def test_teach_belief_picks_the_robots_belief_and_its_default_keeps_policy_ids(s
     explicit = run_json(*teach, "--set", "teach.belief=filter")
     recurrence = run_json(*teach, "--set", "teach.belief=model")
     assert explicit["artifact"]["id"] == plain["artifact"]["id"] != recurrence["artifact"]["id"]
+    info = lambda art: json.loads((Path(art["artifact"]["path"]) / "policy.json").read_text())  # noqa: E731
+    assert "belief" not in info(plain) and info(recurrence)["belief"] == "model"  # the default writes the policy.json of before
+    oracle = ("teach", "--model", model, "--planner", "mpc", "--baseline", "oracle", "--store", str(store))
+    assert run_json(*oracle)["artifact"]["id"] == run_json(*oracle, "--set", "teach.belief=model")["artifact"]["id"]  # no f_phi read
     task = TASKS["lunar-lander"]()
     spec = {"baseline": "active-teach", "seed": 0, "seeds": [0], "episodes": 2, "alpha": 0.5,
             "model": str(Path(fit["artifact"]["path"]))}

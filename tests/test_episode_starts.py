@@ -24,6 +24,7 @@ from midle_cli.model import (
     train,
 )
 from midle_cli.model.train import EpisodeStarts, _fit_validation_starts
+from midle_cli.stages.common import torch_threads
 from midle_cli.tasks import TASKS, Task, TaskState
 
 PHYSICAL = ["lunar-lander", "robot-arm"]
@@ -121,8 +122,8 @@ def test_a_fit_with_a_start_per_episode_recovers_each_demos_theta0() -> None:
     train_seq, val_seq = seq.select(torch.arange(32)), seq.select(torch.arange(32, 40))
     model = step_model(task)
     set_feature_scale(model, train_seq)
-    torch.set_num_threads(1)
-    train(model, task, train_seq, val_seq, TrainConfig(epochs=40, patience=40, start="episode"))
+    with torch_threads(1):
+        train(model, task, train_seq, val_seq, TrainConfig(epochs=40, patience=40, start="episode"))
     assert model.episode_starts is not None
     true0, fitted0 = train_seq.theta[:, 0, 0], model.episode_starts[:, 0].double()
     corr = torch.corrcoef(torch.stack([true0, fitted0]))[0, 1]
@@ -152,7 +153,14 @@ def test_fit_writes_the_starts_block_and_a_shared_start_keeps_its_id(store: Path
     meta = json.loads((Path(own["artifact"]["path"]) / "model.json").read_text())
     assert meta["train"]["start"] == "episode" and meta["start"]["form"] == "episode" and meta["start"]["episodes"] == 8
     assert set(meta["start"]["std"]) == {"B_omega"} and meta["start"]["std"]["B_omega"] > 0
-    assert "start" not in json.loads((Path(shared["artifact"]["path"]) / "model.json").read_text())
+    plain = json.loads((Path(shared["artifact"]["path"]) / "model.json").read_text())
+    assert "start" not in plain and "start" not in plain["train"]  # a shared start writes the model.json of before
+
+
+def test_a_start_per_episode_needs_two_training_episodes(store: Path) -> None:
+    run_json("simulate", "--task", "lunar-lander", "--episodes", "2", "--store", str(store))
+    result = invoke("fit", "--epochs", "1", "--set", "fit.arch=gradient-step", "--set", "fit.start=episode", "--store", str(store))
+    assert result.exit_code == 3 and "fit.start=episode measures how far starts spread" in result.output and "Traceback" not in result.output
 
 
 @pytest.mark.parametrize(("settings", "message"), [

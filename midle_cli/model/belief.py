@@ -19,12 +19,14 @@ update (Gauss-Newton on the posterior) changed the arm's tracking error by under
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from midle_cli import lq
+from midle_cli.errors import ArtifactError
 from midle_cli.model.rule import EDGE, LearnedRuleModel
 from midle_cli.model.sequences import Sequences
 from midle_cli.model.transformer import KVCache
@@ -90,6 +92,11 @@ class CommandFilter:
             theta = b.theta.detach().clone().requires_grad_(True)
             nxt, cache = self.model.advance(_cache_at(self.model, b.cache, theta), features)
             F = _jacobian(nxt.double(), theta)  # (E, d, d)
+        # an entry f_phi holds at its bound has a zero row in F; passing it straight through keeps its variance, so that later
+        # commands can still move it once f_phi lets it go
+        low, high = self.model.low.double(), self.model.high.double()
+        held = ((nxt.double() - low) <= 1.5 * EDGE * (high - low)) | ((high - nxt.double()) <= 1.5 * EDGE * (high - low))
+        F = torch.where(held[..., None], torch.eye(F.shape[-1], dtype=F.dtype).expand_as(F), F)
         cov = F @ b.cov @ F.transpose(1, 2)
         detached = KVCache([k.detach() for k in cache.keys], [v.detach() for v in cache.values])
         return Belief(nxt.detach().double(), 0.5 * (cov + cov.transpose(1, 2)), detached)
@@ -116,16 +123,21 @@ def _jacobian(y: Tensor, x: Tensor) -> Tensor:
 def command_filter(task: Task, model: object, meta: dict[str, object]) -> CommandFilter | None:
     """The filter of a model fitted with a start per episode (its model.json's start block); None for any other model.
 
-    An ensemble, a transformer or a model fitted with one shared start keeps f_phi's own recurrence.
+    An ensemble, a transformer, a belief over a finite set (bayes-step), a model with a confidence head or one fitted with
+    one shared start keeps f_phi's own recurrence. A start block that is not a spread per theta entry is an ArtifactError.
     """
     block = meta.get("start")
-    if not isinstance(block, dict) or not isinstance(model, LearnedRuleModel) or model.cfg.simplex:
-        return None
+    if not isinstance(block, dict) or not isinstance(model, LearnedRuleModel) or model.cfg.simplex or model.cfg.confidence > 0:
+        return None  # a confidence head scores commands at its own beta^_t, which the filter's measurement does not model
     std = block.get("std")
-    if not isinstance(std, dict):
-        return None
-    values = torch.tensor([float(std[name]) for name in task.layout.names], dtype=torch.float64)
-    return CommandFilter(task, model, values.clamp_min(1e-6))
+    try:
+        values = torch.tensor([float(std[name]) for name in task.layout.names], dtype=torch.float64)  # type: ignore[index]
+    except (KeyError, TypeError, ValueError):
+        values = torch.tensor([math.nan])
+    if values.shape != (task.layout.dim,) or not bool(torch.isfinite(values).all()) or bool((values < 0).any()):
+        raise ArtifactError(f"model.json's start.std is {std}, expected a spread >= 0 for each of {list(task.layout.names)}; "
+                            "fix: re-run `midle fit` with --force")
+    return CommandFilter(task, model, values.clamp_min(1e-6))  # a spread of 0 (best epoch 0): the filter is f_phi's recurrence
 
 
 def filtered_thetas(belief: CommandFilter, seq: Sequences) -> Tensor:

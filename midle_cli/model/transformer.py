@@ -191,7 +191,7 @@ class LearningDynamicsModel(nn.Module):
         is read afresh from the history at every t, so a start of its own would not carry over).
         """
         if start_offset is not None:
-            raise ValueError("a start of each episode's own needs a recurrent f_phi (model_config.arch rule, gradient or gradient-step)")
+            raise ValueError("a start of each episode's own needs a recurrent f_phi (model_config.arch rule, gradient, gradient-step or bayes-step)")
         B, T, _ = steps.shape
         h = torch.cat([self.start.expand(B, 1, -1), self.encoder(steps)], dim=1)  # (B, T + 1, d_model)
         h = h + sinusoid(torch.arange(T + 1, device=steps.device), self.cfg.d_model)

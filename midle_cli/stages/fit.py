@@ -212,6 +212,9 @@ def run(
     if cfg.arch == "bayes-step":
         check_evidence_frame(task, seq, source)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
+    if cfg.start == "episode" and len(train_idx) < 2:
+        raise InvalidInputError(f"{source}: fit.start=episode measures how far starts spread over the training episodes, and "
+                                f"{len(train_idx)} is too few; fix: give demos of at least 3 episodes or --set fit.start=shared")
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed, start=cfg.start)
     model, curve, best, members = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress)
@@ -223,7 +226,7 @@ def run(
     scores = per_episode.cpu().tolist()
     meta: dict[str, Any] = {
         "task": TaskRecord.of(task).to_json(),
-        "theta_names": list(task.layout.names), "train": dataclasses.asdict(tcfg), "best_epoch": best,
+        "theta_names": list(task.layout.names), "train": _train_block(tcfg), "best_epoch": best,
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
@@ -239,6 +242,14 @@ def run(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def _train_block(tcfg: TrainConfig) -> dict[str, Any]:
+    """model.json's train block: a shared start keeps the block of models made before fit.start existed."""
+    block = dataclasses.asdict(tcfg)
+    if block["start"] == "shared":
+        del block["start"]
+    return block
 
 
 def _start_block(model: FPhi, task: Task) -> dict[str, Any]:

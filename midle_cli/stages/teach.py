@@ -127,8 +127,8 @@ def policy_id(resolved: Resolved[TeachConfig], store: Store, model_id: str) -> s
         ignored = ("planner", "mpc", *WARM_START)  # a PPO policy keeps the id it had before planners and warm starts
     else:
         ignored = ("planner",)  # the planner PPO clones is part of what it learnt
-    if cfg.belief == "filter":
-        ignored = (*ignored, "belief")  # the default keeps the ids policies had before the setting existed
+    if cfg.belief == "filter" or MODE[cfg.baseline] != "model":
+        ignored = (*ignored, "belief")  # the default keeps the ids of before; a robot that reads no f_phi has no belief to choose
     identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in ignored}}
     return artifact_id(KIND, STAGE, identity, policy_inputs(store, model_id), [])
 
@@ -157,8 +157,9 @@ def run(
     info: dict[str, Any] = {
         "baseline": cfg.baseline, "mode": mode, "task": TaskRecord.of(task).to_json(),
         "learner": learner.to_json() if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
-        "belief": cfg.belief,
     }
+    if cfg.belief != "filter" and mode == "model":
+        info["belief"] = cfg.belief  # absent: filter, so a default policy keeps the policy.json of before the setting
     if cfg.planner == "mpc" or cfg.warm_start == "mpc":
         _check_planner(cfg, task, mode, learner)
     if cfg.planner == "mpc":
