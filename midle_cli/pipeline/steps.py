@@ -326,7 +326,10 @@ def setting(chain: Chain) -> str:
         return f"{chain.task}, logs{extra}"
     cfg = learner_config(build_task(chain.task, chain.task_values), chain.learner, chain.learner_values)
     source = RULE_SOURCES.get(cfg.name) or f"the paper's threshold variant of the {cfg.rule} rule ({RULE_SOURCES[cfg.rule]})"
-    return f"{chain.task}, {cfg.name}: {source}{extra}"
+    fit = chain.settings.get("fit", {})
+    form = [f"f_phi {fit['arch']}"] if "arch" in fit else []
+    form += ["a start per episode"] if fit.get("start") == "episode" else []
+    return f"{chain.task}, {cfg.name}: {source}{extra}" + (f"; {', '.join(form)}" if form else "")
 
 
 def paper_step(ctx: Context, study: str, sources: list[paper.Source]) -> Outcome:
