@@ -14,7 +14,9 @@ starting from theta^_0 = f_phi's start and Sigma_0 = diag(start_std^2). f_phi's 
 deterministic, so the only uncertainty carried is the start's: as commands accumulate Sigma
 shrinks and the belief settles on f_phi's own recurrence from this person's start. H_t is held
 fixed within the update (its change with theta is O(1) against J'HJ's O(beta)); iterating the
-update (Gauss-Newton on the posterior) changed the arm's tracking error by under 0.002.
+update (Gauss-Newton on the posterior) changed the arm's tracking error by under 0.002. Where
+f_phi holds an entry at its bound, F's row is the identity rather than the clip's 0, so the
+entry keeps its variance and later commands can still move it.
 """
 
 from __future__ import annotations
