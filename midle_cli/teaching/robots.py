@@ -31,9 +31,13 @@ class ModelTracker:
 
     def __init__(self, model: FPhi, episodes: int, belief: CommandFilter | None = None):
         self.model, self.belief = model.eval(), belief
-        self._filtered: Belief | None = belief.begin(episodes) if belief is not None else None
-        with torch.no_grad():
-            self.theta, self.cache = (self._filtered.theta, self._filtered.cache) if self._filtered is not None else model.begin(episodes)
+        self._filtered: Belief | None = None  # the filter's whole belief, where there is a filter
+        if belief is not None:
+            self._filtered = belief.begin(episodes)
+            self.theta, self.cache = self._filtered.theta, self._filtered.cache
+        else:
+            with torch.no_grad():
+                self.theta, self.cache = model.begin(episodes)
 
     def current(self, theta: Tensor) -> Tensor:
         """The estimate the robot acts on (the true theta is ignored)."""
@@ -41,7 +45,8 @@ class ModelTracker:
 
     def observe(self, state: TaskState, u_h: Tensor, next_state: TaskState) -> None:
         """Feed one observed step."""
-        if self.belief is not None and self._filtered is not None:
+        if self._filtered is not None:
+            assert self.belief is not None
             self._filtered = self.belief.observe(self._filtered, state, u_h, next_state)
             self.theta, self.cache = self._filtered.theta, self._filtered.cache
             return
