@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
+from midle_cli.config import SimulateConfig  # noqa: E402
 from midle_cli.reporting.paper import table as claims_table  # noqa: E402
 from midle_cli.tasks import task_class  # noqa: E402
 
@@ -90,12 +91,15 @@ def label(chain: pipeline.Chain) -> str:
     learner = chain.learner or task_class(chain.task).default_learner
     given = [f"task.{k}={v}" for k, v in chain.task_values.items() if k != "name"]
     given += [f"learner.{k}={v}" for k, v in chain.learner_values.items() if k != "name"]
+    demos = chain.settings.get("simulate", {}).get("episodes", SimulateConfig.episodes)
+    given += [f"{demos} demos"] if demos != SimulateConfig.episodes else []
     arch = chain.settings.get("fit", {}).get("arch")
     given += [f"fit.arch={arch}"] if arch else []
     start = chain.settings.get("fit", {}).get("start")
     given += [f"fit.start={start}"] if start else []
     planner = chain.settings.get("teach", {}).get("planner")
     given += [f"teach.planner={planner}"] if planner else []
+    given += [f"teach.mpc.{k}={v}" for k, v in chain.settings.get("teach", {}).get("mpc", {}).items()]
     belief = chain.settings.get("teach", {}).get("belief")
     given += [f"teach.belief={belief}"] if belief else []
     given += [f"round {chain.rounds} of Dyna"] if chain.rounds > 1 else []

@@ -68,6 +68,16 @@ def test_settings_say_where_each_learning_rule_comes_from(tmp_path: Path) -> Non
                       "robot-arm, prediction-error: the authors' later code"]
 
 
+def test_settings_name_a_model_predictive_robot_and_its_horizon(tmp_path: Path) -> None:
+    path = tmp_path / "s.toml"
+    chain = '[[chain]]\nname = "c"\nstages = ["simulate", "fit", "teach"]\ntask = "preference-influence"\n[chain.teach]\nplanner = "mpc"\n'
+    path.write_text(chain)
+    assert setting(pipeline.load(path).chains[0]).endswith("; model-predictive robots, 10-step plans")
+    path.write_text(chain + "[chain.teach.mpc]\nhorizon = 40\n")
+    assert setting(pipeline.load(path).chains[0]) == ("preference-influence, likelihood: the paper's rule, theta + eta grad P(u | x; theta); "
+                                                      "model-predictive robots, 40-step plans")
+
+
 def test_a_study_with_paper_ends_in_one_paper_artifact(study_store, tmp_path: Path) -> None:
     path, source, first = study_store
     store = copy_store(source, tmp_path / "store")  # the shared study's store, run already: only the paper step is new

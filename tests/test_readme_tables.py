@@ -117,7 +117,7 @@ def test_the_stage_table_predicts_the_time_from_the_math_core_alone(generator) -
 
 
 
-def test_a_rows_label_names_the_model_form_the_planner_and_the_dyna_round(generator, tmp_path: Path) -> None:
+def test_a_rows_label_names_the_demos_the_model_form_the_planner_its_settings_and_the_dyna_round(generator, tmp_path: Path) -> None:
     from midle_cli import pipeline
 
     study = tmp_path / "study.toml"
@@ -128,3 +128,9 @@ def test_a_rows_label_names_the_model_form_the_planner_and_the_dyna_round(genera
     study.write_text(study.read_text().replace("rounds = 3\n", ""))
     plain = pipeline.load(study).chains[0]
     assert generator.label(plain) == "robot-arm, prediction-error, fit.arch=rule, teach.planner=mpc, seed 1"
+    study.write_text(study.read_text() + "[chain.teach.mpc]\nhorizon = 40\n")
+    planned = pipeline.load(study).chains[0]
+    assert generator.label(planned) == "robot-arm, prediction-error, fit.arch=rule, teach.planner=mpc, teach.mpc.horizon=40, seed 1"
+    study.write_text(study.read_text() + "[chain.simulate]\nepisodes = 200\n")
+    more = pipeline.load(study).chains[0]
+    assert generator.label(more) == "robot-arm, prediction-error, 200 demos, fit.arch=rule, teach.planner=mpc, teach.mpc.horizon=40, seed 1"

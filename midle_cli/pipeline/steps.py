@@ -22,6 +22,7 @@ from midle_cli.errors import MidleError
 from midle_cli.learners import learner_config
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import MODEL_BASELINES, SOURCES, Chain
+from midle_cli.planning import PlannerSettings
 from midle_cli.settings import Layers, Resolved, build_task
 from midle_cli.stages import evaluate, fit, ingest, paper, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
@@ -329,6 +330,9 @@ def setting(chain: Chain) -> str:
     fit = chain.settings.get("fit", {})
     form = [f"f_phi {fit['arch']}"] if "arch" in fit else []
     form += ["a start per episode"] if fit.get("start") == "episode" else []
+    teach = chain.settings.get("teach", {})
+    if teach.get("planner") == "mpc":
+        form += [f"model-predictive robots, {teach.get('mpc', {}).get('horizon', PlannerSettings.horizon)}-step plans"]
     return f"{chain.task}, {cfg.name}: {source}{extra}" + (f"; {', '.join(form)}" if form else "")
 
 

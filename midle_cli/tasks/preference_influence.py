@@ -34,6 +34,12 @@ Why the task is built this way (measured at seed 0 with the task's closed-form L
   larger gain lowers task cost 2.824 -> 2.789 and theta-error AUC 61.7 -> 59.1, yet raises the
   return by only 0.0024 (-2.9976 -> -2.9952), while PPO's return moves by 0.03-0.1 between
   checkpoints: the reward hardly separates a learning-aware from a static assistant.
+- What a planner can win (``teach --planner mpc``; evaluation seeds 0-3 x 10 episodes). Assisting a
+  human who holds Q* from the first step costs 2.158, one who starts at Q = I 2.204 (per-seed means
+  spread by 0.004): 2 %, the most any teaching can take off the task cost. A plan of 10 steps, half
+  a reach, sees none of it (Learning Assist through f_phi 2.203); one of 40, a cycle of the two
+  goals, so that what is taught on this reach pays on the next visit of each goal, 2.179 against
+  Static Assist's 2.202 (claims chain ``preference-mpc``).
 
 Learners: ``likelihood`` (the paper's gradient rule, trace-preserving; eta = 0.01: a robot that
 executes u*(Q*) moves Q_zz from 1.0 to 0.26 within one episode, while under Passive theta drifts
