@@ -55,9 +55,9 @@ GRADIENT_ARCHS = ("gradient", "gradient-step")
 RECURRENT_ARCHS = ("rule", *GRADIENT_ARCHS, "bayes-step")
 """The forms whose theta_t carries over from theta_0 (a start of each episode's own is meaningful there)."""
 Predictor = Callable[[Tensor, Tensor, Tensor], Tensor]
+"""The human's one-step prediction in the goal's frame: (theta (B, d), x_t - x_g (B, n), uH_t (B, m)) -> x^_{t+1} - x_g (B, n)."""
 Evidence = Callable[[Tensor, Tensor], Tensor]
 """A Bayesian learner's evidence from a step in the goal's frame: (x_t - x_g (B, n), x_{t+1} - x_g (B, n)) -> log P(u_t | x_t; theta_k) (B, K)."""
-"""The human's one-step prediction in the goal's frame: (theta (B, d), x_t - x_g (B, n), uH_t (B, m)) -> x^_{t+1} - x_g (B, n)."""
 EDGE = 1e-4
 """The gradient form keeps theta this share of its range inside the bounds, where the sigmoid of z is still invertible."""
 

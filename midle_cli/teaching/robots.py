@@ -31,10 +31,9 @@ class ModelTracker:
 
     def __init__(self, model: FPhi, episodes: int, belief: CommandFilter | None = None):
         self.model, self.belief = model.eval(), belief
-        self._filtered: Belief | None = None  # the filter's whole belief, where there is a filter
+        self.cov: Tensor | None = None  # the filter's covariance of theta^_t, where there is a filter
         if belief is not None:
-            self._filtered = belief.begin(episodes)
-            self.theta, self.cache = self._filtered.theta, self._filtered.cache
+            self.theta, self.cov, self.cache = belief.begin(episodes)
         else:
             with torch.no_grad():
                 self.theta, self.cache = model.begin(episodes)
@@ -45,10 +44,8 @@ class ModelTracker:
 
     def observe(self, state: TaskState, u_h: Tensor, next_state: TaskState) -> None:
         """Feed one observed step."""
-        if self._filtered is not None:
-            assert self.belief is not None
-            self._filtered = self.belief.observe(self._filtered, state, u_h, next_state)
-            self.theta, self.cache = self._filtered.theta, self._filtered.cache
+        if self.belief is not None and self.cov is not None:
+            self.theta, self.cov, self.cache = self.belief.observe(Belief(self.theta, self.cov, self.cache), state, u_h, next_state)
             return
         with torch.no_grad():
             features = self.model.features(state.x, u_h, next_state.x, state.goal)
