@@ -13,15 +13,17 @@ from conftest import invoke, run_json
 from test_episode_starts import as_learner, step_model
 from test_gradient_rule import demo_rollout
 
+from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.model import ModelConfig, ModelEnsemble, build_model, goal_relative_predictor, set_feature_scale
 from midle_cli.model.belief import CommandFilter, command_filter
-from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot
+from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, TrueLearning
 from midle_cli.planning.mpc import mean_command
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.tasks import TASKS, Task, TaskState
+from midle_cli.teaching.metrics import step_metrics
 from midle_cli.teaching.robots import ModelTracker
 
 PHYSICAL = ["lunar-lander", "robot-arm"]
@@ -180,6 +182,39 @@ def test_the_planner_filters_observed_steps_and_plans_through_f_phi_alone() -> N
     assert planned.cov is None
     expected = FittedLearning(task, model).update(robot.s, state, u_h, u_h, next_state)
     assert torch.allclose(planned.theta, expected.theta)
+
+
+@pytest.mark.slow
+def test_on_the_arm_a_planner_with_the_learners_own_rule_but_not_the_persons_start_stays_above_the_oracle() -> None:
+    """What the start's uncertainty alone costs the model-predictive teacher (evaluate's people, 5 seeds x 10 episodes).
+
+    f_phi is the learner's exact step. Started where every evaluated person starts it plans as the Oracle does;
+    started at the demos' spread of starts (what the filter of a model fitted with a start per episode assumes) it reads
+    the start from commands that pin B weakly, and its theta-error AUC stays more than 15 % above the Oracle's.
+    """
+    task = TASKS["robot-arm"]()
+    learner = Learner(task, learner_config(task, None))
+    seeds = list(range(5))
+
+    def auc(make: object) -> float:
+        draws = Draws.blocks(seeds)
+        state, theta0 = task.initial(10 * len(seeds), draws, demo=False)
+        model, start, true_theta = make(theta0)  # type: ignore[operator]
+        robot = PlanningRobot(Planner(task, model, PlannerSettings(), 0.5), start, true_theta)
+        traj = rollout(task, learner, robot, state, theta0, task.steps, 0.5, draws)
+        return float(step_metrics(task, traj).theta_error.sum(1).mean())
+
+    def fitted(std: float):
+        model = exact_model(task)
+        f = FittedLearning(task, model, CommandFilter(task, model, torch.full((task.layout.dim,), std, dtype=torch.float64)))
+        return lambda theta0: (f, f.begin(theta0.shape[0]), False)
+
+    truth = TrueLearning(task, learner)
+    oracle = auc(lambda theta0: (truth, learner.init(theta0), True))
+    known = auc(fitted(1e-6))
+    unknown = auc(fitted(float(spread_std(task)[0])))
+    assert abs(known / oracle - 1.0) < 0.01, (known, oracle)
+    assert unknown / oracle > 1.15, (unknown, oracle)
 
 
 def test_the_filter_refuses_a_prior_that_is_not_a_spread() -> None:
