@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
@@ -19,11 +21,11 @@ from midle_cli.learners import Learner, learner_config
 from midle_cli.model import ModelConfig, ModelEnsemble, build_model, goal_relative_predictor, set_feature_scale
 from midle_cli.model.belief import CommandFilter, command_filter
 from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, TrueLearning
-from midle_cli.planning.mpc import mean_command
+from midle_cli.planning.mpc import LearningModel, mean_command
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.tasks import TASKS, Task, TaskState
-from midle_cli.teaching.metrics import step_metrics
+from midle_cli.teaching.metrics import episode_summary, step_metrics
 from midle_cli.teaching.robots import ModelTracker
 
 PHYSICAL = ["lunar-lander", "robot-arm"]
@@ -196,23 +198,22 @@ def test_on_the_arm_a_planner_with_the_learners_own_rule_but_not_the_persons_sta
     learner = Learner(task, learner_config(task, None))
     seeds = list(range(5))
 
-    def auc(make: object) -> float:
+    def auc(model: LearningModel, start: Callable[[torch.Tensor], Any], true_theta: bool) -> float:
+        """Evaluate's theta-error AUC, its episodes and draws, for a planner through ``model`` from ``start(theta_0)``."""
         draws = Draws.blocks(seeds)
         state, theta0 = task.initial(10 * len(seeds), draws, demo=False)
-        model, start, true_theta = make(theta0)  # type: ignore[operator]
-        robot = PlanningRobot(Planner(task, model, PlannerSettings(), 0.5), start, true_theta)
+        robot = PlanningRobot(Planner(task, model, PlannerSettings(), 0.5), start(theta0), true_theta)
         traj = rollout(task, learner, robot, state, theta0, task.steps, 0.5, draws)
-        return float(step_metrics(task, traj).theta_error.sum(1).mean())
+        return float(episode_summary(step_metrics(task, traj)).theta_error_auc.mean())
 
-    def fitted(std: float):
+    def exact(std: float) -> FittedLearning:
         model = exact_model(task)
-        f = FittedLearning(task, model, CommandFilter(task, model, torch.full((task.layout.dim,), std, dtype=torch.float64)))
-        return lambda theta0: (f, f.begin(theta0.shape[0]), False)
+        return FittedLearning(task, model, CommandFilter(task, model, torch.full((task.layout.dim,), std, dtype=torch.float64)))
 
-    truth = TrueLearning(task, learner)
-    oracle = auc(lambda theta0: (truth, learner.init(theta0), True))
-    known = auc(fitted(1e-6))
-    unknown = auc(fitted(float(spread_std(task)[0])))
+    truth, known_start, spread_start = TrueLearning(task, learner), exact(1e-6), exact(float(spread_std(task)[0]))
+    oracle = auc(truth, learner.init, True)
+    known = auc(known_start, lambda theta0: known_start.begin(theta0.shape[0]), False)
+    unknown = auc(spread_start, lambda theta0: spread_start.begin(theta0.shape[0]), False)
     assert abs(known / oracle - 1.0) < 0.01, (known, oracle)
     assert unknown / oracle > 1.15, (unknown, oracle)
 
