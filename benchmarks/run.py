@@ -170,22 +170,23 @@ def _lander_demos(episodes: int = 50) -> tuple[LunarLander, Any]:
 
 
 def _lander_model(task: LunarLander) -> Any:
-    from midle_cli.model import LearningDynamicsModel, ModelConfig
+    from midle_cli.model import ModelConfig
+    from midle_cli.model.forms.transformer import TransformerForm
 
     layout = task.layout
     torch.manual_seed(0)
-    return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
+    return TransformerForm(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
 
 
 @bench
 def fit() -> dict[str, Any]:
     """One epoch of the default fit on 50 x 20-step lunar-lander demos (40 train, 10 validation)."""
-    from midle_cli.model import TrainConfig, set_feature_scale, train
+    from midle_cli.model import TrainConfig, train
 
     task, seq = _lander_demos()
     train_seq, val_seq = seq.select(torch.arange(40)), seq.select(torch.arange(40, 50))
     model = _lander_model(task)
-    set_feature_scale(model, train_seq)
+    model.set_feature_scale(train_seq)
     torch.set_num_threads(1)
     seconds = best_of(lambda: train(model, task, train_seq, val_seq, TrainConfig(epochs=1)), repeats=3)
     torch.set_num_threads(2)
@@ -196,7 +197,8 @@ def fit() -> dict[str, Any]:
 @bench
 def fit_g1() -> dict[str, Any]:
     """One epoch of the default fit on G1-sized demos: 100 simulated arm episodes of 360 frames (80 train, 20 validation)."""
-    from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, TrainConfig, set_feature_scale, train
+    from midle_cli.model import ModelConfig, Sequences, TrainConfig, train
+    from midle_cli.model.forms.transformer import TransformerForm
     from midle_cli.tasks.robot_arm import RobotArm
 
     task, episodes, steps = RobotArm(), 100, 360
@@ -208,8 +210,8 @@ def fit_g1() -> dict[str, Any]:
     train_seq, val_seq = seq.select(torch.arange(80)), seq.select(torch.arange(80, 100))
     layout = task.layout
     torch.manual_seed(0)
-    model = LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
-    set_feature_scale(model, train_seq)
+    model = TransformerForm(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex))
+    model.set_feature_scale(train_seq)
     torch.set_num_threads(1)
     seconds = best_of(lambda: train(model, task, train_seq, val_seq, TrainConfig(epochs=1)), repeats=2)
     torch.set_num_threads(2)
@@ -222,16 +224,16 @@ def teach_env() -> dict[str, Any]:
     """The batched teaching env with f_phi in the loop (64 envs) against the same env one environment at a time."""
     import numpy as np
 
-    from midle_cli.teaching import TeachingEnv, TeachingVecEnv
+    from midle_cli.teaching import TeachingEnv, TeachingVecEnv, human_model
 
     task = LunarLander()
-    model = _lander_model(task)
+    human = human_model("fitted", task, f_phi=_lander_model(task))
     torch.set_num_threads(1)
-    vec = TeachingVecEnv(task, "model", 0.5, 64, seed=0, model=model)
+    vec = TeachingVecEnv(task, human, 0.5, 64, seed=0)
     vec.reset()
     zeros = np.zeros((64, 1), np.float32)
     batched = best_of(lambda: [vec.step(zeros) for _ in range(40)], repeats=3) / (40 * 64)
-    env = TeachingEnv(task, "model", 0.5, seed=0, model=model)
+    env = TeachingEnv(task, human, 0.5, seed=0)
     env.reset()
     one = np.zeros(1, np.float32)
     single = best_of(lambda: [env.step(one) if not env.step(one)[2] else env.reset() for _ in range(20)], repeats=3) / 40
@@ -244,13 +246,14 @@ def ppo() -> dict[str, Any]:
     """Environment steps per second of PPO training in the batched env (the default teach settings)."""
     from midle_cli.config import TeachConfig
     from midle_cli.stages.teach import _train
+    from midle_cli.teaching import human_model
 
     task = LunarLander()
     model = _lander_model(task)
     cfg = TeachConfig(timesteps=20_480)
     torch.set_num_threads(1)
     start = time.perf_counter()
-    _train(cfg, task, "model", model, None, None)
+    _train(cfg, task, human_model("fitted", task, f_phi=model, members=True), model, None)
     seconds = time.perf_counter() - start
     torch.set_num_threads(2)
     return {"ppo_steps_per_s": cfg.timesteps / seconds}
@@ -259,9 +262,10 @@ def ppo() -> dict[str, Any]:
 @bench
 def mpc() -> dict[str, Any]:
     """One re-planning step of the default MPC Oracle on the arm for 64 episodes at once, against the same plans one episode at a time."""
-    from midle_cli.planning import Planner, PlannerSettings, TrueLearning
+    from midle_cli.planning import Planner, PlannerSettings
     from midle_cli.tasks.base import TaskState
     from midle_cli.tasks.robot_arm import RobotArm
+    from midle_cli.teaching.human import TrueModel
 
     task, episodes, alone = RobotArm(), 64, 4
     learner = Learner(task, learner_config(task, None))
@@ -270,7 +274,7 @@ def mpc() -> dict[str, Any]:
     ls = learner.init(theta0)
     u_h = learner.act(ls, state, g)
     settings = PlannerSettings()
-    planner = Planner(task, TrueLearning(task, learner), settings, 0.5)
+    planner = Planner(task, TrueModel(task, learner), settings, 0.5)
     start = torch.zeros(episodes, settings.horizon, task.m, dtype=torch.float64)
     torch.set_num_threads(1)
     batched = best_of(lambda: planner.plan(ls, state, u_h, start), repeats=2) / episodes

@@ -24,6 +24,7 @@ from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
 from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
 from midle_cli.cli_common import errors as _errors
+from midle_cli.cli_help import SettingsHelp
 from midle_cli.errors import EXIT_INTERNAL, EXIT_USAGE, UsageError
 
 if TYPE_CHECKING:
@@ -123,23 +124,23 @@ def _root(
 
 
 # ---- stages ---------------------------------------------------------------------------
-@app.command()
+@app.command(cls=SettingsHelp)
 @_errors
 def simulate(
     task: str = typer.Option(None, "--task", help="lunar-lander, robot-arm, goal-influence or preference-influence."),
     task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="likelihood, prediction-error, threshold or bayes (default: the task's)."),
-    episodes: int = typer.Option(None, "--episodes", help="Number of demonstrations [default: 50]."),
+    episodes: int = typer.Option(None, "--episodes", help="Number of demonstrations [default: {simulate.episodes}]."),
     steps: int = typer.Option(None, "--steps", help="Steps per episode [default: the task's]."),
-    seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: 0]."),
-    alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: 0.5]."),
-    physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: linear]."),
-    robot: str = typer.Option(None, "--robot", help="Demos' robot: structured, noise or switching [default: structured]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: {simulate.seed}]."),
+    alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: {simulate.alpha}]."),
+    physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: {simulate.physics}]."),
+    robot: str = typer.Option(None, "--robot", help="Demos' robot: structured, noise or switching [default: {simulate.robot}]."),
     policy: list[str] = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random); starts as in evaluate. "
                                      "Repeatable for a user study: one per dynamics."),
     condition: list[str] = typer.Option(None, "--condition", help="User study: a condition such as active-teaching/bias-x (repeatable)."),
-    participants: int = typer.Option(None, "--participants", help="User study: simulated participants [default: 10]."),
-    trials: int = typer.Option(None, "--trials", help="User study: episodes per participant and condition [default: 3]."),
+    participants: int = typer.Option(None, "--participants", help="User study: simulated participants [default: {simulate.participants}]."),
+    trials: int = typer.Option(None, "--trials", help="User study: episodes per participant and condition [default: {simulate.trials}]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -164,7 +165,7 @@ def simulate(
     run_stage("simulate", "wrote", as_json, lambda bar: stage.run(resolved, st, policy=policy, force=force, progress=bar))
 
 
-@app.command()
+@app.command(cls=SettingsHelp)
 @_errors
 def fit(
     demos: list[str] = typer.Option(
@@ -172,10 +173,10 @@ def fit(
     ),
     task: str = typer.Option(None, "--task", help="Expected task of the demos (an error if they are another)."),
     task_file: Path = TaskFileOpt,
-    epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: 50]."),
-    ensemble: int = typer.Option(None, "--ensemble", help="Members K of the model, each fitted to a bootstrap resample [default: 1]."),
-    seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: 0]."),
-    device: str = typer.Option(None, "--device", help="cpu or cuda [default: cpu]."),
+    epochs: int = typer.Option(None, "--epochs", help="Training epochs [default: {fit.epochs}]."),
+    ensemble: int = typer.Option(None, "--ensemble", help="Members K of the model, each fitted to a bootstrap resample [default: {fit.ensemble}]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of weights, split and shuffling [default: {fit.seed}]."),
+    device: str = typer.Option(None, "--device", help="cpu or cuda [default: {fit.device}]."),
     init_from: str = typer.Option(None, "--init-from", help="Fine-tune this model artifact (e.g. 'latest') instead of starting afresh."),
     episodes_where: list[str] = typer.Option(None, "--episodes-where", help="Keep episodes with COLUMN=VALUE (repeatable)."),
     score_only: bool = typer.Option(False, "--score-only", help="Score --demos under --model and flag out-of-distribution episodes."),
@@ -226,17 +227,18 @@ def predict(
     emit(result.as_json(), as_json, _stage_text(result, "predicted"))
 
 
-@app.command()
+@app.command(cls=SettingsHelp)
 @_errors
 def teach(
     model: str = typer.Option(None, "--model", help="model artifact f_phi: id, prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the model (an error if it is another)."),
     task_file: Path = TaskFileOpt,
     baseline: str = typer.Option(None, "--baseline", help="active-teach, learning-assist, oracle or static-assist."),
-    timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: 150000]."),
-    n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: 64]."),
-    seed: int = typer.Option(None, "--seed", help="Seed of environments and PPO [default: 0]."),
-    planner: str = typer.Option(None, "--planner", help="ppo (train a policy network) or mpc (plan at run time; teach.mpc.*) [default: ppo]."),
+    timesteps: int = typer.Option(None, "--timesteps", help="PPO environment steps [default: {teach.timesteps}]."),
+    n_envs: int = typer.Option(None, "--n-envs", help="Environments stepped together [default: {teach.n_envs}]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of environments and PPO [default: {teach.seed}]."),
+    planner: str = typer.Option(None, "--planner",
+                                help="ppo (train a policy network) or mpc (plan at run time; teach.mpc.*) [default: {teach.planner}]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -258,20 +260,20 @@ def teach(
     run_stage("teach", "trained", as_json, lambda bar: stage.run(resolved, st, model=art, force=force, progress=bar))
 
 
-@app.command()
+@app.command(cls=SettingsHelp)
 @_errors
 def evaluate(
     policy: list[str] = typer.Option(None, "--policy", help="Policy artifacts to evaluate (repeatable) [default: the newest per baseline]."),
     task: str = typer.Option(None, "--task", help="Task whose policies to evaluate [default: the newest policy's]."),
     task_file: Path = TaskFileOpt,
     learner: str = typer.Option(None, "--learner", help="Evaluate against another learner family (robustness)."),
-    seeds: int = typer.Option(None, "--seeds", help="Seeds per baseline [default: 20]."),
-    seed: int = typer.Option(None, "--seed", help="First seed [default: 0]."),
-    episodes: int = typer.Option(None, "--episodes", help="Episodes per seed [default: 10]."),
-    physics: str = typer.Option(None, "--physics", help="linear or mujoco (robot-arm) [default: linear]."),
-    backend: str = typer.Option(None, "--backend", help="local (process pool) or dask [default: local]."),
+    seeds: int = typer.Option(None, "--seeds", help="Seeds per baseline [default: {evaluate.seeds}]."),
+    seed: int = typer.Option(None, "--seed", help="First seed [default: {evaluate.seed}]."),
+    episodes: int = typer.Option(None, "--episodes", help="Episodes per seed [default: {evaluate.episodes}]."),
+    physics: str = typer.Option(None, "--physics", help="linear or mujoco (robot-arm) [default: {evaluate.physics}]."),
+    backend: str = typer.Option(None, "--backend", help="local (process pool) or dask [default: {evaluate.backend}]."),
     scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address, tcp://host:port."),
-    workers: int = typer.Option(None, "--workers", help="Processes or Dask workers [default: 2]."),
+    workers: int = typer.Option(None, "--workers", help="Processes or Dask workers [default: {evaluate.workers}]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -292,13 +294,13 @@ def evaluate(
     run_stage("evaluate", "evaluated", as_json, lambda bar: stage.run(resolved, st, policies=arts, force=force, progress=bar))
 
 
-@app.command()
+@app.command(cls=SettingsHelp)
 @_errors
 def ingest(
     paths: list[Path] = typer.Argument(None, readable=False, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
     task: str = typer.Option(None, "--task", help="Task the logs demonstrate (sets n, m and the theta layout)."),
     task_file: Path = TaskFileOpt,
-    format_: str = typer.Option(None, "--format", help="auto, csv, jsonl, lerobot, hdf5, rosbag or mcap [default: auto]."),
+    format_: str = typer.Option(None, "--format", help="auto, csv, jsonl, lerobot, hdf5, rosbag or mcap [default: {ingest.format}]."),
     mapping: Path = typer.Option(None, "--mapping", readable=False, help="Mapping file (TOML) naming the source's fields and units."),
     fps: float = typer.Option(None, "--fps", help="Grid rate in frames/s [default: 1/task.dt if set, else the source's]."),
     participant: str = typer.Option(None, "--participant", help="Participant of episodes whose source names none."),
@@ -335,14 +337,14 @@ def ingest(
     emit(result.as_json(), as_json, stage.summary_text(result))
 
 
-@app.command()
+@app.command(cls=SettingsHelp)
 @_errors
 def report(
     evaluation: list[str] = typer.Option(None, "--evaluation", help="evaluation artifact: id, unique prefix, folder or 'latest'; "
                                          "repeat it to pool evaluations of several pipeline seeds (H2-H5 per evaluation and pooled)."),
     model: str = typer.Option(None, "--model", help="model artifact (fit curve, H1, theta predictions): id, prefix, folder or 'latest'."),
     demos: str = typer.Option(None, "--demos", help="demos artifact (true vs predicted theta, user-study analysis)."),
-    format_: str = typer.Option(None, "--format", help="Documents, comma-separated: md, html, json [default: md,html,json]."),
+    format_: str = typer.Option(None, "--format", help="Documents, comma-separated: md, html, json [default: {report.formats}]."),
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     store: Path = StoreOpt,
@@ -373,13 +375,13 @@ def report(
 @_errors
 def render(
     ref: str = typer.Argument(..., help="demos or evaluation artifact: id, unique prefix or folder."),
-    episode: int = typer.Option(0, "--episode", help="Episode to draw [default: 0]."),
+    episode: int = typer.Option(0, "--episode", show_default=True, help="Episode to draw."),
     out: Path = typer.Option(None, "--out", readable=False, help="FILE.png (a strip of frames) or FILE.gif (one frame per step)."),
     baseline: str = typer.Option(None, "--baseline", help="Evaluation only: the baseline whose episode to draw."),
     seed: int = typer.Option(None, "--seed", help="Evaluation only: the evaluation seed."),
-    frames: int = typer.Option(6, "--frames", help="Pictures in a PNG strip [default: 6]."),
-    width: int = typer.Option(320, "--width", help="Pixels per picture, across [default: 320]."),
-    height: int = typer.Option(240, "--height", help="Pixels per picture, down [default: 240]."),
+    frames: int = typer.Option(6, "--frames", show_default=True, help="Pictures in a PNG strip."),
+    width: int = typer.Option(320, "--width", show_default=True, help="Pixels per picture, across."),
+    height: int = typer.Option(240, "--height", show_default=True, help="Pixels per picture, down."),
     kind: str = typer.Option(None, "--kind", help="Kind to look in (demos or evaluation)."),
     store: Path = StoreOpt,
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --out file."),

@@ -7,20 +7,22 @@ themselves, their defaults and their valid ranges are here.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
-from midle_cli.model.rule import ARCHS, RECURRENT_ARCHS
-from midle_cli.model.train import START_FORMS
+from midle_cli.identity import counts, never
+from midle_cli.model import FORMS, SHARED, START_FORMS, form_of
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
-from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
+from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
+from midle_cli.teaching.human import BELIEFS, FILTER, filters
+from midle_cli.teaching.robot_kinds import planner_kind
 
 __all__ = [  # with the names code imported from here before the settings engine and the baselines moved out
     "MAX_SEED", "STAGE_CONFIGS", "EvaluateConfig", "FitConfig", "IngestConfig", "Layers", "ReportConfig", "Resolved",
@@ -35,10 +37,21 @@ MAX_ENSEMBLE = 64  # members of one model: each is a whole fit, so more is a mis
 TRAINING_BYTES_PER_WEIGHT = 16  # float32 weight, its gradient and Adam's two moments: a floor, activations come on top
 
 
+def _default(cls: type, name: str) -> str:
+    """A setting's default as a fix hint spells it (a list comma-separated), read from its field."""
+    value = next(f.default for f in fields(cls) if f.name == name)
+    return ",".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
+
+
 def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
     """A usage error unless ``seed`` is in 0..highest (the range the stage's generators take); ``why`` explains the range."""
     if not 0 <= seed <= highest:
         raise UsageError(f"{key} must be in 0..{highest}{f' ({why})' if why else ''}, got {seed}; fix: --seed 0")
+
+
+def _a_study(cfg: SimulateConfig) -> bool:
+    """Whether simulate runs a user study (it has conditions), whose settings then count: demos keep the ids of before."""
+    return bool(cfg.conditions)
 
 
 @dataclass(frozen=True)
@@ -57,11 +70,11 @@ class SimulateConfig:
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
     robot: str = "structured"
     """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
-    conditions: tuple[str, ...] = ()
+    conditions: tuple[str, ...] = field(default=(), metadata=counts(_a_study))
     """A simulated user study's conditions, e.g. active-teaching/bias-x, no-teaching/bias-y (empty: demos, not a study)."""
-    participants: int = 10
+    participants: int = field(default=10, metadata=counts(_a_study))
     """User study: simulated participants, each taking every condition (paper: 10 took the study)."""
-    trials: int = 3
+    trials: int = field(default=3, metadata=counts(_a_study))
     """User study: consecutive episodes per participant and condition (paper: 3 demos per condition)."""
 
     def validate(self) -> None:
@@ -69,12 +82,12 @@ class SimulateConfig:
         check_demo_robot(self.robot)
         if self.participants < 1 or self.trials < 1:
             raise UsageError(f"simulate.participants and simulate.trials must be >= 1, got {self.participants} and {self.trials}; "
-                             "fix: --participants 10 --trials 3")
+                             f"fix: --participants {_default(SimulateConfig, 'participants')} --trials {_default(SimulateConfig, 'trials')}")
         if self.episodes < 1:
-            raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes 50")
+            raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes {_default(SimulateConfig, 'episodes')}")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
         if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha 0.5")
+            raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha {_default(SimulateConfig, 'alpha')}")
         check_physics(self.task, self.physics)
 
 
@@ -111,7 +124,7 @@ class IngestConfig:
     """Shortest episode kept, in frames; shorter pieces are quarantined."""
     assets: str | None = None
     """Folder of the mesh files named in an HDF5 demo's model_file; None: replay without mesh geometry."""
-    max_rows: int = 10_000_000
+    max_rows: int = field(default=10_000_000, metadata=counts(never))
     """Most source rows one run reads (data rows, lines, HDF5 steps, messages), counted before parsing; more is refused (exit 3)."""
 
     def validate(self) -> None:
@@ -126,11 +139,11 @@ class IngestConfig:
             if value is not None and not value > 0:
                 raise UsageError(f"ingest.{key} must be > 0, got {value}; fix: --set ingest.{key}=<positive number>")
         if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha=0.5")
+            raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha={_default(IngestConfig, 'alpha')}")
         if self.min_frames < 1:
             raise UsageError(f"ingest.min_frames must be >= 1, got {self.min_frames}")
         if self.max_rows < 1:
-            raise UsageError(f"ingest.max_rows must be >= 1, got {self.max_rows}; fix: --set ingest.max_rows=10000000")
+            raise UsageError(f"ingest.max_rows must be >= 1, got {self.max_rows}; fix: --set ingest.max_rows={_default(IngestConfig, 'max_rows')}")
 
 
 @dataclass(frozen=True)
@@ -168,7 +181,7 @@ class FitConfig:
     g(step_t, theta_t)), gradient (rule, with g also reading the gradient of the human's prediction error at theta_t) or
     gradient-step (that gradient alone times a learned per-entry step: a gradient learner whose step and start are fitted) or
     bayes-step (a belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood)."""
-    start: str = "shared"
+    start: str = field(default=SHARED, metadata=counts(lambda c: c.start != SHARED))
     """theta_0 of the episodes: shared (one for every episode) or episode (each training episode fits a start of its own, the
     model's start is their mean, and validation episodes are scored from starts fitted to their own commands; recurrent
     forms only: rule, gradient, gradient-step, bayes-step). Demos whose people began with different beliefs need it: with one shared start
@@ -181,17 +194,18 @@ class FitConfig:
     """Held-out episodes simulated with the demos' learner to score f_phi's response to another robot (0: none)."""
     response_robot: str = "auto"
     """Their robot: auto (switching; structured for switching demos), structured, noise or switching."""
-    ensemble: int = 1
+    ensemble: int = field(default=1, metadata=counts(lambda c: c.ensemble != 1))
     """Members K: K > 1 fits K models, member k on a bootstrap resample of the training episodes with seed + k (1: one model)."""
-    confidence: bool = False
+    confidence: bool = field(default=False, metadata=counts(lambda c: c.confidence))
     """f_phi also predicts the human's rationality beta_hat_t per step, and the fit's likelihood uses it (false: the task's beta)."""
-    confidence_floor: float = 0.01
+    confidence_floor: float = field(default=0.01, metadata=counts(lambda c: c.confidence))
     """Lowest beta_hat_t / beta the confidence head may give (keeps log beta_hat finite; the fit sets where it sits)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if not 0.0 < self.confidence_floor < 1.0:
-            raise UsageError(f"fit.confidence_floor must be in (0, 1), got {self.confidence_floor}; fix: --set fit.confidence_floor=0.01")
+            raise UsageError(f"fit.confidence_floor must be in (0, 1), got {self.confidence_floor}; "
+                             f"fix: --set fit.confidence_floor={_default(FitConfig, 'confidence_floor')}")
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         check_seed("fit.seed", self.seed, MAX_SEED)
@@ -200,25 +214,26 @@ class FitConfig:
         for key, value in positive.items():
             if value < 1:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
-        if self.arch not in ARCHS:
-            raise UsageError(f"fit.arch must be one of {', '.join(ARCHS)}, got '{self.arch}'; fix: --set fit.arch=transformer")
-        if self.arch == "bayes-step" and self.confidence:
-            raise UsageError("fit.arch=bayes-step reads the human's rationality from its fitted temperature, so it takes no confidence "
+        form = form_of(self.arch)
+        if self.confidence and not form.confidence:
+            raise UsageError(f"fit.arch={self.arch} reads the human's rationality from its fitted temperature, so it takes no confidence "
                              "head; fix: --set fit.confidence=false")
         if self.start not in START_FORMS:
             raise UsageError(f"fit.start must be one of {', '.join(START_FORMS)}, got '{self.start}'; fix: --set fit.start=shared")
-        if self.start == "episode" and self.arch not in RECURRENT_ARCHS:
-            raise UsageError(f"fit.start=episode needs a recurrent f_phi ({', '.join(RECURRENT_ARCHS)}), fit.arch is {self.arch}, whose theta_t "
+        if self.start == "episode" and not form.recurrent:
+            recurrent = ", ".join(f.name for f in FORMS.values() if f.recurrent)
+            raise UsageError(f"fit.start=episode needs a recurrent f_phi ({recurrent}), fit.arch is {self.arch}, whose theta_t "
                              "is read afresh from the history at every step; fix: --set fit.arch=gradient (or fit.start=shared)")
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:
-            raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr=0.003")
+            raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr={_default(FitConfig, 'lr')}")
         if not 0.0 < self.val_fraction < 1.0:
             raise UsageError(f"fit.val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.response_episodes < 0 or self.response_robot not in ("auto", *DEMO_ROBOTS):
             raise UsageError(f"fit.response_episodes must be >= 0 and fit.response_robot one of auto, {', '.join(DEMO_ROBOTS)}, got "
-                             f"{self.response_episodes} and '{self.response_robot}'; fix: --set fit.response_episodes=50")
+                             f"{self.response_episodes} and '{self.response_robot}'; "
+                             f"fix: --set fit.response_episodes={_default(FitConfig, 'response_episodes')}")
         if not 0.0 < self.ood_quantile < 1.0:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
         if not 1 <= self.ensemble <= MAX_ENSEMBLE:
@@ -234,7 +249,8 @@ class FitConfig:
             raise UsageError(
                 f"fit.d_model = {self.d_model}, fit.d_ff = {self.d_ff}, fit.n_layers = {self.n_layers} make {weights:.3g} weights, "
                 f"{need / 1e9:.3g} GB to train (weights, gradients and Adam's two moments in float32), more than this machine's "
-                f"{have / 1e9:.3g} GB; fix: smaller fit.d_model, fit.d_ff or fit.n_layers (default 64, 128, 2)"
+                f"{have / 1e9:.3g} GB; fix: smaller fit.d_model, fit.d_ff or fit.n_layers (default "
+                f"{_default(FitConfig, 'd_model')}, {_default(FitConfig, 'd_ff')}, {_default(FitConfig, 'n_layers')})"
             )
         if self.device not in ("cpu", "cuda"):
             raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
@@ -243,7 +259,18 @@ class FitConfig:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
 
 
-WARM_STARTS = ("none", "mpc")
+NO_WARM_START = "none"
+WARM_STARTS = (NO_WARM_START, "mpc")
+
+
+def _trains_network(cfg: TeachConfig) -> bool:
+    """Whether teach.planner trains a network (PPO), whose settings then count."""
+    return planner_kind(cfg.planner).network
+
+
+def _warm_started(cfg: TeachConfig) -> bool:
+    """Whether a trained network starts from the teach.mpc planner's behaviour, whose settings then count."""
+    return _trains_network(cfg) and cfg.warm_start != NO_WARM_START
 
 
 @dataclass(frozen=True)
@@ -254,41 +281,41 @@ class TeachConfig:
     """active-teach / learning-assist (plan with f_phi), oracle (the true learner), static-assist (theta fixed)."""
     task: str | None = None
     """Expected task of the model; None accepts the model's own."""
-    timesteps: int = 150_000
+    timesteps: int = field(default=150_000, metadata=counts(_trains_network))
     """PPO environment steps (the authors' later code trains 150k)."""
-    n_envs: int = 64
+    n_envs: int = field(default=64, metadata=counts(_trains_network))
     """Environments stepped together."""
     seed: int = 0
     """Seed of the environments and of PPO."""
     alpha: float = 0.5
     """Shared-control weight of the robot (paper: 0.5)."""
-    n_steps: int = 32
+    n_steps: int = field(default=32, metadata=counts(_trains_network))
     """PPO rollout length per environment between updates."""
-    batch_size: int = 512
+    batch_size: int = field(default=512, metadata=counts(_trains_network))
     """PPO mini-batch size."""
-    n_epochs: int = 10
+    n_epochs: int = field(default=10, metadata=counts(_trains_network))
     """PPO epochs per update."""
-    learning_rate: float = 3e-4
+    learning_rate: float = field(default=3e-4, metadata=counts(_trains_network))
     """PPO Adam step size."""
-    gamma: float = 0.99
+    gamma: float = field(default=0.99, metadata=counts(_trains_network))
     """Discount factor."""
-    ent_coef: float = 0.0
+    ent_coef: float = field(default=0.0, metadata=counts(_trains_network))
     """Entropy bonus."""
-    net_arch: tuple[int, ...] = (64, 64)
+    net_arch: tuple[int, ...] = field(default=(64, 64), metadata=counts(_trains_network))
     """Hidden layers of the policy and value networks."""
-    planner: str = "ppo"
+    planner: str = field(default="ppo", metadata=counts(lambda c: not _trains_network(c)))
     """ppo (train a policy network, the paper's) or mpc (plan every step at run time through the human model, teach.mpc.*)."""
-    mpc: PlannerSettings = PlannerSettings()
+    mpc: PlannerSettings = field(default=PlannerSettings(), metadata=counts(lambda c: not _trains_network(c) or _warm_started(c)))
     """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc, or PPO's warm start)."""
-    warm_start: str = "none"
+    warm_start: str = field(default="none", metadata=counts(_warm_started))
     """PPO's start: none (SB3's random network) or mpc (clone the teach.mpc planner's rollouts in the MDP first)."""
-    warm_start_episodes: int = 128
+    warm_start_episodes: int = field(default=128, metadata=counts(_warm_started))
     """mpc warm start: planner episodes rolled out in the MDP (whole batches of n_envs)."""
-    warm_start_epochs: int = 200
+    warm_start_epochs: int = field(default=200, metadata=counts(_warm_started))
     """mpc warm start: regression epochs over the planner's steps (mini-batches of batch_size)."""
-    warm_start_std: float = 0.3
+    warm_start_std: float = field(default=0.3, metadata=counts(_warm_started))
     """mpc warm start: the actor's std after cloning, in action bounds (PPO's exploration while it fine-tunes)."""
-    belief: str = "filter"
+    belief: str = field(default=FILTER, metadata=counts(lambda c: not filters(c.belief) and BASELINES[c.baseline].reads_f_phi))
     """What the robot believes about the person's theta_t when it runs (active-teach, learning-assist): filter (f_phi fitted
     with fit.start=episode: each person's start is inferred from their commands by an extended Kalman filter through f_phi;
     an ensemble, a bayes-step belief, a confidence head or any other f_phi: its own recurrence) or model (f_phi's own
@@ -309,15 +336,15 @@ class TeachConfig:
         check_seed("teach.seed", self.seed, 2**32 - self.n_envs)  # PPO seeds numpy (32-bit) with seed + env index
         if self.batch_size < 2:
             raise UsageError(f"teach.batch_size must be >= 2 (PPO normalises advantages over each mini-batch), got {self.batch_size}; "
-                             "fix: --set teach.batch_size=512")
+                             f"fix: --set teach.batch_size={_default(TeachConfig, 'batch_size')}")
         if any(width < 1 for width in self.net_arch):
-            raise UsageError(f"teach.net_arch widths must be >= 1, got {list(self.net_arch)}; fix: --set teach.net_arch=[64,64]")
+            raise UsageError(f"teach.net_arch widths must be >= 1, got {list(self.net_arch)}; "
+                             f"fix: --set teach.net_arch=[{_default(TeachConfig, 'net_arch')}]")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
         if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
             raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
-        if self.planner not in ("ppo", "mpc"):
-            raise UsageError(f"teach.planner must be one of ppo, mpc, got '{self.planner}'; fix: --planner ppo")
+        planner_kind(self.planner)  # an unknown name is a usage error listing the kinds
         if self.warm_start not in WARM_STARTS:
             raise UsageError(f"teach.warm_start must be one of {', '.join(WARM_STARTS)}, got '{self.warm_start}'; fix: --set teach.warm_start=none")
         for key, ok, rng in (("warm_start_episodes", self.warm_start_episodes >= 1, ">= 1"),
@@ -328,7 +355,6 @@ class TeachConfig:
         self.mpc.validate()
 
 
-BELIEFS = ("filter", "model")
 REPORT_FORMATS = ("md", "html", "json")
 
 
@@ -386,13 +412,13 @@ class EvaluateConfig:
     """True physics: linear or mujoco (robot-arm only)."""
     random_scale: float | None = None
     """Std of the Random baseline's perturbation of uH; None: the task's assist_scale."""
-    backend: str = "local"
+    backend: str = field(default="local", metadata=counts(never))
     """Where jobs run: local (process pool) or dask; results are identical."""
-    scheduler: str | None = None
+    scheduler: str | None = field(default=None, metadata=counts(never))
     """Dask scheduler address (tcp://host:port); None: a LocalCluster on 127.0.0.1."""
-    workers: int = 2
+    workers: int = field(default=2, metadata=counts(never))
     """Processes (local) or Dask workers to start."""
-    connect_timeout: float = 10.0
+    connect_timeout: float = field(default=10.0, metadata=counts(never))
     """Seconds to wait for the Dask scheduler at ``scheduler`` to answer before giving up."""
 
     def validate(self) -> None:
@@ -400,7 +426,8 @@ class EvaluateConfig:
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         if not self.connect_timeout > 0:  # also refuses nan
-            raise UsageError(f"evaluate.connect_timeout must be > 0 seconds, got {self.connect_timeout}; fix: --set evaluate.connect_timeout=10")
+            raise UsageError(f"evaluate.connect_timeout must be > 0 seconds, got {self.connect_timeout}; "
+                             f"fix: --set evaluate.connect_timeout={_default(EvaluateConfig, 'connect_timeout')}")
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")

@@ -26,6 +26,7 @@ import tomllib
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import UsageError
+from midle_cli.identity import recorded
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.setting_tables import split_tables
 from midle_cli.tasks import DEFAULT_TASK, Task, task_class
@@ -50,12 +51,16 @@ class Resolved(Generic[C]):
     """The learner (simulate only; None for the other stages)."""
 
     def as_dict(self, stage_name: str, every_key: bool = False) -> dict[str, Any]:
-        """Plain, JSON-able form used for ids and manifests; ``every_key`` (`midle config show`) keeps empty learner keys."""
+        """Plain, JSON-able form recorded in manifests; ``every_key`` (`midle config show`) keeps empty learner keys."""
         out: dict[str, Any] = {stage_name: dataclasses.asdict(self.stage)}
         out["task"] = TaskRecord.of(self.task).settings()
         if self.learner is not None:
             out["learner"] = dataclasses.asdict(self.learner) if every_key else self.learner.to_json()
         return out
+
+    def identity(self, stage_name: str) -> dict[str, Any]:
+        """What an artifact id hashes: ``as_dict`` with the stage's settings as they count (identity.recorded)."""
+        return {**self.as_dict(stage_name), stage_name: recorded(self.stage)}
 
 
 # ---------------------------------------------------------------------------------------

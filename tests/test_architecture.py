@@ -205,3 +205,98 @@ def test_the_readme_layout_names_every_folder_and_module() -> None:
     places += [p.name for p in PACKAGE.glob("*.py") if p.stem not in ("__init__", "__main__")]
     missing = sorted(p for p in places if f"`{p}`" not in layout)
     assert not missing, f"README 'Code layout' does not name {missing}"
+
+
+def module_name(path: Path, root: Path = PACKAGE) -> str:
+    """The dotted name of a file of the package at ``root`` (a package's __init__.py is the package)."""
+    parts = path.relative_to(root.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(root: Path = PACKAGE) -> dict[str, set[str]]:
+    """{module: the package's modules it imports}, from every import statement wherever it stands (lazy and TYPE_CHECKING ones
+    too). ``from pkg import name`` counts as importing ``pkg.name`` where that is a module, else ``pkg``; a module importing
+    its own package's __init__ (which runs anyway) does not count."""
+    files = {module_name(p, root): p for p in sorted(root.rglob("*.py"))}
+
+    def owner(name: str) -> str | None:
+        while name and name not in files:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    head = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(head + ([base] if base else []))
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names]
+            else:
+                continue
+            found |= {t for t in map(owner, targets) if t and t != name and not name.startswith(t + ".")}
+        graph[name] = found
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (Tarjan's algorithm, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, edges = work[-1]
+            w = next(edges, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph.get(w, ())))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                group = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    group.append(w)
+                    if w == v:
+                        break
+                if len(group) > 1:
+                    out.append(sorted(group))
+    return out
+
+
+def test_no_two_files_of_the_package_import_each_other_even_indirectly() -> None:
+    cycles = import_cycles(import_graph())
+    assert not cycles, f"import loops: {cycles}"
+
+
+def test_the_loop_check_sees_a_lazy_loop(tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from pkg import b\n")
+    (pkg / "b.py").write_text("def f():\n    from pkg.c import g\n")
+    (pkg / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.a import x\n")
+    (pkg / "d.py").write_text("import pkg\nfrom . import a\n")
+    assert import_cycles(import_graph(pkg)) == [["pkg.a", "pkg.b", "pkg.c"]]

@@ -18,15 +18,14 @@ from test_gradient_rule import demo_rollout
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import ModelConfig, ModelEnsemble, build_model, goal_relative_predictor, set_feature_scale
+from midle_cli.model import ModelConfig, ModelEnsemble, build_model
 from midle_cli.model.belief import CommandFilter, command_filter
-from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, TrueLearning
-from midle_cli.planning.mpc import LearningModel, mean_command
+from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.tasks import TASKS, Task, TaskState
+from midle_cli.teaching.human import FittedModel, HumanModel, TrueModel, mean_command
 from midle_cli.teaching.metrics import episode_summary, step_metrics
-from midle_cli.teaching.robots import ModelTracker
 
 PHYSICAL = ["lunar-lander", "robot-arm"]
 
@@ -35,7 +34,7 @@ def exact_model(task: Task, seq_task: Task | None = None):
     """A gradient-step f_phi holding the task learner's own step, started at the task's theta_0, standardised on its demos."""
     _, seq = demo_rollout(seq_task or task, 8, 10)
     model = step_model(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     as_learner(model, task, torch.tensor(task.theta_0, dtype=torch.float64))
     return model
 
@@ -107,11 +106,13 @@ def test_people_who_start_apart_are_tracked_better_by_the_filter(name: str) -> N
     traj = rollout(task, learner, RandomCorrection(task, task.assist_scale, g), state, theta0, task.steps, 0.5, g)
     errors = {}
     for label, filt in (("recurrence", None), ("filter", CommandFilter(task, model, spread_std(task)))):
-        tracker = ModelTracker(model, E, filt)
+        tracker = FittedModel(task, model, filt)
+        s = tracker.begin(theta0)
         err = []
         for t in range(task.steps):
-            err.append((tracker.current(traj.theta[:, t]) - traj.theta[:, t]).abs().mean())
-            tracker.observe(*step_at(traj, t))
+            err.append((tracker.theta(s) - traj.theta[:, t]).abs().mean())
+            state_t, u_h_t, next_t = step_at(traj, t)
+            s = tracker.observe(s, state_t, u_h_t, u_h_t, next_t)
         errors[label] = float(torch.stack(err).mean())
     assert errors["filter"] < 0.6 * errors["recurrence"], errors
 
@@ -121,11 +122,14 @@ def test_a_start_known_exactly_leaves_f_phi_as_it_is() -> None:
     task = TASKS["robot-arm"]()
     model = exact_model(task)
     traj, _ = demo_rollout(task, 5, 12, seed=2)
-    plain, filtered = ModelTracker(model, 5), ModelTracker(model, 5, CommandFilter(task, model, torch.full((4,), 1e-7, dtype=torch.float64)))
+    plain, filtered = FittedModel(task, model), FittedModel(task, model, CommandFilter(task, model, torch.full((4,), 1e-7, dtype=torch.float64)))
+    start = torch.zeros(5, 4, dtype=torch.float64)  # a fitted model starts from its own theta_0
+    p, f = plain.begin(start), filtered.begin(start)
     for t in range(12):
-        plain.observe(*step_at(traj, t))
-        filtered.observe(*step_at(traj, t))
-        assert torch.allclose(plain.theta.double(), filtered.theta, atol=1e-5)
+        state, u_h, next_state = step_at(traj, t)
+        with torch.no_grad():
+            p, f = plain.observe(p, state, u_h, u_h, next_state), filtered.observe(f, state, u_h, u_h, next_state)
+        assert torch.allclose(p.theta.double(), f.theta, atol=1e-5)
 
 
 def test_the_covariance_stays_symmetric_positive_and_theta_in_its_bounds() -> None:
@@ -165,7 +169,7 @@ def test_only_a_recurrent_model_fitted_with_a_start_per_episode_gets_a_filter() 
     assert command_filter(task, transformer, block) is None
     assert command_filter(task, ModelEnsemble([model, exact_model(task)]), block) is None
     confident = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="gradient-step", confidence=0.01),
-                            goal_relative_predictor(task))
+                            task)
     assert command_filter(task, confident, block) is None  # its commands are scored at beta^_t, which the filter does not model
 
 
@@ -173,16 +177,16 @@ def test_the_planner_filters_observed_steps_and_plans_through_f_phi_alone() -> N
     """PlanningRobot feeds observed steps to the filter (the covariance shrinks); a planned step moves by f_phi and keeps no covariance."""
     task = TASKS["lunar-lander"]()
     model = exact_model(task)
-    fitted = FittedLearning(task, model, CommandFilter(task, model, torch.tensor([0.29], dtype=torch.float64)))
+    fitted = FittedModel(task, model, CommandFilter(task, model, torch.tensor([0.29], dtype=torch.float64)))
     traj, _ = demo_rollout(task, 2, 3, seed=6)
-    robot = PlanningRobot(Planner(task, fitted, PlannerSettings(horizon=2, iterations=2), 0.5), fitted.begin(2), true_theta=False)
+    robot = PlanningRobot(Planner(task, fitted, PlannerSettings(horizon=2, iterations=2), 0.5), fitted.begin(torch.zeros(2, 1)))
     state, u_h, next_state = step_at(traj, 0)
     robot.act(0, state, u_h, traj.theta[:, 0])
     robot.observe(state, u_h, u_h, next_state)
     assert robot.s.cov is not None and float(robot.s.cov.max()) < 0.29**2
     planned = fitted.update(robot.s, state, u_h, u_h, next_state)
     assert planned.cov is None
-    expected = FittedLearning(task, model).update(robot.s, state, u_h, u_h, next_state)
+    expected = FittedModel(task, model).update(robot.s, state, u_h, u_h, next_state)
     assert torch.allclose(planned.theta, expected.theta)
 
 
@@ -198,22 +202,22 @@ def test_on_the_arm_a_planner_with_the_learners_own_rule_but_not_the_persons_sta
     learner = Learner(task, learner_config(task, None))
     seeds = list(range(5))
 
-    def auc(model: LearningModel, start: Callable[[torch.Tensor], Any], true_theta: bool) -> float:
+    def auc(model: HumanModel, start: Callable[[torch.Tensor], Any]) -> float:
         """Evaluate's theta-error AUC, its episodes and draws, for a planner through ``model`` from ``start(theta_0)``."""
         draws = Draws.blocks(seeds)
         state, theta0 = task.initial(10 * len(seeds), draws, demo=False)
-        robot = PlanningRobot(Planner(task, model, PlannerSettings(), 0.5), start(theta0), true_theta)
+        robot = PlanningRobot(Planner(task, model, PlannerSettings(), 0.5), start(theta0))
         traj = rollout(task, learner, robot, state, theta0, task.steps, 0.5, draws)
         return float(episode_summary(step_metrics(task, traj)).theta_error_auc.mean())
 
-    def exact(std: float) -> FittedLearning:
+    def exact(std: float) -> FittedModel:
         model = exact_model(task)
-        return FittedLearning(task, model, CommandFilter(task, model, torch.full((task.layout.dim,), std, dtype=torch.float64)))
+        return FittedModel(task, model, CommandFilter(task, model, torch.full((task.layout.dim,), std, dtype=torch.float64)))
 
-    truth, known_start, spread_start = TrueLearning(task, learner), exact(1e-6), exact(float(spread_std(task)[0]))
-    oracle = auc(truth, learner.init, True)
-    known = auc(known_start, lambda theta0: known_start.begin(theta0.shape[0]), False)
-    unknown = auc(spread_start, lambda theta0: spread_start.begin(theta0.shape[0]), False)
+    truth, known_start, spread_start = TrueModel(task, learner), exact(1e-6), exact(float(spread_std(task)[0]))
+    oracle = auc(truth, learner.init)
+    known = auc(known_start, known_start.begin)
+    unknown = auc(spread_start, spread_start.begin)
     assert abs(known / oracle - 1.0) < 0.01, (known, oracle)
     assert unknown / oracle > 1.15, (unknown, oracle)
 
@@ -240,7 +244,7 @@ def test_teach_belief_picks_the_robots_belief_and_its_default_keeps_policy_ids(s
     task = TASKS["lunar-lander"]()
     spec = {"baseline": "active-teach", "seed": 0, "seeds": [0], "episodes": 2, "alpha": 0.5,
             "model": str(Path(fit["artifact"]["path"]))}
-    robots = {name: baseline_robot({**spec, "policy": art["artifact"]["path"]}, task, torch.ones(2, 1))
+    robots = {name: baseline_robot({**spec, "policy": art["artifact"]["path"], "info": info(art)}, task, torch.ones(2, 1))
               for name, art in (("filter", plain), ("model", recurrence))}
     assert isinstance(robots["filter"].planner.model.belief, CommandFilter)
     assert robots["model"].planner.model.belief is None

@@ -16,18 +16,19 @@ from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.draws import Draws
-from midle_cli.model import LearningDynamicsModel, ModelConfig, ModelEnsemble
+from midle_cli.model import ModelConfig, ModelEnsemble
 from midle_cli.model.ensemble import bootstrap
+from midle_cli.model.forms.transformer import TransformerForm
 from midle_cli.stages import fit as fit_stage
 from midle_cli.stages.common import model_task
 from midle_cli.tasks import TASKS
-from midle_cli.teaching import TeachingMDP, TeachingVecEnv
+from midle_cli.teaching import TeachingMDP, TeachingVecEnv, human_model
 
 
-def member(task, seed: int) -> LearningDynamicsModel:
+def member(task, seed: int) -> TransformerForm:
     layout = task.layout
     torch.manual_seed(seed)
-    model = LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, d_model=16, d_ff=32,
+    model = TransformerForm(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, d_model=16, d_ff=32,
                                               encoder_hidden=16))
     for p in model.head.parameters():  # an untrained head outputs nearly the middle of the bounds for every seed: spread them
         p.data.normal_(0.0, 0.5)
@@ -157,9 +158,9 @@ def test_teach_draws_one_member_per_episode_from_the_episodes_streams() -> None:
     N = 24
     runs = []
     for _ in range(2):
-        mdp = TeachingMDP(task, "model", 0.5, Draws.per_row(range(7, 7 + N)), model=ens)
+        mdp = TeachingMDP(task, human_model("fitted", task, f_phi=ens, members=True), 0.5, Draws.per_row(range(7, 7 + N)))
         mdp.reset()
-        assigned, thetas, steps = [mdp.member.clone()], [mdp.theta.clone()], []
+        assigned, thetas, steps = [mdp.s.member.clone()], [mdp.theta.clone()], []
         g = torch.Generator().manual_seed(3)
         for t in range(task.steps):
             state, u_h = mdp.state, mdp.u_h
@@ -167,7 +168,7 @@ def test_teach_draws_one_member_per_episode_from_the_episodes_streams() -> None:
             if t < task.steps - 1:
                 steps.append(ens.features(state.x, u_h, mdp.state.x, state.goal))
                 thetas.append(mdp.theta.clone())
-        assigned.append(mdp.member.clone())  # the episodes begun at the reset draw again
+        assigned.append(mdp.s.member.clone())  # the episodes begun at the reset draw again
         runs.append((assigned, torch.stack(thetas, 1), torch.stack(steps, 1), result))
     (a1, th1, st1, _), (a2, th2, _, _) = runs
     assert torch.equal(a1[0], a2[0]) and torch.equal(th1, th2)  # the same seeds draw the same members
@@ -177,9 +178,9 @@ def test_teach_draws_one_member_per_episode_from_the_episodes_streams() -> None:
             own = ens.member(int(a1[0][i]))(st1[i : i + 1])[0, : th1.shape[1]]
             assert torch.allclose(th1[i], own, atol=1e-5)
     # env i's member comes from env i's own stream: a batch of other size draws the same for the rows it shares
-    few = TeachingVecEnv(task, "model", 0.5, 5, seed=7, model=ens)
+    few = TeachingVecEnv(task, human_model("fitted", task, f_phi=ens, members=True), 0.5, 5, seed=7)
     few.reset()
-    assert torch.equal(few.mdp.member, a1[0][:5])
+    assert torch.equal(few.mdp.s.member, a1[0][:5])
 
 
 def test_init_from_an_ensemble_needs_the_same_number_of_members(store: Path, tmp_path: Path) -> None:

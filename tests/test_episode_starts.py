@@ -12,17 +12,9 @@ from test_gradient_rule import demo_rollout, steps_of
 
 from midle_cli.artifacts import model_io
 from midle_cli.learners import learner_config
-from midle_cli.model import (
-    BayesStepModel,
-    GradientStepModel,
-    ModelConfig,
-    TrainConfig,
-    build_model,
-    goal_relative_predictor,
-    score,
-    set_feature_scale,
-    train,
-)
+from midle_cli.model import ModelConfig, TrainConfig, build_model, score, train
+from midle_cli.model.forms.bayes_step import BayesStepForm
+from midle_cli.model.forms.gradient import GradientStepForm
 from midle_cli.model.train import EpisodeStarts, _fit_validation_starts
 from midle_cli.stages.common import torch_threads
 from midle_cli.tasks import TASKS, Task, TaskState
@@ -30,16 +22,16 @@ from midle_cli.tasks import TASKS, Task, TaskState
 PHYSICAL = ["lunar-lander", "robot-arm"]
 
 
-def step_model(task: Task, seed: int = 0) -> GradientStepModel:
+def step_model(task: Task, seed: int = 0) -> GradientStepForm:
     layout = task.layout
     torch.manual_seed(seed)
     model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="gradient-step"),
-                        goal_relative_predictor(task))
-    assert isinstance(model, GradientStepModel)
+                        task)
+    assert isinstance(model, GradientStepForm)
     return model
 
 
-def as_learner(model: GradientStepModel, task: Task, theta0: torch.Tensor) -> None:
+def as_learner(model: GradientStepForm, task: Task, theta0: torch.Tensor) -> None:
     """Give the model the task learner's step (eta * step_scale, in G's units) and the start theta0 (d,)."""
     cfg = learner_config(task, None)
     scale = torch.tensor(cfg.step_scale or (1.0,) * task.layout.dim)
@@ -55,7 +47,7 @@ def test_with_the_learners_step_the_gradient_step_form_is_the_prediction_error_l
     task = TASKS[name]().replace(demo_theta0_spread=0.0)
     traj, seq = demo_rollout(task, 3, 12)
     model = step_model(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     as_learner(model, task, traj.theta[0, 0])
     theta = model(steps_of(model, seq))
     assert torch.allclose(theta[:, :-1], traj.theta, atol=2e-4)
@@ -68,7 +60,7 @@ def test_a_start_offset_moves_each_episode_from_its_own_theta0() -> None:
     traj, seq = demo_rollout(task, 4, 10)
     assert (traj.theta[:, 0] - traj.theta[0, 0]).abs().max() > 0.05  # the starts differ
     model = step_model(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     as_learner(model, task, torch.tensor(task.theta_0, dtype=torch.float64))
     low, high = model.low.double(), model.high.double()
     offset = (torch.logit((traj.theta[:, 0] - low) / (high - low)) - model.start_z().double()).float()
@@ -100,7 +92,7 @@ def test_fitting_the_validation_starts_leaves_f_phi_as_it_was() -> None:
     task = TASKS["lunar-lander"]()
     _, seq = demo_rollout(task, 4, 8)
     model = step_model(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     with torch.no_grad():
         model.gain.fill_(0.05)
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -121,7 +113,7 @@ def test_a_fit_with_a_start_per_episode_recovers_each_demos_theta0() -> None:
     traj, seq = demo_rollout(task, 40, task.steps, seed=5)
     train_seq, val_seq = seq.select(torch.arange(32)), seq.select(torch.arange(32, 40))
     model = step_model(task)
-    set_feature_scale(model, train_seq)
+    model.set_feature_scale(train_seq)
     with torch_threads(1):
         train(model, task, train_seq, val_seq, TrainConfig(epochs=40, patience=40, start="episode"))
     assert model.episode_starts is not None
@@ -138,7 +130,7 @@ def test_a_shared_start_fit_records_no_episode_starts() -> None:
     task = TASKS["lunar-lander"]()
     _, seq = demo_rollout(task, 6, 6)
     model = step_model(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     train(model, task, seq.select(torch.arange(4)), seq.select(torch.arange(4, 6)), TrainConfig(epochs=1))
     assert model.episode_starts is None
 
@@ -173,12 +165,11 @@ def test_fit_refuses_a_start_it_cannot_fit(store: Path, settings: list[str], mes
     assert result.exit_code == 2 and message in result.output and "Traceback" not in result.output
 
 
-def bayes_model(task: Task, seed: int = 0) -> BayesStepModel:
+def bayes_model(task: Task, seed: int = 0) -> BayesStepForm:
     layout = task.layout
     torch.manual_seed(seed)
-    model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="bayes-step"),
-                        evidence=task.goal_relative_evidence)
-    assert isinstance(model, BayesStepModel)
+    model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="bayes-step"), task)
+    assert isinstance(model, BayesStepForm)
     return model
 
 
@@ -186,7 +177,7 @@ def test_with_the_learners_temperature_and_prior_the_bayes_step_form_is_the_baye
     task = TASKS["goal-influence"]().replace(demo_theta0_spread=0.0)
     traj, seq = demo_rollout(task, 3, 12)
     model = bayes_model(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     with torch.no_grad():
         model.gain.fill_(learner_config(task, None).eta)
         model.head[-1].weight.zero_()
@@ -223,4 +214,4 @@ def test_a_bayes_step_model_reads_back_from_its_artifact(store: Path) -> None:
     out = run_json("fit", "--epochs", "10", "--set", "fit.arch=bayes-step", "--set", "fit.start=episode", "--store", str(store))
     assert out["best_epoch"] > 0
     model, meta = model_io.read(Path(out["artifact"]["path"]))
-    assert isinstance(model, BayesStepModel) and float(model.gain[0]) != 0.0 and meta["start"]["form"] == "episode"
+    assert isinstance(model, BayesStepForm) and float(model.gain[0]) != 0.0 and meta["start"]["form"] == "episode"

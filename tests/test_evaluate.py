@@ -72,7 +72,9 @@ def test_teach_writes_a_policy_and_is_up_to_date_the_second_time(study: Path) ->
     assert again["up_to_date"] and again["baseline"] == "oracle"
     policy = Path(again["artifact"]["path"])
     info = json.loads((policy / "policy.json").read_text())
-    assert info["mode"] == "true" and info["learner"]["name"] == "prediction-error" and (policy / "policy.pt").stat().st_size > 0
+    assert info["baseline"] == "oracle" and info["policy_type"] == "sb3-actor-critic"
+    assert "mode" not in info and "planner" not in info  # policy_type alone says what the policy is
+    assert info["learner"]["name"] == "prediction-error" and (policy / "policy.pt").stat().st_size > 0
     assert info["policy_type"] == "sb3-actor-critic" and not (policy / "policy.zip").exists()
 
 

@@ -15,32 +15,22 @@ from midle_cli.artifacts import model_io
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import (
-    GradientRuleModel,
-    ModelConfig,
-    Sequences,
-    TrainConfig,
-    build_model,
-    goal_relative_predictor,
-    score,
-    set_feature_scale,
-    train,
-)
+from midle_cli.model import ModelConfig, Sequences, TrainConfig, build_model, score, train
+from midle_cli.model.forms.gradient import GradientForm, check_goal_frame
 from midle_cli.rollout import RandomCorrection, Trajectory, rollout
 from midle_cli.stages.common import to_sequences, torch_threads
-from midle_cli.stages.fit import check_goal_frame
 from midle_cli.tasks import TASKS, Task, TaskState
 from midle_cli.tasks.goal_influence import GoalInfluence
 
 PHYSICAL = ["lunar-lander", "robot-arm"]
 
 
-def gradient_for(task: Task, seed: int = 0, **sizes) -> GradientRuleModel:
+def gradient_for(task: Task, seed: int = 0, **sizes) -> GradientForm:
     layout = task.layout
     torch.manual_seed(seed)
     cfg = ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="gradient", **sizes)
-    model = build_model(cfg, goal_relative_predictor(task))
-    assert isinstance(model, GradientRuleModel)
+    model = build_model(cfg, task)
+    assert isinstance(model, GradientForm)
     return model
 
 
@@ -53,15 +43,15 @@ def demo_rollout(task: Task, episodes: int, steps: int, seed: int = 0) -> tuple[
     return traj, seq
 
 
-def steps_of(model: GradientRuleModel, seq: Sequences) -> torch.Tensor:
+def steps_of(model: GradientForm, seq: Sequences) -> torch.Tensor:
     return model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
 
 
-def scaled_on_demos(task: Task, episodes: int, steps: int) -> tuple[Trajectory, Sequences, GradientRuleModel]:
+def scaled_on_demos(task: Task, episodes: int, steps: int) -> tuple[Trajectory, Sequences, GradientForm]:
     """Demos of the task's learner and a fresh gradient-form f_phi standardised on them."""
     traj, seq = demo_rollout(task, episodes, steps)
     model = gradient_for(task)
-    set_feature_scale(model, seq)
+    model.set_feature_scale(seq)
     return traj, seq, model
 
 
@@ -152,7 +142,7 @@ def test_storage_round_trip_rebuilds_the_prediction_from_the_recorded_task(tmp_p
     model_io.write(tmp_path, model, {"task": TaskRecord.of(task).to_json()}, [], {"episode_index": [0]})
     again, _ = model_io.read(tmp_path)
     steps = steps_of(model, seq)
-    assert isinstance(again, GradientRuleModel) and torch.equal(again(steps), model(steps))
+    assert isinstance(again, GradientForm) and torch.equal(again(steps), model(steps))
     default = gradient_for(TASKS["lunar-lander"]())
     default.load_state_dict(model.state_dict())
     assert not torch.allclose(default(steps), model(steps))  # the recorded A matters: the check above can fail
@@ -190,28 +180,28 @@ def test_a_fine_tune_follows_the_new_demos_task(tmp_path: Path) -> None:
 def test_the_gradient_form_needs_a_task_prediction_and_box_bounds() -> None:
     task = TASKS["robot-arm"]()
     cfg = ModelConfig(task.n, task.m, task.layout.low, task.layout.high, arch="gradient")
-    with pytest.raises(ValueError, match="needs the task's one-step prediction"):
+    with pytest.raises(ValueError, match="the gradient form of f_phi reads the task's constants; none was given"):
         build_model(cfg)
     belief = GoalInfluence()
     with pytest.raises(ValueError, match="box bounds"):
         build_model(ModelConfig(belief.n, belief.m, belief.layout.low, belief.layout.high, True, arch="gradient"),
-                    goal_relative_predictor(belief))
+                    belief)
 
 
 def test_fit_refuses_the_gradient_form_where_theta_is_not_in_the_prediction_or_the_goal_matters() -> None:
     belief = GoalInfluence()
     _, seq = demo_rollout(belief, 2, 4)
     with pytest.raises(UsageError, match="theta does not enter the human's prediction.*fix: --set fit.arch=rule"):
-        check_goal_frame(belief, seq, "demos d")
+        check_goal_frame(belief, seq, "demos d", "gradient")
     arm = TASKS["robot-arm"]()
     _, seq = demo_rollout(arm, 2, 4)
-    check_goal_frame(arm, seq, "demos d")  # the arm's dynamics do not depend on where the goal is
+    check_goal_frame(arm, seq, "demos d", "gradient")  # the arm's dynamics do not depend on where the goal is
     lander = TASKS["lunar-lander"]()
     _, seq = demo_rollout(lander, 2, 4)
-    check_goal_frame(lander, seq, "demos d")  # the lander's goal is the origin
+    check_goal_frame(lander, seq, "demos d", "gradient")  # the lander's goal is the origin
     moved = seq._replace(goal=seq.goal + 1.0, x=seq.x + 1.0, x_next=seq.x_next + 1.0)
     with pytest.raises(UsageError, match="depends on where the goal is"):
-        check_goal_frame(lander, moved, "demos d")
+        check_goal_frame(lander, moved, "demos d", "gradient")
 
 
 def test_fitting_the_gradient_form_tracks_theta_on_a_reduced_problem() -> None:
@@ -219,7 +209,7 @@ def test_fitting_the_gradient_form_tracks_theta_on_a_reduced_problem() -> None:
     _, seq = demo_rollout(task, 40, 30)
     train_seq, val_seq = seq.select(torch.arange(32)), seq.select(torch.arange(32, 40))
     model = gradient_for(task, encoder_hidden=32)
-    set_feature_scale(model, train_seq)
+    model.set_feature_scale(train_seq)
     with torch_threads(1):
         _, curve, best = train(model, task, train_seq, val_seq, TrainConfig(epochs=25, patience=25))
     assert curve[best].val_loglik > curve[0].val_loglik + 1.0
@@ -232,7 +222,7 @@ def test_the_cli_fits_the_gradient_form_and_refuses_it_on_goal_influence(tmp_pat
     run_json("simulate", "--task", "robot-arm", "--episodes", "6", "--steps", "8", "--store", str(store))
     out = run_json("fit", "--epochs", "2", "--set", "fit.arch=gradient", "--set", "fit.response_episodes=4", "--store", str(store))
     model, _ = model_io.read(Path(out["artifact"]["path"]))
-    assert isinstance(model, GradientRuleModel)
+    assert isinstance(model, GradientForm)
     bad = invoke("fit", "--epochs", "1", "--init-from", out["artifact"]["id"], "--set", "fit.arch=rule", "--store", str(store))
     assert bad.exit_code == 2 and "the model's form is gradient, fit.arch is rule; fix: --set fit.arch=gradient" in bad.stderr
     goal = tmp_path / "goal"

@@ -8,17 +8,8 @@ from model_steps import online_thetas, random_steps
 
 from midle_cli.corrections import demo_robot
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import (
-    LearningDynamicsModel,
-    ModelConfig,
-    Sequences,
-    TrainConfig,
-    build_model,
-    pad_episodes,
-    score,
-    set_feature_scale,
-    train,
-)
+from midle_cli.model import ModelConfig, Sequences, TrainConfig, build_model, pad_episodes, score, train
+from midle_cli.model.forms.transformer import TransformerForm
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.tasks import TASKS, TaskState
 from midle_cli.tasks.goal_influence import GoalInfluence
@@ -26,10 +17,10 @@ from midle_cli.tasks.goal_influence import GoalInfluence
 f64 = torch.float64
 
 
-def model_for(task, **sizes) -> LearningDynamicsModel:
+def model_for(task, **sizes) -> TransformerForm:
     layout = task.layout
     torch.manual_seed(0)
-    return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, **sizes))
+    return TransformerForm(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, **sizes))
 
 
 def test_shapes_and_bounds_for_every_task() -> None:
@@ -93,14 +84,14 @@ def test_training_raises_likelihood_and_tracks_theta_on_a_reduced_problem() -> N
     seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(40, 30, dtype=torch.bool), traj.theta)
     train_seq, val_seq = seq.select(torch.arange(32)), seq.select(torch.arange(32, 40))
     model = model_for(task, d_model=32, d_ff=64, encoder_hidden=32)
-    set_feature_scale(model, train_seq)
+    model.set_feature_scale(train_seq)
     _, curve, best = train(model, task, train_seq, val_seq, TrainConfig(epochs=25, patience=25))
     assert curve[best].val_loglik > curve[0].val_loglik + 1.0
     assert curve[best].theta_error <= 0.5 * curve[0].theta_error
     assert curve[best].theta_error <= 0.7 * curve[best].theta_error_reference
 
 
-def _with_confidence(task, plain: LearningDynamicsModel, arch: str, floor: float = 0.1) -> LearningDynamicsModel:
+def _with_confidence(task, plain: TransformerForm, arch: str, floor: float = 0.1) -> TransformerForm:
     """A model with a confidence head whose theta outputs carry ``plain``'s weights (the head's extra row kept as drawn)."""
     layout = task.layout
     torch.manual_seed(1)
@@ -169,7 +160,7 @@ def test_the_fitted_confidence_is_low_at_the_start_of_demos_whose_theta0_is_spre
         layout = task.layout
         torch.manual_seed(0)
         model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, arch="rule", encoder_hidden=32, confidence=0.01))
-        set_feature_scale(model, train_seq)
+        model.set_feature_scale(train_seq)
         train(model, task, train_seq, val_seq, TrainConfig(epochs=30, patience=30))
         with torch.no_grad():
             scale = score(model, task, val_seq).scale

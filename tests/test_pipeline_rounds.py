@@ -133,4 +133,4 @@ def test_rounds_of_a_planner_roll_out_and_replan_through_each_rounds_model(tmp_p
     rollouts = demos_io.read(st.find("demos", by["simulate round 2"]["id"]).path)
     assert set(rollouts.episodes["policy"]) == {by["teach active-teach"]["id"]}
     replanned = json.loads((st.find("policy", by["teach active-teach round 2"]["id"]).path / "policy.json").read_text())
-    assert replanned["planner"] == "mpc" and replanned["model"] == by["fit round 2"]["id"]
+    assert replanned["policy_type"] == "mpc" and replanned["model"] == by["fit round 2"]["id"]

@@ -18,10 +18,11 @@ from midle_cli.config import resolve
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, learner_config
-from midle_cli.planning import Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning, mean_command
+from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
 from midle_cli.rollout import rollout
 from midle_cli.settings import build_task
 from midle_cli.tasks import TaskState
+from midle_cli.teaching.human import StaticModel, TrueModel, mean_command
 from midle_cli.teaching.robots import PassiveRobot
 
 f64 = torch.float64
@@ -39,7 +40,7 @@ def _start(name: str, episodes: int, seed: int = 0):
 @pytest.mark.parametrize("name", ["robot-arm", "lunar-lander"])
 def test_planned_return_gradient_matches_finite_differences(name: str) -> None:
     task, learner, state, ls, u_h = _start(name, episodes=2)
-    planner = Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=3), alpha=0.5)
+    planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=3), alpha=0.5)
     z = 0.4 * torch.randn(2, 3, task.m, generator=torch.Generator().manual_seed(3), dtype=f64)
     zz = z.clone().requires_grad_(True)
     with torch.enable_grad():
@@ -82,14 +83,14 @@ def test_adam_and_cem_reach_the_closed_form_optimum_of_a_one_step_plan() -> None
     a_star = -(b * alpha * e + r * alpha * u_h) / (b**2 * alpha**2 + r * alpha**2 + alpha**2)
     for settings, tol in ((PlannerSettings(horizon=1, iterations=400, step_size=0.01), 1e-3),
                           (PlannerSettings(horizon=1, iterations=30, method="cem", samples=256, elites=16), 2e-2)):
-        planner = Planner(task, StaticLearning(task), settings, alpha)
+        planner = Planner(task, StaticModel(task), settings, alpha)
         z = planner.plan(theta0, state, u_h, torch.zeros(4, 1, 3, dtype=f64))
         assert torch.allclose(task.action_bound * z[:, 0], a_star, atol=tol * task.action_bound), settings.method
 
 
 def test_a_batch_is_planned_as_each_episode_alone() -> None:
     task, learner, state, ls, u_h = _start("robot-arm", episodes=3)
-    planner = Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=4, iterations=6), alpha=0.5)
+    planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=4, iterations=6), alpha=0.5)
     start = torch.zeros(3, 4, task.m, dtype=f64)
     together = planner.plan(ls, state, u_h, start)
     for e in range(3):
@@ -98,21 +99,34 @@ def test_a_batch_is_planned_as_each_episode_alone() -> None:
         assert torch.allclose(together[e : e + 1], alone, atol=1e-10)
 
 
-def test_the_plan_beats_not_intervening_on_its_own_objective() -> None:
-    task, learner, state, ls, u_h = _start("robot-arm", episodes=4)
-    planner = Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=5, iterations=10), alpha=0.5)
-    zero = torch.zeros(4, 5, task.m, dtype=f64)
-    z = planner.plan(ls, state, u_h, zero)
+def test_both_optimisers_find_a_brute_force_optimum_of_a_two_step_plan() -> None:
+    """The lander's true learner, horizon 2, one command: the return over a 61 x 61 grid of plans, searched exhaustively,
+    against what adam and cem find from a zero start."""
+    task, learner, state, ls, u_h = _start("lunar-lander", episodes=1, seed=4)
+    model = TrueModel(task, learner)
+    grid = torch.linspace(-1.0, 1.0, 61, dtype=f64)
+    z = torch.cartesian_prod(grid, grid).reshape(-1, 2, 1)  # (3721, H, m)
+    k = z.shape[0]
     with torch.no_grad():
-        gain = planner.predicted_return(ls, state, u_h, z) - planner.predicted_return(ls, state, u_h, zero)
-    assert (gain > 1e-4).all()
+        j = Planner(task, model, PlannerSettings(horizon=2), 0.5).predicted_return(
+            model.repeat(ls, k), TaskState(*(v.repeat_interleave(k, 0) for v in state)), u_h.repeat_interleave(k, 0), z)
+    best, where = float(j.max()), z[int(j.argmax())]
+    assert best > float(j[k // 2]) + 1e-3  # not intervening (the grid's centre) is clearly worse: the search has to find it
+    for settings in (PlannerSettings(horizon=2, iterations=200, step_size=0.05),
+                     PlannerSettings(horizon=2, iterations=40, method="cem", samples=256, elites=16)):
+        planner = Planner(task, model, settings, 0.5)
+        found = planner.plan(ls, state, u_h, torch.zeros(1, 2, 1, dtype=f64))
+        with torch.no_grad():
+            got = float(planner.predicted_return(ls, state, u_h, found)[0])
+        assert got >= best - 1e-4 * abs(best), (settings.method, got, best)  # at least the grid's best (grid step 1/30)
+        assert torch.allclose(found[0], where, atol=2.0 / 60 + 1e-6), (settings.method, found, where)
 
 
 def test_horizon_zero_is_passive_learn() -> None:
     task, learner, state, ls, _ = _start("robot-arm", episodes=3)
     theta0 = ls.theta
     runs = []
-    for robot in (PassiveRobot(), PlanningRobot(Planner(task, TrueLearning(task, learner), PlannerSettings(horizon=0), 0.5), ls, True)):
+    for robot in (PassiveRobot(), PlanningRobot(Planner(task, TrueModel(task, learner), PlannerSettings(horizon=0), 0.5), ls)):
         draws = Draws.shared(5)
         state0, theta0 = task.initial(3, draws, demo=False)
         runs.append(rollout(task, learner, robot, state0, theta0, 12, 0.5, draws))
@@ -124,8 +138,8 @@ def test_adam_cannot_plan_through_the_likelihood_learner() -> None:
     task = build_task("lunar-lander", {})
     learner = Learner(task, learner_config(task, "likelihood"))
     with pytest.raises(UsageError, match=r"teach.mpc.method=adam cannot plan through the likelihood learner.*teach.mpc.method=cem"):
-        Planner(task, TrueLearning(task, learner), PlannerSettings(), 0.5)
-    Planner(task, TrueLearning(task, learner), PlannerSettings(method="cem"), 0.5)  # cem needs no derivative
+        Planner(task, TrueModel(task, learner), PlannerSettings(), 0.5)
+    Planner(task, TrueModel(task, learner), PlannerSettings(method="cem"), 0.5)  # cem needs no derivative
 
 
 def test_mpc_settings_come_from_every_layer(tmp_path: Path) -> None:
@@ -165,7 +179,7 @@ def test_teach_records_a_planner_and_evaluate_runs_it_reproducibly_with_its_plan
     small = ("--planner", "mpc", "--set", "teach.mpc.horizon=2", "--set", "teach.mpc.iterations=2")
     folder = Path(policies[1]["artifact"]["path"])
     info = json.loads((folder / "policy.json").read_text())
-    assert info["planner"] == "mpc" and info["mpc"]["horizon"] == 2 and info["mode"] == "true"
+    assert info["policy_type"] == "mpc" and info["mpc"]["horizon"] == 2 and info["baseline"] == "oracle"
     assert sorted(p.name for p in folder.iterdir()) == ["manifest.json", "policy.json"]  # settings alone, no pickle
     ppo_settings = _midle("teach", "--baseline", "oracle", *small, "--timesteps", "99", *s)
     assert ppo_settings["up_to_date"]  # PPO's settings do not name a planner's policy
@@ -214,7 +228,7 @@ def test_a_job_of_several_seeds_gives_the_numbers_each_seed_gives_alone() -> Non
 
     task = build_task("robot-arm", {"steps": 5})
     spec = {"baseline": "passive-learn", "episodes": 3, "task": {"name": task.name, "steps": 5}, "alpha": 0.5, "physics": "linear",
-            "random_scale": None, "policy": None, "model": None, "learner": {"name": "prediction-error", "eta": 0.2}}
+            "random_scale": None, "policy": None, "info": None, "model": None, "learner": {"name": "prediction-error", "eta": 0.2}}
     together = run_job({**spec, "seed": 7, "seeds": [7, 8]})
     alone = [run_job({**spec, "seed": s, "seeds": [s]}) for s in (7, 8)]
     for key in ("theta", "u_h", "x", "episode", "t", "episode:theta_error_auc"):

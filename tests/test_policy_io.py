@@ -14,7 +14,7 @@ import torch
 from midle_cli.artifacts import policy_io
 from midle_cli.errors import ArtifactError
 from midle_cli.tasks import LunarLander
-from midle_cli.teaching import TeachingVecEnv
+from midle_cli.teaching import TeachingVecEnv, human_model
 
 
 class _Payload:
@@ -29,7 +29,7 @@ class _Payload:
 def ppo():
     from stable_baselines3 import PPO
 
-    env = TeachingVecEnv(LunarLander(), "static", 0.5, 4, seed=3)
+    env = TeachingVecEnv(LunarLander(), human_model("static", LunarLander()), 0.5, 4, seed=3)
     model = PPO("MlpPolicy", env, n_steps=16, batch_size=32, n_epochs=1, policy_kwargs={"net_arch": [8, 8]}, seed=3, device="cpu")
     model.learn(total_timesteps=64)
     return model

@@ -8,7 +8,8 @@ from scipy import stats
 
 from midle_cli.corrections import heldout_episodes, other_robot
 from midle_cli.learners import learner_config
-from midle_cli.model import LearningDynamicsModel, ModelConfig, Sequences, score
+from midle_cli.model import ModelConfig, Sequences, score
+from midle_cli.model.forms.transformer import TransformerForm
 from midle_cli.model.response import episode_change, response, sequence_response
 from midle_cli.tasks.goal_influence import GoalInfluence
 from midle_cli.tasks.robot_arm import RobotArm
@@ -46,7 +47,7 @@ def test_sequence_response_of_the_truth_itself_is_one() -> None:
     assert all(np.isnan(v) for v in sequence_response(theta, seq._replace(theta=None)).slope)
 
 
-class TimeCourse(LearningDynamicsModel):
+class TimeCourse(TransformerForm):
     """A stub f_phi that has learnt a time course and ignores what the robot does: theta^_t = theta_0 - 0.002 t."""
 
     def forward(self, steps: torch.Tensor) -> torch.Tensor:

@@ -13,17 +13,9 @@ from model_steps import online_thetas, random_steps
 from midle_cli.artifacts import model_io
 from midle_cli.errors import ArtifactError
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import (
-    LearnedRuleModel,
-    LearningDynamicsModel,
-    ModelConfig,
-    ModelEnsemble,
-    Sequences,
-    TrainConfig,
-    build_model,
-    set_feature_scale,
-    train,
-)
+from midle_cli.model import ModelConfig, ModelEnsemble, Sequences, TrainConfig, build_model, train
+from midle_cli.model.forms.rule import RuleForm
+from midle_cli.model.forms.transformer import TransformerForm
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.stages.common import torch_threads
 from midle_cli.tasks import TASKS
@@ -32,15 +24,15 @@ from midle_cli.tasks.goal_influence import GoalInfluence
 f64 = torch.float64
 
 
-def rule_for(task, seed: int = 0, **sizes) -> LearnedRuleModel:
+def rule_for(task, seed: int = 0, **sizes) -> RuleForm:
     layout = task.layout
     torch.manual_seed(seed)
     model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch="rule", **sizes))
-    assert isinstance(model, LearnedRuleModel)
+    assert isinstance(model, RuleForm)
     return model
 
 
-def with_random_rule(model: LearnedRuleModel, seed: int = 1) -> LearnedRuleModel:
+def with_random_rule(model: RuleForm, seed: int = 1) -> RuleForm:
     """The rule's last layer starts at zero (theta held); give it weights so that theta moves."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -107,19 +99,19 @@ def test_storage_round_trip_keeps_the_rule_and_old_models_read_as_transformers(t
     model_io.write(tmp_path, model, {}, [], {"episode_index": [0]})
     again, _ = model_io.read(tmp_path)
     s = random_steps(2, 5, model.cfg.step_features)
-    assert isinstance(again, LearnedRuleModel) and torch.equal(again(s), model(s))
+    assert isinstance(again, RuleForm) and torch.equal(again(s), model(s))
     meta = json.loads((tmp_path / model_io.META).read_text())
     del meta["model_config"]["arch"]
     (tmp_path / model_io.META).write_text(json.dumps(meta))
     with pytest.raises(ArtifactError, match="cannot load the model .*RuntimeError"):  # rule weights do not fit a transformer
         model_io.read(tmp_path)
-    legacy = LearningDynamicsModel(dataclasses.replace(model.cfg, arch="transformer"))
+    legacy = TransformerForm(dataclasses.replace(model.cfg, arch="transformer"))
     model_io.write(tmp_path, legacy, {}, [], {"episode_index": [0]})
     meta = json.loads((tmp_path / model_io.META).read_text())
     del meta["model_config"]["arch"]
     (tmp_path / model_io.META).write_text(json.dumps(meta))
     read_back, _ = model_io.read(tmp_path)
-    assert type(read_back) is LearningDynamicsModel
+    assert type(read_back) is TransformerForm
 
 
 def test_fitting_the_rule_raises_likelihood_and_tracks_theta_on_a_reduced_problem() -> None:
@@ -130,7 +122,7 @@ def test_fitting_the_rule_raises_likelihood_and_tracks_theta_on_a_reduced_proble
     seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(40, 30, dtype=torch.bool), traj.theta)
     train_seq, val_seq = seq.select(torch.arange(32)), seq.select(torch.arange(32, 40))
     model = rule_for(task, encoder_hidden=32)
-    set_feature_scale(model, train_seq)
+    model.set_feature_scale(train_seq)
     with torch_threads(1):  # a small sequential loop: more threads only contend
         _, curve, best = train(model, task, train_seq, val_seq, TrainConfig(epochs=25, patience=25))
     assert curve[best].val_loglik > curve[0].val_loglik + 1.0

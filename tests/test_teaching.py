@@ -10,39 +10,41 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from midle_cli.draws import Draws
 from midle_cli.learners import Learner, learner_config
-from midle_cli.model import LearningDynamicsModel, ModelConfig
+from midle_cli.model import ModelConfig
+from midle_cli.model.forms.transformer import TransformerForm
 from midle_cli.rollout import rollout
 from midle_cli.tasks import TASKS
-from midle_cli.teaching import TeachingEnv, TeachingMDP, TeachingVecEnv
+from midle_cli.teaching import TeachingEnv, TeachingMDP, TeachingVecEnv, human_model
+from midle_cli.teaching.human import HUMANS, HumanModel
 from midle_cli.teaching.metrics import episode_summary, step_metrics
-from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
+from midle_cli.teaching.robots import PassiveRobot, PolicyRobot
 
 
-def untrained_model(task) -> LearningDynamicsModel:
+def untrained_model(task) -> TransformerForm:
     layout = task.layout
     torch.manual_seed(0)
-    return LearningDynamicsModel(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, d_model=16, d_ff=32, encoder_hidden=16))
+    return TransformerForm(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, d_model=16, d_ff=32, encoder_hidden=16))
 
 
-def mdp_args(task, mode):
-    return {"model": untrained_model(task) if mode == "model" else None,
-            "learner": learner_config(task, None) if mode == "true" else None}
+def human(task, kind: str) -> HumanModel:
+    """The robot's model of the human of ``kind`` on ``task``: an untrained f_phi, the task's default learner, or a static theta."""
+    return human_model(kind, task, f_phi=untrained_model(task), learner=Learner(task, learner_config(task, None)), members=True)
 
 
 @pytest.mark.parametrize("name", list(TASKS))
-@pytest.mark.parametrize("mode", ["model", "true", "static"])
-def test_single_environment_passes_sb3_check_env(name: str, mode: str) -> None:
+@pytest.mark.parametrize("kind", HUMANS)
+def test_single_environment_passes_sb3_check_env(name: str, kind: str) -> None:
     task = TASKS[name]().replace(steps=6)
-    check_env(TeachingEnv(task, mode, 0.5, seed=0, **mdp_args(task, mode)), warn=True)
+    check_env(TeachingEnv(task, human(task, kind), 0.5, seed=0), warn=True)
 
 
-@pytest.mark.parametrize("name, mode", [("lunar-lander", "model"), ("robot-arm", "true"), ("goal-influence", "static")])
-def test_batched_env_matches_a_dummy_vec_env_of_single_envs(name: str, mode: str) -> None:
+@pytest.mark.parametrize("name, kind", [("lunar-lander", "fitted"), ("robot-arm", "true"), ("goal-influence", "static")])
+def test_batched_env_matches_a_dummy_vec_env_of_single_envs(name: str, kind: str) -> None:
     task = TASKS[name]().replace(steps=7)
-    args = mdp_args(task, mode)
+    model = human(task, kind)
     N = 5
-    batched = TeachingVecEnv(task, mode, 0.5, N, seed=11, **args)
-    single = DummyVecEnv([lambda i=i: TeachingEnv(task, mode, 0.5, seed=11 + i, **args) for i in range(N)])
+    batched = TeachingVecEnv(task, model, 0.5, N, seed=11)
+    single = DummyVecEnv([lambda i=i: TeachingEnv(task, model, 0.5, seed=11 + i) for i in range(N)])
     assert np.allclose(batched.reset(), single.reset(), atol=1e-6)
     rng = np.random.default_rng(0)
     for _ in range(16):  # two episode ends with auto-reset
@@ -55,14 +57,14 @@ def test_batched_env_matches_a_dummy_vec_env_of_single_envs(name: str, mode: str
                 assert i1[k]["TimeLimit.truncated"] is False and i2[k]["TimeLimit.truncated"] is False
 
 
-def test_static_mode_never_changes_theta_and_true_mode_follows_the_learner() -> None:
+def test_a_static_human_never_changes_theta_and_the_true_one_follows_the_learner() -> None:
     task = TASKS["lunar-lander"]().replace(steps=5)
-    static = TeachingMDP(task, "static", 0.5, Draws.per_row(range(3)))
+    static = TeachingMDP(task, human(task, "static"), 0.5, Draws.per_row(range(3)))
     static.reset()
     for _ in range(4):
         static.step(torch.ones(3, 1))
     assert torch.equal(static.theta, torch.tensor(task.theta_0, dtype=torch.float64).expand(3, -1))
-    true = TeachingMDP(task, "true", 0.5, Draws.per_row(range(3)), learner=learner_config(task, None))
+    true = TeachingMDP(task, human(task, "true"), 0.5, Draws.per_row(range(3)))
     true.reset()
     before = true.theta.clone()
     true.step(torch.ones(3, 1))
@@ -71,7 +73,7 @@ def test_static_mode_never_changes_theta_and_true_mode_follows_the_learner() -> 
 
 def test_reward_is_the_papers_teaching_reward() -> None:
     task = TASKS["lunar-lander"]().replace(steps=5)
-    mdp = TeachingMDP(task, "static", 0.5, Draws.per_row([0]))
+    mdp = TeachingMDP(task, human(task, "static"), 0.5, Draws.per_row([0]))
     mdp.reset()
     u_h = mdp.u_h.clone()
     result = mdp.step(torch.tensor([[0.6]], dtype=torch.float64))
@@ -83,7 +85,7 @@ def test_reward_is_the_papers_teaching_reward() -> None:
 
 def test_corrections_beyond_the_bound_are_clipped() -> None:
     task = TASKS["lunar-lander"]().replace(steps=5)
-    a, b = (TeachingMDP(task, "static", 0.5, Draws.per_row([0])) for _ in range(2))
+    a, b = (TeachingMDP(task, human(task, "static"), 0.5, Draws.per_row([0])) for _ in range(2))
     a.reset()
     b.reset()
     assert torch.equal(a.step(torch.tensor([[50.0]])).reward, b.step(torch.tensor([[1.0]])).reward)
@@ -96,8 +98,9 @@ def test_robots_believe_what_they_may_know() -> None:
     learner = Learner(task, learner_config(task, None))
     zero = lambda obs: np.zeros((obs.shape[0], task.m), np.float32)  # noqa: E731
     model = untrained_model(task)
-    robots = {"model": PolicyRobot(task, zero, ModelTracker(model, E)), "truth": PolicyRobot(task, zero, TruthTracker()),
-              "prior": PolicyRobot(task, zero, PriorTracker(theta0)), "passive": PassiveRobot()}
+    kinds = {"model": human_model("fitted", task, f_phi=model), "truth": human_model("true", task, learner=learner),
+             "prior": human_model("static", task)}
+    robots: dict = {k: PolicyRobot(task, zero, h, h.begin(theta0)) for k, h in kinds.items()} | {"passive": PassiveRobot()}
     trajs = {k: rollout(task, learner, r, state, theta0, 6, 0.5, Draws.shared(1)) for k, r in robots.items()}
     assert torch.equal(trajs["truth"].theta_hat, trajs["truth"].theta)
     assert torch.equal(trajs["prior"].theta_hat, theta0[:, None].expand(-1, 6, -1))
@@ -131,7 +134,7 @@ def test_step_metrics_against_a_plain_loop() -> None:
 def test_the_mdp_scores_each_step_against_that_steps_goal_when_goals_follow_a_clock() -> None:
     """On preference influence the goal moves on after every reach: the step that ends a reach is scored against its own goal."""
     task = TASKS["preference-influence"]()
-    mdp = TeachingMDP(task, "static", 0.5, Draws.per_row([0, 1]))
+    mdp = TeachingMDP(task, human(task, "static"), 0.5, Draws.per_row([0, 1]))
     mdp.reset()
     q_star = np.array(task.theta_star)
     for t in range(task.reach_steps + 1):

@@ -16,8 +16,9 @@ from midle_cli.config import resolve
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, learner_config
-from midle_cli.planning import Planner, PlannerSettings, TrueLearning
+from midle_cli.planning import Planner, PlannerSettings
 from midle_cli.settings import build_task
+from midle_cli.teaching import human_model
 from midle_cli.teaching.mdp import TeachingMDP
 from midle_cli.teaching.warm_start import Demonstrations, clone, planner_rollouts
 
@@ -25,8 +26,8 @@ from midle_cli.teaching.warm_start import Demonstrations, clone, planner_rollout
 def _arm(steps: int = 6, envs: int = 3, seed: int = 0) -> tuple:
     task = build_task("robot-arm", {"steps": steps})
     config = learner_config(task, None)
-    mdp = TeachingMDP(task, "true", 0.5, Draws.per_row(range(seed, seed + envs)), learner=config)
-    return task, mdp, TrueLearning(task, Learner(task, config))
+    human = human_model("true", task, learner=Learner(task, config))
+    return task, TeachingMDP(task, human, 0.5, Draws.per_row(range(seed, seed + envs))), human
 
 
 def test_rollouts_hold_the_planners_first_correction_and_the_discounted_return_to_go() -> None:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 import warnings
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +15,8 @@ import torch
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
-from midle_cli.model import GRADIENT_ARCHS, EpochRecord, FPhi, ModelConfig, ModelEnsemble, build_model, goal_relative_predictor
+from midle_cli.identity import recorded
+from midle_cli.model import EpochRecord, FPhi, ModelConfig, ModelEnsemble, form_of
 
 WEIGHTS, META, CURVE, VALIDATION = "weights.pt", "model.json", "curve.parquet", "validation.parquet"
 
@@ -29,10 +30,7 @@ def write(
     model.json holds an ``ensemble`` block (``members``: K, ...) that ``read`` goes by.
     """
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, folder / WEIGHTS)
-    config = asdict(model.cfg)
-    if not config["confidence"]:  # a model without the confidence head keeps the model.json of models made before it
-        del config["confidence"]
-    (folder / META).write_text(json.dumps({"model_config": config, **meta}, indent=2, sort_keys=True) + "\n")
+    (folder / META).write_text(json.dumps({"model_config": recorded(model.cfg), **meta}, indent=2, sort_keys=True) + "\n")
     pq.write_table(pa.table({name: [getattr(r, name) for r in curve] for name in EpochRecord._fields}), folder / CURVE)
     pq.write_table(pa.table(validation), folder / VALIDATION)
 
@@ -46,15 +44,13 @@ def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
         members = int(meta.get("ensemble", {}).get("members", 1))
         if members < 1:
             raise ValueError(f"ensemble.members is {members}, expected at least 1")
-        task = TaskRecord.from_json(meta["task"], str(folder / META)).build() if config.arch in (*GRADIENT_ARCHS, "bayes-step") else None
-        predictor = goal_relative_predictor(task) if task is not None and config.arch in GRADIENT_ARCHS else None  # the task's own prediction
-        evidence = task.goal_relative_evidence if task is not None and config.arch == "bayes-step" else None
-        model: FPhi = build_model(config, predictor, evidence) if members == 1 else \
-            ModelEnsemble([build_model(config, predictor, evidence) for _ in range(members)])
+        form = form_of(config.arch)
+        task = TaskRecord.from_json(meta["task"], str(folder / META)).build() if form.reads_task else None  # its own constants
+        model: FPhi = form.build(config, task) if members == 1 else ModelEnsemble([form.build(config, task) for _ in range(members)])
         with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file before refusing it
             warnings.simplefilter("ignore")
             state = torch.load(folder / WEIGHTS, map_location="cpu", weights_only=True)
-        model.load_state_dict(state)
+        model.load_state_dict(_without_unused(state, form.unused_weights))
     except (OSError, KeyError, TypeError, ValueError, RuntimeError, EOFError, RecursionError, pickle.UnpicklingError,
             UsageError) as exc:  # UsageError: a recorded task that no longer builds
         reason = str(exc).splitlines()[0][:200] if str(exc) else ""
@@ -62,6 +58,13 @@ def read(folder: Path) -> tuple[FPhi, dict[str, Any]]:
                             "re-run `midle fit` with --force") from None
     model.eval()
     return model, meta
+
+
+def _without_unused(state: Any, unused: tuple[str, ...]) -> Any:
+    """The state dict without the weights a form stored before it left them out (``Form.unused_weights``: any member's)."""
+    if not isinstance(state, dict) or not unused:
+        return state
+    return {k: v for k, v in state.items() if not re.sub(r"^members\.\d+\.", "", k).startswith(unused)}
 
 
 def read_meta(folder: Path) -> dict[str, Any]:

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 INFO, WEIGHTS, LEGACY = "policy.json", "policy.pt", "policy.zip"
 SB3 = "sb3-actor-critic"
-FORMAT_VERSION = 2  # 1 was policy.zip
+FORMAT_VERSION = 3  # 2 also held mode and planner, which policy_type and the baseline say; 1 was policy.zip
 ACTIVATIONS = ("Tanh", "ReLU", "ELU", "LeakyReLU", "GELU", "SiLU")
 
 
@@ -103,6 +103,11 @@ def read_info(folder: Path) -> dict[str, Any]:
 def read(folder: Path) -> tuple[ActorCriticPolicy, dict[str, Any]]:
     """The policy network rebuilt from policy.json and given the tensors of policy.pt (in eval mode, on the CPU)."""
     info = read_info(folder)
+    return read_network(folder, info), info
+
+
+def read_network(folder: Path, info: dict[str, Any]) -> ActorCriticPolicy:
+    """The policy network of a policy whose policy.json (already read: ``info``) describes it, given the tensors of policy.pt."""
     if info["policy_type"] != SB3:
         raise ArtifactError(f"{folder / INFO}: policy_type '{info['policy_type']}' has no network to load; "
                             f"fix: read it with the code of that policy type")
@@ -113,7 +118,7 @@ def read(folder: Path) -> tuple[ActorCriticPolicy, dict[str, Any]]:
                             "re-run `midle teach` with --force") from None
     policy.load_state_dict(load_tensors(folder / WEIGHTS))
     policy.set_training_mode(False)
-    return policy, info
+    return policy
 
 
 def _rebuild(network: dict[str, Any]) -> ActorCriticPolicy:

@@ -22,31 +22,36 @@ entry keeps its variance and later commands can still move it.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 from torch import Tensor
 
 from midle_cli import lq
 from midle_cli.errors import ArtifactError
-from midle_cli.model.rule import EDGE, LearnedRuleModel
+from midle_cli.model.forms import RecurrentForm, form_of
+from midle_cli.model.forms.rule import EDGE, RuleState
+from midle_cli.model.fphi import FPhi
 from midle_cli.model.sequences import Sequences
-from midle_cli.model.transformer import KVCache
 from midle_cli.tasks import Task, TaskState
 
 
 class Belief(NamedTuple):
-    """theta^_t (E, d), its covariance Sigma_t (E, d, d) and f_phi's cache (z_t)."""
+    """theta^_t (E, d), its covariance Sigma_t (E, d, d) and f_phi's own state (z_t)."""
 
     theta: Tensor
     cov: Tensor
-    cache: KVCache
+    state: RuleState
+
+    def repeat(self, k: int) -> Belief:
+        """Each episode's belief repeated k times (episode-major)."""
+        return Belief(self.theta.repeat_interleave(k, 0), self.cov.repeat_interleave(k, 0), self.state.repeat(k))
 
 
 class CommandFilter:
     """Track theta^_t of E people with f_phi as the motion and their commands as the measurement (module docstring)."""
 
-    def __init__(self, task: Task, model: LearnedRuleModel, start_std: Tensor):
+    def __init__(self, task: Task, model: RecurrentForm, start_std: Tensor):
         if model.cfg.simplex:
             raise ValueError("the command filter needs theta in box bounds, not a belief over a simplex")
         if start_std.shape != (model.cfg.d,) or not bool((start_std > 0).all()):
@@ -57,9 +62,9 @@ class CommandFilter:
     def begin(self, episodes: int) -> Belief:
         """f_phi's start for E new people, with the spread of the training episodes' starts."""
         with torch.no_grad():
-            theta, cache = self.model.begin(episodes)
+            theta, state = self.model.begin(episodes)
         cov = torch.diag_embed(self.start_std.square()).expand(episodes, -1, -1).clone()
-        return Belief(theta.double(), cov, cache)
+        return Belief(theta.double(), cov, state)
 
     def condition(self, b: Belief, state: TaskState, u_h: Tensor) -> Belief:
         """The belief after seeing the command uH_t (E, m) at ``state`` (the EKF's update)."""
@@ -72,7 +77,7 @@ class CommandFilter:
         theta = torch.maximum(torch.minimum(theta, high - margin), low + margin)
         keep = torch.eye(b.cov.shape[-1], dtype=b.cov.dtype) - gain @ J
         cov = keep @ b.cov @ keep.transpose(1, 2) + gain @ torch.linalg.solve(H, gain.transpose(1, 2))  # Joseph form: symmetric PSD
-        return Belief(theta, cov, _cache_at(self.model, b.cache, theta))
+        return Belief(theta, cov, self.model.state_at(b.state, theta))
 
     def _measure(self, theta: Tensor, state: TaskState) -> tuple[Tensor, Tensor, Tensor]:
         """u*(theta) (E, m), its Jacobian J (E, m, d) and the command's precision H = 2 beta (R + B'PB) (E, m, m) at theta."""
@@ -92,7 +97,7 @@ class CommandFilter:
         features = self.model.features(state.x, u_h, next_state.x, state.goal)
         with torch.enable_grad():
             theta = b.theta.detach().clone().requires_grad_(True)
-            nxt, cache = self.model.advance(_cache_at(self.model, b.cache, theta), features)
+            nxt, moved = self.model.advance(self.model.state_at(b.state, theta), features)
             F = _jacobian(nxt.double(), theta)  # (E, d, d)
         # an entry f_phi holds at its bound has a zero row in F; passing it straight through keeps its variance, so that later
         # commands can still move it once f_phi lets it go
@@ -100,20 +105,11 @@ class CommandFilter:
         held = ((nxt.double() - low) <= 1.5 * EDGE * (high - low)) | ((high - nxt.double()) <= 1.5 * EDGE * (high - low))
         F = torch.where(held[..., None], torch.eye(F.shape[-1], dtype=F.dtype).expand_as(F), F)
         cov = F @ b.cov @ F.transpose(1, 2)
-        detached = KVCache([k.detach() for k in cache.keys], [v.detach() for v in cache.values])
-        return Belief(nxt.detach().double(), 0.5 * (cov + cov.transpose(1, 2)), detached)
+        return Belief(nxt.detach().double(), 0.5 * (cov + cov.transpose(1, 2)), RuleState(moved.z.detach()))
 
     def observe(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """Condition on uH_t, then move through f_phi: the belief about theta_{t+1} from the steps up to t."""
         return self.predict(self.condition(b, state, u_h), state, u_h, next_state)
-
-
-def _cache_at(model: LearnedRuleModel, cache: KVCache, theta: Tensor) -> KVCache:
-    """The rule's cache (z) holding ``theta`` (E, d); a confidence coordinate, if any, is kept."""
-    low, high = model.low.double(), model.high.double()
-    share = ((theta - low) / (high - low)).clamp(EDGE, 1.0 - EDGE)
-    z = cache.keys[0]
-    return KVCache([torch.cat([torch.logit(share).to(z.dtype), z[:, model.cfg.d:]], dim=-1)], [z[:, :0]])
 
 
 def _jacobian(y: Tensor, x: Tensor) -> Tensor:
@@ -122,15 +118,16 @@ def _jacobian(y: Tensor, x: Tensor) -> Tensor:
     return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], dim=1).detach()
 
 
-def command_filter(task: Task, model: object, meta: dict[str, object]) -> CommandFilter | None:
+def command_filter(task: Task, model: FPhi, meta: dict[str, object]) -> CommandFilter | None:
     """The filter of a model fitted with a start per episode (its model.json's start block); None for any other model.
 
-    An ensemble, a transformer, a belief over a finite set (bayes-step), a model with a confidence head or one fitted with
-    one shared start keeps f_phi's own recurrence. A start block that is not a spread per theta entry is an ArtifactError.
+    An ensemble, a form the filter cannot run through (the transformer, a goal belief over a finite set), a model with a
+    confidence head or one fitted with one shared start keeps f_phi's own recurrence. A start block that is not a spread
+    per theta entry is an ArtifactError.
     """
     block = meta.get("start")
-    if not isinstance(block, dict) or not isinstance(model, LearnedRuleModel) or model.cfg.simplex or model.cfg.confidence > 0:
-        return None  # a confidence head scores commands at its own beta^_t, which the filter's measurement does not model
+    if not isinstance(block, dict) or model.size > 1 or not form_of(model.cfg.arch).filters(model.cfg):
+        return None
     std = block.get("std")
     try:
         values = torch.tensor([float(std[name]) for name in task.layout.names], dtype=torch.float64)  # type: ignore[index]
@@ -139,7 +136,8 @@ def command_filter(task: Task, model: object, meta: dict[str, object]) -> Comman
     if values.shape != (task.layout.dim,) or not bool(torch.isfinite(values).all()) or bool((values < 0).any()):
         raise ArtifactError(f"model.json's start.std is {std}, expected a spread >= 0 for each of {list(task.layout.names)}; "
                             "fix: re-run `midle fit` with --force")
-    return CommandFilter(task, model, values.clamp_min(1e-6))  # a spread of 0 (best epoch 0): the filter is f_phi's recurrence
+    recurrent = cast(RecurrentForm, model.member(0))  # every filterable form is recurrent
+    return CommandFilter(task, recurrent, values.clamp_min(1e-6))  # a spread of 0 (best epoch 0): the filter is f_phi's recurrence
 
 
 def filtered_thetas(belief: CommandFilter, seq: Sequences) -> Tensor:

@@ -16,22 +16,29 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
+from midle_cli.model.fphi import FPhiBase, ModelConfig
 from midle_cli.model.sequences import Sequences
 from midle_cli.model.train import EpochRecord, TrainConfig, train
-from midle_cli.model.transformer import KVCache, LearningDynamicsModel, ModelConfig
 from midle_cli.tasks import Task
 
 BOOTSTRAP_STREAM = 7_919  # offset of the resampling streams from the fit seed, apart from the weights' and shuffling's
 
 
+class EnsembleState(NamedTuple):
+    """Every member's online state, in member order."""
+
+    members: tuple[Any, ...]
+
+
 class ModelEnsemble(nn.Module):
     """K members of f_phi answering as their mean."""
 
-    def __init__(self, members: Sequence[LearningDynamicsModel]):
+    def __init__(self, members: Sequence[FPhiBase]):
         super().__init__()
         if not members:
             raise ValueError("an ensemble needs at least one member")
@@ -43,9 +50,9 @@ class ModelEnsemble(nn.Module):
         """Number of members K."""
         return len(self.members)
 
-    def member(self, k: int) -> LearningDynamicsModel:
+    def member(self, k: int) -> FPhiBase:
         """Member k."""
-        out: LearningDynamicsModel = self.members[k]  # type: ignore[assignment]
+        out: FPhiBase = self.members[k]  # type: ignore[assignment]
         return out
 
     def features(self, x: Tensor, u_h: Tensor, x_next: Tensor, goal: Tensor) -> Tensor:
@@ -60,27 +67,32 @@ class ModelEnsemble(nn.Module):
         """The members' mean thetas (B, T + 1, d): theta^_0 .. theta^_T."""
         return self.member_thetas(steps).mean(0)
 
-    def with_scale(self, steps: Tensor) -> tuple[Tensor, Tensor | None]:
+    def with_scale(self, steps: Tensor, start_offset: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """The members' mean thetas (B, T + 1, d) and mean confidence share of beta (B, T + 1), None without the head."""
+        if start_offset is not None:
+            raise ValueError("an ensemble is scored from its members' own starts; a start offset applies to one model")
         thetas, scales = zip(*(self.member(k).with_scale(steps) for k in range(self.size)))
         scale = None if scales[0] is None else torch.stack(scales).mean(0)
         return torch.stack(thetas).mean(0), scale
 
-    def begin(self, batch: int) -> tuple[Tensor, KVCache]:
-        """Start tracking B episodes with every member: (mean theta_0 (B, d), the members' caches joined)."""
-        thetas, caches = zip(*(self.member(k).begin(batch) for k in range(self.size)))
-        return torch.stack(thetas).mean(0), _join(caches)
+    def begin(self, batch: int) -> tuple[Tensor, EnsembleState]:
+        """Start tracking B episodes with every member: (mean theta_0 (B, d), the members' states)."""
+        thetas, states = zip(*(self.member(k).begin(batch) for k in range(self.size)))
+        return torch.stack(thetas).mean(0), EnsembleState(tuple(states))
 
-    def advance(self, cache: KVCache, step: Tensor) -> tuple[Tensor, KVCache]:
-        """Feed one standardised step (B, features) to every member -> (mean theta_{t+1} (B, d), cache)."""
-        blocks = self.member(0).cache_blocks
-        out = [self.member(k).advance(part, step) for k, part in enumerate(_split(cache, blocks))]
-        return torch.stack([theta for theta, _ in out]).mean(0), _join([c for _, c in out])
+    def advance(self, state: EnsembleState, step: Tensor) -> tuple[Tensor, EnsembleState]:
+        """Feed one standardised step (B, features) to every member -> (mean theta_{t+1} (B, d), the members' states)."""
+        out = [self.member(k).advance(part, step) for k, part in enumerate(state.members)]
+        return torch.stack([theta for theta, _ in out]).mean(0), EnsembleState(tuple(s for _, s in out))
 
-    def begin_members(self, assign: Tensor) -> tuple[Tensor, list[KVCache | None]]:
-        """Start episodes, episode i run by member assign[i] (B,): (theta_0 (B, d), one cache per member, None if unused)."""
+    def repeat_state(self, state: EnsembleState, k: int) -> EnsembleState:
+        """Every member's state with each episode repeated k times."""
+        return EnsembleState(tuple(self.member(i).repeat_state(s, k) for i, s in enumerate(state.members)))
+
+    def begin_members(self, assign: Tensor) -> tuple[Tensor, list[Any]]:
+        """Start episodes, episode i run by member assign[i] (B,): (theta_0 (B, d), one state per member, None if unused)."""
         theta = torch.zeros(assign.shape[0], self.cfg.d, dtype=torch.float64)
-        caches: list[KVCache | None] = []
+        caches: list[Any] = []
         for k in range(self.size):
             rows = (assign == k).nonzero()[:, 0]
             if len(rows) == 0:
@@ -90,10 +102,10 @@ class ModelEnsemble(nn.Module):
             caches.append(cache)
         return theta, caches
 
-    def advance_members(self, assign: Tensor, caches: list[KVCache | None], step: Tensor) -> tuple[Tensor, list[KVCache | None]]:
-        """Feed one step (B, features), each episode to its own member: (theta_{t+1} (B, d), the updated caches)."""
+    def advance_members(self, assign: Tensor, caches: list[Any], step: Tensor) -> tuple[Tensor, list[Any]]:
+        """Feed one step (B, features), each episode to its own member: (theta_{t+1} (B, d), the updated states)."""
         theta = torch.zeros(assign.shape[0], self.cfg.d, dtype=torch.float64)
-        out: list[KVCache | None] = []
+        out: list[Any] = []
         for k, cache in enumerate(caches):
             if cache is None:
                 out.append(None)
@@ -104,17 +116,6 @@ class ModelEnsemble(nn.Module):
         return theta, out
 
 
-def _join(caches: Sequence[KVCache]) -> KVCache:
-    """One cache holding every member's blocks in member order (batch first, so it can be repeated or indexed)."""
-    return KVCache([k for c in caches for k in c.keys], [v for c in caches for v in c.values])
-
-
-def _split(cache: KVCache, blocks: int) -> list[KVCache]:
-    """The members' caches back out of a joined one."""
-    n = len(cache.keys) // blocks
-    return [KVCache(cache.keys[i * blocks : (i + 1) * blocks], cache.values[i * blocks : (i + 1) * blocks]) for i in range(n)]
-
-
 def bootstrap(episodes: int, seed: int, k: int) -> Tensor:
     """Member k's resample: ``episodes`` indices drawn with replacement (sorted), from its own stream."""
     generator = torch.Generator().manual_seed(seed + BOOTSTRAP_STREAM + k)
@@ -122,7 +123,7 @@ def bootstrap(episodes: int, seed: int, k: int) -> Tensor:
 
 
 def fit_members(
-    make: Callable[[int], LearningDynamicsModel], task: Task, train_seq: Sequences, val_seq: Sequences, cfg: TrainConfig, k: int,
+    make: Callable[[int], FPhiBase], task: Task, train_seq: Sequences, val_seq: Sequences, cfg: TrainConfig, k: int,
     progress: Callable[[int, EpochRecord], None] | None = None,
 ) -> tuple[ModelEnsemble, list[list[EpochRecord]], list[int]]:
     """Fit K members, member i made by ``make(i)`` with seed cfg.seed + i on its bootstrap resample of the training episodes.

@@ -12,20 +12,21 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NamedTuple
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, cast
 
 import torch
 from torch import Tensor
 
 from midle_cli.errors import InvalidInputError
-from midle_cli.model.rule import GradientRuleModel, LearnedRuleModel
+from midle_cli.identity import counts
+from midle_cli.model.forms import RecurrentForm, form_of
+from midle_cli.model.fphi import FPhi, FPhiBase
 from midle_cli.model.sequences import Sequences
-from midle_cli.model.transformer import LearningDynamicsModel
 from midle_cli.tasks import Task, TaskState
 
-if TYPE_CHECKING:
-    from midle_cli.model.ensemble import ModelEnsemble
+SHARED = "shared"
+"""The start of a fit whose episodes share one theta^_0 (the paper's)."""
 
 
 @dataclass(frozen=True)
@@ -44,11 +45,11 @@ class TrainConfig:
     """Largest gradient norm per step."""
     seed: int = 0
     """Seed of the initial weights and the episode shuffling."""
-    start: str = "shared"
+    start: str = field(default=SHARED, metadata=counts(lambda c: c.start != SHARED))
     """shared (one theta^_0 for every episode) or episode (each episode a start of its own, inferred with the fit)."""
 
 
-START_FORMS = ("shared", "episode")
+START_FORMS = (SHARED, "episode")
 START_LR = 0.05
 """Adam step of the per-episode starts, in z (the logit of theta's share of its range). A start moves about this much per
 epoch, so 50 epochs reach +-2.5, the span of the middle 85 % of the bounds. Measured on the lunar lander (seed 2 demos,
@@ -92,18 +93,13 @@ class Scores(NamedTuple):
     scale: Tensor | None = None  # (B, T) predicted beta_hat_t / beta where the model has a confidence head
 
 
-def score(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences, start_offset: Tensor | None = None) -> Scores:
+def score(model: FPhi, task: Task, seq: Sequences, start_offset: Tensor | None = None) -> Scores:
     """log P(uH_t | x_t; theta_t, beta_hat_t) for every step, theta_t (and beta_hat_t) predicted from the steps before t.
 
     ``start_offset`` (B, outputs) moves each episode's start (a recurrent f_phi fitted with a start per episode).
     """
     steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
-    if start_offset is None:
-        thetas, scales = model.with_scale(steps)
-    elif isinstance(model, LearningDynamicsModel):
-        thetas, scales = model.with_scale(steps, start_offset)
-    else:
-        raise ValueError("an ensemble is scored from its members' own starts; a start offset applies to one model")
+    thetas, scales = model.with_scale(steps, start_offset)
     theta = thetas[:, :-1]  # (B, T, d): theta_0 .. theta_{T-1}
     scale = None if scales is None else scales[:, :-1]  # (B, T)
     if not bool(torch.isfinite(theta).all()):
@@ -115,20 +111,6 @@ def score(model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequenc
     flat = task.log_likelihood(theta[m], state, seq.u_h[m], None if scale is None else scale[m])
     loglik = torch.zeros(m.shape, dtype=flat.dtype).masked_scatter(m, flat)
     return Scores(loglik, theta, scale)
-
-
-def set_feature_scale(model: LearningDynamicsModel, seq: Sequences) -> None:
-    """Standardise the model's step features with the training episodes' mean and std."""
-    raw = torch.cat([seq.x - seq.goal, seq.u_h, seq.x_next - seq.goal], dim=-1)[seq.mask]
-    model.feature_mean.copy_(raw.mean(0).float())
-    model.feature_std.copy_(raw.std(0).clamp_min(1e-6).float())
-    if isinstance(model, GradientRuleModel):  # G_t's spread over the training steps at mid-range theta
-        steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)[seq.mask]
-        mid = ((model.low + model.high) / 2).double().expand(steps.shape[0], -1)
-        model.grad_std.fill_(1.0)
-        with torch.no_grad():
-            spread = model.prediction_gradient(mid, steps).std(0)
-        model.grad_std.copy_(torch.where(spread > 1e-12, spread, torch.ones_like(spread)).float())  # an entry G never moves keeps 1
 
 
 def theta_errors(scores: Scores, seq: Sequences) -> tuple[float, float]:
@@ -153,7 +135,7 @@ def episode_theta_errors(scores: Scores, seq: Sequences) -> tuple[Tensor, Tensor
 
 
 def evaluate(
-    model: LearningDynamicsModel | ModelEnsemble, task: Task, seq: Sequences, start_offset: Tensor | None = None,
+    model: FPhi, task: Task, seq: Sequences, start_offset: Tensor | None = None,
 ) -> tuple[float, tuple[float, float], Tensor]:
     """(mean log-likelihood per step, theta errors, per-episode mean log-likelihood (B,))."""
     model.eval()
@@ -172,7 +154,7 @@ def _check_finite(value: float, epoch: int) -> None:
 
 
 def train(
-    model: LearningDynamicsModel,
+    model: FPhiBase,
     task: Task,
     train_seq: Sequences,
     val_seq: Sequences,
@@ -186,6 +168,8 @@ def train(
     """
     if cfg.start not in START_FORMS:
         raise ValueError(f"start is '{cfg.start}', expected one of {', '.join(START_FORMS)}")
+    if cfg.start == "episode" and not form_of(model.cfg.arch).recurrent:
+        raise ValueError(f"a start per episode needs a recurrent form of f_phi, not {model.cfg.arch}")
     generator = torch.Generator().manual_seed(cfg.seed)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     starts = (EpisodeStarts(train_seq.episodes, model.cfg.outputs, True), EpisodeStarts(val_seq.episodes, model.cfg.outputs, False)) \
@@ -225,7 +209,7 @@ def train(
     return best_state, curve, best_epoch
 
 
-def _fit_validation_starts(model: LearningDynamicsModel, task: Task, val_seq: Sequences, starts: EpisodeStarts,
+def _fit_validation_starts(model: FPhiBase, task: Task, val_seq: Sequences, starts: EpisodeStarts,
                            optimiser: torch.optim.Optimizer) -> None:
     """One Adam step of the validation episodes' own starts on their commands, f_phi held fixed."""
     model.eval()
@@ -236,15 +220,16 @@ def _fit_validation_starts(model: LearningDynamicsModel, task: Task, val_seq: Se
     optimiser.step()
 
 
-def _start_thetas(model: LearningDynamicsModel, starts: tuple[EpisodeStarts, EpisodeStarts] | None) -> Tensor | None:
+def _start_thetas(model: FPhiBase, starts: tuple[EpisodeStarts, EpisodeStarts] | None) -> Tensor | None:
     """The training episodes' own theta_0 (E, d), None with a shared start."""
-    if starts is None or not isinstance(model, LearnedRuleModel):
+    if starts is None:
         return None
+    recurrent = cast(RecurrentForm, model)  # train() refuses a start per episode for any other form
     with torch.no_grad():
-        return model.to_theta(model.start_z() + starts[0].offsets()).detach().cpu()
+        return recurrent.to_theta(recurrent.start_z() + starts[0].offsets()).detach().cpu()
 
 
-def _record(model: LearningDynamicsModel, task: Task, train_seq: Sequences, val_seq: Sequences, epoch: int,
+def _record(model: FPhiBase, task: Task, train_seq: Sequences, val_seq: Sequences, epoch: int,
             starts: tuple[EpisodeStarts, EpisodeStarts] | None = None) -> EpochRecord:
     train_ll, _, _ = evaluate(model, task, train_seq, None if starts is None else starts[0].offsets())
     val_ll, (err, ref), _ = evaluate(model, task, val_seq, None if starts is None else starts[1].offsets())

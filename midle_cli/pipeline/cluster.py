@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store
 from midle_cli.errors import MidleError
-from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, StepError, units
+from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, StageFailed, StepError, units
 from midle_cli.pipeline.study import Chain
 
 
@@ -106,7 +106,6 @@ def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler:
     from distributed import as_completed
 
     from midle_cli.executors import dask_client
-    from midle_cli.pipeline.runner import StageFailed
 
     linked = [c.name for c in study.chains if c.policies_from]
     if linked:

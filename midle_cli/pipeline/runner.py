@@ -32,6 +32,7 @@ from midle_cli.pipeline.steps import (
     Bar,
     Context,
     Outcome,
+    StageFailed,
     StepError,
     TeachJob,
     paper_step,
@@ -46,15 +47,6 @@ from midle_cli.stages import paper
 from midle_cli.stages.common import Progress
 
 DEFAULT_STUDY = Path("data/examples/study.toml")
-
-
-class StageFailed(MidleError):
-    """A stage of the pipeline failed; the exit code is the stage's own."""
-
-    def __init__(self, chain: str, step: str, cause: MidleError):
-        super().__init__(f"pipeline stopped at stage {step} of chain '{chain}' (exit {cause.exit_code}): {cause}")
-        self.exit_code = cause.exit_code
-        self.chain, self.step = chain, step
 
 
 class PipelineResult(NamedTuple):

@@ -36,6 +36,15 @@ POOLED = "report (pooled)"
 Bar = Callable[[str], AbstractContextManager[Progress | None]]
 
 
+class StageFailed(MidleError):
+    """A stage of the pipeline failed; the exit code is the stage's own."""
+
+    def __init__(self, chain: str, step: str, cause: MidleError):
+        super().__init__(f"pipeline stopped at stage {step} of chain '{chain}' (exit {cause.exit_code}): {cause}")
+        self.exit_code = cause.exit_code
+        self.chain, self.step = chain, step
+
+
 class Outcome(NamedTuple):
     """What one step did or would do."""
 

@@ -37,14 +37,14 @@ from midle_cli.config import STAGE_CONFIGS
 from midle_cli.errors import UsageError
 from midle_cli.learners import learner_config
 from midle_cli.settings import apply, build_task, load_toml
-from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
+from midle_cli.teaching.baselines import BASELINES, TRAINED_BASELINES, task_family
 
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")
 NEEDS = {"teach": "fit", "evaluate": "teach"}
 CHAIN_KEYS = ("name", "stages", "task", "learner", "seed", "baselines", "paths", "watch_dir", "init_from", "pool", "policies_from", "rounds",
               "rollouts", *STAGE_CONFIGS)
-MODEL_BASELINES = ("active-teach", "learning-assist")
+MODEL_BASELINES = tuple(b.name for b in BASELINES.values() if b.reads_f_phi)
 """The baselines that plan with f_phi: a Dyna round re-fits f_phi to their rollouts and trains them again."""
 MAX_ROUNDS = 100
 PATH_SETTINGS = (("ingest", "mapping"), ("ingest", "assets"))

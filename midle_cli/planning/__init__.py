@@ -1,14 +1,5 @@
-"""Model-predictive robots: receding-horizon planning through the human's learning dynamics."""
+"""Model-predictive robots: receding-horizon planning through the robot's model of the human's learning."""
 
-from midle_cli.planning.mpc import (
-    METHODS,
-    FittedLearning,
-    Planner,
-    PlannerSettings,
-    PlanningRobot,
-    StaticLearning,
-    TrueLearning,
-    mean_command,
-)
+from midle_cli.planning.mpc import METHODS, Planner, PlannerSettings, PlanningRobot
 
-__all__ = ["METHODS", "FittedLearning", "Planner", "PlannerSettings", "PlanningRobot", "StaticLearning", "TrueLearning", "mean_command"]
+__all__ = ["METHODS", "Planner", "PlannerSettings", "PlanningRobot"]

@@ -23,17 +23,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from midle_cli import lq
 from midle_cli.errors import UsageError
-from midle_cli.learners import Learner, LearnerState
-from midle_cli.model import FPhi, KVCache
-from midle_cli.model.belief import Belief, CommandFilter
 from midle_cli.tasks import Task, TaskState
+from midle_cli.teaching.human import HumanModel
 
 METHODS = ("adam", "cem")
 
@@ -72,7 +69,8 @@ class PlannerSettings:
                 raise UsageError(f"teach.mpc.{key} must be >= {low}, got {getattr(self, key)}; "
                                  f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
         if self.elites > self.samples:
-            raise UsageError(f"teach.mpc.elites ({self.elites}) must be <= teach.mpc.samples ({self.samples}); fix: --set teach.mpc.elites=8")
+            raise UsageError(f"teach.mpc.elites ({self.elites}) must be <= teach.mpc.samples ({self.samples}); "
+                             f"fix: --set teach.mpc.elites={PlannerSettings().elites}")
         for key, ok, rng in (("step_size", self.step_size > 0, "> 0"), ("effort_weight", self.effort_weight >= 0, ">= 0"),
                              ("discount", 0 < self.discount <= 1, "in (0, 1]")):
             if not ok:
@@ -80,149 +78,11 @@ class PlannerSettings:
                                  f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
 
 
-class LearningModel(Protocol):
-    """The human's learning dynamics as the robot predicts them; ``s`` is the model's own state."""
-
-    def theta(self, s: Any) -> Tensor:
-        """The predicted theta (E, d) in state s."""
-        ...
-
-    def command(self, s: Any, state: TaskState) -> Tensor:
-        """The human's mean command (E, m) at ``state`` in state s."""
-        ...
-
-    def update(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any:
-        """s after the human saw one step."""
-        ...
-
-    def observe(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any:
-        """s after a step the robot observed (a predicted step is ``update``'s): where the model reads the person's commands."""
-        ...
-
-    def repeat(self, s: Any, k: int) -> Any:
-        """Each episode's state repeated k times (episode-major), for sampled candidates."""
-        ...
-
-
-def mean_command(task: Task, theta: Tensor, state: TaskState) -> Tensor:
-    """E[uH | x; theta] of the task's (mixture) LQ Boltzmann human: (E, m)."""
-    model = task.human_model(theta, state)
-    u_star = lq.optimal_action(model.lq, lq.solve(model.lq), state.x[:, None, :])  # (E, C, m)
-    return (torch.softmax(model.log_weights, dim=-1)[..., None] * u_star).sum(1)
-
-
-def _repeat_state(state: TaskState, k: int) -> TaskState:
-    return TaskState(*(v.repeat_interleave(k, 0) for v in state))
-
-
-class TrueLearning:
-    """The true learner's own rule (the Oracle's model); s is a LearnerState."""
-
-    def __init__(self, task: Task, learner: Learner):
-        self.task, self.learner = task, learner
-        rule = learner.config.rule if learner.config.name == "threshold" else learner.config.name
-        self.differentiable = rule != "likelihood"
-        """False where the learner's step differentiates the DARE (its derivative would need the DARE's second)."""
-
-    def theta(self, s: LearnerState) -> Tensor:
-        return s.theta
-
-    def command(self, s: LearnerState, state: TaskState) -> Tensor:
-        if s.log_belief is None or self.learner.theta_set is None:
-            return mean_command(self.task, s.theta, state)
-        E, K = s.log_belief.shape
-        u = mean_command(self.task, self.learner.theta_set.repeat(E, 1), _repeat_state(state, K))  # (E * K, m)
-        return (s.log_belief.exp()[..., None] * u.reshape(E, K, -1)).sum(1)
-
-    def update(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
-        return self.learner.update(s, state, u_h, u, next_state.x)
-
-    def observe(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
-        return self.update(s, state, u_h, u, next_state)
-
-    def repeat(self, s: LearnerState, k: int) -> LearnerState:
-        belief = None if s.log_belief is None else s.log_belief.repeat_interleave(k, 0)
-        return LearnerState(s.theta.repeat_interleave(k, 0), belief)
-
-
-class FittedState(NamedTuple):
-    """f_phi's estimate, its key/value cache and, where the robot filters the person's commands, the estimate's covariance."""
-
-    theta: Tensor  # (E, d)
-    cache: KVCache
-    cov: Tensor | None = None  # (E, d, d)
-
-
-class FittedLearning:
-    """The fitted learning-dynamics model f_phi (Active Teach, Learning Assist).
-
-    With a ``CommandFilter`` (a model fitted with a start per episode) every observed step also
-    corrects the estimate by the person's command; planned steps move by f_phi alone.
-    """
-
-    def __init__(self, task: Task, model: FPhi, belief: CommandFilter | None = None):
-        self.task, self.model, self.belief = task, model.eval(), belief
-        for p in self.model.parameters():
-            p.requires_grad_(False)  # plans differentiate in the robot's actions, never in phi
-
-    def begin(self, episodes: int) -> FittedState:
-        """f_phi's prior estimate theta_0 for a batch of new episodes."""
-        if self.belief is not None:
-            return FittedState(*_from_belief(self.belief.begin(episodes)))
-        with torch.no_grad():
-            return FittedState(*self.model.begin(episodes))
-
-    def observe(self, s: FittedState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> FittedState:
-        if self.belief is None or s.cov is None:
-            return self.update(s, state, u_h, u, next_state)
-        return FittedState(*_from_belief(self.belief.observe(Belief(s.theta, s.cov, s.cache), state, u_h, next_state)))
-
-    def theta(self, s: FittedState) -> Tensor:
-        return s.theta
-
-    def command(self, s: FittedState, state: TaskState) -> Tensor:
-        return mean_command(self.task, s.theta, state)
-
-    def update(self, s: FittedState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> FittedState:
-        features = self.model.features(state.x, u_h, next_state.x, state.goal)
-        return FittedState(*self.model.advance(s.cache, features))
-
-    def repeat(self, s: FittedState, k: int) -> FittedState:
-        cache = KVCache([v.repeat_interleave(k, 0) for v in s.cache.keys], [v.repeat_interleave(k, 0) for v in s.cache.values])
-        return FittedState(s.theta.repeat_interleave(k, 0), cache)
-
-
-def _from_belief(b: Belief) -> tuple[Tensor, KVCache, Tensor]:
-    return b.theta, b.cache, b.cov
-
-
-class StaticLearning:
-    """A human who never learns (Static Assist's model); s is theta (E, d)."""
-
-    def __init__(self, task: Task):
-        self.task = task
-
-    def theta(self, s: Tensor) -> Tensor:
-        return s
-
-    def command(self, s: Tensor, state: TaskState) -> Tensor:
-        return mean_command(self.task, s, state)
-
-    def update(self, s: Tensor, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Tensor:
-        return s
-
-    def observe(self, s: Tensor, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Tensor:
-        return s
-
-    def repeat(self, s: Tensor, k: int) -> Tensor:
-        return s.repeat_interleave(k, 0)
-
-
 class Planner:
     """Receding-horizon optimisation of a batch of episodes' corrections."""
 
-    def __init__(self, task: Task, model: LearningModel, settings: PlannerSettings, alpha: float):
-        if settings.method == "adam" and not getattr(model, "differentiable", True):
+    def __init__(self, task: Task, model: HumanModel, settings: PlannerSettings, alpha: float):
+        if settings.method == "adam" and not model.differentiable:
             raise UsageError("teach.mpc.method=adam cannot plan through the likelihood learner: its step is a gradient of the "
                              "DARE's solution, whose own derivative the DARE's adjoint does not give; fix: --set teach.mpc.method=cem")
         self.task, self.model, self.settings, self.alpha = task, model, settings, alpha
@@ -273,7 +133,7 @@ class Planner:
         cfg = self.settings
         E, H, m = start.shape
         N = cfg.samples
-        s_n, state_n, u_h_n = self.model.repeat(s, N), _repeat_state(state, N), u_h.repeat_interleave(N, 0)
+        s_n, state_n, u_h_n = self.model.repeat(s, N), TaskState(*(v.repeat_interleave(N, 0) for v in state)), u_h.repeat_interleave(N, 0)
         mean, std = start.clone(), torch.full_like(start, 0.5)
         best, best_j = start.clone(), torch.full((E,), -torch.inf, dtype=torch.float64)
         for _ in range(cfg.iterations):
@@ -295,22 +155,21 @@ class Planner:
 class PlanningRobot:
     """A robot that re-plans its correction every step (the Robot interface of the rollout).
 
-    ``tracker`` keeps the model state the plan starts from: the true learner (oracle, fed the
-    true theta; a belief is replayed from the observed steps), f_phi fed the observed steps, or
-    the prior theta_0 (static-assist). ``plan_seconds`` holds each step's planning time.
+    ``start`` is its model of the human's state for the batch (teaching/human.py): the true learner
+    (the Oracle, shown the true theta before each plan), f_phi fed the observed steps, or the prior
+    theta_0 (Static Assist). ``plan_seconds`` holds each step's planning time.
     """
 
-    def __init__(self, planner: Planner, start: Any, true_theta: bool):
-        self.planner, self.s, self.true_theta = planner, start, true_theta
+    def __init__(self, planner: Planner, start: Any):
+        self.planner, self.s = planner, start
         self.plan_seconds: list[float] = []
         self._z: Tensor | None = None
         self._belief: Tensor | None = None
 
     def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
-        task, cfg = self.planner.task, self.planner.settings
-        if self.true_theta and isinstance(self.s, LearnerState) and self.s.log_belief is None:
-            self.s = LearnerState(theta, None)  # the oracle reads the human's true theta
-        self._belief = self.planner.model.theta(self.s).detach().to(torch.float64)
+        task, cfg, model = self.planner.task, self.planner.settings, self.planner.model
+        self.s = model.sync(self.s, theta)  # only the Oracle's model reads the true theta
+        self._belief = model.theta(self.s).detach().to(torch.float64)
         if cfg.horizon == 0:
             self.plan_seconds.append(0.0)
             return torch.zeros_like(u_h)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from midle_cli.artifacts.demos import DemosData
-from midle_cli.model import FPhi, ModelEnsemble, pad_episodes, score, spread
+from midle_cli.model import FPhi, pad_episodes, score, spread
 from midle_cli.reporting.figures import OTHER, FigureFile, new_figure, save
 from midle_cli.tasks import Task, checks
 
@@ -32,7 +32,7 @@ def predictions(data: DemosData, model: FPhi, task: Task) -> tuple[np.ndarray, n
     with torch.no_grad():
         found = score(model, task, seq)
         members = None
-        if isinstance(model, ModelEnsemble) and model.size > 1:  # how much the members disagree about each theta^_t
+        if model.size > 1:  # how much the members disagree about each theta^_t
             steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
             members = spread(model.member_thetas(steps)[:, :, :-1])[seq.mask].numpy()
     return found.theta[seq.mask].numpy(), found.loglik[seq.mask].numpy(), members
@@ -58,7 +58,7 @@ def analyse(
              "loglik_per_step": float(loglik.mean()), "constant_loglik_per_step": float(reference.mean()),
              "flagged": sum(e["worse_than_constant"] for e in episodes), "episodes": episodes,
              "participants": sorted({e["participant"] for e in episodes}),
-             "ensemble": model.size if isinstance(model, ModelEnsemble) else 1,
+             "ensemble": model.size,
              "theta_hat_std_mean": None if members is None else members.mean(0).tolist()}
     return stats, theta_hat, members
 

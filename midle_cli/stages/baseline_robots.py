@@ -1,8 +1,15 @@
-"""Each baseline's robot, built from a job spec: what evaluate runs, and what simulate --policy runs the same way."""
+"""Each baseline's robot, built from a job spec: what evaluate runs, and what simulate --policy runs the same way.
+
+A trained policy is one of the robot kinds (teaching/robot_kinds.py): a PPO network or a
+model-predictive planner, told apart by policy.json's ``policy_type`` alone. Either
+reasons with the robot's model of the human its baseline names (teaching/human.py), started at the
+episodes' theta_0 where that model may know it.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -11,57 +18,54 @@ import torch
 from midle_cli.artifacts import model_io, policy_io
 from midle_cli.draws import Draws
 from midle_cli.learners import Learner, LearnerConfig
-from midle_cli.model import FPhi
-from midle_cli.model.belief import CommandFilter, command_filter
-from midle_cli.planning import FittedLearning, Planner, PlannerSettings, PlanningRobot, StaticLearning, TrueLearning
-from midle_cli.planning.mpc import LearningModel
-from midle_cli.rollout import RandomCorrection, Robot
+from midle_cli.model.belief import command_filter
+from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
+from midle_cli.rollout import Robot
 from midle_cli.tasks import Task
-from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET
-from midle_cli.teaching.robots import ModelTracker, PassiveRobot, PolicyRobot, PriorTracker, TruthTracker
+from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, Baseline
+from midle_cli.teaching.human import HumanModel, filters, human_model
+from midle_cli.teaching.robot_kinds import RobotKind, policy_kind
+from midle_cli.teaching.robots import PolicyRobot
+
+RobotBuilder = Callable[[dict[str, Any], Task, HumanModel, Any], Robot]
+"""A robot from (job spec, task, its model of the human, that model's start state)."""
+
+
+def _ppo_robot(spec: dict[str, Any], task: Task, human: HumanModel, start: Any) -> Robot:
+    network = policy_io.read_network(Path(spec["policy"]), spec["info"])
+    return PolicyRobot(task, lambda obs: network.predict(obs, deterministic=True)[0], human, start)
+
+
+def _planning_robot(spec: dict[str, Any], task: Task, human: HumanModel, start: Any) -> Robot:
+    settings = PlannerSettings(**spec["info"]["mpc"])
+    settings = dataclasses.replace(settings, seed=settings.seed + spec["seed"])  # each evaluation seed samples its own plans
+    return PlanningRobot(Planner(task, human, settings, spec["alpha"]), start)
+
+
+def robot_kind(info: dict[str, Any], source: str) -> RobotKind:
+    """The kind of the policy a policy.json (its content ``info``) describes."""
+    return policy_kind(info.get("policy_type"), source)
 
 
 def baseline_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> Robot:
-    """The robot of one baseline, as a job spec describes it (its policy and model folders, seed, episodes)."""
-    baseline, E = spec["baseline"], spec["episodes"] * len(spec["seeds"])
-    if baseline == "passive-learn":
-        return PassiveRobot()
-    if baseline == "random":
-        scale = task.assist_scale if spec["random_scale"] is None else spec["random_scale"]
-        return RandomCorrection(task, scale, Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
-    if policy_io.read_info(Path(spec["policy"])).get("planner") == "mpc":
-        return _planning_robot(spec, task, theta0)
-    network, _ = policy_io.read(Path(spec["policy"]))
-    policy = lambda obs: network.predict(obs, deterministic=True)[0]  # noqa: E731
-    if baseline in ("active-teach", "learning-assist"):
-        model, meta = model_io.read(Path(spec["model"]))
-        return PolicyRobot(task, policy, ModelTracker(model, E, _belief(spec, task, model, meta)))
-    if baseline == "oracle":
-        return PolicyRobot(task, policy, TruthTracker())
-    return PolicyRobot(task, policy, PriorTracker(theta0))
+    """The robot of one baseline, as a job spec describes it (its policy.json content and model folder, seed, episodes)."""
+    baseline = BASELINES[spec["baseline"]]
+    if not baseline.trained:
+        return baseline.robot(task, spec["random_scale"], Draws.shared(spec["seed"] + RANDOM_STREAM_OFFSET))
+    human = _human(baseline, spec, task)
+    build = _ppo_robot if robot_kind(spec["info"], spec["policy"]).network else _planning_robot
+    return build(spec, task, human, human.begin(theta0))
 
 
-def _belief(spec: dict[str, Any], task: Task, model: FPhi, meta: dict[str, Any]) -> CommandFilter | None:
-    """The command filter the policy's teach.belief asks for (policies made before the setting filter, as its default does)."""
-    if policy_io.read_info(Path(spec["policy"])).get("belief", "filter") != "filter":
-        return None
-    return command_filter(task, model, meta)
-
-
-def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> PlanningRobot:
-    """The model-predictive robot a planner policy describes, planning through its human model."""
-    info = policy_io.read_info(Path(spec["policy"]))
-    settings = PlannerSettings(**info["mpc"])
-    settings = dataclasses.replace(settings, seed=settings.seed + spec["seed"])  # each evaluation seed samples its own plans
-    model: LearningModel
-    start: Any  # the model's own state: a learner's, f_phi's, or theta itself
-    if info["mode"] == "true":
-        truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
-        model, start = truth, truth.learner.init(theta0)
-    elif info["mode"] == "model":
+def _human(baseline: Baseline, spec: dict[str, Any], task: Task) -> HumanModel:
+    """The robot's model of the human its baseline names: f_phi (with the command filter the policy's teach.belief asks for),
+    the true learner, or a static theta."""
+    info = spec["info"]
+    f_phi, belief, learner = None, None, None
+    if baseline.reads_f_phi:
         f_phi, meta = model_io.read(Path(spec["model"]))
-        fitted = FittedLearning(task, f_phi, _belief(spec, task, f_phi, meta))
-        model, start = fitted, fitted.begin(theta0.shape[0])
-    else:
-        model, start = StaticLearning(task), theta0
-    return PlanningRobot(Planner(task, model, settings, spec["alpha"]), start, true_theta=info["mode"] == "true")
+        belief = command_filter(task, f_phi, meta) if filters(info.get("belief")) else None
+    if baseline.reads_truth:
+        learner = Learner(task, LearnerConfig(**(info["learner"] or spec["learner"])))
+    assert baseline.human is not None  # a trained baseline names its model of the human
+    return human_model(baseline.human, task, f_phi=f_phi, learner=learner, belief=belief)

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from midle_cli.artifacts import Artifact, Store, evaluation_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config import EvaluateConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
@@ -21,17 +21,21 @@ from midle_cli.physics import check_physics, make_dynamics
 from midle_cli.planning import PlanningRobot
 from midle_cli.rollout import rollout
 from midle_cli.settings import Layers, Resolved
-from midle_cli.stages.baseline_robots import baseline_robot
+from midle_cli.stages.baseline_robots import baseline_robot, robot_kind
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded
 from midle_cli.tasks import Task
-from midle_cli.teaching.baselines import task_family
+from midle_cli.teaching.baselines import BASELINES, ORDER, UNTRAINED_BASELINES, task_family
 from midle_cli.teaching.metrics import episode_summary, step_metrics
 
 STAGE = "evaluate"
 KIND = "evaluation"
-UNTRAINED = {"teaching": ("passive-learn", "random"), "assistance": ("random",)}
-ORDER = ("active-teach", "learning-assist", "oracle", "static-assist", "passive-learn", "random")
-EXECUTION = ("backend", "scheduler", "workers", "connect_timeout")  # how jobs run never changes the result, nor the id
+
+
+class Policy(NamedTuple):
+    """A policy to evaluate: its artifact and its policy.json, read once."""
+
+    artifact: Artifact
+    info: dict[str, Any]
 
 
 def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name: str | None) -> list[Artifact]:
@@ -50,28 +54,33 @@ def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name
     return [store.load("policy", a.id) for a in newest.values()]
 
 
-def resolve_settings(store: Store, layers: Layers, policies: list[str] | None, task: str | None) -> tuple[Resolved[EvaluateConfig], list[Artifact]]:
-    """The stage's settings on the task of the (first) policy, and the policies (found, loaded and verified here, once)."""
-    arts = find_policies(store, policies, task)
-    return resolve_stage(EvaluateConfig, layers, task_base=task_of("policy", arts[0].path)), arts
+def read_policies(store: Store, refs: Sequence[str | Artifact | Policy] | None, task_name: str | None) -> list[Policy]:
+    """The policies ``find_policies`` names, each policy.json read once (policies given as ``Policy`` are kept as they are)."""
+    given = [r for r in refs or [] if isinstance(r, Policy)]
+    rest = [r for r in refs or [] if not isinstance(r, Policy)]
+    found = find_policies(store, rest, task_name) if rest or not given else []
+    return given + [Policy(a, policy_io.read_info(a.path)) for a in found]
 
 
-def _policy_info(art: Artifact) -> dict[str, Any]:
-    return policy_io.read_info(art.path)
+def resolve_settings(store: Store, layers: Layers, policies: list[str] | None, task: str | None) -> tuple[Resolved[EvaluateConfig], list[Policy]]:
+    """The stage's settings on the task of the (first) policy, and the policies (found, loaded, verified and read here, once)."""
+    read = read_policies(store, policies, task)
+    recorded = TaskRecord.from_json(read[0].info.get("task") or {}, f"policy {read[0].artifact.id}")
+    return resolve_stage(EvaluateConfig, layers, task_base=recorded), read
 
 
-def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dict[str, Artifact], models: dict[str, Path]) -> list[dict[str, Any]]:
+def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dict[str, Policy], models: dict[str, Path]) -> list[dict[str, Any]]:
     family = task_family(task.name)
-    baselines = [b for b in ORDER if b in policies or b in UNTRAINED[family]]
+    baselines = [b for b in ORDER if b in policies or b in UNTRAINED_BASELINES[family]]
     record = TaskRecord.of(task).to_json()
     seeds = [cfg.seed + s for s in range(cfg.seeds)]
-    planners = {b for b in baselines if b in policies and policy_io.read_info(policies[b].path).get("planner") == "mpc"}
-    # a planner plans every seed's episodes as one batch: its cost is per call far more than per episode
-    groups = [(b, seeds) if b in planners else (b, [s]) for b in baselines for s in (seeds[:1] if b in planners else seeds)]
+    batched = {b for b in baselines if b in policies and robot_kind(policies[b].info, str(policies[b].artifact.path)).batches_seeds}
+    groups = [(b, seeds) if b in batched else (b, [s]) for b in baselines for s in (seeds[:1] if b in batched else seeds)]
     return [
         {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": record,
          "learner": learner.to_json(), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
-         "policy": str(policies[b].path) if b in policies else None, "model": str(models[b]) if b in models else None}
+         "policy": str(policies[b].artifact.path) if b in policies else None, "info": policies[b].info if b in policies else None,
+         "model": str(models[b]) if b in models else None}
         for b, group in groups
     ]
 
@@ -114,23 +123,20 @@ def evaluation_inputs(store: Store, policies: dict[str, str]) -> list[dict[str, 
 
 def evaluation_id(resolved: Resolved[EvaluateConfig], store: Store, policies: dict[str, str]) -> str:
     """Id of the evaluation of ``{baseline: policy id}`` under these settings (how jobs run does not count)."""
-    config = resolved.as_dict(STAGE)
-    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in EXECUTION}}
-    return artifact_id(KIND, STAGE, identity, evaluation_inputs(store, policies), [])
+    return artifact_id(KIND, STAGE, resolved.identity(STAGE), evaluation_inputs(store, policies), [])
 
 
 @holds_inputs
 def run(
-    resolved: Resolved[EvaluateConfig], store: Store, *, policies: Sequence[str | Artifact] | None = None, force: bool = False,
+    resolved: Resolved[EvaluateConfig], store: Store, *, policies: Sequence[str | Artifact | Policy] | None = None, force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
     """Evaluate every baseline and publish an evaluation artifact (or find it up to date)."""
     cfg, task = resolved.stage, resolved.task
     check_physics(task.name, cfg.physics)  # here, not in a job: a wrong physics fails before any worker starts
-    arts = find_policies(store, policies, cfg.task)
-    by_baseline, models, learner = _check_policies(store, arts, task, cfg)
+    by_baseline, models, learner = _check_policies(store, read_policies(store, policies, cfg.task), task, cfg)
     config = resolved.as_dict(STAGE)
-    policy_ids = {b: a.id for b, a in by_baseline.items()}
+    policy_ids = {b: p.artifact.id for b, p in by_baseline.items()}
     inputs = evaluation_inputs(store, policy_ids)
     aid = evaluation_id(resolved, store, policy_ids)
     found = existing(store, KIND, aid, force)
@@ -143,7 +149,7 @@ def run(
     steps, episodes, measured = _tables(jobs, results)
     info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": learner.to_json(),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
-            "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": {b: a.id for b, a in by_baseline.items()}}
+            "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": policy_ids}
     summary = _summary(task, info["baselines"], episodes, cfg)
     with store.writer(KIND, aid) as folder:
         evaluation_io.write(folder, steps, episodes, info)
@@ -153,20 +159,20 @@ def run(
 
 
 def _check_policies(
-    store: Store, arts: list[Artifact], task: Task, cfg: EvaluateConfig
-) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
-    by_baseline: dict[str, Artifact] = {}
+    store: Store, policies: list[Policy], task: Task, cfg: EvaluateConfig
+) -> tuple[dict[str, Policy], dict[str, Path], LearnerConfig]:
+    by_baseline: dict[str, Policy] = {}
     models: dict[str, Path] = {}
     learners = []
-    for art in arts:
-        info = policy_io.read_info(art.path)
+    for art, info in policies:
         if info["task"]["name"] != task.name:
             raise InvalidInputError(f"policy {art.id} was trained for task {info['task']['name']}, the evaluation is {task.name}; "
                                     "fix: give policies of one task")
         if info["baseline"] in by_baseline:
-            raise UsageError(f"two policies for baseline {info['baseline']} ({by_baseline[info['baseline']].id}, {art.id}); give one")
-        by_baseline[info["baseline"]] = art
-        if info["mode"] == "model":
+            raise UsageError(f"two policies for baseline {info['baseline']} ({by_baseline[info['baseline']].artifact.id}, {art.id}); give one")
+        robot_kind(info, str(art.path / policy_io.INFO))  # an unknown policy type fails here, before any job starts
+        by_baseline[info["baseline"]] = Policy(art, info)
+        if BASELINES[info["baseline"]].reads_f_phi:
             models[info["baseline"]] = store.load("model", info["model"]).path
         if info["learner"]:
             learners.append(info["learner"])

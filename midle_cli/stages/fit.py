@@ -17,13 +17,11 @@ from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import FitConfig, resolve_stage
 from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, other_robot
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
+from midle_cli.identity import recorded
 from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
-    GRADIENT_ARCHS,
-    BayesStepModel,
     FPhi,
-    GradientRuleModel,
-    LearningDynamicsModel,
+    FPhiBase,
     ModelConfig,
     ModelEnsemble,
     Sequences,
@@ -32,16 +30,15 @@ from midle_cli.model import (
     episode_theta_errors,
     evaluate,
     fit_members,
-    goal_relative_predictor,
+    form_of,
     score,
-    set_feature_scale,
     spread,
     train,
 )
 from midle_cli.model.response import sequence_response
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads
-from midle_cli.tasks import Task, TaskState
+from midle_cli.tasks import Task
 
 STAGE = "fit"
 KIND = "model"
@@ -74,60 +71,17 @@ def _split(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
     return sorted(order[n_val:]), sorted(order[:n_val])
 
 
-def _new_model(task: Task, cfg: FitConfig) -> LearningDynamicsModel:
+def model_config(task: Task, cfg: FitConfig) -> ModelConfig:
+    """The model config these settings build on ``task`` (the confidence head's floor, 0 without the head)."""
     layout = task.layout
+    return ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, d_model=cfg.d_model, n_heads=cfg.n_heads,
+                       n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden, arch=cfg.arch,
+                       confidence=cfg.confidence_floor if cfg.confidence else 0.0)
+
+
+def _new_model(task: Task, cfg: FitConfig) -> FPhiBase:
     torch.manual_seed(cfg.seed)  # nn.Module initialisation draws from the global generator
-    return build_model(ModelConfig(
-        task.n, task.m, layout.low, layout.high, layout.simplex,
-        d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.n_layers, d_ff=cfg.d_ff, encoder_hidden=cfg.encoder_hidden, arch=cfg.arch,
-        confidence=_confidence(cfg),
-    ), goal_relative_predictor(task) if cfg.arch in GRADIENT_ARCHS else None,
-        task.goal_relative_evidence if cfg.arch == "bayes-step" else None)
-
-
-def check_goal_frame(task: Task, seq: Sequences, source: str, arch: str = "gradient") -> None:
-    """Refuse a gradient form of f_phi (fit.arch gradient, gradient-step) where the human's prediction differs in the goal's frame on these steps.
-
-    f_phi's step features are relative to the goal, so the gradient form predicts x' - x_g from
-    x - x_g; that equals the task's own prediction where the dynamics do not depend on where the
-    goal is (the arm) or the goal is the origin (the lander).
-    """
-    fix = "fix: --set fit.arch=rule"
-    theta = torch.tensor([(lo + hi) / 2 for lo, hi in zip(task.layout.low, task.layout.high)], dtype=torch.float64)
-    x, u_h, goal = seq.x[seq.mask], seq.u_h[seq.mask], seq.goal[seq.mask]
-    theta = theta.expand(x.shape[0], -1)
-    try:
-        absolute = task.predict(theta, TaskState(x, torch.zeros(x.shape[0], dtype=torch.long), goal), u_h) - goal
-    except NotImplementedError:
-        raise UsageError(f"fit.arch={arch}: in task {task.name} theta does not enter the human's prediction of the next state, "
-                         f"so there is no prediction error to follow; {fix}") from None
-    gap = float((absolute - goal_relative_predictor(task)(theta, x - goal, u_h)).abs().max()) if x.shape[0] else 0.0
-    if gap > 1e-9:
-        raise UsageError(f"fit.arch={arch}: {source}: task {task.name}'s prediction of the next state depends on where the goal is "
-                         f"(it moves by {gap:.3g} in the goal's frame), which f_phi's goal-relative steps do not show; {fix}")
-
-
-def check_evidence_frame(task: Task, seq: Sequences, source: str) -> None:
-    """Refuse fit.arch = bayes-step where theta is not a belief over a finite set or the demos' goal is not the task's one goal.
-
-    The form reads the executed command back from each goal-relative step, which needs the goal itself.
-    """
-    fix = "fix: --set fit.arch=rule"
-    try:
-        task.theta_set()
-        goal = task.frame_goal()
-    except NotImplementedError:
-        raise UsageError(f"fit.arch=bayes-step: task {task.name}'s human is not a Bayesian learner over a finite set of thetas with one "
-                         f"goal; {fix}") from None
-    gap = float((seq.goal[seq.mask] - goal).abs().max()) if bool(seq.mask.any()) else 0.0
-    if gap > 1e-5:  # demos store positions in float32
-        raise UsageError(f"fit.arch=bayes-step: {source}: the demos' goal moves {gap:.3g} from task {task.name}'s one goal "
-                         f"{goal.tolist()}; {fix}")
-
-
-def _confidence(cfg: FitConfig) -> float:
-    """ModelConfig.confidence of these settings: the head's floor, 0 without the head."""
-    return cfg.confidence_floor if cfg.confidence else 0.0
+    return build_model(model_config(task, cfg), task)
 
 
 def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[Artifact, FPhi]:
@@ -145,21 +99,22 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
             f"--init-from {parent.id}: the model was fitted to {meta['task']['name']} with theta {meta['theta_names']}, "
             f"these demos are {task.name} with theta {list(task.layout.names)}; fix: start from a model of the same task"
         )
-    if model.cfg.arch != cfg.arch:
-        raise UsageError(f"--init-from {parent.id}: the model's form is {model.cfg.arch}, fit.arch is {cfg.arch}; "
-                         f"fix: --set fit.arch={model.cfg.arch}")
-    if model.cfg.confidence != _confidence(cfg):
-        has = f"a confidence head with floor {model.cfg.confidence}" if model.cfg.confidence else "no confidence head"
-        fix = f"--set fit.confidence=true --set fit.confidence_floor={model.cfg.confidence}" if model.cfg.confidence else \
-            "--set fit.confidence=false"
-        raise UsageError(f"--init-from {parent.id}: the model has {has}, fit.confidence is {str(cfg.confidence).lower()} "
-                         f"(floor {cfg.confidence_floor}); fix: {fix}")
-    for part in model.modules():  # the gradient and Bayes forms follow these demos' task, whose constants may differ from the parent's
-        if isinstance(part, GradientRuleModel):
-            part.predictor = goal_relative_predictor(task)
-        elif isinstance(part, BayesStepModel):
-            part.evidence = task.goal_relative_evidence
+    _check_parent(parent.id, model.cfg, model_config(task, cfg), cfg)
+    for k in range(model.size):  # a form that reads the task follows these demos' task, whose constants may differ from the parent's
+        model.member(k).use_task(task)
     return parent, model
+
+
+def _check_parent(parent: str, has: ModelConfig, wanted: ModelConfig, cfg: FitConfig) -> None:
+    """A usage error where the model to fine-tune is of another form or confidence head than these settings build."""
+    form, wanted_form = has.arch, wanted.arch
+    if form != wanted_form:
+        raise UsageError(f"--init-from {parent}: the model's form is {form}, fit.arch is {wanted_form}; fix: --set fit.arch={form}")
+    if has.confidence != wanted.confidence:
+        head = f"a confidence head with floor {has.confidence}" if has.confidence else "no confidence head"
+        fix = f"--set fit.confidence=true --set fit.confidence_floor={has.confidence}" if has.confidence else "--set fit.confidence=false"
+        raise UsageError(f"--init-from {parent}: the model has {head}, fit.confidence is {str(cfg.confidence).lower()} "
+                         f"(floor {cfg.confidence_floor}); fix: {fix}")
 
 
 def _device(name: str) -> torch.device:
@@ -178,7 +133,7 @@ def model_inputs(store: Store, demos_id: str | Sequence[str], init_id: str | Non
 
 def model_id(resolved: Resolved[FitConfig], store: Store, demos_id: str | Sequence[str], init_id: str | None = None) -> str:
     """Id of the model these settings fit to demos ``demos_id`` (one id or several; fine-tuning model ``init_id`` if given)."""
-    return artifact_id(KIND, STAGE, _identity(resolved.as_dict(STAGE)), model_inputs(store, demos_id, init_id), [])
+    return artifact_id(KIND, STAGE, resolved.identity(STAGE), model_inputs(store, demos_id, init_id), [])
 
 
 @holds_inputs
@@ -196,7 +151,7 @@ def run(
     parent, model = _parent_model(store, init_from, task, cfg) if init_from else (None, None)
     inputs = model_inputs(store, [a.id for a in demos_arts], parent.id if parent else None)
     config = resolved.as_dict(STAGE)
-    aid = artifact_id(KIND, STAGE, _identity(config), inputs, [])
+    aid = artifact_id(KIND, STAGE, resolved.identity(STAGE), inputs, [])
     found = existing(store, KIND, aid, force)
     if found is not None:  # the id fixes the episodes chosen, so an up-to-date model needs no frames read
         return found
@@ -207,10 +162,7 @@ def run(
     if progress:
         progress(0, cfg.epochs * cfg.ensemble)  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
-    if cfg.arch in GRADIENT_ARCHS:
-        check_goal_frame(task, seq, source, cfg.arch)
-    if cfg.arch == "bayes-step":
-        check_evidence_frame(task, seq, source)
+    form_of(cfg.arch).check(task, seq, source, cfg.arch)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     if cfg.start == "episode" and len(train_idx) < 2:
         raise InvalidInputError(f"{source}: fit.start=episode measures how far starts spread over the training episodes, and "
@@ -226,7 +178,7 @@ def run(
     scores = per_episode.cpu().tolist()
     meta: dict[str, Any] = {
         "task": TaskRecord.of(task).to_json(),
-        "theta_names": list(task.layout.names), "train": _train_block(tcfg), "best_epoch": best,
+        "theta_names": list(task.layout.names), "train": recorded(tcfg), "best_epoch": best,
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
@@ -244,17 +196,9 @@ def run(
     return StageResult(art, False, summary)
 
 
-def _train_block(tcfg: TrainConfig) -> dict[str, Any]:
-    """model.json's train block: a shared start keeps the block of models made before fit.start existed."""
-    block = dataclasses.asdict(tcfg)
-    if block["start"] == "shared":
-        del block["start"]
-    return block
-
-
 def _start_block(model: FPhi, task: Task) -> dict[str, Any]:
     """model.json's start block where each training episode had a start of its own: their mean and spread per theta entry."""
-    members = [model.member(k) for k in range(model.size)] if isinstance(model, ModelEnsemble) else [model]
+    members = [model.member(k) for k in range(model.size)]
     starts = [m.episode_starts for m in members if m.episode_starts is not None]
     if not starts:
         return {}
@@ -262,18 +206,6 @@ def _start_block(model: FPhi, task: Task) -> dict[str, Any]:
     names = task.layout.names
     return {"start": {"form": "episode", "episodes": int(starts[0].shape[0]),
                       "mean": dict(zip(names, theta0.mean(0).tolist())), "std": dict(zip(names, theta0.std(0).tolist()))}}
-
-
-def _identity(config: dict[str, Any]) -> dict[str, Any]:
-    """The settings an id hashes: one model (fit.ensemble = 1), no confidence head and a shared start keep the id they had before
-    any of them existed."""
-    fit = config[STAGE]
-    dropped = set() if fit.get("ensemble", 1) != 1 else {"ensemble"}
-    if fit.get("start", "shared") == "shared":
-        dropped |= {"start"}
-    if not fit.get("confidence", False):
-        dropped |= {"confidence", "confidence_floor"}
-    return {**config, STAGE: {k: v for k, v in fit.items() if k not in dropped}}
 
 
 def _fit_model(
@@ -285,11 +217,11 @@ def _fit_model(
     total = cfg.epochs * cfg.ensemble
     with torch.device(device), torch_threads(1):
         if cfg.ensemble == 1:
-            if isinstance(parent, ModelEnsemble):
+            if parent is not None and parent.size > 1:
                 raise UsageError(f"--init-from: the model is an ensemble of {parent.size} members; fix: --set fit.ensemble={parent.size}")
-            model = parent if parent is not None else _new_model(task, cfg)
+            model = parent.member(0) if parent is not None else _new_model(task, cfg)
             if parent is None:
-                set_feature_scale(model, train_seq)
+                model.set_feature_scale(train_seq)
             report = (lambda r: progress(r.epoch, total, _describe(r))) if progress else None
             model.to(device)
             _, curve, best = train(model, task, _to(train_seq, device), _to(val_seq, device), tcfg, report)
@@ -303,19 +235,17 @@ def _fit_model(
     return ensemble, curves[0], bests[0], _ensemble_block(ensemble, task, val_seq, curves, bests, cfg.seed)
 
 
-def _member_factory(cfg: FitConfig, task: Task, parent: FPhi | None, train_seq: Sequences) -> Callable[[int], LearningDynamicsModel]:
+def _member_factory(cfg: FitConfig, task: Task, parent: FPhi | None, train_seq: Sequences) -> Callable[[int], FPhiBase]:
     """Member k's starting model: fresh with seed + k, standardised on the whole training set, or a copy of the parent's."""
-    if isinstance(parent, ModelEnsemble) and parent.size != cfg.ensemble:
+    if parent is not None and 1 < parent.size != cfg.ensemble:
         raise UsageError(f"--init-from: the model is an ensemble of {parent.size} members, fit.ensemble is {cfg.ensemble}; "
                          f"fix: --set fit.ensemble={parent.size} (or 1 member's parent for any K)")
 
-    def make(k: int) -> LearningDynamicsModel:
-        if isinstance(parent, ModelEnsemble):
-            return copy.deepcopy(parent.member(k))
+    def make(k: int) -> FPhiBase:
         if parent is not None:
-            return copy.deepcopy(parent)
+            return copy.deepcopy(parent.member(k if parent.size > 1 else 0))
         model = _new_model(task, dataclasses.replace(cfg, seed=cfg.seed + k))
-        set_feature_scale(model, train_seq)
+        model.set_feature_scale(train_seq)
         return model
 
     return make

@@ -87,12 +87,9 @@ def plan(resolved: Resolved[IngestConfig], paths: list[Path]) -> IngestPlan:
                    for p in ingest.referenced_files(fmt, files, Path(cfg.assets) if cfg.assets else None)]
     config = resolved.as_dict(STAGE)
     config[STAGE].update(format=fmt, mapping=mapping.as_dict())
-    return IngestPlan(artifact_id(KIND, STAGE, _identity(config), inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
-
-
-def _identity(config: dict[str, Any]) -> dict[str, Any]:
-    """The settings an id hashes: ingest.max_rows refuses a run or not, it never shapes the demos, so it is left out."""
-    return {**config, STAGE: {k: v for k, v in config[STAGE].items() if k != "max_rows"}}
+    identity = {**resolved.identity(STAGE)}
+    identity[STAGE] = {**identity[STAGE], "format": fmt, "mapping": mapping.as_dict()}
+    return IngestPlan(artifact_id(KIND, STAGE, identity, inputs=[], raw_inputs=raw_inputs), fmt, mapping, config, raw_inputs)
 
 
 @holds_inputs

@@ -12,7 +12,7 @@ from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.errors import InvalidInputError
-from midle_cli.model import FPhi, ModelEnsemble, score, spread
+from midle_cli.model import FPhi, score, spread
 from midle_cli.model.belief import CommandFilter, command_filter, filtered_thetas
 from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
 from midle_cli.tasks import checks
@@ -83,8 +83,8 @@ def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str,
             columns["theta_filtered"] = filtered_thetas(belief, seq)[m].numpy()
     if scores.scale is not None:  # a confidence head: the rationality each command was scored at
         columns["beta_hat"] = (task.beta * scores.scale[m]).numpy()
-    members = net.size if isinstance(net, ModelEnsemble) else 1
-    if isinstance(net, ModelEnsemble):  # the mean is theta_hat; the members' spread says how sure the fit is of it
+    members = net.size
+    if members > 1:  # the mean is theta_hat; the members' spread says how sure the fit is of it
         with torch.no_grad(), torch_threads(1):
             steps = net.features(seq.x, seq.u_h, seq.x_next, seq.goal)
             columns["theta_hat_std"] = spread(net.member_thetas(steps)[:, :, :-1])[m].numpy()

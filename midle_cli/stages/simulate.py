@@ -17,13 +17,13 @@ from midle_cli.corrections import demo_robot
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.learners import Learner
 from midle_cli.physics import make_dynamics
-from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
+from midle_cli.rollout import Robot, Trajectory, rollout
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching import study
-from midle_cli.teaching.robots import PassiveRobot
+from midle_cli.teaching.baselines import BASELINES, UNTRAINED_BASELINES
 
 STAGE = "simulate"
 KIND = "demos"
@@ -31,22 +31,16 @@ MAX_FRAMES = 10_000_000
 """Most frames (episodes x steps) one run simulates: every episode is held in memory at once (~500 bytes a frame)."""
 
 
-BUILTIN_POLICIES = ("passive-learn", "random")
+BUILTIN_POLICIES = tuple(dict.fromkeys(b for names in UNTRAINED_BASELINES.values() for b in names))
+"""The untrained baselines a --policy may name instead of a policy artifact."""
 """--policy values that name an untrained baseline instead of a policy artifact: uR = uH, or white noise."""
-
-
-STUDY_KEYS = ("conditions", "participants", "trials")
-"""Settings of a simulated user study, recorded (and hashed) only when there are conditions, so demos keep their ids."""
 
 
 def _identity(
     resolved: Resolved[SimulateConfig], store: Store | None, policies: list[str]
 ) -> tuple[dict[str, Any], list[dict[str, str]], list[Artifact | None]]:
     """The config recorded, the inputs and each policy's artifact (None for a built-in baseline, or without a store)."""
-    config = resolved.as_dict(STAGE)
-    if not resolved.stage.conditions:
-        for key in STUDY_KEYS:
-            config[STAGE].pop(key)
+    config = resolved.identity(STAGE)  # a user study's settings are recorded only with its conditions, so demos keep their ids
     if not policies:
         return config, [], []
     named = [p for p in policies if p in BUILTIN_POLICIES]
@@ -204,14 +198,14 @@ def policy_robot(
     episodes = cfg.episodes if episodes is None else episodes
     assert learner_cfg is not None  # simulate always resolves a learner
     if art is None:
-        return PassiveRobot() if name == "passive-learn" else RandomCorrection(task, task.assist_scale, generator)
+        return BASELINES[name].robot(task, None, generator)  # an untrained baseline, its perturbations drawn from the episodes' stream
     info = policy_io.read_info(art.path)
     if info["task"]["name"] != task.name:
         raise InvalidInputError(f"--policy {art.id} was trained for task {info['task']['name']}, not {task.name}; "
                                 f"fix: give a policy of {task.name} or drop --task")
-    model = store.load("model", info["model"]).path if info.get("mode") == "model" else None
+    model = store.load("model", info["model"]).path if BASELINES[info["baseline"]].reads_f_phi else None
     spec = {"baseline": info["baseline"], "episodes": episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
-            "policy": str(art.path), "model": str(model) if model else None, "learner": learner_cfg.to_json(),
+            "policy": str(art.path), "info": info, "model": str(model) if model else None, "learner": learner_cfg.to_json(),
             "alpha": cfg.alpha}
     return baseline_robot(spec, task, theta0)
 

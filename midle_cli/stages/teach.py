@@ -17,15 +17,17 @@ from midle_cli.artifacts.task_record import TaskRecord, task_of
 from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.identity import counted
 from midle_cli.learners import Learner, LearnerConfig
-from midle_cli.model import FPhi, ModelEnsemble
-from midle_cli.planning import FittedLearning, Planner, StaticLearning, TrueLearning
-from midle_cli.planning.mpc import LearningModel
+from midle_cli.model import FPhi
+from midle_cli.planning import Planner
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, torch_threads
 from midle_cli.tasks import Task
-from midle_cli.teaching.baselines import TRAINED_BASELINES, task_family
+from midle_cli.teaching.baselines import BASELINES, TRAINED_BASELINES, Baseline, task_family
+from midle_cli.teaching.human import HumanModel, human_model
 from midle_cli.teaching.mdp import TeachingMDP
+from midle_cli.teaching.robot_kinds import planner_kind
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
@@ -33,7 +35,6 @@ if TYPE_CHECKING:
 STAGE = "teach"
 KIND = "policy"
 WARM_START_STREAM_OFFSET = 2_000_029  # the warm start's planner episodes: streams apart from PPO's environments (seed + i)
-MODE = {"active-teach": "model", "learning-assist": "model", "oracle": "true", "static-assist": "static"}
 
 
 def resolve_settings(store: Store, layers: Layers, model: str | None) -> tuple[Resolved[TeachConfig], Artifact]:
@@ -114,23 +115,9 @@ def policy_inputs(store: Store, model_id: str) -> list[dict[str, str]]:
     return [store.input_record("model", model_id, "model")]
 
 
-WARM_START = ("warm_start", "warm_start_episodes", "warm_start_epochs", "warm_start_std")
-PPO_ONLY = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "ent_coef", "net_arch", *WARM_START)
-
-
 def policy_id(resolved: Resolved[TeachConfig], store: Store, model_id: str) -> str:
     """Id of the policy these settings train with model ``model_id``; settings the chosen planner ignores do not count."""
-    config, cfg = resolved.as_dict(STAGE), resolved.stage
-    if cfg.planner == "mpc":
-        ignored: tuple[str, ...] = PPO_ONLY
-    elif cfg.warm_start == "none":
-        ignored = ("planner", "mpc", *WARM_START)  # a PPO policy keeps the id it had before planners and warm starts
-    else:
-        ignored = ("planner",)  # the planner PPO clones is part of what it learnt
-    if cfg.belief == "filter" or MODE[cfg.baseline] != "model":
-        ignored = (*ignored, "belief")  # the default keeps the ids of before; a robot that reads no f_phi has no belief to choose
-    identity = {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in ignored}}
-    return artifact_id(KIND, STAGE, identity, policy_inputs(store, model_id), [])
+    return artifact_id(KIND, STAGE, resolved.identity(STAGE), policy_inputs(store, model_id), [])
 
 
 @holds_inputs
@@ -143,10 +130,10 @@ def run(
     if cfg.task is not None and cfg.task != task.name:
         raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
     check_baseline(cfg.baseline, task)
+    baseline, kind = BASELINES[cfg.baseline], planner_kind(cfg.planner)
     model_art = loaded(store, "model", model)
-    mode = MODE[cfg.baseline]
     learner = true_learner(store, model_art)
-    if mode == "true" and learner is None:
+    if baseline.reads_truth and learner is None:
         raise InvalidInputError(f"oracle needs the true learner, but model {model_art.id} was fitted to demos without one (real data)")
     config = resolved.as_dict(STAGE)
     inputs = policy_inputs(store, model_art.id)
@@ -154,47 +141,47 @@ def run(
     found = existing(store, KIND, aid, force)
     if found is not None:
         return found
-    info: dict[str, Any] = {
-        "baseline": cfg.baseline, "mode": mode, "task": TaskRecord.of(task).to_json(),
-        "learner": learner.to_json() if learner else None, "model": model_art.id, "alpha": cfg.alpha, "planner": cfg.planner,
-    }
-    if cfg.belief != "filter" and mode == "model":
+    info: dict[str, Any] = {"baseline": cfg.baseline, "task": TaskRecord.of(task).to_json(),
+                            "learner": learner.to_json() if learner else None, "model": model_art.id, "alpha": cfg.alpha}
+    if counted(cfg, "belief"):
         info["belief"] = cfg.belief  # absent: filter, so a default policy keeps the policy.json of before the setting
-    if cfg.planner == "mpc" or cfg.warm_start == "mpc":
-        _check_planner(cfg, task, mode, learner)
-    if cfg.planner == "mpc":
+    f_phi = model_io.read(model_art.path)[0] if baseline.reads_f_phi else None
+    human = _human(baseline, task, f_phi, learner)
+    if not kind.network or cfg.warm_start == "mpc":
+        Planner(task, human, cfg.mpc, cfg.alpha)  # a usage error now, not at evaluation, where it cannot plan through this model
+    if not kind.network:
         ppo = None
         info["mpc"] = dataclasses.asdict(cfg.mpc)  # a planner stores its settings alone: it plans when evaluated
-        summary = {"task": task.name, "baseline": cfg.baseline, "planner": "mpc", "horizon": cfg.mpc.horizon}
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": kind.planner, "horizon": cfg.mpc.horizon}
     else:
-        f_phi, _ = model_io.read(model_art.path)
         with torch_threads(1):
-            ppo, curve, warm = _train(cfg, task, mode, f_phi if mode == "model" else None, learner if mode == "true" else None, progress)
+            ppo, curve, warm = _train(cfg, task, human, f_phi, progress)
         returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
         training = {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns), **({"warm_start": warm} if warm else {})}
         info.update(observation=observation_names(task), training=training)
-        summary = {"task": task.name, "baseline": cfg.baseline, "planner": "ppo", "timesteps": cfg.timesteps, "mean_return_last": _mean(returns)}
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": kind.planner, "timesteps": cfg.timesteps,
+                   "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
         if ppo is not None:
             policy_io.write(folder, ppo, info)
             write_curve(folder, curve)
         else:
-            policy_io.write_info(folder, {**info, "policy_type": "mpc"})
+            policy_io.write_info(folder, {**info, "policy_type": kind.policy_type})
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
 
 
-def _check_planner(cfg: TeachConfig, task: Task, mode: str, learner: LearnerConfig | None) -> None:
-    """A usage error now, not at evaluation, where the planner cannot plan through this human model."""
-    if mode == "true" and learner is not None:
-        model = TrueLearning(task, Learner(task, learner))
-        Planner(task, model, cfg.mpc, cfg.alpha)  # raises for adam through the likelihood learner
+def _human(baseline: Baseline, task: Task, f_phi: FPhi | None, learner: LearnerConfig | None) -> HumanModel:
+    """The model of the human the baseline's robot trains against (in the MDP an ensemble runs one member per episode)."""
+    assert baseline.human is not None  # check_baseline let through trained baselines alone
+    return human_model(baseline.human, task, f_phi=f_phi, learner=Learner(task, learner) if learner and baseline.reads_truth else None,
+                       members=True)
 
 
 def _train(
-    cfg: TeachConfig, task: Task, mode: str, f_phi: FPhi | None, learner: LearnerConfig | None, progress: Progress | None
+    cfg: TeachConfig, task: Task, human: HumanModel, f_phi: FPhi | None, progress: Progress | None
 ) -> tuple[PPO, dict[str, list[Any]], dict[str, Any] | None]:
     """The trained PPO, its training curve (one row per update) and what its warm start measured (None without one)."""
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
@@ -204,31 +191,29 @@ def _train(
     from midle_cli.teaching import TeachingVecEnv
 
     torch.manual_seed(cfg.seed)
-    env = VecMonitor(TeachingVecEnv(task, mode, cfg.alpha, cfg.n_envs, cfg.seed, model=f_phi, learner=learner))
+    env = VecMonitor(TeachingVecEnv(task, human, cfg.alpha, cfg.n_envs, cfg.seed))
     ppo = PPO(
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
-    warm = _warm_start(cfg, task, mode, f_phi, learner, ppo) if cfg.warm_start == "mpc" else None
+    warm = _warm_start(cfg, task, human, f_phi, ppo) if cfg.warm_start == "mpc" else None
     curve = _curve_callback(task.steps)
     callbacks = [curve] + ([_progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs)] if progress else [])
     ppo.learn(total_timesteps=cfg.timesteps, callback=callbacks)
     return ppo, curve.rows, warm
 
 
-def _warm_start(cfg: TeachConfig, task: Task, mode: str, f_phi: FPhi | None, learner: LearnerConfig | None, ppo: PPO) -> dict[str, Any]:
+def _warm_start(cfg: TeachConfig, task: Task, human: HumanModel, f_phi: FPhi | None, ppo: PPO) -> dict[str, Any]:
     """Clone the teach.mpc planner's rollouts in the same MDP into PPO's networks; returns what the cloning measured."""
     from midle_cli.teaching.warm_start import clone, planner_rollouts
 
-    if isinstance(f_phi, ModelEnsemble):
+    if f_phi is not None and f_phi.size > 1:
         raise UsageError("teach.warm_start=mpc plans through one f_phi, and this model is an ensemble; "
                          "fix: --set teach.warm_start=none, or fit with fit.ensemble=1")
-    human: LearningModel = (TrueLearning(task, Learner(task, learner)) if mode == "true" and learner is not None
-                            else FittedLearning(task, f_phi) if f_phi is not None else StaticLearning(task))
     # the planner's MDP draws from streams of its own, so PPO's own episodes are not the ones it was shown
-    mdp = TeachingMDP(task, mode, cfg.alpha, Draws.per_row(range(cfg.seed + WARM_START_STREAM_OFFSET,
-                                                                 cfg.seed + WARM_START_STREAM_OFFSET + cfg.n_envs)), f_phi, learner)
-    demos = planner_rollouts(mdp, Planner(task, human, cfg.mpc, cfg.alpha), cfg.warm_start_episodes, cfg.gamma)
+    draws = Draws.per_row(range(cfg.seed + WARM_START_STREAM_OFFSET, cfg.seed + WARM_START_STREAM_OFFSET + cfg.n_envs))
+    demos = planner_rollouts(TeachingMDP(task, human, cfg.alpha, draws), Planner(task, human, cfg.mpc, cfg.alpha),
+                             cfg.warm_start_episodes, cfg.gamma)
     fit = clone(ppo.policy, demos, cfg.warm_start_epochs, math.log(cfg.warm_start_std), cfg.seed, cfg.batch_size)
     return {"planner_return_mean": round(float(demos.episode_return.mean()), 6), "episodes": int(demos.episode_return.shape[0]),
             "steps": int(demos.obs.shape[0]), "action_mse": round(fit.action_mse, 6), "value_mse": round(fit.value_mse, 6)}

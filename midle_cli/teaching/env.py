@@ -17,9 +17,8 @@ import torch
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from midle_cli.draws import Draws
-from midle_cli.learners import LearnerConfig
-from midle_cli.model import FPhi
 from midle_cli.tasks import Task
+from midle_cli.teaching.human import HumanModel
 from midle_cli.teaching.mdp import TeachingMDP, observation_size
 
 
@@ -33,12 +32,9 @@ def spaces(task: Task) -> tuple[gym.spaces.Box, gym.spaces.Box]:
 class TeachingVecEnv(VecEnv):
     """N environments of the teaching MDP stepped by one batched call (f_phi once per step)."""
 
-    def __init__(
-        self, task: Task, mode: str, alpha: float, num_envs: int, seed: int,
-        model: FPhi | None = None, learner: LearnerConfig | None = None,
-    ):
+    def __init__(self, task: Task, human: HumanModel, alpha: float, num_envs: int, seed: int):
         obs_space, act_space = spaces(task)
-        self.mdp = TeachingMDP(task, mode, alpha, Draws.per_row(range(seed, seed + num_envs)), model, learner)
+        self.mdp = TeachingMDP(task, human, alpha, Draws.per_row(range(seed, seed + num_envs)))
         super().__init__(num_envs, obs_space, act_space)
         self._actions: np.ndarray | None = None
 
@@ -97,12 +93,9 @@ class TeachingEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(
-        self, task: Task, mode: str, alpha: float, seed: int,
-        model: FPhi | None = None, learner: LearnerConfig | None = None,
-    ):
+    def __init__(self, task: Task, human: HumanModel, alpha: float, seed: int):
         self.observation_space, self.action_space = spaces(task)
-        self.mdp = TeachingMDP(task, mode, alpha, Draws.per_row([seed]), model, learner)
+        self.mdp = TeachingMDP(task, human, alpha, Draws.per_row([seed]))
         self._pending: np.ndarray | None = None  # the episode the MDP started when the last one ended
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:

@@ -17,13 +17,12 @@ Measured on the arm's Oracle (README, "PPO from the planner"): no PPO setting tr
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import Tensor
 
 from midle_cli.planning import Planner
-from midle_cli.planning.mpc import FittedState
 from midle_cli.teaching.mdp import TeachingMDP
 
 if TYPE_CHECKING:
@@ -46,19 +45,11 @@ class CloneFit(NamedTuple):
     value_mse: float
 
 
-def _model_state(mdp: TeachingMDP) -> Any:
-    """The MDP's human model in the form the planner's learning model takes."""
-    if mdp.mode == "true":
-        return mdp.ls
-    if mdp.mode == "model":
-        if mdp.cache is None:
-            raise ValueError("the planner's warm start needs a single f_phi, not an ensemble")
-        return FittedState(mdp.theta, mdp.cache)
-    return mdp.theta
-
-
 def planner_rollouts(mdp: TeachingMDP, planner: Planner, episodes: int, gamma: float) -> Demonstrations:
-    """Roll the planner out for at least ``episodes`` episodes (whole batches of the MDP's environments), recording each step."""
+    """Roll the planner out for at least ``episodes`` episodes (whole batches of the MDP's environments), recording each step.
+
+    The planner plans through the MDP's own model of the human, from the MDP's state of it.
+    """
     task, E, H = mdp.task, mdp.num_envs, planner.settings.horizon
     obs_l: list[Tensor] = []
     act_l: list[Tensor] = []
@@ -70,7 +61,7 @@ def planner_rollouts(mdp: TeachingMDP, planner: Planner, episodes: int, gamma: f
         rewards: list[Tensor] = []
         for _t in range(task.steps):
             start = torch.cat([z[:, 1:], torch.zeros_like(z[:, :1])], dim=1) if planner.settings.warm_start else torch.zeros_like(z)
-            z = planner.plan(_model_state(mdp), mdp.state, mdp.u_h, start) if H else z
+            z = planner.plan(mdp.s, mdp.state, mdp.u_h, start) if H else z
             a = z[:, 0] if H else torch.zeros(E, task.m, dtype=torch.float64)
             obs_l.append(obs)
             act_l.append(a.detach())
