@@ -34,20 +34,20 @@ test: setup
 test-slow: setup
 	$(BIN)/pytest -q -m slow
 
-# writes benchmarks/results.json, then the README's speed table from it (so `make test` keeps agreeing with both)
+# writes benchmarks/results.json, then the generated tables from it (docs/performance.md; so `make test` keeps agreeing with both)
 bench: setup
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python claims/readme_tables.py
 
-# runs the chains behind the README's reproduction tables and records their stats.json (hours on 2 cores)
+# runs the chains behind docs/reproduction.md's tables and records their stats.json (hours on 2 cores)
 claims: setup
 	$(BIN)/python claims/record.py
 
-# every experiment of the paper (data/examples/paper.toml) into one paper artifact, its claims table recorded into the README
+# every experiment of the paper (data/examples/paper.toml) into one paper artifact, its claims table recorded into the docs
 paper: setup
 	$(BIN)/python claims/paper.py
 
-# writes the README's reproduction and speed tables from claims/recorded/ and benchmarks/results.json
+# writes the generated tables of README.md and docs/ from claims/recorded/, benchmarks/results.json and the settings classes
 readme-tables: setup
 	$(BIN)/python claims/readme_tables.py
 

@@ -1,11 +1,13 @@
-"""Write README.md's reproduction and speed tables from the recorded artifacts, between their markers.
+"""Write the generated tables of README.md and docs/ from the recorded artifacts, between their markers.
 
 The tables come from the report stats.json of each chain of claims/study.toml, recorded under
-claims/recorded/ by `make claims`, from benchmarks/results.json, written by `make bench`, and from
-the paper artifact's claims.json that `make paper` records as claims/recorded/paper.json.
-Each table sits in README.md between ``<!-- table NAME -->`` and ``<!-- /table NAME -->``; run
-`make readme-tables` (this script) after re-recording, and `--check` to fail when the README
-differs from what the recordings give (tests/test_readme_tables.py does the same).
+claims/recorded/ by `make claims`, from benchmarks/results.json, written by `make bench`, from
+the paper artifact's claims.json that `make paper` records as claims/recorded/paper.json, and,
+for docs/configuration.md, from the settings dataclasses themselves (settings_table.py). Each
+table sits in one file, README.md or a page under docs/, between ``<!-- table NAME -->`` and
+``<!-- /table NAME -->``; run `make readme-tables` (this script) after re-recording or adding a
+setting, and `--check` to fail, naming each stale file, when a file differs from what the
+recordings give (tests/test_readme_tables.py does the same).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import settings_table  # noqa: E402
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
@@ -29,7 +32,6 @@ from midle_cli.reporting.paper import table as claims_table  # noqa: E402
 from midle_cli.tasks import task_class  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
 BENCH = ROOT / "benchmarks" / "results.json"
 PAPER = ROOT / "claims" / "recorded" / "paper.json"
 BLOCK = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table (?P=name) -->)", re.S)
@@ -255,8 +257,134 @@ def paper_table(path: Path) -> list[str]:
     return [*claims_table(claims["claims"]), "", f"Paper artifact {claims['id']} of study {claims['study']}; reports: {reports}."]
 
 
+CLAIMS = {  # claim: what it says, in a few words (midle_cli/reporting/hypotheses.py states each in full)
+    "H1": "f_phi, fitted by likelihood, predicts theta_t",
+    "H2": "Active Teach aligns theta near Oracle, ahead of Passive, Random",
+    "H3": "the robot stops intervening once theta is aligned",
+    "H4": "Learning Assist aligns theta faster than Static Assist",
+    "H5": "Learning Assist has a lower task cost than Static Assist",
+    "H6": "people taught actively become optimal faster (user study)",
+    "H7": "people taught actively feel they learned faster (survey)",
+}
+
+
+def _tested(reports: list[dict], hid: str) -> tuple[int, int]:
+    """(supported, tested) over reports, each model (H1), evaluation (H2-H5) or demos (H6) counted once."""
+    what = {"H1": "fit", "H6": "demos"}.get(hid, "evaluation")
+    verdicts: dict[str, str] = {}
+    for stats in reports:
+        h = next(h for h in stats["hypotheses"] if h["id"] == hid)
+        if h["verdict"] != "not testable":
+            verdicts.setdefault((stats.get(what) or {}).get("id") or stats["id"], h["verdict"])
+    return sum(v == "supported" for v in verdicts.values()), len(verdicts)
+
+
+def summary_table(recorded: list[tuple[pipeline.Chain, dict | None]], pooled: dict[str, dict | None], paper: Path) -> list[str]:
+    """One row per claim: how often it holds in `make paper`'s study and in `make claims`' chains, each seed alone and pooled."""
+    rows = json.loads(paper.read_text())["claims"] if paper.is_file() else None
+    chains = [s for _, s in recorded if s is not None]
+    pools = [s for s in pooled.values() if s is not None]
+
+    def count(reports: list[dict], hid: str) -> str:
+        held, tested = _tested(reports, hid)
+        return f"{held} of {tested}" if tested else "—"
+
+    out = [row(["claim", "in short", "`make paper`: supported (agree with the paper)", "`make claims`: supported", "pooled"]),
+           row(["---"] * 5)]
+    for hid, what in CLAIMS.items():
+        mine = [r for r in rows or [] if r["claim"] == hid and r["verdict"] != "not testable"]
+        held = sum(r["verdict"].startswith("supported") for r in mine)
+        agree = sum(r["agrees"] is True for r in mine)
+        made = "not recorded" if rows is None else f"{held} of {len(mine)} ({agree} agree)" if mine else "—"
+        out.append(row([hid, what, made, count(chains, hid), count(pools, hid)]))
+    return out
+
+
+def fit_label(chain: pipeline.Chain) -> str:
+    """What made a chain's model: task, learner, their constants, the demos, the form, the start and Dyna rounds."""
+    learner = chain.learner or task_class(chain.task).default_learner
+    given = [f"task.{k}={v}" for k, v in chain.task_values.items() if k != "name"]
+    given += [f"learner.{k}={v}" for k, v in chain.learner_values.items() if k != "name"]
+    demos = chain.settings.get("simulate", {}).get("episodes", SimulateConfig.episodes)
+    given += [f"{demos} demos"] if demos != SimulateConfig.episodes else []
+    given += [f"fit.{k}={chain.settings['fit'][k]}" for k in ("arch", "start", "confidence", "ensemble") if k in chain.settings.get("fit", {})]
+    given += [f"round {chain.rounds} of Dyna"] if chain.rounds > 1 else []
+    return ", ".join([chain.task, learner, *given]).replace("|", "\\|")
+
+
+def response_table(recorded: list[tuple[pipeline.Chain, dict | None]]) -> list[str]:
+    """One row per model the chains fitted (a model two chains share, once): its theta error and its response to the held-out robot."""
+    out = [row(["f_phi: task, learner, settings", "seed", "theta error (theta^_0 held)", "response slope / correlation per entry"]),
+           row(["---"] * 4)]
+    for chain, stats in recorded:
+        fit = (stats or {}).get("fit")
+        if fit is None:
+            continue
+        response = fit.get("response") or {}
+        each = ", ".join(f"{k} {num(v, 2)} / {num(response['correlation'][k], 2)}" for k, v in response.get("slope", {}).items())
+        line = row([fit_label(chain), str(chain.seed), f"{num(fit['theta_error_best'])} ({num(fit['theta_error_reference_best'])})",
+                    each or "not scored"])
+        if line not in out:  # chains that share a fit (or refit the same model) show it once
+            out.append(line)
+    return out
+
+
+def dyna_table(recorded: list[tuple[pipeline.Chain, dict | None]], study: pipeline.Study) -> list[str]:
+    """Per chain of Dyna rounds: the f_phi baseline's theta-error AUC each round at each seed, its ratio to Oracle's, f_phi's response."""
+    out: list[str] = []
+    stats = {c.name: s for c, s in recorded}
+    for pool, members in study.pools.items():
+        if members[0].rounds < 2:
+            continue
+        runs = [stats.get(c.name) for c in members]
+        out += [f"**{label(dataclasses.replace(members[0], seed=None))}** (chain `{pool}`)", ""]
+        out += [row(["round", *(f"seed {c.seed}" for c in members)]), row(["---"] * (len(members) + 1))]
+        for r in range(members[0].rounds):
+            out.append(row([str(r + 1), *(_dyna_cell(s["rounds"][r]) if s and len(s.get("rounds", [])) > r else NOT_RECORDED for s in runs)]))
+        first = [s["rounds"][0]["theta_error_auc"] if s and s.get("rounds") else {} for s in runs]
+        others = [b for b in ("passive-learn", "random", "static-assist", "oracle") if any(b in f for f in first)]
+        out.append(row([" / ".join(others), *(" / ".join(num(f.get(b)) for b in others) for f in first)]))
+        out.append("")
+    entries = "per theta entry in the task's order" if out else ""
+    return out + [f"Each cell: the f_phi baseline's theta-error AUC (its ratio to Oracle's; the correlation of f_phi's predicted "
+                  f"change of theta with the true change on the held-out robot, {entries}). The last row: the other baselines, "
+                  "which f_phi does not enter, in round 1."] if out else ["no chain of Dyna rounds in the study"]
+
+
+def _dyna_cell(r: dict[str, Any]) -> str:
+    planned = next(b for b in ("active-teach", "learning-assist") if b in r["theta_error_auc"])
+    corr = " / ".join(num(v, 2) for v in (r.get("response") or {}).get("correlation", {}).values())
+    return f"{num(r['theta_error_auc'][planned])} ({num(r['oracle_ratio'], 3)}×; {corr or 'not scored'})"
+
+
+STARTUP = [  # (results.json key stem of `make bench`'s startup benchmark, the process)
+    ("python_start", "a bare `python -c pass`, the yardstick"),
+    ("cli_noop_start", "`midle ls` on an empty store"),
+    ("cli_help_start", "`midle --help`"),
+    ("pipeline_up_to_date", "`midle pipeline`, every step up to date (a small study of the default study's shape)"),
+]
+
+
+def startup_table(results: dict[str, Any]) -> list[str]:
+    """Whole-process times of commands with nothing to do, and the small study run here and on a 2-worker LocalCluster."""
+    missing = [f"{key}_s" for key, _ in STARTUP if f"{key}_s" not in results]
+    if missing:
+        raise SystemExit(f"{BENCH}: no {', '.join(missing)}; fix: run `make bench` (its startup benchmark)")
+    out = [row(["process", "wall s", "CPU s", "× Python"]), row(["---"] * 4)]
+    out += [row([what, num(results[f"{key}_s"]), num(results.get(f"{key}_cpu_s")),
+                 num(results[f"{key}_s"] / results["python_start_s"])]) for key, what in STARTUP]
+    local, dask = results.get("pipeline_local_first_run_s"), results.get("pipeline_dask_first_run_s")
+    out += ["", row(["the small study from an empty store", "wall s"]), row(["---"] * 2),
+            row(["`midle pipeline` (local: steps one after another, teach steps side by side)", num(local)]),
+            row(["`midle pipeline --backend dask` (a 2-worker LocalCluster)", num(dask) if dask else "not measured (no dask extra)"])]
+    m = results.get("machine", {})
+    return out + ["", f"Measured by `make bench` (benchmarks `startup`, each time the median of several runs, and "
+                      f"`pipeline_backends`, one run each) with Python {m.get('python')}, torch {m.get('torch')}, "
+                      f"{m.get('threads')} threads ({m.get('processor')})."]
+
+
 def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording, paper: Path = PAPER) -> dict[str, str]:
-    """Every table's text by marker name, from the recordings of the study's chains and the benchmark results."""
+    """Every table's text by marker name, from the recordings of the study's chains, the benchmark results and the settings."""
     study = pipeline.load(study_path)
 
     def read(name: str) -> dict | None:
@@ -264,41 +392,84 @@ def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str]
 
     recorded = [(c, read(c.name)) for c in study.chains]
     pooled = {name: read(name) for name in study.pools}
+    results = json.loads(bench.read_text()) if bench.is_file() else None
+    unmeasured = [f"not measured: run `make bench` ({bench.name})"]
     out = {
+        "summary": summary_table(recorded, pooled, paper),
         "h1": h1_table(recorded),
+        "response": response_table(recorded),
         "teaching": evaluation_table(recorded, TEACHING, teaching_cell, ("H2", "H3"), pooled),
+        "dyna": dyna_table(recorded, study),
         "assistance": evaluation_table(recorded, ASSISTANCE, assistance_cell, ("H4", "H5"), pooled),
-        "speed": speed_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
-        "stages": stage_table(json.loads(bench.read_text())) if bench.is_file() else [f"not measured: run `make bench` ({bench.name})"],
+        "speed": speed_table(results) if results else unmeasured,
+        "stages": stage_table(results) if results else unmeasured,
+        "startup": startup_table(results) if results else unmeasured,
         "paper": paper_table(paper),
+        **settings_table.tables(),
     }
     return {name: "\n".join(lines) + "\n" for name, lines in out.items()}
 
 
-def fill(text: str, made: dict[str, str]) -> str:
-    """The README text with each marked block replaced by its table; a marker without a table, or a table without one, is an error."""
-    found = [m.group("name") for m in BLOCK.finditer(text)]
-    unknown, unplaced = sorted(set(found) - set(made)), sorted(set(made) - set(found))
-    if unknown or unplaced:
-        raise SystemExit(f"README.md: markers for unknown tables {unknown}, tables without markers {unplaced}; "
-                         f"fix: each of {sorted(made)} needs one '<!-- table NAME -->' ... '<!-- /table NAME -->' block")
+def fill(text: str, made: dict[str, str], where: str = "README.md") -> str:
+    """One file's text with each marked block replaced by its table; a marker of a table that does not exist is an error."""
+    unknown = sorted({m.group("name") for m in BLOCK.finditer(text)} - set(made))
+    if unknown:
+        raise SystemExit(f"{where}: markers for unknown tables {unknown}; fix: remove them, or add the table to tables() "
+                         f"(known: {', '.join(sorted(made))})")
     return BLOCK.sub(lambda m: m.group(1) + made[m.group("name")] + m.group(4), text)
 
 
+def documents(root: Path = ROOT) -> list[Path]:
+    """The files that may hold generated tables: README.md and every Markdown page under docs/."""
+    return [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+
+
+def render(root: Path = ROOT, made: dict[str, str] | None = None) -> dict[Path, tuple[str, str]]:
+    """{file: (its text, its text with fresh tables)} for every document; each table must sit in exactly one place."""
+    made = tables() if made is None else made
+    out: dict[Path, tuple[str, str]] = {}
+    places: dict[str, list[str]] = {}
+    for path in documents(root):
+        text = path.read_text()
+        where = str(path.relative_to(root))
+        out[path] = (text, fill(text, made, where))
+        for m in BLOCK.finditer(text):
+            places.setdefault(m.group("name"), []).append(where)
+    unplaced = sorted(set(made) - set(places))
+    twice = {name: files for name, files in places.items() if len(files) > 1}
+    if unplaced or twice:
+        raise SystemExit(f"tables without markers {unplaced}, tables placed more than once {twice}; fix: each of {sorted(made)} "
+                         "needs one '<!-- table NAME -->' ... '<!-- /table NAME -->' block in README.md or a page of docs/")
+    return out
+
+
+def stale(root: Path = ROOT, made: dict[str, str] | None = None) -> list[str]:
+    """The documents (relative paths) whose tables differ from what the recordings, benchmarks and settings give."""
+    return [str(path.relative_to(root)) for path, (old, new) in render(root, made).items() if old != new]
+
+
+def write_all(root: Path = ROOT) -> list[str]:
+    """Rewrite every document whose tables are stale; the relative paths of those rewritten."""
+    changed = []
+    for path, (old, new) in render(root).items():
+        if new != old:
+            path.write_text(new)
+            changed.append(str(path.relative_to(root)))
+    return changed
+
+
 def main() -> None:
-    """Rewrite README.md's tables, or with --check exit 1 when they differ from the recordings."""
+    """Rewrite the documents' tables, or with --check exit 1 naming each document whose tables differ from the recordings."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 when README.md's tables are not the recordings'")
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 naming each file whose tables are stale")
     args = parser.parse_args()
-    text = README.read_text()
-    new = fill(text, tables())
     if args.check:
-        if new != text:
-            raise SystemExit("README.md's tables differ from the recordings; fix: make readme-tables")
+        bad = stale()
+        if bad:
+            raise SystemExit(f"{', '.join(bad)}: tables differ from the recordings, benchmarks or settings; fix: make readme-tables")
         return
-    if new != text:
-        README.write_text(new)
-    print(f"{'updated' if new != text else 'unchanged'}: {README.relative_to(ROOT)}")
+    changed = write_all()
+    print(f"updated: {', '.join(changed)}" if changed else f"unchanged: {len(documents())} files")
 
 
 if __name__ == "__main__":

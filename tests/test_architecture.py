@@ -1,4 +1,4 @@
-"""The dependency arrows point one way and modules stay small (DESIGN.md section 6)."""
+"""The dependency arrows point one way and modules stay small: the rules docs/architecture.md states, checked."""
 
 from __future__ import annotations
 
@@ -197,11 +197,11 @@ def test_an_up_to_date_pipeline_loads_no_training_or_reporting_library() -> None
     assert loaded_after("midle_cli.pipeline") <= {"torch", "numpy", "pyarrow"}
 
 
-def test_the_readme_layout_names_every_folder_and_module() -> None:
-    """README's 'Code layout' names every package folder and top-level module, so a new one gets its place on the map."""
-    readme = (PACKAGE.parent / "README.md").read_text()
-    layout = readme.split("## Code layout", 1)[1].split("\n## ", 1)[0]
+def test_the_documented_layout_names_every_folder_and_module() -> None:
+    """docs/architecture.md's 'Code layout' names every package folder and top-level module, so a new one gets its place on the map."""
+    page = (PACKAGE.parent / "docs" / "architecture.md").read_text()
+    layout = page.split("## Code layout", 1)[1].split("\n## ", 1)[0]
     places = [f"{p.name}/" for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()]
     places += [p.name for p in PACKAGE.glob("*.py") if p.stem not in ("__init__", "__main__")]
     missing = sorted(p for p in places if f"`{p}`" not in layout)
-    assert not missing, f"README 'Code layout' does not name {missing}"
+    assert not missing, f"docs/architecture.md 'Code layout' does not name {missing}"

@@ -1,4 +1,4 @@
-"""The README's "Bring your own robot" walk-through, run command by command as a user would type it."""
+"""docs/your-robot.md's "Bring your own robot" walk-through, run command by command as a user would type it."""
 
 from __future__ import annotations
 
@@ -16,20 +16,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def walkthrough() -> list[list[str]]:
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    text = (ROOT / "docs" / "your-robot.md").read_text(encoding="utf-8")
     block = re.search(r"<!-- byor-walkthrough -->\n```sh\n(.*?)```\n<!-- /byor-walkthrough -->", text, re.S)
-    assert block is not None, "the README has no byor-walkthrough block"
+    assert block is not None, "docs/your-robot.md has no byor-walkthrough block"
     return [shlex.split(line) for line in block.group(1).splitlines() if line.strip()]
 
 
-def test_the_readme_walkthrough_goes_from_a_csv_log_to_theta_hat_per_participant(tmp_path, monkeypatch) -> None:
+def test_the_walkthrough_goes_from_a_csv_log_to_theta_hat_per_participant(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "data").symlink_to(ROOT / "data")  # the README's paths are relative to a checkout
+    (tmp_path / "data").symlink_to(ROOT / "data")  # the walk-through's paths are relative to a checkout
     env = {"MIDLE_STORE": str(tmp_path / "store")}
     commands = walkthrough()
     assert [c[:2] for c in commands] == [["midle", "ingest"], ["midle", "task"], ["midle", "ingest"], ["midle", "fit"],
                                          ["midle", "predict"], ["midle", "report"]]
-    # the walk-through's path, not the quality of its fit, is under test: the fit runs 2 of the README's 10 epochs
+    # the walk-through's path, not the quality of its fit, is under test: the fit runs 2 of the page's 10 epochs
     assert commands[3][-2:] == ["--epochs", "10"]
     commands[3][-1] = "2"
     outputs = []

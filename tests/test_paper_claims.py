@@ -1,8 +1,8 @@
-"""The README's claims (slow: `make test-slow`): each chain of claims/study.toml and the paper study, rerun, get their recorded verdicts.
+"""The documented claims (slow: `make test-slow`): each chain of claims/study.toml and the paper study, rerun, get their recorded verdicts.
 
 Each test runs one chain (one seed of a pooled chain, or every seed with the pooled report) through
 `midle pipeline` at the documented settings and asserts that `midle report` gives every hypothesis
-the verdict recorded in claims/recorded/ (the one the README's tables show): a claim that holds must
+the verdict recorded in claims/recorded/ (the one docs/reproduction.md's tables show): a claim that holds must
 still hold, and one that fails must still fail, so a change in either direction is caught. One row
 of a table can be rerun alone (`pytest -m slow tests/test_paper_claims.py -k teaching/robot-arm/0`).
 The tests share one store: artifacts are content-addressed, so a seed that one test ran is up to

@@ -41,8 +41,8 @@ def mujoco_demos(condition: str, episodes: int = 20, seed: int = 0) -> Trajector
 
 
 B_TOLERANCE, W_TOLERANCE, OTHER_W_MAX = 0.20, 0.20, 0.01
-"""What README.md claims for seeds 0-3 of both defects: |B - B*| < 20% of B*, |w - w*| < 20% of |w*| on the defect's axis, others < 0.01."""
-README = Path(__file__).resolve().parents[1] / "README.md"
+"""What docs/physics.md claims for seeds 0-3 of both defects: |B - B*| < 20% of B*, |w - w*| < 20% of |w*| on the defect's axis, others < 0.01."""
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "physics.md"
 
 
 @pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow),
@@ -58,8 +58,8 @@ def test_linear_fit_recovers_b_star_and_the_defect_bias(condition: str, axis: in
     assert np.all(np.abs(np.delete(w, axis)) < OTHER_W_MAX), w
 
 
-def test_the_readme_claims_the_bounds_and_seeds_that_are_checked() -> None:
-    text = " ".join(README.read_text().split())
+def test_the_docs_claim_the_bounds_and_seeds_that_are_checked() -> None:
+    text = " ".join(PAGE.read_text().split())
     claim = (f"for seeds 0–3 of either defect recovers B within {B_TOLERANCE:.0%} of B* and w on the defect's axis within "
              f"{W_TOLERANCE:.0%} of w* = -0.15, other components below {OTHER_W_MAX:g}")
     assert claim in text

@@ -1,10 +1,12 @@
-"""README.md's reproduction and speed tables are what claims/readme_tables.py writes from the recorded artifacts."""
+"""The generated tables of README.md and docs/ are what claims/readme_tables.py writes from the recorded artifacts and the settings."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,13 +23,67 @@ def generator():
     return module
 
 
-def test_every_table_in_the_readme_is_the_generators_output(generator) -> None:
-    text = (ROOT / "README.md").read_text()
-    made = generator.tables()
-    found = {m.group("name"): m.group("body") for m in generator.BLOCK.finditer(text)}
-    assert sorted(found) == sorted(made) == ["assistance", "h1", "paper", "speed", "stages", "teaching"]
-    for name, body in found.items():
-        assert body == made[name], f"README.md table {name} differs from the recordings; fix: make readme-tables"
+TABLES = {  # every generated table and the one file that holds it
+    "README.md": ["summary"],
+    "docs/reproduction.md": ["paper", "h1", "response", "teaching", "dyna", "assistance"],
+    "docs/performance.md": ["speed", "stages", "startup"],
+    "docs/configuration.md": ["settings-stages", "settings-tasks", "settings-learners"],
+}
+
+
+@pytest.fixture(scope="module")
+def made(generator) -> dict[str, str]:
+    """Every table as the recordings, the benchmarks and the settings give it now."""
+    return generator.tables()
+
+
+def test_every_generated_table_in_every_file_is_the_generators_output(generator, made) -> None:
+    assert sorted(made) == sorted(name for names in TABLES.values() for name in names)
+    files = {str(p.relative_to(ROOT)) for p in generator.documents()}
+    assert set(TABLES) <= files and "docs/index.md" in files and "docs/commands/fit.md" in files  # README.md and every docs page
+    for path in generator.documents():
+        where = str(path.relative_to(ROOT))
+        found = {m.group("name"): m.group("body") for m in generator.BLOCK.finditer(path.read_text())}
+        assert list(found) == TABLES.get(where, []), where
+        for name, body in found.items():
+            assert body == made[name], f"{where} table {name} differs from the recordings; fix: make readme-tables"
+    assert generator.stale(made=made) == []
+
+
+def copy_documents(generator, root: Path) -> None:
+    """README.md and docs/ of the checkout under root, as generator.documents() finds them."""
+    for path in generator.documents():
+        target = root / path.relative_to(ROOT)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, target)
+
+
+def test_check_names_each_stale_file_and_a_rewrite_fixes_it(generator, made, tmp_path: Path, monkeypatch) -> None:
+    copy_documents(generator, tmp_path)
+    for where, name in (("README.md", "summary"), ("docs/configuration.md", "settings-stages")):
+        page = tmp_path / where
+        page.write_text(page.read_text().replace(made[name], made[name].replace("|", "!", 3)))
+    assert generator.stale(tmp_path, made) == ["README.md", "docs/configuration.md"]
+    for path, (_, new) in generator.render(tmp_path, made).items():
+        path.write_text(new)
+    assert generator.stale(tmp_path, made) == []
+    monkeypatch.setattr(generator, "stale", lambda: ["README.md", "docs/configuration.md"])
+    monkeypatch.setattr(sys, "argv", ["readme_tables.py", "--check"])
+    with pytest.raises(SystemExit, match=r"^README.md, docs/configuration.md: tables differ from the recordings, benchmarks or settings; "
+                                         r"fix: make readme-tables$"):
+        generator.main()
+
+
+def test_a_table_placed_twice_or_nowhere_is_named(generator, made, tmp_path: Path) -> None:
+    copy_documents(generator, tmp_path)
+    (tmp_path / "docs" / "extra.md").write_text("<!-- table summary -->\n<!-- /table summary -->\n")
+    twice = r"tables without markers \[\], tables placed more than once \{'summary': \['README.md', 'docs/extra.md'\]\}"
+    with pytest.raises(SystemExit, match=twice):
+        generator.render(tmp_path, made)
+    (tmp_path / "docs" / "extra.md").unlink()
+    (tmp_path / "docs" / "performance.md").write_text("no tables\n")
+    with pytest.raises(SystemExit, match=r"tables without markers \['speed', 'stages', 'startup'\], tables placed more than once \{\}"):
+        generator.render(tmp_path, made)
 
 
 def test_each_recording_is_a_report_of_its_chain(generator) -> None:
@@ -78,12 +134,13 @@ def test_a_changed_recording_changes_the_table_and_its_verdict(generator, tmp_pa
     assert sum(generator.NOT_RECORDED in line for line in lines) == len(lines) - 3
 
 
-def test_markers_without_a_table_or_tables_without_markers_are_named(generator) -> None:
+def test_a_marker_of_a_table_that_does_not_exist_is_named(generator) -> None:
     made = {"h1": "| a |\n", "speed": "| b |\n"}
     text = "x\n<!-- table h1 -->\nold\n<!-- /table h1 -->\ny\n<!-- table speed -->\n<!-- /table speed -->\n"
     assert generator.fill(text, made) == "x\n<!-- table h1 -->\n| a |\n<!-- /table h1 -->\ny\n<!-- table speed -->\n| b |\n<!-- /table speed -->\n"
-    with pytest.raises(SystemExit, match=r"markers for unknown tables \['nope'\], tables without markers \['speed'\]"):
-        generator.fill("<!-- table h1 -->\n<!-- /table h1 -->\n<!-- table nope -->\n<!-- /table nope -->\n", made)
+    assert generator.fill("<!-- table h1 -->\n<!-- /table h1 -->\n", made) == "<!-- table h1 -->\n| a |\n<!-- /table h1 -->\n"
+    with pytest.raises(SystemExit, match=r"docs/x.md: markers for unknown tables \['nope'\]; fix: remove them"):
+        generator.fill("<!-- table h1 -->\n<!-- /table h1 -->\n<!-- table nope -->\n<!-- /table nope -->\n", made, "docs/x.md")
 
 
 def test_a_benchmark_key_that_results_json_lacks_is_named(generator) -> None:
@@ -134,3 +191,61 @@ def test_a_rows_label_names_the_demos_the_model_form_the_planner_its_settings_an
     study.write_text(study.read_text() + "[chain.simulate]\nepisodes = 200\n")
     more = pipeline.load(study).chains[0]
     assert generator.label(more) == "robot-arm, prediction-error, 200 demos, fit.arch=rule, teach.planner=mpc, teach.mpc.horizon=40, seed 1"
+
+
+def _stats(rid: str, verdicts: dict[str, str], fit: str | None = None, evaluation: str | None = None, **more) -> dict:
+    hypotheses = [{"id": f"H{i}", "verdict": verdicts.get(f"H{i}", "not testable")} for i in range(1, 8)]
+    return {"id": rid, "hypotheses": hypotheses, "fit": {"id": fit} if fit else None,
+            "evaluation": {"id": evaluation} if evaluation else None, **more}
+
+
+def test_the_summary_counts_each_claim_in_the_paper_study_and_once_per_model_or_evaluation(generator, tmp_path: Path) -> None:
+    paper = tmp_path / "paper.json"
+    paper.write_text(json.dumps({"claims": [
+        {"claim": "H1", "verdict": "supported", "agrees": True}, {"claim": "H1", "verdict": "not supported", "agrees": False},
+        {"claim": "H3", "verdict": "not supported", "agrees": True}, {"claim": "H7", "verdict": "not testable", "agrees": None}]}))
+    recorded = [(None, _stats("r1", {"H1": "supported", "H2": "supported"}, fit="m1", evaluation="e1")),
+                (None, _stats("r2", {"H1": "supported", "H2": "not supported"}, fit="m1", evaluation="e2")),  # the same model again
+                (None, None)]  # not recorded
+    pooled = {"p": _stats("r3", {"H2": "supported"}, evaluation="e3")}
+    rows = {line.split(" | ")[0][2:]: line for line in generator.summary_table(recorded, pooled, paper)[2:]}
+    assert rows["H1"].endswith("| 1 of 2 (1 agree) | 1 of 1 | — |")
+    assert rows["H2"].endswith("| — | 1 of 2 | 1 of 1 |") and rows["H3"].endswith("| 0 of 1 (1 agree) | — | — |")
+    assert rows["H7"].endswith("| — | — | — |")
+    assert generator.summary_table([], {}, tmp_path / "absent.json")[2].endswith("| not recorded | — | — |")
+
+
+def _rounds(aucs: list[float]) -> list[dict]:
+    return [{"round": r + 1, "oracle_ratio": auc / 2.0, "theta_error_auc": {"active-teach": auc, "oracle": 2.0, "passive-learn": 9.0},
+             "response": {"correlation": {"B_xx": 0.5 + r / 10, "B_yy": 0.25}}} for r, auc in enumerate(aucs)]
+
+
+def test_the_dyna_table_has_a_row_per_round_and_a_column_per_seed(generator, tmp_path: Path) -> None:
+    from midle_cli import pipeline
+
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nname = "s"\n\n[[chain]]\nname = "d"\nstages = ["simulate", "fit", "teach", "evaluate", "report"]\n'
+                     'task = "robot-arm"\nseed = [0, 1]\npool = true\nrounds = 2\n')
+    loaded = pipeline.load(study)
+    runs = dict(zip([c.name for c in loaded.chains], [{"rounds": _rounds([6.0, 4.0])}, {"rounds": _rounds([8.0])}]))
+    lines = generator.dyna_table([(c, runs[c.name]) for c in loaded.chains], loaded)
+    assert lines[0] == f"**{generator.label(dataclasses.replace(loaded.chains[0], seed=None))}** (chain `d`)"
+    assert lines[2:7] == ["| round | seed 0 | seed 1 |", "| --- | --- | --- |", "| 1 | 6 (3×; 0.5 / 0.25) | 8 (4×; 0.5 / 0.25) |",
+                          f"| 2 | 4 (2×; 0.6 / 0.25) | {generator.NOT_RECORDED} |", "| passive-learn / oracle | 9 / 2 | 9 / 2 |"]
+
+
+def test_the_response_table_shows_a_model_two_chains_share_once(generator) -> None:
+    chains = generator.pipeline.load(generator.STUDY).chains[:2]
+    fit = {"id": "m", "theta_error_best": 0.1, "theta_error_reference_best": 0.2,
+           "response": {"slope": {"B_omega": 0.9}, "correlation": {"B_omega": 0.8}}}
+    lines = generator.response_table([(chains[0], {"fit": fit}), (chains[0], {"fit": fit}), (chains[1], {"fit": None})])
+    assert lines[2:] == [f"| {generator.fit_label(chains[0])} | {chains[0].seed} | 0.1 (0.2) | B_omega 0.9 / 0.8 |"]
+
+
+def test_the_startup_table_needs_its_benchmark_and_shows_each_process_against_python(generator) -> None:
+    with pytest.raises(SystemExit, match=r"no python_start_s, cli_help_start_s, pipeline_up_to_date_s; fix: run `make bench` \(its startup"):
+        generator.startup_table({"cli_noop_start_s": 0.2})
+    results = {f"{key}_s": 0.01 * (i + 1) for i, (key, _) in enumerate(generator.STARTUP)} | {"pipeline_local_first_run_s": 9.0}
+    lines = generator.startup_table(results)
+    assert lines[3] == "| `midle ls` on an empty store | 0.02 | n/a | 2 |"
+    assert lines[10] == "| `midle pipeline --backend dask` (a 2-worker LocalCluster) | not measured (no dask extra) |"
