@@ -8,7 +8,7 @@ to the store, the readers or the error handling::
 Each case builds what an attacker or a careless user would hand over (a pickle planted in an
 artifact and resealed, a manifest path leaving the artifact, a symlink out of a dataset, settings
 nested 100,000 deep, a FIFO for a log, a dataset over the row limit, ...), runs one command,
-and checks: the exit code the README's table gives, one line on stderr without a traceback, no
+and checks: the exit code docs/exit-codes.md gives, one line on stderr without a traceback, no
 build folder left in the store, and that no planted payload ran. Prints one line per case and
 exits 1 when any case fails. Races and kills (gc against running stages, builds of another PID
 namespace, a kill inside a --force republish, a kill during simulate) and a full disk are the

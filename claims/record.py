@@ -2,8 +2,8 @@
 
 `make claims` runs it (hours of PPO on 2 cores: every teaching and assistance chain trains its
 policies with 150k steps, for each of 3 whole-pipeline seeds); `--chain` picks chains by name prefix. The recordings are what
-`make readme-tables` writes the README's tables from and what `make test-slow` checks a fresh run
-against, so after a change to the science: `make claims`, `make readme-tables`, commit the three.
+`make readme-tables` writes the generated tables of docs/reproduction.md and README.md from and what `make test-slow` checks
+a fresh run against, so after a change to the science: `make claims`, `make readme-tables`, commit the three.
 """
 
 from __future__ import annotations

@@ -56,7 +56,8 @@ class SimulateConfig:
     physics: str = "linear"
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
     robot: str = "structured"
-    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
+    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or
+    switching (docs/commands/simulate.md)."""
     conditions: tuple[str, ...] = ()
     """A simulated user study's conditions, e.g. active-teaching/bias-x, no-teaching/bias-y (empty: demos, not a study)."""
     participants: int = 10

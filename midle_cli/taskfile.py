@@ -32,7 +32,7 @@ def load(path: Path) -> dict[str, Any]:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise UsageError(f"task file {path} does not exist; fix: midle task identify --demos REF --out {path}, "
-                         "or write one (README, 'Bring your own robot')") from None
+                         "or write one (docs/your-robot.md)") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise UsageError(f"task file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); fix: make it a readable UTF-8 file") from None
     except tomllib.TOMLDecodeError as exc:

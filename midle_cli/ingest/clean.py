@@ -1,6 +1,6 @@
 """The cleaning rules, each counted in the quarantine table with its reason.
 
-Rules, in the order they apply (README, "Normalisation"):
+Rules, in the order they apply (docs/formats.md, "Normalisation and the quarantine"):
 
 - ``wrong_field_count`` / ``invalid_json`` / ``blank_line``: a row the reader cannot split into
   fields is dropped.

@@ -3,8 +3,8 @@
 A TOML file with the tables ``[source]`` (time, time unit, episode, participant, condition and
 format options), ``[signals]`` (a source reference or a list of them per demos feature, or a
 list of numbers for a constant), and per-signal ``[units]``, ``[scale]``, ``[offset]``,
-``[order]``, ``[limits]`` and ``[resample]``. The README describes every key with an example
-per format; ``midle ingest --print-mapping-template --format F`` prints a starting file.
+``[order]``, ``[limits]`` and ``[resample]``. docs/formats.md describes every key, with an
+example per format; ``midle ingest --print-mapping-template --format F`` prints a starting file.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ from midle_cli.ingest.mapping import SIGNALS, Mapping, SignalSpec
 OK, MISSING, NON_NUMERIC = 0, 1, 2
 STATUS_REASON = {MISSING: "missing", NON_NUMERIC: "non_numeric"}
 
-MAX_ROWS = 10_000_000  # default of ingest.max_rows, the source rows one run reads (README, `midle ingest`, "Size")
+MAX_ROWS = 10_000_000  # default of ingest.max_rows, the source rows one run reads (docs/commands/ingest.md, "Size")
 
 UNITS: dict[str, float] = {
     "m": 1.0, "cm": 0.01, "mm": 0.001, "um": 1e-6, "in": 0.0254, "ft": 0.3048,

@@ -127,7 +127,7 @@ def load(path: Path) -> Study:
         raise UsageError(f"study file {path}: [study] store must be a folder path (a string), got {head['store']!r}")
     chains = data.get("chain")
     if not isinstance(chains, list) or not chains:
-        raise UsageError(f"study file {path} has no [[chain]]; fix: add one (see README.md, 'midle pipeline')")
+        raise UsageError(f"study file {path} has no [[chain]]; fix: add one (see docs/pipeline.md)")
     bad = [i + 1 for i, table in enumerate(chains) if not isinstance(table, dict)]
     if bad:
         raise UsageError(f"study file {path}: chain {bad[0]} must be a [[chain]] table, got {chains[bad[0] - 1]!r}")

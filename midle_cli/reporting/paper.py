@@ -112,7 +112,7 @@ def claims(parts: list[Part]) -> list[dict[str, Any]]:
 
 
 def table(rows: list[dict[str, Any]]) -> list[str]:
-    """The claims as a Markdown table (the first table of the combined report and of the README's)."""
+    """The claims as a Markdown table (the first table of the combined report and of docs/reproduction.md's)."""
     agree = {True: "yes", False: "**no**", None: "—"}
     out = ["| claim | in the paper | setting | verdict here | numbers here | the paper | as in the paper |", "| --- " * 7 + "|"]
     for r in rows:

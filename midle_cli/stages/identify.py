@@ -48,7 +48,7 @@ def run(
     task = _task(found, data, use_bias)
     notes = [f"identified by `midle task identify` from demos {art.id} ({found.frames} steps, {data.fps:g} frames/s)",
              "A, B and w are least-squares estimates; Q, R, beta, theta and its bounds describe the human and are not",
-             "identifiable from the dynamics: edit them (README, 'Bring your own robot')"]
+             "identifiable from the dynamics: edit them (docs/your-robot.md)"]
     if found.bias_form == "command":
         notes.append("w was fitted against the command's direction (x' = A x + B (u + sign(u) w)); the linear task applies it "
                      "against the goal error, which is the same while commands point towards the goal")
