@@ -150,6 +150,13 @@ def test_the_readme_is_a_front_page() -> None:
     assert not long, f"README.md lines over 120 characters: {long}"
 
 
+@pytest.mark.parametrize("path", PAGES[1:], ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_prose_line_of_the_docs_is_over_120_characters(path: Path) -> None:
+    """Tables and code keep their lines; prose wraps, so that a page reads in a terminal and diffs stay small."""
+    long = [n for n, line in enumerate(unfenced(path.read_text(encoding="utf-8")), 1) if len(line) > 120 and not line.startswith("|")]
+    assert not long, f"{path.relative_to(ROOT)}: lines {long} are over 120 characters; fix: wrap them"
+
+
 def block(name: str) -> list[list[str]]:
     """The commands of the README's ``<!-- name -->`` sh block, each split as a shell would (comments dropped)."""
     m = re.search(rf"<!-- {name} -->\n```sh\n(.*?)```\n<!-- /{name} -->", README.read_text(encoding="utf-8"), re.S)

@@ -78,7 +78,7 @@ class GoalInfluence(Task):
     empty_tray: int = 2
     """Index (0-based) of the only tray empty enough: the robot's goal g* (our choice)."""
     theta_0: Vector = (0.8, 0.1)  # type: ignore[assignment]
-    """The human's initial belief (b_1, b_2) in evaluation episodes (our choice)."""
+    """The human's initial goal belief theta (b_1, b_2) in evaluation episodes (our choice)."""
     B: float = 0.4
     """Responsiveness of the bias-free arm, B = b I (paper)."""
     R: float = 1.0

@@ -81,7 +81,7 @@ class LinearTask(Task):
     theta_high: Vector = (1.5, 1.5, 0.5, 0.5)
     """Upper bound of each theta entry."""
     theta_0: Vector = (0.7, 0.7, 0.0, 0.0)  # type: ignore[assignment]
-    """The human's initial belief in evaluation episodes (and every demo's, unless demo_theta0_spread)."""
+    """The human's initial internal model theta in evaluation episodes (and every demo's, unless demo_theta0_spread)."""
     demo_theta0_spread: float = 0.3
     """Jitter of theta_0 in demos, as the arm's (max |theta* - theta_0|), so time alone does not predict theta."""
     goals: Matrix = ARM_GOALS

@@ -79,7 +79,7 @@ class LunarLander(Task):
     B_star: Vector = (0.0, 0.5)
     """True control matrix B* = (B_psi, B_omega) (paper)."""
     B_0: Vector = (0.0, 1.0)
-    """The human's initial belief about B (authors' later code)."""
+    """The human's initial internal model of B (authors' later code)."""
     Q: Vector = (1.0, 1.0)
     """Diagonal of the human's state cost (authors' later code)."""
     R: float = 0.5

@@ -111,7 +111,7 @@ class PreferenceInfluence(Task):
     theta_high: Vector = (2.0, 2.0, 2.0)
     """Upper bound of diag Q."""
     bayes_grid: Vector = (0.1, 0.55, 1.0)
-    """Values per axis of the grid whose shapes (scaled to the trace) the Bayesian learner holds beliefs over."""
+    """Values per axis of the grid whose shapes (scaled to the trace) the Bayesian learner's posterior ranges over."""
     bayes_prior_width: float = 0.3
     """Width of the Gaussian kernel that turns theta_0 into the Bayesian prior."""
 
