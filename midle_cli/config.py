@@ -69,7 +69,8 @@ class SimulateConfig:
     physics: str = "linear"
     """True physics: linear (the task's own model) or mujoco (the 7-DOF arm; robot-arm only)."""
     robot: str = "structured"
-    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or switching (see README)."""
+    """The demos' robot: structured (the task's correction basis, held or ramped, plus noise), noise (white noise) or
+    switching (docs/commands/simulate.md)."""
     conditions: tuple[str, ...] = field(default=(), metadata=counts(_a_study))
     """A simulated user study's conditions, e.g. active-teaching/bias-x, no-teaching/bias-y (empty: demos, not a study)."""
     participants: int = field(default=10, metadata=counts(_a_study))
