@@ -128,7 +128,7 @@ def _root(
 def simulate(
     task: str = typer.Option(None, "--task", help="lunar-lander, robot-arm, goal-influence or preference-influence."),
     task_file: Path = TaskFileOpt,
-    learner: str = typer.Option(None, "--learner", help="likelihood, prediction-error, threshold or bayes (default: the task's)."),
+    learner: str = typer.Option(None, "--learner", help="A learner family (docs/learners.md), e.g. kalman (default: the task's)."),
     episodes: int = typer.Option(None, "--episodes", help="Number of demonstrations [default: 50]."),
     steps: int = typer.Option(None, "--steps", help="Steps per episode [default: the task's]."),
     seed: int = typer.Option(None, "--seed", help="Seed of every random draw [default: 0]."),

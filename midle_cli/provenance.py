@@ -2,7 +2,7 @@
 
 `midle config show` prints the source beside every value. The tables restate, one word per
 constant, what the task modules' docstrings argue at length; a test checks that every field
-of every task, learner and stage config has exactly one entry here.
+of every task and stage config has exactly one entry here (a learner's are on its record in midle_cli.learners).
 """
 
 from __future__ import annotations
@@ -46,9 +46,6 @@ TASKS: dict[str, dict[str, str]] = {
 }
 """Per task: the source of each of its constants."""
 
-LEARNER_RULES = {"likelihood": PAPER, "threshold": PAPER, "bayes": PAPER, "prediction-error": LATER}
-"""The source of each learning rule (the learner's name); its step sizes are ours, tuned per task for stable steps."""
-LEARNER = {"eta": OURS, "epsilon": OURS, "rule": OURS, "step_scale": OURS}
 
 STAGES: dict[str, dict[str, str]] = {
     "simulate": {"task": OURS, "episodes": PAPER, "seed": OURS, "alpha": PAPER, "physics": OURS, "robot": OURS, "conditions": OURS,
@@ -79,8 +76,18 @@ def source(section: str, key: str, task: str | None = None, learner: str | None 
     if section == "task":
         return PAPER if key == "name" and task in TASKS else TASKS.get(task or "", {}).get(key)
     if section == "learner":
-        return LEARNER_RULES.get(learner or "") if key == "name" else LEARNER.get(key)
+        return _learner_source(key, learner)
     return STAGES.get(section, {}).get(key)
+
+
+def _learner_source(key: str, learner: str | None) -> str | None:
+    """The source of a learner's rule (key ``name``) or of one of its settings, from the learner zoo's record."""
+    from midle_cli.learners import FAMILIES  # the learners import this module's words; they load only when asked
+
+    record = FAMILIES.get(learner or "")
+    if record is None:
+        return None
+    return record.origin if key == "name" else record.sources.get(key)
 
 
 def of(values: dict[str, Any], task: str | None, learner: str | None, prefix: str = "") -> dict[str, Any]:

@@ -54,7 +54,7 @@ class Resolved(Generic[C]):
         out: dict[str, Any] = {stage_name: dataclasses.asdict(self.stage)}
         out["task"] = TaskRecord.of(self.task).settings()
         if self.learner is not None:
-            out["learner"] = dataclasses.asdict(self.learner) if every_key else self.learner.to_json()
+            out["learner"] = self.learner.every_key() if every_key else self.learner.to_json()
         return out
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "midle_cli"
-CORE = ["lq", "tasks", "learners.py", "rollout.py", "corrections.py", "model", "physics", "teaching", "planning"]
+CORE = ["lq", "tasks", "learners", "rollout.py", "corrections.py", "model", "physics", "teaching", "planning"]
 FORBIDDEN_IN_CORE = {"midle_cli.stages", "midle_cli.cli", "midle_cli.artifacts", "midle_cli.config", "midle_cli.pipeline", "typer", "rich",
                      "pyarrow", "pandas"}
 

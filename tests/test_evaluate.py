@@ -22,10 +22,16 @@ from typer.testing import CliRunner
 from midle_cli.artifacts import Store, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.schemas import load_schema
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.cli import app
+from midle_cli.draws import Draws
+from midle_cli.learners import Learner, learner_config
+from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.tasks import TaskState
 from midle_cli.tasks.lunar_lander import LunarLander
+from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET
 from midle_cli.teaching.mdp import observation
+from midle_cli.teaching.robots import PassiveRobot
 
 SMALL_TEACH = ("--timesteps", "512", "--n-envs", "8", "--set", "teach.n_steps=32", "--set", "teach.batch_size=64")
 SMALL_EVAL = ("--seeds", "2", "--episodes", "3", "--workers", "1")
@@ -136,9 +142,24 @@ def test_results_are_the_same_bytes_whichever_backend_ran_them(study: Path, tmp_
     assert len({o["artifact"]["id"] for o in outs.values()}) == 1
 
 
-def test_learner_override_runs_against_another_family(study: Path) -> None:
-    out = midle("evaluate", *SMALL_EVAL, "--learner", "threshold", "--store", str(study))
-    assert evaluation_files(out)[2]["learner"]["name"] == "threshold"
+@pytest.mark.parametrize("name", ["threshold", "kalman", "sign"])
+def test_learner_override_runs_the_other_family_in_the_rollouts(study: Path, name: str) -> None:
+    """The untrained baselines' theta_t in steps.parquet is a rollout of that family itself, and the oracle's moved off the default's."""
+    out = midle("evaluate", *SMALL_EVAL, "--learner", name, "--store", str(study))
+    steps, _, info = evaluation_files(out)
+    assert info["learner"]["name"] == name
+    task = TaskRecord.from_json(info["task"], "evaluation").build()
+    for baseline, robot in (("passive-learn", lambda seed: PassiveRobot()),
+                            ("random", lambda seed: RandomCorrection(task, task.assist_scale, Draws.shared(seed + RANDOM_STREAM_OFFSET)))):
+        for seed in (0, 1):
+            draws = Draws.shared(seed)
+            state, theta0 = task.initial(3, draws, demo=False)
+            traj = rollout(task, Learner(task, learner_config(task, name)), robot(seed), state, theta0, task.steps, 0.5, draws)
+            rows = steps[(steps.baseline == baseline) & (steps.seed == seed)].sort_values(["episode", "t"])
+            assert np.allclose(np.stack(rows.theta), traj.theta.reshape(-1, task.layout.dim).numpy(), rtol=0, atol=1e-12)
+    default = evaluation_files(midle("evaluate", *SMALL_EVAL, "--store", str(study)))[0]
+    oracle = lambda table: np.stack(table[table.baseline == "oracle"].sort_values(["seed", "episode", "t"]).theta)  # noqa: E731
+    assert np.abs(oracle(steps) - oracle(default)).max() > 1e-3
 
 
 BAD = [

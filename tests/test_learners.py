@@ -1,7 +1,12 @@
-"""Each learner's update against a hand-computed step; convergence and threshold behaviour."""
+"""The paper's and the authors' learners against hand-computed steps; convergence, threshold behaviour, and their ids kept.
+
+The zoo's other families have their own tests (tests/test_learner_zoo.py), and every family the
+registry's contract (tests/test_learner_contract.py).
+"""
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -10,6 +15,8 @@ import torch
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerConfig, LearnerState, learner_config
 from midle_cli.rollout import rollout
+from midle_cli.settings import Layers
+from midle_cli.stages import simulate
 from midle_cli.tasks import TaskState
 from midle_cli.tasks.goal_influence import GoalInfluence
 from midle_cli.tasks.lunar_lander import LunarLander
@@ -125,15 +132,15 @@ def test_bayes_posterior_by_hand() -> None:
     learner = Learner(task, LearnerConfig("bayes", eta=0.5))
     theta = torch.tensor([[0.6, 0.3]], dtype=f64)
     ls = learner.init(theta)
-    assert torch.allclose(ls.log_belief.exp(), torch.tensor([[0.6, 0.3, 0.1]], dtype=f64), atol=1e-5)
+    assert torch.allclose(ls.aux.exp(), torch.tensor([[0.6, 0.3, 0.1]], dtype=f64), atol=1e-5)
     x = torch.tensor([[0.2, 0.0, 0.4]], dtype=f64)
     state = TaskState(x, torch.zeros(1, dtype=torch.int64), torch.tensor([task.trays[task.empty_tray]], dtype=f64))
     u = torch.tensor([[0.3, -0.2, -0.2]], dtype=f64)
     new = learner.update(ls, state, u, u, task.step(state, u).x)
-    lik = torch.stack([task.log_likelihood(learner.theta_set[k : k + 1], state, u) for k in range(3)], -1)
-    post = ls.log_belief.exp() * (0.5 * lik).exp()
+    lik = torch.stack([task.log_likelihood(task.theta_set()[k : k + 1], state, u) for k in range(3)], -1)
+    post = ls.aux.exp() * (0.5 * lik).exp()
     post = post / post.sum()
-    assert torch.allclose(new.log_belief.exp(), post, rtol=1e-9)
+    assert torch.allclose(new.aux.exp(), post, rtol=1e-9)
     assert torch.allclose(new.theta, post[:, :2], rtol=1e-9)
 
 
@@ -189,5 +196,36 @@ def test_preference_bayes_prior_is_centred_on_theta0() -> None:
     task = PreferenceInfluence()
     learner = Learner(task, learner_config(task, "bayes"))
     ls = learner.init(torch.tensor([task.theta_0], dtype=f64))
-    assert math.isclose(float(ls.log_belief.exp().sum()), 1.0, rel_tol=1e-12)
-    assert int(ls.log_belief.argmax()) == int((learner.theta_set - torch.tensor(task.theta_0)).norm(dim=-1).argmin())
+    assert math.isclose(float(ls.aux.exp().sum()), 1.0, rel_tol=1e-12)
+    assert int(ls.aux.argmax()) == int((task.theta_set() - torch.tensor(task.theta_0)).norm(dim=-1).argmin())
+
+
+STORED = {  # the JSON form and the `simulate --episodes 3` demos id of every paper / authors' learner, recorded at 1f93629
+    ("lunar-lander", "prediction-error"): ('{"name": "prediction-error", "eta": 0.4, "epsilon": 0.0, "rule": "prediction-error"}',
+                                           "7da32ac0c2d4b123"),
+    ("lunar-lander", "likelihood"): ('{"name": "likelihood", "eta": 0.0002, "epsilon": 0.0, "rule": "prediction-error"}', "d14fd455ad660b0a"),
+    ("lunar-lander", "threshold"): ('{"name": "threshold", "eta": 0.4, "epsilon": 0.005, "rule": "prediction-error"}', "21ee3742da19422b"),
+    ("robot-arm", "prediction-error"): ('{"name": "prediction-error", "eta": 0.1, "epsilon": 0.0, "rule": "prediction-error", '
+                                        '"step_scale": [40.0, 40.0, 1.0, 1.0]}', "1f847cd62b187089"),
+    ("robot-arm", "likelihood"): ('{"name": "likelihood", "eta": 0.0002, "epsilon": 0.0, "rule": "prediction-error"}', "a9194ceb5bde1156"),
+    ("robot-arm", "threshold"): ('{"name": "threshold", "eta": 0.1, "epsilon": 0.005, "rule": "prediction-error", '
+                                 '"step_scale": [40.0, 40.0, 1.0, 1.0]}', "a8b164294cb3a148"),
+    ("goal-influence", "bayes"): ('{"name": "bayes", "eta": 0.05, "epsilon": 0.0, "rule": "prediction-error"}', "217903d1cc0cf51a"),
+    ("goal-influence", "likelihood"): ('{"name": "likelihood", "eta": 0.002, "epsilon": 0.0, "rule": "prediction-error"}', "d495f284f034eb2b"),
+    ("preference-influence", "likelihood"): ('{"name": "likelihood", "eta": 0.01, "epsilon": 0.0, "rule": "prediction-error"}',
+                                             "92decedba9670459"),
+    ("preference-influence", "bayes"): ('{"name": "bayes", "eta": 0.05, "epsilon": 0.0, "rule": "prediction-error"}', "1cf6293ad8bb5a2f"),
+}
+
+
+@pytest.mark.parametrize(("task_name", "name"), list(STORED), ids=lambda v: str(v))
+def test_the_original_learners_keep_their_stored_form_and_demos_ids(task_name: str, name: str) -> None:
+    form, demos = STORED[(task_name, name)]
+    resolved = simulate.resolve_settings(Layers({"simulate.task": task_name, "learner.name": name, "simulate.episodes": 3}, (), None))
+    assert resolved.learner is not None and json.dumps(resolved.learner.to_json()) == form
+    assert simulate.demos_id(resolved) == demos
+
+
+def test_a_simulate_run_gets_the_stored_demos_id(cli, store) -> None:
+    out = json.loads(cli("simulate", "--episodes", "3", "--store", str(store), "--json").stdout)
+    assert out["artifact"]["id"] == STORED[("lunar-lander", "prediction-error")][1]

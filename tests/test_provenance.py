@@ -10,7 +10,7 @@ import tomllib
 
 from midle_cli import provenance
 from midle_cli.config import STAGE_CONFIGS
-from midle_cli.learners import LearnerConfig
+from midle_cli.learners import FAMILIES
 from midle_cli.tasks import TASKS, task_class
 
 
@@ -32,9 +32,20 @@ def test_every_stage_setting_has_a_source(stage: str) -> None:
 
 
 def test_every_learner_rule_and_constant_has_a_source() -> None:
-    assert {f.name for f in dataclasses.fields(LearnerConfig)} == {"name", *provenance.LEARNER}
+    for record in FAMILIES.values():
+        fields = {f.name for f in dataclasses.fields(record.config)}
+        assert set(record.settings) <= fields and set(record.sources) == set(record.settings), record.name
+        assert {record.origin, *record.sources.values()} <= set(provenance.SOURCES)
+        assert provenance.source("learner", "name", learner=record.name) == record.origin
     for task in TASKS:
-        assert set(task_class(task).learners) <= set(provenance.LEARNER_RULES)
+        assert set(task_class(task).learners) <= set(FAMILIES)
+
+
+def test_config_show_lists_a_zoo_familys_own_settings_with_their_sources(cli) -> None:
+    out = json.loads(cli("config", "show", "--learner", "kalman", "--json").stdout)
+    assert out["learner"] == {"name": "kalman", "eta": 1.0, "noise": 0.125, "prior_std": 0.289, "process_std": 0.0}
+    assert out["provenance"]["learner"] == {"name": "our choice", "eta": "our choice", "noise": "our choice", "prior_std": "our choice",
+                                            "process_std": "our choice"}
 
 
 def test_config_show_marks_sources_and_changed_values_and_reads_back(cli, tmp_path) -> None:

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Store, report_io
 from midle_cli.config import EvaluateConfig, FitConfig
 from midle_cli.errors import MidleError
-from midle_cli.learners import learner_config
+from midle_cli.learners import describe, learner_config
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import MODEL_BASELINES, SOURCES, Chain
 from midle_cli.planning import PlannerSettings
@@ -314,11 +314,6 @@ def _reported(ctx: Context, step: str, inputs: dict[str, Any]) -> Outcome:
     return _ran(ctx, step, result)._replace(path=str(report_io.main_file(result.artifact.path)))
 
 
-RULE_SOURCES = {"likelihood": "the paper's rule, theta + eta grad P(u | x; theta)", "prediction-error": "the authors' later code",
-                "bayes": "the paper's Bayesian learner"}
-"""Where each learning rule comes from, as the paper's claims table labels a setting."""
-
-
 def setting(chain: Chain) -> str:
     """A chain's task and learner, with where the learning rule comes from (the label of its rows in the paper's claims)."""
     given = [f"task.{k}={v}" for k, v in chain.task_values.items()] + [f"learner.{k}={v}" for k, v in chain.learner_values.items()]
@@ -326,7 +321,7 @@ def setting(chain: Chain) -> str:
     if chain.stages[0] != "simulate":
         return f"{chain.task}, logs{extra}"
     cfg = learner_config(build_task(chain.task, chain.task_values), chain.learner, chain.learner_values)
-    source = RULE_SOURCES.get(cfg.name) or f"the paper's threshold variant of the {cfg.rule} rule ({RULE_SOURCES[cfg.rule]})"
+    source = describe(cfg)
     fit = chain.settings.get("fit", {})
     form = [f"f_phi {fit['arch']}"] if "arch" in fit else []
     form += ["a start per episode"] if fit.get("start") == "episode" else []

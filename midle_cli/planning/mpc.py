@@ -120,19 +120,21 @@ class TrueLearning:
 
     def __init__(self, task: Task, learner: Learner):
         self.task, self.learner = task, learner
-        rule = learner.config.rule if learner.config.name == "threshold" else learner.config.name
-        self.differentiable = rule != "likelihood"
-        """False where the learner's step differentiates the DARE (its derivative would need the DARE's second)."""
+        self.differentiable = learner.differentiable
+        """False where the learner's step has no usable derivative in the robot's action (e.g. it differentiates the DARE)."""
+        self.not_differentiable = f"the {learner.config.name} learner: {learner.not_differentiable}"
 
     def theta(self, s: LearnerState) -> Tensor:
         return s.theta
 
     def command(self, s: LearnerState, state: TaskState) -> Tensor:
-        if s.log_belief is None or self.learner.theta_set is None:
+        mix = self.learner.mixture(s)
+        if mix is None:
             return mean_command(self.task, s.theta, state)
-        E, K = s.log_belief.shape
-        u = mean_command(self.task, self.learner.theta_set.repeat(E, 1), _repeat_state(state, K))  # (E * K, m)
-        return (s.log_belief.exp()[..., None] * u.reshape(E, K, -1)).sum(1)
+        thetas, log_w = mix  # (K, d), (E, K)
+        E, K = log_w.shape
+        u = mean_command(self.task, thetas.repeat(E, 1), _repeat_state(state, K))  # (E * K, m)
+        return (log_w.exp()[..., None] * u.reshape(E, K, -1)).sum(1)
 
     def update(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
         return self.learner.update(s, state, u_h, u, next_state.x)
@@ -141,8 +143,7 @@ class TrueLearning:
         return self.update(s, state, u_h, u, next_state)
 
     def repeat(self, s: LearnerState, k: int) -> LearnerState:
-        belief = None if s.log_belief is None else s.log_belief.repeat_interleave(k, 0)
-        return LearnerState(s.theta.repeat_interleave(k, 0), belief)
+        return self.learner.repeat(s, k)
 
 
 class FittedState(NamedTuple):
@@ -223,8 +224,8 @@ class Planner:
 
     def __init__(self, task: Task, model: LearningModel, settings: PlannerSettings, alpha: float):
         if settings.method == "adam" and not getattr(model, "differentiable", True):
-            raise UsageError("teach.mpc.method=adam cannot plan through the likelihood learner: its step is a gradient of the "
-                             "DARE's solution, whose own derivative the DARE's adjoint does not give; fix: --set teach.mpc.method=cem")
+            raise UsageError(f"teach.mpc.method=adam cannot plan through {getattr(model, 'not_differentiable', 'this model')}; "
+                             "fix: --set teach.mpc.method=cem")
         self.task, self.model, self.settings, self.alpha = task, model, settings, alpha
         self.generator = torch.Generator().manual_seed(settings.seed)
 
@@ -308,8 +309,8 @@ class PlanningRobot:
 
     def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
         task, cfg = self.planner.task, self.planner.settings
-        if self.true_theta and isinstance(self.s, LearnerState) and self.s.log_belief is None:
-            self.s = LearnerState(theta, None)  # the oracle reads the human's true theta
+        if self.true_theta and isinstance(self.planner.model, TrueLearning):
+            self.s = self.planner.model.learner.with_theta(self.s, theta)  # the oracle reads the human's true theta
         self._belief = self.planner.model.theta(self.s).detach().to(torch.float64)
         if cfg.horizon == 0:
             self.plan_seconds.append(0.0)

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from midle_cli.learners import paper_expects_h3_to_fail
 from midle_cli.reporting.statistics import (
     EFFORT_RATIO_MAX,
     ORACLE_RATIO_MAX,
@@ -146,7 +147,7 @@ def h3(ev: EvaluationTables | None) -> Hypothesis:
     if first.mean() <= 0:
         return h.decide(f"active-teach exerted no effort in the first quarter of evaluation {ev.id}: 'stops intervening' is undefined")
     learner = (ev.info.get("learner") or {}).get("name")
-    if ev.task == "robot-arm" and learner == "threshold":
+    if paper_expects_h3_to_fail(ev.task, learner):
         h.operationalisation += " (the paper expects H3 to fail for the threshold learner on the arm)"
     return h.decide()
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+from midle_cli.learners import paper_expects_h3_to_fail
 from midle_cli.reporting.document import fmt
 
 SUPPORTED, NOT_SUPPORTED = "supported", "not supported"
@@ -45,7 +46,7 @@ PAPER = {  # claim: (where in the paper, what the paper reports)
 def expected(hid: str, stats: dict[str, Any]) -> str:
     """The verdict the paper reports for this claim in this report's setting."""
     ev = stats.get("evaluation") or {}
-    if hid == "H3" and ev.get("task") == "robot-arm" and ev.get("learner") == "threshold":
+    if hid == "H3" and paper_expects_h3_to_fail(ev.get("task"), ev.get("learner")):
         return NOT_SUPPORTED
     return NOT_SUPPORTED if hid == "H7" else SUPPORTED
 

@@ -56,7 +56,7 @@ def _planning_robot(spec: dict[str, Any], task: Task, theta0: torch.Tensor) -> P
     model: LearningModel
     start: Any  # the model's own state: a learner's, f_phi's, or theta itself
     if info["mode"] == "true":
-        truth = TrueLearning(task, Learner(task, LearnerConfig(**(info["learner"] or spec["learner"]))))
+        truth = TrueLearning(task, Learner(task, LearnerConfig.from_json(info["learner"] or spec["learner"])))
         model, start = truth, truth.learner.init(theta0)
     elif info["mode"] == "model":
         f_phi, meta = model_io.read(Path(spec["model"]))

@@ -88,7 +88,7 @@ def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     E = spec["episodes"] * len(seeds)
     state, theta0 = task.initial(E, draws, demo=False)
     robot = baseline_robot(spec, task, theta0)
-    learner = Learner(task, LearnerConfig(**spec["learner"]))
+    learner = Learner(task, LearnerConfig.from_json(spec["learner"]))
     dynamics = make_dynamics(task, spec["physics"], E)
     traj = rollout(task, learner, robot, state, theta0, task.steps, spec["alpha"], draws, dynamics=dynamics)
     m = step_metrics(task, traj)
@@ -173,7 +173,7 @@ def _check_policies(
     if cfg.learner is not None:
         learner = learner_config(task, cfg.learner)
     elif learners:
-        learner = LearnerConfig(**learners[0])
+        learner = LearnerConfig.from_json(learners[0])
     else:
         raise InvalidInputError("the policies' models were fitted to real data, so there is no true learner; fix: give --learner")
     learner.validate(task)

@@ -348,7 +348,7 @@ def response_score(model: FPhi, task: Task, data: demos_io.DemosData, cfg: FitCo
     robot = other_robot(demos_robot) if cfg.response_robot == "auto" else cfg.response_robot
     seed = int(data.episodes["seed"][0])
     with torch_threads(1):  # a batched Cholesky of 50 3x3 matrices took 4.7 ms on 2 threads, 6.5 us on 1 (load 5)
-        traj = heldout_episodes(task, LearnerConfig(**info["learner"]), robot, cfg.response_episodes, float(info["alpha"]), seed)
+        traj = heldout_episodes(task, LearnerConfig.from_json(info["learner"]), robot, cfg.response_episodes, float(info["alpha"]), seed)
         mask = torch.ones(traj.x.shape[:2], dtype=torch.bool)
         seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, mask, traj.theta)
         with torch.no_grad():

@@ -48,7 +48,7 @@ def true_learner(store: Store, model_art: Artifact) -> LearnerConfig | None:
     if not demos_ids or store.find("demos", demos_ids[0]) is None:
         return None
     block = demos_io.read_info(store.kind_dir("demos") / demos_ids[0])["midle"].get("learner")
-    return LearnerConfig(**block) if block else None
+    return LearnerConfig.from_json(block) if block else None
 
 
 def check_baseline(baseline: str, task: Task) -> None:

@@ -24,6 +24,8 @@ from midle_cli.lq import LQModel
 DTYPE = torch.float64
 MIN_DT, MAX_DT = 1e-4, 3600.0  # a control step from 0.1 ms to an hour: outside it, timestamps and rates leave float32
 Vector = tuple[float, ...]
+ZOO = ("decaying", "forgetting", "huber", "sign", "kalman", "attention")
+"""The learner zoo's families beyond the paper's and the authors' rules (midle_cli.learners), which the lander and the arm list."""
 
 
 class ThetaLayout(NamedTuple):

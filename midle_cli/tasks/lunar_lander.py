@@ -42,11 +42,12 @@ from torch import Tensor
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
-from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
+from midle_cli.tasks.base import ZOO, HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
 B_NAMES = ("B_psi", "B_omega")
 B_LOW = (-0.5, 0.05)  # B_omega > 0 keeps the human's model stabilisable
 B_HIGH = (0.5, 1.5)
+NOISE = 0.125  # std of a step's state change the human puts down to noise: alpha B*_omega assist_scale = 0.5 * 0.5 * 0.5
 
 
 @dataclass(frozen=True)
@@ -54,12 +55,19 @@ class LunarLander(Task):
     """The paper's Lunar Lander teaching task (theta = the believed B, or its B_omega entry)."""
 
     name: ClassVar[str] = "lunar-lander"
-    learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
+    learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold", *ZOO)
     default_learner: ClassVar[str] = "prediction-error"
     learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]] = {
         "prediction-error": {"eta": 0.4},
         "likelihood": {"eta": 0.0002},
         "threshold": {"eta": 0.4, "epsilon": 0.005, "rule": "prediction-error"},
+        # the zoo (docs/learners.md): prediction-error's eta wherever a family takes its step
+        "decaying": {"eta": 0.4, "tau": 20.0},  # the rate halves over one episode (20 steps)
+        "forgetting": {"eta": 0.4, "forget": 0.05},  # forgets with a time constant of one episode, 1 / 20 steps
+        "huber": {"eta": 0.4, "delta": 0.168},  # 1.345 sigma, sigma = NOISE (Huber's 95 % efficiency constant)
+        "sign": {"eta": 0.025},  # demo_theta0_spread / steps = 0.5 / 20: right signs cover |theta* - theta_0| in an episode
+        "kalman": {"eta": 1.0, "noise": NOISE, "prior_std": 0.289},  # prior: std of the demos' U(-0.5, 0.5) jitter of theta_0
+        "attention": {"eta": 0.4},  # one theta entry: prediction-error itself
     }
     n: ClassVar[int] = 2
     m: ClassVar[int] = 1

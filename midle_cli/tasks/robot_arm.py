@@ -58,9 +58,10 @@ from torch import Tensor
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
-from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
+from midle_cli.tasks.base import ZOO, HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
 STEP_SCALE = (40.0, 40.0, 1.0, 1.0)  # B's step over w's: the ratio of their mean squared gradients (37-45, Passive, defaults)
+NOISE = 0.02  # std of a step's state change the human puts down to noise: alpha B* assist_scale = 0.5 * 0.4 * 0.1 per axis
 
 
 @dataclass(frozen=True)
@@ -68,12 +69,19 @@ class RobotArm(Task):
     """The paper's Robot Arm teleoperation teaching task (theta = in-plane diag B and w)."""
 
     name: ClassVar[str] = "robot-arm"
-    learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold")
+    learners: ClassVar[tuple[str, ...]] = ("prediction-error", "likelihood", "threshold", *ZOO)
     default_learner: ClassVar[str] = "prediction-error"
     learner_defaults: ClassVar[dict[str, dict[str, float | str | tuple[float, ...]]]] = {
         "prediction-error": {"eta": 0.1, "step_scale": STEP_SCALE},
         "likelihood": {"eta": 0.0002},
         "threshold": {"eta": 0.1, "epsilon": 0.005, "rule": "prediction-error", "step_scale": STEP_SCALE},
+        # the zoo (docs/learners.md): prediction-error's eta and step_scale wherever a family takes its step
+        "decaying": {"eta": 0.1, "step_scale": STEP_SCALE, "tau": 80.0},  # the rate halves over one episode (80 steps)
+        "forgetting": {"eta": 0.1, "step_scale": STEP_SCALE, "forget": 0.0125},  # time constant of one episode, 1 / 80 steps
+        "huber": {"eta": 0.1, "step_scale": STEP_SCALE, "delta": 0.027},  # 1.345 sigma, sigma = NOISE (Huber's constant)
+        "sign": {"eta": 0.00375},  # demo_theta0_spread / steps = 0.3 / 80: right signs cover max |theta* - theta_0| in an episode
+        "kalman": {"eta": 1.0, "noise": NOISE, "prior_std": 0.173},  # prior: std of the demos' U(-0.3, 0.3) jitter of theta_0
+        "attention": {"eta": 0.1, "step_scale": STEP_SCALE},
     }
     n: ClassVar[int] = 3
     m: ClassVar[int] = 3
