@@ -272,7 +272,12 @@ def resolve_layers(
         name = learner_values.pop("name", None)
         if name is not None and not isinstance(name, str):
             raise UsageError(f"learner.name: expected a string, got {_show(name)}")
-        learner = apply("learner", learner_config(task, name), learner_values)
+        defaults = learner_config(task, name)
+        unknown = sorted(set(learner_values) - set(defaults.every_key()))  # a family's config may hold keys it does not read
+        if unknown:
+            raise UsageError(f"unknown setting 'learner.{unknown[0]}' for learner '{defaults.name}'; valid keys: "
+                             + ", ".join(f"learner.{k}" for k in defaults.every_key()))
+        learner = apply("learner", defaults, learner_values)
         learner.validate(task)
     elif merged.get("learner"):
         raise UsageError(f"stage {stage} has no learner settings; remove the learner.* keys")

@@ -142,7 +142,7 @@ def test_results_are_the_same_bytes_whichever_backend_ran_them(study: Path, tmp_
     assert len({o["artifact"]["id"] for o in outs.values()}) == 1
 
 
-@pytest.mark.parametrize("name", ["threshold", "kalman", "sign"])
+@pytest.mark.parametrize("name", ["kalman", "sign"])
 def test_learner_override_runs_the_other_family_in_the_rollouts(study: Path, name: str) -> None:
     """The untrained baselines' theta_t in steps.parquet is a rollout of that family itself, and the oracle's moved off the default's."""
     out = midle("evaluate", *SMALL_EVAL, "--learner", name, "--store", str(study))

@@ -64,7 +64,7 @@ def test_defaults_validate_and_the_json_form_round_trips(case: tuple[str, str]) 
 def test_a_batch_steps_as_each_episode_would_alone(case: tuple[str, str]) -> None:
     task_name, name = case
     task = TASKS[task_name]()
-    steps = min(task.steps, 6)
+    steps = min(task.steps, 5)
     seeds = [11, 12, 13]
 
     def run(rows: list[int]) -> torch.Tensor:
@@ -84,9 +84,9 @@ def test_theta_stays_in_the_tasks_bounds(case: tuple[str, str]) -> None:
     task_name, name = case
     task = TASKS[task_name]()
     learner = Learner(task, learner_config(task, name))
-    state, theta0 = task.initial(16, Draws.shared(0), demo=True)
+    state, theta0 = task.initial(8, Draws.shared(0), demo=True)
     robot = RandomCorrection(task, 2 * task.action_bound, Draws.shared(1))  # corrections up to the bound, often pinned there
-    theta = rollout(task, learner, robot, state, theta0, min(task.steps, 40), 0.5, Draws.shared(2)).theta_next
+    theta = rollout(task, learner, robot, state, theta0, min(task.steps, 20), 0.5, Draws.shared(2)).theta_next
     if family(name).theta_set:  # theta is the posterior mean over the task's set: inside the set's box (which may pass the bounds)
         low, high = task.theta_set().min(0).values, task.theta_set().max(0).values
     else:

@@ -186,3 +186,11 @@ def test_a_zoo_constant_out_of_range_is_a_usage_error(name: str, key: str, value
     task = LunarLander()
     with pytest.raises(UsageError, match=message):
         learner_config(task, name, {key: value}).validate(task)
+
+
+def test_a_setting_another_family_reads_is_refused_with_this_familys_keys(cli, store) -> None:
+    out = cli("simulate", "--learner", "kalman", "--set", "learner.tau=3", "--store", str(store))
+    assert out.exit_code == 2
+    assert ("unknown setting 'learner.tau' for learner 'kalman'; valid keys: learner.name, learner.eta, learner.noise, learner.prior_std, "
+            "learner.process_std") in out.stderr
+    assert not (store / "demos").exists()

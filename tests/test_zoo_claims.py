@@ -1,4 +1,4 @@
-"""docs/learners.md's measured tables are what claims/zoo.py writes from claims/recorded/zoo.json, and the recording is whole."""
+"""docs/learners.md's measured tables are what claims/zoo.py writes from claims/recorded/zoo/untrained.json, and the recording is whole."""
 
 from __future__ import annotations
 

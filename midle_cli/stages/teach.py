@@ -190,7 +190,7 @@ def _check_planner(cfg: TeachConfig, task: Task, mode: str, learner: LearnerConf
     """A usage error now, not at evaluation, where the planner cannot plan through this human model."""
     if mode == "true" and learner is not None:
         model = TrueLearning(task, Learner(task, learner))
-        Planner(task, model, cfg.mpc, cfg.alpha)  # raises for adam through the likelihood learner
+        Planner(task, model, cfg.mpc, cfg.alpha)  # raises for adam through a learner whose record says its step is not differentiable
 
 
 def _train(
