@@ -83,8 +83,7 @@ class Planner:
 
     def __init__(self, task: Task, model: HumanModel, settings: PlannerSettings, alpha: float):
         if settings.method == "adam" and not model.differentiable:
-            raise UsageError("teach.mpc.method=adam cannot plan through the likelihood learner: its step is a gradient of the "
-                             "DARE's solution, whose own derivative the DARE's adjoint does not give; fix: --set teach.mpc.method=cem")
+            raise UsageError(f"teach.mpc.method=adam cannot plan through {model.not_differentiable}; fix: --set teach.mpc.method=cem")
         self.task, self.model, self.settings, self.alpha = task, model, settings, alpha
         self.generator = torch.Generator().manual_seed(settings.seed)
 

@@ -66,6 +66,6 @@ def _human(baseline: Baseline, spec: dict[str, Any], task: Task) -> HumanModel:
         f_phi, meta = model_io.read(Path(spec["model"]))
         belief = command_filter(task, f_phi, meta) if filters(info.get("belief")) else None
     if baseline.reads_truth:
-        learner = Learner(task, LearnerConfig(**(info["learner"] or spec["learner"])))
+        learner = Learner(task, LearnerConfig.from_json(info["learner"] or spec["learner"]))
     assert baseline.human is not None  # a trained baseline names its model of the human
     return human_model(baseline.human, task, f_phi=f_phi, learner=learner, belief=belief)

@@ -36,10 +36,11 @@ class HumanModel(Protocol):
 
     ``begin(theta0, draws)`` starts E episodes whose people start at theta0 (E, d) (a model that cannot know it ignores it);
     ``repeat(s, k)`` repeats each episode's state k times (episode-major), for a planner's sampled candidates.
-    ``differentiable`` is False where a step's derivative in the robot's action needs the DARE's second derivative.
+    ``differentiable`` is False where a step has no usable derivative in the robot's action (``not_differentiable`` says why).
     """
 
     differentiable: bool
+    not_differentiable: str
 
     def begin(self, theta0: Tensor, draws: Draws | None = None) -> Any: ...
     def theta(self, s: Any) -> Tensor: ...
@@ -67,6 +68,7 @@ class _Base:
     predicts, and the true theta is not read."""
 
     differentiable = True
+    not_differentiable = ""
     task: Task
 
     def theta(self, s: Any) -> Tensor:
@@ -93,8 +95,8 @@ class TrueModel(_Base):
 
     def __init__(self, task: Task, learner: Learner):
         self.task, self.learner = task, learner
-        rule = learner.config.rule if learner.config.name == "threshold" else learner.config.name
-        self.differentiable = rule != "likelihood"
+        self.differentiable = learner.differentiable
+        self.not_differentiable = f"the {learner.config.name} learner: {learner.not_differentiable}"
 
     def begin(self, theta0: Tensor, draws: Draws | None = None) -> LearnerState:
         return self.learner.init(theta0)
@@ -103,25 +105,26 @@ class TrueModel(_Base):
         return self.learner.act(s, state, draws)
 
     def command(self, s: LearnerState, state: TaskState) -> Tensor:
-        if s.log_belief is None or self.learner.theta_set is None:
+        mix = self.learner.mixture(s)  # a learner acting under a posterior over a finite theta set
+        if mix is None:
             return mean_command(self.task, s.theta, state)
-        E, K = s.log_belief.shape
-        u = mean_command(self.task, self.learner.theta_set.repeat(E, 1), _repeat_state(state, K))  # (E * K, m)
-        return (s.log_belief.exp()[..., None] * u.reshape(E, K, -1)).sum(1)
+        thetas, log_w = mix  # (K, d), (E, K)
+        E, K = log_w.shape
+        u = mean_command(self.task, thetas.repeat(E, 1), _repeat_state(state, K))  # (E * K, m)
+        return (log_w.exp()[..., None] * u.reshape(E, K, -1)).sum(1)
 
     def update(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
         return self.learner.update(s, state, u_h, u, next_state.x)
 
     def observe(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
         # a learner whose state is theta alone is shown its theta before the robot acts again (sync): no replay needed
-        return s if s.log_belief is None else self.update(s, state, u_h, u, next_state)
+        return s if s.aux is None else self.update(s, state, u_h, u, next_state)
 
     def sync(self, s: LearnerState, theta: Tensor) -> LearnerState:
-        return LearnerState(theta, None) if s.log_belief is None else s  # a posterior is replayed from the observed steps
+        return self.learner.with_theta(s, theta)  # the family says what the truth replaces (a posterior is replayed instead)
 
     def repeat(self, s: LearnerState, k: int) -> LearnerState:
-        belief = None if s.log_belief is None else s.log_belief.repeat_interleave(k, 0)
-        return LearnerState(s.theta.repeat_interleave(k, 0), belief)
+        return self.learner.repeat(s, k)
 
 
 class FittedState(NamedTuple):
