@@ -9,7 +9,7 @@ untrained critic), and the actor's log std is set to ``log_std``, the exploratio
 fine-tunes with (SB3 starts from 0, a std of a whole action bound, which would drown the
 cloned corrections in noise).
 
-Measured on the arm's Oracle (README, "PPO from the planner"): no PPO setting tried came within
+Measured on the arm's Oracle (docs/history.md): no PPO setting tried came within
 1.2x of the planner's theta-error AUC; a clone needs about 200 epochs to fit the planner (a
 64 x 64 clone at 50 epochs was no better than PPO from scratch), and PPO fine-tuning the
 200-epoch clone matched the planner (0.99x). Off by default: it would change every PPO policy's id.
