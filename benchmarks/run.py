@@ -349,37 +349,30 @@ def _median_process(argv: list[str], runs: int = 5) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-SMALL_STUDY = """
-[study]
-name = "bench"
-[[chain]]
-name = "lander"
-stages = ["simulate", "fit", "teach", "evaluate", "report"]
-task = {{ name = "lunar-lander", steps = 8 }}
-baselines = ["active-teach", "oracle"]
-[chain.simulate]
-episodes = 10
-[chain.fit]
-epochs = 2
-[chain.teach]
-timesteps = 512
-n_envs = 8
-n_steps = 32
-batch_size = 64
-[chain.evaluate]
-seeds = 2
-episodes = 2
-[[chain]]
-name = "example-logs"
-stages = ["ingest", "fit", "report"]
-task = "robot-arm"
-paths = ["{csv}/arm_study.csv"]
-[chain.ingest]
-mapping = "{csv}/mapping.toml"
-fps = 5
-[chain.fit]
-epochs = 2
-"""
+def _small_study(folder: Path) -> Path:
+    """Write the default study's shape at tiny sizes into ``folder``: the lander to a report, the example logs to a fit.
+
+    The builder lives with the tests (tests/studies.py); it is loaded by its path, so neither tests/ nor the package
+    is put on sys.path for it.
+    """
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("studies", root / "tests" / "studies.py")
+    assert spec is not None and spec.loader is not None
+    studies = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = studies  # dataclasses looks its module up there
+    spec.loader.exec_module(studies)
+    csv = root / "data/examples/csv"
+    sizes = studies.tiny("simulate", "fit", "teach", "evaluate")
+    lander = studies.Chain("lander", studies.FULL, task={"name": "lunar-lander", "steps": 8},
+                           baselines=["active-teach", "oracle"], settings=sizes)
+    lander = lander.set(simulate={"episodes": 10}, fit={"epochs": 2}, teach={"timesteps": 512})
+    lander = lander.unset(evaluate=["workers"])
+    logs = studies.Chain("example-logs", ("ingest", "fit", "report"), task="robot-arm", paths=[csv / "arm_study.csv"],
+                         settings={"ingest": {"mapping": csv / "mapping.toml", "fps": 5}, "fit": {"epochs": 2}})
+    path: Path = studies.write_study(folder, [lander, logs], name="bench")
+    return path
 
 
 @bench
@@ -388,10 +381,8 @@ def startup() -> dict[str, Any]:
     import tempfile
 
     midle = [sys.executable, "-m", "midle_cli"]
-    csv = Path(__file__).resolve().parents[1] / "data/examples/csv"
     with tempfile.TemporaryDirectory() as tmp:
-        study = Path(tmp) / "study.toml"
-        study.write_text(SMALL_STUDY.format(csv=csv))
+        study = _small_study(Path(tmp))
         store = ["--store", str(Path(tmp) / "store")]
         python_s, python_cpu = _median_process([sys.executable, "-c", "pass"])
         ls_s, ls_cpu = _median_process(midle + ["ls", "--store", str(Path(tmp) / "empty")])
@@ -414,11 +405,9 @@ def pipeline_backends() -> dict[str, Any]:
         print("pipeline_backends: the dask extra is not installed; skipped", file=sys.stderr)
         return {}
     midle = [sys.executable, "-m", "midle_cli", "pipeline"]
-    csv = Path(__file__).resolve().parents[1] / "data/examples/csv"
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        study = Path(tmp) / "study.toml"
-        study.write_text(SMALL_STUDY.format(csv=csv))
+        study = _small_study(Path(tmp))
         for backend in ("local", "dask"):
             argv = midle + ["--config", str(study), "--store", str(Path(tmp) / backend), "--backend", backend]
             out[f"pipeline_{backend}_first_run_s"] = _median_process(argv, runs=0)[0]

@@ -7,9 +7,11 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
+from studies import FULL, Chain, tiny, write_study
 from typer.testing import CliRunner
 
 from midle_cli.cli import app
@@ -18,76 +20,32 @@ ROOT = Path(__file__).resolve().parents[1]
 CSV = ROOT / "data/examples/csv"
 
 
-def stage_tables(*, episodes: int | None = 8, epochs: int = 1, timesteps: int = 256, n_steps: int = 32) -> str:
-    """A chain's simulate, fit and teach tables at test sizes: PPO in 8 envs, batches of 64 (``episodes=None``: no simulate table)."""
-    simulate = "" if episodes is None else f"[chain.simulate]\nepisodes = {episodes}\n"
-    return (f"{simulate}[chain.fit]\nepochs = {epochs}\n"
-            f"[chain.teach]\ntimesteps = {timesteps}\nn_envs = 8\nn_steps = {n_steps}\nbatch_size = 64\n")
+LANDER = {"name": "lunar-lander", "steps": 8}
+"""The lunar lander of 8 steps per episode, the miniature studies' task."""
 
 
-# the lunar lander in miniature: 10 demos x 8 steps, 2 epochs, 512 PPO steps, 2 seeds x 3 episodes
-SMALL = """
-[study]
-name = "small"
+def small_chain(stages: Sequence[str] = FULL, epochs: int = 2) -> Chain:
+    """The lunar lander in miniature: 10 demos x 8 steps, 2 epochs, 512 PPO steps (2 updates), 2 seeds x 3 episodes.
 
-[[chain]]
-name = "lander"
-stages = {stages}
-task = {{ name = "lunar-lander", steps = 8 }}
-seed = 0
-{tables}[chain.evaluate]
-seeds = 2
-episodes = 3
-workers = 1
-[chain.report]
-formats = ["json"]
-"""
-FULL = '["simulate", "fit", "teach", "evaluate", "report"]'
-
-# the cron chain on the example CSV logs: ingest what is new, fine-tune f_phi, teach, evaluate, report
-RETRAIN = """
-[study]
-name = "retrain"
-
-[[chain]]
-name = "arm"
-stages = ["ingest", "fit", "teach", "evaluate", "report"]
-task = "robot-arm"
-watch_dir = "{watch}"
-init_from = "latest"
-baselines = ["active-teach"]
-[chain.ingest]
-mapping = "{mapping}"
-fps = 5
-{tables}[chain.evaluate]
-learner = "prediction-error"
-seeds = 1
-episodes = 2
-workers = 1
-[chain.report]
-formats = ["json"]
-"""
+    Every stage's table is written whichever ``stages`` run, so a shorter chain's simulate and fit are the full chain's.
+    """
+    return Chain("lander", stages, task=LANDER, seed=0, settings=tiny()).set(
+        simulate={"episodes": 10}, fit={"epochs": epochs}, teach={"timesteps": 512}, evaluate={"episodes": 3})
 
 
-def small_text(stages: str = FULL, epochs: int = 2) -> str:
-    """The miniature lunar-lander study's text."""
-    return SMALL.format(stages=stages, tables=stage_tables(episodes=10, epochs=epochs, timesteps=512))
-
-
-def small_study(folder: Path, stages: str = FULL, epochs: int = 2) -> Path:
-    """Write the miniature lunar-lander study file into ``folder``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "study.toml"
-    path.write_text(small_text(stages, epochs))
-    return path
+def small_study(folder: Path, stages: Sequence[str] = FULL, epochs: int = 2) -> Path:
+    """Write the miniature lunar-lander study file (study "small") into ``folder``."""
+    return write_study(folder, [small_chain(stages, epochs)], name="small")
 
 
 def retrain_study(folder: Path, watch: Path) -> Path:
-    """Write the cron study (watching ``watch``) into ``folder``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "retrain.toml"
-    path.write_text(RETRAIN.format(watch=watch, mapping=CSV / "mapping.toml", tables=stage_tables(episodes=None, epochs=2)))
-    return path
+    """Write the cron study (watching ``watch``) into ``folder``: ingest the new, fine-tune f_phi, teach, evaluate."""
+    stages = ("ingest", "fit", "teach", "evaluate", "report")
+    arm = Chain("arm", stages, task="robot-arm", watch_dir=watch, init_from="latest", baselines=["active-teach"],
+                settings=tiny(*stages))
+    arm = arm.set(ingest={"mapping": CSV / "mapping.toml", "fps": 5}, fit={"epochs": 2},
+                  evaluate={"learner": "prediction-error", "seeds": 1})
+    return write_study(folder, [arm], name="retrain", file="retrain.toml")
 
 
 def second_log(path: Path) -> Path:

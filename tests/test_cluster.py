@@ -2,30 +2,28 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-from pipeline_data import CSV, midle, small_text
+from pipeline_data import CSV, midle, small_chain
+from studies import Chain, write_study
 
 from midle_cli.pipeline import load
 from midle_cli.pipeline.cluster import groups
 
 # the default study's shape in miniature: a simulated chain to the report, and the example logs to a fitted model
-TWO_CHAINS = small_text() + f"""
-[[chain]]
-name = "logs"
-stages = ["ingest", "fit"]
-task = "robot-arm"
-paths = ["{CSV / 'arm_study.csv'}"]
-[chain.ingest]
-mapping = "{CSV / 'mapping.toml'}"
-fps = 5
-[chain.fit]
-epochs = 2
-"""
+LOGS = Chain("logs", ("ingest", "fit"), task="robot-arm", paths=[CSV / "arm_study.csv"],
+             settings={"ingest": {"mapping": CSV / "mapping.toml", "fps": 5}, "fit": {"epochs": 2}})
+
+
+def two_chains(folder: Path, logs: Chain = LOGS) -> Path:
+    """Write the two-chain study (study "small") into ``folder``."""
+    return write_study(folder, [small_chain(), logs], name="small")
+
 
 needs_dask = pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="the dask extra is not installed")
 
@@ -45,8 +43,7 @@ def contents(store: Path) -> dict[str, tuple[list[tuple[str, str]], dict]]:
 
 
 def test_teach_steps_of_a_chain_form_one_group_and_the_rest_run_alone(tmp_path: Path) -> None:
-    study = tmp_path / "study.toml"
-    study.write_text(TWO_CHAINS)
+    study = two_chains(tmp_path)
     lander, logs = load(study).chains
     assert groups(lander) == [["simulate"], ["fit"], ["teach active-teach", "teach oracle"], ["evaluate"], ["report"]]
     assert groups(logs) == [["ingest"], ["fit"]]
@@ -55,8 +52,7 @@ def test_teach_steps_of_a_chain_form_one_group_and_the_rest_run_alone(tmp_path: 
 @pytest.mark.slow  # two whole studies, one on a LocalCluster: minutes on 2 cores
 @needs_dask
 def test_a_study_on_a_two_worker_local_cluster_makes_the_same_artifacts(tmp_path: Path) -> None:
-    study = tmp_path / "study.toml"
-    study.write_text(TWO_CHAINS)
+    study = two_chains(tmp_path)
     code, here, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "local"))
     assert code == 0, err
     code, there, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "dask"), "--backend", "dask", "--workers", "2")
@@ -73,8 +69,7 @@ def test_a_study_on_a_two_worker_local_cluster_makes_the_same_artifacts(tmp_path
 @pytest.mark.slow  # starts a LocalCluster of 2 workers
 @needs_dask
 def test_a_failing_step_on_the_cluster_stops_the_study_with_its_exit_code(tmp_path: Path) -> None:
-    study = tmp_path / "study.toml"
-    study.write_text(TWO_CHAINS.replace('paths = ["', 'paths = ["/nonexistent/'))
+    study = two_chains(tmp_path, dataclasses.replace(LOGS, paths=[f"/nonexistent/{CSV / 'arm_study.csv'}"]))
     code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), "--backend", "dask", "--workers", "2")
     assert code == out["error"]["exit_code"] != 0 and out["error"]["chain"] == "logs" and out["error"]["stage"] == "ingest"
     assert "pipeline stopped at stage ingest of chain 'logs'" in err
@@ -85,7 +80,6 @@ def test_a_failing_step_on_the_cluster_stops_the_study_with_its_exit_code(tmp_pa
                                                (["--backend", "dask", "--scheduler", "nowhere"], "is not a Dask scheduler address"),
                                                (["--backend", "dask", "--workers", "0"], "--workers must be >= 1")])
 def test_bad_backend_options_are_usage_errors_before_anything_runs(tmp_path: Path, args: list[str], message: str) -> None:
-    study = tmp_path / "study.toml"
-    study.write_text(TWO_CHAINS)
+    study = two_chains(tmp_path)
     code, _, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), *args)
     assert code == 2 and message in err and not (tmp_path / "s" / "demos").exists()

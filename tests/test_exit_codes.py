@@ -8,7 +8,8 @@ import warnings
 from pathlib import Path
 
 import pytest
-from pipeline_data import small_study
+from pipeline_data import small_chain, small_study
+from studies import write_study
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import manifest as mf
@@ -48,8 +49,7 @@ def test_a_setting_nested_too_deep_or_with_a_huge_integer_is_a_usage_error(cli, 
 
 
 def test_a_study_name_with_a_newline_cannot_forge_a_log_line(cli, store, tmp_path) -> None:
-    study = small_study(tmp_path / "study")
-    study.write_text(study.read_text().replace('name = "small"', 'name = "x\\n2026-01-01T00:00:00Z pid 1 INFO forged"'))
+    study = write_study(tmp_path / "study", [small_chain()], name="x\n2026-01-01T00:00:00Z pid 1 INFO forged")
     err = one_line(cli("pipeline", "--config", str(study), "--store", str(store), "--dry-run"), 2)
     assert "holds a control character (a newline?)" in err
 
@@ -68,7 +68,7 @@ def test_a_full_disk_while_writing_an_artifact_is_exit_4_and_publishes_nothing(c
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full, a device that is always full")
 def test_a_log_file_on_a_full_device_is_one_line(cli, store, tmp_path) -> None:
-    study = small_study(tmp_path / "study", stages='["simulate"]')
+    study = small_study(tmp_path / "study", stages=("simulate",))
     err = one_line(cli("pipeline", "--config", str(study), "--store", str(store), "--log-file", "/dev/full"), 2)
     assert "cannot write the log file /dev/full (No space left on device); the run itself finished" in err
     assert Store(store).ids("demos") != []
@@ -264,7 +264,7 @@ def test_simulate_and_fit_on_a_full_file_system_are_exit_4_on_one_line_and_publi
 
 
 def test_a_log_file_on_a_full_file_system_is_one_line_and_the_run_is_kept(cli, small_disk, tmp_path) -> None:
-    study = small_study(tmp_path / "study", stages='["simulate"]')
+    study = small_study(tmp_path / "study", stages=("simulate",))
     store = tmp_path / "store"
     small_disk.fill(0)
     log = small_disk.path / "pipeline.log"

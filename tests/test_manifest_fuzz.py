@@ -139,6 +139,7 @@ def test_random_mapping_files_are_read_or_refused_with_a_usage_error(text: str) 
 def test_random_study_files_are_read_or_refused_with_a_usage_error(text: str, head: bool) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "study.toml"
+        # raw text, not tests/studies.py: an unfinished chain table (no task yet) that the random text goes on inside
         prefix = '[study]\nname = "s"\n[[chain]]\nname = "c"\nstages = ["simulate"]\n' if head else ""
         path.write_text(prefix + text, encoding="utf-8", errors="surrogatepass")
         try:

@@ -6,7 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-from pipeline_data import copy_store, midle
+from pipeline_data import copy_store, midle, small_chain
+from studies import Chain, write_study
 
 from midle_cli import pipeline
 from midle_cli.artifacts import Store, paper_io
@@ -59,9 +60,8 @@ def test_a_pooled_report_says_how_many_seeds_support_it_alone() -> None:
 
 
 def test_settings_say_where_each_learning_rule_comes_from(tmp_path: Path) -> None:
-    path = tmp_path / "s.toml"
-    path.write_text('[[chain]]\nname = "c"\nstages = ["simulate", "fit"]\ntask = "robot-arm"\n'
-                    'learner = ["likelihood", "threshold", "prediction-error"]\n')
+    chain = Chain("c", ("simulate", "fit"), task="robot-arm", learner=["likelihood", "threshold", "prediction-error"])
+    path = write_study(tmp_path, [chain], file="s.toml")
     labels = [setting(c) for c in pipeline.load(path).chains]
     assert labels == ["robot-arm, likelihood: the paper's rule, theta + eta grad P(u | x; theta)",
                       "robot-arm, threshold: the paper's threshold variant of the prediction-error rule (the authors' later code)",
@@ -69,20 +69,19 @@ def test_settings_say_where_each_learning_rule_comes_from(tmp_path: Path) -> Non
 
 
 def test_settings_name_a_model_predictive_robot_and_its_horizon(tmp_path: Path) -> None:
-    path = tmp_path / "s.toml"
-    chain = '[[chain]]\nname = "c"\nstages = ["simulate", "fit", "teach"]\ntask = "preference-influence"\n[chain.teach]\nplanner = "mpc"\n'
-    path.write_text(chain)
+    chain = Chain("c", ("simulate", "fit", "teach"), task="preference-influence",
+                  settings={"teach": {"planner": "mpc"}})
+    path = write_study(tmp_path, [chain], file="s.toml")
     assert setting(pipeline.load(path).chains[0]).endswith("; model-predictive robots, 10-step plans")
-    path.write_text(chain + "[chain.teach.mpc]\nhorizon = 40\n")
+    path = write_study(tmp_path, [chain.set(teach={"mpc": {"horizon": 40}})], file="s.toml")
     assert setting(pipeline.load(path).chains[0]) == ("preference-influence, likelihood: the paper's rule, theta + eta grad P(u | x; theta); "
                                                       "model-predictive robots, 40-step plans")
 
 
 def test_a_study_with_paper_ends_in_one_paper_artifact(study_store, tmp_path: Path) -> None:
-    path, source, first = study_store
+    _, source, first = study_store
     store = copy_store(source, tmp_path / "store")  # the shared study's store, run already: only the paper step is new
-    study = tmp_path / "study.toml"
-    study.write_text(path.read_text().replace('name = "small"', 'name = "small"\npaper = true'))
+    study = write_study(tmp_path, [small_chain()], name="small", paper=True)
     code, out, err = midle("pipeline", "--config", str(study), "--store", str(store))
     assert code == 0, err
     assert [s["status"] for s in out["steps"]] == ["up to date"] * len(first["steps"]) + ["ran"]
@@ -118,7 +117,7 @@ def test_the_paper_shows_the_claims_first_and_each_reports_figures(study_store, 
 
 
 def test_paper_must_be_true_or_false(tmp_path: Path) -> None:
-    path = tmp_path / "s.toml"
+    path = tmp_path / "s.toml"  # raw text: a study the loader must refuse, as a user would write it
     path.write_text('[study]\npaper = "yes"\n[[chain]]\nname = "c"\nstages = ["simulate"]\ntask = "robot-arm"\n')
     with pytest.raises(UsageError, match=r"\[study\] paper must be true or false, got 'yes'"):
         pipeline.load(path)

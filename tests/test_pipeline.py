@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 from conftest import snapshot
-from pipeline_data import midle, small_study
+from pipeline_data import midle, small_chain, small_study
+from studies import Chain, write_study
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
@@ -92,8 +93,8 @@ def test_dry_run_after_a_partial_run_shows_where_work_starts(study_store, tmp_pa
 
 
 def test_a_failing_stage_stops_the_chain_with_its_exit_code_and_name(tmp_path: Path) -> None:
-    study = small_study(tmp_path, stages='["simulate", "fit", "report"]')
-    study.write_text(study.read_text().replace("epochs = 2", 'epochs = 2\nepisodes_where = ["participant=nobody"]'))
+    chain = small_chain(("simulate", "fit", "report")).set(fit={"episodes_where": ["participant=nobody"]})
+    study = write_study(tmp_path, [chain], name="small")
     code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "store"))
     assert code == 3 and "pipeline stopped at stage fit of chain 'lander' (exit 3)" in err and "no episode matches" in err
     assert [(s["step"], s["status"]) for s in out["steps"]] == [("simulate", "ran"), ("fit", "failed")]
@@ -101,13 +102,14 @@ def test_a_failing_stage_stops_the_chain_with_its_exit_code_and_name(tmp_path: P
 
 
 def test_a_plan_that_cannot_be_made_names_the_stage_in_one_line_and_writes_nothing(tmp_path: Path) -> None:
-    study = tmp_path / "study.toml"
-    study.write_text(f"[[chain]]\nname = 'logs'\nstages = ['ingest', 'fit']\ntask = 'robot-arm'\npaths = ['{tmp_path / 'none.csv'}']\n")
+    study = write_study(tmp_path, [Chain("logs", ("ingest", "fit"), task="robot-arm", paths=[tmp_path / "none.csv"])])
     code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "store"), "--dry-run")
     assert code == 2 and err.count("\n") == 1 and "pipeline stopped at stage ingest of chain 'logs' (exit 2): input" in err
     assert [(s["step"], s["status"]) for s in out["steps"]] == [("ingest", "failed")] and not (tmp_path / "store").exists()
 
 
+# raw text, not tests/studies.py: each is a study the loader must refuse (bad TOML, a bad key, value or shape), written
+# exactly as a user might get it wrong
 BAD_STUDIES = [
     ("[[chain]]\nname = 'a'\nstages = ['fit']\ntask = 'lunar-lander'", "stages must start with simulate or ingest"),
     ("[[chain]]\nstages = ['simulate', 'evaluate']\ntask = 'lunar-lander'", "evaluate needs teach"),
@@ -151,7 +153,7 @@ def test_a_missing_study_file_names_the_fix(tmp_path: Path) -> None:
 
 
 def test_a_second_pipeline_is_turned_away_or_waits_for_the_lock(tmp_path: Path) -> None:
-    study, store = small_study(tmp_path, stages='["simulate"]'), tmp_path / "store"
+    study, store = small_study(tmp_path, stages=("simulate",)), tmp_path / "store"
     with pipeline_lock(store, 0):
         code, _, err = midle("pipeline", "--config", str(study), "--store", str(store))
         assert code == 4 and f"store {store} is busy" in err and "--wait SECONDS" in err and "pid " in err

@@ -115,7 +115,7 @@ def test_sigkill_of_every_stage_at_random_moments(study_store, tmp_path: Path) -
 
 def test_sigkill_of_a_pipeline_at_random_moments_then_the_next_run_completes(tmp_path: Path) -> None:
     rng = random.Random(3)
-    study, store = small_study(tmp_path, stages='["simulate", "fit", "report"]', epochs=15), tmp_path / "store"
+    study, store = small_study(tmp_path, stages=("simulate", "fit", "report"), epochs=15), tmp_path / "store"
     args = ["pipeline", "--config", str(study)]
     killed = []
     for _ in range(2):
@@ -134,7 +134,7 @@ def test_sigkill_of_a_pipeline_at_random_moments_then_the_next_run_completes(tmp
 # ---- two at once ---------------------------------------------------------------------------
 @pytest.mark.parametrize("wait", [pytest.param("0", marks=pytest.mark.slow), "120"])
 def test_two_pipelines_started_together_exit_with_documented_codes(tmp_path: Path, wait: str) -> None:
-    study, store = small_study(tmp_path, stages='["simulate", "fit", "report"]', epochs=4), tmp_path / "store"
+    study, store = small_study(tmp_path, stages=("simulate", "fit", "report"), epochs=4), tmp_path / "store"
     procs = [spawn("pipeline", "--config", str(study), "--store", str(store), "--wait", wait, "--json") for _ in range(2)]
     results = [(*p.communicate(), p.returncode) for p in procs]
     codes = sorted(code for _, _, code in results)

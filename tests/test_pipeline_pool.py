@@ -2,64 +2,51 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
-from pipeline_data import midle, stage_tables
+from pipeline_data import LANDER, midle
+from studies import Chain, tiny, write_study
 
 from midle_cli import pipeline
 from midle_cli.errors import UsageError
 from midle_cli.pipeline.steps import flags
 
-POOLED = """
-[study]
-name = "pooled"
-
-[[chain]]
-name = "lander"
-stages = ["simulate", "fit", "teach", "evaluate"]
-task = {{ name = "lunar-lander", steps = 8 }}
-seed = [0, 1]
-pool = {pool}
-baselines = ["active-teach"]
-""" + stage_tables() + """[chain.evaluate]
-seeds = 2
-episodes = 2
-workers = 1
-[chain.report]
-formats = ["json"]
-"""
+# two whole-pipeline seeds of the miniature lunar lander, one pooled report of their evaluations
+POOLED = Chain("lander", ("simulate", "fit", "teach", "evaluate"), task=LANDER, seed=[0, 1], pool=True,
+               baselines=["active-teach"], settings=tiny())
 
 
-def study(tmp_path: Path, pool: str = "true", text: str = POOLED) -> Path:
-    path = tmp_path / "study.toml"
-    path.write_text(text.format(pool=pool))
-    return path
+def study(tmp_path: Path, chain: Chain = POOLED) -> Path:
+    return write_study(tmp_path, [chain], name="pooled")
 
 
 def test_a_pooled_chain_names_its_seeds_and_its_pooled_report(tmp_path: Path) -> None:
     s = pipeline.load(study(tmp_path))
     assert [c.name for c in s.chains] == ["lander/0", "lander/1"] and {c.pool for c in s.chains} == {"lander"}
     assert list(s.pools) == ["lander"] and [c.seed for c in s.pools["lander"]] == [0, 1]
-    assert pipeline.load(study(tmp_path, "false")).pools == {}
+    assert pipeline.load(study(tmp_path, dataclasses.replace(POOLED, pool=False))).pools == {}
 
 
 def test_chain_seeds_evaluate_disjoint_seeds_unless_the_table_sets_one(tmp_path: Path) -> None:
     first, second = pipeline.load(study(tmp_path)).chains
     assert flags(first, "evaluate")["evaluate.seed"] == 0 and flags(second, "evaluate")["evaluate.seed"] == 2
-    text = POOLED.replace("workers = 1", "workers = 1\nseed = 7")
-    assert flags(pipeline.load(study(tmp_path, text=text)).chains[1], "evaluate")["evaluate.seed"] == 7
+    second = pipeline.load(study(tmp_path, POOLED.set(evaluate={"seed": 7}))).chains[1]
+    assert flags(second, "evaluate")["evaluate.seed"] == 7
 
 
 @pytest.mark.parametrize(("change", "message"), [
-    (("pool = {pool}", "pool = 1"), "pool must be true or false, got 1"),
-    (("seed = [0, 1]", "seed = 3"), r"pool = true needs several seeds \(e.g. seed = \[0, 1, 2\]\), got seed = 3"),
-    (('"teach", "evaluate"]', '"teach"]'), "pool = true pools the chain's evaluations, but its stages have no evaluate"),
+    ({"extra": {"pool": 1}}, "pool must be true or false, got 1"),
+    ({"seed": 3}, r"pool = true needs several seeds \(e.g. seed = \[0, 1, 2\]\), got seed = 3"),
+    ({"stages": ("simulate", "fit", "teach")},
+     "pool = true pools the chain's evaluations, but its stages have no evaluate"),
 ])
-def test_a_bad_pool_is_a_usage_error_naming_the_chain(tmp_path: Path, change: tuple[str, str], message: str) -> None:
+def test_a_bad_pool_is_a_usage_error_naming_the_chain(tmp_path: Path, change: dict[str, Any], message: str) -> None:
     with pytest.raises(UsageError, match=rf"study file .*, chain lander: {message}"):
-        pipeline.load(study(tmp_path, text=POOLED.replace(*change)))
+        pipeline.load(study(tmp_path, dataclasses.replace(POOLED, **change)))
 
 
 def test_the_pipeline_pools_the_seeds_evaluations_in_one_report(tmp_path: Path) -> None:
@@ -76,30 +63,15 @@ def test_the_pipeline_pools_the_seeds_evaluations_in_one_report(tmp_path: Path) 
     assert code == 0 and plan["up_to_date"] and plan["steps"][-1]["id"] == out["steps"][-1]["id"]
 
 
-TEACHER_AND_STUDY = """
-[[chain]]
-name = "teacher"
-stages = ["simulate", "fit", "teach"]
-task = { name = "lunar-lander", steps = 8 }
-baselines = ["active-teach"]
-""" + stage_tables() + """
-[[chain]]
-name = "study"
-stages = ["simulate", "report"]
-task = { name = "lunar-lander", steps = 8 }
-policies_from = ["teacher"]
-[chain.simulate]
-conditions = ["active-teaching", "no-teaching"]
-participants = 3
-trials = 1
-[chain.report]
-formats = ["json"]
-"""
+# a teacher chain, then a simulated user study whose robot is that teacher's Active Teach policy
+TEACHER = Chain("teacher", ("simulate", "fit", "teach"), task=LANDER, baselines=["active-teach"],
+                settings=tiny("simulate", "fit", "teach"))
+USER_STUDY = Chain("study", ("simulate", "report"), task=LANDER, policies_from=["teacher"], settings={
+    "simulate": {"conditions": ["active-teaching", "no-teaching"], "participants": 3, "trials": 1}, **tiny("report")})
 
 
 def test_a_simulated_user_study_runs_the_active_teach_policy_of_an_earlier_chain(tmp_path: Path) -> None:
-    path, store = tmp_path / "study.toml", tmp_path / "store"
-    path.write_text(TEACHER_AND_STUDY)
+    path, store = write_study(tmp_path, [TEACHER, USER_STUDY]), tmp_path / "store"
     code, out, err = midle("pipeline", "--config", str(path), "--store", str(store))
     assert code == 0, err
     by = {(s["chain"], s["step"]): s for s in out["steps"]}
@@ -113,9 +85,7 @@ def test_a_simulated_user_study_runs_the_active_teach_policy_of_an_earlier_chain
 
 
 def test_policies_from_must_name_an_earlier_chain_that_teaches(tmp_path: Path) -> None:
-    path = tmp_path / "study.toml"
-    head, tail = TEACHER_AND_STUDY.split("[[chain]]\nname = \"study\"")
-    path.write_text("[[chain]]\nname = \"study\"" + tail + head)
+    path = write_study(tmp_path, [USER_STUDY, TEACHER])
     with pytest.raises(UsageError, match=r"chain study: policies_from names 'teacher', which is not an earlier chain that teaches "
                                          r"active-teach \(earlier chains: none\)"):
         pipeline.load(path)

@@ -2,52 +2,31 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from pipeline_data import midle
+from studies import FULL, Chain, tiny, write_study
 
 from midle_cli.artifacts import Store, model_io
 from midle_cli.artifacts import demos as demos_io
 
 # two rounds of the lunar lander in miniature: 8 demos x 6 steps, 1 epoch, 2 ensemble members, 256 PPO steps, 4 rollouts
-ROUNDS = """
-[study]
-name = "dyna"
+ROUNDS = Chain("lander", FULL, task={"name": "lunar-lander", "steps": 6}, seed=0, rounds=2, rollouts=4, settings=tiny())
+ROUNDS = ROUNDS.set(fit={"ensemble": 2, "response_episodes": 6}, teach={"n_steps": 16}, report={"formats": ["md", "json"]})
 
-[[chain]]
-name = "lander"
-stages = ["simulate", "fit", "teach", "evaluate", "report"]
-task = { name = "lunar-lander", steps = 6 }
-seed = 0
-rounds = 2
-rollouts = 4
-[chain.simulate]
-episodes = 8
-[chain.fit]
-epochs = 1
-ensemble = 2
-response_episodes = 6
-[chain.teach]
-timesteps = 256
-n_envs = 8
-n_steps = 16
-batch_size = 64
-[chain.evaluate]
-seeds = 2
-episodes = 2
-workers = 1
-[chain.report]
-formats = ["md", "json"]
-"""
+
+def rounds_study(folder: Path, chain: Chain = ROUNDS, file: str = "study.toml") -> Path:
+    return write_study(folder, [chain], name="dyna", file=file)
 
 
 @pytest.fixture(scope="module")
 def rounds_store(tmp_path_factory) -> tuple[Path, Path, dict]:
     folder = tmp_path_factory.mktemp("rounds")
-    study = folder / "study.toml"
-    study.write_text(ROUNDS)
+    study = rounds_study(folder)
     code, out, err = midle("pipeline", "--config", str(study), "--store", str(folder / "store"), "--workers", "1")
     assert code == 0, err
     return study, folder / "store", out
@@ -103,29 +82,24 @@ def test_a_second_run_of_the_rounds_is_up_to_date_with_the_same_ids(rounds_store
 
 
 @pytest.mark.parametrize("change, message", [
-    ('rounds = 2\nstages = ["simulate", "fit", "report"]', "rounds = 2 needs stages simulate, fit, teach and evaluate"),
-    ('rounds = 2\nbaselines = ["oracle"]', "rounds = 2 re-trains a baseline that plans with f_phi (active-teach or learning-assist)"),
-    ("rounds = 0", "rounds must be an integer in [1, 100], got 0; fix: rounds = 3"),
-    ("rollouts = 5", "rollouts belongs to chains with rounds > 1"),
+    ({"rounds": 2, "stages": ("simulate", "fit", "report")},
+     "rounds = 2 needs stages simulate, fit, teach and evaluate"),
+    ({"rounds": 2, "baselines": ["oracle"]},
+     "rounds = 2 re-trains a baseline that plans with f_phi (active-teach or learning-assist)"),
+    ({"rounds": 0}, "rounds must be an integer in [1, 100], got 0; fix: rounds = 3"),
+    ({"rollouts": 5}, "rollouts belongs to chains with rounds > 1"),
 ])
-def test_bad_rounds_are_a_usage_error_naming_the_chain(tmp_path: Path, change: str, message: str) -> None:
-    text = ROUNDS.replace("rounds = 2\nrollouts = 4\n", "").replace(
-        'stages = ["simulate", "fit", "teach", "evaluate", "report"]\n', "")
-    text = text.replace('name = "lander"\n', f'name = "lander"\n{change}\n')
-    if "stages" not in change:
-        text = text.replace(f"{change}\n", f'{change}\nstages = ["simulate", "fit", "teach", "evaluate", "report"]\n')
-    study = tmp_path / "bad.toml"
-    study.write_text(text)
+def test_bad_rounds_are_a_usage_error_naming_the_chain(tmp_path: Path, change: dict[str, Any], message: str) -> None:
+    one_round = dataclasses.replace(ROUNDS, rounds=None, rollouts=None)
+    study = rounds_study(tmp_path, dataclasses.replace(one_round, **change), file="bad.toml")
     code, _, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "s"), "--dry-run")
     assert code == 2 and f"chain lander: {message}" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists() or not any((tmp_path / "s").iterdir())
 
 
 def test_rounds_of_a_planner_roll_out_and_replan_through_each_rounds_model(tmp_path: Path) -> None:
-    text = ROUNDS.replace('task = { name = "lunar-lander", steps = 6 }', 'task = { name = "robot-arm", steps = 6 }')
-    text = text.replace("ensemble = 2\n", "").replace("[chain.teach]\n", '[chain.teach]\nplanner = "mpc"\nmpc = { horizon = 2, iterations = 2 }\n')
-    study = tmp_path / "study.toml"
-    study.write_text(text)
+    arm = dataclasses.replace(ROUNDS, task={"name": "robot-arm", "steps": 6}).unset(fit=["ensemble"])
+    study = rounds_study(tmp_path, arm.set(teach={"planner": "mpc", "mpc": {"horizon": 2, "iterations": 2}}))
     code, out, err = midle("pipeline", "--config", str(study), "--store", str(tmp_path / "store"), "--workers", "1")
     assert code == 0, err
     by = {s["step"]: s for s in out["steps"]}
