@@ -24,6 +24,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import settings_table  # noqa: E402
+import zoo  # noqa: E402
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
@@ -407,7 +408,8 @@ def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str]
         "paper": paper_table(paper),
         **settings_table.tables(),
     }
-    return {name: "\n".join(lines) + "\n" for name, lines in out.items()}
+    made = {name: "\n".join(lines) + "\n" for name, lines in out.items()}
+    return made | (zoo.tables(json.loads(zoo.RECORDED.read_text())) if zoo.RECORDED.is_file() else {})
 
 
 def fill(text: str, made: dict[str, str], where: str = "README.md") -> str:

@@ -103,7 +103,7 @@ def learner_table() -> list[str]:
         task = cls()
         for learner in task.learners:
             config = learner_config(task, learner)
-            rule = provenance.LEARNER_RULES.get(learner, "—")
+            rule = provenance.source("learner", "name", learner=learner) or "—"
             default = ", the default" if learner == task.default_learner else ""
             out.append("| " + " | ".join([f"`{name}`", f"`{learner}`{default} ({rule})",
                                            *(cell(shown(getattr(config, k))) for k in keys)]) + " |")

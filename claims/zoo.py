@@ -5,15 +5,14 @@ lunar lander and the robot arm list, at the task's default constants, over 20 ev
 10 episodes: each seed's episodes are one job of `midle evaluate` (its own job spec through
 midle_cli.stages.evaluate.run_job, so the numbers are what evaluate would record), and sweeps the
 likelihood learner's eta under Passive Learn. It writes claims/recorded/zoo/untrained.json.
-`python claims/zoo.py` writes the tables into docs/learners.md between their markers
-(``<!-- table NAME -->`` ... ``<!-- /table NAME -->``); `--check` fails when the page differs.
+`make readme-tables` (claims/readme_tables.py) writes the tables into docs/learners.md between their markers,
+with every other generated table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -28,8 +27,6 @@ from midle_cli.tasks import Task, task_class
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDED = ROOT / "claims" / "recorded" / "zoo" / "untrained.json"  # a folder of its own: recorded/*.json are the study's chains
-PAGE = ROOT / "docs" / "learners.md"
-BLOCK = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table (?P=name) -->)", re.S)
 TASKS = ("lunar-lander", "robot-arm")
 BASELINES = ("passive-learn", "random")
 SEEDS, EPISODES, ALPHA = 20, 10, 0.5
@@ -109,28 +106,13 @@ def tables(recorded: dict[str, Any]) -> dict[str, str]:
     return {"zoo": "\n".join(head + body) + "\n" + note, "likelihood-sweep": "\n".join(sweep) + "\n"}
 
 
-def write(check: bool) -> int:
-    """Write (or with ``check`` compare) the page's tables; 1 where the page differs from the recording."""
-    made = tables(json.loads(RECORDED.read_text()))
-    text = PAGE.read_text()
-    new = BLOCK.sub(lambda m: m.group(1) + made.get(m.group("name"), m.group("body")) + m.group(4), text)
-    if check:
-        if new != text:
-            print(f"{PAGE} differs from {RECORDED}; fix: python claims/zoo.py", file=sys.stderr)
-            return 1
-        return 0
-    PAGE.write_text(new)
-    return 0
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("command", nargs="?", choices=["record", "tables"], default="tables")
-    parser.add_argument("--check", action="store_true", help="fail when docs/learners.md differs from the recording")
-    args = parser.parse_args()
-    if args.command == "record":
-        RECORDED.write_text(json.dumps(record(), indent=1) + "\n")
-    return write(args.check)
+    parser.add_argument("command", choices=["record"], help="record: run the rollouts and write the recording")
+    parser.parse_args()
+    RECORDED.write_text(json.dumps(record(), indent=1) + "\n")
+    print(f"written {RECORDED.relative_to(ROOT)}; now: make readme-tables", file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""docs/learners.md's measured tables are what claims/zoo.py writes from claims/recorded/zoo/untrained.json, and the recording is whole."""
+"""The recording behind docs/learners.md's measured tables (claims/recorded/zoo/untrained.json) is whole (readme_tables checks the page)."""
 
 from __future__ import annotations
 
@@ -21,14 +21,6 @@ def zoo():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
-
-
-def test_the_pages_tables_are_the_generators_output(zoo) -> None:
-    made = zoo.tables(json.loads(zoo.RECORDED.read_text()))
-    found = {m.group("name"): m.group("body") for m in zoo.BLOCK.finditer(zoo.PAGE.read_text())}
-    assert sorted(found) == sorted(made) == ["likelihood-sweep", "zoo"]
-    for name, body in found.items():
-        assert body == made[name], f"docs/learners.md table {name} differs from the recording; fix: python claims/zoo.py"
 
 
 def test_the_recording_holds_every_family_of_both_tasks_at_its_defaults(zoo) -> None:

@@ -172,6 +172,10 @@ class FPhiBase(nn.Module):
         """The state with each episode repeated k times (episode-major), for a planner's sampled candidates."""
         raise NotImplementedError
 
+    def penalty(self) -> Tensor | None:
+        """A term the fit adds to its loss per step (a prior on some weights); None: the likelihood alone."""
+        return None
+
     def use_task(self, task: Any) -> None:
         """Read the task's constants from now on (a fine-tune on demos of other constants); forms that read none ignore it."""
 

@@ -186,6 +186,9 @@ def train(
             part = train_seq.select(batch)
             s = score(model, task, part, None if starts is None else starts[0].offsets(batch))
             loss = -s.loglik.sum() / part.mask.sum()
+            prior = model.penalty()
+            if prior is not None:
+                loss = loss + prior
             _check_finite(float(loss.detach()), epoch)
             optimiser.zero_grad()
             for opt in start_optimisers:

@@ -60,8 +60,12 @@ class GradientForm(RecurrentForm):
         if cfg.simplex:
             raise ValueError("the gradient forms of f_phi need theta in box bounds, not a goal belief over a simplex")
         self.predictor = goal_relative_predictor(task)
-        self.gain = nn.Parameter(torch.zeros(cfg.d))
         self.register_buffer("grad_std", torch.ones(cfg.d))  # set from the training steps with the feature scale
+        self._add_terms()
+
+    def _add_terms(self) -> None:
+        """The gain on G_t and the rule's MLP (the form's own weights, after the shared head's)."""
+        self.gain = nn.Parameter(torch.zeros(self.cfg.d))
         self._add_rule()
 
     def _add_rule(self) -> None:
@@ -119,8 +123,9 @@ class GradientForm(RecurrentForm):
 class GradientStepForm(GradientForm):
     """f_phi as a gradient learner of unknown step: theta_{t+1} = clip(theta_t + (high - low) * gain * G_t)."""
 
-    def _add_rule(self) -> None:
-        """No rule: the gain alone moves theta."""
+    def _add_terms(self) -> None:
+        """The gain alone moves theta: no rule."""
+        self.gain = nn.Parameter(torch.zeros(self.cfg.d))
 
     def _step(self, z: Tensor, step: Tensor) -> Tensor:
         theta = self.to_theta(z)  # (B, d) float64

@@ -57,14 +57,19 @@ class RecurrentForm(FPhiBase):
         return self._z0(1)[0]
 
     def _step(self, z: Tensor, step: Tensor) -> Tensor:
-        """z_{t+1} (B, outputs) from z_t and the standardised step (B, features)."""
+        """z_{t+1} from z_t and the standardised step (B, features)."""
         raise NotImplementedError
+
+    def _initial(self, z: Tensor) -> Tensor:
+        """The state at t = 0 from z_0 (B, outputs): z_0 itself (a form with a state of its own beyond theta appends it)."""
+        return z
 
     def raw(self, steps: Tensor, start_offset: Tensor | None = None) -> Tensor:
         """z_0 .. z_T (B, T + 1, outputs) for standardised steps (B, T, features), each episode's z_0 moved by ``start_offset`` (B, outputs)."""
         z = self._z0(steps.shape[0])
         if start_offset is not None:
             z = z + start_offset
+        z = self._initial(z)
         zs = [z]
         for t in range(steps.shape[1]):
             z = self._step(z, steps[:, t])
@@ -73,7 +78,7 @@ class RecurrentForm(FPhiBase):
 
     def begin(self, batch: int) -> tuple[Tensor, RuleState]:
         """Start tracking B episodes: (theta_0 (B, d), z_0)."""
-        z = self._z0(batch)
+        z = self._initial(self._z0(batch))
         return self.to_theta(z), RuleState(z)
 
     def advance(self, state: RuleState, step: Tensor) -> tuple[Tensor, RuleState]:
