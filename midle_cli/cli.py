@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
-from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
+from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store, shown
 from midle_cli.cli_common import errors as _errors
 from midle_cli.errors import EXIT_INTERNAL, EXIT_USAGE, UsageError
 
@@ -99,10 +99,12 @@ def run_stage(label: str, verb: str, as_json: bool, call: Callable[[StageProgres
 
 def _stage_text(result: StageResult, verb: str) -> str:
     art = result.artifact
+    trust = result.summary.get("trust")
+    verdict = f"\n  trust: {trust}" if isinstance(trust, str) else ""  # a model's or predictions' verdict on theta^
     if result.up_to_date:
-        return f"{art.kind} {art.id} is up to date ({art.path})"
-    details = ", ".join(f"{k} {v}" for k, v in result.summary.items())
-    return f"{verb} {art.kind} {art.id} at {art.path} ({details})"
+        return f"{art.kind} {art.id} is up to date ({art.path}){verdict}"
+    details = ", ".join(f"{k} {shown(v)}" for k, v in result.summary.items() if k not in ("trust", "trusted"))
+    return f"{verb} {art.kind} {art.id} at {art.path} ({details}){verdict}"
 
 
 # ---- version --------------------------------------------------------------------------
@@ -304,7 +306,9 @@ def ingest(
     participant: str = typer.Option(None, "--participant", help="Participant of episodes whose source names none."),
     condition: str = typer.Option(None, "--condition", help="Study condition of episodes whose source names none."),
     assets: Path = typer.Option(None, "--assets", readable=False, help="Mesh folder for HDF5 kinematic replay [default: no meshes]."),
-    print_template: bool = typer.Option(False, "--print-mapping-template", help="Print a starting mapping file for --format."),
+    print_template: bool = typer.Option(False, "--print-mapping-template",
+                                        help="Print a starting mapping file for --format (or for the logs given: operators found)."),
+    episodes: str = typer.Option(None, "--episodes", help="Source episodes to keep by position from 0: 0:20, 3, 0:10,40:50 [default: all]."),
     watch_dir: Path = typer.Option(None, "--watch-dir", readable=False,
                                    help="Ingest only the logs in this folder whose content no demos artifact holds yet."),
     config: Path = ConfigOpt,
@@ -321,10 +325,11 @@ def ingest(
     from midle_cli.stages import ingest as stage
 
     if print_template:
-        typer.echo(stage.mapping_template(format_ or "auto"), nl=False)
+        typer.echo(stage.mapping_template(format_ or "auto", list(paths or [])), nl=False)
         return
     flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
-             "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets)}
+             "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets),
+             "ingest.episodes": episodes}
     resolved = stage.resolve_settings(layers(flags, set_, config, task_file))
     with progress_bar("ingest") as bar:
         if watch_dir is not None:
@@ -434,6 +439,7 @@ def task_identify(
     out: Path = typer.Option(Path("task.toml"), "--out", readable=False, help="Task file to write."),
     bias: bool = typer.Option(None, "--bias/--no-bias", help="Fit a motor bias w [default: when n = m and the demos have goals]."),
     bias_form: str = typer.Option("auto", "--bias-form", help="The bias's sign: goal (-sign(x - x_g)), command (sign(u)) or auto (the better fit)."),
+    theta: str = typer.Option("diag", "--theta", help="theta = diag (the diagonal of B) or full (every entry of B, for turned axes)."),
     store: Path = StoreOpt,
     force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
     as_json: bool = JsonOpt,
@@ -444,7 +450,7 @@ def task_identify(
     """
     from midle_cli.stages import identify as stage
 
-    out_ = stage.run(open_store(store), demos=demos, out=out, bias=bias, bias_form=bias_form, force=force)
+    out_ = stage.run(open_store(store), demos=demos, out=out, bias=bias, bias_form=bias_form, force=force, theta=theta)
     emit(out_, as_json, stage.summary_text(out_))
 
 

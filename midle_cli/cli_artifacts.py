@@ -94,6 +94,9 @@ def show(
     typer.echo("lineage:")
     for line in inspect.render_tree(tree):
         typer.echo(line)
+    trust = art.manifest.get("summary", {}).get("trust")
+    if isinstance(trust, str):  # a model's or predictions' verdict on theta^ (its checks: model.json / info.json trust)
+        typer.echo(f"trust: {trust}")
 
 
 @artifacts_app.command()

@@ -53,6 +53,17 @@ def check_non_negative(option: str, value: float | None) -> None:
         raise UsageError(f"{option} must be >= 0, got {value}; fix: give {option} 0 or more")
 
 
+def shown(value: Any) -> str:
+    """A value as a person reads it: floats to 4 significant digits, None as '-', lists of them likewise."""
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(shown(v) for v in value) + "]"
+    return str(value)
+
+
 def emit(payload: dict[str, Any], as_json: bool, text: str) -> None:
     """Print a command's result: JSON or a human line, on stdout."""
     typer.echo(json.dumps(payload, sort_keys=True) if as_json else text)

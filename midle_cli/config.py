@@ -113,6 +113,8 @@ class IngestConfig:
     """Folder of the mesh files named in an HDF5 demo's model_file; None: replay without mesh geometry."""
     max_rows: int = 10_000_000
     """Most source rows one run reads (data rows, lines, HDF5 steps, messages), counted before parsing; more is refused (exit 3)."""
+    episodes: str | None = None
+    """Source episodes to keep, by position in reading order from 0: "0:20", "3", "0:10,40:50"; None: all."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid choices."""

@@ -55,7 +55,7 @@ STAGES: dict[str, dict[str, str]] = {
                  "participants": PAPER, "trials": PAPER},
     "ingest": {"task": OURS, "format": OURS, "mapping": OURS, "fps": OURS, "participant": OURS, "condition": OURS, "alpha": PAPER,
                "max_gap": OURS, "on_gap": OURS, "time_order": OURS, "out_of_range": OURS, "min_frames": OURS, "assets": OURS,
-               "max_rows": OURS},
+               "max_rows": OURS, "episodes": OURS},
     "fit": {"task": OURS, "epochs": PAPER, "seed": OURS, "lr": OURS, "batch_size": OURS, "patience": OURS, "val_fraction": OURS,
             "device": OURS, "d_model": OURS, "n_heads": OURS, "n_layers": OURS, "d_ff": OURS, "encoder_hidden": OURS,
             "episodes_where": OURS, "ood_quantile": OURS, "response_episodes": OURS, "response_robot": OURS, "ensemble": OURS,

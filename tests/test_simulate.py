@@ -43,7 +43,7 @@ def test_artifact_reads_back_with_plain_pyarrow(cli, store: Path) -> None:
     assert set(info["features"]) == set(frames.column_names)
     for name, feature in info["features"].items():
         column = frames.schema.field(name).type
-        if feature["names"] is None:
+        if feature["names"] is None or feature["shape"] == [1]:  # a vector of one entry is a scalar, as LeRobot stores shape [1]
             assert str(column) in {"int64", "float", "bool"}, name
         else:
             assert column.list_size == feature["shape"][0] and len(feature["names"]) == feature["shape"][0]

@@ -58,9 +58,12 @@ def midle_info(task: Task, config: dict[str, Any], alpha: float | None) -> dict[
 
 
 def feature_names(task: Task) -> dict[str, list[str]]:
-    """Names of the entries of each vector column."""
+    """Names of the entries of each vector column: a task file's own state and command names, else the built-in tasks'."""
     state = ["psi", "omega"] if task.n == 2 else ["x", "y", "z"]
     command = [f"u_{s}" for s in state[: task.m]] if task.m > 1 else ["u"]
+    own_state, own_command = getattr(task, "state_names", ()), getattr(task, "command_names", ())
+    if len(own_state) == task.n and len(own_command) == task.m:
+        state, command = list(own_state), list(own_command)
     return {
         "observation.state": state, "observation.next_state": state, "observation.goal": state,
         "action": command, "assist.action": command, "action.executed": command,
@@ -141,9 +144,11 @@ def _index_problems(data: DemosData) -> list[str]:
 
 
 def column(values: np.ndarray, dtype: str) -> pa.Array:
-    """A frame column as stored: scalars as ``dtype``, (N, k) vectors as fixed-size lists of ``dtype``."""
-    if values.ndim == 1:
-        return pa.array(values.astype(dtype) if dtype != "bool" else values.astype(bool))
+    """A frame column as stored: scalars as ``dtype``, (N, k) vectors as fixed-size lists of ``dtype``, and (N, 1) vectors as
+    scalars, as LeRobot stores a feature of shape [1] (its loader casts the column to a scalar type)."""
+    if values.ndim == 1 or values.shape[1] == 1:
+        flat = values.reshape(len(values))
+        return pa.array(flat.astype(dtype) if dtype != "bool" else flat.astype(bool))
     flat = pa.array(values.astype(dtype).reshape(-1))
     return pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
 
@@ -206,7 +211,7 @@ def write_meta(folder: Path, data: DemosData, episodes: dict[str, list[Any]], ta
     E, N = data.num_episodes, frames
     info = {
         "codebase_version": CODEBASE_VERSION,
-        "robot_type": data.midle.get("task", {}).get("name"),
+        "robot_type": robot_type(data.midle),
         "total_episodes": E,
         "total_frames": N,
         "total_tasks": len(tasks),
@@ -223,6 +228,13 @@ def write_meta(folder: Path, data: DemosData, episodes: dict[str, list[Any]], ta
     (folder / files["info"]).write_text(json.dumps(info, indent=2) + "\n")
     (folder / files["stats"]).write_text(json.dumps(stats, indent=2) + "\n")
     return {"episodes": E, "frames": N, "fps": data.fps}
+
+
+def robot_type(midle: dict[str, Any]) -> str | None:
+    """The robot a demos dataset names: the source's own (LeRobot's robot_type, ingested), a task file's label, else the task."""
+    task = midle.get("task", {})
+    found = midle.get("ingest", {}).get("robot_type") or (task.get("label") if task.get("name") == "linear" else None) or task.get("name")
+    return None if found is None else str(found)
 
 
 def _to_numpy(column: pa.ChunkedArray) -> np.ndarray:
@@ -259,6 +271,9 @@ def read(folder: Path) -> DemosData:
     except (OSError, pa.ArrowException) as exc:
         raise ArtifactError(f"{folder}: cannot read the demos dataset ({exc}); re-run the stage that made it") from None
     frames = {name: _to_numpy(frames_t[name]) for name in frames_t.column_names}
+    for col in _schema()["frame_columns"]:  # a vector of one entry is stored as a scalar (LeRobot's shape [1])
+        if col["shape"] != "scalar" and frames.get(col["name"], np.zeros((0, 0))).ndim == 1:
+            frames[col["name"]] = frames[col["name"]][:, None]
     episodes = {name: episodes_t[name].to_pylist() for name in episodes_t.column_names if not name.startswith("stats/")}
     names = {k: v["names"] for k, v in info["features"].items() if v.get("names")}
     data = DemosData(frames, episodes, names, float(info["fps"]), info["midle"])

@@ -75,11 +75,14 @@ def one_line(kind: str, summary: dict[str, Any]) -> str:
         return format(value, fmt) if isinstance(value, (int, float)) else "-"
 
     if kind == "demos":
-        origin = summary.get("learner") or summary.get("format") or ""
-        return f"{summary.get('task', '?')} {origin}: {summary.get('episodes', '?')} episodes, {summary.get('frames', '?')} frames"
+        return f"{_task_text(summary)}: {summary.get('episodes', '?')} episodes, {summary.get('frames', '?')} frames"
     if kind == "model":
         err = f", theta error {num('theta_error_best')}" if "theta_error_best" in summary else ""
-        return f"{summary.get('task', '?')}: best epoch {summary.get('best_epoch', '?')}, val log-lik {num('val_loglik_best')}{err}"
+        return (f"{_task_text(summary)}: best epoch {summary.get('best_epoch', '?')}, val log-lik {num('val_loglik_best')}{err}"
+                f"{_trust_text(summary)}")
+    if kind == "predictions":
+        return (f"{summary.get('episodes', '?')} episodes, {summary.get('frames', '?')} frames, log-lik {num('mean_loglik')} per command"
+                f"{_trust_text(summary)}")
     if kind == "policy":
         return f"{summary.get('task', '?')} {summary.get('baseline', '?')}: {summary.get('timesteps', '?')} steps, return {num('mean_return_last')}"
     if kind == "evaluation":
@@ -89,6 +92,29 @@ def one_line(kind: str, summary: dict[str, Any]) -> str:
     held = [h for h, v in verdicts.items() if v == "supported"]
     failed = [h for h, v in verdicts.items() if v == "not supported"]
     return f"supported: {' '.join(held) or '-'}; not supported: {' '.join(failed) or '-'}"
+
+
+def _task_text(summary: dict[str, Any]) -> str:
+    """The task and where its demos came from: a task file's label, the source's robot and file, or the simulated learner."""
+    what = [v for v in (summary.get("label"), summary.get("robot_type")) if v]
+    source = summary.get("source")
+    if source:
+        what.append(f"{summary.get('format', '')} {Path(str(source).split(' (+')[0]).name}".strip())
+    elif summary.get("learner") or summary.get("format"):
+        what.append(str(summary.get("learner") or summary.get("format")))
+    shown = ", ".join(str(w)[:40] for w in dict.fromkeys(what))
+    return f"{summary.get('task', '?')} ({shown})" if shown else str(summary.get("task", "?"))
+
+
+def _trust_text(summary: dict[str, Any]) -> str:
+    """'; trusted', or '; do not trust (first fix)', from a model's or predictions' trust verdict."""
+    if "trusted" not in summary:
+        return ""
+    if summary["trusted"]:
+        return "; trusted"
+    verdict = str(summary.get("trust", ""))
+    first = verdict.split("first fix (", 1)[1].split(")", 1)[0] if "first fix (" in verdict else "?"
+    return f"; do not trust ({first})"
 
 
 def find_any(store: Store, ref: str, kind: str | None) -> Artifact:

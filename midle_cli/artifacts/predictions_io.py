@@ -44,6 +44,8 @@ def write(folder: Path, columns: dict[str, Any], info: dict[str, Any]) -> dict[s
     summary = {"frames": table.num_rows, "episodes": info["episodes"], "mean_loglik": info["mean_loglik"], "theta_error": info["theta_error"]}
     if "worse_than_constant" in info:  # episodes that fit worse than a human who does not learn
         summary.update(constant_mean_loglik=info["constant_mean_loglik"], worse_than_constant=len(info["worse_than_constant"]))
+    if "trust" in info:  # whether theta^ on these demos can be trusted, and the first fix
+        summary.update(trusted=info["trust"]["trusted"], trust=info["trust"]["verdict"])
     return summary
 
 

@@ -115,11 +115,28 @@ def read(fmt: str, paths: list[Path], mapping: Mapping, ctx: ReadContext) -> Rea
     files = expand(fmt, paths)
     if not mapping.participants:
         result: ReadResult = module.read(files, fmt, mapping, ctx)
+        result.warnings.extend(_unread_operators(fmt, files))
     else:
         result = _per_operator(module, files, fmt, mapping, ctx)
     if not result.episodes:
         raise InvalidInputError(f"{', '.join(str(p) for p in paths)}: no episode found; fix: check the paths and the mapping")
     return result
+
+
+def _unread_operators(fmt: str, files: list[Path]) -> list[str]:
+    """A warning per recording that holds several operators (user_info/N) of which a mapping without participants reads one."""
+    if fmt != "hdf5":
+        return []
+    from midle_cli.ingest import hdf5
+
+    out = []
+    for path in files:
+        keys, _, declared = hdf5.operators(path)
+        if len(keys) > 1:
+            out.append(f"{path}: {len(keys)} operators (num_users {declared}, user_info/{', user_info/'.join(keys)}), and the mapping "
+                       f"reads the signals it names for all of them as one; fix: [source] participants = {{ 0 = \"p01\", 1 = \"p02\" }} "
+                       f"with {OPERATOR} in the references (midle ingest {path.name} --print-mapping-template writes them)")
+    return out
 
 
 def _per_operator(module: ModuleType, files: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
@@ -135,4 +152,4 @@ def _per_operator(module: ModuleType, files: list[Path], fmt: str, mapping: Mapp
         warnings += [w for w in part.warnings if w not in warnings]
         rates.append(part.rate)
     rate = rates[0] if all(r == rates[0] for r in rates) else None
-    return ReadResult(episodes, list(raw.values()), rate, warnings)
+    return ReadResult(episodes, list(raw.values()), rate, warnings, part.robot)

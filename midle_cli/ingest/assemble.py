@@ -3,7 +3,12 @@
 Signals the source lacks are derived and listed in the summary: without ``assist`` the robot
 did not intervene (uR = uH), or uR = (u - (1 - alpha) uH) / alpha when ``executed`` is given;
 without ``executed``, u = alpha uR + (1 - alpha) uH (= uH without a robot); without ``goal``
-the goal is zero (a warning).
+the goal is zero (a warning). The mapping may read the command as an absolute position target
+(``command_type = "target"``: the demos hold target - x_t, and so do assist and executed where
+given) and take the goal from the states: ``goal = "final"`` (each episode's last state, where
+a reach ends) or ``"segment_end"`` (the state where each phase of the ``segment`` signal ends: runs of
+equal whole numbers of a phase column, or the sides of a continuous signal's range, such as a hand that
+closes on an object and opens again: reach, carry, return).
 """
 
 from __future__ import annotations
@@ -30,10 +35,25 @@ class Assembled(NamedTuple):
     summary: dict[str, Any]
 
 
-def _derive(seg: Segment, fixed: dict[str, np.ndarray], alpha: float, K: int, n: int, derived: set[str]) -> dict[str, np.ndarray]:
+def _derive(seg: Segment, fixed: dict[str, np.ndarray], alpha: float, K: int, n: int, derived: set[str],
+            reading: Reading | None = None) -> dict[str, np.ndarray]:
+    reading = reading or Reading()
     v = {k: a[:K] for k, a in seg.values.items()}
     for name, value in fixed.items():
         v[name] = np.tile(value, (K, 1))
+    if reading.command_type == "target":  # an absolute position target: the demos hold the gap the robot's controller closes
+        for name in ("command", "assist", "executed"):
+            if name in v:
+                v[name] = v[name] - seg.values["state"][:K]
+    if reading.goal_from == "final":
+        v["goal"] = np.tile(seg.values["state"][K], (K, 1))
+        derived.add("observation.goal (final state)")
+    elif reading.goal_from == "segment_end":
+        v["goal"] = _segment_ends(seg.values["state"], seg.values["segment"][:, 0], K, reading.threshold)
+        derived.add("observation.goal (state at each segment's end)")
+    if reading.command_type == "target":
+        derived.add("action (target - state)")
+    v.pop("segment", None)
     u_h = v["command"]
     if "assist" not in v:
         if "executed" in v and alpha > 0:
@@ -50,11 +70,51 @@ def _derive(seg: Segment, fixed: dict[str, np.ndarray], alpha: float, K: int, n:
     return v
 
 
+class Reading(NamedTuple):
+    """How the mapping reads the command and the goal (``Mapping.command_type``, goal ``derive``)."""
+
+    command_type: str = "velocity"
+    goal_from: str | None = None
+    threshold: float | None = None  # the level of the segment signal where a phase ends ([threshold] segment)
+
+
+HYSTERESIS = (0.4, 0.6)  # a continuous segment signal switches phase above 60 % of its range in the episode, back below 40 %
+
+
+def phases(signal: np.ndarray, threshold: float | None = None) -> np.ndarray:
+    """(K,) a phase label per frame: which side of ``threshold`` the signal is on; without one, the signal itself where it holds
+    whole numbers (a phase column), else which side of its range's middle, with hysteresis (a hand or gripper joint: open,
+    closed, open again)."""
+    if threshold is not None:
+        return (signal > threshold).astype(np.float64)
+    if np.array_equal(signal, np.round(signal)):
+        return signal
+    low, high = float(signal.min()), float(signal.max())
+    if high - low <= 0:
+        return np.zeros_like(signal)
+    share = (signal - low) / (high - low)
+    out = np.zeros(len(signal))
+    side = float(share[0] > 0.5)
+    for k, v in enumerate(share):
+        side = 1.0 if v > HYSTERESIS[1] else 0.0 if v < HYSTERESIS[0] else side
+        out[k] = side
+    return out
+
+
+def _segment_ends(state: np.ndarray, signal: np.ndarray, K: int, threshold: float | None = None) -> np.ndarray:
+    """(K, n) each frame's goal: the state where its phase (``phases`` of the segment signal) ends, the state after its last frame."""
+    label = phases(signal[:K], threshold)
+    change = np.flatnonzero(label[1:K] != label[: K - 1])  # frame j ends a run where frame j + 1 has another label
+    ends = np.append(change, K - 1)
+    last = ends[np.searchsorted(ends, np.arange(K))]  # (K,) the last frame of each frame's run
+    return state[last + 1]
+
+
 class Assembler:
     """Turns normalised source episodes, one at a time, into demos frames; keeps the episodes table, quarantine and counts."""
 
-    def __init__(self, task: Task, alpha: float) -> None:
-        self.task, self.alpha = task, alpha
+    def __init__(self, task: Task, alpha: float, reading: Reading | None = None) -> None:
+        self.task, self.alpha, self.reading = task, alpha, reading or Reading()
         self.rows: list[dict[str, Any]] = []  # one per output episode: participant, condition, EXTRA_COLUMNS, the source's extras
         self.lengths: list[int] = []
         self.log = QuarantineLog()
@@ -74,7 +134,7 @@ class Assembler:
         blocks = []
         for s, seg in enumerate(out.segments):
             K = len(seg.grid) - 1
-            v = _derive(seg, ep.constants, self.alpha, K, self.task.n, self.derived)
+            v = _derive(seg, ep.constants, self.alpha, K, self.task.n, self.derived, self.reading)
             block = {"observation.state": seg.values["state"][:K], "observation.next_state": seg.values["state"][1 : K + 1]}
             block.update({feature: v[name] for name, feature in FRAME_SIGNALS.items()})
             blocks.append(block)
@@ -95,9 +155,10 @@ class Assembler:
         return _summary(self.outcomes, self.lengths, self.log, self.derived, rules)
 
 
-def assemble(results: list[tuple[SourceEpisode, Outcome]], task: Task, rules: Rules, alpha: float) -> Assembled:
+def assemble(results: list[tuple[SourceEpisode, Outcome]], task: Task, rules: Rules, alpha: float,
+             reading: Reading | None = None) -> Assembled:
     """Concatenate every kept segment into demos frames and episodes (the whole dataset in memory); log the quarantine."""
-    asm = Assembler(task, alpha)
+    asm = Assembler(task, alpha, reading)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("observation.state", "observation.next_state", *FRAME_SIGNALS.values())}
     for ep, out in results:
         for block in asm.add(ep, out):

@@ -410,3 +410,18 @@ def referenced_files(path: Path, assets: Path | None) -> list[Path]:
     except (OSError, KeyError, ValueError):
         return sorted(out)
     return sorted(out)
+
+
+def operators(path: Path) -> tuple[list[str], list[str], Any]:
+    """A multi-operator recording's operator keys (its first demo's user_info/N groups, as robosuite's num_users files keep
+    them), the datasets each holds, and the num_users it declares (None where it declares none)."""
+    import h5py
+
+    with _open(path) as f:
+        group, demos = _demos(f, path)
+        demo = group[demos[0]]
+        info = demo.get("user_info")
+        keys = sorted((k for k in info if isinstance(info[k], h5py.Group)), key=_natural) if isinstance(info, h5py.Group) else []
+        fields = sorted(_datasets(info[keys[0]])) if keys else []
+        declared = next((node.attrs["num_users"] for node in (group, f, demo) if "num_users" in node.attrs), None)
+    return keys, fields, np.asarray(declared).tolist() if declared is not None else None

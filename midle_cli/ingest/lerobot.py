@@ -182,7 +182,8 @@ def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> Rea
         rates.append(float(info.get("fps") or 0) or None)
     rate = rates[0] if rates and all(r == rates[0] for r in rates) else None
     episodes = EpisodeStream(sum(len(p.spans) for p in plans), lambda: (ep for plan in plans for ep in _episodes(plan)))
-    return ReadResult(episodes, raw, rate, warnings)
+    robots = {str(info["robot_type"]) for _, info, _ in datasets if isinstance(info.get("robot_type"), str) and info["robot_type"]}
+    return ReadResult(episodes, raw, rate, warnings, robots.pop() if len(robots) == 1 else None)
 
 
 class _Meta(NamedTuple):

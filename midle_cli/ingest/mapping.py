@@ -19,14 +19,19 @@ import tomllib
 
 from midle_cli.errors import UsageError
 
-SIGNALS = ("state", "command", "assist", "executed", "goal")
+SIGNALS = ("state", "command", "assist", "executed", "goal", "segment")
 FEATURES = {"state": "observation.state", "command": "action", "assist": "assist.action", "executed": "action.executed",
             "goal": "observation.goal"}
 TIME_UNITS = ("s", "ms", "us", "ns", "epoch_s", "epoch_ms", "epoch_us", "epoch_ns", "epoch", "iso8601")
 RESAMPLE = ("linear", "previous", "mean", "sum")
 SOURCE_KEYS = ("format", "time", "time_unit", "rate", "episode", "participant", "condition", "delimiter", "layout", "clock",
-               "participants")
-PER_SIGNAL = ("units", "scale", "offset", "order", "limits", "resample", "time")
+               "participants", "command_type")
+COMMAND_TYPES = ("velocity", "target", "delta")
+"""How the logged command drives the state: a velocity (as logged), an absolute position target (the demos hold target - state,
+the gap the robot's controller closes) or a position change per step (as logged, summed over each frame by default)."""
+GOAL_FROM = ("final", "segment_end")
+"""[signals] goal words: each episode's last state, or the state where each segment (of [signals] segment) ends."""
+PER_SIGNAL = ("units", "scale", "offset", "order", "limits", "resample", "time", "threshold")
 OPERATOR = "{operator}"  # replaced in every reference by each key of [source] participants
 UNIT_NAMES = ("m", "cm", "mm", "um", "in", "ft", "rad", "deg", "m/s", "cm/s", "mm/s", "rad/s", "deg/s", "1")
 
@@ -53,6 +58,10 @@ class SignalSpec:
     """linear (continuous signals), previous (commands, flags, goals), mean or sum over each frame's interval."""
     time: str | None = None
     """The signal's own time reference (HDF5: a dataset of the demo), in [source] time_unit; None: the source's time."""
+    derive: str | None = None
+    """goal only: taken from the states themselves, 'final' or 'segment_end' (GOAL_FROM), instead of references."""
+    threshold: float | None = None
+    """segment only: the level a continuous signal (a hand or gripper joint) crosses where one phase ends and the next begins."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +82,8 @@ class Mapping:
     signals: dict[str, SignalSpec] = field(default_factory=dict)
     participants: dict[str, str] = field(default_factory=dict)
     """Operator key -> participant: one source episode per operator, ``{operator}`` in references replaced by its key."""
+    command_type: str = "velocity"
+    """How the command drives the state (COMMAND_TYPES)."""
 
     def for_operator(self, key: str) -> Mapping:
         """A copy whose references and times name one operator's fields (``{operator}`` replaced by ``key``)."""
@@ -85,7 +96,8 @@ class Mapping:
 
     def spec(self, name: str) -> SignalSpec:
         """The signal's spec (an empty one when the mapping does not name it)."""
-        return self.signals.get(name) or SignalSpec(resample="linear" if name == "state" else "previous")
+        summed = name == "command" and self.command_type == "delta"
+        return self.signals.get(name) or SignalSpec(resample="linear" if name == "state" else "sum" if summed else "previous")
 
     def refs(self, name: str, default: tuple[str, ...] = ()) -> tuple[str, ...]:
         """The signal's references, or ``default`` when the mapping gives neither references nor a constant."""
@@ -148,6 +160,9 @@ def parse(data: dict[str, Any], where: str) -> Mapping:
         if key not in SOURCE_KEYS:
             problems.append(f"unknown key [source] {key} (valid: {', '.join(SOURCE_KEYS)})")
     scalars = {k: source.get(k) for k in SOURCE_KEYS if k in source and k != "participants"}
+    command_type = str(scalars.pop("command_type", "velocity"))
+    if command_type not in COMMAND_TYPES:
+        problems.append(f"[source] command_type must be one of {', '.join(COMMAND_TYPES)}, got {command_type!r}")
     participants = _participants(source.get("participants"), scalars, problems)
     for key, value in scalars.items():
         if key == "rate":
@@ -158,7 +173,9 @@ def parse(data: dict[str, Any], where: str) -> Mapping:
     unit = scalars.get("time_unit", "s")
     if unit not in TIME_UNITS:
         problems.append(f"[source] time_unit must be one of {', '.join(TIME_UNITS)}, got {unit!r}")
-    signals = _signals(data, problems)
+    signals = _signals(data, problems, command_type)
+    if "goal" in signals and signals["goal"].derive == "segment_end" and not signals.get("segment", SignalSpec()).refs:
+        problems.append('[signals] goal = "segment_end" needs [signals] segment, the field whose value changes where a segment ends')
     if problems:
         raise UsageError(f"mapping file {where}: " + "; ".join(problems))
     options = {k: str(v) for k, v in scalars.items() if k in ("delimiter", "layout", "clock")}
@@ -166,7 +183,7 @@ def parse(data: dict[str, Any], where: str) -> Mapping:
         where=where, format=scalars.get("format"), time=scalars.get("time"), time_unit="epoch_s" if unit == "epoch" else str(unit),
         rate=float(scalars["rate"] or 0) if "rate" in scalars else None, episode=scalars.get("episode"),
         participant=scalars.get("participant"), condition=scalars.get("condition"), options=options, signals=signals,
-        participants=participants,
+        participants=participants, command_type=str(command_type),
     )
 
 
@@ -191,7 +208,7 @@ def _table(data: dict[str, Any], name: str, problems: list[str]) -> dict[str, An
     return table
 
 
-def _signals(data: dict[str, Any], problems: list[str]) -> dict[str, SignalSpec]:
+def _signals(data: dict[str, Any], problems: list[str], command_type: str = "velocity") -> dict[str, SignalSpec]:
     per = {t: _table(data, t, problems) for t in PER_SIGNAL}
     sig = _table(data, "signals", problems)
     for table_name, table in [("signals", sig), *per.items()]:
@@ -202,9 +219,11 @@ def _signals(data: dict[str, Any], problems: list[str]) -> dict[str, SignalSpec]
     for name in SIGNALS:
         if name not in sig and not any(name in t for t in per.values()):
             continue
-        refs, constant = _refs(name, sig.get(name), problems)
-        kwargs: dict[str, Any] = {"refs": refs, "constant": constant}
-        kwargs["resample"] = per["resample"].get(name, "linear" if name == "state" else "previous")
+        derive = sig.get(name) if name == "goal" and sig.get(name) in GOAL_FROM else None
+        refs, constant = _refs(name, None if derive else sig.get(name), problems)
+        kwargs: dict[str, Any] = {"refs": refs, "constant": constant, "derive": derive}
+        summed = name == "command" and command_type == "delta"  # position changes add up over a frame
+        kwargs["resample"] = per["resample"].get(name, "linear" if name == "state" else "sum" if summed else "previous")
         if kwargs["resample"] not in RESAMPLE:
             problems.append(f"[resample] {name} must be one of {', '.join(RESAMPLE)}, got {kwargs['resample']!r}")
         unit = per["units"].get(name)
@@ -220,6 +239,13 @@ def _signals(data: dict[str, Any], problems: list[str]) -> dict[str, SignalSpec]
         for key in ("scale", "offset"):
             if name in per[key]:
                 kwargs[key] = _numbers(f"[{key}] {name}", per[key][name], problems)
+        if name in per["threshold"]:
+            level = per["threshold"][name]
+            if name != "segment" or not _finite(level):
+                problems.append(f"[threshold] {name} = {level!r}: only segment takes a threshold, a finite number (the level where a "
+                                "phase ends)")
+            else:
+                kwargs["threshold"] = float(level)
         if name in per["order"]:
             order = per["order"][name]
             if not isinstance(order, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in order):

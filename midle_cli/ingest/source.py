@@ -93,6 +93,7 @@ class ReadResult(NamedTuple):
     raw: list[RawTable]
     rate: float | None  # the rate the source declares (fps, control_freq), if any
     warnings: list[str]
+    robot: str | None = None  # the robot the source names (LeRobot's robot_type), if any
 
 
 class ReadContext(NamedTuple):
@@ -219,7 +220,7 @@ def parse_numbers(cells: list[Any]) -> tuple[np.ndarray, np.ndarray]:
 
 def dims(task_n: int, task_m: int) -> dict[str, int]:
     """How many entries each signal needs for a task."""
-    return {"state": task_n, "goal": task_n, "command": task_m, "assist": task_m, "executed": task_m}
+    return {"state": task_n, "goal": task_n, "command": task_m, "assist": task_m, "executed": task_m, "segment": 1}
 
 
 def constants(mapping: Mapping, task_n: int, task_m: int) -> dict[str, np.ndarray]:
@@ -234,3 +235,26 @@ def constants(mapping: Mapping, task_n: int, task_m: int) -> dict[str, np.ndarra
                                    need[name], [str(v) for v in spec.constant], mapping.where)
         out[name] = value[0]
     return out
+
+
+def episode_selection(spec: str | None) -> list[tuple[int, int | None]] | None:
+    """Source episode positions ``spec`` keeps ("0:20", "3", "0:10,40:50", "40:"), as [start, stop) ranges; None keeps all."""
+    if spec is None:
+        return None
+    ranges: list[tuple[int, int | None]] = []
+    for part in spec.split(","):
+        match = re.fullmatch(r"\s*(\d*)\s*(:?)\s*(\d*)\s*", part)
+        if match is None or not (match[1] or match[2]):
+            raise UsageError(f"--episodes {spec!r}: '{part}' is not a position or a range of positions; fix: e.g. --episodes 0:20 "
+                             "(the first 20 source episodes) or 0,3,7")
+        start = int(match[1] or 0)
+        stop = None if match[2] and not match[3] else int(match[3]) if match[2] else start + 1
+        if stop is not None and stop <= start:
+            raise UsageError(f"--episodes {spec!r}: '{part}' selects no episode (the end must be after the start); fix: e.g. 0:20")
+        ranges.append((start, stop))
+    return ranges
+
+
+def selected(ranges: list[tuple[int, int | None]] | None, position: int) -> bool:
+    """Whether the source episode at ``position`` is kept."""
+    return ranges is None or any(a <= position and (b is None or position < b) for a, b in ranges)

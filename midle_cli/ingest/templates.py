@@ -1,7 +1,16 @@
-"""Starting mapping files, one per format, printed by `midle ingest --print-mapping-template`."""
+"""Starting mapping files, one per format, printed by `midle ingest --print-mapping-template`.
+
+Given the logs too (``midle ingest FILE --print-mapping-template``), the file names what they hold that a plain template
+would miss: several operators in one recording (robosuite's ``num_users`` with ``user_info/N`` groups, or a field naming
+each row's operator), read one episode per operator and demo through ``[source] participants``.
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+from midle_cli import ingest
 from midle_cli.errors import UsageError
 
 _COMMON = """
@@ -108,8 +117,63 @@ goal = [0.5, 0.15, 0.2]
 }
 
 
-def template(fmt: str) -> str:
-    """The starting mapping file of a format."""
+OPERATOR_FIELDS = ("operator", "operator_id", "user", "user_id", "participant", "participant_id", "subject", "subject_id", "who")
+"""Field names that hold each row's operator in tabular and LeRobot recordings (compared without case)."""
+
+
+def template(fmt: str, paths: list[Path] | None = None) -> str:
+    """The starting mapping file of a format; given logs, with what they hold that the file must name (several operators)."""
+    if paths and fmt == "auto":
+        fmt = ingest.detect(paths)
     if fmt not in TEMPLATES:
         raise UsageError(f"--print-mapping-template needs --format {'|'.join(TEMPLATES)}, got '{fmt}'")
-    return TEMPLATES[fmt] + _COMMON
+    text = TEMPLATES[fmt]
+    if paths:
+        files = ingest.expand(fmt, paths)
+        text = _with_operators(text, fmt, files[0]) if files else text
+    return text + _COMMON
+
+
+def _with_operators(text: str, fmt: str, path: Path) -> str:
+    """The template with the [source] lines that read each operator of ``path``, where it holds several."""
+    if fmt == "hdf5":
+        from midle_cli.ingest import hdf5
+
+        keys, fields, declared = hdf5.operators(path)
+        if len(keys) < 2:
+            return text
+        block = ", ".join(f'{k} = "operator-{k}"' for k in keys)
+        time = "timestamp" if "timestamp" in fields else None
+        command = next((f for f in ("dpos", "action", "actions", "command") if f in fields), fields[0] if fields else "dpos")
+        lines = [f"# {path.name}: {len(keys)} operators (num_users {declared}, user_info/{', user_info/'.join(keys)}; each holds "
+                 f"{', '.join(fields)}): one episode per operator and demo",
+                 f"participants = {{ {block} }}   # name each operator"]
+        text = text.replace('[source]\nformat = "hdf5"\n', '[source]\nformat = "hdf5"\n' + "\n".join(lines) + "\n", 1)
+        text = text.replace('command = "actions[0:3]"', f'command = "user_info/{{operator}}/{command}"', 1)
+        clock = f'\n[time]                   # each operator\'s commands on their own clock\ncommand = "user_info/{{operator}}/{time}"\n'
+        return text + (clock if time else "")
+    column = _operator_field(fmt, path)
+    if column is None:
+        return text
+    note = f'participant = "{column}"   # {path.name}: each row\'s operator'
+    if 'participant = "subject"' in text or 'participant = "who"' in text:
+        return text.replace('participant = "subject"', note, 1).replace('participant = "who"', note, 1)
+    return text.replace(f'format = "{fmt}"\n', f'format = "{fmt}"\n{note}\n', 1)
+
+
+def _operator_field(fmt: str, path: Path) -> str | None:
+    """The field of a CSV, JSONL or LeRobot recording that names each row's operator, if one does."""
+    try:
+        if fmt == "lerobot":
+            names = list(json.loads((path / "meta" / "info.json").read_text(encoding="utf-8")).get("features", {}))
+        elif fmt == "csv":
+            first = path.read_text(encoding="utf-8", errors="replace").split("\n", 1)[0]
+            names = [c.strip().strip('"') for c in first.split(max([",", ";", "\t", "|"], key=first.count))]
+        elif fmt == "jsonl":
+            first = path.read_text(encoding="utf-8", errors="replace").split("\n", 1)[0]
+            names = list(json.loads(first)) if first.strip().startswith("{") else []
+        else:
+            return None
+    except (OSError, ValueError, AttributeError):
+        return None
+    return next((n for n in names if n.lower() in OPERATOR_FIELDS), None)

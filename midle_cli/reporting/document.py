@@ -137,6 +137,16 @@ def _participants(p: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     return blocks + [Block("table", rows=tuple(rows))]
 
 
+def _trust(trust: dict[str, Any], demos: str) -> list[Block]:
+    """Whether theta^ can be trusted on the demos: the verdict, then one row per check."""
+    rows = [("check", "result", "what it found", "fix")]
+    rows += [(c["name"], c["status"], c["detail"], c["advice"] or "") for c in trust["checks"]]
+    return [Block("heading", "Can θ^ be trusted?"),
+            Block("text", f"Demos {demos}, {trust['episodes']} episodes ({trust['heldout_episodes']} held out from the fit), "
+                          f"{trust['frames']} frames. **{trust['verdict'][0].upper()}{trust['verdict'][1:]}.**"),
+            Block("table", rows=tuple(rows))]
+
+
 def _study(study: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     blocks = [Block("heading", "User study (real-data analysis)")]
     if study["status"] != "analysed":
@@ -181,12 +191,18 @@ def _rounds(rounds: list[dict[str, Any]]) -> list[Block]:
 
 
 def blocks(stats: dict[str, Any]) -> list[Block]:
-    """The whole document: title, inputs, hypotheses, then one section per input, then notes."""
+    """The whole document: title, inputs, hypotheses, then one section per input, then notes; for real data (participants
+    without an evaluation) the trust in theta^ and the participants come before the hypotheses."""
     figures: dict[str, list[FigureFile]] = {}
     for f in stats["figures"]:
         figures.setdefault(f["section"], []).append(FigureFile(f["file"], f["title"], f["caption"]))
     inputs = ", ".join(f"{kind} {ref}" for kind, ref in stats["inputs"].items() if ref) or "none"
     out = [Block("heading", f"midle report {stats['id']}", level=1), Block("text", f"Inputs: {inputs}. midle {stats['version']}.")]
+    people = stats.get("participants")
+    if people and not stats["evaluation"]:  # real data: whether theta^ holds, and the people, before hypotheses it cannot test
+        if people.get("trust"):
+            out += _trust(people["trust"], people["demos"])
+        out += _participants(people, figures.get("participants", []))
     out += _hypotheses(stats)
     if stats["evaluation"]:
         out += _evaluation(stats["evaluation"], figures.get("evaluation", []))
@@ -199,8 +215,10 @@ def blocks(stats: dict[str, Any]) -> list[Block]:
         out += [Block("heading", f"Demos {d['id']}"),
                 Block("text", f"Task {d['task']}, {d['episodes']} episodes, {d['frames']} frames, true theta recorded: "
                               f"{fmt(d['ground_truth'])}.")] + [Block("figure", figure=f) for f in figures.get("demos", [])]
-    if stats.get("participants"):
-        out += _participants(stats["participants"], figures.get("participants", []))
+    if people and stats["evaluation"]:
+        if people.get("trust"):
+            out += _trust(people["trust"], people["demos"])
+        out += _participants(people, figures.get("participants", []))
     if stats["user_study"]:
         out += _study(stats["user_study"], figures.get("user_study", []))
     if stats["notes"]:

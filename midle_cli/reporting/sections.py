@@ -162,8 +162,9 @@ def predict_tracks(data: DemosData, chosen: list[int], model: FPhi, task: Task) 
 
 
 def participants_section(data: DemosData, aid: str, model: FPhi, meta: dict[str, Any], cfg: Drawing,
-                         folder: Path, draw: bool) -> Section:
-    """theta^_t per participant and condition, and the per-episode fit against a constant theta (demos without truth)."""
+                         folder: Path, draw: bool, heldout: list[int] | None = None) -> Section:
+    """theta^_t per participant and condition, whether theta^ can be trusted, and the per-episode fit against a constant theta
+    (demos without truth; ``heldout``: positions of the episodes the model did not see, None: all)."""
     out = Section()
     task = task_from(dict(meta["task"]), "the model", out.notes)
     recorded = data.midle.get("task", {})
@@ -171,11 +172,12 @@ def participants_section(data: DemosData, aid: str, model: FPhi, meta: dict[str,
         out.notes.append(f"demos {aid} ({recorded.get('name')}) are not of the model's task ({meta['task']['name']}): "
                          "no theta^_t per participant")
         return out
-    out.stats, theta_hat, members = participants.analyse(data, aid, model, meta, task)
+    out.stats, theta_hat, members = participants.analyse(data, aid, model, meta, task, heldout)
+    out.notes.append(f"demos {aid}: {out.stats['trust']['verdict']}")
     if out.stats["flagged"]:
         worse = [str(e["episode"]) for e in out.stats["episodes"] if e["worse_than_constant"]]
         out.notes.append(f"demos {aid}: {out.stats['flagged']} episode(s) fit worse under f_phi than under a constant theta "
-                         f"({', '.join(worse[:20])}): check the task (midle task identify) and the model")
+                         f"({', '.join(worse[:20])}): see the trust checks for what to fix first")
     if draw:
         out.figures.append(("participants", participants.figure(out.stats, theta_hat, data, folder, cfg.dpi, members)))
     return out

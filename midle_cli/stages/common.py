@@ -109,3 +109,17 @@ def to_sequences(data: demos_io.DemosData, episodes: list[int], task: Task, sour
     if "learner.theta" in data.frames and data.frames["learner.theta"].shape[1] == task.layout.dim:
         columns["theta"] = data.frames["learner.theta"][rows]
     return pad_episodes(columns, [int(lengths[e]) for e in episodes])
+
+
+def trust_block(task: Task, model: Any, data: demos_io.DemosData, episodes: list[int], seq: Sequences, heldout: list[int],
+                belief: Any = None, scores: Any = None) -> dict[str, Any]:
+    """model.json's and the predictions' trust block: the checks of theta^ on ``seq`` (``episodes`` of ``data``), with the
+    commands that moved the robot (action.executed); ``heldout`` are positions in ``episodes``."""
+    from midle_cli.model.trust import assess
+
+    starts, lengths = data.episodes["dataset_from_index"], data.episodes["length"]
+    rows = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in episodes])
+    executed = data.frames["action.executed"][rows]
+    padded = pad_episodes({"x": executed, "u_h": executed, "x_next": executed, "goal": executed}, [int(lengths[e]) for e in episodes])
+    with torch.no_grad():
+        return assess(task, model, seq, executed=padded.u_h, heldout=heldout, belief=belief, scores=scores).as_json()

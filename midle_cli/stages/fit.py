@@ -38,9 +38,10 @@ from midle_cli.model import (
     spread,
     train,
 )
+from midle_cli.model.belief import command_filter
 from midle_cli.model.response import sequence_response
 from midle_cli.settings import Layers, Resolved
-from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads
+from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads, trust_block
 from midle_cli.tasks import Task, TaskState
 
 STAGE = "fit"
@@ -223,6 +224,7 @@ def run(
         with torch.no_grad():
             err, ref = episode_theta_errors(score(model, task, val_seq), val_seq)
         response = response_score(model, task, data, cfg)
+        trust = trust_block(task, model, data, episodes, seq, val_idx, command_filter(task, model, _start_block(model, task)))
     scores = per_episode.cpu().tolist()
     meta: dict[str, Any] = {
         "task": TaskRecord.of(task).to_json(),
@@ -230,18 +232,25 @@ def run(
         "episodes": {"train": [data.episodes["episode_index"][episodes[i]] for i in train_idx],
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
-        "response": response,
+        "response": response, "trust": trust,
     } | ({"ensemble": members} if members else {}) | _start_block(model, task)
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
                   "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
-    summary = _summary(curve, best, task) | _response_summary(meta["response"]) | _ensemble_summary(members)
+    summary = _summary(curve, best, task) | _response_summary(meta["response"]) | _ensemble_summary(members) | \
+        {"trusted": trust["trusted"], "trust": trust["verdict"]} | _label(task)
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)
         art, _ = store.publish(
             folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
         )
     return StageResult(art, False, summary)
+
+
+def _label(task: Task) -> dict[str, Any]:
+    """The summary's robot label, for a task file's robot (`midle ls` shows it)."""
+    label = getattr(task, "label", None)
+    return {"label": label} if isinstance(label, str) else {}
 
 
 def _train_block(tcfg: TrainConfig) -> dict[str, Any]:

@@ -20,21 +20,30 @@ from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.errors import UsageError
 from midle_cli.settings import build_task
-from midle_cli.tasks.identify import BIAS_FORMS, Identified, identify
+from midle_cli.tasks.identify import BIAS_FORMS, Identified, as_targets, coupled_entries, goal_gap, identify, target_entries
 from midle_cli.tasks.linear import LinearTask
 
 THETA0_RATIO = 1.75  # the human starts believing the robot 1.75x as responsive as it is (the arm's 0.7 against 0.4)
 
 
+THETA_FORMS = ("diag", "full")
+"""theta as the diagonal of B (each axis's responsiveness), or every entry of B (axes the human may have turned)."""
+
+
 def run(
     store: Store, *, demos: str | None, out: Path, bias: bool | None = None, bias_form: str = "auto", force: bool = False,
+    theta: str = "diag",
 ) -> dict[str, Any]:
     """Identify the demos' dynamics, write the task file ``out`` and return the estimates (the --json form).
 
-    ``bias_form`` reads the motor bias's sign from the goal error, the command, or whichever fits better ('auto').
+    ``bias_form`` reads the motor bias's sign from the goal error, the command, or whichever fits better ('auto'); ``theta``
+    is diag (theta = diag B) or full (every entry of B). The estimates come with warnings, with their numbers, where the log
+    does not look like velocity commands towards a goal along the state's own axes.
     """
     if bias_form not in BIAS_FORMS:
         raise UsageError(f"--bias-form must be one of {', '.join(BIAS_FORMS)}, got '{bias_form}'; fix: --bias-form auto")
+    if theta not in THETA_FORMS:
+        raise UsageError(f"--theta must be one of {', '.join(THETA_FORMS)}, got '{theta}'; fix: --theta diag")
     if out.exists() and not force:
         raise UsageError(f"{out} exists; fix: --out another file, or --force to replace it")
     art = store.load("demos", demos)
@@ -45,20 +54,55 @@ def run(
     n, m = x.shape[1], u.shape[1]
     use_bias = (n == m and bool(np.abs(goal).max() > 0)) if bias is None else bias
     found = identify(x, u, x_next, goal if use_bias else None, source=f"demos {art.id}", bias=bias_form)
-    task = _task(found, data, use_bias)
+    task = _task(found, data, use_bias, theta)
+    warnings = log_warnings(found, x, u, x_next, goal, [int(k) for k in data.episodes["length"]], task)
     notes = [f"identified by `midle task identify` from demos {art.id} ({found.frames} steps, {data.fps:g} frames/s)",
              "A, B and w are least-squares estimates; Q, R, beta, theta and its bounds describe the human and are not",
-             "identifiable from the dynamics: edit them (README, 'Bring your own robot')"]
+             "identifiable from the dynamics: edit them (docs/real-data.md)"] + [f"warning: {w}" for w in warnings]
     if found.bias_form == "command":
         notes.append("w was fitted against the command's direction (x' = A x + B (u + sign(u) w)); the linear task applies it "
                      "against the goal error, which is the same while commands point towards the goal")
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text(taskfile.render(task, notes), encoding="utf-8")
     tmp.replace(out)  # a reader never sees half a file
-    return {"demos": art.id, "task_file": str(out), "frames": found.frames, "bias": use_bias, **_estimates(found)}
+    return {"demos": art.id, "task_file": str(out), "frames": found.frames, "bias": use_bias, "label": task.label, "theta": list(task.theta),
+            **_estimates(found), "warnings": warnings}
 
 
-def _task(found: Identified, data: demos_io.DemosData, use_bias: bool) -> LinearTask:
+def log_warnings(found: Identified, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, goal: np.ndarray, lengths: list[int],
+                 task: LinearTask) -> list[str]:
+    """What the estimates say the log is not: velocity commands along the state's axes towards a mapped goal, with the numbers."""
+    out = []
+    targets = target_entries(found)
+    if targets:
+        read = as_targets(x, u, x_next)
+        diag = ", ".join(f"{found.A[i, i]:.3g}" for i in range(found.A.shape[0]))
+        out.append(f"A is far from I with B about I - A (A_ii {diag}; entries {targets}): the commands look like absolute position "
+                   f"targets, not velocities; read as targets (mapping [source] command_type = \"target\") A would be diag("
+                   f"{', '.join(f'{read.A[i, i]:.3g}' for i in range(read.A.shape[0]))}); re-ingest, then identify again")
+    k = min(found.B.shape)
+    flipped = [i for i in range(k) if found.B[i, i] <= 0]
+    if flipped:
+        entries = ", ".join(f"B[{i},{i}] = {found.B[i, i]:.3g}" for i in flipped)
+        out.append(f"{entries} <= 0: the command moves its state entry backwards (or not at all), so theta's bounds for it would be "
+                   f"negative; fix: flip or reorder the command's axes ([scale] / [order] command), or --theta full")
+    coupled = coupled_entries(found.B)
+    if coupled:
+        i, j, ratio = coupled[0]
+        out.append(f"off-diagonal B[{i},{j}] = {found.B[i, j]:.3g} is {ratio:.0%} of the diagonal it couples (B[{i},{i}] = "
+                   f"{found.B[i, i]:.3g}, B[{j},{j}] = {found.B[j, j]:.3g}): the command's axes are turned against the state's, and "
+                   f"theta = diag B {'(as written) ' if task.theta[0] == 'B[0,0]' else ''}ignores it; fix: turn the axes in the "
+                   f"mapping ([order] / [scale] command), or --theta full (theta = every entry of B)")
+    if bool((goal == 0).all()):
+        nearest, extent = goal_gap(x, goal, lengths)
+        if nearest > 0.5 * extent:
+            out.append(f"the goal is the origin (the mapping names none), which the states come no nearer than {nearest:.3g} (median "
+                       f"per episode; they move {extent:.3g} in one): the human model would aim there; fix: [signals] goal = "
+                       f"\"final\" (each episode's last state) or the target's fields, then ingest again")
+    return out
+
+
+def _task(found: Identified, data: demos_io.DemosData, use_bias: bool, theta: str = "diag") -> LinearTask:
     """The linear task of the estimates, keeping the human's side from the demos' own task file when they have one."""
     recorded = dict(data.midle.get("task", {}))
     n, m = found.B.shape
@@ -78,12 +122,10 @@ def _task(found: Identified, data: demos_io.DemosData, use_bias: bool) -> Linear
                 "eta_likelihood", "epsilon", "step_scale", "theta", "theta_low", "theta_high", "theta_0")
         values.update({k: recorded[k] for k in keep if k in recorded})
     else:
-        fields = data.midle.get("ingest", {}).get("source_fields", {})  # the log's own field names, where ingest kept them
-        names = fields.get("state") or data.names.get("observation.state") or [f"x{i}" for i in range(n)]
-        commands = fields.get("command") or data.names.get("action") or [f"u{i}" for i in range(m)]
-        values.update(label=f"identified from {recorded.get('name', 'demos')} demos", state_names=tuple(names),
-                      command_names=tuple(commands), state_units=("?",) * n, command_units=("?",) * m)
-    if not _theta_fits(values, found):
+        values.update(_names(data, n, m))
+    if theta == "full":
+        values.update(_theta_full(found.B))
+    elif not _theta_fits(values, found):
         values.update(_theta_on_diagonal(found.B))
     task = build_task(LinearTask.name, {k: _plain(v) for k, v in values.items()})
     assert isinstance(task, LinearTask)
@@ -98,6 +140,30 @@ def _theta_fits(values: dict[str, Any], found: Identified) -> bool:
     low, high = values.get("theta_low", ()), values.get("theta_high", ())
     star = probe.theta_star
     return len(low) == len(high) == len(star) and all(lo <= s <= hi for s, lo, hi in zip(star, low, high))
+
+
+def _names(data: demos_io.DemosData, n: int, m: int) -> dict[str, Any]:
+    """The robot and its signals as the log names them: label, state and command names, units (``?`` where the mapping gave none)."""
+    ingest = data.midle.get("ingest", {})
+    fields = ingest.get("source_fields", {})  # the log's own field names, where ingest kept them
+    names = fields.get("state") or data.names.get("observation.state") or [f"x{i}" for i in range(n)]
+    commands = fields.get("command") or data.names.get("action") or [f"u{i}" for i in range(m)]
+    units = ingest.get("units", {})
+    robot = ingest.get("robot_type") or data.midle.get("task", {}).get("name", "demos")
+    where = f"{ingest['format']} {ingest['source']}" if ingest.get("source") else "demos"
+    reading = " (commands read as target - state)" if ingest.get("command_type") == "target" else ""
+    return {"label": f"{robot}: {', '.join(names)} from {where}{reading}", "state_names": tuple(names), "command_names": tuple(commands),
+            "state_units": (units.get("state") or "?",) * n, "command_units": (units.get("command") or "?",) * m}
+
+
+def _theta_full(B: np.ndarray) -> dict[str, Any]:
+    """theta = every entry of B, each bounded by the largest |B| on either side of both its value and theta_0 = THETA0_RATIO times it."""
+    scale = float(np.abs(B).max())
+    entries = [(i, j, float(B[i, j])) for i in range(B.shape[0]) for j in range(B.shape[1])]
+    return {"theta": tuple(f"B[{i},{j}]" for i, j, _ in entries),
+            "theta_low": tuple(min(b, THETA0_RATIO * b) - scale for _, _, b in entries),
+            "theta_high": tuple(max(b, THETA0_RATIO * b) + scale for _, _, b in entries),
+            "theta_0": tuple(THETA0_RATIO * b for _, _, b in entries)}
 
 
 def _theta_on_diagonal(B: np.ndarray) -> dict[str, Any]:
@@ -151,5 +217,7 @@ def summary_text(out: dict[str, Any]) -> str:
         lines.append(f"  bias against {against} (residual sum of squares: {compared})")
     lines.append("  residual rms per state entry: " + ", ".join(f"{v:.3g}" for v in out["residual_rms"]) +
                  "; R^2 of the change: " + ", ".join("-" if v is None else f"{v:.3f}" for v in out["r2"]))
-    lines.append(f"wrote task file {out['task_file']} (Q, R, beta and theta describe the human: check them)")
+    lines.append(f"wrote task file {out['task_file']} ({out.get('label', '')}; theta {', '.join(out.get('theta', []))}; Q, R, beta "
+                 "and theta describe the human: check them)")
+    lines += [f"  warning: {w}" for w in out.get("warnings", [])]
     return "\n".join(lines)

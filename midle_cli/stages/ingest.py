@@ -27,10 +27,10 @@ from midle_cli.config import IngestConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.ingest import mapping as mapping_io
 from midle_cli.ingest import templates
-from midle_cli.ingest.assemble import Assembler
+from midle_cli.ingest.assemble import Assembler, Reading
 from midle_cli.ingest.clean import QuarantineLog, Rules
 from midle_cli.ingest.resample import normalise
-from midle_cli.ingest.source import ReadContext, ReadResult, limits_of
+from midle_cli.ingest.source import ReadContext, ReadResult, episode_selection, limits_of, selected
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import TASKS, Task, checks
@@ -43,9 +43,9 @@ CHECK_FRAMES = 262_144  # frames the task checks (state scale, identified B) loo
 CHECKED = ("observation.state", "action.executed", "observation.next_state")
 
 
-def mapping_template(fmt: str) -> str:
-    """A starting mapping file for a format (``--print-mapping-template``)."""
-    return templates.template(fmt)
+def mapping_template(fmt: str, paths: list[Path] | None = None) -> str:
+    """A starting mapping file for a format (``--print-mapping-template``), for the logs at ``paths`` where given."""
+    return templates.template(fmt, paths)
 
 
 class IngestPlan(NamedTuple):
@@ -79,6 +79,7 @@ def plan(resolved: Resolved[IngestConfig], paths: list[Path]) -> IngestPlan:
                          f"{', '.join(t for t in TASKS if t != LinearTask.name)}, or --task-file FILE for your own robot")
     if not paths:
         raise UsageError("no input: give the logs to ingest, e.g. midle ingest logs/*.csv --task robot-arm --mapping map.toml")
+    episode_selection(cfg.episodes)  # a bad --episodes is a usage error before anything is read
     mapping = mapping_io.load(Path(cfg.mapping) if cfg.mapping else None)
     fmt = _format(cfg.format, mapping.format, paths)
     files = ingest.input_files(paths)
@@ -91,8 +92,10 @@ def plan(resolved: Resolved[IngestConfig], paths: list[Path]) -> IngestPlan:
 
 
 def _identity(config: dict[str, Any]) -> dict[str, Any]:
-    """The settings an id hashes: ingest.max_rows refuses a run or not, it never shapes the demos, so it is left out."""
-    return {**config, STAGE: {k: v for k, v in config[STAGE].items() if k != "max_rows"}}
+    """The settings an id hashes: ingest.max_rows refuses a run or not, it never shapes the demos, so it is left out; every source
+    episode (ingest.episodes unset) keeps the id it had before episodes could be chosen."""
+    dropped = {"max_rows"} | ({"episodes"} if config[STAGE].get("episodes") is None else set())
+    return {**config, STAGE: {k: v for k, v in config[STAGE].items() if k not in dropped}}
 
 
 @holds_inputs
@@ -110,7 +113,8 @@ def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], fo
     rules = _rules(cfg, mapping, task, fps)
     with store.writer(KIND, aid) as folder:
         stream = DemosStream(folder, str(paths[0]))
-        asm, labels, steps = _stream(result, rules, Assembler(task, cfg.alpha), stream, progress)
+        asm, labels, steps = _stream(result, rules, Assembler(task, cfg.alpha, _reading(mapping, task)), stream, progress,
+                                     episode_selection(cfg.episodes))
         if not asm.lengths:
             s = asm.summary(rules)
             raise InvalidInputError(
@@ -119,21 +123,27 @@ def run(resolved: Resolved[IngestConfig], store: Store, *, paths: list[Path], fo
             )
         counts = asm.summary(rules)
         info = demos_io.midle_info(task, config, cfg.alpha)
-        info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": counts["derived"]}
-        names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
+        info["ingest"] = {"format": fmt, "fps": fps, "source_fields": labels, "derived": counts["derived"],
+                          **_described(result, mapping, paths, cfg.episodes)}
+        names = _names(task, labels)
         summary = stream.close(DemosData({}, asm.episodes(), names, fps, info))
         _write_extra(folder, asm.log, result)
         task_warnings = _task_checks(task, steps, fps, task_dt)
-        summary.update(task=task.name, format=fmt, fps_reason=why, **counts,
+        summary.update(task=task.name, format=fmt, fps_reason=why, **counts, source=info["ingest"]["source"],
                        warnings=result.warnings + _warnings(counts) + task_warnings)
+        if info["ingest"].get("robot_type"):
+            summary["robot_type"] = info["ingest"]["robot_type"]
+        if cfg.episodes is not None:
+            summary["selected"] = f"source episodes {cfg.episodes} of {len(result.episodes)}"
         art, _ = store.publish(folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=[], raw_inputs=raw_inputs,
                                seed=None, summary=summary, force=force)
     return StageResult(art, False, summary)
 
 
-def _stream(result: ReadResult, rules: Rules, asm: Assembler, stream: DemosStream,
-            progress: Progress | None) -> tuple[Assembler, dict[str, list[str]], dict[str, np.ndarray]]:
-    """Every source episode onto the grid and into the demos file, one at a time: its source values are freed once placed.
+def _stream(result: ReadResult, rules: Rules, asm: Assembler, stream: DemosStream, progress: Progress | None,
+            keep: list[tuple[int, int | None]] | None = None) -> tuple[Assembler, dict[str, list[str]], dict[str, np.ndarray]]:
+    """Every source episode (those at the positions ``keep`` names) onto the grid and into the demos file, one at a time: its
+    source values are freed once placed.
 
     Returns the assembler (episodes, quarantine, counts), the source fields of each signal (first episode's), and the first
     CHECK_FRAMES frames of the states and executed commands, which the task checks look at.
@@ -142,6 +152,8 @@ def _stream(result: ReadResult, rules: Rules, asm: Assembler, stream: DemosStrea
     steps: dict[str, list[np.ndarray]] = {name: [] for name in CHECKED}
     kept, total = 0, len(result.episodes)
     for i, ep in enumerate(result.episodes):
+        if not selected(keep, i):
+            continue
         if labels is None:
             labels = {name: sig.names for name, sig in ep.signals.items()}
         if isinstance(result.episodes, list):
@@ -155,6 +167,47 @@ def _stream(result: ReadResult, rules: Rules, asm: Assembler, stream: DemosStrea
         if progress:
             progress(i + 1, total)
     return asm, labels or {}, {name: np.concatenate(parts) if parts else np.zeros((0, 0)) for name, parts in steps.items()}
+
+
+def _reading(mapping: mapping_io.Mapping, task: Task) -> Reading:
+    """How the mapping reads the command and the goal; a position target needs a command entry per state entry."""
+    if mapping.command_type == "target" and task.n != task.m:
+        raise UsageError(f"mapping file {mapping.where}: [source] command_type = \"target\" reads each command entry as a target of its "
+                         f"state entry, but task {task.name} has {task.n} states and {task.m} commands; fix: command_type = \"velocity\"")
+    return Reading(mapping.command_type, mapping.spec("goal").derive, mapping.spec("segment").threshold)
+
+
+SI_UNIT = {"m": "m", "cm": "m", "mm": "m", "um": "m", "in": "m", "ft": "m", "rad": "rad", "deg": "rad", "m/s": "m/s", "cm/s": "m/s",
+           "mm/s": "m/s", "rad/s": "rad/s", "deg/s": "rad/s", "1": "1"}
+
+
+def _described(result: ReadResult, mapping: mapping_io.Mapping, paths: list[Path], episodes: str | None) -> dict[str, Any]:
+    """What info.json's ingest block says of the source beside its fields: the robot it names, where it is, the units the
+    mapping gave (in SI, as stored), how the command was read, which source episodes were kept."""
+    units = {name: SI_UNIT[mapping.spec(name).unit or ""] for name in ("state", "command") if mapping.spec(name).unit}
+    if mapping.command_type == "target" and "state" in units:
+        units["command"] = units["state"]  # target - state is in the state's units
+    out: dict[str, Any] = {"source": str(paths[0]) + (f" (+{len(paths) - 1} more)" if len(paths) > 1 else ""), "units": units}
+    if result.robot:
+        out["robot_type"] = result.robot
+    if mapping.command_type != "velocity":
+        out["command_type"] = mapping.command_type
+    if episodes is not None:
+        out["episodes"] = episodes
+    return out
+
+
+def _names(task: Task, labels: dict[str, list[str]]) -> dict[str, list[str]]:
+    """Each vector feature's entry names: the source's own fields where the mapping read them, else the task's."""
+    names = {k: v for k, v in demos_io.feature_names(task).items() if k != "learner.theta"}
+    state, command = labels.get("state"), labels.get("command")
+    if state and len(state) == task.n:
+        goal = labels["goal"] if len(labels.get("goal") or []) == task.n else state
+        names.update({"observation.state": state, "observation.next_state": state, "observation.goal": goal})
+    if command and len(command) == task.m:
+        own = {k: v for k, v in labels.items() if len(v) == task.m}
+        names.update({"action": command, "assist.action": own.get("assist") or command, "action.executed": own.get("executed") or command})
+    return names
 
 
 def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
@@ -196,7 +249,7 @@ def _median_rate(t: np.ndarray) -> float:
 
 
 def _rules(cfg: IngestConfig, mapping: mapping_io.Mapping, task: Task, fps: float) -> Rules:
-    need = {"state": task.n, "goal": task.n, "command": task.m, "assist": task.m, "executed": task.m}
+    need = {"state": task.n, "goal": task.n, "command": task.m, "assist": task.m, "executed": task.m, "segment": 1}
     limits = {name: limits_of(mapping.spec(name), dim, name, mapping.where) for name, dim in need.items()}
     resample = {name: mapping.spec(name).resample for name in need}
     max_gap = cfg.max_gap if cfg.max_gap is not None else 5.0 / fps
@@ -225,7 +278,8 @@ def _warnings(summary: dict[str, Any]) -> list[str]:
     if rate is not None and not 0.05 <= rate <= 10_000:
         out.append(f"the source runs at {rate:.4g} samples per second: is [source] time_unit right?")
     if "observation.goal" in summary["derived"]:
-        out.append("no goal in the mapping: observation.goal is zero; fix: map [signals] goal to columns or a constant")
+        out.append('no goal in the mapping: observation.goal is zero; fix: [signals] goal = "final" (each episode\'s last state, '
+                   'where a reach or pick ends), the target\'s fields, or a constant')
     return out
 
 
@@ -242,10 +296,12 @@ def summary_text(result: StageResult) -> str:
     if result.up_to_date:
         return f"{art.kind} {art.id} is up to date ({art.path})"
     rate = f"{s['rate_before_hz']:.4g} Hz" if s.get("rate_before_hz") else "unknown rate"
+    chosen = f" ({s['selected']})" if s.get("selected") else ""
+    robot = f", robot {s['robot_type']}" if s.get("robot_type") else ""
     lines = [
         f"wrote {art.kind} {art.id} at {art.path}",
-        f"  {s['episodes']} episodes from {s['source_episodes']} source episodes, {s['frames']} frames, {s['duration_s']:.6g} s "
-        f"({s['format']}, task {s['task']})",
+        f"  {s['episodes']} episodes from {s['source_episodes']} source episodes{chosen}, {s['frames']} frames, {s['duration_s']:.6g} s "
+        f"({s['format']}, task {s['task']}{robot})",
         f"  rows: {s['rows_in']} read, {s['rows_used']} used, {s['rows_dropped']} dropped; rate {rate} -> {s['rate_after_hz']:.6g} Hz "
         f"({s.get('fps_reason', '')})",
         "  quarantine: " + (", ".join(f"{k} {v}" for k, v in sorted(s["quarantine"].items())) or "nothing"),

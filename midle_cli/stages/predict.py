@@ -14,7 +14,7 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.errors import InvalidInputError
 from midle_cli.model import FPhi, ModelEnsemble, score, spread
 from midle_cli.model.belief import CommandFilter, command_filter, filtered_thetas
-from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads
+from midle_cli.stages.common import StageResult, existing, model_task, to_sequences, torch_threads, trust_block
 from midle_cli.tasks import checks
 
 STAGE = "predict"
@@ -49,7 +49,8 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     if recorded != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {recorded}, model {model_art.id} was fitted to {task.name}; "
                                 f"fix: give demos of {task.name} or a model fitted to {recorded}")
-    columns, info = predict_frames(net, task, data, f"demos {demos_art.id}", command_filter(task, net, meta))
+    columns, info = predict_frames(net, task, data, f"demos {demos_art.id}", command_filter(task, net, meta),
+                                   _heldout(model_art.manifest, meta, data, demos_art.id))
     info.update(model=model_art.id, demos=demos_art.id)
     with store.writer(KIND, aid) as folder:
         summary = predictions_io.write(folder, columns, info)
@@ -58,12 +59,22 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     return StageResult(art, False, summary)
 
 
+def _heldout(manifest: dict[str, Any], meta: dict[str, Any], data: demos_io.DemosData, demos_id: str) -> list[int] | None:
+    """Positions of the episodes the model did not see: its validation episodes on the demos it was fitted to alone, else all."""
+    fitted = [i["id"] for i in manifest.get("inputs", []) if i.get("role") == "demos"]
+    if fitted != [demos_id]:
+        return None
+    index = list(data.episodes["episode_index"])
+    return [index.index(e) for e in meta.get("episodes", {}).get("validation", []) if e in index] or None
+
+
 def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str,
-                   belief: CommandFilter | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+                   belief: CommandFilter | None = None, heldout: list[int] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """The predictions columns (one row per demos frame, in its order) and the info block.
 
     With a ``belief`` (a model fitted with a start per episode) ``theta_filtered`` also holds what the robot's command
-    filter believes at each frame (teach.belief = filter).
+    filter believes at each frame (teach.belief = filter). ``heldout`` (positions of episodes the model did not see; None:
+    all) are the ones the trust block judges it on.
     """
     episodes = list(range(data.num_episodes))
     seq = to_sequences(data, episodes, task, source)
@@ -104,4 +115,6 @@ def predict_frames(net: FPhi, task: Any, data: demos_io.DemosData, source: str,
     worse = checks.worse_than_constant(columns["loglik"], reference, lengths)
     info.update(constant_theta=constant, constant_theta_is=chosen, constant_mean_loglik=float(reference.mean()),
                 worse_than_constant=[int(e) for e, bad in zip(data.episodes["episode_index"], worse) if bad])
+    with torch_threads(1):
+        info["trust"] = trust_block(task, net, data, episodes, seq, heldout if heldout is not None else episodes, belief, scores)
     return columns, info

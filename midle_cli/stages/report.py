@@ -215,7 +215,10 @@ def _demos(art: Artifact, model_art: Artifact | None, model_part: Any, store: St
         parts.append(sections.theta_tracks(data, art.id, model, meta, validation, cfg, folder))
     elif not stats["demos"]["ground_truth"] and model_part is not None:
         model, meta = model_part
-        parts.append(sections.participants_section(data, art.id, model, meta, cfg, folder, draw))
+        index = list(data.episodes["episode_index"])
+        fitted_on = model_art.record.input_ids(role="demos") if model_art else []
+        heldout = [index.index(e) for e in meta["episodes"]["validation"] if e in index] if fitted_on == [art.id] else None
+        parts.append(sections.participants_section(data, art.id, model, meta, cfg, folder, draw, heldout or None))
         stats["participants"] = parts[-1].stats
     elif draw and not stats["demos"]["ground_truth"]:
         parts.append(sections.Section(notes=[f"demos {art.id} carry no true theta and no model was given: no theta^_t per participant"]))

@@ -107,3 +107,61 @@ def _delta_se(beta: np.ndarray, inv: np.ndarray, sigma2: np.ndarray, n: int, m: 
             grad[k] = (w_of(bumped) - base) / h
         var += sigma2[r] * np.einsum("km,kl,lm->m", grad, inv, grad)
     return np.sqrt(var)
+
+
+TARGET_PULL = 0.02
+"""Per step, 1 - A_ii beyond this is a state pulled back towards something: velocity commands leave A = I (the arm, the lander)."""
+TARGET_MATCH = 0.3
+"""|(1 - A_ii) - B_ii| within this share of 1 - A_ii: x'_i = (1 - k) x_i + k u_i, a blend of the state and its command."""
+COUPLING = 0.5
+"""An off-diagonal |B_ij| over this share of the smaller of |B_ii|, |B_jj|: the command's axes are turned against the state's."""
+
+
+def target_entries(found: Identified) -> list[int]:
+    """State entries whose identified step x'_i = A_ii x_i + B_ii u_i is a blend (1 - A_ii about B_ii > 0): u_i is a position target.
+
+    A position controller closing a fraction k of the gap to its target a each step gives x' = x + k (a - x) = (1 - k) x + k a,
+    so least squares on (x, a) finds A_ii = 1 - k and B_ii = k; a velocity command leaves A_ii = 1. Needs as many commands as
+    states, entry i commanding state i.
+    """
+    n, m = found.B.shape
+    if n != m:
+        return []
+    out = []
+    for i in range(n):
+        pull, gain = 1.0 - float(found.A[i, i]), float(found.B[i, i])
+        if pull > TARGET_PULL and gain > 0 and abs(pull - gain) <= TARGET_MATCH * pull:
+            out.append(i)
+    return out
+
+
+def coupled_entries(B: np.ndarray) -> list[tuple[int, int, float]]:
+    """Off-diagonal entries (i, j, |B_ij| / min(|B_ii|, |B_jj|)) over COUPLING, largest first (square part of B only)."""
+    k = min(B.shape)
+    out = []
+    for i in range(k):
+        for j in range(k):
+            if i == j:
+                continue
+            floor = min(abs(float(B[i, i])), abs(float(B[j, j])))
+            ratio = abs(float(B[i, j])) / floor if floor > 0 else float("inf")
+            if ratio > COUPLING:
+                out.append((i, j, ratio))
+    return sorted(out, key=lambda e: -e[2])
+
+
+def as_targets(x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str = "demos") -> Identified:
+    """The same steps read as position targets: x' = A x + B (u - x), so that A = I when the robot closes a share of the gap."""
+    return _fit(x, u - x, x_next, None, source)
+
+
+def goal_gap(x: np.ndarray, goal: np.ndarray, lengths: list[int]) -> tuple[float, float]:
+    """Medians over episodes (frames contiguous, ``lengths`` each) of the goal's distance to the nearest state, and of how far the
+    state moves in one (the norm of its range): a goal the states never come near was not where the operator aimed."""
+    bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    near, extent = [], []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b > a:
+            near.append(float(np.linalg.norm(x[a:b] - goal[a:b], axis=1).min()))
+            extent.append(float(np.linalg.norm(x[a:b].max(0) - x[a:b].min(0))))
+    return (float(np.median(near)), float(np.median(extent))) if near else (0.0, 0.0)
