@@ -63,7 +63,7 @@ def test_artifact_reads_back_with_plain_pyarrow(cli, store: Path) -> None:
     episodes = pq.read_table(folder / "meta/episodes/chunk-000/file-000.parquet").to_pandas()
     assert list(episodes["length"]) == [8] * 6 and list(episodes["dataset_from_index"]) == list(range(0, 48, 8))
     assert set(episodes["learner"]) == {"prediction-error"} and list(episodes["theta_star"].iloc[0]) == [0.5]
-    theta = np.stack(df["learner.theta"].to_numpy())
+    theta = df["learner.theta"].to_numpy(dtype=np.float64)[:, None]  # the lander's theta has one entry: a scalar column
     assert np.allclose(np.stack(episodes["theta_0"].to_numpy()), theta[df["frame_index"] == 0], atol=1e-6)
     assert demos_io.read(folder).num_frames == 48
 

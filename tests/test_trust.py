@@ -81,7 +81,7 @@ def test_the_well_specified_arm_passes_every_check(arm) -> None:
 @pytest.mark.parametrize(
     ("case", "first", "failed"),
     [
-        ("goal", "goal", r"^[4-7]\d% of the commands away from the goal move the state towards it .*: the commands aim elsewhere"),
+        ("goal", "goal", r"^[4-7]\d% of the motion the commands ask for, away from the goal, heads towards it .*: the commands aim elsewhere"),
         ("axes", "axes", r"axes turned from the task's \(\|\|R - I\|\| = 2,"),
         ("target", "command type", r"the commands are absolute position targets, not velocities: the state closes a share k = 0\.25"),
         ("few", "episodes", r"^4 episodes, 1 held out"),

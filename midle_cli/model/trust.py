@@ -12,7 +12,7 @@ sign. These checks look for the signs. Those of the data against the task, with 
 
 Those of theta^ and the LQ Boltzmann human at theta^ (uH ~ N(u*, H^-1), H = 2 beta (R + B'PB)):
 
-- goal: the share of commands that move the state towards the goal (through the task's B), away from it; or a goal
+- goal: the share of the motion the commands ask for (B u, away from the goal) that heads towards the goal; or a goal
   at the origin that the states never come near;
 - bounds: the share of frames where theta^ is within 1 % of its range of a bound, per entry;
 - movement: theta^ flat within episodes and the same across them (a constant, reported);
@@ -55,7 +55,7 @@ PINNED = 0.2  # more than this share of frames at a bound fails (theta^ off its 
 MIN_EPISODES, MIN_HELDOUT = 10, 3  # the paper fits 50 demos; a held-out verdict on fewer than 3 episodes is one person's
 B_RATIO = 2.0  # logged B over twice (under half) the task's: other units or another grid
 ROTATION = 0.5  # ||R - I||_F of the Procrustes rotation, about 20 degrees
-TOWARD = 0.8  # under this share of commands move the state towards the goal: they aim elsewhere (simulated arm: 96 %)
+TOWARD = 0.8  # under this share of the commanded motion heads for the goal: it aims elsewhere (simulated arm: 96 %, moved goal: 62 %)
 FAR = 0.5  # a goal at the origin that the states come no nearer than this share of their motion in an episode was never mapped
 HELDOUT_TOL = 0.02  # nats per command f_phi may trail a baseline by (round-off of a model that learnt no learning)
 COVER_90, STRAY = 0.5, 2.0  # under half the commands in the 90 % region, or twice the model's spread: theta^'s error alone
@@ -395,7 +395,8 @@ def _coverage(task: Task, f: _Flat, held: Tensor, human: _Human | None) -> Check
 
 
 def _goal(task: Task, f: _Flat) -> Check:
-    """Whether the commands head for the goal: the share of frames, away from it, whose command moves the state towards it."""
+    """Whether the commands head for the goal: the share of the motion they ask for (|B u| per frame, away from the goal) that
+    points towards it."""
     if task.m < task.n:
         return Check("goal", "n/a", "fewer commands than states: a command's direction does not say where the state should go")
     x, u, goal = f.x.numpy(), f.u.numpy(), f.goal.numpy()
@@ -404,8 +405,10 @@ def _goal(task: Task, f: _Flat) -> Check:
     moves = u @ checks.true_B(task).T  # (N, n) where each command alone would move the state
     step = float(np.median(np.linalg.norm(f.x_next.numpy() - x, axis=1)))
     away = np.linalg.norm(toward, axis=1) > 2 * step  # near the goal a command's direction is noise
-    cos = (moves * toward).sum(1) / np.maximum(np.linalg.norm(moves, axis=1) * np.linalg.norm(toward, axis=1), 1e-300)
-    share = float((cos[away] > 0).mean()) if bool(away.any()) else 1.0
+    size = np.linalg.norm(moves, axis=1)
+    cos = (moves * toward).sum(1) / np.maximum(size * np.linalg.norm(toward, axis=1), 1e-300)
+    weight = size * away  # each command counts by how far it moves the state: a still operator's jitter counts little
+    share = float((weight * (cos > 0)).sum() / weight.sum()) if weight.sum() > 0 else 1.0
     origin, (nearest, extent) = bool((goal == 0).all()), goal_gap(x, goal, lengths)
     values = {"toward_share": share, "median_cos": float(np.median(cos[away])) if bool(away.any()) else None,
               "frames_away": float(away.mean()), "goal_is_origin": origin, "nearest_median": nearest, "state_extent_median": extent}
@@ -414,7 +417,7 @@ def _goal(task: Task, f: _Flat) -> Check:
     if origin and nearest > FAR * extent:
         return Check("goal", "fail", f"the goal is the origin (no goal in the mapping?), which the states come no nearer than "
                      f"{nearest:.3g} (median per episode; they move {extent:.3g} in one)", "goal", advice, values)
-    text = f"{share:.0%} of the commands away from the goal move the state towards it"
+    text = f"{share:.0%} of the motion the commands ask for, away from the goal, heads towards it"
     if share >= TOWARD:
         return Check("goal", "pass", text, values=values)
     return Check("goal", "fail", text + " (a person heading for the goal: most; at random: half): the commands aim elsewhere",
