@@ -122,9 +122,19 @@ class Mapping:
         return dataclasses.replace(self, signals=signals, **changes)
 
     def as_dict(self) -> dict[str, Any]:
-        """Plain JSON-able content (recorded in the manifest; the file's path is not part of it)."""
+        """Plain JSON-able content (recorded in the manifest; the file's path is not part of it).
+
+        Keys at their defaults that came after the first mapping files (command_type velocity, a signal's derive and
+        threshold unset) are left out, so that such a file's demos keep the id they had.
+        """
         out = dataclasses.asdict(self)
         out.pop("where")
+        if out["command_type"] == "velocity":
+            del out["command_type"]
+        for spec in out["signals"].values():
+            for key in ("derive", "threshold"):
+                if spec[key] is None:
+                    del spec[key]
         return out
 
 
