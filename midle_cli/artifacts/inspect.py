@@ -102,7 +102,7 @@ def _task_text(summary: dict[str, Any]) -> str:
         what.append(f"{summary.get('format', '')} {Path(str(source).split(' (+')[0]).name}".strip())
     elif summary.get("learner") or summary.get("format"):
         what.append(str(summary.get("learner") or summary.get("format")))
-    shown = ", ".join(str(w)[:40] for w in dict.fromkeys(what))
+    shown = ", ".join(dict.fromkeys(str(w).split(":")[0][:40] for w in what))  # a task file's label names its robot before a colon
     return f"{summary.get('task', '?')} ({shown})" if shown else str(summary.get("task", "?"))
 
 
