@@ -30,9 +30,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from midle_cli.model.fphi import ModelConfig
 from midle_cli.model.forms.gradient import GradientForm
 from midle_cli.model.forms.rule import EDGE
+from midle_cli.model.fphi import ModelConfig
 from midle_cli.model.sequences import Sequences
 from midle_cli.tasks import Task
 
