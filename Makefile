@@ -3,8 +3,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-# the tests read ROS 1/2 bags and MCAP files and run the Dask backend, so they install those extras too
-EXTRAS := dev,hdf5,ros,mcap,dask
+# the tests read ROS 1/2 bags and MCAP files, run the Dask backend and serve sessions live (WebSocket, ROS 2 over Zenoh), so they install those extras too
+EXTRAS := dev,hdf5,ros,mcap,dask,serve,ros2
 
 .PHONY: setup run test test-slow bench claims paper readme-tables lint clean
 

@@ -287,6 +287,14 @@ def mpc() -> dict[str, Any]:
             "mpc_plan_speedup_vs_one_at_a_time": single / batched, "mpc_plan_dare_share": dare_share}
 
 
+@bench
+def live() -> dict[str, Any]:
+    """`midle serve` over loopback (benchmarks/live.py): compute per step with PPO + filter, eight people at once, the planner."""
+    import live as serving
+
+    return serving.live()
+
+
 def _dare_share(step: Callable[[], object], repeats: int = 3) -> float:
     """Share of one call's wall time spent in the DARE's autograd function, forward and backward (the fastest of several calls)."""
     import functools

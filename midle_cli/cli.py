@@ -24,6 +24,7 @@ from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
 from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
 from midle_cli.cli_common import errors as _errors
+from midle_cli.cli_serve import live_app
 from midle_cli.errors import EXIT_INTERNAL, EXIT_USAGE, UsageError
 
 if TYPE_CHECKING:
@@ -42,6 +43,7 @@ app = typer.Typer(
 config_app = typer.Typer(help="Inspect resolved configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
 app.add_typer(artifacts_app)  # ls, show, verify, gc, tag, untag, compare: commands at the top level
+app.add_typer(live_app)  # serve, drive
 task_app = typer.Typer(help="Your own robot's task: identify its dynamics from demos into a task file.", no_args_is_help=True)
 app.add_typer(task_app, name="task")
 

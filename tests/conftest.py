@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 import torch
 from click.testing import Result
+from live_data import live_base, live_store  # noqa: F401 - the policies the serve tests serve
 from pipeline_data import study_store  # noqa: F401 - the miniature pipeline study shared by the pipeline, gc and cron tests
 from typer.testing import CliRunner
 

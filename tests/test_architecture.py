@@ -198,9 +198,9 @@ def test_an_up_to_date_pipeline_loads_no_training_or_reporting_library() -> None
 
 
 def test_the_readme_layout_names_every_folder_and_module() -> None:
-    """README's 'Code layout' names every package folder and top-level module, so a new one gets its place on the map."""
-    readme = (PACKAGE.parent / "README.md").read_text()
-    layout = readme.split("## Code layout", 1)[1].split("\n## ", 1)[0]
+    """README's 'Code layout' (or a docs/ page's) names every package folder and top-level module, so a new one gets its place on the map."""
+    pages = [PACKAGE.parent / "README.md", *sorted((PACKAGE.parent / "docs").rglob("*.md"))]
+    layout = "".join(text.split("## Code layout", 1)[1].split("\n## ", 1)[0] for text in (p.read_text() for p in pages) if "## Code layout" in text)
     places = [f"{p.name}/" for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()]
     places += [p.name for p in PACKAGE.glob("*.py") if p.stem not in ("__init__", "__main__")]
     missing = sorted(p for p in places if f"`{p}`" not in layout)

@@ -1,0 +1,153 @@
+"""Live serving's speed: the server's compute per step, measured by loopback clients of a `midle serve` process.
+
+Three figures of issue 33 on the robot arm (task.dt 0.2 s): one person at a time with a PPO
+policy that tracks theta with the command filter (target p99 <= 5 ms), eight people at once
+at 5 Hz (target p99 <= 50 ms on 2 cores), and one person with today's planner (default
+teach.mpc settings through f_phi). ``compute_ms`` is what the server reports per step: from the
+step's arrival to its reply, the belief update and the correction (under load, the wait for
+the interpreter too); ``round_trip_ms`` is the client's, loopback and encoding included. Each
+session's first step (first calls of its fresh robot) is left out of the percentiles and kept
+apart. The
+machine's load average is recorded beside them: on shared cores the figures are only
+comparable with numbers measured right before or after.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+ARM_POLICIES = [  # (key, argv after `midle`): demos, the command filter's f_phi, a PPO robot and a planner on it
+    ("demos", ["simulate", "--task", "robot-arm", "--episodes", "20"]),
+    ("model", ["fit", "--epochs", "3", "--set", "fit.arch=gradient-step", "--set", "fit.start=episode", "--set", "fit.response_episodes=0"]),
+    ("ppo", ["teach", "--baseline", "active-teach", "--timesteps", "2048", "--n-envs", "8", "--set", "teach.n_steps=64",
+             "--set", "teach.batch_size=64"]),
+    ("mpc", ["teach", "--baseline", "active-teach", "--planner", "mpc"]),
+]
+
+
+def _midle(argv: list[str], store: Path) -> dict[str, Any]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-m", "midle_cli", *argv, "--store", str(store), "--json"], capture_output=True, text=True,
+                          check=True, env=env)
+    return dict(json.loads(done.stdout))
+
+
+@contextmanager
+def _server(store: Path, policy: str) -> Iterator[str]:
+    """A `midle serve` process on a free loopback port (its own interpreter, as a lab runs it); yields its URL."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "midle_cli", "serve", "--policy", policy, "--port", "0", "--store", str(store)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    assert proc.stderr is not None
+    line = proc.stderr.readline()
+    if "serving ws://" not in line:
+        proc.kill()
+        raise RuntimeError(f"midle serve did not start: {line}{proc.stderr.read()}")
+    try:
+        yield line.split("serving ", 1)[1].strip()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=120)
+
+
+def _sessions(url: str, count: int, seed: int, realtime: bool, steps: int | None = None) -> list[Any]:
+    from midle_cli.serve.drive import drive
+
+    return drive(url, sessions=count, seed=seed, realtime=realtime, steps=steps)
+
+
+def _percentiles(prefix: str, values: np.ndarray) -> dict[str, float]:
+    return {f"{prefix}_p50": float(np.percentile(values, 50)), f"{prefix}_p99": float(np.percentile(values, 99)),
+            f"{prefix}_max": float(values.max())}
+
+
+def _together(url: str, people: int, seed: int) -> tuple[list[Any], float]:
+    """``people`` participants at once, each in real time (one step per task.dt); returns their sessions and the wall time."""
+    out: list[Any] = [None] * people
+    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, _sessions(url, 1, seed + i, True)[0])) for i in range(people)]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return out, time.perf_counter() - start
+
+
+def _breakdown(store: Path, policy: str, steps: int = 160) -> dict[str, float]:
+    """In this process, one session's robot with its belief update (observe) and its correction (act) timed apart."""
+    import torch
+
+    from midle_cli.artifacts import Store
+    from midle_cli.learners import Learner, learner_config
+    from midle_cli.serve.protocol import Hello, Step
+    from midle_cli.serve.robot import load_policy
+    from midle_cli.serve.session import Session
+
+    torch.set_num_threads(1)
+    session = Session(load_policy(Store(store), policy), Hello("bench"), "bench")
+    spent: dict[str, list[float]] = {"observe": [], "act": []}
+    for name in spent:
+        original = getattr(session.robot, name)
+
+        def timed(*args: Any, _f: Callable[..., Any] = original, _n: str = name) -> Any:
+            began = time.perf_counter()
+            try:
+                return _f(*args)
+            finally:
+                spent[_n].append(1000.0 * (time.perf_counter() - began))
+
+        setattr(session.robot, name, timed)
+    task = session.task
+    generator = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(1, generator, demo=False)
+    learner = Learner(task, learner_config(task, None))
+    ls = learner.init(theta0)
+    for t in range(steps):
+        u_h = learner.act(ls, state, generator)
+        reply = session.step(Step(t, state.x[0].numpy(), u_h[0].numpy()))
+        u = torch.as_tensor(reply["u"])[None]
+        next_state = task.advance(state, task.next_state(state, u))
+        ls = learner.update(ls, state, u_h, u, next_state.x)
+        state = next_state
+    return {"live_ppo_filter_observe_ms_p50": float(np.median(spent["observe"][1:])),
+            "live_ppo_filter_act_ms_p50": float(np.median(spent["act"][1:]))}
+
+
+def live() -> dict[str, Any]:
+    """The three figures, each from a fresh server process on the same store."""
+    out: dict[str, Any] = {"live_load_avg_start": os.getloadavg()[0]}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Path(tmp) / "store"
+        ids = {key: _midle(argv, store)["artifact"]["id"] for key, argv in ARM_POLICIES}
+        with _server(store, ids["ppo"]) as url:
+            one = _sessions(url, 5, seed=0, realtime=False)
+        out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms[1:] for s in one]))
+        out |= _percentiles("live_ppo_filter_round_trip_ms", np.concatenate([s.round_trip_ms[1:] for s in one]))
+        out["live_ppo_filter_steps"] = sum(len(s.compute_ms) - 1 for s in one)
+        out["live_ppo_filter_first_step_ms_max"] = max(float(s.compute_ms[0]) for s in one)  # a session's first step, left out above
+        out |= _breakdown(store, ids["ppo"])
+        with _server(store, ids["ppo"]) as url:
+            eight, wall = _together(url, 8, seed=100)
+        out |= _percentiles("live_eight_ppo_compute_ms", np.concatenate([s.compute_ms[1:] for s in eight]))
+        out |= _percentiles("live_eight_ppo_round_trip_ms", np.concatenate([s.round_trip_ms[1:] for s in eight]))
+        out["live_eight_ppo_steps_per_s"] = sum(len(s.compute_ms) for s in eight) / wall
+        with _server(store, ids["mpc"]) as url:
+            planned = _sessions(url, 1, seed=0, realtime=False, steps=12)
+        out |= _percentiles("live_planner_compute_ms", planned[0].compute_ms[1:])
+        out["live_planner_steps"] = len(planned[0].compute_ms) - 1
+    out["live_load_avg_end"] = os.getloadavg()[0]
+    out["live_cores"] = os.cpu_count() or 0
+    return out

@@ -1,0 +1,75 @@
+"""The robot a live session runs: built from the policy artifact and its model exactly as `midle evaluate` builds it.
+
+``LivePolicy`` is the served policy, checked once when the server starts; ``robot`` is the one place
+that builds a session's robot (through ``stages.baseline_robots.baseline_robot``, as evaluate and
+``simulate --policy`` do), and ``belief_std`` the one place that reads the spread of the robot's
+belief. A live person has no known true theta, so a policy whose robot reads it (an oracle) is
+refused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from midle_cli.artifacts import Artifact, Store, policy_io
+from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.errors import UsageError
+from midle_cli.rollout import Robot
+from midle_cli.tasks import Task
+
+
+@dataclass(frozen=True)
+class LivePolicy:
+    """A policy artifact a server runs for people: its description, task, model folder and shared-control weight."""
+
+    artifact: Artifact
+    info: dict[str, Any]  # policy.json
+    task: Task
+    model: Path | None  # the model folder of a policy that plans or tracks through f_phi
+
+    @property
+    def alpha(self) -> float:
+        """The shared-control weight the robot was trained with: u = uH + alpha a."""
+        return float(self.info.get("alpha", 0.5))
+
+    @property
+    def planner(self) -> str:
+        """ppo or mpc."""
+        return "mpc" if self.info.get("planner") == "mpc" else "ppo"
+
+
+def load_policy(store: Store, ref: str | None) -> LivePolicy:
+    """The policy ``ref`` names (verified), or a UsageError when its robot needs the person's true theta."""
+    art = store.load("policy", ref)
+    info = policy_io.read_info(art.path)
+    if info.get("mode") == "true":
+        raise UsageError(f"policy {art.id} ({info.get('baseline')}, {info.get('planner', 'ppo')}) is an oracle: its robot reads the "
+                         "person's true theta, which a live person does not give; fix: serve an active-teach, learning-assist or "
+                         "static-assist policy (`midle teach --baseline active-teach`, with --planner mpc or ppo)")
+    task = TaskRecord.from_json(info.get("task") or {}, f"policy {art.id}").build()
+    model = store.load("model", info["model"]).path if info.get("mode") == "model" else None
+    return LivePolicy(art, info, task, model)
+
+
+def robot(policy: LivePolicy, theta0: Tensor, seed: int) -> Robot:
+    """A fresh robot for one person: the policy's baseline robot for one episode, its random draws seeded by ``seed``."""
+    from midle_cli.stages.baseline_robots import baseline_robot
+
+    spec = {"baseline": policy.info["baseline"], "episodes": 1, "seeds": [seed], "seed": seed, "random_scale": None,
+            "policy": str(policy.artifact.path), "model": str(policy.model) if policy.model else None,
+            "learner": policy.info.get("learner"), "alpha": policy.alpha}
+    return baseline_robot(spec, policy.task, theta0)
+
+
+def belief_std(robot: Robot) -> Tensor | None:
+    """The standard deviation (1, d) of the robot's belief where it keeps a covariance (the command filter's), else None."""
+    tracker = getattr(robot, "tracker", None)  # a PPO robot's tracker, or a planner's model state
+    cov = getattr(tracker, "cov", None) if tracker is not None else getattr(getattr(robot, "s", None), "cov", None)
+    if not isinstance(cov, torch.Tensor):
+        return None
+    return torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0.0).sqrt().to(torch.float64)

@@ -1,0 +1,115 @@
+"""A whole `midle serve` run: recover what killed runs left, check the policy and the bind, serve, publish the sessions.
+
+SIGINT and SIGTERM end a WebSocket or ROS 2 run cleanly (open sessions are recorded as
+disconnected); a ``--stdio`` run ends at the end of its input. Either way the run's sessions are
+then published as one demos artifact (``stages/serve.py``).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from midle_cli.artifacts import Store
+from midle_cli.errors import UsageError
+from midle_cli.serve import robot as live_robot
+from midle_cli.serve.protocol import MAX_MESSAGE_BYTES
+from midle_cli.serve.server import Hub, check_bind, run_stdio, run_websocket
+from midle_cli.stages import serve as publication
+from midle_cli.stages.common import StageResult
+
+
+@dataclass(frozen=True)
+class ServeRequest:
+    """What `midle serve` was asked: the policy, the transport and its limits."""
+
+    policy: str | None = None  # policy artifact reference (None: latest)
+    host: str = "127.0.0.1"
+    port: int = 8765
+    stdio: bool = False
+    ros2: dict[str, Any] | None = None  # the ROS 2 bridge's settings (serve/ros2.py), or None
+    token_file: Path | None = None
+    max_sessions: int | None = None  # end the run after this many sessions have ended
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    participant: str = "ros2"  # the ROS 2 session's participant and condition
+    condition: str = ""
+
+    def check(self) -> None:
+        """A UsageError for settings that cannot go together or are out of range."""
+        if self.stdio and self.ros2 is not None:
+            raise UsageError("--stdio and --ros2 are two transports; fix: give one of them")
+        if not 0 <= self.port <= 65535:
+            raise UsageError(f"--port must be 0 to 65535 (0: any free port), got {self.port}")
+        if self.max_sessions is not None and self.max_sessions < 1:
+            raise UsageError(f"--max-sessions must be >= 1, got {self.max_sessions}; fix: leave it out to serve until stopped")
+        if not 256 <= self.max_message_bytes <= 2**24:
+            raise UsageError(f"--max-message-bytes must be 256 to {2**24}, got {self.max_message_bytes}")
+
+
+def recover(store: Store) -> list[StageResult]:
+    """Publish the sessions of every run whose server is gone without publishing them (killed)."""
+    with store.holding():
+        return publication.recover(store)
+
+
+@contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM set ``stop`` (the main thread only; elsewhere, as in tests, the caller sets it)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in before:
+        signal.signal(s, lambda *_: stop.set())
+    try:
+        yield
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+
+
+def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], stop: threading.Event | None = None) -> dict[str, Any]:
+    """Serve the policy until stopped; returns what was recovered first, the run, its sessions and the demos published."""
+    request.check()
+    token = None if request.stdio else check_bind(request.host, request.token_file)
+    stop = stop or threading.Event()
+    recovered = recover(store)
+    torch.set_num_threads(1)  # each step is small: one thread is fastest, and leaves the other cores to other sessions
+    with store.holding():
+        policy = live_robot.load_policy(store, request.policy)
+        for art in [policy.artifact] + ([store.load("model", policy.info["model"])] if policy.model else []):
+            store.hold(art)
+        live_robot.robot(policy, torch.tensor([policy.task.theta_0], dtype=torch.float64), 0)  # fails here, not at the first hello
+        hub = Hub(store, policy, max_sessions=request.max_sessions, limit=request.max_message_bytes)
+        try:
+            with _stop_on_signals(stop):
+                _transport(hub, request, token, stop, announce)
+        finally:
+            run = hub.release()
+        published = publication.publish_run(store, run)
+    return {"recovered": [r.as_json() for r in recovered], "run": run.name, "sessions": hub.ended, "policy": policy.artifact.id,
+            "demos": published.as_json() if published else None}
+
+
+def _transport(hub: Hub, request: ServeRequest, token: str | None, stop: threading.Event, announce: Callable[[str], None]) -> None:
+    if request.stdio:
+        announce("stdio (JSON lines)")
+        try:
+            run_stdio(hub, sys.stdin.buffer, sys.stdout)
+        except KeyboardInterrupt:
+            pass
+    elif request.ros2 is not None:
+        from midle_cli.serve.ros2 import Ros2Settings, run_ros2
+
+        settings = Ros2Settings.of(request.ros2)
+        run_ros2(hub, settings, request.participant, request.condition, stop, announce)
+    else:
+        run_websocket(hub, request.host, request.port, token, stop, announce)

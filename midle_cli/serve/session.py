@@ -1,0 +1,190 @@
+"""One person's live session: the robot's correction each step, its belief updated online, safety, and the log.
+
+Each ``step`` {t, x_t, uH_t} first completes the previous step's frame with x_t (the robot
+observes (x_{t-1}, uH_{t-1}, u_{t-1}, x_t), as in evaluate's rollout, so its belief about theta
+moves with the person's commands), then asks the robot for its correction a_t at (x_t, uH_t). The
+correction is clamped to the task's bound; the person's command always passes through: the
+robot only adds, u_t = uH_t + alpha a_t (uR_t = uH_t + a_t). While paused, and for a step that
+comes more than 2 dt after the last reply (the watchdog), the correction applied is zero and the
+frame is marked; the robot still sees the step, so its belief stays current. ``stop`` ends the
+session at once; ``end`` ends it with the final state, which completes the last frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from midle_cli.artifacts.session_log import LogWriter
+from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.serve.protocol import PROTOCOL, Control, Dims, End, Hello, Message, ProtocolError, Step
+from midle_cli.serve.robot import LivePolicy, belief_std, robot
+from midle_cli.tasks import TaskState
+
+WATCHDOG_DTS = 2.0
+"""A step later than this many control periods after the last reply gets no correction (the watchdog)."""
+
+
+def dims(policy: LivePolicy) -> Dims:
+    """The sizes a policy's messages are checked against."""
+    return Dims(policy.task.n, policy.task.m, policy.task.layout.dim)
+
+
+def description(policy: LivePolicy) -> dict[str, Any]:
+    """What a client needs to drive the task: the reply to describe, and the body of ready."""
+    task, layout = policy.task, policy.task.layout
+    return {"type": "description", "protocol": PROTOCOL, "policy": policy.artifact.id, "baseline": policy.info.get("baseline"),
+            "planner": policy.planner, "task": TaskRecord.of(task).to_json(), "n": task.n, "m": task.m, "d": layout.dim,
+            "dt": task.dt, "steps": task.steps, "action_bound": task.action_bound, "alpha": policy.alpha,
+            "theta_names": list(layout.names), "theta_low": list(layout.low), "theta_high": list(layout.high),
+            "theta_0": list(task.theta_0)}
+
+
+class Pending(NamedTuple):
+    """The last step answered, waiting for x_{t+1} to become a frame."""
+
+    state: TaskState
+    u_h: Tensor  # (1, m)
+    u: Tensor  # (1, m) executed
+
+
+class Session:
+    """A session of one person with a fresh robot of the served policy."""
+
+    def __init__(self, policy: LivePolicy, hello: Hello, session_id: str, log: LogWriter | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        task = policy.task
+        self.policy, self.task, self.id, self.log, self.clock = policy, task, session_id, log, clock
+        layout = task.layout
+        prior = hello.theta_0 if hello.theta_0 is not None else np.asarray(task.theta_0, dtype=np.float64)
+        outside = [n for n, v, lo, hi in zip(layout.names, prior.tolist(), layout.low, layout.high) if not lo <= v <= hi]
+        if outside:
+            raise ProtocolError("bad_value", f"hello.theta_0 {prior.tolist()} is outside the task's bounds for {', '.join(outside)} "
+                                             f"(low {list(layout.low)}, high {list(layout.high)})")
+        self.theta0 = torch.as_tensor(prior, dtype=torch.float64)[None]  # (1, d)
+        self.robot = robot(policy, self.theta0, hello.seed or 0)
+        self.unknown = torch.full_like(self.theta0, float("nan"))  # the truth the robot is given: none
+        self.start, _ = task.initial(1, torch.Generator().manual_seed(0), demo=False)  # an evaluation start's phase and goal
+        self.t, self.paused, self.closed = 0, False, False
+        self.pending: Pending | None = None
+        self.began = clock()
+        self.last_reply: float | None = None  # when the watchdog's clock last started (a reply, or resume)
+        self.notified = False  # the watchdog's notice went out for the current wait
+        self._final = False  # the session ended with the final state, completing the last frame
+        self._record({"e": "hello", "session": session_id, "participant": hello.participant, "condition": hello.condition,
+                      "seed": hello.seed, "learner": hello.learner, "theta_0": prior.tolist(), "policy": policy.artifact.id,
+                      "task": TaskRecord.of(task).to_json(), "alpha": policy.alpha,
+                      "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+
+    def ready(self) -> dict[str, Any]:
+        """The reply to hello: the description, the session's id and the prior theta_0 its robot starts from."""
+        return {**description(self.policy), "type": "ready", "session": self.id, "theta_0": self.theta0[0].tolist()}
+
+    def handle(self, message: Message) -> dict[str, Any]:
+        """The reply to one message of this session (a ProtocolError for one it cannot take)."""
+        if self.closed:
+            raise ProtocolError("bad_state", f"session {self.id} is over; fix: send hello to begin a new one")
+        if isinstance(message, Step):
+            return self.step(message)
+        if isinstance(message, End):
+            return self.end(message.x)
+        if isinstance(message, Control):
+            return self.control(message.kind)
+        raise ProtocolError("bad_state", f"session {self.id} is open; fix: end it before a new hello")
+
+    def step(self, s: Step) -> dict[str, Any]:
+        """The robot's correction for step t, after the previous frame was completed with x_t."""
+        arrived, began = self.clock(), time.perf_counter()
+        if s.t != self.t:
+            raise ProtocolError("bad_state", f"step t={s.t} out of order: session {self.id} expects t={self.t}")
+        late = self.last_reply is not None and not self.paused and arrived - self.last_reply > WATCHDOG_DTS * self.task.dt
+        x, u_h = torch.as_tensor(s.x, dtype=torch.float64)[None], torch.as_tensor(s.u_h, dtype=torch.float64)[None]
+        try:
+            state = self._observe(x)
+            proposed = self.robot.act(s.t, state, u_h, self.unknown)
+            belief, std = self.robot.belief(), belief_std(self.robot)
+        except Exception as exc:  # noqa: BLE001 - whatever the policy or filter raised, the session ends and the server goes on
+            self.close("failed")
+            raise ProtocolError("robot_failed", f"the robot failed at step {s.t} ({type(exc).__name__}: {str(exc)[:120]}); "
+                                                f"session {self.id} is over") from None
+        bound = self.task.action_bound
+        a = proposed.to(torch.float64).reshape(u_h.shape).clamp(-bound, bound)
+        if not bool(torch.isfinite(a).all()):
+            self.close("failed")
+            raise ProtocolError("robot_failed", f"the robot's correction at step {s.t} is not finite; session {self.id} is over")
+        applied = torch.zeros_like(a) if self.paused or late else a
+        u = u_h + self.policy.alpha * applied
+        self.pending = Pending(state, u_h, u)
+        u_r, hat = (u_h + applied)[0].numpy(), None if belief is None else belief[0].to(torch.float64).numpy()
+        spread = None if std is None else std[0].numpy()
+        compute_ms = 1000.0 * (time.perf_counter() - began)
+        reply = {"type": "action", "t": s.t, "u_r": u_r, "u": u[0].numpy(), "a": applied[0].numpy(), "theta_hat": hat,
+                 "theta_std": spread, "compute_ms": compute_ms, "watchdog": late, "paused": self.paused}
+        self._record({"e": "step", "t": s.t, "x": s.x.tolist(), "goal": state.goal[0].tolist(), "u_h": s.u_h.tolist(),
+                      "a": applied[0].tolist(), "proposed": a[0].tolist(), "u_r": u_r.tolist(), "u": u[0].tolist(),
+                      "theta_hat": None if hat is None else hat.tolist(), "theta_std": None if spread is None else spread.tolist(),
+                      "compute_ms": compute_ms, "watchdog": late, "paused": self.paused, "arrival_s": arrived - self.began,
+                      "theta": None if s.theta is None else s.theta.tolist()})
+        self.t += 1
+        self.last_reply, self.notified = self.clock(), False
+        return reply
+
+    def _observe(self, x: Tensor) -> TaskState:
+        """The state at x_t: the start at t = 0, else the task's next state after the pending step, which the robot observes."""
+        if self.pending is None:
+            return TaskState(x, self.start.phase, self.start.goal)
+        state = self.task.advance(self.pending.state, x)
+        self.robot.observe(self.pending.state, self.pending.u_h, self.pending.u, state)
+        return state
+
+    def control(self, kind: str) -> dict[str, Any]:
+        """pause (no corrections until resume), resume, or stop (the session ends at once)."""
+        if kind == "stop":
+            self.close("stopped")
+            return {"type": "stopped", "session": self.id, "frames": self.frames}
+        self.paused = kind == "pause"
+        if not self.paused:
+            self.last_reply, self.notified = self.clock(), False  # the watchdog counts from the resume, not from the last step before the pause
+        self._record({"e": kind, "t": self.t})
+        return {"type": "paused" if self.paused else "resumed", "t": self.t}
+
+    def watchdog_due(self) -> float | None:
+        """When, by the session's clock, a step is overdue (None while paused, before the first step or once closed)."""
+        if self.closed or self.paused or self.last_reply is None or self.notified:
+            return None
+        return self.last_reply + WATCHDOG_DTS * self.task.dt
+
+    def watchdog(self) -> dict[str, Any]:
+        """The notice sent when no step came within 2 dt: add no correction until the next reply."""
+        self.notified = True
+        self._record({"e": "watchdog", "t": self.t})
+        return {"type": "watchdog", "t": self.t, "a": np.zeros(self.task.m), "message": f"no step within {WATCHDOG_DTS:g} x dt "
+                f"({WATCHDOG_DTS * self.task.dt:g} s): apply no correction until the next action"}
+
+    def end(self, x: np.ndarray | None) -> dict[str, Any]:
+        """End the session; the final state x_T completes the last frame."""
+        self.close("ended", x)
+        return {"type": "ended", "session": self.id, "frames": self.frames}
+
+    @property
+    def frames(self) -> int:
+        """Complete frames so far: every step but a last one still waiting for its next state."""
+        return self.t - (1 if self.pending is not None and not self._final else 0)
+
+    def close(self, outcome: str, x: np.ndarray | None = None) -> None:
+        """End the session with an outcome (ended, stopped, disconnected, failed); the log is made durable."""
+        if self.closed:
+            return
+        self.closed, self._final = True, x is not None and self.pending is not None
+        self._record({"e": "end", "outcome": outcome, "x": None if x is None else x.tolist(), "t": self.t})
+        if self.log is not None:
+            self.log.close()
+
+    def _record(self, record: dict[str, Any]) -> None:
+        if self.log is not None:
+            self.log.append(record)

@@ -1,0 +1,199 @@
+"""One live session: the robot and its belief as evaluate runs them, the safety clamp, the watchdog, pause/resume/stop, bad steps."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from live_data import LiveStore
+
+from midle_cli.artifacts import Store
+from midle_cli.errors import UsageError
+from midle_cli.learners import Learner, learner_config
+from midle_cli.rollout import rollout
+from midle_cli.serve.drive import play
+from midle_cli.serve.protocol import Hello, ProtocolError, Step, encode
+from midle_cli.serve.robot import load_policy
+from midle_cli.serve.server import Conversation, Hub
+from midle_cli.serve.session import WATCHDOG_DTS, Session
+from midle_cli.stages.baseline_robots import baseline_robot
+
+
+class LocalClient:
+    """The client's methods over a Conversation in this process (JSON text, as a debugging client sends)."""
+
+    def __init__(self, hub: Hub):
+        self.talk, self.t = Conversation(hub), 0
+
+    def request(self, message: dict[str, Any]) -> dict[str, Any]:
+        text = json.dumps({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in message.items()})
+        reply = json.loads(encode(self.talk.answer(text), binary=False))
+        assert reply["type"] != "error", reply
+        return {k: np.asarray(v) if isinstance(v, list) and v and isinstance(v[0], float) else v for k, v in reply.items()}
+
+    def hello(self, participant: str, condition: str = "", **fields: Any) -> dict[str, Any]:
+        self.t = 0
+        return self.request({"type": "hello", "participant": participant, "condition": condition, **fields})
+
+    def step(self, x: Any, u_h: Any, *, theta: Any = None) -> Any:
+        from midle_cli.client import Action
+
+        r = self.request({"type": "step", "t": self.t, "x": x, "u_h": u_h, "theta": theta})
+        self.t += 1
+        return Action(r["t"], r["u_r"], r["u"], r["a"], r["theta_hat"], r["theta_std"], r["compute_ms"], r["watchdog"], r["paused"])
+
+    def end(self, x: Any = None) -> dict[str, Any]:
+        return self.request({"type": "end", "x": x})
+
+
+def reference(store: Store, policy_id: str, seed: int) -> Any:
+    """The rollout evaluate (and simulate --policy --episodes 1 --seed SEED) runs for this policy."""
+    policy = load_policy(store, policy_id)
+    task = policy.task
+    generator = torch.Generator().manual_seed(seed)
+    state, theta0 = task.initial(1, generator, demo=False)
+    spec = {"baseline": policy.info["baseline"], "episodes": 1, "seeds": [seed], "seed": seed, "random_scale": None,
+            "policy": str(policy.artifact.path), "model": str(policy.model), "learner": policy.info["learner"], "alpha": policy.alpha}
+    learner = Learner(task, learner_config(task, None))
+    return rollout(task, learner, baseline_robot(spec, task, theta0), state, theta0, task.steps, policy.alpha, generator)
+
+
+@pytest.mark.parametrize("kind", ["ppo", "mpc"])
+def test_a_live_session_runs_the_robot_and_its_belief_exactly_as_evaluate_does(live_store: LiveStore, kind: str) -> None:
+    store = Store(live_store.root)
+    policy_id = getattr(live_store, kind)
+    hub = Hub(store, load_policy(store, policy_id))
+    task = hub.policy.task
+    played = play(LocalClient(hub), task, learner_config(task, None), "p1", "", seed=4)  # type: ignore[arg-type]
+    traj = reference(store, policy_id, seed=4)
+    assert np.abs(played.theta - traj.theta[0].numpy()).max() <= 1e-6
+    assert np.abs(played.theta_hat - traj.theta_hat[0].numpy()).max() <= 1e-6
+    assert np.abs(played.u - traj.u[0].numpy()).max() <= 1e-12
+    assert played.frames == task.steps
+    # the belief moved with the person's commands: theta^ is not the robot's prior at every step
+    assert np.abs(played.theta_hat[-1] - played.theta_hat[0]).max() > 1e-4
+
+
+def session(live_store: LiveStore, clock: list[float] | None = None, policy: str | None = None, **hello: Any) -> Session:
+    store = Store(live_store.root)
+    now = clock if clock is not None else [0.0]
+    return Session(load_policy(store, policy or live_store.ppo), Hello("p1", **hello), "test", clock=lambda: now[0])
+
+
+def step(s: Session, t: int, x: float = 0.4, u: float = 0.1) -> dict[str, Any]:
+    return s.step(Step(t, np.array([x, 0.0]), np.array([u])))
+
+
+class LoudRobot:
+    """A robot that asks for five times the bound, to test the clamp."""
+
+    def __init__(self, sign: float):
+        self.sign = sign
+
+    def act(self, t: int, state: Any, u_h: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        assert bool(torch.isnan(theta).all())  # a live robot is never given a true theta
+        return torch.full_like(u_h, 5.0 * self.sign)
+
+    def observe(self, *args: Any) -> None:
+        return None
+
+    def belief(self) -> None:
+        return None
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_corrections_are_clamped_to_the_bound_and_the_persons_command_passes_through(live_store: LiveStore, sign: float) -> None:
+    s = session(live_store)
+    s.robot = LoudRobot(sign)  # type: ignore[assignment]
+    bound, alpha = s.task.action_bound, s.policy.alpha
+    reply = step(s, 0, u=0.3)
+    assert reply["a"].tolist() == [sign * bound] and reply["u_r"].tolist() == [0.3 + sign * bound]
+    assert reply["u"].tolist() == [0.3 + alpha * sign * bound]  # u = uH + alpha a: the robot only adds to the person's command
+    assert reply["theta_hat"] is None and reply["theta_std"] is None
+
+
+def test_the_watchdog_zeroes_a_late_steps_correction_and_marks_it(live_store: LiveStore) -> None:
+    clock = [0.0]
+    s, on_time = session(live_store, clock), session(live_store)
+    dt = s.task.dt
+    first, _ = step(s, 0), step(on_time, 0)
+    assert not first["watchdog"] and s.watchdog_due() == pytest.approx(WATCHDOG_DTS * dt)
+    clock[0] += WATCHDOG_DTS * dt * 0.99
+    assert not step(s, 1)["watchdog"] and not step(on_time, 1)["watchdog"]
+    clock[0] += WATCHDOG_DTS * dt * 1.01
+    notice = s.watchdog()
+    assert notice["type"] == "watchdog" and notice["a"].tolist() == [0.0] and s.watchdog_due() is None  # one notice per wait
+    late, reference_reply = step(s, 2, x=0.3, u=-0.2), step(on_time, 2, x=0.3, u=-0.2)
+    assert late["watchdog"] and late["a"].tolist() == [0.0] and late["u"].tolist() == [-0.2]
+    assert np.abs(reference_reply["a"]).max() > 0  # the robot would have corrected
+    assert late["theta_hat"].tolist() == reference_reply["theta_hat"].tolist()  # the belief still saw every step
+    assert not step(s, 3)["watchdog"]  # the next on-time step is corrected again
+
+
+def test_pause_resume_and_stop(live_store: LiveStore) -> None:
+    clock = [0.0]
+    s = session(live_store, clock)
+    step(s, 0)
+    assert s.control("pause") == {"type": "paused", "t": 1}
+    clock[0] += 100.0  # a long pause is no watchdog
+    paused = step(s, 1, u=0.25)
+    assert paused["paused"] and not paused["watchdog"] and paused["a"].tolist() == [0.0] and paused["u"].tolist() == [0.25]
+    assert s.watchdog_due() is None
+    clock[0] += 100.0
+    assert s.control("resume") == {"type": "resumed", "t": 2}
+    resumed = step(s, 2)
+    assert not resumed["paused"] and not resumed["watchdog"] and np.abs(resumed["a"]).max() > 0
+    assert s.control("stop") == {"type": "stopped", "session": "test", "frames": 2}  # the last step's frame has no next state
+    with pytest.raises(ProtocolError, match="session test is over; fix: send hello") as caught:
+        s.handle(Step(3, np.array([0.4, 0.0]), np.array([0.1])))
+    assert caught.value.code == "bad_state"
+
+
+def test_a_bad_step_is_answered_and_the_session_goes_on_unchanged(live_store: LiveStore) -> None:
+    clean, noisy = session(live_store), session(live_store)
+    hub = Hub(Store(live_store.root), noisy.policy)
+    talk = Conversation(hub)
+    assert talk.answer('{"type": "hello", "participant": "p1"}')["type"] == "ready"
+    answers = [talk.answer(text) for text in (
+        '{"type": "step", "t": 0, "x": [0.4, NaN], "u_h": [0.1]}', '{"type": "step", "t": 0, "x": [0.4], "u_h": [0.1]}',
+        '{"type": "step", "t": 1, "x": [0.4, 0.0], "u_h": [0.1]}', '{"type": "hello", "participant": "p2"}', "{{")]
+    assert [a["code"] for a in answers] == ["non_finite", "bad_shape", "bad_state", "bad_state", "bad_encoding"]
+    assert "expects t=0" in answers[2]["message"] and not any(a["fatal"] for a in answers)
+    for t, x in enumerate((0.4, 0.35, 0.3)):
+        good = talk.answer(json.dumps({"type": "step", "t": t, "x": [x, 0.0], "u_h": [0.1]}))
+        assert good["theta_hat"].tolist() == step(clean, t, x=x)["theta_hat"].tolist()
+    assert talk.answer('{"type": "end", "x": [0.3, 0.0]}') == {"type": "ended", "session": talk.hub.run.path.name + "-s001", "frames": 3}
+
+
+def test_a_robot_that_fails_ends_its_session_and_the_server_goes_on(live_store: LiveStore) -> None:
+    hub = Hub(Store(live_store.root), load_policy(Store(live_store.root), live_store.ppo))
+    talk = Conversation(hub)
+    talk.answer('{"type": "hello", "participant": "p1"}')
+    assert talk.session is not None
+    talk.session.robot.act = lambda *a: (_ for _ in ()).throw(RuntimeError("singular"))  # type: ignore[method-assign]
+    failed = talk.answer('{"type": "step", "t": 0, "x": [0.4, 0.0], "u_h": [0.1]}')
+    assert failed["code"] == "robot_failed" and failed["fatal"] and "RuntimeError: singular" in failed["message"]
+    assert talk.session is None and hub.ended == 1
+    assert talk.answer('{"type": "hello", "participant": "p2"}')["type"] == "ready"
+
+
+def test_the_belief_std_is_the_command_filters_and_the_prior_is_checked(live_store: LiveStore) -> None:
+    for policy in (live_store.ppo, live_store.mpc):
+        s = session(live_store, policy=policy)
+        first = step(s, 0)
+        assert first["theta_std"] is not None and (first["theta_std"] > 0).all()
+        later = [step(s, t)["theta_std"] for t in range(1, 6)][-1]
+        assert (later <= first["theta_std"] + 1e-12).all()  # commands only ever narrow the filter's belief
+    with pytest.raises(ProtocolError, match=r"hello.theta_0 \[5.0\] is outside the task's bounds") as caught:
+        session(live_store, theta_0=np.array([5.0]))
+    assert caught.value.code == "bad_value"
+
+
+def test_an_oracle_cannot_be_served(live_store: LiveStore, cli: Any) -> None:
+    with pytest.raises(UsageError, match=r"is an oracle: its robot reads the person's true theta"):
+        load_policy(Store(live_store.root), live_store.oracle)
+    result = cli("serve", "--policy", live_store.oracle, "--store", str(live_store.root))
+    assert result.exit_code == 2 and "is an oracle" in result.stderr and "Traceback" not in result.stderr
