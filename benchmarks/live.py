@@ -63,10 +63,11 @@ def _server(store: Path, policy: str) -> Iterator[str]:
         proc.wait(timeout=120)
 
 
-def _sessions(url: str, count: int, seed: int, realtime: bool, steps: int | None = None) -> list[Any]:
+def _sessions(url: str, count: int, seed: int, realtime: bool, steps: int | None = None,
+              opened: Callable[[], object] | None = None) -> list[Any]:
     from midle_cli.serve.drive import drive
 
-    return drive(url, sessions=count, seed=seed, realtime=realtime, steps=steps)
+    return drive(url, sessions=count, seed=seed, realtime=realtime, steps=steps, timeout=600.0, opened=opened)
 
 
 def _percentiles(prefix: str, values: np.ndarray) -> dict[str, float]:
@@ -74,40 +75,67 @@ def _percentiles(prefix: str, values: np.ndarray) -> dict[str, float]:
             f"{prefix}_max": float(values.max())}
 
 
-def _together(url: str, people: int, seed: int) -> tuple[list[Any], float]:
-    """``people`` participants at once, each in real time (one step per task.dt); returns their sessions and the wall time."""
+def _together(url: str, people: int, seed: int, dt: float) -> tuple[list[Any], float]:
+    """``people`` participants at once, each in real time (one step per task.dt), once every session is open (a hello
+    builds its robot: it is not timed), participant i's steps a share i / people of dt after the first's, as people who
+    started apart; returns their sessions and the steps' wall time."""
     out: list[Any] = [None] * people
-    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, _sessions(url, 1, seed + i, True)[0])) for i in range(people)]
-    start = time.perf_counter()
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(people + 1)
+
+    def one(i: int) -> None:
+        try:
+            out[i] = _sessions(url, 1, seed + i, True, opened=lambda: (barrier.wait(), time.sleep(i * dt / people)))[0]
+        except BaseException as exc:  # noqa: BLE001 - raised in the main thread below
+            errors.append(exc)
+            barrier.abort()
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(people)]
     for thread in threads:
         thread.start()
+    barrier.wait()
+    start = time.perf_counter()
     for thread in threads:
         thread.join()
+    if errors:
+        raise errors[0]
     return out, time.perf_counter() - start
 
 
 def _breakdown(store: Path, policy: str, steps: int = 160) -> dict[str, float]:
-    """In this process, one session's robot with its belief update (observe) and its correction (act) timed apart."""
+    """In this process, one session's robot with its belief update (observe) and its correction (act) timed apart (CPU)."""
     import torch
 
     from midle_cli.artifacts import Store
-    from midle_cli.learners import Learner, learner_config
-    from midle_cli.serve.protocol import Hello, Step
+    from midle_cli.serve.protocol import Hello
     from midle_cli.serve.robot import load_policy
     from midle_cli.serve.session import Session
 
-    torch.set_num_threads(1)
-    session = Session(load_policy(Store(store), policy), Hello("bench"), "bench")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the server runs its sessions
+    try:
+        return _timed_session(Session(load_policy(Store(store), policy), Hello("bench"), "bench"), steps)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _timed_session(session: Any, steps: int) -> dict[str, float]:
+    """A session played in this process by the task's default learner, its robot's observe and act timed apart."""
+    import torch
+
+    from midle_cli.learners import Learner, learner_config
+    from midle_cli.serve.protocol import Step
+
     spent: dict[str, list[float]] = {"observe": [], "act": []}
     for name in spent:
         original = getattr(session.robot, name)
 
         def timed(*args: Any, _f: Callable[..., Any] = original, _n: str = name) -> Any:
-            began = time.perf_counter()
+            began = time.thread_time()  # CPU time: what the part costs, however busy the cores are
             try:
                 return _f(*args)
             finally:
-                spent[_n].append(1000.0 * (time.perf_counter() - began))
+                spent[_n].append(1000.0 * (time.thread_time() - began))
 
         setattr(session.robot, name, timed)
     task = session.task
@@ -122,31 +150,39 @@ def _breakdown(store: Path, policy: str, steps: int = 160) -> dict[str, float]:
         next_state = task.advance(state, task.next_state(state, u))
         ls = learner.update(ls, state, u_h, u, next_state.x)
         state = next_state
-    return {"live_ppo_filter_observe_ms_p50": float(np.median(spent["observe"][1:])),
-            "live_ppo_filter_act_ms_p50": float(np.median(spent["act"][1:]))}
+    return {"live_ppo_filter_observe_cpu_ms_p50": float(np.median(spent["observe"][1:])),
+            "live_ppo_filter_act_cpu_ms_p50": float(np.median(spent["act"][1:]))}
 
 
 def live() -> dict[str, Any]:
     """The three figures, each from a fresh server process on the same store."""
+    from midle_cli.tasks.robot_arm import RobotArm
+
     out: dict[str, Any] = {"live_load_avg_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "store"
         ids = {key: _midle(argv, store)["artifact"]["id"] for key, argv in ARM_POLICIES}
+        print(f"live: store built ({', '.join(f'{k} {v}' for k, v in ids.items())})", file=sys.stderr, flush=True)
         with _server(store, ids["ppo"]) as url:
             one = _sessions(url, 5, seed=0, realtime=False)
         out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms[1:] for s in one]))
         out |= _percentiles("live_ppo_filter_round_trip_ms", np.concatenate([s.round_trip_ms[1:] for s in one]))
+        out |= _percentiles("live_ppo_filter_cpu_ms", np.concatenate([s.cpu_ms[1:] for s in one]))
         out["live_ppo_filter_steps"] = sum(len(s.compute_ms) - 1 for s in one)
         out["live_ppo_filter_first_step_ms_max"] = max(float(s.compute_ms[0]) for s in one)  # a session's first step, left out above
         out |= _breakdown(store, ids["ppo"])
+        print(f"live: one person, PPO + filter: {out}", file=sys.stderr, flush=True)
         with _server(store, ids["ppo"]) as url:
-            eight, wall = _together(url, 8, seed=100)
+            eight, wall = _together(url, 8, seed=100, dt=RobotArm().dt)
         out |= _percentiles("live_eight_ppo_compute_ms", np.concatenate([s.compute_ms[1:] for s in eight]))
         out |= _percentiles("live_eight_ppo_round_trip_ms", np.concatenate([s.round_trip_ms[1:] for s in eight]))
+        out |= _percentiles("live_eight_ppo_cpu_ms", np.concatenate([s.cpu_ms[1:] for s in eight]))
         out["live_eight_ppo_steps_per_s"] = sum(len(s.compute_ms) for s in eight) / wall
+        print(f"live: eight at once: {out}", file=sys.stderr, flush=True)
         with _server(store, ids["mpc"]) as url:
             planned = _sessions(url, 1, seed=0, realtime=False, steps=12)
         out |= _percentiles("live_planner_compute_ms", planned[0].compute_ms[1:])
+        out |= _percentiles("live_planner_cpu_ms", planned[0].cpu_ms[1:])
         out["live_planner_steps"] = len(planned[0].compute_ms) - 1
     out["live_load_avg_end"] = os.getloadavg()[0]
     out["live_cores"] = os.cpu_count() or 0

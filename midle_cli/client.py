@@ -51,6 +51,7 @@ class Action(NamedTuple):
     compute_ms: float  # the server's compute for this step
     watchdog: bool  # the step came more than 2 dt after the last reply: no correction
     paused: bool
+    cpu_ms: float = float("nan")  # the CPU time the server's thread spent on it (on busy cores less than compute_ms)
 
 
 def _packable(value: Any) -> Any:
@@ -72,7 +73,7 @@ class Client:
     """One connection to a server; sessions run one after another on it (hello ... end)."""
 
     def __init__(self, url: str = "ws://127.0.0.1:8765", *, token: str | None = None, encoding: str = "msgpack",
-                 timeout: float = 10.0):
+                 timeout: float = 30.0):
         if encoding not in ("msgpack", "json"):
             raise ValueError(f"encoding must be msgpack or json, got {encoding!r}")
         headers = {"Authorization": f"Bearer {token}"} if token else None
@@ -124,7 +125,7 @@ class Client:
         r = self.request(message)
         self.t += 1
         return Action(int(r["t"]), r["u_r"], r["u"], r["a"], r.get("theta_hat"), r.get("theta_std"), float(r["compute_ms"]),
-                      bool(r["watchdog"]), bool(r["paused"]))
+                      bool(r["watchdog"]), bool(r["paused"]), float(r.get("cpu_ms", float("nan"))))
 
     def pause(self) -> dict[str, Any]:
         """No corrections until resume (the steps still go to the robot's belief)."""

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
-from live_data import LiveStore, serving
+from live_data import LANDER_STEPS, LiveStore, serving
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
@@ -151,3 +151,21 @@ def test_the_next_start_recovers_a_killed_run_first(live_store: LiveStore) -> No
     (found,) = result["recovered"]
     assert found["frames"] == 2 and found["episodes"] == 1
     assert result["demos"] is None  # the new run's session had no frame
+
+
+def test_a_live_study_of_both_conditions_is_read_by_report_unchanged(live_store: LiveStore, cli: Any) -> None:
+    store = Store(live_store.root)
+    with serving(store, policy=live_store.ppo, max_sessions=6) as (url, _, outcome):
+        for condition in ("active-teaching", "no-teaching"):
+            drive(url, sessions=3, seed=0, condition=condition)
+        result = outcome.get(timeout=120)
+    live = result["demos"]["artifact"]["id"]
+    data = demos_io.read(store.load("demos", live).path)
+    control = np.repeat(np.asarray(data.episodes["condition"]) == "no-teaching", data.episodes["length"])
+    assert control.sum() == 3 * LANDER_STEPS and (data.frames["assist.action"][control] == data.frames["action"][control]).all()  # uR = uH
+    assert (data.frames["assist.action"][~control] != data.frames["action"][~control]).any()
+    assert "assist.theta_hat" in data.frames  # the robot's belief is recorded in both arms
+    reported = cli("report", "--demos", live, "--model", live_store.model, "--format", "json", "--store", str(live_store.root), "--json")
+    assert reported.exit_code == 0, reported.stderr
+    study = json.loads(reported.stdout)["user_study"]
+    assert study["status"] == "analysed" and study["strategies"] == ["active-teaching", "no-teaching"] and study["units"] == 12

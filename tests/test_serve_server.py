@@ -146,3 +146,50 @@ def test_the_watchdog_sends_its_notice_when_no_step_comes_and_marks_the_late_ste
         stop.set()
         thread.join(timeout=60)
         hub.release()
+
+
+def test_drive_plays_sessions_from_the_command_line_and_names_a_server_it_cannot_reach(live_store: LiveStore, cli: Any) -> None:
+    with serving(Store(live_store.root), policy=live_store.ppo, max_sessions=2) as (url, _, outcome):
+        result = cli("drive", "--url", url, "--sessions", "2", "--seed", "5", "--steps", "4", "--encoding", "json", "--json")
+        assert result.exit_code == 0, result.stderr
+        assert outcome.get(timeout=120)["demos"]["frames"] == 8
+    sessions = json.loads(result.stdout)["sessions"]
+    assert [(s["participant"], s["seed"], s["frames"]) for s in sessions] == [("sim-5", 5, 4), ("sim-6", 6, 4)]
+    gone = cli("drive", "--url", url, "--sessions", "1")
+    assert gone.exit_code == 2 and f"cannot connect to {url}" in gone.stderr and "start `midle serve` there" in gone.stderr
+    from midle_cli.serve.drive import learner_settings
+    from midle_cli.tasks.lunar_lander import LunarLander
+
+    assert learner_settings(LunarLander(), "threshold", ["learner.epsilon=0.01"]).epsilon == 0.01
+    with pytest.raises(UsageError, match=r"--set learner.speed=2: expected learner.KEY=VALUE with KEY one of epsilon, eta"):
+        learner_settings(LunarLander(), None, ["learner.speed=2"])
+
+
+def test_a_port_in_use_is_a_usage_error(live_store: LiveStore) -> None:
+    import socket
+    import threading
+
+    from midle_cli.serve.robot import load_policy
+    from midle_cli.serve.server import Hub, run_websocket
+
+    store = Store(live_store.root)
+    hub = Hub(store, load_policy(store, live_store.ppo))
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(UsageError, match=rf"cannot listen on 127.0.0.1:{port}: .*fix: another --port"):
+            run_websocket(hub, "127.0.0.1", port, None, threading.Event(), lambda url: None)
+    hub.release()
+
+
+def test_the_protocol_page_lists_every_error_code_and_message() -> None:
+    from midle_cli.serve.protocol import CODES, FIELDS
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "live.md").read_text()
+    errors = page.split("### Error replies", 1)[1].split("\n## ", 1)[0]
+    assert [code for code in CODES if f"| `{code}` |" not in errors] == []
+    messages = page.split("### Messages", 1)[1].split("### Error replies", 1)[0]
+    for kind, fields in FIELDS.items():
+        row = next(line for line in messages.splitlines() if line.startswith("| `") and f"`{kind}`" in line.split("|")[1])
+        assert all(f"`{f}`" in row for f in fields - {"type"}), (kind, row)

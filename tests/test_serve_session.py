@@ -11,7 +11,7 @@ import torch
 from live_data import LiveStore
 
 from midle_cli.artifacts import Store
-from midle_cli.errors import UsageError
+from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.rollout import rollout
 from midle_cli.serve.drive import play
@@ -43,7 +43,7 @@ class LocalClient:
 
         r = self.request({"type": "step", "t": self.t, "x": x, "u_h": u_h, "theta": theta})
         self.t += 1
-        return Action(r["t"], r["u_r"], r["u"], r["a"], r["theta_hat"], r["theta_std"], r["compute_ms"], r["watchdog"], r["paused"])
+        return Action(r["t"], r["u_r"], r["u"], r["a"], r["theta_hat"], r["theta_std"], r["compute_ms"], r["watchdog"], r["paused"], r["cpu_ms"])
 
     def end(self, x: Any = None) -> dict[str, Any]:
         return self.request({"type": "end", "x": x})
@@ -178,6 +178,12 @@ def test_a_robot_that_fails_ends_its_session_and_the_server_goes_on(live_store: 
     assert failed["code"] == "robot_failed" and failed["fatal"] and "RuntimeError: singular" in failed["message"]
     assert talk.session is None and hub.ended == 1
     assert talk.answer('{"type": "hello", "participant": "p2"}')["type"] == "ready"
+    assert talk.session is not None and talk.session.log is not None
+    talk.session.log.append = lambda record: (_ for _ in ()).throw(ArtifactError("cannot write the session log: disk full"))  # type: ignore[method-assign]
+    lost = talk.answer('{"type": "step", "t": 0, "x": [0.4, 0.0], "u_h": [0.1]}')
+    assert lost["code"] == "server_failed" and lost["fatal"] and "disk full" in lost["message"]
+    assert talk.session is None and hub.ended == 2
+    assert talk.answer('{"type": "hello", "participant": "p3"}')["type"] == "ready"  # the server goes on
 
 
 def test_the_belief_std_is_the_command_filters_and_the_prior_is_checked(live_store: LiveStore) -> None:

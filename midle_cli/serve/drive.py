@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -36,6 +37,7 @@ class Played(NamedTuple):
     x: np.ndarray  # (T + 1, n) the states, the final one included
     u: np.ndarray  # (T, m) executed commands
     compute_ms: np.ndarray  # (T,) the server's compute per step
+    cpu_ms: np.ndarray  # (T,) the server thread's CPU time per step
     round_trip_ms: np.ndarray  # (T,) from sending the step to its answer, as the participant measured it
     frames: int  # frames the server reported at the end
 
@@ -53,14 +55,19 @@ def task_of(ready: dict[str, Any]) -> Task:
 
 
 def play(client: Client, task: Task, cfg: LearnerConfig, participant: str, condition: str, seed: int,
-         steps: int | None = None, realtime: bool = False) -> Played:
-    """Play one session: hello, one step per control period of the learner under the robot's corrections, end."""
+         steps: int | None = None, realtime: bool = False, opened: Callable[[], object] | None = None) -> Played:
+    """Play one session: hello, one step per control period of the learner under the robot's corrections, end.
+
+    ``opened`` is called once the session is open, before its first step (several participants can start together).
+    """
     ready = client.hello(participant, condition, seed=seed, learner=cfg.name)
+    if opened is not None:
+        opened()
     learner = Learner(task, cfg)
     generator = torch.Generator().manual_seed(seed)
     state, theta0 = task.initial(1, generator, demo=False)
     ls = learner.init(theta0)
-    rows: dict[str, list[Any]] = {k: [] for k in ("theta", "theta_hat", "x", "u", "compute_ms", "round_trip_ms")}
+    rows: dict[str, list[Any]] = {k: [] for k in ("theta", "theta_hat", "x", "u", "compute_ms", "cpu_ms", "round_trip_ms")}
     tick = time.monotonic()
     for _ in range(task.steps if steps is None else steps):
         u_h = learner.act(ls, state, generator)
@@ -69,8 +76,9 @@ def play(client: Client, task: Task, cfg: LearnerConfig, participant: str, condi
         rows["round_trip_ms"].append(1000.0 * (time.perf_counter() - sent))
         u = torch.as_tensor(action.u, dtype=torch.float64)[None]
         next_state = task.advance(state, task.next_state(state, u))
-        for key, value in (("theta", ls.theta[0].numpy()), ("x", state.x[0].numpy()), ("u", action.u), ("compute_ms", action.compute_ms),
-                           ("theta_hat", np.full(task.layout.dim, np.nan) if action.theta_hat is None else action.theta_hat)):
+        hat = np.full(task.layout.dim, np.nan) if action.theta_hat is None else action.theta_hat
+        for key, value in (("theta", ls.theta[0].numpy()), ("x", state.x[0].numpy()), ("u", action.u), ("theta_hat", hat),
+                           ("compute_ms", action.compute_ms), ("cpu_ms", action.cpu_ms)):
             rows[key].append(value)
         ls = learner.update(ls, state, u_h, u, next_state.x)
         state = next_state
@@ -81,7 +89,7 @@ def play(client: Client, task: Task, cfg: LearnerConfig, participant: str, condi
     rows["x"].append(state.x[0].numpy())
     arrays = {k: np.asarray(v, dtype=np.float64) for k, v in rows.items()}
     return Played(str(ready["session"]), participant, seed, arrays["theta"], arrays["theta_hat"], arrays["x"], arrays["u"],
-                  arrays["compute_ms"], arrays["round_trip_ms"], int(ended["frames"]))
+                  arrays["compute_ms"], arrays["cpu_ms"], arrays["round_trip_ms"], int(ended["frames"]))
 
 
 def learner_settings(task: Task, name: str | None, sets: list[str]) -> LearnerConfig:
@@ -103,14 +111,17 @@ def learner_settings(task: Task, name: str | None, sets: list[str]) -> LearnerCo
 
 def drive(url: str, *, sessions: int, seed: int, learner: str | None = None, sets: list[str] | None = None, steps: int | None = None,
           participant: str = "sim", condition: str = "", realtime: bool = False, token: str | None = None,
-          encoding: str = "msgpack") -> list[Played]:
-    """Play ``sessions`` sessions one after another on one connection, session i seeded ``seed + i``."""
+          encoding: str = "msgpack", timeout: float = 60.0, opened: Callable[[], object] | None = None) -> list[Played]:
+    """Play ``sessions`` sessions one after another on one connection, session i seeded ``seed + i``.
+
+    ``timeout`` bounds the wait for each answer (a hello builds the session's robot); ``opened`` is passed to ``play``.
+    """
     if sessions < 1 or (steps is not None and steps < 1):
         raise UsageError(f"--sessions and --steps must be >= 1, got {sessions} and {steps}")
     if encoding not in ("msgpack", "json"):
         raise UsageError(f"--encoding must be msgpack or json, got {encoding!r}")
     try:
-        client = Client(url, token=token, encoding=encoding)
+        client = Client(url, token=token, encoding=encoding, timeout=timeout)
     except (OSError, InvalidURI, InvalidHandshake, TimeoutError) as exc:
         refused = isinstance(exc, InvalidStatus) and exc.response.status_code == 401
         raise UsageError(f"cannot connect to {url}: {'the server refused the token' if refused else exc}; "
@@ -121,7 +132,7 @@ def drive(url: str, *, sessions: int, seed: int, learner: str | None = None, set
             task = task_of(client.describe())
             cfg = learner_settings(task, learner, sets or [])
             for i in range(sessions):
-                played.append(play(client, task, cfg, f"{participant}-{seed + i}", condition, seed + i, steps, realtime))
+                played.append(play(client, task, cfg, f"{participant}-{seed + i}", condition, seed + i, steps, realtime, opened))
     except ServerError as exc:
         raise InvalidInputError(f"the server at {url} answered {exc}") from None
     except (ConnectionClosed, TimeoutError) as exc:

@@ -38,9 +38,10 @@ CODES = {
     "bad_state": "a message the session cannot take now: a step before hello, a second hello, t out of order, a step after stop",
     "unauthorized": "no or a wrong token (WebSocket handshake, answered with HTTP 401 before any message)",
     "robot_failed": "the robot's policy or belief failed on this step; the session ends, the server goes on",
+    "server_failed": "the server could not open or record the session (a policy removed, a disk full); the session ends",
 }
 """Every error code an ``error`` reply may carry, and what it means."""
-FATAL = frozenset({"unauthorized", "robot_failed"})
+FATAL = frozenset({"unauthorized", "robot_failed", "server_failed"})
 """Codes after which the session does not go on."""
 
 

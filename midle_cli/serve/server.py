@@ -92,6 +92,13 @@ class Conversation:
             return session.handle(message)
         except ProtocolError as exc:
             return exc.reply()
+        except Exception as exc:  # noqa: BLE001 - a store or log that fails ends this session, never the server
+            failed = self.session
+            if failed is not None and not failed.closed:
+                failed.closed = True  # its log cannot be trusted to take an end record: what it holds is kept
+                if failed.log is not None:
+                    failed.log.close()
+            return ProtocolError("server_failed", f"{type(exc).__name__}: {str(exc)[:200]}; the session is over").reply()
         finally:
             if session is not None and session.closed and self.session is session:
                 self.session = None

@@ -7,7 +7,10 @@ correction is clamped to the task's bound; the person's command always passes th
 robot only adds, u_t = uH_t + alpha a_t (uR_t = uH_t + a_t). While paused, and for a step that
 comes more than 2 dt after the last reply (the watchdog), the correction applied is zero and the
 frame is marked; the robot still sees the step, so its belief stays current. ``stop`` ends the
-session at once; ``end`` ends it with the final state, which completes the last frame.
+session at once; ``end`` ends it with the final state, which completes the last frame. In a
+session whose condition names the no-teaching strategy (a study's control) no correction is ever
+applied, as Passive Learn's robot does, while the robot's belief still follows the person: one
+server runs both arms of a study, and both record theta^_t.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.serve.protocol import PROTOCOL, Control, Dims, End, Hello, Message, ProtocolError, Step
 from midle_cli.serve.robot import LivePolicy, belief_std, robot
 from midle_cli.tasks import TaskState
+from midle_cli.teaching.study import NO, parse_condition
 
 WATCHDOG_DTS = 2.0
 """A step later than this many control periods after the last reply gets no correction (the watchdog)."""
@@ -67,6 +71,7 @@ class Session:
             raise ProtocolError("bad_value", f"hello.theta_0 {prior.tolist()} is outside the task's bounds for {', '.join(outside)} "
                                              f"(low {list(layout.low)}, high {list(layout.high)})")
         self.theta0 = torch.as_tensor(prior, dtype=torch.float64)[None]  # (1, d)
+        self.teaching = parse_condition(hello.condition)[0] != NO  # a study's no-teaching condition: no correction is applied
         self.robot = robot(policy, self.theta0, hello.seed or 0)
         self.unknown = torch.full_like(self.theta0, float("nan"))  # the truth the robot is given: none
         self.start, _ = task.initial(1, torch.Generator().manual_seed(0), demo=False)  # an evaluation start's phase and goal
@@ -82,8 +87,9 @@ class Session:
                       "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
     def ready(self) -> dict[str, Any]:
-        """The reply to hello: the description, the session's id and the prior theta_0 its robot starts from."""
-        return {**description(self.policy), "type": "ready", "session": self.id, "theta_0": self.theta0[0].tolist()}
+        """The reply to hello: the description, the session's id, the prior theta_0 its robot starts from, and whether it teaches."""
+        return {**description(self.policy), "type": "ready", "session": self.id, "theta_0": self.theta0[0].tolist(),
+                "teaching": self.teaching}
 
     def handle(self, message: Message) -> dict[str, Any]:
         """The reply to one message of this session (a ProtocolError for one it cannot take)."""
@@ -99,7 +105,7 @@ class Session:
 
     def step(self, s: Step) -> dict[str, Any]:
         """The robot's correction for step t, after the previous frame was completed with x_t."""
-        arrived, began = self.clock(), time.perf_counter()
+        arrived, began, cpu = self.clock(), time.perf_counter(), time.thread_time()
         if s.t != self.t:
             raise ProtocolError("bad_state", f"step t={s.t} out of order: session {self.id} expects t={self.t}")
         late = self.last_reply is not None and not self.paused and arrived - self.last_reply > WATCHDOG_DTS * self.task.dt
@@ -117,14 +123,14 @@ class Session:
         if not bool(torch.isfinite(a).all()):
             self.close("failed")
             raise ProtocolError("robot_failed", f"the robot's correction at step {s.t} is not finite; session {self.id} is over")
-        applied = torch.zeros_like(a) if self.paused or late else a
+        applied = a if self.teaching and not (self.paused or late) else torch.zeros_like(a)
         u = u_h + self.policy.alpha * applied
         self.pending = Pending(state, u_h, u)
         u_r, hat = (u_h + applied)[0].numpy(), None if belief is None else belief[0].to(torch.float64).numpy()
         spread = None if std is None else std[0].numpy()
-        compute_ms = 1000.0 * (time.perf_counter() - began)
+        compute_ms, cpu_ms = 1000.0 * (time.perf_counter() - began), 1000.0 * (time.thread_time() - cpu)
         reply = {"type": "action", "t": s.t, "u_r": u_r, "u": u[0].numpy(), "a": applied[0].numpy(), "theta_hat": hat,
-                 "theta_std": spread, "compute_ms": compute_ms, "watchdog": late, "paused": self.paused}
+                 "theta_std": spread, "compute_ms": compute_ms, "cpu_ms": cpu_ms, "watchdog": late, "paused": self.paused}
         self._record({"e": "step", "t": s.t, "x": s.x.tolist(), "goal": state.goal[0].tolist(), "u_h": s.u_h.tolist(),
                       "a": applied[0].tolist(), "proposed": a[0].tolist(), "u_r": u_r.tolist(), "u": u[0].tolist(),
                       "theta_hat": None if hat is None else hat.tolist(), "theta_std": None if spread is None else spread.tolist(),
