@@ -11,15 +11,15 @@ import torch
 from live_data import LiveStore
 
 from midle_cli.artifacts import Store
+from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
-from midle_cli.learners import Learner, learner_config
-from midle_cli.rollout import rollout
+from midle_cli.learners import learner_config
 from midle_cli.serve.drive import play
 from midle_cli.serve.protocol import Hello, ProtocolError, Step, encode
 from midle_cli.serve.robot import load_policy
 from midle_cli.serve.server import Conversation, Hub
 from midle_cli.serve.session import WATCHDOG_DTS, Session
-from midle_cli.stages.baseline_robots import baseline_robot
+from midle_cli.stages.evaluate import run_job
 
 
 class LocalClient:
@@ -49,16 +49,14 @@ class LocalClient:
         return self.request({"type": "end", "x": x})
 
 
-def reference(store: Store, policy_id: str, seed: int) -> Any:
-    """The rollout evaluate (and simulate --policy --episodes 1 --seed SEED) runs for this policy."""
+def reference(store: Store, policy_id: str, seed: int) -> dict[str, np.ndarray]:
+    """Evaluate's own rollout of this policy's baseline for one episode of ``seed``: its per-step columns."""
     policy = load_policy(store, policy_id)
     task = policy.task
-    generator = torch.Generator().manual_seed(seed)
-    state, theta0 = task.initial(1, generator, demo=False)
-    spec = {"baseline": policy.info["baseline"], "episodes": 1, "seeds": [seed], "seed": seed, "random_scale": None,
-            "policy": str(policy.artifact.path), "model": str(policy.model), "learner": policy.info["learner"], "alpha": policy.alpha}
-    learner = Learner(task, learner_config(task, None))
-    return rollout(task, learner, baseline_robot(spec, task, theta0), state, theta0, task.steps, policy.alpha, generator)
+    spec = {"baseline": policy.info["baseline"], "seed": seed, "seeds": [seed], "episodes": 1, "task": TaskRecord.of(task).to_json(),
+            "learner": learner_config(task, None).to_json(), "alpha": policy.alpha, "physics": "linear", "random_scale": None,
+            "policy": str(policy.artifact.path), "model": str(policy.model)}
+    return run_job(spec)
 
 
 @pytest.mark.parametrize("kind", ["ppo", "mpc"])
@@ -68,10 +66,10 @@ def test_a_live_session_runs_the_robot_and_its_belief_exactly_as_evaluate_does(l
     hub = Hub(store, load_policy(store, policy_id))
     task = hub.policy.task
     played = play(LocalClient(hub), task, learner_config(task, None), "p1", "", seed=4)  # type: ignore[arg-type]
-    traj = reference(store, policy_id, seed=4)
-    assert np.abs(played.theta - traj.theta[0].numpy()).max() <= 1e-6
-    assert np.abs(played.theta_hat - traj.theta_hat[0].numpy()).max() <= 1e-6
-    assert np.abs(played.u - traj.u[0].numpy()).max() <= 1e-12
+    rows = reference(store, policy_id, seed=4)
+    assert np.abs(played.theta - rows["theta"]).max() <= 1e-6
+    assert np.abs(played.theta_hat - rows["theta_hat"]).max() <= 1e-6
+    assert np.abs(played.u - rows["u"]).max() <= 1e-12
     assert played.frames == task.steps
     # the belief moved with the person's commands: theta^ is not the robot's prior at every step
     assert np.abs(played.theta_hat[-1] - played.theta_hat[0]).max() > 1e-4
