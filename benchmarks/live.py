@@ -5,9 +5,8 @@ policy that tracks theta with the command filter (target p99 <= 5 ms), eight peo
 at 5 Hz (target p99 <= 50 ms on 2 cores), and one person with today's planner (default
 teach.mpc settings through f_phi). ``compute_ms`` is what the server reports per step: from the
 step's arrival to its reply, the belief update and the correction (under load, the wait for
-the interpreter too); ``round_trip_ms`` is the client's, loopback and encoding included. Each
-session's first step (first calls of its fresh robot) is left out of the percentiles and kept
-apart. The
+the interpreter too); ``round_trip_ms`` is the client's, loopback and encoding included; every
+step counts (the server pays its first calls before it serves). The
 machine's load average is recorded beside them: on shared cores the figures are only
 comparable with numbers measured right before or after.
 """
@@ -150,8 +149,8 @@ def _timed_session(session: Any, steps: int) -> dict[str, float]:
         next_state = task.advance(state, task.next_state(state, u))
         ls = learner.update(ls, state, u_h, u, next_state.x)
         state = next_state
-    return {"live_ppo_filter_observe_cpu_ms_p50": float(np.median(spent["observe"][1:])),
-            "live_ppo_filter_act_cpu_ms_p50": float(np.median(spent["act"][1:]))}
+    return {"live_ppo_filter_observe_cpu_ms_p50": float(np.median(spent["observe"][1:])),  # the first call of each, in this
+            "live_ppo_filter_act_cpu_ms_p50": float(np.median(spent["act"][1:]))}  # process, pays for first calls
 
 
 def live() -> dict[str, Any]:
@@ -165,25 +164,24 @@ def live() -> dict[str, Any]:
         print(f"live: store built ({', '.join(f'{k} {v}' for k, v in ids.items())})", file=sys.stderr, flush=True)
         with _server(store, ids["ppo"]) as url:
             one = _sessions(url, 5, seed=0, realtime=False)
-        out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms[1:] for s in one]))
-        out |= _percentiles("live_ppo_filter_round_trip_ms", np.concatenate([s.round_trip_ms[1:] for s in one]))
-        out |= _percentiles("live_ppo_filter_cpu_ms", np.concatenate([s.cpu_ms[1:] for s in one]))
-        out["live_ppo_filter_steps"] = sum(len(s.compute_ms) - 1 for s in one)
-        out["live_ppo_filter_first_step_ms_max"] = max(float(s.compute_ms[0]) for s in one)  # a session's first step, left out above
+        out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms for s in one]))
+        out |= _percentiles("live_ppo_filter_round_trip_ms", np.concatenate([s.round_trip_ms for s in one]))
+        out |= _percentiles("live_ppo_filter_cpu_ms", np.concatenate([s.cpu_ms for s in one]))
+        out["live_ppo_filter_steps"] = sum(len(s.compute_ms) for s in one)
         out |= _breakdown(store, ids["ppo"])
         print(f"live: one person, PPO + filter: {out}", file=sys.stderr, flush=True)
         with _server(store, ids["ppo"]) as url:
             eight, wall = _together(url, 8, seed=100, dt=RobotArm().dt)
-        out |= _percentiles("live_eight_ppo_compute_ms", np.concatenate([s.compute_ms[1:] for s in eight]))
-        out |= _percentiles("live_eight_ppo_round_trip_ms", np.concatenate([s.round_trip_ms[1:] for s in eight]))
-        out |= _percentiles("live_eight_ppo_cpu_ms", np.concatenate([s.cpu_ms[1:] for s in eight]))
+        out |= _percentiles("live_eight_ppo_compute_ms", np.concatenate([s.compute_ms for s in eight]))
+        out |= _percentiles("live_eight_ppo_round_trip_ms", np.concatenate([s.round_trip_ms for s in eight]))
+        out |= _percentiles("live_eight_ppo_cpu_ms", np.concatenate([s.cpu_ms for s in eight]))
         out["live_eight_ppo_steps_per_s"] = sum(len(s.compute_ms) for s in eight) / wall
         print(f"live: eight at once: {out}", file=sys.stderr, flush=True)
         with _server(store, ids["mpc"]) as url:
             planned = _sessions(url, 1, seed=0, realtime=False, steps=12)
-        out |= _percentiles("live_planner_compute_ms", planned[0].compute_ms[1:])
-        out |= _percentiles("live_planner_cpu_ms", planned[0].cpu_ms[1:])
-        out["live_planner_steps"] = len(planned[0].compute_ms) - 1
+        out |= _percentiles("live_planner_compute_ms", planned[0].compute_ms)
+        out |= _percentiles("live_planner_cpu_ms", planned[0].cpu_ms)
+        out["live_planner_steps"] = len(planned[0].compute_ms)
     out["live_load_avg_end"] = os.getloadavg()[0]
     out["live_cores"] = os.cpu_count() or 0
     return out

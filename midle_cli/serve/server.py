@@ -151,8 +151,10 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
             return None
         return connection.respond(HTTPStatus.UNAUTHORIZED, "unauthorized: missing or wrong token (Authorization: Bearer TOKEN)\n")
 
+    finished = asyncio.Event()  # set once max_sessions have ended and the reply that ended the last one has gone out
+
     async def handler(ws: ServerConnection) -> None:
-        talk = Conversation(hub)
+        talk, binary = Conversation(hub), True
         try:
             while True:
                 wait = talk.watchdog_in()
@@ -160,19 +162,24 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
                     raw = await (ws.recv() if wait is None else asyncio.wait_for(ws.recv(), wait))
                 except TimeoutError:
                     if talk.session is not None and talk.watchdog_in() == 0.0:
-                        await ws.send(encode(talk.session.watchdog(), binary=True))
+                        await ws.send(encode(talk.session.watchdog(), binary=binary))  # in the encoding the client speaks
                     continue
+                binary = isinstance(raw, bytes)
                 reply = await asyncio.to_thread(talk.answer, raw)
-                await ws.send(encode(reply, binary=isinstance(raw, bytes)))
+                await ws.send(encode(reply, binary=binary))
+                if hub.done.is_set():
+                    finished.set()
         except ConnectionClosed:
             pass
         finally:
             await asyncio.to_thread(talk.hangup)
+            if hub.done.is_set():
+                finished.set()
 
     async with serve(handler, host, port, max_size=HARD_CAP, compression=None, process_request=authorize) as server:
         bound = server.sockets[0].getsockname()[1] if server.sockets else port
         announce(f"ws://{host}:{bound}")
-        while not (stop.is_set() or hub.done.is_set()):
+        while not (stop.is_set() or finished.is_set()):
             await asyncio.sleep(0.05)
 
 

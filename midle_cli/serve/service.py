@@ -16,13 +16,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from midle_cli.artifacts import Store
-from midle_cli.errors import UsageError
+from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.serve import robot as live_robot
-from midle_cli.serve.protocol import MAX_MESSAGE_BYTES
+from midle_cli.serve.protocol import MAX_MESSAGE_BYTES, Hello, ProtocolError, Step
 from midle_cli.serve.server import Hub, check_bind, run_stdio, run_websocket
+from midle_cli.serve.session import Session
 from midle_cli.stages import serve as publication
 from midle_cli.stages.common import StageResult
 
@@ -76,6 +78,19 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
             signal.signal(s, handler)
 
 
+def warm_up(policy: live_robot.LivePolicy) -> None:
+    """Two steps of a throwaway session (no log) before serving: a broken policy fails here, and the first calls of the robot's
+    network and filter, which cost seconds once per process, are paid here rather than in a person's session."""
+    start, _ = policy.task.initial(1, torch.Generator().manual_seed(0), demo=False)
+    session = Session(policy, Hello("warm-up"), "warm-up")
+    x, u_h = start.x[0].numpy(), np.zeros(policy.task.m)
+    try:
+        session.step(Step(0, x, u_h))
+        session.step(Step(1, x, u_h))
+    except ProtocolError as exc:
+        raise ArtifactError(f"policy {policy.artifact.id}: its robot fails on a step ({exc}); fix: re-run `midle teach` with --force") from None
+
+
 def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], stop: threading.Event | None = None) -> dict[str, Any]:
     """Serve the policy until stopped; returns what was recovered first, the run, its sessions and the demos published."""
     request.check()
@@ -87,7 +102,7 @@ def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], 
         policy = live_robot.load_policy(store, request.policy)
         for art in [policy.artifact] + ([store.load("model", policy.info["model"])] if policy.model else []):
             store.hold(art)
-        live_robot.robot(policy, torch.tensor([policy.task.theta_0], dtype=torch.float64), 0)  # fails here, not at the first hello
+        warm_up(policy)
         hub = Hub(store, policy, max_sessions=request.max_sessions, limit=request.max_message_bytes)
         try:
             with _stop_on_signals(stop):
