@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store, report_io
-from midle_cli.config import EvaluateConfig, FitConfig
+from midle_cli.config import EvaluateConfig, FitConfig, TeachConfig
 from midle_cli.errors import MidleError
 from midle_cli.learners import describe, learner_config
 from midle_cli.pipeline import watch
@@ -26,6 +26,7 @@ from midle_cli.planning import PlannerSettings
 from midle_cli.settings import Layers, Resolved, build_task
 from midle_cli.stages import evaluate, fit, ingest, paper, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
+from midle_cli.teaching.robot_kinds import planner_kind
 
 UP_TO_DATE, RAN, WOULD_RUN, NOTHING_NEW, FAILED = "up to date", "ran", "would run", "nothing new", "failed"
 KIND = {"simulate": "demos", "ingest": "demos", "fit": "model", "teach": "policy", "evaluate": "evaluation", "report": "report",
@@ -335,7 +336,7 @@ def setting(chain: Chain) -> str:
     form = [f"f_phi {fit['arch']}"] if "arch" in fit else []
     form += ["a start per episode"] if fit.get("start") == "episode" else []
     teach = chain.settings.get("teach", {})
-    if teach.get("planner") == "mpc":
+    if not planner_kind(teach.get("planner", TeachConfig.planner)).network:
         form += [f"model-predictive robots, {teach.get('mpc', {}).get('horizon', PlannerSettings.horizon)}-step plans"]
     return f"{chain.task}, {cfg.name}: {source}{extra}" + (f"; {', '.join(form)}" if form else "")
 
