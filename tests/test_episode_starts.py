@@ -181,7 +181,7 @@ def test_with_the_learners_temperature_and_prior_the_bayes_step_form_is_the_baye
     with torch.no_grad():
         model.gain.fill_(learner_config(task, None).eta)
         model.head[-1].weight.zero_()
-        model.head[-1].bias.copy_(task.prior_log_belief(traj.theta[:1, 0])[0].float())
+        model.head[-1].bias.copy_(task.prior_log_posterior(traj.theta[:1, 0])[0].float())
     theta = model(steps_of(model, seq))
     assert torch.allclose(theta[:, :-1], traj.theta, atol=1e-5)
     assert (traj.theta[:, -1] - traj.theta[:, 0]).abs().max() > 0.05  # the belief moved

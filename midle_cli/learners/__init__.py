@@ -8,7 +8,7 @@ state, where it keeps one). The paper's and the authors' rules:
   own prediction for their command uH_t; either gradient rule may scale its step per entry
   (``step_scale``).
 - ``threshold``: either rule (``rule``), applied only when the step's norm exceeds ``epsilon``.
-- ``bayes``: a belief over a finite theta set, b'(theta) ∝ P(u_t | x_t; theta)^eta b(theta).
+- ``bayes``: a posterior over a finite theta set, b'(theta) ∝ P(u_t | x_t; theta)^eta b(theta).
 
 and the zoo's other families, none a plain gradient step on the one-step prediction error:
 ``decaying`` (a rate that falls with experience), ``forgetting`` (a pull back to the prior),

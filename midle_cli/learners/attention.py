@@ -3,7 +3,7 @@
     g = -eta s ⊙ grad_theta ||x^_{t+1}(theta_t) - x_{t+1}||^2,     i* = argmax_i |g_i|
     theta_{t+1} = Pi[ theta_t + g_{i*} e_{i*} ]
 
-Limited attention: a person revises one belief at a time, the one the surprise points at most
+Limited attention: a person revises one entry of theta at a time, the one the surprise points at most
 clearly, and leaves the rest (selective attention in learning, Kruschke 2001; one dimension
 at a time in category learning). With one theta entry (the lander's B_omega) it is the
 prediction-error learner itself.

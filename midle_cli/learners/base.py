@@ -113,7 +113,7 @@ class LearnerState(NamedTuple):
     """A batch of learners' internal models and what else each family carries from step to step."""
 
     theta: Tensor  # (E, d)
-    aux: Tensor | None = None  # (E, ...) the family's own state: bayes' log-belief (E, K), a step count (E, 1), a covariance (E, d, d)
+    aux: Tensor | None = None  # (E, ...) the family's own state: bayes' log-posterior (E, K), a step count (E, 1), a covariance (E, d, d)
 
 
 class Step:
@@ -131,7 +131,7 @@ class Step:
         return LearnerState(theta0, None)
 
     def mixture(self, ls: LearnerState) -> tuple[Tensor, Tensor] | None:
-        """The thetas (K, d) the humans act on and their log-weights (E, K), for a belief over a set; None: each acts on ls.theta."""
+        """The thetas (K, d) the humans act on and their log-weights (E, K), for a posterior over a set; None: each acts on ls.theta."""
         return None
 
     def act(self, ls: LearnerState, state: TaskState, draws: Draws | torch.Generator) -> Tensor:
@@ -221,7 +221,7 @@ class Family:
     not_differentiable: str = ""
     """Why not, where not (the planner's usage error says it)."""
     theta_set: bool = False
-    """It holds a belief over the task's finite theta set (task.theta_set())."""
+    """It holds a posterior over the task's finite theta set (task.theta_set())."""
     reads_next_state: bool = True
     """Its step reads x' (a step with x' exactly as the human predicted then holds no information for it)."""
     gradient_rule: bool = False

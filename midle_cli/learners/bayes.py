@@ -1,10 +1,10 @@
-"""``bayes``: a belief over the task's finite theta set, updated by Bayes' rule (the paper's Bayesian learner).
+"""``bayes``: a posterior over the task's finite theta set, updated by Bayes' rule (the paper's Bayesian learner).
 
     b_{t+1}(theta) ∝ P(u_t | x_t; theta)^eta b_t(theta),     theta_{t+1} = sum_theta b_{t+1}(theta) theta
 
-over theta in ``task.theta_set()``, b_0 = ``task.prior_log_belief(theta_0)``; eta = 1 is exact
+over theta in ``task.theta_set()``, b_0 = ``task.prior_log_posterior(theta_0)``; eta = 1 is exact
 Bayes, eta < 1 a conservative updater. The human acts under the belief: each command is drawn
-under a theta drawn from b_t. The family state is the log-belief (E, K).
+under a theta drawn from b_t. The family state is the log-posterior (E, K).
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ class BayesStep(Step):
         self.theta_set = task.theta_set()  # (K, d)
 
     def init(self, theta0: Tensor) -> LearnerState:
-        log_belief = self.task.prior_log_belief(theta0)  # (E, K)
-        return LearnerState(log_belief.exp() @ self.theta_set, log_belief)
+        log_posterior = self.task.prior_log_posterior(theta0)  # (E, K)
+        return LearnerState(log_posterior.exp() @ self.theta_set, log_posterior)
 
     def mixture(self, ls: LearnerState) -> tuple[Tensor, Tensor] | None:
         assert ls.aux is not None  # init gives every bayes state its belief
@@ -35,8 +35,8 @@ class BayesStep(Step):
     def update(self, ls: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor) -> LearnerState:
         assert ls.aux is not None
         loglik = self.task.theta_set_log_likelihood(state, u)  # (E, K)
-        log_belief = torch.log_softmax(ls.aux + self.config.eta * loglik, dim=-1)
-        return LearnerState(log_belief.exp() @ self.theta_set, log_belief)
+        log_posterior = torch.log_softmax(ls.aux + self.config.eta * loglik, dim=-1)
+        return LearnerState(log_posterior.exp() @ self.theta_set, log_posterior)
 
     def with_theta(self, ls: LearnerState, theta: Tensor) -> LearnerState:
         return ls  # theta is the belief's mean: the belief, replayed from the observed steps, already holds it

@@ -1,4 +1,4 @@
-"""f_phi, the learned dynamics of human learning: its forms (model/forms/), their maximum-likelihood fit, ensembles, the belief filter."""
+"""f_phi, the learned dynamics of human learning: its forms (model/forms/), their maximum-likelihood fit, ensembles, the robot's command filter."""
 
 from midle_cli.model.ensemble import EnsembleState, ModelEnsemble, fit_members, spread
 from midle_cli.model.forms import FORMS, Form, RecurrentForm, build_model, form_of

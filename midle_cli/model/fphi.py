@@ -38,7 +38,7 @@ class ModelConfig:
     theta_high: tuple[float, ...]
     """Upper bounds of theta."""
     simplex: bool = False
-    """theta holds the first d of d + 1 probabilities."""
+    """theta holds the first d of d + 1 probabilities (a goal belief)."""
     d_model: int = 64
     """Width of the transformer (and of every form's start token and head)."""
     n_heads: int = 4

@@ -244,7 +244,7 @@ def _dominated_theta(task: Task, B: np.ndarray) -> list[str]:
 def _bounds(task: Task, theta: Tensor) -> Check:
     layout = task.layout
     if layout.simplex or layout.total > 0:
-        return Check("bounds", "n/a", "theta is a belief (or keeps a fixed sum): certainty is not a bound")
+        return Check("bounds", "n/a", "theta holds probabilities (or keeps a fixed sum): certainty is not a bound")
     low, high = (torch.tensor(v, dtype=torch.float64) for v in (layout.low, layout.high))
     edge = EDGE * (high - low)
     at_low, at_high = (theta <= low + edge).double().mean(0), (theta >= high - edge).double().mean(0)
@@ -286,7 +286,7 @@ class _Human(NamedTuple):
 
 
 def _human(task: Task, theta: Tensor, state: TaskState, scale: Tensor | None) -> _Human | None:
-    """u*, K and H at theta^ for one-component humans (None for a mixture, such as a belief over goals)."""
+    """u*, K and H at theta^ for one-component humans (None for a mixture, such as a goal belief)."""
     with torch.no_grad():
         model = task.human_model(theta, state)
         if model.log_weights.shape[-1] != 1:
@@ -373,7 +373,7 @@ def constant_loglik(task: Task, theta: Tensor, state: TaskState, u: Tensor) -> T
 
 def _coverage(task: Task, f: _Flat, held: Tensor, human: _Human | None) -> Check:
     if human is None:
-        return Check("coverage", "n/a", "the human is a mixture (a belief over goals): no one Gaussian to cover the commands")
+        return Check("coverage", "n/a", "the human is a mixture (a goal belief): no one Gaussian to cover the commands")
     r = (f.u - human.u_star)[held]  # (N, m)
     H = human.H[held]
     q = (r[:, None, :] @ H @ r[:, :, None]).reshape(-1)  # Mahalanobis distances, chi^2(m) for a right model

@@ -3,7 +3,7 @@
 A task is a frozen dataclass of constants (every one a config value, documented where it is
 defined) whose methods are stateless, batched functions of (state, theta, draws). The
 human's internal model is an LQ mixture: one component for most tasks, one per candidate
-goal where theta is a belief over goals.
+goal where theta is a goal belief (a probability for each goal).
 """
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ ZOO = ("decaying", "forgetting", "huber", "sign", "kalman", "attention")
 
 
 class ThetaLayout(NamedTuple):
-    """Names and bounds of theta, and whether it is a belief (first d of d + 1 probabilities)."""
+    """Names and bounds of theta, and whether it holds probabilities (the first d of d + 1, a goal belief)."""
 
     names: tuple[str, ...]
     low: Vector
     high: Vector
     simplex: bool = False
     implied: str = ""
-    """Name of the belief's last probability, 1 minus the others (simplex layouts)."""
+    """Name of the last probability, 1 minus the others (simplex layouts)."""
     total: float = 0.0
     """Fixed sum of the entries (> 0: theta keeps this sum, e.g. a trace-normalised diag Q; 0: no constraint)."""
 
@@ -46,13 +46,13 @@ class ThetaLayout(NamedTuple):
         return len(self.names)
 
     def with_implied(self, theta: Tensor) -> tuple[tuple[str, ...], Tensor]:
-        """Names and (..., d or d + 1) values of theta with a belief's implied last probability appended."""
+        """Names and (..., d or d + 1) values of theta with the implied last probability of a simplex layout appended."""
         if not self.simplex:
             return self.names, theta
         return (*self.names, self.implied or f"theta_{self.dim + 1}"), torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1)
 
     def project(self, theta: Tensor) -> Tensor:
-        """Map (..., d) values into the layout's bounds (clamp; simplex projection for beliefs)."""
+        """Map (..., d) values into the layout's bounds (clamp; simplex projection for probabilities)."""
         low = torch.tensor(self.low, dtype=theta.dtype, device=theta.device)
         high = torch.tensor(self.high, dtype=theta.dtype, device=theta.device)
         if self.total > 0:
@@ -248,8 +248,8 @@ class Task:
         state = TaskState(x_rel + goal, torch.zeros(x_rel.shape[0], dtype=torch.int64), goal)
         return self.theta_set_log_likelihood(state, self.executed_command(state, x_next_rel + goal))
 
-    def prior_log_belief(self, theta: Tensor) -> Tensor:
-        """(E, K) the Bayesian learner's initial log-belief over theta_set() for thetas (E, d)."""
+    def prior_log_posterior(self, theta: Tensor) -> Tensor:
+        """(E, K) the Bayesian learner's prior, as log-probabilities over theta_set(), for thetas (E, d)."""
         raise NotImplementedError(f"task {self.name} has no finite theta set")
 
     # ---- episodes -------------------------------------------------------------------

@@ -48,12 +48,12 @@ from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, quad, uniform
 
-BELIEF_FLOOR = 1e-6  # keeps log-beliefs finite: no tray is ever ruled out completely
+PROBABILITY_FLOOR = 1e-6  # keeps log-probabilities finite: no tray is ever ruled out completely
 
 
 @dataclass(frozen=True)
 class GoalInfluence(Task):
-    """The paper's Goal Influence assistance task (theta = belief over trays)."""
+    """The paper's Goal Influence assistance task (theta = the goal belief over trays)."""
 
     name: ClassVar[str] = "goal-influence"
     learners: ClassVar[tuple[str, ...]] = ("bayes", "likelihood")
@@ -106,9 +106,9 @@ class GoalInfluence(Task):
     def theta_set(self) -> Tensor:
         return self.tensor(((1.0, 0.0), (0.0, 1.0), (0.0, 0.0)))
 
-    def prior_log_belief(self, theta: Tensor) -> Tensor:
+    def prior_log_posterior(self, theta: Tensor) -> Tensor:
         # theta_set() holds the three one-hot beliefs, so the belief over it is theta itself.
-        return _log_belief(theta)
+        return _log_goal_probs(theta)
 
     def initial(self, episodes: int, draws: Draws | torch.Generator, demo: bool) -> tuple[TaskState, Tensor]:
         s = self.demo_spread if demo else self.start_spread
@@ -138,7 +138,7 @@ class GoalInfluence(Task):
 
     def human_model(self, theta: Tensor, state: TaskState) -> HumanModel:
         trays = self.tensor(self.trays)[None].expand(theta.shape[0], -1, -1)  # (E, 3, 3)
-        return HumanModel(self._model(trays), _log_belief(theta))
+        return HumanModel(self._model(trays), _log_goal_probs(theta))
 
     def true_model(self, state: TaskState) -> LQModel:
         return self._model(state.goal)
@@ -151,7 +151,7 @@ class GoalInfluence(Task):
         return quad(torch.eye(3, dtype=e.dtype), e) + self.R * u.square().sum(-1)
 
 
-def _log_belief(theta: Tensor) -> Tensor:
-    """(E, 2) beliefs (b_1, b_2) -> (E, 3) log-probabilities of the three trays, floored."""
-    belief = torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1).clamp_min(BELIEF_FLOOR)
-    return torch.log(belief / belief.sum(-1, keepdim=True))
+def _log_goal_probs(theta: Tensor) -> Tensor:
+    """(E, 2) goal beliefs (b_1, b_2) -> (E, 3) log-probabilities of the three trays, floored."""
+    probs = torch.cat([theta, 1.0 - theta.sum(-1, keepdim=True)], dim=-1).clamp_min(PROBABILITY_FLOOR)
+    return torch.log(probs / probs.sum(-1, keepdim=True))

@@ -135,7 +135,7 @@ class PreferenceInfluence(Task):
         shapes = grid * (sum(self.theta_0) / grid.sum(-1, keepdim=True))
         return torch.unique(torch.round(shapes, decimals=SHAPE_DIGITS), dim=0)  # (K, 3) distinct shapes
 
-    def prior_log_belief(self, theta: Tensor) -> Tensor:
+    def prior_log_posterior(self, theta: Tensor) -> Tensor:
         sq_dist = (theta[:, None, :] - self.theta_set()[None]).square().sum(-1)  # (E, K)
         return torch.log_softmax(-0.5 * sq_dist / self.bayes_prior_width**2, dim=-1)
 

@@ -24,7 +24,7 @@ Evidence = Callable[[Tensor, Tensor], Tensor]
 
 
 class BayesStepForm(RecurrentForm):
-    """The log-belief over the task's theta set moved by a fitted multiple of each step's evidence (module docstring)."""
+    """The log-probabilities over the task's theta set moved by a fitted multiple of each step's evidence (module docstring)."""
 
     def __init__(self, cfg: ModelConfig, task: Task):
         super().__init__(cfg)
