@@ -1,7 +1,7 @@
 """Hostile inputs and artifacts replayed through the real `midle` command: each must give its documented exit code in one line.
 
-Not part of `make test` or `make bench` (it runs `midle` some thirty times): run it after a change
-to the store, the readers or the error handling::
+Not part of `make test` or `make bench` (it runs `midle` about a hundred times, half an hour on 2
+shared cores): run it after a change to the store, the readers or the error handling::
 
     python benchmarks/hostile_inputs.py [--work /tmp/midle-hostile]
 
@@ -9,8 +9,11 @@ Each case builds what an attacker or a careless user would hand over (a pickle p
 artifact and resealed, a manifest path leaving the artifact, a symlink out of a dataset, settings
 nested 100,000 deep, a FIFO for a log, a dataset over the row limit, ...), runs one command,
 and checks: the exit code the README's table gives, one line on stderr without a traceback, no
-build folder left in the store, and that no planted payload ran. Prints one line per case and
-exits 1 when any case fails. Races and kills (gc against running stages, builds of another PID
+build folder left in the store, and that no planted payload ran; each run's peak memory (under
+1 GB) and time are measured. The cases of pointer files, task identity, budgets and the last
+internal errors live in ``hostile_store.py``; those that undo what they planted then check that
+`midle verify` finds the store clean. Prints one line per case and exits 1 when any case fails.
+Races and kills (gc against running stages, builds of another PID
 namespace, a kill inside a --force republish, a kill during simulate) and a full disk are the
 test suite's (tests/test_locks.py, tests/test_gc.py, tests/test_simulate.py,
 tests/test_exit_codes.py): they need timing or a small file system, not a replay.
@@ -23,8 +26,11 @@ import json
 import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
@@ -42,6 +48,13 @@ class Case(NamedTuple):
     make: Callable[[Path], list[str]]  # builds the input under the work folder, returns the command's arguments
     code: int
     lines: int = 1  # stderr lines (verify lists every problem, one a line)
+    must: str = ""  # text stderr must hold
+    forbid: str = ""  # text stderr must not hold (what a file outside the store says)
+    env: dict[str, str] | None = None  # variables set for the command ("{work}" is the work folder; PYTHONPATH is prepended)
+    prefix: tuple[str, ...] = ()  # a command the run goes through (setpriv, to drop capabilities)
+    root: bool = False  # needs root: a tmpfs, a bind mount, dropped capabilities
+    interrupt: float = 0.0  # send SIGINT after this many seconds; the run must then end within INTERRUPT_S
+    undo: Callable[[Path], None] | None = None  # removes what was planted in the store: then `midle verify` must be clean
 
 
 class _Payload:
@@ -237,23 +250,85 @@ CASES = [
 ENV_CASE = Case("8 MIDLE_* variable with a 5000-digit integer", lambda w: ["simulate", "--store", str(w / "s5")], 2)
 
 
+TIMEOUT_S = 300  # a run still going after this hangs
+INTERRUPT_S = 1.0  # how soon an interrupted run must end
+MAX_RSS = 1 << 30  # no run may take more memory than this
+
+
+class Run(NamedTuple):
+    """What one command did: exit code, stderr, peak memory, wall and CPU seconds, seconds from SIGINT to its end."""
+
+    code: int
+    stderr: str
+    rss: int
+    wall: float
+    cpu: float
+    after_interrupt: float | None
+
+
+def measure(command: list[str], env: dict[str, str], interrupt: float = 0.0) -> Run:
+    """Run a command to its end (killed after TIMEOUT_S), with its own peak RSS (wait4) and, with ``interrupt``, a SIGINT."""
+    with tempfile.TemporaryFile() as err:
+        start = time.monotonic()
+        # Ctrl-C's default action in the run, whatever this process inherited (a background job ignores SIGINT)
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=err, env=env,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        sent = None
+        while (status := os.wait4(proc.pid, os.WNOHANG))[0] == 0:
+            elapsed = time.monotonic() - start
+            if interrupt and sent is None and elapsed >= interrupt:
+                proc.send_signal(signal.SIGINT)
+                sent = time.monotonic()
+            elif elapsed > TIMEOUT_S:
+                proc.kill()
+            time.sleep(0.01)
+        end = time.monotonic()
+        _, code, usage = status
+        proc.returncode = os.waitstatus_to_exitcode(code)
+        err.seek(0)
+        stderr = err.read().decode("utf-8", errors="replace")
+    return Run(proc.returncode, stderr, usage.ru_maxrss * 1024, end - start, usage.ru_utime + usage.ru_stime,
+               None if sent is None else end - sent)
+
+
+def _env(case: Case, work: Path, env: dict[str, str] | None) -> dict[str, str]:
+    out = {**os.environ, **(env or {})}
+    for key, value in (case.env or {}).items():
+        value = value.replace("{work}", str(work))
+        out[key] = value + os.pathsep + out[key] if key == "PYTHONPATH" and out.get(key) else value
+    return out
+
+
 def run_case(case: Case, work: Path, env: dict[str, str] | None = None) -> tuple[bool, str]:
     """Run one case; (held, what happened)."""
+    if case.root and os.geteuid() != 0:
+        return True, "skipped: needs root (a tmpfs, a bind mount or dropped capabilities)"
     args = case.make(work)
-    done = midle(*args, env=env)
+    done = measure([*case.prefix, MIDLE, *args], _env(case, work, env), case.interrupt)
     lines = [line for line in done.stderr.splitlines() if line.strip()]
-    stores = [Path(a) for a in args if "store" in a]
+    stores = [Path(args[i + 1]) for i, a in enumerate(args[:-1]) if a == "--store"]
     leftovers = [p for s in stores for p in (s / ".tmp").glob("*") if not p.name.endswith(".lock")] if stores else []
     ran = [m for m in work.rglob("ran")]
     problems = []
-    if done.returncode != case.code:
-        problems.append(f"exit {done.returncode}, expected {case.code}")
+    if done.code != case.code:
+        problems.append(f"exit {done.code}, expected {case.code}")
     if len(lines) != case.lines or "Traceback" in done.stderr:
         problems.append(f"{len(lines)} stderr lines, expected {case.lines}")
+    if case.must not in done.stderr or case.forbid and case.forbid in done.stderr:
+        problems.append(f"stderr {'lacks ' + repr(case.must) if case.must not in done.stderr else 'holds ' + repr(case.forbid[:40])}")
     if leftovers or ran:
         problems.append(f"left behind {leftovers + ran}")
+    if done.rss > MAX_RSS or done.wall >= TIMEOUT_S or done.after_interrupt is not None and done.after_interrupt > INTERRUPT_S:
+        problems.append(f"{done.rss / 2**20:.0f} MB, {done.wall:.1f} s" + (f", {done.after_interrupt:.2f} s after SIGINT" if case.interrupt else ""))
+    if case.undo is not None and stores:
+        case.undo(stores[0])
+        check = measure([MIDLE, "verify", "--store", str(stores[0])], dict(os.environ))
+        if check.code != 0:
+            problems.append(f"verify afterwards: exit {check.code}: {check.stderr.strip().splitlines()[0][:120] if check.stderr.strip() else ''}")
+    cost = f" [{done.rss / 2**20:.0f} MB, {done.cpu:.1f} s CPU, {done.wall:.1f} s" + (
+        f", ended {done.after_interrupt:.2f} s after SIGINT]" if done.after_interrupt is not None else "]")
     first = lines[0][:150] if lines else ""
-    return not problems, "; ".join(problems) or f"exit {done.returncode}: {first}"
+    return not problems, "; ".join(problems) + cost if problems else f"exit {done.code}: {first}{cost}"
 
 
 def main() -> None:
@@ -262,7 +337,10 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/midle-hostile"))
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    results = [(case, *run_case(case, args.work)) for case in CASES]
+    sys.path.insert(0, str(Path(__file__).parent))
+    from hostile_store import STORE_CASES  # the cases of pointer files, task identity, budgets and the last internal errors
+
+    results = [(case, *run_case(case, args.work)) for case in CASES + STORE_CASES]
     results.append((ENV_CASE, *run_case(ENV_CASE, args.work, env={"MIDLE_SIMULATE__EPISODES": "9" * 5000})))
     for case, held, what in results:
         print(f"{'held' if held else 'FAILED'}  {case.name}: {what}")

@@ -12,7 +12,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,7 +24,7 @@ from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
 from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store
 from midle_cli.cli_common import errors as _errors
-from midle_cli.errors import EXIT_INTERNAL, EXIT_USAGE, UsageError
+from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, UsageError, one_line
 
 if TYPE_CHECKING:
     from midle_cli.settings import Layers
@@ -487,6 +487,13 @@ def main() -> None:
     """Console entry point: run the app; a closed pipe or an unexpected error ends cleanly."""
     try:
         app()
+    except SystemExit as exc:
+        if exc.code == EXIT_INTERRUPTED:  # the message is out and every `finally` has run: skip the second of teardown
+            _exit_now(EXIT_INTERRUPTED)
+        raise
+    except KeyboardInterrupt:  # Ctrl-C outside a command (while the options are parsed)
+        typer.echo("midle: interrupted; nothing was published", err=True)
+        _exit_now(EXIT_INTERRUPTED)
     except BrokenPipeError:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
@@ -497,10 +504,18 @@ def main() -> None:
         if out_of_memory(exc):
             typer.echo(f"midle: error: out of memory ({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}): the "
                        "settings ask for more memory than this machine has; fix: smaller sizes (fit.d_model, batch sizes, "
-                       "episodes x steps)", err=True)
+                       "episodes x steps, or a task of fewer states: n and m)", err=True)
             sys.exit(EXIT_USAGE)
-        typer.echo(f"midle: internal error: {type(exc).__name__}: {exc} (set MIDLE_DEBUG=1 for a traceback)", err=True)
+        typer.echo(f"midle: internal error: {type(exc).__name__}: {one_line(str(exc))} (set MIDLE_DEBUG=1 for a traceback)", err=True)
         sys.exit(EXIT_INTERNAL)
+
+
+def _exit_now(code: int) -> None:
+    """Leave at once with ``code``, output flushed (the interpreter's teardown of torch and numba takes a second or more)."""
+    for stream in (sys.stdout, sys.stderr):
+        with suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(code)
 
 
 def out_of_memory(exc: BaseException) -> bool:

@@ -13,7 +13,7 @@ import typer
 
 from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store, print_table
 from midle_cli.cli_common import errors as _errors
-from midle_cli.errors import ArtifactError
+from midle_cli.errors import ArtifactError, one_line
 
 artifacts_app = typer.Typer()
 KindOpt = typer.Option(None, "--kind", help="Kind to look in: demos, model, policy, evaluation or report (default: every kind).")
@@ -37,6 +37,8 @@ def gc(
     check_non_negative("--wait", wait)
     check_non_negative("--keep", keep)
     found = collector.collect(open_store(store), keep or 0, dry_run=dry_run, wait=wait or 0.0)
+    for warning in found.warnings:
+        typer.echo(f"midle: warning: {one_line(warning)}", err=True)
     emit(found.as_json(dry_run), as_json, found.text(dry_run))
 
 
@@ -118,7 +120,7 @@ def verify(
         emit({"checked": checked, "ok": not problems, "problems": problems}, True, "")
     else:
         for p in problems:
-            typer.echo(f"midle: error: {p}", err=True)
+            typer.echo(f"midle: error: {one_line(p)}", err=True)
         typer.echo(f"{len(checked)} artifact(s) checked, {len(problems)} problem(s)")
     if problems:
         raise typer.Exit(4)
@@ -162,7 +164,8 @@ def untag(
     from midle_cli.artifacts import tags
 
     old = tags.remove(open_store(store), name)
-    emit({"tag": name, "kind": old.kind, "id": old.id}, as_json, f"removed tag {name} (was {old.kind} {old.id})")
+    was = f"{old.kind} {old.id}" if old else "unreadable"
+    emit({"tag": name, "kind": old and old.kind, "id": old and old.id}, as_json, f"removed tag {name} (was {was})")
 
 
 @artifacts_app.command()

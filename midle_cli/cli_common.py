@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import typer
 
 from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERRUPTED, MidleError, UsageError
+from midle_cli.errors import EXIT_INTERRUPTED, MidleError, UsageError, one_line
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -33,7 +33,7 @@ def errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except MidleError as exc:
-            typer.echo(f"midle: error: {exc}", err=True)
+            typer.echo(f"midle: error: {one_line(str(exc))}", err=True)
             raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt:
             typer.echo("midle: interrupted; nothing was published", err=True)

@@ -8,12 +8,15 @@ exceptions to exit codes.
 
 from __future__ import annotations
 
+import re
+
 EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_USAGE = 2
 EXIT_INVALID_INPUT = 3
 EXIT_ARTIFACT = 4
 EXIT_INTERRUPTED = 130
+CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")  # characters a terminal or a log would take for a line break or a command
 
 
 class MidleError(Exception):
@@ -68,3 +71,14 @@ class LockTimeoutError(ArtifactError):
 def install_extra(extra: str) -> str:
     """The command that adds an optional extra: the editable form for a clone (the usual install), then the package form."""
     return f"pip install -e '.[{extra}]' in the midle clone (or pip install 'midle-cli[{extra}]' where it was installed as a package)"
+
+
+def escape(value: object, limit: int = 60) -> str:
+    """A value from a file or the command line as a short quoted one-line text: control characters escaped, cut at ``limit``."""
+    text = value if isinstance(value, str) else str(value)
+    return repr(text[:limit]) + ("..." if len(text) > limit else "")
+
+
+def one_line(message: str) -> str:
+    """A message as one line: every line break or other control character written as its escape (a value a user gave may hold them)."""
+    return CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), message)

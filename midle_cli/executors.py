@@ -73,6 +73,14 @@ def check_address(scheduler: str) -> None:
                          f"{', '.join(DASK_SCHEMES)}); fix: --scheduler tcp://HOST:PORT, or leave it out for a local cluster")
 
 
+def require_dask() -> None:
+    """A UsageError (exit 2) naming the extra to install where the dask extra (distributed) is missing."""
+    try:
+        import distributed  # noqa: F401 - only whether it imports
+    except ImportError:
+        raise UsageError(f"--backend dask needs the dask extra; fix: {install_extra('dask')}") from None
+
+
 @contextlib.contextmanager
 def dask_client(workers: int, scheduler: str | None, timeout: float = 10.0) -> Iterator[Any]:
     """A Dask client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers`` one-thread processes on 127.0.0.1.
@@ -81,10 +89,9 @@ def dask_client(workers: int, scheduler: str | None, timeout: float = 10.0) -> I
     """
     if scheduler is not None:
         check_address(scheduler)
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError:
-        raise UsageError(f"--backend dask needs the dask extra; fix: {install_extra('dask')}") from None
+    require_dask()
+    from distributed import Client, LocalCluster
+
     cluster: Any = None
     try:
         if scheduler is not None:

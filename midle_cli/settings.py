@@ -115,14 +115,28 @@ def read_toml(path: Path) -> dict[str, Any]:
     return flat
 
 
-def read_env(env: Mapping[str, str]) -> dict[str, Any]:
-    """MIDLE_SECTION__KEY variables -> {section.key: value}."""
+def read_env(env: Mapping[str, str], sections: frozenset[str] | set[str] = frozenset()) -> dict[str, Any]:
+    """MIDLE_SECTION__KEY variables -> {section.key: value}.
+
+    A variable that names one of ``sections`` with a single underscore (MIDLE_SIMULATE_EPISODES) is a UsageError, not
+    silently ignored: it was meant as a setting.
+    """
     out: dict[str, Any] = {}
     for name, raw in env.items():
         if name.startswith(ENV_PREFIX) and "__" in name:
             section, _, key = name[len(ENV_PREFIX) :].partition("__")
             out[f"{section.lower()}.{key.lower().replace('__', '.')}"] = _parse_scalar(raw)
+        elif name.startswith(ENV_PREFIX) and (meant := _single_underscore(name, sections)):
+            raise UsageError(f"environment variable {name} is not read: a setting's variable puts two underscores between section and "
+                             f"key; fix: rename it {meant}")
     return out
+
+
+def _single_underscore(name: str, sections: frozenset[str] | set[str]) -> str | None:
+    """MIDLE_SECTION__KEY for a MIDLE_SECTION_KEY variable naming a known section, else None."""
+    rest = name[len(ENV_PREFIX):].lower()
+    section = next((s for s in sorted(sections, key=len, reverse=True) if rest.startswith(s + "_") and len(rest) > len(s) + 1), None)
+    return f"{ENV_PREFIX}{section.upper()}__{name[len(ENV_PREFIX) + len(section) + 1:]}" if section else None
 
 
 # ---------------------------------------------------------------------------------------
@@ -243,7 +257,8 @@ def resolve_layers(
     env = os.environ if env is None else env
     if config_file is None and env.get("MIDLE_CONFIG"):
         config_file = Path(env["MIDLE_CONFIG"])
-    layers = [read_toml(config_file) if config_file else {}, read_env(env), parse_set(sets or [])]
+    layers = [read_toml(config_file) if config_file else {}, read_env(env, {stage, "task", "learner"} | set(configs)),
+              parse_set(sets or [])]
     named = {k: v for k, v in (flags or {}).items() if v is not None}
     merged: dict[str, dict[str, Any]] = {}
     origins = (f"config file {config_file}", "environment (MIDLE_* variables)", "--set", "options")

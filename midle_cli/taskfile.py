@@ -15,8 +15,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
 from midle_cli.errors import UsageError
 from midle_cli.tasks import Task
 from midle_cli.tasks.linear import LinearTask
@@ -25,18 +23,14 @@ NAME = LinearTask.name
 
 
 def load(path: Path) -> dict[str, Any]:
-    """The task constants of a task file (unchecked values; the settings layer checks them)."""
-    if path.exists() and not path.is_file():  # a FIFO would block the read forever
-        raise UsageError(f"task file {path} is not a regular file (a FIFO, socket, device or folder); fix: give a TOML file")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"task file {path} does not exist; fix: midle task identify --demos REF --out {path}, "
-                         "or write one (README, 'Bring your own robot')") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"task file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); fix: make it a readable UTF-8 file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"task file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    """The task constants of a task file (unchecked values; the settings layer checks them).
+
+    Read as config files are (``settings.load_toml``): a FIFO is refused unopened, and tables nested thousands
+    deep or an integer of over 4300 digits are a usage error, not an internal one.
+    """
+    from midle_cli.settings import load_toml  # here: the settings import this module when a task file is given
+
+    data = load_toml(path, "task file", f"midle task identify --demos REF --out {path}, or write one (README, 'Bring your own robot')")
     if set(data) == {"task"} and isinstance(data["task"], dict):
         data = data["task"]
     if data.get("name", NAME) != NAME:

@@ -8,9 +8,8 @@ from typing import Any
 
 import pytest
 import torch
-from click.testing import Result
 from pipeline_data import study_store  # noqa: F401 - the miniature pipeline study shared by the pipeline, gc and cron tests
-from typer.testing import CliRunner
+from typer.testing import CliRunner, Result
 
 from midle_cli.cli import app
 
@@ -24,7 +23,7 @@ def store(tmp_path: Path) -> Path:
 
 
 def invoke(*args: str, env: dict[str, str] | None = None) -> Result:
-    """Run `midle ARGS` in-process (stdout and stderr kept apart): invoke("simulate", "--episodes", "3") -> click Result."""
+    """Run `midle ARGS` in-process (stdout and stderr kept apart): invoke("simulate", "--episodes", "3") -> typer's Result."""
     return CliRunner().invoke(app, list(args), env=env, catch_exceptions=False)
 
 
@@ -37,7 +36,7 @@ def run_json(*args: str) -> Any:
 
 @pytest.fixture
 def cli():
-    """Invoke `midle` in-process: cli("simulate", "--episodes", "3") -> click Result."""
+    """Invoke `midle` in-process: cli("simulate", "--episodes", "3") -> typer's Result."""
     return invoke
 
 

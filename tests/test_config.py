@@ -99,6 +99,16 @@ def test_unknown_environment_key_is_an_error() -> None:
         resolve("simulate", env={"MIDLE_SIMULATE__EPISODE": "3"})
 
 
+@pytest.mark.parametrize(("name", "meant"), [("MIDLE_SIMULATE_EPISODES", "MIDLE_SIMULATE__EPISODES"),
+                                             ("MIDLE_TASK_STEPS", "MIDLE_TASK__STEPS"), ("MIDLE_FIT_EPOCHS", "MIDLE_FIT__EPOCHS")])
+def test_a_setting_variable_with_one_underscore_is_an_error_naming_the_right_name(name: str, meant: str) -> None:
+    with pytest.raises(UsageError, match=rf"^environment variable {name} is not read: a setting's "
+                                         rf"variable puts two underscores between section and key; fix: rename it {meant}$"):
+        resolve("simulate", env={name: "3"})
+    # the variables midle reads by their own names, and others' variables, stay unread and allowed
+    assert resolve("simulate", env={"MIDLE_STORE": "s", "MIDLE_DEBUG": "1", "MIDLE_TEST_G1": "x", "MIDLE_SIMULATE": "1"}).stage.episodes == 50
+
+
 def test_config_file_errors(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[simulate\nepisodes = 3\n")

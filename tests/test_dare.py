@@ -328,3 +328,37 @@ def test_the_first_solve_of_a_process_leaves_torch_on_the_threads_it_was_given()
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["1"]
+
+
+def test_batches_go_to_the_kernels_in_calls_between_which_ctrl_c_is_honoured() -> None:
+    from midle_cli.lq import dare
+
+    calls: list[int] = []
+
+    def kernel(a: np.ndarray, out: np.ndarray, none: np.ndarray) -> None:
+        calls.append(a.shape[0])
+        out[:] = a * 2.0
+        assert none.shape[0] == 0  # an output the caller does not want (K, S, Acl for P alone) goes whole
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # what Python raises once the compiled call returns after a Ctrl-C
+
+    n = 20  # 20^6 + 200 * 20^3 = 65.6M units of work a system: one system a call
+    a, out = np.arange(5.0)[:, None], np.zeros((5, 1))
+    with pytest.raises(KeyboardInterrupt):
+        dare.in_calls(kernel, n, a, out, np.empty((0, 1)))
+    assert calls == [1, 1] and out[:2, 0].tolist() == [0.0, 2.0] and out[2:, 0].tolist() == [0.0, 0.0, 0.0]
+    calls.clear()
+    small = np.arange(20_000.0)[:, None]
+    dare.in_calls(lambda a, out, none: calls.append(a.shape[0]), 3, small, np.zeros((20_000, 1)), np.empty((0, 1)))
+    assert calls == [8157, 8157, 3686]  # 5e7 // (3^6 + 200 * 3^3) systems a call for 3 states
+
+
+def test_the_state_limit_keeps_one_stein_system_small() -> None:
+    from midle_cli.lq.dare import MAX_STATES, stein_bytes
+
+    assert stein_bytes(2) == 8 * 4 * 5 and stein_bytes(MAX_STATES) < 3e6 and stein_bytes(300) > 6e10
+    A = torch.eye(MAX_STATES, dtype=torch.float64) * 0.99 + torch.diag(torch.full((MAX_STATES - 1,), 0.01, dtype=torch.float64), 1)
+    B, Q, R = 0.4 * torch.eye(MAX_STATES, dtype=torch.float64), torch.eye(MAX_STATES, dtype=torch.float64), torch.eye(MAX_STATES)
+    P = solve_dare(A, B, Q, R.double())  # the largest task allowed: the doubling path, with its Stein solves, in one system
+    assert structure(A[None].numpy(), B[None].numpy(), Q[None].numpy(), R[None].double().numpy()) == "doubling"
+    assert np.allclose(P.numpy(), sl.solve_discrete_are(A.numpy(), B.numpy(), Q.numpy(), R.double().numpy()), atol=1e-8)

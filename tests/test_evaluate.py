@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 
 from midle_cli.artifacts import Store, policy_io
 from midle_cli.artifacts import demos as demos_io
+from midle_cli.artifacts import manifest as mf
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.cli import app
 from midle_cli.tasks import TaskState
@@ -159,8 +160,12 @@ BAD = [
     (["teach", "--timesteps", "0"], 2, "teach.timesteps must be >= 1"),
     (["teach", "--task", "junk"], 2, "unknown task 'junk'; valid tasks: lunar-lander, robot-arm"),
     (["evaluate", "--task", "junk"], 2, "unknown task 'junk'; valid tasks: lunar-lander, robot-arm"),
-    # a DARE failure inside a worker process comes back as the same error, not a broken process pool
-    (["evaluate", "--seeds", "2", "--episodes", "1", "--workers", "2", "--set", "task.Q=[0,0]"], 3, "no certified stabilising solution"),
+    # a task whose constants are not the ones the model or policy was made for, before any environment is built
+    (["teach", "--set", "task.Q=[2.0,1.0]"], 3, "was made for another task: its task.Q is [1.0, 1.0], this run's is [2.0, 1.0]"),
+    (["evaluate", *SMALL_EVAL, "--set", "task.R=7"], 3, "was made for another task: its task.R is"),
+    (["simulate", "--policy", "latest", "--episodes", "2", "--set", "task.A=[[1.0,0.3],[0.0,1.0]]"], 3, "its task.A is [[1.0, 0.2]"),
+    (["evaluate", "--seeds", "1000000000"], 2, "x 1000000000 seeds x 10 episodes x 8 steps = "),
+    (["evaluate", "--episodes", "1000000000"], 2, "is more than the 2000000 one evaluation holds in memory (about 5 GB); fix: fewer"),
 ]
 
 
@@ -194,6 +199,33 @@ def test_a_server_that_is_not_a_dask_scheduler_is_a_usage_error(study: Path) -> 
         server.close()
     assert result.exit_code == 2 and f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in result.stderr, result.stderr
     assert snapshot(study) == before
+
+
+def test_a_dare_failure_inside_a_worker_comes_back_as_the_same_error(study: Path, tmp_path: Path) -> None:
+    """A policy recorded for a task whose Riccati equation has no solution (as an edited, resealed policy.json can be):
+    the error raised in a worker process comes back as itself (exit 3), not as a broken process pool."""
+    store = tmp_path / "s"
+    shutil.copytree(study, store)
+    folder = Store(store).resolve("policy").path
+    info = json.loads((folder / "policy.json").read_text())
+    info["task"]["Q"] = [0.0, 0.0]
+    (folder / "policy.json").write_text(json.dumps(info))
+    manifest = json.loads((folder / mf.MANIFEST).read_text())
+    entry = next(f for f in manifest["files"] if f["path"] == "policy.json")
+    entry.update(sha256=mf.sha256_file(folder / "policy.json"), size=(folder / "policy.json").stat().st_size)
+    manifest["seal"] = mf.seal(manifest)
+    (folder / mf.MANIFEST).write_text(mf.canonical_json(manifest))
+    before = snapshot(store)
+    result = CliRunner().invoke(app, ["evaluate", "--policy", folder.name, "--seeds", "2", "--episodes", "1", "--workers", "2",
+                                      "--store", str(store)], catch_exceptions=False)
+    assert result.exit_code == 3 and "no certified stabilising solution" in result.stderr, result.stderr
+    assert snapshot(store) == before
+
+
+def test_episode_constants_may_differ_from_the_policys(study: Path) -> None:
+    out = midle("evaluate", *SMALL_EVAL, "--set", "task.steps=5", "--set", "task.B_0=[0.0, 0.9]", "--store", str(study))
+    steps, _, _ = evaluation_files(out)
+    assert steps["t"].max() == 4
 
 
 def test_a_policy_that_fails_to_load_is_exit_4(study: Path, tmp_path: Path) -> None:

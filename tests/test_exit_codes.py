@@ -312,3 +312,76 @@ def test_a_fifo_given_as_any_input_file_is_named_as_not_a_regular_file_and_never
     task = () if flag == "--task-file" else ("--task", "robot-arm")
     err = one_line(cli("ingest", *args, *task, "--store", str(store)), 3 if flag == "input" else 2)
     assert f"{fifo} is not a regular file" in err and "(a FIFO, socket" in err, err
+
+
+def test_a_value_with_line_breaks_is_echoed_escaped_on_one_line(cli, store) -> None:
+    err = one_line(cli("simulate", "--set", "simulate.robot=a\nb\r\x1b[31mc", "--store", str(store)), 2)
+    assert "got 'a\\nb\\r\\x1b[31mc'" in err and "\x1b" not in err
+
+
+def test_pipeline_on_the_dask_backend_without_the_extra_is_a_usage_error_before_anything_runs(cli, store, tmp_path, monkeypatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # what a machine without the dask extra imports
+    study = small_study(tmp_path / "study", stages='["simulate"]')
+    err = one_line(cli("pipeline", "--config", str(study), "--backend", "dask", "--store", str(store)), 2)
+    assert "--backend dask needs the dask extra; fix: pip install -e '.[dask]'" in err and not store.exists()
+
+
+def test_pipeline_and_gc_on_a_full_file_system_say_free_space(cli, small_disk, tmp_path) -> None:
+    store = small_disk.path / "store"
+    assert cli("simulate", *TINY, "--store", str(store)).exit_code == 0
+    assert cli("simulate", *TINY, "--seed", "1", "--store", str(store)).exit_code == 0  # the first demos are no latest now
+    (store / ".pipeline.lock").unlink(missing_ok=True)
+    small_disk.fill(0)
+    study = small_study(tmp_path / "study", stages='["simulate"]')
+    err = one_line(cli("pipeline", "--config", str(study), "--store", str(store)), 4)
+    assert "No space left on device" in err and err.rstrip().endswith("or free space on its disk")
+    result = cli("gc", "--store", str(store), "--json")  # gc frees space, so a full disk must not stop it
+    assert result.exit_code == 0 and len(json.loads(result.stdout)["removed"]) == 1, result.stderr
+
+
+def test_gc_dry_run_and_verify_work_on_a_read_only_store(cli, tmp_path) -> None:
+    import shutil
+    import subprocess
+
+    source, mount = tmp_path / "store", tmp_path / "ro"
+    assert cli("simulate", *TINY, "--store", str(source)).exit_code == 0
+    shutil.rmtree(source / ".locks", ignore_errors=True)
+    mount.mkdir()
+    if subprocess.run(["mount", "--bind", str(source), str(mount)], capture_output=True).returncode != 0:
+        pytest.skip("cannot bind-mount here (needs root and mount rights)")
+    try:
+        subprocess.run(["mount", "-o", "remount,bind,ro", str(mount)], check=True)
+        for command in (("gc", "--dry-run"), ("verify",), ("ls",)):
+            result = cli(*command, "--store", str(mount))
+            assert result.exit_code == 0 and "Traceback" not in result.stderr, (command, result.stderr)
+        err = one_line(cli("gc", "--store", str(mount)), 4)
+        assert "Read-only file system" in err and err.rstrip().endswith("or mount this one writable")
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_ctrl_c_ends_the_console_script_at_once_with_130(monkeypatch, capsys) -> None:
+    import os
+
+    from midle_cli import cli as cli_module
+
+    exits: list[int] = []
+
+    def leave(code: int) -> None:  # os._exit: no teardown, no return
+        exits.append(code)
+        raise SystemExit(code)
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    def handled() -> None:  # a command's own handler printed its line and exits 130
+        raise SystemExit(130)
+
+    monkeypatch.setattr(os, "_exit", leave)
+    for app, message in ((interrupted, "midle: interrupted; nothing was published\n"), (handled, "")):
+        monkeypatch.setattr(cli_module, "app", app)
+        with pytest.raises(SystemExit):
+            cli_module.main()
+        assert exits.pop() == 130 and capsys.readouterr().err == message

@@ -257,3 +257,24 @@ def test_a_ros2_bag_naming_storage_files_outside_its_folder_is_exit_3(cli, store
     assert "relative_file_paths names files outside the bag folder" in result.stderr and name in result.stderr
     assert (tmp_path / "outside.mcap").resolve() not in _resolved(seen)
     assert not (store / "demos").exists()
+
+
+def test_a_fifo_or_socket_inside_a_dataset_folder_is_refused_unopened_naming_it(tmp_path: Path) -> None:
+    import os
+    import socket
+
+    root = tmp_path / "logs"
+    root.mkdir()
+    (root / "a.csv").write_text("t,x\n0,1\n")
+    os.mkfifo(root / "b.csv")  # opened, it would block the ingest for ever
+    with pytest.raises(InvalidInputError, match=r"logs: 1 entry is not a regular file \(a FIFO, socket or device\): .*logs/b.csv; "
+                                                r"nothing was read; fix: remove them"):
+        contain.folder_files(root)
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.bind(str(root / "c.sock"))
+        with pytest.raises(InvalidInputError, match=r"2 entries are not a regular file .*b.csv, .*c.sock"):
+            contain.folder_files(root)
+    (root / "b.csv").unlink()
+    (root / "c.sock").unlink()
+    (root / ".hidden").mkdir()
+    assert contain.folder_files(root) == [root / "a.csv"]

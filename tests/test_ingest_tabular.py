@@ -156,12 +156,14 @@ def test_jsonl_nested_keys_lists_and_bad_lines(cli, store, tmp_path) -> None:
         {"stamp": 1_700_000_000_000 + 100 * k, "ep": "e1", "ee": {"pos": [0.1 * k, 0.2, 0.3]}, "cmd": {"vx": 1, "vy": 0, "vz": 0}}
         for k in range(6)
     ]
-    text = "\n".join(json.dumps(r) for r in lines[:3]) + "\nnot json\n\n" + "\n".join(json.dumps(r) for r in lines[3:]) + "\n"
+    # the same guard as config files: a line nested 100,000 deep or holding a 5000-digit integer is a bad line, not a crash
+    hostile = '{"stamp": ' + "9" * 5000 + '}\n{"ee": ' + "[" * 100_000 + "]" * 100_000 + "}\n"
+    text = "\n".join(json.dumps(r) for r in lines[:3]) + "\nnot json\n\n" + hostile + "\n".join(json.dumps(r) for r in lines[3:]) + "\n"
     log = write(tmp_path, "log.jsonl", text)
     mapping = write(tmp_path, "map.toml", '[source]\ntime = "stamp"\ntime_unit = "epoch_ms"\nepisode = "ep"\n'
                     '[signals]\nstate = "ee.pos"\ncommand = ["cmd.vx", "cmd.vy", "cmd.vz"]\n')
     out = ingest(cli, store, str(log), "--mapping", str(mapping), "--fps", "10")
-    assert out["quarantine"] == {"invalid_json": 1, "blank_line": 1} and out["rows_in"] == 8 and out["frames"] == 5
+    assert out["quarantine"] == {"invalid_json": 3, "blank_line": 1} and out["rows_in"] == 10 and out["frames"] == 5
     data = demos_io.read(Path(out["artifact"]["path"]))
     assert np.allclose(data.frames["observation.state"][:, 0], 0.1 * np.arange(5), atol=1e-6)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import multiprocessing as mp
 import os
@@ -13,6 +14,7 @@ import pytest
 
 from midle_cli.artifacts import Store, inspect
 from midle_cli.artifacts.manifest import artifact_id, canonical_json
+from midle_cli.artifacts.store import POINTER_BYTES, read_pointer, unwritable
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
 
@@ -331,3 +333,57 @@ def test_verify_names_an_input_rebuilt_with_other_content_since(tmp_path: Path) 
     assert inspect.verify(store, None, None)[1] == [
         "input demos/aaaa000000000001 of model/bbbb000000000001 has other files than it had when model/bbbb000000000001 was made "
         "(rebuilt or replaced); fix: re-run fit with --force"]
+
+
+# ---- pointer files are read as what they are ----------------------------------------------------------------------------
+@pytest.mark.parametrize("what", ["zero", "fifo", "outside", "big", "folder"])
+def test_a_latest_pointer_that_is_not_a_short_plain_file_is_refused_unread(tmp_path: Path, cli, what: str) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    latest = tmp_path / "s/demos/latest"
+    latest.unlink()
+    secret = tmp_path / "secret.txt"
+    secret.write_text("a private line\n")
+    {"zero": lambda: latest.symlink_to("/dev/zero"), "fifo": lambda: os.mkfifo(latest), "outside": lambda: latest.symlink_to(secret),
+     "big": lambda: latest.write_text("aaaa000000000001" + "x" * 10_000_000), "folder": lambda: latest.mkdir()}[what]()
+    shape = {"zero": "a symlink", "fifo": "a FIFO", "outside": "a symlink", "big": "10000016 bytes, more than the 256",
+             "folder": "a folder"}[what]
+    with pytest.raises(ArtifactError, match=rf"demos/latest (is|holds) {shape}.*fix: delete it, or re-run the stage that makes a demos"):
+        store.latest_id("demos")
+    result = cli("verify", "--store", str(tmp_path / "s"))
+    assert result.exit_code == 4 and "private" not in result.stderr and "x" * 50 not in result.stderr
+    assert result.stderr.count("\n") == 1 and len(result.stderr) < 400
+
+
+def test_a_pointer_reads_at_most_its_bytes_and_none_when_absent(tmp_path: Path) -> None:
+    assert read_pointer(tmp_path / "none", "fix it") is None
+    assert read_pointer(tmp_path / "no-folder" / "latest", "fix it") is None
+    (tmp_path / "p").write_text("x" * POINTER_BYTES)
+    assert read_pointer(tmp_path / "p", "fix it") == "x" * POINTER_BYTES
+    (tmp_path / "p").write_text("\n" * (POINTER_BYTES + 1))
+    with pytest.raises(ArtifactError, match=r"holds 257 bytes, more than the 256 of a pointer file, starting ''; fix: fix it"):
+        read_pointer(tmp_path / "p", "fix it")
+
+
+def test_a_kind_folder_that_can_be_listed_but_not_searched_is_exit_4(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    store = Store(tmp_path / "s")
+    publish(store, "aaaa000000000001")
+    real = Path.is_dir
+
+    def denied(self: Path) -> bool:
+        if self.name == "aaaa000000000001":
+            raise PermissionError(13, "Permission denied", str(self))
+        return real(self)
+
+    monkeypatch.setattr(Path, "is_dir", denied)
+    with pytest.raises(ArtifactError, match=r"aaaa000000000001 cannot be read \(Permission denied\); fix: make .*/demos readable"):
+        store.find("demos", "aaaa000000000001")
+    _, problems = inspect.verify(store, None, None)
+    assert any("cannot be read (Permission denied)" in p for p in problems)
+
+
+@pytest.mark.parametrize(("code", "fix"), [(errno.ENOSPC, "free space on its disk"), (errno.EROFS, "mount this one writable"),
+                                           (errno.EACCES, "make this one writable"), (errno.ENAMETOOLONG, "use a shorter path")])
+def test_a_store_that_cannot_be_written_names_the_fix_of_its_cause(tmp_path: Path, code: int, fix: str) -> None:
+    error = unwritable(tmp_path, OSError(code, os.strerror(code), str(tmp_path / ".lock")))
+    assert str(error).endswith(f"fix: give a writable folder with --store or MIDLE_STORE, or {fix}") and error.exit_code == 4

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import pytest
 from pipeline_data import copy_store, midle
+from typer.testing import CliRunner
 
 from midle_cli.artifacts import Store, tags
 from midle_cli.artifacts.store import KINDS
+from midle_cli.cli import app
 
 
 @pytest.fixture
@@ -101,3 +105,51 @@ def test_moving_a_tag_needs_force_and_the_file_is_replaced_whole(tagged) -> None
     assert code == 0 and out["previous"]["id"] == ids["teach oracle"]
     assert (store / "tags" / "best").read_text() == f"policy {ids['teach active-teach']}\n"
     assert sorted(p.name for p in (store / "tags").iterdir()) == ["best"]  # no temporary file left behind
+
+
+@pytest.mark.parametrize("what", ["zero", "fifo", "outside", "big", "long-id"])
+def test_a_tag_that_is_not_a_short_plain_file_is_refused_unread_skipped_by_ls_and_reported(tagged, tmp_path: Path, what: str) -> None:
+    store, ids = tagged
+    s = ("--store", str(store))
+    path = store / "tags" / "x"
+    path.parent.mkdir(exist_ok=True)
+    secret = tmp_path / "secret.txt"
+    secret.write_text("a private line\n")
+    {"zero": lambda: path.symlink_to("/dev/zero"), "fifo": lambda: os.mkfifo(path), "outside": lambda: path.symlink_to(secret),
+     "big": lambda: path.write_text("demos " + "x" * 10_000_000), "long-id": lambda: path.write_text(f"model {'a' * 200}\n")}[what]()
+    why = {"zero": "is a symlink", "fifo": "is a FIFO", "outside": "is a symlink", "big": "holds 10000006 bytes, more than the 256",
+           "long-id": "should hold '<kind> <16-hex-digit id>', got 'model aaaa"}[what]
+    for command in (("show", "x"), ("fit", "--demos", "x", "--epochs", "1")):
+        code, _, err = midle(*command, *s)
+        assert code == 4 and why in err and "fix: `midle untag x` and tag again" in err, err
+        assert "private" not in err and "x" * 50 not in err and "a" * 70 not in err and len(err.strip().splitlines()) == 1
+    code, listed, _ = midle("ls", *s)
+    assert code == 0 and {r["id"] for r in listed["artifacts"]} == {i for i in ids.values()}
+    code, out, _ = midle("verify", *s)
+    assert code == 4 and [p for p in out["problems"] if "tags/x" in p] == [next(p for p in out["problems"] if why in p)]
+    code, out, err = midle("untag", "x", *s)
+    assert code == 0 and out["kind"] is None and not os.path.lexists(path)
+    assert midle("verify", *s)[0] == 0
+
+
+def test_a_tag_of_a_folder_the_store_does_not_hold_is_refused(tagged, tmp_path: Path) -> None:
+    store, ids = tagged
+    other = tmp_path / "other" / ids["fit"]
+    shutil.copytree(store / "model" / ids["fit"], other)
+    code, _, err = midle("tag", "copied", str(other), "--store", str(tmp_path / "fresh"))
+    assert code == 4 and f"is model {ids['fit']}, which store" in err and "does not hold" in err and "nothing was tagged" in err
+    assert not (tmp_path / "fresh" / "tags").exists()
+    code, out, _ = midle("tag", "copied", str(other), "--store", str(store))  # the store's own copy: the tag names it
+    assert code == 0 and out["id"] == ids["fit"]
+
+
+def test_gc_names_each_tag_that_keeps_nothing(tagged) -> None:
+    store, _ = tagged
+    (store / "tags").mkdir(exist_ok=True)
+    (store / "tags" / "gone").write_text(f"model {'0' * 16}\n")
+    os.mkfifo(store / "tags" / "pipe")
+    result = CliRunner().invoke(app, ["gc", "--dry-run", "--store", str(store)], catch_exceptions=False)
+    warnings = [line for line in result.stderr.splitlines() if line.startswith("midle: warning: ")]
+    assert result.exit_code == 0 and len(warnings) == 2, result.stderr
+    assert "tags/pipe is a FIFO" in warnings[0] and "tag 'gone' names model 0000000000000000, which is not in the store, so it keeps" \
+        " nothing; fix: `midle untag gone`" in warnings[1]

@@ -86,6 +86,12 @@ def test_the_task_file_is_recorded_in_the_artifact_and_hashed_into_its_id(cli, t
         ('theta = ["C[0,0]"]\ntheta_low = [0.0]\ntheta_high = [1.0]\ntheta_0 = [0.5]\n', r"task.theta entry 'C\[0,0\]' must be"),
         ("R = [[0.2, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 0.2]]\n", r"task.R must be symmetric positive definite"),
         ("colour = 3\n", r"unknown setting 'task.colour'"),
+        ("steps = " + "[" * 100_000 + "]" * 100_000 + "\n", r"task file .*bad.toml nests too deep or holds an integer too long to read"),
+        ("steps = " + "9" * 5000 + "\n", r"task file .*bad.toml nests too deep or holds an integer too long to read \(over 4300 digits\)"),
+        ("".join(f"{k} = {json.dumps(v)}\n" for k, v in {"A": [[1.0 if i == j else 0.0 for j in range(21)] for i in range(21)]}.items()),
+         r"n = 21 states and m = 3 commands: at most 20 of each, since every Riccati solve holds a Stein system of n\^2 x n\^2 "
+         r"\(at 21: 1.559 MB a thread"),
+        ("demo_spread = [0.3, -0.3, 0.0]\n", r"task.demo_spread is a half-width and must be >= 0 entry by entry; entry 1 is -0.3"),
     ],
 )
 def test_bad_task_files_are_one_line_exit_2_naming_the_file(cli, tmp_path, content, message) -> None:
@@ -96,6 +102,60 @@ def test_bad_task_files_are_one_line_exit_2_naming_the_file(cli, tmp_path, conte
     assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert re.search(message, result.stderr), result.stderr
     assert not (tmp_path / "s").exists()
+
+
+SLIDER = ('label = "slider"\nA = [[1.0]]\nB = [[0.5]]\nw = [0.0]\nQ = [[1.0]]\nR = [[0.2]]\ntheta = ["B[0,0]"]\ntheta_low = [0.05]\n'
+          'theta_high = [1.5]\ntheta_0 = [0.9]\ngoals = [[0.2], [-0.2]]\ndemo_centre = [0.0]\ndemo_spread = [0.3]\nstart = [0.0]\n'
+          'start_spread = [0.02]\nstate_names = ["x"]\nstate_units = ["m"]\ncommand_names = ["v"]\ncommand_units = ["m/s"]\nsteps = 6\n')
+
+
+def artifacts(store: Path) -> set[str]:
+    """Every artifact folder and every build entry of a store."""
+    return {p.relative_to(store).as_posix() for p in [*store.glob("*/*"), *store.glob(".tmp/*")] if p.parent.name != ".locks"}
+
+
+def slider_files(tmp_path: Path) -> dict[str, Path]:
+    """A 1-state slider, the same with B = 0.6, and a 2-state slider (two independent axes)."""
+    two = {"A": "[[1.0, 0.0], [0.0, 1.0]]", "B": "[[0.5, 0.0], [0.0, 0.5]]", "w": "[0.0, 0.0]", "Q": "[[1.0, 0.0], [0.0, 1.0]]",
+           "R": "[[0.2, 0.0], [0.0, 0.2]]", "goals": "[[0.2, 0.0], [-0.2, 0.0]]", "demo_centre": "[0.0, 0.0]", "demo_spread": "[0.3, 0.3]",
+           "start": "[0.0, 0.0]", "start_spread": "[0.02, 0.02]", "state_names": '["x", "y"]', "state_units": '["m", "m"]',
+           "command_names": '["v", "w"]', "command_units": '["m/s", "m/s"]'}
+    lines = SLIDER.splitlines()
+    texts = {"one": SLIDER, "other_b": SLIDER.replace("B = [[0.5]]", "B = [[0.6]]"),
+             "two": "\n".join(f"{k} = {two[k]}" if (k := line.split(" = ")[0]) in two else line for line in lines) + "\n"}
+    out = {}
+    for name, text in texts.items():
+        out[name] = tmp_path / f"{name}.toml"
+        out[name].write_text(text)
+    return out
+
+
+def test_inputs_of_another_task_file_are_exit_3_naming_the_constant_before_any_environment(cli, tmp_path) -> None:
+    files, s = slider_files(tmp_path), ("--store", str(tmp_path / "s"))
+    demos = run_json(cli, "simulate", "--task-file", str(files["one"]), "--episodes", "4", *s)["artifact"]["id"]
+    model = run_json(cli, "fit", "--epochs", "1", "--set", "fit.response_episodes=0", *s)["artifact"]["id"]
+    policy = run_json(cli, "teach", "--timesteps", "64", "--n-envs", "4", "--set", "teach.n_steps=16", "--set", "teach.batch_size=32",
+                      *s)["artifact"]["id"]
+    two = run_json(cli, "simulate", "--task-file", str(files["two"]), "--episodes", "4", *s)["artifact"]["id"]
+    other = run_json(cli, "simulate", "--task-file", str(files["other_b"]), "--episodes", "4", *s)["artifact"]["id"]
+    sizes = "was made for another task: its state size n is 1, this run's is 2"
+    cases = [
+        (("teach", "--model", model, "--task-file", str(files["two"]), "--timesteps", "64"), f"model {model} {sizes}"),
+        (("teach", "--model", model, "--task-file", str(files["other_b"]), "--timesteps", "64"), "its task.B is [[0.5]], this run's is [[0.6]]"),
+        (("simulate", "--policy", policy, "--task-file", str(files["two"]), "--episodes", "2"), f"policy {policy} {sizes}"),
+        (("evaluate", "--policy", policy, "--task-file", str(files["other_b"]), "--seeds", "1", "--episodes", "1"), "its task.B is [[0.5]]"),
+        (("predict", "--model", model, "--demos", two), f"demos {two} was made for another task: its state size n is 2, this run's is 1"),
+        (("fit", "--demos", two, "--init-from", model, "--epochs", "1"), f"--init-from {model} {sizes}"),
+        (("fit", "--demos", demos, "--demos", other, "--epochs", "1"), "the task's constants and the rate must be the same, and B differs"),
+    ]
+    before = artifacts(tmp_path / "s")
+    for args, message in cases:
+        result = cli(*args, *s)
+        assert result.exit_code == 3 and message in result.stderr, (args, result.stderr)
+        assert len(result.stderr.strip().splitlines()) == 1 and "--task linear" not in result.stderr
+        assert artifacts(tmp_path / "s") == before, args  # nothing published, nothing left in .tmp
+    tuned = run_json(cli, "fit", "--demos", other, "--init-from", model, "--epochs", "1", "--set", "fit.response_episodes=0", *s)
+    assert not tuned["up_to_date"]  # a fine-tune may follow other dynamics of the same sizes
 
 
 def test_task_and_task_file_together_are_a_usage_error(cli, tmp_path) -> None:

@@ -109,3 +109,33 @@ def test_a_copied_model_folder_with_other_weights_is_refused_by_path_and_hashed_
     other = Store(tmp_path / "other")  # a store without that id takes the copy, but its digest (so every id made from it) differs
     assert other.resolve("model", str(copy)).id == model.id
     assert other.input_record("model", model.id, "model")["digest"] != Store(store).input_record("model", model.id, "model")["digest"]
+
+
+@pytest.mark.parametrize("kind", ["model", "policy"])
+def test_a_tensor_file_whose_pickle_calls_a_function_is_a_problem_for_verify_as_for_the_loader(planted_store, tmp_path, kind) -> None:
+    """A real torch zip whose data.pkl was replaced (a call of any function: os.system, here Path.mkdir), resealed: verify's check of
+    the file is the loaders' own (weights_only), so it names the file (exit 4), as every reader does, and nothing runs."""
+    import zipfile
+
+    art = Store(planted_store).resolve(kind)
+    rel = next(f["path"] for f in art.manifest["files"] if f["path"].endswith(".pt"))
+    original, sealed = (art.path / rel).read_bytes(), (art.path / mf.MANIFEST).read_text()
+    marker = tmp_path / "payload-ran"
+    with zipfile.ZipFile(art.path / rel) as src:
+        entries = {name: src.read(name) for name in src.namelist()}
+    entries[next(n for n in entries if n.endswith("data.pkl"))] = pickle.dumps(_Payload(marker), protocol=2)
+    with zipfile.ZipFile(art.path / rel, "w") as dst:
+        for name, data in entries.items():
+            dst.writestr(name, data)
+    _reseal(art.path, rel)
+    try:
+        assert zipfile.is_zipfile(art.path / rel)
+        code, out, _ = midle("verify", art.id, "--kind", kind, "--store", str(planted_store))
+        assert code == 4 and any(rel in p and "as the loaders read it (weights_only)" in p for p in out["problems"]), out
+        for command in _readers(kind, art.id)[1:2]:
+            code, _, err = midle(*command, "--store", str(planted_store))
+            assert code == 4 and rel in err, err
+    finally:
+        (art.path / rel).write_bytes(original)
+        (art.path / mf.MANIFEST).write_text(sealed)
+    assert not marker.exists()

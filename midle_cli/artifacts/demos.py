@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from midle_cli.artifacts.schemas import load_schema
-from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.artifacts.task_record import TaskRecord, first_difference
 from midle_cli.errors import ArtifactError, InvalidInputError
 from midle_cli.tasks import Task
 
@@ -277,10 +277,11 @@ def concatenate(parts: list[DemosData], ids: list[str]) -> DemosData:
     first = parts[0]
     for data, aid in zip(parts[1:], ids[1:]):
         if data.midle["task"] != first.midle["task"] or data.fps != first.fps:
+            key = first_difference(data.midle["task"], first.midle["task"]) or "fps"
             raise InvalidInputError(
                 f"demos {aid} ({data.midle['task']['name']}, {data.fps:g} fps) cannot be pooled with demos {ids[0]} "
-                f"({first.midle['task']['name']}, {first.fps:g} fps): the task's constants and the rate must be the same; "
-                "fix: fit demos of one task and rate together"
+                f"({first.midle['task']['name']}, {first.fps:g} fps): the task's constants and the rate must be the same, and "
+                f"{key} differs; fix: fit demos of one task and rate together"
             )
     columns = [c for c in first.frames if all(c in p.frames for p in parts)]
     frames = {c: np.concatenate([p.frames[c] for p in parts]) for c in columns}

@@ -31,11 +31,14 @@ class GcPlan(NamedTuple):
     removed: list[Artifact]
     sizes: dict[str, int]
     """Bytes of each removed artifact, by ``kind/id``."""
+    warnings: tuple[str, ...] = ()
+    """Tags that keep nothing: unreadable, or naming an artifact the store does not hold."""
 
     def as_json(self, dry_run: bool) -> dict[str, Any]:
         """The --json form: removed (or would-be removed) artifacts with their sizes, and the count kept."""
         rows = [{"kind": a.kind, "id": a.id, "path": str(a.path), "bytes": self.sizes[f"{a.kind}/{a.id}"]} for a in self.removed]
-        return {"dry_run": dry_run, "removed": rows, "kept": len(self.kept), "freed_bytes": sum(r["bytes"] for r in rows)}
+        return {"dry_run": dry_run, "removed": rows, "kept": len(self.kept), "freed_bytes": sum(r["bytes"] for r in rows),
+                "warnings": list(self.warnings)}
 
     def text(self, dry_run: bool) -> str:
         """One line per artifact removed, then the totals."""
@@ -68,7 +71,8 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
     """The artifacts referenced by a ``latest`` or a tag's lineage (or among the ``keep`` newest of a kind), and the rest."""
     arts = _all(store)
     roots: list[tuple[str, str | None]] = [(k, store.latest_id(k)) for k in KINDS if store.latest_id(k) is not None]
-    roots += [(t.kind, t.id) for t in tags.all_tags(store)]
+    broken: list[str] = []
+    roots += [(t.kind, t.id) for t in tags.all_tags(store, broken)]
     roots += [key for key in arts if locks.in_use(store.root, *key)]
     for kind in KINDS:
         newest = sorted((a for a in arts.values() if a.kind == kind), key=age, reverse=True)
@@ -83,7 +87,9 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
         todo += [(i.kind, i.id) for i in arts[key].record.inputs if (i.kind, i.id) in arts]
     kept = [a for k, a in arts.items() if k in needed]
     removed = sorted((a for k, a in arts.items() if k not in needed), key=lambda a: (KINDS.index(a.kind), *age(a)))
-    return GcPlan(kept, removed, {f"{a.kind}/{a.id}": _size(a.path) for a in removed})
+    dangling = [f"tag '{t.name}' names {t.kind} {t.id}, which is not in the store, so it keeps nothing; fix: `midle untag {t.name}`"
+                for t in tags.all_tags(store) if (t.kind, t.id) not in arts]
+    return GcPlan(kept, removed, {f"{a.kind}/{a.id}": _size(a.path) for a in removed}, tuple(broken + dangling))
 
 
 def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.0) -> GcPlan:

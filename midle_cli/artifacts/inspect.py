@@ -9,7 +9,7 @@ from typing import Any
 
 from midle_cli.artifacts import manifest as mf
 from midle_cli.artifacts import tags
-from midle_cli.artifacts.store import KINDS, Artifact, Store
+from midle_cli.artifacts.store import KINDS, Artifact, Store, is_artifact_folder
 from midle_cli.errors import ArtifactError, UsageError
 
 
@@ -101,7 +101,7 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
     if ref == "latest":
         raise UsageError(f"'latest' needs a kind; fix: add --kind ({', '.join(KINDS)})")
     path = Path(ref)
-    if path.is_dir() and (path / mf.MANIFEST).exists():
+    if is_artifact_folder(path):
         return store.resolve(mf.Manifest.from_json(mf.read(path)).kind, ref)
     if os.sep in ref:
         raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder "
@@ -149,11 +149,10 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
         for k in [kind] if kind else list(KINDS):
             try:
                 latest = store.latest_id(k)
+                if latest is not None and not store.has(k, latest):
+                    problems.append(store.broken_latest(k, latest))
             except ArtifactError as exc:
-                latest = None
                 problems.append(str(exc))
-            if latest is not None and not (store.kind_dir(k) / latest).is_dir():
-                problems.append(store.broken_latest(k, latest))
             try:
                 ids = store.ids(k)
             except ArtifactError as exc:
@@ -178,15 +177,4 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
 
 def _tag_problems(store: Store, kind: str | None) -> list[str]:
     """Tags that cannot be read or that name an artifact not in the store."""
-    problems = []
-    root = tags.folder(store)
-    names = sorted(p.name for p in root.iterdir() if p.is_file() and tags.is_tag_name(p.name)) if root.is_dir() else []
-    for name in names:
-        try:
-            tag = tags.read(store, name)
-        except ArtifactError as exc:
-            problems.append(str(exc))
-            continue
-        if tag is not None and (kind is None or tag.kind == kind) and not (store.kind_dir(tag.kind) / tag.id).is_dir():
-            problems.append(f"tag '{name}' names {tag.kind} {tag.id}, which is not in the store; fix: `midle untag {name}`")
-    return problems
+    return tags.problems(store, kind)

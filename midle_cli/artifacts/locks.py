@@ -48,9 +48,13 @@ def input_lock_path(root: Path, kind: str, id: str) -> Path:
 def in_use(root: Path, kind: str, id: str) -> bool:
     """Whether a running process holds artifact ``kind/id`` as an input (its lock cannot be taken exclusively)."""
     path = input_lock_path(root, kind, id)
-    if not path.exists():
+    try:
+        fh = open(path)  # noqa: SIM115 - read-only: a read-only store (gc --dry-run) can be asked too; flock needs no write access
+    except FileNotFoundError:
         return False
-    with open(path, "a+") as fh:
+    except OSError:  # a lock that cannot be opened cannot be proven free: keep what it guards
+        return True
+    with fh:
         if not try_lock(fh):
             return True
         fcntl.flock(fh, fcntl.LOCK_UN)

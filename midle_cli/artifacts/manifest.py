@@ -217,6 +217,11 @@ def not_its_format(path: Path) -> str | None:
     elif suffix == ".pt":
         if not zipfile.is_zipfile(path):
             return "is not a file of tensors (torch.save's zip)"
+        from midle_cli.artifacts.policy_io import tensor_problem  # the loaders' own check: torch.load with weights_only
+
+        why = tensor_problem(path)
+        if why is not None:
+            return f"is {why}, as the loaders read it (weights_only)"
     elif suffix in MAGIC:
         with open(path, "rb") as fh:
             if not fh.read(8).startswith(MAGIC[suffix]):

@@ -16,16 +16,16 @@ from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
-from midle_cli.artifacts.store import unwritable
-from midle_cli.errors import LockTimeoutError
+from midle_cli.artifacts.store import read_pointer, unwritable
+from midle_cli.errors import ArtifactError, LockTimeoutError
 
 LOCK = ".pipeline.lock"
 
 
 def _holder(path: Path) -> str:
     try:
-        text = path.read_text().strip()
-    except OSError:
+        text = (read_pointer(path, "delete it") or "").strip()
+    except ArtifactError:  # a symlink or FIFO in its place names no one
         return "another process"
     pid, _, since = text.partition(" ")
     return f"pid {pid}, running since {since}" if pid else "another process"
@@ -54,10 +54,10 @@ def pipeline_lock(root: Path, wait: float, what: str = "midle pipeline") -> Iter
                     ) from None
                 time.sleep(0.1)
         try:
-            fh.seek(0)
-            fh.truncate()
-            fh.write(f"{os.getpid()} {datetime.now(timezone.utc).isoformat(timespec='seconds').replace('+00:00', 'Z')}\n")
-            fh.flush()
+            holder = f"{os.getpid()} {datetime.now(timezone.utc).isoformat(timespec='seconds').replace('+00:00', 'Z')}\n"
+            with contextlib.suppress(OSError):  # the holder's name only helps a message: a full disk must not stop a gc that frees it
+                os.ftruncate(fh.fileno(), 0)
+                os.write(fh.fileno(), holder.encode())  # unbuffered, so closing the file has nothing left to fail on
             yield
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)

@@ -131,6 +131,19 @@ def _rebuild(network: dict[str, Any]) -> ActorCriticPolicy:
 
 def load_tensors(path: Path) -> dict[str, Any]:
     """A state dict saved by torch.save, read with ``weights_only=True``: tensors only, anything else refused."""
+    state, why = _read_tensors(path)
+    if state is None:
+        raise ArtifactError(f"{path}: {why}; nothing in it was run; re-run the stage that wrote it with --force")
+    return state
+
+
+def tensor_problem(path: Path) -> str | None:
+    """Why a file is not a dict of named tensors as the loaders read it (``weights_only=True``), or None; nothing in it runs."""
+    return _read_tensors(path)[1] or None
+
+
+def _read_tensors(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(the state dict, "") or (None, why it is not one)."""
     import torch
 
     try:
@@ -139,8 +152,7 @@ def load_tensors(path: Path) -> dict[str, Any]:
             state = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
         reason = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-        raise ArtifactError(f"{path}: not a file of tensors ({type(exc).__name__}: {reason}); nothing in it was run; "
-                            "re-run the stage that wrote it with --force") from None
+        return None, f"not a file of tensors ({type(exc).__name__}: {reason})"
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
-        raise ArtifactError(f"{path}: holds {type(state).__name__}, not a dict of named tensors; re-run the stage that wrote it with --force")
-    return state
+        return None, f"holds {type(state).__name__}, not a dict of named tensors"
+    return state, ""

@@ -22,6 +22,7 @@ import fcntl
 import os
 import re
 import shutil
+import stat
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -30,7 +31,7 @@ from typing import IO, Any, NamedTuple
 
 from midle_cli.artifacts import locks
 from midle_cli.artifacts import manifest as mf
-from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
+from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError, escape
 
 KINDS = ("demos", "model", "policy", "evaluation", "report", "predictions", "paper")
 LATEST = "latest"
@@ -42,6 +43,7 @@ FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)  # a write refused
 TORCH_WRITE_FAILED = ("file write failed", "failed writing file", "unexpected pos")
 FULL_BYTES = 1 << 20  # free space under which a failed write is taken for a full disk
 REPLACED = "replaced-"  # an artifact moved aside by a --force republish that could not swap atomically
+POINTER_BYTES = 256  # the most a pointer file (``latest``, a tag) is read for: "<kind> <id>" takes under 32
 
 
 class Artifact(NamedTuple):
@@ -72,6 +74,54 @@ def fsync_path(path: Path) -> None:
         os.close(fd)
 
 
+def _file_type(mode: int) -> str:
+    """What a non-regular file is, in a word for a message."""
+    kinds = ((stat.S_ISLNK, "a symlink"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISDIR, "a folder"), (stat.S_ISSOCK, "a socket"),
+             (stat.S_ISCHR, "a device"), (stat.S_ISBLK, "a device"))
+    return next((word for test, word in kinds if test(mode)), "not a regular file")
+
+
+def read_pointer(path: Path, remedy: str) -> str | None:
+    """The text of a pointer file (``<kind>/latest``, a tag), or None when there is none.
+
+    Read as what it is, never through a symlink: a symlink, FIFO, device or folder is refused
+    without being opened, at most POINTER_BYTES are read, and what a bad file holds is echoed as a
+    short escaped prefix. Anything but a short regular file is an ArtifactError whose fix is ``remedy``.
+    """
+    try:
+        mode = os.lstat(path).st_mode
+        if not stat.S_ISREG(mode):
+            raise ArtifactError(f"{path} is {_file_type(mode)}, not a plain pointer file; nothing was read from it; fix: {remedy}")
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
+        return None
+    except OSError as exc:
+        raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or {remedy}") from None
+    try:
+        opened = os.fstat(fd)  # what was opened, should the path have been swapped since the lstat
+        mode = opened.st_mode
+        data = os.read(fd, POINTER_BYTES + 1) if stat.S_ISREG(mode) else b""
+    except OSError as exc:
+        raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or {remedy}") from None
+    finally:
+        os.close(fd)
+    if not stat.S_ISREG(mode):
+        raise ArtifactError(f"{path} is {_file_type(mode)}, not a plain pointer file; nothing was read from it; fix: {remedy}")
+    text = data.decode("utf-8", errors="replace")
+    if len(data) > POINTER_BYTES:
+        raise ArtifactError(f"{path} holds {opened.st_size} bytes, more than the {POINTER_BYTES} of a pointer file, starting "
+                            f"{escape(text.strip(), 40)}; fix: {remedy}")
+    return text
+
+
+def is_artifact_folder(path: Path) -> bool:
+    """Whether ``path`` is a folder holding a manifest; one the system cannot look up (a name too long, no permission) is not."""
+    try:
+        return path.is_dir() and (path / mf.MANIFEST).exists()
+    except OSError:
+        return False
+
+
 def write_pointer(path: Path, text: str) -> None:
     """Replace a small file (``latest``, a tag) atomically: write a sibling, fsync it, rename it over, fsync the folder.
 
@@ -98,9 +148,12 @@ def _full(folder: Path) -> bool:
 def unwritable(root: Path, exc: OSError) -> ArtifactError:
     """The error for a store that cannot be created or written (read-only, no permission, a file in the way; exit 4)."""
     where = exc.filename if exc.filename is not None else root
+    remedy = {errno.ENOSPC: "free space on its disk", errno.EDQUOT: "free space within your disk quota",
+              errno.EFBIG: "free space on a file system that takes larger files", errno.EROFS: "mount this one writable",
+              errno.ENAMETOOLONG: "use a shorter path", errno.ENOTDIR: "move the file that stands in its way"}
     return ArtifactError(
         f"cannot write to store {root}: {where}: {exc.strerror or exc}; nothing was published; "
-        "fix: give a writable folder with --store or MIDLE_STORE, or make this one writable"
+        f"fix: give a writable folder with --store or MIDLE_STORE, or {remedy.get(exc.errno or 0, 'make this one writable')}"
     )
 
 
@@ -112,7 +165,12 @@ class Store:
         self.lock_timeout = lock_timeout
         self._held: dict[str, IO[str]] = {}
         self._digests: dict[str, str] = {}  # content digest of each artifact resolved, by kind/id (folders given by path too)
-        if self.root.exists() and not self.root.is_dir():
+        try:
+            is_file = self.root.exists() and not self.root.is_dir()
+        except OSError as exc:  # a name too long, a parent that cannot be searched
+            raise UsageError(f"store path {escape(str(self.root), 120)} cannot be looked up ({exc.strerror or exc}); "
+                             "fix: give a folder with --store or MIDLE_STORE") from None
+        if is_file:
             raise UsageError(f"store path {self.root} is a file, not a folder; fix: give a folder with --store or MIDLE_STORE")
 
     # ---- lookup ---------------------------------------------------------------------
@@ -125,15 +183,11 @@ class Store:
     def latest_id(self, kind: str) -> str | None:
         """The id named by ``<kind>/latest``, or None when there is none; anything but a bare id is an ArtifactError."""
         path = self.kind_dir(kind) / LATEST
-        try:
-            text = path.read_text(encoding="utf-8", errors="replace").strip()
-        except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
-            return None
-        except OSError as exc:
-            raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or delete it") from None
+        remedy = f"delete it, or re-run the stage that makes a {kind}"
+        found = read_pointer(path, remedy)
+        text = (found or "").strip()
         if text and not ID.fullmatch(text):
-            raise ArtifactError(f"{path} holds {text[:60]!r}, not the bare id of a {kind} artifact (16 hex digits); "
-                                f"fix: delete it, or re-run the stage that makes a {kind}")
+            raise ArtifactError(f"{path} holds {escape(text)}, not the bare id of a {kind} artifact (16 hex digits); fix: {remedy}")
         return text or None
 
     def broken_latest(self, kind: str, id: str) -> str:
@@ -151,11 +205,19 @@ class Store:
         except OSError as exc:
             raise ArtifactError(f"{folder} cannot be listed ({exc.strerror or exc}); fix: make it readable") from None
 
+    def has(self, kind: str, id: str) -> bool:
+        """Whether the store holds a folder for artifact ``kind/id`` (its manifest unread); a folder it cannot search is an ArtifactError."""
+        path = self.kind_dir(kind) / id
+        try:
+            return bool(ID.fullmatch(id)) and path.is_dir() and not path.is_symlink()
+        except OSError as exc:  # a kind folder that can be listed but not searched
+            raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make {path.parent} readable") from None
+
     def find(self, kind: str, id: str) -> Artifact | None:
         """The artifact with exactly this id, or None; its manifest is checked."""
-        path = self.kind_dir(kind) / id
-        if not ID.fullmatch(id) or not path.is_dir() or path.is_symlink():
+        if not self.has(kind, id):
             return None
+        path = self.kind_dir(kind) / id
         return Artifact(kind, id, path, mf.read(path))
 
     def resolve(self, kind: str, ref: str | None = None) -> Artifact:
@@ -186,7 +248,7 @@ class Store:
                 raise ArtifactError(self.broken_latest(kind, latest))
             return found
         path = Path(ref)
-        if os.sep in ref or path.is_dir() and (path / mf.MANIFEST).exists():
+        if os.sep in ref or is_artifact_folder(path):
             return self._from_path(kind, path)
         from midle_cli.artifacts import tags  # tags build on the store: imported here, not at the top
 
@@ -253,7 +315,7 @@ class Store:
             self.release(keep=before)
 
     def _from_path(self, kind: str, path: Path) -> Artifact:
-        if not (path / mf.MANIFEST).exists():
+        if not is_artifact_folder(path):
             raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder")
         manifest = mf.read(path)
         if manifest["kind"] != kind:

@@ -14,8 +14,8 @@ import re
 from pathlib import Path
 from typing import NamedTuple
 
-from midle_cli.artifacts.store import KINDS, LATEST, Artifact, Store, fsync_path, unwritable, write_pointer
-from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.artifacts.store import ID, KINDS, LATEST, Artifact, Store, fsync_path, read_pointer, unwritable, write_pointer
+from midle_cli.errors import ArtifactError, UsageError, escape
 
 TAGS = "tags"
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -52,25 +52,50 @@ def is_tag_name(ref: str) -> bool:
 def read(store: Store, name: str) -> Tag | None:
     """The tag ``name``, or None when the store has none by that name; an unreadable tag file is an ArtifactError."""
     path = folder(store) / name
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (FileNotFoundError, NotADirectoryError):
+    remedy = f"`midle untag {name}` and tag again"
+    text = read_pointer(path, remedy)
+    if text is None:
         return None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"tag file {path} cannot be read ({exc}); fix: `midle untag {name}` and tag again") from None
     parts = text.split()
-    if len(parts) != 2 or parts[0] not in KINDS or not HEX.fullmatch(parts[1]):
-        raise ArtifactError(f"tag file {path} should hold '<kind> <id>', got {text.strip()[:80]!r}; fix: `midle untag {name}` and tag again")
+    if len(parts) != 2 or parts[0] not in KINDS or not ID.fullmatch(parts[1]):
+        raise ArtifactError(f"tag file {path} should hold '<kind> <16-hex-digit id>', got {escape(text.strip())}; fix: {remedy}")
     return Tag(name, parts[0], parts[1])
 
 
-def all_tags(store: Store) -> list[Tag]:
-    """Every tag of the store, by name (stray files that are not tags are skipped)."""
+def names(store: Store) -> list[str]:
+    """The names of every entry in the tags folder shaped like a tag, whatever the entry is (read each with ``read``)."""
     root = folder(store)
-    if not root.is_dir():
-        return []
-    found = [read(store, p.name) for p in sorted(root.iterdir()) if p.is_file() and is_tag_name(p.name)]
-    return [t for t in found if t is not None]
+    try:
+        return sorted(p.name for p in root.iterdir() if is_tag_name(p.name)) if root.is_dir() else []
+    except OSError as exc:
+        raise ArtifactError(f"{root} cannot be listed ({exc.strerror or exc}); fix: make it readable") from None
+
+
+def all_tags(store: Store, problems: list[str] | None = None) -> list[Tag]:
+    """Every readable tag of the store, by name; a tag that cannot be read is skipped, its problem added to ``problems``."""
+    found = []
+    for name in names(store):
+        try:
+            tag = read(store, name)
+        except ArtifactError as exc:
+            if problems is not None:
+                problems.append(str(exc))
+            continue
+        if tag is not None:
+            found.append(tag)
+    return found
+
+
+def problems(store: Store, kind: str | None = None) -> list[str]:
+    """One message per tag that cannot be read, or that names an artifact (of ``kind``, when given) not in the store."""
+    found: list[str] = []
+    for tag in all_tags(store, found):
+        try:
+            if (kind is None or tag.kind == kind) and not store.has(tag.kind, tag.id):
+                found.append(f"tag '{tag.name}' names {tag.kind} {tag.id}, which is not in the store; fix: `midle untag {tag.name}`")
+        except ArtifactError as exc:
+            found.append(str(exc))
+    return found
 
 
 def by_artifact(store: Store) -> dict[tuple[str, str], list[str]]:
@@ -104,7 +129,12 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
     """
     check_name(name)
     with store.lock():
-        if not art.path.is_dir():
+        own = store.kind_dir(art.kind) / art.id
+        if not own.is_dir() and own.absolute() != art.path.absolute():
+            raise ArtifactError(f"{art.path} is {art.kind} {art.id}, which store {store.root} does not hold (a folder of another store?); "
+                                f"a tag names an artifact of its own store; nothing was tagged; fix: copy the folder to {own} first, "
+                                "or tag it in the store it came from (--store)")
+        if not own.is_dir():
             raise ArtifactError(f"{art.kind} {art.id} is no longer in store {store.root} (removed by `midle gc`?); nothing was tagged")
         old = read(store, name)
         if old is not None and (old.kind, old.id) != (art.kind, art.id) and not force:
@@ -119,12 +149,18 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
     return old
 
 
-def remove(store: Store, name: str) -> Tag:
-    """Delete tag ``name`` (under the store's lock); the artifact stays. An unknown tag is an ArtifactError."""
+def remove(store: Store, name: str) -> Tag | None:
+    """Delete tag ``name`` (under the store's lock); the artifact stays. Returns the tag, None for one that could not be read.
+
+    An unknown tag is an ArtifactError; a broken one (unreadable, a symlink, a FIFO, bad content) is removed all the same.
+    """
     check_name(name)
     with store.lock():
-        old = read(store, name)
-        if old is None:
+        try:
+            old = read(store, name)
+        except ArtifactError:
+            old = None
+        if old is None and not os.path.lexists(folder(store) / name):
             raise ArtifactError(f"no tag '{name}' in store {store.root}; fix: `midle ls` shows the tags")
         try:
             os.unlink(folder(store) / name)

@@ -37,6 +37,7 @@ def folder_files(folder: Path) -> list[Path]:
     root = folder.resolve()
     files: list[Path] = []
     leaving: list[str] = []
+    special: list[str] = []  # FIFOs, sockets, devices: never opened (a FIFO blocks), never skipped unsaid
     for dirpath, dirnames, filenames in os.walk(folder, onerror=_unlisted, followlinks=False):
         here = Path(dirpath)
         for name in list(dirnames):
@@ -50,13 +51,23 @@ def folder_files(folder: Path) -> list[Path]:
                 leaving.append(str(path))
             elif not name.startswith(".") and path.is_file():
                 files.append(path)
+            elif not name.startswith(".") and path.exists():
+                special.append(str(path))
     if leaving:
-        shown = ", ".join(sorted(leaving)[:5]) + (f" (and {len(leaving) - 5} more)" if len(leaving) > 5 else "")
         raise InvalidInputError(
-            f"{folder}: {len(leaving)} symlink(s) point outside the dataset folder: {shown}; nothing was read; "
+            f"{folder}: {len(leaving)} symlink(s) point outside the dataset folder: {_listed(leaving)}; nothing was read; "
             "fix: replace them with the files themselves, or remove them"
         )
+    if special:
+        raise InvalidInputError(f"{folder}: {len(special)} entr{'y is' if len(special) == 1 else 'ies are'} not a regular file "
+                                f"(a FIFO, socket or device): {_listed(special)}; nothing was read; fix: remove them from the folder, "
+                                "or give the log files themselves")
     return sorted(files)
+
+
+def _listed(paths: list[str]) -> str:
+    """The first five paths, sorted, and how many more."""
+    return ", ".join(sorted(paths)[:5]) + (f" (and {len(paths) - 5} more)" if len(paths) > 5 else "")
 
 
 def safe_join(root: Path, relative: str) -> Path | None:

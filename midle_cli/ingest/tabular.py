@@ -209,7 +209,7 @@ def read_jsonl(path: Path) -> tuple[Table, pa.Table]:
             continue
         try:
             record = json.loads(line)
-        except (json.JSONDecodeError, RecursionError):
+        except (ValueError, RecursionError):  # not JSON, nested thousands deep, or an integer of over 4300 digits (as config files)
             record = None
         records.append(record)
         bad.append("" if isinstance(record, dict) else "invalid_json")

@@ -40,6 +40,15 @@ REASON_NOT_CONVERGED = "iteration did not settle"
 REASON_NOT_STABILISING = "not stabilisable (closed loop not stable)"
 REASONS = (REASON_NONFINITE, REASON_R_NOT_PD, REASON_NOT_CONVERGED, REASON_NOT_STABILISING)
 
+MAX_STATES = 20
+"""Most states (and commands) of a task. The doubling path's Newton step and its backward each solve a Stein equation
+as one dense system in the n^2 entries of X: n^2 (n^2 + 1) doubles per thread (``stein_bytes``: 1.3 MB at 20 states)
+by Gauss-Jordan in about (n^2)^3 steps: 45 ms a system at 20 states measured on 2 shared cores (14 ms at 16, 0.18 s at 24),
+short enough that Ctrl-C, honoured between systems, ends a run within a second even on a machine loaded sevenfold (a
+system at 24 took 1.6 s there). Each further state costs more: 60 states 104 MB and about 40 s a system, 300 states 65 GB."""
+KERNEL_WORK = 5e7
+"""Work (n^6 + 200 n^3 per system, about 1e9 a second) of one compiled call; a batch is cut into such calls, between which Ctrl-C is
+honoured (compiled code cannot be interrupted)."""
 PATHS = ("diagonal", "pair", "doubling")
 Path = Literal["diagonal", "pair", "doubling"]
 _POOL = threading.Lock()  # numba's thread pool must not be entered from two threads at once
@@ -110,6 +119,19 @@ def _launch_keeping_torch_threads(numba: Any) -> None:
     _launched = True
 
 
+def stein_bytes(n: int) -> int:
+    """Bytes of one dense Stein system for n states: n^2 unknowns, n^2 (n^2 + 1) doubles."""
+    return 8 * n * n * (n * n + 1)
+
+
+def in_calls(kernel: Any, n: int, *arrays: np.ndarray) -> None:
+    """Run a batch kernel over (N, ...) arrays in calls of at most KERNEL_WORK each, so Ctrl-C is honoured between them."""
+    N = arrays[0].shape[0]
+    rows = max(1, int(KERNEL_WORK // (n**6 + 200 * n**3)))
+    for start in range(0, max(N, 1), rows):
+        kernel(*(a[start:start + rows] if a.shape[0] == N else a for a in arrays))  # K, S, Acl have no rows for P alone
+
+
 def as_array(X: Tensor) -> np.ndarray:
     """A float64 CPU array of a tensor's values (a view where it already is one)."""
     return X.detach().to("cpu", torch.float64).contiguous().numpy()
@@ -141,7 +163,7 @@ def solve_arrays(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, pat
         if (path or natural) == "pair":
             pair.pair_forward(a, b, q, r, P, K, S, Acl, status)
         else:
-            kernels.dare_forward(a, b, q, r, P, K, S, Acl, status)  # type: ignore[call-arg]
+            in_calls(kernels.dare_forward, n, a, b, q, r, P, K, S, Acl, status)
     return P, K, S, Acl, status
 
 
@@ -201,7 +223,7 @@ class _DareFunction(torch.autograd.Function):
         ins = [as_array(torch.nan_to_num(X)) for X in (A, B, P, K, S, Acl)] + [status.cpu().numpy()]
         ups = [as_array(torch.nan_to_num(X)) for X in (gP, gK, gS)]
         with pool(N):
-            kernels.dare_backward(*ins, *ups, gA, gB, gQ, gR)  # type: ignore[call-arg]
+            in_calls(kernels.dare_backward, B.shape[1], *ins, *ups, gA, gB, gQ, gR)
         return (*(torch.from_numpy(X).to(A.device) for X in (gA, gB, gQ, gR)), None)
 
 

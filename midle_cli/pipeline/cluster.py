@@ -103,10 +103,11 @@ class _Chain:
 
 def walk(study: Any, store: Store, log: logging.Logger, workers: int, scheduler: str | None) -> tuple[list[Outcome], Any]:
     """Run every chain's steps on a Dask cluster; returns (outcomes in study order, the first failure or None)."""
-    from distributed import as_completed
-
-    from midle_cli.executors import dask_client
+    from midle_cli.executors import dask_client, require_dask
     from midle_cli.pipeline.runner import StageFailed
+
+    require_dask()
+    from distributed import as_completed
 
     linked = [c.name for c in study.chains if c.policies_from]
     if linked:

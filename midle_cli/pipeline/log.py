@@ -33,6 +33,10 @@ class _LogFile(logging.FileHandler):
             self.failure = exc
 
 
+class LogFileError(UsageError):
+    """The log file took no more lines (a full disk) while the run went on (exit 2)."""
+
+
 def log_path(root: Path, log_file: Path | None) -> Path:
     """Where the log goes off a terminal: --log-file, else <store>/logs/pipeline.log."""
     return log_file if log_file is not None else root / LOG_FILE
@@ -75,8 +79,8 @@ def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) ->
     failed = next((h for h in handlers if isinstance(h, _LogFile) and h.failure is not None), None)
     if failed is not None:
         reason = failed.failure.strerror if failed.failure and failed.failure.strerror else failed.failure
-        raise UsageError(f"cannot write the log file {failed.baseFilename} ({reason}); the run itself finished and its "
-                         "artifacts are in the store; fix: free space there, or give --log-file a writable file")
+        raise LogFileError(f"cannot write the log file {failed.baseFilename} ({reason}); the run itself finished and its "
+                           "artifacts are in the store; fix: free space there, or give --log-file a writable file")
 
 
 def _duration(seconds: float) -> str:

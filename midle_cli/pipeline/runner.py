@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
 from midle_cli.errors import MidleError, UsageError
-from midle_cli.pipeline.log import ProgressLines, open_log
+from midle_cli.pipeline.log import LogFileError, ProgressLines, open_log
 from midle_cli.pipeline.steps import (
     FAILED,
     KIND,
@@ -180,18 +180,29 @@ def run(study: Study, store: Store, *, dry_run: bool = False, wait: float = 0.0,
         if not quiet.handlers:
             quiet.addHandler(logging.NullHandler())
         return _walk(study, store, False, _no_bar, quiet)
-    with open_log(store.root, log_file) as log:
-        log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
-        try:
-            with pipeline_lock(store.root, wait):
-                result = (_walk(study, store, True, _logged(bar, log), log, backend.workers, (log_file, sys.stderr.isatty()))
-                          if backend.name == "local"
-                          else _on_cluster(study, store, log, backend))
-        except MidleError as exc:
-            log.error(f"pipeline {study.name} did not start: {exc}")
+    if backend.name == "dask":  # before the log and the lock: a missing extra is a usage error that touches nothing
+        from midle_cli.executors import require_dask
+
+        require_dask()
+    result: PipelineResult | None = None
+    try:
+        with open_log(store.root, log_file) as log:
+            log.info(f"pipeline {study.name} ({study.path}) starting on store {store.root}")
+            try:
+                with pipeline_lock(store.root, wait):
+                    result = (_walk(study, store, True, _logged(bar, log), log, backend.workers, (log_file, sys.stderr.isatty()))
+                              if backend.name == "local"
+                              else _on_cluster(study, store, log, backend))
+            except MidleError as exc:
+                log.error(f"pipeline {study.name} did not start: {exc}")
+                raise
+            log.info(f"pipeline {study.name}: {result._totals()}")
+    except LogFileError:
+        if result is None or result.error is None:
             raise
-        log.info(f"pipeline {study.name}: {result._totals()}")
-        return result
+        # a stage that failed (on the same full disk, say) is the news: its error, not the log's, ends the run
+    assert result is not None
+    return result
 
 
 def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logger, workers: int = 1,

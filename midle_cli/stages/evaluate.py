@@ -11,7 +11,7 @@ import torch
 
 from midle_cli.artifacts import Artifact, Store, evaluation_io, policy_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.task_record import TaskRecord, check_same_task, task_of
 from midle_cli.config import EvaluateConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
@@ -32,6 +32,9 @@ KIND = "evaluation"
 UNTRAINED = {"teaching": ("passive-learn", "random"), "assistance": ("random",)}
 ORDER = ("active-teach", "learning-assist", "oracle", "static-assist", "passive-learn", "random")
 EXECUTION = ("backend", "scheduler", "workers", "connect_timeout")  # how jobs run never changes the result, nor the id
+MAX_ROWS = 2_000_000
+"""Most step rows (baselines x seeds x episodes x steps) one evaluation gathers: all are held in memory, about 2.5 KB each
+(a lander evaluation of 300,000 rows peaked at 1.16 GB), so the limit is about the 5 GB of simulate's 10M frames."""
 
 
 def find_policies(store: Store, refs: Sequence[str | Artifact] | None, task_name: str | None) -> list[Artifact]:
@@ -129,6 +132,7 @@ def run(
     check_physics(task.name, cfg.physics)  # here, not in a job: a wrong physics fails before any worker starts
     arts = find_policies(store, policies, cfg.task)
     by_baseline, models, learner = _check_policies(store, arts, task, cfg)
+    check_size(cfg, task, [b for b in ORDER if b in by_baseline or b in UNTRAINED[task_family(task.name)]])
     config = resolved.as_dict(STAGE)
     policy_ids = {b: a.id for b, a in by_baseline.items()}
     inputs = evaluation_inputs(store, policy_ids)
@@ -152,6 +156,17 @@ def run(
     return StageResult(art, False, summary)
 
 
+def check_size(cfg: EvaluateConfig, task: Task, baselines: list[str]) -> None:
+    """A UsageError when the evaluation's step rows (baselines x seeds x episodes x steps) are more than MAX_ROWS."""
+    rows = len(baselines) * cfg.seeds * cfg.episodes * task.steps
+    if rows > MAX_ROWS:
+        raise UsageError(
+            f"evaluate: {len(baselines)} baselines x {cfg.seeds} seeds x {cfg.episodes} episodes x {task.steps} steps = {rows} step rows "
+            f"is more than the {MAX_ROWS} one evaluation holds in memory (about {MAX_ROWS * 2500 // 10**9} GB); fix: fewer --seeds "
+            "or --episodes, or several evaluations with different --seed values"
+        )
+
+
 def _check_policies(
     store: Store, arts: list[Artifact], task: Task, cfg: EvaluateConfig
 ) -> tuple[dict[str, Artifact], dict[str, Path], LearnerConfig]:
@@ -163,6 +178,7 @@ def _check_policies(
         if info["task"]["name"] != task.name:
             raise InvalidInputError(f"policy {art.id} was trained for task {info['task']['name']}, the evaluation is {task.name}; "
                                     "fix: give policies of one task")
+        check_same_task(task, task_of("policy", art.path), f"policy {art.id}")
         if info["baseline"] in by_baseline:
             raise UsageError(f"two policies for baseline {info['baseline']} ({by_baseline[info['baseline']].id}, {art.id}); give one")
         by_baseline[info["baseline"]] = art

@@ -13,7 +13,7 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.task_record import TaskRecord, check_same_task, task_of
 from midle_cli.config import FitConfig, resolve_stage
 from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, other_robot
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
@@ -145,6 +145,8 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
             f"--init-from {parent.id}: the model was fitted to {meta['task']['name']} with theta {meta['theta_names']}, "
             f"these demos are {task.name} with theta {list(task.layout.names)}; fix: start from a model of the same task"
         )
+    check_same_task(task, TaskRecord.from_json(meta["task"], f"model {parent.id}"), f"--init-from {parent.id}", shape_only=True,
+                    fix="start from a model of a task of the same sizes and theta bounds")
     if model.cfg.arch != cfg.arch:
         raise UsageError(f"--init-from {parent.id}: the model's form is {model.cfg.arch}, fit.arch is {cfg.arch}; "
                          f"fix: --set fit.arch={model.cfg.arch}")

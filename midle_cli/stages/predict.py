@@ -11,6 +11,7 @@ import torch
 from midle_cli.artifacts import Store, model_io, predictions_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
+from midle_cli.artifacts.task_record import check_same_task, task_of
 from midle_cli.errors import InvalidInputError
 from midle_cli.model import FPhi, ModelEnsemble, score, spread
 from midle_cli.model.belief import CommandFilter, command_filter, filtered_thetas
@@ -49,6 +50,8 @@ def _run(store: Store, model: str | None, demos: str | None, force: bool) -> Sta
     if recorded != task.name:
         raise InvalidInputError(f"demos {demos_art.id} are {recorded}, model {model_art.id} was fitted to {task.name}; "
                                 f"fix: give demos of {task.name} or a model fitted to {recorded}")
+    check_same_task(task, task_of("demos", demos_art.path), f"demos {demos_art.id}",
+                    fix=f"give demos of the task model {model_art.id} was fitted to, or a model fitted to these demos")
     columns, info = predict_frames(net, task, data, f"demos {demos_art.id}", command_filter(task, net, meta))
     info.update(model=model_art.id, demos=demos_art.id)
     with store.writer(KIND, aid) as folder:

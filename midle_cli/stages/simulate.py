@@ -11,7 +11,7 @@ from midle_cli.artifacts import Artifact, Store, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.demos import FLOAT32_MAX
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.task_record import TaskRecord, check_same_task, task_of
 from midle_cli.config import SimulateConfig, resolve_stage
 from midle_cli.corrections import demo_robot
 from midle_cli.errors import InvalidInputError, UsageError
@@ -66,7 +66,8 @@ def policy_task(store: Store, policies: list[str]) -> TaskRecord | None:
 def resolve_settings(layers: Layers, store: Store | None = None, policy: str | list[str] | None = None) -> Resolved[SimulateConfig]:
     """The stage's settings; with a policy artifact and no simulate.task, on the task the (first) policy was trained on."""
     policies = _policies(policy)
-    base = policy_task(store, policies) if store is not None and layers.flags.get("simulate.task") is None else None
+    base = policy_task(store, policies) if store is not None and layers.flags.get("simulate.task") is None \
+        and layers.task_file is None else None
     if base is not None:
         layers = layers._replace(flags={**layers.flags, "simulate.task": base.name})
     return resolve_stage(SimulateConfig, layers, uses_learner=True, task_base=base)
@@ -208,7 +209,8 @@ def policy_robot(
     info = policy_io.read_info(art.path)
     if info["task"]["name"] != task.name:
         raise InvalidInputError(f"--policy {art.id} was trained for task {info['task']['name']}, not {task.name}; "
-                                f"fix: give a policy of {task.name} or drop --task")
+                                f"fix: give a policy of {task.name}, or drop the --task or --task-file that chose {task.name}")
+    check_same_task(task, task_of("policy", art.path), f"policy {art.id}")
     model = store.load("model", info["model"]).path if info.get("mode") == "model" else None
     spec = {"baseline": info["baseline"], "episodes": episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
             "policy": str(art.path), "model": str(model) if model else None, "learner": learner_cfg.to_json(),

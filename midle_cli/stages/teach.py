@@ -13,7 +13,7 @@ from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.policy_curve import write_curve
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.task_record import TaskRecord, check_same_task, task_of
 from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import InvalidInputError, UsageError
@@ -144,6 +144,7 @@ def run(
         raise InvalidInputError(f"model was fitted to task {task.name}, not {cfg.task}; fix: drop --task or give a {cfg.task} model")
     check_baseline(cfg.baseline, task)
     model_art = loaded(store, "model", model)
+    check_same_task(task, task_of("model", model_art.path), f"model {model_art.id}")
     mode = MODE[cfg.baseline]
     learner = true_learner(store, model_art)
     if mode == "true" and learner is None:

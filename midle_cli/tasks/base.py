@@ -177,8 +177,14 @@ class Task:
                 )
 
     def _check_ranges(self) -> None:
-        """Every ``<name>_low`` / ``<name>_high`` pair (a box random starts are drawn from) has low <= high entry by entry."""
+        """Every ``<name>_low`` <= ``<name>_high`` entry by entry (a box starts are drawn from), every ``<name>_spread`` (a half-width) >= 0."""
         names = {f.name for f in dataclasses.fields(self)}
+        for spread_name in sorted(n for n in names if n.endswith("_spread")):
+            spread = torch.as_tensor(getattr(self, spread_name), dtype=torch.float64).reshape(-1)  # (k,)
+            bad = [i for i in range(len(spread)) if not spread[i] >= 0]
+            if bad:
+                raise UsageError(f"{self.name}: task.{spread_name} is a half-width and must be >= 0 entry by entry; entry {bad[0]} is "
+                                 f"{spread[bad[0]].item()}; fix: give its size without the sign")
         for low_name in sorted(n for n in names if n.endswith("_low") and n[:-4] + "_high" in names):
             high_name = low_name[:-4] + "_high"
             low = torch.as_tensor(getattr(self, low_name), dtype=torch.float64).reshape(-1)  # (k,)

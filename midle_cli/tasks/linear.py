@@ -27,6 +27,7 @@ from torch import Tensor
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.lq import LQModel
+from midle_cli.lq.dare import MAX_STATES, stein_bytes
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, quad, uniform
 
 Matrix = tuple[Vector, ...]
@@ -138,6 +139,12 @@ class LinearTask(Task):
 
     def _problems(self) -> list[str]:
         n, m = self.n, self.m
+        if max(n, m) > MAX_STATES:  # checked first: a larger task would spend minutes, or all memory, in its Riccati solves
+            big = max(n, m)
+            return [f"n = {n} states and m = {m} commands: at most {MAX_STATES} of each, since every Riccati solve holds a Stein "
+                    f"system of n^2 x n^2 (at {big}: {stein_bytes(big) / 1e6:.4g} MB a thread, and about (n/{MAX_STATES})^6 = "
+                    f"{(big / MAX_STATES) ** 6:.3g} times the work at {MAX_STATES}); fix: model at most {MAX_STATES} states and commands "
+                    "(e.g. the joints the person moves)"]
         out = []
         shapes = {"A": (self.A, n, n), "B": (self.B, n, m), "Q": (self.Q, n, n), "R": (self.R, m, m)}
         for key, (value, rows, cols) in shapes.items():
