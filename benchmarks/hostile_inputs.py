@@ -291,6 +291,14 @@ def measure(command: list[str], env: dict[str, str], interrupt: float = 0.0) -> 
                None if sent is None else end - sent)
 
 
+def _build_entries(store: Path) -> list[Path]:
+    """What a run left in a store's .tmp besides lock files (none where the store path cannot even be looked up)."""
+    try:
+        return [p for p in (store / ".tmp").glob("*") if not p.name.endswith(".lock")]
+    except OSError:
+        return []
+
+
 def _env(case: Case, work: Path, env: dict[str, str] | None) -> dict[str, str]:
     out = {**os.environ, **(env or {})}
     for key, value in (case.env or {}).items():
@@ -307,7 +315,7 @@ def run_case(case: Case, work: Path, env: dict[str, str] | None = None) -> tuple
     done = measure([*case.prefix, MIDLE, *args], _env(case, work, env), case.interrupt)
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     stores = [Path(args[i + 1]) for i, a in enumerate(args[:-1]) if a == "--store"]
-    leftovers = [p for s in stores for p in (s / ".tmp").glob("*") if not p.name.endswith(".lock")] if stores else []
+    leftovers = [p for s in stores for p in _build_entries(s)]
     ran = [m for m in work.rglob("ran")]
     problems = []
     if done.code != case.code:

@@ -14,7 +14,8 @@ import pytest
 
 from midle_cli.artifacts import Store, inspect
 from midle_cli.artifacts.manifest import artifact_id, canonical_json
-from midle_cli.artifacts.store import POINTER_BYTES, read_pointer, unwritable
+from midle_cli.artifacts.pointers import POINTER_BYTES, read_pointer
+from midle_cli.artifacts.store import unwritable
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
 
 

@@ -16,7 +16,8 @@ from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
-from midle_cli.artifacts.store import read_pointer, unwritable
+from midle_cli.artifacts.pointers import read_pointer
+from midle_cli.artifacts.store import unwritable
 from midle_cli.errors import ArtifactError, LockTimeoutError
 
 LOCK = ".pipeline.lock"

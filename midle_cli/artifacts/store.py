@@ -22,7 +22,6 @@ import fcntl
 import os
 import re
 import shutil
-import stat
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -31,6 +30,7 @@ from typing import IO, Any, NamedTuple
 
 from midle_cli.artifacts import locks
 from midle_cli.artifacts import manifest as mf
+from midle_cli.artifacts.pointers import fsync_path, read_pointer, write_pointer
 from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError, escape
 
 KINDS = ("demos", "model", "policy", "evaluation", "report", "predictions", "paper")
@@ -43,7 +43,6 @@ FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)  # a write refused
 TORCH_WRITE_FAILED = ("file write failed", "failed writing file", "unexpected pos")
 FULL_BYTES = 1 << 20  # free space under which a failed write is taken for a full disk
 REPLACED = "replaced-"  # an artifact moved aside by a --force republish that could not swap atomically
-POINTER_BYTES = 256  # the most a pointer file (``latest``, a tag) is read for: "<kind> <id>" takes under 32
 
 
 class Artifact(NamedTuple):
@@ -66,74 +65,12 @@ def age(art: Artifact) -> tuple[str, str]:
     return art.record.created, art.id
 
 
-def fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _file_type(mode: int) -> str:
-    """What a non-regular file is, in a word for a message."""
-    kinds = ((stat.S_ISLNK, "a symlink"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISDIR, "a folder"), (stat.S_ISSOCK, "a socket"),
-             (stat.S_ISCHR, "a device"), (stat.S_ISBLK, "a device"))
-    return next((word for test, word in kinds if test(mode)), "not a regular file")
-
-
-def read_pointer(path: Path, remedy: str) -> str | None:
-    """The text of a pointer file (``<kind>/latest``, a tag), or None when there is none.
-
-    Read as what it is, never through a symlink: a symlink, FIFO, device or folder is refused
-    without being opened, at most POINTER_BYTES are read, and what a bad file holds is echoed as a
-    short escaped prefix. Anything but a short regular file is an ArtifactError whose fix is ``remedy``.
-    """
-    try:
-        mode = os.lstat(path).st_mode
-        if not stat.S_ISREG(mode):
-            raise ArtifactError(f"{path} is {_file_type(mode)}, not a plain pointer file; nothing was read from it; fix: {remedy}")
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
-    except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
-        return None
-    except OSError as exc:
-        raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or {remedy}") from None
-    try:
-        opened = os.fstat(fd)  # what was opened, should the path have been swapped since the lstat
-        mode = opened.st_mode
-        data = os.read(fd, POINTER_BYTES + 1) if stat.S_ISREG(mode) else b""
-    except OSError as exc:
-        raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or {remedy}") from None
-    finally:
-        os.close(fd)
-    if not stat.S_ISREG(mode):
-        raise ArtifactError(f"{path} is {_file_type(mode)}, not a plain pointer file; nothing was read from it; fix: {remedy}")
-    text = data.decode("utf-8", errors="replace")
-    if len(data) > POINTER_BYTES:
-        raise ArtifactError(f"{path} holds {opened.st_size} bytes, more than the {POINTER_BYTES} of a pointer file, starting "
-                            f"{escape(text.strip(), 40)}; fix: {remedy}")
-    return text
-
-
 def is_artifact_folder(path: Path) -> bool:
     """Whether ``path`` is a folder holding a manifest; one the system cannot look up (a name too long, no permission) is not."""
     try:
         return path.is_dir() and (path / mf.MANIFEST).exists()
     except OSError:
         return False
-
-
-def write_pointer(path: Path, text: str) -> None:
-    """Replace a small file (``latest``, a tag) atomically: write a sibling, fsync it, rename it over, fsync the folder.
-
-    Raises OSError for the caller to name the store.
-    """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_path(path.parent)
 
 
 def _full(folder: Path) -> bool:

@@ -14,7 +14,8 @@ import re
 from pathlib import Path
 from typing import NamedTuple
 
-from midle_cli.artifacts.store import ID, KINDS, LATEST, Artifact, Store, fsync_path, read_pointer, unwritable, write_pointer
+from midle_cli.artifacts.pointers import fsync_path, read_pointer, write_pointer
+from midle_cli.artifacts.store import ID, KINDS, LATEST, Artifact, Store, unwritable
 from midle_cli.errors import ArtifactError, UsageError, escape
 
 TAGS = "tags"
