@@ -171,6 +171,8 @@ BAD = [
 
 @pytest.mark.parametrize("args, code, message", BAD, ids=[" ".join(a[0]) for a in BAD])
 def test_bad_input_is_one_line_with_exit_code_and_nothing_published(study: Path, args: list[str], code: int, message: str) -> None:
+    if message.startswith("cannot reach the Dask scheduler") and importlib.util.find_spec("distributed") is None:
+        pytest.skip("the dask extra is not installed (without it, --backend dask is the usage error the extra's install names)")
     before = snapshot(study)
     result = CliRunner().invoke(app, [*args, "--store", str(study)], catch_exceptions=False)
     assert result.exit_code == code, result.stderr
