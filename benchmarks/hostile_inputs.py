@@ -346,9 +346,12 @@ def main() -> None:
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(Path(__file__).parent))
-    from hostile_store import STORE_CASES  # the cases of pointer files, task identity, budgets and the last internal errors
+    from hostile_store import STORE_CASES, unmount_all  # the cases of pointer files, task identity, budgets and the last internal errors
 
-    results = [(case, *run_case(case, args.work)) for case in CASES + STORE_CASES]
+    try:
+        results = [(case, *run_case(case, args.work)) for case in CASES + STORE_CASES]
+    finally:
+        unmount_all()
     results.append((ENV_CASE, *run_case(ENV_CASE, args.work, env={"MIDLE_SIMULATE__EPISODES": "9" * 5000})))
     for case, held, what in results:
         print(f"{'held' if held else 'FAILED'}  {case.name}: {what}")

@@ -214,6 +214,16 @@ def _no_dask(work: Path) -> list[str]:
     return ["pipeline", "--config", str(tiny_study(work)), "--backend", "dask", "--store", str(copy(work, "nodask"))]
 
 
+MOUNTS: list[Path] = []
+"""What the cases mounted, for ``unmount_all`` once every case has run."""
+
+
+def unmount_all() -> None:
+    """Unmount every tmpfs and bind mount the cases made."""
+    while MOUNTS:
+        subprocess.run(["umount", str(MOUNTS.pop())], capture_output=True)
+
+
 def _mounted(work: Path, name: str, options: str) -> Path:
     """A copy of the base store on a 5 MB tmpfs filled to the last byte ('full'), or on a read-only bind mount ('ro')."""
     root = work / name
@@ -221,6 +231,7 @@ def _mounted(work: Path, name: str, options: str) -> Path:
     subprocess.run(["umount", str(mount)], capture_output=True)
     shutil.rmtree(root, ignore_errors=True)
     mount.mkdir(parents=True)
+    MOUNTS.append(mount)
     if options == "full":
         subprocess.run(["mount", "-t", "tmpfs", "-o", "size=5m", "tmpfs", str(mount)], check=True)
         shutil.copytree(base_store(work), mount / "store")
