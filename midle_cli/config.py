@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
+from midle_cli.coercion import apply, build_task
 from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
@@ -18,11 +19,12 @@ from midle_cli.identity import counts, never
 from midle_cli.model import FORMS, SHARED, START_FORMS, form_of
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
-from midle_cli.settings import C, Layers, Resolved, apply, build_task, load_toml, parse_set, resolve_layers
+from midle_cli.settings import C, Layers, Resolved, parse_set, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
 from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
 from midle_cli.teaching.human import BELIEFS, FILTER, filters
 from midle_cli.teaching.robot_kinds import planner_kind
+from midle_cli.toml_file import load_toml
 
 __all__ = [  # with the names code imported from here before the settings engine and the baselines moved out
     "MAX_SEED", "STAGE_CONFIGS", "EvaluateConfig", "FitConfig", "IngestConfig", "Layers", "ReportConfig", "Resolved",

@@ -10,10 +10,9 @@ from __future__ import annotations
 import json
 from typing import Any
 
-PAPER = "paper"
-LATER = "authors' later code"
-OURS = "our choice"
-SOURCES = (PAPER, LATER, OURS)
+from midle_cli.sources import LATER, OURS, PAPER, SOURCES
+
+__all__ = ["LATER", "OURS", "PAPER", "SOURCES", "notes", "of", "source"]
 
 _TASK_COMMON = {"steps": OURS, "dt": OURS, "beta": OURS, "condition": OURS, "assist_scale": OURS, "action_bound": OURS,
                 "demo_theta0_spread": OURS, "demo_gain": OURS}

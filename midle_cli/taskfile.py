@@ -15,28 +15,22 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
+from midle_cli.coercion import build_task
 from midle_cli.errors import UsageError
 from midle_cli.tasks import Task
 from midle_cli.tasks.linear import LinearTask
+from midle_cli.toml_file import load_toml
 
 NAME = LinearTask.name
 
 
 def load(path: Path) -> dict[str, Any]:
-    """The task constants of a task file (unchecked values; the settings layer checks them)."""
-    if path.exists() and not path.is_file():  # a FIFO would block the read forever
-        raise UsageError(f"task file {path} is not a regular file (a FIFO, socket, device or folder); fix: give a TOML file")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"task file {path} does not exist; fix: midle task identify --demos REF --out {path}, "
-                         "or write one (docs/your-robot.md)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"task file {path} cannot be read ({getattr(exc, 'strerror', None) or exc}); fix: make it a readable UTF-8 file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"task file {path} is not valid TOML ({exc}); fix: check its syntax") from None
+    """The task constants of a task file (unchecked values; the settings layer checks them).
+
+    Read as config files are: a FIFO is refused unopened, and tables nested thousands deep or an integer
+    of over 4300 digits are a usage error, not an internal one.
+    """
+    data = load_toml(path, "task file", f"midle task identify --demos REF --out {path}, or write one (docs/your-robot.md)")
     if set(data) == {"task"} and isinstance(data["task"], dict):
         data = data["task"]
     if data.get("name", NAME) != NAME:
@@ -47,8 +41,6 @@ def load(path: Path) -> dict[str, Any]:
 
 def file_task(stage: str, stage_cfg: Any, path: Path, named: Mapping[str, Any], values: Mapping[str, Any]) -> tuple[Any, Task]:
     """A stage's settings and task when the task comes from a task file (its constants < config < env < --set)."""
-    from midle_cli.settings import build_task  # here: the settings import this module when a task file is given
-
     if named.get(f"{stage}.task") not in (None, NAME):
         raise UsageError(f"--task {named[f'{stage}.task']} and --task-file {path} both name the task; fix: give one of them")
     if hasattr(stage_cfg, "task"):

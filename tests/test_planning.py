@@ -14,13 +14,13 @@ from typer.testing import CliRunner
 
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.cli import app
+from midle_cli.coercion import build_task
 from midle_cli.config import resolve
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
 from midle_cli.rollout import rollout
-from midle_cli.settings import build_task
 from midle_cli.tasks import TaskState
 from midle_cli.teaching.human import StaticModel, TrueModel, mean_command
 from midle_cli.teaching.robots import PassiveRobot

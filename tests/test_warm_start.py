@@ -12,12 +12,12 @@ import torch
 from typer.testing import CliRunner
 
 from midle_cli.cli import app
+from midle_cli.coercion import build_task
 from midle_cli.config import resolve
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.planning import Planner, PlannerSettings
-from midle_cli.settings import build_task
 from midle_cli.teaching import human_model
 from midle_cli.teaching.mdp import TeachingMDP
 from midle_cli.teaching.warm_start import Demonstrations, clone, planner_rollouts

@@ -20,7 +20,6 @@ import contextlib
 import errno
 import fcntl
 import os
-import re
 import shutil
 import time
 import uuid
@@ -30,13 +29,11 @@ from typing import IO, Any, NamedTuple
 
 from midle_cli.artifacts import locks
 from midle_cli.artifacts import manifest as mf
-from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError
+from midle_cli.artifacts.pointers import ID, KINDS, LATEST, all_tags, fsync_path, is_tag_name, read_pointer, read_tag, write_pointer
+from midle_cli.errors import ArtifactError, LockTimeoutError, UsageError, escape
 
-KINDS = ("demos", "model", "policy", "evaluation", "report", "predictions", "paper")
-LATEST = "latest"
 TMP = ".tmp"
 LOCK = ".lock"
-ID = re.compile(r"[0-9a-f]{16}")
 FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)  # a write refused by the disk, not by the code
 # torch's zip writer reports a short write in these words (the last when a write stopped part way)
 TORCH_WRITE_FAILED = ("file write failed", "failed writing file", "unexpected pos")
@@ -64,26 +61,12 @@ def age(art: Artifact) -> tuple[str, str]:
     return art.record.created, art.id
 
 
-def fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
+def is_artifact_folder(path: Path) -> bool:
+    """Whether ``path`` is a folder holding a manifest; one the system cannot look up (a name too long, no permission) is not."""
     try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_pointer(path: Path, text: str) -> None:
-    """Replace a small file (``latest``, a tag) atomically: write a sibling, fsync it, rename it over, fsync the folder.
-
-    Raises OSError for the caller to name the store.
-    """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_path(path.parent)
+        return path.is_dir() and (path / mf.MANIFEST).exists()
+    except OSError:
+        return False
 
 
 def _full(folder: Path) -> bool:
@@ -98,9 +81,12 @@ def _full(folder: Path) -> bool:
 def unwritable(root: Path, exc: OSError) -> ArtifactError:
     """The error for a store that cannot be created or written (read-only, no permission, a file in the way; exit 4)."""
     where = exc.filename if exc.filename is not None else root
+    remedy = {errno.ENOSPC: "free space on its disk", errno.EDQUOT: "free space within your disk quota",
+              errno.EFBIG: "free space on a file system that takes larger files", errno.EROFS: "mount this one writable",
+              errno.ENAMETOOLONG: "use a shorter path", errno.ENOTDIR: "move the file that stands in its way"}
     return ArtifactError(
         f"cannot write to store {root}: {where}: {exc.strerror or exc}; nothing was published; "
-        "fix: give a writable folder with --store or MIDLE_STORE, or make this one writable"
+        f"fix: give a writable folder with --store or MIDLE_STORE, or {remedy.get(exc.errno or 0, 'make this one writable')}"
     )
 
 
@@ -112,7 +98,12 @@ class Store:
         self.lock_timeout = lock_timeout
         self._held: dict[str, IO[str]] = {}
         self._digests: dict[str, str] = {}  # content digest of each artifact resolved, by kind/id (folders given by path too)
-        if self.root.exists() and not self.root.is_dir():
+        try:
+            is_file = self.root.exists() and not self.root.is_dir()
+        except OSError as exc:  # a name too long, a parent that cannot be searched
+            raise UsageError(f"store path {escape(str(self.root), 120)} cannot be looked up ({exc.strerror or exc}); "
+                             "fix: give a folder with --store or MIDLE_STORE") from None
+        if is_file:
             raise UsageError(f"store path {self.root} is a file, not a folder; fix: give a folder with --store or MIDLE_STORE")
 
     # ---- lookup ---------------------------------------------------------------------
@@ -125,15 +116,11 @@ class Store:
     def latest_id(self, kind: str) -> str | None:
         """The id named by ``<kind>/latest``, or None when there is none; anything but a bare id is an ArtifactError."""
         path = self.kind_dir(kind) / LATEST
-        try:
-            text = path.read_text(encoding="utf-8", errors="replace").strip()
-        except (FileNotFoundError, NotADirectoryError):  # no store yet, or a file where its folder would be
-            return None
-        except OSError as exc:
-            raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make it readable, or delete it") from None
+        remedy = f"delete it, or re-run the stage that makes a {kind}"
+        found = read_pointer(path, remedy)
+        text = (found or "").strip()
         if text and not ID.fullmatch(text):
-            raise ArtifactError(f"{path} holds {text[:60]!r}, not the bare id of a {kind} artifact (16 hex digits); "
-                                f"fix: delete it, or re-run the stage that makes a {kind}")
+            raise ArtifactError(f"{path} holds {escape(text)}, not the bare id of a {kind} artifact (16 hex digits); fix: {remedy}")
         return text or None
 
     def broken_latest(self, kind: str, id: str) -> str:
@@ -151,11 +138,19 @@ class Store:
         except OSError as exc:
             raise ArtifactError(f"{folder} cannot be listed ({exc.strerror or exc}); fix: make it readable") from None
 
+    def has(self, kind: str, id: str) -> bool:
+        """Whether the store holds a folder for artifact ``kind/id`` (its manifest unread); a folder it cannot search is an ArtifactError."""
+        path = self.kind_dir(kind) / id
+        try:
+            return bool(ID.fullmatch(id)) and path.is_dir() and not path.is_symlink()
+        except OSError as exc:  # a kind folder that can be listed but not searched
+            raise ArtifactError(f"{path} cannot be read ({exc.strerror or exc}); fix: make {path.parent} readable") from None
+
     def find(self, kind: str, id: str) -> Artifact | None:
         """The artifact with exactly this id, or None; its manifest is checked."""
-        path = self.kind_dir(kind) / id
-        if not ID.fullmatch(id) or not path.is_dir() or path.is_symlink():
+        if not self.has(kind, id):
             return None
+        path = self.kind_dir(kind) / id
         return Artifact(kind, id, path, mf.read(path))
 
     def resolve(self, kind: str, ref: str | None = None) -> Artifact:
@@ -186,12 +181,10 @@ class Store:
                 raise ArtifactError(self.broken_latest(kind, latest))
             return found
         path = Path(ref)
-        if os.sep in ref or path.is_dir() and (path / mf.MANIFEST).exists():
+        if os.sep in ref or is_artifact_folder(path):
             return self._from_path(kind, path)
-        from midle_cli.artifacts import tags  # tags build on the store: imported here, not at the top
-
-        if tags.is_tag_name(ref):  # a tag name is never an id prefix (it holds a non-hex character)
-            return tags.resolve(self, ref, kind)
+        if is_tag_name(ref):  # a tag name is never an id prefix (it holds a non-hex character)
+            return self.tagged(ref, kind)
         matches = [i for i in self.ids(kind) if i.startswith(ref)]
         if not matches:
             others = [k for k in KINDS if k != kind and any(i.startswith(ref) for i in self.ids(k))]
@@ -205,6 +198,21 @@ class Store:
         found = self.find(kind, matches[0])
         if found is None:
             raise ArtifactError(f"{kind} {matches[0]} was removed from store {self.root} while it was being opened; fix: re-run")
+        return found
+
+    def tagged(self, name: str, kind: str | None) -> Artifact:
+        """The artifact tag ``name`` names, checked to be of ``kind`` (when given) and present in the store."""
+        tag = read_tag(self.root, name)
+        if tag is None:
+            known = ", ".join(t.name for t in all_tags(self.root)[:8]) or "none"
+            raise ArtifactError(f"no artifact or tag matches '{name}' in store {self.root} (tags: {known}); "
+                                "fix: `midle ls` lists artifacts and their tags")
+        if kind is not None and tag.kind != kind:
+            raise ArtifactError(f"tag '{name}' names a {tag.kind} artifact ({tag.id}), not a {kind} artifact; fix: give a {kind} artifact")
+        found = self.find(tag.kind, tag.id)
+        if found is None:
+            raise ArtifactError(f"tag '{name}' names {tag.kind} {tag.id}, which is not in the store (deleted by hand?); "
+                                f"fix: `midle untag {name}`, or rebuild the artifact")
         return found
 
     def input_record(self, kind: str, id: str, role: str) -> dict[str, str]:
@@ -253,7 +261,7 @@ class Store:
             self.release(keep=before)
 
     def _from_path(self, kind: str, path: Path) -> Artifact:
-        if not (path / mf.MANIFEST).exists():
+        if not is_artifact_folder(path):
             raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder")
         manifest = mf.read(path)
         if manifest["kind"] != kind:

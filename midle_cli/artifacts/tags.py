@@ -10,24 +10,13 @@ every tagged artifact with its whole lineage.
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
-from typing import NamedTuple
 
-from midle_cli.artifacts.store import KINDS, LATEST, Artifact, Store, fsync_path, unwritable, write_pointer
+from midle_cli.artifacts.pointers import TAGS, Tag, all_tags, check_tag_name, fsync_path, is_tag_name, read_tag, tag_names, write_pointer
+from midle_cli.artifacts.store import Artifact, Store, unwritable
 from midle_cli.errors import ArtifactError, UsageError
 
-TAGS = "tags"
-NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
-HEX = re.compile(r"[0-9a-f]+")
-
-
-class Tag(NamedTuple):
-    """A tag and the artifact it names."""
-
-    name: str
-    kind: str
-    id: str
+__all__ = ["TAGS", "Tag", "by_artifact", "check_name", "folder", "is_tag_name", "names", "problems", "read", "remove", "write"]
 
 
 def folder(store: Store) -> Path:
@@ -35,66 +24,37 @@ def folder(store: Store) -> Path:
     return store.root / TAGS
 
 
-def check_name(name: str) -> str:
-    """A valid tag name, or a usage error saying what a tag name may hold."""
-    if not NAME.fullmatch(name) or HEX.fullmatch(name) or name == LATEST:
-        raise UsageError(f"tag name {name!r} is not allowed: a tag is 1-64 letters, digits, '.', '_' or '-', starting with a letter "
-                         "or digit, with at least one character that is not a hex digit (so it is never an id prefix), "
-                         "and not 'latest'; fix: e.g. best-g1")
-    return name
-
-
-def is_tag_name(ref: str) -> bool:
-    """Whether ``ref`` is shaped like a tag name (and therefore never an id prefix)."""
-    return bool(NAME.fullmatch(ref)) and not HEX.fullmatch(ref) and ref != LATEST
+check_name = check_tag_name
 
 
 def read(store: Store, name: str) -> Tag | None:
     """The tag ``name``, or None when the store has none by that name; an unreadable tag file is an ArtifactError."""
-    path = folder(store) / name
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"tag file {path} cannot be read ({exc}); fix: `midle untag {name}` and tag again") from None
-    parts = text.split()
-    if len(parts) != 2 or parts[0] not in KINDS or not HEX.fullmatch(parts[1]):
-        raise ArtifactError(f"tag file {path} should hold '<kind> <id>', got {text.strip()[:80]!r}; fix: `midle untag {name}` and tag again")
-    return Tag(name, parts[0], parts[1])
+    return read_tag(store.root, name)
 
 
-def all_tags(store: Store) -> list[Tag]:
-    """Every tag of the store, by name (stray files that are not tags are skipped)."""
-    root = folder(store)
-    if not root.is_dir():
-        return []
-    found = [read(store, p.name) for p in sorted(root.iterdir()) if p.is_file() and is_tag_name(p.name)]
-    return [t for t in found if t is not None]
+def names(store: Store) -> list[str]:
+    """The names of every entry in the tags folder shaped like a tag, whatever the entry is (read each with ``read``)."""
+    return tag_names(store.root)
+
+
+def problems(store: Store, kind: str | None = None) -> list[str]:
+    """One message per tag that cannot be read, or that names an artifact (of ``kind``, when given) not in the store."""
+    found: list[str] = []
+    for tag in all_tags(store.root, found):
+        try:
+            if (kind is None or tag.kind == kind) and not store.has(tag.kind, tag.id):
+                found.append(f"tag '{tag.name}' names {tag.kind} {tag.id}, which is not in the store; fix: `midle untag {tag.name}`")
+        except ArtifactError as exc:
+            found.append(str(exc))
+    return found
 
 
 def by_artifact(store: Store) -> dict[tuple[str, str], list[str]]:
     """{(kind, id): [tag names]} for every tagged artifact."""
     out: dict[tuple[str, str], list[str]] = {}
-    for tag in all_tags(store):
+    for tag in all_tags(store.root):
         out.setdefault((tag.kind, tag.id), []).append(tag.name)
     return out
-
-
-def resolve(store: Store, name: str, kind: str | None) -> Artifact:
-    """The artifact a tag names, checked to be of ``kind`` (when given) and present in the store."""
-    tag = read(store, name)
-    if tag is None:
-        known = ", ".join(t.name for t in all_tags(store)[:8]) or "none"
-        raise ArtifactError(f"no artifact or tag matches '{name}' in store {store.root} (tags: {known}); "
-                            "fix: `midle ls` lists artifacts and their tags")
-    if kind is not None and tag.kind != kind:
-        raise ArtifactError(f"tag '{name}' names a {tag.kind} artifact ({tag.id}), not a {kind} artifact; fix: give a {kind} artifact")
-    found = store.find(tag.kind, tag.id)
-    if found is None:
-        raise ArtifactError(f"tag '{name}' names {tag.kind} {tag.id}, which is not in the store (deleted by hand?); "
-                            f"fix: `midle untag {name}`, or rebuild the artifact")
-    return found
 
 
 def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | None:
@@ -104,7 +64,12 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
     """
     check_name(name)
     with store.lock():
-        if not art.path.is_dir():
+        own = store.kind_dir(art.kind) / art.id
+        if not own.is_dir() and own.absolute() != art.path.absolute():
+            raise ArtifactError(f"{art.path} is {art.kind} {art.id}, which store {store.root} does not hold (a folder of another store?); "
+                                f"a tag names an artifact of its own store; nothing was tagged; fix: copy the folder to {own} first, "
+                                "or tag it in the store it came from (--store)")
+        if not own.is_dir():
             raise ArtifactError(f"{art.kind} {art.id} is no longer in store {store.root} (removed by `midle gc`?); nothing was tagged")
         old = read(store, name)
         if old is not None and (old.kind, old.id) != (art.kind, art.id) and not force:
@@ -119,12 +84,18 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
     return old
 
 
-def remove(store: Store, name: str) -> Tag:
-    """Delete tag ``name`` (under the store's lock); the artifact stays. An unknown tag is an ArtifactError."""
+def remove(store: Store, name: str) -> Tag | None:
+    """Delete tag ``name`` (under the store's lock); the artifact stays. Returns the tag, None for one that could not be read.
+
+    An unknown tag is an ArtifactError; a broken one (unreadable, a symlink, a FIFO, bad content) is removed all the same.
+    """
     check_name(name)
     with store.lock():
-        old = read(store, name)
-        if old is None:
+        try:
+            old = read(store, name)
+        except ArtifactError:
+            old = None
+        if old is None and not os.path.lexists(folder(store) / name):
             raise ArtifactError(f"no tag '{name}' in store {store.root}; fix: `midle ls` shows the tags")
         try:
             os.unlink(folder(store) / name)

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from midle_cli.learners.base import Family, LearnerState
 from midle_cli.learners.prediction_error import PredictionErrorStep
-from midle_cli.provenance import OURS
+from midle_cli.sources import OURS
 from midle_cli.tasks import TaskState
 
 

@@ -90,17 +90,21 @@ class LearnerConfig:
         """A family's own checks of its constants (none for the shared ones)."""
 
 
-def family_of(name: str) -> Family:
-    """The registry's record of a family (a usage error lists the valid names)."""
-    from midle_cli.learners.registry import family  # the registry imports every family, whose configs subclass this one
+FAMILIES: dict[str, Family] = {}
+"""Every family's record by name, filled by ``midle_cli.learners.registry`` (imported with the package, before any config is used)."""
 
-    return family(name)
+
+def family_of(name: str) -> Family:
+    """The record of the family ``name``; a usage error lists the valid names."""
+    try:
+        return FAMILIES[name]
+    except KeyError:
+        raise UsageError(f"unknown learner '{name}'; valid learners: {', '.join(FAMILIES)}") from None
 
 
 def _gradient_rules() -> tuple[str, ...]:
-    from midle_cli.learners.registry import GRADIENT_RULES
-
-    return GRADIENT_RULES
+    """The rules threshold can gate (valid learner.rule values), the default first."""
+    return tuple(sorted((f.name for f in FAMILIES.values() if f.gradient_rule), key=lambda name: name != LearnerConfig.rule))
 
 
 def positive(key: str, value: float, default: float, strict: bool = True) -> None:
@@ -209,9 +213,9 @@ class Family:
     summary: str
     """Where the rule comes from, in a phrase (the paper's claims table labels a setting with it)."""
     origin: str
-    """The rule's source in one word of midle_cli.provenance: paper, authors' later code, our choice."""
+    """The rule's source in one word of midle_cli.sources: paper, authors' later code, our choice."""
     sources: Mapping[str, str]
-    """The source of each setting's per-task default, one word of midle_cli.provenance each."""
+    """The source of each setting's per-task default, one word of midle_cli.sources each."""
     config: type[LearnerConfig] = LearnerConfig
     """Its config class: LearnerConfig, or a subclass adding the family's constants."""
     settings: tuple[str, ...] = (*LEGACY_KEYS, "step_scale")

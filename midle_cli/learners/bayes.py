@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.learners.base import Family, LearnerConfig, LearnerState, Step
-from midle_cli.provenance import OURS, PAPER
+from midle_cli.sources import OURS, PAPER
 from midle_cli.tasks import Task, TaskState
 
 

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.learners.base import Family, LearnerConfig, LearnerState, Step, positive, prediction_jacobian
-from midle_cli.provenance import OURS
+from midle_cli.sources import OURS
 from midle_cli.tasks import Task, TaskState
 
 

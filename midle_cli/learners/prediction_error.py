@@ -12,7 +12,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from midle_cli.learners.base import Family, LearnerState, Step, partial_theta
-from midle_cli.provenance import LATER, OURS
+from midle_cli.sources import LATER, OURS
 from midle_cli.tasks import TaskState
 
 

@@ -12,23 +12,16 @@ from torch import Tensor
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import attention, bayes, decaying, forgetting, huber, kalman, likelihood, prediction_error, sign, threshold
-from midle_cli.learners.base import Family, LearnerConfig, LearnerState
+from midle_cli.learners.base import FAMILIES, Family, LearnerConfig, LearnerState, _gradient_rules, family_of
 from midle_cli.learners.prediction_error import PredictionErrorStep
 from midle_cli.tasks import Task, TaskState
 
-FAMILIES: dict[str, Family] = {m.RECORD.name: m.RECORD for m in (
-    likelihood, prediction_error, threshold, bayes, decaying, forgetting, huber, sign, kalman, attention)}
+FAMILIES.update({m.RECORD.name: m.RECORD for m in (
+    likelihood, prediction_error, threshold, bayes, decaying, forgetting, huber, sign, kalman, attention)})
 LEARNERS = tuple(FAMILIES)
-GRADIENT_RULES = tuple(sorted((f.name for f in FAMILIES.values() if f.gradient_rule), key=lambda name: name != LearnerConfig.rule))
+GRADIENT_RULES = _gradient_rules()
 """The rules threshold can gate (valid learner.rule values), the default first."""
-
-
-def family(name: str) -> Family:
-    """The record of the family ``name``; a usage error lists the valid names."""
-    try:
-        return FAMILIES[name]
-    except KeyError:
-        raise UsageError(f"unknown learner '{name}'; valid learners: {', '.join(LEARNERS)}") from None
+family = family_of
 
 
 def ruling(config: LearnerConfig) -> Family:

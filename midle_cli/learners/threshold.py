@@ -11,7 +11,7 @@ from torch import Tensor
 
 from midle_cli.learners.base import Family, LearnerConfig, LearnerState, Step, family_of
 from midle_cli.learners.prediction_error import PredictionErrorStep
-from midle_cli.provenance import OURS, PAPER
+from midle_cli.sources import OURS, PAPER
 from midle_cli.tasks import Task, TaskState
 
 

@@ -17,13 +17,14 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store, report_io
+from midle_cli.coercion import build_task
 from midle_cli.config import EvaluateConfig, FitConfig, TeachConfig
 from midle_cli.errors import MidleError
 from midle_cli.learners import describe, learner_config
 from midle_cli.pipeline import watch
 from midle_cli.pipeline.study import MODEL_BASELINES, SOURCES, Chain
 from midle_cli.planning import PlannerSettings
-from midle_cli.settings import Layers, Resolved, build_task
+from midle_cli.settings import Layers, Resolved
 from midle_cli.stages import evaluate, fit, ingest, paper, report, simulate, teach
 from midle_cli.stages.common import Progress, StageResult
 from midle_cli.teaching.robot_kinds import planner_kind

@@ -33,11 +33,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from midle_cli.coercion import apply, build_task
 from midle_cli.config import STAGE_CONFIGS
 from midle_cli.errors import UsageError
 from midle_cli.learners import learner_config
-from midle_cli.settings import apply, build_task, load_toml
 from midle_cli.teaching.baselines import BASELINES, TRAINED_BASELINES, task_family
+from midle_cli.toml_file import load_toml
 
 SOURCES = ("simulate", "ingest")
 AFTER = ("fit", "teach", "evaluate", "report")

@@ -13,7 +13,8 @@ import torch
 from midle_cli.artifacts import Artifact, Store, model_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.recorded_task import task_of
+from midle_cli.artifacts.task_record import TaskRecord, check_same_task
 from midle_cli.config import FitConfig, resolve_stage
 from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, other_robot
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
@@ -100,6 +101,8 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
             f"--init-from {parent.id}: the model was fitted to {meta['task']['name']} with theta {meta['theta_names']}, "
             f"these demos are {task.name} with theta {list(task.layout.names)}; fix: start from a model of the same task"
         )
+    check_same_task(task, TaskRecord.from_json(meta["task"], f"model {parent.id}"), f"--init-from {parent.id}", shape_only=True,
+                    fix="start from a model of a task of the same sizes and theta bounds")
     _check_parent(parent.id, model.cfg, model_config(task, cfg), cfg)
     for k in range(model.size):  # a form that reads the task follows these demos' task, whose constants may differ from the parent's
         model.member(k).use_task(task)

@@ -13,7 +13,8 @@ from midle_cli.artifacts import Artifact, Store, model_io, policy_io
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.policy_curve import write_curve
-from midle_cli.artifacts.task_record import TaskRecord, task_of
+from midle_cli.artifacts.recorded_task import task_of
+from midle_cli.artifacts.task_record import TaskRecord, check_same_task
 from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import InvalidInputError, UsageError
@@ -132,6 +133,7 @@ def run(
     check_baseline(cfg.baseline, task)
     baseline, kind = BASELINES[cfg.baseline], planner_kind(cfg.planner)
     model_art = loaded(store, "model", model)
+    check_same_task(task, task_of("model", model_art.path), f"model {model_art.id}")
     learner = true_learner(store, model_art)
     if baseline.reads_truth and learner is None:
         raise InvalidInputError(f"oracle needs the true learner, but model {model_art.id} was fitted to demos without one (real data)")
