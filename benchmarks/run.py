@@ -197,16 +197,11 @@ def fit() -> dict[str, Any]:
 @bench
 def fit_g1() -> dict[str, Any]:
     """One epoch of the default fit on G1-sized demos: 100 simulated arm episodes of 360 frames (80 train, 20 validation)."""
-    from midle_cli.model import ModelConfig, Sequences, TrainConfig, train
+    from midle_cli.model import ModelConfig, TrainConfig, train
     from midle_cli.model.forms.transformer import TransformerForm
-    from midle_cli.tasks.robot_arm import RobotArm
 
-    task, episodes, steps = RobotArm(), 100, 360
-    g = torch.Generator().manual_seed(0)
-    state, theta0 = task.initial(episodes, g, demo=True)
-    traj = rollout(task, Learner(task, learner_config(task, None)), RandomCorrection(task, task.assist_scale, g), state, theta0,
-                   steps, 0.5, g)
-    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(episodes, steps, dtype=torch.bool), traj.theta)
+    task, seq = _g1_demos()
+    steps = seq.mask.shape[1]
     train_seq, val_seq = seq.select(torch.arange(80)), seq.select(torch.arange(80, 100))
     layout = task.layout
     torch.manual_seed(0)
@@ -217,6 +212,56 @@ def fit_g1() -> dict[str, Any]:
     torch.set_num_threads(2)
     # an epoch: the training steps on 80 episodes plus the epoch's evaluation of all 100
     return {"fit_g1_epoch_s": seconds, "fit_frames_per_s": 80 * steps / seconds}
+
+
+def _g1_demos() -> tuple[Any, Any]:
+    from midle_cli.model import Sequences
+    from midle_cli.tasks.robot_arm import RobotArm
+
+    task, episodes, steps = RobotArm(), 100, 360
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(episodes, g, demo=True)
+    traj = rollout(task, Learner(task, learner_config(task, None)), RandomCorrection(task, task.assist_scale, g), state, theta0,
+                   steps, 0.5, g)
+    return task, Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(episodes, steps, dtype=torch.bool), traj.theta)
+
+
+def _auto_epoch(task: Any, seq: Any, held: int) -> dict[str, float]:
+    """Seconds of one training epoch of each default auto candidate (at its start), and of its held-out score, on ``seq``."""
+    from midle_cli.model import FORMS, ModelConfig, TrainConfig, build_model, train
+    from midle_cli.model.belief import command_filter
+    from midle_cli.model.selection import CANDIDATES, heldout_score
+
+    train_seq, val_seq = seq.select(torch.arange(seq.episodes - held)), seq.select(torch.arange(seq.episodes - held, seq.episodes))
+    layout = task.layout
+    out: dict[str, float] = {}
+    torch.set_num_threads(1)
+    for name in CANDIDATES:
+        torch.manual_seed(0)
+        model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch=name), task)
+        model.set_feature_scale(train_seq)
+        start = "episode" if FORMS[name].recurrent else "shared"
+        out[name] = best_of(lambda m=model, s=start: train(m, task, train_seq, val_seq, TrainConfig(epochs=1, start=s)), repeats=1)
+        std = {"std": dict.fromkeys(layout.names, 0.1)}
+        belief = command_filter(task, model, {"start": std}) if FORMS[name].filterable else None
+        out[name + "_score"] = best_of(lambda m=model, b=belief: heldout_score(m, task, val_seq, b), repeats=1)
+    torch.set_num_threads(2)
+    return out
+
+
+@bench
+def fit_auto() -> dict[str, Any]:
+    """fit.arch=auto against the default fit (the transformer): an epoch of every candidate, plus the scores of the held-out
+    people, over an epoch of the transformer alone; on the default lander demos and on G1-sized arm demos (100 x 360 frames)."""
+    out: dict[str, Any] = {}
+    for key, (task, seq), held in (("lander", _lander_demos(), 10), ("g1", _g1_demos(), 20)):
+        t = _auto_epoch(task, seq, held)
+        epochs = sum(v for k, v in t.items() if not k.endswith("_score"))
+        scores = sum(v for k, v in t.items() if k.endswith("_score"))
+        out.update({f"fit_auto_{key}_{k.replace('-', '_')}_s": v for k, v in t.items()})
+        # epochs dominate: a fit of E epochs costs E x the epoch sum, plus one score per candidate
+        out[f"fit_auto_{key}_vs_transformer"] = (epochs + scores / 50) / t["transformer"]
+    return out
 
 
 @bench

@@ -17,6 +17,7 @@ from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.identity import counts, never
 from midle_cli.model import FORMS, SHARED, START_FORMS, form_of
+from midle_cli.model.selection import AUTO, CANDIDATES
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, parse_set, resolve_layers
@@ -182,10 +183,16 @@ class FitConfig:
     encoder_hidden: int = 64
     """Width of the per-step MLP encoder (and of the rule's MLP)."""
     arch: str = "transformer"
-    """f_phi's form: transformer (the paper's, attention over the history), rule (a learned update theta_{t+1} = theta_t +
+    """f_phi's form: auto (the candidate of fit.candidates that best predicts held-out people's commands as the robot reads
+    theta^, docs/forms.md), transformer (the paper's, attention over the history), rule (a learned update theta_{t+1} = theta_t +
     g(step_t, theta_t)), gradient (rule, with g also reading the gradient of the human's prediction error at theta_t) or
     gradient-step (that gradient alone times a learned per-entry step: a gradient learner whose step and start are fitted) or
-    bayes-step (a belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood)."""
+    bayes-step (a belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood) or
+    adaptive (that gradient through a positive rate that changes with experience, saturates and forgets towards theta_0, plus a
+    residual MLP shrunk towards zero)."""
+    candidates: tuple[str, ...] = field(default=CANDIDATES, metadata=counts(lambda c: c.arch == AUTO))
+    """fit.arch=auto: the forms fitted and compared, in the order that breaks a tie (recurrent ones with a start per episode,
+    the others with a shared one); a form that cannot fit the demos (or a confidence head) is left out, and says why."""
     start: str = field(default=SHARED, metadata=counts(lambda c: c.start != SHARED))
     """theta_0 of the episodes: shared (one for every episode) or episode (each training episode fits a start of its own, the
     model's start is their mean, and validation episodes are scored from starts fitted to their own commands; recurrent
@@ -206,6 +213,33 @@ class FitConfig:
     confidence_floor: float = field(default=0.01, metadata=counts(lambda c: c.confidence))
     """Lowest beta_hat_t / beta the confidence head may give (keeps log beta_hat finite; the fit sets where it sits)."""
 
+    def _check_form(self) -> None:
+        if self.arch not in FORMS:
+            raise UsageError(f"fit.arch must be one of {AUTO}, {', '.join(FORMS)}, got '{self.arch}'; fix: --set fit.arch={AUTO}")
+        form = FORMS[self.arch]
+        if self.confidence and not form.confidence:
+            raise UsageError(f"fit.arch={self.arch} reads the human's rationality from its fitted temperature, so it takes no confidence "
+                             "head; fix: --set fit.confidence=false")
+        if self.start not in START_FORMS:
+            raise UsageError(f"fit.start must be one of {', '.join(START_FORMS)}, got '{self.start}'; fix: --set fit.start=shared")
+        if self.start == "episode" and not form.recurrent:
+            recurrent = ", ".join(f.name for f in FORMS.values() if f.recurrent)
+            raise UsageError(f"fit.start=episode needs a recurrent f_phi ({recurrent}), fit.arch is {self.arch}, whose theta_t "
+                             "is read afresh from the history at every step; fix: --set fit.arch=gradient (or fit.start=shared)")
+
+    def _check_candidates(self) -> None:
+        if not self.candidates or len(set(self.candidates)) != len(self.candidates):
+            raise UsageError(f"fit.candidates must name at least one form, each once, got {list(self.candidates)}; "
+                             f"fix: --set fit.candidates={list(CANDIDATES)}".replace("'", '"'))
+        for name in self.candidates:
+            form_of(name)  # an unknown name is a usage error listing the forms
+        if self.start != SHARED:
+            raise UsageError(f"fit.start={self.start}: under fit.arch=auto each candidate takes its own start (recurrent forms one per "
+                             "episode, the others a shared one); fix: drop fit.start, or give the form with --set fit.arch=NAME")
+        if self.confidence and not any(FORMS[n].confidence for n in self.candidates):
+            raise UsageError(f"fit.confidence: none of fit.candidates ({', '.join(self.candidates)}) takes a confidence head; "
+                             "fix: add transformer to fit.candidates, or --set fit.confidence=false")
+
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if not 0.0 < self.confidence_floor < 1.0:
@@ -219,16 +253,7 @@ class FitConfig:
         for key, value in positive.items():
             if value < 1:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
-        form = form_of(self.arch)
-        if self.confidence and not form.confidence:
-            raise UsageError(f"fit.arch={self.arch} reads the human's rationality from its fitted temperature, so it takes no confidence "
-                             "head; fix: --set fit.confidence=false")
-        if self.start not in START_FORMS:
-            raise UsageError(f"fit.start must be one of {', '.join(START_FORMS)}, got '{self.start}'; fix: --set fit.start=shared")
-        if self.start == "episode" and not form.recurrent:
-            recurrent = ", ".join(f.name for f in FORMS.values() if f.recurrent)
-            raise UsageError(f"fit.start=episode needs a recurrent f_phi ({recurrent}), fit.arch is {self.arch}, whose theta_t "
-                             "is read afresh from the history at every step; fix: --set fit.arch=gradient (or fit.start=shared)")
+        self._check_candidates() if self.arch == AUTO else self._check_form()
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:

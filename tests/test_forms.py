@@ -23,7 +23,7 @@ from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.tasks import TASKS, Task
 
 FORM_TASK = {"transformer": "robot-arm", "rule": "robot-arm", "gradient": "lunar-lander", "gradient-step": "lunar-lander",
-             "bayes-step": "goal-influence"}
+             "bayes-step": "goal-influence", "adaptive": "lunar-lander"}
 """A task each form applies to (the gradient forms need theta in the prediction, bayes-step a finite theta set)."""
 
 
@@ -71,12 +71,25 @@ def test_a_form_tracks_online_as_it_reads_a_whole_sequence(name: str) -> None:
     assert torch.allclose(theta_k, whole[:, 1].repeat_interleave(3, 0), atol=1e-5)
 
 
-@pytest.mark.parametrize("name", [n for n, f in FORMS.items() if f.recurrent])
+@pytest.mark.parametrize("name", [n for n, f in FORMS.items() if f.recurrent and f.starts_still])
 def test_an_untrained_recurrent_form_holds_theta_0(name: str) -> None:
     _, model, seq = model_of(name, moved=False)
     with torch.no_grad():
         thetas = model(model.features(seq.x, seq.u_h, seq.x_next, seq.goal))
     assert torch.allclose(thetas, thetas[:, :1].expand_as(thetas), atol=1e-4)
+
+
+@pytest.mark.parametrize("name", [n for n, f in FORMS.items() if not f.starts_still])
+def test_an_untrained_form_that_starts_moving_steps_down_the_prediction_error(name: str) -> None:
+    _, model, seq = model_of(name, moved=False)
+    with torch.no_grad():
+        steps = model.features(seq.x, seq.u_h, seq.x_next, seq.goal)
+        theta_0, state = model.begin(seq.episodes)
+        theta_1, _ = model.advance(state, steps[:, 0])
+        G = model.prediction_gradient(theta_0, steps[:, 0])  # (B, d): minus the error's gradient, in the steps' spread
+    moved = theta_1 - theta_0
+    assert float(moved.abs().max()) > 1e-4
+    assert bool(((moved * G).sum(-1) > 0).all())  # every episode's step runs down its own prediction error
 
 
 @pytest.mark.parametrize("name", list(FORMS))
@@ -142,3 +155,4 @@ def test_a_new_form_is_one_record_and_runs_through_every_stage(store: Path, monk
     run_json("teach", "--planner", "mpc", "--set", "teach.mpc.horizon=2", "--set", "teach.mpc.iterations=1", "--store", str(store))
     out = run_json("evaluate", "--seeds", "1", "--episodes", "2", "--workers", "1", "--store", str(store))
     assert out["active-teach"]["theta_error_auc"] > 0
+

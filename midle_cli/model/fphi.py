@@ -172,6 +172,10 @@ class FPhiBase(nn.Module):
         """The state with each episode repeated k times (episode-major), for a planner's sampled candidates."""
         raise NotImplementedError
 
+    def gains(self) -> Tensor | None:
+        """The fitted step along the evidence per theta entry (d,) where the form has one (negative: it runs against it); else None."""
+        return None
+
     def penalty(self) -> Tensor | None:
         """A term the fit adds to its loss per step (a prior on some weights); None: the likelihood alone."""
         return None

@@ -16,6 +16,8 @@ Those of theta^ and the LQ Boltzmann human at theta^ (uH ~ N(u*, H^-1), H = 2 be
   at the origin that the states never come near;
 - bounds: the share of frames where theta^ is within 1 % of its range of a bound, per entry;
 - movement: theta^ flat within episodes and the same across them (a constant, reported);
+- gain: a form's fitted step along the evidence (a gradient learner's gain) negative for some entry: theta^ runs
+  up the error the person is taken to reduce, so the people learn by a rule outside the form's family;
 - held-out: log-likelihood per command on held-out episodes against the best constant theta (maximum
   likelihood on the training episodes), f_phi's own start held (no learning) and the noise floor (what a
   command drawn from the model itself scores);
@@ -62,6 +64,7 @@ COVER_90, STRAY = 0.5, 2.0  # under half the commands in the 90 % region, or twi
 # widens the spread too (a well-specified arm fitted by gradient-step: 61 % in the 90 % region, 1.44 times the spread)
 FLAT = 0.01  # within-episode range and between-episode spread under this share of the range: theta^ is a constant
 LOOSE, LOOSE_EPISODE, LOOSE_ENSEMBLE = 0.1, 0.5, 0.1  # standard errors (members' std) over these shares of the range
+AGAINST = 0.01  # a negative gain counts once it is over 1 % of the largest entry's: below that the entry is not moved at all
 ML_STEPS, ML_FRAMES = 40, 8192  # Adam steps and frames of the maximum-likelihood constant theta
 
 
@@ -149,7 +152,8 @@ def assess(task: Task, model: FPhi, seq: Sequences, *, executed: Tensor | None =
     f = _Flat(seq.x[m], seq.u_h[m], (executed if executed is not None else seq.u_h)[m], seq.x_next[m], seq.goal[m], episode)
     held = sorted(set(heldout)) if heldout is not None else list(range(seq.episodes))
     theta = s.theta[m].double()
-    found = [_episodes(seq.episodes, len(held)), *_dynamics(task, f), _bounds(task, theta), _movement(task, s.theta.double(), m)]
+    found = [_episodes(seq.episodes, len(held)), *_dynamics(task, f), _bounds(task, theta), _movement(task, s.theta.double(), m),
+             _gain(task, model)]
     human = _human(task, theta, f.state(), None if s.scale is None else s.scale[m])
     is_held = torch.isin(f.episode, torch.tensor(held, dtype=torch.int64))
     filtered = None
@@ -161,6 +165,32 @@ def assess(task: Task, model: FPhi, seq: Sequences, *, executed: Tensor | None =
     found += [_heldout(task, s, m, f, is_held, human, filtered), _coverage(task, f, is_held, human), _goal(task, f),
               _identifiable(task, model, theta, f, human, seq, s)]
     return Trust(tuple(found), seq.episodes, len(held), int(m.sum()))
+
+
+def negative_gains(model: FPhi, names: Sequence[str]) -> list[str]:
+    """One phrase per theta entry whose fitted step runs against the human's prediction-error gradient (a negative gain).
+
+    A gradient learner's gain below zero means the form moves theta^ up the very error the person is taken to reduce: the
+    people learn by a rule outside the form's family, and a robot planning with it teaches the wrong way.
+    """
+    gains = [model.member(k).gains() for k in range(model.size)]
+    found = [g for g in gains if g is not None]
+    if not found:
+        return []
+    mean = torch.stack(found).double().mean(0)
+    floor = AGAINST * float(mean.abs().max())  # a step this much smaller than the largest is no step, whatever its sign
+    return [f"{name} (gain {float(g):.3g})" for name, g in zip(names, mean) if float(g) < -floor]
+
+
+def _gain(task: Task, model: FPhi) -> Check:
+    against = negative_gains(model, task.layout.names)
+    if not against:
+        has = any(model.member(k).gains() is not None for k in range(model.size))
+        return Check("gain", "pass", "f_phi's fitted step follows the evidence for every entry") if has else \
+            Check("gain", "n/a", "f_phi's form has no fitted step along the evidence")
+    return Check("gain", "fail", f"f_phi's fitted step runs against the evidence for {', '.join(against)}", "model",
+                 "the people learn by a rule outside this form's family: fit.arch=auto, or a form that holds beyond it (adaptive)",
+                 {"against": against})
 
 
 def _episodes(episodes: int, held: int) -> Check:

@@ -106,7 +106,24 @@ def _fit(fit: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
         text += (f" An ensemble of {ensemble['members']} members ({ensemble['resample']}; best epochs "
                  f"{', '.join(str(b) for b in ensemble['best_epochs'])}); theta^_t is their mean; the members' disagreement "
                  f"(standard deviation of theta^_t, mean over validation frames): {spread}.")
-    return [Block("heading", f"Fit: model {fit['id']}"), Block("text", text)] + [Block("figure", figure=f) for f in figures]
+    return [Block("heading", f"Fit: model {fit['id']}"), Block("text", text)] + _selection(fit.get("selection")) + \
+        [Block("figure", figure=f) for f in figures]
+
+
+def _selection(selection: dict[str, Any] | None) -> list[Block]:
+    """fit.arch=auto's candidates: each one's held-out score as the robot reads theta^, and the choice with its reason."""
+    if not selection:
+        return []
+    rows: list[tuple[str, ...]] = [("form", "start", "held-out log-lik. per command", "read by", "theta error", "fit s",
+                                    "step against the evidence")]
+    for r in selection["candidates"]:
+        if "left_out" in r:
+            rows.append((r["form"], r["start"], "left out", r["left_out"], "—", "—", "—"))
+            continue
+        rows.append((r["form"], r["start"], fmt(r["heldout_loglik"]), r["read_by"], fmt(r["theta_error"]), fmt(r["fit_seconds"]),
+                     ", ".join(r["gain_against_evidence"]) or "none"))
+    return [Block("text", f"f_phi's form was chosen from the data (fit.arch = auto): {selection['reason']}."),
+            Block("table", rows=tuple(rows))]
 
 
 def _model_blocks(fit: dict[str, Any], detail: str) -> list[Block]:

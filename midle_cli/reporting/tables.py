@@ -136,6 +136,7 @@ class FitTables:
     best_epoch: int
     response: dict[str, Any] | None = None  # model.json "response": robot, episodes, slope and correlation per theta entry
     ensemble: dict[str, Any] | None = None  # model.json "ensemble": members, seeds, best epochs, disagreement per theta entry
+    selection: dict[str, Any] | None = None  # model.json "selection" (fit.arch=auto): every candidate's row, the choice, the reason
 
     @property
     def ground_truth(self) -> bool:
@@ -153,4 +154,4 @@ class FitTables:
             "theta_error_reference_best": _finite(c.at[best, "theta_error_reference"]),
             "validation_episodes": len(self.validation),
             "response": self.response,
-        } | ({"ensemble": self.ensemble} if self.ensemble else {})
+        } | ({"ensemble": self.ensemble} if self.ensemble else {}) | ({"selection": self.selection} if self.selection else {})

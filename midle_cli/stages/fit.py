@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -21,6 +23,8 @@ from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.identity import recorded
 from midle_cli.learners import LearnerConfig
 from midle_cli.model import (
+    FORMS,
+    SHARED,
     FPhi,
     FPhiBase,
     ModelConfig,
@@ -38,6 +42,8 @@ from midle_cli.model import (
 )
 from midle_cli.model.belief import command_filter
 from midle_cli.model.response import sequence_response
+from midle_cli.model.selection import AUTO, choose, heldout_score, selection_block
+from midle_cli.model.trust import negative_gains
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads, trust_block
 from midle_cli.tasks import Task
@@ -103,7 +109,8 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
         )
     check_same_task(task, TaskRecord.from_json(meta["task"], f"model {parent.id}"), f"--init-from {parent.id}", shape_only=True,
                     fix="start from a model of a task of the same sizes and theta bounds")
-    _check_parent(parent.id, model.cfg, model_config(task, cfg), cfg)
+    wanted = cfg if cfg.arch != AUTO else dataclasses.replace(cfg, arch=model.cfg.arch)  # auto fine-tunes the parent's form
+    _check_parent(parent.id, model.cfg, model_config(task, wanted), wanted)
     for k in range(model.size):  # a form that reads the task follows these demos' task, whose constants may differ from the parent's
         model.member(k).use_task(task)
     return parent, model
@@ -163,17 +170,23 @@ def run(
     episodes = select_episodes(data, cfg.episodes_where, source)
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
+    if model is not None and cfg.arch == AUTO:  # a fine-tune keeps its parent's form and start
+        cfg = dataclasses.replace(cfg, arch=model.cfg.arch, start="episode" if _start_block(model, task) else SHARED)
     if progress:
-        progress(0, cfg.epochs * cfg.ensemble)  # the bar shows its total while the sequences are built
+        progress(0, _total(cfg))  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
-    form_of(cfg.arch).check(task, seq, source, cfg.arch)
+    if cfg.arch != AUTO:
+        form_of(cfg.arch).check(task, seq, source, cfg.arch)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     if cfg.start == "episode" and len(train_idx) < 2:
         raise InvalidInputError(f"{source}: fit.start=episode measures how far starts spread over the training episodes, and "
                                 f"{len(train_idx)} is too few; fix: give demos of at least 3 episodes or --set fit.start=shared")
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed, start=cfg.start)
-    model, curve, best, members = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress)
+    if cfg.arch == AUTO:
+        (model, curve, best, members), selection = _select(cfg, task, seq, source, train_seq, val_seq, tcfg, progress)
+    else:
+        (model, curve, best, members), selection = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress), None
     with torch_threads(1):  # like training: small batched tensors, whose hand-offs to a second thread cost more than they share
         _, _, per_episode = evaluate(model, task, val_seq)
         with torch.no_grad():
@@ -188,12 +201,12 @@ def run(
                      "validation": [data.episodes["episode_index"][episodes[i]] for i in val_idx]},
         "ood": {"quantile": cfg.ood_quantile, "threshold": float(np.quantile(scores, cfg.ood_quantile))},
         "response": response, "trust": trust,
-    } | ({"ensemble": members} if members else {}) | _start_block(model, task)
+    } | ({"ensemble": members} if members else {}) | _start_block(model, task) | ({"selection": selection} if selection else {})
     participants = [str(data.episodes["participant"][episodes[i]]) for i in val_idx]
     validation = {"episode_index": meta["episodes"]["validation"], "participant": participants, "loglik_per_step": scores,
                   "theta_error": err.tolist(), "theta_error_reference": ref.tolist()}
     summary = _summary(curve, best, task) | _response_summary(meta["response"]) | _ensemble_summary(members) | \
-        {"trusted": trust["trusted"], "trust": trust["verdict"]} | _label(task)
+        {"trusted": trust["trusted"], "trust": trust["verdict"]} | _label(task) | _selection_summary(selection)
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)
         art, _ = store.publish(
@@ -220,10 +233,76 @@ def _start_block(model: FPhi, task: Task) -> dict[str, Any]:
                       "mean": dict(zip(names, theta0.mean(0).tolist())), "std": dict(zip(names, theta0.std(0).tolist()))}}
 
 
+def _total(cfg: FitConfig) -> int:
+    """Epochs the progress bar counts: every member of every candidate."""
+    return cfg.epochs * cfg.ensemble * (len(cfg.candidates) if cfg.arch == AUTO else 1)
+
+
+Fitted = tuple[FPhi, list[Any], int, "dict[str, Any] | None"]
+"""f_phi, the (first member's) curve, its best epoch and the ensemble block."""
+
+
+def _select(
+    cfg: FitConfig, task: Task, seq: Sequences, source: str, train_seq: Sequences, val_seq: Sequences, tcfg: TrainConfig,
+    progress: Progress | None,
+) -> tuple[Fitted, dict[str, Any]]:
+    """fit.arch=auto: fit every candidate that applies, score each on the held-out episodes as the robot reads theta^, keep the best."""
+    rows: list[dict[str, Any]] = []
+    fits: list[Fitted | None] = []
+    per = cfg.epochs * cfg.ensemble
+    for k, name in enumerate(cfg.candidates):
+        form = FORMS[name]
+        row: dict[str, Any] = {"form": name, "start": "episode" if form.recurrent else SHARED}
+        left_out = _left_out(form, cfg, task, seq, source)
+        if left_out:
+            rows.append(row | {"left_out": left_out})
+            fits.append(None)
+            continue
+        c = dataclasses.replace(cfg, arch=name, start=row["start"])
+        shown = (lambda done, total, text="", k=k, name=name: progress(k * per + done, per * len(cfg.candidates), f"{name} {text}")) \
+            if progress else None
+        began = time.perf_counter()
+        fitted = _fit_model(c, task, None, train_seq, val_seq, dataclasses.replace(tcfg, start=c.start), shown)
+        seconds = time.perf_counter() - began
+        model = fitted[0]
+        with torch_threads(1):
+            scored = heldout_score(model, task, val_seq, command_filter(task, model, _start_block(model, task)))
+            _, (theta_error, _), _ = evaluate(model, task, val_seq)
+        rows.append(row | {"heldout_loglik": scored.loglik, "read_by": scored.read_by, "best_epoch": fitted[2],
+                           "fit_seconds": round(seconds, 2), "theta_error": None if math.isnan(theta_error) else theta_error,
+                           "gain_against_evidence": negative_gains(model, task.layout.names)})
+        fits.append(fitted)
+    if all(f is None for f in fits):
+        reasons = "; ".join(f"{r['form']}: {r['left_out']}" for r in rows)
+        raise InvalidInputError(f"{source}: no candidate of fit.candidates can fit these demos ({reasons}); fix: give fit.candidates "
+                                "a form that applies to the task, e.g. transformer")
+    chosen = choose([r.get("heldout_loglik", -math.inf) for r in rows])
+    best = fits[chosen]
+    assert best is not None  # choose() never picks a left-out candidate while a fitted one scores
+    return best, selection_block(rows, chosen)
+
+
+def _left_out(form: Any, cfg: FitConfig, task: Task, seq: Sequences, source: str) -> str | None:
+    """Why a candidate cannot fit these demos under these settings, or None."""
+    if cfg.confidence and not form.confidence:
+        return "takes no confidence head"
+    try:
+        form.check(task, seq, source, form.name)
+    except (InvalidInputError, UsageError) as exc:
+        return str(exc).split("; fix:")[0]  # the reason alone: under auto the fix is the next candidate
+    return None
+
+
+def _selection_summary(selection: dict[str, Any] | None) -> dict[str, Any]:
+    if selection is None:
+        return {}
+    return {"form": selection["chosen"], "form_reason": selection["reason"]}
+
+
 def _fit_model(
     cfg: FitConfig, task: Task, parent: FPhi | None, train_seq: Sequences, val_seq: Sequences, tcfg: TrainConfig,
     progress: Progress | None,
-) -> tuple[FPhi, list[Any], int, dict[str, Any] | None]:
+) -> Fitted:
     """Train one model, or K ensemble members; returns f_phi, the (first member's) curve, its best epoch and the ensemble block."""
     device = _device(cfg.device)
     total = cfg.epochs * cfg.ensemble

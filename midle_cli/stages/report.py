@@ -253,7 +253,7 @@ def read_fit(art: Artifact) -> tuple[FitTables, tuple[Any, dict[str, Any]]]:
     except OSError as exc:
         raise ArtifactError(f"{art.path}: cannot read the model's curve or validation scores ({exc}); re-run `midle fit` --force") from None
     fit = FitTables(art.id, str(meta["task"]["name"]), pd.DataFrame(curve), pd.DataFrame(validation), int(meta["best_epoch"]),
-                    meta.get("response"), meta.get("ensemble"))
+                    meta.get("response"), meta.get("ensemble"), meta.get("selection"))
     return fit, (model, meta)
 
 

@@ -11,6 +11,8 @@ code needs to know of it, so that nothing outside this registry compares a form'
   reading a model rebuilds the recorded task and a fine-tune follows its demos' task;
 - ``build(cfg, task)``: a fresh model (``task`` may be None where the form does not read it);
   ``check(task, demos, source, name)``: refuse demos it cannot fit;
+- ``starts_still``: an untrained model holds theta_0 (its last layer or its gain starts at zero), so no
+  change is learnt by chance; a form whose prior is a step along the error's gradient starts moving;
 - ``unused_weights``: prefixes of weights that models of this form stored before they were left out
   (read and ignored, so older models load).
 
@@ -23,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from midle_cli.errors import UsageError
+from midle_cli.model.forms.adaptive import AdaptiveForm
 from midle_cli.model.forms.bayes_step import BayesStepForm, check_evidence_frame
 from midle_cli.model.forms.gradient import GradientForm, GradientStepForm, check_goal_frame
 from midle_cli.model.forms.rule import RecurrentForm, RuleForm
@@ -57,6 +60,7 @@ class Form:
     filterable: bool = False
     reads_task: bool = False
     check: Check = _no_check
+    starts_still: bool = True
     unused_weights: tuple[str, ...] = ()
 
     def filters(self, cfg: ModelConfig) -> bool:
@@ -81,6 +85,10 @@ FORMS: dict[str, Form] = {form.name: form for form in (
     Form("bayes-step", lambda cfg, task: BayesStepForm(cfg, _needed(task, "bayes-step")),
          "a goal belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood",
          recurrent=True, confidence=False, reads_task=True, check=check_evidence_frame, unused_weights=("rule.",)),
+    Form("adaptive", lambda cfg, task: AdaptiveForm(cfg, _needed(task, "adaptive")),
+         "that gradient through a positive rate that changes with experience, saturates and forgets towards theta_0, plus a "
+         "residual MLP shrunk towards zero", recurrent=True, confidence=False, filterable=True, reads_task=True, check=check_goal_frame,
+         starts_still=False),
 )}
 """Every form of f_phi by name (``fit.arch``)."""
 

@@ -67,6 +67,10 @@ class AdaptiveForm(GradientForm):
         super().set_feature_scale(seq)
         self.prior_steps = float(seq.mask.sum().clamp_min(1))
 
+    def gains(self) -> Tensor | None:
+        """The rate at the start of an episode per entry: positive by construction."""
+        return F.softplus(self.rate.detach().double())
+
     def penalty(self) -> Tensor | None:
         """||w||^2 / (2 N) of the residual MLP's weights: a standard normal prior, per training step."""
         return sum((p.square().sum() for p in self.rule.parameters()), torch.zeros(())) / (2.0 * self.prior_steps)

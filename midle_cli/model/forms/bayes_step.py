@@ -33,6 +33,10 @@ class BayesStepForm(RecurrentForm):
         self.evidence: Evidence = task.goal_relative_evidence
         self.gain = nn.Parameter(torch.zeros(1))
 
+    def gains(self) -> Tensor | None:
+        """The multiple of the evidence, one for every entry of the belief."""
+        return self.gain.detach().double().expand(self.cfg.d)
+
     def use_task(self, task: Task) -> None:
         """Weigh the evidence under this task's constants from now on."""
         self.evidence = task.goal_relative_evidence

@@ -77,6 +77,10 @@ class GradientForm(RecurrentForm):
         first = nn.Linear(cfg.step_features + 2 * cfg.d, h)  # step, theta and G_t
         self.rule = nn.Sequential(first, nn.GELU(), middle, nn.GELU(), last)
 
+    def gains(self) -> Tensor | None:
+        """The gain on G_t per entry."""
+        return self.gain.detach().double()
+
     def use_task(self, task: Task) -> None:
         """Predict with this task's constants from now on."""
         self.predictor = goal_relative_predictor(task)
