@@ -9,14 +9,13 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import invoke, run_json
+from test_forms import demos
 
 from midle_cli.artifacts import Store, model_io
 from midle_cli.model import FORMS, ModelConfig, build_model
 from midle_cli.model.selection import CANDIDATES, choose, heldout_score, selection_block
 from midle_cli.model.trust import negative_gains
 from midle_cli.tasks import TASKS, TaskState
-
-from test_forms import demos
 
 
 def test_the_best_score_wins_and_a_tie_goes_to_the_earlier_candidate() -> None:
