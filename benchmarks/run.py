@@ -226,8 +226,9 @@ def _g1_demos() -> tuple[Any, Any]:
     return task, Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(episodes, steps, dtype=torch.bool), traj.theta)
 
 
-def _auto_epoch(task: Any, seq: Any, held: int) -> dict[str, float]:
-    """Seconds of one training epoch of each default auto candidate (at its start), and of its held-out score, on ``seq``."""
+def _auto_epoch(task: Any, seq: Any, held: int, repeats: int) -> dict[str, float]:
+    """Seconds of one training epoch of each default auto candidate (at its start), and of its held-out score, on ``seq``;
+    each first trained an epoch on two episodes, so that no first-call cost (compiled kernels, caches) is timed."""
     from midle_cli.model import FORMS, ModelConfig, TrainConfig, build_model, train
     from midle_cli.model.belief import command_filter
     from midle_cli.model.selection import CANDIDATES, heldout_score
@@ -240,11 +241,13 @@ def _auto_epoch(task: Any, seq: Any, held: int) -> dict[str, float]:
         torch.manual_seed(0)
         model = build_model(ModelConfig(task.n, task.m, layout.low, layout.high, layout.simplex, arch=name), task)
         model.set_feature_scale(train_seq)
-        start = "episode" if FORMS[name].recurrent else "shared"
-        out[name] = best_of(lambda m=model, s=start: train(m, task, train_seq, val_seq, TrainConfig(epochs=1, start=s)), repeats=1)
+        tcfg = TrainConfig(epochs=1, start="episode" if FORMS[name].recurrent else "shared")
+        two = seq.select(torch.arange(2))
+        train(model, task, two, two, tcfg)
+        out[name] = best_of(lambda m=model, c=tcfg: train(m, task, train_seq, val_seq, c), repeats=repeats)
         std = {"std": dict.fromkeys(layout.names, 0.1)}
         belief = command_filter(task, model, {"start": std}) if FORMS[name].filterable else None
-        out[name + "_score"] = best_of(lambda m=model, b=belief: heldout_score(m, task, val_seq, b), repeats=1)
+        out[name + "_score"] = best_of(lambda m=model, b=belief: heldout_score(m, task, val_seq, b), repeats=repeats)
     torch.set_num_threads(2)
     return out
 
@@ -254,8 +257,8 @@ def fit_auto() -> dict[str, Any]:
     """fit.arch=auto against the default fit (the transformer): an epoch of every candidate, plus the scores of the held-out
     people, over an epoch of the transformer alone; on the default lander demos and on G1-sized arm demos (100 x 360 frames)."""
     out: dict[str, Any] = {}
-    for key, (task, seq), held in (("lander", _lander_demos(), 10), ("g1", _g1_demos(), 20)):
-        t = _auto_epoch(task, seq, held)
+    for key, (task, seq), held, repeats in (("lander", _lander_demos(), 10, 3), ("g1", _g1_demos(), 20, 1)):
+        t = _auto_epoch(task, seq, held, repeats)
         epochs = sum(v for k, v in t.items() if not k.endswith("_score"))
         scores = sum(v for k, v in t.items() if k.endswith("_score"))
         out.update({f"fit_auto_{key}_{k.replace('-', '_')}_s": v for k, v in t.items()})

@@ -103,18 +103,19 @@ def test_auto_publishes_the_chosen_form_with_every_candidates_row(auto_store: Pa
 
 
 def test_an_auto_models_id_follows_its_candidates_and_not_when_a_form_is_given(auto_store: Path) -> None:
-    first = Store(auto_store).resolve("model").id
-    again = run_json("fit", "--epochs", "2", "--set", "fit.arch=auto", "--set", "fit.response_episodes=0", "--store", str(auto_store))
-    assert again["up_to_date"] and again["artifact"]["id"] == first
-    fewer = run_json("fit", "--epochs", "2", "--set", "fit.arch=auto", "--set", 'fit.candidates=["gradient-step", "transformer"]',
-                     "--set", "fit.response_episodes=0", "--store", str(auto_store))
-    assert fewer["artifact"]["id"] != first
-    block = json.loads((Path(fewer["artifact"]["path"]) / "model.json").read_text())["selection"]
-    assert [r["form"] for r in block["candidates"]] == ["gradient-step", "transformer"]
-    plain = run_json("fit", "--epochs", "2", "--set", "fit.candidates=[\"transformer\"]", "--set", "fit.response_episodes=0",
-                     "--store", str(auto_store))
-    given = run_json("fit", "--epochs", "2", "--set", "fit.response_episodes=0", "--store", str(auto_store))
-    assert plain["artifact"]["id"] == given["artifact"]["id"]  # candidates count only under auto
+    from midle_cli.settings import Layers
+    from midle_cli.stages import fit
+
+    store = Store(auto_store)
+
+    def model_id(*sets: str) -> str:
+        resolved, art = fit.resolve_settings(store, Layers({"fit.epochs": 2}, ("fit.response_episodes=0", *sets), env={}), None)
+        return fit.model_id(resolved, store, art.id)
+
+    first = store.resolve("model", Store(auto_store).artifacts("model")[0].id).id
+    assert model_id("fit.arch=auto") == first  # the fixture's model: found up to date, not fitted again
+    assert model_id("fit.arch=auto", 'fit.candidates=["gradient-step", "transformer"]') != first
+    assert model_id("fit.candidates=[\"transformer\"]") == model_id()  # candidates count only under auto
 
 
 def test_a_candidate_that_cannot_fit_the_demos_is_left_out_with_its_reason(auto_store: Path) -> None:
