@@ -35,12 +35,12 @@ run: setup
 	$(BIN)/midle pipeline --config data/examples/study.toml
 
 # the order is shuffled by pytest-randomly; the seed is printed at the end (replay: pytest --randomly-seed=N)
-# LeRobot's loader lives in an environment of its own (lerobot-env, below), built once like .venv, so the suite only uses it
-test: setup lerobot-env
+test: setup
 	$(BIN)/pytest -q
 
 # reruns every chain of claims/study.toml and checks the report's verdicts against claims/recorded/ (hours on 2 cores)
-test-slow: setup
+# LeRobot's loader lives in an environment of its own (lerobot-env, below), built once like .venv, for its round-trip test
+test-slow: setup lerobot-env
 	$(BIN)/pytest -q -m slow
 
 # writes benchmarks/results.json, then the generated tables from it (docs/performance.md; so `make test` keeps agreeing with both)

@@ -255,9 +255,11 @@ def _auto_epoch(task: Any, seq: Any, held: int, repeats: int) -> dict[str, float
 @bench
 def fit_auto() -> dict[str, Any]:
     """fit.arch=auto against the default fit (the transformer): an epoch of every candidate, plus the scores of the held-out
-    people, over an epoch of the transformer alone; on the default lander demos and on G1-sized arm demos (100 x 360 frames)."""
+    people, over an epoch of the transformer alone; on the default lander demos and on 25 of the G1-sized arm demos' episodes
+    (360 frames each: both forms' epochs grow in proportion to the episodes, the recurrent ones also with their length)."""
     out: dict[str, Any] = {}
-    for key, (task, seq), held, repeats in (("lander", _lander_demos(), 10, 3), ("g1", _g1_demos(), 20, 1)):
+    g1_task, g1 = _g1_demos()
+    for key, (task, seq), held, repeats in (("lander", _lander_demos(), 10, 3), ("g1", (g1_task, g1.select(torch.arange(25))), 5, 1)):
         t = _auto_epoch(task, seq, held, repeats)
         epochs = sum(v for k, v in t.items() if not k.endswith("_score"))
         scores = sum(v for k, v in t.items() if k.endswith("_score"))

@@ -43,6 +43,7 @@ def _made(cli, *args: str) -> Path:
     return Path(json.loads(result.stdout)["artifact"]["path"])
 
 
+@pytest.mark.slow  # about 40 s: a second Python with lerobot loads four datasets (make test-slow builds its environment)
 def test_lerobot_loads_the_lander_arm_goal_influence_and_ingested_demos(cli, tmp_path, lerobot_python) -> None:
     s = ("--store", str(tmp_path / "store"))
     folders = {task: _made(cli, "simulate", "--task", task, "--episodes", "3", "--steps", "6", *s)

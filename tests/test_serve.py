@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 from live_data import LANDER_STEPS, LiveStore, serving
 
 from midle_cli.artifacts import Store
@@ -100,6 +101,7 @@ def _wait_for_lines(path: Path, lines: int, seconds: float = 60.0) -> None:
     raise AssertionError(f"{path} never held {lines} lines")
 
 
+@pytest.mark.slow  # over 30 s: a server process killed and recovered, or a study of live sessions
 def test_kill_9_mid_session_loses_no_written_frame_and_recover_publishes_it(live_store: LiveStore, cli: Any) -> None:
     proc, url = _serve_process(live_store.root, live_store.ppo)
     try:
@@ -153,6 +155,7 @@ def test_the_next_start_recovers_a_killed_run_first(live_store: LiveStore) -> No
     assert result["demos"] is None  # the new run's session had no frame
 
 
+@pytest.mark.slow  # over 30 s: a server process killed and recovered, or a study of live sessions
 def test_a_live_study_of_both_conditions_is_read_by_report_unchanged(live_store: LiveStore, cli: Any) -> None:
     store = Store(live_store.root)
     with serving(store, policy=live_store.ppo, max_sessions=6) as (url, _, outcome):

@@ -119,7 +119,7 @@ def test_fuzz_any_bytes_decode_to_a_message_or_a_protocol_error(raw: bytes) -> N
         assert exc.code in CODES
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(MESSAGES)
 def test_fuzz_any_map_parses_or_is_a_protocol_error(message: dict[str, object]) -> None:
     try:

@@ -29,8 +29,9 @@ from midle_cli.tasks import Task, TaskState
 
 AUTO = "auto"
 """The fit.arch value that chooses among ``fit.candidates``."""
-CANDIDATES = ("transformer", "gradient-step", "adaptive")
-"""The default candidates: the paper's form, a gradient learner of fitted step, and the form meant to hold beyond one family."""
+CANDIDATES = ("transformer", "gradient-step")
+"""The default candidates: the paper's form and a gradient learner of fitted step. The adaptive form, meant to hold beyond one
+family, is a candidate on request (fit.candidates): it won none of the fits measured (docs/forms.md) at 2.3x gradient-step's time."""
 TIE = 1e-9
 """Scores closer than this (nats per command) are a tie, broken by the candidates' order."""
 
