@@ -12,11 +12,13 @@ and checks: the exit code docs/exit-codes.md gives, one line on stderr without a
 build folder left in the store, and that no planted payload ran; each run's peak memory (under
 1 GB) and time are measured. The cases of pointer files, task identity, budgets and the last
 internal errors live in ``hostile_store.py``; those that undo what they planted then check that
-`midle verify` finds the store clean. Prints one line per case and exits 1 when any case fails.
-Races and kills (gc against running stages, builds of another PID
-namespace, a kill inside a --force republish, a kill during simulate) and a full disk are the
-test suite's (tests/test_locks.py, tests/test_gc.py, tests/test_simulate.py,
-tests/test_exit_codes.py): they need timing or a small file system, not a replay.
+`midle verify` finds the store clean; those of a full disk, a read-only store or a permission
+need root (a tmpfs, a bind mount, capabilities dropped by setpriv). Prints one line per case:
+held, FAILED, or skipped with the reason where this machine cannot give a case what it needs
+(a skipped case is never counted as held), then the counts; exits 1 when any case fails.
+Races and kills (gc against running stages, builds of another PID namespace, a kill inside a
+--force republish, a kill during simulate) are the test suite's (tests/test_locks.py,
+tests/test_gc.py, tests/test_simulate.py): they need timing, not a replay.
 """
 
 from __future__ import annotations
@@ -307,11 +309,28 @@ def _env(case: Case, work: Path, env: dict[str, str] | None) -> dict[str, str]:
     return out
 
 
-def run_case(case: Case, work: Path, env: dict[str, str] | None = None) -> tuple[bool, str]:
-    """Run one case; (held, what happened)."""
+class Skipped(Exception):
+    """A case that cannot run here (no root, no mount rights, no setpriv): reported as skipped with the reason, never as held."""
+
+
+def _can_run(case: Case) -> None:
+    """Raise Skipped when this machine cannot give the case what it needs."""
     if case.root and os.geteuid() != 0:
-        return True, "skipped: needs root (a tmpfs, a bind mount or dropped capabilities)"
-    args = case.make(work)
+        raise Skipped("needs root (a tmpfs, a bind mount or dropped capabilities)")
+    if case.prefix:
+        tried = subprocess.run([*case.prefix, "true"], capture_output=True, text=True) if shutil.which(case.prefix[0]) else None
+        if tried is None or tried.returncode:
+            why = tried.stderr.strip().splitlines()[0] if tried is not None and tried.stderr.strip() else "not installed"
+            raise Skipped(f"cannot run under {case.prefix[0]} here ({why})")
+
+
+def run_case(case: Case, work: Path, env: dict[str, str] | None = None) -> tuple[str, str]:
+    """Run one case; ("held", "FAILED" or "skipped", what happened)."""
+    try:
+        _can_run(case)
+        args = case.make(work)
+    except Skipped as why:
+        return "skipped", f"not run: {why}"
     done = measure([*case.prefix, MIDLE, *args], _env(case, work, env), case.interrupt)
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     stores = [Path(args[i + 1]) for i, a in enumerate(args[:-1]) if a == "--store"]
@@ -336,28 +355,33 @@ def run_case(case: Case, work: Path, env: dict[str, str] | None = None) -> tuple
     cost = f" [{done.rss / 2**20:.0f} MB, {done.cpu:.1f} s CPU, {done.wall:.1f} s" + (
         f", ended {done.after_interrupt:.2f} s after SIGINT]" if done.after_interrupt is not None else "]")
     first = lines[0][:150] if lines else ""
-    return not problems, "; ".join(problems) + cost if problems else f"exit {done.code}: {first}{cost}"
+    return ("FAILED", "; ".join(problems) + cost) if problems else ("held", f"exit {done.code}: {first}{cost}")
 
 
 def main() -> None:
     """Run every case and print one line each; exit 1 if any failed."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path("/tmp/midle-hostile"))
+    parser.add_argument("--only", default="", help="run only the cases whose name holds this text (e.g. 32.5)")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(Path(__file__).parent))
+    sys.modules.setdefault("hostile_inputs", sys.modules[__name__])  # one module, so the Skipped hostile_store raises is caught here
     from hostile_store import STORE_CASES, unmount_all  # the cases of pointer files, task identity, budgets and the last internal errors
 
+    chosen = [case for case in CASES + STORE_CASES if args.only in case.name]
     try:
-        results = [(case, *run_case(case, args.work)) for case in CASES + STORE_CASES]
+        results = [(case, *run_case(case, args.work)) for case in chosen]
     finally:
         unmount_all()
-    results.append((ENV_CASE, *run_case(ENV_CASE, args.work, env={"MIDLE_SIMULATE__EPISODES": "9" * 5000})))
-    for case, held, what in results:
-        print(f"{'held' if held else 'FAILED'}  {case.name}: {what}")
-    failed = sum(not held for _, held, _ in results)
-    print(f"{len(results) - failed} of {len(results)} held")
-    sys.exit(1 if failed else 0)
+    if args.only in ENV_CASE.name:
+        results.append((ENV_CASE, *run_case(ENV_CASE, args.work, env={"MIDLE_SIMULATE__EPISODES": "9" * 5000})))
+    for case, status, what in results:
+        print(f"{status:7s} {case.name}: {what}")
+    counts = {status: sum(s == status for _, s, _ in results) for status in ("held", "FAILED", "skipped")}
+    skipped = f", {counts['skipped']} skipped (see each for why)" if counts["skipped"] else ""
+    print(f"{counts['held']} of {len(results)} held, {counts['FAILED']} failed{skipped}")
+    sys.exit(1 if counts["FAILED"] else 0)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import subprocess
 import zlib
 from pathlib import Path
 
-from hostile_inputs import DEEP, EXAMPLES, Case, base_store, copy, latest, midle, reseal
+from hostile_inputs import DEEP, EXAMPLES, Case, Skipped, base_store, copy, latest, midle, reseal
 
 LINEAR_2 = {
     "A": [[1.0, 0.0], [0.0, 1.0]], "B": [[0.4, 0.0], [0.0, 0.4]], "w": [-0.15, 0.0], "Q": [[1.0, 0.0], [0.0, 1.0]],
@@ -233,7 +233,7 @@ def _mounted(work: Path, name: str, options: str) -> Path:
     mount.mkdir(parents=True)
     MOUNTS.append(mount)
     if options == "full":
-        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=5m", "tmpfs", str(mount)], check=True)
+        _mount(["-t", "tmpfs", "-o", "size=5m", "tmpfs", str(mount)])
         shutil.copytree(base_store(work), mount / "store")
         with open(mount / "filler", "wb") as fh:
             try:
@@ -244,9 +244,16 @@ def _mounted(work: Path, name: str, options: str) -> Path:
                 pass
         return mount / "store"
     shutil.copytree(base_store(work), root / "store")
-    subprocess.run(["mount", "--bind", str(root / "store"), str(mount)], check=True)
-    subprocess.run(["mount", "-o", "remount,bind,ro", str(mount)], check=True)
+    _mount(["--bind", str(root / "store"), str(mount)])
+    _mount(["-o", "remount,bind,ro", str(mount)])
     return mount
+
+
+def _mount(args: list[str]) -> None:
+    """Run mount with ``args``; a Skipped naming mount's complaint where this machine does not let it (no CAP_SYS_ADMIN)."""
+    done = subprocess.run(["mount", *args], capture_output=True, text=True)
+    if done.returncode:
+        raise Skipped(f"cannot mount here: {(done.stderr.strip() or f'mount exited {done.returncode}').splitlines()[0]}")
 
 
 def _unmount(store: Path) -> None:
@@ -266,6 +273,19 @@ def _full(command: str) -> Case:
     code = 4 if command == "pipeline" else 0
     return Case(f"32.5 {command} on a full disk", make, code, lines=1 if code else 0, must="free space" if code else "", root=True,
                 undo=_unmount)
+
+
+def _no_write_permission(work: Path) -> list[str]:
+    """A store folder its user may read but not write (run with the capabilities that override permissions dropped)."""
+    store = copy(work, "nowrite")
+    for folder in (store, store / ".tmp"):
+        folder.chmod(0o555)
+    return ["pipeline", "--config", str(tiny_study(work)), "--store", str(store)]
+
+
+def _undo_no_write(store: Path) -> None:
+    for folder in (store, store / ".tmp"):
+        folder.chmod(0o755)
 
 
 def _read_only_gc(work: Path) -> list[str]:
@@ -351,6 +371,8 @@ STORE_CASES = [
          env={"PYTHONPATH": "{work}/no-dask"}, undo=lambda s: None),
     _full("pipeline"), _full("gc"),
     Case("32.5 gc --dry-run on a read-only store", _read_only_gc, 0, lines=0, root=True, undo=_unmount),
+    Case("32.5 pipeline on a store its user may not write", _no_write_permission, 4, must="make this one writable", root=True,
+         undo=_undo_no_write, prefix=("setpriv", "--bounding-set", "-dac_override,-dac_read_search", "--inh-caps=-all")),
     Case("32.6 midle tag of a model folder from another store", _foreign_tag, 4, must="does not hold", undo=_undo_foreign),
     Case("32.6 a --set value with newlines", lambda w: ["simulate", "--set", "simulate.robot=a\nb\nc", *_store_of(w, "newline")], 2,
          must="a\\nb\\nc", undo=lambda s: None),

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import re
+from collections.abc import Generator
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +49,28 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: p
     seed = getattr(config.option, "randomly_seed", None)
     if seed is not None and config.pluginmanager.hasplugin("randomly"):
         terminalreporter.write_line(f"tests ran in a shuffled order: replay it with pytest --randomly-seed={seed} (or -p no:randomly for file order)")
+
+
+EXTRAS = {"msgpack": "serve", "websockets": "serve", "h5py": "hdf5", "rosbags": "ros", "zenoh": "ros2", "mcap": "mcap",
+          "mcap_ros1": "mcap", "mcap_ros2": "mcap", "dask": "dask", "distributed": "dask"}
+"""The top-level module of each optional extra's packages, and the extra (pyproject.toml) that installs it."""
+MISSING = re.compile(r"No module named '([A-Za-z0-9_]+)")
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_make_collect_report(collector: pytest.Collector) -> Generator[None, pytest.CollectReport, pytest.CollectReport]:
+    """A test module that cannot be imported because an extra is not installed is skipped, naming the extra, not an error.
+
+    So `pip install -e '.[dev]'` alone runs the suite: the modules of the serve, hdf5, ros, mcap and
+    dask extras skip with a reason. Any other import error stays an error.
+    """
+    report = yield
+    found = MISSING.search(str(report.longrepr)) if report.failed and isinstance(collector, pytest.Module) else None
+    if found and found.group(1) in EXTRAS and importlib.util.find_spec(found.group(1)) is None:
+        extra = EXTRAS[found.group(1)]
+        reason = f"Skipped: needs the {extra} extra ({found.group(1)} is not installed; pip install -e '.[dev,{extra}]')"
+        return pytest.CollectReport(report.nodeid, "skipped", (str(collector.path), 0, reason), [], sections=report.sections)
+    return report
 
 
 def snapshot(root: Path) -> dict[str, bytes]:

@@ -323,7 +323,7 @@ def test_pipeline_on_the_dask_backend_without_the_extra_is_a_usage_error_before_
     import sys
 
     monkeypatch.setitem(sys.modules, "distributed", None)  # what a machine without the dask extra imports
-    study = small_study(tmp_path / "study", stages='["simulate"]')
+    study = small_study(tmp_path / "study", stages=("simulate",))
     err = one_line(cli("pipeline", "--config", str(study), "--backend", "dask", "--store", str(store)), 2)
     assert "--backend dask needs the dask extra; fix: pip install -e '.[dask]'" in err and not store.exists()
 
@@ -334,7 +334,7 @@ def test_pipeline_and_gc_on_a_full_file_system_say_free_space(cli, small_disk, t
     assert cli("simulate", *TINY, "--seed", "1", "--store", str(store)).exit_code == 0  # the first demos are no latest now
     (store / ".pipeline.lock").unlink(missing_ok=True)
     small_disk.fill(0)
-    study = small_study(tmp_path / "study", stages='["simulate"]')
+    study = small_study(tmp_path / "study", stages=("simulate",))
     err = one_line(cli("pipeline", "--config", str(study), "--store", str(store)), 4)
     assert "No space left on device" in err and err.rstrip().endswith("or free space on its disk")
     result = cli("gc", "--store", str(store), "--json")  # gc frees space, so a full disk must not stop it

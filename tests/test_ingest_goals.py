@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pandas as pd
 import pytest
@@ -105,6 +104,7 @@ def test_episodes_selects_source_episodes_by_position_and_a_bad_spec_is_exit_2(c
 
 
 def _two_operators(path: Path) -> None:
+    h5py = pytest.importorskip("h5py", reason="the hdf5 extra (make test installs it)")
     with h5py.File(path, "w") as f:
         f.create_group("data").attrs["num_users"] = 2
         f["data"].attrs["env_args"] = json.dumps({"env_kwargs": {"control_freq": 10}})

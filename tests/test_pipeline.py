@@ -14,7 +14,8 @@ from studies import Chain, write_study
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.pipeline.log import ProgressLines
+from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.pipeline.log import ProgressLines, open_log
 
 
 def steps(out: dict) -> dict[str, dict]:
@@ -174,3 +175,15 @@ def test_json_is_one_object_with_every_step(study_store) -> None:
                                      "error"}
     assert json.loads(json.dumps(out)) == out and out["store"] == str(store) and out["name"] == "small"
     assert len(out["steps"]) == 6 and all(set(s) >= {"chain", "step", "kind", "status", "id", "path", "seconds"} for s in out["steps"])
+
+
+def test_a_default_log_the_store_cannot_hold_is_the_stores_error_and_a_given_one_a_usage_error(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    root.write_text("")  # a file where the store's folder would be: its logs/ cannot be made
+    with pytest.raises(ArtifactError, match=r"^cannot write to store .*/store: .*/store/logs: Not a directory; nothing was published; "
+                                            r"fix: give a writable folder with --store or MIDLE_STORE, or move the file that stands in its way$"):
+        with open_log(root, None, terminal=False):
+            pass
+    with pytest.raises(UsageError, match=r"^cannot write the log file .*/store/x.log \(File exists\); fix: give --log-file a writable file$"):
+        with open_log(tmp_path, root / "x.log", terminal=False):
+            pass

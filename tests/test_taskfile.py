@@ -147,6 +147,8 @@ def test_inputs_of_another_task_file_are_exit_3_naming_the_constant_before_any_e
         (("predict", "--model", model, "--demos", two), f"demos {two} was made for another task: its state size n is 2, this run's is 1"),
         (("fit", "--demos", two, "--init-from", model, "--epochs", "1"), f"--init-from {model} {sizes}"),
         (("fit", "--demos", demos, "--demos", other, "--epochs", "1"), "the task's constants and the rate must be the same, and B differs"),
+        (("simulate", "--policy", policy, "--task", "robot-arm", "--episodes", "2"), f"--policy {policy} was trained for task linear, "
+         "not robot-arm; fix: give a policy of robot-arm, or run it on its own task (--task-file with the task file it was trained on)"),
     ]
     before = artifacts(tmp_path / "s")
     for args, message in cases:
@@ -156,6 +158,14 @@ def test_inputs_of_another_task_file_are_exit_3_naming_the_constant_before_any_e
         assert artifacts(tmp_path / "s") == before, args  # nothing published, nothing left in .tmp
     tuned = run_json(cli, "fit", "--demos", other, "--init-from", model, "--epochs", "1", "--set", "fit.response_episodes=0", *s)
     assert not tuned["up_to_date"]  # a fine-tune may follow other dynamics of the same sizes
+
+
+def test_a_named_tasks_policy_on_a_task_file_names_only_the_options_given(cli, live_store, tmp_path) -> None:
+    result = cli("simulate", "--policy", live_store.ppo, "--task-file", str(slider_files(tmp_path)["one"]), "--store", str(live_store.root))
+    assert result.exit_code == 3 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert result.stderr.rstrip().endswith(f"--policy {live_store.ppo} was trained for task lunar-lander, not linear; fix: give a policy of "
+                                           "linear, or run it on its own task (--task lunar-lander)"), result.stderr
+    assert "both name the task" not in result.stderr
 
 
 def test_task_and_task_file_together_are_a_usage_error(cli, tmp_path) -> None:

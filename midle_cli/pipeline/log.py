@@ -15,6 +15,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from midle_cli.artifacts.store import unwritable
 from midle_cli.errors import UsageError
 
 LOG_FILE = Path("logs") / "pipeline.log"
@@ -61,6 +62,8 @@ def open_log(root: Path, log_file: Path | None, terminal: bool | None = None) ->
             path.parent.mkdir(parents=True, exist_ok=True)
             file = _LogFile(path, mode="a", encoding="utf-8")
         except OSError as exc:
+            if log_file is None:  # the default log is the store's own: a store that cannot be written (exit 4)
+                raise unwritable(root, exc) from None
             raise UsageError(f"cannot write the log file {path} ({exc.strerror}); fix: give --log-file a writable file") from None
         stamp = logging.Formatter(FILE_FORMAT, "%Y-%m-%dT%H:%M:%SZ")
         stamp.converter = time.gmtime

@@ -23,6 +23,7 @@ from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.baseline_robots import baseline_robot
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, torch_threads
 from midle_cli.tasks import Task
+from midle_cli.tasks.linear import LinearTask
 from midle_cli.teaching import study
 from midle_cli.teaching.baselines import BASELINES, UNTRAINED_BASELINES
 
@@ -203,8 +204,10 @@ def policy_robot(
         return BASELINES[name].robot(task, None, generator)  # an untrained baseline, its perturbations drawn from the episodes' stream
     info = policy_io.read_info(art.path)
     if info["task"]["name"] != task.name:
+        trained = info["task"]["name"]
+        own = "--task-file with the task file it was trained on" if trained == LinearTask.name else f"--task {trained}"
         raise InvalidInputError(f"--policy {art.id} was trained for task {info['task']['name']}, not {task.name}; "
-                                f"fix: give a policy of {task.name}, or drop the --task or --task-file that chose {task.name}")
+                                f"fix: give a policy of {task.name}, or run it on its own task ({own})")
     check_same_task(task, task_of("policy", art.path), f"policy {art.id}")
     model = store.load("model", info["model"]).path if BASELINES[info["baseline"]].reads_f_phi else None
     spec = {"baseline": info["baseline"], "episodes": episodes, "seeds": [cfg.seed], "seed": cfg.seed, "random_scale": None,
