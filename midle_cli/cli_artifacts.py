@@ -63,7 +63,7 @@ def list_artifacts(
         emit({"artifacts": rows}, True, "")
         return
     if not rows:
-        typer.echo("no artifacts" if opened.root.is_dir() else f"no store at {opened.root}", err=True)
+        typer.echo("no artifacts" if opened.root.is_dir() else f"no store at {one_line(str(opened.root))}", err=True)
         return
     table = [[r["kind"], r["id"], ",".join(r["tags"]), r["created"].replace("T", " ")[:19], inspect.one_line(r["kind"], r["summary"]),
               "*" if r["latest"] else ""] for r in rows]

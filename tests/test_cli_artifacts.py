@@ -38,3 +38,8 @@ def test_bad_where_and_kind_are_usage_errors(cli, study_store) -> None:
     assert bad.exit_code == 2 and "expected KEY=VALUE" in bad.stderr
     bad = cli("ls", "--store", store, "--kind", "modle")
     assert bad.exit_code == 2 and "unknown artifact kind 'modle'" in bad.stderr
+
+
+def test_ls_of_no_store_names_its_path_on_one_line_whatever_the_path_holds(cli, tmp_path) -> None:
+    result = cli("ls", "--store", str(tmp_path / "a\nb\x1b[31m"))
+    assert result.exit_code == 0 and result.stderr == f"no store at {tmp_path}/a\\nb\\x1b[31m\n", result.stderr
