@@ -115,7 +115,7 @@ def test_checks_that_do_not_apply_say_so_and_a_mixture_human_is_not_judged_by_on
     data = demos_io.read(Path(out["artifact"]["path"]))
     checks = by_name(judged(data))
     assert checks["coverage"].status == "n/a" and "mixture" in checks["coverage"].detail
-    assert checks["bounds"].status == "n/a" and "belief" in checks["bounds"].detail
+    assert checks["bounds"].status == "n/a" and "probabilities" in checks["bounds"].detail
 
 
 def test_the_constant_theta_log_likelihood_with_one_riccati_solution_matches_the_task_frame_by_frame(arm) -> None:
