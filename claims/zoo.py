@@ -24,6 +24,7 @@ from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.learners import learner_config
 from midle_cli.stages.evaluate import run_job
 from midle_cli.tasks import Task, task_class
+from midle_cli.teaching.people import PRIOR, SHARED_STREAMS
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDED = ROOT / "claims" / "recorded" / "zoo" / "untrained.json"  # a folder of its own: recorded/*.json are the study's chains
@@ -37,7 +38,8 @@ LIKELIHOOD_ETAS = (0.0002, 0.001, 0.005, 0.02, 0.1, 0.5)
 def job(task: Task, learner: dict[str, Any], baseline: str) -> dict[str, np.ndarray]:
     """One untrained baseline against one learner, every seed's episodes drawn as evaluate draws them."""
     spec = {"baseline": baseline, "seed": 0, "seeds": list(range(SEEDS)), "episodes": EPISODES, "task": TaskRecord.of(task).to_json(),
-            "learner": learner, "alpha": ALPHA, "physics": "linear", "random_scale": None, "policy": None, "model": None}
+            "learner": learner, "alpha": ALPHA, "physics": "linear", "random_scale": None, "policy": None, "model": None,
+            "people": PRIOR, "streams": SHARED_STREAMS}  # as untrained.json was recorded: every person at theta_0, seed s on Generator(s)
     return run_job(spec)
 
 

@@ -23,6 +23,7 @@ from midle_cli.settings import C, Layers, Resolved, parse_set, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
 from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
 from midle_cli.teaching.human import BELIEFS, FILTER, filters
+from midle_cli.teaching.people import DEMOS, HIGHEST_OFFSET, PEOPLE, PRIOR, SEPARATE, SHARED_STREAMS, STREAMS
 from midle_cli.teaching.robot_kinds import planner_kind
 from midle_cli.toml_file import load_toml
 
@@ -417,6 +418,10 @@ class EvaluateConfig:
     """True physics: linear or mujoco (robot-arm only)."""
     random_scale: float | None = None
     """Std of the Random baseline's perturbation of uH; None: the task's assist_scale."""
+    people: str = field(default=DEMOS, metadata=counts(lambda c: c.people != PRIOR))
+    """Evaluated people's theta_0: demos (each drawn with the spread of the task's demos) or prior (all at the task's theta_0)."""
+    streams: str = field(default=SEPARATE, metadata=counts(lambda c: c.streams != SHARED_STREAMS))
+    """Evaluation seeds' random streams: separate (apart from teach's environments) or shared (seed s is teach's env s)."""
     backend: str = field(default="local", metadata=counts(never))
     """Where jobs run: local (process pool) or dask; results are identical."""
     scheduler: str | None = field(default=None, metadata=counts(never))
@@ -436,7 +441,11 @@ class EvaluateConfig:
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")
-        check_seed("evaluate.seed", self.seed, MAX_SEED - self.seeds - RANDOM_STREAM_OFFSET)  # seed + s, + the Random stream
+        check_seed("evaluate.seed", self.seed, MAX_SEED - self.seeds - max(RANDOM_STREAM_OFFSET, HIGHEST_OFFSET))  # seed + s, + a stream's
+        for key, values in (("people", PEOPLE), ("streams", STREAMS)):
+            if getattr(self, key) not in values:
+                raise UsageError(f"evaluate.{key} must be one of {', '.join(values)}, got '{getattr(self, key)}'; "
+                                 f"fix: --set evaluate.{key}={values[0]}")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"evaluate.alpha must be in [0, 1], got {self.alpha}")
         if self.backend not in ("local", "dask"):

@@ -63,7 +63,7 @@ STAGES: dict[str, dict[str, str]] = {
     "teach.mpc": {"horizon": OURS, "iterations": OURS, "method": OURS, "step_size": OURS, "samples": OURS, "elites": OURS,
                   "effort_weight": OURS, "discount": OURS, "warm_start": OURS, "seed": OURS},
     "evaluate": {"task": OURS, "learner": OURS, "seeds": OURS, "seed": OURS, "episodes": OURS, "alpha": PAPER, "physics": OURS,
-                 "random_scale": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS,
+                 "random_scale": OURS, "people": OURS, "streams": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS,
                  "connect_timeout": OURS},
     "report": {"formats": OURS, "episodes": OURS, "trajectories": OURS, "strip": OURS, "dpi": OURS},
 }

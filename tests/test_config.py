@@ -152,7 +152,7 @@ def test_report_formats_in_any_order_or_repeated_name_the_same_report() -> None:
         ("fit", ["fit.seed=-1"], r"fit.seed must be in 0..9223372036854775807, got -1"),
         ("fit", ["fit.seed=99999999999999999999"], r"fit.seed must be in 0..9223372036854775807"),
         ("teach", ["teach.seed=4294967295"], r"teach.seed must be in 0..4294967232, got 4294967295"),
-        ("evaluate", ["evaluate.seed=9223372036854775807"], r"evaluate.seed must be in 0..9223372036853775784"),
+        ("evaluate", ["evaluate.seed=9223372036854775807"], r"evaluate.seed must be in 0..9223372036850775750"),
     ],
 )
 def test_seeds_outside_what_each_stage_can_draw_from_are_usage_errors(stage: str, sets: list[str], message: str) -> None:

@@ -32,6 +32,7 @@ from midle_cli.tasks import TaskState
 from midle_cli.tasks.lunar_lander import LunarLander
 from midle_cli.teaching.baselines import RANDOM_STREAM_OFFSET
 from midle_cli.teaching.mdp import observation
+from midle_cli.teaching.people import EVALUATION_STREAM_OFFSET, PEOPLE_STREAM_OFFSET
 from midle_cli.teaching.robots import PassiveRobot
 
 SMALL_TEACH = ("--timesteps", "512", "--n-envs", "8", "--set", "teach.n_steps=32", "--set", "teach.batch_size=64")
@@ -112,10 +113,12 @@ def test_the_assistance_chain_evaluates_learning_assist_and_static_assist(assist
     assert info["baselines"] == ["learning-assist", "static-assist", "random"] and len(episodes) == 3 * 2 * 3
     start = steps[steps.t == 0].set_index(["baseline", "seed", "episode"]).sort_index()
     static, learning = steps[steps.baseline == "static-assist"], steps[steps.baseline == "learning-assist"]
-    # Static Assist believes theta_0 for ever; Learning Assist's belief moves with f_phi
-    theta0 = start.loc["static-assist", "theta"]
-    believed = np.stack(static.theta_hat)
-    assert np.allclose(believed, np.stack([theta0.loc[(s, e)] for s, e in zip(static.seed, static.episode)]))
+    # Static Assist believes the population's theta_0 for ever, though each person starts from a theta_0 of their own (the
+    # demos' spread: evaluate.people = demos); Learning Assist's belief moves with f_phi
+    task = TaskRecord.from_json(info["task"], "evaluation").build()
+    theta0 = np.stack(start.loc["static-assist", "theta"].to_numpy())
+    assert np.abs(theta0 - np.asarray(task.theta_0)).max(axis=1).min() > 1e-3 and np.ptp(theta0[:, 0]) > 0.1
+    assert np.allclose(np.stack(static.theta_hat), np.asarray(task.theta_0)[None], rtol=0, atol=1e-12)
     first = np.stack([start.loc[("learning-assist", s, e), "theta_hat"] for s, e in zip(learning.seed, learning.episode)])
     assert np.abs(np.stack(learning.theta_hat) - first).max() > 1e-3
     assert np.allclose(steps.effort, [np.linalg.norm(np.asarray(u) - np.asarray(h)) for u, h in zip(steps.u, steps.u_h)], atol=1e-6)
@@ -154,9 +157,10 @@ def test_learner_override_runs_the_other_family_in_the_rollouts(study: Path, nam
     task = TaskRecord.from_json(info["task"], "evaluation").build()
     for baseline, robot in (("passive-learn", lambda seed: PassiveRobot()),
                             ("random", lambda seed: RandomCorrection(task, task.assist_scale, Draws.shared(seed + RANDOM_STREAM_OFFSET)))):
-        for seed in (0, 1):
-            draws = Draws.shared(seed)
-            state, theta0 = task.initial(3, draws, demo=False)
+        for seed in (0, 1):  # the default streams and people: seed s on its own stream, theta_0 drawn on another
+            draws = Draws.shared(seed + EVALUATION_STREAM_OFFSET)
+            state, _ = task.initial(3, draws, demo=False)
+            theta0 = task.initial_theta(3, Draws.shared(seed + PEOPLE_STREAM_OFFSET), demo=True)
             traj = rollout(task, Learner(task, learner_config(task, name)), robot(seed), state, theta0, task.steps, 0.5, draws)
             rows = steps[(steps.baseline == baseline) & (steps.seed == seed)].sort_values(["episode", "t"])
             assert np.allclose(np.stack(rows.theta), traj.theta.reshape(-1, task.layout.dim).numpy(), rtol=0, atol=1e-12)
@@ -171,6 +175,7 @@ BAD = [
     (["evaluate", "--task", "robot-arm"], 4, "no policy artifact for robot-arm"),
     (["evaluate", "--learner", "bayes"], 2, "learner 'bayes' does not apply to task lunar-lander"),
     (["evaluate", "--physics", "mujoco"], 2, "mujoco"),
+    (["evaluate", "--set", "evaluate.people=all"], 2, "evaluate.people must be one of demos, prior, got 'all'; fix: --set evaluate.people=demos"),
     # nothing listens on port 9: the client gives up after connect_timeout
     (["evaluate", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:9", "--set", "evaluate.connect_timeout=1"], 2,
      "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),

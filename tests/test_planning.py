@@ -228,7 +228,8 @@ def test_a_job_of_several_seeds_gives_the_numbers_each_seed_gives_alone() -> Non
 
     task = build_task("robot-arm", {"steps": 5})
     spec = {"baseline": "passive-learn", "episodes": 3, "task": {"name": task.name, "steps": 5}, "alpha": 0.5, "physics": "linear",
-            "random_scale": None, "policy": None, "info": None, "model": None, "learner": {"name": "prediction-error", "eta": 0.2}}
+            "random_scale": None, "policy": None, "info": None, "model": None, "learner": {"name": "prediction-error", "eta": 0.2},
+            "people": "demos", "streams": "separate"}  # the defaults: the people's theta_0 come in blocks per seed too
     together = run_job({**spec, "seed": 7, "seeds": [7, 8]})
     alone = [run_job({**spec, "seed": s, "seeds": [s]}) for s in (7, 8)]
     for key in ("theta", "u_h", "x", "episode", "t", "episode:theta_error_auc"):

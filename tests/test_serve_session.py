@@ -55,7 +55,8 @@ def reference(store: Store, policy_id: str, seed: int) -> dict[str, np.ndarray]:
     task = policy.task
     spec = {"baseline": policy.info["baseline"], "seed": seed, "seeds": [seed], "episodes": 1, "task": TaskRecord.of(task).to_json(),
             "learner": learner_config(task, None).to_json(), "alpha": policy.alpha, "physics": "linear", "random_scale": None,
-            "policy": str(policy.artifact.path), "info": policy.info, "model": str(policy.model)}
+            "policy": str(policy.artifact.path), "info": policy.info, "model": str(policy.model),
+            "people": "prior", "streams": "shared"}  # as `midle drive` draws a session: theta_0 the task's, from Generator(seed)
     return run_job(spec)
 
 

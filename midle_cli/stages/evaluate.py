@@ -14,7 +14,6 @@ from midle_cli.artifacts.manifest import artifact_id
 from midle_cli.artifacts.recorded_task import task_of
 from midle_cli.artifacts.task_record import TaskRecord, check_same_task
 from midle_cli.config import EvaluateConfig, resolve_stage
-from midle_cli.draws import Draws
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
 from midle_cli.learners import Learner, LearnerConfig, learner_config
@@ -27,6 +26,7 @@ from midle_cli.stages.common import Progress, StageResult, existing, holds_input
 from midle_cli.tasks import Task
 from midle_cli.teaching.baselines import BASELINES, ORDER, UNTRAINED_BASELINES, task_family
 from midle_cli.teaching.metrics import episode_summary, step_metrics
+from midle_cli.teaching.people import evaluation_draws, people_theta0
 
 STAGE = "evaluate"
 KIND = "evaluation"
@@ -84,7 +84,7 @@ def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dic
         {"baseline": b, "seed": group[0], "seeds": group, "episodes": cfg.episodes, "task": record,
          "learner": learner.to_json(), "alpha": cfg.alpha, "physics": cfg.physics, "random_scale": cfg.random_scale,
          "policy": str(policies[b].artifact.path) if b in policies else None, "info": policies[b].info if b in policies else None,
-         "model": str(models[b]) if b in models else None}
+         "model": str(models[b]) if b in models else None, "people": cfg.people, "streams": cfg.streams}
         for b, group in groups
     ]
 
@@ -92,14 +92,16 @@ def _jobs(cfg: EvaluateConfig, task: Task, learner: LearnerConfig, policies: dic
 def run_job(spec: dict[str, Any]) -> dict[str, np.ndarray]:
     """One baseline, its seeds (one, or every seed for a planner), all their episodes: per-step columns (seeds * E * T rows).
 
-    Seed s's episodes draw from ``Draws.shared(s)`` as they would alone, so grouping seeds changes no number.
+    Seed s's episodes draw from a shared stream of their own (teaching/people.py: ``spec["streams"]`` says which) as they
+    would alone, so grouping seeds changes no number; ``spec["people"]`` says where each person's theta_0 comes from.
     """
     torch.set_num_threads(1)
     task = TaskRecord.from_json(spec["task"], f"job {spec['baseline']} seed {spec['seed']}").build()
     seeds = spec["seeds"]
-    draws = Draws.blocks(seeds)
+    draws = evaluation_draws(seeds, spec["streams"])
     E = spec["episodes"] * len(seeds)
     state, theta0 = task.initial(E, draws, demo=False)
+    theta0 = people_theta0(task, theta0, seeds, spec["people"])
     robot = baseline_robot(spec, task, theta0)
     learner = Learner(task, LearnerConfig.from_json(spec["learner"]))
     dynamics = make_dynamics(task, spec["physics"], E)

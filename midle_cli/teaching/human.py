@@ -207,13 +207,14 @@ def draw_members(draws: Draws, rows: int, k: int) -> Tensor:
 
 
 class StaticModel(_Base):
-    """A human who never learns (Static Assist's model); s is theta (E, d)."""
+    """A human who never learns (Static Assist's model); s is theta (E, d), the population's theta_0 for ever."""
 
     def __init__(self, task: Task):
         self.task = task
 
     def begin(self, theta0: Tensor, draws: Draws | None = None) -> Tensor:
-        return theta0
+        # the robot has not seen this person before: it believes the task's theta_0, whatever theta_0 the person holds
+        return self.task.tensor(self.task.theta_0).to(theta0.dtype).expand(theta0.shape[0], -1).clone()  # (E, d)
 
     def theta(self, s: Tensor) -> Tensor:
         return s
