@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import pytest
 from pipeline_data import midle
 from studies import FULL, Chain, tiny, write_study
@@ -65,6 +66,10 @@ def test_the_report_shows_each_rounds_response_and_auc(rounds_store) -> None:
         summary = st.find("evaluation", r["evaluation"]).manifest["summary"]
         assert r["theta_error_auc"] == {b: summary[b]["theta_error_auc"] for b in ("active-teach", "oracle", "passive-learn", "random")}
         assert r["oracle_ratio"] == pytest.approx(summary["active-teach"]["theta_error_auc"] / summary["oracle"]["theta_error_auc"])
+        episodes = pd.read_parquet(st.find("evaluation", r["evaluation"]).path / "episodes.parquet")
+        oracle = episodes[episodes.baseline == "oracle"].groupby("seed")["theta_error_auc"].mean().to_numpy()
+        assert r["oracle_spread"]["seeds"] == len(oracle) and r["oracle_spread"]["std_rel"] == pytest.approx(
+            oracle.std(ddof=1) / oracle.mean(), rel=1e-9)
         response = model_io.read_meta(st.find("model", r["model"]).path)["response"]
         assert r["response"] == {"slope": response["slope"], "correlation": response["correlation"]}
     assert stats["rounds"][0]["theta_error_auc"]["oracle"] == stats["rounds"][1]["theta_error_auc"]["oracle"]

@@ -66,6 +66,10 @@ def test_teaching_verdicts_per_evaluation_and_pooled(cli, store: Path) -> None:
     ratio = per_seed(every, "active-teach", "theta_error").mean() / per_seed(every, "oracle", "theta_error").mean()
     check = next(c for c in h2["checks"] if c["name"].startswith("mean(active-teach) / mean(oracle)"))
     assert check["value"] == pytest.approx(ratio, rel=1e-9)
+    oracle = per_seed(every, "oracle", "theta_error")  # the Oracle's own spread: over the 15 seeds of all three evaluations
+    assert h2["oracle_spread"]["seeds"] == 15
+    assert h2["oracle_spread"]["std_rel"] == pytest.approx(oracle.std(ddof=1) / oracle.mean(), rel=1e-9)
+    assert h2["oracle_spread"]["p90_rel"] == pytest.approx(np.percentile(oracle, 90) / oracle.mean(), rel=1e-9)
     # each evaluation's own verdict and p are those of a report of that evaluation alone
     for (aid, _), each, p in zip(made, h2["per_evaluation"], ps["passive-learn"]):
         alone = hyp(report(cli, store, aid), "H2")

@@ -119,6 +119,37 @@ def test_teaching_verdicts_follow_the_data(cli, store: Path, levels: dict, decay
         assert "mean(active-teach) / mean(oracle)" in hyp(out, "H2")["reason"] and "needs <= 1.5" in hyp(out, "H2")["reason"]
 
 
+def oracle_spread_by_hand(auc: np.ndarray) -> dict:
+    """The Oracle's per-seed AUC relative to its mean, computed here: std (ddof 1), 10th / 90th percentiles, standard error."""
+    m = auc.mean()
+    return {"seeds": len(auc), "mean": m, "std_rel": auc.std(ddof=1) / m, "p10_rel": np.percentile(auc, 10) / m,
+            "p90_rel": np.percentile(auc, 90) / m, "sem_rel": auc.std(ddof=1) / m / np.sqrt(len(auc))}
+
+
+@pytest.mark.parametrize("spread", [0.05, 0.3])
+def test_the_oracles_own_spread_stands_beside_the_ratio_to_it(cli, store: Path, spread: float) -> None:
+    levels = {"active-teach": 1.1, "oracle": 1.0, "passive-learn": 3.0, "random": 3.0}
+    steps, info = table_evaluation(levels, seeds=10, spread=spread, seed=3)
+    eid = publish_evaluation(store, steps, info, tag=f"spread-{spread}")
+    out = report_stats(cli, store, "--evaluation", eid)
+    auc = per_seed_from_steps(store / "evaluation" / eid).loc["oracle", "auc"].to_numpy()
+    h2 = hyp(out, "H2")
+    assert h2["oracle_spread"] == pytest.approx(oracle_spread_by_hand(auc), **TOL)
+    assert h2["oracle_spread"]["std_rel"] == pytest.approx(spread, rel=0.5)  # table_evaluation draws each seed's level with it
+    assert all("oracle_spread" not in hyp(out, h) for h in ("H1", "H3", "H4", "H5"))
+    sp = h2["oracle_spread"]
+    words = (f"std {sp['std_rel']:.1%} of its mean across its 10 seeds, 10-90 % of seeds at {sp['p10_rel']:.2f}-{sp['p90_rel']:.2f}x "
+             f"its mean, standard error of its mean {sp['sem_rel']:.1%}")
+    written = cli("report", "--store", str(store), "--evaluation", eid, "--format", "md", "--json")
+    markdown = (store / "report" / json.loads(written.stdout)["id"] / "report.md").read_text()
+    shown = cli("report", "--store", str(store), "--evaluation", eid, "--format", "md")  # up to date: the terminal's table
+    assert shown.exit_code == 0, shown.stderr
+    item = next(line for line in markdown.splitlines() if line.startswith("- **H2**"))
+    ratio = next(c for c in h2["checks"] if "oracle" in c["name"])["value"]
+    assert f"mean(active-teach) / mean(oracle) of theta_error_auc = {ratio:.4g}" in item and words in item
+    assert "the Oracle's own " + words in " ".join(shown.stdout.split())  # the terminal's caption under the verdicts
+
+
 def test_a_single_seed_is_not_testable_instead_of_nan(cli, store: Path) -> None:
     steps, info = table_evaluation({"active-teach": 1.0, "oracle": 0.9, "passive-learn": 3.0, "random": 3.0}, seeds=1)
     eid = publish_evaluation(store, steps, info)
@@ -128,6 +159,7 @@ def test_a_single_seed_is_not_testable_instead_of_nan(cli, store: Path) -> None:
         assert h["verdict"] == "not testable" and h["p_value"] is None and "a test needs at least 2" in h["reason"]
         assert all(t["computable"] is False for t in h["tests"])
     assert any("one seed only" in n for n in out["notes"])
+    assert "oracle_spread" not in hyp(out, "H2")  # one seed has no spread
     text = (store / "report" / out["id"] / "stats.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
 

@@ -41,6 +41,14 @@ def effect_text(effect: dict[str, Any] | None) -> str:
     return f"{fmt(effect['estimate'])} [{fmt(effect['ci_low'])}, {fmt(effect['ci_high'])}]"
 
 
+def spread_text(spread: dict[str, Any] | None) -> str:
+    """The Oracle's own spread across its seeds in words (statistics.spread), '—' for none."""
+    if not spread:
+        return "—"
+    return (f"std {spread['std_rel']:.1%} of its mean across its {spread['seeds']} seeds, 10-90 % of seeds at "
+            f"{spread['p10_rel']:.2f}-{spread['p90_rel']:.2f}x its mean, standard error of its mean {spread['sem_rel']:.1%}")
+
+
 def hypothesis_rows(stats: dict[str, Any]) -> tuple[tuple[str, ...], ...]:
     """The hypothesis table: header, then one row per hypothesis."""
     rows: list[tuple[str, ...]] = [("", "verdict", "test", "effect [95% CI]", "statistic", "df", "p", "n")]
@@ -64,6 +72,8 @@ def _hypotheses(stats: dict[str, Any]) -> list[Block]:
         if h.get("per_evaluation"):
             extra += " Each evaluation: " + "; ".join(f"{e['evaluation']} {e['verdict']} (p = {fmt(e['p_value'], 3)})"
                                                       for e in h["per_evaluation"]) + "."
+        if h.get("oracle_spread"):
+            extra += f" The Oracle's own theta-error AUC per seed (the reference of the ratio): {spread_text(h['oracle_spread'])}."
         items.append((f"**{h['id']}** ({h['verdict']}) {h['claim']} Tested as: {h['operationalisation'] or '—'}. "
                       f"Verdict: {h['reason']}.{extra}",))
     blocks.append(Block("list", rows=tuple(items)))
@@ -179,14 +189,16 @@ def _rounds(rounds: list[dict[str, Any]]) -> list[Block]:
     baselines = list(dict.fromkeys(b for r in rounds for b in r["theta_error_auc"]))
     names = list(dict.fromkeys(n for r in rounds if r["response"] for n in r["response"]["slope"]))
     rows: list[tuple[str, ...]] = [("round", "model", *(f"response {n} slope / corr" for n in names),
-                                    *(f"AUC {b}" for b in baselines), "f_phi baseline / oracle")]
+                                    *(f"AUC {b}" for b in baselines), "f_phi baseline / oracle", "oracle's own spread")]
     for r in rounds:
         resp = r["response"]
         pairs = [f"{fmt(resp['slope'][n])} / {fmt(resp['correlation'][n])}" if resp else "—" for n in names]
-        rows.append((str(r["round"]), r["model"], *pairs, *(fmt(r["theta_error_auc"].get(b)) for b in baselines), fmt(r["oracle_ratio"])))
+        rows.append((str(r["round"]), r["model"], *pairs, *(fmt(r["theta_error_auc"].get(b)) for b in baselines), fmt(r["oracle_ratio"]),
+                     spread_text(r.get("oracle_spread"))))
     text = ("Round 1 fits f_phi to the demos; each later round rolls out the last round's policy that plans with f_phi, "
             "fine-tunes f_phi on the demos and every round's rollouts, trains that policy again and evaluates it against the "
-            "true learner (the other baselines keep their first-round policies). Theta-error AUC: mean over seeds.")
+            "true learner (the other baselines keep their first-round policies). Theta-error AUC: mean over seeds; the "
+            "Oracle's own spread: its per-seed AUC relative to its mean.")
     return [Block("heading", "Dyna rounds"), Block("text", text), Block("table", rows=tuple(rows))]
 
 

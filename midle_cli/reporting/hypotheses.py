@@ -35,6 +35,7 @@ from midle_cli.reporting.statistics import (
     number,
     p_check,
     paired_less,
+    spread,
     welch_less,
 )
 from midle_cli.reporting.tables import ASSISTANCE, FAMILY_TASKS, TEACHING, EvaluationTables, FitTables
@@ -129,6 +130,7 @@ def h2(ev: EvaluationTables | None) -> Hypothesis:
     ratio = active.mean() / oracle.mean() if oracle.mean() > 0 else float("nan")
     h.checks = [p_check(t) for t in h.tests] + [Check("mean(active-teach) / mean(oracle) of theta_error_auc", number(ratio), "<=",
                                                         ORACLE_RATIO_MAX)]
+    h.oracle_spread = spread(oracle.to_numpy(np.float64))  # how far the reference itself moves from seed to seed
     return h.decide()
 
 

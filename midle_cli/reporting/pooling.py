@@ -99,6 +99,7 @@ def pooled(test: Callable[[EvaluationTables | None], Hypothesis], evs: list[Eval
     h = Hypothesis(whole.id, whole.claim, f"evaluations {', '.join(ids)} (pooled)", f"{whole.operationalisation}; over "
                    f"{len(evs)} evaluations: {RULE}")
     h.per_evaluation = [_verdict(ev.id, p) for ev, p in zip(evs, per)]
+    h.oracle_spread = whole.oracle_spread  # over every seed of every evaluation: each pipeline seed's own Oracle policy included
     if not whole.checks:  # the hypothesis does not apply (wrong family, missing baseline): say why, as for one evaluation
         return h.decide(whole.reason or "nothing to test")
     by_name = [{t.name: t for t in p.tests} for p in per]

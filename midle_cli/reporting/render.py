@@ -9,7 +9,7 @@ from typing import Any
 
 from rich.table import Table
 
-from midle_cli.reporting.document import Block, blocks, effect_text, fmt
+from midle_cli.reporting.document import Block, blocks, effect_text, fmt, spread_text
 
 STYLE = """body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:0.8em 0;font-size:0.9em}th,td{border:1px solid #ccc;padding:0.25em 0.6em;text-align:left}
@@ -91,6 +91,9 @@ def terminal_table(stats: dict[str, Any]) -> Table:
         alone = f" (alone: {sum(e['verdict'] == 'supported' for e in each)}/{len(each)} supported)" if each else ""
         table.add_row(h["id"], f"[{styles[h['verdict']]}]{h['verdict']}[/]{alone}", met, test, effect_text(h["effect"]), fmt(h["p_value"], 3),
                       fmt(h["n"]))
+        ratio = next((c for c in h["checks"] if c["name"].endswith("/ mean(oracle) of theta_error_auc")), None)
+        if ratio is not None and h.get("oracle_spread"):  # a ratio to the Oracle, and how much the Oracle moves on its own
+            table.caption = f"{h['id']}: {ratio['name']} = {fmt(ratio['value'], 3)}; the Oracle's own {spread_text(h['oracle_spread'])}"
     return table
 
 

@@ -109,6 +109,8 @@ class Hypothesis:
     checks: list[Check] = field(default_factory=list)
     per_evaluation: list[dict[str, Any]] | None = None
     """When pooled over several evaluations: each one's id, verdict, first p-value and reason (None: one evaluation)."""
+    oracle_spread: dict[str, Any] | None = None
+    """H2: the Oracle's own per-seed theta-error AUC relative to its mean (``spread``), shown beside the ratio to it."""
 
     def decide(self, missing: str | None = None) -> Hypothesis:
         """Set the verdict from the checks: all passed -> supported; one failed -> not supported; else not testable."""
@@ -142,6 +144,7 @@ class Hypothesis:
             "tests": [_test_json(t) for t in self.tests],
             "checks": [vars(c).copy() for c in self.checks],
             **({"per_evaluation": self.per_evaluation} if self.per_evaluation is not None else {}),
+            **({"oracle_spread": self.oracle_spread} if self.oracle_spread is not None else {}),
         }
 
 
@@ -218,6 +221,23 @@ def mean_ci(values: np.ndarray) -> tuple[float | None, float | None, float | Non
         return number(v.mean()), number(v.mean()), number(v.mean())
     low, high = stats.t.interval(CONFIDENCE, len(v) - 1, loc=v.mean(), scale=stats.sem(v))
     return number(v.mean()), number(low), number(high)
+
+
+def spread(values: np.ndarray) -> dict[str, Any] | None:
+    """How a baseline's per-seed values spread, relative to their mean: None below 2 finite values or at a mean of 0.
+
+    ``std_rel`` is the standard deviation across seeds (ddof 1) over the mean; ``p10_rel`` and ``p90_rel`` the 10th and
+    90th percentiles (numpy's linear interpolation) over the mean; ``sem_rel`` the standard error of the mean over the mean.
+    A ratio to the mean that lies between p10_rel and p90_rel is one the baseline itself reaches on some seeds.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) < 2 or v.mean() == 0:
+        return None
+    mean, std = float(v.mean()), float(v.std(ddof=1))
+    p10, p90 = np.quantile(v, [0.1, 0.9])
+    return {"seeds": len(v), "mean": number(mean), "std_rel": number(std / mean), "p10_rel": number(p10 / mean),
+            "p90_rel": number(p90 / mean), "sem_rel": number(std / mean / math.sqrt(len(v)))}
 
 
 def criteria() -> dict[str, float]:

@@ -141,8 +141,16 @@ def dyna_rounds(store: Store, rounds: list[dict[str, Any]]) -> list[dict[str, An
         out.append({"round": r["round"], "model": r["model"], "evaluation": r["evaluation"],
                     "response": {k: response[k] for k in ("slope", "correlation")} if response else None,
                     "disagreement": meta.get("ensemble", {}).get("disagreement"), "theta_error_auc": auc,
-                    "oracle_ratio": ratio})
+                    "oracle_ratio": ratio, "oracle_spread": _oracle_spread(store, r["evaluation"]) if ratio is not None else None})
     return out
+
+
+def _oracle_spread(store: Store, evaluation: str) -> dict[str, Any] | None:
+    """The Oracle's per-seed theta-error AUC in one evaluation, relative to its mean (reporting.statistics.spread)."""
+    from midle_cli.reporting.statistics import spread
+
+    ev = read_evaluation(store.load("evaluation", evaluation))
+    return spread(ev.per_seed("oracle", "theta_error_auc").to_numpy())
 
 
 def build(aid: str, cfg: ReportConfig, store: Store, arts: dict[str, Artifact], folder: Path,
