@@ -140,7 +140,7 @@ def simulate(
     alpha: float = typer.Option(None, "--alpha", help="Robot weight in u = alpha uR + (1 - alpha) uH [default: {simulate.alpha}]."),
     physics: str = typer.Option(None, "--physics", help="True physics: linear or mujoco (the 7-DOF arm; robot-arm) [default: {simulate.physics}]."),
     robot: str = typer.Option(None, "--robot", help="Demos' robot: structured, noise or switching [default: {simulate.robot}]."),
-    policy: list[str] = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random); starts as in evaluate. "
+    policy: list[str] = typer.Option(None, "--policy", help="Corrections of a policy artifact (or passive-learn, random), from the task's theta_0. "
                                      "Repeatable for a user study: one per dynamics."),
     condition: list[str] = typer.Option(None, "--condition", help="User study: a condition such as active-teaching/bias-x (repeatable)."),
     participants: int = typer.Option(None, "--participants", help="User study: simulated participants [default: {simulate.participants}]."),

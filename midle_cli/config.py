@@ -23,6 +23,7 @@ from midle_cli.settings import C, Layers, Resolved, parse_set, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
 from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
 from midle_cli.teaching.human import BELIEFS, FILTER, filters
+from midle_cli.teaching.oracle_choice import MAX_ORACLE_SEEDS, ORACLE_SEED_STRIDE
 from midle_cli.teaching.people import DEMOS, HIGHEST_OFFSET, PEOPLE, PRIOR, SEPARATE, SHARED_STREAMS, STREAMS
 from midle_cli.teaching.robot_kinds import planner_kind
 from midle_cli.toml_file import load_toml
@@ -274,6 +275,16 @@ def _trains_network(cfg: TeachConfig) -> bool:
     return planner_kind(cfg.planner).network
 
 
+def _chooses_oracle(cfg: TeachConfig) -> bool:
+    """Whether teach.oracle_seeds applies: the oracle baseline, trained with PPO."""
+    return BASELINES[cfg.baseline].reads_truth and _trains_network(cfg)
+
+
+def _chooses_among(cfg: TeachConfig) -> bool:
+    """Whether the Oracle is chosen among several robots (teach.oracle_seeds > 1 applies), so their settings count."""
+    return cfg.oracle_seeds != 1 and _chooses_oracle(cfg)
+
+
 def _warm_started(cfg: TeachConfig) -> bool:
     """Whether a trained network starts from the teach.mpc planner's behaviour, whose settings then count."""
     return _trains_network(cfg) and cfg.warm_start != NO_WARM_START
@@ -311,8 +322,10 @@ class TeachConfig:
     """Hidden layers of the policy and value networks."""
     planner: str = field(default="ppo", metadata=counts(lambda c: not _trains_network(c)))
     """ppo (train a policy network, the paper's) or mpc (plan every step at run time through the human model, teach.mpc.*)."""
-    mpc: PlannerSettings = field(default=PlannerSettings(), metadata=counts(lambda c: not _trains_network(c) or _warm_started(c)))
-    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc, or PPO's warm start)."""
+    mpc: PlannerSettings = field(default=PlannerSettings(), metadata=counts(lambda c: not _trains_network(c) or _warm_started(c)
+                                                                           or _chooses_among(c)))
+    """The model-predictive planner's settings (teach.mpc.horizon, .iterations, .method, ...; planner mpc, PPO's warm start, or
+    the Oracle's whole-episode candidate, whose horizon is the episode's)."""
     warm_start: str = field(default="none", metadata=counts(_warm_started))
     """PPO's start: none (SB3's random network) or mpc (clone the teach.mpc planner's rollouts in the MDP first)."""
     warm_start_episodes: int = field(default=128, metadata=counts(_warm_started))
@@ -326,6 +339,9 @@ class TeachConfig:
     with fit.start=episode: each person's start is inferred from their commands by an extended Kalman filter through f_phi;
     an ensemble, a bayes-step belief, a confidence head or any other f_phi: its own recurrence) or model (f_phi's own
     recurrence from the fitted shared start, always)."""
+    oracle_seeds: int = field(default=1, metadata=counts(_chooses_among))
+    """oracle with PPO: train this many PPO seeds and keep the best of them and the whole-episode planner by theta-error AUC
+    on held-out episodes (teaching/oracle_choice.py); 1: one PPO seed, teach.seed."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
@@ -339,7 +355,10 @@ class TeachConfig:
         for key in ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
             if getattr(self, key) < 1:
                 raise UsageError(f"teach.{key} must be >= 1, got {getattr(self, key)}")
-        check_seed("teach.seed", self.seed, 2**32 - self.n_envs)  # PPO seeds numpy (32-bit) with seed + env index
+        if not 1 <= self.oracle_seeds <= MAX_ORACLE_SEEDS:
+            raise UsageError(f"teach.oracle_seeds must be in 1..{MAX_ORACLE_SEEDS}, got {self.oracle_seeds}; fix: --set teach.oracle_seeds=3")
+        candidates = self.oracle_seeds - 1 if _chooses_oracle(self) else 0  # PPO candidate k trains with seed + k x the stride
+        check_seed("teach.seed", self.seed, 2**32 - self.n_envs - candidates * ORACLE_SEED_STRIDE)  # numpy's 32-bit seed + env index
         if self.batch_size < 2:
             raise UsageError(f"teach.batch_size must be >= 2 (PPO normalises advantages over each mini-batch), got {self.batch_size}; "
                              f"fix: --set teach.batch_size={_default(TeachConfig, 'batch_size')}")

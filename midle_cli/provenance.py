@@ -59,7 +59,7 @@ STAGES: dict[str, dict[str, str]] = {
     "teach": {"baseline": PAPER, "task": OURS, "timesteps": LATER, "n_envs": OURS, "seed": OURS, "alpha": PAPER, "n_steps": OURS,
               "batch_size": OURS, "n_epochs": OURS, "learning_rate": OURS, "gamma": OURS, "ent_coef": OURS, "net_arch": OURS,
               "planner": PAPER, "mpc": OURS, "warm_start": OURS, "warm_start_episodes": OURS, "warm_start_epochs": OURS,
-              "warm_start_std": OURS, "belief": OURS},
+              "warm_start_std": OURS, "belief": OURS, "oracle_seeds": OURS},
     "teach.mpc": {"horizon": OURS, "iterations": OURS, "method": OURS, "step_size": OURS, "samples": OURS, "elites": OURS,
                   "effort_weight": OURS, "discount": OURS, "warm_start": OURS, "seed": OURS},
     "evaluate": {"task": OURS, "learner": OURS, "seeds": OURS, "seed": OURS, "episodes": OURS, "alpha": PAPER, "physics": OURS,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -21,14 +22,16 @@ from midle_cli.errors import InvalidInputError, UsageError
 from midle_cli.identity import counted
 from midle_cli.learners import Learner, LearnerConfig
 from midle_cli.model import FPhi
-from midle_cli.planning import Planner
+from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, torch_threads
 from midle_cli.tasks import Task
 from midle_cli.teaching.baselines import BASELINES, TRAINED_BASELINES, Baseline, task_family
 from midle_cli.teaching.human import HumanModel, human_model
 from midle_cli.teaching.mdp import TeachingMDP
+from midle_cli.teaching.oracle_choice import ORACLE_SEED_STRIDE, Candidate, choose
 from midle_cli.teaching.robot_kinds import planner_kind
+from midle_cli.teaching.robots import PolicyRobot
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
@@ -151,13 +154,18 @@ def run(
     human = _human(baseline, task, f_phi, learner)
     if not kind.network or cfg.warm_start == "mpc":
         Planner(task, human, cfg.mpc, cfg.alpha)  # a usage error now, not at evaluation, where it cannot plan through this model
-    if not kind.network:
-        ppo = None
-        info["mpc"] = dataclasses.asdict(cfg.mpc)  # a planner stores its settings alone: it plans when evaluated
-        summary = {"task": task.name, "baseline": cfg.baseline, "planner": kind.planner, "horizon": cfg.mpc.horizon}
-    else:
+    ppo, curve, mpc = None, None, cfg.mpc
+    if kind.network:
         with torch_threads(1):
-            ppo, curve, warm = _train(cfg, task, human, f_phi, progress)
+            if counted(cfg, "oracle_seeds"):
+                ppo, curve, warm, mpc, info["oracle_choice"] = _best_oracle(cfg, task, human, learner, progress)
+            else:
+                ppo, curve, warm = _train(cfg, task, human, f_phi, progress)
+    if ppo is None:  # a planner (teach.planner = mpc, or the whole-episode plan the Oracle's choice kept)
+        kind = planner_kind("mpc")
+        info["mpc"] = dataclasses.asdict(mpc)  # a planner stores its settings alone: it plans when evaluated
+        summary = {"task": task.name, "baseline": cfg.baseline, "planner": kind.planner, "horizon": mpc.horizon}
+    else:
         returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
         training = {"timesteps": cfg.timesteps, "mean_return_last": _mean(returns), **({"warm_start": warm} if warm else {})}
         info.update(observation=observation_names(task), training=training)
@@ -165,6 +173,7 @@ def run(
                    "mean_return_last": _mean(returns)}
     with store.writer(KIND, aid) as folder:
         if ppo is not None:
+            assert curve is not None  # every trained PPO comes with its curve
             policy_io.write(folder, ppo, info)
             write_curve(folder, curve)
         else:
@@ -203,6 +212,41 @@ def _train(
     callbacks = [curve] + ([_progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs)] if progress else [])
     ppo.learn(total_timesteps=cfg.timesteps, callback=callbacks)
     return ppo, curve.rows, warm
+
+
+def _best_oracle(
+    cfg: TeachConfig, task: Task, human: HumanModel, learner: LearnerConfig | None, progress: Progress | None
+) -> tuple[PPO | None, dict[str, list[Any]] | None, dict[str, Any] | None, PlannerSettings, dict[str, Any]]:
+    """teach.oracle_seeds PPO seeds and the whole-episode planner, scored on held-out people (teaching/oracle_choice.py).
+
+    Returns the best PPO with its curve and warm start (None where the planner won), the planner's settings and the choice.
+    """
+    assert learner is not None  # run refused an oracle without a true learner
+    trained = []
+    for k in range(cfg.oracle_seeds):
+        seed = cfg.seed + k * ORACLE_SEED_STRIDE
+        trained.append((seed, *_train(dataclasses.replace(cfg, seed=seed), task, human, None, progress)))
+    candidates = [Candidate({"planner": "ppo", "seed": seed}, _acting(task, ppo, human)) for seed, ppo, _, _ in trained]
+    whole = dataclasses.replace(cfg.mpc, horizon=task.steps)  # a plan as long as the episode
+    not_planned = None
+    try:
+        planner = Planner(task, human, whole, cfg.alpha)
+        candidates.append(Candidate({"planner": "mpc", "mpc": dataclasses.asdict(whole)},
+                                    lambda theta0: PlanningRobot(planner, human.begin(theta0))))
+    except UsageError as e:  # e.g. adam through a learner whose step has no usable derivative
+        not_planned = str(e)
+    best, choice = choose(task, Learner(task, learner), candidates, cfg.alpha, cfg.seed)
+    if not_planned:
+        choice["not_planned"] = not_planned
+    if best == len(trained):
+        return None, None, None, whole, choice
+    _, ppo, curve, warm = trained[best]
+    return ppo, curve, warm, whole, choice
+
+
+def _acting(task: Task, ppo: PPO, human: HumanModel) -> Callable[[torch.Tensor], PolicyRobot]:
+    """A robot factory running PPO's deterministic policy, its model of the human started at each batch's theta_0."""
+    return lambda theta0: PolicyRobot(task, lambda obs: ppo.predict(obs, deterministic=True)[0], human, human.begin(theta0))
 
 
 def _warm_start(cfg: TeachConfig, task: Task, human: HumanModel, f_phi: FPhi | None, ppo: PPO) -> dict[str, Any]:
