@@ -93,6 +93,7 @@ def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_p
     assert [c["name"] for c in schema["step_columns"]] == list(steps.columns)
     assert [c["name"] for c in schema["episode_columns"]] == list(episodes.columns)
     assert info["baselines"] == ["active-teach", "oracle", "passive-learn", "random"]
+    assert (info["people"], info["streams"]) == ("demos", "separate")  # the defaults, recorded; the old behaviour leaves no key
     assert len(steps) == 4 * 2 * 3 * 8 and len(episodes) == 4 * 2 * 3
     # the per-episode summaries are recomputed from the long table
     auc = steps.groupby(["baseline", "seed", "episode"])["theta_error"].sum()
@@ -105,6 +106,12 @@ def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_p
     # every baseline faces the same starting states on the same seed
     first = steps[steps.t == 0].groupby(["baseline"])["x"].apply(lambda s: np.stack(s.to_numpy()))
     assert all(np.array_equal(first.iloc[0], v) for v in first)
+
+
+def test_an_evaluation_as_before_the_settings_records_neither(study: Path) -> None:
+    out = midle("evaluate", *SMALL_EVAL, "--set", "evaluate.people=prior", "--set", "evaluate.streams=shared", "--store", str(study))
+    _, _, info = evaluation_files(out)
+    assert "people" not in info and "streams" not in info  # info.json has the bytes an evaluation made before them had
 
 
 def test_the_assistance_chain_evaluates_learning_assist_and_static_assist(assist_study: Path) -> None:

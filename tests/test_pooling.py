@@ -130,6 +130,19 @@ def test_evaluations_of_different_tasks_are_refused(cli, store: Path) -> None:
     assert result.exit_code == 3 and f"evaluations {a} and {b} differ in task" in result.stderr
 
 
+def test_evaluations_of_different_people_are_refused_and_a_report_says_who_was_evaluated(cli, store: Path) -> None:
+    a = evaluation(store, TEACH, 0, noise=1)[0]  # info.json without people: made before evaluate.people, every person at theta_0
+    steps, info = table_evaluation(TEACH, seeds=5, seed=2)
+    steps["seed"] += 100
+    b = publish_evaluation(store, steps, {**info, "people": "demos", "streams": "separate"}, tag="demos")
+    result = cli("report", "--store", str(store), "--evaluation", a, "--evaluation", b)
+    assert result.exit_code == 3 and f"evaluations {a} and {b} differ in evaluated people (prior against demos)" in result.stderr
+    for eid, people, words in ((a, "prior", "every evaluated person at the task's theta_0"),
+                               (b, "demos", "each evaluated person's theta_0 drawn with the demos' spread")):
+        out = json.loads(cli("report", "--store", str(store), "--evaluation", eid, "--format", "md", "--json").stdout)
+        assert out["evaluation"]["people"] == people and words in (store / "report" / out["id"] / "report.md").read_text()
+
+
 def test_one_evaluation_named_twice_is_a_usage_error(cli, store: Path) -> None:
     a = evaluation(store, TEACH, 0, noise=1)[0]
     result = cli("report", "--store", str(store), "--evaluation", a, "--evaluation", a)

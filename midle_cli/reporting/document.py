@@ -21,6 +21,11 @@ class Block(NamedTuple):
     level: int = 2
 
 
+PEOPLE_WORDS = {"demos": "each evaluated person's theta_0 drawn with the demos' spread (evaluate.people = demos)",
+                "prior": "every evaluated person at the task's theta_0 (evaluate.people = prior)"}
+"""How the evaluation section says who was evaluated."""
+
+
 def fmt(value: Any, digits: int = 4) -> str:
     """A number for a table: 4 significant digits, '—' for none."""
     if value is None:
@@ -83,7 +88,8 @@ def _hypotheses(stats: dict[str, Any]) -> list[Block]:
 def _evaluation(ev: dict[str, Any], figures: list[FigureFile]) -> list[Block]:
     blocks = [Block("heading", f"Simulated study: evaluation {ev['id']}"),
               Block("text", f"Task {ev['task']} ({ev['family']}), learner {ev['learner'] or 'unknown'}, {ev['physics'] or 'linear'} "
-                            f"physics, {ev['steps']} steps per episode; baselines present: {', '.join(ev['baselines'])}.")]
+                            f"physics, {ev['steps']} steps per episode; baselines present: {', '.join(ev['baselines'])}; "
+                            f"{PEOPLE_WORDS.get(ev.get('people', 'prior'), ev.get('people'))}.")]
     if ev["missing_baselines"]:
         blocks.append(Block("text", f"Missing baselines: {', '.join(ev['missing_baselines'])} (the hypotheses that need them are "
                                     "not testable)."))

@@ -40,7 +40,7 @@ def check_poolable(evs: list[EvaluationTables]) -> None:
     """An InvalidInputError unless the evaluations share task, learner and baselines and have disjoint seeds."""
     first = evs[0]
     for ev in evs[1:]:
-        for what, get in (("task", _task), ("learner", _learner), ("baselines", lambda e: e.present)):
+        for what, get in (("task", _task), ("learner", _learner), ("baselines", lambda e: e.present), ("evaluated people", _people)):
             if get(ev) != get(first):
                 raise InvalidInputError(f"evaluations {first.id} and {ev.id} differ in {what} ({get(first)} against {get(ev)}): they "
                                         "cannot be pooled; fix: pass --evaluation once per pipeline seed of one task and learner")
@@ -60,6 +60,10 @@ def _task(ev: EvaluationTables) -> Any:
 
 def _learner(ev: EvaluationTables) -> Any:
     return ev.info.get("learner")
+
+
+def _people(ev: EvaluationTables) -> Any:
+    return ev.info.get("people", "prior")  # evaluations made before evaluate.people started every person at theta_0
 
 
 def concat(evs: list[EvaluationTables]) -> EvaluationTables:

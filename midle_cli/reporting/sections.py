@@ -73,6 +73,7 @@ def evaluation(ev: EvaluationTables, cfg: Drawing, folder: Path, draw: bool) -> 
         "steps": int(ev.steps["t"].max()) + 1, "dt": ev.dt, "seeds": int(ev.episodes["seed"].nunique()),
         "episodes_per_seed": int(per_seed.max()), "baselines": ev.present, "missing_baselines": ev.missing,
         "unexpected_baselines": ev.unexpected, "summary": ev.summary(),
+        "people": ev.info.get("people", "prior"),  # evaluate.people; evaluations before the setting: every person at theta_0
     }
     if ev.missing:
         out.notes.append(f"evaluation {ev.id} lacks the {ev.family} baseline(s) {', '.join(ev.missing)}; the report covers "

@@ -16,6 +16,7 @@ from midle_cli.artifacts.task_record import TaskRecord, check_same_task
 from midle_cli.config import EvaluateConfig, resolve_stage
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.executors import run_jobs
+from midle_cli.identity import counted
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.physics import check_physics, make_dynamics
 from midle_cli.planning import PlanningRobot
@@ -157,6 +158,7 @@ def run(
     info: dict[str, Any] = {"task": TaskRecord.of(task).to_json(), "learner": learner.to_json(),
             "physics": cfg.physics, "steps": task.steps, "theta_names": list(task.layout.names),
             "baselines": sorted({j["baseline"] for j in jobs}, key=ORDER.index), "policies": policy_ids}
+    info.update({k: getattr(cfg, k) for k in ("people", "streams") if counted(cfg, k)})  # absent: as before the settings
     summary = _summary(task, info["baselines"], episodes, cfg)
     with store.writer(KIND, aid) as folder:
         evaluation_io.write(folder, steps, episodes, info)
