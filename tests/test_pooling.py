@@ -66,6 +66,10 @@ def test_teaching_verdicts_per_evaluation_and_pooled(cli, store: Path) -> None:
     ratio = per_seed(every, "active-teach", "theta_error").mean() / per_seed(every, "oracle", "theta_error").mean()
     check = next(c for c in h2["checks"] if c["name"].startswith("mean(active-teach) / mean(oracle)"))
     assert check["value"] == pytest.approx(ratio, rel=1e-9)
+    oracle = per_seed(every, "oracle", "theta_error")  # the Oracle's own spread: over the 15 seeds of all three evaluations
+    assert h2["oracle_spread"]["seeds"] == 15
+    assert h2["oracle_spread"]["std_rel"] == pytest.approx(oracle.std(ddof=1) / oracle.mean(), rel=1e-9)
+    assert h2["oracle_spread"]["p90_rel"] == pytest.approx(np.percentile(oracle, 90) / oracle.mean(), rel=1e-9)
     # each evaluation's own verdict and p are those of a report of that evaluation alone
     for (aid, _), each, p in zip(made, h2["per_evaluation"], ps["passive-learn"]):
         alone = hyp(report(cli, store, aid), "H2")
@@ -124,6 +128,19 @@ def test_evaluations_of_different_tasks_are_refused(cli, store: Path) -> None:
     b = evaluation(store, ASSIST, 100, noise=2, task="goal-influence")[0]
     result = cli("report", "--store", str(store), "--evaluation", a, "--evaluation", b)
     assert result.exit_code == 3 and f"evaluations {a} and {b} differ in task" in result.stderr
+
+
+def test_evaluations_of_different_people_are_refused_and_a_report_says_who_was_evaluated(cli, store: Path) -> None:
+    a = evaluation(store, TEACH, 0, noise=1)[0]  # info.json without people: made before evaluate.people, every person at theta_0
+    steps, info = table_evaluation(TEACH, seeds=5, seed=2)
+    steps["seed"] += 100
+    b = publish_evaluation(store, steps, {**info, "people": "demos", "streams": "separate"}, tag="demos")
+    result = cli("report", "--store", str(store), "--evaluation", a, "--evaluation", b)
+    assert result.exit_code == 3 and f"evaluations {a} and {b} differ in evaluated people (prior against demos)" in result.stderr
+    for eid, people, words in ((a, "prior", "every evaluated person at the task's theta_0"),
+                               (b, "demos", "each evaluated person's theta_0 drawn with the demos' spread")):
+        out = json.loads(cli("report", "--store", str(store), "--evaluation", eid, "--format", "md", "--json").stdout)
+        assert out["evaluation"]["people"] == people and words in (store / "report" / out["id"] / "report.md").read_text()
 
 
 def test_one_evaluation_named_twice_is_a_usage_error(cli, store: Path) -> None:

@@ -40,7 +40,7 @@ def check_poolable(evs: list[EvaluationTables]) -> None:
     """An InvalidInputError unless the evaluations share task, learner and baselines and have disjoint seeds."""
     first = evs[0]
     for ev in evs[1:]:
-        for what, get in (("task", _task), ("learner", _learner), ("baselines", lambda e: e.present)):
+        for what, get in (("task", _task), ("learner", _learner), ("baselines", lambda e: e.present), ("evaluated people", _people)):
             if get(ev) != get(first):
                 raise InvalidInputError(f"evaluations {first.id} and {ev.id} differ in {what} ({get(first)} against {get(ev)}): they "
                                         "cannot be pooled; fix: pass --evaluation once per pipeline seed of one task and learner")
@@ -60,6 +60,10 @@ def _task(ev: EvaluationTables) -> Any:
 
 def _learner(ev: EvaluationTables) -> Any:
     return ev.info.get("learner")
+
+
+def _people(ev: EvaluationTables) -> Any:
+    return ev.info.get("people", "prior")  # evaluations made before evaluate.people started every person at theta_0
 
 
 def concat(evs: list[EvaluationTables]) -> EvaluationTables:
@@ -99,6 +103,7 @@ def pooled(test: Callable[[EvaluationTables | None], Hypothesis], evs: list[Eval
     h = Hypothesis(whole.id, whole.claim, f"evaluations {', '.join(ids)} (pooled)", f"{whole.operationalisation}; over "
                    f"{len(evs)} evaluations: {RULE}")
     h.per_evaluation = [_verdict(ev.id, p) for ev, p in zip(evs, per)]
+    h.oracle_spread = whole.oracle_spread  # over every seed of every evaluation: each pipeline seed's own Oracle policy included
     if not whole.checks:  # the hypothesis does not apply (wrong family, missing baseline): say why, as for one evaluation
         return h.decide(whole.reason or "nothing to test")
     by_name = [{t.name: t for t in p.tests} for p in per]
