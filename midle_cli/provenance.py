@@ -55,7 +55,7 @@ STAGES: dict[str, dict[str, str]] = {
     "fit": {"task": OURS, "epochs": PAPER, "seed": OURS, "lr": OURS, "batch_size": OURS, "patience": OURS, "val_fraction": OURS,
             "device": OURS, "d_model": OURS, "n_heads": OURS, "n_layers": OURS, "d_ff": OURS, "encoder_hidden": OURS,
             "episodes_where": OURS, "ood_quantile": OURS, "response_episodes": OURS, "response_robot": OURS, "ensemble": OURS,
-            "arch": OURS, "confidence": OURS, "confidence_floor": OURS, "start": OURS},
+            "arch": OURS, "candidates": OURS, "confidence": OURS, "confidence_floor": OURS, "start": OURS},
     "teach": {"baseline": PAPER, "task": OURS, "timesteps": LATER, "n_envs": OURS, "seed": OURS, "alpha": PAPER, "n_steps": OURS,
               "batch_size": OURS, "n_epochs": OURS, "learning_rate": OURS, "gamma": OURS, "ent_coef": OURS, "net_arch": OURS,
               "planner": PAPER, "mpc": OURS, "warm_start": OURS, "warm_start_episodes": OURS, "warm_start_epochs": OURS,
