@@ -217,7 +217,7 @@ class FitConfig:
 
     def _check_form(self) -> None:
         if self.arch not in FORMS:
-            raise UsageError(f"fit.arch must be one of {AUTO}, {', '.join(FORMS)}, got '{self.arch}'; fix: --set fit.arch={AUTO}")
+            raise UsageError(f"fit.arch must be one of {AUTO}, {', '.join(FORMS)}, got '{self.arch}'; fix: --set fit.arch=transformer")
         form = FORMS[self.arch]
         if self.confidence and not form.confidence:
             raise UsageError(f"fit.arch={self.arch} reads the human's rationality from its fitted temperature, so it takes no confidence "

@@ -96,7 +96,7 @@ def test_fit_ensemble_1_is_the_plain_fit_with_the_id_of_before(store: Path, tmp_
     assert (Path(out["artifact"]["path"]) / "weights.pt").read_bytes() == (single.path / "weights.pt").read_bytes()
     assert (Path(out["artifact"]["path"]) / "model.json").read_bytes() == (single.path / "model.json").read_bytes()
     config = json.loads(json.dumps(single.manifest["config"]))
-    for key in ("ensemble", "confidence", "confidence_floor", "start"):  # the settings as they were before ensembles, the confidence head and starts
+    for key in ("ensemble", "confidence", "confidence_floor", "start", "candidates"):  # as before ensembles, the head, starts and auto
         del config["fit"][key]
     inputs = [{k: i[k] for k in ("kind", "id", "role", "digest")} for i in single.manifest["inputs"]]
     assert artifact_id("model", "fit", config, inputs, []) == single.id

@@ -91,7 +91,8 @@ BAD = [
     (["--demos", "ffffffff"], 4, "no demos artifact matches 'ffffffff'"),
     (["--set", "fit.lr=1e6", "--set", "fit.arch=transformer"], 3, "training diverged"),  # the rule's bounded z stays finite
     (["--set", "fit.arch=lstm"], 2,
-     "fit.arch must be one of transformer, rule, gradient, gradient-step, bayes-step, got 'lstm'; fix: --set fit.arch=transformer"),
+     "fit.arch must be one of auto, transformer, rule, gradient, gradient-step, bayes-step, adaptive, got 'lstm'; "
+     "fix: --set fit.arch=transformer"),
     (["--set", "fit.response_robot=wobbly"], 2, "fit.response_robot one of auto, structured, noise, switching, got 50 and 'wobbly'"),
     (["--set", "fit.response_episodes=-1"], 2, "fit.response_episodes must be >= 0"),
     (["--set", "fit.confidence_floor=0"], 2, "fit.confidence_floor must be in (0, 1), got 0.0; fix: --set fit.confidence_floor=0.01"),
