@@ -238,6 +238,7 @@ def test_a_server_that_is_not_a_dask_scheduler_is_a_usage_error(study: Path) -> 
     assert snapshot(study) == before
 
 
+@pytest.mark.slow  # over 10 s on 2 cores
 def test_a_dare_failure_inside_a_worker_comes_back_as_the_same_error(study: Path, tmp_path: Path) -> None:
     """A policy recorded for a task whose Riccati equation has no solution (as an edited, resealed policy.json can be):
     the error raised in a worker process comes back as itself (exit 3), not as a broken process pool."""

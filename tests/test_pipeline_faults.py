@@ -113,6 +113,7 @@ def test_sigkill_of_every_stage_at_random_moments(study_store, tmp_path: Path) -
     assert len(trials) >= 12 and sum(not t[3] for t in trials) >= 10
 
 
+@pytest.mark.slow  # over 10 s on 2 cores
 def test_sigkill_of_a_pipeline_at_random_moments_then_the_next_run_completes(tmp_path: Path) -> None:
     rng = random.Random(3)
     study, store = small_study(tmp_path, stages=("simulate", "fit", "report"), epochs=15), tmp_path / "store"

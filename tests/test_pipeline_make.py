@@ -30,6 +30,7 @@ def ran(done: subprocess.CompletedProcess) -> list[str]:
     return [line.split()[1] for line in done.stdout.splitlines() if line.split()[:1] and line.split()[0].endswith("midle")]
 
 
+@pytest.mark.slow  # over 10 s on 2 cores
 def test_make_runs_each_stage_once_then_only_what_a_changed_setting_touches(tmp_path: Path) -> None:
     first = make(tmp_path, "model", "EPOCHS=1")
     assert ran(first) == ["simulate", "fit"]

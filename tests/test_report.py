@@ -211,6 +211,7 @@ def test_demos_without_true_theta_make_h1_not_testable(store: Path) -> None:
     assert [h["verdict"] for h in out["hypotheses"][1:5]] == ["not testable"] * 4
 
 
+@pytest.mark.slow  # over 10 s on 2 cores
 def test_an_ensembles_members_disagreement_is_in_the_participants_figure_and_matches_predict(store: Path) -> None:
     from midle_cli.model import pad_episodes
 
