@@ -88,7 +88,7 @@ def auto_store(tmp_path_factory) -> Path:
 
 
 def test_auto_publishes_the_chosen_form_with_every_candidates_row(auto_store: Path) -> None:
-    art = Store(auto_store).resolve("model")
+    art = Store(auto_store).artifacts("model")[0]  # the fixture's fit: other tests add models to the store in any order
     model, meta = model_io.read(art.path)
     block = meta["selection"]
     assert [r["form"] for r in block["candidates"]] == list(CANDIDATES)
