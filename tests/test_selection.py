@@ -87,8 +87,15 @@ def auto_store(tmp_path_factory) -> Path:
     return store
 
 
+def fixture_fit(store: Path):  # type: ignore[no-untyped-def]
+    """The fixture's own auto fit (default candidates, no parent): other tests add models to the store in any order."""
+    return next(a for a in Store(store).artifacts("model") if not any(i["role"] == "init" for i in a.manifest["inputs"])
+                and json.loads((a.path / "model.json").read_text()).get("selection", {}).get("chosen")
+                and [r["form"] for r in json.loads((a.path / "model.json").read_text())["selection"]["candidates"]] == list(CANDIDATES))
+
+
 def test_auto_publishes_the_chosen_form_with_every_candidates_row(auto_store: Path) -> None:
-    art = Store(auto_store).artifacts("model")[0]  # the fixture's fit: other tests add models to the store in any order
+    art = fixture_fit(auto_store)
     model, meta = model_io.read(art.path)
     block = meta["selection"]
     assert [r["form"] for r in block["candidates"]] == list(CANDIDATES)
@@ -112,7 +119,7 @@ def test_an_auto_models_id_follows_its_candidates_and_not_when_a_form_is_given(a
         resolved, art = fit.resolve_settings(store, Layers({"fit.epochs": 2}, ("fit.response_episodes=0", *sets), env={}), None)
         return fit.model_id(resolved, store, art.id)
 
-    first = store.resolve("model", Store(auto_store).artifacts("model")[0].id).id
+    first = fixture_fit(auto_store).id
     assert model_id("fit.arch=auto") == first  # the fixture's model: found up to date, not fitted again
     assert model_id("fit.arch=auto", 'fit.candidates=["gradient-step", "transformer"]') != first
     assert model_id("fit.candidates=[\"transformer\"]") == model_id()  # candidates count only under auto
