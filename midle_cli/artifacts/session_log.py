@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import IO, Any, NamedTuple
 
 from midle_cli.artifacts import locks
+from midle_cli.artifacts.pointers import fsync_path
 from midle_cli.errors import ArtifactError, InvalidInputError
 
 LIVE = "live"
@@ -32,22 +33,13 @@ FSYNC_S = 0.5
 """Longest time a written line waits for its fsync (the issue asks for at least every second)."""
 
 
-def fsync_dir(path: Path) -> None:
-    """Make a folder's entries (a new file, a rename) durable."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class LogWriter:
     """One session's log: ``append`` queues a record; a thread writes it at once and fsyncs within FSYNC_S seconds."""
 
     def __init__(self, path: Path, fsync_s: float = FSYNC_S):
         self.path, self.fsync_s = path, fsync_s
         self._fh: IO[str] = open(path, "x", encoding="utf-8")  # noqa: SIM115 - closed by the thread; 'x': never overwrite a log
-        fsync_dir(path.parent)
+        fsync_path(path.parent)
         self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
         self._error: OSError | None = None
         self._thread = threading.Thread(target=self._run, name=f"log {path.name}", daemon=True)
@@ -175,7 +167,7 @@ def mark_published(run: Path, demos_id: str) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, run / PUBLISHED)
-    fsync_dir(run)
+    fsync_path(run)
 
 
 def ended_runs(store_root: Path) -> list[Path]:
