@@ -34,9 +34,10 @@ $(STAMP): pyproject.toml constraints.txt
 run: setup
 	$(BIN)/midle pipeline --config data/examples/study.toml
 
-# the order is shuffled by pytest-randomly; the seed is printed at the end (replay: pytest --randomly-seed=N)
+# two workers (pytest-xdist) on the two cores; the order is shuffled by pytest-randomly, its seed printed at the end
+# (replay: pytest -n 2 --randomly-seed=N)
 test: setup
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2
 
 # reruns every chain of claims/study.toml and checks the report's verdicts against claims/recorded/ (hours on 2 cores)
 # LeRobot's loader lives in an environment of its own (lerobot-env, below), built once like .venv, for its round-trip test

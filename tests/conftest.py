@@ -17,7 +17,10 @@ from typer.testing import CliRunner, Result
 
 from midle_cli.cli import app
 
-torch.set_num_threads(2)
+import os
+
+# one thread per xdist worker: two workers on two cores, each with two threads, would fight over them
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 
 @pytest.fixture
