@@ -51,7 +51,9 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: p
     """Print pytest-randomly's seed even under -q, so a failure that depends on the order can be replayed."""
     seed = getattr(config.option, "randomly_seed", None)
     if seed is not None and config.pluginmanager.hasplugin("randomly"):
-        terminalreporter.write_line(f"tests ran in a shuffled order: replay it with pytest --randomly-seed={seed} (or -p no:randomly for file order)")
+        workers = getattr(config.option, "numprocesses", None)
+        n = f"-n {workers} " if workers else ""
+        terminalreporter.write_line(f"tests ran in a shuffled order: replay it with pytest {n}--randomly-seed={seed} (or -p no:randomly for file order)")
 
 
 EXTRAS = {"msgpack": "serve", "websockets": "serve", "h5py": "hdf5", "rosbags": "ros", "zenoh": "ros2", "mcap": "mcap",
