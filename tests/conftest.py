@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 from collections.abc import Generator
 from pathlib import Path
@@ -16,8 +17,6 @@ from pipeline_data import study_store  # noqa: F401 - the miniature pipeline stu
 from typer.testing import CliRunner, Result
 
 from midle_cli.cli import app
-
-import os
 
 # one thread per xdist worker: two workers on two cores, each with two threads, would fight over them
 torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
@@ -53,7 +52,8 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: p
     if seed is not None and config.pluginmanager.hasplugin("randomly"):
         workers = getattr(config.option, "numprocesses", None)
         n = f"-n {workers} " if workers else ""
-        terminalreporter.write_line(f"tests ran in a shuffled order: replay it with pytest {n}--randomly-seed={seed} (or -p no:randomly for file order)")
+        terminalreporter.write_line(f"tests ran in a shuffled order: replay it with pytest {n}--randomly-seed={seed} "
+                                    "(or -p no:randomly for file order)")
 
 
 EXTRAS = {"msgpack": "serve", "websockets": "serve", "h5py": "hdf5", "rosbags": "ros", "zenoh": "ros2", "mcap": "mcap",

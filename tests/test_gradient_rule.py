@@ -132,6 +132,45 @@ def test_a_planner_differentiates_through_the_gradient_it_reads() -> None:
     assert float(auto[index]) == pytest.approx(numeric, rel=2e-2)
 
 
+def _global_gradient(theta: torch.Tensor, raw: torch.Tensor, error) -> torch.Tensor:
+    """The plain reference: the gradient differentiated on the whole graph theta carries (quadratic in the episode's length)."""
+    wrt = torch.zeros_like(theta, requires_grad=True)
+    (grad,) = torch.autograd.grad(error(theta + wrt, raw), wrt, create_graph=True)
+    return grad
+
+
+@pytest.mark.parametrize("arch", ["gradient", "gradient-step"])
+def test_the_step_local_second_derivatives_equal_the_whole_graphs(arch: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A loss over a 12-step episode: its gradients in every weight and in the steps, and a second derivative of it, are the
+    same whether G_t's derivatives are taken on the step's own leaves or on the whole episode's graph."""
+    from midle_cli.model.forms import gradient as form_module
+
+    task = TASKS["robot-arm"]()
+    traj, seq = demo_rollout(task, 3, 12)
+    torch.manual_seed(1)
+    model = build_model(ModelConfig(task.n, task.m, task.layout.low, task.layout.high, task.layout.simplex, arch=arch), task)
+    model.set_feature_scale(seq)
+    with torch.no_grad():
+        model.gain.fill_(0.3)
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))  # weights away from their zero start, so every path carries a derivative
+
+    def derivatives() -> list[torch.Tensor]:
+        steps = steps_of(model, seq).detach().requires_grad_(True)
+        loss = (model(steps)[:, 1:] - traj.theta.float()).square().sum()
+        weights = [p for p in model.parameters() if p.requires_grad]
+        first = torch.autograd.grad(loss, [*weights, steps], create_graph=True)
+        (second,) = torch.autograd.grad(first[-1].square().sum(), model.gain)
+        return [g.detach() for g in first] + [second]
+
+    local = derivatives()
+    monkeypatch.setattr(form_module.LocalGradient, "apply", _global_gradient)
+    reference = derivatives()
+    for a, b in zip(local, reference):
+        assert torch.allclose(a.double(), b.double(), rtol=1e-6, atol=1e-9)
+    assert local[-1].abs().max() > 0  # the second derivative is not zero by construction
+
+
 def test_storage_round_trip_rebuilds_the_prediction_from_the_recorded_task(tmp_path: Path) -> None:
     """A lander with another A: the model read back follows the recorded task's prediction, not the default task's."""
     task = TASKS["lunar-lander"]().replace(A=((1.0, 0.2), (0.0, 0.8)))

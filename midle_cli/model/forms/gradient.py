@@ -26,6 +26,7 @@ answered the command.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -48,6 +49,40 @@ def goal_relative_predictor(task: Task) -> Predictor:
         return task.predict(theta, TaskState(x_rel, torch.zeros(x_rel.shape[0], dtype=torch.long), zeros), u_h)
 
     return predict
+
+
+class LocalGradient(torch.autograd.Function):
+    """grad_theta of a scalar error(theta, raw), differentiable in theta and raw through a graph of this step alone.
+
+    Differentiating the gradient where theta carries the whole episode's graph makes autograd walk
+    that history at every step (quadratic in the episode's length); here the second derivatives are
+    taken on fresh leaves of this step and handed back as vector-Jacobian products.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, theta: Tensor, raw: Tensor, error: Callable[[Tensor, Tensor], Tensor]) -> Tensor:  # noqa: D102
+        with torch.enable_grad():
+            th = theta.detach().requires_grad_(True)
+            rw = raw.detach().requires_grad_(raw.requires_grad)
+            (grad,) = torch.autograd.grad(error(th, rw), th, create_graph=True)
+        ctx.local, ctx.error = (th, rw, grad), error
+        ctx.save_for_backward(theta, raw)
+        return grad.detach()
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:  # noqa: D102
+        if torch.is_grad_enabled():  # a derivative of this derivative: rebuilt on the inputs themselves, whole graph and all
+            theta, raw = ctx.saved_tensors
+            wrt = torch.zeros_like(theta, requires_grad=True)
+            (grad,) = torch.autograd.grad(ctx.error(theta + wrt, raw), wrt, create_graph=True)
+            th, rw = theta, raw
+        else:
+            th, rw, grad = ctx.local
+        wanted = [v for v in (th, rw) if v.requires_grad]
+        parts = iter(torch.autograd.grad(grad, wanted, grad_out, retain_graph=True, create_graph=torch.is_grad_enabled(),
+                                         allow_unused=True))
+        d_theta, d_raw = (next(parts) if v.requires_grad else None for v in (th, rw))
+        return d_theta, d_raw, None
 
 
 class GradientForm(RecurrentForm):
@@ -103,13 +138,16 @@ class GradientForm(RecurrentForm):
         """
         n, m = self.cfg.n, self.cfg.m
         raw = step.double() * self.feature_std.double() + self.feature_mean.double()
-        x_rel, u_h, x_next_rel = raw[:, :n], raw[:, n:n + m], raw[:, n + m:]
-        keep = torch.is_grad_enabled() and (theta.requires_grad or step.requires_grad)
-        with torch.enable_grad():
-            wrt = torch.zeros_like(theta, dtype=torch.float64, requires_grad=True)  # the partial in theta alone
-            th = (theta.double() if keep else theta.detach().double()) + wrt
-            error = (self.predictor(th, x_rel, u_h) - x_next_rel).square().sum()  # the step carries a graph only where keep
-            (grad,) = torch.autograd.grad(error, wrt, create_graph=keep)
+
+        def error(th: Tensor, rw: Tensor) -> Tensor:
+            return (self.predictor(th, rw[:, :n], rw[:, n:n + m]) - rw[:, n + m:]).square().sum()
+
+        if torch.is_grad_enabled() and (theta.requires_grad or raw.requires_grad):
+            grad = LocalGradient.apply(theta.double(), raw, error)
+        else:
+            with torch.enable_grad():
+                th = theta.detach().double().requires_grad_(True)
+                (grad,) = torch.autograd.grad(error(th, raw.detach()), th)
         return -grad / self.grad_std.double()
 
     def _step(self, z: Tensor, step: Tensor) -> Tensor:
