@@ -28,7 +28,12 @@ import zoo  # noqa: E402
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
-from midle_cli.config import SimulateConfig  # noqa: E402
+from midle_cli.coercion import build_task  # noqa: E402
+from midle_cli.config import FitConfig, SimulateConfig  # noqa: E402
+from midle_cli.learners import family as learner_family  # noqa: E402
+from midle_cli.learners import learner_config  # noqa: E402
+from midle_cli.model import FORMS  # noqa: E402
+from midle_cli.model.selection import AUTO  # noqa: E402
 from midle_cli.reporting.paper import table as claims_table  # noqa: E402
 from midle_cli.tasks import task_class  # noqa: E402
 
@@ -117,22 +122,55 @@ def row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+HOLDS = "f_phi's form holds the learner's rule"
+HOLDS_ANSWERS = ("yes", "in a limit", "general", "no", "no f_phi", "not recorded")
+"""Form.holds's answers (and a chain without a fit, or an auto fit whose choice is not recorded), in the summary's order."""
+
+
+def holds(chain: pipeline.Chain, stats: dict | None, bare: bool = False) -> str:
+    """Whether the chain's fitted form holds its simulated learner's rule (Form.holds: yes, in a limit, general, no), and the form.
+
+    A family that gates another rule (threshold) is in no form's family; where its ungated rule
+    gets another answer, the cell says so. Under fit.arch=auto the form is the one the fit chose.
+    ``bare``: the answers alone, as the summary groups chains.
+    """
+    if "fit" not in chain.stages:
+        return "no f_phi"
+    form = shown = chain.settings.get("fit", {}).get("arch", FitConfig.arch)
+    if form == AUTO:
+        form = (((stats or {}).get("fit") or {}).get("selection") or {}).get("chosen")
+        if form is None:
+            return "not recorded" if bare else "auto, its choice not recorded"
+        shown = f"auto: {form}"
+    config = learner_config(build_task(chain.task, chain.task_values), chain.learner, chain.learner_values)
+    answer = FORMS[form].holds(config.name)
+    ungated = FORMS[form].holds(config.rule) if learner_family(config.name).wraps_rule else answer
+    if bare:
+        return answer if ungated == answer else f"{answer}, ungated {ungated}"
+    return f"{answer} ({shown}" + ("" if ungated == answer else f"; its ungated {config.rule} rule: {ungated}") + ")"
+
+
+def _holds_order(answer: str) -> tuple[int, str]:
+    return HOLDS_ANSWERS.index(answer.split(",")[0]), answer
+
+
 def h1_table(recorded: list[tuple[pipeline.Chain, dict | None]]) -> list[str]:
     """One row per chain that fits without teaching: the fit's log-likelihood and theta error, and H1."""
     out = [row(["task, learner, settings", "val log-lik per step, epoch 0 → best", "theta error, epoch 0 → best",
-                "reference (theta^_0 held)", "H1"]), row(["---"] * 5)]
+                "reference (theta^_0 held)", HOLDS, "H1"]), row(["---"] * 6)]
     for chain, stats in recorded:
         if "teach" in chain.stages or "fit" not in chain.stages:
             continue
         if stats is None:
-            out.append(row([label(chain), NOT_RECORDED, "", "", ""]))
+            out.append(row([label(chain), NOT_RECORDED, "", "", holds(chain, None), ""]))
             continue
         f = stats["fit"]
         ratio = f["theta_error_best"] / f["theta_error_epoch0"]
         vs_ref = f["theta_error_best"] / f["theta_error_reference_best"]
         out.append(row([label(chain), f"{num(f['val_loglik_epoch0'])} → {num(f['val_loglik_best'])}",
                         f"{num(f['theta_error_epoch0'])} → {num(f['theta_error_best'])} ({num(ratio, 2)}×)",
-                        f"{num(f['theta_error_reference_best'])} (model {num(vs_ref, 2)}×)", verdict(stats, "H1")]))
+                        f"{num(f['theta_error_reference_best'])} (model {num(vs_ref, 2)}×)", holds(chain, stats),
+                        verdict(stats, "H1")]))
     return out
 
 
@@ -149,25 +187,25 @@ def evaluation_table(recorded: list[tuple[pipeline.Chain, dict | None]], family:
     """One row per chain that evaluates this family of baselines (each seed of a pooled chain), then the pooled row after its seeds."""
     names = {"active-teach": "Active Teach", "oracle": "Oracle", "passive-learn": "Passive Learn", "random": "Random",
              "learning-assist": "Learning Assist", "static-assist": "Static Assist"}
-    out = [row(["task", *(names[b] for b in family), *hypotheses]), row(["---"] * (len(family) + 3))]
+    out = [row(["task", *(names[b] for b in family), HOLDS, *hypotheses]), row(["---"] * (len(family) + 4))]
     last = {c.pool: c.name for c, _ in recorded if c.pool is not None}
     for chain, stats in recorded:
         if "evaluate" not in chain.stages or chain.task not in _tasks(family):
             continue
         seed = f", seed {chain.seed}" if chain.pool is not None and not chain.seed else ""
-        out.append(_evaluation_row(label(chain) + seed, stats, family, cell, hypotheses))
+        out.append(_evaluation_row(label(chain) + seed, stats, family, cell, hypotheses, holds(chain, stats)))
         if chain.pool is not None and last[chain.pool] == chain.name:
             members = [c.seed for c, _ in recorded if c.pool == chain.pool]
             what = f"{label(dataclasses.replace(chain, seed=None))}, seeds {', '.join(map(str, members))} pooled"
-            out.append(_evaluation_row(f"**{what}**", (pooled or {}).get(chain.pool), family, cell, hypotheses))
+            out.append(_evaluation_row(f"**{what}**", (pooled or {}).get(chain.pool), family, cell, hypotheses, holds(chain, stats)))
     return out
 
 
 def _evaluation_row(first: str, stats: dict | None, family: tuple[str, ...], cell: Callable[[dict, str], str],
-                    hypotheses: tuple[str, str]) -> str:
+                    hypotheses: tuple[str, str], held: str) -> str:
     if stats is None:
-        return row([first, NOT_RECORDED, *[""] * (len(family) + 1)])
-    return row([first, *(cell(stats, b) for b in family), *(pooled_verdict(stats, h) for h in hypotheses)])
+        return row([first, NOT_RECORDED, *[""] * (len(family) - 1), held, "", ""])
+    return row([first, *(cell(stats, b) for b in family), held, *(pooled_verdict(stats, h) for h in hypotheses)])
 
 
 def pooled_verdict(stats: dict[str, Any], hid: str) -> str:
@@ -301,7 +339,19 @@ def summary_table(recorded: list[tuple[pipeline.Chain, dict | None]], pooled: di
         agree = sum(r["agrees"] is True for r in mine)
         made = "not recorded" if rows is None else f"{held} of {len(mine)} ({agree} agree)" if mine else "—"
         out.append(row([hid, what, made, count(chains, hid), count(pools, hid)]))
-    return out
+    return out + ["", *holds_table(recorded, count)]
+
+
+def holds_table(recorded: list[tuple[pipeline.Chain, dict | None]], count: Callable[[list[dict], str], str]) -> list[str]:
+    """`make claims`' count of each claim split by whether f_phi's form holds the chain's learner's rule, a column per answer."""
+    groups: dict[str, list[dict]] = {}
+    for chain, stats in recorded:
+        if stats is not None and chain is not None:
+            groups.setdefault(holds(chain, stats, bare=True), []).append(stats)
+    answers = sorted(groups, key=_holds_order)
+    header = [answer.replace(", ungated ", " (its ungated rule: ") + (")" if ", ungated " in answer else "") for answer in answers]
+    return [row(["claim: `make claims` supported, where f_phi's form holds the rule", *header]), row(["---"] * (len(answers) + 1)),
+            *(row([hid, *(count(groups[a], hid) for a in answers)]) for hid in CLAIMS)]
 
 
 def fit_label(chain: pipeline.Chain) -> str:

@@ -16,7 +16,7 @@ from conftest import run_json
 from model_steps import online_thetas
 
 from midle_cli.artifacts import model_io
-from midle_cli.learners import Learner, learner_config
+from midle_cli.learners import FAMILIES, Learner, learner_config
 from midle_cli.model import FORMS, Form, ModelConfig, RecurrentForm, Sequences, build_model, form_of
 from midle_cli.model.forms.rule import RuleForm
 from midle_cli.rollout import RandomCorrection, rollout
@@ -133,6 +133,49 @@ def test_a_form_that_reads_the_task_follows_the_task_it_is_given(name: str) -> N
 def _moved_dynamics(task: Task) -> dict[str, object]:
     """The lander's known dynamics A moved, so the human's prediction, and a gradient form's G_t, change."""
     return {"A": ((1.0, 0.3), (0.0, 0.9))}
+
+
+def test_each_form_names_learner_families_it_holds_and_answers_for_every_family() -> None:
+    """The relation the claims tables read (Form.holds); each "yes" is shown exactly by an identity test (test_episode_starts,
+    test_gradient_rule), each "in a limit" below."""
+    for form in FORMS.values():
+        assert set(form.contains) <= set(FAMILIES) and set(form.approaches) <= set(FAMILIES) - set(form.contains), form.name
+        assert {form.holds(f) for f in FAMILIES} <= {"yes", "in a limit", "general" if form.general else "no"}, form.name
+    assert FORMS["gradient-step"].holds("prediction-error") == "yes" and FORMS["gradient-step"].holds("threshold") == "no"
+    assert FORMS["bayes-step"].holds("bayes") == "yes" and FORMS["bayes-step"].holds("likelihood") == "no"
+    assert FORMS["transformer"].holds("prediction-error") == "general" and FORMS["adaptive"].holds("kalman") == "general"
+
+
+def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
+    return y + torch.log(-torch.expm1(-y))
+
+
+@pytest.mark.parametrize("family, saturation", [("prediction-error", 1e6), ("forgetting", 1e6), ("sign", 1e-7)])
+def test_the_adaptive_form_at_the_limit_of_its_weights_is_the_learner(family: str, saturation: float) -> None:
+    """s -> inf (a linear step) or s -> 0 (a sign step), the rate matching the learner's eta and lambda its forgetting."""
+    task = TASKS["lunar-lander"]().replace(demo_theta0_spread=0.0, steps=12)
+    config = learner_config(task, family)
+    g = torch.Generator().manual_seed(0)
+    state, theta0 = task.initial(3, g, demo=True)
+    traj = rollout(task, Learner(task, config), RandomCorrection(task, task.assist_scale, g), state, theta0, 12, 0.5, g)
+    seq = Sequences(traj.x, traj.u_h, traj.x_next, traj.goal, torch.ones(3, 12, dtype=torch.bool), traj.theta)
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(task.n, task.m, task.layout.low, task.layout.high, task.layout.simplex, arch="adaptive"), task)
+    model.set_feature_scale(seq)
+    low, high = torch.tensor(task.layout.low, dtype=torch.float64), torch.tensor(task.layout.high, dtype=torch.float64)
+    step = config.eta * torch.tensor(config.step_scale or (1.0,) * task.layout.dim, dtype=torch.float64) / (high - low)
+    if family != "sign":  # the step is in G's units (its stored spread); a sign step's size is eta whatever G's scale
+        step = step * model.grad_std.double()
+    with torch.no_grad():
+        model.saturation.fill_(float(_inverse_softplus(torch.tensor(saturation, dtype=torch.float64))))
+        s = torch.nn.functional.softplus(model.saturation.double())
+        model.rate.copy_(_inverse_softplus(step / s if family == "sign" else step))
+        model.forgetting.fill_(float(_inverse_softplus(torch.tensor(getattr(config, "forget", 1e-30), dtype=torch.float64))))
+        model.head[-1].weight.zero_()
+        model.head[-1].bias.copy_(torch.logit((traj.theta[0, 0] - low) / (high - low)).float())
+    theta = model(model.features(seq.x, seq.u_h, seq.x_next, seq.goal))
+    assert torch.allclose(theta[:, :-1].double(), traj.theta, atol=5e-4), (theta[:, :-1] - traj.theta).abs().max()
+    assert (traj.theta[:, -1] - traj.theta[:, 0]).abs().max() > 0.05  # theta moved: the check is not of a constant
 
 
 class ToyForm(RuleForm):

@@ -209,7 +209,8 @@ def test_the_summary_counts_each_claim_in_the_paper_study_and_once_per_model_or_
                 (None, _stats("r2", {"H1": "supported", "H2": "not supported"}, fit="m1", evaluation="e2")),  # the same model again
                 (None, None)]  # not recorded
     pooled = {"p": _stats("r3", {"H2": "supported"}, evaluation="e3")}
-    rows = {line.split(" | ")[0][2:]: line for line in generator.summary_table(recorded, pooled, paper)[2:]}
+    lines = generator.summary_table(recorded, pooled, paper)
+    rows = {line.split(" | ")[0][2:]: line for line in lines[2:lines.index("")]}
     assert rows["H1"].endswith("| 1 of 2 (1 agree) | 1 of 1 | — |")
     assert rows["H2"].endswith("| — | 1 of 2 | 1 of 1 |") and rows["H3"].endswith("| 0 of 1 (1 agree) | — | — |")
     assert rows["H7"].endswith("| — | — | — |")
@@ -250,3 +251,39 @@ def test_the_startup_table_needs_its_benchmark_and_shows_each_process_against_py
     lines = generator.startup_table(results)
     assert lines[3] == "| `midle ls` on an empty store | 0.02 | n/a | 2 |"
     assert lines[10] == "| `midle pipeline --backend dask` (a 2-worker LocalCluster) | not measured (no dask extra) |"
+
+
+def _chain(tmp_path: Path, learner: str, fit: str):  # type: ignore[no-untyped-def]
+    from midle_cli import pipeline
+
+    study = tmp_path / "study.toml"
+    study.write_text(f'[study]\nname = "s"\n\n[[chain]]\nname = "c"\nstages = ["simulate", "fit", "teach", "evaluate"]\n'
+                     f'task = "lunar-lander"\nlearner = "{learner}"\n{fit}')
+    return pipeline.load(study).chains[0]
+
+
+def test_a_row_says_whether_the_fitted_form_holds_the_learners_rule(generator, tmp_path: Path) -> None:
+    """From the forms' records: the transformer is general, gradient-step holds the prediction-error learner and no other."""
+    step = '[chain.fit]\narch = "gradient-step"\n'
+    assert generator.holds(_chain(tmp_path, "prediction-error", ""), None) == "general (transformer)"
+    assert generator.holds(_chain(tmp_path, "prediction-error", step), None) == "yes (gradient-step)"
+    assert generator.holds(_chain(tmp_path, "likelihood", step), None) == "no (gradient-step)"
+    gated = _chain(tmp_path, "threshold", step)
+    assert generator.holds(gated, None) == "no (gradient-step; its ungated prediction-error rule: yes)"
+    assert generator.holds(gated, None, bare=True) == "no, ungated yes"
+    assert generator.holds(_chain(tmp_path, "sign", '[chain.fit]\narch = "adaptive"\n'), None) == "in a limit (adaptive)"
+    auto = _chain(tmp_path, "kalman", '[chain.fit]\narch = "auto"\n')
+    assert generator.holds(auto, {"fit": {"selection": {"chosen": "gradient-step"}}}) == "no (auto: gradient-step)"
+    assert generator.holds(auto, {"fit": {"id": "m"}}) == "auto, its choice not recorded"
+
+
+def test_the_summary_splits_each_claim_by_whether_the_form_holds_the_rule(generator, tmp_path: Path) -> None:
+    step = '[chain.fit]\narch = "gradient-step"\n'
+    recorded = [(_chain(tmp_path, "prediction-error", step), _stats("r1", {"H2": "supported"}, evaluation="e1")),
+                (_chain(tmp_path, "prediction-error", ""), _stats("r2", {"H2": "not supported"}, evaluation="e2")),
+                (_chain(tmp_path, "likelihood", ""), _stats("r3", {"H2": "supported"}, evaluation="e3")),
+                (_chain(tmp_path, "threshold", step), _stats("r4", {"H2": "supported"}, evaluation="e4"))]
+    lines = generator.summary_table(recorded, {}, tmp_path / "absent.json")
+    split = lines[lines.index("") + 1:]
+    assert split[0].endswith("| yes | general | no (its ungated rule: yes) |")
+    assert split[3] == "| H2 | 1 of 1 | 1 of 2 | 1 of 1 |" and split[2] == "| H1 | — | — | — |"

@@ -14,7 +14,12 @@ code needs to know of it, so that nothing outside this registry compares a form'
 - ``starts_still``: an untrained model holds theta_0 (its last layer or its gain starts at zero), so no
   change is learnt by chance; a form whose prior is a step along the error's gradient starts moving;
 - ``unused_weights``: prefixes of weights that models of this form stored before they were left out
-  (read and ignored, so older models load).
+  (read and ignored, so older models load);
+- ``contains``: the learner families (``midle_cli.learners.FAMILIES``) whose update is the form's
+  at some value of its weights and start, so a fit can recover that learner exactly;
+  ``approaches``: those it reaches only in a limit of its weights; ``general``: it has an unstructured
+  learned part (attention over the history, an MLP update or residual) that may approximate any
+  other rule, without containing it. ``holds(family)`` says which, for the claims tables.
 
 Adding a form is one module and one record here.
 """
@@ -62,6 +67,17 @@ class Form:
     check: Check = _no_check
     starts_still: bool = True
     unused_weights: tuple[str, ...] = ()
+    contains: tuple[str, ...] = ()
+    approaches: tuple[str, ...] = ()
+    general: bool = False
+
+    def holds(self, family: str) -> str:
+        """Whether the form's family holds a learner family's rule: "yes", "in a limit", "general" (only approximately) or "no"."""
+        if family in self.contains:
+            return "yes"
+        if family in self.approaches:
+            return "in a limit"
+        return "general" if self.general else "no"
 
     def filters(self, cfg: ModelConfig) -> bool:
         """Whether the robot's command filter runs through a model of this form and config (box bounds, no confidence head).
@@ -73,22 +89,25 @@ class Form:
 
 FORMS: dict[str, Form] = {form.name: form for form in (
     Form("transformer", lambda cfg, task: TransformerForm(cfg),
-         "the paper's: theta_t read from the whole history by causal attention"),
+         "the paper's: theta_t read from the whole history by causal attention", general=True),
     Form("rule", lambda cfg, task: RuleForm(cfg),
-         "a learned update theta_{t+1} = theta_t + g(step_t, theta_t)", recurrent=True, filterable=True),
+         "a learned update theta_{t+1} = theta_t + g(step_t, theta_t)", recurrent=True, filterable=True, general=True),
     Form("gradient", lambda cfg, task: GradientForm(cfg, _needed(task, "gradient")),
          "the rule, with g also reading the gradient of the human's prediction error at theta_t",
-         recurrent=True, filterable=True, reads_task=True, check=check_goal_frame),
+         recurrent=True, filterable=True, reads_task=True, check=check_goal_frame,
+         contains=("prediction-error",), general=True),  # its MLP at zero is gradient-step
     Form("gradient-step", lambda cfg, task: GradientStepForm(cfg, _needed(task, "gradient-step")),
          "that gradient alone times a learned per-entry step: a gradient learner whose step and start are fitted",
-         recurrent=True, filterable=True, reads_task=True, check=check_goal_frame, unused_weights=("rule.",)),
+         recurrent=True, filterable=True, reads_task=True, check=check_goal_frame, unused_weights=("rule.",),
+         contains=("prediction-error",)),
     Form("bayes-step", lambda cfg, task: BayesStepForm(cfg, _needed(task, "bayes-step")),
          "a goal belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood",
-         recurrent=True, confidence=False, reads_task=True, check=check_evidence_frame, unused_weights=("rule.",)),
+         recurrent=True, confidence=False, reads_task=True, check=check_evidence_frame, unused_weights=("rule.",),
+         contains=("bayes",)),
     Form("adaptive", lambda cfg, task: AdaptiveForm(cfg, _needed(task, "adaptive")),
          "that gradient through a positive rate that changes with experience, saturates and forgets towards theta_0, plus a "
          "residual MLP shrunk towards zero", recurrent=True, confidence=False, filterable=True, reads_task=True, check=check_goal_frame,
-         starts_still=False),
+         starts_still=False, approaches=("prediction-error", "forgetting", "sign"), general=True),  # saturation s -> inf or 0
 )}
 """Every form of f_phi by name (``fit.arch``)."""
 
