@@ -20,6 +20,12 @@ from midle_cli.artifacts import Store
 ROOT = Path(__file__).resolve().parent
 STUDY = ROOT / "study.toml"
 RECORDED = ROOT / "recorded"
+TOLERANCE = 0.10
+"""How far a rerun's number may move from its recording, relative to it, before `make test-slow` fails: PPO's and the
+evaluation's random streams are seeded, so a rerun on other hardware or library builds moves numbers by float rounding
+through training; 10 % is the issue's bound and well inside the criteria's margins (Active Teach / Oracle <= 1.5)."""
+PLANNED = ("active-teach", "learning-assist")
+"""The baselines that plan through f_phi, whose ratio to Oracle the criteria read."""
 
 
 def recording(chain: str) -> Path:
@@ -63,6 +69,40 @@ def report_stats(result: pipeline.PipelineResult, chain: str) -> dict:
     main = Path(result.reports[chain])
     folder = main.parent if main.is_file() else main
     return json.loads((folder / "stats.json").read_text())
+
+
+def numbers(stats: dict) -> dict[str, float]:
+    """The numbers of a report that a rerun must reproduce, by name.
+
+    Each baseline's mean theta-error AUC (and task cost), the f_phi baseline's AUC over Oracle's,
+    and the fit's theta error at its best epoch.
+    """
+    out: dict[str, float] = {}
+    summary = (stats.get("evaluation") or {}).get("summary", [])
+    for entry in summary:
+        for metric in ("theta_error_auc", "task_cost_total"):
+            if (entry["metrics"].get(metric) or {}).get("mean") is not None:
+                out[f"{entry['baseline']} {metric}"] = float(entry["metrics"][metric]["mean"])
+    auc = {e["baseline"]: out.get(f"{e['baseline']} theta_error_auc") for e in summary}
+    planned = next((b for b in PLANNED if auc.get(b) is not None), None)
+    if planned is not None and auc.get("oracle"):
+        out[f"{planned} / oracle theta_error_auc"] = auc[planned] / auc["oracle"]  # type: ignore[operator]
+    if (stats.get("fit") or {}).get("theta_error_best") is not None:
+        out["fit theta_error_best"] = float(stats["fit"]["theta_error_best"])
+    return out
+
+
+def drift(name: str, recorded: dict, got: dict, tolerance: float = TOLERANCE) -> list[str]:
+    """One line per recorded number that a rerun lost or moved by more than ``tolerance`` of it: chain, number, recorded, got."""
+    want, have = numbers(recorded), numbers(got)
+    out = []
+    for key, value in want.items():
+        if key not in have:
+            out.append(f"{name}: {key} recorded {value:.6g}, got none")
+        elif abs(have[key] - value) > tolerance * abs(value):
+            out.append(f"{name}: {key} recorded {value:.6g}, got {have[key]:.6g} ({have[key] / value - 1:+.1%}, tolerance "
+                       f"{tolerance:.0%})" if value else f"{name}: {key} recorded 0, got {have[key]:.6g}")
+    return out
 
 
 def main() -> None:

@@ -1,9 +1,11 @@
-"""The documented claims (slow: `make test-slow`): each chain of claims/study.toml and the paper study, rerun, get their recorded verdicts.
+"""The documented claims (slow: `make test-slow`): every chain of the claims study and the paper study, rerun, give the recorded verdicts and numbers.
 
 Each test runs one chain (one seed of a pooled chain, or every seed with the pooled report) through
 `midle pipeline` at the documented settings and asserts that `midle report` gives every hypothesis
 the verdict recorded in claims/recorded/ (the one docs/reproduction.md's tables show): a claim that holds must
-still hold, and one that fails must still fail, so a change in either direction is caught. One row
+still hold, and one that fails must still fail, so a change in either direction is caught. The numbers behind
+the verdicts must come back too, each within record.TOLERANCE (10 %) of its recording: every baseline's mean
+theta-error AUC and task cost, the f_phi baseline's ratio to Oracle and the fit's theta error (record.numbers). One row
 of a table can be rerun alone (`pytest -m slow tests/test_paper_claims.py -k teaching/robot-arm/0`).
 The tests share one store: artifacts are content-addressed, so a seed that one test ran is up to
 date for the pooled test, and chains with the same settings (an H1 fit and a teaching chain's fit)
@@ -44,7 +46,7 @@ def claims_store(tmp_path_factory: pytest.TempPathFactory) -> Store:
 
 
 def assert_recorded_verdicts(name: str, stats: dict) -> None:
-    """The report's verdicts (and, pooled, each evaluation's) are the recorded ones, on the same inputs and criteria."""
+    """The report's verdicts (and, pooled, each evaluation's) are the recorded ones, on the same inputs and criteria, and its numbers too."""
     path = record.recording(name)
     assert path.is_file(), f"{path.name} is not recorded; fix: python claims/record.py --chain {name}"
     recorded = json.loads(path.read_text())
@@ -52,6 +54,8 @@ def assert_recorded_verdicts(name: str, stats: dict) -> None:
     want = {h["id"]: (h["verdict"], [e["verdict"] for e in h.get("per_evaluation", [])]) for h in recorded["hypotheses"]}
     assert got == want, (name, got, want)
     assert stats["inputs"].keys() == recorded["inputs"].keys() and stats["criteria"] == recorded["criteria"]
+    moved = record.drift(name, recorded, stats)
+    assert not moved, "numbers moved from claims/recorded/: " + "; ".join(moved)
 
 
 @pytest.mark.parametrize("chain", ALONE + SEEDS, ids=[c.name for c in ALONE + SEEDS])
