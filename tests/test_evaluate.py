@@ -26,7 +26,7 @@ from midle_cli.artifacts.schemas import load_schema
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.cli import app
 from midle_cli.draws import Draws
-from midle_cli.learners import Learner, learner_config
+from midle_cli.learners import Learner, family, learner_config
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.tasks import TaskState
 from midle_cli.tasks.lunar_lander import LunarLander
@@ -174,6 +174,41 @@ def test_learner_override_runs_the_other_family_in_the_rollouts(study: Path, nam
     default = evaluation_files(midle("evaluate", *SMALL_EVAL, "--store", str(study)))[0]
     oracle = lambda table: np.stack(table[table.baseline == "oracle"].sort_values(["seed", "episode", "t"]).theta)  # noqa: E731
     assert np.abs(oracle(steps) - oracle(default)).max() > 1e-3
+
+
+def _replayed(task, name: str, rows: pd.DataFrame) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """theta_1..theta_{T-1} of one episode, recomputed from its theta_0 by the family's own step fed the recorded x, uH, u, x'."""
+    col = lambda c: torch.tensor(np.stack(rows[c].to_numpy()), dtype=torch.float64)  # noqa: E731
+    x, goal, u_h, u = col("x"), col("goal"), col("u_h"), col("u")
+    step = family(name).step(task, learner_config(task, name))
+    ls = step.init(col("theta")[:1])
+    out = []
+    for t in range(len(rows) - 1):  # x_{t+1} is the next row's x; the lander's phase is always 0
+        ls = step.update(ls, TaskState(x[t : t + 1], torch.zeros(1, dtype=torch.long), goal[t : t + 1]), u_h[t : t + 1], u[t : t + 1],
+                         x[t + 1 : t + 2])
+        out.append(ls.theta[0].numpy())
+    return np.stack(out)
+
+
+def test_evaluate_learner_rolls_each_person_out_under_that_learners_own_step(study: Path) -> None:
+    """Two --learner evaluations: every baseline's recorded theta_t follows its learner's step from the recorded commands and states,
+    not the other learner's, and the two learners' people part after the same start."""
+    runs = {name: evaluation_files(midle("evaluate", *SMALL_EVAL, "--learner", name, "--store", str(study)))
+            for name in ("prediction-error", "kalman")}
+    task = TaskRecord.from_json(runs["kalman"][2]["task"], "evaluation").build()
+    for name, (steps, _, info) in runs.items():
+        assert info["learner"]["name"] == name
+        other = "kalman" if name == "prediction-error" else "prediction-error"
+        for (baseline, seed, episode), rows in steps.groupby(["baseline", "seed", "episode"]):
+            rows = rows.sort_values("t")
+            recorded = np.stack(rows.theta.to_numpy())[1:]
+            assert np.allclose(_replayed(task, name, rows), recorded, rtol=0, atol=1e-9), (name, baseline, seed, episode)
+            if baseline == "active-teach" and seed == 0 and episode == 0:
+                assert np.abs(_replayed(task, other, rows) - recorded).max() > 1e-3, (name, "the other learner's step fits too")
+    theta = {name: np.stack(s.sort_values(["baseline", "seed", "episode", "t"]).theta.to_numpy()) for name, (s, _, _) in runs.items()}
+    first = runs["kalman"][0].sort_values(["baseline", "seed", "episode", "t"]).t.to_numpy() == 0
+    assert np.array_equal(theta["kalman"][first], theta["prediction-error"][first])  # the same people
+    assert np.abs(theta["kalman"][~first] - theta["prediction-error"][~first]).max() > 1e-2
 
 
 BAD = [
