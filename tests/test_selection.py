@@ -23,6 +23,8 @@ def test_the_best_score_wins_and_a_tie_goes_to_the_earlier_candidate() -> None:
     assert choose([2.0, 2.0 + 1e-12, 1.0]) == 0  # within TIE: the candidates' order decides
     assert choose([2.0, 2.0 + 1e-6, 1.0]) == 1
     assert choose([math.nan, -math.inf, -5.0]) == 2  # a diverged candidate never wins over a finite one
+    assert choose([2.0 + 1e-12, 2.0, 1.0]) == 0 and choose([1.0, 2.0, 2.0 - 1e-12]) == 1  # the order decides a tie, not the value
+    assert choose([-1.0, -1.0, -1.0]) == 0 and choose([math.nan, math.nan]) == 0  # all tied, all diverged: the first
 
 
 def test_the_reason_names_the_winner_its_score_and_its_margin() -> None:
@@ -122,6 +124,8 @@ def test_an_auto_models_id_follows_its_candidates_and_not_when_a_form_is_given(a
     first = fixture_fit(auto_store).id
     assert model_id("fit.arch=auto") == first  # the fixture's model: found up to date, not fitted again
     assert model_id("fit.arch=auto", 'fit.candidates=["gradient-step", "transformer"]') != first
+    for setting in ("fit.d_model=32", "fit.n_layers=1", "fit.encoder_hidden=32", "fit.lr=0.001"):  # a candidate's own settings
+        assert model_id("fit.arch=auto", setting) != first, setting
     assert model_id("fit.candidates=[\"transformer\"]") == model_id()  # candidates count only under auto
 
 
@@ -131,6 +135,22 @@ def test_a_candidate_that_cannot_fit_the_demos_is_left_out_with_its_reason(auto_
     block = json.loads((Path(out["artifact"]["path"]) / "model.json").read_text())["selection"]
     assert block["chosen"] == "gradient-step"
     assert "left_out" in block["candidates"][0] and "bayes-step" in block["candidates"][0]["left_out"]
+
+
+def test_a_tie_in_a_fit_goes_to_the_first_candidate_whichever_order_they_come_in(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every candidate scored alike (the score replaced by a constant): the chosen form is the first listed, and the reason says why."""
+    from midle_cli.model.selection import Scored
+    from midle_cli.stages import fit
+
+    monkeypatch.setattr(fit, "heldout_score", lambda model, task, seq, belief: Scored(-1.25, "f_phi's start"))
+    store = str(tmp_path / "store")
+    run_json("simulate", "--episodes", "6", "--steps", "6", "--store", store)
+    for order in (["transformer", "gradient-step"], ["gradient-step", "transformer"]):
+        out = run_json("fit", "--epochs", "1", "--set", "fit.arch=auto", "--set", f"fit.candidates={json.dumps(order)}",
+                       "--set", "fit.response_episodes=0", "--store", store)
+        block = json.loads((Path(out["artifact"]["path"]) / "model.json").read_text())["selection"]
+        assert block["chosen"] == out["form"] == order[0], order
+        assert block["reason"].endswith("0 above the next candidate (a tie, broken by the candidates' order)"), block["reason"]
 
 
 @pytest.mark.parametrize("setting, message", [
@@ -158,7 +178,7 @@ def test_auto_picks_the_gradient_step_form_on_demos_of_a_prediction_error_learne
     store = tmp_path / "store"
     run_json("simulate", "--task", task, "--learner", "prediction-error", "--store", str(store))
     out = run_json("fit", "--set", "fit.arch=auto", "--set", 'fit.candidates=["transformer", "gradient-step"]', "--store", str(store))
-    assert out["artifact"]["summary"]["form"] == "gradient-step"
+    assert out["form"] == "gradient-step"
 
 
 def test_the_report_shows_every_candidate_and_the_reason_for_the_choice(auto_store: Path) -> None:
