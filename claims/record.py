@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -24,6 +25,11 @@ TOLERANCE = 0.10
 """How far a rerun's number may move from its recording, relative to it, before `make test-slow` fails: PPO's and the
 evaluation's random streams are seeded, so a rerun on other hardware or library builds moves numbers by float rounding
 through training; 10 % is the issue's bound and well inside the criteria's margins (Active Teach / Oracle <= 1.5)."""
+NUMBER = re.compile(r"(?<![\w^.])-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+"""A number in a paper claim's numbers text (not the 0 of theta^_0)."""
+P_VALUE = re.compile(r"p = [^;,)]+")
+MEASURED = ("H1", "H2", "H4", "H5")
+"""The paper claims whose numbers text holds fit errors, log-likelihoods, AUCs and task costs (H3's are effort ratios near 0)."""
 PLANNED = ("active-teach", "learning-assist")
 """The baselines that plan through f_phi, whose ratio to Oracle the criteria read."""
 
@@ -102,6 +108,23 @@ def drift(name: str, recorded: dict, got: dict, tolerance: float = TOLERANCE) ->
         elif abs(have[key] - value) > tolerance * abs(value):
             out.append(f"{name}: {key} recorded {value:.6g}, got {have[key]:.6g} ({have[key] / value - 1:+.1%}, tolerance "
                        f"{tolerance:.0%})" if value else f"{name}: {key} recorded 0, got {have[key]:.6g}")
+    return out
+
+
+def paper_drift(recorded: list[dict], got: list[dict], tolerance: float = TOLERANCE) -> list[str]:
+    """One line per number of a paper claim row (its p-values aside) that a rerun moved by more than ``tolerance``, or a row it lost."""
+    rows = {(r["claim"], r["chain"]): r["numbers"] for r in got}
+    out = []
+    for r in recorded:
+        if r["claim"] not in MEASURED:
+            continue
+        where = f"{r['claim']} of {r['chain']}"
+        if (r["claim"], r["chain"]) not in rows:
+            out.append(f"{where}: recorded '{r['numbers']}', got no row")
+            continue
+        want, have = (NUMBER.findall(P_VALUE.sub("", text)) for text in (r["numbers"], rows[(r["claim"], r["chain"])]))
+        if len(want) != len(have) or any(abs(float(h) - float(w)) > tolerance * abs(float(w)) for w, h in zip(want, have)):
+            out.append(f"{where}: recorded '{r['numbers']}', got '{rows[(r['claim'], r['chain'])]}' (tolerance {tolerance:.0%})")
     return out
 
 

@@ -59,3 +59,21 @@ def test_a_recording_perturbed_by_more_than_the_tolerance_fails_and_by_less_does
         oracle["metrics"]["theta_error_auc"]["mean"] *= factor
         moved = record.drift(name, recorded, rerun)
         assert any(m.startswith(f"{name}: oracle theta_error_auc recorded ") and "+12.0%" in m for m in moved) == named, moved
+
+
+def test_a_paper_claims_numbers_are_checked_but_its_p_values_and_effort_ratios_are_not(record) -> None:
+    row = {"claim": "H2", "chain": "figure-4/lunar-lander",
+           "numbers": "theta-error AUC active-teach 4.97, oracle 1.85, passive-learn 9.08; p = 7.68e-46"}
+    h1 = {"claim": "H1", "chain": "figure-3/robot-arm",
+          "numbers": "val log-lik/step -38.3 → 3.12, theta error 0.21 → 0.19 (theta^_0 held: 0.37); p = 6.9e-05"}
+    h3 = {"claim": "H3", "chain": "figure-4/lunar-lander", "numbers": "Active Teach effort last / first quarter 0.173; p = 1.6e-41"}
+    again = [dict(row, numbers=row["numbers"].replace("7.68e-46", "2e-30")), dict(h1, numbers=h1["numbers"].replace("-38.3", "-35")),
+             dict(h3, numbers=h3["numbers"].replace("0.173", "0.3"))]
+    assert record.paper_drift([row, h1, h3], again) == []  # p-values and H3's ratio may move; -38.3 to -35 is within 10 %
+    moved = dict(row, numbers=row["numbers"].replace("oracle 1.85", "oracle 2.1"))
+    assert record.paper_drift([row], [moved]) == [f"H2 of figure-4/lunar-lander: recorded '{row['numbers']}', got '{moved['numbers']}' "
+                                                 "(tolerance 10%)"]
+    assert record.paper_drift([h1], []) == [f"H1 of figure-3/robot-arm: recorded '{h1['numbers']}', got no row"]
+    assert record.NUMBER.findall(record.P_VALUE.sub("", h1["numbers"])) == ["-38.3", "3.12", "0.21", "0.19", "0.37"]
+    paper = json.loads((record.RECORDED / "paper.json").read_text())["claims"]
+    assert record.paper_drift(paper, paper) == [] and any("AUC" in r["numbers"] for r in paper)
