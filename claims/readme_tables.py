@@ -197,7 +197,8 @@ def evaluation_table(recorded: list[tuple[pipeline.Chain, dict | None]], family:
         if chain.pool is not None and last[chain.pool] == chain.name:
             members = [c.seed for c, _ in recorded if c.pool == chain.pool]
             what = f"{label(dataclasses.replace(chain, seed=None))}, seeds {', '.join(map(str, members))} pooled"
-            out.append(_evaluation_row(f"**{what}**", (pooled or {}).get(chain.pool), family, cell, hypotheses, holds(chain, stats)))
+            held = "; ".join(dict.fromkeys(holds(c, s) for c, s in recorded if c.pool == chain.pool))  # auto may choose per seed
+            out.append(_evaluation_row(f"**{what}**", (pooled or {}).get(chain.pool), family, cell, hypotheses, held))
     return out
 
 

@@ -287,3 +287,19 @@ def test_the_summary_splits_each_claim_by_whether_the_form_holds_the_rule(genera
     split = lines[lines.index("") + 1:]
     assert split[0].endswith("| yes | general | no (its ungated rule: yes) |")
     assert split[3] == "| H2 | 1 of 1 | 1 of 2 | 1 of 1 |" and split[2] == "| H1 | — | — | — |"
+
+
+def test_a_pooled_row_of_auto_fits_names_each_seeds_choice(generator, tmp_path: Path) -> None:
+    from midle_cli import pipeline
+
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nname = "s"\n\n[[chain]]\nname = "a"\nstages = ["simulate", "fit", "teach", "evaluate", "report"]\n'
+                     'task = "lunar-lander"\nseed = [0, 1]\npool = true\n[chain.fit]\narch = "auto"\n')
+    loaded = pipeline.load(study)
+    hypotheses = [{"id": h, "verdict": "not testable", "p_value": None} for h in ("H2", "H3")]
+    chosen = iter(["gradient-step", "transformer"])
+    recorded = [(c, {"evaluation": {"summary": []}, "hypotheses": hypotheses, "fit": {"selection": {"chosen": next(chosen)}}})
+                for c in loaded.chains]
+    lines = generator.evaluation_table(recorded, generator.TEACHING, generator.teaching_cell, ("H2", "H3"), {"a": None})
+    assert "| yes (auto: gradient-step) |" in lines[2] and "| general (auto: transformer) |" in lines[3]
+    assert "| yes (auto: gradient-step); general (auto: transformer) |" in lines[4] and generator.NOT_RECORDED in lines[4]
