@@ -323,7 +323,7 @@ def _tested(reports: list[dict], hid: str) -> tuple[int, int]:
 
 
 def summary_table(recorded: list[tuple[pipeline.Chain, dict | None]], pooled: dict[str, dict | None], paper: Path) -> list[str]:
-    """One row per claim: how often it holds in `make paper`'s study and in `make claims`' chains, each seed alone and pooled."""
+    """One row per claim: how often it holds in `make paper`'s study and in `make claims`' chains, each seed alone and pooled; then holds_table."""
     rows = json.loads(paper.read_text())["claims"] if paper.is_file() else None
     chains = [s for _, s in recorded if s is not None]
     pools = [s for s in pooled.values() if s is not None]
