@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import settings_table  # noqa: E402
 import zoo  # noqa: E402
+import zoo_teach  # noqa: E402
 from record import STUDY, recording  # noqa: E402
 
 from midle_cli import pipeline  # noqa: E402
@@ -463,7 +464,8 @@ def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str]
         **settings_table.tables(),
     }
     made = {name: "\n".join(lines) + "\n" for name, lines in out.items()}
-    return made | (zoo.tables(json.loads(zoo.RECORDED.read_text())) if zoo.RECORDED.is_file() else {})
+    made |= zoo.tables(json.loads(zoo.RECORDED.read_text())) if zoo.RECORDED.is_file() else {}
+    return made | (zoo_teach.tables(json.loads(zoo_teach.RECORDED.read_text())) if zoo_teach.RECORDED.is_file() else {})
 
 
 def fill(text: str, made: dict[str, str], where: str = "README.md") -> str:

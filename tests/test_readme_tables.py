@@ -28,7 +28,7 @@ TABLES = {  # every generated table and the one file that holds it
     "docs/reproduction.md": ["paper", "h1", "response", "teaching", "dyna", "assistance"],
     "docs/performance.md": ["speed", "stages", "startup"],
     "docs/configuration.md": ["settings-stages", "settings-tasks", "settings-learners"],
-    "docs/learners.md": ["zoo", "likelihood-sweep"],
+    "docs/learners.md": ["zoo", "zoo-teach", "likelihood-sweep"],
 }
 
 
