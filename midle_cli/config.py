@@ -16,14 +16,14 @@ from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.identity import counts, never
-from midle_cli.model import FORMS, SHARED, START_FORMS, form_of
-from midle_cli.model.selection import AUTO, CANDIDATES
+from midle_cli.model import FORMS, SHARED, START_FORMS, Form, chooses, fit_form, form_of
+from midle_cli.model.selection import CANDIDATES
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
 from midle_cli.settings import C, Layers, Resolved, parse_set, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
 from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
-from midle_cli.teaching.human import BELIEFS, FILTER, filters
+from midle_cli.teaching.human import FILTER, check_belief, filters
 from midle_cli.teaching.oracle_choice import MAX_ORACLE_SEEDS, ORACLE_SEED_STRIDE
 from midle_cli.teaching.people import DEMOS, HIGHEST_OFFSET, PEOPLE, PRIOR, SEPARATE, SHARED_STREAMS, STREAMS
 from midle_cli.teaching.robot_kinds import planner_kind
@@ -192,7 +192,7 @@ class FitConfig:
     bayes-step (a belief over the task's finite theta set moved by a fitted multiple of each theta's command likelihood) or
     adaptive (that gradient through a positive rate that changes with experience, saturates and forgets towards theta_0, plus a
     residual MLP shrunk towards zero)."""
-    candidates: tuple[str, ...] = field(default=CANDIDATES, metadata=counts(lambda c: c.arch == AUTO))
+    candidates: tuple[str, ...] = field(default=CANDIDATES, metadata=counts(lambda c: c.chooses_form))
     """fit.arch=auto: the forms fitted and compared, in the order that breaks a tie (recurrent ones with a start per episode,
     the others with a shared one); a form that cannot fit the demos (or a confidence head) is left out, and says why."""
     start: str = field(default=SHARED, metadata=counts(lambda c: c.start != SHARED))
@@ -215,10 +215,12 @@ class FitConfig:
     confidence_floor: float = field(default=0.01, metadata=counts(lambda c: c.confidence))
     """Lowest beta_hat_t / beta the confidence head may give (keeps log beta_hat finite; the fit sets where it sits)."""
 
-    def _check_form(self) -> None:
-        if self.arch not in FORMS:
-            raise UsageError(f"fit.arch must be one of {AUTO}, {', '.join(FORMS)}, got '{self.arch}'; fix: --set fit.arch=transformer")
-        form = FORMS[self.arch]
+    @property
+    def chooses_form(self) -> bool:
+        """fit.arch = auto: the form is the one of fit.candidates that scores best on held-out episodes (model/selection.py)."""
+        return chooses(self.arch)
+
+    def _check_form(self, form: Form) -> None:
         if self.confidence and not form.confidence:
             raise UsageError(f"fit.arch={self.arch} reads the human's rationality from its fitted temperature, so it takes no confidence "
                              "head; fix: --set fit.confidence=false")
@@ -255,7 +257,8 @@ class FitConfig:
         for key, value in positive.items():
             if value < 1:
                 raise UsageError(f"fit.{key} must be >= 1, got {value}")
-        self._check_candidates() if self.arch == AUTO else self._check_form()
+        form = fit_form(self.arch)
+        self._check_candidates() if form is None else self._check_form(form)
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:
@@ -372,8 +375,7 @@ class TeachConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
-        if self.belief not in BELIEFS:
-            raise UsageError(f"teach.belief must be one of {', '.join(BELIEFS)}, got '{self.belief}'; fix: --set teach.belief=filter")
+        check_belief(self.belief)
         known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
         if self.baseline not in known:
             raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")

@@ -27,8 +27,6 @@ from midle_cli.model.sequences import Sequences
 from midle_cli.model.train import score
 from midle_cli.tasks import Task, TaskState
 
-AUTO = "auto"
-"""The fit.arch value that chooses among ``fit.candidates``."""
 CANDIDATES = ("transformer", "gradient-step")
 """The default candidates: the paper's form and a gradient learner of fitted step. The adaptive form, meant to hold beyond one
 family, is a candidate on request (fit.candidates): it won none of the fits measured (docs/forms.md) at 2.3x gradient-step's time."""

@@ -42,7 +42,7 @@ from midle_cli.model import (
 )
 from midle_cli.model.belief import command_filter
 from midle_cli.model.response import sequence_response
-from midle_cli.model.selection import AUTO, choose, heldout_score, selection_block
+from midle_cli.model.selection import choose, heldout_score, selection_block
 from midle_cli.model.trust import negative_gains
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads, trust_block
@@ -109,7 +109,7 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
         )
     check_same_task(task, TaskRecord.from_json(meta["task"], f"model {parent.id}"), f"--init-from {parent.id}", shape_only=True,
                     fix="start from a model of a task of the same sizes and theta bounds")
-    wanted = cfg if cfg.arch != AUTO else dataclasses.replace(cfg, arch=model.cfg.arch)  # auto fine-tunes the parent's form
+    wanted = dataclasses.replace(cfg, arch=model.cfg.arch) if cfg.chooses_form else cfg  # auto fine-tunes the parent's form
     _check_parent(parent.id, model.cfg, model_config(task, wanted), wanted)
     for k in range(model.size):  # a form that reads the task follows these demos' task, whose constants may differ from the parent's
         model.member(k).use_task(task)
@@ -170,12 +170,12 @@ def run(
     episodes = select_episodes(data, cfg.episodes_where, source)
     if len(episodes) < 2:
         raise InvalidInputError(f"{source}: {len(episodes)} episode(s) selected; fitting needs at least 2 (one held out for validation)")
-    if model is not None and cfg.arch == AUTO:  # a fine-tune keeps its parent's form and start
+    if model is not None and cfg.chooses_form:  # a fine-tune keeps its parent's form and start
         cfg = dataclasses.replace(cfg, arch=model.cfg.arch, start="episode" if _start_block(model, task) else SHARED)
     if progress:
         progress(0, _total(cfg))  # the bar shows its total while the sequences are built
     seq = to_sequences(data, episodes, task, source)
-    if cfg.arch != AUTO:
+    if not cfg.chooses_form:
         form_of(cfg.arch).check(task, seq, source, cfg.arch)
     train_idx, val_idx = _split(len(episodes), cfg.val_fraction, cfg.seed)
     if cfg.start == "episode" and len(train_idx) < 2:
@@ -183,7 +183,7 @@ def run(
                                 f"{len(train_idx)} is too few; fix: give demos of at least 3 episodes or --set fit.start=shared")
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed, start=cfg.start)
-    if cfg.arch == AUTO:
+    if cfg.chooses_form:
         (model, curve, best, members), selection = _select(cfg, task, seq, source, train_seq, val_seq, tcfg, progress)
     else:
         (model, curve, best, members), selection = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress), None
@@ -235,7 +235,7 @@ def _start_block(model: FPhi, task: Task) -> dict[str, Any]:
 
 def _total(cfg: FitConfig) -> int:
     """Epochs the progress bar counts: every member of every candidate."""
-    return cfg.epochs * cfg.ensemble * (len(cfg.candidates) if cfg.arch == AUTO else 1)
+    return cfg.epochs * cfg.ensemble * (len(cfg.candidates) if cfg.chooses_form else 1)
 
 
 Fitted = tuple[FPhi, list[Any], int, "dict[str, Any] | None"]

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from midle_cli import lq
 from midle_cli.draws import Draws
+from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerState
 from midle_cli.model import FPhi, ModelEnsemble
 from midle_cli.model.belief import Belief, CommandFilter
@@ -230,6 +231,12 @@ FILTER, RECURRENCE = "filter", "model"
 BELIEFS = (FILTER, RECURRENCE)
 """teach.belief: how a fitted model's estimate follows a person at run time: the command filter through f_phi (where the
 model has one), or f_phi's own recurrence from its fitted start."""
+
+
+def check_belief(belief: str) -> None:
+    """A UsageError unless teach.belief names one of BELIEFS."""
+    if belief not in BELIEFS:
+        raise UsageError(f"teach.belief must be one of {', '.join(BELIEFS)}, got '{belief}'; fix: --set teach.belief=filter")
 
 
 def filters(belief: str | None) -> bool:

@@ -93,6 +93,24 @@ FORMS: dict[str, Form] = {form.name: form for form in (
 """Every form of f_phi by name (``fit.arch``)."""
 
 
+AUTO = "auto"
+"""The fit.arch value that names no form: the fit chooses one among ``fit.candidates`` (model/selection.py)."""
+
+
+def chooses(arch: str) -> bool:
+    """Whether fit.arch = ``arch`` leaves the form to the choice among fit.candidates by held-out score."""
+    return arch == AUTO
+
+
+def fit_form(arch: str) -> Form | None:
+    """The form fit.arch names, None for ``auto``; an unknown name is a UsageError listing auto and the forms."""
+    if chooses(arch):
+        return None
+    if arch not in FORMS:
+        raise UsageError(f"fit.arch must be one of {AUTO}, {', '.join(FORMS)}, got '{arch}'; fix: --set fit.arch=transformer")
+    return FORMS[arch]
+
+
 def form_of(name: str) -> Form:
     """The form called ``name``; an unknown name is a UsageError listing the forms."""
     try:
@@ -106,4 +124,4 @@ def build_model(cfg: ModelConfig, task: Task | None = None) -> FPhiBase:
     return form_of(cfg.arch).build(cfg, task)
 
 
-__all__ = ["FORMS", "Form", "RecurrentForm", "build_model", "form_of"]
+__all__ = ["AUTO", "FORMS", "Form", "RecurrentForm", "build_model", "chooses", "fit_form", "form_of"]
