@@ -14,7 +14,6 @@ from midle_cli.artifacts import demos_stream
 from midle_cli.artifacts.demos import DemosData
 from midle_cli.artifacts.demos_stream import DemosStream
 from midle_cli.errors import InvalidInputError
-from midle_cli.ingest import assemble
 from midle_cli.stages import ingest as ingest_stage
 from midle_cli.tasks import TASKS
 
@@ -29,6 +28,21 @@ def files(folder: Path) -> dict[str, bytes]:
             if p.is_file() and p.name != "manifest.json"}
 
 
+def whole_dataset(cols: dict[str, list[np.ndarray]], episodes: dict, lengths: list[int], task, fps: float) -> DemosData:
+    """Every frame of the episodes in memory at once: the reference the streamed writer must match."""
+    E, N = len(lengths), int(sum(lengths))
+    frame_index = np.concatenate([np.arange(k) for k in lengths]) if lengths else np.zeros(0, dtype=np.int64)
+    frames: dict[str, np.ndarray] = {
+        "index": np.arange(N), "episode_index": np.repeat(np.arange(E), lengths), "frame_index": frame_index,
+        "timestamp": frame_index / fps, "task_index": np.zeros(N, dtype=np.int64),
+        "next.done": np.concatenate([np.arange(k) == k - 1 for k in lengths]) if lengths else np.zeros(0, dtype=bool),
+    }
+    for feature, parts in cols.items():
+        width = task.n if feature.startswith("observation") else task.m
+        frames[feature] = np.concatenate(parts) if parts else np.zeros((0, width))
+    return DemosData(frames, episodes, {}, fps, {})
+
+
 class WholeWriter:
     """The stream's interface over the whole-dataset path: frames gathered, then assembled and written by demos.write."""
 
@@ -41,7 +55,7 @@ class WholeWriter:
     def close(self, data: DemosData) -> dict:
         task = TASKS["robot-arm"]()
         cols = {name: [b[name] for b in self.blocks] for name in self.blocks[0]}
-        whole = assemble._data(cols, data.episodes, [len(b["action"]) for b in self.blocks], task, data.fps)
+        whole = whole_dataset(cols, data.episodes, [len(b["action"]) for b in self.blocks], task, data.fps)
         return demos_io.write(self.folder, whole._replace(names=data.names, midle=data.midle), self.source)
 
 
@@ -85,7 +99,7 @@ def test_streamed_files_are_byte_for_byte_the_whole_dataset_writers(tmp_path, mo
         stream.add({name: blocks[name][e] for name in VECTORS})
     got = stream.close(DemosData({}, dict(episodes), names, 20.0, midle))
     task = TASKS["robot-arm"]()
-    whole = assemble._data({k: v for k, v in blocks.items()}, dict(episodes), lengths, task, 20.0)
+    whole = whole_dataset({k: v for k, v in blocks.items()}, dict(episodes), lengths, task, 20.0)
     want = demos_io.write(whole_dir, whole._replace(names=names, midle=midle), "w")
     assert got == want
     a, b = files(stream_dir), files(whole_dir)

@@ -87,7 +87,7 @@ def test_a_study_with_paper_ends_in_one_paper_artifact(study_store, tmp_path: Pa
     assert [s["status"] for s in out["steps"]] == ["up to date"] * len(first["steps"]) + ["ran"]
     last = out["steps"][-1]
     assert (last["step"], last["kind"], last["chain"]) == ("paper", "paper", "small") and out["paper"] == last["path"]
-    made = paper_io.read_claims(Path(last["path"]).parent)
+    made = json.loads((Path(last["path"]).parent / paper_io.CLAIMS).read_text())
     report_id = next(s["id"] for s in out["steps"] if s["step"] == "report")
     stats = json.loads((store / "report" / report_id / "stats.json").read_text())
     verdicts = {h["id"]: h["verdict"] for h in stats["hypotheses"]}

@@ -76,4 +76,4 @@ def test_the_paper_study_gives_the_recorded_claims_table(claims_store: Store) ->
     result = pipeline.run(pipeline.load(PAPER_STUDY), claims_store)
     assert result.error is None and result.paper is not None, result.error
     rows = lambda claims: {(r["claim"], r["chain"]): (r["verdict"], r["agrees"]) for r in claims["claims"]}  # noqa: E731
-    assert rows(paper_io.read_claims(Path(result.paper).parent)) == rows(json.loads(path.read_text()))
+    assert rows(json.loads((Path(result.paper).parent / paper_io.CLAIMS).read_text())) == rows(json.loads(path.read_text()))

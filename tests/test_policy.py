@@ -21,6 +21,15 @@ def model(batch: int = 3, seed: int = 0) -> LQModel:
     return LQModel(A, B, Q, R, torch.zeros(batch, 2, dtype=f64), 0.1 * torch.randn(batch, 1, generator=g, dtype=f64))
 
 
+def q_value(model: LQModel, sol, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Q_H(x, u) = -e'Qe - u~'Ru~ - e''Pe' under the model's own dynamics: (...,)."""
+    mv = lambda M, v: (M @ v.unsqueeze(-1)).squeeze(-1)  # noqa: E731
+    e, u_net = x - model.x_goal, u - model.u_offset
+    e_next = mv(model.A, e) + mv(model.B, u_net)
+    quad = lambda M, v: (v * mv(M, v)).sum(-1)  # noqa: E731
+    return -quad(model.Q, e) - quad(model.R, u_net) - quad(sol.P, e_next)
+
+
 def test_log_likelihood_equals_the_q_value_form() -> None:
     # log P = 1/2 log det H - m/2 log 2 pi + beta (Q_H(x, u) - Q_H(x, u*))   (paper, section 4.2)
     m, beta = model(), 7.0
@@ -30,7 +39,7 @@ def test_log_likelihood_equals_the_q_value_form() -> None:
     u = torch.randn(3, 1, generator=g, dtype=f64)
     u_star = lq.optimal_action(m, sol, x)
     H = 2 * beta * sol.S
-    expected = 0.5 * torch.logdet(H) - 0.5 * math.log(2 * math.pi) + beta * (lq.q_value(m, sol, x, u) - lq.q_value(m, sol, x, u_star))
+    expected = 0.5 * torch.logdet(H) - 0.5 * math.log(2 * math.pi) + beta * (q_value(m, sol, x, u) - q_value(m, sol, x, u_star))
     assert torch.allclose(lq.log_likelihood(m, sol, x, u, beta), expected, rtol=1e-12, atol=1e-12)
 
 
@@ -49,7 +58,7 @@ def test_optimal_action_maximises_the_q_value() -> None:
     sol = lq.solve(m)
     x = torch.tensor([[0.3, 0.2], [-1.0, 0.5], [2.0, 0.0]], dtype=f64)
     u = lq.optimal_action(m, sol, x).requires_grad_(True)
-    (grad,) = torch.autograd.grad(lq.q_value(m, sol, x, u).sum(), u)
+    (grad,) = torch.autograd.grad(q_value(m, sol, x, u).sum(), u)
     assert grad.abs().max() < 1e-10
 
 

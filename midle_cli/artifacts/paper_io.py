@@ -10,7 +10,6 @@ from typing import Any
 import jsonschema
 
 from midle_cli.artifacts.schemas import load_schema
-from midle_cli.errors import ArtifactError
 
 CLAIMS, MARKDOWN, FIGURES = "claims.json", "paper.md", "figures"
 
@@ -24,12 +23,3 @@ def write(folder: Path, claims: dict[str, Any], markdown: str, figures: list[tup
         (folder / FIGURES).mkdir()
     for source, name in figures:
         shutil.copyfile(source, folder / FIGURES / name)
-
-
-def read_claims(folder: Path) -> dict[str, Any]:
-    """The claims object of a published paper artifact."""
-    try:
-        claims: dict[str, Any] = json.loads((folder / CLAIMS).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{folder / CLAIMS}: cannot read the paper's claims ({exc}); re-run `midle pipeline` with --force") from None
-    return claims

@@ -17,7 +17,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from midle_cli.artifacts.demos import DemosData
 from midle_cli.ingest.clean import QuarantineLog, Rules
 from midle_cli.ingest.resample import Outcome, Segment
 from midle_cli.ingest.source import SourceEpisode
@@ -25,14 +24,6 @@ from midle_cli.tasks import Task
 
 FRAME_SIGNALS = {"command": "action", "assist": "assist.action", "executed": "action.executed", "goal": "observation.goal"}
 EXTRA_COLUMNS = ("source_file", "source_episode", "segment", "source_start_s")
-
-
-class Assembled(NamedTuple):
-    """The demos content of a run and what happened on the way."""
-
-    data: DemosData
-    quarantine: QuarantineLog
-    summary: dict[str, Any]
 
 
 def _derive(seg: Segment, fixed: dict[str, np.ndarray], alpha: float, K: int, n: int, derived: set[str],
@@ -152,34 +143,20 @@ class Assembler:
 
     def summary(self, rules: Rules) -> dict[str, Any]:
         """What the run read, used and dropped (the manifest's summary)."""
-        return _summary(self.outcomes, self.lengths, self.log, self.derived, rules)
-
-
-def assemble(results: list[tuple[SourceEpisode, Outcome]], task: Task, rules: Rules, alpha: float,
-             reading: Reading | None = None) -> Assembled:
-    """Concatenate every kept segment into demos frames and episodes (the whole dataset in memory); log the quarantine."""
-    asm = Assembler(task, alpha, reading)
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("observation.state", "observation.next_state", *FRAME_SIGNALS.values())}
-    for ep, out in results:
-        for block in asm.add(ep, out):
-            for name, values in block.items():
-                cols[name].append(values)
-    data = _data(cols, asm.episodes(), asm.lengths, task, rules.fps)
-    return Assembled(data, asm.log, asm.summary(rules))
-
-
-def _data(cols: dict[str, list[np.ndarray]], episodes: dict[str, list[Any]], lengths: list[int], task: Task, fps: float) -> DemosData:
-    E, N = len(lengths), int(sum(lengths))
-    frame_index = np.concatenate([np.arange(k) for k in lengths]) if lengths else np.zeros(0, dtype=np.int64)
-    frames: dict[str, np.ndarray] = {
-        "index": np.arange(N), "episode_index": np.repeat(np.arange(E), lengths), "frame_index": frame_index,
-        "timestamp": frame_index / fps, "task_index": np.zeros(N, dtype=np.int64),
-        "next.done": np.concatenate([np.arange(k) == k - 1 for k in lengths]) if lengths else np.zeros(0, dtype=bool),
-    }
-    for feature, parts in cols.items():
-        width = task.n if feature.startswith("observation") else task.m
-        frames[feature] = np.concatenate(parts) if parts else np.zeros((0, width))
-    return DemosData(frames, episodes, {}, fps, {})
+        rows_in = sum(o[0] for o in self.outcomes)
+        rows_dropped = sum(o[1] for o in self.outcomes)
+        rates = [o[2] for o in self.outcomes if np.isfinite(o[2])]
+        return {
+            "source_episodes": len(self.outcomes),
+            "duration_s": round(float(sum(self.lengths)) / rules.fps, 6),
+            "rows_in": rows_in,
+            "rows_used": rows_in - rows_dropped,
+            "rows_dropped": rows_dropped,
+            "rate_before_hz": round(float(np.median(rates)), 6) if rates else None,
+            "rate_after_hz": rules.fps,
+            "quarantine": self.log.counts(),
+            "derived": sorted(self.derived),
+        }
 
 
 def _episodes(extra: dict[str, list[Any]], lengths: list[int], task: Task) -> dict[str, list[Any]]:
@@ -193,22 +170,4 @@ def _episodes(extra: dict[str, list[Any]], lengths: list[int], task: Task) -> di
         "meta/episodes/chunk_index": [0] * E, "meta/episodes/file_index": [0] * E,
         "task": [task.name] * E, "learner": [""] * E, "participant": extra.pop("participant"), "condition": extra.pop("condition"),
         "seed": [-1] * E, "theta_star": [list(task.theta_star)] * E, **extra,
-    }
-
-
-def _summary(outcomes: list[tuple[int, int, float]], lengths: list[int], log: QuarantineLog, derived: set[str],
-              rules: Rules) -> dict[str, Any]:
-    rows_in = sum(o[0] for o in outcomes)
-    rows_dropped = sum(o[1] for o in outcomes)
-    rates = [o[2] for o in outcomes if np.isfinite(o[2])]
-    return {
-        "source_episodes": len(outcomes),
-        "duration_s": round(float(sum(lengths)) / rules.fps, 6),
-        "rows_in": rows_in,
-        "rows_used": rows_in - rows_dropped,
-        "rows_dropped": rows_dropped,
-        "rate_before_hz": round(float(np.median(rates)), 6) if rates else None,
-        "rate_after_hz": rules.fps,
-        "quarantine": log.counts(),
-        "derived": sorted(derived),
     }

@@ -13,10 +13,10 @@ from typing import Any
 
 import pyarrow as pa
 
-from midle_cli.errors import InvalidInputError, MidleError
+from midle_cli.errors import InvalidInputError
 from midle_cli.ingest import messages
-from midle_cli.ingest.mapping import SIGNALS, Mapping
-from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode, check_rows
+from midle_cli.ingest.mapping import Mapping
+from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode, check_rows, read_each
 
 
 def _decoders() -> list[Any]:
@@ -57,10 +57,7 @@ def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext, earlier: 
         reader = make_reader(fh)
         summary = reader.get_summary()
         channels = list(summary.channels.values()) if summary else []
-        topics = sorted({c.topic for c in channels})
-        where = f"{path} (mapping {mapping.where})"
-        wanted = {messages.split_ref(r, topics, where)[0] for name in SIGNALS for r in mapping.refs(name)}
-        logs = {t: messages.TopicLog([], [], [], []) for t in wanted}
+        logs = messages.topic_logs(mapping, sorted({c.topic for c in channels}), f"{path} (mapping {mapping.where})")
         schemas = {}
         for row, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=False)):
             check_rows(earlier + row + 1, str(path), "messages", ctx.max_rows, " (counted while reading: its summary declares fewer)")
@@ -72,42 +69,17 @@ def _read_file(path: Path, k: int, mapping: Mapping, ctx: ReadContext, earlier: 
             if schema is not None:
                 schemas[channel.topic] = f"{schema.name}\n{schema.data.decode(errors='replace')}"
             if channel.topic in logs:
-                log = logs[channel.topic]
-                log.log_ns.append(int(message.log_time))
-                log.publish_ns.append(int(message.publish_time))
-                log.rows.append(row)
-                log.messages.append(_decode(factories, cache, schema, channel, message.data))
+                decoded = _decode(factories, cache, schema, channel, message.data)
+                logs[channel.topic].add(int(message.log_time), int(message.publish_time), row, decoded)
     name = f"{k:03d}-{path.stem}"
     table = pa.table({"topic": pa.array(raw["topic"], pa.string()), "encoding": pa.array(raw["encoding"], pa.string()),
                       "log_time_ns": pa.array(raw["log_time_ns"], pa.int64()),
                       "publish_time_ns": pa.array(raw["publish_time_ns"], pa.int64()), "data": pa.array(raw["data"], pa.binary())})
     table = table.replace_schema_metadata({f"schema:{t}": s for t, s in schemas.items()})
-    empty = [t for t, log in logs.items() if not log.messages]
-    if empty:
-        raise InvalidInputError(f"{path}: topic {empty[0]} has no messages; fix: map a topic the file recorded")
+    messages.check_recorded(path, logs, "file")
     return messages.episode(str(path), path.stem, logs, mapping, ctx, f"raw/{name}.parquet"), RawTable(name, table)
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
     """Read MCAP files, one episode each; refused before reading when their summaries count more than ``ctx.max_rows`` messages."""
-    episodes, raw = [], []
-    counts = [_guarded(path, lambda p=path: _count(p)) for path in paths]
-    check_rows(sum(counts), ", ".join(str(p) for p in paths), "messages", ctx.max_rows)
-    used = 0  # messages the earlier files held
-    for k, path in enumerate(paths):
-        ep, table = _guarded(path, lambda p=path, k=k, u=used: _read_file(p, k, mapping, ctx, u))
-        episodes.append(ep)
-        raw.append(table)
-        used += table.table.num_rows if isinstance(table.table, pa.Table) else 0
-    return ReadResult(episodes, raw, None, [])
-
-
-def _guarded(path: Path, read: Any) -> Any:
-    """``read()``, with a damaged file's many exception types turned into one InvalidInputError naming it."""
-    try:
-        return read()
-    except MidleError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - the mcap readers signal a damaged file with many exception types
-        problem = f"{type(exc).__name__}: {exc}"
-        raise InvalidInputError(f"{path}: not a readable MCAP file ({problem}); the file is truncated or damaged") from None
+    return read_each(paths, ctx, _count, lambda p, k, used: _read_file(p, k, mapping, ctx, used), "MCAP file", "file")

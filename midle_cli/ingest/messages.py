@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -31,6 +32,26 @@ class TopicLog(NamedTuple):
     publish_ns: list[int]
     rows: list[int]
     messages: list[Any]
+
+    def add(self, log_ns: int, publish_ns: int, row: int, message: Any) -> None:
+        """Append one message of the topic: its receive and publish times, its raw-table row and its decoded content."""
+        self.log_ns.append(log_ns)
+        self.publish_ns.append(publish_ns)
+        self.rows.append(row)
+        self.messages.append(message)
+
+
+def topic_logs(mapping: Mapping, topics: list[str], where: str) -> dict[str, TopicLog]:
+    """An empty log for each topic the mapping's references name (of the log's ``topics``)."""
+    wanted = {split_ref(r, topics, where)[0] for name in SIGNALS for r in mapping.refs(name)}
+    return {t: TopicLog([], [], [], []) for t in wanted}
+
+
+def check_recorded(path: Path, logs: dict[str, TopicLog], noun: str) -> None:
+    """An InvalidInputError where a mapped topic has no message in the log at ``path`` (a ``noun``: file, bag)."""
+    empty = [t for t, log in logs.items() if not log.messages]
+    if empty:
+        raise InvalidInputError(f"{path}: topic {empty[0]} has no messages; fix: map a topic the {noun} recorded")
 
 
 def split_ref(ref: str, topics: list[str], where: str) -> tuple[str, str]:

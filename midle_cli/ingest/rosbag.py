@@ -12,14 +12,10 @@ from typing import Any
 
 import pyarrow as pa
 
-from midle_cli.errors import InvalidInputError, MidleError
+from midle_cli.errors import InvalidInputError
 from midle_cli.ingest import contain, messages
-from midle_cli.ingest.mapping import SIGNALS, Mapping
-from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode, check_rows
-
-
-def _topics(mapping: Mapping, topics: list[str], where: str) -> set[str]:
-    return {messages.split_ref(r, topics, where)[0] for name in SIGNALS for r in mapping.refs(name)}
+from midle_cli.ingest.mapping import Mapping
+from midle_cli.ingest.source import RawTable, ReadContext, ReadResult, SourceEpisode, check_rows, read_each
 
 
 def _check_bag_files(path: Path) -> None:
@@ -57,9 +53,7 @@ def _count(path: Path) -> int:
 def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext, earlier: int) -> tuple[SourceEpisode, RawTable]:
     with _reader(path) as reader:
         connections = list(reader.connections)
-        topics = sorted({c.topic for c in connections})
-        wanted = _topics(mapping, topics, f"{path} (mapping {mapping.where})")
-        logs = {t: messages.TopicLog([], [], [], []) for t in wanted}
+        logs = messages.topic_logs(mapping, sorted({c.topic for c in connections}), f"{path} (mapping {mapping.where})")
         raw: dict[str, list[Any]] = {"topic": [], "msgtype": [], "log_time_ns": [], "data": []}
         for row, (conn, timestamp, data) in enumerate(reader.messages(connections=connections)):
             check_rows(earlier + row + 1, str(path), "messages", ctx.max_rows, " (counted while reading: more than its index declares)")
@@ -68,43 +62,17 @@ def _read_bag(path: Path, k: int, mapping: Mapping, ctx: ReadContext, earlier: i
             raw["log_time_ns"].append(int(timestamp))
             raw["data"].append(bytes(data))
             if conn.topic in logs:
-                log = logs[conn.topic]
-                log.log_ns.append(int(timestamp))
-                log.publish_ns.append(int(timestamp))
-                log.rows.append(row)
-                log.messages.append(reader.deserialize(data, conn.msgtype))
+                logs[conn.topic].add(int(timestamp), int(timestamp), row, reader.deserialize(data, conn.msgtype))
         defs = {c.topic: f"{c.msgtype}\n{getattr(c, 'msgdef', '') or ''}" for c in connections}
     name = f"{k:03d}-{path.stem if path.is_file() else path.name}"
     table = pa.table({"topic": pa.array(raw["topic"], pa.string()), "msgtype": pa.array(raw["msgtype"], pa.string()),
                       "log_time_ns": pa.array(raw["log_time_ns"], pa.int64()), "data": pa.array(raw["data"], pa.binary())})
     table = table.replace_schema_metadata({f"msgdef:{t}": d for t, d in defs.items()})
-    empty = [t for t, log in logs.items() if not log.messages]
-    if empty:
-        raise InvalidInputError(f"{path}: topic {empty[0]} has no messages; fix: map a topic the bag recorded")
+    messages.check_recorded(path, logs, "bag")
     ep = messages.episode(str(path), path.stem if path.is_file() else path.name, logs, mapping, ctx, f"raw/{name}.parquet")
     return ep, RawTable(name, table)
 
 
 def read(paths: list[Path], fmt: str, mapping: Mapping, ctx: ReadContext) -> ReadResult:
     """Read ROS 1 / ROS 2 bags, one episode each; refused before reading when they hold more than ``ctx.max_rows`` messages."""
-    episodes, raw = [], []
-    counts = [_guarded(path, lambda p=path: _count(p)) for path in paths]
-    check_rows(sum(counts), ", ".join(str(p) for p in paths), "messages", ctx.max_rows)
-    used = 0  # messages the earlier files held
-    for k, path in enumerate(paths):
-        ep, table = _guarded(path, lambda p=path, k=k, u=used: _read_bag(p, k, mapping, ctx, u))
-        episodes.append(ep)
-        raw.append(table)
-        used += table.table.num_rows if isinstance(table.table, pa.Table) else 0
-    return ReadResult(episodes, raw, None, [])
-
-
-def _guarded(path: Path, read: Any) -> Any:
-    """``read()``, with a damaged bag's many exception types turned into one InvalidInputError naming it."""
-    try:
-        return read()
-    except MidleError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - rosbags signals a damaged bag with many exception types
-        problem = f"{type(exc).__name__}: {exc}"
-        raise InvalidInputError(f"{path}: not a readable ROS bag ({problem}); the bag is truncated or damaged") from None
+    return read_each(paths, ctx, _count, lambda p, k, used: _read_bag(p, k, mapping, ctx, used), "ROS bag", "bag")

@@ -8,21 +8,23 @@ stream as Arrow tables, written under ``raw/`` in the artifact.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import pyarrow as pa
 
-from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, MidleError, UsageError
 from midle_cli.ingest.mapping import SIGNALS, Mapping, SignalSpec
 
 # per-cell status codes of a signal's values (besides NaN/inf, which are read from the values)
 OK, MISSING, NON_NUMERIC = 0, 1, 2
 STATUS_REASON = {MISSING: "missing", NON_NUMERIC: "non_numeric"}
+R = TypeVar("R")
 
 MAX_ROWS = 10_000_000  # default of ingest.max_rows, the source rows one run reads (docs/commands/ingest.md, "Size")
 
@@ -201,6 +203,34 @@ def check_rows(rows: int, where: str, what: str, limit: int, counted: str = "") 
             f"{where}: {count} {what}{counted}, more than ingest.max_rows = {limit}, the source rows one run reads; "
             f"fix: ingest the logs in parts of at most {limit} rows, or --set ingest.max_rows=N on a machine with the memory"
         )
+
+
+def read_each(paths: list[Path], ctx: ReadContext, count: Callable[[Path], int],
+              read_one: Callable[[Path, int, int], tuple[SourceEpisode, RawTable]], what: str, noun: str) -> ReadResult:
+    """Read files (or folders) of messages, one episode each by ``read_one(path, k, messages of the earlier ones)``; refused
+    before reading when ``count`` finds more than ``ctx.max_rows`` messages. A damaged one (a ``what``: ROS bag) exits 3."""
+    counts = [_guarded(path, what, noun, functools.partial(count, path)) for path in paths]
+    check_rows(sum(counts), ", ".join(str(p) for p in paths), "messages", ctx.max_rows)
+    episodes: list[SourceEpisode] = []
+    raw: list[RawTable] = []
+    used = 0  # messages the earlier files held
+    for k, path in enumerate(paths):
+        ep, table = _guarded(path, what, noun, functools.partial(read_one, path, k, used))
+        episodes.append(ep)
+        raw.append(table)
+        used += table.table.num_rows if isinstance(table.table, pa.Table) else 0
+    return ReadResult(episodes, raw, None, [])
+
+
+def _guarded(path: Path, what: str, noun: str, read: Callable[[], R]) -> R:
+    """``read()``, with a damaged file's many exception types turned into one InvalidInputError naming it."""
+    try:
+        return read()
+    except MidleError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the mcap and rosbags readers signal a damaged file with many exception types
+        problem = f"{type(exc).__name__}: {exc}"
+        raise InvalidInputError(f"{path}: not a readable {what} ({problem}); the {noun} is truncated or damaged") from None
 
 
 def parse_numbers(cells: list[Any]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """Time values of any unit to seconds since the episode's first sample, without losing precision.
 
 Units: ``s``, ``ms``, ``us``, ``ns`` (durations) and ``epoch_s``, ``epoch_ms``, ``epoch_us``,
-``epoch_ns`` (absolute times since 1970, which only differ in the plausibility check), and
+``epoch_ns`` (absolute times since 1970, read as the durations are), and
 ``iso8601`` strings (naive times are UTC). Integer times are shifted by their first value in
 exact integer arithmetic before they become floats, so epoch nanoseconds keep their precision.
 """
@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 FACTOR = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
-EPOCH_2000_S = 946_684_800.0
 
 
 def base_unit(unit: str) -> str:
@@ -86,17 +85,3 @@ def _relative_array(values: np.ndarray, unit: str, origin: int | float | None) -
         origin = float(floats[finite].min()) if finite.any() else None
     out = np.where(finite, (floats - (origin or 0.0)) * factor, np.nan)
     return out, origin
-
-
-def plausibility(unit: str, origin: int | float | None, median_dt: float) -> str | None:
-    """A warning when the times do not look like the declared unit, else None."""
-    if origin is None:
-        return None
-    origin_s = float(origin) * FACTOR[base_unit(unit)]
-    if unit.startswith("epoch") and origin_s < EPOCH_2000_S:
-        return f"time_unit {unit} but the first time is {origin_s:.6g} s after 1970 (before 2000): is it a duration?"
-    if np.isfinite(median_dt) and median_dt > 0:
-        rate = 1.0 / median_dt
-        if rate > 10_000 or rate < 0.05:
-            return f"time_unit {unit} gives {rate:.4g} samples per second: is the unit right?"
-    return None

@@ -60,15 +60,6 @@ def optimal_action(model: LQModel, sol: LQSolution, x: Tensor) -> Tensor:
     return model.u_offset - _matvec(sol.K, x - model.x_goal)
 
 
-def q_value(model: LQModel, sol: LQSolution, x: Tensor, u: Tensor) -> Tensor:
-    """Q_H(x, u) = -e'Qe - u~'Ru~ - e''Pe' under the model's own dynamics: (...,)."""
-    e = x - model.x_goal
-    u_net = u - model.u_offset
-    e_next = _matvec(model.A, e) + _matvec(model.B, u_net)
-    quad = lambda M, v: (v * _matvec(M, v)).sum(-1)  # noqa: E731
-    return -quad(model.Q, e) - quad(model.R, u_net) - quad(sol.P, e_next)
-
-
 def log_likelihood(model: LQModel, sol: LQSolution, x: Tensor, u: Tensor, beta: float) -> Tensor:
     """log P(u | x) of the Boltzmann policy, closed form: (...,).
 
