@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from midle_cli.artifacts.schemas import load_schema
+from midle_cli.artifacts.schemas import load_schema, read_json
 from midle_cli.errors import ArtifactError, InvalidInputError
 
 
@@ -68,12 +68,7 @@ def read(folder: Path) -> EvaluationData:
 
 def read_info(folder: Path) -> dict[str, Any]:
     """The content of info.json (task, learner, baselines, policies)."""
-    path = folder / _files()["info"]
-    try:
-        info: dict[str, Any] = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{path}: cannot read the evaluation description ({exc}); re-run `midle evaluate` with --force") from None
-    return info
+    return read_json(folder / _files()["info"], "the evaluation description", "re-run `midle evaluate` with --force")
 
 
 def read_steps(folder: Path, columns: list[str]) -> tuple[pa.Table, dict[str, Any]]:

@@ -13,6 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from midle_cli.artifacts.schemas import read_json
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.identity import recorded
@@ -69,11 +70,7 @@ def _without_unused(state: Any, unused: tuple[str, ...]) -> Any:
 
 def read_meta(folder: Path) -> dict[str, Any]:
     """The content of model.json."""
-    try:
-        meta: dict[str, Any] = json.loads((folder / META).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{folder / META}: cannot read the model description ({exc}); re-run `midle fit` with --force") from None
-    return meta
+    return read_json(folder / META, "the model description", "re-run `midle fit` with --force")
 
 
 def read_curve(folder: Path) -> dict[str, list[Any]]:

@@ -8,8 +8,7 @@ from typing import Any
 
 import jsonschema
 
-from midle_cli.artifacts.schemas import load_schema
-from midle_cli.errors import ArtifactError
+from midle_cli.artifacts.schemas import load_schema, read_json
 
 STATS, MARKDOWN, HTML = "stats.json", "report.md", "report.html"
 
@@ -26,11 +25,7 @@ def write(folder: Path, stats: dict[str, Any], markdown: str | None, html: str |
 
 def read_stats(folder: Path) -> dict[str, Any]:
     """The stats object of a published report."""
-    try:
-        stats: dict[str, Any] = json.loads((folder / STATS).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{folder / STATS}: cannot read the report's statistics ({exc}); re-run `midle report --force`") from None
-    return stats
+    return read_json(folder / STATS, "the report's statistics", "re-run `midle report --force`")
 
 
 def main_file(folder: Path) -> Path:

@@ -13,6 +13,8 @@ from typing import Any
 
 import jsonschema
 
+from midle_cli.errors import ArtifactError
+
 _PACKAGE = Path(__file__).resolve().parents[1]
 
 
@@ -22,6 +24,15 @@ def schema_dir() -> Path:
         if candidate.is_dir():
             return candidate
     raise FileNotFoundError("schemas/ not found next to the midle_cli package; reinstall midle-cli")
+
+
+def read_json(path: Path, what: str, fix: str) -> dict[str, Any]:
+    """The object in the JSON file ``path``; an unreadable one is an ArtifactError naming it, ``what`` it holds and the fix."""
+    try:
+        content: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: cannot read {what} ({exc}); {fix}") from None
+    return content
 
 
 @cache

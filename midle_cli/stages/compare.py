@@ -13,7 +13,8 @@ import json
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Artifact, Store, evaluation_io, inspect
-from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.artifacts.schemas import read_json
+from midle_cli.errors import UsageError
 
 STATS = "meta/stats.json"
 
@@ -90,10 +91,7 @@ def _headline(kind: str, art: Artifact) -> dict[str, Any]:
 
 def _theta_range(art: Artifact) -> dict[str, Any]:
     """The range of the true theta over every frame, per entry, from the dataset's statistics (none for real logs)."""
-    try:
-        stats = json.loads((art.path / STATS).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{art.path / STATS}: cannot read the demos' statistics ({exc}); re-run the stage that made it") from None
+    stats = read_json(art.path / STATS, "the demos' statistics", "re-run the stage that made it")
     theta = stats.get("learner.theta")
     if not theta:
         return {"theta range": None}

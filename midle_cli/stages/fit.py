@@ -22,27 +22,14 @@ from midle_cli.corrections import RESPONSE_STREAM_OFFSET, heldout_episodes, othe
 from midle_cli.errors import ArtifactError, InvalidInputError, UsageError
 from midle_cli.identity import recorded
 from midle_cli.learners import LearnerConfig
-from midle_cli.model import (
-    FORMS,
-    SHARED,
-    FPhi,
-    FPhiBase,
-    ModelConfig,
-    ModelEnsemble,
-    Sequences,
-    TrainConfig,
-    build_model,
-    episode_theta_errors,
-    evaluate,
-    fit_members,
-    form_of,
-    score,
-    spread,
-    train,
-)
+from midle_cli.model import FORMS, build_model, form_of
 from midle_cli.model.belief import command_filter
+from midle_cli.model.ensemble import ModelEnsemble, fit_members, spread
+from midle_cli.model.fphi import FPhi, FPhiBase, ModelConfig
 from midle_cli.model.response import sequence_response
 from midle_cli.model.selection import choose, heldout_score, selection_block
+from midle_cli.model.sequences import Sequences
+from midle_cli.model.train import SHARED, TrainConfig, episode_theta_errors, evaluate, score, train
 from midle_cli.model.trust import negative_gains
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs, loaded, model_task, to_sequences, torch_threads, trust_block
