@@ -7,7 +7,6 @@ the dataclasses, with what they import, load only for ``--help``.
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from typing import Any
 
@@ -17,23 +16,10 @@ PLACEHOLDER = re.compile(r"\{([a-z_]+(?:\.[a-z_]+)+)\}")
 """``{section.field}`` or ``{section.table.field}`` in a help string."""
 
 
-def default_text(key: str) -> str:
-    """The default of setting ``key`` (``fit.epochs``, ``teach.mpc.horizon``) as the help shows it; lists comma-separated."""
-    from midle_cli.config import STAGE_CONFIGS
-
-    section, *path = key.split(".")
-    value: Any = STAGE_CONFIGS[section]()
-    for name in path:
-        if not dataclasses.is_dataclass(value) or name not in {f.name for f in dataclasses.fields(value)}:
-            raise KeyError(f"no setting {key}")
-        value = getattr(value, name)
-    if isinstance(value, (tuple, list)):
-        return ",".join(str(v) for v in value)
-    return str(value).lower() if isinstance(value, bool) else str(value)
-
-
 def fill(help_text: str) -> str:
     """A help string with every ``{section.field}`` replaced by that setting's default."""
+    from midle_cli.config import default_text
+
     return PLACEHOLDER.sub(lambda m: default_text(m.group(1)), help_text)
 
 

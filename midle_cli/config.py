@@ -6,8 +6,9 @@ themselves, their defaults and their valid ranges are here.
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
@@ -42,10 +43,17 @@ MAX_ENSEMBLE = 64  # members of one model: each is a whole fit, so more is a mis
 TRAINING_BYTES_PER_WEIGHT = 16  # float32 weight, its gradient and Adam's two moments: a floor, activations come on top
 
 
-def _default(cls: type, name: str) -> str:
-    """A setting's default as a fix hint spells it (a list comma-separated), read from its field."""
-    value = next(f.default for f in fields(cls) if f.name == name)
-    return ",".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
+def default_text(key: str) -> str:
+    """The default of setting ``key`` (``fit.epochs``, ``teach.mpc.horizon``) as help and fix hints spell it; lists comma-separated."""
+    section, *path = key.split(".")
+    value: Any = STAGE_CONFIGS[section]()
+    for name in path:
+        if not dataclasses.is_dataclass(value) or name not in {f.name for f in dataclasses.fields(value)}:
+            raise KeyError(f"no setting {key}")
+        value = getattr(value, name)
+    if isinstance(value, (tuple, list)):
+        return ",".join(str(v) for v in value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
@@ -88,12 +96,12 @@ class SimulateConfig:
         check_demo_robot(self.robot)
         if self.participants < 1 or self.trials < 1:
             raise UsageError(f"simulate.participants and simulate.trials must be >= 1, got {self.participants} and {self.trials}; "
-                             f"fix: --participants {_default(SimulateConfig, 'participants')} --trials {_default(SimulateConfig, 'trials')}")
+                             f"fix: --participants {default_text('simulate.participants')} --trials {default_text('simulate.trials')}")
         if self.episodes < 1:
-            raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes {_default(SimulateConfig, 'episodes')}")
+            raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes {default_text('simulate.episodes')}")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
         if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha {_default(SimulateConfig, 'alpha')}")
+            raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha {default_text('simulate.alpha')}")
         check_physics(self.task, self.physics)
 
 
@@ -147,11 +155,11 @@ class IngestConfig:
             if value is not None and not value > 0:
                 raise UsageError(f"ingest.{key} must be > 0, got {value}; fix: --set ingest.{key}=<positive number>")
         if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha={_default(IngestConfig, 'alpha')}")
+            raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha={default_text('ingest.alpha')}")
         if self.min_frames < 1:
             raise UsageError(f"ingest.min_frames must be >= 1, got {self.min_frames}")
         if self.max_rows < 1:
-            raise UsageError(f"ingest.max_rows must be >= 1, got {self.max_rows}; fix: --set ingest.max_rows={_default(IngestConfig, 'max_rows')}")
+            raise UsageError(f"ingest.max_rows must be >= 1, got {self.max_rows}; fix: --set ingest.max_rows={default_text('ingest.max_rows')}")
 
 
 @dataclass(frozen=True)
@@ -248,7 +256,7 @@ class FitConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if not 0.0 < self.confidence_floor < 1.0:
             raise UsageError(f"fit.confidence_floor must be in (0, 1), got {self.confidence_floor}; "
-                             f"fix: --set fit.confidence_floor={_default(FitConfig, 'confidence_floor')}")
+                             f"fix: --set fit.confidence_floor={default_text('fit.confidence_floor')}")
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         check_seed("fit.seed", self.seed, MAX_SEED)
@@ -262,13 +270,13 @@ class FitConfig:
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
         if not self.lr > 0:
-            raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr={_default(FitConfig, 'lr')}")
+            raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr={default_text('fit.lr')}")
         if not 0.0 < self.val_fraction < 1.0:
             raise UsageError(f"fit.val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.response_episodes < 0 or self.response_robot not in ("auto", *DEMO_ROBOTS):
             raise UsageError(f"fit.response_episodes must be >= 0 and fit.response_robot one of auto, {', '.join(DEMO_ROBOTS)}, got "
                              f"{self.response_episodes} and '{self.response_robot}'; "
-                             f"fix: --set fit.response_episodes={_default(FitConfig, 'response_episodes')}")
+                             f"fix: --set fit.response_episodes={default_text('fit.response_episodes')}")
         if not 0.0 < self.ood_quantile < 1.0:
             raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
         if not 1 <= self.ensemble <= MAX_ENSEMBLE:
@@ -285,7 +293,7 @@ class FitConfig:
                 f"fit.d_model = {self.d_model}, fit.d_ff = {self.d_ff}, fit.n_layers = {self.n_layers} make {weights:.3g} weights, "
                 f"{need / 1e9:.3g} GB to train (weights, gradients and Adam's two moments in float32), more than this machine's "
                 f"{have / 1e9:.3g} GB; fix: smaller fit.d_model, fit.d_ff or fit.n_layers (default "
-                f"{_default(FitConfig, 'd_model')}, {_default(FitConfig, 'd_ff')}, {_default(FitConfig, 'n_layers')})"
+                f"{default_text('fit.d_model')}, {default_text('fit.d_ff')}, {default_text('fit.n_layers')})"
             )
         if self.device not in ("cpu", "cuda"):
             raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
@@ -388,10 +396,10 @@ class TeachConfig:
         check_seed("teach.seed", self.seed, 2**32 - self.n_envs - candidates * ORACLE_SEED_STRIDE)  # numpy's 32-bit seed + env index
         if self.batch_size < 2:
             raise UsageError(f"teach.batch_size must be >= 2 (PPO normalises advantages over each mini-batch), got {self.batch_size}; "
-                             f"fix: --set teach.batch_size={_default(TeachConfig, 'batch_size')}")
+                             f"fix: --set teach.batch_size={default_text('teach.batch_size')}")
         if any(width < 1 for width in self.net_arch):
             raise UsageError(f"teach.net_arch widths must be >= 1, got {list(self.net_arch)}; "
-                             f"fix: --set teach.net_arch=[{_default(TeachConfig, 'net_arch')}]")
+                             f"fix: --set teach.net_arch=[{default_text('teach.net_arch')}]")
         if not 0.0 <= self.alpha <= 1.0:
             raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
         if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
@@ -403,7 +411,7 @@ class TeachConfig:
                              ("warm_start_epochs", self.warm_start_epochs >= 1, ">= 1"), ("warm_start_std", self.warm_start_std > 0, "> 0")):
             if not ok:
                 raise UsageError(f"teach.{key} must be {rng}, got {getattr(self, key)}; "
-                                 f"fix: --set teach.{key}={getattr(TeachConfig(), key)} (the default)")
+                                 f"fix: --set teach.{key}={default_text(f'teach.{key}')} (the default)")
         self.mpc.validate()
 
 
@@ -483,7 +491,7 @@ class EvaluateConfig:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         if not self.connect_timeout > 0:  # also refuses nan
             raise UsageError(f"evaluate.connect_timeout must be > 0 seconds, got {self.connect_timeout}; "
-                             f"fix: --set evaluate.connect_timeout={_default(EvaluateConfig, 'connect_timeout')}")
+                             f"fix: --set evaluate.connect_timeout={default_text('evaluate.connect_timeout')}")
         for key in ("seeds", "episodes", "workers"):
             if getattr(self, key) < 1:
                 raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")

@@ -20,8 +20,6 @@ import tomllib
 from midle_cli.errors import UsageError
 
 SIGNALS = ("state", "command", "assist", "executed", "goal", "segment")
-FEATURES = {"state": "observation.state", "command": "action", "assist": "assist.action", "executed": "action.executed",
-            "goal": "observation.goal"}
 TIME_UNITS = ("s", "ms", "us", "ns", "epoch_s", "epoch_ms", "epoch_us", "epoch_ns", "epoch", "iso8601")
 RESAMPLE = ("linear", "previous", "mean", "sum")
 SOURCE_KEYS = ("format", "time", "time_unit", "rate", "episode", "participant", "condition", "delimiter", "layout", "clock",
