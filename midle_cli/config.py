@@ -12,8 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
-from midle_cli.coercion import apply, build_task
-from midle_cli.config_toml import render_toml
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
 from midle_cli.errors import UsageError
 from midle_cli.identity import counts, never
@@ -21,24 +19,17 @@ from midle_cli.model import FORMS, SHARED, START_FORMS, Form, chooses, fit_form,
 from midle_cli.model.selection import CANDIDATES
 from midle_cli.physics import check_physics
 from midle_cli.planning import PlannerSettings
-from midle_cli.settings import C, Layers, Resolved, parse_set, resolve_layers
+from midle_cli.settings import C, Layers, Resolved, resolve_layers
 from midle_cli.tasks import DEFAULT_TASK, task_class
-from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES, task_family
+from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, TRAINED_BASELINES
 from midle_cli.teaching.human import FILTER, check_belief, filters
 from midle_cli.teaching.oracle_choice import MAX_ORACLE_SEEDS, ORACLE_SEED_STRIDE
 from midle_cli.teaching.people import DEMOS, HIGHEST_OFFSET, PEOPLE, PRIOR, SEPARATE, SHARED_STREAMS, STREAMS
 from midle_cli.teaching.robot_kinds import planner_kind
-from midle_cli.toml_file import load_toml
-
-__all__ = [  # with the names code imported from here before the settings engine and the baselines moved out
-    "MAX_SEED", "STAGE_CONFIGS", "EvaluateConfig", "FitConfig", "IngestConfig", "Layers", "ReportConfig", "Resolved",
-    "SimulateConfig", "TeachConfig", "apply", "build_task", "check_seed", "load_toml", "parse_set", "render_toml", "resolve",
-    "resolve_stage", "task_family",
-]
 
 MAX_SEED = 2**63 - 1
-MAX_ENSEMBLE = 64  # members of one model: each is a whole fit, so more is a mistake rather than a plan
 """Largest seed: the random generators take 64-bit seeds and the demos store the seed as int64."""
+MAX_ENSEMBLE = 64  # members of one model: each is a whole fit, so more is a mistake rather than a plan
 
 TRAINING_BYTES_PER_WEIGHT = 16  # float32 weight, its gradient and Adam's two moments: a floor, activations come on top
 
