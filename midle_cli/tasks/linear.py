@@ -301,8 +301,5 @@ class LinearTask(Task):
         return self._model(self.tensor(self.A), self.tensor(self.B), self.tensor(self.w), state)
 
     # ---- the robot ------------------------------------------------------------------
-    def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
-        return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)
-
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
         return quad(self.tensor(self.Q), state.x - state.goal) + quad(self.tensor(self.R), u)

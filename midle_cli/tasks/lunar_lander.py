@@ -159,8 +159,5 @@ class LunarLander(Task):
     def true_model(self, state: TaskState) -> LQModel:
         return self._model(self.tensor(self.B_star), (state.x.shape[0],))
 
-    def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
-        return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)
-
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
         return quad(diag(self.tensor(self.Q)), state.x) + self.R * u.square().sum(-1)

@@ -206,9 +206,6 @@ class RobotArm(Task):
     def true_model(self, state: TaskState) -> LQModel:
         return self._model(self.tensor(self.B_star), self.tensor(self.w_star), state)
 
-    def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
-        return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)
-
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:
         e = state.x - state.goal
         return quad(torch.eye(3, dtype=e.dtype), e) + self.R * u.square().sum(-1)
