@@ -169,8 +169,8 @@ class FPhiBase(nn.Module):
         raise NotImplementedError
 
     def repeat_state(self, state: Any, k: int) -> Any:
-        """The state with each episode repeated k times (episode-major), for a planner's sampled candidates."""
-        raise NotImplementedError
+        """The state with each episode repeated k times (episode-major), for a planner's sampled candidates (its ``repeat``)."""
+        return state.repeat(k)
 
     def gains(self) -> Tensor | None:
         """The fitted step along the evidence per theta entry (d,) where the form has one (negative: it runs against it); else None."""

@@ -86,10 +86,6 @@ class RecurrentForm(FPhiBase):
         z = self._step(state.z, step)
         return self.to_theta(z), RuleState(z)
 
-    def repeat_state(self, state: RuleState, k: int) -> RuleState:
-        """z with each episode repeated k times."""
-        return state.repeat(k)
-
     def state_at(self, state: RuleState, theta: Tensor) -> RuleState:
         """The state holding ``theta`` (B, d) in box bounds, kept EDGE inside them; a confidence coordinate, if any, is kept."""
         low, high = self.low.double(), self.high.double()

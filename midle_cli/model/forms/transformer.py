@@ -129,7 +129,3 @@ class TransformerForm(FPhiBase):
         h = self.encoder(step)[:, None] + sinusoid(torch.tensor([t], device=step.device), self.cfg.d_model)
         out, cache = self._run(h, state)
         return self.to_theta(out[:, 0]), cache
-
-    def repeat_state(self, state: KVCache, k: int) -> KVCache:
-        """The cache with each episode repeated k times."""
-        return state.repeat(k)
