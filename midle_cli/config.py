@@ -35,7 +35,7 @@ TRAINING_BYTES_PER_WEIGHT = 16  # float32 weight, its gradient and Adam's two mo
 
 
 def default_text(key: str) -> str:
-    """The default of setting ``key`` (``fit.epochs``, ``teach.mpc.horizon``) as help and fix hints spell it; lists comma-separated."""
+    """The default of setting ``key`` (``fit.epochs``, ``teach.mpc.horizon``) as help and fix hints spell it."""
     section, *path = key.split(".")
     value: Any = STAGE_CONFIGS[section]()
     for name in path:
@@ -216,7 +216,7 @@ class FitConfig:
 
     @property
     def chooses_form(self) -> bool:
-        """fit.arch = auto: the form is the one of fit.candidates that scores best on held-out episodes (model/selection.py)."""
+        """fit.arch = auto: the form is the candidate that scores best on held-out episodes (model/selection.py)."""
         return chooses(self.arch)
 
     def _check_form(self, form: Form) -> None:

@@ -27,7 +27,7 @@ def schema_dir() -> Path:
 
 
 def read_json(path: Path, what: str, fix: str) -> dict[str, Any]:
-    """The object in the JSON file ``path``; an unreadable one is an ArtifactError naming it, ``what`` it holds and the fix."""
+    """The object in the JSON file ``path``; unreadable, an ArtifactError naming it, what it holds and the fix."""
     try:
         content: dict[str, Any] = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:

@@ -207,8 +207,11 @@ def check_rows(rows: int, where: str, what: str, limit: int, counted: str = "") 
 
 def read_each(paths: list[Path], ctx: ReadContext, count: Callable[[Path], int],
               read_one: Callable[[Path, int, int], tuple[SourceEpisode, RawTable]], what: str, noun: str) -> ReadResult:
-    """Read files (or folders) of messages, one episode each by ``read_one(path, k, messages of the earlier ones)``; refused
-    before reading when ``count`` finds more than ``ctx.max_rows`` messages. A damaged one (a ``what``: ROS bag) exits 3."""
+    """Read logs of messages, one episode each by ``read_one(path, k, messages of the earlier logs)``.
+
+    Refused before reading when ``count`` finds more than ``ctx.max_rows`` messages; a damaged log (a ``what``, such as
+    ROS bag) is an InvalidInputError naming it.
+    """
     counts = [_guarded(path, what, noun, functools.partial(count, path)) for path in paths]
     check_rows(sum(counts), ", ".join(str(p) for p in paths), "messages", ctx.max_rows)
     episodes: list[SourceEpisode] = []
@@ -228,9 +231,9 @@ def _guarded(path: Path, what: str, noun: str, read: Callable[[], R]) -> R:
         return read()
     except MidleError:
         raise
-    except Exception as exc:  # noqa: BLE001 - the mcap and rosbags readers signal a damaged file with many exception types
-        problem = f"{type(exc).__name__}: {exc}"
-        raise InvalidInputError(f"{path}: not a readable {what} ({problem}); the {noun} is truncated or damaged") from None
+    except Exception as exc:  # noqa: BLE001 - the mcap and rosbags readers signal damage with many exception types
+        reason = f"not a readable {what} ({type(exc).__name__}: {exc}); the {noun} is truncated or damaged"
+        raise InvalidInputError(f"{path}: {reason}") from None
 
 
 def parse_numbers(cells: list[Any]) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,7 @@ from midle_cli.model.sequences import Sequences, pad_episodes
 from midle_cli.model.train import SHARED, START_FORMS, EpochRecord, Scores, TrainConfig, episode_theta_errors, evaluate, score, train
 
 __all__ = [
-    "FORMS", "SHARED", "START_FORMS", "EpochRecord", "FPhi", "FPhiBase", "Form", "ModelConfig", "ModelEnsemble", "RecurrentForm",
-    "Scores", "Sequences", "TrainConfig", "build_model", "chooses", "episode_theta_errors", "evaluate", "fit_form", "fit_members",
-    "form_of", "pad_episodes", "score", "spread", "train",
+    "FORMS", "SHARED", "START_FORMS", "EpochRecord", "FPhi", "FPhiBase", "Form", "ModelConfig", "ModelEnsemble",
+    "RecurrentForm", "Scores", "Sequences", "TrainConfig", "build_model", "chooses", "episode_theta_errors", "evaluate",
+    "fit_form", "fit_members", "form_of", "pad_episodes", "score", "spread", "train",
 ]

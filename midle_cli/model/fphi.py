@@ -169,7 +169,7 @@ class FPhiBase(nn.Module):
         raise NotImplementedError
 
     def repeat_state(self, state: Any, k: int) -> Any:
-        """The state with each episode repeated k times (episode-major), for a planner's sampled candidates (its ``repeat``)."""
+        """The state with each episode repeated k times (episode-major), for a planner's sampled candidates."""
         return state.repeat(k)
 
     def gains(self) -> Tensor | None:

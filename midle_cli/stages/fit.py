@@ -96,7 +96,8 @@ def _parent_model(store: Store, ref: str, task: Task, cfg: FitConfig) -> tuple[A
         )
     check_same_task(task, TaskRecord.from_json(meta["task"], f"model {parent.id}"), f"--init-from {parent.id}", shape_only=True,
                     fix="start from a model of a task of the same sizes and theta bounds")
-    wanted = dataclasses.replace(cfg, arch=model.cfg.arch) if cfg.chooses_form else cfg  # auto fine-tunes the parent's form
+    # auto fine-tunes the parent's form
+    wanted = dataclasses.replace(cfg, arch=model.cfg.arch) if cfg.chooses_form else cfg
     _check_parent(parent.id, model.cfg, model_config(task, wanted), wanted)
     for k in range(model.size):  # a form that reads the task follows these demos' task, whose constants may differ from the parent's
         model.member(k).use_task(task)

@@ -298,7 +298,7 @@ class Task:
 
     # ---- the robot ------------------------------------------------------------------
     def robot_reward(self, theta: Tensor, state: TaskState, u: Tensor, u_h: Tensor) -> Tensor:
-        """r_R for one step: (E,); a teaching task's, -||theta - theta*||^2 - ||u - uH||^2 (assistance tasks reward their own)."""
+        """r_R for one step (E,): -||theta - theta*||^2 - ||u - uH||^2 (teaching; assistance tasks have their own)."""
         return -(theta - self.tensor(self.theta_star)).square().sum(-1) - (u - u_h).square().sum(-1)
 
     def task_cost(self, state: TaskState, u: Tensor) -> Tensor:

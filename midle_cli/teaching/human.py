@@ -236,7 +236,8 @@ model has one), or f_phi's own recurrence from its fitted start."""
 def check_belief(belief: str) -> None:
     """A UsageError unless teach.belief names one of BELIEFS."""
     if belief not in BELIEFS:
-        raise UsageError(f"teach.belief must be one of {', '.join(BELIEFS)}, got '{belief}'; fix: --set teach.belief=filter")
+        known = ", ".join(BELIEFS)
+        raise UsageError(f"teach.belief must be one of {known}, got '{belief}'; fix: --set teach.belief=filter")
 
 
 def filters(belief: str | None) -> bool:

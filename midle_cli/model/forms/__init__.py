@@ -107,7 +107,8 @@ def fit_form(arch: str) -> Form | None:
     if chooses(arch):
         return None
     if arch not in FORMS:
-        raise UsageError(f"fit.arch must be one of {AUTO}, {', '.join(FORMS)}, got '{arch}'; fix: --set fit.arch=transformer")
+        known = ", ".join(FORMS)
+        raise UsageError(f"fit.arch must be one of {AUTO}, {known}, got '{arch}'; fix: --set fit.arch=transformer")
     return FORMS[arch]
 
 
