@@ -170,7 +170,7 @@ class FPhiBase(nn.Module):
 
     def repeat_state(self, state: Any, k: int) -> Any:
         """The state with each episode repeated k times (episode-major), for a planner's sampled candidates."""
-        raise NotImplementedError
+        return state.repeat(k)
 
     def gains(self) -> Tensor | None:
         """The fitted step along the evidence per theta entry (d,) where the form has one (negative: it runs against it); else None."""
