@@ -105,10 +105,12 @@ def test_auto_publishes_the_chosen_form_with_every_candidates_row(auto_store: Pa
     for row in block["candidates"]:
         assert row["start"] == ("episode" if FORMS[row["form"]].recurrent else "shared")
         assert row["read_by"] == ("command filter" if FORMS[row["form"]].filterable else "f_phi's start")
-        assert math.isfinite(row["heldout_loglik"]) and row["fit_seconds"] >= 0 and row["theta_error"] >= 0
+        assert math.isfinite(row["heldout_loglik"]) and row["theta_error"] >= 0
     best = max(block["candidates"], key=lambda r: r["heldout_loglik"])
     assert block["chosen"] == best["form"]
     assert art.manifest["config"]["fit"]["arch"] == "auto"
+    assert set(art.manifest["measured"]["fit_seconds"]) == set(CANDIDATES)  # wall times beside the files, not in model.json
+    assert all(s >= 0 for s in art.manifest["measured"]["fit_seconds"].values())
 
 
 def test_an_auto_models_id_follows_its_candidates_and_not_when_a_form_is_given(auto_store: Path) -> None:
@@ -192,3 +194,16 @@ def test_the_report_shows_every_candidate_and_the_reason_for_the_choice(auto_sto
     assert "chosen from the data (fit.arch = auto)" in page and meta["selection"]["reason"] in page
     for row in meta["selection"]["candidates"]:
         assert f"| {row['form']} |" in page
+
+
+def test_two_runs_of_one_auto_fit_write_byte_identical_files(tmp_path: Path) -> None:
+    """Wall times live in the manifest's `measured`: the model's files, and so every id made from them, repeat exactly."""
+    made = []
+    for k in range(2):
+        store = tmp_path / f"store{k}"
+        run_json("simulate", "--episodes", "6", "--steps", "6", "--store", str(store))
+        fit = run_json("fit", "--epochs", "1", "--set", "fit.arch=auto", "--set", "fit.response_episodes=0", "--store", str(store))
+        art = Store(store).load("model", fit["artifact"]["id"])
+        made.append({f["path"]: f["sha256"] for f in art.manifest["files"]} | {"id": art.id})
+        assert set(art.manifest["measured"]["fit_seconds"]) == set(CANDIDATES)
+    assert made[0] == made[1]

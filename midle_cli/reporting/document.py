@@ -130,13 +130,13 @@ def _selection(selection: dict[str, Any] | None) -> list[Block]:
     """fit.arch=auto's candidates: each one's held-out score as the robot reads theta^, and the choice with its reason."""
     if not selection:
         return []
-    rows: list[tuple[str, ...]] = [("form", "start", "held-out log-lik. per command", "read by", "theta error", "fit s",
+    rows: list[tuple[str, ...]] = [("form", "start", "held-out log-lik. per command", "read by", "theta error",
                                     "step against the evidence")]
     for r in selection["candidates"]:
         if "left_out" in r:
-            rows.append((r["form"], r["start"], "left out", r["left_out"], "—", "—", "—"))
+            rows.append((r["form"], r["start"], "left out", r["left_out"], "—", "—"))
             continue
-        rows.append((r["form"], r["start"], fmt(r["heldout_loglik"]), r["read_by"], fmt(r["theta_error"]), fmt(r["fit_seconds"]),
+        rows.append((r["form"], r["start"], fmt(r["heldout_loglik"]), r["read_by"], fmt(r["theta_error"]),
                      ", ".join(r["gain_against_evidence"]) or "none"))
     return [Block("text", f"f_phi's form was chosen from the data (fit.arch = auto): {selection['reason']}."),
             Block("table", rows=tuple(rows))]

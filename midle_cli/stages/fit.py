@@ -171,8 +171,9 @@ def run(
                                 f"{len(train_idx)} is too few; fix: give demos of at least 3 episodes or --set fit.start=shared")
     train_seq, val_seq = seq.select(torch.tensor(train_idx)), seq.select(torch.tensor(val_idx))
     tcfg = TrainConfig(epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, patience=cfg.patience, seed=cfg.seed, start=cfg.start)
+    seconds: dict[str, float] = {}  # each candidate's wall time: differs run to run, so kept out of model.json and every id
     if cfg.chooses_form:
-        (model, curve, best, members), selection = _select(cfg, task, seq, source, train_seq, val_seq, tcfg, progress)
+        (model, curve, best, members), selection = _select(cfg, task, seq, source, train_seq, val_seq, tcfg, progress, seconds)
     else:
         (model, curve, best, members), selection = _fit_model(cfg, task, model, train_seq, val_seq, tcfg, progress), None
     with torch_threads(1):  # like training: small batched tensors, whose hand-offs to a second thread cost more than they share
@@ -198,7 +199,8 @@ def run(
     with store.writer(KIND, aid) as folder:
         model_io.write(folder, model, meta, curve, validation)
         art, _ = store.publish(
-            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force
+            folder, kind=KIND, id=aid, stage=STAGE, config=config, inputs=inputs, seed=cfg.seed, summary=summary, force=force,
+            measured={"fit_seconds": seconds} if seconds else None,
         )
     return StageResult(art, False, summary)
 
@@ -232,9 +234,12 @@ Fitted = tuple[FPhi, list[Any], int, "dict[str, Any] | None"]
 
 def _select(
     cfg: FitConfig, task: Task, seq: Sequences, source: str, train_seq: Sequences, val_seq: Sequences, tcfg: TrainConfig,
-    progress: Progress | None,
+    progress: Progress | None, seconds: dict[str, float],
 ) -> tuple[Fitted, dict[str, Any]]:
-    """fit.arch=auto: fit every candidate that applies, score each on the held-out episodes as the robot reads theta^, keep the best."""
+    """fit.arch=auto: fit every candidate that applies, score each on the held-out episodes as the robot reads theta^, keep the best.
+
+    Each candidate's fit time goes into ``seconds`` (the manifest's ``measured``), not into the selection block.
+    """
     rows: list[dict[str, Any]] = []
     fits: list[Fitted | None] = []
     per = cfg.epochs * cfg.ensemble
@@ -251,13 +256,13 @@ def _select(
             if progress else None
         began = time.perf_counter()
         fitted = _fit_model(c, task, None, train_seq, val_seq, dataclasses.replace(tcfg, start=c.start), shown)
-        seconds = time.perf_counter() - began
+        seconds[name] = round(time.perf_counter() - began, 2)
         model = fitted[0]
         with torch_threads(1):
             scored = heldout_score(model, task, val_seq, command_filter(task, model, _start_block(model, task)))
             _, (theta_error, _), _ = evaluate(model, task, val_seq)
         rows.append(row | {"heldout_loglik": scored.loglik, "read_by": scored.read_by, "best_epoch": fitted[2],
-                           "fit_seconds": round(seconds, 2), "theta_error": None if math.isnan(theta_error) else theta_error,
+                           "theta_error": None if math.isnan(theta_error) else theta_error,
                            "gain_against_evidence": negative_gains(model, task.layout.names)})
         fits.append(fitted)
     if all(f is None for f in fits):
