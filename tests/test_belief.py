@@ -20,6 +20,7 @@ from midle_cli.errors import ArtifactError
 from midle_cli.learners import Learner, learner_config
 from midle_cli.model import ModelConfig, ModelEnsemble, build_model
 from midle_cli.model.belief import CommandFilter, command_filter
+from midle_cli.model.forms.rule import EDGE
 from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
 from midle_cli.rollout import RandomCorrection, rollout
 from midle_cli.stages.baseline_robots import baseline_robot
@@ -76,6 +77,40 @@ def test_the_update_is_the_gaussian_posterior_of_the_linearised_command() -> Non
     assert torch.allclose(got.theta[:, 0], post_mean, rtol=1e-5, atol=1e-7)
     assert torch.allclose(got.cov[:, 0, 0], post_var, rtol=1e-5)
     assert bool((got.cov[:, 0, 0] < prior_var).all())
+
+
+def test_on_the_arm_each_episodes_jacobians_are_its_own_by_finite_differences() -> None:
+    """Robot arm (four theta entries, three commands, three episodes): the slope J of u* and the covariance F Sigma F' of the
+    prediction against central differences, one entry of one episode moved at a time."""
+    task = TASKS["robot-arm"]()
+    model = exact_model(task)
+    filt = CommandFilter(task, model, spread_std(task))
+    traj, _ = demo_rollout(task, 3, 2, seed=4)
+    state, u_h, next_state = step_at(traj, 0)
+    b = filt.begin(3)
+    b = b._replace(theta=b.theta + torch.tensor([[0.0, 0.0, 0.0, 0.0], [-0.05, 0.03, 0.02, -0.03], [0.05, 0.03, -0.04, 0.02]]))
+    _, J, _ = filt._measure(b.theta, state)
+    features = model.features(state.x, u_h, next_state.x, state.goal)
+    slope, F = torch.zeros(3, task.m, 4, dtype=torch.float64), torch.zeros(3, 4, 4, dtype=torch.float64)
+    for e in range(3):
+        for j in range(4):
+            up, down = b.theta.clone(), b.theta.clone()
+            up[e, j] += 1e-6
+            down[e, j] -= 1e-6
+            slope[:, :, j] += ((mean_command(task, up, state) - mean_command(task, down, state)) / 2e-6) * (torch.arange(3) == e)[:, None]
+            up[e, j] += 1e-2 - 1e-6  # f_phi's state is float32: a wider step
+            down[e, j] -= 1e-2 - 1e-6
+            moved = [model.advance(model.state_at(b.state, th), features)[0] for th in (up, down)]
+            F[e, :, j] = (moved[0] - moved[1])[e] / 2e-2
+    assert torch.allclose(J, slope, rtol=1e-5, atol=1e-8)
+    cov = torch.diag_embed(torch.tensor([0.01, 0.02, 0.03, 0.04], dtype=torch.float64)).expand(3, -1, -1)
+    predicted = filt.predict(b._replace(cov=cov), state, u_h, next_state)
+    low, high = torch.tensor(task.layout.low, dtype=torch.float64), torch.tensor(task.layout.high, dtype=torch.float64)
+    held = torch.minimum(predicted.theta - low, high - predicted.theta) <= 1.5 * EDGE * (high - low)
+    assert 0 < int(held.sum()) < held.numel() - 1  # this step takes one entry to its bound: both kinds of row are checked
+    F = torch.where(held[..., None], torch.eye(4, dtype=torch.float64), F)
+    got = predicted.cov
+    assert torch.allclose(got, F @ cov @ F.transpose(1, 2), rtol=1e-3, atol=1e-6)
 
 
 def test_an_entry_held_at_its_bound_keeps_its_variance() -> None:

@@ -258,3 +258,62 @@ def test_rollouts_of_a_planner_record_its_corrections(tmp_path: Path) -> None:
     data = demos_io.read(Path(_midle("simulate", "--policy", oracle, "--episodes", "3", "--seed", "5", *s)["artifact"]["path"]))
     correction = np.asarray(data.frames["assist.action"]) - np.asarray(data.frames["action"])
     assert data.episodes["policy"] == [oracle] * 3 and np.abs(correction).max() > 1e-3
+
+
+def _counting(planner: Planner) -> list[bool]:
+    """Record, for each predicted return the planner computes, whether it carries a graph (a step is taken from it)."""
+    calls: list[bool] = []
+    original = planner.predicted_return
+
+    def counted(*args: object) -> torch.Tensor:
+        calls.append(torch.is_grad_enabled())
+        return original(*args)  # type: ignore[arg-type]
+
+    planner.predicted_return = counted  # type: ignore[method-assign]
+    return calls
+
+
+def test_warm_started_steps_run_warm_iterations_from_the_shifted_plan_and_an_episodes_first_step_runs_iterations() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
+    settings = PlannerSettings(horizon=3, iterations=5, warm_iterations=2)
+    planner = Planner(task, TrueModel(task, learner), settings, alpha=0.5)
+    calls = _counting(planner)
+    robot = PlanningRobot(planner, ls)
+    robot.act(0, state, u_h, ls.theta)
+    assert calls == [True] * 5 + [False]  # the last iterate is scored alone: no backward is taken from it
+    first, calls[:] = robot._z, []
+    assert first is not None
+    a = robot.act(1, state, u_h, ls.theta)
+    assert calls == [True] * 2 + [False]
+    # the same as a plain two-iteration search from the first plan shifted by one step
+    alone = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=3, iterations=2), alpha=0.5)
+    shifted = torch.cat([first[:, 1:], torch.zeros_like(first[:, :1])], dim=1)
+    assert torch.equal(a, task.action_bound * alone.plan(ls, state, u_h, shifted)[:, 0])
+
+
+@pytest.mark.parametrize("method", ["adam", "cem"])
+def test_a_search_stops_once_no_plan_improves_by_the_tolerance_and_never_returns_a_worse_plan(method: str) -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
+    planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=3, iterations=20, method=method, samples=8, elites=2,
+                                                                      tolerance=0.5), alpha=0.5)
+    calls = _counting(planner)
+    start = torch.zeros(2, 3, task.m, dtype=f64)
+    plan = planner.plan(ls, state, u_h, start)
+    assert len(calls) == 2  # an iteration gains far less than half the return: the second one stops the search
+    with torch.no_grad():
+        assert bool((planner.predicted_return(ls, state, u_h, plan) >= planner.predicted_return(ls, state, u_h, start)).all())
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [("warm_iterations", -1, r"teach.mpc.warm_iterations must be >= 0"),
+                                                        ("tolerance", 1.0, r"teach.mpc.tolerance must be in \[0, 1\)")])
+def test_warm_iterations_and_tolerance_out_of_range_are_usage_errors(key: str, value: float, message: str) -> None:
+    with pytest.raises(UsageError, match=message):
+        PlannerSettings(**{key: value}).validate()  # type: ignore[arg-type]
+
+
+def test_warm_iterations_and_tolerance_at_their_defaults_keep_recorded_settings_and_ids() -> None:
+    from midle_cli.identity import recorded
+
+    assert set(recorded(PlannerSettings())) == {"horizon", "iterations", "method", "step_size", "samples", "elites", "effort_weight",
+                                               "discount", "warm_start", "seed"}
+    assert recorded(PlannerSettings(warm_iterations=1, tolerance=0.01))["warm_iterations"] == 1

@@ -202,3 +202,27 @@ def test_an_oracle_cannot_be_served(live_store: LiveStore, cli: Any) -> None:
         load_policy(Store(live_store.root), live_store.oracle)
     result = cli("serve", "--policy", live_store.oracle, "--store", str(live_store.root))
     assert result.exit_code == 2 and "is an oracle" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_served_planner_runs_the_serving_warm_iterations_unless_its_policy_or_the_request_says_otherwise(live_store: LiveStore) -> None:
+    import dataclasses
+
+    from midle_cli.serve.robot import SERVE_WARM_ITERATIONS, serving
+
+    store = Store(live_store.root)
+    mpc, ppo = load_policy(store, live_store.mpc), load_policy(store, live_store.ppo)
+    assert "warm_iterations" not in mpc.info["mpc"]  # the policy sets none
+    served = serving(mpc, None)
+    assert Session(served, Hello("p"), "s").robot.planner.settings.warm_iterations == SERVE_WARM_ITERATIONS  # type: ignore[attr-defined]
+    assert served.info["mpc"] == {**mpc.info["mpc"], "warm_iterations": SERVE_WARM_ITERATIONS}
+    assert serving(mpc, 3).info["mpc"]["warm_iterations"] == 3
+    assert serving(mpc, 0) is mpc and serving(ppo, None) is ppo and serving(ppo, 3) is ppo
+    own = dataclasses.replace(mpc, info={**mpc.info, "mpc": {**mpc.info["mpc"], "warm_iterations": 2}})
+    assert serving(own, None).info["mpc"]["warm_iterations"] == 2 and serving(own, 4).info["mpc"]["warm_iterations"] == 4
+
+
+def test_negative_warm_iterations_are_a_usage_error() -> None:
+    from midle_cli.serve.service import ServeRequest
+
+    with pytest.raises(UsageError, match=r"--warm-iterations must be >= 0 \(0: the policy's own teach.mpc\), got -1"):
+        ServeRequest(warm_iterations=-1).check()

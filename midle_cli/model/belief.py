@@ -81,24 +81,28 @@ class CommandFilter:
 
     def _measure(self, theta: Tensor, state: TaskState) -> tuple[Tensor, Tensor, Tensor]:
         """u*(theta) (E, m), its Jacobian J (E, m, d) and the command's precision H = 2 beta (R + B'PB) (E, m, m) at theta."""
+        m = self.task.m
         with torch.enable_grad():
-            at = theta.detach().clone().requires_grad_(True)
-            model = self.task.human_model(at, state)
+            at = theta.detach().repeat_interleave(m, 0).requires_grad_(True)  # m copies of each episode: one backward gives J
+            copies = TaskState(*(v.repeat_interleave(m, 0) for v in state))
+            model = self.task.human_model(at, copies)
             if model.log_weights.shape[-1] != 1:
                 raise ValueError(f"task {self.task.name}'s human is a mixture of {model.log_weights.shape[-1]} components; the command "
                                  "filter measures one")
             sol = lq.solve(model.lq)
-            u_star = lq.optimal_action(model.lq, sol, state.x[:, None, :])[:, 0]
-            J = _jacobian(u_star, at)
-        return u_star.detach(), J, 2.0 * self.task.beta * sol.S[:, 0].detach()
+            u_star = lq.optimal_action(model.lq, sol, copies.x[:, None, :])[:, 0]
+            J = _jacobian(u_star, at, m)
+        return u_star[::m].detach(), J, 2.0 * self.task.beta * sol.S[::m, 0].detach()
 
     def predict(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """The belief about theta_{t+1} after the step (x_t, uH_t, x_{t+1}) (the EKF's prediction through f_phi)."""
-        features = self.model.features(state.x, u_h, next_state.x, state.goal)
+        d = b.theta.shape[-1]
+        features = self.model.features(state.x, u_h, next_state.x, state.goal).repeat_interleave(d, 0)
         with torch.enable_grad():
-            theta = b.theta.detach().clone().requires_grad_(True)
-            nxt, moved = self.model.advance(self.model.state_at(b.state, theta), features)
-            F = _jacobian(nxt.double(), theta)  # (E, d, d)
+            theta = b.theta.detach().repeat_interleave(d, 0).requires_grad_(True)  # d copies of each episode: one backward gives F
+            nxt, moved = self.model.advance(self.model.state_at(self.model.repeat_state(b.state, d), theta), features)
+            F = _jacobian(nxt.double(), theta, d)  # (E, d, d)
+        nxt, moved = nxt[::d], RuleState(moved.z[::d])
         # an entry f_phi holds at its bound has a zero row in F; passing it straight through keeps its variance, so that later
         # commands can still move it once f_phi lets it go
         low, high = self.model.low.double(), self.model.high.double()
@@ -112,10 +116,15 @@ class CommandFilter:
         return self.predict(self.condition(b, state, u_h), state, u_h, next_state)
 
 
-def _jacobian(y: Tensor, x: Tensor) -> Tensor:
-    """Per-episode Jacobians dy_e/dx_e (E, k, d) of y (E, k) in x (E, d), episodes independent: one backward pass per output."""
-    rows = [torch.autograd.grad(y[:, i].sum(), x, retain_graph=True, allow_unused=True)[0] for i in range(y.shape[1])]
-    return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], dim=1).detach()
+def _jacobian(y: Tensor, x: Tensor, k: int) -> Tensor:
+    """Per-episode Jacobians dy_e/dx_e (E, k, d) of y (E k, k) in x (E k, d), whose rows are k copies of each episode's (episode-major).
+
+    Copy i of an episode is differentiated in output i alone, so one backward pass gives every row: a pass per output costs
+    the same again each time for the few episodes of a live session, and the rows are computed as they would be alone.
+    """
+    E = x.shape[0] // k
+    (grad,) = torch.autograd.grad(y, x, grad_outputs=torch.eye(k, dtype=y.dtype).repeat(E, 1), allow_unused=True)
+    return (torch.zeros_like(x) if grad is None else grad).reshape(E, k, -1).detach()
 
 
 def command_filter(task: Task, model: FPhi, meta: dict[str, object]) -> CommandFilter | None:

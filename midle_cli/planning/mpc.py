@@ -22,13 +22,14 @@ planned at once; episodes never mix, so a batch plans as each episode would alon
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from midle_cli.errors import UsageError
+from midle_cli.identity import counts
 from midle_cli.tasks import Task, TaskState
 from midle_cli.teaching.human import HumanModel
 
@@ -59,12 +60,16 @@ class PlannerSettings:
     """Start each step's optimisation from the previous plan, shifted by one step."""
     seed: int = 0
     """Seed of cem's sampling."""
+    warm_iterations: int = field(default=0, metadata=counts(lambda c: c.warm_iterations != 0))
+    """Iterations of a step that starts from the previous plan (0: as many as iterations); an episode's first step runs iterations."""
+    tolerance: float = field(default=0.0, metadata=counts(lambda c: c.tolerance != 0.0))
+    """Stop a step's search once an iteration raises no episode's best return by more than this share of it (0: never stop early)."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid setting, its valid range and a fix."""
         if self.method not in METHODS:
             raise UsageError(f"teach.mpc.method must be one of {', '.join(METHODS)}, got '{self.method}'; fix: --set teach.mpc.method=adam")
-        for key, low in (("horizon", 0), ("iterations", 1), ("samples", 2), ("elites", 2), ("seed", 0)):
+        for key, low in (("horizon", 0), ("iterations", 1), ("samples", 2), ("elites", 2), ("seed", 0), ("warm_iterations", 0)):
             if getattr(self, key) < low:
                 raise UsageError(f"teach.mpc.{key} must be >= {low}, got {getattr(self, key)}; "
                                  f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
@@ -72,7 +77,8 @@ class PlannerSettings:
             raise UsageError(f"teach.mpc.elites ({self.elites}) must be <= teach.mpc.samples ({self.samples}); "
                              f"fix: --set teach.mpc.elites={PlannerSettings().elites}")
         for key, ok, rng in (("step_size", self.step_size > 0, "> 0"), ("effort_weight", self.effort_weight >= 0, ">= 0"),
-                             ("discount", 0 < self.discount <= 1, "in (0, 1]")):
+                             ("discount", 0 < self.discount <= 1, "in (0, 1]"),
+                             ("tolerance", 0 <= self.tolerance < 1, "in [0, 1)")):
             if not ok:
                 raise UsageError(f"teach.mpc.{key} must be {rng}, got {getattr(self, key)}; "
                                  f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
@@ -105,22 +111,31 @@ class Planner:
                 u_h = self.model.command(s, state)
         return total
 
-    def plan(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor) -> Tensor:
-        """The best plan found (E, H, m) in [-1, 1], starting the search from ``start`` (E, H, m)."""
+    def plan(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor, iterations: int | None = None) -> Tensor:
+        """The best plan found (E, H, m) in [-1, 1], starting the search from ``start`` (E, H, m), in ``iterations`` (default: the settings')."""
+        iterations = self.settings.iterations if iterations is None else iterations
         if self.settings.method == "cem":
-            return self._cem(s, state, u_h, start)
-        return self._adam(s, state, u_h, start)
+            return self._cem(s, state, u_h, start, iterations)
+        return self._adam(s, state, u_h, start, iterations)
 
-    def _adam(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor) -> Tensor:
+    def _settled(self, gain: Tensor, best_j: Tensor) -> bool:
+        """Whether an iteration that raised each episode's best return by ``gain`` (E,) leaves every plan settled (teach.mpc.tolerance)."""
+        return self.settings.tolerance > 0 and bool((gain <= self.settings.tolerance * best_j.abs()).all())
+
+    def _adam(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor, iterations: int) -> Tensor:
         z = start.clone().requires_grad_(True)
         opt = torch.optim.Adam([z], lr=self.settings.step_size)
         best, best_j = start.clone(), torch.full((start.shape[0],), -torch.inf, dtype=torch.float64)
-        for _ in range(self.settings.iterations + 1):
-            with torch.enable_grad():
-                j = self.predicted_return(s, state, u_h, z)
+        for i in range(iterations + 1):
+            last = i == iterations  # the last iterate is scored, never stepped from: no graph, no backward
+            with torch.set_grad_enabled(not last):
+                j = self.predicted_return(s, state, u_h, z.detach() if last else z)
             better = j.detach() > best_j  # keep each episode's best iterate: Adam may overshoot
+            gain = torch.where(better, j.detach() - best_j, torch.zeros_like(best_j))
             best = torch.where(better[:, None, None], z.detach(), best)
             best_j = torch.where(better, j.detach(), best_j)
+            if last or (i > 0 and self._settled(gain, best_j)):
+                break
             opt.zero_grad()
             (-j.sum()).backward()
             opt.step()
@@ -128,14 +143,14 @@ class Planner:
                 z.clamp_(-1.0, 1.0)
         return best
 
-    def _cem(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor) -> Tensor:
+    def _cem(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor, iterations: int) -> Tensor:
         cfg = self.settings
         E, H, m = start.shape
         N = cfg.samples
         s_n, state_n, u_h_n = self.model.repeat(s, N), TaskState(*(v.repeat_interleave(N, 0) for v in state)), u_h.repeat_interleave(N, 0)
         mean, std = start.clone(), torch.full_like(start, 0.5)
         best, best_j = start.clone(), torch.full((E,), -torch.inf, dtype=torch.float64)
-        for _ in range(cfg.iterations):
+        for i in range(iterations):
             noise = torch.randn(E, N, H, m, generator=self.generator, dtype=start.dtype)
             z = (mean[:, None] + std[:, None] * noise).clamp(-1.0, 1.0)
             z[:, 0] = mean  # the current mean is always a candidate
@@ -146,8 +161,11 @@ class Planner:
             mean, std = elite.mean(1), elite.std(1) + 1e-3
             top_j = j.gather(1, top[:, :1])[:, 0]
             improve = top_j > best_j
+            gain = torch.where(improve, top_j - best_j, torch.zeros_like(best_j))
             best = torch.where(improve[:, None, None], elite[:, 0], best)
             best_j = torch.where(improve, top_j, best_j)
+            if i > 0 and self._settled(gain, best_j):
+                break
         return best
 
 
@@ -173,8 +191,9 @@ class PlanningRobot:
             self.plan_seconds.append(0.0)
             return torch.zeros_like(u_h)
         began = time.perf_counter()
+        warm = self._z is not None and cfg.warm_start and cfg.warm_iterations > 0  # a shifted plan is near its optimum already
         start = self._start(u_h.shape[0], task.m)
-        self._z = self.planner.plan(self.s, state, u_h, start)
+        self._z = self.planner.plan(self.s, state, u_h, start, cfg.warm_iterations if warm else cfg.iterations)
         self.plan_seconds.append(time.perf_counter() - began)
         return task.action_bound * self._z[:, 0].to(torch.float64)
 

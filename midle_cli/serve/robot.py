@@ -9,6 +9,7 @@ refused.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,22 @@ def load_policy(store: Store, ref: str | None) -> LivePolicy:
     task = TaskRecord.from_json(info.get("task") or {}, f"policy {art.id}").build()
     model = store.load("model", info["model"]).path if baseline.reads_f_phi else None
     return LivePolicy(art, info, task, model)
+
+
+SERVE_WARM_ITERATIONS = 1
+"""Iterations of a served planner's warm-started steps where its policy set none (``midle serve --warm-iterations``). The plan
+shifted from the previous step is within 0.3 % of its 30-iteration optimum's predicted return on most steps of the arm, so one
+iteration is what a step of task.dt can pay for; docs/live.md gives the Active Teach AUC this costs in evaluate."""
+
+
+def serving(policy: LivePolicy, warm_iterations: int | None) -> LivePolicy:
+    """The policy as served: a planner runs ``warm_iterations`` per warm-started step (None: its own teach.mpc.warm_iterations,
+    else SERVE_WARM_ITERATIONS; 0: its settings as they are, as evaluate runs them); a PPO policy is unchanged."""
+    mpc = policy.info.get("mpc")
+    if policy.planner != "mpc" or not isinstance(mpc, dict) or warm_iterations == 0:
+        return policy
+    count = warm_iterations or mpc.get("warm_iterations") or SERVE_WARM_ITERATIONS
+    return dataclasses.replace(policy, info={**policy.info, "mpc": {**mpc, "warm_iterations": count}})
 
 
 def robot(policy: LivePolicy, theta0: Tensor, seed: int) -> Robot:

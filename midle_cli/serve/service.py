@@ -43,6 +43,7 @@ class ServeRequest:
     max_message_bytes: int = MAX_MESSAGE_BYTES
     participant: str = "ros2"  # the ROS 2 session's participant and condition
     condition: str = ""
+    warm_iterations: int | None = None  # a planner's iterations per warm-started step (None: serve's default; 0: the policy's)
 
     def check(self) -> None:
         """A UsageError for settings that cannot go together or are out of range."""
@@ -52,6 +53,8 @@ class ServeRequest:
             raise UsageError(f"--port must be 0 to 65535 (0: any free port), got {self.port}")
         if self.max_sessions is not None and self.max_sessions < 1:
             raise UsageError(f"--max-sessions must be >= 1, got {self.max_sessions}; fix: leave it out to serve until stopped")
+        if self.warm_iterations is not None and self.warm_iterations < 0:
+            raise UsageError(f"--warm-iterations must be >= 0 (0: the policy's own teach.mpc), got {self.warm_iterations}")
         if not 256 <= self.max_message_bytes <= 2**24:
             raise UsageError(f"--max-message-bytes must be 256 to {2**24}, got {self.max_message_bytes}")
 
@@ -99,7 +102,7 @@ def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], 
     recovered = recover(store)
     torch.set_num_threads(1)  # each step is small: one thread is fastest, and leaves the other cores to other sessions
     with store.holding():
-        policy = live_robot.load_policy(store, request.policy)
+        policy = live_robot.serving(live_robot.load_policy(store, request.policy), request.warm_iterations)
         for art in [policy.artifact] + ([store.load("model", policy.info["model"])] if policy.model else []):
             store.hold(art)
         warm_up(policy)

@@ -91,21 +91,25 @@ class Session:
         return {**description(self.policy), "type": "ready", "session": self.id, "theta_0": self.theta0[0].tolist(),
                 "teaching": self.teaching}
 
-    def handle(self, message: Message) -> dict[str, Any]:
-        """The reply to one message of this session (a ProtocolError for one it cannot take)."""
+    def handle(self, message: Message, received: float | None = None) -> dict[str, Any]:
+        """The reply to one message of this session (a ProtocolError for one it cannot take); ``received``: as for step."""
         if self.closed:
             raise ProtocolError("bad_state", f"session {self.id} is over; fix: send hello to begin a new one")
         if isinstance(message, Step):
-            return self.step(message)
+            return self.step(message, received)
         if isinstance(message, End):
             return self.end(message.x)
         if isinstance(message, Control):
             return self.control(message.kind)
         raise ProtocolError("bad_state", f"session {self.id} is open; fix: end it before a new hello")
 
-    def step(self, s: Step) -> dict[str, Any]:
-        """The robot's correction for step t, after the previous frame was completed with x_t."""
-        arrived, began, cpu = self.clock(), time.perf_counter(), time.thread_time()
+    def step(self, s: Step, received: float | None = None) -> dict[str, Any]:
+        """The robot's correction for step t, after the previous frame was completed with x_t.
+
+        ``received`` (time.perf_counter) is when the transport read the step: compute_ms counts from there, so a wait for the
+        server's worker is part of it.
+        """
+        arrived, began, cpu = self.clock(), time.perf_counter() if received is None else received, time.thread_time()
         if s.t != self.t:
             raise ProtocolError("bad_state", f"step t={s.t} out of order: session {self.id} expects t={self.t}")
         late = self.last_reply is not None and not self.paused and arrived - self.last_reply > WATCHDOG_DTS * self.task.dt

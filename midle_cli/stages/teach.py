@@ -19,7 +19,7 @@ from midle_cli.artifacts.task_record import TaskRecord, check_same_task
 from midle_cli.config import TeachConfig, resolve_stage
 from midle_cli.draws import Draws
 from midle_cli.errors import InvalidInputError, UsageError
-from midle_cli.identity import counted
+from midle_cli.identity import counted, recorded
 from midle_cli.learners import Learner, LearnerConfig
 from midle_cli.model import FPhi
 from midle_cli.planning import Planner, PlannerSettings, PlanningRobot
@@ -163,7 +163,7 @@ def run(
                 ppo, curve, warm = _train(cfg, task, human, f_phi, progress)
     if ppo is None:  # a planner (teach.planner = mpc, or the whole-episode plan the Oracle's choice kept)
         kind = planner_kind("mpc")
-        info["mpc"] = dataclasses.asdict(mpc)  # a planner stores its settings alone: it plans when evaluated
+        info["mpc"] = recorded(mpc)  # a planner stores its settings alone (those that count): it plans when evaluated
         summary = {"task": task.name, "baseline": cfg.baseline, "planner": kind.planner, "horizon": mpc.horizon}
     else:
         returns = [float(e["r"]) for e in ppo.ep_info_buffer] if ppo.ep_info_buffer else []
@@ -231,7 +231,7 @@ def _best_oracle(
     not_planned = None
     try:
         planner = Planner(task, human, whole, cfg.alpha)
-        candidates.append(Candidate({"planner": "mpc", "mpc": dataclasses.asdict(whole)},
+        candidates.append(Candidate({"planner": "mpc", "mpc": recorded(whole)},
                                     lambda theta0: PlanningRobot(planner, human.begin(theta0))))
     except UsageError as e:  # e.g. adam through a learner whose step has no usable derivative
         not_planned = str(e)
