@@ -1,14 +1,18 @@
 """Live serving's speed: the server's compute per step, measured by loopback clients of a `midle serve` process.
 
-Three figures of issue 33 on the robot arm (task.dt 0.2 s): one person at a time with a PPO
+The figures of issue 33 on the robot arm (task.dt 0.2 s): one person at a time with a PPO
 policy that tracks theta with the command filter (target p99 <= 5 ms), eight people at once
-at 5 Hz (target p99 <= 50 ms on 2 cores), and one person with today's planner (default
-teach.mpc settings through f_phi). ``compute_ms`` is what the server reports per step: from the
-step's arrival to its reply, the belief update and the correction (under load, the wait for
-the interpreter too); ``round_trip_ms`` is the client's, loopback and encoding included; every
-step counts (the server pays its first calls before it serves). The
-machine's load average is recorded beside them: on shared cores the figures are only
-comparable with numbers measured right before or after.
+at 5 Hz (target p99 <= 50 ms on 2 cores), and one person with the planner through f_phi
+(target p99 <= 50 ms), as served (its warm-started steps run ``midle serve``'s default
+--warm-iterations) and with every step running the policy's teach.mpc iterations (today's
+planner, --warm-iterations 0). The price of the served planner in teaching: Active Teach's
+theta-error AUC in `midle evaluate` with the policy's settings and with the serving
+warm_iterations, on the same model and seeds (target: within 1.05x). ``compute_ms`` is what
+the server reports per step: from the step's arrival at the server to its reply, the belief
+update and the correction (under load, the wait for the worker and the interpreter too);
+``round_trip_ms`` is the client's, loopback and encoding included; every step counts (the
+server pays its first calls before it serves). The machine's load average is recorded beside
+them: on shared cores the figures are only comparable with numbers measured right before or after.
 """
 
 from __future__ import annotations
@@ -44,11 +48,14 @@ def _midle(argv: list[str], store: Path) -> dict[str, Any]:
     return dict(json.loads(done.stdout))
 
 
+AUC_SEEDS = 4  # evaluate's seeds (of 10 episodes) for the planners' AUC: today's planner costs seconds a step
+
+
 @contextmanager
-def _server(store: Path, policy: str) -> Iterator[str]:
+def _server(store: Path, policy: str, *options: str) -> Iterator[str]:
     """A `midle serve` process on a free loopback port (its own interpreter, as a lab runs it); yields its URL."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "midle_cli", "serve", "--policy", policy, "--port", "0", "--store", str(store)],
+    proc = subprocess.Popen([sys.executable, "-m", "midle_cli", "serve", "--policy", policy, "--port", "0", "--store", str(store), *options],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stderr is not None
     line = proc.stderr.readline()
@@ -153,8 +160,41 @@ def _timed_session(session: Any, steps: int) -> dict[str, float]:
             "live_ppo_filter_act_cpu_ms_p50": float(np.median(spent["act"][1:]))}  # process, pays for first calls
 
 
+def _planners(store: Path, policy: str) -> dict[str, Any]:
+    """One person with the planner as served (its warm-started steps' default iterations), then with the policy's own."""
+    out: dict[str, Any] = {}
+    for key, options, steps in (("live_planner", (), 40), ("live_planner_full", ("--warm-iterations", "0"), 6)):
+        with _server(store, policy, *options) as url:
+            planned = _sessions(url, 1, seed=0, realtime=False, steps=steps)
+        out |= _percentiles(f"{key}_compute_ms", planned[0].compute_ms)
+        out |= _percentiles(f"{key}_cpu_ms", planned[0].cpu_ms)
+        out |= _percentiles(f"{key}_warm_compute_ms", planned[0].compute_ms[1:])  # a session's first step has no plan to start from
+        out |= _percentiles(f"{key}_warm_cpu_ms", planned[0].cpu_ms[1:])
+        out[f"{key}_steps"] = len(planned[0].compute_ms)
+        print(f"live: {key}: {out}", file=sys.stderr, flush=True)
+    return out
+
+
+def _planner_auc(store: Path, policy: str) -> dict[str, Any]:
+    """Active Teach's theta-error AUC in evaluate (same model and seeds) with today's planner and with the served one."""
+    from midle_cli.serve.robot import SERVE_WARM_ITERATIONS
+
+    served = _midle(["teach", "--baseline", "active-teach", "--planner", "mpc", "--set",
+                     f"teach.mpc.warm_iterations={SERVE_WARM_ITERATIONS}"], store)["artifact"]["id"]
+    out: dict[str, Any] = {"live_planner_auc_seeds": AUC_SEEDS, "live_planner_auc_warm_iterations": SERVE_WARM_ITERATIONS}
+    for key, ref in (("full", policy), ("served", served)):
+        began = time.perf_counter()
+        done = _midle(["evaluate", "--policy", ref, "--seeds", str(AUC_SEEDS), "--episodes", "10"], store)
+        out[f"live_planner_auc_{key}"] = done["active-teach"]["theta_error_auc"]
+        out[f"live_planner_evaluate_{key}_s"] = time.perf_counter() - began
+        out["live_planner_auc_passive"] = done["passive-learn"]["theta_error_auc"]
+    out["live_planner_auc_ratio"] = out["live_planner_auc_served"] / out["live_planner_auc_full"]
+    print(f"live: planners' AUC: {out}", file=sys.stderr, flush=True)
+    return out
+
+
 def live() -> dict[str, Any]:
-    """The three figures, each from a fresh server process on the same store."""
+    """The figures, each from a fresh server process on the same store, and the planners' AUC."""
     from midle_cli.tasks.robot_arm import RobotArm
 
     out: dict[str, Any] = {"live_load_avg_start": os.getloadavg()[0]}
@@ -177,11 +217,8 @@ def live() -> dict[str, Any]:
         out |= _percentiles("live_eight_ppo_cpu_ms", np.concatenate([s.cpu_ms for s in eight]))
         out["live_eight_ppo_steps_per_s"] = sum(len(s.compute_ms) for s in eight) / wall
         print(f"live: eight at once: {out}", file=sys.stderr, flush=True)
-        with _server(store, ids["mpc"]) as url:
-            planned = _sessions(url, 1, seed=0, realtime=False, steps=12)
-        out |= _percentiles("live_planner_compute_ms", planned[0].compute_ms)
-        out |= _percentiles("live_planner_cpu_ms", planned[0].cpu_ms)
-        out["live_planner_steps"] = len(planned[0].compute_ms)
+        out |= _planners(store, ids["mpc"])
+        out |= _planner_auc(store, ids["mpc"])
     out["live_load_avg_end"] = os.getloadavg()[0]
     out["live_cores"] = os.cpu_count() or 0
     return out

@@ -387,6 +387,40 @@ def startup_table(results: dict[str, Any]) -> list[str]:
                       f"{m.get('threads')} threads ({m.get('processor')})."]
 
 
+LIVE = [  # (results.json key stem of `make bench`'s live benchmark, what is served, target of server compute p99 in ms)
+    ("live_ppo_filter", "one person, PPO robot tracking theta with the command filter", 5.0),
+    ("live_eight_ppo", "eight people at once at 5 Hz, PPO + filter", 50.0),
+    ("live_planner", "one person, planner through f_phi as served (every step of a session)", 50.0),
+    ("live_planner_warm", "the same session's warm-started steps (all but the first)", 50.0),
+    ("live_planner_full", "one person, planner with the policy's teach.mpc on every step (--warm-iterations 0)", 50.0),
+]
+
+
+def live_table(results: dict[str, Any]) -> list[str]:
+    """`midle serve`'s compute per step (wall and the server thread's CPU), against issue 33's targets, and the planners' AUC."""
+    if "live_ppo_filter_compute_ms_p99" not in results:
+        return [f"not measured: run `make bench` ({BENCH.name}, its live benchmark)"]
+
+    def ms(stem: str, part: str) -> str:
+        return num(results.get(f"{stem}_{part}"))
+
+    out = [row(["served", "compute p50 ms", "compute p99 ms", "CPU p50 ms", "CPU p99 ms", "target p99 ms", "held"]), row(["---"] * 7)]
+    for stem, what, target in LIVE:
+        p99 = results.get(f"{stem}_compute_ms_p99")
+        out.append(row([what, ms(stem, "compute_ms_p50"), ms(stem, "compute_ms_p99"), ms(stem, "cpu_ms_p50"), ms(stem, "cpu_ms_p99"),
+                        num(target), "n/a" if p99 is None else ("yes" if p99 <= target else "no")]))
+    parts = (results.get("live_ppo_filter_observe_cpu_ms_p50"), results.get("live_ppo_filter_act_cpu_ms_p50"))
+    out += ["", f"The PPO step's parts in CPU time (p50): the command filter's update {num(parts[0])} ms, the network {num(parts[1])} ms."]
+    if "live_planner_auc_ratio" in results:
+        r = results
+        out += [f"Active Teach's theta-error AUC in `midle evaluate` ({r['live_planner_auc_seeds']} seeds of 10 episodes, same model): "
+                f"today's planner {num(r['live_planner_auc_full'])}, the served one ({r['live_planner_auc_warm_iterations']} iteration(s) "
+                f"per warm-started step) {num(r['live_planner_auc_served'])}, {num(r['live_planner_auc_ratio'])}x (target <= 1.05x); "
+                f"Passive Learn {num(r['live_planner_auc_passive'])}."]
+    return out + [f"Load average {num(results.get('live_load_avg_start'), 2)} to {num(results.get('live_load_avg_end'), 2)} on "
+                  f"{results.get('live_cores')} cores: on shared cores wall times are only comparable with figures measured beside them."]
+
+
 def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str], Path] = recording, paper: Path = PAPER) -> dict[str, str]:
     """Every table's text by marker name, from the recordings of the study's chains, the benchmark results and the settings."""
     study = pipeline.load(study_path)
@@ -408,6 +442,7 @@ def tables(study_path: Path = STUDY, bench: Path = BENCH, record: Callable[[str]
         "speed": speed_table(results) if results else unmeasured,
         "stages": stage_table(results) if results else unmeasured,
         "startup": startup_table(results) if results else unmeasured,
+        "live": live_table(results) if results else unmeasured,
         "paper": paper_table(paper),
         **settings_table.tables(),
     }

@@ -2,12 +2,9 @@
 
 The hub holds the served policy, the run's session logs and the count of sessions; a
 ``Conversation`` is one connection's exchange (hello opens a session, the session takes the
-rest), the same for every transport. The sessions' compute runs in one worker thread, off the event
-loop, so reading and writing frames goes on while a step is computed; each connection's messages
-are answered in order, and steps of several connections in the order they came. One worker, not
-one per connection: a step is a few hundred small torch calls, each letting go of the interpreter
-lock, and threads that take it from one another at every call made eight people's steps ten
-times their CPU time on two cores. Binding anything but a loopback address needs a token, which a WebSocket
+rest), the same for every transport. A session's compute runs in a worker thread, so one slow
+step (a planner) does not hold up the other connections' messages; each connection's messages
+are answered in order. Binding anything but a loopback address needs a token, which a WebSocket
 client sends as ``Authorization: Bearer TOKEN`` in its handshake; without it the handshake is
 answered 401 and no message is read.
 """
@@ -20,7 +17,6 @@ import ipaddress
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from http import HTTPStatus
 from pathlib import Path
 from typing import IO, Any
@@ -47,7 +43,6 @@ class Hub:
         self.run = RunFolder(store.root)
         self.ended = 0
         self.done = threading.Event()  # set once max_sessions sessions have ended
-        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="midle-serve")  # every session's compute (module docstring)
         self._lock = threading.Lock()
 
     def open(self, hello: Hello) -> Session:
@@ -69,7 +64,6 @@ class Hub:
 
     def release(self) -> Path:
         """End the run (its lock is let go); returns its folder, for publication."""
-        self.worker.shutdown(wait=True)
         self.run.release()
         return self.run.path
 
@@ -157,7 +151,6 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
             return None
         return connection.respond(HTTPStatus.UNAUTHORIZED, "unauthorized: missing or wrong token (Authorization: Bearer TOKEN)\n")
 
-    loop = asyncio.get_running_loop()
     finished = asyncio.Event()  # set once max_sessions have ended and the reply that ended the last one has gone out
 
     async def handler(ws: ServerConnection) -> None:
@@ -172,14 +165,14 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
                         await ws.send(encode(talk.session.watchdog(), binary=binary))  # in the encoding the client speaks
                     continue
                 binary, received = isinstance(raw, bytes), time.perf_counter()
-                reply = await loop.run_in_executor(hub.worker, talk.answer, raw, received)
+                reply = await asyncio.to_thread(talk.answer, raw, received)  # compute_ms counts the wait for a thread
                 await ws.send(encode(reply, binary=binary))
                 if hub.done.is_set():
                     finished.set()
         except ConnectionClosed:
             pass
         finally:
-            await loop.run_in_executor(hub.worker, talk.hangup)
+            await asyncio.to_thread(talk.hangup)
             if hub.done.is_set():
                 finished.set()
 
