@@ -61,7 +61,7 @@ STAGES: dict[str, dict[str, str]] = {
               "planner": PAPER, "mpc": OURS, "warm_start": OURS, "warm_start_episodes": OURS, "warm_start_epochs": OURS,
               "warm_start_std": OURS, "belief": OURS, "oracle_seeds": OURS},
     "teach.mpc": {"horizon": OURS, "iterations": OURS, "method": OURS, "step_size": OURS, "samples": OURS, "elites": OURS,
-                  "effort_weight": OURS, "discount": OURS, "warm_start": OURS, "seed": OURS},
+                  "effort_weight": OURS, "discount": OURS, "warm_start": OURS, "seed": OURS, "warm_iterations": OURS, "tolerance": OURS},
     "evaluate": {"task": OURS, "learner": OURS, "seeds": OURS, "seed": OURS, "episodes": OURS, "alpha": PAPER, "physics": OURS,
                  "random_scale": OURS, "people": OURS, "streams": OURS, "backend": OURS, "scheduler": OURS, "workers": OURS,
                  "connect_timeout": OURS},

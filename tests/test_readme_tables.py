@@ -29,6 +29,7 @@ TABLES = {  # every generated table and the one file that holds it
     "docs/performance.md": ["speed", "stages", "startup"],
     "docs/configuration.md": ["settings-stages", "settings-tasks", "settings-learners"],
     "docs/learners.md": ["zoo", "likelihood-sweep"],
+    "docs/live.md": ["live"],
 }
 
 
