@@ -75,8 +75,8 @@ class Conversation:
         self.hub = hub
         self.session: Session | None = None
 
-    def answer(self, raw: bytes | str) -> dict[str, Any]:
-        """The reply to one raw message (an ``error`` reply for a bad one)."""
+    def answer(self, raw: bytes | str, received: float | None = None) -> dict[str, Any]:
+        """The reply to one raw message (an ``error`` reply for a bad one); ``received``: when it was read (Session.step)."""
         session = self.session
         try:
             message = parse(decode(raw, self.hub.limit), self.hub.dims)
@@ -89,7 +89,7 @@ class Conversation:
                 return self.session.ready()
             if session is None or session.closed:
                 raise ProtocolError("bad_state", "no session is open; fix: send hello first")
-            return session.handle(message)
+            return session.handle(message, received)
         except ProtocolError as exc:
             return exc.reply()
         except Exception as exc:  # noqa: BLE001 - a store or log that fails ends this session, never the server
@@ -164,8 +164,8 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
                     if talk.session is not None and talk.watchdog_in() == 0.0:
                         await ws.send(encode(talk.session.watchdog(), binary=binary))  # in the encoding the client speaks
                     continue
-                binary = isinstance(raw, bytes)
-                reply = await asyncio.to_thread(talk.answer, raw)
+                binary, received = isinstance(raw, bytes), time.perf_counter()
+                reply = await asyncio.to_thread(talk.answer, raw, received)  # compute_ms counts the wait for a thread
                 await ws.send(encode(reply, binary=binary))
                 if hub.done.is_set():
                     finished.set()
