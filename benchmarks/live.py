@@ -81,6 +81,11 @@ def _percentiles(prefix: str, values: np.ndarray) -> dict[str, float]:
             f"{prefix}_max": float(values.max())}
 
 
+def _cpu(prefix: str, values: np.ndarray) -> dict[str, float]:
+    """The mean of the server's per-step CPU times: each is counted in scheduler ticks, so only their mean is a cost per step."""
+    return {f"{prefix}_mean": float(values.mean())}
+
+
 def _together(url: str, people: int, seed: int, dt: float) -> tuple[list[Any], float]:
     """``people`` participants at once, each in real time (one step per task.dt), once every session is open (a hello
     builds its robot: it is not timed), participant i's steps a share i / people of dt after the first's, as people who
@@ -131,17 +136,18 @@ def _timed_session(session: Any, steps: int) -> dict[str, float]:
 
     from midle_cli.learners import Learner, learner_config
     from midle_cli.serve.protocol import Step
+    from midle_cli.serve.session import thread_cpu_s
 
     spent: dict[str, list[float]] = {"observe": [], "act": []}
     for name in spent:
         original = getattr(session.robot, name)
 
         def timed(*args: Any, _f: Callable[..., Any] = original, _n: str = name) -> Any:
-            began = time.thread_time()  # CPU time: what the part costs, however busy the cores are
+            began = thread_cpu_s()  # CPU time: what the part costs, however busy the cores are
             try:
                 return _f(*args)
             finally:
-                spent[_n].append(1000.0 * (time.thread_time() - began))
+                spent[_n].append(1000.0 * (thread_cpu_s() - began))
 
         setattr(session.robot, name, timed)
     task = session.task
@@ -156,8 +162,8 @@ def _timed_session(session: Any, steps: int) -> dict[str, float]:
         next_state = task.advance(state, task.next_state(state, u))
         ls = learner.update(ls, state, u_h, u, next_state.x)
         state = next_state
-    return {"live_ppo_filter_observe_cpu_ms_p50": float(np.median(spent["observe"][1:])),  # the first call of each, in this
-            "live_ppo_filter_act_cpu_ms_p50": float(np.median(spent["act"][1:]))}  # process, pays for first calls
+    return {"live_ppo_filter_observe_cpu_ms_mean": float(np.mean(spent["observe"][1:])),  # the first call of each, in this
+            "live_ppo_filter_act_cpu_ms_mean": float(np.mean(spent["act"][1:]))}  # process, pays for first calls
 
 
 def _planners(store: Path, policy: str) -> dict[str, Any]:
@@ -167,9 +173,9 @@ def _planners(store: Path, policy: str) -> dict[str, Any]:
         with _server(store, policy, *options) as url:
             planned = _sessions(url, 1, seed=0, realtime=False, steps=steps)
         out |= _percentiles(f"{key}_compute_ms", planned[0].compute_ms)
-        out |= _percentiles(f"{key}_cpu_ms", planned[0].cpu_ms)
+        out |= _cpu(f"{key}_cpu_ms", planned[0].cpu_ms)
         out |= _percentiles(f"{key}_warm_compute_ms", planned[0].compute_ms[1:])  # a session's first step has no plan to start from
-        out |= _percentiles(f"{key}_warm_cpu_ms", planned[0].cpu_ms[1:])
+        out |= _cpu(f"{key}_warm_cpu_ms", planned[0].cpu_ms[1:])
         out[f"{key}_steps"] = len(planned[0].compute_ms)
         print(f"live: {key}: {out}", file=sys.stderr, flush=True)
     return out
@@ -206,7 +212,7 @@ def live() -> dict[str, Any]:
             one = _sessions(url, 5, seed=0, realtime=False)
         out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms for s in one]))
         out |= _percentiles("live_ppo_filter_round_trip_ms", np.concatenate([s.round_trip_ms for s in one]))
-        out |= _percentiles("live_ppo_filter_cpu_ms", np.concatenate([s.cpu_ms for s in one]))
+        out |= _cpu("live_ppo_filter_cpu_ms", np.concatenate([s.cpu_ms for s in one]))
         out["live_ppo_filter_steps"] = sum(len(s.compute_ms) for s in one)
         out |= _breakdown(store, ids["ppo"])
         print(f"live: one person, PPO + filter: {out}", file=sys.stderr, flush=True)
@@ -214,7 +220,7 @@ def live() -> dict[str, Any]:
             eight, wall = _together(url, 8, seed=100, dt=RobotArm().dt)
         out |= _percentiles("live_eight_ppo_compute_ms", np.concatenate([s.compute_ms for s in eight]))
         out |= _percentiles("live_eight_ppo_round_trip_ms", np.concatenate([s.round_trip_ms for s in eight]))
-        out |= _percentiles("live_eight_ppo_cpu_ms", np.concatenate([s.cpu_ms for s in eight]))
+        out |= _cpu("live_eight_ppo_cpu_ms", np.concatenate([s.cpu_ms for s in eight]))
         out["live_eight_ppo_steps_per_s"] = sum(len(s.compute_ms) for s in eight) / wall
         print(f"live: eight at once: {out}", file=sys.stderr, flush=True)
         out |= _planners(store, ids["mpc"])

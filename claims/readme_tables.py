@@ -456,13 +456,15 @@ def live_table(results: dict[str, Any]) -> list[str]:
     def ms(stem: str, part: str) -> str:
         return num(results.get(f"{stem}_{part}"))
 
-    out = [row(["served", "compute p50 ms", "compute p99 ms", "CPU p50 ms", "CPU p99 ms", "target p99 ms", "held"]), row(["---"] * 7)]
+    out = [row(["served", "compute p50 ms", "compute p99 ms", "CPU mean ms", "target p99 ms", "held"]), row(["---"] * 6)]
     for stem, what, target in LIVE:
         p99 = results.get(f"{stem}_compute_ms_p99")
-        out.append(row([what, ms(stem, "compute_ms_p50"), ms(stem, "compute_ms_p99"), ms(stem, "cpu_ms_p50"), ms(stem, "cpu_ms_p99"),
-                        num(target), "n/a" if p99 is None else ("yes" if p99 <= target else "no")]))
-    parts = (results.get("live_ppo_filter_observe_cpu_ms_p50"), results.get("live_ppo_filter_act_cpu_ms_p50"))
-    out += ["", f"The PPO step's parts in CPU time (p50): the command filter's update {num(parts[0])} ms, the network {num(parts[1])} ms."]
+        out.append(row([what, ms(stem, "compute_ms_p50"), ms(stem, "compute_ms_p99"), ms(stem, "cpu_ms_mean"), num(target),
+                        "n/a" if p99 is None else ("yes" if p99 <= target else "no")]))
+    parts = (results.get("live_ppo_filter_observe_cpu_ms_mean"), results.get("live_ppo_filter_act_cpu_ms_mean"))
+    out += ["", f"The PPO step's parts in CPU time (mean): the command filter's update {num(parts[0])} ms (its update on the "
+            f"command runs after the reply, the move through f_phi before it), the network {num(parts[1])} ms. CPU times are "
+            "counted in scheduler ticks (`cpu_ms` in the protocol): only means are costs."]
     if "live_planner_auc_ratio" in results:
         r = results
         out += [f"Active Teach's theta-error AUC in `midle evaluate` ({r['live_planner_auc_seeds']} seeds of 10 episodes, same model): "

@@ -30,7 +30,11 @@ class Robot(Protocol):
         ...
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        """What the robot sees of the step it took part in."""
+        """What the robot sees of the step it took part in.
+
+        A robot whose belief reads the command before the step's next state may also have ``heed(state, u_h)``: the part of
+        observe that needs no x_{t+1}, which a live server runs between steps (observe then skips it).
+        """
         ...
 
     def belief(self) -> Tensor | None:

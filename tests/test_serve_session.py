@@ -226,3 +226,37 @@ def test_negative_warm_iterations_are_a_usage_error() -> None:
 
     with pytest.raises(UsageError, match=r"--warm-iterations must be >= 0 \(0: the policy's own teach.mpc\), got -1"):
         ServeRequest(warm_iterations=-1).check()
+
+
+
+def _filter(s: Session) -> Any:
+    """The command filter inside a session's robot (a PPO robot's model of the human, or a planner's)."""
+    human = getattr(s.robot, "human", None) or s.robot.planner.model  # type: ignore[attr-defined]
+    return human.belief
+
+
+def test_settling_between_steps_leaves_every_answer_as_it_was(live_store: LiveStore) -> None:
+    """The filter's update on a step's command, run by settle after the reply, gives the same answers as a session whose
+    steps do it themselves; the step after a settle does not do it again, and a settle that fails leaves it to the step."""
+    for policy in (live_store.ppo, live_store.mpc):
+        plain, settled = session(live_store, policy=policy), session(live_store, policy=policy)
+        conditioned: list[str] = []
+        filt = _filter(settled)
+        update = filt.condition
+        filt.condition = lambda *a, _f=update, _c=conditioned: (_c.append("x"), _f(*a))[1]
+        for t in range(6):
+            x, u = 0.4 - 0.05 * t, 0.1 + 0.02 * t
+            a, b = step(plain, t, x, u), step(settled, t, x, u)
+            for key in ("theta_hat", "theta_std", "u_r"):
+                assert np.array_equal(a[key], b[key]), (policy, t, key)
+            before = len(conditioned)
+            settled.settle()
+            settled.settle()  # a second settle has nothing left to do
+            assert len(conditioned) == before + 1 and settled.settled
+        assert len(conditioned) == 6 and not plain.settled
+        step(settled, 6)
+        filt.condition = lambda *a: (_ for _ in ()).throw(RuntimeError("singular"))
+        settled.settle()  # fails quietly: the robot is as it was, and the next step does the update itself
+        with pytest.raises(ProtocolError, match="RuntimeError: singular") as caught:
+            step(settled, 7)
+        assert caught.value.code == "robot_failed" and settled.closed

@@ -36,16 +36,33 @@ from midle_cli.model.sequences import Sequences
 from midle_cli.tasks import Task, TaskState
 
 
+class Motion(NamedTuple):
+    """A move through f_phi whose effect on the covariance is still to come (CommandFilter.spread)."""
+
+    theta: Tensor  # theta+ (E, d), where the move began
+    state: RuleState  # f_phi's state there
+    features: Tensor  # the step's features (E, f)
+
+    def repeat(self, k: int) -> Motion:
+        """Each episode's move repeated k times (episode-major)."""
+        return Motion(self.theta.repeat_interleave(k, 0), self.state.repeat(k), self.features.repeat_interleave(k, 0))
+
+
 class Belief(NamedTuple):
-    """theta^_t (E, d), its covariance Sigma_t (E, d, d) and f_phi's own state (z_t)."""
+    """theta^_t (E, d), its covariance Sigma_t (E, d, d) and f_phi's own state (z_t).
+
+    After ``move`` the covariance is still the one before the move (Sigma+), and ``motion`` holds what ``spread`` needs.
+    """
 
     theta: Tensor
     cov: Tensor
     state: RuleState
+    motion: Motion | None = None
 
     def repeat(self, k: int) -> Belief:
         """Each episode's belief repeated k times (episode-major)."""
-        return Belief(self.theta.repeat_interleave(k, 0), self.cov.repeat_interleave(k, 0), self.state.repeat(k))
+        motion = None if self.motion is None else self.motion.repeat(k)
+        return Belief(self.theta.repeat_interleave(k, 0), self.cov.repeat_interleave(k, 0), self.state.repeat(k), motion)
 
 
 class CommandFilter:
@@ -68,6 +85,7 @@ class CommandFilter:
 
     def condition(self, b: Belief, state: TaskState, u_h: Tensor) -> Belief:
         """The belief after seeing the command uH_t (E, m) at ``state`` (the EKF's update)."""
+        b = self.spread(b)
         u_star, J, H = self._measure(b.theta, state)
         # The gain form inverts only the innovation's covariance: Sigma may be singular (an entry held at its bound).
         gain = torch.linalg.solve(torch.linalg.inv(H) + J @ b.cov @ J.transpose(1, 2), J @ b.cov).transpose(1, 2)  # (E, d, m)
@@ -96,20 +114,33 @@ class CommandFilter:
 
     def predict(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """The belief about theta_{t+1} after the step (x_t, uH_t, x_{t+1}) (the EKF's prediction through f_phi)."""
-        d = b.theta.shape[-1]
-        features = self.model.features(state.x, u_h, next_state.x, state.goal).repeat_interleave(d, 0)
+        return self.spread(self.move(b, state, u_h, next_state))
+
+    def move(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
+        """theta^_{t+1} = f_phi(theta+, step_t), the half of predict the robot's next action needs; Sigma's move waits for spread."""
+        b = self.spread(b)
+        features = self.model.features(state.x, u_h, next_state.x, state.goal)
+        with torch.no_grad():
+            nxt, moved = self.model.advance(self.model.state_at(b.state, b.theta), features)
+        return Belief(nxt.double(), b.cov, moved, Motion(b.theta, b.state, features))
+
+    def spread(self, b: Belief) -> Belief:
+        """Sigma_{t+1} = F Sigma+ F' for a pending move, F = d f_phi / d theta at theta+ (no pending move: ``b`` itself)."""
+        if b.motion is None:
+            return b
+        motion, d = b.motion, b.theta.shape[-1]
+        features = motion.features.repeat_interleave(d, 0)
         with torch.enable_grad():
-            theta = b.theta.detach().repeat_interleave(d, 0).requires_grad_(True)  # d copies of each episode: one backward gives F
-            nxt, moved = self.model.advance(self.model.state_at(self.model.repeat_state(b.state, d), theta), features)
+            theta = motion.theta.detach().repeat_interleave(d, 0).requires_grad_(True)  # d copies of each episode: one backward gives F
+            nxt, _ = self.model.advance(self.model.state_at(self.model.repeat_state(motion.state, d), theta), features)
             F = _jacobian(nxt.double(), theta, d)  # (E, d, d)
-        nxt, moved = nxt[::d], RuleState(moved.z[::d])
         # an entry f_phi holds at its bound has a zero row in F; passing it straight through keeps its variance, so that later
         # commands can still move it once f_phi lets it go
         low, high = self.model.low.double(), self.model.high.double()
-        held = ((nxt.double() - low) <= 1.5 * EDGE * (high - low)) | ((high - nxt.double()) <= 1.5 * EDGE * (high - low))
+        held = ((b.theta - low) <= 1.5 * EDGE * (high - low)) | ((high - b.theta) <= 1.5 * EDGE * (high - low))
         F = torch.where(held[..., None], torch.eye(F.shape[-1], dtype=F.dtype).expand_as(F), F)
         cov = F @ b.cov @ F.transpose(1, 2)
-        return Belief(nxt.detach().double(), 0.5 * (cov + cov.transpose(1, 2)), RuleState(moved.z.detach()))
+        return Belief(b.theta, 0.5 * (cov + cov.transpose(1, 2)), b.state)
 
     def observe(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """Condition on uH_t, then move through f_phi: the belief about theta_{t+1} from the steps up to t."""

@@ -207,5 +207,10 @@ class PlanningRobot:
         with torch.no_grad():
             self.s = self.planner.model.observe(self.s, state, u_h, u, next_state)
 
+    def heed(self, state: TaskState, u_h: Tensor) -> None:
+        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
+        with torch.no_grad():
+            self.s = self.planner.model.heed(self.s, state, u_h)
+
     def belief(self) -> Tensor | None:
         return self._belief

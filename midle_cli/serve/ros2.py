@@ -207,6 +207,7 @@ class _Bridge:
         reply = self._ask({"type": "step", "t": session.t if session else 0, "x": self.x, "u_h": u_h})
         if reply.get("type") == "action":
             self._publish(np.asarray(reply["a"]), np.asarray(reply["u"]))
+            self.talk.settle()
 
     def _ask(self, message: dict[str, Any]) -> dict[str, Any]:
         import json

@@ -104,6 +104,12 @@ class Conversation:
                 self.session = None
                 self.hub.closed()
 
+    def settle(self) -> None:
+        """The open session's work left for the time between steps (Session.settle)."""
+        session = self.session
+        if session is not None:
+            session.settle()
+
     def watchdog_in(self) -> float | None:
         """Seconds until the open session's watchdog is due (None: not armed)."""
         due = self.session.watchdog_due() if self.session is not None else None
@@ -153,8 +159,17 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
 
     finished = asyncio.Event()  # set once max_sessions have ended and the reply that ended the last one has gone out
 
+    answering = 0  # steps being computed, every connection's: settling waits until there are none
+    idle = asyncio.Event()
+    idle.set()
+
+    async def settle(talk: Conversation) -> None:
+        await idle.wait()  # a reply someone waits for comes before work that can wait
+        await asyncio.to_thread(talk.settle)
+
     async def handler(ws: ServerConnection) -> None:
-        talk, binary = Conversation(hub), True
+        nonlocal answering
+        talk, binary, settling = Conversation(hub), True, None
         try:
             while True:
                 wait = talk.watchdog_in()
@@ -165,13 +180,25 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
                         await ws.send(encode(talk.session.watchdog(), binary=binary))  # in the encoding the client speaks
                     continue
                 binary, received = isinstance(raw, bytes), time.perf_counter()
-                reply = await asyncio.to_thread(talk.answer, raw, received)  # compute_ms counts the wait for a thread
+                if settling is not None:
+                    settling.cancel()  # not begun: the step does the work itself; begun: the session's lock orders the two
+                answering += 1
+                idle.clear()
+                try:
+                    reply = await asyncio.to_thread(talk.answer, raw, received)  # compute_ms counts the wait for a thread
+                finally:
+                    answering -= 1
+                    if not answering:
+                        idle.set()
                 await ws.send(encode(reply, binary=binary))
+                settling = asyncio.create_task(settle(talk))
                 if hub.done.is_set():
                     finished.set()
         except ConnectionClosed:
             pass
         finally:
+            if settling is not None:
+                settling.cancel()
             await asyncio.to_thread(talk.hangup)
             if hub.done.is_set():
                 finished.set()
@@ -206,6 +233,7 @@ def run_stdio(hub: Hub, stdin: IO[bytes], stdout: IO[str]) -> None:
                     reply = ProtocolError("bad_encoding", "line is not UTF-8 text; fix: JSON lines").reply()
             stdout.write(str(encode(reply, binary=False)) + "\n")
             stdout.flush()
+            talk.settle()
             if hub.done.is_set():
                 break
     finally:

@@ -6,7 +6,10 @@ moves with the person's commands), then asks the robot for its correction a_t at
 correction is clamped to the task's bound; the person's command always passes through: the
 robot only adds, u_t = uH_t + alpha a_t (uR_t = uH_t + a_t). While paused, and for a step that
 comes more than 2 dt after the last reply (the watchdog), the correction applied is zero and the
-frame is marked; the robot still sees the step, so its belief stays current. ``stop`` ends the
+frame is marked; the robot still sees the step, so its belief stays current. Work of a step that
+needs nothing from the next (the command filter's update on uH_t) is left to ``settle``, which
+the transports run after the reply has gone out; a step whose previous one was not settled does
+that work first, so the belief is the same either way. ``stop`` ends the
 session at once; ``end`` ends it with the final state, which completes the last frame. In a
 session whose condition names the no-teaching strategy (a study's control) no correction is ever
 applied, as Passive Learn's robot does, while the robot's belief still follows the person: one
@@ -15,6 +18,8 @@ server runs both arms of a study, and both record theta^_t.
 
 from __future__ import annotations
 
+import resource
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -32,6 +37,17 @@ from midle_cli.teaching.study import NO, parse_condition
 
 WATCHDOG_DTS = 2.0
 """A step later than this many control periods after the last reply gets no correction (the watchdog)."""
+
+
+def thread_cpu_s() -> float:
+    """CPU seconds of the calling thread, at the kernel's accounting resolution (a scheduler tick, often 4 ms).
+
+    Not ``time.thread_time``: on virtual machines its precise per-thread clock can cost milliseconds a read (measured
+    1.7 ms median after a stretch of work, in a Firecracker VM), more than a served step's whole compute, while this
+    read costs microseconds. Single steps read 0 or a tick; the mean over many steps is the cost per step.
+    """
+    used = resource.getrusage(resource.RUSAGE_THREAD)
+    return used.ru_utime + used.ru_stime
 
 
 def dims(policy: LivePolicy) -> Dims:
@@ -77,6 +93,8 @@ class Session:
         self.start, _ = task.initial(1, torch.Generator().manual_seed(0), demo=False)  # an evaluation start's phase and goal
         self.t, self.paused, self.closed = 0, False, False
         self.pending: Pending | None = None
+        self.settled = True  # the pending step's command is heeded (settle), or there is none
+        self._lock = threading.Lock()  # a step and a settle of this session run one at a time, in whichever thread
         self.began = clock()
         self.last_reply: float | None = None  # when the watchdog's clock last started (a reply, or resume)
         self.notified = False  # the watchdog's notice went out for the current wait
@@ -109,7 +127,11 @@ class Session:
         ``received`` (time.perf_counter) is when the transport read the step: compute_ms counts from there, so a wait for the
         server's worker is part of it.
         """
-        arrived, began, cpu = self.clock(), time.perf_counter() if received is None else received, time.thread_time()
+        with self._lock:
+            return self._step(s, time.perf_counter() if received is None else received)
+
+    def _step(self, s: Step, began: float) -> dict[str, Any]:
+        arrived, cpu = self.clock(), thread_cpu_s()
         if s.t != self.t:
             raise ProtocolError("bad_state", f"step t={s.t} out of order: session {self.id} expects t={self.t}")
         late = self.last_reply is not None and not self.paused and arrived - self.last_reply > WATCHDOG_DTS * self.task.dt
@@ -129,10 +151,10 @@ class Session:
             raise ProtocolError("robot_failed", f"the robot's correction at step {s.t} is not finite; session {self.id} is over")
         applied = a if self.teaching and not (self.paused or late) else torch.zeros_like(a)
         u = u_h + self.policy.alpha * applied
-        self.pending = Pending(state, u_h, u)
+        self.pending, self.settled = Pending(state, u_h, u), False
         u_r, hat = (u_h + applied)[0].numpy(), None if belief is None else belief[0].to(torch.float64).numpy()
         spread = None if std is None else std[0].numpy()
-        compute_ms, cpu_ms = 1000.0 * (time.perf_counter() - began), 1000.0 * (time.thread_time() - cpu)
+        compute_ms, cpu_ms = 1000.0 * (time.perf_counter() - began), 1000.0 * (thread_cpu_s() - cpu)
         reply = {"type": "action", "t": s.t, "u_r": u_r, "u": u[0].numpy(), "a": applied[0].numpy(), "theta_hat": hat,
                  "theta_std": spread, "compute_ms": compute_ms, "cpu_ms": cpu_ms, "watchdog": late, "paused": self.paused}
         self._record({"e": "step", "t": s.t, "x": s.x.tolist(), "goal": state.goal[0].tolist(), "u_h": s.u_h.tolist(),
@@ -143,6 +165,21 @@ class Session:
         self.t += 1
         self.last_reply, self.notified = self.clock(), False
         return reply
+
+    def settle(self) -> None:
+        """Between steps: the robot heeds the last step's command ahead of its next state (its ``heed``, where it has one).
+
+        A failure leaves the robot as it was: the next step's observe does the same work again and reports it.
+        """
+        with self._lock:
+            heed = getattr(self.robot, "heed", None)
+            if self.settled or self.closed or self.pending is None or heed is None:
+                return
+            self.settled = True
+            try:
+                heed(self.pending.state, self.pending.u_h)
+            except Exception:  # noqa: BLE001 - observe repeats the work and reports the failure as robot_failed
+                pass
 
     def _observe(self, x: Tensor) -> TaskState:
         """The state at x_t: the start at t = 0, else the task's next state after the pending step, which the robot observes."""

@@ -28,7 +28,7 @@ from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerState
 from midle_cli.model import FPhi, ModelEnsemble
-from midle_cli.model.belief import Belief, CommandFilter
+from midle_cli.model.belief import Belief, CommandFilter, Motion
 from midle_cli.tasks import Task, TaskState
 
 
@@ -49,6 +49,7 @@ class HumanModel(Protocol):
     def command(self, s: Any, state: TaskState) -> Tensor: ...
     def update(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any: ...
     def observe(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any: ...
+    def heed(self, s: Any, state: TaskState, u_h: Tensor) -> Any: ...
     def sync(self, s: Any, theta: Tensor) -> Any: ...
     def repeat(self, s: Any, k: int) -> Any: ...
 
@@ -86,6 +87,9 @@ class _Base:
 
     def observe(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any:
         return self.update(s, state, u_h, u, next_state)
+
+    def heed(self, s: Any, state: TaskState, u_h: Tensor) -> Any:
+        return s  # only a filter reads the command ahead of the step's next state
 
     def sync(self, s: Any, theta: Tensor) -> Any:
         return s
@@ -133,7 +137,9 @@ class FittedState(NamedTuple):
 
     theta: Tensor  # (E, d)
     state: Any  # the form's state (an ensemble's: every member's)
-    cov: Tensor | None = None  # (E, d, d)
+    cov: Tensor | None = None  # (E, d, d); after a move through f_phi, still the one before it (motion)
+    heeded: bool = False  # theta and cov already conditioned on this step's command (FittedModel.heed)
+    motion: Motion | None = None  # the filter's last move, whose effect on cov is still to come
 
 
 class FittedModel(_Base):
@@ -162,12 +168,23 @@ class FittedModel(_Base):
     def observe(self, s: FittedState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> FittedState:
         if self.belief is None or s.cov is None:
             return self.update(s, state, u_h, u, next_state)
-        b = self.belief.observe(Belief(s.theta, s.cov, s.state), state, u_h, next_state)
-        return FittedState(b.theta, b.state, b.cov)
+        s = self.heed(s, state, u_h)
+        b = self.belief.move(Belief(s.theta, cast(Tensor, s.cov), s.state), state, u_h, next_state)
+        return FittedState(b.theta, b.state, b.cov, motion=b.motion)
+
+    def heed(self, s: FittedState, state: TaskState, u_h: Tensor) -> FittedState:
+        """The filter's work that needs no x_{t+1}: the last move's spread of the covariance, then the update on the command
+        uH_t at ``state``. A live server runs it after its reply to step t, so that step t+1 waits only for the move of
+        theta^ through f_phi; observe does it where it was not done."""
+        if self.belief is None or s.cov is None or s.heeded:
+            return s
+        b = self.belief.condition(Belief(s.theta, s.cov, s.state, s.motion), state, u_h)
+        return FittedState(b.theta, b.state, b.cov, heeded=True)
 
     def repeat(self, s: FittedState, k: int) -> FittedState:
         cov = None if s.cov is None else s.cov.repeat_interleave(k, 0)
-        return FittedState(s.theta.repeat_interleave(k, 0), self.f_phi.repeat_state(s.state, k), cov)
+        motion = None if s.motion is None else s.motion.repeat(k)
+        return FittedState(s.theta.repeat_interleave(k, 0), self.f_phi.repeat_state(s.state, k), cov, s.heeded, motion)
 
 
 class MemberState(NamedTuple):
