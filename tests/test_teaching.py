@@ -144,3 +144,23 @@ def test_the_mdp_scores_each_step_against_that_steps_goal_when_goals_follow_a_cl
         expected = -(e * e * q_star).sum(-1) - task.R * (u_h * u_h).sum(-1)
         assert np.allclose(result.reward.numpy(), expected, atol=1e-12), f"step {t}"
     assert np.allclose(mdp.state.goal.numpy(), np.array(task.goals[1]))  # the clock did move the goal on
+
+
+
+def test_a_networks_deterministic_action_is_predicts_to_the_bit() -> None:
+    """The served and evaluated robots call the PPO network directly; its answers equal SB3's predict, clipped the same."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from midle_cli.teaching.env import spaces
+    from midle_cli.teaching.robots import deterministic
+
+    torch.manual_seed(0)
+    observations, actions = spaces(TASKS["robot-arm"]())
+    network = ActorCriticPolicy(observations, actions, lambda _: 0.0)
+    obs = np.random.default_rng(0).normal(0.0, 3.0, size=(5, observations.shape[0])).astype(np.float32)
+    with torch.no_grad():
+        network.action_net.bias.copy_(torch.tensor([0.8, 1.5, -2.0]))  # two past the bound: the clip is part of the answer
+    expected = network.predict(obs, deterministic=True)[0]
+    got = deterministic(network)(obs)
+    assert got.dtype == expected.dtype and np.array_equal(got, expected)
+    assert (np.abs(expected) == 1.0).any() and (np.abs(expected) < 1.0).any()

@@ -25,7 +25,7 @@ from midle_cli.tasks import Task
 from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, Baseline
 from midle_cli.teaching.human import HumanModel, filters, human_model
 from midle_cli.teaching.robot_kinds import RobotKind, policy_kind
-from midle_cli.teaching.robots import PolicyRobot
+from midle_cli.teaching.robots import PolicyRobot, deterministic
 
 RobotBuilder = Callable[[dict[str, Any], Task, HumanModel, Any], Robot]
 """A robot from (job spec, task, its model of the human, that model's start state)."""
@@ -33,7 +33,7 @@ RobotBuilder = Callable[[dict[str, Any], Task, HumanModel, Any], Robot]
 
 def _ppo_robot(spec: dict[str, Any], task: Task, human: HumanModel, start: Any) -> Robot:
     network = policy_io.read_network(Path(spec["policy"]), spec["info"])
-    return PolicyRobot(task, lambda obs: network.predict(obs, deterministic=True)[0], human, start)
+    return PolicyRobot(task, deterministic(network), human, start)
 
 
 def _planning_robot(spec: dict[str, Any], task: Task, human: HumanModel, start: Any) -> Robot:

@@ -31,7 +31,7 @@ from midle_cli.teaching.human import HumanModel, human_model
 from midle_cli.teaching.mdp import TeachingMDP
 from midle_cli.teaching.oracle_choice import ORACLE_SEED_STRIDE, Candidate, choose
 from midle_cli.teaching.robot_kinds import planner_kind
-from midle_cli.teaching.robots import PolicyRobot
+from midle_cli.teaching.robots import PolicyRobot, deterministic
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
@@ -246,7 +246,8 @@ def _best_oracle(
 
 def _acting(task: Task, ppo: PPO, human: HumanModel) -> Callable[[torch.Tensor], PolicyRobot]:
     """A robot factory running PPO's deterministic policy, its model of the human started at each batch's theta_0."""
-    return lambda theta0: PolicyRobot(task, lambda obs: ppo.predict(obs, deterministic=True)[0], human, human.begin(theta0))
+    act = deterministic(ppo.policy)
+    return lambda theta0: PolicyRobot(task, act, human, human.begin(theta0))
 
 
 def _warm_start(cfg: TeachConfig, task: Task, human: HumanModel, f_phi: FPhi | None, ppo: PPO) -> dict[str, Any]:

@@ -22,6 +22,22 @@ from midle_cli.teaching.mdp import observation
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (E, obs) float32 -> corrections (E, m)
 
 
+def deterministic(network: Any) -> PolicyFn:
+    """A PPO network's mean action, as ``network.predict(obs, deterministic=True)`` returns it, without predict's per-call
+    mode switch and input checks, which cost a served step more than the network itself."""
+    if getattr(network, "squash_output", False):
+        return lambda obs: network.predict(obs, deterministic=True)[0]
+    network.set_training_mode(False)
+    space = network.action_space
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a = network._predict(torch.as_tensor(obs, device=network.device), deterministic=True)
+        return np.clip(a.cpu().numpy().reshape((-1, *space.shape)), space.low, space.high)
+
+    return act
+
+
 class PolicyRobot:
     """A trained policy acting on (x - goal, its model's estimate of theta, uH, time)."""
 
