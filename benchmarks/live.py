@@ -1,7 +1,8 @@
 """Live serving's speed: the server's compute per step, measured by loopback clients of a `midle serve` process.
 
 The figures of issue 33 on the robot arm (task.dt 0.2 s): one person at a time with a PPO
-policy that tracks theta with the command filter (target p99 <= 5 ms), eight people at once
+policy that tracks theta with the command filter, a step per task.dt as a person sends them
+(target p99 <= 5 ms; the server's work that waits for no reply runs between steps), eight people at once
 at 5 Hz (target p99 <= 50 ms on 2 cores), and one person with the planner through f_phi
 (target p99 <= 50 ms), as served (its warm-started steps run ``midle serve``'s default
 --warm-iterations) and with every step running the policy's teach.mpc iterations (today's
@@ -209,7 +210,7 @@ def live() -> dict[str, Any]:
         ids = {key: _midle(argv, store)["artifact"]["id"] for key, argv in ARM_POLICIES}
         print(f"live: store built ({', '.join(f'{k} {v}' for k, v in ids.items())})", file=sys.stderr, flush=True)
         with _server(store, ids["ppo"]) as url:
-            one = _sessions(url, 5, seed=0, realtime=False)
+            one = _sessions(url, 5, seed=0, realtime=True)
         out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms for s in one]))
         out |= _percentiles("live_ppo_filter_round_trip_ms", np.concatenate([s.round_trip_ms for s in one]))
         out |= _cpu("live_ppo_filter_cpu_ms", np.concatenate([s.cpu_ms for s in one]))

@@ -10,13 +10,17 @@ from collections.abc import Generator
 from pathlib import Path
 from typing import Any
 
-import pytest
-import torch
-from live_data import live_base, live_store  # noqa: F401 - the policies the serve tests serve
-from pipeline_data import study_store  # noqa: F401 - the miniature pipeline study shared by the pipeline, gc and cron tests
-from typer.testing import CliRunner, Result
+# scipy's LAPACK on 2 x 2 systems (the tests' DARE references) gains nothing from BLAS threads, and their hand-offs make each
+# call 7x slower on busy cores; set before scipy loads its BLAS, and inherited by the xdist workers
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from midle_cli.cli import app
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from live_data import live_base, live_store  # noqa: F401, E402 - the policies the serve tests serve
+from pipeline_data import study_store  # noqa: F401, E402 - the miniature pipeline study shared by the pipeline, gc and cron tests
+from typer.testing import CliRunner, Result  # noqa: E402
+
+from midle_cli.cli import app  # noqa: E402
 
 # one thread per xdist worker: two workers on two cores, each with two threads, would fight over them
 torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 from typing import Any
 
 import numpy as np
@@ -18,7 +19,7 @@ from midle_cli.serve.drive import play
 from midle_cli.serve.protocol import Hello, ProtocolError, Step, encode
 from midle_cli.serve.robot import load_policy
 from midle_cli.serve.server import Conversation, Hub
-from midle_cli.serve.session import WATCHDOG_DTS, Session
+from midle_cli.serve.session import WATCHDOG_DTS, Session, Turns
 from midle_cli.stages.evaluate import run_job
 
 
@@ -260,3 +261,35 @@ def test_settling_between_steps_leaves_every_answer_as_it_was(live_store: LiveSt
         with pytest.raises(ProtocolError, match="RuntimeError: singular") as caught:
             step(settled, 7)
         assert caught.value.code == "robot_failed" and settled.closed
+
+
+def test_steps_take_turns_and_a_settle_waits_for_every_waiting_step() -> None:
+    """One step runs at a time; once it ends, a step that waits goes before a settle that waited longer."""
+    turns, order = Turns(), []
+    running, release = threading.Event(), threading.Event()
+
+    def first() -> None:
+        with turns.step():
+            running.set()
+            release.wait(10)
+            order.append("first step")
+
+    def then(kind: str) -> None:
+        with turns.step() if kind == "step" else turns.gap():
+            order.append(kind)
+
+    a = threading.Thread(target=first)
+    a.start()
+    assert running.wait(10)
+    gap = threading.Thread(target=then, args=("settle",))
+    gap.start()
+    waiting = threading.Thread(target=then, args=("step",))
+    waiting.start()
+    for _ in range(1000):  # until the second step is queued (no timing: the order below holds however late the threads run)
+        if turns._waiting == 1:
+            break
+        threading.Event().wait(0.01)
+    release.set()
+    for thread in (a, gap, waiting):
+        thread.join(10)
+    assert order == ["first step", "step", "settle"]

@@ -2,9 +2,11 @@
 
 The hub holds the served policy, the run's session logs and the count of sessions; a
 ``Conversation`` is one connection's exchange (hello opens a session, the session takes the
-rest), the same for every transport. A session's compute runs in a worker thread, so one slow
-step (a planner) does not hold up the other connections' messages; each connection's messages
-are answered in order. Binding anything but a loopback address needs a token, which a WebSocket
+rest), the same for every transport. Messages are answered in worker threads, each connection's
+in order; the sessions' steps take turns (``Turns``), each running to its end before the next
+starts, and each session's settle (the work its last step left that no reply waits for) runs in
+the next gap between steps. A planner's slow step holds up the other sessions' steps: serve a
+planner to one person at a time. Binding anything but a loopback address needs a token, which a WebSocket
 client sends as ``Authorization: Bearer TOKEN`` in its handshake; without it the handshake is
 answered 401 and no message is read.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import ipaddress
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -26,7 +29,7 @@ from midle_cli.artifacts.session_log import RunFolder
 from midle_cli.errors import UsageError
 from midle_cli.serve.protocol import MAX_MESSAGE_BYTES, Describe, Hello, ProtocolError, decode, encode, parse
 from midle_cli.serve.robot import LivePolicy
-from midle_cli.serve.session import Session, description, dims
+from midle_cli.serve.session import Session, Turns, description, dims
 
 HARD_CAP = 16 * 2**20
 """Largest WebSocket frame read at all: one up to here but over the message limit is answered too_large and the session goes on;
@@ -44,13 +47,25 @@ class Hub:
         self.ended = 0
         self.done = threading.Event()  # set once max_sessions sessions have ended
         self._lock = threading.Lock()
+        self.turns = Turns()  # every session's compute, in turns
+        self._settles: queue.Queue[Session | None] = queue.Queue()
+        threading.Thread(target=self._settler, name="midle-serve-settle", daemon=True).start()
+
+    def settle_later(self, session: Session) -> None:
+        """Run the session's settle in the next gap between steps (of any session)."""
+        self._settles.put(session)
+
+    def _settler(self) -> None:
+        while (session := self._settles.get()) is not None:
+            with self.turns.gap():
+                session.settle(wait=False)  # its step, if one came meanwhile, does the work itself
 
     def open(self, hello: Hello) -> Session:
         """A new session with its own log and robot."""
         with self._lock:
             sid, log = self.run.new_log()
         try:
-            return Session(self.policy, hello, sid, log, self.clock)
+            return Session(self.policy, hello, sid, log, self.clock, self.turns)
         except BaseException:
             log.close()
             raise
@@ -64,6 +79,7 @@ class Hub:
 
     def release(self) -> Path:
         """End the run (its lock is let go); returns its folder, for publication."""
+        self._settles.put(None)
         self.run.release()
         return self.run.path
 
@@ -105,10 +121,14 @@ class Conversation:
                 self.hub.closed()
 
     def settle(self) -> None:
-        """The open session's work left for the time between steps (Session.settle)."""
-        session = self.session
-        if session is not None:
-            session.settle()
+        """The open session's work left for the time between steps (Session.settle), now."""
+        if self.session is not None:
+            self.session.settle()
+
+    def settle_later(self) -> None:
+        """The open session's work left for the time between steps, in the server's next gap."""
+        if self.session is not None:
+            self.hub.settle_later(self.session)
 
     def watchdog_in(self) -> float | None:
         """Seconds until the open session's watchdog is due (None: not armed)."""
@@ -159,17 +179,8 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
 
     finished = asyncio.Event()  # set once max_sessions have ended and the reply that ended the last one has gone out
 
-    answering = 0  # steps being computed, every connection's: settling waits until there are none
-    idle = asyncio.Event()
-    idle.set()
-
-    async def settle(talk: Conversation) -> None:
-        await idle.wait()  # a reply someone waits for comes before work that can wait
-        await asyncio.to_thread(talk.settle)
-
     async def handler(ws: ServerConnection) -> None:
-        nonlocal answering
-        talk, binary, settling = Conversation(hub), True, None
+        talk, binary = Conversation(hub), True
         try:
             while True:
                 wait = talk.watchdog_in()
@@ -180,25 +191,14 @@ async def _serve_websocket(hub: Hub, host: str, port: int, token: str | None, st
                         await ws.send(encode(talk.session.watchdog(), binary=binary))  # in the encoding the client speaks
                     continue
                 binary, received = isinstance(raw, bytes), time.perf_counter()
-                if settling is not None:
-                    settling.cancel()  # not begun: the step does the work itself; begun: the session's lock orders the two
-                answering += 1
-                idle.clear()
-                try:
-                    reply = await asyncio.to_thread(talk.answer, raw, received)  # compute_ms counts the wait for a thread
-                finally:
-                    answering -= 1
-                    if not answering:
-                        idle.set()
+                reply = await asyncio.to_thread(talk.answer, raw, received)  # compute_ms counts the wait for a thread
                 await ws.send(encode(reply, binary=binary))
-                settling = asyncio.create_task(settle(talk))
+                talk.settle_later()
                 if hub.done.is_set():
                     finished.set()
         except ConnectionClosed:
             pass
         finally:
-            if settling is not None:
-                settling.cancel()
             await asyncio.to_thread(talk.hangup)
             if hub.done.is_set():
                 finished.set()

@@ -21,7 +21,8 @@ from __future__ import annotations
 import resource
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -48,6 +49,48 @@ def thread_cpu_s() -> float:
     """
     used = resource.getrusage(resource.RUSAGE_THREAD)
     return used.ru_utime + used.ru_stime
+
+
+class Turns:
+    """The server's compute taken in turns, one session at a time, every waiting step before any settle.
+
+    Small steps run in threads would wait on one another for the interpreter lock, each as long as all of them; in turns
+    each runs at once to its end, and the work that waits for no reply (settle) takes the gaps between them.
+    """
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._busy, self._waiting = False, 0
+
+    @contextmanager
+    def step(self) -> Iterator[None]:
+        """A step's turn: as soon as the compute running now ends."""
+        with self._cv:
+            self._waiting += 1
+            while self._busy:
+                self._cv.wait()
+            self._waiting, self._busy = self._waiting - 1, True
+        try:
+            yield
+        finally:
+            self._release()
+
+    @contextmanager
+    def gap(self) -> Iterator[None]:
+        """A settle's turn: once no step runs or waits."""
+        with self._cv:
+            while self._busy or self._waiting:
+                self._cv.wait()
+            self._busy = True
+        try:
+            yield
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._cv:
+            self._busy = False
+            self._cv.notify_all()
 
 
 def dims(policy: LivePolicy) -> Dims:
@@ -77,7 +120,7 @@ class Session:
     """A session of one person with a fresh robot of the served policy."""
 
     def __init__(self, policy: LivePolicy, hello: Hello, session_id: str, log: LogWriter | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, turns: Turns | None = None):
         task = policy.task
         self.policy, self.task, self.id, self.log, self.clock = policy, task, session_id, log, clock
         layout = task.layout
@@ -95,6 +138,7 @@ class Session:
         self.pending: Pending | None = None
         self.settled = True  # the pending step's command is heeded (settle), or there is none
         self._lock = threading.Lock()  # a step and a settle of this session run one at a time, in whichever thread
+        self.turns = turns or Turns()  # shared by every session of a server
         self.began = clock()
         self.last_reply: float | None = None  # when the watchdog's clock last started (a reply, or resume)
         self.notified = False  # the watchdog's notice went out for the current wait
@@ -127,8 +171,9 @@ class Session:
         ``received`` (time.perf_counter) is when the transport read the step: compute_ms counts from there, so a wait for the
         server's worker is part of it.
         """
-        with self._lock:
-            return self._step(s, time.perf_counter() if received is None else received)
+        began = time.perf_counter() if received is None else received
+        with self._lock, self.turns.step():
+            return self._step(s, began)
 
     def _step(self, s: Step, began: float) -> dict[str, Any]:
         arrived, cpu = self.clock(), thread_cpu_s()
@@ -166,12 +211,15 @@ class Session:
         self.last_reply, self.notified = self.clock(), False
         return reply
 
-    def settle(self) -> None:
+    def settle(self, wait: bool = True) -> None:
         """Between steps: the robot heeds the last step's command ahead of its next state (its ``heed``, where it has one).
 
-        A failure leaves the robot as it was: the next step's observe does the same work again and reports it.
+        Without ``wait`` a session whose step is running is left alone (that step does the work). A failure leaves the robot
+        as it was: the next step's observe does the same work again and reports it.
         """
-        with self._lock:
+        if not self._lock.acquire(blocking=wait):
+            return
+        try:
             heed = getattr(self.robot, "heed", None)
             if self.settled or self.closed or self.pending is None or heed is None:
                 return
@@ -180,6 +228,8 @@ class Session:
                 heed(self.pending.state, self.pending.u_h)
             except Exception:  # noqa: BLE001 - observe repeats the work and reports the failure as robot_failed
                 pass
+        finally:
+            self._lock.release()
 
     def _observe(self, x: Tensor) -> TaskState:
         """The state at x_t: the start at t = 0, else the task's next state after the pending step, which the robot observes."""
