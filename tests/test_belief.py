@@ -287,6 +287,7 @@ def test_teach_belief_picks_the_robots_belief_and_its_default_keeps_policy_ids(s
     assert bad.exit_code == 2 and "teach.belief must be one of filter, model" in bad.output and "Traceback" not in bad.output
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_predict_adds_the_filters_estimate_and_keeps_f_phis_own(store) -> None:
     """On demos whose people start apart, predict's theta_filtered tracks the true theta better than theta_hat (f_phi's forward)."""
     run_json("simulate", "--task", "lunar-lander", "--episodes", "30", "--store", str(store))

@@ -106,6 +106,7 @@ def test_fitting_the_validation_starts_leaves_f_phi_as_it_was() -> None:
     assert -float(score(model, task, seq, starts.offsets().detach()).loglik.sum()) < loss_before  # the starts fit the commands better
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_a_fit_with_a_start_per_episode_recovers_each_demos_theta0() -> None:
     """Lunar lander demos with theta_0 spread over [0.5, 1.5]: each training episode's fitted start follows its true one,
     and the model's step is the learner's; one shared start cannot follow them."""
@@ -209,6 +210,7 @@ def test_fit_refuses_the_bayes_step_form_where_it_does_not_apply(store: Path, ta
     assert not (store / "model").exists() or not any((store / "model").iterdir())
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_a_bayes_step_model_reads_back_from_its_artifact(store: Path) -> None:
     run_json("simulate", "--task", "goal-influence", "--episodes", "10", "--store", str(store))
     out = run_json("fit", "--epochs", "10", "--set", "fit.arch=bayes-step", "--set", "fit.start=episode", "--store", str(store))

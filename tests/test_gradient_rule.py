@@ -243,6 +243,7 @@ def test_fit_refuses_the_gradient_form_where_theta_is_not_in_the_prediction_or_t
         check_goal_frame(lander, moved, "demos d", "gradient")
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_fitting_the_gradient_form_tracks_theta_on_a_reduced_problem() -> None:
     task = TASKS["robot-arm"]().replace(steps=30, demo_theta0_spread=0.0)
     _, seq = demo_rollout(task, 40, 30)

@@ -295,6 +295,7 @@ print(json.dumps({"rows": sum(len(ep.clocks[0].time) for ep in result.episodes),
 """
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_the_reader_holds_the_mapped_columns_only_and_no_whole_file(tmp_path) -> None:
     import subprocess
     import sys

@@ -99,6 +99,7 @@ def lander(tmp_path_factory) -> Path:
     return store
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_teach_keeps_the_best_of_its_ppo_seeds_and_the_whole_episode_planner(lander: Path) -> None:
     s = ("--store", str(lander))
     one = midle("teach", "--baseline", "oracle", *SMALL_TEACH, *s)

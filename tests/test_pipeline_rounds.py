@@ -102,6 +102,7 @@ def test_bad_rounds_are_a_usage_error_naming_the_chain(tmp_path: Path, change: d
     assert not (tmp_path / "s").exists() or not any((tmp_path / "s").iterdir())
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_rounds_of_a_planner_roll_out_and_replan_through_each_rounds_model(tmp_path: Path) -> None:
     arm = dataclasses.replace(ROUNDS, task={"name": "robot-arm", "steps": 6}).unset(fit=["ensemble"])
     study = rounds_study(tmp_path, arm.set(teach={"planner": "mpc", "mpc": {"horizon": 2, "iterations": 2}}))

@@ -7,6 +7,7 @@ import re
 import shlex
 from pathlib import Path
 
+import pytest
 import tomllib
 from typer.testing import CliRunner
 
@@ -22,6 +23,7 @@ def quickstart() -> list[list[str]]:
     return [shlex.split(line) for line in block.group(1).splitlines() if line.strip()]
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_the_quickstart_runs_and_prints_the_trust_verdict(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     (tmp_path / "data").symlink_to(ROOT / "data")  # the page's paths are relative to a checkout

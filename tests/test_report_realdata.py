@@ -59,6 +59,7 @@ def test_distance_is_the_squared_deviation_from_the_optimal_command(study) -> No
     assert set(frames["dynamics"]) == {"bias-x", "bias-y"} and list(frames["stage"].iloc[:16]) == ["first"] * 8 + ["second"] * 8
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_anova_and_h6_agree_with_statsmodels_fitted_directly(cli, study) -> None:
     store, aid, noise2 = study
     out = run(cli, store, aid)

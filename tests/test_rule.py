@@ -114,6 +114,7 @@ def test_storage_round_trip_keeps_the_rule_and_old_models_read_as_transformers(t
     assert type(read_back) is TransformerForm
 
 
+@pytest.mark.slow  # a whole fit or study: minutes on a busy machine; `make test-slow`
 def test_fitting_the_rule_raises_likelihood_and_tracks_theta_on_a_reduced_problem() -> None:
     task = TASKS["robot-arm"]().replace(steps=30, demo_theta0_spread=0.0)  # one prior, as in the paper
     g = torch.Generator().manual_seed(0)
