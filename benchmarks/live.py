@@ -200,15 +200,27 @@ def _planner_auc(store: Path, policy: str) -> dict[str, Any]:
     return out
 
 
+def _policies(store: Path) -> dict[str, str]:
+    ids = {key: _midle(argv, store)["artifact"]["id"] for key, argv in ARM_POLICIES}
+    print(f"live: store built ({', '.join(f'{k} {v}' for k, v in ids.items())})", file=sys.stderr, flush=True)
+    return ids
+
+
+def live_auc() -> dict[str, Any]:
+    """The planners' AUC, on a store of its own built as live's."""
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Path(tmp) / "store"
+        return _planner_auc(store, _policies(store)["mpc"])
+
+
 def live() -> dict[str, Any]:
-    """The figures, each from a fresh server process on the same store, and the planners' AUC."""
+    """The figures, each from a fresh server process on the same store."""
     from midle_cli.tasks.robot_arm import RobotArm
 
     out: dict[str, Any] = {"live_load_avg_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "store"
-        ids = {key: _midle(argv, store)["artifact"]["id"] for key, argv in ARM_POLICIES}
-        print(f"live: store built ({', '.join(f'{k} {v}' for k, v in ids.items())})", file=sys.stderr, flush=True)
+        ids = _policies(store)
         with _server(store, ids["ppo"]) as url:
             one = _sessions(url, 5, seed=0, realtime=True)
         out |= _percentiles("live_ppo_filter_compute_ms", np.concatenate([s.compute_ms for s in one]))
@@ -225,7 +237,6 @@ def live() -> dict[str, Any]:
         out["live_eight_ppo_steps_per_s"] = sum(len(s.compute_ms) for s in eight) / wall
         print(f"live: eight at once: {out}", file=sys.stderr, flush=True)
         out |= _planners(store, ids["mpc"])
-        out |= _planner_auc(store, ids["mpc"])
     out["live_load_avg_end"] = os.getloadavg()[0]
     out["live_cores"] = os.cpu_count() or 0
     return out

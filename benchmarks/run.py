@@ -349,6 +349,14 @@ def live() -> dict[str, Any]:
     return serving.live()
 
 
+@bench
+def live_auc() -> dict[str, Any]:
+    """Active Teach's theta-error AUC in evaluate with today's planner and the served one (benchmarks/live.py; slow)."""
+    import live as serving
+
+    return serving.live_auc()
+
+
 def _dare_share(step: Callable[[], object], repeats: int = 3) -> float:
     """Share of one call's wall time spent in the DARE's autograd function, forward and backward (the fastest of several calls)."""
     import functools

@@ -118,11 +118,12 @@ class CommandFilter:
 
     def move(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """theta^_{t+1} = f_phi(theta+, step_t), the half of predict the robot's next action needs; Sigma's move waits for spread."""
-        b = self.spread(b)
+        b, d = self.spread(b), b.theta.shape[-1]
         features = self.model.features(state.x, u_h, next_state.x, state.goal)
-        with torch.no_grad():
-            nxt, moved = self.model.advance(self.model.state_at(b.state, b.theta), features)
-        return Belief(nxt.double(), b.cov, moved, Motion(b.theta, b.state, features))
+        with torch.no_grad():  # on spread's d copies: a batch of one rounds z's last float32 bit otherwise
+            copies = self.model.state_at(self.model.repeat_state(b.state, d), b.theta.repeat_interleave(d, 0))
+            nxt, moved = self.model.advance(copies, features.repeat_interleave(d, 0))
+        return Belief(nxt[::d].double(), b.cov, moved.first_of(d), Motion(b.theta, b.state, features))
 
     def spread(self, b: Belief) -> Belief:
         """Sigma_{t+1} = F Sigma+ F' for a pending move, F = d f_phi / d theta at theta+ (no pending move: ``b`` itself)."""

@@ -38,6 +38,10 @@ class RuleState(NamedTuple):
         """Each episode's z repeated k times (episode-major)."""
         return RuleState(self.z.repeat_interleave(k, 0))
 
+    def first_of(self, k: int) -> RuleState:
+        """The first of each episode's k copies (the inverse of repeat)."""
+        return RuleState(self.z[::k])
+
 
 class RecurrentForm(FPhiBase):
     """A form whose theta_t carries over from theta_0 by a recurrence ``_step`` over the observed steps."""
