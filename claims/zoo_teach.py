@@ -27,18 +27,29 @@ RECORDED = ROOT / "claims" / "recorded" / "zoo" / "teach.json"
 TASKS = ("lunar-lander", "robot-arm")
 LEARNERS: dict[str, dict[str, Any]] = {
     "prediction-error": {}, "likelihood": {}, "decaying": {}, "forgetting": {}, "huber": {}, "sign": {},
-    "kalman": {}, "attention": {}, "threshold-10x": {"name": "threshold", "epsilon": 0.05},
+    "kalman": {}, "attention": {}, "threshold-10x": {"name": "threshold", "times": {"epsilon": 10.0}},
 }
-"""The families of the zoo at their task's constants; threshold at 10x its default epsilon (0.005), as issue 30 asks."""
+"""The families of the zoo at their task's constants; threshold at 10x its task's epsilon, as issue 30 asks (``times``)."""
 CANDIDATES = ("transformer", "gradient-step")
 BASELINES = ("active-teach", "oracle", "passive-learn", "random")
 RATIO_MAX, CUT_MIN, NEAR = 1.3, 0.3, 1.1
 """Issue 30's bars: Active Teach within 1.3x the Oracle and 30 % below Passive Learn; auto within 1.1x of the best form."""
 
 
+def learner_spec(task: str, learner: str) -> dict[str, Any]:
+    """A chain's learner table: the family at its task's constants, each setting in ``times`` scaled from the task's own."""
+    from midle_cli.learners import learner_config
+    from midle_cli.tasks import TASKS
+
+    spec = dict(LEARNERS[learner] or {"name": learner})
+    own = learner_config(TASKS[task](), spec["name"])
+    spec |= {key: factor * getattr(own, key) for key, factor in spec.pop("times", {}).items()}
+    return spec
+
+
 def chain_toml(task: str, learner: str, seed: int, arch: str) -> str:
     """The default study's teaching chain for one cell and one form of f_phi."""
-    spec = LEARNERS[learner] or {"name": learner}
+    spec = learner_spec(task, learner)
     table = "{ " + ", ".join(f"{k} = {json.dumps(v)}" for k, v in spec.items()) + " }"
     return f"""[study]
 name = "zoo"

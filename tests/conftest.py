@@ -6,8 +6,10 @@ import importlib.util
 import json
 import os
 import re
+import sys
 from collections.abc import Generator
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 # scipy's LAPACK on 2 x 2 systems (the tests' DARE references) gains nothing from BLAS threads, and their hand-offs make each
@@ -80,6 +82,19 @@ def pytest_make_collect_report(collector: pytest.Collector) -> Generator[None, p
         reason = f"Skipped: needs the {extra} extra ({found.group(1)} is not installed; pip install -e '.[dev,{extra}]')"
         return pytest.CollectReport(report.nodeid, "skipped", (str(collector.path), 0, reason), [], sections=report.sections)
     return report
+
+
+def script(path: Path) -> ModuleType:
+    """A script of the repository (claims/, benchmarks/, data/examples/) as a fresh module: scripts are not part of the package.
+
+    It is registered under its name where no module holds it yet, for the dataclasses that look their module up.
+    """
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(path.stem, module)
+    spec.loader.exec_module(module)
+    return module
 
 
 def snapshot(root: Path) -> dict[str, bytes]:

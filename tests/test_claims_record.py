@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import script
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -15,10 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def record():
     """claims/record.py as a module (it is a script, not part of the package)."""
-    spec = importlib.util.spec_from_file_location("record", ROOT / "claims" / "record.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script(ROOT / "claims" / "record.py")
 
 
 def _report(aucs: dict[str, float], fit_error: float | None = 0.2) -> dict:

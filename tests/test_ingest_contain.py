@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from conftest import script
 
 from midle_cli.errors import InvalidInputError
 from midle_cli.ingest import contain, replay
@@ -143,13 +144,7 @@ def test_a_model_file_naming_a_path_outside_models_is_exit_3_and_not_opened(cli,
 
 
 def _arm_xml() -> str:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("make_examples", ROOT / "data/examples/make_examples.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("make_examples", module)
-    spec.loader.exec_module(module)
-    return module.ARM_XML
+    return script(ROOT / "data/examples/make_examples.py").ARM_XML
 
 
 def _xml(asset: str, geom: str = "") -> str:

@@ -7,16 +7,15 @@ SawyerLift demonstrations.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import script
 
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.ingest import replay
@@ -29,11 +28,7 @@ REAL = os.environ.get("MIDLE_TEST_ROBOSUITE")
 
 
 def examples_module():
-    spec = importlib.util.spec_from_file_location("make_examples", ROOT / "data/examples/make_examples.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("make_examples", module)
-    spec.loader.exec_module(module)
-    return module
+    return script(ROOT / "data/examples/make_examples.py")
 
 
 def ingest(cli, store: Path, *args: str) -> dict:

@@ -17,20 +17,18 @@ against claims/recorded/paper.json. After a deliberate change to the science: `m
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import script
 
 from midle_cli import pipeline
 from midle_cli.artifacts import Store, paper_io
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("record", ROOT / "claims" / "record.py")
-record = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(record)
+record = script(ROOT / "claims" / "record.py")
 STUDY = pipeline.load(record.STUDY)
 PAPER_STUDY = ROOT / "data" / "examples" / "paper.toml"  # what `make paper` runs; claims/recorded/paper.json is its claims.json
 

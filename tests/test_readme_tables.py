@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import shutil
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import script
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,10 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def generator():
     """claims/readme_tables.py as a module (it is a script, not part of the package)."""
-    spec = importlib.util.spec_from_file_location("readme_tables", ROOT / "claims" / "readme_tables.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script(ROOT / "claims" / "readme_tables.py")
 
 
 TABLES = {  # every generated table and the one file that holds it

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from conftest import script
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.config import STAGE_CONFIGS, SimulateConfig
@@ -20,10 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def load(name: str):
     """A script module of claims/ (not part of the package), importable beside its siblings."""
     sys.path.insert(0, str(ROOT / "claims"))
-    spec = importlib.util.spec_from_file_location(name, ROOT / "claims" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script(ROOT / "claims" / f"{name}.py")
 
 
 @pytest.fixture(scope="module")

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import script
 
 from midle_cli import lq
 
@@ -15,10 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture()
 def probe():
-    spec = importlib.util.spec_from_file_location("stage_probe", ROOT / "benchmarks" / "stage_probe.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module  # a fresh module: a fresh CLOCK for each test
+    return script(ROOT / "benchmarks" / "stage_probe.py")  # a fresh module: a fresh CLOCK for each test
 
 
 def _systems(N: int = 6) -> tuple[torch.Tensor, ...]:

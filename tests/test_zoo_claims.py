@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import script
 
 from midle_cli.learners import learner_config
 from midle_cli.tasks import task_class
@@ -17,10 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def zoo():
     """claims/zoo.py as a module (it is a script, not part of the package)."""
-    spec = importlib.util.spec_from_file_location("zoo", ROOT / "claims" / "zoo.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script(ROOT / "claims" / "zoo.py")
 
 
 def test_the_recording_holds_every_family_of_both_tasks_at_its_defaults(zoo) -> None:
