@@ -144,19 +144,34 @@ def _ratio_cells(cells: list[dict[str, Any]]) -> list[str]:
             ("yes" if ok else "no") + oracle_note]
 
 
+def _holds(task: str, learner: str, form: str) -> str:
+    """Form.holds for the cell's family; a family that gates another rule (threshold) also names its ungated rule's answer."""
+    from midle_cli.learners import family, learner_config
+    from midle_cli.model.forms import FORMS
+    from midle_cli.tasks import TASKS as BUILT
+
+    spec = learner_spec(task, learner)
+    config = learner_config(BUILT[task](), spec["name"], {k: v for k, v in spec.items() if k != "name"})
+    answer = FORMS[form].holds(config.name)
+    ungated = FORMS[form].holds(config.rule) if family(config.name).wraps_rule else answer
+    return answer if ungated == answer else f"{answer}, ungated {ungated}"
+
+
 def tables(recorded: dict[str, Any]) -> dict[str, str]:
     """{table name: Markdown body}: teaching per task x learner, and how auto chose."""
     cells = recorded["cells"]
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for c in cells:
         groups.setdefault((c["task"], c["learner"]), []).append(c)
-    head = [row(["task", "learner", "seeds", "auto chose", "Active Teach", "Oracle", "AT / Oracle", "Passive", "AT below Passive",
-                 "<= 1.3x Oracle and >= 30 % below Passive"]), row(["---"] * 10)]
+    head = [row(["task", "learner", "seeds", "auto chose", "the form holds the rule", "Active Teach", "Oracle", "AT / Oracle",
+                 "Passive", "AT below Passive", "<= 1.3x Oracle and >= 30 % below Passive"]), row(["---"] * 11)]
     body = []
     for (task, learner), group in sorted(groups.items(), key=lambda kv: (TASKS.index(kv[0][0]), list(LEARNERS).index(kv[0][1]))):
-        chose = ", ".join(f"{f} x{n}" for f, n in sorted(Counter(c["chosen"] for c in group).items()))
+        counts = sorted(Counter(c["chosen"] for c in group).items())
+        chose = ", ".join(f"{f} x{n}" for f, n in counts)
+        held = ", ".join(_holds(task, learner, f) + (f" ({f})" if len(counts) > 1 else "") for f, _ in counts)
         body.append(row([task, f"`{learner}`", ",".join(str(c["seed"]) for c in sorted(group, key=lambda c: c["seed"])), chose,
-                         *_ratio_cells(group)]))
+                         held, *_ratio_cells(group)]))
     near = [c for c in cells if c["active_teach_by_form"][c["chosen"]] <= NEAR * min(c["active_teach_by_form"].values())]
     pairs = [(c["heldout"][f], auc) for c in cells for f, auc in c["active_teach_by_form"].items()]
     rho = stats.spearmanr([h for h, _ in pairs], [-a for _, a in pairs]).statistic if len(pairs) > 2 else float("nan")
