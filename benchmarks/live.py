@@ -132,14 +132,15 @@ def _breakdown(store: Path, policy: str, steps: int = 160) -> dict[str, float]:
 
 
 def _timed_session(session: Any, steps: int) -> dict[str, float]:
-    """A session played in this process by the task's default learner, its robot's observe and act timed apart."""
+    """A session played in this process by the task's default learner, its robot's observe, act and heed (the settle between
+    steps) timed apart."""
     import torch
 
     from midle_cli.learners import Learner, learner_config
     from midle_cli.serve.protocol import Step
     from midle_cli.serve.session import thread_cpu_s
 
-    spent: dict[str, list[float]] = {"observe": [], "act": []}
+    spent: dict[str, list[float]] = {"observe": [], "act": [], "heed": []}
     for name in spent:
         original = getattr(session.robot, name)
 
@@ -159,12 +160,13 @@ def _timed_session(session: Any, steps: int) -> dict[str, float]:
     for t in range(steps):
         u_h = learner.act(ls, state, generator)
         reply = session.step(Step(t, state.x[0].numpy(), u_h[0].numpy()))
+        session.settle()  # as the server does between steps
         u = torch.as_tensor(reply["u"])[None]
         next_state = task.advance(state, task.next_state(state, u))
         ls = learner.update(ls, state, u_h, u, next_state.x)
         state = next_state
-    return {"live_ppo_filter_observe_cpu_ms_mean": float(np.mean(spent["observe"][1:])),  # the first call of each, in this
-            "live_ppo_filter_act_cpu_ms_mean": float(np.mean(spent["act"][1:]))}  # process, pays for first calls
+    return {f"live_ppo_filter_{name}_cpu_ms_mean": float(np.mean(times[1:])) for name, times in spent.items()}  # the first
+    # call of each, in this process, pays for first calls
 
 
 def _planners(store: Path, policy: str) -> dict[str, Any]:

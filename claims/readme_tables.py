@@ -461,10 +461,11 @@ def live_table(results: dict[str, Any]) -> list[str]:
         p99 = results.get(f"{stem}_compute_ms_p99")
         out.append(row([what, ms(stem, "compute_ms_p50"), ms(stem, "compute_ms_p99"), ms(stem, "cpu_ms_mean"), num(target),
                         "n/a" if p99 is None else ("yes" if p99 <= target else "no")]))
-    parts = (results.get("live_ppo_filter_observe_cpu_ms_mean"), results.get("live_ppo_filter_act_cpu_ms_mean"))
-    out += ["", f"The PPO step's parts in CPU time (mean): the command filter's update {num(parts[0])} ms (its update on the "
-            f"command runs after the reply, the move through f_phi before it), the network {num(parts[1])} ms. CPU times are "
-            "counted in scheduler ticks (`cpu_ms` in the protocol): only means are costs."]
+    part = {name: num(results.get(f"live_ppo_filter_{name}_cpu_ms_mean")) for name in ("observe", "act", "heed")}
+    out += ["", f"The PPO step's parts in CPU time (mean): before the reply, the command filter's move through f_phi "
+            f"{part['observe']} ms and the network {part['act']} ms; after it, between steps, the filter's update on the "
+            f"person's command {part['heed']} ms. CPU times are counted in scheduler ticks (`cpu_ms` in the protocol): only "
+            "means are costs."]
     if "live_planner_auc_ratio" in results:
         r = results
         out += [f"Active Teach's theta-error AUC in `midle evaluate` ({r['live_planner_auc_seeds']} seeds of 10 episodes, same model): "
