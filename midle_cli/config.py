@@ -13,7 +13,7 @@ from typing import Any
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.corrections import DEMO_ROBOTS, check_demo_robot
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, one_of, require
 from midle_cli.identity import counts, never
 from midle_cli.model import FORMS, SHARED, START_FORMS, Form, chooses, fit_form, form_of
 from midle_cli.model.selection import CANDIDATES
@@ -47,10 +47,14 @@ def default_text(key: str) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
+def set_default(key: str) -> str:
+    """The fix hint that puts setting ``key`` back to its default: ``--set KEY=DEFAULT``."""
+    return f"--set {key}={default_text(key)}"
+
+
 def check_seed(key: str, seed: int, highest: int, why: str = "") -> None:
     """A usage error unless ``seed`` is in 0..highest (the range the stage's generators take); ``why`` explains the range."""
-    if not 0 <= seed <= highest:
-        raise UsageError(f"{key} must be in 0..{highest}{f' ({why})' if why else ''}, got {seed}; fix: --seed 0")
+    require(0 <= seed <= highest, key, f"in 0..{highest}{f' ({why})' if why else ''}", seed, "--seed 0")
 
 
 def _a_study(cfg: SimulateConfig) -> bool:
@@ -88,11 +92,11 @@ class SimulateConfig:
         if self.participants < 1 or self.trials < 1:
             raise UsageError(f"simulate.participants and simulate.trials must be >= 1, got {self.participants} and {self.trials}; "
                              f"fix: --participants {default_text('simulate.participants')} --trials {default_text('simulate.trials')}")
-        if self.episodes < 1:
-            raise UsageError(f"simulate.episodes must be >= 1, got {self.episodes}; fix: --episodes {default_text('simulate.episodes')}")
+        require(self.episodes >= 1, "simulate.episodes", ">= 1", self.episodes,
+                f"--episodes {default_text('simulate.episodes')}")
         check_seed("simulate.seed", self.seed, MAX_SEED, "the random generator's range; -1 marks ingested demos")
-        if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"simulate.alpha must be in [0, 1], got {self.alpha}; fix: --alpha {default_text('simulate.alpha')}")
+        require(0.0 <= self.alpha <= 1.0, "simulate.alpha", "in [0, 1]", self.alpha,
+                f"--alpha {default_text('simulate.alpha')}")
         check_physics(self.task, self.physics)
 
 
@@ -139,18 +143,13 @@ class IngestConfig:
         choices = {"format": INGEST_FORMATS, "on_gap": ("split", "reject"), "time_order": ("drop", "sort"),
                    "out_of_range": ("drop", "clip")}
         for key, valid in choices.items():
-            if getattr(self, key) not in valid:
-                raise UsageError(f"ingest.{key} must be one of {', '.join(valid)}, got '{getattr(self, key)}'")
+            one_of(f"ingest.{key}", getattr(self, key), valid)
         positive = {"fps": self.fps, "max_gap": self.max_gap}
         for key, value in positive.items():
-            if value is not None and not value > 0:
-                raise UsageError(f"ingest.{key} must be > 0, got {value}; fix: --set ingest.{key}=<positive number>")
-        if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"ingest.alpha must be in [0, 1], got {self.alpha}; fix: --set ingest.alpha={default_text('ingest.alpha')}")
-        if self.min_frames < 1:
-            raise UsageError(f"ingest.min_frames must be >= 1, got {self.min_frames}")
-        if self.max_rows < 1:
-            raise UsageError(f"ingest.max_rows must be >= 1, got {self.max_rows}; fix: --set ingest.max_rows={default_text('ingest.max_rows')}")
+            require(value is None or value > 0, f"ingest.{key}", "> 0", value, f"--set ingest.{key}=<positive number>")
+        require(0.0 <= self.alpha <= 1.0, "ingest.alpha", "in [0, 1]", self.alpha, set_default("ingest.alpha"))
+        require(self.min_frames >= 1, "ingest.min_frames", ">= 1", self.min_frames)
+        require(self.max_rows >= 1, "ingest.max_rows", ">= 1", self.max_rows, set_default("ingest.max_rows"))
 
 
 @dataclass(frozen=True)
@@ -223,8 +222,7 @@ class FitConfig:
         if self.confidence and not form.confidence:
             raise UsageError(f"fit.arch={self.arch} reads the human's rationality from its fitted temperature, so it takes no confidence "
                              "head; fix: --set fit.confidence=false")
-        if self.start not in START_FORMS:
-            raise UsageError(f"fit.start must be one of {', '.join(START_FORMS)}, got '{self.start}'; fix: --set fit.start=shared")
+        one_of("fit.start", self.start, START_FORMS, "--set fit.start=shared")
         if self.start == "episode" and not form.recurrent:
             recurrent = ", ".join(f.name for f in FORMS.values() if f.recurrent)
             raise UsageError(f"fit.start=episode needs a recurrent f_phi ({recurrent}), fit.arch is {self.arch}, whose theta_t "
@@ -245,33 +243,28 @@ class FitConfig:
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
-        if not 0.0 < self.confidence_floor < 1.0:
-            raise UsageError(f"fit.confidence_floor must be in (0, 1), got {self.confidence_floor}; "
-                             f"fix: --set fit.confidence_floor={default_text('fit.confidence_floor')}")
+        require(0.0 < self.confidence_floor < 1.0, "fit.confidence_floor", "in (0, 1)", self.confidence_floor,
+                set_default("fit.confidence_floor"))
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         check_seed("fit.seed", self.seed, MAX_SEED)
         positive = {"epochs": self.epochs, "batch_size": self.batch_size, "patience": self.patience, "d_model": self.d_model,
                     "n_heads": self.n_heads, "n_layers": self.n_layers, "d_ff": self.d_ff, "encoder_hidden": self.encoder_hidden}
         for key, value in positive.items():
-            if value < 1:
-                raise UsageError(f"fit.{key} must be >= 1, got {value}")
+            require(value >= 1, f"fit.{key}", ">= 1", value)
         form = fit_form(self.arch)
         self._check_candidates() if form is None else self._check_form(form)
         if self.d_model % self.n_heads:
             raise UsageError(f"fit.d_model ({self.d_model}) must be a multiple of fit.n_heads ({self.n_heads})")
-        if not self.lr > 0:
-            raise UsageError(f"fit.lr must be > 0, got {self.lr}; fix: --set fit.lr={default_text('fit.lr')}")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise UsageError(f"fit.val_fraction must be in (0, 1), got {self.val_fraction}")
+        require(self.lr > 0, "fit.lr", "> 0", self.lr, set_default("fit.lr"))
+        require(0.0 < self.val_fraction < 1.0, "fit.val_fraction", "in (0, 1)", self.val_fraction)
         if self.response_episodes < 0 or self.response_robot not in ("auto", *DEMO_ROBOTS):
             raise UsageError(f"fit.response_episodes must be >= 0 and fit.response_robot one of auto, {', '.join(DEMO_ROBOTS)}, got "
                              f"{self.response_episodes} and '{self.response_robot}'; "
                              f"fix: --set fit.response_episodes={default_text('fit.response_episodes')}")
-        if not 0.0 < self.ood_quantile < 1.0:
-            raise UsageError(f"fit.ood_quantile must be in (0, 1), got {self.ood_quantile}")
-        if not 1 <= self.ensemble <= MAX_ENSEMBLE:
-            raise UsageError(f"fit.ensemble must be in [1, {MAX_ENSEMBLE}] members, got {self.ensemble}; fix: --set fit.ensemble=5")
+        require(0.0 < self.ood_quantile < 1.0, "fit.ood_quantile", "in (0, 1)", self.ood_quantile)
+        require(1 <= self.ensemble <= MAX_ENSEMBLE, "fit.ensemble", f"in [1, {MAX_ENSEMBLE}] members", self.ensemble,
+                "--set fit.ensemble=5")
         self._check_memory()
 
     def _check_memory(self) -> None:
@@ -286,8 +279,7 @@ class FitConfig:
                 f"{have / 1e9:.3g} GB; fix: smaller fit.d_model, fit.d_ff or fit.n_layers (default "
                 f"{default_text('fit.d_model')}, {default_text('fit.d_ff')}, {default_text('fit.n_layers')})"
             )
-        if self.device not in ("cpu", "cuda"):
-            raise UsageError(f"fit.device must be cpu or cuda, got '{self.device}'")
+        require(self.device in ("cpu", "cuda"), "fit.device", "cpu or cuda", f"'{self.device}'")
         for item in self.episodes_where:
             if "=" not in item:
                 raise UsageError(f"fit.episodes_where items are COLUMN=VALUE (e.g. participant=p03), got '{item}'")
@@ -376,33 +368,25 @@ class TeachConfig:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
         check_belief(self.belief)
         known = sorted({b for names in TRAINED_BASELINES.values() for b in names})
-        if self.baseline not in known:
-            raise UsageError(f"teach.baseline must be one of {', '.join(known)}, got '{self.baseline}'")
+        one_of("teach.baseline", self.baseline, known)
         for key in ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
-            if getattr(self, key) < 1:
-                raise UsageError(f"teach.{key} must be >= 1, got {getattr(self, key)}")
-        if not 1 <= self.oracle_seeds <= MAX_ORACLE_SEEDS:
-            raise UsageError(f"teach.oracle_seeds must be in 1..{MAX_ORACLE_SEEDS}, got {self.oracle_seeds}; fix: --set teach.oracle_seeds=3")
+            require(getattr(self, key) >= 1, f"teach.{key}", ">= 1", getattr(self, key))
+        require(1 <= self.oracle_seeds <= MAX_ORACLE_SEEDS, "teach.oracle_seeds", f"in 1..{MAX_ORACLE_SEEDS}",
+                self.oracle_seeds, "--set teach.oracle_seeds=3")
         candidates = self.oracle_seeds - 1 if _chooses_oracle(self) else 0  # PPO candidate k trains with seed + k x the stride
         check_seed("teach.seed", self.seed, 2**32 - self.n_envs - candidates * ORACLE_SEED_STRIDE)  # numpy's 32-bit seed + env index
-        if self.batch_size < 2:
-            raise UsageError(f"teach.batch_size must be >= 2 (PPO normalises advantages over each mini-batch), got {self.batch_size}; "
-                             f"fix: --set teach.batch_size={default_text('teach.batch_size')}")
-        if any(width < 1 for width in self.net_arch):
-            raise UsageError(f"teach.net_arch widths must be >= 1, got {list(self.net_arch)}; "
-                             f"fix: --set teach.net_arch=[{default_text('teach.net_arch')}]")
-        if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"teach.alpha must be in [0, 1], got {self.alpha}")
-        if not 0.0 < self.gamma <= 1.0 or not self.learning_rate > 0:
-            raise UsageError(f"teach.gamma must be in (0, 1] and teach.learning_rate > 0, got {self.gamma}, {self.learning_rate}")
+        require(self.batch_size >= 2, "teach.batch_size", ">= 2 (PPO normalises advantages over each mini-batch)",
+                self.batch_size, set_default("teach.batch_size"))
+        require(all(width >= 1 for width in self.net_arch), "teach.net_arch widths", ">= 1", list(self.net_arch),
+                f"--set teach.net_arch=[{default_text('teach.net_arch')}]")
+        require(0.0 <= self.alpha <= 1.0, "teach.alpha", "in [0, 1]", self.alpha)
+        require(0.0 < self.gamma <= 1.0 and self.learning_rate > 0, "teach.gamma",
+                "in (0, 1] and teach.learning_rate > 0", f"{self.gamma}, {self.learning_rate}")
         planner_kind(self.planner)  # an unknown name is a usage error listing the kinds
-        if self.warm_start not in WARM_STARTS:
-            raise UsageError(f"teach.warm_start must be one of {', '.join(WARM_STARTS)}, got '{self.warm_start}'; fix: --set teach.warm_start=none")
+        one_of("teach.warm_start", self.warm_start, WARM_STARTS, "--set teach.warm_start=none")
         for key, ok, rng in (("warm_start_episodes", self.warm_start_episodes >= 1, ">= 1"),
                              ("warm_start_epochs", self.warm_start_epochs >= 1, ">= 1"), ("warm_start_std", self.warm_start_std > 0, "> 0")):
-            if not ok:
-                raise UsageError(f"teach.{key} must be {rng}, got {getattr(self, key)}; "
-                                 f"fix: --set teach.{key}={default_text(f'teach.{key}')} (the default)")
+            require(ok, f"teach.{key}", rng, getattr(self, key), f"{set_default(f'teach.{key}')} (the default)")
         self.mpc.validate()
 
 
@@ -433,14 +417,11 @@ class ReportConfig:
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid value and its valid range."""
         unknown = [f for f in self.formats if f not in REPORT_FORMATS]
-        if unknown or not self.formats:
-            raise UsageError(f"report.formats must be a non-empty list of {', '.join(REPORT_FORMATS)}, got {list(self.formats)}; "
-                             "fix: --format md,html,json")
+        require(not unknown and bool(self.formats), "report.formats",
+                f"a non-empty list of {', '.join(REPORT_FORMATS)}", list(self.formats), "--format md,html,json")
         for key in ("episodes", "trajectories"):
-            if getattr(self, key) < 1:
-                raise UsageError(f"report.{key} must be >= 1, got {getattr(self, key)}")
-        if not 30 <= self.dpi <= 600:
-            raise UsageError(f"report.dpi must be in 30..600, got {self.dpi}")
+            require(getattr(self, key) >= 1, f"report.{key}", ">= 1", getattr(self, key))
+        require(30 <= self.dpi <= 600, "report.dpi", "in 30..600", self.dpi)
 
 
 @dataclass(frozen=True)
@@ -480,23 +461,18 @@ class EvaluateConfig:
         """Raise a UsageError naming the first invalid value and its valid range."""
         if self.task is not None:
             task_class(self.task)  # an unknown name is a usage error listing the tasks
-        if not self.connect_timeout > 0:  # also refuses nan
-            raise UsageError(f"evaluate.connect_timeout must be > 0 seconds, got {self.connect_timeout}; "
-                             f"fix: --set evaluate.connect_timeout={default_text('evaluate.connect_timeout')}")
+        require(self.connect_timeout > 0, "evaluate.connect_timeout", "> 0 seconds",  # also refuses nan
+                self.connect_timeout, set_default("evaluate.connect_timeout"))
         for key in ("seeds", "episodes", "workers"):
-            if getattr(self, key) < 1:
-                raise UsageError(f"evaluate.{key} must be >= 1, got {getattr(self, key)}; fix: --{key} with a positive number")
+            require(getattr(self, key) >= 1, f"evaluate.{key}", ">= 1", getattr(self, key),
+                    f"--{key} with a positive number")
         check_seed("evaluate.seed", self.seed, MAX_SEED - self.seeds - max(RANDOM_STREAM_OFFSET, HIGHEST_OFFSET))  # seed + s, + a stream's
         for key, values in (("people", PEOPLE), ("streams", STREAMS)):
-            if getattr(self, key) not in values:
-                raise UsageError(f"evaluate.{key} must be one of {', '.join(values)}, got '{getattr(self, key)}'; "
-                                 f"fix: --set evaluate.{key}={values[0]}")
-        if not 0.0 <= self.alpha <= 1.0:
-            raise UsageError(f"evaluate.alpha must be in [0, 1], got {self.alpha}")
-        if self.backend not in ("local", "dask"):
-            raise UsageError(f"evaluate.backend must be local or dask, got '{self.backend}'")
-        if self.random_scale is not None and self.random_scale < 0:
-            raise UsageError(f"evaluate.random_scale must be >= 0, got {self.random_scale}")
+            one_of(f"evaluate.{key}", getattr(self, key), values, f"--set evaluate.{key}={values[0]}")
+        require(0.0 <= self.alpha <= 1.0, "evaluate.alpha", "in [0, 1]", self.alpha)
+        require(self.backend in ("local", "dask"), "evaluate.backend", "local or dask", f"'{self.backend}'")
+        require(self.random_scale is None or not self.random_scale < 0, "evaluate.random_scale", ">= 0",
+                self.random_scale)
         if self.task is not None:
             check_physics(self.task, self.physics)
 

@@ -9,6 +9,7 @@ exceptions to exit codes.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -66,6 +67,17 @@ class ArtifactError(MidleError):
 
 class LockTimeoutError(ArtifactError):
     """Another process held the store's lock for longer than the timeout (exit 4)."""
+
+
+def require(ok: bool, setting: str, rule: str, got: object, fix: str = "") -> None:
+    """A UsageError ``SETTING must be RULE, got GOT; fix: FIX`` unless ``ok`` (the shape of a range check's message)."""
+    if not ok:
+        raise UsageError(f"{setting} must be {rule}, got {got}" + (f"; fix: {fix}" if fix else ""))
+
+
+def one_of(setting: str, value: object, choices: Sequence[str], fix: str = "") -> None:
+    """``require`` for a choice: ``SETTING must be one of A, B, got 'VALUE'`` unless ``value`` is in ``choices``."""
+    require(value in choices, setting, f"one of {', '.join(choices)}", f"'{value}'", fix)
 
 
 def install_extra(extra: str) -> str:

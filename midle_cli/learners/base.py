@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, require
 from midle_cli.tasks import Task, TaskState
 
 LEGACY_KEYS = ("eta", "epsilon", "rule")
@@ -72,10 +72,8 @@ class LearnerConfig:
         if unused:
             raise UsageError(f"learner.{unused[0]} does not apply to learner '{self.name}' (its settings: "
                              f"{', '.join('learner.' + k for k in record.settings)}); fix: drop learner.{unused[0]}")
-        if not self.eta > 0:
-            raise UsageError(f"learner.eta must be > 0, got {self.eta}")
-        if self.epsilon < 0:
-            raise UsageError(f"learner.epsilon must be >= 0, got {self.epsilon}")
+        require(self.eta > 0, "learner.eta", "> 0", self.eta)
+        require(not self.epsilon < 0, "learner.epsilon", ">= 0", self.epsilon)
         rules = _gradient_rules()
         if self.rule not in rules:  # checked for every learner: a junk value would still name the demos
             raise UsageError(f"learner.rule must be one of {', '.join(rules)}, got '{self.rule}' "
@@ -109,8 +107,8 @@ def _gradient_rules() -> tuple[str, ...]:
 
 def positive(key: str, value: float, default: float, strict: bool = True) -> None:
     """A UsageError unless a family's constant is > 0 (or >= 0), naming the setting and its default."""
-    if not (value > 0 if strict else value >= 0):
-        raise UsageError(f"learner.{key} must be {'>' if strict else '>='} 0, got {value}; fix: --set learner.{key}={default} (the default)")
+    require(value > 0 if strict else value >= 0, f"learner.{key}", f"{'>' if strict else '>='} 0", value,
+            f"--set learner.{key}={default} (the default)")
 
 
 class LearnerState(NamedTuple):

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, one_of, require
 from midle_cli.identity import counts
 from midle_cli.tasks import Task, TaskState
 from midle_cli.teaching.human import HumanModel
@@ -67,21 +67,18 @@ class PlannerSettings:
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid setting, its valid range and a fix."""
-        if self.method not in METHODS:
-            raise UsageError(f"teach.mpc.method must be one of {', '.join(METHODS)}, got '{self.method}'; fix: --set teach.mpc.method=adam")
+        one_of("teach.mpc.method", self.method, METHODS, "--set teach.mpc.method=adam")
         for key, low in (("horizon", 0), ("iterations", 1), ("samples", 2), ("elites", 2), ("seed", 0), ("warm_iterations", 0)):
-            if getattr(self, key) < low:
-                raise UsageError(f"teach.mpc.{key} must be >= {low}, got {getattr(self, key)}; "
-                                 f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
+            require(getattr(self, key) >= low, f"teach.mpc.{key}", f">= {low}", getattr(self, key),
+                    f"--set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
         if self.elites > self.samples:
             raise UsageError(f"teach.mpc.elites ({self.elites}) must be <= teach.mpc.samples ({self.samples}); "
                              f"fix: --set teach.mpc.elites={PlannerSettings().elites}")
         for key, ok, rng in (("step_size", self.step_size > 0, "> 0"), ("effort_weight", self.effort_weight >= 0, ">= 0"),
                              ("discount", 0 < self.discount <= 1, "in (0, 1]"),
                              ("tolerance", 0 <= self.tolerance < 1, "in [0, 1)")):
-            if not ok:
-                raise UsageError(f"teach.mpc.{key} must be {rng}, got {getattr(self, key)}; "
-                                 f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
+            require(ok, f"teach.mpc.{key}", rng, getattr(self, key),
+                    f"--set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
 
 
 class Planner:
