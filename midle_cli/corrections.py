@@ -23,7 +23,7 @@ from torch import Tensor
 from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import Learner, LearnerConfig
-from midle_cli.rollout import RandomCorrection, Robot, Trajectory, rollout
+from midle_cli.rollout import OpenLoop, RandomCorrection, Robot, Trajectory, rollout
 from midle_cli.tasks import Task, TaskState
 
 DEMO_ROBOTS = ("structured", "noise", "switching")
@@ -54,7 +54,7 @@ def demo_robot(name: str, task: Task, state: TaskState, draws: Draws | torch.Gen
     return StructuredCorrection(task, state, task.steps, draws, switching=name == "switching")
 
 
-class StructuredCorrection:
+class StructuredCorrection(OpenLoop):
     """Per-episode weights of the task's correction basis, held or ramped, plus white noise."""
 
     def __init__(self, task: Task, state: TaskState, steps: int, draws: Draws | torch.Generator, switching: bool = False):
@@ -81,14 +81,6 @@ class StructuredCorrection:
         if not self.switching:
             a = a + self.task.assist_scale * self.draws.normal(*u_h.shape)
         return a.clamp(-self.task.action_bound, self.task.action_bound)
-
-    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        """A demo robot does not learn from what it sees."""
-        return None
-
-    def belief(self) -> Tensor | None:
-        """A demo robot holds no estimate of theta."""
-        return None
 
 
 def other_robot(demos_robot: str) -> str:

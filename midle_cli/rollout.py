@@ -67,7 +67,18 @@ class LinearDynamics:
         return self.task.next_state(state, u)
 
 
-class RandomCorrection:
+class OpenLoop:
+    """A robot that learns nothing from what it sees and holds no estimate of theta (demo robots, Random, Passive)."""
+
+    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        """Nothing: what it sees changes nothing it does."""
+
+    def belief(self) -> Tensor | None:
+        """None: it holds no estimate of theta."""
+        return None
+
+
+class RandomCorrection(OpenLoop):
     """a ~ N(0, scale^2 I), clipped to the task's bound: the demos' randomised robot and the Random baseline."""
 
     def __init__(self, task: Task, scale: float, draws: Draws | torch.Generator):
@@ -76,12 +87,6 @@ class RandomCorrection:
     def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
         a = self.scale * self.draws.normal(*u_h.shape)
         return a.clamp(-self.task.action_bound, self.task.action_bound)
-
-    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        return None
-
-    def belief(self) -> Tensor | None:
-        return None
 
 
 class Trajectory(NamedTuple):

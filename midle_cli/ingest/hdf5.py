@@ -24,7 +24,7 @@ import pyarrow as pa
 
 from midle_cli.errors import InvalidInputError
 from midle_cli.ingest import contain, replay, timebase
-from midle_cli.ingest.mapping import SIGNALS, Mapping
+from midle_cli.ingest.mapping import Mapping
 from midle_cli.ingest.source import (
     Clock,
     RawTable,
@@ -309,10 +309,7 @@ def _episode(
     """One demo group as a source episode: a clock per time reference, each signal on its own; and a note on alignment."""
     where = f"{path} (mapping {m.where})"
     signals: dict[str, tuple[np.ndarray, list[str], str]] = {}
-    for name in SIGNALS:
-        refs = m.refs(name)
-        if not refs:
-            continue
+    for name, refs in m.mapped():
         parts = [_values(path, g, demo, r, ctx, where) for r in refs]
         _same_length(where, demo, f"the references of {name}", {r: len(p[0]) for r, p in zip(refs, parts)}, name)
         values = np.concatenate([p[0] for p in parts], 1)

@@ -399,10 +399,7 @@ def _signals(data: dict[str, np.ndarray], available: list[str], m: Mapping, ctx:
              problems: dict[str, str], where: str) -> dict[str, tuple[np.ndarray, np.ndarray, list[str]]]:
     """Every mapped signal over the whole file, in output units: (N, k) values and their labels."""
     out = {}
-    for name in SIGNALS:
-        refs = m.refs(name)
-        if not refs:
-            continue
+    for name, refs in m.mapped():
         parts = [_columns(data, available, r, names, problems, where) for r in refs]
         values = parts[0][0] if len(parts) == 1 else np.concatenate([p[0] for p in parts], 1)
         labels = [label for p in parts for label in p[1]]

@@ -104,6 +104,10 @@ class Mapping:
             return default
         return spec.refs
 
+    def mapped(self) -> list[tuple[str, tuple[str, ...]]]:
+        """Each signal read from the source (not a constant, not unmapped), in SIGNALS order, with its references."""
+        return [(name, self.refs(name)) for name in SIGNALS if self.refs(name)]
+
     def with_defaults(self, **defaults: str | tuple[str, ...] | None) -> Mapping:
         """A copy where unset [source] keys / signals take a reader's defaults (e.g. LeRobot's names)."""
         changes: dict[str, Any] = {}

@@ -158,10 +158,7 @@ def episode(source: str, key: str, logs: dict[str, TopicLog], mapping: Mapping, 
         raise UsageError(f"mapping file {mapping.where}: [source] clock must be one of {', '.join(CLOCKS)}, got '{clock_kind}'")
     where = f"{source} (mapping {mapping.where})"
     plan: dict[str, tuple[str, list[str]]] = {}
-    for name in SIGNALS:
-        refs = mapping.refs(name)
-        if not refs:
-            continue
+    for name, refs in mapping.mapped():
         parts = [split_ref(r, list(logs), where) for r in refs]
         topics = sorted({t for t, _ in parts})
         if len(topics) > 1:

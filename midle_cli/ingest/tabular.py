@@ -286,10 +286,7 @@ def _episodes(table: Table, mapping: Mapping, ctx: ReadContext, raw_file: str) -
             t = np.arange(len(rows)) / float(mapping.rate or 1.0)
         clock = Clock("", t, raw_file, rows, time_ref or "row", table.bad[rows])
         signals = {}
-        for name in SIGNALS:
-            refs = mapping.refs(name)
-            if not refs:
-                continue
+        for name, refs in mapping.mapped():
             parts = [table.cells(r, rows, where) for r in refs]
             values, status = np.concatenate([p[0] for p in parts], 1), np.concatenate([p[1] for p in parts], 1)
             labels = [label for p in parts for label in p[2]]

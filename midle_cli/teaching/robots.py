@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from midle_cli.rollout import OpenLoop
 from midle_cli.tasks import Task, TaskState
 from midle_cli.teaching.human import HumanModel
 from midle_cli.teaching.mdp import observation
@@ -65,14 +66,8 @@ class PolicyRobot:
         return self._belief
 
 
-class PassiveRobot:
+class PassiveRobot(OpenLoop):
     """Passive Learn: uR = uH, no intervention."""
 
     def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
         return torch.zeros_like(u_h)
-
-    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        return None
-
-    def belief(self) -> Tensor | None:
-        return None
