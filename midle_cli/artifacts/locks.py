@@ -18,6 +18,7 @@ import ctypes
 import errno
 import fcntl
 import os
+import time
 from pathlib import Path
 from typing import IO
 
@@ -37,6 +38,16 @@ def try_lock(fh: IO[str], shared: bool = False) -> bool:
         fcntl.flock(fh, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except BlockingIOError:
         return False
+    return True
+
+
+def wait_lock(fh: IO[str], seconds: float, poll: float) -> bool:
+    """Take the lock exclusively, trying every ``poll`` seconds for ``seconds`` at most; False when it is still held."""
+    deadline = time.monotonic() + seconds
+    while not try_lock(fh):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll)
     return True
 
 

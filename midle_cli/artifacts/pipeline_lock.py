@@ -11,11 +11,11 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
-import time
 from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
+from midle_cli.artifacts import locks
 from midle_cli.artifacts.pointers import read_pointer
 from midle_cli.artifacts.store import unwritable
 from midle_cli.errors import ArtifactError, LockTimeoutError
@@ -37,23 +37,14 @@ def pipeline_lock(root: Path, wait: float, what: str = "midle pipeline") -> Iter
     """Hold the store's pipeline lock, waiting up to ``wait`` seconds; else a LockTimeoutError (exit 4) naming the holder."""
     path = root / LOCK
     try:
-        root.mkdir(parents=True, exist_ok=True)
-        lock_file = open(path, "a+")  # noqa: SIM115 - closed by the with below
+        lock_file = locks.open_lock(path)  # closed by the with below
     except OSError as exc:
         raise unwritable(root, exc) from None
     with lock_file as fh:
-        deadline = time.monotonic() + wait
-        while True:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    raise LockTimeoutError(
-                        f"store {root} is busy: another `midle pipeline` or `midle gc` ({_holder(path)}) holds {path}; "
-                        f"{what} waited {wait:g} s; fix: let it finish, or give --wait SECONDS"
-                    ) from None
-                time.sleep(0.1)
+        if not locks.wait_lock(fh, wait, 0.1):
+            raise LockTimeoutError(f"store {root} is busy: another `midle pipeline` or `midle gc` ({_holder(path)}) "
+                                   f"holds {path}; {what} waited {wait:g} s; "
+                                   "fix: let it finish, or give --wait SECONDS")
         try:
             holder = f"{os.getpid()} {datetime.now(timezone.utc).isoformat(timespec='seconds').replace('+00:00', 'Z')}\n"
             with contextlib.suppress(OSError):  # the holder's name only helps a message: a full disk must not stop a gc that frees it

@@ -21,7 +21,6 @@ import errno
 import fcntl
 import os
 import shutil
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -334,23 +333,14 @@ class Store:
     def lock(self) -> Iterator[None]:
         """Hold the store's publication lock (waits up to ``lock_timeout`` seconds); an unwritable store is an ArtifactError."""
         try:
-            self.root.mkdir(parents=True, exist_ok=True)
-            lock_file = open(self.root / LOCK, "a+")  # noqa: SIM115 - closed by the with below
+            lock_file = locks.open_lock(self.root / LOCK)  # closed by the with below
         except OSError as exc:
             raise unwritable(self.root, exc) from None
         with lock_file as fh:
-            deadline = time.monotonic() + self.lock_timeout
-            while True:
-                try:
-                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        raise LockTimeoutError(
-                            f"store {self.root} is locked by another midle process for over {self.lock_timeout:.0f} s; "
-                            "fix: wait for it to finish, or remove a stale .lock holder"
-                        ) from None
-                    time.sleep(0.05)
+            if not locks.wait_lock(fh, self.lock_timeout, 0.05):
+                raise LockTimeoutError(f"store {self.root} is locked by another midle process for over "
+                                       f"{self.lock_timeout:.0f} s; "
+                                       "fix: wait for it to finish, or remove a stale .lock holder")
             try:
                 yield
             finally:
