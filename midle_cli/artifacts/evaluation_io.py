@@ -29,15 +29,17 @@ def _files() -> dict[str, str]:
 
 def _column(values: Any, dtype: str) -> pa.Array:
     if dtype == "list<float64>":
-        arr = np.asarray(values, dtype=np.float64)
-        return pa.ListArray.from_arrays(pa.array(np.arange(0, arr.size + 1, arr.shape[1]), pa.int32()), pa.array(arr.reshape(-1)))
+        arr = np.asarray(values, dtype=np.float64)  # (N, d)
+        offsets = pa.array(np.arange(0, arr.size + 1, max(arr.shape[1], 1)), pa.int32())
+        return pa.ListArray.from_arrays(offsets, pa.array(arr.reshape(-1)))
     return pa.array(values, type={"string": pa.string(), "int64": pa.int64(), "float64": pa.float64()}[dtype])
 
 
-def _table(columns: dict[str, Any], spec: list[dict[str, str]], what: str) -> pa.Table:
+def schema_table(columns: dict[str, Any], spec: list[dict[str, str]], what: str) -> pa.Table:
+    """A table of the columns ``spec`` names, in their schema dtypes; missing ones are a ValueError ``WHAT [names]``."""
     missing = [c["name"] for c in spec if c["name"] not in columns]
     if missing:
-        raise ValueError(f"{what} lacks columns {missing}")
+        raise ValueError(f"{what} {missing}")
     return pa.table({c["name"]: _column(columns[c["name"]], c["dtype"]) for c in spec})
 
 
@@ -45,8 +47,9 @@ def write(folder: Path, steps: dict[str, Any], episodes: dict[str, Any], info: d
     """Write steps.parquet, episodes.parquet and info.json (every schema column required)."""
     schema = load_schema("evaluation")
     files = _files()
-    pq.write_table(_table(steps, schema["step_columns"], "steps"), folder / files["steps"])
-    pq.write_table(_table(episodes, schema["episode_columns"], "episodes"), folder / files["episodes"])
+    pq.write_table(schema_table(steps, schema["step_columns"], "steps lacks columns"), folder / files["steps"])
+    episodes_t = schema_table(episodes, schema["episode_columns"], "episodes lacks columns")
+    pq.write_table(episodes_t, folder / files["episodes"])
     (folder / files["info"]).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
 
 

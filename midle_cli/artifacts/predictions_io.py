@@ -6,14 +6,12 @@ import json
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from midle_cli.artifacts.evaluation_io import schema_table
 from midle_cli.artifacts.schemas import load_schema
 from midle_cli.errors import ArtifactError, InvalidInputError
-
-TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64()}
 
 
 class PredictionsData(NamedTuple):
@@ -23,22 +21,11 @@ class PredictionsData(NamedTuple):
     info: dict[str, Any]
 
 
-def _column(values: Any, dtype: str) -> pa.Array:
-    if dtype == "list<float64>":
-        arr = np.asarray(values, dtype=np.float64)  # (N, d)
-        offsets = pa.array(np.arange(0, arr.size + 1, max(arr.shape[1], 1)), pa.int32())
-        return pa.ListArray.from_arrays(offsets, pa.array(arr.reshape(-1)))
-    return pa.array(values, type=TYPES[dtype])
-
-
 def write(folder: Path, columns: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
     """Write predictions.parquet (every required column; theta where given) and info.json; returns a summary."""
     schema = load_schema("predictions")
     spec = [c for c in schema["columns"] if c["name"] in columns or not c.get("optional")]
-    missing = [c["name"] for c in spec if c["name"] not in columns]
-    if missing:
-        raise ValueError(f"predictions lack columns {missing}")
-    table = pa.table({c["name"]: _column(columns[c["name"]], c["dtype"]) for c in spec})
+    table = schema_table(columns, spec, "predictions lack columns")
     pq.write_table(table, folder / schema["files"]["predictions"])
     (folder / schema["files"]["info"]).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     summary = {"frames": table.num_rows, "episodes": info["episodes"], "mean_loglik": info["mean_loglik"], "theta_error": info["theta_error"]}
