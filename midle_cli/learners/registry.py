@@ -6,13 +6,11 @@ an entry in each task's ``learners`` / ``learner_defaults`` that it applies to.
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
-from midle_cli.draws import Draws
 from midle_cli.errors import UsageError
 from midle_cli.learners import attention, bayes, decaying, forgetting, huber, kalman, likelihood, prediction_error, sign, threshold
-from midle_cli.learners.base import FAMILIES, Family, LearnerConfig, LearnerState, _gradient_rules, family_of
+from midle_cli.learners.base import FAMILIES, Family, LearnerConfig, _gradient_rules, family_of
 from midle_cli.learners.prediction_error import PredictionErrorStep
 from midle_cli.tasks import Task, TaskState
 
@@ -59,7 +57,10 @@ class Learner:
         config.validate(task)
         self.task, self.config = task, config
         self.family = family(config.name)
-        self.step = self.family.step(task, config)
+        self.step = step = self.family.step(task, config)
+        # how the humans act and learn is the family's Step itself (its methods are documented on learners.base.Step)
+        self.init, self.act, self.update, self.mixture = step.init, step.act, step.update, step.mixture
+        self.repeat, self.with_theta, self.resting = step.repeat, step.with_theta, step.resting
 
     @property
     def differentiable(self) -> bool:
@@ -75,34 +76,6 @@ class Learner:
     def reads_next_state(self) -> bool:
         """The step reads x' (else it reads the commands alone)."""
         return ruling(self.config).reads_next_state
-
-    def init(self, theta0: Tensor) -> LearnerState:
-        """Learner state for initial thetas (E, d)."""
-        return self.step.init(theta0)
-
-    def act(self, ls: LearnerState, state: TaskState, draws: Draws | torch.Generator) -> Tensor:
-        """The humans' commands uH (E, m), drawn under their current internal models."""
-        return self.step.act(ls, state, draws)
-
-    def update(self, ls: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor) -> LearnerState:
-        """The state after one observed step: commands uH, executed u (E, m), next state (E, n)."""
-        return self.step.update(ls, state, u_h, u, x_next)
-
-    def mixture(self, ls: LearnerState) -> tuple[Tensor, Tensor] | None:
-        """The thetas (K, d) the humans act on and their log-weights (E, K), for a belief over a set; None: each acts on ls.theta."""
-        return self.step.mixture(ls)
-
-    def repeat(self, ls: LearnerState, k: int) -> LearnerState:
-        """Each episode's state repeated k times (episode-major), for a planner's sampled candidates."""
-        return self.step.repeat(ls, k)
-
-    def with_theta(self, ls: LearnerState, theta: Tensor) -> LearnerState:
-        """The state with theta (E, d) set from the truth (an oracle reading the human); the family's own state stays."""
-        return self.step.with_theta(ls, theta)
-
-    def resting(self, ls: LearnerState) -> Tensor:
-        """theta (E, d) after a step that held no information (x' exactly as the human predicted), as the family claims."""
-        return self.step.resting(ls)
 
     def gradient_step(self, rule: str, theta: Tensor, state: TaskState, u_h: Tensor, u: Tensor, x_next: Tensor) -> Tensor:
         """The unprojected, ungated step eta * s ⊙ grad of a gradient rule's objective under this config's constants: (E, d)."""
