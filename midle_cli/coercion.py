@@ -18,6 +18,8 @@ from midle_cli.errors import UsageError
 from midle_cli.setting_tables import split_tables
 from midle_cli.tasks import Task, task_class
 
+EXPECTED = {bool: "true or false", int: "an integer", str: "a string"}
+"""The types a value is taken as it is, and how a message names them."""
 
 def _field_types(cls: type) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
@@ -50,24 +52,16 @@ def coerce(key: str, value: Any, typ: Any) -> Any:
         if len(args) != len(value):
             raise UsageError(f"{key}: expected a list of {len(args)} values, got {len(value)}")
         return tuple(coerce(key, v, t) for v, t in zip(value, args))
-    if typ is bool:
-        if isinstance(value, bool):
+    if typ in EXPECTED:  # taken as it is: a bool is not an integer here, though Python counts it as one
+        if isinstance(value, typ) and (typ is bool or not isinstance(value, bool)):
             return value
-        raise UsageError(f"{key}: expected true or false, got {show_value(value)}")
-    if typ is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise UsageError(f"{key}: expected an integer, got {show_value(value)}")
+        raise UsageError(f"{key}: expected {EXPECTED[typ]}, got {show_value(value)}")
     if typ is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             if not math.isfinite(value):
                 raise UsageError(f"{key}: expected a finite number, got {show_value(value)}")
             return float(value)
         raise UsageError(f"{key}: expected a number, got {show_value(value)}")
-    if typ is str:
-        if isinstance(value, str):
-            return value
-        raise UsageError(f"{key}: expected a string, got {show_value(value)}")
     raise TypeError(f"{key}: settings of type {typ} are not supported")
 
 

@@ -14,7 +14,7 @@ from typing import Any, TypeVar
 
 import torch
 
-from midle_cli.errors import UsageError, install_extra
+from midle_cli.errors import UsageError, install_extra, one_of
 
 BACKENDS = ("local", "dask")
 T = TypeVar("T")
@@ -31,8 +31,7 @@ def run_jobs(fn: Callable[[S], T], jobs: Sequence[S], *, backend: str = "local",
 
     ``connect_timeout`` is how many seconds a Dask ``scheduler`` has to answer.
     """
-    if backend not in BACKENDS:
-        raise UsageError(f"backend must be one of {', '.join(BACKENDS)}, got '{backend}'")
+    one_of("backend", backend, BACKENDS)
     if backend == "dask":
         return _dask(fn, jobs, workers, scheduler, on_done, connect_timeout)
     if scheduler is not None:

@@ -35,7 +35,7 @@ from typing import Any
 
 from midle_cli.coercion import apply, build_task
 from midle_cli.config import STAGE_CONFIGS
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, require
 from midle_cli.learners import learner_config
 from midle_cli.teaching.baselines import BASELINES, TRAINED_BASELINES, task_family
 from midle_cli.toml_file import load_toml
@@ -184,8 +184,7 @@ def _check_policies_from(path: Path, chains: list[Chain]) -> None:
 def _pool(table: dict[str, Any], stages: tuple[str, ...], seeds: list[Any]) -> bool:
     """Whether the chain asks for a pooled report over its seeds (``pool = true``), checked against its stages and seeds."""
     pool = table.get("pool", False)
-    if not isinstance(pool, bool):
-        raise UsageError(f"pool must be true or false, got {pool!r}")
+    require(isinstance(pool, bool), "pool", "true or false", repr(pool))
     if pool and "evaluate" not in stages:
         raise UsageError("pool = true pools the chain's evaluations, but its stages have no evaluate; fix: add evaluate, or drop pool")
     if pool and len(seeds) < 2:
@@ -197,8 +196,7 @@ def _stages(value: Any) -> tuple[str, ...]:
     if not isinstance(value, list) or not value or not all(isinstance(s, str) for s in value):
         raise UsageError("stages must be a list such as [\"simulate\", \"fit\", \"report\"]")
     source, rest = value[0], value[1:]
-    if source not in SOURCES:
-        raise UsageError(f"stages must start with simulate or ingest, got '{source}'")
+    require(source in SOURCES, "stages", "start with simulate or ingest", f"'{source}'")
     if [s for s in rest if s not in AFTER] or rest != sorted(set(rest), key=AFTER.index):
         raise UsageError(f"after {source}, stages are some of {', '.join(AFTER)} in that order, each once; got {rest}")
     missing = [f"{s} needs {NEEDS[s]}" for s in rest if s in NEEDS and NEEDS[s] not in rest]
@@ -215,16 +213,16 @@ def _values(table: dict[str, Any], key: str, typ: type) -> list[Any]:
     if isinstance(value, dict) and key != "seed":
         return [value]
     values = value if isinstance(value, list) else [value]
-    if not values or not all(isinstance(v, typ) and not isinstance(v, bool) for v in values):
-        raise UsageError(f"{key} must be a {typ.__name__} or a list of them, got {value!r}")
+    ok = bool(values) and all(isinstance(v, typ) and not isinstance(v, bool) for v in values)
+    require(ok, key, f"a {typ.__name__} or a list of them", repr(value))
     return values
 
 
 def _strings(table: dict[str, Any], key: str, default: list[str], example: str) -> list[str]:
     """A chain key that holds a list of strings (a single string is a mistake, not a list of characters)."""
     value = table.get(key, default)
-    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-        raise UsageError(f"{key} must be a list of strings such as {key} = {example}, got {value!r}")
+    ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+    require(ok, key, f"a list of strings such as {key} = {example}", repr(value))
     return value
 
 
@@ -239,8 +237,8 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
     if stages[0] == "simulate":
         apply("learner", learner_config(task_obj, learner_name), learner_values).validate(task_obj)
     for section in STAGE_CONFIGS:
-        if section in table and not isinstance(table[section], dict):
-            raise UsageError(f"'{section}' must be a [chain.{section}] table of settings, got {table[section]!r}")
+        ok = section not in table or isinstance(table[section], dict)
+        require(ok, f"'{section}'", f"a [chain.{section}] table of settings", repr(table.get(section)))
     settings = {s: dict(table[s]) for s in STAGE_CONFIGS if s in table}
     for section, values in settings.items():
         # unknown keys, wrong types and out-of-range values fail here, naming the key, before any stage runs
@@ -253,8 +251,8 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
     if not baselines or [b for b in baselines if b not in valid]:
         raise UsageError(f"baselines for task {task_name} are some of {', '.join(valid)}, got {list(baselines)}")
     paths, watch = tuple(base / p for p in _strings(table, "paths", [], '["logs/a.csv"]')), table.get("watch_dir")
-    if watch is not None and not isinstance(watch, str):
-        raise UsageError(f"watch_dir must be a folder path (a string) such as \"incoming\", got {watch!r}")
+    require(watch is None or isinstance(watch, str), "watch_dir", 'a folder path (a string) such as "incoming"',
+            repr(watch))
     if stages[0] == "ingest" and bool(paths) == (watch is not None):
         raise UsageError("an ingest chain needs exactly one of paths = [...] or watch_dir = \"DIR\"")
     if stages[0] == "simulate" and (paths or watch is not None):
@@ -274,10 +272,10 @@ def _chain(table: dict[str, Any], base: Path, name: str, stages: tuple[str, ...]
 def _rounds(table: dict[str, Any], stages: tuple[str, ...], baselines: tuple[str, ...]) -> tuple[int, int | None]:
     """The chain's Dyna rounds and rollout episodes, checked: later rounds need simulate, fit, teach and evaluate, and a baseline using f_phi."""
     rounds, rollouts = table.get("rounds", 1), table.get("rollouts")
-    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 1 <= rounds <= MAX_ROUNDS:
-        raise UsageError(f"rounds must be an integer in [1, {MAX_ROUNDS}], got {rounds!r}; fix: rounds = 3")
-    if rollouts is not None and (not isinstance(rollouts, int) or isinstance(rollouts, bool) or rollouts < 1):
-        raise UsageError(f"rollouts must be a positive integer (episodes per round), got {rollouts!r}; fix: rollouts = 50")
+    ok = isinstance(rounds, int) and not isinstance(rounds, bool) and 1 <= rounds <= MAX_ROUNDS
+    require(ok, "rounds", f"an integer in [1, {MAX_ROUNDS}]", repr(rounds), "rounds = 3")
+    ok = rollouts is None or isinstance(rollouts, int) and not isinstance(rollouts, bool) and rollouts >= 1
+    require(ok, "rollouts", "a positive integer (episodes per round)", repr(rollouts), "rollouts = 50")
     if rounds > 1:
         missing = [s for s in ("simulate", "fit", "teach", "evaluate") if s not in stages]
         if missing:

@@ -19,7 +19,7 @@ from midle_cli import taskfile
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.coercion import build_task
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, one_of
 from midle_cli.tasks.identify import BIAS_FORMS, Identified, as_targets, coupled_entries, goal_gap, identify, target_entries
 from midle_cli.tasks.linear import LinearTask
 
@@ -40,10 +40,8 @@ def run(
     is diag (theta = diag B) or full (every entry of B). The estimates come with warnings, with their numbers, where the log
     does not look like velocity commands towards a goal along the state's own axes.
     """
-    if bias_form not in BIAS_FORMS:
-        raise UsageError(f"--bias-form must be one of {', '.join(BIAS_FORMS)}, got '{bias_form}'; fix: --bias-form auto")
-    if theta not in THETA_FORMS:
-        raise UsageError(f"--theta must be one of {', '.join(THETA_FORMS)}, got '{theta}'; fix: --theta diag")
+    one_of("--bias-form", bias_form, BIAS_FORMS, "--bias-form auto")
+    one_of("--theta", theta, THETA_FORMS, "--theta diag")
     if out.exists() and not force:
         raise UsageError(f"{out} exists; fix: --out another file, or --force to replace it")
     art = store.load("demos", demos)

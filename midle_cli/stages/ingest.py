@@ -24,7 +24,7 @@ from midle_cli.artifacts.demos import DemosData
 from midle_cli.artifacts.demos_stream import DemosStream
 from midle_cli.artifacts.manifest import artifact_id, sha256_file
 from midle_cli.config import IngestConfig, resolve_stage
-from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, UsageError, one_of
 from midle_cli.ingest import mapping as mapping_io
 from midle_cli.ingest import templates
 from midle_cli.ingest.assemble import Assembler, Reading
@@ -211,8 +211,7 @@ def _format(flag: str, from_mapping: str | None, paths: list[Path]) -> str:
             raise UsageError(f"--format {flag} disagrees with the mapping's [source] format = '{from_mapping}'; fix: give only one")
         return flag
     if from_mapping:
-        if from_mapping not in ingest.FORMATS:
-            raise UsageError(f"[source] format must be one of {', '.join(ingest.FORMATS)}, got '{from_mapping}'")
+        one_of("[source] format", from_mapping, ingest.FORMATS)
         return from_mapping
     return ingest.detect(paths)
 

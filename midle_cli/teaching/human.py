@@ -25,7 +25,7 @@ from torch import Tensor
 
 from midle_cli import lq
 from midle_cli.draws import Draws
-from midle_cli.errors import UsageError
+from midle_cli.errors import one_of
 from midle_cli.learners import Learner, LearnerState
 from midle_cli.model import FPhi, ModelEnsemble
 from midle_cli.model.belief import Belief, CommandFilter, Motion
@@ -252,9 +252,7 @@ model has one), or f_phi's own recurrence from its fitted start."""
 
 def check_belief(belief: str) -> None:
     """A UsageError unless teach.belief names one of BELIEFS."""
-    if belief not in BELIEFS:
-        known = ", ".join(BELIEFS)
-        raise UsageError(f"teach.belief must be one of {known}, got '{belief}'; fix: --set teach.belief=filter")
+    one_of("teach.belief", belief, BELIEFS, "--set teach.belief=filter")
 
 
 def filters(belief: str | None) -> bool:

@@ -29,7 +29,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from midle_cli.errors import UsageError
+from midle_cli.errors import one_of
 from midle_cli.model.forms.adaptive import AdaptiveForm
 from midle_cli.model.forms.bayes_step import BayesStepForm, check_evidence_frame
 from midle_cli.model.forms.gradient import GradientForm, GradientStepForm, check_goal_frame
@@ -125,18 +125,14 @@ def fit_form(arch: str) -> Form | None:
     """The form fit.arch names, None for ``auto``; an unknown name is a UsageError listing auto and the forms."""
     if chooses(arch):
         return None
-    if arch not in FORMS:
-        known = ", ".join(FORMS)
-        raise UsageError(f"fit.arch must be one of {AUTO}, {known}, got '{arch}'; fix: --set fit.arch=transformer")
+    one_of("fit.arch", arch, (AUTO, *FORMS), "--set fit.arch=transformer")
     return FORMS[arch]
 
 
 def form_of(name: str) -> Form:
     """The form called ``name``; an unknown name is a UsageError listing the forms."""
-    try:
-        return FORMS[name]
-    except KeyError:
-        raise UsageError(f"fit.arch must be one of {', '.join(FORMS)}, got '{name}'; fix: --set fit.arch=transformer") from None
+    one_of("fit.arch", name, tuple(FORMS), "--set fit.arch=transformer")
+    return FORMS[name]
 
 
 def build_model(cfg: ModelConfig, task: Task | None = None) -> FPhiBase:
