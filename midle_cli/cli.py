@@ -1,8 +1,8 @@
 """The `midle` command line: one thin command per stage, plus artifact commands.
 
 Commands parse options, resolve the stage's config, call ``stages.<stage>.run`` and print;
-every error a user can cause arrives as a MidleError and leaves through ``_errors`` as one
-line on stderr with its exit code.
+every error a user can cause arrives as a MidleError and leaves through ``cli_common.errors``
+(a ``Commands`` app wraps every command in it) as one line on stderr with its exit code.
 """
 
 from __future__ import annotations
@@ -22,8 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from midle_cli import __version__
 from midle_cli.cli_artifacts import artifacts_app
-from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store, shown
-from midle_cli.cli_common import errors as _errors
+from midle_cli.cli_common import Commands, JsonOpt, StoreOpt, check_non_negative, emit, open_store, shown
 from midle_cli.cli_help import SettingsHelp
 from midle_cli.cli_serve import live_app
 from midle_cli.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, UsageError, one_line
@@ -33,7 +32,7 @@ if TYPE_CHECKING:
     from midle_cli.stages.common import Progress as StageProgress
     from midle_cli.stages.common import StageResult
 
-app = typer.Typer(
+app = Commands(
     name="midle",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
@@ -41,11 +40,12 @@ app = typer.Typer(
     add_completion=False,
     rich_markup_mode=None,
 )
-config_app = typer.Typer(help="Inspect resolved configuration.", no_args_is_help=True)
+config_app = Commands(help="Inspect resolved configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
 app.add_typer(artifacts_app)  # ls, show, verify, gc, tag, untag, compare: commands at the top level
 app.add_typer(live_app)  # serve, drive
-task_app = typer.Typer(help="Your own robot's task: identify its dynamics from demos into a task file.", no_args_is_help=True)
+task_app = Commands(help="Your own robot's task: identify its dynamics from demos into a task file.",
+                    no_args_is_help=True)
 app.add_typer(task_app, name="task")
 
 err_console = Console(stderr=True)
@@ -129,7 +129,6 @@ def _root(
 
 # ---- stages ---------------------------------------------------------------------------
 @app.command(cls=SettingsHelp)
-@_errors
 def simulate(
     task: str = typer.Option(None, "--task", help="lunar-lander, robot-arm, goal-influence or preference-influence."),
     task_file: Path = TaskFileOpt,
@@ -170,7 +169,6 @@ def simulate(
 
 
 @app.command(cls=SettingsHelp)
-@_errors
 def fit(
     demos: list[str] = typer.Option(
         None, "--demos", help="demos artifact: id, unique prefix, folder or 'latest' [default: latest]; repeat to pool several of one task."
@@ -213,7 +211,6 @@ def fit(
 
 
 @app.command()
-@_errors
 def predict(
     model: str = typer.Option(None, "--model", help="model artifact: id, unique prefix, folder or 'latest' [default: latest]."),
     demos: str = typer.Option(None, "--demos", help="demos artifact (simulated or ingested) [default: latest]."),
@@ -232,7 +229,6 @@ def predict(
 
 
 @app.command(cls=SettingsHelp)
-@_errors
 def teach(
     model: str = typer.Option(None, "--model", help="model artifact f_phi: id, prefix, folder or 'latest' [default: latest]."),
     task: str = typer.Option(None, "--task", help="Expected task of the model (an error if it is another)."),
@@ -265,7 +261,6 @@ def teach(
 
 
 @app.command(cls=SettingsHelp)
-@_errors
 def evaluate(
     policy: list[str] = typer.Option(None, "--policy", help="Policy artifacts to evaluate (repeatable) [default: the newest per baseline]."),
     task: str = typer.Option(None, "--task", help="Task whose policies to evaluate [default: the newest policy's]."),
@@ -299,7 +294,6 @@ def evaluate(
 
 
 @app.command(cls=SettingsHelp)
-@_errors
 def ingest(
     paths: list[Path] = typer.Argument(None, readable=False, help="Log files or folders (CSV, JSONL, LeRobot, HDF5, ROS bag, MCAP)."),
     task: str = typer.Option(None, "--task", help="Task the logs demonstrate (sets n, m and the theta layout)."),
@@ -345,7 +339,6 @@ def ingest(
 
 
 @app.command(cls=SettingsHelp)
-@_errors
 def report(
     evaluation: list[str] = typer.Option(None, "--evaluation", help="evaluation artifact: id, unique prefix, folder or 'latest'; "
                                          "repeat it to pool evaluations of several pipeline seeds (H2-H5 per evaluation and pooled)."),
@@ -379,7 +372,6 @@ def report(
 
 
 @app.command()
-@_errors
 def render(
     ref: str = typer.Argument(..., help="demos or evaluation artifact: id, unique prefix or folder."),
     episode: int = typer.Option(0, "--episode", show_default=True, help="Episode to draw."),
@@ -406,7 +398,6 @@ def render(
 
 
 @app.command()
-@_errors
 def pipeline(
     config: Path = typer.Option(None, "--config", readable=False,
                                 help="Study file (TOML) of chains and budgets [default: data/examples/study.toml]."),
@@ -437,7 +428,6 @@ def pipeline(
 
 
 @task_app.command("identify")
-@_errors
 def task_identify(
     demos: str = typer.Option("latest", "--demos", help="demos artifact: id, unique prefix, folder or 'latest'."),
     out: Path = typer.Option(Path("task.toml"), "--out", readable=False, help="Task file to write."),
@@ -459,7 +449,6 @@ def task_identify(
 
 
 @config_app.command("show")
-@_errors
 def config_show(
     stage: str = typer.Option("simulate", "--stage", help="Stage whose settings to show."),
     task: str = typer.Option(None, "--task", help="Task whose constants to show."),

@@ -11,16 +11,14 @@ from pathlib import Path
 
 import typer
 
-from midle_cli.cli_common import JsonOpt, StoreOpt, check_non_negative, emit, open_store, print_table
-from midle_cli.cli_common import errors as _errors
+from midle_cli.cli_common import Commands, JsonOpt, StoreOpt, check_non_negative, emit, open_store, print_table
 from midle_cli.errors import ArtifactError, one_line
 
-artifacts_app = typer.Typer()
+artifacts_app = Commands()
 KindOpt = typer.Option(None, "--kind", help="Kind to look in: demos, model, policy, evaluation or report (default: every kind).")
 
 
 @artifacts_app.command()
-@_errors
 def gc(
     keep: int = typer.Option(None, "--keep", help="Also keep the N newest artifacts of each kind (and their inputs) [default: 0]."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed; remove nothing."),
@@ -43,7 +41,6 @@ def gc(
 
 
 @artifacts_app.command("ls")
-@_errors
 def list_artifacts(
     kind: str = typer.Option(None, "--kind", help="Only this kind (demos, model, policy, evaluation, report)."),
     where: list[str] = typer.Option(None, "--where", help="Only artifacts with KEY=VALUE: task, stage, a summary entry or a setting "
@@ -71,7 +68,6 @@ def list_artifacts(
 
 
 @artifacts_app.command()
-@_errors
 def show(
     ref: str = typer.Argument(..., help="Artifact id, unique id prefix, tag, 'latest' (with --kind) or folder path."),
     kind: str = KindOpt,
@@ -102,7 +98,6 @@ def show(
 
 
 @artifacts_app.command()
-@_errors
 def verify(
     ref: str = typer.Argument(None, help="Artifact id, prefix or tag (default: every artifact in the store)."),
     kind: str = typer.Option(None, "--kind", help="Kind to look in."),
@@ -130,7 +125,6 @@ def verify(
 
 
 @artifacts_app.command()
-@_errors
 def tag(
     name: str = typer.Argument(..., help="The tag: letters, digits, '.', '_', '-', with one character that is not a hex digit."),
     ref: str = typer.Argument(..., help="The artifact: id, unique id prefix, another tag, 'latest' (with --kind) or folder."),
@@ -154,7 +148,6 @@ def tag(
 
 
 @artifacts_app.command()
-@_errors
 def untag(
     name: str = typer.Argument(..., help="The tag to remove (the artifact stays)."),
     store: Path = StoreOpt,
@@ -172,7 +165,6 @@ def untag(
 
 
 @artifacts_app.command()
-@_errors
 def compare(
     refs: list[str] = typer.Argument(..., help="Two or more artifacts of one kind: ids, prefixes, tags or folders."),
     kind: str = KindOpt,

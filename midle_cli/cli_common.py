@@ -42,6 +42,15 @@ def errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+class Commands(typer.Typer):
+    """A Typer app whose every command leaves through ``errors``: a MidleError is one stderr line and its exit code."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[F], F]:
+        """Register a command (Typer's arguments), its body wrapped by ``errors``."""
+        register = super().command(*args, **kwargs)
+        return lambda fn: register(errors(fn))
+
+
 def open_store(path: Path | None) -> Store:
     """The store named by --store, else MIDLE_STORE, else data/store."""
     return Store(path or Path(os.environ.get("MIDLE_STORE") or "data/store"))

@@ -197,10 +197,6 @@ def verify(store: Store, ref: str | None, kind: str | None) -> tuple[list[str], 
     for art in targets:
         problems.extend(store.verify(art))
     if ref is None:
-        problems.extend(_tag_problems(store, kind))
+        problems.extend(tags.problems(store, kind))  # tags that cannot be read or name an artifact not in the store
     return [f"{a.kind}/{a.id}" for a in targets], problems
 
-
-def _tag_problems(store: Store, kind: str | None) -> list[str]:
-    """Tags that cannot be read or that name an artifact not in the store."""
-    return tags.problems(store, kind)

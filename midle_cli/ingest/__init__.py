@@ -33,13 +33,9 @@ def format_of(path: Path) -> str | None:
             return "lerobot"
         if (path / "metadata.yaml").is_file():
             return "rosbag"
-        kinds = {SUFFIXES.get(f.suffix.lower()) for f in _files(path)} - {None}
+        kinds = {SUFFIXES.get(f.suffix.lower()) for f in contain.folder_files(path)} - {None}
         return kinds.pop() if len(kinds) == 1 else None
     return SUFFIXES.get(path.suffix.lower())
-
-
-def _files(folder: Path) -> list[Path]:
-    return contain.folder_files(folder)
 
 
 def expand(fmt: str, paths: list[Path]) -> list[Path]:
@@ -49,7 +45,7 @@ def expand(fmt: str, paths: list[Path]) -> list[Path]:
         if not path.is_dir() or fmt == "lerobot" or fmt == "rosbag" and (path / "metadata.yaml").is_file():
             out.append(path)
             continue
-        files = [f for f in _files(path) if SUFFIXES.get(f.suffix.lower()) == fmt]
+        files = [f for f in contain.folder_files(path) if SUFFIXES.get(f.suffix.lower()) == fmt]
         if not files:
             suffixes = ", ".join(f"*{k}" for k, v in SUFFIXES.items() if v == fmt)
             raise UsageError(f"{path}: a folder without {fmt} files ({suffixes}); fix: give the log files, or the folder that holds them")
@@ -74,7 +70,7 @@ def input_files(paths: list[Path]) -> list[Path]:
     out: list[Path] = []
     for path in paths:
         if path.is_dir():
-            out += _files(path)
+            out += contain.folder_files(path)
         elif path.is_file():
             out.append(path)
         elif path.exists():

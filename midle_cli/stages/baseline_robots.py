@@ -9,7 +9,6 @@ episodes' theta_0 where that model may know it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +25,6 @@ from midle_cli.teaching.baselines import BASELINES, RANDOM_STREAM_OFFSET, Baseli
 from midle_cli.teaching.human import HumanModel, filters, human_model
 from midle_cli.teaching.robot_kinds import RobotKind, policy_kind
 from midle_cli.teaching.robots import PolicyRobot, deterministic
-
-RobotBuilder = Callable[[dict[str, Any], Task, HumanModel, Any], Robot]
-"""A robot from (job spec, task, its model of the human, that model's start state)."""
 
 
 def _ppo_robot(spec: dict[str, Any], task: Task, human: HumanModel, start: Any) -> Robot:
