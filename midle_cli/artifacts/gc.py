@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import locks
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.artifacts.pointers import all_tags
+from midle_cli.artifacts.pointers import all_tags, fsync_path
 from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, age, unwritable
 from midle_cli.errors import ArtifactError, UsageError
 
@@ -114,11 +114,7 @@ def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.
             with contextlib.suppress(OSError):  # no stage holds it (checked under the store lock we hold)
                 locks.input_lock_path(store.root, art.kind, art.id).unlink()
         for kind in {a.kind for a in found.removed}:
-            fd = os.open(store.kind_dir(kind), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            fsync_path(store.kind_dir(kind))
     for folder in trash:
         shutil.rmtree(folder, ignore_errors=True)
     return found

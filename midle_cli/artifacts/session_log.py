@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import IO, Any, NamedTuple
 
 from midle_cli.artifacts import locks
-from midle_cli.artifacts.pointers import fsync_path
+from midle_cli.artifacts.pointers import fsync_path, write_pointer
 from midle_cli.errors import ArtifactError, InvalidInputError
 
 LIVE = "live"
@@ -161,13 +161,7 @@ def published(run: Path) -> str | None:
 
 def mark_published(run: Path, demos_id: str) -> None:
     """Record that a run's sessions are in demos ``demos_id`` (written to a temporary file, fsynced, renamed)."""
-    tmp = run / f".{PUBLISHED}.tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(json.dumps({"demos": demos_id}) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, run / PUBLISHED)
-    fsync_path(run)
+    write_pointer(run / PUBLISHED, json.dumps({"demos": demos_id}) + "\n")
 
 
 def ended_runs(store_root: Path) -> list[Path]:

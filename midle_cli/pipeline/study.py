@@ -196,7 +196,8 @@ def _stages(value: Any) -> tuple[str, ...]:
     if not isinstance(value, list) or not value or not all(isinstance(s, str) for s in value):
         raise UsageError("stages must be a list such as [\"simulate\", \"fit\", \"report\"]")
     source, rest = value[0], value[1:]
-    require(source in SOURCES, "stages", "start with simulate or ingest", f"'{source}'")
+    if source not in SOURCES:
+        raise UsageError(f"stages must start with simulate or ingest, got '{source}'")
     if [s for s in rest if s not in AFTER] or rest != sorted(set(rest), key=AFTER.index):
         raise UsageError(f"after {source}, stages are some of {', '.join(AFTER)} in that order, each once; got {rest}")
     missing = [f"{s} needs {NEEDS[s]}" for s in rest if s in NEEDS and NEEDS[s] not in rest]
