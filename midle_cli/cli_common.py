@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import typer
 
 from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERRUPTED, MidleError, UsageError, one_line
+from midle_cli.errors import EXIT_INTERRUPTED, MidleError, one_line, require
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -58,8 +58,7 @@ def open_store(path: Path | None) -> Store:
 
 def check_non_negative(option: str, value: float | None) -> None:
     """A negative count or duration is a usage error naming the option."""
-    if value is not None and not value >= 0:
-        raise UsageError(f"{option} must be >= 0, got {value}; fix: give {option} 0 or more")
+    require(value is None or value >= 0, option, ">= 0", value, f"give {option} 0 or more")
 
 
 def shown(value: Any) -> str:

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
-from midle_cli.errors import UsageError
+from midle_cli.errors import one_of
 from midle_cli.learners import Learner, LearnerConfig
 from midle_cli.rollout import OpenLoop, RandomCorrection, Robot, Trajectory, rollout
 from midle_cli.tasks import Task, TaskState
@@ -34,8 +34,7 @@ SWITCHES = 4  # the switching robot holds each draw for a quarter of the episode
 
 def check_demo_robot(name: str) -> None:
     """A usage error unless ``name`` is one of DEMO_ROBOTS (the simulate.robot setting)."""
-    if name not in DEMO_ROBOTS:
-        raise UsageError(f"simulate.robot must be one of {', '.join(DEMO_ROBOTS)}, got '{name}'; fix: --set simulate.robot=structured")
+    one_of("simulate.robot", name, DEMO_ROBOTS, "--set simulate.robot=structured")
 
 
 def correction_weights(task: Task, episodes: int, terms: int, draws: Draws) -> Tensor:

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Generic, NamedTuple, TypeVar
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.coercion import apply, build_task, show_value
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, require
 from midle_cli.identity import recorded
 from midle_cli.learners import LearnerConfig, learner_config
 from midle_cli.tasks import DEFAULT_TASK, Task
@@ -89,8 +89,7 @@ def read_toml(path: Path) -> dict[str, Any]:
     data = load_toml(path, "config file", "give an existing --config FILE")
     flat: dict[str, Any] = {}
     for section, table in data.items():
-        if not isinstance(table, dict):
-            raise UsageError(f"config file {path}: '{section}' must be a [table] of settings, got a value")
+        require(isinstance(table, dict), f"config file {path}: '{section}'", "a [table] of settings", "a value")
         for key, value in table.items():
             flat[f"{section}.{key}"] = value
     return flat

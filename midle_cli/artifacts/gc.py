@@ -22,7 +22,7 @@ from midle_cli.artifacts import locks
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
 from midle_cli.artifacts.pointers import all_tags, fsync_path
 from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, age, unwritable
-from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.errors import ArtifactError, require
 
 
 class GcPlan(NamedTuple):
@@ -95,8 +95,7 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
 
 def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.0) -> GcPlan:
     """Plan and, unless ``dry_run``, remove what the plan says, holding the pipeline lock (``wait`` s at most) and the store's lock."""
-    if keep < 0:
-        raise UsageError(f"--keep must be >= 0, got {keep}; fix: --keep 0 keeps only the latest lineages")
+    require(not keep < 0, "--keep", ">= 0", keep, "--keep 0 keeps only the latest lineages")
     if dry_run or not store.root.is_dir():
         return plan(store, keep)
     with pipeline_lock(store.root, wait, "midle gc"), store.lock():

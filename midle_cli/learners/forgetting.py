@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from midle_cli.errors import UsageError
+from midle_cli.errors import require
 from midle_cli.learners.base import Family, LearnerConfig, LearnerState, positive
 from midle_cli.learners.prediction_error import PredictionErrorStep
 from midle_cli.sources import OURS
@@ -32,9 +32,8 @@ class ForgettingConfig(LearnerConfig):
 
     def check(self, task: Task) -> None:
         positive("forget", self.forget, ForgettingConfig.forget, strict=False)
-        if not self.forget < 1:
-            raise UsageError(f"learner.forget must be < 1 (1 forgets everything every step), got {self.forget}; "
-                             f"fix: --set learner.forget={ForgettingConfig.forget} (the default)")
+        require(self.forget < 1, "learner.forget", "< 1 (1 forgets everything every step)", self.forget,
+                f"--set learner.forget={ForgettingConfig.forget} (the default)")
 
 
 class ForgettingStep(PredictionErrorStep):

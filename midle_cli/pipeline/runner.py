@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.errors import MidleError, UsageError
+from midle_cli.errors import MidleError, UsageError, require
 from midle_cli.pipeline.log import LogFileError, ProgressLines, open_log
 from midle_cli.pipeline.steps import (
     FAILED,
@@ -150,12 +150,10 @@ class Backend(NamedTuple):
 
 def check_backend(backend: Backend) -> None:
     """A usage error for an unknown backend, a scheduler without dask, or fewer than one worker."""
-    if backend.name not in ("local", "dask"):
-        raise UsageError(f"--backend must be local or dask, got '{backend.name}'; fix: --backend local")
+    require(backend.name in ("local", "dask"), "--backend", "local or dask", f"'{backend.name}'", "--backend local")
     if backend.scheduler is not None and backend.name != "dask":
         raise UsageError("--scheduler needs --backend dask; fix: add --backend dask, or drop --scheduler")
-    if backend.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {backend.workers}; fix: --workers 2")
+    require(backend.workers >= 1, "--workers", ">= 1", backend.workers, "--workers 2")
     if backend.scheduler is not None:
         from midle_cli.executors import check_address
 

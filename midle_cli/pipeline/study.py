@@ -117,15 +117,14 @@ def load(path: Path) -> Study:
     if unknown:
         raise UsageError(f"study file {path}: unknown table '{unknown[0]}'; valid: [study], [[chain]]")
     head = data.get("study", {})
-    if not isinstance(head, dict):
-        raise UsageError(f"study file {path}: 'study' must be a [study] table with name and store, got {head!r}")
+    require(isinstance(head, dict), f"study file {path}: 'study'", "a [study] table with name and store", repr(head))
     extra = sorted(set(head) - {"name", "store", "paper"})
     if extra:
         raise UsageError(f"study file {path}: [study] takes name, store and paper, got {extra}")
-    if not isinstance(head.get("paper", False), bool):
-        raise UsageError(f"study file {path}: [study] paper must be true or false, got {head['paper']!r}")
-    if not isinstance(head.get("store", ""), str):
-        raise UsageError(f"study file {path}: [study] store must be a folder path (a string), got {head['store']!r}")
+    require(isinstance(head.get("paper", False), bool), f"study file {path}: [study] paper", "true or false",
+            repr(head.get("paper")))
+    require(isinstance(head.get("store", ""), str), f"study file {path}: [study] store", "a folder path (a string)",
+            repr(head.get("store")))
     chains = data.get("chain")
     if not isinstance(chains, list) or not chains:
         raise UsageError(f"study file {path} has no [[chain]]; fix: add one (see docs/pipeline.md)")

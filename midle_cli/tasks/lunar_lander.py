@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
-from midle_cli.errors import UsageError
+from midle_cli.errors import require
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import ZOO, HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
@@ -102,8 +102,7 @@ class LunarLander(Task):
     """Upper corner of the demo start state (our choice)."""
 
     def validate(self) -> None:
-        if self.learned not in ("B_omega", "B"):
-            raise UsageError(f"lunar-lander: task.learned must be 'B_omega' or 'B', got '{self.learned}'")
+        require(self.learned in ("B_omega", "B"), "lunar-lander: task.learned", "'B_omega' or 'B'", f"'{self.learned}'")
         super().validate()
 
     @property

@@ -59,7 +59,7 @@ import torch
 from torch import Tensor
 
 from midle_cli.draws import Draws
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, require
 from midle_cli.lq import LQModel
 from midle_cli.tasks.base import HumanModel, Task, TaskState, ThetaLayout, Vector, diag, quad, uniform
 
@@ -123,8 +123,7 @@ class PreferenceInfluence(Task):
                              f"diag Q at a fixed trace), got {list(self.theta_star)} summing to {star:g}; fix: scale theta_star to sum {trace:g}")
         if not (self.goals and all(len(g) == 3 for g in self.goals)):
             raise UsageError(f"preference-influence: task.goals needs one or more positions of 3 values, got {list(self.goals)}")
-        if self.reach_steps < 1:
-            raise UsageError(f"preference-influence: task.reach_steps must be >= 1, got {self.reach_steps}")
+        require(self.reach_steps >= 1, "preference-influence: task.reach_steps", ">= 1", self.reach_steps)
 
     @property
     def layout(self) -> ThetaLayout:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.errors import ArtifactError, one_of
 
 
 @dataclass(frozen=True)
@@ -34,10 +34,8 @@ ROBOT_KINDS: dict[str, RobotKind] = {k.planner: k for k in (
 
 def planner_kind(planner: str) -> RobotKind:
     """The kind teach.planner names; an unknown name is a UsageError listing the kinds."""
-    try:
-        return ROBOT_KINDS[planner]
-    except KeyError:
-        raise UsageError(f"teach.planner must be one of {', '.join(ROBOT_KINDS)}, got '{planner}'; fix: --planner ppo") from None
+    one_of("teach.planner", planner, tuple(ROBOT_KINDS), "--planner ppo")
+    return ROBOT_KINDS[planner]
 
 
 def policy_kind(policy_type: object, source: str) -> RobotKind:
