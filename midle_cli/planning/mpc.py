@@ -31,7 +31,7 @@ from torch import Tensor
 from midle_cli.errors import UsageError, one_of, require
 from midle_cli.identity import counts
 from midle_cli.tasks import Task, TaskState
-from midle_cli.teaching.human import HumanModel
+from midle_cli.teaching.human import HumanModel, Tracking
 
 METHODS = ("adam", "cem")
 
@@ -166,7 +166,7 @@ class Planner:
         return best
 
 
-class PlanningRobot:
+class PlanningRobot(Tracking):
     """A robot that re-plans its correction every step (the Robot interface of the rollout).
 
     ``start`` is its model of the human's state for the batch (teaching/human.py): the true learner
@@ -175,7 +175,7 @@ class PlanningRobot:
     """
 
     def __init__(self, planner: Planner, start: Any):
-        self.planner, self.s = planner, start
+        self.planner, self.human, self.s = planner, planner.model, start
         self.plan_seconds: list[float] = []
         self._z: Tensor | None = None
         self._belief: Tensor | None = None
@@ -199,15 +199,3 @@ class PlanningRobot:
         if self._z is None or not self.planner.settings.warm_start:
             return torch.zeros(episodes, H, m, dtype=torch.float64)
         return torch.cat([self._z[:, 1:], torch.zeros_like(self._z[:, :1])], dim=1)  # shifted by the step taken
-
-    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        with torch.no_grad():
-            self.s = self.planner.model.observe(self.s, state, u_h, u, next_state)
-
-    def heed(self, state: TaskState, u_h: Tensor) -> None:
-        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
-        with torch.no_grad():
-            self.s = self.planner.model.heed(self.s, state, u_h)
-
-    def belief(self) -> Tensor | None:
-        return self._belief

@@ -241,6 +241,27 @@ class StaticModel(_Base):
         return s.repeat_interleave(k, 0)
 
 
+class Tracking:
+    """A robot that follows the person through its model of the human, ``human`` in state ``s``: every observed step moves
+    the state (no gradients flow), and its belief is the estimate of theta it last acted on."""
+
+    human: HumanModel
+    s: Any
+    _belief: Tensor | None
+
+    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        with torch.no_grad():
+            self.s = self.human.observe(self.s, state, u_h, u, next_state)
+
+    def heed(self, state: TaskState, u_h: Tensor) -> None:
+        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
+        with torch.no_grad():
+            self.s = self.human.heed(self.s, state, u_h)
+
+    def belief(self) -> Tensor | None:
+        return self._belief
+
+
 FITTED, TRUE, STATIC = "fitted", "true", "static"
 HUMANS = (FITTED, TRUE, STATIC)
 """The kinds of the robot's model of the human, as a baseline names its own (teaching/baselines.py)."""

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from midle_cli.rollout import OpenLoop
 from midle_cli.tasks import Task, TaskState
-from midle_cli.teaching.human import HumanModel
+from midle_cli.teaching.human import HumanModel, Tracking
 from midle_cli.teaching.mdp import observation
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # observations (E, obs) float32 -> corrections (E, m)
@@ -39,7 +39,7 @@ def deterministic(network: Any) -> PolicyFn:
     return act
 
 
-class PolicyRobot:
+class PolicyRobot(Tracking):
     """A trained policy acting on (x - goal, its model's estimate of theta, uH, time)."""
 
     def __init__(self, task: Task, policy: PolicyFn, human: HumanModel, start: Any):
@@ -52,18 +52,6 @@ class PolicyRobot:
         obs = observation(self.task, state, self._belief, u_h, t).numpy().astype(np.float32)
         a = torch.as_tensor(self.policy(obs), dtype=torch.float64).reshape(u_h.shape)
         return self.task.action_bound * a.clamp(-1.0, 1.0)  # policies act in units of the bound
-
-    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        with torch.no_grad():
-            self.s = self.human.observe(self.s, state, u_h, u, next_state)
-
-    def heed(self, state: TaskState, u_h: Tensor) -> None:
-        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
-        with torch.no_grad():
-            self.s = self.human.heed(self.s, state, u_h)
-
-    def belief(self) -> Tensor | None:
-        return self._belief
 
 
 class PassiveRobot(OpenLoop):
