@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import typer
 
 from midle_cli.artifacts import Store
-from midle_cli.errors import EXIT_INTERRUPTED, MidleError, UsageError, one_line
+from midle_cli.errors import EXIT_INTERRUPTED, MidleError, one_line, require
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -42,6 +42,15 @@ def errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+class Commands(typer.Typer):
+    """A Typer app whose every command leaves through ``errors``: a MidleError is one stderr line and its exit code."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[F], F]:
+        """Register a command (Typer's arguments), its body wrapped by ``errors``."""
+        register = super().command(*args, **kwargs)
+        return lambda fn: register(errors(fn))
+
+
 def open_store(path: Path | None) -> Store:
     """The store named by --store, else MIDLE_STORE, else data/store."""
     return Store(path or Path(os.environ.get("MIDLE_STORE") or "data/store"))
@@ -49,8 +58,7 @@ def open_store(path: Path | None) -> Store:
 
 def check_non_negative(option: str, value: float | None) -> None:
     """A negative count or duration is a usage error naming the option."""
-    if value is not None and not value >= 0:
-        raise UsageError(f"{option} must be >= 0, got {value}; fix: give {option} 0 or more")
+    require(value is None or value >= 0, option, ">= 0", value, f"give {option} 0 or more")
 
 
 def shown(value: Any) -> str:

@@ -20,9 +20,9 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import locks
 from midle_cli.artifacts.pipeline_lock import pipeline_lock
-from midle_cli.artifacts.pointers import all_tags
+from midle_cli.artifacts.pointers import all_tags, fsync_path
 from midle_cli.artifacts.store import KINDS, TMP, Artifact, Store, age, unwritable
-from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.errors import ArtifactError, require
 
 
 class GcPlan(NamedTuple):
@@ -95,8 +95,7 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
 
 def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.0) -> GcPlan:
     """Plan and, unless ``dry_run``, remove what the plan says, holding the pipeline lock (``wait`` s at most) and the store's lock."""
-    if keep < 0:
-        raise UsageError(f"--keep must be >= 0, got {keep}; fix: --keep 0 keeps only the latest lineages")
+    require(not keep < 0, "--keep", ">= 0", keep, "--keep 0 keeps only the latest lineages")
     if dry_run or not store.root.is_dir():
         return plan(store, keep)
     with pipeline_lock(store.root, wait, "midle gc"), store.lock():
@@ -114,11 +113,7 @@ def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.
             with contextlib.suppress(OSError):  # no stage holds it (checked under the store lock we hold)
                 locks.input_lock_path(store.root, art.kind, art.id).unlink()
         for kind in {a.kind for a in found.removed}:
-            fd = os.open(store.kind_dir(kind), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            fsync_path(store.kind_dir(kind))
     for folder in trash:
         shutil.rmtree(folder, ignore_errors=True)
     return found

@@ -28,10 +28,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from midle_cli.errors import UsageError
+from midle_cli.errors import UsageError, one_of, require
 from midle_cli.identity import counts
 from midle_cli.tasks import Task, TaskState
-from midle_cli.teaching.human import HumanModel
+from midle_cli.teaching.human import HumanModel, Tracking
 
 METHODS = ("adam", "cem")
 
@@ -67,21 +67,18 @@ class PlannerSettings:
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid setting, its valid range and a fix."""
-        if self.method not in METHODS:
-            raise UsageError(f"teach.mpc.method must be one of {', '.join(METHODS)}, got '{self.method}'; fix: --set teach.mpc.method=adam")
+        one_of("teach.mpc.method", self.method, METHODS, "--set teach.mpc.method=adam")
         for key, low in (("horizon", 0), ("iterations", 1), ("samples", 2), ("elites", 2), ("seed", 0), ("warm_iterations", 0)):
-            if getattr(self, key) < low:
-                raise UsageError(f"teach.mpc.{key} must be >= {low}, got {getattr(self, key)}; "
-                                 f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
+            require(getattr(self, key) >= low, f"teach.mpc.{key}", f">= {low}", getattr(self, key),
+                    f"--set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
         if self.elites > self.samples:
             raise UsageError(f"teach.mpc.elites ({self.elites}) must be <= teach.mpc.samples ({self.samples}); "
                              f"fix: --set teach.mpc.elites={PlannerSettings().elites}")
         for key, ok, rng in (("step_size", self.step_size > 0, "> 0"), ("effort_weight", self.effort_weight >= 0, ">= 0"),
                              ("discount", 0 < self.discount <= 1, "in (0, 1]"),
                              ("tolerance", 0 <= self.tolerance < 1, "in [0, 1)")):
-            if not ok:
-                raise UsageError(f"teach.mpc.{key} must be {rng}, got {getattr(self, key)}; "
-                                 f"fix: --set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
+            require(ok, f"teach.mpc.{key}", rng, getattr(self, key),
+                    f"--set teach.mpc.{key}={getattr(PlannerSettings(), key)} (the default)")
 
 
 class Planner:
@@ -169,7 +166,7 @@ class Planner:
         return best
 
 
-class PlanningRobot:
+class PlanningRobot(Tracking):
     """A robot that re-plans its correction every step (the Robot interface of the rollout).
 
     ``start`` is its model of the human's state for the batch (teaching/human.py): the true learner
@@ -178,7 +175,7 @@ class PlanningRobot:
     """
 
     def __init__(self, planner: Planner, start: Any):
-        self.planner, self.s = planner, start
+        self.planner, self.human, self.s = planner, planner.model, start
         self.plan_seconds: list[float] = []
         self._z: Tensor | None = None
         self._belief: Tensor | None = None
@@ -202,15 +199,3 @@ class PlanningRobot:
         if self._z is None or not self.planner.settings.warm_start:
             return torch.zeros(episodes, H, m, dtype=torch.float64)
         return torch.cat([self._z[:, 1:], torch.zeros_like(self._z[:, :1])], dim=1)  # shifted by the step taken
-
-    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        with torch.no_grad():
-            self.s = self.planner.model.observe(self.s, state, u_h, u, next_state)
-
-    def heed(self, state: TaskState, u_h: Tensor) -> None:
-        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
-        with torch.no_grad():
-            self.s = self.planner.model.heed(self.s, state, u_h)
-
-    def belief(self) -> Tensor | None:
-        return self._belief

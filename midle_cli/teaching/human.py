@@ -25,7 +25,7 @@ from torch import Tensor
 
 from midle_cli import lq
 from midle_cli.draws import Draws
-from midle_cli.errors import UsageError
+from midle_cli.errors import one_of
 from midle_cli.learners import Learner, LearnerState
 from midle_cli.model import FPhi, ModelEnsemble
 from midle_cli.model.belief import Belief, CommandFilter, Motion
@@ -241,6 +241,27 @@ class StaticModel(_Base):
         return s.repeat_interleave(k, 0)
 
 
+class Tracking:
+    """A robot that follows the person through its model of the human, ``human`` in state ``s``: every observed step moves
+    the state (no gradients flow), and its belief is the estimate of theta it last acted on."""
+
+    human: HumanModel
+    s: Any
+    _belief: Tensor | None
+
+    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        with torch.no_grad():
+            self.s = self.human.observe(self.s, state, u_h, u, next_state)
+
+    def heed(self, state: TaskState, u_h: Tensor) -> None:
+        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
+        with torch.no_grad():
+            self.s = self.human.heed(self.s, state, u_h)
+
+    def belief(self) -> Tensor | None:
+        return self._belief
+
+
 FITTED, TRUE, STATIC = "fitted", "true", "static"
 HUMANS = (FITTED, TRUE, STATIC)
 """The kinds of the robot's model of the human, as a baseline names its own (teaching/baselines.py)."""
@@ -252,9 +273,7 @@ model has one), or f_phi's own recurrence from its fitted start."""
 
 def check_belief(belief: str) -> None:
     """A UsageError unless teach.belief names one of BELIEFS."""
-    if belief not in BELIEFS:
-        known = ", ".join(BELIEFS)
-        raise UsageError(f"teach.belief must be one of {known}, got '{belief}'; fix: --set teach.belief=filter")
+    one_of("teach.belief", belief, BELIEFS, "--set teach.belief=filter")
 
 
 def filters(belief: str | None) -> bool:
