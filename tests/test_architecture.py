@@ -192,6 +192,7 @@ def test_the_cli_starts_without_the_numerical_libraries() -> None:
     assert loaded_after("midle_cli.cli") == set()
 
 
+@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_an_up_to_date_pipeline_loads_no_training_or_reporting_library() -> None:
     # planning a study and finding its steps up to date needs the tasks (torch) and manifests, not SB3, matplotlib or scipy
     assert loaded_after("midle_cli.pipeline") <= {"torch", "numpy", "pyarrow"}

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from pipeline_data import CSV, midle, retrain_study, second_log
 
 from midle_cli.artifacts import Store
@@ -17,6 +18,7 @@ def roles(store: Store, kind: str, id: str) -> dict[str, str]:
     return {i["role"]: i["id"] for i in store.find(kind, id).manifest["inputs"]}
 
 
+@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_a_new_log_is_ingested_and_retrains_and_nothing_new_exits_0_at_once(tmp_path: Path) -> None:
     incoming, store = tmp_path / "incoming", tmp_path / "store"
     incoming.mkdir()

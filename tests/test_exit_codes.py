@@ -158,6 +158,7 @@ def unreadable():
         os.chmod(path, mode)
 
 
+@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_verify_ls_and_gc_name_an_unreadable_file_manifest_or_kind_folder_on_one_line_with_exit_4(cli, store, unreadable) -> None:
     prefix = _without_file_access_override()
     assert cli("simulate", *TINY, "--store", str(store)).exit_code == 0

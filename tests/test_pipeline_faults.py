@@ -133,7 +133,7 @@ def test_sigkill_of_a_pipeline_at_random_moments_then_the_next_run_completes(tmp
 
 
 # ---- two at once ---------------------------------------------------------------------------
-@pytest.mark.parametrize("wait", [pytest.param("0", marks=pytest.mark.slow), "120"])
+@pytest.mark.parametrize("wait", [pytest.param("0", marks=pytest.mark.slow), pytest.param("120", marks=pytest.mark.slow)])
 def test_two_pipelines_started_together_exit_with_documented_codes(tmp_path: Path, wait: str) -> None:
     study, store = small_study(tmp_path, stages=("simulate", "fit", "report"), epochs=4), tmp_path / "store"
     procs = [spawn("pipeline", "--config", str(study), "--store", str(store), "--wait", wait, "--json") for _ in range(2)]

@@ -49,6 +49,7 @@ def test_a_bad_pool_is_a_usage_error_naming_the_chain(tmp_path: Path, change: di
         pipeline.load(study(tmp_path, dataclasses.replace(POOLED, **change)))
 
 
+@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_the_pipeline_pools_the_seeds_evaluations_in_one_report(tmp_path: Path) -> None:
     path, store = study(tmp_path), tmp_path / "store"
     code, out, err = midle("pipeline", "--config", str(path), "--store", str(store))

@@ -200,6 +200,7 @@ def _files(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file() and p.name != "manifest.json"}
 
 
+@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_two_reports_of_one_planner_evaluation_are_byte_identical_and_its_planning_time_is_shown_aside(tmp_path: Path) -> None:
     s = ("--store", str(tmp_path / "store"))
     _, evaluate = _planner_policies(s)

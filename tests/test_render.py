@@ -116,7 +116,8 @@ def test_render_to_a_folder_that_does_not_exist_is_a_usage_error_before_drawing(
     assert result.exit_code == EXIT_USAGE and "is a file, not a folder" in result.stderr
 
 
-@pytest.mark.parametrize("backend, needs", [("glfw", "a display"), ("nosuchgl", "is not an offscreen backend")])
+@pytest.mark.parametrize("backend, needs", [pytest.param("glfw", "a display", marks=pytest.mark.slow),
+                                           ("nosuchgl", "is not an offscreen backend")])
 def test_render_without_a_gl_backend_is_one_clear_line(cli, store: Path, tmp_path: Path, backend: str, needs: str) -> None:
     aid = demos_id(cli, store)
     out = tmp_path / "none.png"

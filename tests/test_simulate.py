@@ -167,6 +167,7 @@ def _midle(*args: str, store: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "midle_cli", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_sigkill_at_random_moments_leaves_a_readable_store(cli, store: Path) -> None:
     # The store exists before the first kill, so each check verifies what a kill left, whatever phase it hit.
     # Only the killed runs are processes of their own; the set-up and the checks run in-process.
