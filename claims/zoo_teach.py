@@ -122,9 +122,8 @@ def record(tasks: list[str], learners: list[str], seeds: list[int], store: Path)
                 if (task, learner, seed) in have:
                     continue
                 print(f"zoo_teach: {task} {learner} seed {seed}", file=sys.stderr, flush=True)
-                done["cells"].append(cell(task, learner, seed, store))
-                done["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                                cwd=ROOT).stdout.strip()
+                commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+                done["cells"].append({**cell(task, learner, seed, store), "commit": commit})
                 RECORDED.parent.mkdir(parents=True, exist_ok=True)
                 RECORDED.write_text(json.dumps(done, indent=1, sort_keys=True) + "\n")
 
@@ -175,7 +174,8 @@ def tables(recorded: dict[str, Any]) -> dict[str, str]:
     near = [c for c in cells if c["active_teach_by_form"][c["chosen"]] <= NEAR * min(c["active_teach_by_form"].values())]
     pairs = [(c["heldout"][f], auc) for c in cells for f, auc in c["active_teach_by_form"].items()]
     rho = stats.spearmanr([h for h, _ in pairs], [-a for _, a in pairs]).statistic if len(pairs) > 2 else float("nan")
-    note = (f"\nMeasured at {recorded['commit']} (claims/zoo_teach.py): each cell is the default study's chain at its pipeline "
+    commits = sorted({c.get("commit", recorded.get("commit", "?")) for c in cells})
+    note = (f"\nMeasured at {', '.join(commits)} (claims/zoo_teach.py): each cell is the default study's chain at its pipeline "
             f"seed, 20 evaluation seeds x 10 episodes; mean theta-error AUC over the seeds listed. auto's choice is within "
             f"{NEAR}x of the better candidate's Active Teach AUC in {len(near)} of {len(cells)} cells "
             f"({100 * len(near) / max(len(cells), 1):.0f} %); Spearman rank correlation between a candidate's held-out "
