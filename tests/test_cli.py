@@ -48,7 +48,6 @@ def test_config_show_prints_resolved_settings(cli) -> None:
     assert bad.exit_code == 2 and "valid keys" in bad.stderr
 
 
-@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_console_script_closed_pipe_exits_cleanly(tmp_path) -> None:
     # `midle ls | head -0` must not print a BrokenPipeError traceback.
     proc = subprocess.run(

@@ -316,7 +316,6 @@ def test_a_path_that_does_not_fit_the_systems_is_refused() -> None:
         solve_dare(A, B, Q, R, path="diagonal")
 
 
-@pytest.mark.slow  # a whole study or a process of its own: seconds each, `make test-slow`
 def test_the_first_solve_of_a_process_leaves_torch_on_the_threads_it_was_given() -> None:
     # numba's OpenMP pool starts on the first solve and shares torch's OpenMP runtime; a fresh process sees that start
     code = ("import torch\n"
