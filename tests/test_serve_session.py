@@ -293,3 +293,23 @@ def test_steps_take_turns_and_a_settle_waits_for_every_waiting_step() -> None:
     for thread in (a, gap, waiting):
         thread.join(10)
     assert order == ["first step", "step", "settle"]
+
+
+def test_no_garbage_collection_runs_during_a_steps_turn() -> None:
+    """A collection takes milliseconds: a step's turn holds it off, and leaves the collector as it found it."""
+    import gc
+
+    turns = Turns()
+    assert gc.isenabled()
+    with turns.step():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with turns.step():
+            pass
+        assert not gc.isenabled()  # a caller that runs without the collector keeps it off
+    finally:
+        gc.enable()
+    with turns.gap():
+        assert gc.isenabled()  # the gaps between steps are where collections run

@@ -7,6 +7,7 @@ then published as one demos artifact (``stages/serve.py``).
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import threading
@@ -89,9 +90,12 @@ def warm_up(policy: live_robot.LivePolicy) -> None:
     x, u_h = start.x[0].numpy(), np.zeros(policy.task.m)
     try:
         session.step(Step(0, x, u_h))
+        session.settle()
         session.step(Step(1, x, u_h))
     except ProtocolError as exc:
         raise ArtifactError(f"policy {policy.artifact.id}: its robot fails on a step ({exc}); fix: re-run `midle teach` with --force") from None
+    gc.collect()
+    gc.freeze()  # what was built up to here (torch, the policy) lives as long as the server: no collection walks it again
 
 
 def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], stop: threading.Event | None = None) -> dict[str, Any]:
@@ -112,6 +116,7 @@ def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], 
                 _transport(hub, request, token, stop, announce)
         finally:
             run = hub.release()
+            gc.unfreeze()  # the process may go on (a test, a caller): its objects are collectable again
         published = publication.publish_run(store, run)
     return {"recovered": [r.as_json() for r in recovered], "run": run.name, "sessions": hub.ended, "policy": policy.artifact.id,
             "demos": published.as_json() if published else None}

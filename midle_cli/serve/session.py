@@ -18,6 +18,7 @@ server runs both arms of a study, and both record theta^_t.
 
 from __future__ import annotations
 
+import gc
 import resource
 import threading
 import time
@@ -64,15 +65,20 @@ class Turns:
 
     @contextmanager
     def step(self) -> Iterator[None]:
-        """A step's turn: as soon as the compute running now ends."""
+        """A step's turn: as soon as the compute running now ends. No garbage collection runs during it (one takes
+        milliseconds here): the next allocation after the step, in a gap, pays for it instead."""
         with self._cv:
             self._waiting += 1
             while self._busy:
                 self._cv.wait()
             self._waiting, self._busy = self._waiting - 1, True
+        collecting = gc.isenabled()
+        gc.disable()
         try:
             yield
         finally:
+            if collecting:
+                gc.enable()
             self._release()
 
     @contextmanager
