@@ -8,6 +8,7 @@ import importlib.util
 import json
 import shutil
 import socket
+import tempfile
 import threading
 from pathlib import Path
 
@@ -84,6 +85,12 @@ def test_teach_writes_a_policy_and_is_up_to_date_the_second_time(study: Path) ->
     assert "mode" not in info and "planner" not in info  # policy_type alone says what the policy is
     assert info["learner"]["name"] == "prediction-error" and (policy / "policy.pt").stat().st_size > 0
     assert info["policy_type"] == "sb3-actor-critic" and not (policy / "policy.zip").exists()
+
+
+def test_training_a_policy_leaves_nothing_in_the_temporary_folder(study: Path, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's default logger would make its SB3-<time> folder
+    midle("teach", "--baseline", "active-teach", *SMALL_TEACH, "--force", "--store", str(study))
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_evaluation_has_every_baseline_and_the_schema_columns(study: Path, tmp_path: Path) -> None:

@@ -197,6 +197,7 @@ def _train(
     """The trained PPO, its training curve (one row per update) and what its warm start measured (None without one)."""
     # SB3 and the env take seconds to import: only a run that trains pays for them, not an up-to-date check
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecMonitor
 
     from midle_cli.teaching import TeachingVecEnv
@@ -207,6 +208,7 @@ def _train(
         "MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate,
         gamma=cfg.gamma, ent_coef=cfg.ent_coef, policy_kwargs={"net_arch": list(cfg.net_arch)}, seed=cfg.seed, device="cpu", verbose=0,
     )
+    ppo.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default logger leaves an empty SB3-<time> folder in /tmp per run
     warm = _warm_start(cfg, task, human, f_phi, ppo) if cfg.warm_start == "mpc" else None
     curve = _curve_callback(task.steps)
     callbacks = [curve] + ([_progress_callback(progress, cfg.timesteps, cfg.n_steps * cfg.n_envs)] if progress else [])
