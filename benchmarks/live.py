@@ -174,7 +174,7 @@ def _planners(store: Path, policy: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, options, steps in (("live_planner", (), 40), ("live_planner_full", ("--warm-iterations", "0"), 6)):
         with _server(store, policy, *options) as url:
-            planned = _sessions(url, 1, seed=0, realtime=False, steps=steps)
+            planned = _sessions(url, 1, seed=0, realtime=True, steps=steps)  # its search for the next step runs between steps
         out |= _percentiles(f"{key}_compute_ms", planned[0].compute_ms)
         out |= _cpu(f"{key}_cpu_ms", planned[0].cpu_ms)
         out |= _percentiles(f"{key}_warm_compute_ms", planned[0].compute_ms[1:])  # a session's first step has no plan to start from
@@ -189,7 +189,7 @@ def _planner_auc(store: Path, policy: str) -> dict[str, Any]:
     from midle_cli.serve.robot import SERVE_WARM_ITERATIONS
 
     served = _midle(["teach", "--baseline", "active-teach", "--planner", "mpc", "--set",
-                     f"teach.mpc.warm_iterations={SERVE_WARM_ITERATIONS}"], store)["artifact"]["id"]
+                     f"teach.mpc.warm_iterations={SERVE_WARM_ITERATIONS}", "--set", "teach.mpc.ahead=true"], store)["artifact"]["id"]
     out: dict[str, Any] = {"live_planner_auc_seeds": AUC_SEEDS, "live_planner_auc_warm_iterations": SERVE_WARM_ITERATIONS}
     for key, ref in (("full", policy), ("served", served)):
         began = time.perf_counter()

@@ -52,8 +52,8 @@ def serve(
     recover: bool = typer.Option(False, "--recover", help="Publish the sessions of runs a killed server left, then exit."),
     participant: str = typer.Option("ros2", "--participant", help="--ros2: the session's participant id."),
     condition: str = typer.Option("", "--condition", help="--ros2: the session's study condition."),
-    warm_iterations: int = typer.Option(None, "--warm-iterations", help="A planner's iterations per step after a session's first "
-                                        "[default: 1 where its teach.mpc sets none; 0: the policy's own]."),
+    warm_iterations: int = typer.Option(None, "--warm-iterations", help="A planner's iterations per step after a session's first, "
+                                        "searched between steps [default: 2 where its teach.mpc sets none; 0: the policy's own]."),
     ros_domain: int = typer.Option(0, "--ros-domain", help="--ros2: ROS_DOMAIN_ID of the key expressions."),
     ros_topic: list[str] = typer.Option(None, "--ros-topic", help="--ros2: ROLE=NAME (human, state, control, correction, command)."),
     zenoh_listen: list[str] = typer.Option(None, "--zenoh-listen", help="--ros2: Zenoh endpoint to listen on (repeatable)."),

@@ -292,6 +292,58 @@ def test_warm_started_steps_run_warm_iterations_from_the_shifted_plan_and_an_epi
     assert torch.equal(a, task.action_bound * alone.plan(ls, state, u_h, shifted)[:, 0])
 
 
+def test_a_search_ahead_plans_between_steps_from_the_predicted_state_and_the_step_keeps_the_better_plan() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=3)
+    model = TrueModel(task, learner)
+    planner = Planner(task, model, PlannerSettings(horizon=3, iterations=4, warm_iterations=2, ahead=True), alpha=0.5)
+    calls = _counting(planner)
+    robot = PlanningRobot(planner, ls)
+    a = robot.act(0, state, u_h, ls.theta)
+    first, calls[:] = robot._z, []
+    assert first is not None
+    robot.heed(state, u_h)  # between steps: two iterations from the shifted plan, at the state the correction predicts
+    assert calls == [True] * 2  # the plans it visits are scored by the step, where they will run
+    u = u_h + 0.5 * a
+    next_state = task.advance(state, task.next_state(state, u))
+    with torch.no_grad():
+        guess = model.observe(ls, state, u_h, u, next_state)
+    expected = Planner(task, model, PlannerSettings(horizon=3), alpha=0.5).search(
+        guess, next_state, model.command(guess, next_state), torch.cat([first[:, 1:], torch.zeros_like(first[:, :1])], dim=1), 2)
+    assert robot._ahead is not None and robot._ahead.shape == (3, 3, 3, task.m) and torch.equal(robot._ahead, expected)
+    candidates, calls[:] = robot._ahead, []
+    robot.observe(state, u_h, u, next_state)
+    assert calls == []  # the search ran once, in heed; observe only moves the model
+    ls2 = learner.update(ls, state, u_h, u, next_state.x)
+    u_h2 = learner.act(ls2, next_state, Draws.shared(1))
+    robot.act(1, next_state, u_h2, ls2.theta)
+    assert calls == [False]  # the step only scores the two candidates, in one pass
+    with torch.no_grad():
+        s = robot.s
+        j = torch.stack([planner.predicted_return(s, next_state, u_h2, candidates[:, k]) for k in range(3)], dim=1)
+    assert torch.equal(robot._z, candidates[torch.arange(3), j.argmax(1)])
+
+
+def test_the_best_plan_a_search_visits_is_the_plan_of_the_same_search() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=3)
+    planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=3), alpha=0.5)
+    start = torch.full((3, 3, task.m), 0.3, dtype=f64)
+    visited = planner.search(ls, state, u_h, start, 4)
+    assert visited.shape == (3, 5, 3, task.m) and torch.equal(visited[:, 0], start)
+    assert torch.equal(planner.choose(ls, state, u_h, visited), planner.plan(ls, state, u_h, start, 4))
+
+
+def test_choosing_between_equal_plans_keeps_the_first() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
+    planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=2), alpha=0.5)
+    plans = torch.zeros(2, 3, 2, task.m, dtype=f64)
+    plans[:, 1] = 0.5
+    plans[:, 2] = 0.5  # the same plan again, after it
+    best = planner.choose(ls, state, u_h, plans)
+    with torch.no_grad():
+        j0, j1 = (planner.predicted_return(ls, state, u_h, plans[:, k]) for k in (0, 1))
+    assert torch.equal(best, torch.where((j1 > j0)[:, None, None], plans[:, 1], plans[:, 0]))
+
+
 @pytest.mark.parametrize("method", ["adam", "cem"])
 def test_a_search_stops_once_no_plan_improves_by_the_tolerance_and_never_returns_a_worse_plan(method: str) -> None:
     task, learner, state, ls, u_h = _start("robot-arm", episodes=2)

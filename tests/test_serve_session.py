@@ -17,7 +17,7 @@ from midle_cli.errors import ArtifactError, UsageError
 from midle_cli.learners import learner_config
 from midle_cli.serve.drive import play
 from midle_cli.serve.protocol import Hello, ProtocolError, Step, encode
-from midle_cli.serve.robot import load_policy
+from midle_cli.serve.robot import LivePolicy, load_policy
 from midle_cli.serve.server import Conversation, Hub
 from midle_cli.serve.session import WATCHDOG_DTS, Session, Turns
 from midle_cli.stages.evaluate import run_job
@@ -43,6 +43,7 @@ class LocalClient:
         from midle_cli.client import Action
 
         r = self.request({"type": "step", "t": self.t, "x": x, "u_h": u_h, "theta": theta})
+        self.talk.settle()  # as a transport does once the reply is out
         self.t += 1
         return Action(r["t"], r["u_r"], r["u"], r["a"], r["theta_hat"], r["theta_std"], r["compute_ms"], r["watchdog"], r["paused"], r["cpu_ms"])
 
@@ -50,9 +51,8 @@ class LocalClient:
         return self.request({"type": "end", "x": x})
 
 
-def reference(store: Store, policy_id: str, seed: int) -> dict[str, np.ndarray]:
+def reference(policy: LivePolicy, seed: int) -> dict[str, np.ndarray]:
     """Evaluate's own rollout of this policy's baseline for one episode of ``seed``: its per-step columns."""
-    policy = load_policy(store, policy_id)
     task = policy.task
     spec = {"baseline": policy.info["baseline"], "seed": seed, "seeds": [seed], "episodes": 1, "task": TaskRecord.of(task).to_json(),
             "learner": learner_config(task, None).to_json(), "alpha": policy.alpha, "physics": "linear", "random_scale": None,
@@ -61,14 +61,17 @@ def reference(store: Store, policy_id: str, seed: int) -> dict[str, np.ndarray]:
     return run_job(spec)
 
 
-@pytest.mark.parametrize("kind", ["ppo", "mpc"])
+@pytest.mark.parametrize("kind", ["ppo", "mpc", "mpc-served"])
 def test_a_live_session_runs_the_robot_and_its_belief_exactly_as_evaluate_does(live_store: LiveStore, kind: str) -> None:
+    from midle_cli.serve.robot import serving
+
     store = Store(live_store.root)
-    policy_id = getattr(live_store, kind)
-    hub = Hub(store, load_policy(store, policy_id))
+    policy = load_policy(store, getattr(live_store, kind.split("-")[0]))
+    policy = serving(policy, None) if kind == "mpc-served" else policy  # its plans searched between steps (teach.mpc.ahead)
+    hub = Hub(store, policy)
     task = hub.policy.task
     played = play(LocalClient(hub), task, learner_config(task, None), "p1", "", seed=4)  # type: ignore[arg-type]
-    rows = reference(store, policy_id, seed=4)
+    rows = reference(policy, seed=4)
     assert np.abs(played.theta - rows["theta"]).max() <= 1e-6
     assert np.abs(played.theta_hat - rows["theta_hat"]).max() <= 1e-6
     assert np.abs(played.u - rows["u"]).max() <= 1e-12
@@ -205,7 +208,7 @@ def test_an_oracle_cannot_be_served(live_store: LiveStore, cli: Any) -> None:
     assert result.exit_code == 2 and "is an oracle" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_a_served_planner_runs_the_serving_warm_iterations_unless_its_policy_or_the_request_says_otherwise(live_store: LiveStore) -> None:
+def test_a_served_planner_searches_ahead_with_the_serving_iterations_unless_its_policy_or_the_request_says_otherwise(live_store: LiveStore) -> None:
     import dataclasses
 
     from midle_cli.serve.robot import SERVE_WARM_ITERATIONS, serving
@@ -215,7 +218,7 @@ def test_a_served_planner_runs_the_serving_warm_iterations_unless_its_policy_or_
     assert "warm_iterations" not in mpc.info["mpc"]  # the policy sets none
     served = serving(mpc, None)
     assert Session(served, Hello("p"), "s").robot.planner.settings.warm_iterations == SERVE_WARM_ITERATIONS  # type: ignore[attr-defined]
-    assert served.info["mpc"] == {**mpc.info["mpc"], "warm_iterations": SERVE_WARM_ITERATIONS}
+    assert served.info["mpc"] == {**mpc.info["mpc"], "warm_iterations": SERVE_WARM_ITERATIONS, "ahead": True}
     assert serving(mpc, 3).info["mpc"]["warm_iterations"] == 3
     assert serving(mpc, 0) is mpc and serving(ppo, None) is ppo and serving(ppo, 3) is ppo
     own = dataclasses.replace(mpc, info={**mpc.info, "mpc": {**mpc.info["mpc"], "warm_iterations": 2}})

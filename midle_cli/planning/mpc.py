@@ -64,6 +64,9 @@ class PlannerSettings:
     """Iterations of a step that starts from the previous plan (0: as many as iterations); an episode's first step runs iterations."""
     tolerance: float = field(default=0.0, metadata=counts(lambda c: c.tolerance != 0.0))
     """Stop a step's search once an iteration raises no episode's best return by more than this share of it (0: never stop early)."""
+    ahead: bool = field(default=False, metadata=counts(lambda c: c.ahead))
+    """Search for the next step's plan between steps, from the state the last correction predicts and the model's mean command
+    there; the step itself then scores the plans that search visited at the state and command it brings, and keeps the best."""
 
     def validate(self) -> None:
         """Raise a UsageError naming the first invalid setting, its valid range and a fix."""
@@ -114,6 +117,31 @@ class Planner:
         if self.settings.method == "cem":
             return self._cem(s, state, u_h, start, iterations)
         return self._adam(s, state, u_h, start, iterations)
+
+    def search(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor, iterations: int) -> Tensor:
+        """The plans a search from ``start`` visits (E, K, H, m), ``start`` first, none of them scored after its last step:
+        Adam's iterates, or cem's start and best (for ``choose``, which scores them where the plans will run)."""
+        if self.settings.method == "cem":
+            return torch.stack([start, self._cem(s, state, u_h, start, iterations)], dim=1)
+        z = start.clone().requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=self.settings.step_size)
+        visited = [start.clone()]
+        for _ in range(iterations):
+            opt.zero_grad()
+            (-self.predicted_return(s, state, u_h, z).sum()).backward()
+            opt.step()
+            with torch.no_grad():
+                z.clamp_(-1.0, 1.0)
+            visited.append(z.detach().clone())
+        return torch.stack(visited, dim=1)
+
+    def choose(self, s: Any, state: TaskState, u_h: Tensor, plans: Tensor) -> Tensor:
+        """Each episode's best (E, H, m) of its K candidate plans ``plans`` (E, K, H, m) from model state s, the state and uH_0."""
+        E, K = plans.shape[:2]
+        rows = TaskState(*(v.repeat_interleave(K, 0) for v in state))
+        with torch.no_grad():
+            j = self.predicted_return(self.model.repeat(s, K), rows, u_h.repeat_interleave(K, 0), plans.flatten(0, 1))
+        return plans[torch.arange(E), j.reshape(E, K).argmax(1)]  # a tie keeps the first candidate
 
     def _settled(self, gain: Tensor, best_j: Tensor) -> bool:
         """Whether an iteration that raised each episode's best return by ``gain`` (E,) leaves every plan settled (teach.mpc.tolerance)."""
@@ -171,7 +199,9 @@ class PlanningRobot(Tracking):
 
     ``start`` is its model of the human's state for the batch (teaching/human.py): the true learner
     (the Oracle, shown the true theta before each plan), f_phi fed the observed steps, or the prior
-    theta_0 (Static Assist). ``plan_seconds`` holds each step's planning time.
+    theta_0 (Static Assist). ``plan_seconds`` holds each step's planning time, a search run ahead of
+    the step (teach.mpc.ahead) included. A search ahead runs in ``heed``, which a live server calls
+    between steps and ``observe`` calls otherwise, so both run the same plans.
     """
 
     def __init__(self, planner: Planner, start: Any):
@@ -179,6 +209,8 @@ class PlanningRobot(Tracking):
         self.plan_seconds: list[float] = []
         self._z: Tensor | None = None
         self._belief: Tensor | None = None
+        self._a: Tensor | None = None  # the last correction, from which a search ahead predicts the next state
+        self._ahead: Tensor | None = None  # the plans (E, K, H, m) a search ahead visited for the coming step
 
     def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
         task, cfg, model = self.planner.task, self.planner.settings, self.planner.model
@@ -188,11 +220,40 @@ class PlanningRobot(Tracking):
             self.plan_seconds.append(0.0)
             return torch.zeros_like(u_h)
         began = time.perf_counter()
-        warm = self._z is not None and cfg.warm_start and cfg.warm_iterations > 0  # a shifted plan is near its optimum already
-        start = self._start(u_h.shape[0], task.m)
-        self._z = self.planner.plan(self.s, state, u_h, start, cfg.warm_iterations if warm else cfg.iterations)
+        if self._ahead is not None:
+            self._z = self.planner.choose(self.s, state, u_h, self._ahead)
+        else:
+            warm = self._z is not None and cfg.warm_start and cfg.warm_iterations > 0  # a shifted plan is near its optimum already
+            start = self._start(u_h.shape[0], task.m)
+            self._z = self.planner.plan(self.s, state, u_h, start, cfg.warm_iterations if warm else cfg.iterations)
         self.plan_seconds.append(time.perf_counter() - began)
-        return task.action_bound * self._z[:, 0].to(torch.float64)
+        self._ahead, self._a = None, task.action_bound * self._z[:, 0].to(torch.float64)
+        return self._a
+
+    def heed(self, state: TaskState, u_h: Tensor) -> None:
+        """The model's work on the command uH_t, then (teach.mpc.ahead) the search for step t+1's plan."""
+        super().heed(state, u_h)
+        if self.planner.settings.ahead and self._a is not None and self._ahead is None:
+            began = time.perf_counter()
+            self._ahead = self._search_ahead(state, u_h, self._a)
+            self.plan_seconds[-1] += time.perf_counter() - began
+
+    def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
+        self.heed(state, u_h)  # what a live server does between steps, before x_{t+1} is known
+        self._a = None
+        super().observe(state, u_h, u, next_state)
+
+    def _search_ahead(self, state: TaskState, u_h: Tensor, a: Tensor) -> Tensor:
+        """The plans a search from the shifted plan visits at the next state u = uH + alpha a predicts and the command expected there."""
+        planner, task, model, cfg = self.planner, self.planner.task, self.planner.model, self.planner.settings
+        u = u_h + planner.alpha * a
+        with torch.no_grad():
+            guess = task.advance(state, task.next_state(state, u))
+            s = model.observe(self.s, state, u_h, u, guess)
+            u_next = model.command(s, guess)
+        start = self._start(u_h.shape[0], task.m)
+        iterations = cfg.warm_iterations if cfg.warm_start and cfg.warm_iterations > 0 else cfg.iterations
+        return planner.search(s, guess, u_next, start, iterations)
 
     def _start(self, episodes: int, m: int) -> Tensor:
         H = self.planner.settings.horizon

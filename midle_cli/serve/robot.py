@@ -61,20 +61,21 @@ def load_policy(store: Store, ref: str | None) -> LivePolicy:
     return LivePolicy(art, info, task, model)
 
 
-SERVE_WARM_ITERATIONS = 1
-"""Iterations of a served planner's warm-started steps where its policy set none (``midle serve --warm-iterations``). The plan
-shifted from the previous step is within 0.3 % of its 30-iteration optimum's predicted return on most steps of the arm, so one
-iteration is what a step of task.dt can pay for; docs/live.md gives the Active Teach AUC this costs in evaluate."""
+SERVE_WARM_ITERATIONS = 2
+"""Iterations of a served planner's warm-started steps where its policy set none (``midle serve --warm-iterations``), searched
+between steps (teach.mpc.ahead). On the arm (`make bench`, live_auc) Active Teach's AUC in evaluate was 1.07x today's planner's
+with 1, 1.03x with 2 and 1.03x with 3; two (about 90 ms of CPU) leave room in a gap of task.dt for the filter's update."""
 
 
 def serving(policy: LivePolicy, warm_iterations: int | None) -> LivePolicy:
     """The policy as served: a planner runs ``warm_iterations`` per warm-started step (None: its own teach.mpc.warm_iterations,
-    else SERVE_WARM_ITERATIONS; 0: its settings as they are, as evaluate runs them); a PPO policy is unchanged."""
+    else SERVE_WARM_ITERATIONS; 0: its settings as they are, as evaluate runs them), searched between steps (teach.mpc.ahead),
+    so that a step waits only for the choice between that plan and the shifted one; a PPO policy is unchanged."""
     mpc = policy.info.get("mpc")
     if policy.planner != "mpc" or not isinstance(mpc, dict) or warm_iterations == 0:
         return policy
     count = warm_iterations or mpc.get("warm_iterations") or SERVE_WARM_ITERATIONS
-    return dataclasses.replace(policy, info={**policy.info, "mpc": {**mpc, "warm_iterations": count}})
+    return dataclasses.replace(policy, info={**policy.info, "mpc": {**mpc, "warm_iterations": count, "ahead": True}})
 
 
 def robot(policy: LivePolicy, theta0: Tensor, seed: int) -> Robot:
