@@ -107,12 +107,15 @@ class Client:
         return self.request({"type": "describe"})
 
     def hello(self, participant: str, condition: str = "", *, theta_0: Any = None, seed: int | None = None,
-              learner: str | None = None) -> dict[str, Any]:
-        """Begin a session; returns ``ready``: the task, its sizes n, m, d, dt, steps, the action bound and alpha."""
+              learner: str | None = None, x_0: Any = None) -> dict[str, Any]:
+        """Begin a session; returns ``ready``: the task, its sizes n, m, d, dt, steps, the action bound and alpha.
+
+        ``x_0``, the state the first step will bring where it is known, lets a planner plan that step before ``ready``.
+        """
         message: dict[str, Any] = {"type": "hello", "protocol": PROTOCOL, "participant": participant, "condition": condition}
-        for key, value in (("theta_0", theta_0), ("seed", seed), ("learner", learner)):
+        for key, value in (("theta_0", theta_0), ("seed", seed), ("learner", learner), ("x_0", x_0)):
             if value is not None:
-                message[key] = np.asarray(value, dtype=np.float64) if key == "theta_0" else value
+                message[key] = np.asarray(value, dtype=np.float64) if key in ("theta_0", "x_0") else value
         self.t = 0
         return self.request(message)
 

@@ -40,8 +40,9 @@ def test_a_step_decodes_from_msgpack_arrays_lists_and_json_to_the_same_float64_v
 
 def test_every_message_type_parses_with_its_fields() -> None:
     hello = parsed({"type": "hello", "protocol": 1, "participant": "p01", "condition": "active-teaching/bias-x",
-                    "theta_0": [0.1, 0.2, 0.0, 0.0], "seed": 7, "learner": "threshold"})
+                    "theta_0": [0.1, 0.2, 0.0, 0.0], "seed": 7, "learner": "threshold", "x_0": [0.5, 0.0, -0.5]})
     assert isinstance(hello, Hello) and hello.participant == "p01" and hello.seed == 7 and hello.theta_0 is not None
+    assert hello.x_0 is not None and hello.x_0.tolist() == [0.5, 0.0, -0.5]
     assert parsed({"type": "pause"}) == Control("pause") and parsed({"type": "stop"}) == Control("stop")
     assert isinstance(parsed({"type": "describe"}), Describe)
     end = parsed({"type": "end", "x": [0.0, 1.0, 2.0]})
@@ -67,6 +68,8 @@ def test_every_message_type_parses_with_its_fields() -> None:
     ({"type": "hello", "participant": "p\n"}, "bad_value", r"printable"),
     ({"type": "hello", "participant": "p", "protocol": 2}, "bad_value", r"hello.protocol is 2, this server speaks 1"),
     ({"type": "hello", "participant": "p", "seed": 2**40}, "bad_value", r"hello.seed is 1099511627776, expected 0 to"),
+    ({"type": "hello", "participant": "p", "x_0": [0.0, 0.0]}, "bad_shape", r"hello.x_0 has 2 entries, expected 3"),
+    ({"type": "hello", "participant": "p", "x_0": [0.0, math.nan, 0.0]}, "non_finite", r"hello.x_0\[1\] is nan"),
     ({"type": "step", "t": 0, "x": {"__ndarray__": True, "data": b"\x00" * 24, "dtype": "<i8", "shape": [3]}, "u_h": [0.0] * 3},
      "bad_message", r"ndarray dtype '<i8'"),
     ({"type": "step", "t": 0, "x": {"__ndarray__": True, "data": b"\x00" * 24, "dtype": "<f8", "shape": [1, 3]}, "u_h": [0.0] * 3},
@@ -106,7 +109,7 @@ def test_the_fatal_codes_are_the_ones_that_end_a_session() -> None:
 
 JSONISH = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True) | st.text(max_size=8) | st.binary(max_size=16),
                        lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5), max_leaves=20)
-KEYS = st.sampled_from(["type", "t", "x", "u_h", "theta", "participant", "condition", "theta_0", "seed", "learner", "protocol"])
+KEYS = st.sampled_from(["type", "t", "x", "u_h", "theta", "participant", "condition", "theta_0", "seed", "learner", "protocol", "x_0"])
 MESSAGES = st.dictionaries(KEYS, JSONISH | st.sampled_from(["hello", "step", "end", "pause", "describe"]), max_size=6)
 
 
@@ -131,5 +134,5 @@ def test_fuzz_any_map_parses_or_is_a_protocol_error(message: dict[str, object]) 
     except ProtocolError as exc:
         assert exc.code in CODES
         return
-    for vector in (getattr(out, name, None) for name in ("x", "u_h", "theta", "theta_0")):
+    for vector in (getattr(out, name, None) for name in ("x", "u_h", "theta", "theta_0", "x_0")):
         assert vector is None or (vector.dtype == np.float64 and np.isfinite(vector).all())

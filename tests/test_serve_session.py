@@ -225,6 +225,30 @@ def test_a_served_planner_searches_ahead_with_the_serving_iterations_unless_its_
     assert serving(own, None).info["mpc"]["warm_iterations"] == 2 and serving(own, 4).info["mpc"]["warm_iterations"] == 4
 
 
+def test_a_served_planner_given_the_start_plans_its_first_step_before_ready_and_the_step_only_chooses(live_store: LiveStore) -> None:
+    from midle_cli.serve.robot import serving
+
+    store = Store(live_store.root)
+    policy = serving(load_policy(store, live_store.mpc), None)
+    x0 = np.array([0.4, 0.0])
+    searched: list[int] = []
+    planner_type = type(Session(policy, Hello("p"), "s").robot.planner)  # type: ignore[attr-defined]
+    original = planner_type.search
+
+    def counted(self: Any, *args: Any) -> torch.Tensor:
+        searched.append(args[-1])
+        return original(self, *args)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(planner_type, "search", counted)
+        s = Session(policy, Hello("p", x_0=x0), "s")
+        assert searched == [s.robot.planner.settings.iterations]  # type: ignore[attr-defined]
+        s.step(Step(0, x0, np.array([0.1])))
+        assert len(searched) == 1  # the step chose among the plans searched at hello
+        s.settle()
+        assert searched[1:] == [policy.info["mpc"]["warm_iterations"]]  # the next step's search, between steps
+
+
 def test_negative_warm_iterations_are_a_usage_error() -> None:
     from midle_cli.serve.service import ServeRequest
 

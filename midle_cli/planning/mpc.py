@@ -220,6 +220,8 @@ class PlanningRobot(Tracking):
             self.plan_seconds.append(0.0)
             return torch.zeros_like(u_h)
         began = time.perf_counter()
+        if self._ahead is None and cfg.ahead and self._z is None:
+            self.prepare(state)  # as a live session whose hello gave the start does before its first step
         if self._ahead is not None:
             self._z = self.planner.choose(self.s, state, u_h, self._ahead)
         else:
@@ -229,6 +231,14 @@ class PlanningRobot(Tracking):
         self.plan_seconds.append(time.perf_counter() - began)
         self._ahead, self._a = None, task.action_bound * self._z[:, 0].to(torch.float64)
         return self._a
+
+    def prepare(self, state: TaskState) -> None:
+        """(teach.mpc.ahead) The search for an episode's first plan, from a zero plan at its start ``state`` and the command the
+        model expects there, before the first step brings the person's own."""
+        with torch.no_grad():
+            u_h = self.human.command(self.s, state)
+        start = self._start(u_h.shape[0], self.planner.task.m)
+        self._ahead = self.planner.search(self.s, state, u_h, start, self.planner.settings.iterations)
 
     def heed(self, state: TaskState, u_h: Tensor) -> None:
         """The model's work on the command uH_t, then (teach.mpc.ahead) the search for step t+1's plan."""

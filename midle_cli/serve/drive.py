@@ -60,12 +60,12 @@ def play(client: Client, task: Task, cfg: LearnerConfig, participant: str, condi
 
     ``opened`` is called once the session is open, before its first step (several participants can start together).
     """
-    ready = client.hello(participant, condition, seed=seed, learner=cfg.name)
+    generator = torch.Generator().manual_seed(seed)
+    state, theta0 = task.initial(1, generator, demo=False)
+    ready = client.hello(participant, condition, seed=seed, learner=cfg.name, x_0=state.x[0].numpy())
     if opened is not None:
         opened()
     learner = Learner(task, cfg)
-    generator = torch.Generator().manual_seed(seed)
-    state, theta0 = task.initial(1, generator, demo=False)
     ls = learner.init(theta0)
     rows: dict[str, list[Any]] = {k: [] for k in ("theta", "theta_hat", "x", "u", "compute_ms", "cpu_ms", "round_trip_ms")}
     tick = time.monotonic()

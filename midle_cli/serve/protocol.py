@@ -79,6 +79,7 @@ class Hello:
     theta_0: np.ndarray | None = None  # (d,) the person's prior, where the lab has one (static-assist robots act on it)
     seed: int | None = None  # seeds the robot's own random draws (a planner's samples); also recorded
     learner: str | None = None  # simulated participants only: their learner family, recorded
+    x_0: np.ndarray | None = None  # (n,) the state the session will start from, where the lab knows it (a planner plans ahead)
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,7 @@ class Describe:
 
 
 Message = Hello | Step | Control | End | Describe
-FIELDS = {"describe": {"type"}, "hello": {"type", "protocol", "participant", "condition", "theta_0", "seed", "learner"},
+FIELDS = {"describe": {"type"}, "hello": {"type", "protocol", "participant", "condition", "theta_0", "seed", "learner", "x_0"},
           "step": {"type", "t", "x", "u_h", "theta"}, "pause": {"type"}, "resume": {"type"}, "stop": {"type"},
           "end": {"type", "x"}}
 NDARRAY_DTYPES = {"<f8": "<f8", "float64": "<f8", "f8": "<f8", "<f4": "<f4", "float32": "<f4", "f4": "<f4"}
@@ -162,7 +163,8 @@ def _hello(obj: dict[str, Any], dims: Dims) -> Hello:
     participant = _text(obj, "participant", required=True)
     theta_0 = None if obj.get("theta_0") is None else vector(obj["theta_0"], "hello.theta_0", dims.d)
     seed = None if obj.get("seed") is None else _integer(obj, "hello", "seed", MAX_SEED)
-    return Hello(participant or "", _text(obj, "condition") or "", theta_0, seed, _text(obj, "learner"))
+    x_0 = None if obj.get("x_0") is None else vector(obj["x_0"], "hello.x_0", dims.n)
+    return Hello(participant or "", _text(obj, "condition") or "", theta_0, seed, _text(obj, "learner"), x_0)
 
 
 def _required(obj: dict[str, Any], kind: str, field: str) -> Any:

@@ -140,6 +140,13 @@ class Session:
         self.robot = robot(policy, self.theta0, hello.seed or 0)
         self.unknown = torch.full_like(self.theta0, float("nan"))  # the truth the robot is given: none
         self.start, _ = task.initial(1, torch.Generator().manual_seed(0), demo=False)  # an evaluation start's phase and goal
+        prepare = getattr(self.robot, "prepare", None)  # a planner plans its first step now, where the start is known
+        if hello.x_0 is not None and prepare is not None:
+            try:
+                prepare(TaskState(torch.as_tensor(hello.x_0, dtype=torch.float64)[None], self.start.phase, self.start.goal))
+            except Exception as exc:  # noqa: BLE001 - whatever the planner raised, this session does not open and the server goes on
+                raise ProtocolError("robot_failed", f"the robot failed to plan from hello.x_0 ({type(exc).__name__}: "
+                                                    f"{str(exc)[:120]})") from None
         self.t, self.paused, self.closed = 0, False, False
         self.pending: Pending | None = None
         self.settled = True  # the pending step's command is heeded (settle), or there is none
