@@ -180,6 +180,7 @@ def _planners(store: Path, policy: str) -> dict[str, Any]:
         out |= _percentiles(f"{key}_warm_compute_ms", planned[0].compute_ms[1:])  # a session's first step has no plan to start from
         out |= _cpu(f"{key}_warm_cpu_ms", planned[0].cpu_ms[1:])
         out[f"{key}_steps"] = len(planned[0].compute_ms)
+        out[f"{key}_ready_ms"] = planned[0].ready_ms  # hello to ready: the first plan is searched there where the planner searches ahead
         print(f"live: {key}: {out}", file=sys.stderr, flush=True)
     return out
 

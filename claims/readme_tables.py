@@ -466,6 +466,9 @@ def live_table(results: dict[str, Any]) -> list[str]:
             f"{part['observe']} ms and the network {part['act']} ms; after it, between steps, the filter's update on the "
             f"person's command {part['heed']} ms. CPU times are counted in scheduler ticks (`cpu_ms` in the protocol): only "
             "means are costs."]
+    if "live_planner_ready_ms" in results:
+        out += [f"A planner session's hello took {num(results['live_planner_ready_ms'])} ms to its ready: the session's first plan is "
+                "searched there, from the x_0 that `midle drive` sends."]
     if "live_planner_auc_ratio" in results:
         r = results
         out += [f"Active Teach's theta-error AUC in `midle evaluate` ({r['live_planner_auc_seeds']} seeds of 10 episodes, same model): "

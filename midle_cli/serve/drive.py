@@ -40,6 +40,7 @@ class Played(NamedTuple):
     cpu_ms: np.ndarray  # (T,) the server thread's CPU time per step
     round_trip_ms: np.ndarray  # (T,) from sending the step to its answer, as the participant measured it
     frames: int  # frames the server reported at the end
+    ready_ms: float  # from sending hello to its ready, as the participant measured it (a planner's first search is in it)
 
     def summary(self) -> dict[str, Any]:
         """The session in numbers: frames, the final theta and belief, the server's compute percentiles."""
@@ -62,7 +63,9 @@ def play(client: Client, task: Task, cfg: LearnerConfig, participant: str, condi
     """
     generator = torch.Generator().manual_seed(seed)
     state, theta0 = task.initial(1, generator, demo=False)
+    sent = time.perf_counter()
     ready = client.hello(participant, condition, seed=seed, learner=cfg.name, x_0=state.x[0].numpy())
+    ready_ms = 1000.0 * (time.perf_counter() - sent)
     if opened is not None:
         opened()
     learner = Learner(task, cfg)
@@ -89,7 +92,7 @@ def play(client: Client, task: Task, cfg: LearnerConfig, participant: str, condi
     rows["x"].append(state.x[0].numpy())
     arrays = {k: np.asarray(v, dtype=np.float64) for k, v in rows.items()}
     return Played(str(ready["session"]), participant, seed, arrays["theta"], arrays["theta_hat"], arrays["x"], arrays["u"],
-                  arrays["compute_ms"], arrays["cpu_ms"], arrays["round_trip_ms"], int(ended["frames"]))
+                  arrays["compute_ms"], arrays["cpu_ms"], arrays["round_trip_ms"], int(ended["frames"]), ready_ms)
 
 
 def learner_settings(task: Task, name: str | None, sets: list[str]) -> LearnerConfig:
