@@ -241,6 +241,8 @@ def test_a_served_planner_given_the_start_plans_its_first_step_before_ready_and_
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(planner_type, "search", counted)
+        Session(load_policy(store, live_store.mpc), Hello("p", x_0=x0), "s")
+        assert searched == []  # a planner that does not search ahead plans at its first step, as evaluate runs it
         s = Session(policy, Hello("p", x_0=x0), "s")
         assert searched == [s.robot.planner.settings.iterations]  # type: ignore[attr-defined]
         s.step(Step(0, x0, np.array([0.1])))

@@ -234,7 +234,9 @@ class PlanningRobot(Tracking):
 
     def prepare(self, state: TaskState) -> None:
         """(teach.mpc.ahead) The search for an episode's first plan, from a zero plan at its start ``state`` and the command the
-        model expects there, before the first step brings the person's own."""
+        model expects there, before the first step brings the person's own. A robot that does not search ahead plans at the step."""
+        if not self.planner.settings.ahead:
+            return
         with torch.no_grad():
             u_h = self.human.command(self.s, state)
         start = self._start(u_h.shape[0], self.planner.task.m)
