@@ -113,8 +113,11 @@ class CommandFilter:
         return u_star[::m].detach(), J, 2.0 * self.task.beta * sol.S[::m, 0].detach()
 
     def predict(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
-        """The belief about theta_{t+1} after the step (x_t, uH_t, x_{t+1}) (the EKF's prediction through f_phi)."""
-        return self.spread(self.move(b, state, u_h, next_state))
+        """The belief about theta_{t+1} after the step (x_t, uH_t, x_{t+1}) (the EKF's prediction through f_phi): ``move`` then
+        ``spread`` in one pass through f_phi, for a caller that has no reply to send in between."""
+        b = self.spread(b)
+        theta, moved, F = self._through(b.theta, b.state, self.model.features(state.x, u_h, next_state.x, state.goal))
+        return Belief(theta, self._moved_cov(theta, b.cov, F), moved)
 
     def move(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """theta^_{t+1} = f_phi(theta+, step_t), the half of predict the robot's next action needs; Sigma's move waits for spread."""
@@ -129,19 +132,27 @@ class CommandFilter:
         """Sigma_{t+1} = F Sigma+ F' for a pending move, F = d f_phi / d theta at theta+ (no pending move: ``b`` itself)."""
         if b.motion is None:
             return b
-        motion, d = b.motion, b.theta.shape[-1]
-        features = motion.features.repeat_interleave(d, 0)
+        _, _, F = self._through(b.motion.theta, b.motion.state, b.motion.features)
+        return Belief(b.theta, self._moved_cov(b.theta, b.cov, F), b.state)
+
+    def _through(self, theta: Tensor, state: RuleState, features: Tensor) -> tuple[Tensor, RuleState, Tensor]:
+        """f_phi's move from theta+ (E, d) on d copies of each episode: theta^_{t+1} (E, d), its state and F (E, d, d)."""
+        d = theta.shape[-1]
         with torch.enable_grad():
-            theta = motion.theta.detach().repeat_interleave(d, 0).requires_grad_(True)  # d copies of each episode: one backward gives F
-            nxt, _ = self.model.advance(self.model.state_at(self.model.repeat_state(motion.state, d), theta), features)
-            F = _jacobian(nxt.double(), theta, d)  # (E, d, d)
+            at = theta.detach().repeat_interleave(d, 0).requires_grad_(True)  # d copies of each episode: one backward gives F
+            nxt, moved = self.model.advance(self.model.state_at(self.model.repeat_state(state, d), at), features.repeat_interleave(d, 0))
+            F = _jacobian(nxt.double(), at, d)  # (E, d, d)
+        return nxt[::d].detach().double(), RuleState(moved.first_of(d).z.detach()), F
+
+    def _moved_cov(self, theta: Tensor, cov: Tensor, F: Tensor) -> Tensor:
+        """F Sigma+ F' where theta (E, d) is the moved estimate; an entry it holds at a bound keeps its variance."""
         # an entry f_phi holds at its bound has a zero row in F; passing it straight through keeps its variance, so that later
         # commands can still move it once f_phi lets it go
         low, high = self.model.low.double(), self.model.high.double()
-        held = ((b.theta - low) <= 1.5 * EDGE * (high - low)) | ((high - b.theta) <= 1.5 * EDGE * (high - low))
+        held = ((theta - low) <= 1.5 * EDGE * (high - low)) | ((high - theta) <= 1.5 * EDGE * (high - low))
         F = torch.where(held[..., None], torch.eye(F.shape[-1], dtype=F.dtype).expand_as(F), F)
-        cov = F @ b.cov @ F.transpose(1, 2)
-        return Belief(b.theta, 0.5 * (cov + cov.transpose(1, 2)), b.state)
+        moved = F @ cov @ F.transpose(1, 2)
+        return 0.5 * (moved + moved.transpose(1, 2))
 
     def observe(self, b: Belief, state: TaskState, u_h: Tensor, next_state: TaskState) -> Belief:
         """Condition on uH_t, then move through f_phi: the belief about theta_{t+1} from the steps up to t."""
