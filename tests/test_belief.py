@@ -113,6 +113,20 @@ def test_on_the_arm_each_episodes_jacobians_are_its_own_by_finite_differences() 
     assert torch.allclose(got, F @ cov @ F.transpose(1, 2), rtol=1e-3, atol=1e-6)
 
 
+def test_a_prediction_in_one_pass_is_the_move_and_its_later_spread_to_the_bit() -> None:
+    task = TASKS["robot-arm"]()
+    model = exact_model(task)
+    filt = CommandFilter(task, model, spread_std(task))
+    traj, _ = demo_rollout(task, 3, 4, seed=2)
+    one, two = filt.begin(3), filt.begin(3)
+    for t in range(4):
+        state, u_h, next_state = step_at(traj, t)
+        one = filt.predict(filt.condition(one, state, u_h), state, u_h, next_state)
+        two = filt.spread(filt.move(filt.condition(two, state, u_h), state, u_h, next_state))
+        assert torch.equal(one.theta, two.theta) and torch.equal(one.cov, two.cov) and torch.equal(one.state.z, two.state.z)
+        assert one.motion is None and not one.state.z.requires_grad and not one.theta.requires_grad
+
+
 def test_an_entry_held_at_its_bound_keeps_its_variance() -> None:
     """f_phi's clip has no derivative; the filter passes it straight through, so the entry can still be corrected later."""
     task = TASKS["lunar-lander"]()
