@@ -380,8 +380,6 @@ def _episode(plan: _Plan, key: str, index: np.ndarray, table: pa.Table) -> Sourc
 
 def _groups(keys: np.ndarray) -> list[tuple[str, np.ndarray | slice]]:
     """Each episode key (in order of first appearance) with its rows: a slice when they are contiguous, as LeRobot writes them."""
-    if keys.dtype == object:  # text keys, or nulls: compared as the text they are named by
-        keys = np.array([str(k) for k in keys], dtype=object)
     uniques, first, codes = np.unique(keys, return_index=True, return_inverse=True)
     rank = np.argsort(first)  # unique keys by first appearance
     codes = np.argsort(rank)[codes.reshape(-1)]

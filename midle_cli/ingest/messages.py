@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, UsageError, one_of
 from midle_cli.ingest.mapping import SIGNALS, Mapping
 from midle_cli.ingest.source import MISSING, Clock, ReadContext, Signal, SourceEpisode, constants, shape_signal
 
@@ -154,8 +154,7 @@ def _times(log: TopicLog, clock: str, topic: str, where: str) -> list[int | None
 def episode(source: str, key: str, logs: dict[str, TopicLog], mapping: Mapping, ctx: ReadContext, raw_file: str) -> SourceEpisode:
     """One episode from the decoded messages of a log's topics."""
     clock_kind = mapping.options.get("clock", "log")
-    if clock_kind not in CLOCKS:
-        raise UsageError(f"mapping file {mapping.where}: [source] clock must be one of {', '.join(CLOCKS)}, got '{clock_kind}'")
+    one_of(f"mapping file {mapping.where}: [source] clock", clock_kind, CLOCKS)
     where = f"{source} (mapping {mapping.where})"
     plan: dict[str, tuple[str, list[str]]] = {}
     for name, refs in mapping.mapped():

@@ -132,14 +132,19 @@ def _ran(ctx: Context, step: str, result: StageResult) -> Outcome:
     return Outcome(ctx.chain.name, step, art.kind, UP_TO_DATE if result.up_to_date else RAN, art.id, str(art.path), summary=result.summary)
 
 
+def _step(ctx: Context, step: str, aid: Callable[[], str], run: Callable[[Progress | None], StageResult]) -> Outcome:
+    """Plan a step (look up the id ``aid()`` its stage would give) or run it under its progress bar."""
+    if not ctx.execute:
+        return _planned(ctx, step, KIND[step.split()[0]], aid())
+    with ctx.bar(step) as bar:
+        return _ran(ctx, step, run(bar))
+
+
 def _simulate(ctx: Context) -> Outcome:
     policy = [ctx.earlier[name]["active-teach"] for name in ctx.chain.policies_from] or None
     resolved = simulate.resolve_settings(_layers(ctx, "simulate"), ctx.store, policy)
-    if not ctx.execute:
-        out = _planned(ctx, "simulate", "demos", simulate.demos_id(resolved, ctx.store, policy))
-    else:
-        with ctx.bar("simulate") as bar:
-            out = _ran(ctx, "simulate", simulate.run(resolved, ctx.store, policy=policy, progress=bar))
+    out = _step(ctx, "simulate", lambda: simulate.demos_id(resolved, ctx.store, policy),
+                lambda bar: simulate.run(resolved, ctx.store, policy=policy, progress=bar))
     ctx.demos = out.id if out.status != WOULD_RUN else None
     ctx.demos_pool = [ctx.demos] if ctx.demos else []
     return out
@@ -153,11 +158,8 @@ def _ingest(ctx: Context) -> Outcome:
         if not found.new:
             return _nothing_new(ctx, found)
         paths = found.new
-    if not ctx.execute:
-        out = _planned(ctx, "ingest", "demos", ingest.plan(resolved, paths).id)
-    else:
-        with ctx.bar("ingest") as bar:
-            out = _ran(ctx, "ingest", ingest.run(resolved, ctx.store, paths=paths, progress=bar))
+    out = _step(ctx, "ingest", lambda: ingest.plan(resolved, paths).id,
+                lambda bar: ingest.run(resolved, ctx.store, paths=paths, progress=bar))
     ctx.demos = out.id if out.status != WOULD_RUN else None
     return out._replace(detail=f"{len(paths)} log(s)" if ctx.chain.watch_dir is not None else "")
 
@@ -190,27 +192,23 @@ def _init_model(ctx: Context, resolved: Resolved[FitConfig], demos: str) -> str 
 
 
 def _fit(ctx: Context) -> Outcome:
-    assert ctx.demos is not None
-    resolved, demos = fit.resolve_settings(ctx.store, _layers(ctx, "fit"), ctx.demos)
-    init = _init_model(ctx, resolved, ctx.demos)
-    if not ctx.execute:
-        out = _planned(ctx, "fit", "model", fit.model_id(resolved, ctx.store, ctx.demos, init))
-    else:
-        with ctx.bar("fit") as bar:
-            out = _ran(ctx, "fit", fit.run(resolved, ctx.store, demos=demos, init_from=init, progress=bar))
+    demos_id = ctx.demos
+    assert demos_id is not None
+    resolved, demos = fit.resolve_settings(ctx.store, _layers(ctx, "fit"), demos_id)
+    init = _init_model(ctx, resolved, demos_id)
+    out = _step(ctx, "fit", lambda: fit.model_id(resolved, ctx.store, demos_id, init),
+                lambda bar: fit.run(resolved, ctx.store, demos=demos, init_from=init, progress=bar))
     ctx.model = out.id if out.status != WOULD_RUN else None
     return out._replace(detail=f"from model {init}" if init else "")
 
 
 def _teach(ctx: Context, baseline: str, step: str = "") -> Outcome:
-    assert ctx.model is not None
-    resolved, model = teach.resolve_settings(ctx.store, _layers(ctx, "teach", {"teach.baseline": baseline}), ctx.model)
+    model_id = ctx.model
+    assert model_id is not None
+    resolved, model = teach.resolve_settings(ctx.store, _layers(ctx, "teach", {"teach.baseline": baseline}), model_id)
     step = step or f"teach {baseline}"
-    if not ctx.execute:
-        out = _planned(ctx, step, "policy", teach.policy_id(resolved, ctx.store, ctx.model))
-    else:
-        with ctx.bar(step) as bar:
-            out = _ran(ctx, step, teach.run(resolved, ctx.store, model=model, progress=bar))
+    out = _step(ctx, step, lambda: teach.policy_id(resolved, ctx.store, model_id),
+                lambda bar: teach.run(resolved, ctx.store, model=model, progress=bar))
     if out.id is not None and out.status != WOULD_RUN:
         ctx.policies[baseline] = out.id
     return out
@@ -262,11 +260,8 @@ def teach_job(job: TeachJob) -> tuple[Outcome, tuple[int, str] | None]:
 def _evaluate(ctx: Context, step: str = "evaluate") -> Outcome:
     ids = [ctx.policies[b] for b in ctx.chain.baselines]
     resolved, policies = evaluate.resolve_settings(ctx.store, _layers(ctx, "evaluate"), ids, None)
-    if not ctx.execute:
-        out = _planned(ctx, step, "evaluation", evaluate.evaluation_id(resolved, ctx.store, dict(ctx.policies)))
-    else:
-        with ctx.bar(step) as bar:
-            out = _ran(ctx, step, evaluate.run(resolved, ctx.store, policies=policies, progress=bar))
+    out = _step(ctx, step, lambda: evaluate.evaluation_id(resolved, ctx.store, dict(ctx.policies)),
+                lambda bar: evaluate.run(resolved, ctx.store, policies=policies, progress=bar))
     ctx.evaluation = out.id if out.status != WOULD_RUN else None
     if ctx.chain.rounds > 1 and ctx.evaluation and ctx.model:
         ctx.rounds.append({"round": len(ctx.rounds) + 1, "model": ctx.model, "evaluation": ctx.evaluation})
@@ -280,11 +275,8 @@ def _rollouts(ctx: Context, r: int) -> Outcome:
     extra = {"simulate.seed": first.seed + r - 1, "simulate.episodes": ctx.chain.rollouts or first.episodes}
     resolved = simulate.resolve_settings(_layers(ctx, "simulate", extra), ctx.store, policy)
     step = f"simulate round {r}"
-    if not ctx.execute:
-        out = _planned(ctx, step, "demos", simulate.demos_id(resolved, ctx.store, policy))
-    else:
-        with ctx.bar(step) as bar:
-            out = _ran(ctx, step, simulate.run(resolved, ctx.store, policy=policy, progress=bar))
+    out = _step(ctx, step, lambda: simulate.demos_id(resolved, ctx.store, policy),
+                lambda bar: simulate.run(resolved, ctx.store, policy=policy, progress=bar))
     if out.id is not None and out.status != WOULD_RUN:
         ctx.demos_pool.append(out.id)
     return out._replace(detail=f"rollouts of policy {policy}")
@@ -295,11 +287,8 @@ def _refit(ctx: Context, r: int) -> Outcome:
     assert ctx.model is not None and ctx.demos_pool
     resolved, _ = fit.resolve_settings(ctx.store, _layers(ctx, "fit"), ctx.demos_pool[0])
     step, init = f"fit round {r}", ctx.model
-    if not ctx.execute:
-        out = _planned(ctx, step, "model", fit.model_id(resolved, ctx.store, list(ctx.demos_pool), init))
-    else:
-        with ctx.bar(step) as bar:
-            out = _ran(ctx, step, fit.run(resolved, ctx.store, demos=list(ctx.demos_pool), init_from=init, progress=bar))
+    out = _step(ctx, step, lambda: fit.model_id(resolved, ctx.store, list(ctx.demos_pool), init),
+                lambda bar: fit.run(resolved, ctx.store, demos=list(ctx.demos_pool), init_from=init, progress=bar))
     ctx.model = out.id if out.status != WOULD_RUN else None
     return out._replace(detail=f"from model {init} on {len(ctx.demos_pool)} demos")
 

@@ -21,7 +21,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 
 from midle_cli.artifacts.task_record import TaskRecord
 from midle_cli.client import Client, ServerError
-from midle_cli.errors import InvalidInputError, UsageError
+from midle_cli.errors import InvalidInputError, UsageError, require
 from midle_cli.learners import Learner, LearnerConfig, learner_config
 from midle_cli.tasks import Task
 
@@ -116,10 +116,9 @@ def drive(url: str, *, sessions: int, seed: int, learner: str | None = None, set
 
     ``timeout`` bounds the wait for each answer (a hello builds the session's robot); ``opened`` is passed to ``play``.
     """
-    if sessions < 1 or (steps is not None and steps < 1):
-        raise UsageError(f"--sessions and --steps must be >= 1, got {sessions} and {steps}")
-    if encoding not in ("msgpack", "json"):
-        raise UsageError(f"--encoding must be msgpack or json, got {encoding!r}")
+    require(sessions >= 1 and (steps is None or steps >= 1), "--sessions and --steps", ">= 1",
+            f"{sessions} and {steps}")
+    require(encoding in ("msgpack", "json"), "--encoding", "msgpack or json", repr(encoding))
     try:
         client = Client(url, token=token, encoding=encoding, timeout=timeout)
     except (OSError, InvalidURI, InvalidHandshake, TimeoutError) as exc:

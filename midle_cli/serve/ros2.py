@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from midle_cli.errors import UsageError, install_extra
+from midle_cli.errors import UsageError, install_extra, require
 from midle_cli.serve.server import Conversation, Hub
 
 TYPES = {"human": "geometry_msgs/msg/Twist", "state": "geometry_msgs/msg/PoseStamped", "control": "std_msgs/msg/String",
@@ -68,8 +68,7 @@ class Ros2Settings:
                 raise UsageError(f"--ros-topic {role}={name}: not a ROS 2 topic name; fix: e.g. {role}={TOPICS[role]}")
             topics[role] = name
         domain = int(values.get("domain", 0))
-        if not 0 <= domain <= 232:
-            raise UsageError(f"--ros-domain must be 0 to 232 (ROS_DOMAIN_ID), got {domain}")
+        require(0 <= domain <= 232, "--ros-domain", "0 to 232 (ROS_DOMAIN_ID)", domain)
         connect = tuple(values.get("connect") or ()) or (() if values.get("listen") else (ROUTER,))
         return cls(domain, topics, tuple(values.get("listen") or ()), connect, bool(values.get("multicast", False)),
                    values.get("config_file"))

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from midle_cli.artifacts import Store
-from midle_cli.errors import ArtifactError, UsageError
+from midle_cli.errors import ArtifactError, UsageError, require
 from midle_cli.serve import robot as live_robot
 from midle_cli.serve.protocol import MAX_MESSAGE_BYTES, Hello, ProtocolError, Step
 from midle_cli.serve.server import Hub, check_bind, run_stdio, run_websocket
@@ -50,14 +50,13 @@ class ServeRequest:
         """A UsageError for settings that cannot go together or are out of range."""
         if self.stdio and self.ros2 is not None:
             raise UsageError("--stdio and --ros2 are two transports; fix: give one of them")
-        if not 0 <= self.port <= 65535:
-            raise UsageError(f"--port must be 0 to 65535 (0: any free port), got {self.port}")
-        if self.max_sessions is not None and self.max_sessions < 1:
-            raise UsageError(f"--max-sessions must be >= 1, got {self.max_sessions}; fix: leave it out to serve until stopped")
-        if self.warm_iterations is not None and self.warm_iterations < 0:
-            raise UsageError(f"--warm-iterations must be >= 0 (0: the policy's own teach.mpc), got {self.warm_iterations}")
-        if not 256 <= self.max_message_bytes <= 2**24:
-            raise UsageError(f"--max-message-bytes must be 256 to {2**24}, got {self.max_message_bytes}")
+        require(0 <= self.port <= 65535, "--port", "0 to 65535 (0: any free port)", self.port)
+        require(self.max_sessions is None or self.max_sessions >= 1, "--max-sessions", ">= 1", self.max_sessions,
+                "leave it out to serve until stopped")
+        require(self.warm_iterations is None or self.warm_iterations >= 0, "--warm-iterations",
+                ">= 0 (0: the policy's own teach.mpc)", self.warm_iterations)
+        require(256 <= self.max_message_bytes <= 2**24, "--max-message-bytes", f"256 to {2**24}",
+                self.max_message_bytes)
 
 
 def recover(store: Store) -> list[StageResult]:

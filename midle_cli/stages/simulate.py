@@ -34,7 +34,6 @@ MAX_FRAMES = 10_000_000
 
 
 BUILTIN_POLICIES = tuple(dict.fromkeys(b for names in UNTRAINED_BASELINES.values() for b in names))
-"""The untrained baselines a --policy may name instead of a policy artifact."""
 """--policy values that name an untrained baseline instead of a policy artifact: uR = uH, or white noise."""
 
 
