@@ -319,11 +319,12 @@ def ingest(
 
     Example: midle ingest logs/*.csv --task robot-arm --mapping map.toml --fps 5   |   midle ingest --watch-dir incoming --mapping map.toml
     """
+    from midle_cli.ingest import templates
     from midle_cli.pipeline import watch
     from midle_cli.stages import ingest as stage
 
     if print_template:
-        typer.echo(stage.mapping_template(format_ or "auto", list(paths or [])), nl=False)
+        typer.echo(templates.template(format_ or "auto", list(paths or [])), nl=False)
         return
     flags = {"ingest.task": task, "ingest.format": format_, "ingest.mapping": mapping and str(mapping), "ingest.fps": fps,
              "ingest.participant": participant, "ingest.condition": condition, "ingest.assets": assets and str(assets),

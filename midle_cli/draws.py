@@ -44,10 +44,6 @@ class Draws:
         """Wrap a bare generator as a shared stream."""
         return source if isinstance(source, Draws) else cls([source], shared=True)
 
-    def row(self, i: int) -> Draws:
-        """The draws of row i alone (per-row streams only)."""
-        return Draws([self.generators[i]], shared=False)
-
     def _rows(self, rows: int) -> list[torch.Generator]:
         if len(self.generators) != rows:
             raise ValueError(f"per-row draws hold {len(self.generators)} streams, asked for {rows} rows")

@@ -10,7 +10,8 @@ import pytest
 from pipeline_data import copy_store, midle
 from typer.testing import CliRunner
 
-from midle_cli.artifacts import Store, tags
+from midle_cli.artifacts import Store
+from midle_cli.artifacts.pointers import Tag, read_tag
 from midle_cli.artifacts.store import KINDS
 from midle_cli.cli import app
 
@@ -100,7 +101,7 @@ def test_moving_a_tag_needs_force_and_the_file_is_replaced_whole(tagged) -> None
     midle("tag", "best", ids["teach oracle"], *s)
     code, _, err = midle("tag", "best", ids["teach active-teach"], *s)
     assert code == 2 and "already names policy" in err and "--force" in err
-    assert tags.read(Store(store), "best") == tags.Tag("best", "policy", ids["teach oracle"])
+    assert read_tag(Store(store).root, "best") == Tag("best", "policy", ids["teach oracle"])
     code, out, _ = midle("tag", "best", ids["teach active-teach"], "--force", *s)
     assert code == 0 and out["previous"]["id"] == ids["teach oracle"]
     assert (store / "tags" / "best").read_text() == f"policy {ids['teach active-teach']}\n"

@@ -9,6 +9,7 @@ from typing import Any
 
 from midle_cli.artifacts import manifest as mf
 from midle_cli.artifacts import tags
+from midle_cli.artifacts.pointers import is_tag_name
 from midle_cli.artifacts.store import KINDS, Artifact, Store, is_artifact_folder
 from midle_cli.errors import ArtifactError, UsageError
 
@@ -22,17 +23,14 @@ def listing(store: Store, kind: str | None, where: list[str] | None = None) -> l
     rows, seen = [], set()
     for k in [kind] if kind else list(KINDS):
         latest = store.latest_id(k)
-        for id in store.ids(k):
-            art = store.find(k, id)
-            if art is None:
-                continue
+        for art in store.artifacts(k):
             found = facts(art)
             seen |= set(found)
             if any(found.get(key) != value for key, value in conditions):
                 continue
             m = art.record
-            rows.append({"kind": k, "id": id, "created": m.created, "stage": m.stage, "latest": id == latest,
-                         "path": str(art.path), "summary": m.summary, "tags": named.get((k, id), [])})
+            rows.append({"kind": k, "id": art.id, "created": m.created, "stage": m.stage, "latest": art.id == latest,
+                         "path": str(art.path), "summary": m.summary, "tags": named.get((k, art.id), [])})
     unknown = [key for key, _ in conditions if key not in seen]
     if unknown and seen:
         raise UsageError(f"--where {unknown[0]}=...: no artifact has a field '{unknown[0]}'; fix: use one of "
@@ -132,7 +130,7 @@ def find_any(store: Store, ref: str, kind: str | None) -> Artifact:
     if os.sep in ref:
         raise ArtifactError(f"{path} is not an artifact folder (no {mf.MANIFEST}); fix: give an id or an artifact folder "
                             "(`midle ls` lists them)")
-    if tags.is_tag_name(ref):  # through the store's resolve, which holds the artifact as an input
+    if is_tag_name(ref):  # through the store's resolve, which holds the artifact as an input
         return store.resolve(store.tagged(ref, None).kind, ref)
     kinds = [k for k in KINDS if any(i.startswith(ref) for i in store.ids(k))]
     if not kinds:

@@ -282,16 +282,6 @@ class Store:
             raise ArtifactError(problems[0])
         return art
 
-    def all(self) -> list[Artifact]:
-        """Every artifact of every kind (manifests that fail to read raise)."""
-        out = []
-        for kind in KINDS:
-            for id in self.ids(kind):
-                found = self.find(kind, id)
-                if found is not None:
-                    out.append(found)
-        return out
-
     # ---- queries --------------------------------------------------------------------
     # Each question code asks of a store's artifacts, answered once here; a query by tag belongs beside these.
     def artifacts(self, kind: str) -> list[Artifact]:

@@ -10,31 +10,10 @@ every tagged artifact with its whole lineage.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-from midle_cli.artifacts.pointers import TAGS, Tag, all_tags, check_tag_name, fsync_path, is_tag_name, read_tag, tag_names, write_pointer
+from midle_cli.artifacts.pointers import TAGS, Tag, all_tags, check_tag_name, fsync_path, read_tag, write_pointer
 from midle_cli.artifacts.store import Artifact, Store, unwritable
 from midle_cli.errors import ArtifactError, UsageError
-
-__all__ = ["TAGS", "Tag", "by_artifact", "check_name", "folder", "is_tag_name", "names", "problems", "read", "remove", "write"]
-
-
-def folder(store: Store) -> Path:
-    """The folder of a store's tags."""
-    return store.root / TAGS
-
-
-check_name = check_tag_name
-
-
-def read(store: Store, name: str) -> Tag | None:
-    """The tag ``name``, or None when the store has none by that name; an unreadable tag file is an ArtifactError."""
-    return read_tag(store.root, name)
-
-
-def names(store: Store) -> list[str]:
-    """The names of every entry in the tags folder shaped like a tag, whatever the entry is (read each with ``read``)."""
-    return tag_names(store.root)
 
 
 def problems(store: Store, kind: str | None = None) -> list[str]:
@@ -62,7 +41,7 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
 
     Moving an existing tag to another artifact needs ``force``: nothing is silently overwritten.
     """
-    check_name(name)
+    check_tag_name(name)
     with store.lock():
         own = store.kind_dir(art.kind) / art.id
         if not own.is_dir() and own.absolute() != art.path.absolute():
@@ -71,11 +50,11 @@ def write(store: Store, name: str, art: Artifact, force: bool = False) -> Tag | 
                                 "or tag it in the store it came from (--store)")
         if not own.is_dir():
             raise ArtifactError(f"{art.kind} {art.id} is no longer in store {store.root} (removed by `midle gc`?); nothing was tagged")
-        old = read(store, name)
+        old = read_tag(store.root, name)
         if old is not None and (old.kind, old.id) != (art.kind, art.id) and not force:
             raise UsageError(f"tag '{name}' already names {old.kind} {old.id}; fix: add --force to move it to {art.kind} {art.id}, "
                              f"or choose another name")
-        root = folder(store)
+        root = store.root / TAGS
         try:
             root.mkdir(exist_ok=True)
             write_pointer(root / name, f"{art.kind} {art.id}\n")
@@ -89,17 +68,18 @@ def remove(store: Store, name: str) -> Tag | None:
 
     An unknown tag is an ArtifactError; a broken one (unreadable, a symlink, a FIFO, bad content) is removed all the same.
     """
-    check_name(name)
+    check_tag_name(name)
+    folder = store.root / TAGS
     with store.lock():
         try:
-            old = read(store, name)
+            old = read_tag(store.root, name)
         except ArtifactError:
             old = None
-        if old is None and not os.path.lexists(folder(store) / name):
+        if old is None and not os.path.lexists(folder / name):
             raise ArtifactError(f"no tag '{name}' in store {store.root}; fix: `midle ls` shows the tags")
         try:
-            os.unlink(folder(store) / name)
-            fsync_path(folder(store))
+            os.unlink(folder / name)
+            fsync_path(folder)
         except OSError as exc:
             raise unwritable(store.root, exc) from None
     return old

@@ -59,11 +59,6 @@ class Belief(NamedTuple):
     state: RuleState
     motion: Motion | None = None
 
-    def repeat(self, k: int) -> Belief:
-        """Each episode's belief repeated k times (episode-major)."""
-        motion = None if self.motion is None else self.motion.repeat(k)
-        return Belief(self.theta.repeat_interleave(k, 0), self.cov.repeat_interleave(k, 0), self.state.repeat(k), motion)
-
 
 class CommandFilter:
     """Track theta^_t of E people with f_phi as the motion and their commands as the measurement (module docstring)."""

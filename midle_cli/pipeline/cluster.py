@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 from midle_cli.artifacts import Store
 from midle_cli.errors import MidleError
-from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, StageFailed, StepError, units
+from midle_cli.pipeline.steps import FAILED, KIND, Context, Outcome, StageFailed, StepError, side_by_side, units
 from midle_cli.pipeline.study import Chain
 
 
@@ -47,13 +47,7 @@ class StepResult(NamedTuple):
 
 def groups(chain: Chain) -> list[list[str]]:
     """The chain's step labels in the order they may run: consecutive teach steps form one group."""
-    out: list[list[str]] = []
-    for label, _ in units(Context(chain, Store("."), False, _no_bar)):
-        if label.startswith("teach ") and out and out[-1][0].startswith("teach "):
-            out[-1].append(label)
-        else:
-            out.append([label])
-    return out
+    return [[label for label, _ in group] for group in side_by_side(units(Context(chain, Store("."), False, _no_bar)))]
 
 
 def _no_bar(label: str) -> Any:

@@ -39,6 +39,7 @@ from midle_cli.pipeline.steps import (
     planned_teach,
     pooled_report,
     setting,
+    side_by_side,
     teach_job,
     units,
 )
@@ -207,7 +208,7 @@ def _walk(study: Study, store: Store, execute: bool, bar: Bar, log: logging.Logg
         ctx = Context(chain, store, execute, bar, earlier=earlier)
         if any("active-teach" not in earlier.get(name, {}) for name in chain.policies_from):  # in a plan: its teachers would run
             ctx.blocked = True
-        for group in _side_by_side(units(ctx)):
+        for group in side_by_side(units(ctx)):
             if execute and workers > 1 and len(group) > 1 and not ctx.stop and not ctx.blocked:
                 done, error = _teach_group(ctx, [label for label, _ in group], log, workers, log_to)
                 outcomes += done
@@ -244,17 +245,6 @@ def _paper(study: Study, store: Store, execute: bool, outcomes: list[Outcome], l
     outcome, error = _one(ctx, "paper", lambda c: paper_step(c, study.name, sources), log)
     outcomes.append(outcome)
     return error
-
-
-def _side_by_side(steps: list[tuple[str, Any]]) -> list[list[tuple[str, Any]]]:
-    """The chain's steps as groups that may run at once: its teach steps (one per baseline) together, every other step alone."""
-    out: list[list[tuple[str, Any]]] = []
-    for label, step in steps:
-        if label.startswith("teach ") and out and out[-1][0][0].startswith("teach "):
-            out[-1].append((label, step))
-        else:
-            out.append([(label, step)])
-    return out
 
 
 def _teach_group(ctx: Context, labels: list[str], log: logging.Logger, workers: int,

@@ -359,6 +359,17 @@ def units(ctx: Context) -> list[tuple[str, Callable[[Context], Outcome]]]:
     return out
 
 
+def side_by_side(steps: list[tuple[str, Any]]) -> list[list[tuple[str, Any]]]:
+    """The chain's steps as groups that may run at once: its teach steps (one per baseline) together, every other step alone."""
+    out: list[list[tuple[str, Any]]] = []
+    for label, step in steps:
+        if label.startswith("teach ") and out and out[-1][0][0].startswith("teach "):
+            out[-1].append((label, step))
+        else:
+            out.append([(label, step)])
+    return out
+
+
 def _round_units(rounds: int, learning: list[str]) -> list[tuple[str, Callable[[Context], Outcome]]]:
     """The steps of Dyna rounds 2..rounds."""
     out: list[tuple[str, Callable[[Context], Outcome]]] = []

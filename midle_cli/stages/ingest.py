@@ -26,7 +26,6 @@ from midle_cli.artifacts.manifest import artifact_id, sha256_file
 from midle_cli.config import IngestConfig, resolve_stage
 from midle_cli.errors import InvalidInputError, UsageError, one_of
 from midle_cli.ingest import mapping as mapping_io
-from midle_cli.ingest import templates
 from midle_cli.ingest.assemble import Assembler, Reading
 from midle_cli.ingest.clean import QuarantineLog, Rules
 from midle_cli.ingest.resample import normalise
@@ -41,11 +40,6 @@ KIND = "demos"
 QUARANTINE = "meta/quarantine.parquet"
 CHECK_FRAMES = 262_144  # frames the task checks (state scale, identified B) look at: the first ones, so memory stays bounded
 CHECKED = ("observation.state", "action.executed", "observation.next_state")
-
-
-def mapping_template(fmt: str, paths: list[Path] | None = None) -> str:
-    """A starting mapping file for a format (``--print-mapping-template``), for the logs at ``paths`` where given."""
-    return templates.template(fmt, paths)
 
 
 class IngestPlan(NamedTuple):
