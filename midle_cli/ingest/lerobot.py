@@ -35,9 +35,9 @@ from midle_cli.ingest.source import (
     SourceEpisode,
     check_rows,
     constants,
+    joined,
     parse_ref,
     select,
-    shape_signal,
 )
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -222,11 +222,12 @@ def _rows(file: Path) -> int:
     return int(_open(file).metadata.num_rows)
 
 
-def _columns(data: dict[str, np.ndarray], available: list[str], ref: str, names: dict[str, list[str] | None],
-             problems: dict[str, str], where: str) -> tuple[np.ndarray, list[str]]:
-    """The (N, k) entries of one mapping reference over the whole file, and their labels."""
+def _columns(data: dict[str, np.ndarray], plan: _Plan, ref: str, where: str
+             ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The (N, k) entries of one mapping reference over the whole file, their statuses (all read) and their labels."""
+    names, problems = plan.meta.names, plan.meta.problems
     parsed = parse_ref(ref)
-    base = ref if ref in available else parsed.base
+    base = ref if ref in plan.available else parsed.base
     values = data[base]
     labels = names.get(base) or [f"{base}[{i}]" for i in range(values.shape[1])]
     if len(labels) != values.shape[1]:
@@ -234,7 +235,7 @@ def _columns(data: dict[str, np.ndarray], available: list[str], ref: str, names:
     if base != ref and parsed.select is not None and base in problems and not parsed.select.lstrip("-").replace(":", "").isdigit():
         raise InvalidInputError(f"{where}: '{ref}' selects by name, but {problems[base]}; fix: select by index, e.g. {base}[0]")
     idx = select(parsed if base != ref else parse_ref(base), values.shape[1], names.get(base), where)
-    return values[:, idx], [labels[i] for i in idx]
+    return values[:, idx], np.zeros((len(values), len(idx)), dtype=np.int8), [labels[i] for i in idx]
 
 
 def _numbers(arr: pa.Array, where: str, name: str) -> np.ndarray:
@@ -366,10 +367,10 @@ def _episode(plan: _Plan, key: str, index: np.ndarray, table: pa.Table) -> Sourc
     mapped = f"{plan.file} (mapping {m.where})"
     values = {name: _numbers(table.column(name).combine_chunks(), mapped, name) for name in plan.numeric}  # (K, k) float64
     data = {name: table.column(name).to_numpy() for name in plan.plain}  # as stored
-    signals = _signals(values, plan.available, m, ctx, meta.names, meta.problems, mapped)
+    episode = {name: Signal(0, *joined(name, [_columns(values, plan, r, mapped) for r in refs], m, ctx))
+               for name, refs in m.mapped()}
     t = data[m.time] if m.time else np.arange(len(index)) / float(m.rate or 1.0)
     seconds, _ = timebase.relative_seconds(np.asarray(t), m.time_unit if m.time else "s")
-    episode = {name: Signal(0, values, status, sig_labels) for name, (values, status, sig_labels) in signals.items()}
     task = meta.tasks.get(int(data["task_index"][0]), "") if "task_index" in data else ""
     text = {ref: table.column(ref)[0].as_py() for ref in plan.labels}
     who = _first(text, m.participant, task) or ctx.participant
@@ -390,20 +391,6 @@ def _groups(keys: np.ndarray) -> list[tuple[str, np.ndarray | slice]]:
         rows = order[bounds[code]:bounds[code + 1]]
         whole = rows[-1] - rows[0] + 1 == len(rows)
         out.append((str(key.item() if isinstance(key, np.generic) else key), slice(int(rows[0]), int(rows[-1]) + 1) if whole else rows))
-    return out
-
-
-def _signals(data: dict[str, np.ndarray], available: list[str], m: Mapping, ctx: ReadContext, names: dict[str, list[str] | None],
-             problems: dict[str, str], where: str) -> dict[str, tuple[np.ndarray, np.ndarray, list[str]]]:
-    """Every mapped signal over the whole file, in output units: (N, k) values and their labels."""
-    out = {}
-    for name, refs in m.mapped():
-        parts = [_columns(data, available, r, names, problems, where) for r in refs]
-        values = parts[0][0] if len(parts) == 1 else np.concatenate([p[0] for p in parts], 1)
-        labels = [label for p in parts for label in p[1]]
-        values, status, labels = shape_signal(name, values, np.zeros(values.shape, dtype=np.int8), m.spec(name),
-                                              ctx.dims()[name], labels, m.where)
-        out[name] = (values, status, labels)
     return out
 
 

@@ -176,6 +176,14 @@ def shape_signal(name: str, values: np.ndarray, status: np.ndarray, spec: Signal
     return out, status, labels
 
 
+def joined(name: str, parts: list[tuple[np.ndarray, np.ndarray, list[str]]], mapping: Mapping, ctx: ReadContext
+           ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """A signal read from several references: their (N, k) values, statuses and labels side by side, in output units."""
+    values, status = np.concatenate([p[0] for p in parts], 1), np.concatenate([p[1] for p in parts], 1)
+    labels = [label for p in parts for label in p[2]]
+    return shape_signal(name, values, status, mapping.spec(name), ctx.dims()[name], labels, mapping.where)
+
+
 def _broadcast(values: tuple[float, ...], dim: int, label: str, where: str) -> np.ndarray:
     if len(values) == 1:
         return np.full(dim, values[0])

@@ -30,10 +30,10 @@ from midle_cli.ingest.source import (
     SourceEpisode,
     check_rows,
     constants,
+    joined,
     parse_numbers,
     parse_ref,
     select,
-    shape_signal,
 )
 
 TIME_DEFAULTS = ("timestamp", "time", "t")
@@ -285,13 +285,8 @@ def _episodes(table: Table, mapping: Mapping, ctx: ReadContext, raw_file: str) -
         else:
             t = np.arange(len(rows)) / float(mapping.rate or 1.0)
         clock = Clock("", t, raw_file, rows, time_ref or "row", table.bad[rows])
-        signals = {}
-        for name, refs in mapping.mapped():
-            parts = [table.cells(r, rows, where) for r in refs]
-            values, status = np.concatenate([p[0] for p in parts], 1), np.concatenate([p[1] for p in parts], 1)
-            labels = [label for p in parts for label in p[2]]
-            values, status, labels = shape_signal(name, values, status, mapping.spec(name), ctx.dims()[name], labels, mapping.where)
-            signals[name] = Signal(0, values, status, labels)
+        signals = {name: Signal(0, *joined(name, [table.cells(r, rows, where) for r in refs], mapping, ctx))
+                   for name, refs in mapping.mapped()}
         who = _first(table, mapping.participant, rows) or ctx.participant
         cond = _first(table, mapping.condition, rows) or ctx.condition
         out.append(SourceEpisode(str(table.path), key, [clock], signals, fixed, who, cond, {}))
