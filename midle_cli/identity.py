@@ -13,7 +13,6 @@ left out (a nested settings dataclass likewise); ids hash it, and model.json and
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Callable
 from typing import Any
@@ -40,21 +39,11 @@ def counted(obj: Any, name: str) -> bool:
 
 def recorded(obj: Any) -> dict[str, Any]:
     """The dataclass as ``dataclasses.asdict`` gives it, without the fields that do not count (nested dataclasses likewise)."""
+    plain = dataclasses.asdict(obj)
     out: dict[str, Any] = {}
     for field in dataclasses.fields(obj):
         if not counted(obj, field.name):
             continue
         value = getattr(obj, field.name)
-        out[field.name] = recorded(value) if dataclasses.is_dataclass(value) and not isinstance(value, type) else _plain(value)
+        out[field.name] = recorded(value) if dataclasses.is_dataclass(value) and not isinstance(value, type) else plain[field.name]
     return out
-
-
-def _plain(value: Any) -> Any:
-    """A field's value as asdict copies it: containers element by element, dataclasses inside them as dicts."""
-    if isinstance(value, (list, tuple)):
-        return type(value)(_plain(v) for v in value)
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return recorded(value)
-    return copy.deepcopy(value)
