@@ -14,7 +14,7 @@ def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None 
         for key, value in table.items():
             if (key == "name" and section == "task") or isinstance(value, dict):
                 continue
-            text = json.dumps(plain(value))
+            text = json.dumps(_plain(value))
             note = (notes or {}).get(section, {}).get(key)
             line = f"# {key} = (unset: default)" if value is None else f"{key} = {text}"
             lines.append(f"{line}  # {note}" if note else line)
@@ -23,6 +23,7 @@ def render_toml(values: dict[str, Any], notes: dict[str, dict[str, str]] | None 
     return "\n".join(lines)
 
 
-def plain(value: Any) -> Any:
-    """Tuples (and lists) as lists, all the way down: the JSON-like values the settings layer reads."""
-    return [plain(v) for v in value] if isinstance(value, (tuple, list)) else value
+def _plain(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value

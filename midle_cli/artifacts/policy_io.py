@@ -80,15 +80,11 @@ def write_info(folder: Path, info: dict[str, Any]) -> None:
     (folder / INFO).write_text(json.dumps({**info, "format_version": FORMAT_VERSION}, indent=2, sort_keys=True) + "\n")
 
 
-def _legacy(folder: Path) -> ArtifactError:
-    return ArtifactError(f"{folder / LEGACY}: a policy in the first format (a stable-baselines3 zip, which loading would "
-                         "unpickle) is not read; fix: re-run `midle teach` (with --force) to store it as tensors and JSON")
-
-
 def read_info(folder: Path) -> dict[str, Any]:
     """The content of policy.json; an unreadable file, or a policy of the first format, is an ArtifactError naming it."""
     if (folder / LEGACY).exists():
-        raise _legacy(folder)
+        raise ArtifactError(f"{folder / LEGACY}: a policy in the first format (a stable-baselines3 zip, which loading would "
+                            "unpickle) is not read; fix: re-run `midle teach` (with --force) to store it as tensors and JSON")
     path = folder / INFO
     try:
         info = json.loads(path.read_text(encoding="utf-8"))

@@ -19,7 +19,6 @@ from midle_cli import taskfile
 from midle_cli.artifacts import Store
 from midle_cli.artifacts import demos as demos_io
 from midle_cli.coercion import build_task
-from midle_cli.config_toml import plain
 from midle_cli.errors import UsageError, one_of
 from midle_cli.tasks.identify import BIAS_FORMS, Identified, as_targets, coupled_entries, goal_gap, identify, target_entries
 from midle_cli.tasks.linear import LinearTask
@@ -126,7 +125,7 @@ def _task(found: Identified, data: demos_io.DemosData, use_bias: bool, theta: st
         values.update(_theta_full(found.B))
     elif not _theta_fits(values, found):
         values.update(_theta_on_diagonal(found.B))
-    task = build_task(LinearTask.name, {k: plain(v) for k, v in values.items()})
+    task = build_task(LinearTask.name, values)
     assert isinstance(task, LinearTask)
     return task
 
