@@ -75,15 +75,11 @@ def _schema() -> dict[str, Any]:
     return load_schema("demos")
 
 
-def _sizes(data: DemosData) -> dict[str, int]:
-    task = data.midle.get("task", {})
-    return {"n": int(task.get("n", 0)), "m": int(task.get("m", 0)), "d": len(data.midle.get("theta_names", []))}
-
-
 def validate(data: DemosData, source: str) -> None:
     """Check columns, dtypes, shapes and index consistency; raise one InvalidInputError listing all problems."""
     problems: list[str] = []
-    sizes = _sizes(data)
+    task = data.midle.get("task", {})
+    sizes = {"n": int(task.get("n", 0)), "m": int(task.get("m", 0)), "d": len(data.midle.get("theta_names", []))}
     N = len(data.frames.get("index", []))
     for col in _schema()["frame_columns"]:
         name = col["name"]
@@ -187,8 +183,7 @@ def write(folder: Path, data: DemosData, source: str = "demos") -> dict[str, Any
         for stat in STATS:
             episodes[f"stats/{c['name']}/{stat}"] = [s[c["name"]][stat] for s in per_episode]
     files = schema["files"]
-    for rel in files.values():
-        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+    (folder / files["data"]).parent.mkdir(parents=True, exist_ok=True)  # write_meta makes the folders of the other files
     pq.write_table(frames, folder / files["data"])
     totals = {c["name"]: column_stats(data.frames[c["name"]]) for c in numeric}
     features = {c["name"]: _feature(c, data) for c in columns}

@@ -15,7 +15,6 @@ import contextlib
 import os
 import shutil
 import uuid
-from pathlib import Path
 from typing import Any, NamedTuple
 
 from midle_cli.artifacts import locks
@@ -48,10 +47,6 @@ class GcPlan(NamedTuple):
         lines = [f"{verb} {r['kind']} {r['id']} ({r['bytes'] / 1e6:.2f} MB)" for r in out["removed"]]
         lines.append(f"{verb} {len(self.removed)} artifact(s), {out['freed_bytes'] / 1e6:.2f} MB; kept {len(self.kept)}")
         return "\n".join(lines)
-
-
-def _size(path: Path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
 def _all(store: Store) -> dict[tuple[str, str], Artifact]:
@@ -90,7 +85,8 @@ def plan(store: Store, keep: int = 0) -> GcPlan:
     removed = sorted((a for k, a in arts.items() if k not in needed), key=lambda a: (KINDS.index(a.kind), *age(a)))
     dangling = [f"tag '{t.name}' names {t.kind} {t.id}, which is not in the store, so it keeps nothing; fix: `midle untag {t.name}`"
                 for t in all_tags(store.root) if (t.kind, t.id) not in arts]
-    return GcPlan(kept, removed, {f"{a.kind}/{a.id}": _size(a.path) for a in removed}, tuple(broken + dangling))
+    sizes = {f"{a.kind}/{a.id}": sum(p.stat().st_size for p in a.path.rglob("*") if p.is_file()) for a in removed}
+    return GcPlan(kept, removed, sizes, tuple(broken + dangling))
 
 
 def collect(store: Store, keep: int = 0, dry_run: bool = False, wait: float = 0.0) -> GcPlan:

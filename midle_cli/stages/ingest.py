@@ -29,7 +29,7 @@ from midle_cli.ingest import mapping as mapping_io
 from midle_cli.ingest.assemble import Assembler, Reading
 from midle_cli.ingest.clean import QuarantineLog, Rules
 from midle_cli.ingest.resample import normalise
-from midle_cli.ingest.source import ReadContext, ReadResult, episode_selection, limits_of, selected
+from midle_cli.ingest.source import ReadContext, ReadResult, dims, episode_selection, limits_of, selected
 from midle_cli.settings import Layers, Resolved
 from midle_cli.stages.common import Progress, StageResult, existing, holds_inputs
 from midle_cli.tasks import TASKS, Task, checks
@@ -237,15 +237,11 @@ def _median_rate(t: np.ndarray) -> float:
 
 
 def _rules(cfg: IngestConfig, mapping: mapping_io.Mapping, task: Task, fps: float) -> Rules:
-    need = {"state": task.n, "goal": task.n, "command": task.m, "assist": task.m, "executed": task.m, "segment": 1}
+    need = dims(task.n, task.m)
     limits = {name: limits_of(mapping.spec(name), dim, name, mapping.where) for name, dim in need.items()}
     resample = {name: mapping.spec(name).resample for name in need}
     max_gap = cfg.max_gap if cfg.max_gap is not None else 5.0 / fps
     return Rules(fps, max_gap, cfg.on_gap, cfg.time_order, cfg.out_of_range, cfg.min_frames, limits, resample)
-
-
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
 
 
 def _write_extra(folder: Path, log: QuarantineLog, result: ReadResult) -> None:
@@ -253,7 +249,7 @@ def _write_extra(folder: Path, log: QuarantineLog, result: ReadResult) -> None:
     raw_dir = folder / "raw"
     raw_dir.mkdir(exist_ok=True)
     for raw in result.raw:
-        target = raw_dir / f"{_safe(raw.name)}.parquet"
+        target = raw_dir / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', raw.name)}.parquet"
         if isinstance(raw.table, Path):
             shutil.copyfile(raw.table, target)
         else:
