@@ -7,6 +7,7 @@ single byte of layout) is detected on read. Its structure is ``schemas/manifest.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -125,10 +126,8 @@ def versions() -> dict[str, str]:
     """Versions of Python, this package and the libraries that shape results."""
     out = {"python": platform.python_version(), "midle-cli": __version__}
     for lib in LIBRARIES:
-        try:
+        with contextlib.suppress(metadata.PackageNotFoundError):
             out[lib] = metadata.version(lib)
-        except metadata.PackageNotFoundError:
-            pass
     return out
 
 

@@ -13,6 +13,7 @@ command ``actions[0:m]``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -388,24 +389,21 @@ def referenced_files(path: Path, assets: Path | None) -> list[Path]:
     import h5py
 
     out: set[Path] = set()
-    try:
-        with h5py.File(path, "r") as f:
-            group = f.get("data")
-            demos = [group[d] for d in group if isinstance(group[d], h5py.Group)] if isinstance(group, h5py.Group) else []
-            for g in demos:
-                if "model_file" not in g.attrs:
+    with contextlib.suppress(OSError, KeyError, ValueError), h5py.File(path, "r") as f:
+        group = f.get("data")
+        demos = [group[d] for d in group if isinstance(group[d], h5py.Group)] if isinstance(group, h5py.Group) else []
+        for g in demos:
+            if "model_file" not in g.attrs:
+                continue
+            text = g.attrs["model_file"]
+            text = text.decode() if isinstance(text, bytes) else str(text)
+            if not text.lstrip().startswith("<"):
+                file = model_path(path, text)
+                if file is None or not file.is_file():
                     continue
-                text = g.attrs["model_file"]
-                text = text.decode() if isinstance(text, bytes) else str(text)
-                if not text.lstrip().startswith("<"):
-                    file = model_path(path, text)
-                    if file is None or not file.is_file():
-                        continue
-                    out.add(file)
-                    text = file.read_text(encoding="utf-8", errors="replace")
-                out.update(replay.referenced_files(text, assets))
-    except (OSError, KeyError, ValueError):
-        return sorted(out)
+                out.add(file)
+                text = file.read_text(encoding="utf-8", errors="replace")
+            out.update(replay.referenced_files(text, assets))
     return sorted(out)
 
 

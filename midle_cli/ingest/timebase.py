@@ -8,6 +8,7 @@ exact integer arithmetic before they become floats, so epoch nanoseconds keep th
 
 from __future__ import annotations
 
+from contextlib import suppress
 from datetime import datetime, timezone
 from typing import Any
 
@@ -42,10 +43,8 @@ def _number(cell: Any, unit: str) -> int | float | None:
     if isinstance(cell, (int, np.integer)):
         return int(cell)
     text = str(cell).strip()
-    try:
+    with suppress(ValueError):
         return int(text)
-    except ValueError:
-        pass
     try:
         value = float(text)
     except (ValueError, OverflowError):
@@ -66,10 +65,8 @@ def relative_seconds(cells: list[Any] | np.ndarray, unit: str, origin: int | flo
     if origin is not None:
         for i, v in enumerate(numbers):
             if v is not None:
-                try:
+                with suppress(OverflowError):  # an integer time further from the origin than a float reaches: unreadable
                     out[i] = float(v - origin) * factor
-                except OverflowError:  # an integer time further from the origin than a float reaches: unreadable
-                    pass
     return out, origin
 
 

@@ -10,6 +10,7 @@ RenderBackendError says which library is missing. Nothing here writes files.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from typing import Any
@@ -126,11 +127,8 @@ def pick_steps(steps: int, count: int) -> list[int]:
 def render_frames(task: RobotArm, x: np.ndarray, goal: np.ndarray, steps: list[int], width: int = 320, height: int = 240,
                   spec: ArmSpec | None = None) -> list[np.ndarray]:
     """Pictures (height, width, 3) of the arm at the given steps of a trajectory x (T, 3) with goals (T, 3)."""
-    painter = ArmPainter(task, width, height, spec)
-    try:
+    with contextlib.closing(ArmPainter(task, width, height, spec)) as painter:
         return [painter.frame(x, goal, t, f"t = {t * task.dt:.1f} s") for t in steps]
-    finally:
-        painter.close()
 
 
 def frame_strip(task: RobotArm, x: np.ndarray, goal: np.ndarray, frames: int = 6, width: int = 320, height: int = 240,

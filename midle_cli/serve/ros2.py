@@ -13,6 +13,7 @@ and each publication carries rmw_zenoh's attachment (sequence number, source tim
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import secrets
 import struct
@@ -165,10 +166,8 @@ def _receiver(inbox: queue.Queue[tuple[str, bytes]], role: str) -> Callable[[Any
     """Zenoh's callback for a role's topic: hand the payload to the bridge's thread (dropped, not blocking, when 1000 wait)."""
 
     def put(sample: Any) -> None:
-        try:
+        with contextlib.suppress(queue.Full):
             inbox.put_nowait((role, sample.payload.to_bytes()))
-        except queue.Full:
-            pass
 
     return put
 

@@ -14,6 +14,7 @@ answered 401 and no message is read.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import ipaddress
 import queue
@@ -146,10 +147,8 @@ class Conversation:
 def check_bind(host: str, token_file: Path | None) -> str | None:
     """The token a bind needs: none on a loopback address; elsewhere the content of --token-file (a UsageError without one)."""
     loopback = host == "localhost"
-    try:
+    with contextlib.suppress(ValueError):
         loopback = loopback or ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        pass
     if token_file is None:
         if not loopback:
             raise UsageError(f"--host {host} is not a loopback address: anyone who can reach it could drive the robot; "

@@ -12,7 +12,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -124,10 +124,8 @@ def serve(store: Store, request: ServeRequest, announce: Callable[[str], None], 
 def _transport(hub: Hub, request: ServeRequest, token: str | None, stop: threading.Event, announce: Callable[[str], None]) -> None:
     if request.stdio:
         announce("stdio (JSON lines)")
-        try:
+        with suppress(KeyboardInterrupt):
             run_stdio(hub, sys.stdin.buffer, sys.stdout)
-        except KeyboardInterrupt:
-            pass
     elif request.ros2 is not None:
         from midle_cli.serve.ros2 import Ros2Settings, run_ros2
 
