@@ -7,8 +7,9 @@ one thread), so the results are the same whichever backend ran them.
 from __future__ import annotations
 
 import contextlib
+import functools
 import multiprocessing
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, TypeVar
 
@@ -37,22 +38,17 @@ def run_jobs(fn: Callable[[S], T], jobs: Sequence[S], *, backend: str = "local",
     if scheduler is not None:
         raise UsageError("--scheduler needs --backend dask")
     if workers <= 1 or len(jobs) <= 1:
-        results = []
-        for i, job in enumerate(jobs):
-            results.append(fn(job))
-            if on_done:
-                on_done(i + 1)
-        return results
+        return _collect((functools.partial(fn, job) for job in jobs), on_done)
     context = multiprocessing.get_context("spawn")  # torch's thread pools do not survive fork
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context, initializer=_one_thread) as pool:
-        return _collect([pool.submit(fn, job) for job in jobs], on_done)
+        return _collect([pool.submit(fn, job).result for job in jobs], on_done)
 
 
-def _collect(futures: Sequence[Any], on_done: Callable[[int], None] | None) -> list[Any]:
-    """Results of futures in submission order, reporting each as it is collected."""
+def _collect(results: Iterable[Callable[[], T]], on_done: Callable[[int], None] | None) -> list[T]:
+    """Each job's result in job order (``results``: a call each that gives it), reporting each as it is collected."""
     out = []
-    for i, future in enumerate(futures):
-        out.append(future.result())
+    for i, result in enumerate(results):
+        out.append(result())
         if on_done:
             on_done(i + 1)
     return out
@@ -118,4 +114,4 @@ def dask_client(workers: int, scheduler: str | None, timeout: float = 10.0) -> I
 def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None,
           timeout: float) -> list[T]:
     with dask_client(workers, scheduler, timeout) as client:
-        return _collect(client.map(fn, list(jobs), pure=False), on_done)
+        return _collect([future.result for future in client.map(fn, list(jobs), pure=False)], on_done)
