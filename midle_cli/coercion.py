@@ -21,10 +21,6 @@ from midle_cli.tasks import Task, task_class
 EXPECTED = {bool: "true or false", int: "an integer", str: "a string"}
 """The types a value is taken as it is, and how a message names them."""
 
-def _field_types(cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
 
 def coerce(key: str, value: Any, typ: Any) -> Any:
     """Convert a JSON/TOML value to the annotated type of ``key``, or raise a UsageError."""
@@ -72,7 +68,8 @@ def show_value(value: Any) -> str:
 
 def apply(section: str, obj: Any, values: Mapping[str, Any]) -> Any:
     """A copy of the dataclass ``obj`` with ``{field: value}`` applied (``field.key`` or a table for a settings field such as teach.mpc)."""
-    types_ = _field_types(type(obj))
+    hints = typing.get_type_hints(type(obj))
+    types_ = {f.name: hints[f.name] for f in dataclasses.fields(obj)}
     flat, nested = split_tables(section, values, types_)
     unknown = sorted(set(flat) - set(types_))
     if unknown:

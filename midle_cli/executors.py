@@ -34,7 +34,8 @@ def run_jobs(fn: Callable[[S], T], jobs: Sequence[S], *, backend: str = "local",
     """
     one_of("backend", backend, BACKENDS)
     if backend == "dask":
-        return _dask(fn, jobs, workers, scheduler, on_done, connect_timeout)
+        with dask_client(workers, scheduler, connect_timeout) as client:
+            return _collect([future.result for future in client.map(fn, list(jobs), pure=False)], on_done)
     if scheduler is not None:
         raise UsageError("--scheduler needs --backend dask")
     if workers <= 1 or len(jobs) <= 1:
@@ -109,9 +110,3 @@ def dask_client(workers: int, scheduler: str | None, timeout: float = 10.0) -> I
         client.close()
         if cluster is not None:
             cluster.close()
-
-
-def _dask(fn: Callable[[S], T], jobs: Sequence[S], workers: int, scheduler: str | None, on_done: Callable[[int], None] | None,
-          timeout: float) -> list[T]:
-    with dask_client(workers, scheduler, timeout) as client:
-        return _collect([future.result for future in client.map(fn, list(jobs), pure=False)], on_done)

@@ -116,12 +116,6 @@ def _check_parent(parent: str, has: ModelConfig, wanted: ModelConfig, cfg: FitCo
                          f"(floor {cfg.confidence_floor}); fix: {fix}")
 
 
-def _device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda: no CUDA device is available here; fix: --device cpu")
-    return torch.device(name)
-
-
 def model_inputs(store: Store, demos_id: str | Sequence[str], init_id: str | None) -> list[dict[str, str]]:
     """The input records of a model: the demos it is fitted to (one or more) and the model it starts from (if any), with their digests."""
     inputs = [store.input_record("demos", d, "demos") for d in ([demos_id] if isinstance(demos_id, str) else demos_id)]
@@ -297,7 +291,9 @@ def _fit_model(
     progress: Progress | None,
 ) -> Fitted:
     """Train one model, or K ensemble members; returns f_phi, the (first member's) curve, its best epoch and the ensemble block."""
-    device = _device(cfg.device)
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here; fix: --device cpu")
+    device = torch.device(cfg.device)
     total = cfg.epochs * cfg.ensemble
     with torch.device(device), torch_threads(1):
         if cfg.ensemble == 1:

@@ -106,7 +106,8 @@ def _task(found: Identified, data: demos_io.DemosData, use_bias: bool, theta: st
     n, m = found.B.shape
     A, B = _matrix(found.A), _matrix(found.B)
     w = tuple(float(v) for v in found.w) if use_bias and found.w is not None else (0.0,) * m
-    first = _first_states(data)
+    states = np.asarray(data.frames["observation.state"], dtype=np.float64)
+    first = states[np.asarray(data.episodes["dataset_from_index"], dtype=np.int64)]  # each episode's first state
     centre = first.mean(0)
     spread = np.abs(first - centre).max(0)
     goals = np.unique(np.round(np.asarray(data.frames["observation.goal"], dtype=np.float64), 9), axis=0)[:16]
@@ -172,11 +173,6 @@ def _theta_on_diagonal(B: np.ndarray) -> dict[str, Any]:
     high = tuple(max(b / 8, 4 * b) for b in diag)
     return {"theta": tuple(f"B[{i},{i}]" for i in range(k)), "theta_low": low, "theta_high": high,
             "theta_0": tuple(THETA0_RATIO * b for b in diag)}
-
-
-def _first_states(data: demos_io.DemosData) -> np.ndarray:
-    x = np.asarray(data.frames["observation.state"], dtype=np.float64)
-    return x[np.asarray(data.episodes["dataset_from_index"], dtype=np.int64)]
 
 
 def _matrix(M: np.ndarray) -> tuple[tuple[float, ...], ...]:
