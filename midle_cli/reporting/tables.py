@@ -12,13 +12,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-TEACHING, ASSISTANCE = "teaching", "assistance"
+from midle_cli.teaching import baselines
+from midle_cli.teaching.baselines import ASSISTANCE, TEACHING
+
 FAMILY_TASKS = {TEACHING: ("lunar-lander", "robot-arm"), ASSISTANCE: ("goal-influence", "preference-influence")}
-BASELINES = {
-    TEACHING: ("active-teach", "oracle", "passive-learn", "random"),
-    ASSISTANCE: ("learning-assist", "oracle", "static-assist", "random"),
-}
-"""Baselines of each family, in the order the report shows them (schemas/evaluation.schema.json)."""
+BASELINES = {f: tuple(b.name for b in baselines.BASELINES.values() if f in b.families) for f in (TEACHING, ASSISTANCE)}
+"""Baselines of each family, in the order the report shows them (the registry's, teaching/baselines.py)."""
 EPISODE_METRICS = ("theta_error_auc", "final_theta_error", "effort_first_quarter", "effort_last_quarter", "task_cost_total", "return")
 """Columns of episodes.parquet summarised per baseline."""
 
