@@ -7,6 +7,7 @@ single byte of layout) is detected on read. Its structure is ``schemas/manifest.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -97,11 +98,8 @@ def canonical_json(obj: Any) -> str:
 
 def sha256_file(path: Path) -> str:
     """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
     with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def content_digest(manifest: dict[str, Any]) -> str:
@@ -128,10 +126,8 @@ def versions() -> dict[str, str]:
     """Versions of Python, this package and the libraries that shape results."""
     out = {"python": platform.python_version(), "midle-cli": __version__}
     for lib in LIBRARIES:
-        try:
+        with contextlib.suppress(metadata.PackageNotFoundError):
             out[lib] = metadata.version(lib)
-        except metadata.PackageNotFoundError:
-            pass
     return out
 
 

@@ -106,7 +106,8 @@ def _task(found: Identified, data: demos_io.DemosData, use_bias: bool, theta: st
     n, m = found.B.shape
     A, B = _matrix(found.A), _matrix(found.B)
     w = tuple(float(v) for v in found.w) if use_bias and found.w is not None else (0.0,) * m
-    first = _first_states(data)
+    states = np.asarray(data.frames["observation.state"], dtype=np.float64)
+    first = states[np.asarray(data.episodes["dataset_from_index"], dtype=np.int64)]  # each episode's first state
     centre = first.mean(0)
     spread = np.abs(first - centre).max(0)
     goals = np.unique(np.round(np.asarray(data.frames["observation.goal"], dtype=np.float64), 9), axis=0)[:16]
@@ -125,7 +126,7 @@ def _task(found: Identified, data: demos_io.DemosData, use_bias: bool, theta: st
         values.update(_theta_full(found.B))
     elif not _theta_fits(values, found):
         values.update(_theta_on_diagonal(found.B))
-    task = build_task(LinearTask.name, {k: _plain(v) for k, v in values.items()})
+    task = build_task(LinearTask.name, values)
     assert isinstance(task, LinearTask)
     return task
 
@@ -174,22 +175,12 @@ def _theta_on_diagonal(B: np.ndarray) -> dict[str, Any]:
             "theta_0": tuple(THETA0_RATIO * b for b in diag)}
 
 
-def _first_states(data: demos_io.DemosData) -> np.ndarray:
-    x = np.asarray(data.frames["observation.state"], dtype=np.float64)
-    return x[np.asarray(data.episodes["dataset_from_index"], dtype=np.int64)]
-
-
 def _matrix(M: np.ndarray) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in row) for row in M)
 
 
 def _vector(v: np.ndarray) -> tuple[float, ...]:
     return tuple(float(e) for e in v)
-
-
-def _plain(value: Any) -> Any:
-    """Tuples as lists: the settings layer reads JSON-like values."""
-    return [_plain(v) for v in value] if isinstance(value, (tuple, list)) else value
 
 
 def _estimates(found: Identified) -> dict[str, Any]:
