@@ -22,6 +22,7 @@ planned at once; episodes never mix, so a batch plans as each episode would alon
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -123,17 +124,23 @@ class Planner:
         Adam's iterates, or cem's start and best (for ``choose``, which scores them where the plans will run)."""
         if self.settings.method == "cem":
             return torch.stack([start, self._cem(s, state, u_h, start, iterations)], dim=1)
+        return torch.stack([z for z, _ in self._iterates(s, state, u_h, start, iterations)], dim=1)
+
+    def _iterates(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor,
+                  iterations: int) -> Iterator[tuple[Tensor, Tensor | None]]:
+        """Adam's iterates from ``start`` with their returns J (E,), each computed with the gradient the next step follows; the
+        last iterate is never stepped from, so it comes unscored (None)."""
         z = start.clone().requires_grad_(True)
         opt = torch.optim.Adam([z], lr=self.settings.step_size)
-        visited = [start.clone()]
         for _ in range(iterations):
+            j = self.predicted_return(s, state, u_h, z)
+            yield z.detach().clone(), j.detach()
             opt.zero_grad()
-            (-self.predicted_return(s, state, u_h, z).sum()).backward()
+            (-j.sum()).backward()
             opt.step()
             with torch.no_grad():
                 z.clamp_(-1.0, 1.0)
-            visited.append(z.detach().clone())
-        return torch.stack(visited, dim=1)
+        yield z.detach().clone(), None
 
     def choose(self, s: Any, state: TaskState, u_h: Tensor, plans: Tensor) -> Tensor:
         """Each episode's best (E, H, m) of its K candidate plans ``plans`` (E, K, H, m) from model state s, the state and uH_0."""
@@ -148,24 +155,16 @@ class Planner:
         return self.settings.tolerance > 0 and bool((gain <= self.settings.tolerance * best_j.abs()).all())
 
     def _adam(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor, iterations: int) -> Tensor:
-        z = start.clone().requires_grad_(True)
-        opt = torch.optim.Adam([z], lr=self.settings.step_size)
         best, best_j = start.clone(), torch.full((start.shape[0],), -torch.inf, dtype=torch.float64)
-        for i in range(iterations + 1):
-            last = i == iterations  # the last iterate is scored, never stepped from: no graph, no backward
-            with torch.set_grad_enabled(not last):
-                j = self.predicted_return(s, state, u_h, z.detach() if last else z)
-            better = j.detach() > best_j  # keep each episode's best iterate: Adam may overshoot
-            gain = torch.where(better, j.detach() - best_j, torch.zeros_like(best_j))
-            best = torch.where(better[:, None, None], z.detach(), best)
-            best_j = torch.where(better, j.detach(), best_j)
-            if last or (i > 0 and self._settled(gain, best_j)):
+        for i, (z, j) in enumerate(self._iterates(s, state, u_h, start, iterations)):
+            if j is None:  # the last iterate, scored without a graph
+                with torch.no_grad():
+                    j = self.predicted_return(s, state, u_h, z)
+            better = j > best_j  # keep each episode's best iterate: Adam may overshoot
+            gain = torch.where(better, j - best_j, torch.zeros_like(best_j))
+            best, best_j = torch.where(better[:, None, None], z, best), torch.where(better, j, best_j)
+            if i > 0 and self._settled(gain, best_j):
                 break
-            opt.zero_grad()
-            (-j.sum()).backward()
-            opt.step()
-            with torch.no_grad():
-                z.clamp_(-1.0, 1.0)
         return best
 
     def _cem(self, s: Any, state: TaskState, u_h: Tensor, start: Tensor, iterations: int) -> Tensor:

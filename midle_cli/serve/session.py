@@ -23,7 +23,7 @@ import resource
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -237,10 +237,8 @@ class Session:
             if self.settled or self.closed or self.pending is None or heed is None:
                 return
             self.settled = True
-            try:
+            with suppress(Exception):  # observe repeats the work and reports the failure as robot_failed
                 heed(self.pending.state, self.pending.u_h)
-            except Exception:  # noqa: BLE001 - observe repeats the work and reports the failure as robot_failed
-                pass
         finally:
             self._lock.release()
 
