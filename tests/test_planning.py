@@ -370,3 +370,14 @@ def test_warm_iterations_and_tolerance_at_their_defaults_keep_recorded_settings_
     assert set(recorded(PlannerSettings())) == {"horizon", "iterations", "method", "step_size", "samples", "elites", "effort_weight",
                                                "discount", "warm_start", "seed"}
     assert recorded(PlannerSettings(warm_iterations=1, tolerance=0.01))["warm_iterations"] == 1
+
+
+def test_a_search_inside_no_grad_still_steps_along_the_gradient() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
+    planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=3), alpha=0.5)
+    start = torch.zeros(2, 3, task.m, dtype=f64)
+    plan, visited = planner.plan(ls, state, u_h, start, 3), planner.search(ls, state, u_h, start, 3)
+    assert not torch.equal(visited[:, 1], start)  # the first step moved the plan
+    with torch.no_grad():
+        assert torch.equal(planner.plan(ls, state, u_h, start, 3), plan)
+        assert torch.equal(planner.search(ls, state, u_h, start, 3), visited)

@@ -133,10 +133,12 @@ class Planner:
         z = start.clone().requires_grad_(True)
         opt = torch.optim.Adam([z], lr=self.settings.step_size)
         for _ in range(iterations):
-            j = self.predicted_return(s, state, u_h, z)
+            with torch.enable_grad():  # a caller's no_grad would leave nothing to step along
+                j = self.predicted_return(s, state, u_h, z)
+                loss = -j.sum()
             yield z.detach().clone(), j.detach()
             opt.zero_grad()
-            (-j.sum()).backward()
+            loss.backward()
             opt.step()
             with torch.no_grad():
                 z.clamp_(-1.0, 1.0)
