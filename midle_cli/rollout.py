@@ -32,7 +32,7 @@ class Robot(Protocol):
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
         """What the robot sees of the step it took part in.
 
-        A robot whose belief reads the command before the step's next state may also have ``heed(state, u_h)``: the part of
+        A robot whose belief reads the command before the step's next state may also have ``heed(state, u_h, u)``: the part of
         observe that needs no x_{t+1}, which a live server runs between steps (observe then skips it).
         """
         ...

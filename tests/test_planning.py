@@ -301,12 +301,12 @@ def test_a_search_ahead_plans_between_steps_from_the_predicted_state_and_the_ste
     a = robot.act(0, state, u_h, ls.theta)
     first, calls[:] = robot._z, []
     assert first is not None
-    robot.heed(state, u_h)  # between steps: two iterations from the shifted plan, at the state the correction predicts
-    assert calls == [True] * 2  # the plans it visits are scored by the step, where they will run
     u = u_h + 0.5 * a
+    robot.heed(state, u_h, u)  # between steps: two iterations from the shifted plan, at the state the executed u predicts
+    assert calls == [True] * 2  # the plans it visits are scored by the step, where they will run
     next_state = task.advance(state, task.next_state(state, u))
     with torch.no_grad():
-        guess = model.observe(ls, state, u_h, u, next_state)
+        guess = model.expect(ls, state, u_h, u, next_state)  # the learner's next theta: no sync comes before this plan
     expected = Planner(task, model, PlannerSettings(horizon=3), alpha=0.5).search(
         guess, next_state, model.command(guess, next_state), torch.cat([first[:, 1:], torch.zeros_like(first[:, :1])], dim=1), 2)
     assert robot._ahead is not None and robot._ahead.shape == (3, 3, 3, task.m) and torch.equal(robot._ahead, expected)
@@ -332,16 +332,36 @@ def test_the_best_plan_a_search_visits_is_the_plan_of_the_same_search() -> None:
     assert torch.equal(planner.choose(ls, state, u_h, visited), planner.plan(ls, state, u_h, start, 4))
 
 
-def test_choosing_between_equal_plans_keeps_the_first() -> None:
+def test_choosing_between_plans_of_equal_return_keeps_the_first() -> None:
     task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
     planner = Planner(task, TrueModel(task, learner), PlannerSettings(horizon=2), alpha=0.5)
-    plans = torch.zeros(2, 3, 2, task.m, dtype=f64)
-    plans[:, 1] = 0.5
-    plans[:, 2] = 0.5  # the same plan again, after it
-    best = planner.choose(ls, state, u_h, plans)
-    with torch.no_grad():
-        j0, j1 = (planner.predicted_return(ls, state, u_h, plans[:, k]) for k in (0, 1))
-    assert torch.equal(best, torch.where((j1 > j0)[:, None, None], plans[:, 1], plans[:, 0]))
+    plans = torch.rand(2, 3, 2, task.m, generator=torch.Generator().manual_seed(0), dtype=f64)
+    planner.predicted_return = lambda s, state, u_h, z: z[:, 0, 0].round()  # type: ignore[method-assign]
+    plans[0, :, 0, 0] = torch.tensor([0.1, 1.2, 0.9])  # returns 0, 1, 1: the second plan, not the third
+    plans[1, :, 0, 0] = torch.tensor([2.1, 1.9, 2.2])  # returns 2, 2, 2: the first
+    assert torch.equal(planner.choose(ls, state, u_h, plans), plans[[0, 1], [1, 0]])
+
+
+@pytest.mark.parametrize("model", ["true", "static"])
+def test_a_search_ahead_with_a_horizon_of_zero_plans_nothing_and_corrects_nothing(model: str) -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
+    human = TrueModel(task, learner) if model == "true" else StaticModel(task)
+    robot = PlanningRobot(Planner(task, human, PlannerSettings(horizon=0, ahead=True), alpha=0.5), ls if model == "true" else ls.theta)
+    robot.prepare(state)
+    a = robot.act(0, state, u_h, ls.theta)
+    robot.heed(state, u_h, u_h + 0.5 * a)
+    assert torch.equal(a, torch.zeros_like(u_h)) and robot._ahead is None
+
+
+def test_the_oracles_search_ahead_expects_the_learners_next_theta() -> None:
+    task, learner, state, ls, u_h = _start("robot-arm", episodes=2)
+    model = TrueModel(task, learner)
+    u = u_h + 0.3
+    next_state = task.advance(state, task.next_state(state, u))
+    assert model.observe(ls, state, u_h, u, next_state) is ls  # the Oracle is shown the truth before it acts again
+    expected = learner.update(ls, state, u_h, u, next_state.x)
+    assert torch.equal(model.expect(ls, state, u_h, u, next_state).theta, expected.theta)
+    assert not torch.equal(expected.theta, ls.theta)
 
 
 @pytest.mark.parametrize("method", ["adam", "cem"])

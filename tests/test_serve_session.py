@@ -223,6 +223,8 @@ def test_a_served_planner_searches_ahead_with_the_serving_iterations_unless_its_
     assert serving(mpc, 0) is mpc and serving(ppo, None) is ppo and serving(ppo, 3) is ppo
     own = dataclasses.replace(mpc, info={**mpc.info, "mpc": {**mpc.info["mpc"], "warm_iterations": 2}})
     assert serving(own, None).info["mpc"]["warm_iterations"] == 2 and serving(own, 4).info["mpc"]["warm_iterations"] == 4
+    afresh = dataclasses.replace(mpc, info={**mpc.info, "mpc": {**mpc.info["mpc"], "warm_start": False}})
+    assert serving(afresh, None).info["mpc"]["ahead"] is False  # all its iterations would run in every gap
 
 
 def test_a_served_planner_given_the_start_plans_its_first_step_before_ready_and_the_step_only_chooses(live_store: LiveStore) -> None:

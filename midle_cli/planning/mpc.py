@@ -210,7 +210,7 @@ class PlanningRobot(Tracking):
         self.plan_seconds: list[float] = []
         self._z: Tensor | None = None
         self._belief: Tensor | None = None
-        self._a: Tensor | None = None  # the last correction, from which a search ahead predicts the next state
+        self._due = False  # the plan just made awaits the search ahead for the next step
         self._ahead: Tensor | None = None  # the plans (E, K, H, m) a search ahead visited for the coming step
 
     def act(self, t: int, state: TaskState, u_h: Tensor, theta: Tensor) -> Tensor:
@@ -230,39 +230,38 @@ class PlanningRobot(Tracking):
             start = self._start(u_h.shape[0], task.m)
             self._z = self.planner.plan(self.s, state, u_h, start, cfg.warm_iterations if warm else cfg.iterations)
         self.plan_seconds.append(time.perf_counter() - began)
-        self._ahead, self._a = None, task.action_bound * self._z[:, 0].to(torch.float64)
-        return self._a
+        self._ahead, self._due = None, True
+        return task.action_bound * self._z[:, 0].to(torch.float64)
 
     def prepare(self, state: TaskState) -> None:
         """(teach.mpc.ahead) The search for an episode's first plan, from a zero plan at its start ``state`` and the command the
         model expects there, before the first step brings the person's own. A robot that does not search ahead plans at the step."""
-        if not self.planner.settings.ahead:
+        if not self.planner.settings.ahead or self.planner.settings.horizon == 0:
             return
         with torch.no_grad():
             u_h = self.human.command(self.s, state)
         start = self._start(u_h.shape[0], self.planner.task.m)
         self._ahead = self.planner.search(self.s, state, u_h, start, self.planner.settings.iterations)
 
-    def heed(self, state: TaskState, u_h: Tensor) -> None:
-        """The model's work on the command uH_t, then (teach.mpc.ahead) the search for step t+1's plan."""
-        super().heed(state, u_h)
-        if self.planner.settings.ahead and self._a is not None and self._ahead is None:
+    def heed(self, state: TaskState, u_h: Tensor, u: Tensor) -> None:
+        """The model's work on the command uH_t, then (teach.mpc.ahead) the search for step t+1's plan from the executed u."""
+        super().heed(state, u_h, u)
+        if self._due and self.planner.settings.ahead:
             began = time.perf_counter()
-            self._ahead = self._search_ahead(state, u_h, self._a)
+            self._ahead = self._search_ahead(state, u_h, u)
             self.plan_seconds[-1] += time.perf_counter() - began
+        self._due = False
 
     def observe(self, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> None:
-        self.heed(state, u_h)  # what a live server does between steps, before x_{t+1} is known
-        self._a = None
+        self.heed(state, u_h, u)  # what a live server does between steps, before x_{t+1} is known
         super().observe(state, u_h, u, next_state)
 
-    def _search_ahead(self, state: TaskState, u_h: Tensor, a: Tensor) -> Tensor:
-        """The plans a search from the shifted plan visits at the next state u = uH + alpha a predicts and the command expected there."""
+    def _search_ahead(self, state: TaskState, u_h: Tensor, u: Tensor) -> Tensor:
+        """The plans a search from the shifted plan visits at the next state u predicts and the command expected there."""
         planner, task, model, cfg = self.planner, self.planner.task, self.planner.model, self.planner.settings
-        u = u_h + planner.alpha * a
         with torch.no_grad():
             guess = task.advance(state, task.next_state(state, u))
-            s = model.observe(self.s, state, u_h, u, guess)
+            s = model.expect(self.s, state, u_h, u, guess)
             u_next = model.command(s, guess)
         start = self._start(u_h.shape[0], task.m)
         iterations = cfg.warm_iterations if cfg.warm_start and cfg.warm_iterations > 0 else cfg.iterations

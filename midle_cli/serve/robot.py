@@ -76,7 +76,8 @@ def serving(policy: LivePolicy, warm_iterations: int | None) -> LivePolicy:
     if policy.planner != "mpc" or not isinstance(mpc, dict) or warm_iterations == 0:
         return policy
     count = warm_iterations or mpc.get("warm_iterations") or SERVE_WARM_ITERATIONS
-    return dataclasses.replace(policy, info={**policy.info, "mpc": {**mpc, "warm_iterations": count, "ahead": True}})
+    ahead = bool(mpc.get("warm_start", True))  # a plan that starts afresh each step would run all its iterations in every gap
+    return dataclasses.replace(policy, info={**policy.info, "mpc": {**mpc, "warm_iterations": count, "ahead": ahead}})
 
 
 def robot(policy: LivePolicy, theta0: Tensor, seed: int) -> Robot:

@@ -140,24 +140,26 @@ class Session:
         self.robot = robot(policy, self.theta0, hello.seed or 0)
         self.unknown = torch.full_like(self.theta0, float("nan"))  # the truth the robot is given: none
         self.start, _ = task.initial(1, torch.Generator().manual_seed(0), demo=False)  # an evaluation start's phase and goal
-        prepare = getattr(self.robot, "prepare", None)  # a planner plans its first step now, where the start is known
-        if hello.x_0 is not None and prepare is not None:
-            try:
-                prepare(TaskState(torch.as_tensor(hello.x_0, dtype=torch.float64)[None], self.start.phase, self.start.goal))
-            except Exception as exc:  # noqa: BLE001 - whatever the planner raised, this session does not open and the server goes on
-                raise ProtocolError("robot_failed", f"the robot failed to plan from hello.x_0 ({type(exc).__name__}: "
-                                                    f"{str(exc)[:120]})") from None
         self.t, self.paused, self.closed = 0, False, False
         self.pending: Pending | None = None
         self.settled = True  # the pending step's command is heeded (settle), or there is none
         self._lock = threading.Lock()  # a step and a settle of this session run one at a time, in whichever thread
         self.turns = turns or Turns()  # shared by every session of a server
+        prepare = getattr(self.robot, "prepare", None)  # a planner plans its first step now, where the start is known
+        if hello.x_0 is not None and prepare is not None:
+            try:
+                with self.turns.gap():  # as a settle: other sessions' steps go first
+                    prepare(TaskState(torch.as_tensor(hello.x_0, dtype=torch.float64)[None], self.start.phase, self.start.goal))
+            except Exception as exc:  # noqa: BLE001 - whatever the planner raised, this session does not open and the server goes on
+                raise ProtocolError("robot_failed", f"the robot failed to plan from hello.x_0 ({type(exc).__name__}: "
+                                                    f"{str(exc)[:120]})") from None
         self.began = clock()
         self.last_reply: float | None = None  # when the watchdog's clock last started (a reply, or resume)
         self.notified = False  # the watchdog's notice went out for the current wait
         self._final = False  # the session ended with the final state, completing the last frame
         self._record({"e": "hello", "session": session_id, "participant": hello.participant, "condition": hello.condition,
-                      "seed": hello.seed, "learner": hello.learner, "theta_0": prior.tolist(), "policy": policy.artifact.id,
+                      "seed": hello.seed, "learner": hello.learner, "theta_0": prior.tolist(),
+                      "x_0": None if hello.x_0 is None else hello.x_0.tolist(), "policy": policy.artifact.id,
                       "task": TaskRecord.of(task).to_json(), "alpha": policy.alpha,
                       "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
@@ -238,7 +240,7 @@ class Session:
                 return
             self.settled = True
             with suppress(Exception):  # observe repeats the work and reports the failure as robot_failed
-                heed(self.pending.state, self.pending.u_h)
+                heed(self.pending.state, self.pending.u_h, self.pending.u)
         finally:
             self._lock.release()
 

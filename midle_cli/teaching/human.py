@@ -50,6 +50,7 @@ class HumanModel(Protocol):
     def update(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any: ...
     def observe(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any: ...
     def heed(self, s: Any, state: TaskState, u_h: Tensor) -> Any: ...
+    def expect(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any: ...
     def sync(self, s: Any, theta: Tensor) -> Any: ...
     def repeat(self, s: Any, k: int) -> Any: ...
 
@@ -91,6 +92,9 @@ class _Base:
     def heed(self, s: Any, state: TaskState, u_h: Tensor) -> Any:
         return s  # only a filter reads the command ahead of the step's next state
 
+    def expect(self, s: Any, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> Any:
+        return self.observe(s, state, u_h, u, next_state)  # the state a step would leave, for a plan made ahead of it
+
     def sync(self, s: Any, theta: Tensor) -> Any:
         return s
 
@@ -124,6 +128,9 @@ class TrueModel(_Base):
     def observe(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
         # a learner whose state is theta alone is shown its theta before the robot acts again (sync): no replay needed
         return s if s.aux is None else self.update(s, state, u_h, u, next_state)
+
+    def expect(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
+        return self.update(s, state, u_h, u, next_state)  # no sync comes before a plan made ahead of the step
 
     def sync(self, s: LearnerState, theta: Tensor) -> LearnerState:
         return self.learner.with_theta(s, theta)  # the family says what the truth replaces (a posterior is replayed instead)
@@ -253,8 +260,9 @@ class Tracking:
         with torch.no_grad():
             self.s = self.human.observe(self.s, state, u_h, u, next_state)
 
-    def heed(self, state: TaskState, u_h: Tensor) -> None:
-        """The part of the next observe that needs only the command of the step just answered (rollout.Robot)."""
+    def heed(self, state: TaskState, u_h: Tensor, u: Tensor) -> None:
+        """The part of the next observe that needs only the step just answered, its command uH_t and the executed u
+        (rollout.Robot)."""
         with torch.no_grad():
             self.s = self.human.heed(self.s, state, u_h)
 
