@@ -97,7 +97,7 @@ class CommandFilter:
         m = self.task.m
         with torch.enable_grad():
             at = theta.detach().repeat_interleave(m, 0).requires_grad_(True)  # m copies of each episode: one backward gives J
-            copies = TaskState(*(v.repeat_interleave(m, 0) for v in state))
+            copies = state.repeat(m)
             model = self.task.human_model(at, copies)
             if model.log_weights.shape[-1] != 1:
                 raise ValueError(f"task {self.task.name}'s human is a mixture of {model.log_weights.shape[-1]} components; the command "

@@ -147,9 +147,8 @@ class Planner:
     def choose(self, s: Any, state: TaskState, u_h: Tensor, plans: Tensor) -> Tensor:
         """Each episode's best (E, H, m) of its K candidate plans ``plans`` (E, K, H, m) from model state s, the state and uH_0."""
         E, K = plans.shape[:2]
-        rows = TaskState(*(v.repeat_interleave(K, 0) for v in state))
         with torch.no_grad():
-            j = self.predicted_return(self.model.repeat(s, K), rows, u_h.repeat_interleave(K, 0), plans.flatten(0, 1))
+            j = self.predicted_return(self.model.repeat(s, K), state.repeat(K), u_h.repeat_interleave(K, 0), plans.flatten(0, 1))
         return plans[torch.arange(E), j.reshape(E, K).argmax(1)]  # a tie keeps the first candidate
 
     def _settled(self, gain: Tensor, best_j: Tensor) -> bool:
@@ -173,7 +172,7 @@ class Planner:
         cfg = self.settings
         E, H, m = start.shape
         N = cfg.samples
-        s_n, state_n, u_h_n = self.model.repeat(s, N), TaskState(*(v.repeat_interleave(N, 0) for v in state)), u_h.repeat_interleave(N, 0)
+        s_n, state_n, u_h_n = self.model.repeat(s, N), state.repeat(N), u_h.repeat_interleave(N, 0)
         mean, std = start.clone(), torch.full_like(start, 0.5)
         best, best_j = start.clone(), torch.full((E,), -torch.inf, dtype=torch.float64)
         for i in range(iterations):
@@ -221,14 +220,13 @@ class PlanningRobot(Tracking):
             self.plan_seconds.append(0.0)
             return torch.zeros_like(u_h)
         began = time.perf_counter()
-        if self._ahead is None and cfg.ahead and self._z is None:
+        if self._ahead is None and self._z is None:
             self.prepare(state)  # as a live session whose hello gave the start does before its first step
         if self._ahead is not None:
             self._z = self.planner.choose(self.s, state, u_h, self._ahead)
         else:
-            warm = self._z is not None and cfg.warm_start and cfg.warm_iterations > 0  # a shifted plan is near its optimum already
             start = self._start(u_h.shape[0], task.m)
-            self._z = self.planner.plan(self.s, state, u_h, start, cfg.warm_iterations if warm else cfg.iterations)
+            self._z = self.planner.plan(self.s, state, u_h, start, self._iterations())
         self.plan_seconds.append(time.perf_counter() - began)
         self._ahead, self._due = None, True
         return task.action_bound * self._z[:, 0].to(torch.float64)
@@ -240,8 +238,7 @@ class PlanningRobot(Tracking):
             return
         with torch.no_grad():
             u_h = self.human.command(self.s, state)
-        start = self._start(u_h.shape[0], self.planner.task.m)
-        self._ahead = self.planner.search(self.s, state, u_h, start, self.planner.settings.iterations)
+        self._ahead = self.planner.search(self.s, state, u_h, self._start(u_h.shape[0], self.planner.task.m), self._iterations())
 
     def heed(self, state: TaskState, u_h: Tensor, u: Tensor) -> None:
         """The model's work on the command uH_t, then (teach.mpc.ahead) the search for step t+1's plan from the executed u."""
@@ -258,14 +255,17 @@ class PlanningRobot(Tracking):
 
     def _search_ahead(self, state: TaskState, u_h: Tensor, u: Tensor) -> Tensor:
         """The plans a search from the shifted plan visits at the next state u predicts and the command expected there."""
-        planner, task, model, cfg = self.planner, self.planner.task, self.planner.model, self.planner.settings
+        planner, task, model = self.planner, self.planner.task, self.planner.model
         with torch.no_grad():
             guess = task.advance(state, task.next_state(state, u))
             s = model.expect(self.s, state, u_h, u, guess)
             u_next = model.command(s, guess)
-        start = self._start(u_h.shape[0], task.m)
-        iterations = cfg.warm_iterations if cfg.warm_start and cfg.warm_iterations > 0 else cfg.iterations
-        return planner.search(s, guess, u_next, start, iterations)
+        return planner.search(s, guess, u_next, self._start(u_h.shape[0], task.m), self._iterations())
+
+    def _iterations(self) -> int:
+        """The search's iterations: warm_iterations from a plan shifted from the last one (near its optimum already), else all."""
+        cfg = self.planner.settings
+        return cfg.warm_iterations if self._z is not None and cfg.warm_start and cfg.warm_iterations > 0 else cfg.iterations
 
     def _start(self, episodes: int, m: int) -> Tensor:
         H = self.planner.settings.horizon

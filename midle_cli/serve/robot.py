@@ -64,8 +64,8 @@ def load_policy(store: Store, ref: str | None) -> LivePolicy:
 SERVE_WARM_ITERATIONS = 2
 """Iterations of a served planner's warm-started steps where its policy set none (``midle serve --warm-iterations``), searched
 between steps (teach.mpc.ahead). On the arm (4 seeds of 10 episodes, the live_auc benchmark's store) Active Teach's AUC in
-evaluate was 1.08x today's planner's with 1, 1.04x with 2 and 1.04x with 3 (24.1, 23.2 and 23.0 against 22.2; Passive Learn 24.8); two
-(about 90 ms of CPU on an idle core) leave room in a gap of task.dt for the filter's update."""
+evaluate was 1.08x today's planner's with 1, 1.04x with 2 and 1.04x with 3 (24.1, 23.2 and 23.0 against 22.2; Passive
+Learn 24.8); two (about 90 ms of CPU on an idle core) leave room in a gap of task.dt for the filter's update."""
 
 
 def serving(policy: LivePolicy, warm_iterations: int | None) -> LivePolicy:

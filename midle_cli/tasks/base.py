@@ -104,6 +104,10 @@ class TaskState(NamedTuple):
     phase: Tensor  # (E,) int64: index of the current goal (0 where the task has one goal), or steps done where goals follow a clock
     goal: Tensor  # (E, n) the current goal x_g (recorded as observation.goal)
 
+    def repeat(self, k: int) -> TaskState:
+        """Each episode's state k times (episode-major)."""
+        return TaskState(*(v.repeat_interleave(k, 0) for v in self))
+
 
 class HumanModel(NamedTuple):
     """The human's internal model as a mixture of LQ components."""
@@ -237,7 +241,7 @@ class Task:
         thetas = self.theta_set()
         K = thetas.shape[0]
         E = u.shape[0]
-        states = TaskState(*(v.repeat_interleave(K, 0) for v in state))
+        states = state.repeat(K)
         return self.log_likelihood(thetas.repeat(E, 1), states, u.repeat_interleave(K, 0)).reshape(E, K)
 
     def frame_goal(self) -> Tensor:

@@ -62,10 +62,6 @@ def mean_command(task: Task, theta: Tensor, state: TaskState) -> Tensor:
     return (torch.softmax(model.log_weights, dim=-1)[..., None] * u_star).sum(1)
 
 
-def _repeat_state(state: TaskState, k: int) -> TaskState:
-    return TaskState(*(v.repeat_interleave(k, 0) for v in state))
-
-
 class _Base:
     """What the models share: the LQ human commands under the model's theta, a step the robot observed is one the model
     predicts, and the true theta is not read."""
@@ -119,7 +115,7 @@ class TrueModel(_Base):
             return mean_command(self.task, s.theta, state)
         thetas, log_w = mix  # (K, d), (E, K)
         E, K = log_w.shape
-        u = mean_command(self.task, thetas.repeat(E, 1), _repeat_state(state, K))  # (E * K, m)
+        u = mean_command(self.task, thetas.repeat(E, 1), state.repeat(K))  # (E * K, m)
         return (log_w.exp()[..., None] * u.reshape(E, K, -1)).sum(1)
 
     def update(self, s: LearnerState, state: TaskState, u_h: Tensor, u: Tensor, next_state: TaskState) -> LearnerState:
