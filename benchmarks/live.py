@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_POLICIES = [  # (key, argv after `midle`): demos, the command filter's f_phi, a PPO robot and a planner on it
@@ -192,13 +193,19 @@ def _planner_auc(store: Path, policy: str) -> dict[str, Any]:
     served = _midle(["teach", "--baseline", "active-teach", "--planner", "mpc", "--set",
                      f"teach.mpc.warm_iterations={SERVE_WARM_ITERATIONS}", "--set", "teach.mpc.ahead=true"], store)["artifact"]["id"]
     out: dict[str, Any] = {"live_planner_auc_seeds": AUC_SEEDS, "live_planner_auc_warm_iterations": SERVE_WARM_ITERATIONS}
+    per_seed = {}
     for key, ref in (("full", policy), ("served", served)):
         began = time.perf_counter()
         done = _midle(["evaluate", "--policy", ref, "--seeds", str(AUC_SEEDS), "--episodes", "10"], store)
         out[f"live_planner_auc_{key}"] = done["active-teach"]["theta_error_auc"]
         out[f"live_planner_evaluate_{key}_s"] = time.perf_counter() - began
         out["live_planner_auc_passive"] = done["passive-learn"]["theta_error_auc"]
+        episodes = pd.read_parquet(Path(done["artifact"]["path"]) / "episodes.parquet")
+        per_seed[key] = episodes[episodes["baseline"] == "active-teach"].groupby("seed")["theta_error_auc"].mean()
     out["live_planner_auc_ratio"] = out["live_planner_auc_served"] / out["live_planner_auc_full"]
+    ratio = (per_seed["served"] / per_seed["full"]).to_numpy()  # the same seeds' people: the reference's spread is in it
+    out |= {"live_planner_auc_ratio_seed_min": float(ratio.min()), "live_planner_auc_ratio_seed_max": float(ratio.max()),
+            "live_planner_auc_ratio_seed_se": float(ratio.std(ddof=1) / np.sqrt(len(ratio)))}
     print(f"live: planners' AUC: {out}", file=sys.stderr, flush=True)
     return out
 

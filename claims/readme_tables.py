@@ -474,7 +474,8 @@ def live_table(results: dict[str, Any]) -> list[str]:
         out += [f"Active Teach's theta-error AUC in `midle evaluate` ({r['live_planner_auc_seeds']} seeds of 10 episodes, same model): "
                 f"today's planner {num(r['live_planner_auc_full'])}, the served one ({r['live_planner_auc_warm_iterations']} iteration(s) "
                 f"per warm-started step, searched between steps) {num(r['live_planner_auc_served'])}, "
-                f"{num(r['live_planner_auc_ratio'])}x (target <= 1.05x); "
+                f"{num(r['live_planner_auc_ratio'])}x (target <= 1.05x; per seed {num(r.get('live_planner_auc_ratio_seed_min'))} to "
+                f"{num(r.get('live_planner_auc_ratio_seed_max'))}, standard error {num(r.get('live_planner_auc_ratio_seed_se'))}); "
                 f"Passive Learn {num(r['live_planner_auc_passive'])}."]
     return out + [f"Load average {num(results.get('live_load_avg_start'), 2)} to {num(results.get('live_load_avg_end'), 2)} on "
                   f"{results.get('live_cores')} cores: on shared cores wall times are only comparable with figures measured beside them."]
