@@ -65,7 +65,10 @@ SERVE_WARM_ITERATIONS = 2
 """Iterations of a served planner's warm-started steps where its policy set none (``midle serve --warm-iterations``), searched
 between steps (teach.mpc.ahead). On the arm (4 seeds of 10 episodes, the live_auc benchmark's store) Active Teach's AUC in
 evaluate was 1.08x today's planner's with 1, 1.04x with 2 and 1.04x with 3 (24.1, 23.2 and 23.0 against 22.2; Passive
-Learn 24.8); two (about 90 ms of CPU on an idle core) leave room in a gap of task.dt for the filter's update."""
+Learn 24.8); two (about 90 ms of CPU on an idle core) leave room in a gap of task.dt for the filter's update. Those people are
+prediction-error learners, a rule the model's form (gradient-step) contains. Against huber learners, outside it, the same
+policies gave 1.08x with 2, 1.07x with 3, and 1.06x with 1 iteration not searched ahead (29.8, 29.4, 29.2 against 27.5;
+Passive Learn 30.5): there the served planner keeps a quarter of the full planner's gain over Passive Learn."""
 
 
 def serving(policy: LivePolicy, warm_iterations: int | None) -> LivePolicy:
